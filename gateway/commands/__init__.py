@@ -1,0 +1,6 @@
+"""The ``mocap-gateway`` subcommands, one module per concern, each with ``register(sub)``."""
+
+#: Modules that add subcommands, in the order ``--help`` lists them.
+COMMAND_MODULES = [
+    "gateway.commands.motion",
+]

@@ -1,0 +1,101 @@
+"""``inspect`` and ``convert``: look at any readable motion file and turn it into BVH."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from gateway.errors import GatewayError
+from gateway.formats import detect_format, read_motion, write_bvh
+from gateway.skeleton.kinematics import bake_axes, forward_kinematics
+from gateway.skeleton.model import Motion, guess_unit_cm
+from gateway.skeleton.resample import resample
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("inspect", help="describe a motion file: joints, channels, frames, bounds")
+    p.add_argument("file", type=Path)
+    p.add_argument("--asf", type=Path, help="skeleton for an AMC file")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=run_inspect)
+
+    p = sub.add_parser("convert", help="convert any readable motion to BVH")
+    p.add_argument("input", type=Path)
+    p.add_argument("--asf", type=Path, help="skeleton for an AMC input")
+    p.add_argument("-o", "--output", type=Path, required=True, help="BVH file to write")
+    p.add_argument("--fps", type=float, help="resample to this frame rate")
+    p.set_defaults(func=run_convert)
+
+
+def describe(motion: Motion, fmt: str) -> dict:
+    """The fields ``inspect --json`` prints."""
+    skeleton = motion.skeleton
+    positions = forward_kinematics(motion) if motion.frames else np.zeros((0, len(skeleton), 3))
+    if motion.unit_cm is not None:
+        unit_cm, unit_name, unit_source = motion.unit_cm, motion.meta.get("unit", ""), "file"
+    else:
+        unit_cm, unit_name = guess_unit_cm(skeleton)
+        unit_source = "guessed from the rest pose"
+    bbox = (
+        {"min": positions.reshape(-1, 3).min(axis=0).tolist(),
+         "max": positions.reshape(-1, 3).max(axis=0).tolist()}
+        if motion.frames else None
+    )
+    orders = sorted({j.rotation_order for j in skeleton.joints if j.rotation_order})
+    return {
+        "file": motion.source,
+        "format": fmt,
+        "skeleton": skeleton.name,
+        "joints": len(skeleton.real_joints),
+        "end_sites": len(skeleton.end_sites),
+        "channels": skeleton.num_channels,
+        "rotation_orders": orders,
+        "frames": motion.frames,
+        "fps": round(motion.fps, 6),
+        "duration_s": round(motion.duration, 6),
+        "unit_cm": unit_cm,
+        "unit": unit_name,
+        "unit_source": unit_source,
+        "bbox": bbox,
+        "joint_names": skeleton.names,
+    }
+
+
+def run_inspect(args: argparse.Namespace) -> int:
+    fmt = detect_format(args.file)
+    motion = read_motion(args.file, asf=args.asf)
+    info = describe(motion, fmt)
+    if args.json:
+        print(json.dumps(info))
+        return 0
+    print(f"{info['file']}: {fmt.upper()} motion, skeleton {info['skeleton']!r}")
+    print(f"  joints      {info['joints']} (+{info['end_sites']} end sites), "
+          f"{info['channels']} channels, rotation orders {', '.join(orders_or_none(info))}")
+    print(f"  frames      {info['frames']} at {info['fps']:.3f} fps = {info['duration_s']:.3f} s")
+    print(f"  unit        {info['unit_cm']:.4g} cm ({info['unit']}, {info['unit_source']})")
+    if info["bbox"]:
+        lo, hi = info["bbox"]["min"], info["bbox"]["max"]
+        spans = (f"{axis}: {a:.3f}..{b:.3f}" for axis, a, b in zip("xyz", lo, hi, strict=True))
+        print("  bounds      " + "  ".join(spans))
+    return 0
+
+
+def orders_or_none(info: dict) -> list[str]:
+    return info["rotation_orders"] or ["none"]
+
+
+def run_convert(args: argparse.Namespace) -> int:
+    motion = read_motion(args.input, asf=args.asf)
+    if motion.skeleton.has_axes:
+        motion = bake_axes(motion)  # before resampling, so every joint is slerped in 3-D
+    if args.fps is not None:
+        if args.fps <= 0:
+            raise GatewayError(f"--fps must be positive, got {args.fps}")
+        motion = resample(motion, args.fps)
+    write_bvh(motion, args.output)
+    print(f"wrote {args.output}: {motion.frames} frames at {motion.fps:.3f} fps, "
+          f"{len(motion.skeleton.real_joints)} joints")
+    return 0

@@ -1,0 +1,52 @@
+"""Motion file formats: pick a reader by file name or content."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from gateway.errors import FormatError
+from gateway.skeleton.model import Motion
+
+from .bvh import read_bvh, write_bvh
+
+__all__ = ["read_motion", "read_bvh", "write_bvh", "detect_format"]
+
+
+def detect_format(path: str | os.PathLike) -> str:
+    """``bvh``, ``amc``, ``asf`` or ``leap`` from the extension, else from the first bytes."""
+    p = Path(path)
+    suffix = p.suffix.lower()
+    if suffix in (".bvh", ".amc", ".asf"):
+        return suffix[1:]
+    if suffix == ".json":
+        return "leap"
+    try:
+        with open(p, "rb") as handle:
+            head = handle.read(256).lstrip()
+    except OSError as exc:
+        raise FormatError(path, f"cannot read: {exc.strerror or exc}") from None
+    if head.startswith(b"HIERARCHY"):
+        return "bvh"
+    if head.startswith(b"{") or head.startswith(b"["):
+        return "leap"
+    if b":FULLY-SPECIFIED" in head or b":DEGREES" in head:
+        return "amc"
+    raise FormatError(path, "unknown motion format: expected .bvh, .amc (with --asf) or .json")
+
+
+def read_motion(path: str | os.PathLike, asf: str | os.PathLike | None = None) -> Motion:
+    """Read any supported skeleton motion file into a :class:`Motion`."""
+    kind = detect_format(path)
+    if kind == "bvh":
+        return read_bvh(path)
+    if kind == "amc":
+        from .asfamc import read_amc, read_asf
+
+        if asf is None:
+            raise FormatError(path, "an AMC file needs its skeleton: pass --asf SKELETON.asf")
+        return read_amc(path, read_asf(asf))
+    if kind == "asf":
+        raise FormatError(path, "an ASF file holds a skeleton, not motion: pass the .amc file "
+                          "and give this one with --asf")
+    raise FormatError(path, f"{kind} recordings carry no skeleton motion in this version")
