@@ -25,6 +25,16 @@ def _slerp(q0: np.ndarray, q1: np.ndarray, w: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q, axis=1, keepdims=True)
 
 
+def nominal_frame_time(frame_time: float) -> float:
+    """The frame time a file meant: BVH writers print ``1/120`` as ``.0083333``, so a rate
+    within 0.01% of a whole number of frames per second is taken as that whole number."""
+    fps = 1.0 / frame_time
+    whole = round(fps)
+    if whole >= 1 and abs(fps - whole) <= 1e-4 * whole:
+        return 1.0 / whole
+    return frame_time
+
+
 def resample(motion: Motion, fps: float) -> Motion:
     """The motion sampled at ``fps`` over the same time span (first to last frame).
 
@@ -33,7 +43,8 @@ def resample(motion: Motion, fps: float) -> Motion:
     angle triple nearest the input's own curves so they stay continuous.  Joints with one or
     two rotation channels (ASF) interpolate each angle along its unwrapped curve, which never
     crosses the ±180° wrap the long way round.
-    Output frames that coincide with input frames copy them exactly.
+    Output frames that coincide with input frames copy them exactly (the input's frame time is
+    read as its nominal rate, see :func:`nominal_frame_time`).
     """
     if not (fps > 0 and np.isfinite(fps)):
         raise SkeletonError(f"target frame rate must be positive, got {fps!r}")
@@ -41,10 +52,11 @@ def resample(motion: Motion, fps: float) -> Motion:
     n = motion.frames
     if n == 0:
         return motion.with_channels(src.copy(), frame_time=1.0 / fps)
-    span = (n - 1) * motion.frame_time
+    frame_time = nominal_frame_time(motion.frame_time)
+    span = (n - 1) * frame_time
     count = int(np.floor(span * fps + 1e-9)) + 1
     t = np.arange(count) / fps
-    pos = t / motion.frame_time
+    pos = t / frame_time
     i0 = np.clip(np.floor(pos + 1e-9).astype(np.int64), 0, n - 1)
     i1 = np.minimum(i0 + 1, n - 1)
     w = np.clip(pos - i0, 0.0, 1.0)
