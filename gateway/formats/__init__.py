@@ -35,17 +35,23 @@ def detect_format(path: str | os.PathLike) -> str:
     raise FormatError(path, "unknown motion format: expected .bvh, .amc (with --asf) or .json")
 
 
-def read_motion(path: str | os.PathLike, asf: str | os.PathLike | None = None) -> Motion:
-    """Read any supported skeleton motion file into a :class:`Motion`."""
+def read_motion(
+    path: str | os.PathLike, asf: str | os.PathLike | None = None, amc_fps: float | None = None
+) -> Motion:
+    """Read any supported skeleton motion file into a :class:`Motion`.
+
+    ``amc_fps`` is an AMC file's frame rate, which the file itself does not record (default
+    :data:`~gateway.formats.asfamc.AMC_DEFAULT_FPS`, CMU's usual 120 fps).
+    """
     kind = detect_format(path)
     if kind == "bvh":
         return read_bvh(path)
     if kind == "amc":
-        from .asfamc import read_amc, read_asf
+        from .asfamc import AMC_DEFAULT_FPS, read_amc, read_asf
 
         if asf is None:
             raise FormatError(path, "an AMC file needs its skeleton: pass --asf SKELETON.asf")
-        return read_amc(path, read_asf(asf))
+        return read_amc(path, read_asf(asf), fps=amc_fps or AMC_DEFAULT_FPS)
     if kind == "asf":
         raise FormatError(path, "an ASF file holds a skeleton, not motion: pass the .amc file "
                           "and give this one with --asf")
