@@ -281,6 +281,8 @@ def _edit_asf(fixtures, tmp_path, old: str, new: str):
      "direction 0.611804 x", "expected numbers"),
     ("dof rx ry rz", "dof rx ry rz l", "dof rx ry rz l", "length dof 'l'"),
     ("dof rx ry rz", "dof rx rq rz", "dof rx rq rz", "unknown dof 'rq'"),
+    ("dof rx ry rz", "dof tx rx ry rz", "dof tx", "only supported on the root"),
+    ("order TX TY TZ RX RY RZ", "order TX TY TZ RX RY RZ RX", "order TX", "repeated"),
     ("axis 0 0 20  XYZ", "axis 0 0 20  XYQ", "XYQ", "rotation order"),
     ("lfemur ltibia", "lfemur lknee", "lfemur lknee", "does not define"),
     ("           (-60.0 70.0)", "", "(-70.0 70.0)", "expected 3 (min max) pairs"),

@@ -7,6 +7,9 @@ Mapping to the model (BVH semantics: a joint's rotation turns its children's off
   ``X``'s rotation turns bone ``X`` itself, as in ASF.  Children of the root sit on the root.
 * ASF gives every direction in the world frame of the rest pose, and a bone's ``axis`` is a
   fixed frame ``C``; the local rotation of the joint is ``C · R(dofs) · Cᵀ`` (``Joint.axis``).
+* The root's ``orientation`` (angles about x, y, z applied in its ``axis`` order) is its fixed
+  frame ``C`` in the same way (zero in every CMU file); ``position`` is its rest offset, which
+  the AMC's absolute ``TX TY TZ`` replace.  Translation dofs are accepted on the root only.
 * Acclaim lists rotations in the order they are *applied*: ``dof rx ry rz`` (and ``axis 0 0 20
   XYZ``, ``:root order … RX RY RZ``) means ``R = Rz · Ry · Rx`` on column vectors — the CMU
   viewer builds exactly that product.  The model multiplies channels in channel order, so a
@@ -139,14 +142,16 @@ def _frame(path, line: int, angles: list[float], order: str, to_deg: float, what
 def _parse_dofs(path, line: int, tokens: list[str], owner: str, allowed: dict) -> tuple[str, ...]:
     dofs = tuple(t.lower() for t in tokens)
     for d in dofs:
+        if d in allowed:
+            continue
         if d == "l":
-            raise FormatError(path, f"{owner}: length dof 'l' (bone stretching) is not "
-                              "supported; expected rx, ry, rz" + (
-                                  ", tx, ty, tz" if allowed is not _ROTATION_DOFS else ""),
-                              line=line)
-        if d not in allowed:
-            raise FormatError(path, f"{owner}: unknown dof {d!r}; expected one of "
-                              + ", ".join(allowed), line=line)
+            why = "length dof 'l' (bone stretching) is not supported"
+        elif d in _POSITION_DOFS:
+            # No CMU bone translates; the Acclaim frame of a bone translation is ambiguous.
+            why = f"translation dof {d!r} is only supported on the root"
+        else:
+            why = f"unknown dof {d!r}"
+        raise FormatError(path, f"{owner}: {why}; expected " + ", ".join(allowed), line=line)
     if len(set(dofs)) != len(dofs):
         raise FormatError(path, f"{owner}: a dof is repeated in {' '.join(tokens)!r}", line=line)
     return dofs
@@ -170,7 +175,7 @@ def _parse_limits(path, items, i: int, first: tuple[int, list[str]], bone: _Bone
         if not (text.startswith("(") and text.endswith(")")):
             raise FormatError(path, f"limits of bone {bone.name!r}: expected '(min max)', got "
                               f"{text!r}", line=n)
-        lo, hi = _numbers_inf(path, n, text[1:-1].split(), f"limits of bone {bone.name!r}")
+        lo, hi = _limit_pair(path, n, text[1:-1].split(), f"limits of bone {bone.name!r}")
         pairs.append((lo, hi))
         if i < len(items) and items[i][1][0].startswith("("):
             n, rest = items[i]
@@ -180,7 +185,7 @@ def _parse_limits(path, items, i: int, first: tuple[int, list[str]], bone: _Bone
         return i
 
 
-def _numbers_inf(path, line: int, tokens: list[str], what: str) -> tuple[float, float]:
+def _limit_pair(path, line: int, tokens: list[str], what: str) -> tuple[float, float]:
     # Limits may be open-ended ("-inf inf"), unlike every other number in the file.
     if len(tokens) != 2:
         raise FormatError(path, f"{what}: expected 2 numbers, got {len(tokens)}", line=line)
