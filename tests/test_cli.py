@@ -50,3 +50,14 @@ def test_console_script_help():
     proc = subprocess.run([sys.executable, "-m", "gateway", "--help"], capture_output=True,
                           text=True)
     assert proc.returncode == 0 and "inspect" in proc.stdout and "convert" in proc.stdout
+
+
+def test_amc_frame_rate_is_an_option(fixtures, capsys):
+    args = ["inspect", str(fixtures / "60_01_short.amc"), "--asf", str(fixtures / "60.asf"),
+            "--json"]
+    assert main(args + ["--amc-fps", "60"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["format"] == "amc" and info["fps"] == pytest.approx(60)
+    assert info["duration_s"] == pytest.approx(4.0)
+    assert main(args + ["--amc-fps", "-1"]) == 2
+    assert "--amc-fps must be positive" in capsys.readouterr().err

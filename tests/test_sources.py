@@ -30,11 +30,12 @@ def test_replay_source_loops_with_increasing_time(fixtures):
 
 
 def test_replay_source_resamples_and_reads_amc_with_asf(fixtures):
-    pytest.importorskip("gateway.formats.asfamc")
     source = create_source("replay", path=fixtures / "60_01_short.amc", asf=fixtures / "60.asf",
-                           fps=30)
+                           fps=30, amc_fps=60)
     source.open()
     assert source.nominal_fps == pytest.approx(30)
+    assert source.motion.frames == 120  # 4 s of 60-fps AMC at 30 fps
+    assert not source.skeleton.has_axes  # baked to a plain skeleton for the stream
 
 
 def test_unknown_source_kind_is_a_clear_error():

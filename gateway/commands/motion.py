@@ -14,17 +14,27 @@ from gateway.skeleton.kinematics import bake_axes, forward_kinematics
 from gateway.skeleton.model import Motion, guess_unit_cm
 from gateway.skeleton.resample import resample
 
+AMC_FPS_HELP = "frame rate of an AMC file, which the file does not record (default 120)"
+
+
+def _read(args: argparse.Namespace, path: Path) -> Motion:
+    if args.amc_fps is not None and args.amc_fps <= 0:
+        raise GatewayError(f"--amc-fps must be positive, got {args.amc_fps}")
+    return read_motion(path, asf=args.asf, amc_fps=args.amc_fps)
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("inspect", help="describe a motion file: joints, channels, frames, bounds")
     p.add_argument("file", type=Path)
     p.add_argument("--asf", type=Path, help="skeleton for an AMC file")
+    p.add_argument("--amc-fps", type=float, help=AMC_FPS_HELP)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run_inspect)
 
     p = sub.add_parser("convert", help="convert any readable motion to BVH")
     p.add_argument("input", type=Path)
     p.add_argument("--asf", type=Path, help="skeleton for an AMC input")
+    p.add_argument("--amc-fps", type=float, help=AMC_FPS_HELP)
     p.add_argument("-o", "--output", type=Path, required=True, help="BVH file to write")
     p.add_argument("--fps", type=float, help="resample to this frame rate")
     p.set_defaults(func=run_convert)
@@ -66,7 +76,7 @@ def describe(motion: Motion, fmt: str) -> dict:
 
 def run_inspect(args: argparse.Namespace) -> int:
     fmt = detect_format(args.file)
-    motion = read_motion(args.file, asf=args.asf)
+    motion = _read(args, args.file)
     info = describe(motion, fmt)
     if args.json:
         print(json.dumps(info))
@@ -88,7 +98,7 @@ def orders_or_none(info: dict) -> list[str]:
 
 
 def run_convert(args: argparse.Namespace) -> int:
-    motion = read_motion(args.input, asf=args.asf)
+    motion = _read(args, args.input)
     if motion.skeleton.has_axes:
         motion = bake_axes(motion)  # before resampling, so every joint is slerped in 3-D
     if args.fps is not None:

@@ -17,9 +17,11 @@ class ReplaySource(Source):
     kind = "replay"
 
     def __init__(self, path: str | os.PathLike, asf: str | os.PathLike | None = None,
-                 fps: float | None = None, loop: bool = False) -> None:
+                 fps: float | None = None, loop: bool = False,
+                 amc_fps: float | None = None) -> None:
         self.path = path
         self.asf = asf
+        self.amc_fps = amc_fps
         self.fps = fps
         self.loop = loop
         self._motion: Motion | None = None
@@ -34,7 +36,7 @@ class ReplaySource(Source):
 
     def open(self) -> None:
         if self._motion is None:
-            motion = read_motion(self.path, asf=self.asf)
+            motion = read_motion(self.path, asf=self.asf, amc_fps=self.amc_fps)
             if motion.skeleton.has_axes:
                 from gateway.skeleton.kinematics import bake_axes
 
