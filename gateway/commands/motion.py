@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from gateway.errors import GatewayError
-from gateway.formats import detect_format, read_motion, write_bvh
+from gateway.formats import detect_format, read_leap, read_motion, write_bvh
 from gateway.skeleton.kinematics import bake_axes, forward_kinematics
 from gateway.skeleton.model import Motion, guess_unit_cm
 from gateway.skeleton.resample import resample
@@ -66,6 +66,8 @@ def describe(motion: Motion, fmt: str) -> dict:
 
 def run_inspect(args: argparse.Namespace) -> int:
     fmt = detect_format(args.file)
+    if fmt == "leap":
+        return inspect_leap(args)
     motion = read_motion(args.file, asf=args.asf)
     info = describe(motion, fmt)
     if args.json:
@@ -79,6 +81,24 @@ def run_inspect(args: argparse.Namespace) -> int:
     if info["bbox"]:
         lo, hi = info["bbox"]["min"], info["bbox"]["max"]
         spans = (f"{axis}: {a:.3f}..{b:.3f}" for axis, a, b in zip("xyz", lo, hi, strict=True))
+        print("  bounds      " + "  ".join(spans))
+    return 0
+
+
+def inspect_leap(args: argparse.Namespace) -> int:
+    info = read_leap(args.file).describe()
+    if args.json:
+        print(json.dumps(info))
+        return 0
+    print(f"{info['file']}: Leap recording (formatVersion {info['format_version']}), "
+          f"{info['joints']} tracked points, mm")
+    print(f"  frames      {info['frames']} at {info['fps']:.3f} fps = {info['duration_s']:.3f} s")
+    for side, ids in info["hands_seen"].items():
+        print(f"  {side:<11} {info['frames_with_hand'][side]} frames, hand ids "
+              f"{', '.join(map(str, ids)) or 'none'}")
+    if info["bbox"]:
+        lo, hi = info["bbox"]["min"], info["bbox"]["max"]
+        spans = (f"{axis}: {a:.1f}..{b:.1f}" for axis, a, b in zip("xyz", lo, hi, strict=True))
         print("  bounds      " + "  ".join(spans))
     return 0
 

@@ -9,8 +9,9 @@ from gateway.errors import FormatError
 from gateway.skeleton.model import Motion
 
 from .bvh import read_bvh, write_bvh
+from .leap import LeapRecording, read_leap
 
-__all__ = ["read_motion", "read_bvh", "write_bvh", "detect_format"]
+__all__ = ["read_motion", "read_bvh", "write_bvh", "read_leap", "LeapRecording", "detect_format"]
 
 
 def detect_format(path: str | os.PathLike) -> str:
@@ -49,4 +50,5 @@ def read_motion(path: str | os.PathLike, asf: str | os.PathLike | None = None) -
     if kind == "asf":
         raise FormatError(path, "an ASF file holds a skeleton, not motion: pass the .amc file "
                           "and give this one with --asf")
-    raise FormatError(path, f"{kind} recordings carry no skeleton motion in this version")
+    raise FormatError(path, "a Leap recording holds tracked hand points, not joint angles: "
+                      "read it with read_leap (inspect does)")
