@@ -103,12 +103,23 @@ def inspect_leap(args: argparse.Namespace) -> int:
     return 0
 
 
+def untracked_hands(motion: Motion) -> list[str]:
+    """For a fitted Leap recording, what BVH cannot carry: the frames a hand was not tracked."""
+    valid = motion.meta.get("hand_valid")
+    if valid is None:
+        return []
+    return [f"  {side} hand untracked in {int((~v).sum())} of {motion.frames} input frames: "
+            "they hold its last tracked pose (its rest pose before it first appears)"
+            for side, v in zip(("left", "right"), valid.T, strict=True) if not v.all()]
+
+
 def orders_or_none(info: dict) -> list[str]:
     return info["rotation_orders"] or ["none"]
 
 
 def run_convert(args: argparse.Namespace) -> int:
     motion = read_motion(args.input, asf=args.asf)
+    untracked = untracked_hands(motion)
     if motion.skeleton.has_axes:
         motion = bake_axes(motion)  # before resampling, so every joint is slerped in 3-D
     if args.fps is not None:
@@ -118,4 +129,6 @@ def run_convert(args: argparse.Namespace) -> int:
     write_bvh(motion, args.output)
     print(f"wrote {args.output}: {motion.frames} frames at {motion.fps:.3f} fps, "
           f"{len(motion.skeleton.real_joints)} joints")
+    for note in untracked:
+        print(note)
     return 0

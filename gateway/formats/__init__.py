@@ -50,5 +50,9 @@ def read_motion(path: str | os.PathLike, asf: str | os.PathLike | None = None) -
     if kind == "asf":
         raise FormatError(path, "an ASF file holds a skeleton, not motion: pass the .amc file "
                           "and give this one with --asf")
-    raise FormatError(path, "a Leap recording holds tracked hand points, not joint angles: "
-                      "read it with read_leap (inspect does)")
+    if kind == "leap":
+        # joint angles of the two-hand skeleton fitted to the tracked points
+        from gateway.skeleton.hand import fit_recording
+
+        return fit_recording(read_leap(path)).motion
+    raise FormatError(path, f"unknown motion format {kind!r}")

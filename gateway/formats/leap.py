@@ -362,8 +362,10 @@ def _frame_messages(frames_in: list) -> Iterable[tuple[int, object]]:
             yield i, item
 
 
-def parse_leap(data, path: str | os.PathLike = "<leap>") -> LeapRecording:
-    """A decoded Leap JSON document (any layout above) to a :class:`LeapRecording`."""
+def recording_messages(data, path: str | os.PathLike = "<leap>"):
+    """``(format_version, metadata, iterator of (frame index, message))`` of a decoded Leap
+    document in any layout above; packed (v2) frames come out as protocol-v6 objects.  The
+    iterator raises :class:`FormatError` on a frame that cannot be unpacked."""
     path = os.fspath(path)
     meta: dict = {}
     version: float | None = None
@@ -386,31 +388,39 @@ def parse_leap(data, path: str | os.PathLike = "<leap>") -> LeapRecording:
         raise FormatError(path, f"expected a JSON object or list, got {type(data).__name__}")
     if not isinstance(frames_in, list):
         raise FormatError(path, f"'frames' must be a list, got {type(frames_in).__name__}")
+    if version is None or version < 2:
+        return version, meta, _frame_messages(frames_in)
+    if not frames_in or not isinstance(frames_in[0], list) or not all(
+        isinstance(k, str) or (isinstance(k, dict) and len(k) == 1) for k in frames_in[0]
+    ):
+        raise FormatError(path, "formatVersion 2: frames[0] must be the key template list")
+    template = frames_in[0]
 
+    def unpacked():
+        for i in range(1, len(frames_in)):
+            try:
+                yield i, unpack_frame(template, frames_in[i])
+            except LeapFrameError as exc:
+                raise FormatError(path, f"frame {i}: {exc}") from None
+
+    return version, meta, unpacked()
+
+
+def parse_leap(data, path: str | os.PathLike = "<leap>") -> LeapRecording:
+    """A decoded Leap JSON document (any layout above) to a :class:`LeapRecording`."""
+    path = os.fspath(path)
+    version, meta, messages = recording_messages(data, path)
     frames: list[LeapFrame] = []
     skipped_messages = 0
     dropped_hands = 0
-    if version is not None and version >= 2:
-        if not frames_in or not isinstance(frames_in[0], list):
-            raise FormatError(path, "formatVersion 2: frames[0] must be the key template list")
-        template = frames_in[0]
-        if not all(isinstance(k, str) or (isinstance(k, dict) and len(k) == 1)
-                   for k in template):
-            raise FormatError(path, "formatVersion 2: frames[0] is not a key template")
-        messages = ((i, frames_in[i]) for i in range(1, len(frames_in)))
-    else:
-        template = None
-        messages = _frame_messages(frames_in)
     for i, message in messages:
+        if not is_frame_message(message):
+            if isinstance(message, dict) and ("version" in message or "event" in message):
+                skipped_messages += 1  # the header and device events of a raw capture
+                continue
+            raise FormatError(path, f"frame {i}: frame: expected a frame object with "
+                              f"'timestamp' and 'hands', got {_short(message)}")
         try:
-            if template is not None:
-                message = unpack_frame(template, message)
-            elif not is_frame_message(message):
-                if isinstance(message, dict) and ("version" in message or "event" in message):
-                    skipped_messages += 1  # the header and device events of a raw capture
-                    continue
-                raise LeapFrameError("frame", "expected a frame object with 'timestamp' and "
-                                     f"'hands', got {_short(message)}")
             frame = parse_frame(message)
         except LeapFrameError as exc:
             raise FormatError(path, f"frame {i}: {exc}") from None
@@ -430,8 +440,8 @@ def parse_leap(data, path: str | os.PathLike = "<leap>") -> LeapRecording:
     )
 
 
-def read_leap(path: str | os.PathLike) -> LeapRecording:
-    """Read a Leap recording file (decoded JSON; not the ``.lz`` storage form)."""
+def load_json(path: str | os.PathLike):
+    """The decoded JSON document of a Leap recording file."""
     try:
         text = Path(path).read_text(encoding="utf-8")
     except OSError as exc:
@@ -440,7 +450,11 @@ def read_leap(path: str | os.PathLike) -> LeapRecording:
         raise FormatError(path, "not UTF-8 text (an .lz recording must be decoded first)",
                           offset=exc.start) from None
     try:
-        data = json.loads(text)
+        return json.loads(text)
     except json.JSONDecodeError as exc:
         raise FormatError(path, f"invalid JSON: {exc.msg}", line=exc.lineno) from None
-    return parse_leap(data, path)
+
+
+def read_leap(path: str | os.PathLike) -> LeapRecording:
+    """Read a Leap recording file (decoded JSON; not the ``.lz`` storage form)."""
+    return parse_leap(load_json(path), path)
