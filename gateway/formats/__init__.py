@@ -9,8 +9,9 @@ from gateway.errors import FormatError
 from gateway.skeleton.model import Motion
 
 from .bvh import read_bvh, write_bvh
+from .leap import LeapRecording, read_leap
 
-__all__ = ["read_motion", "read_bvh", "write_bvh", "detect_format"]
+__all__ = ["read_motion", "read_bvh", "write_bvh", "read_leap", "LeapRecording", "detect_format"]
 
 
 def detect_format(path: str | os.PathLike) -> str:
@@ -55,4 +56,9 @@ def read_motion(
     if kind == "asf":
         raise FormatError(path, "an ASF file holds a skeleton, not motion: pass the .amc file "
                           "and give this one with --asf")
-    raise FormatError(path, f"{kind} recordings carry no skeleton motion in this version")
+    if kind == "leap":
+        # joint angles of the two-hand skeleton fitted to the tracked points
+        from gateway.skeleton.hand import fit_recording
+
+        return fit_recording(read_leap(path)).motion
+    raise FormatError(path, f"unknown motion format {kind!r}")
