@@ -1,0 +1,454 @@
+"""Body fit: turn 3-D body keypoints into frames of a fixed skeleton (joint rotations + root).
+
+The skeleton is a plain BVH-style hierarchy in centimetres, Y up, facing +Z, the person's left
+on +X, at rest in a T-pose.  Its bone lengths are measured once from the walker
+(:func:`calibrate_body`, medians over confident frames) and then stay fixed, so every frame is
+the same skeleton the rest of the pipeline knows from BVH files.  Each frame's rotations are
+fitted from bone directions relative to the rest pose (the smallest rotation that turns the
+rest bone onto the observed one, in the parent's frame); the root translation is the pelvis
+(the middle of the hips).  Before fitting, :class:`KeypointConditioner` gates keypoints by
+confidence, fills short gaps, and smooths lightly with a centred Savitzky-Golay window that
+costs ``lag`` frames of latency.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gateway.errors import GatewayError
+from gateway.skeleton.kinematics import euler_near
+from gateway.skeleton.model import Joint, Skeleton
+
+ROTATION = ("Zrotation", "Xrotation", "Yrotation")
+ORDER = "ZXY"
+POSITION = ("Xposition", "Yposition", "Zposition")
+
+#: keypoints (COCO-17 names) the fit uses; face points only steer the head
+FACE = ("nose", "left_eye", "right_eye", "left_ear", "right_ear")
+SIDES = (("l", "left", 1.0), ("r", "right", -1.0))
+
+
+class BodyFitError(GatewayError):
+    """Keypoints that cannot make a body (missing keypoints, too few confident frames)."""
+
+
+@dataclass
+class BodyDimensions:
+    """Bone lengths (cm) and the face points' positions in the head frame (cm)."""
+
+    hip_half_width: float
+    thigh: dict[str, float]
+    shin: dict[str, float]
+    torso: float
+    clavicle: dict[str, float]
+    upper_arm: dict[str, float]
+    forearm: dict[str, float]
+    neck: float
+    face: dict[str, tuple[float, float, float]] = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {k: v for k, v in self.__dict__.items()}
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.where(n > 1e-9, n, 1.0)
+
+
+def _frame(x: np.ndarray, y_hint: np.ndarray) -> np.ndarray:
+    """``(..., 3, 3)`` rotations whose X axis is ``x`` and Y axis lies towards ``y_hint``."""
+    x = _unit(x)
+    y = _unit(y_hint - np.sum(y_hint * x, axis=-1, keepdims=True) * x)
+    z = np.cross(x, y)
+    return np.stack([x, y, z], axis=-1)
+
+
+def swing(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``(..., 3, 3)`` smallest rotations taking unit vectors ``a`` onto unit vectors ``b``."""
+    a, b = _unit(a), _unit(b)
+    axis = np.cross(a, b)
+    s = np.linalg.norm(axis, axis=-1)
+    c = np.sum(a * b, axis=-1)
+    # Opposite vectors: any axis perpendicular to a will do; pick one that is not parallel.
+    alt = np.cross(a, np.where(np.abs(a[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]))
+    axis = np.where((s < 1e-9)[..., None], _unit(alt), axis / np.where(s > 1e-9, s, 1.0)[..., None])
+    angle = np.arctan2(s, c)
+    k = np.zeros(a.shape[:-1] + (3, 3))
+    k[..., 0, 1], k[..., 0, 2], k[..., 1, 2] = -axis[..., 2], axis[..., 1], -axis[..., 0]
+    k[..., 1, 0], k[..., 2, 0], k[..., 2, 1] = axis[..., 2], -axis[..., 1], axis[..., 0]
+    sin, cos = np.sin(angle)[..., None, None], np.cos(angle)[..., None, None]
+    return np.eye(3) + sin * k + (1 - cos) * (k @ k)
+
+
+def _head_frame(kp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Head origin (between the ears) and frame (X to the left ear, Z towards the nose)."""
+    origin = 0.5 * (kp[..., 3, :] + kp[..., 4, :])
+    x = _unit(kp[..., 3, :] - kp[..., 4, :])
+    fwd = kp[..., 0, :] - origin
+    z = _unit(fwd - np.sum(fwd * x, axis=-1, keepdims=True) * x)
+    return origin, np.stack([x, np.cross(z, x), z], axis=-1)
+
+
+class BodyLayout:
+    """Where each body part is in a keypoint layout (by COCO-17 names)."""
+
+    def __init__(self, names: tuple[str, ...] | list[str]) -> None:
+        self.names = tuple(names)
+        missing = [n for n in FACE + tuple(f"{s}_{p}" for _, s, _ in SIDES for p in
+                                         ("shoulder", "elbow", "wrist", "hip", "knee", "ankle"))
+                   if n not in self.names]
+        if missing:
+            raise BodyFitError(f"keypoint layout lacks {', '.join(missing)}")
+        self.face = [self.names.index(n) for n in FACE]
+
+    def __getitem__(self, name: str) -> int:
+        return self.names.index(name)
+
+
+def calibrate_body(positions: np.ndarray, valid: np.ndarray, layout: BodyLayout,
+                   min_frames: int = 5) -> BodyDimensions:
+    """Body dimensions from ``(F, K, 3)`` keypoints (cm) with an ``(F, K)`` validity mask:
+    each length is the median over the frames where all the keypoints it needs are valid."""
+    positions = np.asarray(positions, dtype=np.float64)
+    valid = np.asarray(valid, dtype=bool)
+
+    def idx(name: str) -> int:
+        return layout[name]
+
+    def median_length(a: np.ndarray, b: np.ndarray, ok: np.ndarray, what: str) -> float:
+        if ok.sum() < min_frames:
+            raise BodyFitError(f"only {int(ok.sum())} frames show the {what} "
+                               f"(need {min_frames})")
+        return float(np.median(np.linalg.norm(a[ok] - b[ok], axis=-1)))
+
+    lh, rh, ls, rs = idx("left_hip"), idx("right_hip"), idx("left_shoulder"), idx("right_shoulder")
+    pelvis = 0.5 * (positions[:, lh] + positions[:, rh])
+    mid_sh = 0.5 * (positions[:, ls] + positions[:, rs])
+    hips_ok = valid[:, lh] & valid[:, rh]
+    torso_ok = hips_ok & valid[:, ls] & valid[:, rs]
+    dims: dict = {"thigh": {}, "shin": {}, "clavicle": {}, "upper_arm": {}, "forearm": {}}
+    dims["hip_half_width"] = median_length(positions[:, lh], pelvis, hips_ok, "hips")
+    dims["torso"] = median_length(mid_sh, pelvis, torso_ok, "torso")
+    for s, side, _ in SIDES:
+        for key, a, b, base in (("thigh", "hip", "knee", None), ("shin", "knee", "ankle", None),
+                                ("clavicle", "shoulder", None, mid_sh),
+                                ("upper_arm", "shoulder", "elbow", None),
+                                ("forearm", "elbow", "wrist", None)):
+            ia = idx(f"{side}_{a}")
+            if base is not None:
+                ok = torso_ok
+                dims[key][s] = median_length(positions[:, ia], base, ok, f"{side} {key}")
+            else:
+                ib = idx(f"{side}_{b}")
+                ok = valid[:, ia] & valid[:, ib]
+                dims[key][s] = median_length(positions[:, ia], positions[:, ib], ok,
+                                             f"{side} {key.replace('_', ' ')}")
+    face_ok = torso_ok & np.all(valid[:, layout.face], axis=1)
+    if face_ok.sum() < min_frames:
+        raise BodyFitError(f"only {int(face_ok.sum())} frames show the whole face "
+                           f"(need {min_frames})")
+    face = positions[face_ok][:, layout.face]
+    origin, frame = _head_frame(face)
+    dims["neck"] = float(np.median(np.linalg.norm(origin - mid_sh[face_ok], axis=-1)))
+    local = np.einsum("fji,fkj->fki", frame, face - origin[:, None, :])  # frameᵀ · (p - o)
+    offsets = np.median(local, axis=0)
+    dims["face"] = {name: tuple(float(v) for v in offsets[k]) for k, name in enumerate(FACE)}
+    return BodyDimensions(**dims)
+
+
+#: rest-pose direction of each fitted bone in its joint's frame, and the joint it ends at
+def body_skeleton(dims: BodyDimensions, name: str = "body") -> Skeleton:
+    """The fixed skeleton for ``dims`` (T-pose, cm).  Joints at keypoints carry their names."""
+    joints: list[Joint] = []
+
+    def add(jname: str, parent: int, offset, rotates: bool = True, end: bool = False) -> int:
+        channels = () if end else (POSITION + ROTATION if parent < 0 else
+                                   ROTATION if rotates else ())
+        joints.append(Joint(jname, parent, tuple(float(v) for v in offset), channels,
+                            is_end_site=end))
+        return len(joints) - 1
+
+    root = add("pelvis", -1, (0, 0, 0))
+    for s, _, sign in SIDES:
+        hip = add(f"{s}hip", root, (sign * dims.hip_half_width, 0, 0))
+        knee = add(f"{s}knee", hip, (0, -dims.thigh[s], 0))
+        add(f"{s}ankle", knee, (0, -dims.shin[s], 0), end=True)
+    spine = add("spine", root, (0, 0, 0))
+    chest = add("chest", spine, (0, dims.torso, 0))
+    for s, _, sign in SIDES:
+        clav = add(f"{s}clavicle", chest, (0, 0, 0))
+        shoulder = add(f"{s}shoulder", clav, (sign * dims.clavicle[s], 0, 0))
+        elbow = add(f"{s}elbow", shoulder, (sign * dims.upper_arm[s], 0, 0))
+        add(f"{s}wrist", elbow, (sign * dims.forearm[s], 0, 0), end=True)
+    neck = add("neck", chest, (0, 0, 0))
+    head = add("head", neck, (0, dims.neck, 0))
+    add("nose", head, dims.face["nose"], end=True)
+    return Skeleton(joints, name=name)
+
+
+#: fitted joint -> keypoint name, for comparing a fitted skeleton with keypoints
+JOINT_KEYPOINTS = {
+    "lhip": "left_hip", "lknee": "left_knee", "lankle": "left_ankle",
+    "rhip": "right_hip", "rknee": "right_knee", "rankle": "right_ankle",
+    "lshoulder": "left_shoulder", "lelbow": "left_elbow", "lwrist": "left_wrist",
+    "rshoulder": "right_shoulder", "relbow": "right_elbow", "rwrist": "right_wrist",
+    "nose": "nose",
+}
+
+
+def _kabsch(model: np.ndarray, observed: np.ndarray, weight: np.ndarray,
+            prior: np.ndarray, prior_weight: float) -> np.ndarray:
+    """``(F, 3, 3)`` rotations R best mapping centred ``model`` points onto centred
+    ``observed`` points (weights ``(F, n)``), pulled towards ``prior`` rotations."""
+    w = weight[..., None]
+    wsum = np.maximum(weight.sum(axis=1), 1e-9)[:, None]
+    mc = (w * model).sum(axis=1) / wsum
+    oc = (w * observed).sum(axis=1) / wsum
+    m = np.einsum("fn,fni,fnj->fij", weight, observed - oc[:, None], model - mc[:, None])
+    m = m + prior_weight * prior
+    u, _, vt = np.linalg.svd(m)
+    d = np.sign(np.linalg.det(u @ vt))
+    u[..., :, 2] *= d[:, None]
+    return u @ vt
+
+
+class BodyFitter:
+    """Fits frames of :func:`body_skeleton` to conditioned keypoints.
+
+    Vectorised over frames; keeps the last fitted local rotations so that a bone whose keypoint
+    is missing holds its previous pose (across calls too, for streaming one frame at a time)."""
+
+    def __init__(self, dims: BodyDimensions, layout: BodyLayout) -> None:
+        self.dims = dims
+        self.layout = layout
+        self.skeleton = body_skeleton(dims)
+        self._j = {j.name: i for i, j in enumerate(self.skeleton.joints)}
+        self._face_model = np.array([dims.face[n] for n in FACE])
+        self._prev_local: np.ndarray | None = None
+        self._prev_root: np.ndarray | None = None
+        self._prev_euler: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self._prev_local = self._prev_root = self._prev_euler = None
+
+    def fit(self, positions: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(F, C)`` channels and an ``(F,)`` flag: True where the root (both hips) was seen.
+
+        ``positions`` ``(F, K, 3)`` in cm, world frame (Y up); ``valid`` ``(F, K)``."""
+        kp = np.asarray(positions, dtype=np.float64)
+        ok = np.asarray(valid, dtype=bool)
+        frames = kp.shape[0]
+        lay, d = self.layout, self.dims
+        J = len(self.skeleton)
+        world = np.broadcast_to(np.eye(3), (frames, J, 3, 3)).copy()
+        have = np.zeros((frames, J), dtype=bool)  # joint rotation measured this frame
+        pos = np.zeros((frames, J, 3))
+        j = self._j
+
+        def p(name: str) -> np.ndarray:
+            return kp[:, lay[name]]
+
+        def v(name: str) -> np.ndarray:
+            return ok[:, lay[name]]
+
+        hips = v("left_hip") & v("right_hip")
+        shoulders = v("left_shoulder") & v("right_shoulder")
+        pelvis = 0.5 * (p("left_hip") + p("right_hip"))
+        mid_sh = 0.5 * (p("left_shoulder") + p("right_shoulder"))
+        up = np.where(shoulders[:, None], mid_sh - pelvis, [0.0, 1.0, 0.0])
+        world[:, j["pelvis"]] = _frame(p("left_hip") - p("right_hip"), up)
+        have[:, j["pelvis"]] = hips
+        pos[:, j["pelvis"]] = pelvis
+
+        def chain(joint: str, parent: str, rest_dir, target: np.ndarray,
+                  seen: np.ndarray) -> None:
+            """Swing ``joint`` so its rest bone ``rest_dir`` points at ``target``."""
+            wp = world[:, j[parent]]
+            origin = pos[:, j[joint]]
+            bone = np.einsum("fab,b->fa", wp, np.asarray(rest_dir, dtype=np.float64))
+            world[:, j[joint]] = swing(bone, target - origin) @ wp
+            have[:, j[joint]] = seen & have[:, j[parent]]
+            # Where the next joint lands, for the bones further down the chain.
+            child = self.skeleton.children(j[joint])[0]
+            off = np.asarray(self.skeleton.joints[child].offset)
+            pos[:, child] = origin + np.einsum("fab,b->fa", world[:, j[joint]], off)
+
+        def place(joint: str) -> None:
+            parent = self.skeleton.parents[j[joint]]
+            off = np.asarray(self.skeleton.joints[j[joint]].offset)
+            pos[:, j[joint]] = pos[:, parent] + np.einsum("fab,b->fa", world[:, parent], off)
+
+        for s, side, _ in SIDES:
+            place(f"{s}hip")
+            chain(f"{s}hip", "pelvis", (0, -1, 0), p(f"{side}_knee"), v(f"{side}_knee"))
+            chain(f"{s}knee", f"{s}hip", (0, -1, 0), p(f"{side}_ankle"), v(f"{side}_ankle"))
+        pos[:, j["spine"]] = pelvis
+        chain("spine", "pelvis", (0, 1, 0), mid_sh, shoulders)
+        chest = pos[:, j["chest"]]
+        world[:, j["chest"]] = _frame(p("left_shoulder") - p("right_shoulder"), mid_sh - pelvis)
+        have[:, j["chest"]] = shoulders & hips
+        for s, side, sign in SIDES:
+            pos[:, j[f"{s}clavicle"]] = chest
+            chain(f"{s}clavicle", "chest", (sign, 0, 0), p(f"{side}_shoulder"),
+                  v(f"{side}_shoulder"))
+            chain(f"{s}shoulder", f"{s}clavicle", (sign, 0, 0), p(f"{side}_elbow"),
+                  v(f"{side}_elbow"))
+            chain(f"{s}elbow", f"{s}shoulder", (sign, 0, 0), p(f"{side}_wrist"),
+                  v(f"{side}_wrist"))
+
+        # Head: the face points are rigid in the head frame; a weighted Kabsch fit (pulled
+        # towards the chest's frame when fewer than three are seen) gives the head's rotation
+        # and centre, the neck then swings towards that centre.
+        face = kp[:, lay.face]
+        fw = ok[:, lay.face].astype(np.float64)
+        prior = world[:, j["chest"]]
+        r_head = _kabsch(self._face_model[None].repeat(frames, 0), face, fw, prior, 1e-3)
+        centre = ((fw[..., None] * (face - np.einsum("fab,nb->fna", r_head, self._face_model)))
+                  .sum(axis=1) / np.maximum(fw.sum(axis=1), 1e-9)[:, None])
+        face_seen = fw.sum(axis=1) >= 2
+        pos[:, j["neck"]] = chest
+        chain("neck", "chest", (0, 1, 0), centre, face_seen)
+        world[:, j["head"]] = r_head
+        have[:, j["head"]] = face_seen & have[:, j["neck"]]
+
+        local = np.empty_like(world)
+        local[:, 0] = world[:, 0]
+        parents = self.skeleton.parents
+        for k in range(1, J):
+            local[:, k] = np.swapaxes(world[:, parents[k]], -1, -2) @ world[:, k]
+        root = pelvis.copy()
+        # Hold the last measured pose for anything not seen this frame.
+        local, root = self._hold(local, have, root, hips)
+        channels = self._to_channels(local, root)
+        return channels, hips
+
+    def _hold(self, local: np.ndarray, have: np.ndarray, root: np.ndarray,
+              hips: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        frames, J = have.shape
+        prev_local = self._prev_local if self._prev_local is not None else np.eye(3)[None].repeat(
+            J, 0)
+        prev_root = self._prev_root if self._prev_root is not None else np.zeros(3)
+        ext_l = np.concatenate([prev_local[None], local], axis=0)
+        ext_h = np.concatenate([np.ones((1, J), bool), have], axis=0)
+        idx = np.where(ext_h, np.arange(frames + 1)[:, None], 0)
+        idx = np.maximum.accumulate(idx, axis=0)[1:]
+        local = ext_l[idx, np.arange(J)[None, :]]
+        ext_r = np.concatenate([prev_root[None], root], axis=0)
+        ridx = np.maximum.accumulate(np.where(np.r_[True, hips], np.arange(frames + 1), 0))[1:]
+        root = ext_r[ridx]
+        if frames:
+            self._prev_local, self._prev_root = local[-1].copy(), root[-1].copy()
+        return local, root
+
+    def _to_channels(self, local: np.ndarray, root: np.ndarray) -> np.ndarray:
+        skel = self.skeleton
+        rotating = [k for k, jt in enumerate(skel.joints) if jt.rotation_order]
+        frames = local.shape[0]
+        out = np.zeros((frames, skel.num_channels))
+        euler = np.zeros((frames, len(rotating), 3))
+        ref = self._prev_euler if self._prev_euler is not None else np.zeros((len(rotating), 3))
+        for f in range(frames):
+            # euler_near keeps each frame's angles next to the previous ones (no 360° jumps).
+            ref = euler_near(local[f, rotating], ORDER, ref)
+            euler[f] = ref
+        if frames:
+            self._prev_euler = euler[-1].copy()
+        for n, k in enumerate(rotating):
+            start = int(skel.channel_starts[k])
+            jt = skel.joints[k]
+            rot0 = start + (3 if jt.has_position else 0)
+            out[:, rot0:rot0 + 3] = euler[:, n]
+            if jt.has_position:
+                out[:, start:start + 3] = root
+        return out
+
+
+def savgol_weights(half: int) -> np.ndarray:
+    """Centre weights of a quadratic Savitzky-Golay smoother over ``2·half + 1`` samples."""
+    if half < 2:
+        return np.full(2 * half + 1, 1.0 / (2 * half + 1))
+    x = np.arange(-half, half + 1, dtype=np.float64)
+    design = np.stack([np.ones_like(x), x, x * x], axis=1)
+    return np.linalg.pinv(design)[0]
+
+
+class KeypointConditioner:
+    """Streaming clean-up of keypoints before the fit.
+
+    ``push`` one frame at a time; frames come out ``lag`` frames later.  A keypoint counts
+    when its confidence reaches ``threshold``; a missing one is interpolated from its neighbours
+    (or held) across gaps of up to ``max_gap`` frames; then each coordinate is smoothed over the
+    ``2·lag + 1`` frames around it (gaps inside the window are interpolated first)."""
+
+    def __init__(self, count: int, threshold: float = 0.5, lag: int = 3, max_gap: int = 8,
+                 min_window_valid: int = 3) -> None:
+        self.count = count
+        self.threshold = threshold
+        self.lag = lag
+        self.max_gap = max_gap
+        self.min_window_valid = min_window_valid
+        self._weights = savgol_weights(lag)
+        self._buf: deque[tuple[float, np.ndarray, np.ndarray, dict]] = deque()
+
+    def reset(self) -> None:
+        self._buf.clear()
+
+    def push(self, timestamp: float, positions: np.ndarray, confidence: np.ndarray,
+             info: dict | None = None) -> list[tuple[float, np.ndarray, np.ndarray, dict]]:
+        """Add a frame; returns the frames that are now ready (0 or 1 of them)."""
+        positions = np.asarray(positions, dtype=np.float64)
+        seen = (np.asarray(confidence) >= self.threshold) & np.all(np.isfinite(positions), 1)
+        self._buf.append((timestamp, np.where(seen[:, None], positions, 0.0), seen, info or {}))
+        keep = self.max_gap + 2 * self.lag + 2
+        while len(self._buf) > keep:
+            self._buf.popleft()
+        if len(self._buf) <= self.lag:
+            return []
+        return [self._emit(len(self._buf) - 1 - self.lag)]
+
+    def flush(self) -> list[tuple[float, np.ndarray, np.ndarray, dict]]:
+        """The frames still held back, at the end of a finite stream."""
+        out = []
+        start = len(self._buf) - self.lag
+        for i in range(max(start, 0), len(self._buf)):
+            out.append(self._emit(i))
+        self._buf.clear()
+        return out
+
+    def _emit(self, c: int) -> tuple[float, np.ndarray, np.ndarray, dict]:
+        buf = list(self._buf)
+        t, _, _, info = buf[c]
+        vals = np.stack([b[1] for b in buf])  # (B, K, 3)
+        seen = np.stack([b[2] for b in buf])  # (B, K)
+        n = len(buf)
+        idx = np.arange(n)
+        out = np.zeros((self.count, 3))
+        valid = np.zeros(self.count, dtype=bool)
+        lo, hi = max(c - self.lag, 0), min(c + self.lag, n - 1)
+        for k in range(self.count):
+            s = seen[:, k]
+            if not s[c]:
+                before = idx[:c][s[:c]]
+                if not before.size or c - before[-1] > self.max_gap:
+                    continue  # nothing recent to fill from: the keypoint is missing
+                after = idx[c + 1:][s[c + 1:]]
+                if not after.size or after[0] - before[-1] - 1 > self.max_gap:
+                    out[k], valid[k] = vals[before[-1], k], True  # no end in sight: hold
+                    continue
+            valid[k] = True
+            window = s[lo:hi + 1]
+            pts = idx[lo:hi + 1]
+            known = idx[s]
+            if known.size == 0:
+                continue
+            # Interpolate inside the buffer (holds at its edges), then smooth the window.
+            filled = np.stack([np.interp(pts, known, vals[s, k, a]) for a in range(3)], axis=1)
+            if window.sum() >= self.min_window_valid and lo == c - self.lag \
+                    and hi == c + self.lag:
+                out[k] = self._weights @ filled
+            else:
+                out[k] = filled[c - lo]
+        return t, out, valid, info
