@@ -69,7 +69,7 @@ def run_clip(path: Path, noise_cm: float, dropout: float, seed: int,
             "mpjpe_cm": float(err.mean()), "p95_cm": float(np.percentile(err, 95)),
             "raw_keypoint_error_cm": float(np.median(noisy_err)),
             "valid_frames": float(valid.mean()), "fit_ms_per_frame": 1e3 * elapsed / len(out),
-            "per_joint_cm": {j: float(e) for j, e in zip(JOINT_KEYPOINTS, err.mean(axis=0))}}
+            "per_joint_cm": dict(zip(JOINT_KEYPOINTS, map(float, err.mean(axis=0)), strict=True))}
 
 
 def main() -> int:

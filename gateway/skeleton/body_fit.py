@@ -241,7 +241,7 @@ class BodyFitter:
         kp = np.asarray(positions, dtype=np.float64)
         ok = np.asarray(valid, dtype=bool)
         frames = kp.shape[0]
-        lay, d = self.layout, self.dims
+        lay = self.layout
         J = len(self.skeleton)
         world = np.broadcast_to(np.eye(3), (frames, J, 3, 3)).copy()
         have = np.zeros((frames, J), dtype=bool)  # joint rotation measured this frame
