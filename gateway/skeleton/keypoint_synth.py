@@ -27,13 +27,14 @@ DIALECTS: dict[str, dict[str, str]] = {
               "left_hip": "lhip", "right_hip": "rhip", "left_knee": "lknee",
               "right_knee": "rknee", "left_ankle": "lankle", "right_ankle": "rankle",
               "head": "upperneck"},
-    # CMU's own 31-joint skeleton (ASF names) as BVH
-    "cmu": {"left_shoulder": "lhumerus", "right_shoulder": "rhumerus",
-            "left_elbow": "lradius", "right_elbow": "rradius",
-            "left_wrist": "lwrist", "right_wrist": "rwrist",
-            "left_hip": "lfemur", "right_hip": "rfemur", "left_knee": "ltibia",
-            "right_knee": "rtibia", "left_ankle": "lfoot", "right_ankle": "rfoot",
-            "head": "head"},
+    # CMU's own 31-joint skeleton (ASF names) as BVH: each joint sits at the END of the bone
+    # it is named after (lhumerus is the elbow), and upperneck's rotation carries the head
+    "cmu": {"left_shoulder": "lclavicle", "right_shoulder": "rclavicle",
+            "left_elbow": "lhumerus", "right_elbow": "rhumerus",
+            "left_wrist": "lradius", "right_wrist": "rradius",
+            "left_hip": "lhipjoint", "right_hip": "rhipjoint", "left_knee": "lfemur",
+            "right_knee": "rfemur", "left_ankle": "ltibia", "right_ankle": "rtibia",
+            "head": "upperneck"},
 }
 
 #: face points in the head joint's rest frame (cm; Y up, facing +Z, person's left on +X):

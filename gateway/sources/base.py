@@ -84,6 +84,8 @@ class Source(abc.ABC):
 #: config name -> "module:Class"; each hardware source module also provides its fake.
 BACKENDS: dict[str, str] = {
     "replay": "gateway.sources.replay:ReplaySource",
+    "depthai": "gateway.sources.depthai:DepthAISource",
+    "depthai-replay": "gateway.sources.depthai:DepthAIReplaySource",
 }
 
 

@@ -1,0 +1,211 @@
+"""The depthai pose source: keypoint streams, the shared fit path, the real backend's pieces."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+import numpy as np
+import pytest
+
+from gateway.errors import FormatError
+from gateway.formats import read_motion
+from gateway.skeleton.body_fit import JOINT_KEYPOINTS
+from gateway.skeleton.keypoint_synth import camera_facing, world_keypoints_cm
+from gateway.skeleton.kinematics import forward_kinematics
+from gateway.skeleton.resample import resample
+from gateway.sources.base import SourceError, SourceUnavailable, create_source
+from gateway.sources.depthai import (
+    DepthAIFeed,
+    DepthAISettings,
+    KeypointFeed,
+    KeypointSource,
+    StreamFeed,
+    nearest_in_time,
+    spatial_from_depth,
+)
+from gateway.sources.keypoints import LAYOUTS, KeypointFrame, iter_stream, read_stream
+
+FIXTURE = "cmu_60_01_keypoints.jsonl"
+
+
+def truth_keypoints(fixtures):
+    motion = resample(read_motion(fixtures / "cmu_60_01_short.bvh"), 30.0)
+    truth = world_keypoints_cm(motion)
+    camera = camera_facing(truth, distance_cm=350.0, height_cm=100.0)
+    return truth - camera.position_cm * np.array([1.0, 0.0, 1.0])
+
+
+def test_replay_fixture_fits_the_clip_it_was_made_from(fixtures):
+    source = create_source("depthai-replay", path=fixtures / FIXTURE, camera_height_mm=1000.0)
+    source.open()
+    frames = []
+    while (frame := source.read()) is not None:
+        frames.append(frame)
+    assert len(frames) == 120
+    assert source.nominal_fps == pytest.approx(30.0, rel=1e-3)
+    assert all(f.valid for f in frames)
+    channels = np.stack([f.channels for f in frames])
+    assert channels.shape == (120, source.skeleton.num_channels)
+    fitted = forward_kinematics(source.skeleton, channels)
+    joints = [source.skeleton.index(j) for j in JOINT_KEYPOINTS]
+    kps = [LAYOUTS["coco17"].index(k) for k in JOINT_KEYPOINTS.values()]
+    err = np.linalg.norm(fitted[:, joints] - truth_keypoints(fixtures)[:, kps], axis=-1)
+    # 1 cm noise per axis is ~1.6 cm per keypoint; the fit must do better than the raw data.
+    assert err.mean() < 1.6
+    assert np.percentile(err, 99) < 6.0
+
+
+def test_gating_matters(fixtures):
+    """Without the confidence gate the dropped keypoints (off by decimetres) pull the fit."""
+    errors = {}
+    for threshold in (0.5, 0.0):
+        settings = DepthAISettings(confidence_threshold=threshold, camera_height_mm=1000.0)
+        source = KeypointSource(StreamFeed(fixtures / FIXTURE), settings)
+        source.open()
+        frames = []
+        while (frame := source.read()) is not None:
+            frames.append(frame)
+        fitted = forward_kinematics(source.skeleton, np.stack([f.channels for f in frames]))
+        joints = [source.skeleton.index(j) for j in JOINT_KEYPOINTS]
+        kps = [LAYOUTS["coco17"].index(k) for k in JOINT_KEYPOINTS.values()]
+        errors[threshold] = np.linalg.norm(
+            fitted[:, joints] - truth_keypoints(fixtures)[:, kps], axis=-1).mean()
+    assert errors[0.0] > 2 * errors[0.5]
+
+
+def test_stream_round_trip(tmp_path, fixtures):
+    header, frames = read_stream(fixtures / FIXTURE)
+    assert header.layout == "coco17" and header.image_size == (512, 288)
+    from gateway.sources.keypoints import StreamWriter
+
+    with StreamWriter(tmp_path / "copy.jsonl", header) as writer:
+        for f in frames[:5]:
+            writer.write(f)
+        writer.write(KeypointFrame.empty(1.0, 17, seq=99))
+    _, again = read_stream(tmp_path / "copy.jsonl")
+    assert len(again) == 6 and not again[-1].detected and again[-1].seq == 99
+    np.testing.assert_allclose(again[0].spatial_mm, frames[0].spatial_mm, atol=0.01)
+
+
+def test_malformed_lines_are_named_and_skipped_on_replay(tmp_path, fixtures):
+    lines = (fixtures / FIXTURE).read_text().splitlines()[:40]
+    bad = json.loads(lines[3])
+    bad["kp"][2][5] = 1.7
+    lines[3] = json.dumps(bad)
+    lines[5] = "{not json"
+    path = tmp_path / "bad.jsonl"
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(FormatError, match=r"bad.jsonl:4: kp\[2\] confidence 1.7"):
+        read_stream(path)
+    errors: list[FormatError] = []
+    _, frames = iter_stream(path, errors)
+    assert len(list(frames)) == 37
+    assert [e.line for e in errors] == [4, 6]
+    source = KeypointSource(StreamFeed(path), DepthAISettings())
+    source.open()
+    count = 0
+    while source.read() is not None:
+        count += 1
+    assert count == 37
+
+
+def test_bad_header_and_settings(tmp_path):
+    path = tmp_path / "h.jsonl"
+    path.write_text('{"format": "mocap-keypoints", "version": 1, "layout": "coco99"}\n')
+    with pytest.raises(FormatError, match="h.jsonl:1: layout 'coco99' unknown"):
+        read_stream(path)
+    toml = tmp_path / "pose.toml"
+    toml.write_text("[fit]\nconfidence_threshold = 1.5\n")
+    with pytest.raises(FormatError, match=r"confidence_threshold = 1.5: must be within"):
+        DepthAISettings.load(toml)
+    toml.write_text("[camera]\nfsp = 10\n")
+    with pytest.raises(FormatError, match="no setting 'fsp'"):
+        DepthAISettings.load(toml)
+
+
+def test_shipped_settings_load(fixtures):
+    from gateway.sources.depthai import DEFAULT_CONFIG
+
+    settings = DepthAISettings.load(DEFAULT_CONFIG)
+    assert settings.model.startswith("luxonis/yolov8") and settings.layout == "coco17"
+
+
+class FlakyFeed(KeypointFeed):
+    """A recorded stream that unplugs after ``fail_at`` frames and comes back on reopen."""
+
+    def __init__(self, frames, fail_at, fail_opens=0):
+        self.frames, self.fail_at, self.fail_opens = frames, fail_at, fail_opens
+        self.header = StreamFeed(frames=frames).header
+        self.i, self.opens, self.failed = 0, 0, False
+
+    def open(self):
+        self.opens += 1
+        if self.failed and self.fail_opens > 0:
+            self.fail_opens -= 1
+            raise SourceUnavailable("X_LINK_DEVICE_NOT_FOUND")
+
+    def read(self, timeout=None):
+        if self.i == self.fail_at and not self.failed:
+            self.failed = True
+            raise SourceUnavailable("X_LINK_ERROR: device unplugged")
+        if self.i >= len(self.frames):
+            return None
+        self.i += 1
+        return self.frames[self.i - 1]
+
+    def close(self):
+        pass
+
+
+def test_unplug_raises_unavailable_and_reopen_keeps_the_skeleton(fixtures):
+    _, frames = read_stream(fixtures / FIXTURE)
+    source = KeypointSource(FlakyFeed(frames, fail_at=60), DepthAISettings())
+    source.open()
+    skeleton = source.skeleton
+    got = 0
+    with pytest.raises(SourceUnavailable):
+        while source.read() is not None:
+            got += 1
+    assert source.state == "reconnecting"
+    source.open()
+    assert source.skeleton is skeleton and source.stats["reopened"] == 1
+    while source.read() is not None:
+        got += 1
+    assert got > 100
+
+
+def test_spatial_from_depth_backprojects_the_median():
+    depth = np.full((40, 60), 2000, dtype=np.uint16)
+    depth[10:13, 20:23] = [[0, 2500, 2500], [2500, 2500, 9000], [2500, 2500, 2500]]
+    K = np.array([[50.0, 0, 30.0], [0, 50.0, 20.0], [0, 0, 1]])
+    pts, ok = spatial_from_depth(depth, np.array([[21.0, 11.0], [30.0, 20.0], [-5.0, 3.0]]), K,
+                                 1, 200, 8000)
+    assert ok.tolist() == [True, True, False]
+    np.testing.assert_allclose(pts[0], [2500 * (21 - 30) / 50, 2500 * (11 - 20) / 50, 2500])
+    np.testing.assert_allclose(pts[1], [0, 0, 2000])
+    assert nearest_in_time([(0.0, "a"), (0.03, "b"), (0.1, "c")], 0.04, 0.02) == "b"
+    assert nearest_in_time([(0.0, "a")], 0.5, 0.04) is None
+
+
+def test_depthai_backend_without_the_library(monkeypatch):
+    """The package imports without depthai; opening the real backend says what to install."""
+    monkeypatch.setitem(sys.modules, "depthai", None)
+    feed = DepthAIFeed(DepthAISettings())
+    with pytest.raises(SourceError, match=r"pip install 'mocap-gateway\[board\]'"):
+        feed.open()
+
+
+@pytest.mark.skipif(not os.environ.get("MOCAP_TEST_OAK"),
+                    reason="set MOCAP_TEST_OAK=1 (or a device MXID/IP) with an OAK attached")
+def test_real_oak_streams_skeleton_frames():
+    device = os.environ["MOCAP_TEST_OAK"]
+    source = create_source("depthai", **({} if device == "1" else {"device": device}))
+    source.open()
+    try:
+        frames = [source.read(timeout=5.0) for _ in range(30)]
+    finally:
+        source.close()
+    assert all(f is not None and f.channels.shape == (source.skeleton.num_channels,)
+               for f in frames)
