@@ -240,8 +240,10 @@ class StatusLed:
         steps = PATTERNS[self.pattern]
         period = sum(d for _, d in steps)
         phase = (self.clock() - self._since) % period
-        for lit, duration in steps:
+        lit = steps[-1][0]
+        for step_lit, duration in steps:
             if phase < duration:
+                lit = step_lit
                 break
             phase -= duration
         self.line.set_value(self.offset, self._on if lit else self._off)
