@@ -29,8 +29,7 @@ from gateway.board.i2c import (
     pitch_roll,
     up_from_pitch_roll,
 )
-from gateway.sources.base import SourceUnavailable
-from gateway.sources.depthai import DepthAISettings, KeypointFeed, KeypointSource
+from gateway.sources.depthai import DepthAISettings, KeypointSource
 from gateway.sources.keypoints import read_stream
 from gateway.sources.mount import Mount
 from gateway.sources.reconnect import Reconnecting
@@ -47,41 +46,14 @@ class Clock:
         self.t += dt
 
 
-class UnpluggingFeed(KeypointFeed):
-    """Replays the recorded stream; unplugs after 50 frames, refuses two reopens, then works."""
-
-    def __init__(self, frames):
-        self.frames, self.header = frames, None
-        from gateway.sources.keypoints import StreamHeader
-
-        self.header = StreamHeader("coco17")
-        self.i, self.unplugged, self.refusals = 0, False, 2
-
-    def open(self):
-        if self.unplugged and self.refusals:
-            self.refusals -= 1
-            raise SourceUnavailable("X_LINK_DEVICE_NOT_FOUND")
-
-    def read(self, timeout=None):
-        if self.i == 50 and not self.unplugged:
-            self.unplugged = True
-            raise SourceUnavailable("X_LINK_ERROR")
-        if self.i >= len(self.frames):
-            return None
-        self.i += 1
-        return self.frames[self.i - 1]
-
-    def close(self):
-        pass
-
-
-def test_led_pattern_sequence_for_a_source_failure(fixtures):
+def test_led_pattern_sequence_for_a_source_failure(fixtures, flaky_feed):
     clock = Clock()
     chip = FakeChip("pinctrl-bcm2835", clock)
     led = StatusLed(FakeBackend([chip]), "pinctrl-bcm2835", 17, clock)
     _, frames = read_stream(fixtures / "cmu_60_01_keypoints.jsonl")
-    source = Reconnecting(KeypointSource(UnpluggingFeed(frames), DepthAISettings()),
-                          first_delay=0.5, clock=clock, sleep=clock.sleep)
+    feed = flaky_feed(frames, fail_at=50, fail_opens=2)
+    source = Reconnecting(KeypointSource(feed, DepthAISettings()), first_delay=0.5, clock=clock,
+                          sleep=clock.sleep)
     source.open()
     delivered = timeouts = 0
     while True:

@@ -19,7 +19,6 @@ from gateway.sources.base import SourceError, SourceUnavailable, create_source
 from gateway.sources.depthai import (
     DepthAIFeed,
     DepthAISettings,
-    KeypointFeed,
     KeypointSource,
     StreamFeed,
     nearest_in_time,
@@ -132,36 +131,9 @@ def test_shipped_settings_load(fixtures):
     assert settings.model.startswith("luxonis/yolov8") and settings.layout == "coco17"
 
 
-class FlakyFeed(KeypointFeed):
-    """A recorded stream that unplugs after ``fail_at`` frames and comes back on reopen."""
-
-    def __init__(self, frames, fail_at, fail_opens=0):
-        self.frames, self.fail_at, self.fail_opens = frames, fail_at, fail_opens
-        self.header = StreamFeed(frames=frames).header
-        self.i, self.opens, self.failed = 0, 0, False
-
-    def open(self):
-        self.opens += 1
-        if self.failed and self.fail_opens > 0:
-            self.fail_opens -= 1
-            raise SourceUnavailable("X_LINK_DEVICE_NOT_FOUND")
-
-    def read(self, timeout=None):
-        if self.i == self.fail_at and not self.failed:
-            self.failed = True
-            raise SourceUnavailable("X_LINK_ERROR: device unplugged")
-        if self.i >= len(self.frames):
-            return None
-        self.i += 1
-        return self.frames[self.i - 1]
-
-    def close(self):
-        pass
-
-
-def test_unplug_raises_unavailable_and_reopen_keeps_the_skeleton(fixtures):
+def test_unplug_raises_unavailable_and_reopen_keeps_the_skeleton(fixtures, flaky_feed):
     _, frames = read_stream(fixtures / FIXTURE)
-    source = KeypointSource(FlakyFeed(frames, fail_at=60), DepthAISettings())
+    source = KeypointSource(flaky_feed(frames, fail_at=60), DepthAISettings())
     source.open()
     skeleton = source.skeleton
     got = 0
