@@ -181,3 +181,21 @@ def test_real_oak_streams_skeleton_frames():
         source.close()
     assert all(f is not None and f.channels.shape == (source.skeleton.num_channels,)
                for f in frames)
+
+
+def test_keypoints_fit_command_writes_a_bvh(tmp_path, fixtures):
+    from gateway.cli import main
+    from gateway.formats import read_bvh
+
+    out = tmp_path / "walker.bvh"
+    assert main(["keypoints", "fit", str(fixtures / FIXTURE), "-o", str(out)]) == 0
+    motion = read_bvh(out)
+    assert motion.frames == 120 and motion.fps == pytest.approx(30.0, rel=1e-3)
+    from gateway.sources.depthai import DepthAIReplaySource
+
+    source = DepthAIReplaySource(fixtures / FIXTURE)
+    source.open()
+    assert motion.skeleton.names == source.skeleton.names
+    frames = [source.read() for _ in range(120)]
+    direct = forward_kinematics(source.skeleton, np.stack([f.channels for f in frames]))
+    np.testing.assert_allclose(forward_kinematics(motion), direct, atol=1e-3)

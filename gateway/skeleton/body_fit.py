@@ -161,7 +161,8 @@ def calibrate_body(positions: np.ndarray, valid: np.ndarray, layout: BodyLayout,
 
 #: rest-pose direction of each fitted bone in its joint's frame, and the joint it ends at
 def body_skeleton(dims: BodyDimensions, name: str = "body") -> Skeleton:
-    """The fixed skeleton for ``dims`` (T-pose, cm).  Joints at keypoints carry their names."""
+    """The fixed skeleton for ``dims`` (T-pose, cm).  End sites are named ``<parent>_end`` as
+    BVH files read back name them; :data:`JOINT_KEYPOINTS` says which keypoint each joint is."""
     joints: list[Joint] = []
 
     def add(jname: str, parent: int, offset, rotates: bool = True, end: bool = False) -> int:
@@ -175,27 +176,27 @@ def body_skeleton(dims: BodyDimensions, name: str = "body") -> Skeleton:
     for s, _, sign in SIDES:
         hip = add(f"{s}hip", root, (sign * dims.hip_half_width, 0, 0))
         knee = add(f"{s}knee", hip, (0, -dims.thigh[s], 0))
-        add(f"{s}ankle", knee, (0, -dims.shin[s], 0), end=True)
+        add(f"{s}knee_end", knee, (0, -dims.shin[s], 0), end=True)  # the ankle
     spine = add("spine", root, (0, 0, 0))
     chest = add("chest", spine, (0, dims.torso, 0))
     for s, _, sign in SIDES:
         clav = add(f"{s}clavicle", chest, (0, 0, 0))
         shoulder = add(f"{s}shoulder", clav, (sign * dims.clavicle[s], 0, 0))
         elbow = add(f"{s}elbow", shoulder, (sign * dims.upper_arm[s], 0, 0))
-        add(f"{s}wrist", elbow, (sign * dims.forearm[s], 0, 0), end=True)
+        add(f"{s}elbow_end", elbow, (sign * dims.forearm[s], 0, 0), end=True)  # the wrist
     neck = add("neck", chest, (0, 0, 0))
     head = add("head", neck, (0, dims.neck, 0))
-    add("nose", head, dims.face["nose"], end=True)
+    add("head_end", head, dims.face["nose"], end=True)  # the nose
     return Skeleton(joints, name=name)
 
 
 #: fitted joint -> keypoint name, for comparing a fitted skeleton with keypoints
 JOINT_KEYPOINTS = {
-    "lhip": "left_hip", "lknee": "left_knee", "lankle": "left_ankle",
-    "rhip": "right_hip", "rknee": "right_knee", "rankle": "right_ankle",
-    "lshoulder": "left_shoulder", "lelbow": "left_elbow", "lwrist": "left_wrist",
-    "rshoulder": "right_shoulder", "relbow": "right_elbow", "rwrist": "right_wrist",
-    "nose": "nose",
+    "lhip": "left_hip", "lknee": "left_knee", "lknee_end": "left_ankle",
+    "rhip": "right_hip", "rknee": "right_knee", "rknee_end": "right_ankle",
+    "lshoulder": "left_shoulder", "lelbow": "left_elbow", "lelbow_end": "left_wrist",
+    "rshoulder": "right_shoulder", "relbow": "right_elbow", "relbow_end": "right_wrist",
+    "head_end": "nose",
 }
 
 

@@ -591,7 +591,9 @@ class KeypointSource(Source):
         self._state = "closed"
 
 
-def _settings(config: str | os.PathLike | None, overrides: dict[str, Any]) -> DepthAISettings:
+def load_settings(config: str | os.PathLike | None,
+                  overrides: dict[str, Any]) -> DepthAISettings:
+    """Settings from ``config`` (default: the shipped pose.toml) with keyword overrides."""
     settings = DepthAISettings.load(config) if config else (
         DepthAISettings.load(DEFAULT_CONFIG) if DEFAULT_CONFIG.is_file() else DepthAISettings())
     if overrides:
@@ -619,7 +621,7 @@ class DepthAISource(KeypointSource):
     kind = "depthai"
 
     def __init__(self, config: str | os.PathLike | None = None, **overrides: Any) -> None:
-        settings = _settings(config, overrides)
+        settings = load_settings(config, overrides)
         super().__init__(DepthAIFeed(settings), settings, up_reader=_up_reader(settings))
 
 
@@ -630,5 +632,5 @@ class DepthAIReplaySource(KeypointSource):
 
     def __init__(self, path: str | os.PathLike, config: str | os.PathLike | None = None,
                  up_reader: Callable[[], np.ndarray] | None = None, **overrides: Any) -> None:
-        settings = _settings(config, overrides)
+        settings = load_settings(config, overrides)
         super().__init__(StreamFeed(path), settings, up_reader=up_reader)
