@@ -12,6 +12,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PLATFORM = "manylinux_2_28_aarch64"
+# A glibc 2.28 board also installs wheels built for older glibc (pip does this on the board, but
+# `pip download --platform` takes tags literally): opencv-python-headless, which depthai-nodes
+# needs, ships only manylinux_2_17 / manylinux2014 aarch64 wheels.
+OLDER_COMPATIBLE = {"manylinux_2_28_aarch64": ["manylinux_2_17_aarch64", "manylinux2014_aarch64"]}
 
 
 def runtime_requirements() -> list[str]:
@@ -30,8 +34,9 @@ def main() -> int:
     args = parser.parse_args()
     reqs = runtime_requirements()
     with tempfile.TemporaryDirectory() as tmp:
+        platforms = [args.platform, *OLDER_COMPATIBLE.get(args.platform, [])]
         cmd = [sys.executable, "-m", "pip", "download", "--quiet", "--only-binary=:all:",
-               "--platform", args.platform, "--python-version", args.python_version,
+               *(f"--platform={p}" for p in platforms), "--python-version", args.python_version,
                "--dest", tmp, *reqs]
         result = subprocess.run(cmd, capture_output=True, text=True)
         files = sorted(p.name for p in Path(tmp).iterdir())
