@@ -16,6 +16,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PLATFORM = "manylinux_2_28_aarch64"
+# Wheels that need the older tags: cffi (for cryptography) and opencv-python-headless (for
+# depthai-nodes) ship only manylinux_2_17 / manylinux2014 aarch64 builds.
 
 
 def compatible_platforms(platform: str) -> list[str]:

@@ -4,4 +4,5 @@
 COMMAND_MODULES = [
     "gateway.commands.motion",
     "gateway.commands.keys",
+    "gateway.commands.keypoints",
 ]
