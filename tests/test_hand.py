@@ -153,3 +153,20 @@ def test_frame_by_frame_fitting_matches_the_whole_recording(fixtures):
 def test_no_hand_at_all_is_a_clear_error(fixtures):
     with pytest.raises(SkeletonError, match=r"leap_gun_raw\.json: no hand is tracked"):
         fit_recording(read_leap(fixtures / "leap_gun_raw.json"))
+
+
+def test_fit_benchmark_runs_on_a_fixture(fixtures, tmp_path, capsys):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "tools" / "bench_hand_fit.py"
+    spec = importlib.util.spec_from_file_location("bench_hand_fit", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    assert bench.main([str(fixtures / "leap_three_claps_short.json"), "--json",
+                       "--out", str(tmp_path)]) == 0
+    result = json.loads(capsys.readouterr().out)
+    row = result["recordings"][0]
+    assert row["hand_frames"] == 30 and row["fit_mm"] < 0.05
+    assert abs(row["free_mm"] + row["hinge_mm"] - row["fit_mm"]) < 1e-12
+    assert (tmp_path / "bench_hand_fit.json").exists()

@@ -35,8 +35,9 @@ FINGER_NAMES = ("Thumb", "Index", "Middle", "Ring", "Pinky")
 #: farthest from ±90° (gimbal lock) over the frames it is chosen on.
 EULER_ORDERS = ("ZXY", "XYZ", "YZX", "ZYX", "XZY", "YXZ")
 DEFAULT_CALIBRATION_FRAMES = 30
-# Below this |sum of bone cross products| a finger counts as straight: its plane is undefined.
-_STRAIGHT = 0.12
+# Below this |sum of bone cross products| (~0.3° of bend) a finger counts as straight: its plane
+# is then undefined and the flexion axis of the frames before is carried over.
+_STRAIGHT = 0.005
 
 
 def palm_frames(normal: np.ndarray, direction: np.ndarray) -> np.ndarray:
