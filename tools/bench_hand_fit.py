@@ -11,6 +11,9 @@ The error is split by what causes it:
 * ``hinge_mm`` = ``fit_mm - free_mm``: the share of the 1-DOF flexion constraint (the distal
   bones projected onto the plane of the finger, and the carried-over axis of straight fingers).
 
+``ms/fr`` is the whole-recording fit per frame; ``live ms`` one frame per call, as the source
+fits (both hands).
+
 Usage: ``.venv/bin/python tools/bench_hand_fit.py [FILES...] [--json] [--out DIR]``
 """
 
@@ -31,6 +34,7 @@ sys.path.insert(0, str(ROOT))
 from gateway.formats.leap import read_leap  # noqa: E402
 from gateway.skeleton.hand import (  # noqa: E402
     DEFAULT_CALIBRATION_FRAMES,
+    HandFitter,
     fit_recording,
     palm_frames,
 )
@@ -66,6 +70,14 @@ def bench(path: Path, calibration_frames: int) -> dict:
     err = np.linalg.norm(fitted - leap, axis=-1)[fit.valid]  # (n, 5 fingers, 4 joints)
     free = np.linalg.norm(free_joint_points(rec, fit.model) - leap, axis=-1)[fit.valid]
     fit_mm, free_mm = float(err.mean()), float(free.mean())
+    # what a live source pays: one frame per call (at most 200 frames, to stay modest)
+    stream = HandFitter(fit.model)
+    arrays = (rec.present, rec.palm_position, rec.palm_normal, rec.palm_direction, rec.joints)
+    count = min(rec.frames, 200)
+    start = time.perf_counter()
+    for k in range(count):
+        stream.fit(*(a[k:k + 1] for a in arrays))
+    stream_s = time.perf_counter() - start
     return {
         "recording": path.name,
         "frames": rec.frames,
@@ -77,6 +89,7 @@ def bench(path: Path, calibration_frames: int) -> dict:
         "hinge_mm": fit_mm - free_mm,
         "hinge_share": (fit_mm - free_mm) / fit_mm if fit_mm > 0 else 0.0,
         "fit_ms_per_frame": 1e3 * fit_s / rec.frames,
+        "stream_ms_per_frame": 1e3 * stream_s / count,
     }
 
 
@@ -110,14 +123,14 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     head = (f"{'recording':<26}{'frames':>7}{'hands':>7}{'fit mm':>9}{'max mm':>9}"
             + "".join(f"{j + ' mm':>9}" for j in JOINTS)
-            + f"{'free mm':>9}{'hinge mm':>10}{'hinge %':>9}{'ms/fr':>7}")
+            + f"{'free mm':>9}{'hinge mm':>10}{'hinge %':>9}{'ms/fr':>7}{'live ms':>9}")
     print(head)
     print("-" * len(head))
     for r in rows:
         print(f"{r['recording']:<26}{r['frames']:>7}{r['hand_frames']:>7}{r['fit_mm']:>9.4f}"
               f"{r['max_mm']:>9.3f}" + "".join(f"{r['per_joint_mm'][j]:>9.4f}" for j in JOINTS)
               + f"{r['free_mm']:>9.4f}{r['hinge_mm']:>10.4f}{100 * r['hinge_share']:>8.1f}%"
-              f"{r['fit_ms_per_frame']:>7.3f}")
+              f"{r['fit_ms_per_frame']:>7.3f}{r['stream_ms_per_frame']:>9.3f}")
     s = summary
     print(f"\nall (hand-frame weighted): fit {s['fit_mm']:.4f} mm (goal <= {s['goal_mm']} mm: "
           f"{'met' if s['fit_mm'] <= s['goal_mm'] else 'MISSED'}), max {s['max_mm']:.3f} mm; "

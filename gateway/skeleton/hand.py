@@ -147,35 +147,32 @@ class HandModel:
         return np.array([[[names.index(f"{side}{finger}{j}") for j in ("MCP", "PIP", "DIP", "Tip")]
                           for finger in FINGER_NAMES] for side in SIDES])
 
-    def channels_from_pose(self, palm_position: np.ndarray, pose: LocalPose,
+    def channels_from_pose(self, side: int, palm_position: np.ndarray, pose: LocalPose,
                            previous: np.ndarray | None = None) -> np.ndarray:
-        """``(F, C)`` channel values (degrees, mm) of ``F`` frames; Euler angles continue from
-        the ``previous`` channel row when given (a stream), and run continuously in time."""
+        """``(F, C)`` channel values (degrees, mm) of one hand over ``F`` frames (the other
+        hand's columns are zero); Euler angles run continuously in time, continuing from the
+        ``previous`` channel row when given (a stream)."""
         frames = palm_position.shape[0]
         out = np.zeros((frames, self.skeleton.num_channels))
-        for s, side in enumerate(SIDES):
-            cols = self.palm_cols[s]
-            out[:, cols[:3]] = palm_position[:, s]
-            out[:, cols[3:]] = _euler(pose.palm[:, s], self.order(f"{side}Palm"),
-                                      None if previous is None else previous[cols[3:]])
-            for f, finger in enumerate(FINGER_NAMES):
-                cols = self.mcp_cols[s][f]
-                out[:, cols] = _euler(pose.mcp[:, s, f], self.order(f"{side}{finger}MCP"),
-                                      None if previous is None else previous[cols])
-                out[:, self.flex_cols[s][f]] = np.rad2deg(pose.flexion[:, s, f])
+        name = SIDES[side]
+        palm = self.palm_cols[side]
+        out[:, palm[:3]] = palm_position[:, side]
+        # one rotation conversion per distinct Euler order, over all the hand's 3-DOF joints
+        mats = np.concatenate([pose.palm[:, side, None], pose.mcp[:, side]], axis=1)
+        cols = [palm[3:]] + list(self.mcp_cols[side])
+        orders = [self.order(f"{name}Palm")] + [self.order(f"{name}{f}MCP") for f in FINGER_NAMES]
+        for order in set(orders):
+            members = [k for k, o in enumerate(orders) if o == order]
+            where = np.concatenate([cols[k] for k in members])
+            angles = Rotation.from_matrix(mats[:, members].reshape(-1, 3, 3)).as_euler(order)
+            angles = angles.reshape(frames, -1)
+            if previous is not None:
+                angles = np.vstack([np.deg2rad(previous[where])[None], angles])
+            angles = np.rad2deg(np.unwrap(angles, axis=0))
+            out[:, where] = angles[1:] if previous is not None else angles
+        flex = np.concatenate(self.flex_cols[side])
+        out[:, flex] = np.rad2deg(pose.flexion[:, side].reshape(frames, -1))
         return out
-
-
-def _euler(mats: np.ndarray, order: str, previous: np.ndarray | None) -> np.ndarray:
-    """Intrinsic Euler angles (degrees) of ``(F, 3, 3)`` rotations, unwrapped along frames and
-    continuing from ``previous`` (3,) when given."""
-    if len(mats) == 0:
-        return np.zeros((0, 3))
-    angles = Rotation.from_matrix(mats).as_euler(order)
-    if previous is not None:
-        angles = np.vstack([np.deg2rad(previous)[None], angles])
-    angles = np.unwrap(angles, axis=0)
-    return np.rad2deg(angles[1:] if previous is not None else angles)
 
 
 # -- measuring ---------------------------------------------------------------------------------
@@ -300,7 +297,7 @@ class HandFitter:
             if len(idx):
                 side_pose = LocalPose(pose.palm[idx], pose.mcp[idx], pose.flexion[idx])
                 prev = last if self._seen[s] else None
-                chans = self.model.channels_from_pose(safe[idx], side_pose, prev)
+                chans = self.model.channels_from_pose(s, safe[idx], side_pose, prev)
                 # hold the last good row of this hand through the frames it is missing
                 filled = np.empty((frames, len(cols)))
                 filled[idx] = chans[:, cols]
