@@ -170,3 +170,19 @@ def test_fit_benchmark_runs_on_a_fixture(fixtures, tmp_path, capsys):
     assert row["hand_frames"] == 30 and row["fit_mm"] < 0.05
     assert abs(row["free_mm"] + row["hinge_mm"] - row["fit_mm"]) < 1e-12
     assert (tmp_path / "bench_hand_fit.json").exists()
+
+
+def test_euler_orders_keep_every_recording_away_from_gimbal_lock(shared_data):
+    # a palm facing the device (wave.json) locks ZXY at 90° and flips its angles by 180°
+    for path in sorted((shared_data / "leap" / "decoded").glob("*.json")):
+        rec = read_leap(path)
+        fit = fit_recording(rec)
+        channels, model = fit.motion.channels, fit.model
+        for s in range(2):
+            rows = channels[fit.valid[:, s]]
+            if not len(rows):
+                continue
+            for cols in [model.palm_cols[s][3:]] + model.mcp_cols[s]:
+                assert np.abs(rows[:, cols[1]]).max() < 60, (path.name, cols)
+        rotations = channels[:, model.skeleton.rotation_channel_columns()]
+        assert np.abs(np.diff(rotations, axis=0)).max() < 40, path.name

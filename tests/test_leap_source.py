@@ -48,6 +48,7 @@ def test_websocket_handshake_and_frames_match_the_file_fit(claps_path, claps_lin
     assert [f.timestamp for f in frames] == pytest.approx(rec.timestamps_us / 1e6)
     assert frames[0].info["hand_ids"] == {"left": 23, "right": 10}
     assert source.state == "closed"
+    assert source.nominal_fps == pytest.approx(110.7, abs=1.0)  # measured while calibrating
 
 
 def test_websocket_reconnects_after_the_service_restarts(claps_lines):
@@ -134,9 +135,12 @@ def test_malformed_lines_on_serial_are_skipped_too(claps_lines, tmp_path):
     assert source.stats["malformed"] >= 4
 
 
-def test_device_unplugged_at_the_service_shows_in_state(claps_lines):
-    lines = list(claps_lines[:8]) + [
-        (None, json.dumps({"event": {"type": "deviceEvent", "state": {"streaming": False}}}))]
+@pytest.mark.parametrize("event", [
+    {"type": "deviceEvent", "state": {"attached": False, "streaming": False}},  # protocol v6
+    {"type": "deviceConnect", "state": False},  # the older protocols' form
+])
+def test_device_unplugged_at_the_service_shows_in_state(claps_lines, event):
+    lines = list(claps_lines[:8]) + [(None, json.dumps({"event": event}))]
     with FakeLeapService(lines, speed=4.0) as service:
         source = create_source("leap", url=service.url, **FAST)
         source.open()

@@ -48,6 +48,7 @@ log = logging.getLogger(__name__)
 DEFAULT_URL = "ws://127.0.0.1:6437/v6.json"
 PROTOCOL_VERSION = 6
 TRANSPORTS = ("websocket", "serial")
+_DEFAULT_FPS = 110.0  # the Leap service's usual rate, until calibration measured it
 _SERIAL_POLL = 0.05  # s; the resolution of read(timeout) on a serial link
 _ARRAY_KEYS = ("present", "palm_position", "palm_normal", "palm_direction", "joints")
 
@@ -191,7 +192,7 @@ class LeapSource(Source):
                  focused: bool = True, calibration_frames: int = DEFAULT_CALIBRATION_FRAMES,
                  calibration_timeout: float = 10.0, open_timeout: float = 3.0,
                  backoff_initial: float = 0.25, backoff_max: float = 8.0,
-                 nominal_fps: float = 110.0, model: HandModel | None = None) -> None:
+                 nominal_fps: float | None = None, model: HandModel | None = None) -> None:
         if transport not in TRANSPORTS:
             raise SourceError(f"leap: transport must be one of {', '.join(TRANSPORTS)}, "
                               f"got {transport!r}")
@@ -210,7 +211,8 @@ class LeapSource(Source):
         self.calibration_timeout = float(calibration_timeout)
         self.backoff_initial = float(backoff_initial)
         self.backoff_max = float(backoff_max)
-        self._nominal_fps = float(nominal_fps)
+        # measured over the calibration frames unless given; the services run at 30..115 fps
+        self._nominal_fps = float(nominal_fps) if nominal_fps else None
         if transport == "websocket":
             self._link: WebSocketLink | SerialLink = WebSocketLink(url, background, focused,
                                                                    open_timeout)
@@ -241,7 +243,7 @@ class LeapSource(Source):
 
     @property
     def nominal_fps(self) -> float:
-        return self._nominal_fps
+        return self._nominal_fps if self._nominal_fps else _DEFAULT_FPS
 
     @property
     def state(self) -> str:
@@ -303,6 +305,9 @@ class LeapSource(Source):
                                     *args)
         self._fitter = HandFitter(self._model)
         self._pending.extend(frames)
+        span_us = frames[-1].timestamp_us - frames[0].timestamp_us
+        if self._nominal_fps is None and len(frames) > 1 and span_us > 0:
+            self._nominal_fps = (len(frames) - 1) / (span_us / 1e6)
 
     def _next_frame(self, deadline: float | None) -> LeapFrame | None:
         """The next tracking frame off the link, reconnecting as needed; ``None`` when the
@@ -333,9 +338,13 @@ class LeapSource(Source):
             self.stats["events"] += 1
             event = message["event"]
             state = event.get("state") if isinstance(event, dict) else None
-            if isinstance(state, dict) and "streaming" in state:
+            if isinstance(state, dict) and "streaming" in state:  # v6 "deviceEvent"
                 self.device_streaming = bool(state["streaming"])
-                log.info("leap: device %s", "streaming" if self.device_streaming else "stopped")
+            elif isinstance(state, bool) and event.get("type") == "deviceConnect":  # v1..v5
+                self.device_streaming = state
+            else:
+                return None
+            log.info("leap: device %s", "streaming" if self.device_streaming else "stopped")
             return None
         if isinstance(message, dict) and "version" in message:
             return None  # a serial device may repeat the header after a reset
