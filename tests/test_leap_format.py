@@ -157,3 +157,25 @@ def test_every_shared_recording_reads(shared_data):
             assert 20 < rec.fps < 130, path
             joints = rec.joints[..., 1:, :][rec.present]
             assert np.isfinite(joints).all(), path
+
+
+def test_lz_storage_decodes_to_the_same_recording(shared_data):
+    leap = shared_data / "leap"
+    lz = read_leap(leap / "lz" / "wave.json.lz")
+    plain = read_leap(leap / "decoded" / "wave.json")
+    assert detect_format(leap / "lz" / "wave.json.lz") == "leap"
+    np.testing.assert_array_equal(lz.timestamps_us, plain.timestamps_us)
+    np.testing.assert_array_equal(lz.joints, plain.joints)
+    packed = read_leap(leap / "lz" / "pinch-57fps.json.lz")
+    assert packed.format_version == 2 and packed.has_carp and packed.frames == 133
+
+
+def test_bad_lz_storage_is_a_format_error(tmp_path):
+    bad = tmp_path / "x.json.lz"
+    bad.write_text("N4Ig*gTghgtgpgZ")
+    with pytest.raises(FormatError, match=r"x\.json\.lz at byte 4: neither JSON nor LZ-String "
+                                          r"base64: '\*' is not a base64 character"):
+        read_leap(bad)
+    bad.write_text("N4IgZgTghgtgpgZxALgNqg")  # the start of a real recording, cut short
+    with pytest.raises(FormatError, match="truncated"):
+        read_leap(bad)

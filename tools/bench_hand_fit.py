@@ -11,6 +11,10 @@ The error is split by what causes it:
 * ``hinge_mm`` = ``fit_mm - free_mm``: the share of the 1-DOF flexion constraint (the distal
   bones projected onto the plane of the finger, and the carried-over axis of straight fingers).
 
+The service itself re-estimates a hand's size while tracking it (``lz/confidence-demo``: the
+middle finger grows 5% after 4.9 s in view); bone lengths held fixed from the first frames
+cannot follow that, and it shows in ``free_mm``.
+
 ``ms/fr`` is the whole-recording fit per frame; ``live ms`` one frame per call, as the source
 fits (both hands).
 
@@ -40,7 +44,8 @@ from gateway.skeleton.hand import (  # noqa: E402
 )
 from gateway.skeleton.kinematics import forward_kinematics  # noqa: E402
 
-DECODED = ROOT.parent / "shared" / "data" / "leap" / "decoded"
+LEAP = ROOT.parent / "shared" / "data" / "leap"
+DECODED = LEAP / "decoded"
 JOINTS = ("mcp", "pip", "dip", "tip")
 
 
@@ -96,11 +101,17 @@ def bench(path: Path, calibration_frames: int) -> dict:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("files", nargs="*", type=Path, help="recordings (default: shared decoded)")
+    parser.add_argument("--lz", action="store_true",
+                        help="also the lz/ recordings that have no decoded twin")
     parser.add_argument("--calibration-frames", type=int, default=DEFAULT_CALIBRATION_FRAMES)
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
     parser.add_argument("--out", type=Path, default=ROOT / "out", help="where results.json goes")
     args = parser.parse_args(argv)
     files = args.files or sorted(DECODED.glob("*.json"))
+    if args.lz:
+        decoded = {p.name for p in DECODED.glob("*.json")}
+        files += [p for p in sorted((LEAP / "lz").glob("*.json.lz"))
+                  if p.name[:-3] not in decoded]
     if not files:
         print(f"no recordings: {DECODED} is absent; pass files", file=sys.stderr)
         return 1

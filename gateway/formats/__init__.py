@@ -15,12 +15,13 @@ __all__ = ["read_motion", "read_bvh", "write_bvh", "read_leap", "LeapRecording",
 
 
 def detect_format(path: str | os.PathLike) -> str:
-    """``bvh``, ``amc``, ``asf`` or ``leap`` from the extension, else from the first bytes."""
+    """``bvh``, ``amc``, ``asf`` or ``leap`` (``.json``, ``.json.lz``) from the extension, else
+    from the first bytes."""
     p = Path(path)
     suffix = p.suffix.lower()
     if suffix in (".bvh", ".amc", ".asf"):
         return suffix[1:]
-    if suffix == ".json":
+    if suffix in (".json", ".lz"):
         return "leap"
     try:
         with open(p, "rb") as handle:

@@ -7,7 +7,8 @@ Layouts read (all JSON):
 * leapjs-playback ``formatVersion`` 0.1 / 1: ``{"metadata": {...}, "frames": [frame, ...]}``;
 * leapjs-playback ``formatVersion`` 2 ("packed"): ``frames[0]`` is the key template
   (``["id", "timestamp", {"hands": [[keys...]]}, {"pointables": [[keys...]]}, ...]``) and every
-  later frame is a list of values in that order (``decoded/pinch-57fps.json``).
+  later frame is a list of values in that order (``decoded/pinch-57fps.json``);
+* any of these compressed as leapjs-playback stores them (LZ-String base64, ``.json.lz``);
 
 Frames are reduced to what the hand model needs, per hand slot (0 = left, 1 = right): the hand
 id, palm position / normal / direction, and per finger (thumb, index, middle, ring, pinky) the
@@ -441,14 +442,22 @@ def parse_leap(data, path: str | os.PathLike = "<leap>") -> LeapRecording:
 
 
 def load_json(path: str | os.PathLike):
-    """The decoded JSON document of a Leap recording file."""
+    """The decoded JSON document of a Leap recording file: plain JSON, or leapjs-playback's
+    LZ-String base64 storage (``.json.lz``)."""
     try:
         text = Path(path).read_text(encoding="utf-8")
     except OSError as exc:
         raise FormatError(path, f"cannot read: {exc.strerror or exc}") from None
     except UnicodeDecodeError as exc:
-        raise FormatError(path, "not UTF-8 text (an .lz recording must be decoded first)",
-                          offset=exc.start) from None
+        raise FormatError(path, "not UTF-8 text", offset=exc.start) from None
+    if not text.lstrip().startswith(("{", "[")):
+        from .lzstring import LZStringError, decompress_from_base64
+
+        try:
+            text = decompress_from_base64(text)
+        except LZStringError as exc:
+            raise FormatError(path, f"neither JSON nor LZ-String base64: {exc}",
+                              offset=exc.position) from None
     try:
         return json.loads(text)
     except json.JSONDecodeError as exc:
@@ -456,5 +465,5 @@ def load_json(path: str | os.PathLike):
 
 
 def read_leap(path: str | os.PathLike) -> LeapRecording:
-    """Read a Leap recording file (decoded JSON; not the ``.lz`` storage form)."""
+    """Read a Leap recording file (JSON, or the ``.json.lz`` storage form)."""
     return parse_leap(load_json(path), path)
