@@ -132,13 +132,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(result))
         return 0
-    head = (f"{'recording':<26}{'frames':>7}{'hands':>7}{'fit mm':>9}{'max mm':>9}"
+    head = (f"{'recording':<36}{'frames':>7}{'hands':>7}{'fit mm':>9}{'max mm':>9}"
             + "".join(f"{j + ' mm':>9}" for j in JOINTS)
             + f"{'free mm':>9}{'hinge mm':>10}{'hinge %':>9}{'ms/fr':>7}{'live ms':>9}")
     print(head)
     print("-" * len(head))
     for r in rows:
-        print(f"{r['recording']:<26}{r['frames']:>7}{r['hand_frames']:>7}{r['fit_mm']:>9.4f}"
+        print(f"{r['recording']:<36}{r['frames']:>7}{r['hand_frames']:>7}{r['fit_mm']:>9.4f}"
               f"{r['max_mm']:>9.3f}" + "".join(f"{r['per_joint_mm'][j]:>9.4f}" for j in JOINTS)
               + f"{r['free_mm']:>9.4f}{r['hinge_mm']:>10.4f}{100 * r['hinge_share']:>8.1f}%"
               f"{r['fit_ms_per_frame']:>7.3f}{r['stream_ms_per_frame']:>9.3f}")
