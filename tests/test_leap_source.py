@@ -174,8 +174,11 @@ def test_no_hand_in_view_cannot_calibrate(fixtures):
 
 def test_no_service_is_unavailable_not_fatal():
     source = create_source("leap", url="ws://127.0.0.1:9/v6.json", **FAST)
+    with pytest.raises(SourceError, match=r"read\(\) before open\(\)"):
+        source.read(timeout=0.1)
     with pytest.raises(SourceUnavailable, match="cannot connect"):
         source.open()
+    assert source.state == "closed"
 
 
 @pytest.mark.parametrize("settings, message", [

@@ -264,6 +264,8 @@ class LeapSource(Source):
         self._state = "open"
 
     def read(self, timeout: float | None = None) -> SkeletonFrame | None:
+        if self._fitter is None:
+            raise SourceError("leap: read() before open()")
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             if self._pending:
