@@ -86,6 +86,7 @@ BACKENDS: dict[str, str] = {
     "replay": "gateway.sources.replay:ReplaySource",
     "depthai": "gateway.sources.depthai:DepthAISource",
     "depthai-replay": "gateway.sources.depthai:DepthAIReplaySource",
+    "leap": "gateway.sources.leap:LeapSource",
 }
 
 
