@@ -1,0 +1,91 @@
+"""Per-channel keyframe curves: estimate missing keyframes by cubic spline interpolation.
+
+The decoder keeps a ``(frames, slots, 3)`` grid of keyframe values with a ``(frames, slots)``
+mask of which are known (received or repaired).  A missing keyframe is estimated on each of its
+three channels by a cubic Hermite (Catmull–Rom) segment between the nearest known keyframes
+before and after it, with tangents from their own neighbours — the thesis's Bezier curve
+through the neighbours.  With a neighbour on one side only, the curve holds that value.
+The estimate comes with an expected error, which sets the LDPC priors.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+# Expected-error model, from interpolation errors measured on CMU clips (see the module tests):
+# error grows with the distance to the nearest known keyframe and with how fast and how curved
+# the channel is there.
+_SIGMA_SLOPE = 0.6
+_SIGMA_CURVE = 1.5
+_SIGMA_FLOOR_REL = 1e-5
+_SIGMA_HOLD = 2.0
+
+
+def _neighbours(known: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Indices of the two nearest known keyframes before and after each cell (−1 / T if none)."""
+    T = known.shape[0]
+    idx = np.arange(T)[:, None]
+    before = np.where(known, idx, -1)
+    p1 = np.maximum.accumulate(before, axis=0)
+    # p1 includes the cell itself when known; for missing cells it is the previous known one.
+    p2 = np.take_along_axis(p1, np.maximum(p1 - 1, 0), axis=0)
+    p2 = np.where(p1 > 0, p2, -1)
+    after = np.where(known, idx, T)
+    n1 = np.minimum.accumulate(after[::-1], axis=0)[::-1]
+    n2 = np.take_along_axis(n1, np.minimum(n1 + 1, T - 1), axis=0)
+    n2 = np.where(n1 < T - 1, n2, T)
+    return p2, p1, n1, n2
+
+
+def interpolate(values: np.ndarray, known: np.ndarray, rows: np.ndarray, cols: np.ndarray,
+                fallback: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Estimates and expected errors for cells ``(rows[i], cols[i])`` of the grid.
+
+    ``values`` ``(T, K, 3)``, ``known`` ``(T, K)``; ``fallback`` ``(K, 3)`` is used for a slot
+    with no known keyframe at all.  Returns ``(N, 3)`` float32 estimates, ``(N, 3)`` sigmas.
+    """
+    T = values.shape[0]
+    n = len(rows)
+    if n == 0:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3))
+    p2, p1, n1, n2 = (a[rows, cols] for a in _neighbours(known))
+    has_p, has_n = p1 >= 0, n1 < T
+    v = values.astype(np.float64)
+
+    def at(t: np.ndarray) -> np.ndarray:
+        return v[np.clip(t, 0, T - 1), cols]
+
+    v1, v2 = at(p1), at(n1)
+    v0, v3 = at(p2), at(n2)
+    t = rows.astype(np.float64)
+    t1, t2 = p1.astype(np.float64), n1.astype(np.float64)
+    t0, t3 = p2.astype(np.float64), n2.astype(np.float64)
+    both = has_p & has_n
+    span = np.where(both, t2 - t1, 1.0)
+    chord = (v2 - v1) / span[:, None]
+    m1 = np.where(((p2 >= 0) & both)[:, None],
+                  (v2 - v0) / np.where(both & (p2 >= 0), t2 - t0, 1.0)[:, None], chord)
+    m2 = np.where(((n2 < T) & both)[:, None],
+                  (v3 - v1) / np.where(both & (n2 < T), t3 - t1, 1.0)[:, None], chord)
+    s = ((t - t1) / span)[:, None]
+    h00 = 2 * s**3 - 3 * s**2 + 1
+    h10 = s**3 - 2 * s**2 + s
+    h01 = -2 * s**3 + 3 * s**2
+    h11 = s**3 - s**2
+    sp = span[:, None]
+    cubic = h00 * v1 + h10 * sp * m1 + h01 * v2 + h11 * sp * m2
+    linear = v1 + s * (v2 - v1)
+    est = np.where(both[:, None], cubic, np.where(has_p[:, None], v1, v2))
+    none = ~(has_p | has_n)
+    est[none] = fallback[cols[none]]
+
+    # Expected error: distance to the nearest keyframe times the local rate of change, plus
+    # the disagreement between the cubic and the chord (curvature), plus a relative floor.
+    gap = np.minimum(np.where(has_p, t - t1, np.inf), np.where(has_n, t2 - t, np.inf))
+    gap = np.where(np.isfinite(gap), gap, 1.0)[:, None]
+    rate = np.maximum(np.abs(m1), np.abs(m2))
+    sigma = (_SIGMA_SLOPE * gap * rate + _SIGMA_CURVE * np.abs(cubic - linear)
+             + _SIGMA_FLOOR_REL * (1.0 + np.abs(est)))
+    one_sided = ~both[:, None]
+    sigma = np.where(one_sided, _SIGMA_HOLD * (1.0 + np.abs(est)) * 0.1 * gap, sigma)
+    return est.astype(np.float32), sigma

@@ -1,0 +1,293 @@
+"""The stream decoder: datagrams in any order → frames, missing keyframes repaired.
+
+Keyframes go into a grid of per-channel curves as they arrive.  A frame is decoded once the
+send clock shows its interleave window has closed plus ``lookahead`` frames (so the curves have
+neighbours on both sides): missing keyframes are estimated by spline interpolation, those whose
+syndrome arrived are corrected by belief propagation and become keyframes, and the rest are
+interpolated again from the enlarged set.  The decoder never raises on bad input: it counts
+the datagram under a reason and drops it.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from gateway.skeleton.model import Skeleton
+from gateway.stream import packet
+from gateway.stream.curves import interpolate
+from gateway.stream.layout import FragmentLayout
+from gateway.stream.ldpc import SyndromeDecoder, gallager_matrix, unpack_syndromes
+from gateway.stream.params import StreamParams
+
+log = logging.getLogger(__name__)
+
+#: Datagrams kept while waiting for the stream header (a decoder joining mid-stream).
+MAX_PENDING = 4096
+#: A jump of the send clock beyond this many frames restarts the grid instead of filling it.
+MAX_GAP_FRAMES = 100_000
+COUNTERS = ("datagrams", "received", "duplicate", "late", "lost", "recovered_ldpc",
+            "interpolated", "malformed", "wrong_stream", "header_parts", "frames", "skipped")
+
+
+class StreamDecoder:
+    """Decodes one stream; learns skeleton, fps and parameters from its STREAM_HEADER."""
+
+    def __init__(self, params: StreamParams | None = None, bp_backend: str = "numpy") -> None:
+        self.expected_params = params
+        self.bp_backend = bp_backend
+        self.skeleton: Skeleton | None = None
+        self.fps: float | None = None
+        self.params: StreamParams | None = None
+        self.stream_id: int | None = None
+        self.ended = False
+        self.last_arrival: float | None = None
+        self.counters: dict[str, int] = dict.fromkeys(COUNTERS, 0)
+        self._pending: list[bytes] = []
+        self._parts: dict[int, dict[int, bytes]] = {}
+        self._description_crc: int | None = None
+        self._ready: list[tuple[int, np.ndarray]] = []
+        self._end_frames: int | None = None
+
+    # -- bookkeeping ----------------------------------------------------------------------------
+    def _drop(self, reason: str, detail: str = "") -> None:
+        self.counters["malformed"] += 1
+        key = f"malformed_{reason}"
+        self.counters[key] = self.counters.get(key, 0) + 1
+        log.debug("dropped datagram (%s) %s", reason, detail)
+
+    def _start(self, skeleton: Skeleton, fps: float, params: StreamParams, clock: int) -> None:
+        self.skeleton, self.fps, self.params = skeleton, fps, params
+        self.layout = FragmentLayout(skeleton)
+        self.k = self.layout.fragments_per_frame
+        self.syndrome_bytes = params.syndrome_bytes
+        self.bp = (SyndromeDecoder(gallager_matrix(params.syndrome_bits, params.column_weight,
+                                                   params.ldpc_seed), backend=self.bp_backend)
+                   if params.uses_ldpc else None)
+        self.hold = params.span + params.lookahead  # clock - t at which frame t is decoded
+        self.context = max(params.lookahead, params.span) + 4
+        self.capacity = self.context + 2 * self.hold + 64
+        self.values = np.zeros((self.capacity, self.k, 3), dtype=np.float32)
+        self.known = np.zeros((self.capacity, self.k), dtype=bool)
+        self.syn = np.zeros((self.capacity, self.k, max(self.syndrome_bytes, 1)), dtype=np.uint8)
+        self.syn_known = np.zeros((self.capacity, self.k), dtype=bool)
+        self.fallback = np.zeros((self.k, 3))
+        self.base = clock
+        self.next_out = clock
+        self.clock = clock
+
+    # -- input ----------------------------------------------------------------------------------
+    def feed(self, datagram: bytes, now: float | None = None) -> None:
+        """Take one datagram; bad ones are counted under ``malformed_<reason>`` and dropped."""
+        try:
+            self._feed(datagram, now)
+        except Exception as exc:  # last line of defence: a decoder never dies on its input
+            self._drop("internal", repr(exc))
+            log.exception("unexpected error on a datagram")
+
+    def _feed(self, datagram: bytes, now: float | None) -> None:
+        self.counters["datagrams"] += 1
+        self.last_arrival = now
+        try:
+            pkt = packet.parse(datagram, self.syndrome_bytes if self.params else None)
+        except packet.PacketError as exc:
+            self._drop(exc.reason, str(exc))
+            return
+        if self.stream_id is not None and pkt.stream_id != self.stream_id:
+            self.counters["wrong_stream"] += 1
+            return
+        if isinstance(pkt, packet.HeaderPart):
+            self._header_part(pkt)
+        elif self.params is None:
+            if len(self._pending) < MAX_PENDING:
+                self._pending.append(bytes(datagram))
+        elif isinstance(pkt, packet.DataPacket):
+            self._data(pkt)
+        else:
+            self._end(pkt)
+
+    def _header_part(self, part: packet.HeaderPart) -> None:
+        self.counters["header_parts"] += 1
+        if self.params is not None and part.blob_crc == self._description_crc:
+            return  # the periodic repeat of the header we have
+        chunks = self._parts.setdefault(part.blob_crc, {})
+        chunks[part.part] = part.chunk
+        if len(chunks) < part.parts:
+            return
+        blob = b"".join(chunks[i] for i in range(part.parts) if i in chunks)
+        del self._parts[part.blob_crc]
+        if len(chunks) != part.parts or packet.blob_crc(blob) != part.blob_crc:
+            self._drop("header_blob", "stream header parts do not make the described blob")
+            return
+        try:
+            skeleton, fps, params = packet.read_stream_description(blob)
+        except packet.PacketError as exc:
+            self._drop(exc.reason, str(exc))
+            return
+        if self.expected_params is not None and params != self.expected_params:
+            self._drop("header_params", f"stream parameters {params} differ from the expected")
+            return
+        if self.params is not None:
+            if params == self.params and skeleton.fingerprint() == self.skeleton.fingerprint():
+                self._description_crc = part.blob_crc
+                return
+            self._drop("header_changed", "a different stream header mid-stream")
+            return
+        self.stream_id = part.stream_id
+        self._description_crc = part.blob_crc
+        pending, self._pending = self._pending, []
+        start = part.clock
+        for d in pending:  # start at the oldest frame we hold fragments of
+            try:
+                p = packet.parse(d, params.syndrome_bytes)
+            except packet.PacketError:
+                continue
+            if isinstance(p, packet.DataPacket) and p.stream_id == part.stream_id:
+                start = min(start, int(p.fragments["key_time"].min()))
+        self._start(skeleton, fps, params, start)
+        for d in pending:
+            self.counters["datagrams"] -= 1  # counted once already
+            self._feed(d, self.last_arrival)
+
+    def _end(self, end: packet.EndOfStream) -> None:
+        self._end_frames = end.frames
+        self.ended = True
+        self._advance(max(self.clock, end.clock))
+
+    def _data(self, pkt: packet.DataPacket) -> None:
+        frags = pkt.fragments
+        n = len(frags)
+        t = frags["key_time"].astype(np.int64)
+        joint = frags["joint_id"].astype(np.int64)
+        key_type = frags["key_type"]
+        kind = (key_type & packet.KEY_TYPE_MASK).astype(np.int64)
+        valid = (joint < len(self.layout.slot_of)) & (kind < 2) & (
+            (key_type & ~np.uint8(packet.KEY_TYPE_MASK | packet.HAS_SYNDROME)) == 0)
+        slot = np.where(valid, self.layout.slot_of[np.minimum(joint, len(self.layout.slot_of) - 1),
+                                                   np.minimum(kind, 1)], -1)
+        valid &= slot >= 0
+        valid &= np.all(np.isfinite(frags["values"]), axis=1)
+        # A fragment must belong to a frame whose window was open at the packet's clock.
+        valid &= (t <= pkt.clock) & (t > pkt.clock - self.params.span - 1)
+        if not valid.all():
+            self._drop("fragment", f"{np.count_nonzero(~valid)} of {n} fragments invalid")
+            return
+        self._advance_clock(pkt.clock)
+        late = t < self.next_out
+        self.counters["late"] += int(np.count_nonzero(late))
+        ok = ~late
+        self._make_room(int(t[ok].max()) if ok.any() else 0)
+        t, slot, frags = t[ok], slot[ok], frags[ok]
+        rows = t - self.base
+        inside = rows < self.capacity
+        self.counters["skipped"] += int(np.count_nonzero(~inside))
+        rows, slot, frags = rows[inside], slot[inside], frags[inside]
+        dup = self.known[rows, slot]
+        self.counters["duplicate"] += int(np.count_nonzero(dup))
+        new = ~dup
+        self.counters["received"] += int(np.count_nonzero(new))
+        self.values[rows[new], slot[new]] = frags["values"][new]
+        self.known[rows[new], slot[new]] = True
+        if self.bp is not None:
+            has = (frags["key_type"] & packet.HAS_SYNDROME) != 0
+            target = rows + self.params.syndrome_offset
+            use = has & (target < self.capacity)
+            self.syn[target[use], slot[use]] = frags["syndrome"][use]
+            self.syn_known[target[use], slot[use]] = True
+        self._advance(self.clock)
+
+    # -- the window -----------------------------------------------------------------------------
+    def _advance_clock(self, clock: int) -> None:
+        if clock > self.clock:
+            self.clock = clock
+
+    def _make_room(self, newest: int) -> None:
+        """Shift the grid so frame ``newest`` fits, keeping ``context`` decoded frames before."""
+        if newest - self.base < self.capacity:
+            return
+        keep_from = max(min(self.next_out - self.context, newest - self.capacity + 1), self.base)
+        shift = keep_from - self.base
+        if shift <= 0:
+            return
+        for a in (self.values, self.known, self.syn, self.syn_known):
+            a[:-shift] = a[shift:]
+            a[-shift:] = 0
+        self.base = keep_from
+
+    def _advance(self, clock: int) -> None:
+        """Decode every frame whose window (plus lookahead) the clock has passed."""
+        self._advance_clock(clock)
+        if self.ended and self._end_frames is not None:
+            last = self._end_frames - 1
+        else:
+            last = self.clock - self.hold
+        if last < self.next_out:
+            return
+        if last - self.next_out > MAX_GAP_FRAMES:
+            # A clock far ahead (a long outage or a restarted encoder): do not invent hours of
+            # held frames; skip to where the keyframes are.
+            self.counters["skipped"] += last - self.next_out + 1
+            self._reset_at(last + 1)
+            return
+        while self.next_out <= last:
+            self._make_room(min(last, self.next_out + self.capacity // 2))
+            stop = min(last, self.base + self.capacity - 1)
+            self._decode(self.next_out, stop)
+
+    def _reset_at(self, frame: int) -> None:
+        for a in (self.values, self.known, self.syn, self.syn_known):
+            a[:] = 0
+        self.base = self.next_out = frame
+
+    def _decode(self, first: int, last: int) -> None:
+        rows = np.arange(first - self.base, last - self.base + 1)
+        missing = ~self.known[rows]
+        mr, mc = np.nonzero(missing)
+        mr = rows[mr]
+        self.counters["lost"] += len(mr)
+        est = np.zeros((0, 3), dtype=np.float32)
+        if len(mr):
+            est, sigma = interpolate(self.values, self.known, mr, mc, self.fallback)
+            if self.bp is not None:
+                with_syn = self.syn_known[mr, mc]
+                if with_syn.any():
+                    sr, sc = mr[with_syn], mc[with_syn]
+                    syn = unpack_syndromes(self.syn[sr, sc], self.params.syndrome_bits)
+                    fixed, ok = self.bp.decode(est[with_syn], sigma[with_syn], syn)
+                    if ok.any():
+                        self.values[sr[ok], sc[ok]] = fixed[ok]
+                        self.known[sr[ok], sc[ok]] = True
+                        self.counters["recovered_ldpc"] += int(np.count_nonzero(ok))
+                        still = ~self.known[mr, mc]
+                        mr, mc = mr[still], mc[still]
+                        est, _ = interpolate(self.values, self.known, mr, mc, self.fallback)
+            self.counters["interpolated"] += len(mr)
+        frame_values = self.values[rows].copy()
+        frame_values[mr - rows[0], mc] = est
+        for i, r in enumerate(rows):
+            self._ready.append((int(self.base + r), self.layout.to_channels(frame_values[i])))
+        self.fallback = frame_values[-1].astype(np.float64)
+        self.counters["frames"] += len(rows)
+        self.next_out = last + 1
+
+    # -- output ---------------------------------------------------------------------------------
+    def pop_ready(self) -> list[tuple[int, np.ndarray]]:
+        """Frames decoded so far, ``(frame_index, channels (C,))`` in frame order."""
+        ready, self._ready = self._ready, []
+        return ready
+
+    def finish(self) -> list[tuple[int, np.ndarray]]:
+        """Everything left (at END_OF_STREAM or when the stream went idle)."""
+        if self.params is not None:
+            last = (self._end_frames - 1 if self._end_frames is not None
+                    else self._newest_frame())
+            if last >= self.next_out:
+                self.ended = True
+                self._end_frames = last + 1
+                self._advance(self.clock)
+        return self.pop_ready()
+
+    def _newest_frame(self) -> int:
+        rows = np.flatnonzero(self.known.any(axis=1))
+        return int(self.base + rows[-1]) if rows.size else self.next_out - 1

@@ -1,0 +1,206 @@
+"""LDPC syndromes of keyframe values and their belief-propagation repair of a spline estimate.
+
+A fragment's three float32 values are a 96-bit word F (each float most significant bit first).
+Both ends derive the same regular Gallager parity-check matrix H from a seed; the encoder sends
+Z = H·F over GF(2).  For a lost F the decoder has an estimate F̂ (spline interpolation) and Z:
+the error word E = F ⊕ F̂ has syndrome H·E = Z ⊕ H·F̂, whose bits are certain (±∞ LLR), while
+each bit of E gets a finite prior from how far the estimate may be off (small for the sign,
+exponent and top mantissa bits, ½ for the low mantissa bits).  Belief propagation finds E.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gateway.stream.params import VALUE_BITS
+
+BITS_PER_FLOAT = 32
+# Normalised min-sum scaling: corrects min-sum's overconfident check messages.
+MIN_SUM_SCALE = 0.8
+
+
+def gallager_matrix(rows: int, column_weight: int, seed: int,
+                    columns: int = VALUE_BITS) -> np.ndarray:
+    """Gallager's regular parity-check matrix: ``column_weight`` bands of ``rows/column_weight``
+    rows; the first band covers consecutive columns, the others are seeded column permutations
+    of it.  ``(rows, columns)`` uint8, every column of weight ``column_weight``."""
+    if rows % column_weight or (columns * column_weight) % rows:
+        raise ValueError(f"no regular {rows}x{columns} matrix of column weight {column_weight}")
+    band_rows = rows // column_weight
+    row_weight = columns * column_weight // rows
+    band = np.zeros((band_rows, columns), dtype=np.uint8)
+    for r in range(band_rows):
+        band[r, r * row_weight:(r + 1) * row_weight] = 1
+    rng = np.random.default_rng(seed)
+    bands = [band] + [band[:, rng.permutation(columns)] for _ in range(column_weight - 1)]
+    return np.vstack(bands)
+
+
+def float_bits(values: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` float32 → ``(N, 96)`` uint8 bits, each float most significant bit first."""
+    words = np.ascontiguousarray(values, dtype=">f4").reshape(len(values), -1)
+    return np.unpackbits(words.view(np.uint8), axis=1)
+
+
+def bits_to_floats(bits: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`float_bits`: ``(N, 96)`` bits → ``(N, 3)`` float32."""
+    packed = np.packbits(np.asarray(bits, dtype=np.uint8), axis=1)
+    return packed.view(">f4").astype(np.float32).reshape(len(bits), -1)
+
+
+def syndromes(H: np.ndarray, bits: np.ndarray) -> np.ndarray:
+    """``H·bits`` over GF(2) for a batch: ``(N, 96)`` → ``(N, rows)`` uint8.
+
+    A float32 product is exact here (sums of at most 96 ones) and runs in BLAS.
+    """
+    counts = bits.astype(np.float32) @ H.T.astype(np.float32)
+    return (counts.astype(np.int32) & 1).astype(np.uint8)
+
+
+def pack_syndromes(syn: np.ndarray) -> np.ndarray:
+    return np.packbits(syn, axis=1)
+
+
+def unpack_syndromes(packed: np.ndarray, rows: int) -> np.ndarray:
+    return np.unpackbits(packed, axis=1, count=rows)
+
+
+def bit_error_probabilities(estimate: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """Prior probability that each bit of the estimate is wrong, ``(N, 3)`` → ``(N, 96)``.
+
+    A bit of place value v flips when the error crosses a multiple of v: probability about
+    σ/v for σ ≪ v, ½ once σ ≳ v.  Exponent bits flip only when the value leaves its binade;
+    the sign only when the value may cross zero.
+    """
+    est = np.asarray(estimate, dtype=np.float32)
+    sig = np.maximum(np.asarray(sigma, dtype=np.float64), 1e-30)
+    mag = np.abs(est.astype(np.float64))
+    exponent = (est.view(np.uint32) >> 23) & 0xFF
+    n = est.shape[0]
+    p = np.empty((n, 3, BITS_PER_FLOAT))
+    # Mantissa bit i (0 = least significant) of a normal float: place value 2^(e-127-23+i).
+    place = np.ldexp(1.0, (exponent.astype(np.int64) - 150)[..., None] + np.arange(23)[None, None])
+    p_mant = 0.5 * (1.0 - np.exp(-sig[..., None] / np.maximum(place, 1e-45)))
+    p[..., 9:] = p_mant[..., ::-1]
+    rel = sig / np.maximum(mag, 1e-30)
+    p_binade = 0.5 * (1.0 - np.exp(-rel))
+    # Low exponent bits flip first (a change of ±1 binade); higher ones ever less likely.
+    p[..., 1:9] = p_binade[..., None] * (0.5 ** np.arange(7, -1, -1))[None, None]
+    p[..., 0] = 0.5 * np.exp(-mag / sig)
+    return np.clip(p.reshape(n, VALUE_BITS), 1e-9, 0.5)
+
+
+class _Tanner:
+    """Edge lists of a regular H: edges grouped by check ``(rows, row_weight)`` and a
+    permutation grouping the same edges by variable ``(columns, column_weight)``."""
+
+    def __init__(self, H: np.ndarray) -> None:
+        rows, cols = np.nonzero(H)
+        order = np.lexsort((cols, rows))
+        rows, cols = rows[order], cols[order]
+        m, n = H.shape
+        self.check_vars = cols.reshape(m, -1)
+        by_var = np.argsort(cols, kind="stable")
+        self.var_edges = by_var.reshape(n, -1)
+        self.edge_var = cols
+
+
+class SyndromeDecoder:
+    """Repairs estimated 96-bit words from their syndromes by belief propagation.
+
+    ``backend="numpy"`` runs a product-sum BP over the whole batch at once (vectorised);
+    ``backend="ldpc"`` calls the ``ldpc`` package's ``BpDecoder`` once per word.
+    """
+
+    def __init__(self, H: np.ndarray, backend: str = "numpy", max_iter: int = 40) -> None:
+        if backend not in ("numpy", "ldpc"):
+            raise ValueError(f"unknown BP backend {backend!r}")
+        self.H = np.asarray(H, dtype=np.uint8)
+        self.backend = backend
+        self.max_iter = max_iter
+        self._tanner = _Tanner(self.H)
+        self._bp = None
+
+    def decode(self, estimate: np.ndarray, sigma: np.ndarray, syndrome: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """``estimate`` (N, 3) float32, ``sigma`` (N, 3) its expected error, ``syndrome`` (N, rows)
+        bits of the true words → (values (N, 3) float32, converged (N,) bool)."""
+        est = np.asarray(estimate, dtype=np.float32)
+        if len(est) == 0:
+            return est.copy(), np.zeros(0, dtype=bool)
+        bits = float_bits(est)
+        target = syndrome.astype(np.uint8) ^ syndromes(self.H, bits)
+        prior = bit_error_probabilities(est, sigma)
+        if self.backend == "ldpc":
+            errors, ok = self._decode_ldpc(prior, target)
+        else:
+            errors, ok = self._decode_numpy(prior, target)
+        values = bits_to_floats(bits ^ errors)
+        ok &= np.all(np.isfinite(values), axis=1)
+        return values, ok
+
+    def _decode_ldpc(self, prior: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self._bp is None:
+            from ldpc import BpDecoder
+
+            self._bp = BpDecoder(self.H, error_channel=np.full(self.H.shape[1], 0.1),
+                                 max_iter=self.max_iter, bp_method="product_sum",
+                                 input_vector_type="syndrome")
+        errors = np.zeros(prior.shape, dtype=np.uint8)
+        ok = np.zeros(len(prior), dtype=bool)
+        for i in range(len(prior)):
+            if not target[i].any():
+                ok[i] = True  # the estimate is already a word with the right syndrome
+                continue
+            self._bp.update_channel_probs(prior[i])
+            errors[i] = self._bp.decode(target[i])
+            ok[i] = bool(self._bp.converge)
+        return errors, ok
+
+    def _check_update(self, q: np.ndarray, S: np.ndarray) -> np.ndarray:
+        """Check→variable messages, ``q`` and result ``(N, rows, row_weight)``.
+
+        Normalised min-sum: the sign is the product of the other inputs' signs and the check's
+        syndrome bit; the magnitude the smallest of the other inputs' magnitudes, scaled.
+        Leave-one-out minima come from prefix and suffix minima along the row.
+        """
+        mag = np.abs(q)
+        sgn = np.where(q < 0, np.float32(-1.0), np.float32(1.0))
+        total_sign = np.prod(sgn, axis=2, keepdims=True) * S
+        big = np.full(mag.shape[:2] + (1,), np.inf, dtype=mag.dtype)
+        prefix = np.concatenate([big, np.minimum.accumulate(mag, axis=2)[:, :, :-1]], axis=2)
+        suffix = np.minimum.accumulate(mag[:, :, ::-1], axis=2)[:, :, ::-1]
+        suffix = np.concatenate([suffix[:, :, 1:], big], axis=2)
+        return np.minimum(prefix, suffix) * (total_sign * sgn) * np.float32(MIN_SUM_SCALE)
+
+    def _decode_numpy(self, prior: np.ndarray, target: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
+        t = self._tanner
+        llr = np.log1p(-prior) - np.log(prior)  # (N, n): positive = bit probably correct
+        sign_s = 1.0 - 2.0 * target.astype(np.float64)  # (N, m)
+        errors = (llr < 0).astype(np.uint8)
+        ok = ~np.any(syndromes(self.H, errors) ^ target, axis=1)
+        active = np.flatnonzero(~ok)
+        if active.size == 0:
+            return errors, ok
+        L = llr[active].astype(np.float32)
+        S = sign_s[active][:, :, None].astype(np.float32)
+        q = L[:, t.edge_var].reshape(len(active), *t.check_vars.shape)  # var→check, by check
+        for _ in range(self.max_iter):
+            r = self._check_update(q, S)
+            r_flat = r.reshape(len(active), -1)
+            incoming = r_flat[:, t.var_edges]  # (N, n, column_weight)
+            total = L + incoming.sum(axis=2)
+            hard = (total < 0).astype(np.uint8)
+            done = ~np.any(syndromes(self.H, hard) ^ target[active], axis=1)
+            errors[active[done]] = hard[done]
+            ok[active[done]] = True
+            if done.all():
+                break
+            keep = ~done
+            active, L, S = active[keep], L[keep], S[keep]
+            q_by_var = total[keep][:, :, None] - incoming[keep]
+            q = np.empty_like(r_flat[keep])
+            q[:, t.var_edges.ravel()] = q_by_var.reshape(len(active), -1)
+            q = q.reshape(len(active), *t.check_vars.shape)
+        return errors, ok

@@ -1,0 +1,241 @@
+"""The whole wire format in one place: fragments, data packets, stream headers, end of stream.
+
+Every datagram starts with the same 22-byte header (big-endian)::
+
+    magic u16 'MG' | version u8 | type u8 | stream_id u32 | sequence u32 | clock u32 |
+    count u16 | crc32c u32
+
+``clock`` is the encoder's frame index when the datagram was sent; it tells the decoder which
+interleave windows have closed without relying on wall-clock arrival times.  ``count`` is the
+number of fragments (DATA), or the part index (STREAM_HEADER).  The CRC-32C covers the whole
+datagram with the CRC field zeroed.
+
+A fragment (the thesis's keyframe of one joint at one time) is::
+
+    joint_id u16 | key_time u32 | key_type u8 | val_x, val_y, val_z f32 | [syndrome bytes]
+
+``key_type`` is ROTATION or TRANSLATION; bit 7 (``HAS_SYNDROME``) says the syndrome bytes carry
+the syndrome of the same joint and type at ``key_time + syndrome_offset``.  Fragments of one
+packet all have the same width (the stream header fixes the syndrome length).
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import zlib
+from dataclasses import dataclass, field
+
+import crc32c
+import numpy as np
+
+MAGIC = 0x4D47  # "MG"
+VERSION = 1
+
+DATA = 1
+STREAM_HEADER = 2
+END_OF_STREAM = 3
+PACKET_TYPES = (DATA, STREAM_HEADER, END_OF_STREAM)
+
+ROTATION = 0
+TRANSLATION = 1
+KEY_TYPE_MASK = 0x03
+HAS_SYNDROME = 0x80
+
+HEADER = struct.Struct(">HBBIIIHI")
+HEADER_SIZE = HEADER.size  # 22
+_CRC_OFFSET = HEADER_SIZE - 4
+FRAGMENT_BASE_SIZE = 2 + 4 + 1 + 12
+# STREAM_HEADER body: part count u16, blob crc32c u32, then a chunk of the compressed blob.
+_HEADER_PART = struct.Struct(">HI")
+# END_OF_STREAM body: number of frames the stream had.
+_END = struct.Struct(">I")
+
+
+class PacketError(ValueError):
+    """A datagram that is not a valid packet; ``reason`` is one short word for counters."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        self.reason = reason
+        super().__init__(message)
+
+
+def fragment_dtype(syndrome_bytes: int) -> np.dtype:
+    """Numpy record type of one fragment on the wire (big-endian, packed)."""
+    fields = [("joint_id", ">u2"), ("key_time", ">u4"), ("key_type", "u1"), ("values", ">f4", (3,))]
+    if syndrome_bytes:
+        fields.append(("syndrome", "u1", (syndrome_bytes,)))
+    return np.dtype(fields)
+
+
+def fragments_per_packet(max_payload: int, syndrome_bytes: int) -> int:
+    size = FRAGMENT_BASE_SIZE + syndrome_bytes
+    return (max_payload - HEADER_SIZE) // size
+
+
+@dataclass(eq=False)
+class DataPacket:
+    """Fragments sent together; ``fragments`` is a record array of :func:`fragment_dtype`."""
+
+    stream_id: int
+    sequence: int
+    clock: int
+    fragments: np.ndarray
+    syndrome_bytes: int = 0
+
+    def __eq__(self, other: object) -> bool:
+        return (
+            isinstance(other, DataPacket)
+            and (self.stream_id, self.sequence, self.clock, self.syndrome_bytes)
+            == (other.stream_id, other.sequence, other.clock, other.syndrome_bytes)
+            and self.fragments.tobytes() == other.fragments.tobytes()
+        )
+
+
+@dataclass
+class HeaderPart:
+    """One part of the compressed stream description (skeleton, fps, parameters)."""
+
+    stream_id: int
+    sequence: int
+    clock: int
+    part: int
+    parts: int
+    blob_crc: int
+    chunk: bytes = field(repr=False)
+
+
+@dataclass
+class EndOfStream:
+    stream_id: int
+    sequence: int
+    clock: int
+    frames: int
+
+
+Packet = DataPacket | HeaderPart | EndOfStream
+
+
+def _seal(kind: int, stream_id: int, sequence: int, clock: int, count: int, body: bytes) -> bytes:
+    head = bytearray(HEADER.pack(MAGIC, VERSION, kind, stream_id, sequence, clock, count, 0))
+    datagram = head + body
+    crc = crc32c.crc32c(bytes(datagram))
+    datagram[_CRC_OFFSET:HEADER_SIZE] = crc.to_bytes(4, "big")
+    return bytes(datagram)
+
+
+def serialize(packet: Packet) -> bytes:
+    if isinstance(packet, DataPacket):
+        frags = np.ascontiguousarray(packet.fragments, dtype=fragment_dtype(packet.syndrome_bytes))
+        return _seal(DATA, packet.stream_id, packet.sequence, packet.clock, len(frags),
+                     frags.tobytes())
+    if isinstance(packet, HeaderPart):
+        body = _HEADER_PART.pack(packet.parts, packet.blob_crc) + packet.chunk
+        return _seal(STREAM_HEADER, packet.stream_id, packet.sequence, packet.clock, packet.part,
+                     body)
+    if isinstance(packet, EndOfStream):
+        return _seal(END_OF_STREAM, packet.stream_id, packet.sequence, packet.clock, 0,
+                     _END.pack(packet.frames))
+    raise TypeError(f"not a packet: {packet!r}")
+
+
+def serialize_fragments(stream_id: int, sequence: int, clock: int, fragments: np.ndarray) -> bytes:
+    """DATA datagram straight from a record array (the encoder's hot path)."""
+    return _seal(DATA, stream_id, sequence, clock, len(fragments), fragments.tobytes())
+
+
+def peek_stream_id(datagram: bytes) -> int | None:
+    """The stream id of something that looks like our packet, without checking the CRC."""
+    if len(datagram) < HEADER_SIZE or int.from_bytes(datagram[:2], "big") != MAGIC:
+        return None
+    return int.from_bytes(datagram[4:8], "big")
+
+
+def parse(datagram: bytes, syndrome_bytes: int | None = None) -> Packet:
+    """Parse one datagram; raises :class:`PacketError` with a reason word when it is invalid.
+
+    DATA fragments are decoded with ``syndrome_bytes`` when given (the stream header says it);
+    otherwise the width is inferred from the body length and fragment count.
+    """
+    data = bytes(datagram)
+    if len(data) < HEADER_SIZE:
+        raise PacketError("short", f"datagram of {len(data)} bytes is shorter than the header")
+    magic, version, kind, stream_id, sequence, clock, count, crc = HEADER.unpack_from(data)
+    if magic != MAGIC:
+        raise PacketError("magic", f"bad magic 0x{magic:04x}")
+    if version != VERSION:
+        raise PacketError("version", f"unsupported version {version}")
+    zeroed = data[:_CRC_OFFSET] + b"\0\0\0\0" + data[HEADER_SIZE:]
+    if crc32c.crc32c(zeroed) != crc:
+        raise PacketError("checksum", "CRC-32C mismatch")
+    body = data[HEADER_SIZE:]
+    if kind == DATA:
+        if count == 0:
+            raise PacketError("empty", "data packet without fragments")
+        if len(body) % count:
+            raise PacketError("length", f"{len(body)} body bytes do not split into {count}")
+        width = len(body) // count
+        if syndrome_bytes is None:
+            syndrome_bytes = width - FRAGMENT_BASE_SIZE
+        if syndrome_bytes < 0 or width != FRAGMENT_BASE_SIZE + syndrome_bytes:
+            raise PacketError("length", f"fragments of {width} bytes, expected "
+                              f"{FRAGMENT_BASE_SIZE + max(syndrome_bytes, 0)}")
+        frags = np.frombuffer(body, dtype=fragment_dtype(syndrome_bytes))
+        return DataPacket(stream_id, sequence, clock, frags, syndrome_bytes)
+    if kind == STREAM_HEADER:
+        if len(body) < _HEADER_PART.size:
+            raise PacketError("length", "stream header part too short")
+        parts, blob_crc = _HEADER_PART.unpack_from(body)
+        if not 0 <= count < parts:
+            raise PacketError("header_part", f"part {count} of {parts}")
+        return HeaderPart(stream_id, sequence, clock, count, parts, blob_crc,
+                          body[_HEADER_PART.size:])
+    if kind == END_OF_STREAM:
+        if len(body) != _END.size:
+            raise PacketError("length", "end-of-stream body must be 4 bytes")
+        return EndOfStream(stream_id, sequence, clock, _END.unpack(body)[0])
+    raise PacketError("type", f"unknown packet type {kind}")
+
+
+# -- the stream description a STREAM_HEADER carries ---------------------------------------------
+
+def describe_stream(skeleton, fps: float, params) -> bytes:
+    """zlib-compressed JSON: fps, stream parameters and the skeleton as BVH HIERARCHY text."""
+    from gateway.formats.bvh import format_bvh
+    from gateway.skeleton.model import Motion
+
+    hierarchy = format_bvh(Motion(skeleton, np.zeros((0, skeleton.num_channels)), 1.0 / fps))
+    doc = {"fps": fps, "params": params.to_dict(), "skeleton": skeleton.name,
+           "fingerprint": skeleton.fingerprint(), "bvh": hierarchy}
+    return zlib.compress(json.dumps(doc, separators=(",", ":")).encode(), 9)
+
+
+def read_stream_description(blob: bytes):
+    """Inverse of :func:`describe_stream` → ``(skeleton, fps, params)``; raises PacketError."""
+    from gateway.formats.bvh import parse_bvh
+    from gateway.stream.params import StreamParams
+
+    try:
+        doc = json.loads(zlib.decompress(blob))
+        motion = parse_bvh(doc["bvh"], "<stream header>")
+        params = StreamParams.from_dict(doc["params"])
+        fps = float(doc["fps"])
+    except Exception as exc:  # any defect in a header is one kind of malformed input
+        raise PacketError("header_content", f"unreadable stream description: {exc}") from None
+    if not (fps > 0 and np.isfinite(fps)):
+        raise PacketError("header_content", f"stream description has fps {fps}")
+    skeleton = motion.skeleton
+    skeleton.name = str(doc.get("skeleton", skeleton.name))
+    return skeleton, fps, params
+
+
+def header_parts(blob: bytes, max_payload: int) -> list[tuple[int, int, int, bytes]]:
+    """Split a description into ``(part, parts, blob_crc, chunk)`` fitting ``max_payload``."""
+    room = max_payload - HEADER_SIZE - _HEADER_PART.size
+    chunks = [blob[i:i + room] for i in range(0, len(blob), room)] or [b""]
+    crc = crc32c.crc32c(blob)
+    return [(i, len(chunks), crc, c) for i, c in enumerate(chunks)]
+
+
+def blob_crc(blob: bytes) -> int:
+    return crc32c.crc32c(blob)

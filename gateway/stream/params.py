@@ -1,0 +1,99 @@
+"""Stream parameters both ends share (the stream header carries them to the decoder)."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+from gateway.errors import GatewayError
+
+METHODS = ("simple", "interleaved", "ildpc")
+VALUE_BITS = 96  # three float32 values per fragment
+
+
+class StreamParamsError(GatewayError, ValueError):
+    """A stream parameter out of range; the message names the field and the value."""
+
+
+@dataclass(frozen=True)
+class StreamParams:
+    """How a stream is protected.
+
+    ``interleave_window`` (D_I) frames: fragments are sent in random order within it.
+    ``syndrome_offset`` (D_L): the fragment of time t carries the syndrome of time t + D_L.
+    ``syndrome_bits``: rows of the Gallager parity-check matrix (96 = as many as value bits).
+    ``lookahead``: frames a decoder waits after a frame's window closed, so the spline fill of a
+    missing keyframe has received neighbours on both sides.
+    """
+
+    method: str = "ildpc"
+    interleave_window: int = 30
+    syndrome_offset: int = 15
+    syndrome_bits: int = 96
+    ldpc_seed: int = 1
+    column_weight: int = 3
+    max_payload: int = 512
+    header_interval_s: float = 1.0
+    lookahead: int = 30
+
+    def __post_init__(self) -> None:
+        def bad(name: str, why: str) -> StreamParamsError:
+            return StreamParamsError(f"stream parameter {name}={getattr(self, name)!r}: {why}")
+
+        if self.method not in METHODS:
+            raise bad("method", f"expected one of {', '.join(METHODS)}")
+        if not 1 <= self.interleave_window <= 10_000:
+            raise bad("interleave_window", "expected 1..10000 frames")
+        if self.uses_ldpc and not 1 <= self.syndrome_offset <= self.interleave_window:
+            raise bad("syndrome_offset", "expected 1..interleave_window (D_L <= D_I)")
+        if not 0 <= self.lookahead <= 10_000:
+            raise bad("lookahead", "expected 0..10000 frames")
+        if not 1 <= self.column_weight <= 12:
+            raise bad("column_weight", "expected 1..12")
+        if self.uses_ldpc:
+            m, w = self.syndrome_bits, self.column_weight
+            if not 1 <= m <= 4 * VALUE_BITS or m % w or (VALUE_BITS * w) % m:
+                raise bad("syndrome_bits", f"a regular Gallager matrix of 96 columns and column "
+                          f"weight {w} needs rows divisible by {w} that divide {VALUE_BITS * w}")
+        if not 64 <= self.max_payload <= 65_507:
+            raise bad("max_payload", "expected 64..65507 bytes")
+        if not 0.05 <= self.header_interval_s <= 3600:
+            raise bad("header_interval_s", "expected 0.05..3600 seconds")
+        if not 0 <= self.ldpc_seed < 2**32:
+            raise bad("ldpc_seed", "expected 0..2**32-1")
+
+    @property
+    def uses_ldpc(self) -> bool:
+        return self.method == "ildpc"
+
+    @property
+    def syndrome_bytes(self) -> int:
+        return (self.syndrome_bits + 7) // 8 if self.uses_ldpc else 0
+
+    @property
+    def send_offset(self) -> int:
+        """First frame slot after a frame's time at which its fragments may be sent."""
+        return self.syndrome_offset if self.uses_ldpc else 0
+
+    @property
+    def send_spread(self) -> int:
+        """Number of frame slots a fragment's send time is drawn from (1 = no interleaving)."""
+        if self.method == "simple":
+            return 1
+        return max(1, self.interleave_window - self.send_offset)
+
+    @property
+    def span(self) -> int:
+        """A frame's fragments are all sent within this many slots after its time."""
+        return self.send_offset + self.send_spread
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> StreamParams:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise StreamParamsError(f"unknown stream parameter(s): {', '.join(unknown)}")
+        return cls(**data)
