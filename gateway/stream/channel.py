@@ -109,13 +109,19 @@ def gilbert_trace(n: int, loss: float, burst: float, seed: int) -> np.ndarray:
     p = loss * r / (1.0 - loss)  # good → bad, so that the stationary bad share is `loss`
     if p > 1.0:
         raise ChannelError(f"mean burst {burst} is too short for loss {loss} in Gilbert–Elliott")
-    u = rng.random(n)
-    state = np.empty(n, dtype=bool)
-    bad = rng.random() < loss
-    for i in range(n):  # a two-state chain: cheap enough for simulation lengths
-        state[i] = bad
-        bad = (u[i] >= r) if bad else (u[i] < p)
-    return state
+    # Alternate geometric runs of good and bad packets: the same chain, drawn run by run.
+    bad_first = rng.random() < loss
+    pairs = int(n / (1.0 / p + 1.0 / r) * 1.5) + 16
+    while True:
+        good, bad = rng.geometric(p, pairs), rng.geometric(r, pairs)
+        runs = np.empty(2 * pairs, dtype=np.int64)
+        runs[0::2], runs[1::2] = (bad, good) if bad_first else (good, bad)
+        if runs.sum() >= n:
+            break
+        pairs *= 2  # rare: too few runs drawn to cover n packets
+    states = np.zeros(len(runs), dtype=bool)
+    states[0 if bad_first else 1::2] = True
+    return np.repeat(states, runs)[:n]
 
 
 def loss_trace(model: str, n: int, loss: float, burst: float, seed: int) -> np.ndarray:
