@@ -59,17 +59,18 @@ def test_no_loss_is_bit_exact_float32(fixtures, method, clip):
 
 def test_frames_come_out_online_in_order_after_the_window(motion):
     params = StreamParams(method="ildpc", interleave_window=10, syndrome_offset=4, lookahead=5)
-    enc = StreamEncoder(motion.skeleton, motion.fps, params, 3)
-    dec = StreamDecoder()
-    seen = []
-    for i, frame in enumerate(motion.channels):
-        for d in enc.push(frame):
-            dec.feed(d)
-        ready = dec.pop_ready()
-        seen += [k for k, _ in ready]
-        if i >= params.span + params.lookahead:
-            assert seen[-1] == i - params.span - params.lookahead
-    assert seen == list(range(len(seen)))
+    for batch in (1, 4):
+        enc = StreamEncoder(motion.skeleton, motion.fps, params, 3)
+        dec = StreamDecoder(batch_frames=batch)
+        seen = []
+        for i, frame in enumerate(motion.channels):
+            for d in enc.push(frame):
+                dec.feed(d)
+            seen += [k for k, _ in dec.pop_ready()]
+            if i >= params.span + params.lookahead + batch:
+                lag = i - params.span - params.lookahead - seen[-1]
+                assert 0 <= lag < batch
+        assert seen == list(range(len(seen)))
 
 
 def test_duplicated_reordered_late_and_missing_datagrams(motion):

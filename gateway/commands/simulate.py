@@ -28,7 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--syndrome-offset", type=int, default=15, help="D_L in frames")
     p.add_argument("--syndrome-bits", type=int, default=96)
     p.add_argument("--seeds", type=int, default=10)
-    p.add_argument("--bp", choices=("numpy", "ldpc"), default="numpy",
+    p.add_argument("--bp", choices=("ldpc", "numpy"), default="ldpc",
                    help="belief-propagation implementation")
     p.add_argument("--out", type=Path, help="write the first seed's decoded motion as BVH")
     p.add_argument("--json", action="store_true", help="print one JSON object")

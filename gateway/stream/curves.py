@@ -19,6 +19,8 @@ _SIGMA_SLOPE = 0.6
 _SIGMA_CURVE = 1.5
 _SIGMA_FLOOR_REL = 1e-5
 _SIGMA_HOLD = 2.0
+#: Frames searched on each side of a missing keyframe for its neighbours.
+_BAND = 96
 
 
 def _neighbours(known: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -44,16 +46,19 @@ def interpolate(values: np.ndarray, known: np.ndarray, rows: np.ndarray, cols: n
     ``values`` ``(T, K, 3)``, ``known`` ``(T, K)``; ``fallback`` ``(K, 3)`` is used for a slot
     with no known keyframe at all.  Returns ``(N, 3)`` float32 estimates, ``(N, 3)`` sigmas.
     """
-    T = values.shape[0]
     n = len(rows)
     if n == 0:
         return np.zeros((0, 3), np.float32), np.zeros((0, 3))
+    # Only the rows around the targets matter: search neighbours within that band.
+    lo = max(int(rows.min()) - _BAND, 0)
+    hi = min(int(rows.max()) + _BAND + 1, values.shape[0])
+    values, known, rows = values[lo:hi], known[lo:hi], rows - lo
+    T = hi - lo
     p2, p1, n1, n2 = (a[rows, cols] for a in _neighbours(known))
     has_p, has_n = p1 >= 0, n1 < T
-    v = values.astype(np.float64)
 
     def at(t: np.ndarray) -> np.ndarray:
-        return v[np.clip(t, 0, T - 1), cols]
+        return values[np.clip(t, 0, T - 1), cols].astype(np.float64)
 
     v1, v2 = at(p1), at(n1)
     v0, v3 = at(p2), at(n2)

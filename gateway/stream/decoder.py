@@ -34,9 +34,13 @@ COUNTERS = ("datagrams", "received", "duplicate", "late", "lost", "recovered_ldp
 class StreamDecoder:
     """Decodes one stream; learns skeleton, fps and parameters from its STREAM_HEADER."""
 
-    def __init__(self, params: StreamParams | None = None, bp_backend: str = "numpy") -> None:
+    def __init__(self, params: StreamParams | None = None, bp_backend: str = "ldpc",
+                 batch_frames: int = 4) -> None:
+        """``batch_frames``: decode closed frames in groups of this many (one interpolation
+        and one BP batch each), trading that many frames of extra latency for throughput."""
         self.expected_params = params
         self.bp_backend = bp_backend
+        self.batch_frames = max(1, int(batch_frames))
         self.skeleton: Skeleton | None = None
         self.fps: float | None = None
         self.params: StreamParams | None = None
@@ -66,7 +70,7 @@ class StreamDecoder:
                                                    params.ldpc_seed), backend=self.bp_backend)
                    if params.uses_ldpc else None)
         self.hold = params.span + params.lookahead  # clock - t at which frame t is decoded
-        self.context = max(params.lookahead, params.span) + 4
+        self.context = max(params.lookahead, params.span) + 4 + self.batch_frames
         self.capacity = self.context + 2 * self.hold + 64
         self.values = np.zeros((self.capacity, self.k, 3), dtype=np.float32)
         self.known = np.zeros((self.capacity, self.k), dtype=bool)
@@ -222,8 +226,8 @@ class StreamDecoder:
             last = self._end_frames - 1
         else:
             last = self.clock - self.hold
-        if last < self.next_out:
-            return
+            if last - self.next_out + 1 < self.batch_frames:
+                return
         if last - self.next_out > MAX_GAP_FRAMES:
             # A clock far ahead (a long outage or a restarted encoder): do not invent hours of
             # held frames; skip to where the keyframes are.

@@ -90,10 +90,10 @@ class StreamEncoder:
             key_type = key_type | np.where(has, packet.HAS_SYNDROME, 0).astype(np.uint8)
         frags["key_type"] = key_type
         packets = -(-n // self.per_packet)
-        cuts = np.linspace(0, n, packets + 1).round().astype(np.int64)
+        cuts = [n * i // packets for i in range(packets + 1)]  # equal shares, not a runt
         return [packet.serialize_fragments(self.stream_id, self._next_sequence(), clock,
-                                           frags[a:b])
-                for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
+                                           frags[cuts[i]:cuts[i + 1]])
+                for i in range(packets)]
 
     # -- the online interface -------------------------------------------------------------------
     def push(self, channels: np.ndarray) -> list[bytes]:

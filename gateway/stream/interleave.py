@@ -9,15 +9,17 @@ t + D_L whose syndrome it carries; the delay at the encoder stays below D_I fram
 
 from __future__ import annotations
 
-from collections import defaultdict
-
 import numpy as np
 
 from gateway.stream.params import StreamParams
 
 
 class Interleaver:
-    """Schedules ``(frame, slot)`` pairs (slot = index of a fragment within its frame)."""
+    """Schedules ``(frame, slot)`` pairs (slot = index of a fragment within its frame).
+
+    A ring of the last ``span`` frames holds each fragment's send clock (−1 once sent), so
+    finding what is due is one comparison over a small array.
+    """
 
     def __init__(self, params: StreamParams, fragments_per_frame: int, seed: int = 0) -> None:
         self.offset = params.send_offset
@@ -25,40 +27,39 @@ class Interleaver:
         self.shuffle = params.method != "simple"
         self.k = fragments_per_frame
         self.rng = np.random.default_rng(seed)
-        self._due: dict[int, list[tuple[int, np.ndarray]]] = defaultdict(list)
+        self._ring = params.span + 1
+        self._send_at = np.full((self._ring, self.k), -1, dtype=np.int64)
+        self._frame_of = np.full(self._ring, -1, dtype=np.int64)
+        self._slots = np.arange(self.k)
+        self._rows = np.arange(self._ring)[:, None]
 
     def schedule(self, frame: int) -> None:
         """Give every fragment of ``frame`` a send slot."""
-        slots = np.arange(self.k)
+        row = frame % self._ring
+        if (self._send_at[row] >= 0).any():
+            raise RuntimeError(f"frame {self._frame_of[row]} still unsent when {frame} arrives")
+        self._frame_of[row] = frame
         if self.spread == 1:
-            self._due[frame + self.offset].append((frame, slots))
-            return
-        delay = self.rng.integers(0, self.spread, self.k)
-        order = np.argsort(delay, kind="stable")
-        delay, slots = delay[order], slots[order]
-        cuts = np.flatnonzero(np.diff(delay)) + 1
-        for part, d in zip(np.split(slots, cuts), delay[np.r_[0, cuts]], strict=True):
-            self._due[frame + self.offset + int(d)].append((frame, part))
+            self._send_at[row] = frame + self.offset
+        else:
+            self._send_at[row] = frame + self.offset + self.rng.integers(0, self.spread, self.k)
 
     def due(self, clock: int) -> tuple[np.ndarray, np.ndarray]:
         """Fragments to send at slot ``clock`` as (frames, slots) arrays, in send order."""
-        items = self._due.pop(clock, [])
-        if not items:
-            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-        frames = np.concatenate([np.full(len(s), f, dtype=np.int64) for f, s in items])
-        slots = np.concatenate([s for _, s in items])
+        rows, slots = np.nonzero(self._send_at == clock)
+        self._send_at[rows, slots] = -1
+        frames = self._frame_of[rows]
         if self.shuffle:
             order = self.rng.permutation(len(frames))
-            frames, slots = frames[order], slots[order]
         else:
             order = np.lexsort((slots, frames))
-            frames, slots = frames[order], slots[order]
-        return frames, slots
+        return frames[order], slots[order]
 
     @property
     def pending(self) -> int:
-        return sum(len(s) for items in self._due.values() for _, s in items)
+        return int(np.count_nonzero(self._send_at >= 0))
 
     @property
     def last_slot(self) -> int | None:
-        return max(self._due) if self._due else None
+        last = int(self._send_at.max())
+        return last if last >= 0 else None

@@ -103,16 +103,19 @@ class _Tanner:
         by_var = np.argsort(cols, kind="stable")
         self.var_edges = by_var.reshape(n, -1)
         self.edge_var = cols
+        # Inverse permutation: from var-grouped flat order back to check-grouped edge order.
+        self.var_order_to_edge = np.argsort(self.var_edges.ravel())
 
 
 class SyndromeDecoder:
     """Repairs estimated 96-bit words from their syndromes by belief propagation.
 
-    ``backend="numpy"`` runs a product-sum BP over the whole batch at once (vectorised);
-    ``backend="ldpc"`` calls the ``ldpc`` package's ``BpDecoder`` once per word.
+    Both backends run the same normalised min-sum BP: ``backend="numpy"`` over the whole batch
+    at once (vectorised), ``backend="ldpc"`` through the ``ldpc`` package's ``BpDecoder`` (C++)
+    once per word.
     """
 
-    def __init__(self, H: np.ndarray, backend: str = "numpy", max_iter: int = 40) -> None:
+    def __init__(self, H: np.ndarray, backend: str = "numpy", max_iter: int = 20) -> None:
         if backend not in ("numpy", "ldpc"):
             raise ValueError(f"unknown BP backend {backend!r}")
         self.H = np.asarray(H, dtype=np.uint8)
@@ -144,8 +147,8 @@ class SyndromeDecoder:
             from ldpc import BpDecoder
 
             self._bp = BpDecoder(self.H, error_channel=np.full(self.H.shape[1], 0.1),
-                                 max_iter=self.max_iter, bp_method="product_sum",
-                                 input_vector_type="syndrome")
+                                 max_iter=self.max_iter, bp_method="minimum_sum",
+                                 ms_scaling_factor=MIN_SUM_SCALE, input_vector_type="syndrome")
         errors = np.zeros(prior.shape, dtype=np.uint8)
         ok = np.zeros(len(prior), dtype=bool)
         for i in range(len(prior)):
@@ -157,50 +160,63 @@ class SyndromeDecoder:
             ok[i] = bool(self._bp.converge)
         return errors, ok
 
-    def _check_update(self, q: np.ndarray, S: np.ndarray) -> np.ndarray:
-        """Check→variable messages, ``q`` and result ``(N, rows, row_weight)``.
+    def _check_update(self, q: np.ndarray, flip: np.ndarray) -> np.ndarray:
+        """Check→variable messages; ``q`` and the result are ``(N, rows, row_weight)``.
 
-        Normalised min-sum: the sign is the product of the other inputs' signs and the check's
-        syndrome bit; the magnitude the smallest of the other inputs' magnitudes, scaled.
-        Leave-one-out minima come from prefix and suffix minima along the row.
+        Normalised min-sum: an output's sign is the parity of the other inputs' signs and the
+        check's syndrome bit (``flip``, ``(N, rows, 1)`` bool); its magnitude is the smallest of
+        the other inputs' magnitudes, scaled.  Leave-one-out minima: written out for row
+        weight 3 (the thesis's square code), prefix/suffix minima otherwise.
         """
+        neg = q < 0
+        w = q.shape[2]
+        # Small-axis reductions are slow in numpy: combine the row's columns one by one.
+        parity = flip[:, :, 0].copy()
+        for i in range(w):
+            parity ^= neg[:, :, i]
         mag = np.abs(q)
-        sgn = np.where(q < 0, np.float32(-1.0), np.float32(1.0))
-        total_sign = np.prod(sgn, axis=2, keepdims=True) * S
-        big = np.full(mag.shape[:2] + (1,), np.inf, dtype=mag.dtype)
-        prefix = np.concatenate([big, np.minimum.accumulate(mag, axis=2)[:, :, :-1]], axis=2)
-        suffix = np.minimum.accumulate(mag[:, :, ::-1], axis=2)[:, :, ::-1]
-        suffix = np.concatenate([suffix[:, :, 1:], big], axis=2)
-        return np.minimum(prefix, suffix) * (total_sign * sgn) * np.float32(MIN_SUM_SCALE)
+        if w == 3:
+            a, b, c = mag[:, :, 0], mag[:, :, 1], mag[:, :, 2]
+            others = np.stack([np.minimum(b, c), np.minimum(a, c), np.minimum(a, b)], axis=2)
+        else:
+            big = np.full(mag.shape[:2] + (1,), np.inf, dtype=mag.dtype)
+            prefix = np.concatenate([big, np.minimum.accumulate(mag, axis=2)[:, :, :-1]], axis=2)
+            suffix = np.minimum.accumulate(mag[:, :, ::-1], axis=2)[:, :, ::-1]
+            others = np.minimum(prefix, np.concatenate([suffix[:, :, 1:], big], axis=2))
+        negative = neg ^ parity[:, :, None]
+        others *= np.where(negative, np.float32(-MIN_SUM_SCALE), np.float32(MIN_SUM_SCALE))
+        return others
 
     def _decode_numpy(self, prior: np.ndarray, target: np.ndarray
                       ) -> tuple[np.ndarray, np.ndarray]:
         t = self._tanner
-        llr = np.log1p(-prior) - np.log(prior)  # (N, n): positive = bit probably correct
-        sign_s = 1.0 - 2.0 * target.astype(np.float64)  # (N, m)
+        llr = (np.log1p(-prior) - np.log(prior)).astype(np.float32)  # > 0: bit probably right
         errors = (llr < 0).astype(np.uint8)
         ok = ~np.any(syndromes(self.H, errors) ^ target, axis=1)
         active = np.flatnonzero(~ok)
         if active.size == 0:
             return errors, ok
-        L = llr[active].astype(np.float32)
-        S = sign_s[active][:, :, None].astype(np.float32)
-        q = L[:, t.edge_var].reshape(len(active), *t.check_vars.shape)  # var→check, by check
+        m, w = t.check_vars.shape
+        L = llr[active]
+        flip = target[active].astype(bool)[:, :, None]
+        goal = target[active]
+        q = L[:, t.edge_var].reshape(len(active), m, w)  # variable→check, grouped by check
         for _ in range(self.max_iter):
-            r = self._check_update(q, S)
-            r_flat = r.reshape(len(active), -1)
-            incoming = r_flat[:, t.var_edges]  # (N, n, column_weight)
-            total = L + incoming.sum(axis=2)
+            r = self._check_update(q, flip).reshape(len(active), -1)
+            incoming = r[:, t.var_edges]  # (N, columns, column_weight)
+            total = L.copy()
+            for i in range(incoming.shape[2]):
+                total += incoming[:, :, i]
             hard = (total < 0).astype(np.uint8)
-            done = ~np.any(syndromes(self.H, hard) ^ target[active], axis=1)
-            errors[active[done]] = hard[done]
-            ok[active[done]] = True
-            if done.all():
-                break
-            keep = ~done
-            active, L, S = active[keep], L[keep], S[keep]
-            q_by_var = total[keep][:, :, None] - incoming[keep]
-            q = np.empty_like(r_flat[keep])
-            q[:, t.var_edges.ravel()] = q_by_var.reshape(len(active), -1)
-            q = q.reshape(len(active), *t.check_vars.shape)
+            done = ~np.any(syndromes(self.H, hard) ^ goal, axis=1)
+            if done.any():
+                errors[active[done]] = hard[done]
+                ok[active[done]] = True
+                if done.all():
+                    break
+                keep = ~done
+                active, L, flip, goal = active[keep], L[keep], flip[keep], goal[keep]
+                total, incoming = total[keep], incoming[keep]
+            by_var = (total[:, :, None] - incoming).reshape(len(active), -1)
+            q = by_var[:, t.var_order_to_edge].reshape(len(active), m, w)
         return errors, ok

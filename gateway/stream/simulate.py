@@ -42,7 +42,7 @@ def unit_cm(motion: Motion) -> float:
 
 
 def run(motion: Motion, params: StreamParams, trace: np.ndarray, *, seed: int = 0,
-        stream_id: int = 1, bp_backend: str = "numpy") -> SimulationResult:
+        stream_id: int = 1, bp_backend: str = "ldpc") -> SimulationResult:
     """Send ``motion`` through a channel that drops DATA datagram i when ``trace[i]``."""
     encoder = StreamEncoder(motion.skeleton, motion.fps, params, stream_id, seed=seed)
     decoder = StreamDecoder(bp_backend=bp_backend)
@@ -99,7 +99,7 @@ def run(motion: Motion, params: StreamParams, trace: np.ndarray, *, seed: int = 
 
 
 def simulate(motion: Motion, params: StreamParams, *, loss: float, burst: float,
-             loss_model: str = "thesis", seed: int = 0, bp_backend: str = "numpy"
+             loss_model: str = "thesis", seed: int = 0, bp_backend: str = "ldpc"
              ) -> SimulationResult:
     """One seeded run: the loss trace and the interleaver both come from ``seed``."""
     trace = loss_trace(loss_model, trace_length(motion.frames), loss, burst, seed)
