@@ -60,7 +60,7 @@ def test_bit_priors_grow_towards_the_least_significant_bits():
         assert word[-1] == pytest.approx(0.5)
 
 
-@pytest.mark.parametrize("backend", ["numpy", "ldpc"])
+@pytest.mark.parametrize("backend", ["numpy", "ldpc", "ldpc-osd"])
 def test_bp_recovers_values_from_a_near_estimate_and_the_syndrome(backend):
     H = gallager_matrix(96, 3, seed=1)
     rng = np.random.default_rng(7)

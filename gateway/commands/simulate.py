@@ -11,6 +11,7 @@ from gateway.formats import read_motion, write_bvh
 from gateway.skeleton.kinematics import bake_axes
 from gateway.skeleton.resample import resample
 from gateway.stream.channel import LOSS_MODELS
+from gateway.stream.ldpc import BACKENDS
 from gateway.stream.params import METHODS, StreamParams
 from gateway.stream.simulate import RESULT_FIELDS, simulate, summarise
 
@@ -28,8 +29,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--syndrome-offset", type=int, default=15, help="D_L in frames")
     p.add_argument("--syndrome-bits", type=int, default=96)
     p.add_argument("--seeds", type=int, default=10)
-    p.add_argument("--bp", choices=("ldpc", "numpy"), default="ldpc",
-                   help="belief-propagation implementation")
+    p.add_argument("--bp", choices=BACKENDS, default="ldpc",
+                   help="belief-propagation implementation (ldpc-osd: BP then OSD-0, beyond "
+                   "the thesis)")
     p.add_argument("--out", type=Path, help="write the first seed's decoded motion as BVH")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run_simulate)

@@ -181,7 +181,8 @@ class StreamDecoder:
         late = t < self.next_out
         self.counters["late"] += int(np.count_nonzero(late))
         ok = ~late
-        self._make_room(int(t[ok].max()) if ok.any() else 0)
+        if ok.any():  # room for the newest fragment and the syndrome it carries
+            self._make_room(int(t[ok].max()) + self.params.send_offset)
         t, slot, frags = t[ok], slot[ok], frags[ok]
         rows = t - self.base
         inside = rows < self.capacity
@@ -210,7 +211,8 @@ class StreamDecoder:
         """Shift the grid so frame ``newest`` fits, keeping ``context`` decoded frames before."""
         if newest - self.base < self.capacity:
             return
-        keep_from = max(min(self.next_out - self.context, newest - self.capacity + 1), self.base)
+        # Shift as far as the context allows, so the grid fills up again only slowly.
+        keep_from = max(self.next_out - self.context, self.base)
         shift = keep_from - self.base
         if shift <= 0:
             return

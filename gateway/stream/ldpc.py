@@ -17,6 +17,11 @@ from gateway.stream.params import VALUE_BITS
 BITS_PER_FLOAT = 32
 # Normalised min-sum scaling: corrects min-sum's overconfident check messages.
 MIN_SUM_SCALE = 0.8
+#: BP implementations; "ldpc-osd" adds ordered-statistics decoding (order 0) after a BP that
+#: did not converge: beyond the thesis, which stops at BP.
+BACKENDS = ("ldpc", "numpy", "ldpc-osd")
+#: An OSD answer further than this many expected errors from the estimate is refused.
+OSD_TRUST = 6.0
 
 
 def gallager_matrix(rows: int, column_weight: int, seed: int,
@@ -116,7 +121,7 @@ class SyndromeDecoder:
     """
 
     def __init__(self, H: np.ndarray, backend: str = "numpy", max_iter: int = 20) -> None:
-        if backend not in ("numpy", "ldpc"):
+        if backend not in BACKENDS:
             raise ValueError(f"unknown BP backend {backend!r}")
         self.H = np.asarray(H, dtype=np.uint8)
         self.backend = backend
@@ -134,21 +139,32 @@ class SyndromeDecoder:
         bits = float_bits(est)
         target = syndrome.astype(np.uint8) ^ syndromes(self.H, bits)
         prior = bit_error_probabilities(est, sigma)
-        if self.backend == "ldpc":
+        if self.backend != "numpy":
             errors, ok = self._decode_ldpc(prior, target)
         else:
             errors, ok = self._decode_numpy(prior, target)
         values = bits_to_floats(bits ^ errors)
         ok &= np.all(np.isfinite(values), axis=1)
+        if self.backend == "ldpc-osd":
+            # OSD always meets the syndrome, but with a member of the coset that can be far from
+            # the estimate; keep only answers the estimate's own error model finds plausible.
+            with np.errstate(invalid="ignore", over="ignore"):
+                near = np.abs(values.astype(np.float64) - est) <= OSD_TRUST * np.asarray(sigma)
+            ok &= np.all(near, axis=1)
         return values, ok
 
     def _decode_ldpc(self, prior: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self._bp is None:
-            from ldpc import BpDecoder
+            from ldpc import BpDecoder, BpOsdDecoder
 
-            self._bp = BpDecoder(self.H, error_channel=np.full(self.H.shape[1], 0.1),
-                                 max_iter=self.max_iter, bp_method="minimum_sum",
-                                 ms_scaling_factor=MIN_SUM_SCALE, input_vector_type="syndrome")
+            common = dict(max_iter=self.max_iter, bp_method="minimum_sum",
+                          ms_scaling_factor=MIN_SUM_SCALE, input_vector_type="syndrome")
+            if self.backend == "ldpc-osd":
+                self._bp = BpOsdDecoder(self.H, error_channel=[0.1] * self.H.shape[1],
+                                        osd_method="osd0", **common)
+            else:
+                self._bp = BpDecoder(self.H, error_channel=np.full(self.H.shape[1], 0.1),
+                                     **common)
         errors = np.zeros(prior.shape, dtype=np.uint8)
         ok = np.zeros(len(prior), dtype=bool)
         for i in range(len(prior)):
@@ -158,6 +174,8 @@ class SyndromeDecoder:
             self._bp.update_channel_probs(prior[i])
             errors[i] = self._bp.decode(target[i])
             ok[i] = bool(self._bp.converge)
+        if self.backend == "ldpc-osd":  # OSD's answer counts when it meets the syndrome
+            ok = ~np.any(syndromes(self.H, errors) ^ target, axis=1)
         return errors, ok
 
     def _check_update(self, q: np.ndarray, flip: np.ndarray) -> np.ndarray:
