@@ -5,4 +5,5 @@ COMMAND_MODULES = [
     "gateway.commands.motion",
     "gateway.commands.keys",
     "gateway.commands.keypoints",
+    "gateway.commands.simulate",
 ]
