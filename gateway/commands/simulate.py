@@ -11,7 +11,7 @@ from gateway.formats import read_motion, write_bvh
 from gateway.skeleton.kinematics import bake_axes
 from gateway.skeleton.resample import resample
 from gateway.stream.channel import LOSS_MODELS
-from gateway.stream.ldpc import BACKENDS
+from gateway.stream.ldpc import BACKENDS, DEFAULT_BACKEND
 from gateway.stream.params import METHODS, StreamParams
 from gateway.stream.simulate import RESULT_FIELDS, simulate, summarise
 
@@ -29,7 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--syndrome-offset", type=int, default=15, help="D_L in frames")
     p.add_argument("--syndrome-bits", type=int, default=96)
     p.add_argument("--seeds", type=int, default=10)
-    p.add_argument("--bp", choices=BACKENDS, default="ldpc",
+    p.add_argument("--bp", choices=BACKENDS, default=DEFAULT_BACKEND,
                    help="belief-propagation implementation (ldpc-osd: BP then OSD-0, beyond "
                    "the thesis)")
     p.add_argument("--out", type=Path, help="write the first seed's decoded motion as BVH")

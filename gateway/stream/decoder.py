@@ -18,7 +18,7 @@ from gateway.skeleton.model import Skeleton
 from gateway.stream import packet
 from gateway.stream.curves import interpolate
 from gateway.stream.layout import FragmentLayout
-from gateway.stream.ldpc import SyndromeDecoder, gallager_matrix, unpack_syndromes
+from gateway.stream.ldpc import DEFAULT_BACKEND, SyndromeDecoder, gallager_matrix, unpack_syndromes
 from gateway.stream.params import StreamParams
 
 log = logging.getLogger(__name__)
@@ -34,7 +34,7 @@ COUNTERS = ("datagrams", "received", "duplicate", "late", "lost", "recovered_ldp
 class StreamDecoder:
     """Decodes one stream; learns skeleton, fps and parameters from its STREAM_HEADER."""
 
-    def __init__(self, params: StreamParams | None = None, bp_backend: str = "ldpc",
+    def __init__(self, params: StreamParams | None = None, bp_backend: str = DEFAULT_BACKEND,
                  batch_frames: int = 4) -> None:
         """``batch_frames``: decode closed frames in groups of this many (one interpolation
         and one BP batch each), trading that many frames of extra latency for throughput."""

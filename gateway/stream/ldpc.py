@@ -20,6 +20,10 @@ MIN_SUM_SCALE = 0.8
 #: BP implementations; "ldpc-osd" adds ordered-statistics decoding (order 0) after a BP that
 #: did not converge: beyond the thesis, which stops at BP.
 BACKENDS = ("ldpc", "numpy", "ldpc-osd")
+#: The run-time default: our vectorised min-sum.  The ``ldpc`` package cannot be installed on
+#: the board (its dependencies stim and pymatching ship no aarch64 wheels), so it is a
+#: test/benchmark dependency used to cross-check and compare, never needed at run time.
+DEFAULT_BACKEND = "numpy"
 #: An OSD answer further than this many expected errors from the estimate is refused.
 OSD_TRUST = 6.0
 

@@ -20,6 +20,7 @@ from gateway.stream import packet
 from gateway.stream.channel import loss_trace, measure
 from gateway.stream.decoder import StreamDecoder
 from gateway.stream.encoder import StreamEncoder
+from gateway.stream.ldpc import DEFAULT_BACKEND
 from gateway.stream.params import StreamParams
 
 RESULT_FIELDS = ("rmse_cm", "loss_rate", "mean_burst", "datagrams", "payload_bytes",
@@ -42,7 +43,7 @@ def unit_cm(motion: Motion) -> float:
 
 
 def run(motion: Motion, params: StreamParams, trace: np.ndarray, *, seed: int = 0,
-        stream_id: int = 1, bp_backend: str = "ldpc") -> SimulationResult:
+        stream_id: int = 1, bp_backend: str = DEFAULT_BACKEND) -> SimulationResult:
     """Send ``motion`` through a channel that drops DATA datagram i when ``trace[i]``."""
     encoder = StreamEncoder(motion.skeleton, motion.fps, params, stream_id, seed=seed)
     decoder = StreamDecoder(bp_backend=bp_backend)
@@ -99,7 +100,7 @@ def run(motion: Motion, params: StreamParams, trace: np.ndarray, *, seed: int = 
 
 
 def simulate(motion: Motion, params: StreamParams, *, loss: float, burst: float,
-             loss_model: str = "thesis", seed: int = 0, bp_backend: str = "ldpc"
+             loss_model: str = "thesis", seed: int = 0, bp_backend: str = DEFAULT_BACKEND
              ) -> SimulationResult:
     """One seeded run: the loss trace and the interleaver both come from ``seed``."""
     trace = loss_trace(loss_model, trace_length(motion.frames), loss, burst, seed)
