@@ -123,6 +123,6 @@ def test_stream_params_name_the_bad_field():
     with pytest.raises(StreamParamsError, match="syndrome_offset"):
         StreamParams(method="ildpc", interleave_window=10, syndrome_offset=11)
     with pytest.raises(StreamParamsError, match="syndrome_bits"):
-        StreamParams(syndrome_bits=50)
+        StreamParams(method="ildpc", syndrome_bits=50)
     with pytest.raises(StreamParamsError, match="method"):
         StreamParams(method="fec")

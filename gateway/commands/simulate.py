@@ -20,7 +20,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("simulate", help="stream a clip through a lossy channel and measure RMSE")
     p.add_argument("clip", type=Path)
     p.add_argument("--asf", type=Path, help="skeleton for an AMC clip")
-    p.add_argument("--method", choices=METHODS, default="ildpc")
+    p.add_argument("--method", choices=METHODS, default="v2")
+    p.add_argument("--budget", type=float, default=12_000.0,
+                   help="bytes per second for v2, repetition and erasure")
+    p.add_argument("--packets-per-frame", type=int, default=0, help="0: from the budget")
+    p.add_argument("--lookahead", type=int, default=30, help="decoder lookahead (frames)")
     p.add_argument("--loss", type=float, default=0.6, help="requested loss rate (0..1)")
     p.add_argument("--burst", type=float, default=12.0, help="requested mean burst (packets)")
     p.add_argument("--loss-model", choices=LOSS_MODELS, default="thesis")
@@ -43,7 +47,9 @@ def run_simulate(args: argparse.Namespace) -> int:
     if not 0 <= args.loss < 1:
         raise GatewayError(f"--loss must be in [0, 1), got {args.loss}")
     params = StreamParams(method=args.method, interleave_window=args.interleave_window,
-                          syndrome_offset=args.syndrome_offset, syndrome_bits=args.syndrome_bits)
+                          syndrome_offset=args.syndrome_offset, syndrome_bits=args.syndrome_bits,
+                          budget=args.budget, packets_per_frame=args.packets_per_frame,
+                          lookahead=args.lookahead)
     motion = read_motion(args.clip, asf=args.asf)
     if motion.skeleton.has_axes:
         motion = bake_axes(motion)

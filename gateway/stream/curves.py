@@ -39,6 +39,10 @@ def _neighbours(known: np.ndarray) -> tuple[np.ndarray, ...]:
     return p2, p1, n1, n2
 
 
+#: Public name: the compact decoder measures gaps with the same neighbour search.
+neighbours = _neighbours
+
+
 def interpolate(values: np.ndarray, known: np.ndarray, rows: np.ndarray, cols: np.ndarray,
                 fallback: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Estimates and expected errors for cells ``(rows[i], cols[i])`` of the grid.

@@ -16,6 +16,7 @@ import numpy as np
 
 from gateway.skeleton.model import Skeleton
 from gateway.stream import packet
+from gateway.stream.compact import CompactDecoder
 from gateway.stream.curves import interpolate
 from gateway.stream.layout import FragmentLayout
 from gateway.stream.ldpc import DEFAULT_BACKEND, SyndromeDecoder, gallager_matrix, unpack_syndromes
@@ -53,6 +54,7 @@ class StreamDecoder:
         self._description_crc: int | None = None
         self._ready: list[tuple[int, np.ndarray]] = []
         self._end_frames: int | None = None
+        self._core: CompactDecoder | None = None  # wire v2 streams decode there
 
     # -- bookkeeping ----------------------------------------------------------------------------
     def _drop(self, reason: str, detail: str = "") -> None:
@@ -93,6 +95,10 @@ class StreamDecoder:
     def _feed(self, datagram: bytes, now: float | None) -> None:
         self.counters["datagrams"] += 1
         self.last_arrival = now
+        if self._core is not None:
+            self._core.feed(datagram)
+            self.ended = self._core.ended
+            return
         try:
             pkt = packet.parse(datagram, self.syndrome_bytes if self.params else None)
         except packet.PacketError as exc:
@@ -141,6 +147,9 @@ class StreamDecoder:
         self.stream_id = part.stream_id
         self._description_crc = part.blob_crc
         pending, self._pending = self._pending, []
+        if params.compact:
+            self._start_compact(skeleton, fps, params, part, blob, pending)
+            return
         start = part.clock
         for d in pending:  # start at the oldest frame we hold fragments of
             try:
@@ -153,6 +162,22 @@ class StreamDecoder:
         for d in pending:
             self.counters["datagrams"] -= 1  # counted once already
             self._feed(d, self.last_arrival)
+
+    def _start_compact(self, skeleton: Skeleton, fps: float, params: StreamParams,
+                       part: packet.HeaderPart, blob: bytes, pending: list[bytes]) -> None:
+        start = part.clock
+        for d in pending:  # datagrams that came before the header: start at the oldest
+            try:
+                p = packet.parse(d)
+            except packet.PacketError:
+                continue
+            if isinstance(p, packet.CompactPacket) and p.stream_id == part.stream_id:
+                start = min(start, p.frame)
+        self.skeleton, self.fps, self.params = skeleton, fps, params
+        self._core = CompactDecoder(skeleton, fps, params, part.stream_id, start, blob,
+                                    self.counters, self.batch_frames)
+        for d in pending:
+            self._core.feed(d)
 
     def _end(self, end: packet.EndOfStream) -> None:
         self._end_frames = end.frames
@@ -280,11 +305,16 @@ class StreamDecoder:
     # -- output ---------------------------------------------------------------------------------
     def pop_ready(self) -> list[tuple[int, np.ndarray]]:
         """Frames decoded so far, ``(frame_index, channels (C,))`` in frame order."""
+        if self._core is not None:
+            return self._core.pop_ready()
         ready, self._ready = self._ready, []
         return ready
 
     def finish(self) -> list[tuple[int, np.ndarray]]:
         """Everything left (at END_OF_STREAM or when the stream went idle)."""
+        if self._core is not None:
+            self.ended = True
+            return self._core.finish()
         if self.params is not None:
             last = (self._end_frames - 1 if self._end_frames is not None
                     else self._newest_frame())

@@ -10,6 +10,7 @@ import numpy as np
 
 from gateway.skeleton.model import Skeleton
 from gateway.stream import packet
+from gateway.stream.compact import CompactEncoder
 from gateway.stream.interleave import Interleaver
 from gateway.stream.layout import FragmentLayout
 from gateway.stream.ldpc import float_bits, gallager_matrix, pack_syndromes, syndromes
@@ -27,8 +28,15 @@ class StreamEncoder:
             raise ValueError(f"stream id must fit 32 bits, got {stream_id}")
         self.skeleton = skeleton
         self.fps = float(fps)
-        self.params = params
         self.stream_id = stream_id
+        self.ended = False
+        self._core = None
+        if params.compact:  # wire v2: its own layout (gateway.stream.compact)
+            self._core = CompactEncoder(skeleton, self.fps, params, stream_id)
+            self.params = self._core.params
+            self._sync()
+            return
+        self.params = params
         self.layout = FragmentLayout(skeleton)
         self.k = self.layout.fragments_per_frame
         self.interleaver = Interleaver(params, self.k, seed=seed)
@@ -52,6 +60,17 @@ class StreamEncoder:
         self.bytes_sent = 0
         self.ended = False
 
+    def _sync(self) -> None:
+        core = self._core
+        self.frame, self.datagrams_sent, self.bytes_sent = (core.frame, core.datagrams_sent,
+                                                            core.bytes_sent)
+        self.ended = core.ended
+
+    def _delegate(self, call, *args) -> list[bytes]:
+        out = call(*args)
+        self._sync()
+        return out
+
     # -- datagrams ------------------------------------------------------------------------------
     def _next_sequence(self) -> int:
         seq = self.sequence
@@ -65,6 +84,8 @@ class StreamEncoder:
 
     def header_datagrams(self) -> list[bytes]:
         """The stream description (skeleton, fps, parameters) as STREAM_HEADER datagrams."""
+        if self._core is not None:
+            return self._delegate(self._core.header_datagrams)
         out = []
         for part, parts, crc, chunk in packet.header_parts(self._description,
                                                            self.params.max_payload):
@@ -98,6 +119,8 @@ class StreamEncoder:
     # -- the online interface -------------------------------------------------------------------
     def push(self, channels: np.ndarray) -> list[bytes]:
         """One frame ``(C,)`` in skeleton channel order → the datagrams to send now."""
+        if self._core is not None:
+            return self._delegate(self._core.push, channels)
         if self.ended:
             raise RuntimeError("push after flush: the stream has ended")
         channels = np.asarray(channels, dtype=np.float64)
@@ -120,6 +143,8 @@ class StreamEncoder:
 
     def flush(self) -> list[bytes]:
         """End of stream: send what the window still holds, then END_OF_STREAM."""
+        if self._core is not None:
+            return self._delegate(self._core.flush)
         if self.ended:
             return []
         out: list[bytes] = []

@@ -10,6 +10,19 @@ interleave windows have closed without relying on wall-clock arrival times.  ``c
 number of fragments (DATA), or the part index (STREAM_HEADER).  The CRC-32C covers the whole
 datagram with the CRC field zeroed.
 
+Wire version 2 (the compact methods, see ``compact.py``) keeps the first 8 bytes (magic,
+version 2, type, stream id) so one socket can route both, uses the same STREAM_HEADER and
+END_OF_STREAM layouts (with version 2), and has its own 20-byte COMPACT data header::
+
+    magic u16 | version u8 = 2 | type u8 = COMPACT | stream_id u32 | frame u32 | index u8 |
+    tail u8 | skeleton_hash u16 | crc32c u32
+
+``frame`` is the frame index (the send clock) and ``index`` the packet's place among that
+frame's packets; together with the stream parameters they fix which keyframe bits the body
+carries, so the body is only those bits (no ids, no timestamps).  ``tail`` > 0 marks the
+packets sent after the last frame: frames ≥ ``frame − tail + 1`` are absent.  The skeleton
+hash is the low 16 bits of the CRC-32C of the skeleton fingerprint.
+
 A fragment (the thesis's keyframe of one joint at one time) is::
 
     joint_id u16 | key_time u32 | key_type u8 | val_x, val_y, val_z f32 | [syndrome bytes]
@@ -31,11 +44,16 @@ import numpy as np
 
 MAGIC = 0x4D47  # "MG"
 VERSION = 1
+COMPACT_VERSION = 2
+VERSIONS = (VERSION, COMPACT_VERSION)
 
 DATA = 1
 STREAM_HEADER = 2
 END_OF_STREAM = 3
-PACKET_TYPES = (DATA, STREAM_HEADER, END_OF_STREAM)
+COMPACT = 4
+PACKET_TYPES = (DATA, STREAM_HEADER, END_OF_STREAM, COMPACT)
+#: Types a lossy channel may drop (keyframe data); headers and end markers are control.
+DATA_TYPES = (DATA, COMPACT)
 
 ROTATION = 0
 TRANSLATION = 1
@@ -48,8 +66,12 @@ _CRC_OFFSET = HEADER_SIZE - 4
 FRAGMENT_BASE_SIZE = 2 + 4 + 1 + 12
 # STREAM_HEADER body: part count u16, blob crc32c u32, then a chunk of the compressed blob.
 _HEADER_PART = struct.Struct(">HI")
+HEADER_PART_SIZE = _HEADER_PART.size
 # END_OF_STREAM body: number of frames the stream had.
 _END = struct.Struct(">I")
+COMPACT_HEADER = struct.Struct(">HBBIIBBHI")
+COMPACT_HEADER_SIZE = COMPACT_HEADER.size  # 20
+_COMPACT_CRC = COMPACT_HEADER_SIZE - 4
 
 
 class PacketError(ValueError):
@@ -113,18 +135,52 @@ class EndOfStream:
     frames: int
 
 
-Packet = DataPacket | HeaderPart | EndOfStream
+@dataclass(eq=False)
+class CompactPacket:
+    """Wire v2 keyframe bits of packet ``index`` at frame ``frame``; ``body`` as sent."""
+
+    stream_id: int
+    frame: int
+    index: int
+    tail: int
+    skeleton_hash: int
+    body: bytes = field(repr=False)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, CompactPacket) and (
+            self.stream_id, self.frame, self.index, self.tail, self.skeleton_hash, self.body) == (
+            other.stream_id, other.frame, other.index, other.tail, other.skeleton_hash,
+            other.body)
 
 
-def _seal(kind: int, stream_id: int, sequence: int, clock: int, count: int, body: bytes) -> bytes:
-    head = bytearray(HEADER.pack(MAGIC, VERSION, kind, stream_id, sequence, clock, count, 0))
+Packet = DataPacket | HeaderPart | EndOfStream | CompactPacket
+
+
+def skeleton_hash(fingerprint: str) -> int:
+    return crc32c.crc32c(fingerprint.encode()) & 0xFFFF
+
+
+def _seal(kind: int, stream_id: int, sequence: int, clock: int, count: int, body: bytes,
+          version: int = VERSION) -> bytes:
+    head = bytearray(HEADER.pack(MAGIC, version, kind, stream_id, sequence, clock, count, 0))
     datagram = head + body
     crc = crc32c.crc32c(bytes(datagram))
     datagram[_CRC_OFFSET:HEADER_SIZE] = crc.to_bytes(4, "big")
     return bytes(datagram)
 
 
-def serialize(packet: Packet) -> bytes:
+def serialize_compact(p: CompactPacket) -> bytes:
+    head = bytearray(COMPACT_HEADER.pack(MAGIC, COMPACT_VERSION, COMPACT, p.stream_id, p.frame,
+                                         p.index, p.tail, p.skeleton_hash, 0))
+    datagram = head + p.body
+    datagram[_COMPACT_CRC:COMPACT_HEADER_SIZE] = crc32c.crc32c(bytes(datagram)).to_bytes(4, "big")
+    return bytes(datagram)
+
+
+def serialize(packet: Packet, version: int = VERSION) -> bytes:
+    """One packet as a datagram; ``version`` 2 for the header and end of a compact stream."""
+    if isinstance(packet, CompactPacket):
+        return serialize_compact(packet)
     if isinstance(packet, DataPacket):
         frags = np.ascontiguousarray(packet.fragments, dtype=fragment_dtype(packet.syndrome_bytes))
         return _seal(DATA, packet.stream_id, packet.sequence, packet.clock, len(frags),
@@ -132,10 +188,10 @@ def serialize(packet: Packet) -> bytes:
     if isinstance(packet, HeaderPart):
         body = _HEADER_PART.pack(packet.parts, packet.blob_crc) + packet.chunk
         return _seal(STREAM_HEADER, packet.stream_id, packet.sequence, packet.clock, packet.part,
-                     body)
+                     body, version)
     if isinstance(packet, EndOfStream):
         return _seal(END_OF_STREAM, packet.stream_id, packet.sequence, packet.clock, 0,
-                     _END.pack(packet.frames))
+                     _END.pack(packet.frames), version)
     raise TypeError(f"not a packet: {packet!r}")
 
 
@@ -151,6 +207,21 @@ def peek_stream_id(datagram: bytes) -> int | None:
     return int.from_bytes(datagram[4:8], "big")
 
 
+def is_data(datagram: bytes) -> bool:
+    """Keyframe data (either version), as opposed to a stream header or end marker."""
+    return len(datagram) > 3 and datagram[3] in DATA_TYPES
+
+
+def _parse_compact(data: bytes) -> CompactPacket:
+    if len(data) < COMPACT_HEADER_SIZE:
+        raise PacketError("short", f"compact datagram of {len(data)} bytes")
+    _, _, _, stream_id, frame, index, tail, skel, crc = COMPACT_HEADER.unpack_from(data)
+    zeroed = data[:_COMPACT_CRC] + b"\0\0\0\0" + data[COMPACT_HEADER_SIZE:]
+    if crc32c.crc32c(zeroed) != crc:
+        raise PacketError("checksum", "CRC-32C mismatch")
+    return CompactPacket(stream_id, frame, index, tail, skel, data[COMPACT_HEADER_SIZE:])
+
+
 def parse(datagram: bytes, syndrome_bytes: int | None = None) -> Packet:
     """Parse one datagram; raises :class:`PacketError` with a reason word when it is invalid.
 
@@ -158,17 +229,23 @@ def parse(datagram: bytes, syndrome_bytes: int | None = None) -> Packet:
     otherwise the width is inferred from the body length and fragment count.
     """
     data = bytes(datagram)
+    if len(data) >= 4 and data[3] == COMPACT and int.from_bytes(data[:2], "big") == MAGIC:
+        if data[2] != COMPACT_VERSION:
+            raise PacketError("version", f"compact data in version {data[2]}")
+        return _parse_compact(data)
     if len(data) < HEADER_SIZE:
         raise PacketError("short", f"datagram of {len(data)} bytes is shorter than the header")
     magic, version, kind, stream_id, sequence, clock, count, crc = HEADER.unpack_from(data)
     if magic != MAGIC:
         raise PacketError("magic", f"bad magic 0x{magic:04x}")
-    if version != VERSION:
+    if version not in VERSIONS:
         raise PacketError("version", f"unsupported version {version}")
     zeroed = data[:_CRC_OFFSET] + b"\0\0\0\0" + data[HEADER_SIZE:]
     if crc32c.crc32c(zeroed) != crc:
         raise PacketError("checksum", "CRC-32C mismatch")
     body = data[HEADER_SIZE:]
+    if kind == DATA and version != VERSION:
+        raise PacketError("version", f"version-1 data in version {version}")
     if kind == DATA:
         if count == 0:
             raise PacketError("empty", "data packet without fragments")

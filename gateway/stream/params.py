@@ -7,7 +7,12 @@ from dataclasses import dataclass
 
 from gateway.errors import GatewayError
 
-METHODS = ("simple", "interleaved", "ildpc")
+#: The thesis's methods (wire version 1) and the compact v2 family (quantised keyframes,
+#: implicit layout): ``v2`` protects them with side-information syndromes, ``repetition``
+#: with plain copies and ``erasure`` with a Reed–Solomon code over packets (baselines).
+THESIS_METHODS = ("simple", "interleaved", "ildpc")
+COMPACT_METHODS = ("v2", "repetition", "erasure")
+METHODS = THESIS_METHODS + COMPACT_METHODS
 VALUE_BITS = 96  # three float32 values per fragment
 
 
@@ -24,9 +29,15 @@ class StreamParams:
     ``syndrome_bits``: rows of the Gallager parity-check matrix (96 = as many as value bits).
     ``lookahead``: frames a decoder waits after a frame's window closed, so the spline fill of a
     missing keyframe has received neighbours on both sides.
+
+    The compact methods (``v2``, ``repetition``, ``erasure``) spread each frame over packets
+    sent during ``interleave_window`` frames, send ``budget`` bytes per second in
+    ``packets_per_frame`` datagrams per frame (0 = chosen from the budget), quantise channels
+    to ``quant_bits`` (rotations over ±180°, translations in steps of ``translation_step``
+    skeleton units; 0 = 0.02 cm from the skeleton's unit, resolved by the encoder).
     """
 
-    method: str = "ildpc"
+    method: str = "v2"
     interleave_window: int = 30
     syndrome_offset: int = 15
     syndrome_bits: int = 96
@@ -35,6 +46,10 @@ class StreamParams:
     max_payload: int = 512
     header_interval_s: float = 1.0
     lookahead: int = 30
+    budget: float = 12_000.0
+    packets_per_frame: int = 0
+    quant_bits: int = 16
+    translation_step: float = 0.0
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str) -> StreamParamsError:
@@ -59,8 +74,33 @@ class StreamParams:
             raise bad("max_payload", "expected 64..65507 bytes")
         if not 0.05 <= self.header_interval_s <= 3600:
             raise bad("header_interval_s", "expected 0.05..3600 seconds")
+        if self.compact:
+            if not 2 <= self.interleave_window <= 250:
+                raise bad("interleave_window", "compact methods need 2..250 frames")
+            if not 100 <= self.budget <= 10_000_000:
+                raise bad("budget", "expected 100..1e7 bytes per second")
+            if not 0 <= self.packets_per_frame <= 64:
+                raise bad("packets_per_frame", "expected 0 (auto) ..64")
+            if self.quant_bits != 16:
+                raise bad("quant_bits", "only 16-bit keyframes are implemented")
+            if not (self.translation_step >= 0 and self.translation_step < 1e6):
+                raise bad("translation_step", "expected >= 0 (0 = from the skeleton's unit)")
         if not 0 <= self.ldpc_seed < 2**32:
             raise bad("ldpc_seed", "expected 0..2**32-1")
+
+    @property
+    def compact(self) -> bool:
+        """Wire version 2: quantised keyframes in an implicit packet layout."""
+        return self.method in COMPACT_METHODS
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> StreamParams:
+        """Named settings: ``default`` (v2, 2 s added delay at 30 fps, like ildpc) and
+        ``low-latency`` (v2, 7 frames = 233 ms added delay at 30 fps, decoder batch 1)."""
+        if name not in PRESETS:
+            raise StreamParamsError(f"unknown preset {name!r}; expected one of "
+                                    f"{', '.join(PRESETS)}")
+        return cls(**{**PRESETS[name], **overrides})
 
     @property
     def uses_ldpc(self) -> bool:
@@ -97,3 +137,10 @@ class StreamParams:
         if unknown:
             raise StreamParamsError(f"unknown stream parameter(s): {', '.join(unknown)}")
         return cls(**data)
+
+
+#: Keyword sets of :meth:`StreamParams.preset`.
+PRESETS = {
+    "default": {"method": "v2"},
+    "low-latency": {"method": "v2", "interleave_window": 5, "lookahead": 2},
+}

@@ -35,7 +35,7 @@ class SimulationResult:
 
 def trace_length(frames: int) -> int:
     """Enough trace for any method's DATA datagrams over ``frames`` frames."""
-    return 8 * frames + 1024
+    return 24 * frames + 1024
 
 
 def unit_cm(motion: Motion) -> float:
@@ -54,7 +54,7 @@ def run(motion: Motion, params: StreamParams, trace: np.ndarray, *, seed: int = 
     def deliver(datagrams: list[bytes]) -> None:
         nonlocal sent
         for d in datagrams:
-            if d[3] == packet.DATA:
+            if packet.is_data(d):
                 if sent >= len(trace):
                     raise ValueError(f"loss trace of {len(trace)} datagrams is too short")
                 lost = bool(trace[sent])

@@ -1,0 +1,491 @@
+"""Wire v2 encoder and decoder cores (methods ``v2``, ``repetition``, ``erasure``), driven
+through :class:`~gateway.stream.encoder.StreamEncoder` / :class:`~gateway.stream.decoder.
+StreamDecoder`.
+
+Encoder: each frame is quantised to 16-bit codes (``quantise``); every frame slot sends the
+same packet layout (``rate``), each field a code or a coset syndrome of a recent frame, so
+packets need neither ids nor timestamps.  Decoder: codes go into a ``(frames, channels)`` grid;
+a frame is decoded ``added_delay_frames`` after it was captured: lost codes with a repair are
+peeled from the edges of each gap inward — spline estimate, its expected error from the
+online residual model (``softinfo``), MAP coset decoding, accepted only when the side
+information makes it near certain — and what is left is interpolated.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+import numpy as np
+
+from gateway.skeleton.model import Skeleton, guess_unit_cm
+from gateway.stream import packet
+from gateway.stream.curves import interpolate, neighbours
+from gateway.stream.erasure import ReedSolomon
+from gateway.stream.params import StreamParams
+from gateway.stream.quantise import Quantiser, default_translation_step
+from gateway.stream.rate import (
+    NARROW,
+    SYSTEMATIC,
+    WIDE,
+    ErasurePlan,
+    PiecePlan,
+    added_delay_frames,
+    repair_fields,
+)
+from gateway.stream.softinfo import ResidualModel, cell_mean, coset_decode, local_curvature
+
+log = logging.getLogger(__name__)
+
+#: A coset decision is kept when the side information gives it this posterior probability.
+ACCEPT = 0.999
+#: Peeling rounds per decode (each round can extend every gap's known edges by one frame).
+MAX_PEEL = 24
+#: Decoded frames kept before the next one to decode (anchors of the curves).
+CONTEXT = 48
+MAX_GAP_FRAMES = 100_000
+
+
+def resolve(params: StreamParams, skeleton: Skeleton) -> StreamParams:
+    """The parameters as the stream header states them (translation step made explicit)."""
+    if params.translation_step:
+        return params
+    return dataclasses.replace(params, translation_step=default_translation_step(skeleton))
+
+
+def header_bytes_per_frame(description: bytes, params: StreamParams, fps: float) -> float:
+    """The periodic stream header's share of the budget (both ends know the description)."""
+    parts = packet.header_parts(description, params.max_payload)
+    size = sum(packet.HEADER_SIZE + packet.HEADER_PART_SIZE + len(c) for *_, c in parts)
+    return size / (params.header_interval_s * fps)
+
+
+def _plan(params: StreamParams, fps: float, quantiser: Quantiser, skeleton: Skeleton,
+          description: bytes):
+    overhead = header_bytes_per_frame(description, params, fps)
+    if params.method == "erasure":
+        return ErasurePlan(params, fps, quantiser.num_channels, overhead)
+    return PiecePlan(params, fps, quantiser, guess_unit_cm(skeleton)[0], overhead)
+
+
+class CompactEncoder:
+    def __init__(self, skeleton: Skeleton, fps: float, params: StreamParams, stream_id: int
+                 ) -> None:
+        self.params = resolve(params, skeleton)
+        self.fps = fps
+        self.stream_id = stream_id
+        self.quantiser = Quantiser(skeleton, self.params.translation_step, self.params.quant_bits)
+        self.description = packet.describe_stream(skeleton, fps, self.params)
+        self.plan = _plan(self.params, fps, self.quantiser, skeleton, self.description)
+        self.erasure = isinstance(self.plan, ErasurePlan)
+        if self.erasure:
+            self.rs = ReedSolomon(self.plan.k, self.plan.m)
+            self._window_packets: np.ndarray | None = None
+        W = self.params.interleave_window
+        self._ring = 2 * W + 2
+        self._codes = np.zeros((self._ring, self.quantiser.num_channels), dtype=np.uint16)
+        self.hash = packet.skeleton_hash(skeleton.fingerprint())
+        self.frame = 0
+        self.sequence = 0
+        self._next_header = 0.0
+        self.datagrams_sent = 0
+        self.bytes_sent = 0
+        self.ended = False
+
+    def _count(self, datagrams: list[bytes]) -> list[bytes]:
+        self.datagrams_sent += len(datagrams)
+        self.bytes_sent += sum(len(d) for d in datagrams)
+        return datagrams
+
+    def header_datagrams(self) -> list[bytes]:
+        out = []
+        for part, parts, crc, chunk in packet.header_parts(self.description,
+                                                           self.params.max_payload):
+            out.append(packet.serialize(packet.HeaderPart(
+                self.stream_id, self.sequence, self.frame, part, parts, crc, chunk),
+                version=packet.COMPACT_VERSION))
+            self.sequence = (self.sequence + 1) & 0xFFFFFFFF
+        return self._count(out)
+
+    def _compact(self, slot: int, index: int, tail: int, body: bytes) -> bytes:
+        return packet.serialize_compact(packet.CompactPacket(
+            self.stream_id, slot, index, tail, self.hash, body))
+
+    def _slot(self, n: int) -> list[bytes]:
+        tail = max(0, n - self.frame + 1)
+        if self.erasure:
+            return self._erasure_slot(n, tail)
+        out = []
+        for i, f in enumerate(self.plan.fields):
+            frames = n - f["delay"]
+            codes = self._codes[frames % self._ring, f["channel"]]
+            codes = np.where((frames >= 0) & (frames < self.frame), codes, 0)
+            out.append(self._compact(n, i, tail, self.plan.pack(i, codes)))
+        return out
+
+    def _erasure_slot(self, n: int, tail: int) -> list[bytes]:
+        plan, W, N = self.plan, self.plan.window, self.plan.packets
+        if n < W:
+            return []
+        if n % W == 0 or self._window_packets is None:
+            first = (n // W - 1) * W
+            frames = first + np.arange(W)
+            codes = self._codes[frames % self._ring].astype(np.int64)
+            codes[frames >= self.frame] = 0
+            cells = codes.reshape(-1)[plan.cell_order]
+            size = plan.k * plan.cells_per_packet
+            cells = np.concatenate([cells, np.zeros(size - len(cells), np.int64)])
+            data = cells.astype(">u2").view(np.uint8).reshape(plan.k, plan.body_bytes)
+            self._window_packets = np.vstack([data, self.rs.parity(data)])
+        s = n % W
+        return [self._compact(n, i, tail, self._window_packets[plan.send_order[s * N + i]]
+                              .tobytes()) for i in range(N)]
+
+    def push(self, channels: np.ndarray) -> list[bytes]:
+        if self.ended:
+            raise RuntimeError("push after flush: the stream has ended")
+        channels = np.asarray(channels, dtype=np.float64)
+        if channels.shape != (self.quantiser.num_channels,):
+            raise ValueError(f"frame has shape {channels.shape}, the skeleton has "
+                             f"{self.quantiser.num_channels} channels")
+        n = self.frame
+        out: list[bytes] = []
+        if n / self.fps >= self._next_header:
+            out += self.header_datagrams()
+            self._next_header += self.params.header_interval_s
+        self._codes[n % self._ring] = self.quantiser.codes(channels)
+        self.frame = n + 1
+        return out + self._count(self._slot(n))
+
+    def flush(self) -> list[bytes]:
+        if self.ended:
+            return []
+        W = self.params.interleave_window
+        if self.erasure:
+            last = ((self.frame - 1) // W + 2) * W - 1 if self.frame else -1
+        else:
+            last = self.frame + W - 2
+        out: list[bytes] = []
+        for n in range(self.frame, last + 1):
+            out += self._slot(n)
+        self.ended = True
+        end = packet.serialize(packet.EndOfStream(self.stream_id, self.sequence,
+                                                  max(last, self.frame), self.frame),
+                               version=packet.COMPACT_VERSION)
+        return self._count(out + [end])
+
+
+class CompactDecoder:
+    """Decodes one compact stream from its first STREAM_HEADER on (frames ≥ ``start``)."""
+
+    def __init__(self, skeleton: Skeleton, fps: float, params: StreamParams, stream_id: int,
+                 start: int, description: bytes, counters: dict, batch_frames: int = 4
+                 ) -> None:
+        self.skeleton, self.fps, self.params = skeleton, fps, params
+        self.stream_id = stream_id
+        self.description_crc = packet.blob_crc(description)
+        self.counters = counters
+        self.batch_frames = batch_frames
+        self.quantiser = Quantiser(skeleton, params.translation_step, params.quant_bits)
+        self.plan = _plan(params, fps, self.quantiser, skeleton, description)
+        self.erasure = isinstance(self.plan, ErasurePlan)
+        C = self.channels = self.quantiser.num_channels
+        self.hash = packet.skeleton_hash(skeleton.fingerprint())
+        if self.erasure:
+            self.rs = ReedSolomon(self.plan.k, self.plan.m)
+            self._windows: dict[int, dict[int, np.ndarray]] = {}
+            self._solved: set[int] = set()
+        else:
+            self.drop, self.width = repair_fields(self.quantiser, params.method,
+                                                  guess_unit_cm(skeleton)[0])
+        self.hold = added_delay_frames(params)
+        W = params.interleave_window
+        self.capacity = CONTEXT + self.hold + 2 * W + batch_frames + 64
+        self.codes = np.zeros((self.capacity, C), dtype=np.int64)
+        self.exact = np.zeros((self.capacity, C), dtype=bool)
+        self.residue = np.zeros((self.capacity, C), dtype=np.int64)
+        self.has_repair = np.zeros((self.capacity, C), dtype=bool)
+        self.coarse = np.zeros((self.capacity, C), dtype=np.int64)
+        self.has_coarse = np.zeros((self.capacity, C), dtype=bool)
+        self.decided = np.zeros((self.capacity, C), dtype=np.float64)
+        # Decided keyframes that were received or repaired (not interpolated): only these
+        # anchor the estimates of later frames, so a guess never vouches for a coset decision.
+        self.reliable = np.zeros((self.capacity, C), dtype=bool)
+        self.model = ResidualModel(C)
+        self.fallback = np.zeros((C, 1))
+        self.anchor: np.ndarray | None = None
+        self.base = self.next_out = self.clock = self.start = start
+        self.end_frames: int | None = None
+        self.ended = False
+        self._ready: list[tuple[int, np.ndarray]] = []
+
+    def _drop(self, reason: str) -> None:
+        self.counters["malformed"] += 1
+        key = f"malformed_{reason}"
+        self.counters[key] = self.counters.get(key, 0) + 1
+
+    # -- input ----------------------------------------------------------------------------------
+    def feed(self, datagram: bytes) -> None:
+        try:
+            p = packet.parse(datagram)
+        except packet.PacketError as exc:
+            self._drop(exc.reason)
+            return
+        if p.stream_id != self.stream_id:
+            self.counters["wrong_stream"] += 1
+        elif isinstance(p, packet.HeaderPart):
+            self.counters["header_parts"] += 1
+            if p.blob_crc != self.description_crc:
+                self._drop("header_changed")
+        elif isinstance(p, packet.EndOfStream):
+            self.end_frames = p.frames
+            self.ended = True
+            self._advance(max(self.clock, p.clock))
+        elif isinstance(p, packet.CompactPacket):
+            self._compact(p)
+        else:
+            self._drop("version")
+
+    def _compact(self, p: packet.CompactPacket) -> None:
+        plan = self.plan
+        if p.skeleton_hash != self.hash:
+            self._drop("skeleton")
+            return
+        if p.index >= plan.packets:
+            self._drop("index")
+            return
+        expected = plan.body_bytes if self.erasure else plan.fields[p.index]["nbytes"]
+        if len(p.body) != expected:
+            self._drop("length")
+            return
+        if p.frame > self.clock + MAX_GAP_FRAMES:
+            self.counters["skipped"] += 1
+            return
+        self.counters["received"] += 1
+        if p.frame > self.clock:
+            self.clock = p.frame
+        limit = p.frame - p.tail + 1 if p.tail else p.frame + 1  # frames below are real
+        if self.erasure:
+            self._erasure_packet(p, limit)
+        else:
+            f = plan.fields[p.index]
+            frames = p.frame - f["delay"]
+            vals = plan.unpack(p.index, p.body)
+            self._store(frames, f["channel"], vals, f["kind"], limit)
+        self._advance(self.clock)
+
+    def _store(self, frames, chans, vals, kinds, limit: int) -> None:
+        ok = (frames >= self.start) & (frames < limit)
+        late = ok & (frames < self.next_out)
+        self.counters["late"] += int(np.count_nonzero(late))
+        ok &= ~late
+        if not ok.any():
+            return
+        self._make_room(int(frames[ok].max()))
+        rows = frames - self.base
+        ok &= rows < self.capacity
+        r, c, v, k = rows[ok], chans[ok], vals[ok], kinds[ok]
+        s = k == SYSTEMATIC
+        dup = self.exact[r[s], c[s]]
+        self.counters["duplicate"] += int(np.count_nonzero(dup))
+        self.codes[r[s], c[s]] = v[s]
+        self.exact[r[s], c[s]] = True
+        for kind, grid, has in ((WIDE, self.coarse, self.has_coarse),
+                                (NARROW, self.residue, self.has_repair)):
+            w = k == kind
+            grid[r[w], c[w]] = v[w]
+            has[r[w], c[w]] = True
+
+    def _erasure_packet(self, p: packet.CompactPacket, limit: int) -> None:
+        plan, W = self.plan, self.plan.window
+        window = p.frame // W - 1
+        if window < 0 or window in self._solved:
+            return
+        pid = int(plan.send_order[(p.frame % W) * plan.packets + p.index])
+        got = self._windows.setdefault(window, {})
+        got[pid] = np.frombuffer(p.body, dtype=np.uint8)
+        if pid < plan.k:
+            self._erasure_cells(window, pid, got[pid], limit)
+        if len(got) >= plan.k and any(i not in got for i in range(plan.k)):
+            data = self.rs.recover(got)
+            self.counters["recovered_erasure"] = self.counters.get("recovered_erasure", 0) + 1
+            for i in range(plan.k):
+                if i not in got:
+                    self._erasure_cells(window, i, data[i], limit)
+            self._solved.add(window)
+            del self._windows[window]
+        for old in [w for w in self._windows if w < window - 3]:
+            del self._windows[old]
+
+    def _erasure_cells(self, window: int, pid: int, body: np.ndarray, limit: int) -> None:
+        plan = self.plan
+        pos = pid * plan.cells_per_packet + np.arange(plan.cells_per_packet)
+        real = pos < plan.window * self.channels
+        cells = plan.cell_order[pos[real]]
+        vals = body.view(">u2").astype(np.int64)[real]
+        frames = window * plan.window + cells // self.channels
+        self._store(frames, cells % self.channels, vals, np.zeros(len(vals), np.int64), limit)
+
+    # -- the window -----------------------------------------------------------------------------
+    def _make_room(self, newest: int) -> None:
+        if newest - self.base < self.capacity:
+            return
+        keep_from = max(self.next_out - CONTEXT, self.base)
+        shift = keep_from - self.base
+        if shift <= 0:
+            return
+        for a in (self.codes, self.exact, self.residue, self.has_repair, self.decided,
+                  self.reliable, self.coarse, self.has_coarse):
+            a[:-shift] = a[shift:]
+            a[-shift:] = 0
+        self.base = keep_from
+
+    def _advance(self, clock: int) -> None:
+        if self.ended and self.end_frames is not None:
+            last = self.end_frames - 1
+        else:
+            last = clock - self.hold
+            if last - self.next_out + 1 < self.batch_frames:
+                return
+        while self.next_out <= last:
+            self._make_room(min(last, self.next_out + self.capacity // 2))
+            stop = min(last, self.base + self.capacity - 1)
+            self._decode(self.next_out, stop)
+
+    def _coarse_codes(self, coarse: np.ndarray) -> np.ndarray:
+        if self.erasure:
+            return coarse
+        half = np.where(self.drop > 0, 1 << np.maximum(self.drop - 1, 0), 0)
+        return (coarse << self.drop) + half
+
+    def _unwrapped(self, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
+        """Unwrapped values and known mask of grid rows [lo, hi): decided rows as decoded,
+        received codes chained to the channel's previous value."""
+        decided_rows = max(0, min(self.next_out - self.base, hi) - lo)
+        vals = np.zeros((hi - lo, self.channels))
+        vals[:decided_rows] = self.decided[lo:lo + decided_rows]
+        # Wide repairs join the chain as the middle code of their cell: with them the chain is
+        # dense, so a fast channel cannot turn by half a turn between two links.
+        ex = self.exact[lo + decided_rows:hi] | self.has_coarse[lo + decided_rows:hi]
+        known = self.exact[lo:hi] | self.has_coarse[lo:hi]
+        known[:decided_rows] = self.reliable[lo:lo + decided_rows]
+        if ex.size:
+            codes = np.where(self.exact[lo + decided_rows:hi], self.codes[lo + decided_rows:hi],
+                             self._coarse_codes(self.coarse[lo + decided_rows:hi]))
+            if decided_rows:
+                ref = vals[decided_rows - 1]
+            elif self.anchor is not None:
+                ref = self.anchor
+            else:
+                ref = None
+            idx = np.arange(len(ex))[:, None]
+            prev = np.maximum.accumulate(np.where(ex, idx, -1), axis=0)
+            prev_strict = np.vstack([np.full((1, self.channels), -1), prev[:-1]])
+            cols = np.broadcast_to(np.arange(self.channels), ex.shape)
+            prev_code = codes[np.maximum(prev_strict, 0), cols]
+            q = self.quantiser
+            step = q.unwrap(codes, prev_code) - prev_code  # wrapped difference
+            first = ex & (prev_strict < 0)
+            start = q.signed(codes) if ref is None else q.unwrap(codes, np.broadcast_to(
+                ref, codes.shape))
+            d = np.where(first, start, np.where(ex, step, 0))
+            vals[decided_rows:] = np.where(ex, np.cumsum(d, axis=0), 0)
+        return vals, known
+
+    def _decode(self, first: int, last: int) -> None:
+        lo = max(first - self.base - CONTEXT, 0)
+        newest = max(self.clock, last) - self.base + 1
+        hi = min(self.capacity, max(newest, last - self.base + 1))
+        vals, known = self._unwrapped(lo, hi)
+        exact = self.exact[lo:hi]
+        if not self.erasure:
+            self._refine_wide(vals, known, exact, lo, hi, first - self.base - lo)
+        out_lo, out_hi = first - self.base - lo, last - self.base - lo + 1
+        if not self.erasure:
+            self._peel(vals, known, lo, hi)
+        # Keyframes repaired (wide copies, coset syndromes, erasure decoding) count as recovered.
+        self.counters["recovered_ldpc"] += int(np.count_nonzero(known[out_lo:out_hi]
+                                                                & ~exact[out_lo:out_hi]))
+        miss_r, miss_c = np.nonzero(~known[out_lo:out_hi])
+        miss_r = miss_r + out_lo
+        self.counters["lost"] += int(np.count_nonzero(~exact[out_lo:out_hi]))
+        self.counters["interpolated"] += len(miss_r)
+        reliable = known.copy()
+        if len(miss_r):
+            # The final fill continues from what was already output (decided rows anchor it),
+            # so a long outage is bridged by one curve, not restarted at each batch.
+            anchors = known.copy()
+            anchors[:out_lo] = True
+            est, _ = interpolate(vals[:, :, None], anchors, miss_r, miss_c, self.fallback)
+            vals[miss_r, miss_c] = est[:, 0]
+        known = reliable
+        out = vals[out_lo:out_hi]
+        self.decided[lo + out_lo:lo + out_hi] = out
+        self.reliable[lo + out_lo:lo + out_hi] = known[out_lo:out_hi]
+        self.model.update(vals[max(out_lo - 2, 0):out_hi], exact[max(out_lo - 2, 0):out_hi])
+        channels = self.quantiser.values(out)
+        for i in range(len(out)):
+            self._ready.append((first + i, channels[i]))
+        self.fallback = out[-1][:, None].copy()
+        self.anchor = out[-1].copy()
+        self.counters["frames"] += len(out)
+        self.next_out = last + 1
+
+    def _refine_wide(self, vals, known, exact, lo: int, hi: int, undecided: int) -> None:
+        """Place each wide repair within its cell by the side information: the estimate from
+        the received keyframes around it (Wyner–Ziv reconstruction of the dropped low bits)."""
+        wide = self.has_coarse[lo:hi] & ~exact
+        wide[:undecided] = False
+        r, c = np.nonzero(wide)
+        if len(r) == 0:
+            return
+        anchors = known & ~wide
+        est, _ = interpolate(vals[:, :, None], anchors, r, c, self.fallback)
+        p2, p1, n1, n2 = (a[r, c] for a in neighbours(anchors))
+        before = np.where(p1 >= 0, r - p1, np.inf)
+        after = np.where(n1 < len(anchors), n1 - r, np.inf)
+        sigma = self.model.sigma(c, before, after, local_curvature(vals, p2, p1, n1, n2, c))
+        half = np.where(self.drop[c] > 0, 1 << np.maximum(self.drop[c] - 1, 0), 0)
+        cell_lo = vals[r, c] - half
+        vals[r, c] = cell_mean(est[:, 0].astype(np.float64), sigma, cell_lo,
+                               cell_lo + (1 << self.drop[c]) - 1)
+
+    def _peel(self, vals: np.ndarray, known: np.ndarray, lo: int, hi: int) -> None:
+        """Coset repairs from the edges of each gap inward (vals/known updated in place)."""
+        wide = self.has_coarse[lo:hi]
+        cand = self.has_repair[lo:hi] & ~known
+        full = self.quantiser.bits
+        for _ in range(MAX_PEEL):
+            r, c = np.nonzero(cand & ~known)
+            if len(r) == 0:
+                return
+            est, _ = interpolate(vals[:, :, None], known, r, c, self.fallback)
+            p2, p1, n1, n2 = (a[r, c] for a in neighbours(known))
+            before = np.where(p1 >= 0, r - p1, np.inf)
+            after = np.where(n1 < len(known), n1 - r, np.inf)
+            local = local_curvature(vals, p2, p1, n1, n2, c)
+            sigma = self.model.sigma(c, before, after, local)
+            w = wide[r, c]  # a wide repair is unambiguous: prefer it
+            residue = np.where(w, self.coarse[lo:hi][r, c], self.residue[lo:hi][r, c])
+            width = np.where(w, full - self.drop[c], self.width[c])
+            value, conf = coset_decode(est[:, 0].astype(np.float64), sigma, residue,
+                                       self.drop[c], width)
+            ok = conf >= ACCEPT
+            if not ok.any():
+                return
+            vals[r[ok], c[ok]] = value[ok]
+            known[r[ok], c[ok]] = True
+
+    # -- output ---------------------------------------------------------------------------------
+    def pop_ready(self) -> list[tuple[int, np.ndarray]]:
+        ready, self._ready = self._ready, []
+        return ready
+
+    def finish(self) -> list[tuple[int, np.ndarray]]:
+        if self.end_frames is None:
+            rows = np.flatnonzero((self.exact | self.has_repair).any(axis=1))
+            newest = int(self.base + rows[-1]) if rows.size else self.next_out - 1
+            self.end_frames = max(newest + 1, self.next_out)
+        self.ended = True
+        self._advance(self.clock)
+        return self.pop_ready()

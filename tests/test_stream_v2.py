@@ -1,0 +1,196 @@
+"""Wire v2: quantiser, soft side information, erasure code, the compact codec's robustness."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.integrate import quad
+from scipy.stats import norm
+
+from gateway.formats import read_bvh
+from gateway.stream import StreamParams, packet
+from gateway.stream.channel import loss_trace
+from gateway.stream.decoder import StreamDecoder
+from gateway.stream.encoder import StreamEncoder
+from gateway.stream.erasure import ReedSolomon
+from gateway.stream.params import StreamParamsError
+from gateway.stream.quantise import Quantiser
+from gateway.stream.rate import added_delay_frames
+from gateway.stream.simulate import run, trace_length
+from gateway.stream.softinfo import bit_probabilities, coset_decode, llr
+
+
+@pytest.fixture(scope="module")
+def motion():
+    from pathlib import Path
+
+    return read_bvh(Path(__file__).parent / "fixtures" / "cmu_60_01_short.bvh").slice(0, 120)
+
+
+def _params(method="v2", **kw):
+    base = dict(method=method, interleave_window=8, lookahead=4, budget=60_000.0,
+                header_interval_s=0.5)
+    return StreamParams(**{**base, **kw})
+
+
+def _encode(motion, params, stream_id=5):
+    enc = StreamEncoder(motion.skeleton, motion.fps, params, stream_id)
+    return [d for f in motion.channels for d in enc.push(f)] + enc.flush()
+
+
+def _decode(datagrams):
+    dec = StreamDecoder()
+    out = []
+    for d in datagrams:
+        dec.feed(d)
+        out += dec.pop_ready()
+    return dec, dict(out + dec.finish())
+
+
+def _wrapped_error(motion, q: Quantiser, got: np.ndarray) -> np.ndarray:
+    """|decoded − original| per channel, rotations compared modulo a turn, in steps."""
+    d = got - motion
+    d = np.where(q.translation, d, (d + 180.0) % 360.0 - 180.0)
+    return np.abs(d) / q.step
+
+
+def test_quantiser_round_trip_within_half_a_step(motion):
+    q = Quantiser(motion.skeleton, translation_step=0.01)
+    rng = np.random.default_rng(0)
+    values = motion.channels + rng.uniform(-400, 400, motion.channels.shape) * ~q.translation
+    codes = q.codes(values)
+    assert codes.dtype == np.uint16
+    back = q.values(q.unwrap(codes, values / q.step))
+    assert np.all(_wrapped_error(values, q, back) <= 0.5 + 1e-9)
+    # Unwrapping follows a continuous curve across ±180° and a wrap of the translation range.
+    ramp = np.linspace(-170, 530, 200)
+    u = q.unwrap(q.codes(np.tile(ramp[:, None], q.num_channels))[:, 3],
+                 np.r_[ramp[0], ramp[:-1]] / q.step[3])
+    assert not q.translation[3]
+    np.testing.assert_allclose(u * q.step[3], ramp, atol=q.step[3] / 2 + 1e-9)
+
+
+@pytest.mark.parametrize("method", ["v2", "repetition", "erasure"])
+def test_no_loss_is_the_quantisation_alone(motion, method):
+    datagrams = _encode(motion, _params(method))
+    dec, got = _decode(datagrams)
+    assert sorted(got) == list(range(motion.frames))
+    q = Quantiser(motion.skeleton, dec.params.translation_step)
+    err = _wrapped_error(motion.channels, q, np.stack([got[i] for i in range(motion.frames)]))
+    assert err.max() <= 0.5 + 1e-6
+    assert dec.counters["malformed"] == 0 and dec.counters["lost"] == 0
+
+
+def test_joins_mid_stream_after_a_header_repeat(motion):
+    params = _params()
+    enc = StreamEncoder(motion.skeleton, motion.fps, params, 7)
+    per_frame = [enc.push(f) for f in motion.channels]
+    tail = enc.flush()
+    join = 40  # the decoder comes up here: the first header it sees is the repeat at frame 45
+    datagrams = [d for ds in per_frame[join:] for d in ds] + tail
+    repeats = [i for i, ds in enumerate(per_frame) if any(d[3] == packet.STREAM_HEADER
+                                                          for d in ds)]
+    first_header = min(i for i in repeats if i >= join)
+    dec, got = _decode(datagrams)
+    assert dec.params.method == "v2" and dec.skeleton.fingerprint() == \
+        motion.skeleton.fingerprint()
+    assert min(got) <= first_header and max(got) == motion.frames - 1
+    q = Quantiser(motion.skeleton, dec.params.translation_step)
+    frames = range(first_header, motion.frames)
+    err = _wrapped_error(motion.channels[first_header:], q, np.stack([got[i] for i in frames]))
+    assert err.max() <= 0.5 + 1e-6
+
+
+def test_truncated_padded_and_wrong_skeleton_datagrams_are_dropped_and_counted(motion):
+    datagrams = _encode(motion, _params())
+    data = [i for i, d in enumerate(datagrams) if d[3] == packet.COMPACT]
+    bad = list(datagrams)
+    other = packet.skeleton_hash("another skeleton")
+
+    def reseal(d: bytes, body: bytes | None = None, skel: int | None = None) -> bytes:
+        p = packet.parse(d)
+        return packet.serialize_compact(packet.CompactPacket(
+            p.stream_id, p.frame, p.index, p.tail, p.skeleton_hash if skel is None else skel,
+            p.body if body is None else body))
+
+    bad[data[10]] = datagrams[data[10]][:-3]  # truncated (CRC no longer matches)
+    bad[data[20]] = reseal(datagrams[data[20]], body=packet.parse(datagrams[data[20]]).body[:-1])
+    bad[data[30]] = reseal(datagrams[data[30]], body=packet.parse(datagrams[data[30]]).body
+                           + b"\0")
+    bad[data[40]] = reseal(datagrams[data[40]], skel=other)
+    bad.insert(data[50], b"MG\x02\x04garbage")
+    dec, got = _decode(bad)
+    c = dec.counters
+    assert c["malformed_checksum"] >= 1
+    assert c["malformed_length"] == 2
+    assert c["malformed_skeleton"] == 1
+    assert c["malformed"] == 5
+    assert sorted(got) == list(range(motion.frames))  # the rest still decodes
+
+
+def test_soft_bit_probabilities_match_numerical_integration():
+    mu, sigma = 1234.3, 7.5
+    for gray in (False, True):
+        p = bit_probabilities(np.array([mu]), np.array([sigma]), bits=16, gray=gray)[0]
+        for k in range(16):
+            def bit(u, k=k, gray=gray):
+                code = int(np.floor(u + 0.5))
+                if gray:
+                    code ^= code >> 1
+                return (code >> k) & 1
+
+            # Integrate the Gaussian over the bins whose code has bit k set, bin by bin.
+            lo, hi = int(mu - 12 * sigma), int(mu + 12 * sigma) + 1
+            direct = sum(quad(norm(mu, sigma).pdf, u - 0.5, u + 0.5)[0]
+                         for u in range(lo, hi) if bit(u))
+            assert p[k] == pytest.approx(direct, abs=1e-7), (gray, k)
+    lr = llr(p)
+    assert np.all(np.isfinite(lr)) and abs(lr[-1]) > 20 and abs(lr[0]) < 1e-3
+
+
+def test_coset_decoding_picks_the_interval_next_to_the_estimate():
+    truth = np.array([1000.0, 5000.0, 40000.0])
+    drop, width = np.array([3, 3, 3]), np.array([8, 8, 8])
+    residue = (truth.astype(np.int64) >> drop) & 255
+    value, conf = coset_decode(truth + [30.0, -200.0, 500.0], np.array([20.0, 60.0, 5000.0]),
+                               residue, drop, width)
+    assert abs(value[0] - truth[0]) < 8 and abs(value[1] - truth[1]) < 8
+    assert conf[0] > 0.999 and conf[1] > 0.99 and conf[2] < 0.9  # far off: not trusted
+
+
+def test_reed_solomon_recovers_any_k_of_n():
+    rng = np.random.default_rng(1)
+    rs = ReedSolomon(6, 5)
+    data = rng.integers(0, 256, (6, 40), dtype=np.uint8)
+    packets = np.vstack([data, rs.parity(data)])
+    for keep in ([0, 1, 2, 3, 4, 5], [6, 7, 8, 9, 10, 0], [1, 3, 5, 7, 9, 10]):
+        got = rs.recover({i: packets[i] for i in keep})
+        np.testing.assert_array_equal(got, data)
+    assert rs.recover({i: packets[i] for i in range(5)}) is None
+
+
+def test_v2_is_the_default_and_beats_the_thesis_at_its_bytes(motion, fixtures):
+    """40 % loss, burst 12, the full 240-frame fixture, four fixed loss traces."""
+    assert StreamParams().method == "v2"
+    clip = read_bvh(fixtures / "cmu_60_01_short.bvh")
+    methods = {"simple": StreamParams(method="simple"), "ildpc": StreamParams(method="ildpc"),
+               "v2": StreamParams(budget=56_000.0)}
+    rmse: dict = {k: [] for k in methods}
+    bytes_per_frame: dict = {}
+    for seed in range(4):
+        trace = loss_trace("thesis", trace_length(clip.frames), 0.4, 12.0, seed)
+        for name, params in methods.items():
+            stats = run(clip, params, trace, seed=seed).stats
+            rmse[name].append(stats["rmse_cm"])
+            bytes_per_frame[name] = stats["bytes_per_frame"]
+    mean = {k: float(np.mean(v)) for k, v in rmse.items()}
+    assert bytes_per_frame["v2"] <= bytes_per_frame["ildpc"]
+    assert mean["v2"] < mean["ildpc"] < mean["simple"]
+
+
+def test_budget_and_latency_are_checked_and_reported(motion):
+    with pytest.raises(StreamParamsError, match="budget"):
+        StreamEncoder(motion.skeleton, motion.fps, _params(budget=1000.0), 1)
+    low = StreamParams.preset("low-latency")
+    assert added_delay_frames(low, batch_frames=1) / 30.0 <= 0.25
+    assert added_delay_frames(StreamParams(method="ildpc")) == 60

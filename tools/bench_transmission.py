@@ -1,0 +1,286 @@
+"""Benchmark: RMSE vs bytes and loss of simple, ildpc, the erasure baseline, repetition and v2.
+
+Clips 85_14, 60_01 and the subject-36 uneven-terrain stand-in (AMASS, 30 fps); loss 20/40/60 %
+at mean burst 12 and the thesis's perceptual settings (78 %/28, 74 %/35); each seed draws one
+loss trace that every method goes through.  Mean ± standard error over seeds, bytes per frame
+(all datagrams, headers included), added delay.  v2 also at 0 % loss (quantisation alone).
+Writes bench_transmission.md / .json / .png under --out.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from multiprocessing import Pool  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from gateway.formats import read_bvh  # noqa: E402
+from gateway.skeleton.resample import resample  # noqa: E402
+from gateway.stream.channel import loss_trace  # noqa: E402
+from gateway.stream.params import StreamParams  # noqa: E402
+from gateway.stream.rate import added_delay_frames  # noqa: E402
+from gateway.stream.simulate import run, trace_length  # noqa: E402
+
+NAMED = ROOT.parent / "shared" / "data" / "amass-cmu" / "named"
+CLIPS = {"85_14": NAMED / "85_14_poses.bvh", "60_01": NAMED / "60_01_poses.bvh",
+         "03_03*": NAMED / "uneven-terrain-36" / "36_04_poses.bvh"}
+SETTINGS = [(0.2, 12.0), (0.4, 12.0), (0.6, 12.0), (0.78, 28.0), (0.74, 35.0)]
+#: Budgets (bytes/s at 30 fps): ≈ ildpc's bytes per frame, about half, and near the least.
+BUDGETS = {"full": 22_500.0, "half": 11_000.0, "quarter": 7_000.0}
+DECODER_BATCH = 4
+
+
+def methods() -> dict[str, StreamParams]:
+    out = {"simple": StreamParams(method="simple"), "ildpc": StreamParams(method="ildpc")}
+    for name in ("full", "half"):
+        out[f"erasure@{name}"] = StreamParams(method="erasure", budget=BUDGETS[name],
+                                              interleave_window=15, lookahead=30)
+    for name, budget in BUDGETS.items():
+        out[f"repetition@{name}"] = StreamParams(method="repetition", budget=budget)
+        out[f"v2@{name}"] = StreamParams(method="v2", budget=budget)
+    out["v2-lowlat@half"] = StreamParams.preset("low-latency", budget=BUDGETS["half"])
+    return out
+
+
+def _bp() -> str:
+    try:
+        import ldpc  # noqa: F401  (C++ BP: faster for the thesis baseline; same min-sum)
+        return "ldpc"
+    except ImportError:
+        return "numpy"
+
+
+_motions: dict = {}
+
+
+def _motion(clip: str, max_frames: int | None):
+    if clip not in _motions:
+        m = read_bvh(CLIPS[clip])
+        if abs(m.fps - 30.0) > 1e-6:
+            m = resample(m, 30.0)
+        _motions[clip] = m.slice(0, max_frames) if max_frames else m
+    return _motions[clip]
+
+
+def one_seed(task: tuple) -> dict:
+    clip, loss, burst, seed, max_frames = task
+    motion = _motion(clip, max_frames)
+    trace = loss_trace("thesis", trace_length(motion.frames), loss, burst, seed)
+    out = {"clip": clip, "loss": loss, "burst": burst, "seed": seed}
+    for name, params in methods().items():
+        if loss == 0 and not name.startswith("v2"):
+            continue
+        bp = _bp() if params.uses_ldpc else "numpy"
+        t0 = time.process_time()
+        stats = run(motion, params, trace, seed=seed, bp_backend=bp).stats
+        stats["cpu_s"] = time.process_time() - t0
+        out[name] = stats
+    return out
+
+
+def _mean_se(v) -> dict:
+    v = np.asarray(v, dtype=np.float64)
+    return {"mean": float(v.mean()),
+            "se": float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0,
+            "std": float(v.std(ddof=1)) if len(v) > 1 else 0.0}
+
+
+def summarise(rows: list[dict]) -> dict:
+    s: dict = {"seeds": len(rows), "methods": {}}
+    for name in methods():
+        if name not in rows[0]:
+            continue
+        stats = [r[name] for r in rows]
+        s["methods"][name] = {k: _mean_se([x[k] for x in stats]) for k in stats[0]}
+        if "ildpc" in rows[0]:
+            d = [r[name]["rmse_cm"] - r["ildpc"]["rmse_cm"] for r in rows]
+            s["methods"][name]["minus_ildpc"] = _mean_se(d)
+    return s
+
+
+def latency_ms(params: StreamParams, fps: float = 30.0) -> float:
+    return 1000.0 * added_delay_frames(params, DECODER_BATCH) / fps
+
+
+def markdown(table: list[dict], meta: dict) -> str:
+    names = list(methods())
+    lines = ["## Transmission benchmark: RMSE (cm), mean ± standard error over seeds", "",
+             f"Seeds per row: {meta['seeds']}; frames per clip: {meta['max_frames'] or 'all'}; "
+             f"thesis loss model (burnt in); the same loss trace for every method of a seed. "
+             f"03_03* = subject 36 uneven-terrain walk (stand-in). Budgets in bytes/s at 30 fps: "
+             + ", ".join(f"{k} {v:g}" for k, v in BUDGETS.items())
+             + ". Bytes/frame count every datagram (stream headers too).", "",
+             "| method | bytes/frame | added delay (ms) |", "|---|---|---|"]
+    first = next(s for s in table if s["loss"] > 0)
+    for n in names:
+        m = first["methods"][n]
+        lines.append(f"| {n} | {m['bytes_per_frame']['mean']:.0f} | "
+                     f"{latency_ms(methods()[n]):.0f} |")
+    lines += ["", "| clip | loss / burst (measured) | " + " | ".join(names) + " |",
+              "|---|---|" + "---|" * len(names)]
+    for s in table:
+        if s["loss"] == 0:
+            continue
+        ms = s["methods"]
+        lr = ms["ildpc"]["loss_rate"]["mean"]
+        mb = ms["ildpc"]["mean_burst"]["mean"]
+        cells = [f"{ms[n]['rmse_cm']['mean']:.3f} ± {ms[n]['rmse_cm']['se']:.3f}" for n in names]
+        lines.append(f"| {s['clip']} | {s['loss']:.0%}/{s['burst']:g} ({lr:.1%}/{mb:.1f}) | "
+                     + " | ".join(cells) + " |")
+    zero = [s for s in table if s["loss"] == 0]
+    if zero:
+        lines += ["", "At 0 % loss (quantisation alone): " + ", ".join(
+            f"{s['clip']} v2@half {s['methods']['v2@half']['rmse_cm']['mean']:.4f} cm"
+            for s in zero) + "."]
+    return "\n".join(lines) + "\n"
+
+
+def goals(table: list[dict]) -> dict:
+    out: dict = {}
+    key = [s for s in table if s["clip"] == "85_14" and s["loss"] == 0.6 and s["burst"] == 12]
+    if key:
+        ms = key[0]["methods"]
+        il, ilb = ms["ildpc"]["rmse_cm"]["mean"], ms["ildpc"]["bytes_per_frame"]["mean"]
+        for n in ("v2@full", "v2@half"):
+            out[f"{n}_over_ildpc_rmse"] = ms[n]["rmse_cm"]["mean"] / il
+            out[f"{n}_over_ildpc_bytes"] = ms[n]["bytes_per_frame"]["mean"] / ilb
+        out["v2@full_goal_0.25x_at_le_bytes"] = bool(
+            out["v2@full_over_ildpc_rmse"] <= 0.25 and out["v2@full_over_ildpc_bytes"] <= 1.0)
+        out["v2@half_goal_1.0x_at_half_bytes"] = bool(
+            out["v2@half_over_ildpc_rmse"] <= 1.0 and out["v2@half_over_ildpc_bytes"] <= 0.5)
+    beats_rep, below_ildpc = [], []
+    for s in table:
+        if s["loss"] == 0:
+            continue
+        ms = s["methods"]
+        for b in BUDGETS:
+            beats_rep.append(ms[f"v2@{b}"]["rmse_cm"]["mean"]
+                             < ms[f"repetition@{b}"]["rmse_cm"]["mean"])
+        below_ildpc.append(ms["v2@half"]["rmse_cm"]["mean"] < ms["ildpc"]["rmse_cm"]["mean"])
+    out["v2_beats_repetition_rows"] = f"{sum(beats_rep)}/{len(beats_rep)}"
+    out["v2@half_below_ildpc_rows"] = f"{sum(below_ildpc)}/{len(below_ildpc)}"
+    zero = [s["methods"]["v2@half"]["rmse_cm"]["mean"] for s in table if s["loss"] == 0]
+    if zero:
+        out["quantisation_rmse_cm_max"] = max(zero)
+    return out
+
+
+def plot(table: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    clips = sorted({s["clip"] for s in table})
+    fig, axes = plt.subplots(2, len(clips), figsize=(4.6 * len(clips), 7.4), squeeze=False)
+    for col, clip in enumerate(clips):
+        ax = axes[0][col]
+        row = [s for s in table if s["clip"] == clip and s["loss"] == 0.6 and s["burst"] == 12]
+        if row:
+            ms = row[0]["methods"]
+            for family in ("v2", "repetition", "erasure"):
+                pts = sorted((m["bytes_per_frame"]["mean"], m["rmse_cm"]["mean"],
+                              m["rmse_cm"]["se"]) for n, m in ms.items()
+                             if n.startswith(family + "@"))
+                if pts:
+                    x, y, e = zip(*pts, strict=True)
+                    ax.errorbar(x, y, yerr=[2 * v for v in e], marker="o", capsize=3,
+                                label=family)
+            for n in ("simple", "ildpc"):
+                ax.errorbar([ms[n]["bytes_per_frame"]["mean"]], [ms[n]["rmse_cm"]["mean"]],
+                            yerr=[2 * ms[n]["rmse_cm"]["se"]], marker="s", capsize=3, label=n)
+        ax.set_yscale("log")
+        ax.set_title(f"{clip}: 60 % loss, burst 12 (±2 SE)")
+        ax.set_xlabel("bytes per frame")
+        ax.set_ylabel("RMSE (cm)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+        ax = axes[1][col]
+        rows = sorted((s for s in table if s["clip"] == clip and s["burst"] == 12
+                       and s["loss"] > 0), key=lambda s: s["loss"])
+        for n in ("simple", "ildpc", "erasure@half", "repetition@half", "v2@half", "v2@full"):
+            ax.errorbar([100 * s["loss"] for s in rows],
+                        [s["methods"][n]["rmse_cm"]["mean"] for s in rows],
+                        yerr=[2 * s["methods"][n]["rmse_cm"]["se"] for s in rows],
+                        marker="o", capsize=3, label=n)
+        ax.set_yscale("log")
+        ax.set_title(f"{clip}: RMSE vs loss (burst 12)")
+        ax.set_xlabel("requested loss (%)")
+        ax.set_ylabel("RMSE (cm)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=100)
+    parser.add_argument("--jobs", type=int, default=1)
+    parser.add_argument("--max-frames", type=int, default=None, help="cut clips (quick runs)")
+    parser.add_argument("--only", help="clip:loss:burst, e.g. 85_14:0.6:12 (one row)")
+    parser.add_argument("--tag", default="", help="suffix of the output file names")
+    parser.add_argument("--json", action="store_true")
+    parser.add_argument("--out", type=Path, default=ROOT / "out")
+    args = parser.parse_args()
+    clips = [c for c, p in CLIPS.items() if p.is_file()]
+    if not clips:
+        print("skipped: the benchmark clips are not present (needs ../shared/data)",
+              file=sys.stderr)
+        return 0
+    settings = [(0.0, 12.0)] + SETTINGS
+    if args.only:
+        c, lo, bu = args.only.split(":")
+        clips, settings = [c], [(float(lo), float(bu))]
+    tasks = [(c, lo, bu, seed if lo else 0, args.max_frames) for c in clips
+             for lo, bu in settings for seed in range(args.seeds if lo else 1)]
+    t0 = time.time()
+    if args.jobs > 1:
+        with Pool(args.jobs) as pool:
+            results = pool.map(one_seed, tasks, chunksize=1)
+    else:
+        results = [one_seed(t) for t in tasks]
+    groups: dict = {}
+    for r in results:
+        groups.setdefault((r["clip"], r["loss"], r["burst"]), []).append(r)
+    table = [{"clip": c, "loss": lo, "burst": bu, **summarise(rows)}
+             for (c, lo, bu), rows in sorted(groups.items())]
+    meta = {"seeds": args.seeds, "max_frames": args.max_frames, "clips": clips,
+            "seconds": round(time.time() - t0, 1), "command": " ".join(sys.argv),
+            "machine": f"{platform.machine()} {os.cpu_count()} cpus",
+            "latency_ms": {n: latency_ms(p) for n, p in methods().items()},
+            "params": {n: p.to_dict() for n, p in methods().items()}}
+    doc = {"meta": meta, "table": table, "goals": goals(table), "per_seed": results}
+    args.out.mkdir(parents=True, exist_ok=True)
+    stem = "bench_transmission" + (f"_{args.tag}" if args.tag else "")
+    md = markdown(table, meta) + "\nGoals: " + json.dumps(doc["goals"]) + \
+        f"\n\nRun took {meta['seconds']} s.\n"
+    (args.out / f"{stem}.md").write_text(md)
+    (args.out / f"{stem}.json").write_text(json.dumps(doc, indent=1))
+    try:
+        plot(table, args.out / f"{stem}.png")
+    except ImportError:
+        print("matplotlib missing (pip install -e '.[tools]'): no PNG", file=sys.stderr)
+    if args.json:
+        print(json.dumps({k: v for k, v in doc.items() if k != "per_seed"}))
+    else:
+        print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
