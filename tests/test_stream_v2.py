@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from scipy.integrate import quad
@@ -192,5 +194,21 @@ def test_budget_and_latency_are_checked_and_reported(motion):
     with pytest.raises(StreamParamsError, match="budget"):
         StreamEncoder(motion.skeleton, motion.fps, _params(budget=1000.0), 1)
     low = StreamParams.preset("low-latency")
-    assert added_delay_frames(low, batch_frames=1) / 30.0 <= 0.25
+    assert added_delay_frames(low, batch_frames=4) / 30.0 <= 0.25
     assert added_delay_frames(StreamParams(method="ildpc")) == 60
+
+
+def test_simulate_command_runs_v2_with_a_budget(fixtures, tmp_path, capsys):
+    from gateway.cli import main
+
+    out = tmp_path / "decoded.bvh"
+    assert main(["simulate", str(fixtures / "cmu_60_01_short.bvh"), "--method", "v2",
+                 "--budget", "15000", "--loss", "0.3", "--seeds", "2", "--json",
+                 "--out", str(out)]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["method"] == "v2" and doc["params"]["budget"] == 15000
+    assert len(doc["seeds"]) == 2 and doc["mean"]["rmse_cm"] > 0
+    assert read_bvh(out).skeleton.fingerprint() == read_bvh(
+        fixtures / "cmu_60_01_short.bvh").skeleton.fingerprint()
+    assert main(["simulate", str(fixtures / "cmu_60_01_short.bvh"), "--budget", "500"]) == 2
+    assert "budget=500" in capsys.readouterr().err

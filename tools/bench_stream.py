@@ -54,7 +54,7 @@ def bench_decode(motion, per_frame, loss: float, bp: str, repeat: int) -> tuple[
     for datagrams in per_frame:
         kept = []
         for d in datagrams:
-            if d[3] == packet.DATA:
+            if packet.is_data(d):
                 i += 1
                 if trace[i - 1]:
                     continue
@@ -78,6 +78,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--clip", type=Path, default=CLIP)
     parser.add_argument("--frames", type=int, default=1200, help="frames per run")
+    parser.add_argument("--methods", default="simple,interleaved,ildpc,v2")
     parser.add_argument("--repeat", type=int, default=3, help="best of this many runs")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--out", type=Path, default=ROOT / "out")
@@ -91,8 +92,9 @@ def main() -> int:
     rows = []
     for fps in (30.0, 120.0):
         motion = resample(source, fps).slice(0, args.frames)
-        for method in ("simple", "interleaved", "ildpc"):
-            params = StreamParams(method=method)
+        for method in args.methods.split(","):
+            # v2's budget is bytes per second: about 400 bytes per frame at either rate.
+            params = StreamParams(method=method, budget=400.0 * fps)
             enc_us, per_frame = bench_encode(motion, params, args.repeat)
             for loss in (0.0, 0.4, 0.6):
                 for bp in (("numpy", "ldpc") if method == "ildpc" and loss else ("numpy",)):

@@ -178,6 +178,15 @@ def goals(table: list[dict]) -> dict:
     return out
 
 
+def _style(ax, title: str, xlabel: str) -> None:
+    ax.set_yscale("log")
+    ax.set_title(title)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("RMSE (cm)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+
+
 def plot(table: list[dict], path: Path) -> None:
     import matplotlib
 
@@ -202,12 +211,7 @@ def plot(table: list[dict], path: Path) -> None:
             for n in ("simple", "ildpc"):
                 ax.errorbar([ms[n]["bytes_per_frame"]["mean"]], [ms[n]["rmse_cm"]["mean"]],
                             yerr=[2 * ms[n]["rmse_cm"]["se"]], marker="s", capsize=3, label=n)
-        ax.set_yscale("log")
-        ax.set_title(f"{clip}: 60 % loss, burst 12 (±2 SE)")
-        ax.set_xlabel("bytes per frame")
-        ax.set_ylabel("RMSE (cm)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        _style(ax, f"{clip}: 60 % loss, burst 12 (±2 SE)", "bytes per frame")
         ax = axes[1][col]
         rows = sorted((s for s in table if s["clip"] == clip and s["burst"] == 12
                        and s["loss"] > 0), key=lambda s: s["loss"])
@@ -216,12 +220,7 @@ def plot(table: list[dict], path: Path) -> None:
                         [s["methods"][n]["rmse_cm"]["mean"] for s in rows],
                         yerr=[2 * s["methods"][n]["rmse_cm"]["se"] for s in rows],
                         marker="o", capsize=3, label=n)
-        ax.set_yscale("log")
-        ax.set_title(f"{clip}: RMSE vs loss (burst 12)")
-        ax.set_xlabel("requested loss (%)")
-        ax.set_ylabel("RMSE (cm)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        _style(ax, f"{clip}: RMSE vs loss (burst 12)", "requested loss (%)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -30,7 +30,8 @@ from gateway.stream.rate import (
     WIDE,
     ErasurePlan,
     PiecePlan,
-    added_delay_frames,
+    decoder_batch,
+    hold_frames,
     repair_fields,
 )
 from gateway.stream.softinfo import ResidualModel, cell_mean, coset_decode, local_curvature
@@ -185,7 +186,7 @@ class CompactDecoder:
         self.stream_id = stream_id
         self.description_crc = packet.blob_crc(description)
         self.counters = counters
-        self.batch_frames = batch_frames
+        self.batch_frames = decoder_batch(params, batch_frames)
         self.quantiser = Quantiser(skeleton, params.translation_step, params.quant_bits)
         self.plan = _plan(params, fps, self.quantiser, skeleton, description)
         self.erasure = isinstance(self.plan, ErasurePlan)
@@ -198,9 +199,9 @@ class CompactDecoder:
         else:
             self.drop, self.width = repair_fields(self.quantiser, params.method,
                                                   guess_unit_cm(skeleton)[0])
-        self.hold = added_delay_frames(params)
+        self.hold = hold_frames(params)
         W = params.interleave_window
-        self.capacity = CONTEXT + self.hold + 2 * W + batch_frames + 64
+        self.capacity = CONTEXT + self.hold + 2 * W + self.batch_frames + 64
         self.codes = np.zeros((self.capacity, C), dtype=np.int64)
         self.exact = np.zeros((self.capacity, C), dtype=bool)
         self.residue = np.zeros((self.capacity, C), dtype=np.int64)

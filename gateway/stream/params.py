@@ -96,7 +96,8 @@ class StreamParams:
     @classmethod
     def preset(cls, name: str, **overrides) -> StreamParams:
         """Named settings: ``default`` (v2, 2 s added delay at 30 fps, like ildpc) and
-        ``low-latency`` (v2, 7 frames = 233 ms added delay at 30 fps, decoder batch 1)."""
+        ``low-latency`` (v2, 6 frames = 200 ms added delay at 30 fps: 4 frames of spreading, 2 of
+        lookahead; the decoder then decodes frame by frame)."""
         if name not in PRESETS:
             raise StreamParamsError(f"unknown preset {name!r}; expected one of "
                                     f"{', '.join(PRESETS)}")

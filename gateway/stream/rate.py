@@ -206,12 +206,26 @@ class ErasurePlan:
         self.bytes_per_slot = N * (self.body_bytes + COMPACT_HEADER_SIZE)
 
 
-def added_delay_frames(params: StreamParams, batch_frames: int = 1) -> int:
-    """Frames between a frame's capture and its decoding (encoder and decoder together)."""
+def hold_frames(params: StreamParams) -> int:
+    """Frames the decoder waits after a frame's capture before decoding it."""
     if params.method == "erasure":
         hold = 2 * params.interleave_window - 1
     elif params.compact:
         hold = params.interleave_window - 1
     else:
         hold = params.span
-    return hold + params.lookahead + batch_frames - 1
+    return hold + params.lookahead
+
+
+def decoder_batch(params: StreamParams, requested: int) -> int:
+    """Frames decoded together: compact streams batch at most a quarter of their hold, so a
+    low-latency stream is not delayed by batching meant for throughput."""
+    if not params.compact:
+        return max(1, requested)
+    return max(1, min(requested, hold_frames(params) // 4))
+
+
+def added_delay_frames(params: StreamParams, batch_frames: int = 1) -> int:
+    """Frames between a frame's capture and its decoding (encoder and decoder together), for a
+    decoder asked to batch ``batch_frames``."""
+    return hold_frames(params) + decoder_batch(params, batch_frames) - 1
