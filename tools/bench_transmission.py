@@ -161,7 +161,7 @@ def goals(table: list[dict]) -> dict:
             out["v2@full_over_ildpc_rmse"] <= 0.25 and out["v2@full_over_ildpc_bytes"] <= 1.0)
         out["v2@half_goal_1.0x_at_half_bytes"] = bool(
             out["v2@half_over_ildpc_rmse"] <= 1.0 and out["v2@half_over_ildpc_bytes"] <= 0.5)
-    beats_rep, below_ildpc = [], []
+    beats_rep, below_ildpc, full_below = [], [], []
     for s in table:
         if s["loss"] == 0:
             continue
@@ -170,8 +170,10 @@ def goals(table: list[dict]) -> dict:
             beats_rep.append(ms[f"v2@{b}"]["rmse_cm"]["mean"]
                              < ms[f"repetition@{b}"]["rmse_cm"]["mean"])
         below_ildpc.append(ms["v2@half"]["rmse_cm"]["mean"] < ms["ildpc"]["rmse_cm"]["mean"])
+        full_below.append(ms["v2@full"]["rmse_cm"]["mean"] < ms["ildpc"]["rmse_cm"]["mean"])
     out["v2_beats_repetition_rows"] = f"{sum(beats_rep)}/{len(beats_rep)}"
     out["v2@half_below_ildpc_rows"] = f"{sum(below_ildpc)}/{len(below_ildpc)}"
+    out["v2@full_below_ildpc_rows"] = f"{sum(full_below)}/{len(full_below)}"
     zero = [s["methods"]["v2@half"]["rmse_cm"]["mean"] for s in table if s["loss"] == 0]
     if zero:
         out["quantisation_rmse_cm_max"] = max(zero)
