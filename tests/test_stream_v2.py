@@ -132,19 +132,14 @@ def test_truncated_padded_and_wrong_skeleton_datagrams_are_dropped_and_counted(m
 
 def test_soft_bit_probabilities_match_numerical_integration():
     mu, sigma = 1234.3, 7.5
+    # The Gaussian integrated numerically over every bin within ±12σ, once.
+    codes = np.arange(int(mu - 12 * sigma), int(mu + 12 * sigma) + 2)
+    mass = np.array([quad(norm(mu, sigma).pdf, u - 0.5, u + 0.5)[0] for u in codes])
     for gray in (False, True):
         p = bit_probabilities(np.array([mu]), np.array([sigma]), bits=16, gray=gray)[0]
+        word = codes ^ (codes >> 1) if gray else codes
         for k in range(16):
-            def bit(u, k=k, gray=gray):
-                code = int(np.floor(u + 0.5))
-                if gray:
-                    code ^= code >> 1
-                return (code >> k) & 1
-
-            # Integrate the Gaussian over the bins whose code has bit k set, bin by bin.
-            lo, hi = int(mu - 12 * sigma), int(mu + 12 * sigma) + 1
-            direct = sum(quad(norm(mu, sigma).pdf, u - 0.5, u + 0.5)[0]
-                         for u in range(lo, hi) if bit(u))
+            direct = mass[((word >> k) & 1) == 1].sum()
             assert p[k] == pytest.approx(direct, abs=1e-7), (gray, k)
     lr = llr(p)
     assert np.all(np.isfinite(lr)) and abs(lr[-1]) > 20 and abs(lr[0]) < 1e-3
