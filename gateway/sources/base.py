@@ -84,6 +84,7 @@ class Source(abc.ABC):
 #: config name -> "module:Class"; each hardware source module also provides its fake.
 BACKENDS: dict[str, str] = {
     "replay": "gateway.sources.replay:ReplaySource",
+    "capture": "gateway.sources.capture:CaptureSource",
 }
 
 

@@ -1,0 +1,361 @@
+"""Daemon settings: TOML files parsed into typed, validated dataclasses; unknown keys are errors.
+
+Klipper-style: every section is a dataclass, every option declares its type and bounds, and an
+option nobody reads is an error, so a typo never silently does nothing.  Each error names the
+file, the ``[section] key`` and what is allowed.  Relative paths are resolved against the
+directory of the config file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import os
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from gateway.errors import GatewayError
+
+
+class ConfigError(GatewayError, ValueError):
+    """A config file that cannot be used: names the file, the key and what is allowed."""
+
+    def __init__(self, path: str | os.PathLike, message: str) -> None:
+        self.path = os.fspath(path)
+        self.reason = message
+        super().__init__(f"{self.path}: {message}")
+
+
+@dataclass(frozen=True)
+class _Spec:
+    minval: float | None = None
+    maxval: float | None = None
+    above: float | None = None
+    choices: tuple | None = None
+
+
+def opt(default: Any, *, minval: float | None = None, maxval: float | None = None,
+        above: float | None = None, choices: tuple | None = None) -> Any:
+    """A config option with its default and bounds (``above`` is an exclusive minimum)."""
+    return field(default=default,
+                 metadata={"spec": _Spec(minval=minval, maxval=maxval, above=above,
+                                         choices=choices)})
+
+
+def parse_address(text: str, *, default_host: str = "") -> tuple[str, int]:
+    """``HOST:PORT`` (``[v6]:PORT`` for IPv6) into ``(host, port)``; raises ``ValueError``."""
+    host, sep, port = text.rpartition(":")
+    if not sep:
+        raise ValueError(f"{text!r} is not HOST:PORT")
+    host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    number = int(port)
+    if not 0 <= number <= 65535:
+        raise ValueError(f"port {number} is outside 0..65535")
+    return host or default_host, number
+
+
+# ---------------------------------------------------------------- the sections
+
+
+@dataclass(frozen=True)
+class SourceSettings:
+    """``[source]``: which pose source feeds the stream; ``[source.<kind>]`` holds the
+    backend's own settings, passed to its constructor (checked against its signature)."""
+
+    kind: str = opt("replay")
+    #: pacing factor on the source's timestamps (2.0 plays twice as fast)
+    speed: float = opt(1.0, above=0.0, maxval=100.0)
+    read_timeout_s: float = opt(1.0, above=0.0, maxval=60.0)
+    reconnect_min_s: float = opt(0.5, above=0.0, maxval=60.0)
+    reconnect_max_s: float = opt(30.0, above=0.0, maxval=3600.0)
+    backend: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class StreamSettings:
+    """``[stream]``: the wire format's parameters (thesis chapter 2 names)."""
+
+    method: str = opt("ildpc", choices=("simple", "interleaved", "ildpc"))
+    interleave_window: int = opt(30, minval=1, maxval=600)
+    syndrome_offset: int = opt(15, minval=0, maxval=600)
+    syndrome_bits: int = opt(96, minval=1, maxval=96)
+    header_interval_s: float = opt(1.0, above=0.0, maxval=60.0)
+    #: 0 picks a random id at every start, so the decoder opens a new session per run
+    stream_id: int = opt(0, minval=0, maxval=0xFFFFFFFF)
+    seed: int = opt(0, minval=0, maxval=0xFFFFFFFF)
+
+
+@dataclass(frozen=True)
+class SenderNetwork:
+    """``[network]`` of the gateway: where datagrams go."""
+
+    destination: str = opt("127.0.0.1:9870")
+    #: local ``HOST[:PORT]`` to send from; empty lets the kernel choose
+    bind: str = opt("")
+    #: DiffServ code point for the IP header (46 = expedited forwarding)
+    dscp: int = opt(0, minval=0, maxval=63)
+
+
+@dataclass(frozen=True)
+class ReceiverNetwork:
+    """``[network]`` of the decoder: where it listens (ignored when socket-activated)."""
+
+    listen: str = opt("0.0.0.0:9870")
+    receive_buffer_bytes: int = opt(1 << 20, minval=65536, maxval=1 << 28)
+
+
+@dataclass(frozen=True)
+class ClipSettings:
+    """``[clips]``: the clip store (validated only: the clip-store feature plugs in here)."""
+
+    enabled: bool = opt(False)
+    directory: str = opt("")
+    quota_mb: float = opt(256.0, above=0.0, maxval=1e6)
+    segment_s: float = opt(10.0, above=0.0, maxval=3600.0)
+
+
+@dataclass(frozen=True)
+class GaitSettings:
+    """``[gait]``: gait matching (validated only: the gait feature plugs in here)."""
+
+    enabled: bool = opt(False)
+    gallery: str = opt("")
+    window_s: float = opt(4.0, above=0.0, maxval=600.0)
+    max_distance: float = opt(1.0, above=0.0, maxval=1e6)
+
+
+@dataclass(frozen=True)
+class BoardSettings:
+    """``[board]``: LED, button and IMU (validated only: the board feature plugs in here)."""
+
+    enabled: bool = opt(False)
+    gpiochip: str = opt("pinctrl-bcm2835")
+    led_line: int = opt(17, minval=0, maxval=1023)
+    button_line: int = opt(27, minval=0, maxval=1023)
+    i2c_bus: int = opt(1, minval=0, maxval=255)
+    imu_address: int = opt(0x68, minval=0x03, maxval=0x77)
+
+
+@dataclass(frozen=True)
+class LogSettings:
+    """``[log]``: log level and how often ``STATUS=`` and counter lines are refreshed."""
+
+    level: str = opt("info", choices=("debug", "info", "warning", "error"))
+    status_interval_s: float = opt(1.0, above=0.0, maxval=3600.0)
+    report_interval_s: float = opt(10.0, above=0.0, maxval=86400.0)
+
+
+@dataclass(frozen=True)
+class SessionSettings:
+    """``[sessions]`` of the decoder: the stream table and the BVH sink."""
+
+    max_streams: int = opt(64, minval=1, maxval=4096)
+    idle_timeout_s: float = opt(10.0, above=0.0, maxval=86400.0)
+    #: empty: ``$STATE_DIRECTORY`` under systemd, else ``./decoded``
+    output_dir: str = opt("")
+    bvh: bool = opt(True)
+
+
+@dataclass(frozen=True)
+class ForwardSettings:
+    """``[forward]`` of the decoder: decoded frames as JSON datagrams for a local viewer."""
+
+    enabled: bool = opt(False)
+    destination: str = opt("127.0.0.1:9871")
+
+
+@dataclass(frozen=True)
+class GatewayConfig:
+    path: str = ""
+    source: SourceSettings = field(default_factory=SourceSettings)
+    stream: StreamSettings = field(default_factory=StreamSettings)
+    network: SenderNetwork = field(default_factory=SenderNetwork)
+    clips: ClipSettings = field(default_factory=ClipSettings)
+    gait: GaitSettings = field(default_factory=GaitSettings)
+    board: BoardSettings = field(default_factory=BoardSettings)
+    log: LogSettings = field(default_factory=LogSettings)
+
+
+@dataclass(frozen=True)
+class DecoderConfig:
+    path: str = ""
+    network: ReceiverNetwork = field(default_factory=ReceiverNetwork)
+    sessions: SessionSettings = field(default_factory=SessionSettings)
+    forward: ForwardSettings = field(default_factory=ForwardSettings)
+    log: LogSettings = field(default_factory=LogSettings)
+
+
+# ---------------------------------------------------------------- parsing
+
+_TYPE_WORDS = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
+
+
+def _check_value(path: str, where: str, value: Any, kind: type, spec: _Spec) -> Any:
+    shown = f"{where} = {value!r}"
+    if kind is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if kind is int and isinstance(value, bool) or not isinstance(value, kind):
+        raise ConfigError(path, f"{shown}: expected {_TYPE_WORDS[kind]}")
+    if spec.choices is not None and value not in spec.choices:
+        allowed = ", ".join(repr(c) for c in spec.choices)
+        raise ConfigError(path, f"{shown}: expected one of {allowed}")
+    low = spec.minval if spec.minval is not None else spec.above
+    if spec.above is not None and not value > spec.above:
+        bound = f"greater than {spec.above}"
+        if spec.maxval is not None:
+            bound += f" and at most {spec.maxval}"
+        raise ConfigError(path, f"{shown}: must be {bound}")
+    if (spec.minval is not None and value < spec.minval) or (
+            spec.maxval is not None and value > spec.maxval):
+        if low is not None and spec.maxval is not None:
+            bound = f"between {low} and {spec.maxval}"
+        elif low is not None:
+            bound = f"at least {low}"
+        else:
+            bound = f"at most {spec.maxval}"
+        raise ConfigError(path, f"{shown}: must be {bound}")
+    return value
+
+
+def _parse_section(path: str, name: str, cls: type, table: Any, extra=None) -> Any:
+    if not isinstance(table, dict):
+        raise ConfigError(path, f"[{name}] must be a table, got {table!r}")
+    hints = typing.get_type_hints(cls)
+    options = {f.name: f for f in dataclasses.fields(cls) if "spec" in f.metadata}
+    values: dict[str, Any] = {}
+    leftovers: dict[str, Any] = {}
+    for key, value in table.items():
+        if key in options:
+            values[key] = _check_value(path, f"[{name}] {key}", value, hints[key],
+                                       options[key].metadata["spec"])
+        elif extra is not None and isinstance(value, dict):
+            leftovers[key] = value
+        else:
+            allowed = ", ".join(options)
+            raise ConfigError(path, f"[{name}] unknown key {key!r}; allowed keys: {allowed}")
+    settings = cls(**values)
+    if extra is not None:
+        settings = extra(path, settings, leftovers)
+    return settings
+
+
+def _resolve_path(config_path: str, value: str) -> str:
+    if not value:
+        return value
+    p = Path(value).expanduser()
+    return os.fspath(p if p.is_absolute() else Path(config_path).resolve().parent / p)
+
+
+def _address(path: str, where: str, text: str) -> None:
+    try:
+        parse_address(text)
+    except ValueError as exc:
+        raise ConfigError(path, f"{where} = {text!r}: expected HOST:PORT ({exc})") from None
+
+
+def _source_backend(path: str, settings: SourceSettings, tables: dict) -> SourceSettings:
+    from gateway.sources.base import BACKENDS
+
+    if settings.kind not in BACKENDS:
+        allowed = ", ".join(repr(k) for k in sorted(BACKENDS))
+        raise ConfigError(path, f"[source] kind = {settings.kind!r}: expected one of {allowed}")
+    for kind in tables:
+        if kind not in BACKENDS:
+            allowed = ", ".join(f"[source.{k}]" for k in sorted(BACKENDS))
+            raise ConfigError(path, f"unknown section [source.{kind}]; allowed: {allowed}")
+    if settings.reconnect_max_s < settings.reconnect_min_s:
+        raise ConfigError(path, f"[source] reconnect_max_s = {settings.reconnect_max_s}: must "
+                                f"be at least reconnect_min_s ({settings.reconnect_min_s})")
+    backend = dict(tables.get(settings.kind, {}))
+    params = backend_parameters(settings.kind)
+    for key, value in list(backend.items()):
+        if key not in params:
+            allowed = ", ".join(params) or "(none)"
+            raise ConfigError(path, f"[source.{settings.kind}] unknown key {key!r}; "
+                                    f"allowed keys: {allowed}")
+        if "PathLike" in str(params[key].annotation) and isinstance(value, str):
+            backend[key] = _resolve_path(path, value)
+    return dataclasses.replace(settings, backend=backend)
+
+
+def backend_parameters(kind: str) -> dict[str, inspect.Parameter]:
+    """The keyword parameters a source backend's constructor takes (its config keys)."""
+    import importlib
+
+    from gateway.sources.base import BACKENDS
+
+    module_name, class_name = BACKENDS[kind].split(":")
+    cls = getattr(importlib.import_module(module_name), class_name)
+    return {name: p for name, p in inspect.signature(cls).parameters.items()
+            if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+
+
+def _read_toml(path: str | os.PathLike) -> tuple[str, dict]:
+    path = os.fspath(path)
+    try:
+        with open(path, "rb") as handle:
+            return path, tomllib.load(handle)
+    except OSError as exc:
+        raise ConfigError(path, f"cannot read config: {exc.strerror or exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(path, f"not valid TOML: {exc}") from None
+
+
+def _parse(path: str, data: dict, cls: type, extras: dict) -> Any:
+    sections = {f.name: f for f in dataclasses.fields(cls) if f.name != "path"}
+    values: dict[str, Any] = {"path": path}
+    for name, table in data.items():
+        if name not in sections:
+            allowed = ", ".join(f"[{s}]" for s in sections)
+            raise ConfigError(path, f"unknown section [{name}]; allowed sections: {allowed}")
+        section_cls = typing.get_type_hints(cls)[name]
+        values[name] = _parse_section(path, name, section_cls, table, extras.get(name))
+    return cls(**values)
+
+
+def _check_gateway(config: GatewayConfig) -> GatewayConfig:
+    path = config.path
+    _address(path, "[network] destination", config.network.destination)
+    if config.network.bind and ":" in config.network.bind:
+        _address(path, "[network] bind", config.network.bind)
+    stream = config.stream
+    if stream.syndrome_offset > stream.interleave_window:
+        raise ConfigError(path, f"[stream] syndrome_offset = {stream.syndrome_offset}: must be "
+                                f"at most interleave_window ({stream.interleave_window})")
+    clips = dataclasses.replace(config.clips,
+                                directory=_resolve_path(path, config.clips.directory))
+    gait = dataclasses.replace(config.gait, gallery=_resolve_path(path, config.gait.gallery))
+    return dataclasses.replace(config, clips=clips, gait=gait)
+
+
+def _check_decoder(config: DecoderConfig) -> DecoderConfig:
+    path = config.path
+    _address(path, "[network] listen", config.network.listen)
+    _address(path, "[forward] destination", config.forward.destination)
+    sessions = dataclasses.replace(
+        config.sessions, output_dir=_resolve_path(path, config.sessions.output_dir))
+    return dataclasses.replace(config, sessions=sessions)
+
+
+def parse_gateway_config(data: dict, path: str = "<gateway.toml>") -> GatewayConfig:
+    config = _parse(path, data, GatewayConfig, {"source": _source_backend})
+    if "source" not in data:
+        config = dataclasses.replace(config, source=_source_backend(path, SourceSettings(), {}))
+    return _check_gateway(config)
+
+
+def parse_decoder_config(data: dict, path: str = "<decoder.toml>") -> DecoderConfig:
+    return _check_decoder(_parse(path, data, DecoderConfig, {}))
+
+
+def load_gateway_config(path: str | os.PathLike) -> GatewayConfig:
+    """Read and validate a gateway config file; raises :class:`ConfigError`."""
+    return parse_gateway_config(*reversed(_read_toml(path)))
+
+
+def load_decoder_config(path: str | os.PathLike) -> DecoderConfig:
+    """Read and validate a decoder config file; raises :class:`ConfigError`."""
+    return parse_decoder_config(*reversed(_read_toml(path)))

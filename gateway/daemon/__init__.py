@@ -1,0 +1,1 @@
+"""The services: the gateway (source to UDP), the decoder (UDP to sinks) and systemd glue."""

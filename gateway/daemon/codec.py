@@ -1,0 +1,49 @@
+"""Where the daemons meet the stream codec (issue 3): build encoders and decoders from settings.
+
+INTEGRATION POINT: this is the only module that imports the stream package's encoder,
+decoder and packet modules; the daemons use just their public online API
+(``StreamEncoder.push/flush/header_datagrams``, ``StreamDecoder.feed/pop_ready/finish`` with
+``skeleton``, ``fps``, ``ended``, ``counters``, and ``packet.peek_stream_id``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import secrets
+
+from gateway.config import StreamSettings
+from gateway.skeleton.model import Skeleton
+
+
+def stream_params(settings: StreamSettings):
+    """The stream package's ``StreamParams`` filled from the ``[stream]`` section."""
+    from gateway.stream.encoder import StreamParams
+
+    names = {f.name for f in dataclasses.fields(StreamParams)}
+    given = {k: v for k, v in dataclasses.asdict(settings).items() if k in names}
+    return StreamParams(**given)
+
+
+def new_stream_id(settings: StreamSettings) -> int:
+    """The configured stream id, or a fresh random one when it is 0."""
+    return settings.stream_id or (secrets.randbits(32) or 1)
+
+
+def new_encoder(skeleton: Skeleton, fps: float, settings: StreamSettings, stream_id: int):
+    from gateway.stream.encoder import StreamEncoder
+
+    return StreamEncoder(skeleton, fps, stream_params(settings), stream_id=stream_id,
+                         seed=settings.seed)
+
+
+def new_decoder():
+    from gateway.stream.decoder import StreamDecoder
+
+    return StreamDecoder()
+
+
+def stream_id_of(datagram: bytes) -> int | None:
+    """The stream id a datagram claims, or None when it is not one of ours."""
+    from gateway.stream.packet import peek_stream_id
+
+    return peek_stream_id(datagram)

@@ -1,0 +1,290 @@
+"""The decoder service: UDP → per-stream decoders → BVH files and a live JSON feed."""
+
+from __future__ import annotations
+
+import os
+import socket
+import time
+from collections.abc import Callable
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+
+from gateway.config import DecoderConfig, load_decoder_config
+from gateway.daemon import codec
+from gateway.daemon.service import Rate, Service
+from gateway.daemon.sinks import BvhSink, JsonForwarder
+from gateway.daemon.systemd import Notifier, datagram_socket_from_fd, listen_fds, set_level
+from gateway.errors import GatewayError
+from gateway.stream.transport import UdpReceiver
+
+#: Counters shown in STATUS= per stream (the decoder may count more; the log shows them all).
+STATUS_COUNTERS = ("received", "lost", "recovered_ldpc", "interpolated", "late", "malformed")
+#: How long an ended stream's id is remembered, so its stragglers do not open a new session.
+ENDED_MEMORY_S = 2.0
+
+
+def output_directory(config: DecoderConfig) -> Path:
+    if config.sessions.output_dir:
+        return Path(config.sessions.output_dir)
+    state = os.environ.get("STATE_DIRECTORY", "").split(":")[0]
+    return Path(state) if state else Path("decoded")
+
+
+class Session:
+    """One stream: its decoder, its sinks and when it was last heard from."""
+
+    def __init__(self, stream_id: int, now: float) -> None:
+        self.stream_id = stream_id
+        self.decoder = codec.new_decoder()
+        self.started = now
+        self.last_seen = now
+        self.bvh: BvhSink | None = None
+        self.next_index: int | None = None
+        self.last_row: np.ndarray | None = None
+        self.frames = 0
+        self.gaps = 0
+
+    def counters(self) -> dict:
+        counters = dict(self.decoder.counters)
+        counters["frames"] = self.frames
+        if self.gaps:
+            counters["gap_frames"] = self.gaps
+        return counters
+
+
+class DecoderService(Service):
+    """Serves many concurrent streams from one datagram socket."""
+
+    name = "decoder"
+
+    def __init__(self, config: DecoderConfig, notifier: Notifier | None = None,
+                 sock: socket.socket | None = None,
+                 reload: Callable[[], DecoderConfig] | None = None) -> None:
+        super().__init__(notifier, config.log.status_interval_s, config.log.report_interval_s)
+        self.config = config
+        self._reload = reload
+        try:
+            self.receiver = UdpReceiver(config.network.listen, sock=sock,
+                                        receive_buffer_bytes=config.network.receive_buffer_bytes)
+        except OSError as exc:
+            raise GatewayError(f"cannot listen on {config.network.listen}: {exc}") from None
+        self.activated = sock is not None
+        self.sessions: dict[int, Session] = {}
+        self.ended: dict[int, float] = {}
+        self.forwarder = self._forwarder(config)
+        self.unknown = 0     # datagrams that carry no stream id of ours
+        self.rejected = 0    # datagrams of new streams while the table was full
+        self.stragglers = 0  # datagrams of a stream that already ended
+        self.frames = Rate()
+        self.completed: list[Path] = []
+
+    def _forwarder(self, config: DecoderConfig) -> JsonForwarder | None:
+        return JsonForwarder(config.forward.destination) if config.forward.enabled else None
+
+    # ------------------------------------------------------------ sessions
+
+    def _session(self, stream_id: int, now: float) -> Session | None:
+        session = self.sessions.get(stream_id)
+        if session is not None:
+            return session
+        if stream_id in self.ended:
+            self.stragglers += 1
+            return None
+        if len(self.sessions) >= self.config.sessions.max_streams:
+            if self.rejected == 0:
+                self.log.warning("stream table full (%d streams): datagrams of new streams "
+                                 "are dropped", len(self.sessions))
+            self.rejected += 1
+            return None
+        session = self.sessions[stream_id] = Session(stream_id, now)
+        self.log.info("stream %08x: new session", stream_id)
+        return session
+
+    def feed(self, datagram: bytes, now: float) -> None:
+        """Route one datagram to its stream; anything malformed is counted, never raised."""
+        try:
+            stream_id = codec.stream_id_of(datagram)
+        except Exception:  # noqa: BLE001 - a hostile datagram must not stop the service
+            stream_id = None
+        if stream_id is None:
+            self.unknown += 1
+            return
+        session = self._session(stream_id, now)
+        if session is None:
+            return
+        session.last_seen = now
+        try:
+            session.decoder.feed(datagram, now=now)
+        except Exception as exc:  # noqa: BLE001 - the decoder promises not to raise; be sure
+            self.log.error("stream %08x: decoder raised on a datagram (%s); dropped",
+                           stream_id, exc)
+
+    def _deliver(self, session: Session, frames: list[tuple[int, np.ndarray]]) -> None:
+        decoder = session.decoder
+        if not frames or decoder.skeleton is None:
+            return
+        rows = []
+        for index, channels in frames:
+            if session.next_index is not None and index < session.next_index:
+                continue  # already delivered
+            if session.next_index is not None and index > session.next_index:
+                # hold the last pose over frames the decoder never produced
+                gap = index - session.next_index
+                rows.extend([session.last_row] * gap)
+                session.gaps += gap
+            session.last_row = np.asarray(channels, dtype=np.float64)
+            rows.append(session.last_row)
+            session.next_index = index + 1
+        if not rows:
+            return
+        block = np.stack(rows)
+        if session.bvh is None and self.config.sessions.bvh:
+            session.bvh = self._open_bvh(session)
+        if session.bvh is not None:
+            session.bvh.write(block)
+        if self.forwarder is not None:
+            start = session.next_index - len(block)
+            self.forwarder.frames(session.stream_id, decoder.skeleton, decoder.fps, start, block)
+        session.frames += len(block)
+        self.frames.add(len(block))
+
+    def _open_bvh(self, session: Session) -> BvhSink | None:
+        directory = output_directory(self.config)
+        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S")
+        path = directory / f"stream-{session.stream_id:08x}-{stamp}.bvh"
+        try:
+            directory.mkdir(parents=True, exist_ok=True)
+            return BvhSink(path, session.decoder.skeleton, session.decoder.fps)
+        except OSError as exc:
+            self.log.error("stream %08x: cannot write %s (%s); not recording it",
+                           session.stream_id, path, exc)
+            return None
+
+    def close_session(self, session: Session, reason: str, now: float) -> Path | None:
+        self._deliver(session, session.decoder.finish())
+        path = None
+        if session.bvh is not None:
+            try:
+                path = session.bvh.close()
+            except OSError as exc:
+                self.log.error("stream %08x: cannot finish %s: %s", session.stream_id,
+                               session.bvh.path, exc)
+        del self.sessions[session.stream_id]
+        self.ended[session.stream_id] = now
+        if path is not None:
+            self.completed.append(path)
+        self.log.info("stream %08x closed (%s) after %.1f s: %s%s", session.stream_id, reason,
+                      now - session.started, _counters_text(session.counters()),
+                      f"; wrote {path}" if path else "")
+        return path
+
+    def service_sessions(self, now: float) -> None:
+        idle = self.config.sessions.idle_timeout_s
+        for session in list(self.sessions.values()):
+            self._deliver(session, session.decoder.pop_ready())
+            if session.decoder.ended:
+                self.close_session(session, "end of stream", now)
+            elif now - session.last_seen > idle:
+                self.close_session(session, f"idle {idle:g} s", now)
+        memory = min(ENDED_MEMORY_S, idle)
+        for stream_id, when in list(self.ended.items()):
+            if now - when > memory:
+                del self.ended[stream_id]
+
+    # ------------------------------------------------------------ reload and status
+
+    def _apply_reload(self) -> None:
+        self.reload_requested = False
+        if self._reload is None:
+            return
+        self.notifier.reloading()
+        try:
+            new = self._reload()
+        except GatewayError as exc:
+            self.log.error("reload failed, keeping the running configuration: %s", exc)
+        else:
+            if new.network.listen != self.config.network.listen and not self.activated:
+                self.log.warning("[network] listen changed to %s: takes effect on restart",
+                                 new.network.listen)
+            if new.forward != self.config.forward:
+                if self.forwarder is not None:
+                    self.forwarder.close()
+                self.forwarder = self._forwarder(new)
+            self.config = new
+            set_level(new.log.level)
+            self.status_interval_s = new.log.status_interval_s
+            self.report_interval_s = new.log.report_interval_s
+            self.log.info("reloaded %s", new.path)
+        self.notifier.ready(self.status_line(time.monotonic()))
+
+    def status_line(self, now: float) -> str:
+        parts = [f"{len(self.sessions)} streams, {self.frames.per_second(now):.1f} frames/s"]
+        for session in list(self.sessions.values())[:4]:
+            counters = session.counters()
+            shown = " ".join(f"{k} {counters[k]}" for k in STATUS_COUNTERS if k in counters)
+            parts.append(f"{session.stream_id:08x}: frames {session.frames} {shown}")
+        if len(self.sessions) > 4:
+            parts.append(f"+{len(self.sessions) - 4} more")
+        dropped = self.unknown + self.rejected
+        if dropped:
+            parts.append(f"dropped {self.unknown} unknown, {self.rejected} over the limit")
+        return "; ".join(parts)
+
+    def report(self, now: float) -> None:
+        for session in self.sessions.values():
+            self.log.info("stream %08x: %s", session.stream_id,
+                          _counters_text(session.counters()))
+        if self.unknown or self.rejected or self.stragglers:
+            self.log.info("not ours: %d datagrams; over the stream limit: %d; after end: %d",
+                          self.unknown, self.rejected, self.stragglers)
+
+    # ------------------------------------------------------------ the loop
+
+    def step(self, timeout: float = 0.1) -> None:
+        batch = self.receiver.receive(timeout)
+        now = time.monotonic()
+        for datagram, _ in batch:
+            self.feed(datagram, now)
+        self.service_sessions(now)
+        self.tick(now)
+        if self.reload_requested:
+            self._apply_reload()
+
+    def run(self) -> int:
+        self.install_signals()
+        where = "socket-activated fd" if self.activated else self.config.network.listen
+        address = self.receiver.address
+        self.log.info("listening on %s (%s)", address, where)
+        self.notifier.ready(f"listening on {address[0]}:{address[1]}")
+        try:
+            while not self.stop_requested:
+                self.step()
+        finally:
+            now = time.monotonic()
+            self.notifier.stopping()
+            for session in list(self.sessions.values()):
+                self.close_session(session, "shutdown", now)
+            if self.forwarder is not None:
+                self.forwarder.close()
+            self.receiver.close()
+        return 0
+
+
+def _counters_text(counters: dict) -> str:
+    return " ".join(f"{k}={v}" for k, v in counters.items())
+
+
+def run_decoder(config_path: str) -> int:
+    """``mocap-gateway decode``: socket-activated when systemd passes one, else bind."""
+    config = load_decoder_config(config_path)
+    fds = listen_fds()
+    sock = None
+    if fds:
+        try:
+            sock = datagram_socket_from_fd(fds[0])
+        except OSError as exc:
+            raise GatewayError(f"socket activation: {exc}") from None
+    service = DecoderService(config, sock=sock, reload=lambda: load_decoder_config(config_path))
+    return service.run()

@@ -1,0 +1,239 @@
+"""The gateway service: source → stream encoder → UDP, paced by the frames' own timestamps."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+
+from gateway.config import ConfigError, GatewayConfig, load_gateway_config
+from gateway.daemon import codec
+from gateway.daemon.service import Rate, Service
+from gateway.daemon.systemd import Notifier, set_level
+from gateway.errors import GatewayError
+from gateway.sources.base import Source, SourceError, SourceUnavailable, create_source
+from gateway.stream.transport import UdpSender
+
+#: Fell this far behind the source's clock (a stall, a slow reconnect): re-anchor pacing
+#: instead of bursting the backlog out.
+MAX_LAG_S = 0.5
+
+
+def build_source(config: GatewayConfig) -> Source:
+    """The configured source, constructed but not opened; bad settings raise ConfigError."""
+    settings = config.source
+    try:
+        return create_source(settings.kind, **settings.backend)
+    except (TypeError, SourceError) as exc:
+        raise ConfigError(config.path, f"[source.{settings.kind}]: {exc}") from None
+
+
+class GatewayService(Service):
+    """Runs one stream from the configured source until stopped or the source ends."""
+
+    name = "gateway"
+
+    def __init__(self, config: GatewayConfig, notifier: Notifier | None = None,
+                 reload: Callable[[], GatewayConfig] | None = None,
+                 destination: str | None = None) -> None:
+        super().__init__(notifier, config.log.status_interval_s, config.log.report_interval_s)
+        self.config = config
+        self._reload = reload
+        self._destination = destination
+        self.source = build_source(config)
+        self.sender: UdpSender | None = None
+        self.encoder = None
+        self.encoder_key: tuple | None = None
+        self.stream_id = 0
+        self.source_open = False
+        self.source_state = "closed"
+        self.backoff_s = config.source.reconnect_min_s
+        self.next_open = 0.0
+        self.anchor: tuple[float, float] | None = None  # (source time, monotonic time)
+        self.frames = Rate()
+        self.datagrams = Rate()
+        self.ready_sent = False
+        self.finished = False
+        self._warn_unwired(config)
+
+    # ------------------------------------------------------------ pieces
+
+    def _warn_unwired(self, config: GatewayConfig) -> None:
+        for section in ("clips", "gait", "board"):
+            if getattr(config, section).enabled:
+                self.log.warning("[%s] enabled = true is validated but not acted upon yet: "
+                                 "that feature is not part of this build", section)
+
+    def _open_sender(self) -> None:
+        network = self.config.network
+        destination = self._destination or network.destination
+        try:
+            self.sender = UdpSender(destination, network.bind, network.dscp)
+        except OSError as exc:
+            raise GatewayError(f"cannot open the UDP socket to {destination}: {exc}") from None
+
+    def _open_source(self, now: float) -> bool:
+        try:
+            self.source.open()
+        except SourceUnavailable as exc:
+            self.source_state = "reconnecting"
+            self.log.warning("source %s unavailable (%s); retrying in %.1f s",
+                             self.config.source.kind, exc, self.backoff_s)
+            self.next_open = now + self.backoff_s
+            self.backoff_s = min(self.backoff_s * 2, self.config.source.reconnect_max_s)
+            return False
+        self.source_open = True
+        self.source_state = self.source.state
+        self.backoff_s = self.config.source.reconnect_min_s
+        self.anchor = None
+        key = (self.source.skeleton.fingerprint(), self.source.nominal_fps, self.config.stream)
+        if key != self.encoder_key:
+            self._end_stream()
+            self.stream_id = codec.new_stream_id(self.config.stream)
+            self.encoder = codec.new_encoder(self.source.skeleton, self.source.nominal_fps,
+                                             self.config.stream, self.stream_id)
+            self.encoder_key = key
+            self.log.info("stream %08x: %s source, %d channels at %.3f fps, method %s",
+                          self.stream_id, self.config.source.kind,
+                          self.source.skeleton.num_channels, self.source.nominal_fps,
+                          self.config.stream.method)
+        return True
+
+    def _close_source(self) -> None:
+        if self.source_open:
+            self.source.close()
+            self.source_open = False
+
+    def _send(self, datagrams: list[bytes]) -> None:
+        if datagrams and self.sender is not None:
+            self.datagrams.add(self.sender.send(datagrams))
+
+    def _end_stream(self) -> None:
+        """Drain the interleave window and send end-of-stream."""
+        if self.encoder is not None:
+            self._send(self.encoder.flush())
+            self.log.info("stream %08x ended after %d frames", self.stream_id, self.frames.count)
+            self.encoder = None
+            self.encoder_key = None
+
+    def _pace(self, timestamp: float) -> None:
+        now = time.monotonic()
+        if self.anchor is None:
+            self.anchor = (timestamp, now)
+        due = self.anchor[1] + (timestamp - self.anchor[0]) / self.config.source.speed
+        if due < now - MAX_LAG_S:
+            self.anchor = (timestamp, now)
+            return
+        if due > now:
+            self.sleep(due - now)
+
+    # ------------------------------------------------------------ reload
+
+    def _apply_reload(self) -> None:
+        self.reload_requested = False
+        if self._reload is None:
+            return
+        self.notifier.reloading()
+        try:
+            new = self._reload()
+            source = build_source(new) if new.source != self.config.source else None
+        except GatewayError as exc:
+            self.log.error("reload failed, keeping the running configuration: %s", exc)
+            self.notifier.ready(self.status_line(time.monotonic()))
+            return
+        old = self.config
+        self.config = new
+        set_level(new.log.level)
+        self.status_interval_s = new.log.status_interval_s
+        self.report_interval_s = new.log.report_interval_s
+        if new.network != old.network:
+            if self.sender is not None:
+                self.sender.close()
+            self._open_sender()
+        if source is not None:
+            self._close_source()
+            self.source = source
+            self.next_open = 0.0
+        if new.stream != old.stream:
+            self._end_stream()
+            if self.source_open:
+                self._close_source()  # reopening builds the encoder with the new parameters
+        self._warn_unwired(new)
+        changed = [f.name for f in dataclasses.fields(new)
+                   if f.name != "path" and getattr(new, f.name) != getattr(old, f.name)]
+        self.log.info("reloaded %s (changed: %s)", new.path, ", ".join(changed) or "nothing")
+        self.notifier.ready(self.status_line(time.monotonic()))
+
+    # ------------------------------------------------------------ the loop
+
+    def status_line(self, now: float) -> str:
+        sender = self.sender
+        kbps = (sender.bytes / 1000.0) if sender else 0.0
+        return (f"{self.frames.per_second(now):.1f} frames/s, "
+                f"{self.datagrams.per_second(now):.1f} datagrams/s; stream "
+                f"{self.stream_id:08x}; source {self.config.source.kind} {self.source_state}; "
+                f"{self.frames.count} frames, {self.datagrams.count} datagrams, "
+                f"{kbps:.1f} kB sent")
+
+    def step(self) -> bool:
+        """One iteration of the main loop; False once the stream is over."""
+        now = time.monotonic()
+        self.tick(now)
+        if self.reload_requested:
+            self._apply_reload()
+        if not self.source_open:
+            if now < self.next_open:
+                self.sleep(min(0.1, self.next_open - now))
+                return True
+            if not self._open_source(now):
+                return True
+            if not self.ready_sent:
+                self.notifier.ready(self.status_line(now))
+                self.ready_sent = True
+        timeout = min(0.25, self.config.source.read_timeout_s)
+        try:
+            frame = self.source.read(timeout=timeout)
+        except TimeoutError:
+            self.source_state = "stalled"
+            return True
+        except SourceUnavailable as exc:
+            self.log.warning("source %s lost: %s", self.config.source.kind, exc)
+            self._close_source()
+            self.source_state = "reconnecting"
+            self.next_open = now + self.backoff_s
+            return True
+        if frame is None:
+            self.log.info("source %s finished", self.config.source.kind)
+            self.finished = True
+            return False
+        self.source_state = self.source.state
+        self._pace(frame.timestamp)
+        if self.stop_requested:
+            return False
+        self._send(self.encoder.push(frame.channels))
+        self.frames.add()
+        return True
+
+    def run(self) -> int:
+        self.install_signals()
+        self._open_sender()
+        self.log.info("sending to %s", self._destination or self.config.network.destination)
+        try:
+            while not self.stop_requested and self.step():
+                pass
+        finally:
+            self.notifier.stopping()
+            self._end_stream()
+            self._close_source()
+            if self.sender is not None:
+                self.sender.close()
+            self.log.info("stopped: %s", self.status_line(time.monotonic()))
+        return 0
+
+
+def run_gateway(config_path: str, destination: str | None = None) -> int:
+    """``mocap-gateway run``: load the config (errors stop us with exit 2) and serve."""
+    config = load_gateway_config(config_path)
+    service = GatewayService(config, reload=lambda: load_gateway_config(config_path),
+                             destination=destination)
+    return service.run()

@@ -1,0 +1,1 @@
+"""Robust transmission: the wire format, interleaving, LDPC syndromes, UDP transport."""
