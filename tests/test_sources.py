@@ -38,5 +38,5 @@ def test_replay_source_resamples_and_reads_amc_with_asf(fixtures):
 
 
 def test_unknown_source_kind_is_a_clear_error():
-    with pytest.raises(SourceError, match="unknown source 'kinect'; expected one of replay"):
+    with pytest.raises(SourceError, match="unknown source 'kinect'; expected one of .*replay"):
         create_source("kinect")
