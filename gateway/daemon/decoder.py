@@ -252,8 +252,9 @@ class DecoderService(Service):
         if self.reload_requested:
             self._apply_reload()
 
-    def run(self) -> int:
-        self.install_signals()
+    def run(self, handle_signals: bool = True) -> int:
+        if handle_signals:
+            self.install_signals()
         where = "socket-activated fd" if self.activated else self.config.network.listen
         address = self.receiver.address
         self.log.info("listening on %s (%s)", address, where)

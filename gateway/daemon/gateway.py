@@ -214,8 +214,9 @@ class GatewayService(Service):
         self.frames.add()
         return True
 
-    def run(self) -> int:
-        self.install_signals()
+    def run(self, handle_signals: bool = True) -> int:
+        if handle_signals:
+            self.install_signals()
         self._open_sender()
         self.log.info("sending to %s", self._destination or self.config.network.destination)
         try:

@@ -1,0 +1,100 @@
+"""Config files: typed, bounded, and every key accounted for."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from gateway.cli import main
+from gateway.config import (
+    ConfigError,
+    load_decoder_config,
+    load_gateway_config,
+    parse_address,
+    parse_decoder_config,
+    parse_gateway_config,
+)
+
+FIRMWARE = Path(__file__).resolve().parents[1] / "firmware-config"
+
+
+def test_shipped_defaults_load_and_match_the_dataclass_defaults():
+    gateway = load_gateway_config(FIRMWARE / "gateway.toml")
+    assert gateway.stream == parse_gateway_config({}).stream
+    assert gateway.network == parse_gateway_config({}).network
+    assert Path(gateway.source.backend["path"]).is_file()  # relative to the config file
+    assert gateway.source.backend["fps"] == 30.0
+    decoder = load_decoder_config(FIRMWARE / "decoder.toml")
+    assert decoder.sessions == parse_decoder_config({}).sessions
+    assert decoder.network == parse_decoder_config({}).network
+
+
+@pytest.mark.parametrize("data, message", [
+    ({"stream": {"interleave": 30}}, "[stream] unknown key 'interleave'; allowed keys: method"),
+    ({"stream": {"interleave_window": "30"}}, "[stream] interleave_window = '30': expected an"
+                                              " integer"),
+    ({"stream": {"interleave_window": True}}, "expected an integer"),
+    ({"stream": {"interleave_window": 0}}, "interleave_window = 0: must be between 1 and 600"),
+    ({"stream": {"method": "fec"}}, "method = 'fec': expected one of 'simple', 'interleaved'"),
+    ({"stream": {"syndrome_offset": 40}}, "syndrome_offset = 40: must be at most "
+                                          "interleave_window (30)"),
+    ({"source": {"speed": 0}}, "[source] speed = 0: must be greater than 0.0"),
+    ({"source": {"kind": "kinect"}}, "[source] kind = 'kinect': expected one of"),
+    ({"source": {"replay": {"path": "x.bvh", "rate": 3}}}, "[source.replay] unknown key 'rate'"
+                                                           "; allowed keys: path, asf, fps, loop"),
+    ({"source": {"kinect": {}}}, "unknown section [source.kinect]"),
+    ({"network": {"destination": "localhost"}}, "[network] destination = 'localhost': expected"
+                                                " HOST:PORT"),
+    ({"network": {"dscp": 64}}, "dscp = 64: must be between 0 and 63"),
+    ({"board": {"imu_address": 0x80}}, "[board] imu_address = 128: must be between 3 and 119"),
+    ({"clips": {"quota": 1}}, "[clips] unknown key 'quota'"),
+    ({"streams": {}}, "unknown section [streams]; allowed sections: [source], [stream]"),
+    ({"stream": 3}, "[stream] must be a table"),
+])
+def test_gateway_config_errors_name_file_key_and_allowed_values(data, message):
+    with pytest.raises(ConfigError) as info:
+        parse_gateway_config(data, "/etc/mocap-gateway/gateway.toml")
+    assert str(info.value).startswith("/etc/mocap-gateway/gateway.toml: ")
+    assert message in str(info.value)
+
+
+def test_decoder_config_errors():
+    with pytest.raises(ConfigError, match=r"\[sessions\] max_streams = 0: must be between 1"):
+        parse_decoder_config({"sessions": {"max_streams": 0}}, "d.toml")
+    with pytest.raises(ConfigError, match=r"unknown section \[source\]"):
+        parse_decoder_config({"source": {}}, "d.toml")
+
+
+def test_ints_are_accepted_where_floats_are_expected_and_paths_resolve(tmp_path):
+    config = tmp_path / "g.toml"
+    config.write_text('[source]\nspeed = 2\n[source.replay]\npath = "clip.bvh"\n'
+                      '[clips]\ndirectory = "clips"\n')
+    settings = load_gateway_config(config)
+    assert settings.source.speed == 2.0 and isinstance(settings.source.speed, float)
+    assert settings.source.backend["path"] == str(tmp_path / "clip.bvh")
+    assert settings.clips.directory == str(tmp_path / "clips")
+
+
+def test_toml_syntax_error_names_the_file(tmp_path):
+    config = tmp_path / "g.toml"
+    config.write_text("[stream\n")
+    with pytest.raises(ConfigError, match=r"g\.toml: not valid TOML: .*line 1"):
+        load_gateway_config(config)
+
+
+def test_cli_prints_one_line_and_exits_2(tmp_path, capsys):
+    config = tmp_path / "decoder.toml"
+    config.write_text("[sessions]\nidle_timeout_s = -1\n")
+    assert main(["decode", "--config", str(config)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"mocap-gateway decode: error: {config}: [sessions] idle_timeout_s = -1: "
+                   "must be greater than 0.0 and at most 86400.0"]
+
+
+def test_parse_address():
+    assert parse_address("127.0.0.1:9870") == ("127.0.0.1", 9870)
+    assert parse_address("[::1]:5") == ("::1", 5)
+    for bad in ("host", "h:99999", "h:x"):
+        with pytest.raises(ValueError):
+            parse_address(bad)

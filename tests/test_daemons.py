@@ -1,0 +1,183 @@
+"""End to end: the gateway and decoder services as real processes on loopback."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from daemon_helpers import (
+    LAUNCHER,
+    ROOT,
+    NotifyListener,
+    daemon_env,
+    free_udp_port,
+    start,
+    wait_for,
+)
+
+from gateway.formats import read_bvh
+
+CLIP = ROOT / "tests" / "fixtures" / "cmu_60_01_short.bvh"
+
+
+def gateway_toml(port: int, loop: bool, speed: float = 4.0, extra: str = "") -> str:
+    return f"""
+[source]
+kind = "replay"
+speed = {speed}
+[source.replay]
+path = "{CLIP}"
+loop = {str(loop).lower()}
+[network]
+destination = "127.0.0.1:{port}"
+[log]
+status_interval_s = 0.1
+{extra}
+"""
+
+
+def decoder_toml(port: int, out, idle: float = 3.0) -> str:
+    return f"""
+[network]
+listen = "127.0.0.1:{port}"
+[sessions]
+output_dir = "{out}"
+idle_timeout_s = {idle}
+[log]
+status_interval_s = 0.1
+"""
+
+
+def stop(proc: subprocess.Popen, limit_s: float = 2.0) -> float:
+    """SIGTERM; returns how long the exit took, asserting exit status 0."""
+    began = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    rc = proc.wait(timeout=limit_s + 3)
+    took = time.monotonic() - began
+    assert rc == 0
+    return took
+
+
+def decoded_so_far(notify: NotifyListener) -> int:
+    """The largest per-stream frame count the decoder has put in STATUS=."""
+    counts = [int(m) for s in notify.lines("STATUS=") for m in re.findall(r": frames (\d+)", s)]
+    return max(counts, default=0)
+
+
+def decoded_files(out):
+    return sorted(p for p in out.glob("stream-*.bvh"))
+
+
+def assert_same_to_float32(decoded, original_channels):
+    expected = original_channels.astype(np.float32).astype(np.float64)
+    np.testing.assert_allclose(decoded, expected, rtol=2e-7, atol=1e-5)
+
+
+def test_clip_streams_through_both_services_and_sigterm_stops_them(tmp_path):
+    port = free_udp_port()
+    out = tmp_path / "decoded"
+    (tmp_path / "decoder.toml").write_text(decoder_toml(port, out))
+    (tmp_path / "gateway.toml").write_text(gateway_toml(port, loop=True))
+    dec_notify = NotifyListener(tmp_path / "dec.sock")
+    gw_notify = NotifyListener(abstract=f"mocap-test-{os.getpid()}-{port}")
+    decoder = start(["decode", "--config", str(tmp_path / "decoder.toml")],
+                    daemon_env(dec_notify), tmp_path / "decoder.log")
+    gateway = None
+    try:
+        dec_notify.wait("READY=1")
+        gateway = start(["run", "--config", str(tmp_path / "gateway.toml")],
+                        daemon_env(gw_notify), tmp_path / "gateway.log")
+        gw_notify.wait("READY=1")
+        # more than one lap of the 240-frame clip, so looping is exercised
+        wait_for(lambda: decoded_so_far(dec_notify) >= 300, 15, "300 decoded frames")
+        # a broken config on SIGHUP is refused and the stream goes on
+        (tmp_path / "gateway.toml").write_text(gateway_toml(port, True) + "\n[stream]\nbogus=1\n")
+        gateway.send_signal(signal.SIGHUP)
+        wait_for(lambda: b"reload failed" in (tmp_path / "gateway.log").read_bytes(), 5,
+                 "the reload error in the gateway log")
+        assert gateway.poll() is None
+        assert stop(gateway) < 2.0
+        wait_for(lambda: decoded_files(out), 5, "the decoded BVH")
+        assert stop(decoder) < 2.0
+    finally:
+        for proc in (gateway, decoder):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+        dec_notify.close()
+        gw_notify.close()
+    log = (tmp_path / "gateway.log").read_text()
+    assert "bogus" in log and "[stream]" in log
+    for notify in (dec_notify, gw_notify):
+        assert "WATCHDOG=1" in notify.lines()
+        assert "STOPPING=1" in notify.lines()
+    assert any("frames/s" in s and "datagrams/s" in s for s in gw_notify.lines("STATUS="))
+    assert any("received" in s and "lost" in s for s in dec_notify.lines("STATUS="))
+    (path,) = decoded_files(out)
+    decoded = read_bvh(path)
+    original = read_bvh(CLIP)
+    assert decoded.skeleton.names == original.skeleton.names
+    assert decoded.frames >= 300
+    assert decoded.frame_time == pytest.approx(original.frame_time, rel=1e-6)
+    laps = np.concatenate([original.channels] * (decoded.frames // original.frames + 1))
+    assert_same_to_float32(decoded.channels, laps[: decoded.frames])
+    assert not list(out.glob(".*")), "no partial files are left behind"
+
+
+def test_socket_activated_decoder_reads_from_fd_3(tmp_path):
+    out = tmp_path / "decoded"
+    (tmp_path / "decoder.toml").write_text(decoder_toml(1, out, idle=1.0))  # port unused
+    (tmp_path / "gateway.toml").write_text(gateway_toml(0, loop=False, speed=8.0))
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    (tmp_path / "gateway.toml").write_text(gateway_toml(port, loop=False, speed=8.0))
+    notify = NotifyListener(tmp_path / "n.sock")
+    # what systemd does: the socket becomes fd 3 and LISTEN_PID names the exec'd process
+    shim = ("import os, sys; fd = int(sys.argv[1]); os.dup2(fd, 3); os.close(fd); "
+            "os.environ['LISTEN_PID'] = str(os.getpid()); "
+            "os.execv(sys.executable, [sys.executable] + sys.argv[2:])")
+    decoder = subprocess.Popen(
+        [sys.executable, "-c", shim, str(sock.fileno()), str(LAUNCHER), "decode", "--config",
+         str(tmp_path / "decoder.toml")],
+        env=daemon_env(notify, LISTEN_FDS="1"), pass_fds=(sock.fileno(),), cwd=ROOT,
+        stdout=open(tmp_path / "decoder.log", "wb"), stderr=subprocess.STDOUT)
+    sock.close()
+    try:
+        notify.wait("READY=1")
+        assert any(f"127.0.0.1:{port}" in s for s in notify.lines("STATUS="))
+        gateway = start(["run", "--config", str(tmp_path / "gateway.toml")],
+                        daemon_env(None), tmp_path / "gateway.log")
+        assert gateway.wait(timeout=20) == 0
+        wait_for(lambda: decoded_files(out), 10, "the decoded BVH")
+        assert stop(decoder) < 2.0
+    finally:
+        if decoder.poll() is None:
+            decoder.kill()
+        notify.close()
+    assert "socket-activated" in (tmp_path / "decoder.log").read_text()
+    (path,) = decoded_files(out)
+    assert_same_to_float32(read_bvh(path).channels, read_bvh(CLIP).channels)
+
+
+@pytest.mark.parametrize("problem, expected", [
+    ("[stream]\ninterleave = 30\n", "unknown key 'interleave'"),
+    ("[stream]\ninterleave_window = \"30\"\n", "expected an integer"),
+    (None, "cannot read config"),
+])
+def test_config_errors_exit_2_with_one_line(tmp_path, problem, expected):
+    config = tmp_path / "gateway.toml"
+    if problem is not None:
+        config.write_text(problem)
+    result = subprocess.run([sys.executable, "-m", "gateway", "run", "--config", str(config)],
+                            capture_output=True, text=True, cwd=ROOT, timeout=30)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    assert str(config) in lines[0] and expected in lines[0]

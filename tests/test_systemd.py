@@ -1,0 +1,118 @@
+"""sd_notify, watchdog and socket-activation helpers, and journald log lines."""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+from daemon_helpers import NotifyListener, wait_for
+
+from gateway.daemon.systemd import (
+    JournalFormatter,
+    Notifier,
+    datagram_socket_from_fd,
+    listen_fds,
+    priority,
+    watchdog_interval,
+)
+
+
+@pytest.mark.parametrize("abstract", [False, True])
+def test_notifier_reaches_path_and_abstract_sockets(tmp_path, abstract):
+    listener = (NotifyListener(abstract=f"mocap-notify-{os.getpid()}") if abstract
+                else NotifyListener(tmp_path / "notify"))
+    try:
+        notifier = Notifier(listener.address)
+        assert notifier.ready("up")
+        assert notifier.status("two\nlines")
+        assert notifier.watchdog() and notifier.stopping()
+        wait_for(lambda: "STOPPING=1" in listener.lines(), 2, "STOPPING=1")
+    finally:
+        listener.close()
+    assert listener.lines() == ["READY=1", "STATUS=up", "STATUS=two lines", "WATCHDOG=1",
+                                "STOPPING=1"]
+
+
+def test_notifier_without_socket_is_a_no_op_and_a_dead_socket_never_raises(tmp_path):
+    assert not Notifier("").ready()
+    assert not Notifier(str(tmp_path / "nobody-listens")).watchdog()
+
+
+def test_watchdog_interval_is_half_of_watchdog_usec_for_our_pid():
+    assert watchdog_interval({"WATCHDOG_USEC": "2000000"}) == 1.0
+    assert watchdog_interval({"WATCHDOG_USEC": "2000000", "WATCHDOG_PID": str(os.getpid())}) \
+        == 1.0
+    assert watchdog_interval({"WATCHDOG_USEC": "2000000", "WATCHDOG_PID": "1"}, pid=2) is None
+    assert watchdog_interval({}) is None
+    assert watchdog_interval({"WATCHDOG_USEC": "x"}) is None
+
+
+def test_listen_fds_checks_the_pid_and_unsets_the_variables():
+    env = {"LISTEN_FDS": "2", "LISTEN_PID": "77", "LISTEN_FDNAMES": "a:b"}
+    assert listen_fds(env, pid=78) == []
+    assert env == {}
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        fd = os.dup2(sock.fileno(), 3) if sock.fileno() != 3 else 3
+        assert listen_fds({"LISTEN_FDS": "1", "LISTEN_PID": "5"}, pid=5) == [3]
+        wrapped = datagram_socket_from_fd(os.dup(fd))
+        assert wrapped.type == socket.SOCK_DGRAM
+        wrapped.close()
+    finally:
+        sock.close()
+    stream = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    with pytest.raises(OSError, match="expected a datagram socket"):
+        datagram_socket_from_fd(stream.fileno())
+    stream.close()
+
+
+def test_journal_lines_carry_syslog_priorities():
+    formatter = JournalFormatter("%(name)s: %(message)s")
+    record = logging.LogRecord("gateway.x", logging.WARNING, "f", 1, "a\nb", None, None)
+    assert formatter.format(record) == "<4>gateway.x: a | b"
+    assert [priority(lv) for lv in (logging.DEBUG, logging.INFO, logging.ERROR,
+                                    logging.CRITICAL)] == [7, 6, 3, 2]
+
+
+def test_a_stalled_main_loop_stops_the_watchdog_pings(tmp_path, monkeypatch, fixtures,
+                                                      stream_codec):
+    """Pings come from the main loop only: a source read that blocks silences them."""
+    from gateway.config import parse_gateway_config
+    from gateway.daemon.gateway import GatewayService
+    from gateway.sources.base import SkeletonFrame
+    from gateway.sources.replay import ReplaySource
+
+    class StallingSource(ReplaySource):
+        def read(self, timeout=None):
+            frame = super().read(timeout)
+            if frame is not None and frame.info["frame"] == 20:
+                time.sleep(0.6)  # a driver call that hangs and ignores the timeout
+            return frame if frame is None else SkeletonFrame(frame.timestamp, frame.channels)
+
+    listener = NotifyListener(tmp_path / "n")
+    monkeypatch.setenv("WATCHDOG_USEC", "40000")
+    receiver = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    receiver.bind(("127.0.0.1", 0))
+    clip = fixtures / "10_01_makehuman19.bvh"
+    config = parse_gateway_config({
+        "source": {"replay": {"path": str(clip)}},
+        "network": {"destination": f"127.0.0.1:{receiver.getsockname()[1]}"}})
+    try:
+        service = GatewayService(config, Notifier(listener.address))
+        service.source = StallingSource(clip)
+        worker = threading.Thread(target=service.run, args=(False,))
+        worker.start()
+        wait_for(lambda: len(listener.times("WATCHDOG=1")) > 40, 10, "pings after the stall")
+        service.stop_requested = True
+        worker.join(5)
+    finally:
+        listener.close()
+        receiver.close()
+    gaps = np.diff(listener.times("WATCHDOG=1"))
+    assert gaps.max() >= 0.5           # silent while the loop was stuck
+    assert np.median(gaps) < 0.1       # every ~20 ms otherwise
