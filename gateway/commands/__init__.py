@@ -3,5 +3,6 @@
 #: Modules that add subcommands, in the order ``--help`` lists them.
 COMMAND_MODULES = [
     "gateway.commands.motion",
+    "gateway.commands.keys",
     "gateway.commands.daemon",
 ]

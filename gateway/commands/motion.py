@@ -9,22 +9,32 @@ from pathlib import Path
 import numpy as np
 
 from gateway.errors import GatewayError
-from gateway.formats import detect_format, read_motion, write_bvh
+from gateway.formats import detect_format, read_leap, read_motion, write_bvh
 from gateway.skeleton.kinematics import bake_axes, forward_kinematics
 from gateway.skeleton.model import Motion, guess_unit_cm
 from gateway.skeleton.resample import resample
+
+AMC_FPS_HELP = "frame rate of an AMC file, which the file does not record (default 120)"
+
+
+def _read(args: argparse.Namespace, path: Path) -> Motion:
+    if args.amc_fps is not None and args.amc_fps <= 0:
+        raise GatewayError(f"--amc-fps must be positive, got {args.amc_fps}")
+    return read_motion(path, asf=args.asf, amc_fps=args.amc_fps)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("inspect", help="describe a motion file: joints, channels, frames, bounds")
     p.add_argument("file", type=Path)
     p.add_argument("--asf", type=Path, help="skeleton for an AMC file")
+    p.add_argument("--amc-fps", type=float, help=AMC_FPS_HELP)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run_inspect)
 
     p = sub.add_parser("convert", help="convert any readable motion to BVH")
     p.add_argument("input", type=Path)
     p.add_argument("--asf", type=Path, help="skeleton for an AMC input")
+    p.add_argument("--amc-fps", type=float, help=AMC_FPS_HELP)
     p.add_argument("-o", "--output", type=Path, required=True, help="BVH file to write")
     p.add_argument("--fps", type=float, help="resample to this frame rate")
     p.set_defaults(func=run_convert)
@@ -66,7 +76,9 @@ def describe(motion: Motion, fmt: str) -> dict:
 
 def run_inspect(args: argparse.Namespace) -> int:
     fmt = detect_format(args.file)
-    motion = read_motion(args.file, asf=args.asf)
+    if fmt == "leap":
+        return inspect_leap(args)
+    motion = _read(args, args.file)
     info = describe(motion, fmt)
     if args.json:
         print(json.dumps(info))
@@ -83,12 +95,41 @@ def run_inspect(args: argparse.Namespace) -> int:
     return 0
 
 
+def inspect_leap(args: argparse.Namespace) -> int:
+    info = read_leap(args.file).describe()
+    if args.json:
+        print(json.dumps(info))
+        return 0
+    print(f"{info['file']}: Leap recording (formatVersion {info['format_version']}), "
+          f"{info['joints']} tracked points, mm")
+    print(f"  frames      {info['frames']} at {info['fps']:.3f} fps = {info['duration_s']:.3f} s")
+    for side, ids in info["hands_seen"].items():
+        print(f"  {side:<11} {info['frames_with_hand'][side]} frames, hand ids "
+              f"{', '.join(map(str, ids)) or 'none'}")
+    if info["bbox"]:
+        lo, hi = info["bbox"]["min"], info["bbox"]["max"]
+        spans = (f"{axis}: {a:.1f}..{b:.1f}" for axis, a, b in zip("xyz", lo, hi, strict=True))
+        print("  bounds      " + "  ".join(spans))
+    return 0
+
+
+def untracked_hands(motion: Motion) -> list[str]:
+    """For a fitted Leap recording, what BVH cannot carry: the frames a hand was not tracked."""
+    valid = motion.meta.get("hand_valid")
+    if valid is None:
+        return []
+    return [f"  {side} hand untracked in {int((~v).sum())} of {motion.frames} input frames: "
+            "they hold its last tracked pose (its rest pose before it first appears)"
+            for side, v in zip(("left", "right"), valid.T, strict=True) if not v.all()]
+
+
 def orders_or_none(info: dict) -> list[str]:
     return info["rotation_orders"] or ["none"]
 
 
 def run_convert(args: argparse.Namespace) -> int:
-    motion = read_motion(args.input, asf=args.asf)
+    motion = _read(args, args.input)
+    untracked = untracked_hands(motion)
     if motion.skeleton.has_axes:
         motion = bake_axes(motion)  # before resampling, so every joint is slerped in 3-D
     if args.fps is not None:
@@ -98,4 +139,6 @@ def run_convert(args: argparse.Namespace) -> int:
     write_bvh(motion, args.output)
     print(f"wrote {args.output}: {motion.frames} frames at {motion.fps:.3f} fps, "
           f"{len(motion.skeleton.real_joints)} joints")
+    for note in untracked:
+        print(note)
     return 0

@@ -9,8 +9,9 @@ from gateway.errors import FormatError
 from gateway.skeleton.model import Motion
 
 from .bvh import read_bvh, write_bvh
+from .leap import LeapRecording, read_leap
 
-__all__ = ["read_motion", "read_bvh", "write_bvh", "detect_format"]
+__all__ = ["read_motion", "read_bvh", "write_bvh", "read_leap", "LeapRecording", "detect_format"]
 
 
 def detect_format(path: str | os.PathLike) -> str:
@@ -35,18 +36,29 @@ def detect_format(path: str | os.PathLike) -> str:
     raise FormatError(path, "unknown motion format: expected .bvh, .amc (with --asf) or .json")
 
 
-def read_motion(path: str | os.PathLike, asf: str | os.PathLike | None = None) -> Motion:
-    """Read any supported skeleton motion file into a :class:`Motion`."""
+def read_motion(
+    path: str | os.PathLike, asf: str | os.PathLike | None = None, amc_fps: float | None = None
+) -> Motion:
+    """Read any supported skeleton motion file into a :class:`Motion`.
+
+    ``amc_fps`` is an AMC file's frame rate, which the file itself does not record (default
+    :data:`~gateway.formats.asfamc.AMC_DEFAULT_FPS`, CMU's usual 120 fps).
+    """
     kind = detect_format(path)
     if kind == "bvh":
         return read_bvh(path)
     if kind == "amc":
-        from .asfamc import read_amc, read_asf
+        from .asfamc import AMC_DEFAULT_FPS, read_amc, read_asf
 
         if asf is None:
             raise FormatError(path, "an AMC file needs its skeleton: pass --asf SKELETON.asf")
-        return read_amc(path, read_asf(asf))
+        return read_amc(path, read_asf(asf), fps=amc_fps or AMC_DEFAULT_FPS)
     if kind == "asf":
         raise FormatError(path, "an ASF file holds a skeleton, not motion: pass the .amc file "
                           "and give this one with --asf")
-    raise FormatError(path, f"{kind} recordings carry no skeleton motion in this version")
+    if kind == "leap":
+        # joint angles of the two-hand skeleton fitted to the tracked points
+        from gateway.skeleton.hand import fit_recording
+
+        return fit_recording(read_leap(path)).motion
+    raise FormatError(path, f"unknown motion format {kind!r}")
