@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test run lint board-check clean
+.PHONY: install test run lint board-check install-system clean
 
 install: $(STAMP)
 
@@ -23,10 +23,10 @@ $(STAMP): pyproject.toml
 test: install
 	$(PY) -m pytest -q
 
+# The gateway and the decoder on loopback, the bundled clip through the default wire format and a
+# 30% bursty-loss relay; prints the decoded BVH's path and its RMSE against the original.
 run: install
-	$(PY) -m gateway inspect tests/fixtures/cmu_60_01_short.bvh
-	$(PY) -m gateway convert tests/fixtures/cmu_60_01_short.bvh --fps 30 -o $(VENV)/run-30fps.bvh
-	$(PY) -m gateway inspect $(VENV)/run-30fps.bvh
+	$(PY) tools/run_demo.py
 
 lint: install
 	$(VENV)/bin/ruff check gateway tests tools
@@ -34,6 +34,37 @@ lint: install
 # Every run-time dependency must download for the board as a binary wheel or pure Python.
 board-check: install
 	$(PY) tools/board_check.py
+
+# Lay units, udev rules, configs and data into DESTDIR the way a package would (the Python
+# package itself installs from its wheel: pip install mocap-gateway, /usr/bin/mocap-gateway).
+PREFIX     ?= /usr
+SYSCONFDIR ?= /etc
+UNITDIR    ?= $(PREFIX)/lib/systemd/system
+SHAREDIR   := $(PREFIX)/share/mocap-gateway
+install-system:
+	@[ -n "$(DESTDIR)" ] || [ "$$(id -u)" = 0 ] || \
+	  { echo "install-system writes under /: run it as root, or give DESTDIR=..." >&2; exit 1; }
+	for unit in mocap-gateway.service mocap-decoder.service mocap-decoder.socket; do \
+	  install -d $(DESTDIR)$(UNITDIR) && \
+	  sed 's|/usr/bin/mocap-gateway|$(PREFIX)/bin/mocap-gateway|' services/$$unit \
+	    > $(DESTDIR)$(UNITDIR)/$$unit && chmod 644 $(DESTDIR)$(UNITDIR)/$$unit || exit 1; \
+	done
+	install -Dm644 firmware-config/udev/70-mocap-gateway.rules \
+	  $(DESTDIR)$(PREFIX)/lib/udev/rules.d/70-mocap-gateway.rules
+	install -Dm644 firmware-config/sysusers.conf $(DESTDIR)$(PREFIX)/lib/sysusers.d/mocap-gateway.conf
+	install -Dm644 firmware-config/boot/modules-load.conf \
+	  $(DESTDIR)$(PREFIX)/lib/modules-load.d/mocap-gateway.conf
+	install -Dm644 firmware-config/boot/config.txt $(DESTDIR)$(SHAREDIR)/boot-config.txt
+	install -Dm644 firmware-config/clips/cmu_60_01_short.bvh \
+	  $(DESTDIR)$(SHAREDIR)/clips/cmu_60_01_short.bvh
+	install -Dm644 README.md $(DESTDIR)$(PREFIX)/share/doc/mocap-gateway/README.md
+	install -d $(DESTDIR)$(SYSCONFDIR)/mocap-gateway
+	# configuration files are the admin's once installed: never overwrite them
+	[ -e $(DESTDIR)$(SYSCONFDIR)/mocap-gateway/gateway.toml ] || \
+	  sed 's|^path = "clips/|path = "$(SHAREDIR)/clips/|' firmware-config/gateway.toml \
+	    > $(DESTDIR)$(SYSCONFDIR)/mocap-gateway/gateway.toml
+	[ -e $(DESTDIR)$(SYSCONFDIR)/mocap-gateway/decoder.toml ] || \
+	  install -m644 firmware-config/decoder.toml $(DESTDIR)$(SYSCONFDIR)/mocap-gateway/decoder.toml
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache
