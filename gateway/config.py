@@ -81,8 +81,13 @@ class StreamSettings:
     method: str = opt("ildpc", choices=("simple", "interleaved", "ildpc"))
     interleave_window: int = opt(30, minval=1, maxval=600)
     syndrome_offset: int = opt(15, minval=0, maxval=600)
-    syndrome_bits: int = opt(96, minval=1, maxval=96)
-    header_interval_s: float = opt(1.0, above=0.0, maxval=60.0)
+    syndrome_bits: int = opt(96, minval=3, maxval=384)
+    column_weight: int = opt(3, minval=1, maxval=12)
+    ldpc_seed: int = opt(1, minval=0, maxval=0xFFFFFFFF)
+    max_payload: int = opt(512, minval=64, maxval=65507)
+    #: frames a decoder waits past a frame's window so the spline fill has both neighbours
+    lookahead: int = opt(30, minval=0, maxval=600)
+    header_interval_s: float = opt(1.0, minval=0.05, maxval=60.0)
     #: 0 picks a random id at every start, so the decoder opens a new session per run
     stream_id: int = opt(0, minval=0, maxval=0xFFFFFFFF)
     seed: int = opt(0, minval=0, maxval=0xFFFFFFFF)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import signal
@@ -164,6 +165,9 @@ def test_socket_activated_decoder_reads_from_fd_3(tmp_path):
     assert "socket-activated" in (tmp_path / "decoder.log").read_text()
     (path,) = decoded_files(out)
     assert_same_to_float32(read_bvh(path).channels, read_bvh(CLIP).channels)
+    summary = json.loads(path.with_suffix(".json").read_text())
+    assert summary["first_frame"] == 0 and summary["frames"] == 240
+    assert summary["closed"] == "end of stream" and summary["counters"]["malformed"] == 0
 
 
 @pytest.mark.parametrize("problem, expected", [

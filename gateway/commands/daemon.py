@@ -25,10 +25,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="the gateway service: source -> stream encoder -> UDP")
     p.add_argument("--config", required=True, type=Path, help="gateway.toml")
     p.add_argument("--to", metavar="HOST:PORT", help="override [network] destination")
+    p.add_argument("--check", action="store_true", help="validate the config and exit")
     p.set_defaults(func=run_run)
 
     p = sub.add_parser("decode", help="the decoder service: UDP -> per-stream BVH files")
     p.add_argument("--config", required=True, type=Path, help="decoder.toml")
+    p.add_argument("--check", action="store_true", help="validate the config and exit")
     p.set_defaults(func=run_decode)
 
     p = sub.add_parser("replay", help="stream a recorded capture or motion file in real time")
@@ -66,9 +68,12 @@ def _address_arg(option: str, text: str) -> str:
 
 
 def run_run(args: argparse.Namespace) -> int:
-    from gateway.daemon.gateway import run_gateway
+    from gateway.daemon.gateway import load_checked, run_gateway
 
-    config = load_gateway_config(args.config)
+    config = load_checked(str(args.config))
+    if args.check:
+        print(f"{args.config}: OK")
+        return 0
     setup_logging(config.log.level)
     to = _address_arg("--to", args.to) if args.to else None
     return run_gateway(str(args.config), destination=to)
@@ -78,7 +83,11 @@ def run_decode(args: argparse.Namespace) -> int:
     from gateway.config import load_decoder_config
     from gateway.daemon.decoder import run_decoder
 
-    setup_logging(load_decoder_config(args.config).log.level)
+    config = load_decoder_config(args.config)
+    if args.check:
+        print(f"{args.config}: OK")
+        return 0
+    setup_logging(config.log.level)
     return run_decoder(str(args.config))
 
 

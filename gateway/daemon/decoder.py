@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import time
@@ -17,6 +18,7 @@ from gateway.daemon.service import Rate, Service
 from gateway.daemon.sinks import BvhSink, JsonForwarder
 from gateway.daemon.systemd import Notifier, datagram_socket_from_fd, listen_fds, set_level
 from gateway.errors import GatewayError
+from gateway.fileio import write_atomic
 from gateway.stream.transport import UdpReceiver
 
 #: Counters shown in STATUS= per stream (the decoder may count more; the log shows them all).
@@ -42,6 +44,8 @@ class Session:
         self.last_seen = now
         self.bvh: BvhSink | None = None
         self.next_index: int | None = None
+        self.first_index: int | None = None
+        self.opened_utc = datetime.now(UTC)
         self.last_row: np.ndarray | None = None
         self.frames = 0
         self.gaps = 0
@@ -134,6 +138,8 @@ class DecoderService(Service):
                 gap = index - session.next_index
                 rows.extend([session.last_row] * gap)
                 session.gaps += gap
+            if session.first_index is None:
+                session.first_index = index
             session.last_row = np.asarray(channels, dtype=np.float64)
             rows.append(session.last_row)
             session.next_index = index + 1
@@ -175,10 +181,24 @@ class DecoderService(Service):
         self.ended[session.stream_id] = now
         if path is not None:
             self.completed.append(path)
+            self._write_summary(session, path, reason)
         self.log.info("stream %08x closed (%s) after %.1f s: %s%s", session.stream_id, reason,
                       now - session.started, _counters_text(session.counters()),
                       f"; wrote {path}" if path else "")
         return path
+
+    def _write_summary(self, session: Session, bvh: Path, reason: str) -> None:
+        """``NAME.json`` beside the BVH: which stream frames it holds and how they fared."""
+        summary = {"stream_id": session.stream_id, "bvh": bvh.name,
+                   "first_frame": session.first_index, "frames": session.frames,
+                   "fps": session.decoder.fps, "closed": reason,
+                   "opened_utc": session.opened_utc.strftime("%Y-%m-%dT%H:%M:%SZ"),
+                   "closed_utc": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+                   "counters": session.counters()}
+        try:
+            write_atomic(bvh.with_suffix(".json"), (json.dumps(summary, indent=1) + "\n").encode())
+        except OSError as exc:
+            self.log.error("stream %08x: cannot write its summary: %s", session.stream_id, exc)
 
     def service_sessions(self, now: float) -> None:
         idle = self.config.sessions.idle_timeout_s

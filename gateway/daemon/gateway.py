@@ -28,6 +28,21 @@ def build_source(config: GatewayConfig) -> Source:
         raise ConfigError(config.path, f"[source.{settings.kind}]: {exc}") from None
 
 
+def check_config(config: GatewayConfig) -> GatewayConfig:
+    """Everything a start or a reload must prove before it touches the running stream: the
+    source constructs and the wire-format parameters are acceptable to the codec."""
+    build_source(config)
+    try:
+        codec.stream_params(config.stream)
+    except GatewayError as exc:
+        raise ConfigError(config.path, f"[stream]: {exc}") from None
+    return config
+
+
+def load_checked(path: str) -> GatewayConfig:
+    return check_config(load_gateway_config(path))
+
+
 class GatewayService(Service):
     """Runs one stream from the configured source until stopped or the source ends."""
 
@@ -135,7 +150,7 @@ class GatewayService(Service):
             return
         self.notifier.reloading()
         try:
-            new = self._reload()
+            new = check_config(self._reload())
             source = build_source(new) if new.source != self.config.source else None
         except GatewayError as exc:
             self.log.error("reload failed, keeping the running configuration: %s", exc)
@@ -234,7 +249,7 @@ class GatewayService(Service):
 
 def run_gateway(config_path: str, destination: str | None = None) -> int:
     """``mocap-gateway run``: load the config (errors stop us with exit 2) and serve."""
-    config = load_gateway_config(config_path)
+    config = load_checked(config_path)
     service = GatewayService(config, reload=lambda: load_gateway_config(config_path),
                              destination=destination)
     return service.run()

@@ -78,3 +78,10 @@ class LossyRelay:
     def close(self) -> None:
         self.receiver.close()
         self.sender.close()
+
+
+def relay_loss(model: str, loss: float, burst: float, seed: int = 0) -> BurstyLoss:
+    """The loss process for a relay by model name."""
+    if model != "gilbert":
+        raise ValueError(f"unknown loss model {model!r}; expected gilbert")
+    return BurstyLoss(loss, burst, seed)
