@@ -4,5 +4,6 @@
 COMMAND_MODULES = [
     "gateway.commands.motion",
     "gateway.commands.keys",
+    "gateway.commands.keypoints",
     "gateway.commands.daemon",
 ]

@@ -11,11 +11,12 @@ from gateway.daemon import codec
 from gateway.daemon.service import Rate, Service
 from gateway.daemon.systemd import Notifier, set_level
 from gateway.errors import GatewayError
-from gateway.sources.base import Source, SourceError, SourceUnavailable, create_source
+from gateway.sources.base import Source, SourceError, create_source
+from gateway.sources.reconnect import Reconnecting
 from gateway.stream.transport import UdpSender
 
-#: Fell this far behind the source's clock (a stall, a slow reconnect): re-anchor pacing
-#: instead of bursting the backlog out.
+#: Off the source's clock by this much (a stall, a reconnect, a clock that restarted):
+#: re-anchor pacing instead of bursting a backlog out or sleeping through a jump.
 MAX_LAG_S = 0.5
 
 
@@ -26,6 +27,12 @@ def build_source(config: GatewayConfig) -> Source:
         return create_source(settings.kind, **settings.backend)
     except (TypeError, SourceError) as exc:
         raise ConfigError(config.path, f"[source.{settings.kind}]: {exc}") from None
+
+
+def reconnecting(config: GatewayConfig, source: Source) -> Reconnecting:
+    """``source`` reopened with the configured backoff whenever it goes away."""
+    return Reconnecting(source, first_delay=config.source.reconnect_min_s,
+                        max_delay=config.source.reconnect_max_s)
 
 
 def check_config(config: GatewayConfig) -> GatewayConfig:
@@ -55,15 +62,13 @@ class GatewayService(Service):
         self.config = config
         self._reload = reload
         self._destination = destination
-        self.source = build_source(config)
+        self.source = reconnecting(config, build_source(config))
         self.sender: UdpSender | None = None
         self.encoder = None
         self.encoder_key: tuple | None = None
         self.stream_id = 0
         self.source_open = False
         self.source_state = "closed"
-        self.backoff_s = config.source.reconnect_min_s
-        self.next_open = 0.0
         self.anchor: tuple[float, float] | None = None  # (source time, monotonic time)
         self.frames = Rate()
         self.datagrams = Rate()
@@ -87,32 +92,22 @@ class GatewayService(Service):
         except OSError as exc:
             raise GatewayError(f"cannot open the UDP socket to {destination}: {exc}") from None
 
-    def _open_source(self, now: float) -> bool:
-        try:
-            self.source.open()
-        except SourceUnavailable as exc:
-            self.source_state = "reconnecting"
-            self.log.warning("source %s unavailable (%s); retrying in %.1f s",
-                             self.config.source.kind, exc, self.backoff_s)
-            self.next_open = now + self.backoff_s
-            self.backoff_s = min(self.backoff_s * 2, self.config.source.reconnect_max_s)
-            return False
-        self.source_open = True
-        self.source_state = self.source.state
-        self.backoff_s = self.config.source.reconnect_min_s
-        self.anchor = None
+    def _ensure_encoder(self) -> None:
+        """A stream for the source as it is now: a new one when its skeleton, rate or the
+        [stream] settings changed (a different device came back, or a reload)."""
         key = (self.source.skeleton.fingerprint(), self.source.nominal_fps, self.config.stream)
-        if key != self.encoder_key:
-            self._end_stream()
-            self.stream_id = codec.new_stream_id(self.config.stream)
-            self.encoder = codec.new_encoder(self.source.skeleton, self.source.nominal_fps,
-                                             self.config.stream, self.stream_id)
-            self.encoder_key = key
-            self.log.info("stream %08x: %s source, %d channels at %.3f fps, method %s",
-                          self.stream_id, self.config.source.kind,
-                          self.source.skeleton.num_channels, self.source.nominal_fps,
-                          self.config.stream.method)
-        return True
+        if key == self.encoder_key:
+            return
+        self._end_stream()
+        self.stream_id = codec.new_stream_id(self.config.stream)
+        self.encoder = codec.new_encoder(self.source.skeleton, self.source.nominal_fps,
+                                         self.config.stream, self.stream_id)
+        self.encoder_key = key
+        self.anchor = None
+        self.log.info("stream %08x: %s source, %d channels at %.3f fps, method %s",
+                      self.stream_id, self.config.source.kind,
+                      self.source.skeleton.num_channels, self.source.nominal_fps,
+                      self.config.stream.method)
 
     def _close_source(self) -> None:
         if self.source_open:
@@ -136,7 +131,8 @@ class GatewayService(Service):
         if self.anchor is None:
             self.anchor = (timestamp, now)
         due = self.anchor[1] + (timestamp - self.anchor[0]) / self.config.source.speed
-        if due < now - MAX_LAG_S:
+        if abs(due - now) > MAX_LAG_S:
+            # a stall, a reconnect or a source whose clock restarted: follow it from here
             self.anchor = (timestamp, now)
             return
         if due > now:
@@ -167,12 +163,9 @@ class GatewayService(Service):
             self._open_sender()
         if source is not None:
             self._close_source()
-            self.source = source
-            self.next_open = 0.0
+            self.source = reconnecting(new, source)
         if new.stream != old.stream:
-            self._end_stream()
-            if self.source_open:
-                self._close_source()  # reopening builds the encoder with the new parameters
+            self._end_stream()  # the next frame starts a stream with the new parameters
         self._warn_unwired(new)
         changed = [f.name for f in dataclasses.fields(new)
                    if f.name != "path" and getattr(new, f.name) != getattr(old, f.name)]
@@ -190,6 +183,12 @@ class GatewayService(Service):
                 f"{self.frames.count} frames, {self.datagrams.count} datagrams, "
                 f"{kbps:.1f} kB sent")
 
+    def _ready(self, now: float) -> None:
+        """READY=1 once: the socket is bound (run() opens it first) and the source is open."""
+        if not self.ready_sent:
+            self.notifier.ready(self.status_line(now))
+            self.ready_sent = True
+
     def step(self) -> bool:
         """One iteration of the main loop; False once the stream is over."""
         now = time.monotonic()
@@ -197,30 +196,22 @@ class GatewayService(Service):
         if self.reload_requested:
             self._apply_reload()
         if not self.source_open:
-            if now < self.next_open:
-                self.sleep(min(0.1, self.next_open - now))
-                return True
-            if not self._open_source(now):
-                return True
-            if not self.ready_sent:
-                self.notifier.ready(self.status_line(now))
-                self.ready_sent = True
+            self.source.open()  # never raises SourceUnavailable: it retries with backoff
+            self.source_open = True
+            if self.source.state != "reconnecting":
+                self._ready(now)
         timeout = min(0.25, self.config.source.read_timeout_s)
         try:
             frame = self.source.read(timeout=timeout)
         except TimeoutError:
-            self.source_state = "stalled"
-            return True
-        except SourceUnavailable as exc:
-            self.log.warning("source %s lost: %s", self.config.source.kind, exc)
-            self._close_source()
-            self.source_state = "reconnecting"
-            self.next_open = now + self.backoff_s
+            self.source_state = "stalled" if self.source.state == "open" else self.source.state
             return True
         if frame is None:
             self.log.info("source %s finished", self.config.source.kind)
             self.finished = True
             return False
+        self._ensure_encoder()
+        self._ready(now)
         self.source_state = self.source.state
         self._pace(frame.timestamp)
         if self.stop_requested:

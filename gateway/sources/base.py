@@ -85,6 +85,8 @@ class Source(abc.ABC):
 BACKENDS: dict[str, str] = {
     "replay": "gateway.sources.replay:ReplaySource",
     "capture": "gateway.sources.capture:CaptureSource",
+    "depthai": "gateway.sources.depthai:DepthAISource",
+    "depthai-replay": "gateway.sources.depthai:DepthAIReplaySource",
 }
 
 
