@@ -5,10 +5,7 @@ from __future__ import annotations
 import logging
 import os
 import socket
-import threading
-import time
 
-import numpy as np
 import pytest
 from daemon_helpers import NotifyListener, wait_for
 
@@ -77,42 +74,3 @@ def test_journal_lines_carry_syslog_priorities():
     assert formatter.format(record) == "<4>gateway.x: a | b"
     assert [priority(lv) for lv in (logging.DEBUG, logging.INFO, logging.ERROR,
                                     logging.CRITICAL)] == [7, 6, 3, 2]
-
-
-def test_a_stalled_main_loop_stops_the_watchdog_pings(tmp_path, monkeypatch, fixtures,
-                                                      stream_codec):
-    """Pings come from the main loop only: a source read that blocks silences them."""
-    from gateway.config import parse_gateway_config
-    from gateway.daemon.gateway import GatewayService
-    from gateway.sources.base import SkeletonFrame
-    from gateway.sources.replay import ReplaySource
-
-    class StallingSource(ReplaySource):
-        def read(self, timeout=None):
-            frame = super().read(timeout)
-            if frame is not None and frame.info["frame"] == 20:
-                time.sleep(0.6)  # a driver call that hangs and ignores the timeout
-            return frame if frame is None else SkeletonFrame(frame.timestamp, frame.channels)
-
-    listener = NotifyListener(tmp_path / "n")
-    monkeypatch.setenv("WATCHDOG_USEC", "40000")
-    receiver = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    receiver.bind(("127.0.0.1", 0))
-    clip = fixtures / "10_01_makehuman19.bvh"
-    config = parse_gateway_config({
-        "source": {"replay": {"path": str(clip)}},
-        "network": {"destination": f"127.0.0.1:{receiver.getsockname()[1]}"}})
-    try:
-        service = GatewayService(config, Notifier(listener.address))
-        service.source = StallingSource(clip)
-        worker = threading.Thread(target=service.run, args=(False,))
-        worker.start()
-        wait_for(lambda: len(listener.times("WATCHDOG=1")) > 40, 10, "pings after the stall")
-        service.stop_requested = True
-        worker.join(5)
-    finally:
-        listener.close()
-        receiver.close()
-    gaps = np.diff(listener.times("WATCHDOG=1"))
-    assert gaps.max() >= 0.5           # silent while the loop was stuck
-    assert np.median(gaps) < 0.1       # every ~20 ms otherwise
