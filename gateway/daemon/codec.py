@@ -12,11 +12,21 @@ import dataclasses
 import secrets
 
 from gateway.config import StreamSettings
+from gateway.errors import GatewayError
 from gateway.skeleton.model import Skeleton
+
+
+def _require_codec() -> None:
+    import importlib.util
+
+    if importlib.util.find_spec("gateway.stream.encoder") is None:
+        raise GatewayError("the stream codec (gateway.stream.encoder, issue 3) is not part of "
+                           "this build")
 
 
 def stream_params(settings: StreamSettings):
     """The stream package's ``StreamParams`` filled from the ``[stream]`` section."""
+    _require_codec()
     from gateway.stream.encoder import StreamParams
 
     names = {f.name for f in dataclasses.fields(StreamParams)}
@@ -37,6 +47,7 @@ def new_encoder(skeleton: Skeleton, fps: float, settings: StreamSettings, stream
 
 
 def new_decoder():
+    _require_codec()
     from gateway.stream.decoder import StreamDecoder
 
     return StreamDecoder()

@@ -87,6 +87,7 @@ BACKENDS: dict[str, str] = {
     "capture": "gateway.sources.capture:CaptureSource",
     "depthai": "gateway.sources.depthai:DepthAISource",
     "depthai-replay": "gateway.sources.depthai:DepthAIReplaySource",
+    "leap": "gateway.sources.leap:LeapSource",
 }
 
 
