@@ -16,7 +16,7 @@ from gateway.errors import GatewayError
 from gateway.skeleton.model import Skeleton
 
 
-def _require_codec() -> None:
+def require_codec() -> None:
     import importlib.util
 
     if importlib.util.find_spec("gateway.stream.encoder") is None:
@@ -26,7 +26,7 @@ def _require_codec() -> None:
 
 def stream_params(settings: StreamSettings):
     """The stream package's ``StreamParams`` filled from the ``[stream]`` section."""
-    _require_codec()
+    require_codec()
     from gateway.stream.encoder import StreamParams
 
     names = {f.name for f in dataclasses.fields(StreamParams)}
@@ -47,7 +47,7 @@ def new_encoder(skeleton: Skeleton, fps: float, settings: StreamSettings, stream
 
 
 def new_decoder():
-    _require_codec()
+    require_codec()
     from gateway.stream.decoder import StreamDecoder
 
     return StreamDecoder()
