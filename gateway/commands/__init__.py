@@ -5,5 +5,6 @@ COMMAND_MODULES = [
     "gateway.commands.motion",
     "gateway.commands.keys",
     "gateway.commands.keypoints",
+    "gateway.commands.simulate",
     "gateway.commands.daemon",
 ]
