@@ -9,6 +9,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -24,6 +25,7 @@ from daemon_helpers import (
 )
 
 from gateway.formats import read_bvh
+from gateway.metrics import rmse
 
 CLIP = ROOT / "tests" / "fixtures" / "cmu_60_01_short.bvh"
 
@@ -185,3 +187,61 @@ def test_config_errors_exit_2_with_one_line(tmp_path, problem, expected):
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1, result.stderr
     assert str(config) in lines[0] and expected in lines[0]
+
+
+def test_lossy_relay_gives_the_rmse_simulate_predicts(tmp_path):
+    """Through a relay applying simulate's own loss trace to DATA datagrams, the services'
+    decoded BVH has the RMSE the simulator computes for that trace and seed."""
+    from gateway.skeleton.model import guess_unit_cm
+    from gateway.skeleton.resample import resample
+    from gateway.stream.params import StreamParams
+    from gateway.stream.relay import LossyRelay, TraceLoss
+    from gateway.stream.simulate import simulate
+
+    from gateway.stream.channel import loss_trace
+
+    loss, burst = 0.3, 12.0
+    # the thesis model's bursts are heavy-tailed: over a 4-s clip (~330 DATA datagrams) many
+    # seeds lose far less or far more than asked; take the first whose trace is near 30%
+    seed = next(s for s in range(100) if 0.25 < loss_trace("thesis", 330, loss, burst, s).mean()
+                < 0.35)
+    decoder_port, relay_port = free_udp_port(), free_udp_port()
+    out = tmp_path / "decoded"
+    (tmp_path / "decoder.toml").write_text(decoder_toml(decoder_port, out))
+    (tmp_path / "gateway.toml").write_text(
+        gateway_toml(relay_port, loop=False).replace("loop = false", "loop = false\nfps = 30.0")
+        + f"[stream]\nseed = {seed}\n")
+    relay = LossyRelay(f"127.0.0.1:{relay_port}", f"127.0.0.1:{decoder_port}",
+                       TraceLoss("thesis", loss, burst, seed), spare_control=True)
+    worker = threading.Thread(target=relay.run, daemon=True)
+    worker.start()
+    notify = NotifyListener(tmp_path / "n.sock")
+    decoder = start(["decode", "--config", str(tmp_path / "decoder.toml")], daemon_env(notify),
+                    tmp_path / "decoder.log")
+    try:
+        notify.wait("READY=1")
+        gateway = start(["run", "--config", str(tmp_path / "gateway.toml")], daemon_env(None),
+                        tmp_path / "gateway.log")
+        assert gateway.wait(timeout=30) == 0
+        wait_for(lambda: list(out.glob("stream-*.json")), 10, "the decoded session")
+        assert stop(decoder) < 2.0
+    finally:
+        if decoder.poll() is None:
+            decoder.kill()
+        relay.stop()
+        worker.join()
+        relay.close()
+        notify.close()
+    (path,) = decoded_files(out)
+    sent = resample(read_bvh(CLIP), 30.0)
+    decoded = read_bvh(path)
+    assert decoded.frames == sent.frames
+    unit_cm = guess_unit_cm(sent.skeleton)[0]
+    measured = rmse(sent, decoded, unit_cm=unit_cm)
+    predicted = simulate(sent, StreamParams(), loss=loss, burst=burst, loss_model="thesis",
+                         seed=seed)
+    summary = relay.loss.summary()
+    assert summary["loss_rate"] == pytest.approx(predicted.stats["loss_rate"], abs=0.02)
+    assert summary["loss_rate"] > 0.2
+    assert predicted.stats["rmse_cm"] > 0.1  # the loss did bite
+    assert measured == pytest.approx(predicted.stats["rmse_cm"], rel=0.05)

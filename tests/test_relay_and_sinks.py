@@ -10,26 +10,47 @@ import pytest
 
 from gateway.daemon.sinks import BvhSink, JsonForwarder
 from gateway.formats import read_bvh
-from gateway.stream.relay import BurstyLoss
+from gateway.stream.channel import loss_trace
+from gateway.stream.encoder import StreamEncoder
+from gateway.stream.params import StreamParams
+from gateway.stream.relay import LossyRelay, TraceLoss, is_data
+from gateway.stream.transport import UdpReceiver
 
 
-@pytest.mark.parametrize("loss, burst", [(0.3, 8.0), (0.6, 12.0), (0.1, 1.5)])
-def test_bursty_loss_hits_the_requested_rate_and_burst(loss, burst):
-    process = BurstyLoss(loss, burst, seed=3)
-    for _ in range(200_000):
-        process.drop()
+@pytest.mark.parametrize("model", ["thesis", "gilbert"])
+def test_relay_loss_meets_the_requested_rate_and_burst(model):
+    process = TraceLoss(model, 0.3, 12.0, seed=3)
+    decisions = np.array([process.drop() for _ in range(100_000)])
     summary = process.summary()
-    assert summary["loss_rate"] == pytest.approx(loss, abs=0.02)
-    assert summary["mean_burst"] == pytest.approx(burst, rel=0.08)
+    assert summary["loss_rate"] == pytest.approx(decisions.mean())
+    assert summary["loss_rate"] == pytest.approx(0.3, abs=0.05)
+    assert summary["mean_burst"] == pytest.approx(12.0, rel=0.25)
 
 
-def test_bursty_loss_is_seeded_and_rejects_impossible_settings():
-    a, b = BurstyLoss(0.3, 8, seed=1), BurstyLoss(0.3, 8, seed=1)
-    assert [a.drop() for _ in range(500)] == [b.drop() for _ in range(500)]
-    with pytest.raises(ValueError, match="not reachable"):
-        BurstyLoss(0.9, 1.0)
-    with pytest.raises(ValueError):
-        BurstyLoss(1.0, 5)
+def test_relay_loss_is_the_simulators_trace_for_the_thesis_model():
+    process = TraceLoss("thesis", 0.4, 12.0, seed=5)
+    mine = [process.drop() for _ in range(3000)]
+    assert mine == loss_trace("thesis", 3000, 0.4, 12.0, 5).tolist()
+
+
+def test_relay_spares_control_datagrams_only_when_asked(fixtures):
+    motion = read_bvh(fixtures / "10_01_makehuman19.bvh")
+    encoder = StreamEncoder(motion.skeleton, motion.fps, StreamParams(), stream_id=9)
+    datagrams = [d for row in motion.channels[:40] for d in encoder.push(row)] + encoder.flush()
+    sink = UdpReceiver("127.0.0.1:0")
+    kinds = {}
+    for spare in (True, False):
+        relay = LossyRelay("127.0.0.1:0", f"127.0.0.1:{sink.address[1]}",
+                           TraceLoss("gilbert", 0.9, 50.0, seed=1), spare_control=spare)
+        for d in datagrams:
+            relay.relay(d)
+        relay.close()
+        got = [d for d, _ in sink.receive(1.0)]
+        kinds[spare] = sum(not is_data(d) for d in got)
+    sink.close()
+    control = sum(not is_data(d) for d in datagrams)
+    assert kinds[True] == control  # every header and the end of stream got through
+    assert kinds[False] < control
 
 
 def test_bvh_sink_is_complete_or_absent(tmp_path, fixtures):

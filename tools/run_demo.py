@@ -29,7 +29,7 @@ from gateway.formats import read_bvh  # noqa: E402
 from gateway.metrics import rmse  # noqa: E402
 from gateway.skeleton.model import guess_unit_cm  # noqa: E402
 from gateway.skeleton.resample import resample  # noqa: E402
-from gateway.stream.relay import LossyRelay, relay_loss  # noqa: E402
+from gateway.stream.relay import LossyRelay, TraceLoss  # noqa: E402
 
 CLIP = ROOT / "firmware-config" / "clips" / "cmu_60_01_short.bvh"
 
@@ -93,7 +93,10 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--loss", type=float, default=0.3, help="relay loss rate")
     parser.add_argument("--burst", type=float, default=12.0, help="mean burst, datagrams")
-    parser.add_argument("--model", default="thesis", help="loss model: thesis or gilbert")
+    # Gilbert by default: over a 4-s clip the thesis model's heavy-tailed bursts often lose
+    # almost nothing or almost everything, which makes a poor demonstration
+    parser.add_argument("--model", default="gilbert", choices=("thesis", "gilbert"),
+                        help="loss model, as in simulate")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--fps", type=float, default=30.0)
     parser.add_argument("--json", action="store_true")
@@ -116,7 +119,7 @@ def main() -> int:
         '[log]\nstatus_interval_s = 0.2\n')
 
     relay = LossyRelay(f"127.0.0.1:{relay_port}", f"127.0.0.1:{decoder_port}",
-                       relay_loss(args.model, args.loss, args.burst, args.seed))
+                       TraceLoss(args.model, args.loss, args.burst, args.seed))
     threading.Thread(target=relay.run, daemon=True).start()
     managers = {"decoder": Manager(work / "decoder.notify"),
                 "gateway": Manager(work / "gateway.notify")}

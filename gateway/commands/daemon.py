@@ -53,7 +53,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--listen", required=True, metavar="HOST:PORT")
     p.add_argument("--to", required=True, metavar="HOST:PORT")
     p.add_argument("--loss", type=float, default=0.3, help="loss rate (0..1)")
-    p.add_argument("--burst", type=float, default=8.0, help="mean burst length, datagrams")
+    p.add_argument("--burst", type=float, default=12.0, help="mean burst length, datagrams")
+    p.add_argument("--model", choices=("thesis", "gilbert"), default="thesis",
+                   help="loss model (as in simulate)")
+    p.add_argument("--spare-control", action="store_true",
+                   help="only DATA datagrams can be lost (the simulator's convention)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=run_relay)
@@ -162,14 +166,11 @@ def run_record(args: argparse.Namespace) -> int:
 def run_relay(args: argparse.Namespace) -> int:
     import threading
 
-    from gateway.stream.relay import BurstyLoss, LossyRelay
+    from gateway.stream.relay import LossyRelay, TraceLoss
 
-    try:
-        loss = BurstyLoss(args.loss, args.burst, seed=args.seed)
-    except ValueError as exc:
-        raise GatewayError(str(exc)) from None
+    loss = TraceLoss(args.model, args.loss, args.burst, seed=args.seed)
     relay = LossyRelay(_address_arg("--listen", args.listen), _address_arg("--to", args.to),
-                       loss)
+                       loss, spare_control=args.spare_control)
     signal.signal(signal.SIGTERM, lambda *_: relay.stop())
     thread = threading.Thread(target=relay.run, daemon=True)
     thread.start()

@@ -1,9 +1,11 @@
 """A lossy UDP relay for demos and tests: forwards datagrams, dropping bursts of them.
 
-Loss follows a two-state (Gilbert) Markov chain started in its stationary state: in the bad
-state every datagram is dropped, in the good state none.  For a loss rate ``L`` and a mean
-burst length ``B`` (datagrams), ``P(bad→good) = 1/B`` and ``P(good→bad) = L / (B (1 - L))``.
-The relay always reports the loss rate and mean burst it actually produced.
+Loss comes from the simulator's own seeded models (``gateway.stream.channel``: the thesis's
+correlated process or Gilbert–Elliott), so a stream through the relay meets the same kind of
+channel ``simulate`` predicts for.  With ``spare_control`` only DATA datagrams face the trace
+(stream headers and end-of-stream pass), which is exactly the simulator's convention; without
+it every datagram may be lost, as on a real network.  The relay reports the loss rate and mean
+burst it actually produced.
 """
 
 from __future__ import annotations
@@ -11,66 +13,82 @@ from __future__ import annotations
 import logging
 import threading
 
-import numpy as np
-
+from gateway.stream import packet
+from gateway.stream.channel import loss_trace
 from gateway.stream.transport import UdpReceiver, UdpSender
 
 log = logging.getLogger("gateway.relay")
 
+#: Datagrams of loss trace drawn at a time (the thesis model's trace is prefix-stable, so the
+#: first chunk is the very trace ``simulate`` draws for the same seed).
+CHUNK = 1 << 20
 
-class BurstyLoss:
-    """Seeded two-state burst-loss process: ``drop()`` says whether the next datagram is lost."""
 
-    def __init__(self, loss: float, burst: float, seed: int = 0) -> None:
-        if not 0.0 <= loss < 1.0:
-            raise ValueError(f"loss rate must be in [0, 1), got {loss}")
-        if burst < 1.0:
-            raise ValueError(f"mean burst must be at least 1 datagram, got {burst}")
-        self.loss = loss
-        self.leave_bad = 1.0 / burst
-        self.enter_bad = loss / (burst * (1.0 - loss)) if loss > 0 else 0.0
-        if self.enter_bad > 1.0:
-            raise ValueError(f"loss {loss} with mean burst {burst} is not reachable: "
-                             "use a longer burst")
-        self.rng = np.random.default_rng(seed)
-        self.bad = bool(self.rng.random() < loss)  # stationary start, no transient
-        self.sent = 0
+class TraceLoss:
+    """Seeded loss decisions, datagram by datagram; ``drop()`` says whether the next is lost."""
+
+    def __init__(self, model: str, loss: float, burst: float, seed: int = 0) -> None:
+        self.model, self.loss, self.burst, self.seed = model, loss, burst, seed
+        self._chunks = 0
+        self._trace = self._draw()
+        self._pos = 0
+        self.total = 0
         self.dropped = 0
         self.bursts = 0
-        self._in_burst = False
+        self._last = False
+
+    def _draw(self):
+        seed = self.seed + 7919 * self._chunks
+        self._chunks += 1
+        return loss_trace(self.model, CHUNK, self.loss, self.burst, seed)
 
     def drop(self) -> bool:
-        u = self.rng.random()
-        self.bad = u >= self.leave_bad if self.bad else u < self.enter_bad
-        if self.bad:
-            self.dropped += 1
-            self.bursts += not self._in_burst
-        else:
-            self.sent += 1
-        self._in_burst = self.bad
-        return self.bad
+        if self._pos >= len(self._trace):
+            self._trace, self._pos = self._draw(), 0
+        lost = bool(self._trace[self._pos])
+        self._pos += 1
+        self.total += 1
+        self.dropped += lost
+        self.bursts += lost and not self._last
+        self._last = lost
+        return lost
 
     def summary(self) -> dict:
-        total = self.sent + self.dropped
-        return {"datagrams": total, "dropped": self.dropped,
-                "loss_rate": self.dropped / total if total else 0.0,
+        return {"datagrams": self.total, "dropped": self.dropped,
+                "loss_rate": self.dropped / self.total if self.total else 0.0,
                 "mean_burst": self.dropped / self.bursts if self.bursts else 0.0}
+
+
+def is_data(datagram: bytes) -> bool:
+    """True for a stream DATA datagram (keyframe fragments); False for control or garbage."""
+    try:
+        return isinstance(packet.parse(datagram), packet.DataPacket)
+    except packet.PacketError:
+        return False
 
 
 class LossyRelay:
     """Receives on ``listen`` and forwards to ``destination`` what the loss process keeps."""
 
-    def __init__(self, listen: str, destination: str, loss: BurstyLoss) -> None:
+    def __init__(self, listen: str, destination: str, loss: TraceLoss,
+                 spare_control: bool = False) -> None:
         self.receiver = UdpReceiver(listen)
         self.sender = UdpSender(destination)
         self.loss = loss
+        self.spare_control = spare_control
+        self.forwarded = 0
         self.stopped = threading.Event()
+
+    def relay(self, datagram: bytes) -> None:
+        if self.spare_control and not is_data(datagram):
+            self.forwarded += self.sender.send([datagram])
+        elif not self.loss.drop():
+            self.forwarded += self.sender.send([datagram])
 
     def run(self, poll_s: float = 0.05) -> None:
         while not self.stopped.is_set():
             for datagram, _ in self.receiver.receive(poll_s):
-                if not self.loss.drop():
-                    self.sender.send([datagram])
+                self.relay(datagram)
 
     def stop(self) -> None:
         self.stopped.set()
@@ -78,10 +96,3 @@ class LossyRelay:
     def close(self) -> None:
         self.receiver.close()
         self.sender.close()
-
-
-def relay_loss(model: str, loss: float, burst: float, seed: int = 0) -> BurstyLoss:
-    """The loss process for a relay by model name."""
-    if model != "gilbert":
-        raise ValueError(f"unknown loss model {model!r}; expected gilbert")
-    return BurstyLoss(loss, burst, seed)
