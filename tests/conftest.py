@@ -58,19 +58,3 @@ class FlakyFeed(KeypointFeed):
 def flaky_feed() -> type[KeypointFeed]:
     """A keypoint feed class that unplugs mid-stream (see :class:`FlakyFeed`)."""
     return FlakyFeed
-
-
-@pytest.fixture
-def stream_codec(monkeypatch):
-    """The stream codec for in-process daemon tests: the real package when it is installed,
-    else the test-only passthrough codec (tests/passthrough_codec) under the same names."""
-    import importlib.util
-    import sys
-
-    if importlib.util.find_spec("gateway.stream.encoder") is None:
-        monkeypatch.syspath_prepend(str(Path(__file__).parent))
-        from passthrough_codec import decoder, encoder, packet
-
-        monkeypatch.setitem(sys.modules, "gateway.stream.encoder", encoder)
-        monkeypatch.setitem(sys.modules, "gateway.stream.decoder", decoder)
-        monkeypatch.setitem(sys.modules, "gateway.stream.packet", packet)

@@ -11,7 +11,6 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-LAUNCHER = Path(__file__).resolve().parent / "run_daemon.py"
 
 
 class NotifyListener:
@@ -79,9 +78,9 @@ def daemon_env(notify: NotifyListener | None, watchdog_usec: int | None = 200_00
 
 
 def start(args: list[str], env: dict, log: Path, **kwargs) -> subprocess.Popen:
-    """``mocap-gateway ARGS`` (through the test launcher) with stderr to ``log``."""
+    """``mocap-gateway ARGS`` as a process with stdout and stderr to ``log``."""
     handle = open(log, "wb")
-    return subprocess.Popen([sys.executable, str(LAUNCHER), *args], env=env, cwd=ROOT,
+    return subprocess.Popen([sys.executable, "-m", "gateway", *args], env=env, cwd=ROOT,
                             stdout=handle, stderr=subprocess.STDOUT, **kwargs)
 
 

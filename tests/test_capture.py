@@ -8,7 +8,7 @@ import sys
 
 import numpy as np
 import pytest
-from daemon_helpers import LAUNCHER, ROOT
+from daemon_helpers import ROOT
 
 from gateway.cli import main
 from gateway.errors import FormatError
@@ -76,7 +76,7 @@ def test_replay_command_streams_a_capture_to_a_udp_port(tmp_path, fixtures):
     out = record(tmp_path, fixtures)
     receiver = UdpReceiver("127.0.0.1:0")
     port = receiver.address[1]
-    replay = subprocess.Popen([sys.executable, str(LAUNCHER), "replay", str(out), "--to",
+    replay = subprocess.Popen([sys.executable, "-m", "gateway", "replay", str(out), "--to",
                                f"127.0.0.1:{port}", "--speed", "8"], cwd=ROOT,
                               stderr=subprocess.PIPE, text=True)
     got = 0

@@ -15,7 +15,6 @@ import time
 import numpy as np
 import pytest
 from daemon_helpers import (
-    LAUNCHER,
     ROOT,
     NotifyListener,
     daemon_env,
@@ -26,6 +25,12 @@ from daemon_helpers import (
 
 from gateway.formats import read_bvh
 from gateway.metrics import rmse
+from gateway.skeleton.model import guess_unit_cm
+from gateway.skeleton.resample import resample
+from gateway.stream.channel import loss_trace
+from gateway.stream.params import StreamParams
+from gateway.stream.relay import LossyRelay, TraceLoss
+from gateway.stream.simulate import simulate
 
 CLIP = ROOT / "tests" / "fixtures" / "cmu_60_01_short.bvh"
 
@@ -147,7 +152,7 @@ def test_socket_activated_decoder_reads_from_fd_3(tmp_path):
             "os.environ['LISTEN_PID'] = str(os.getpid()); "
             "os.execv(sys.executable, [sys.executable] + sys.argv[2:])")
     decoder = subprocess.Popen(
-        [sys.executable, "-c", shim, str(sock.fileno()), str(LAUNCHER), "decode", "--config",
+        [sys.executable, "-c", shim, str(sock.fileno()), "-m", "gateway", "decode", "--config",
          str(tmp_path / "decoder.toml")],
         env=daemon_env(notify, LISTEN_FDS="1"), pass_fds=(sock.fileno(),), cwd=ROOT,
         stdout=open(tmp_path / "decoder.log", "wb"), stderr=subprocess.STDOUT)
@@ -192,14 +197,6 @@ def test_config_errors_exit_2_with_one_line(tmp_path, problem, expected):
 def test_lossy_relay_gives_the_rmse_simulate_predicts(tmp_path):
     """Through a relay applying simulate's own loss trace to DATA datagrams, the services'
     decoded BVH has the RMSE the simulator computes for that trace and seed."""
-    from gateway.skeleton.model import guess_unit_cm
-    from gateway.skeleton.resample import resample
-    from gateway.stream.params import StreamParams
-    from gateway.stream.relay import LossyRelay, TraceLoss
-    from gateway.stream.simulate import simulate
-
-    from gateway.stream.channel import loss_trace
-
     loss, burst = 0.3, 12.0
     # the thesis model's bursts are heavy-tailed: over a 4-s clip (~330 DATA datagrams) many
     # seeds lose far less or far more than asked; take the first whose trace is near 30%

@@ -10,6 +10,7 @@ import pytest
 from daemon_helpers import NotifyListener, wait_for
 
 from gateway.config import parse_gateway_config
+from gateway.daemon import codec
 from gateway.daemon.gateway import GatewayService
 from gateway.daemon.systemd import Notifier
 from gateway.sources.base import SkeletonFrame, SourceUnavailable
@@ -46,12 +47,10 @@ def service_for(clip, receiver, notifier=None, **stream) -> GatewayService:
 
 
 def stream_ids(receiver) -> set[int]:
-    from gateway.daemon import codec
-
     return {codec.stream_id_of(d) for d, _ in receiver.receive(0.5, limit=100_000)}
 
 
-def test_a_lost_source_is_reopened_and_the_stream_goes_on(fixtures, receiver, stream_codec):
+def test_a_lost_source_is_reopened_and_the_stream_goes_on(fixtures, receiver):
     service = service_for(fixtures / "10_01_makehuman19.bvh", receiver, stream_id=77)
     service.source.inner = UnpluggedOnce(fixtures / "10_01_makehuman19.bvh")
     UnpluggedOnce.unplugged = False
@@ -62,7 +61,7 @@ def test_a_lost_source_is_reopened_and_the_stream_goes_on(fixtures, receiver, st
 
 
 def test_reload_keeps_the_old_config_on_error_and_restarts_the_stream_on_change(
-        fixtures, receiver, tmp_path, stream_codec):
+        fixtures, receiver, tmp_path):
     clip = fixtures / "10_01_makehuman19.bvh"
     config_file = tmp_path / "gateway.toml"
     base = (f'[source]\nspeed = 5.0\n[source.replay]\npath = "{clip}"\nloop = true\n'
@@ -90,7 +89,7 @@ def test_reload_keeps_the_old_config_on_error_and_restarts_the_stream_on_change(
 
 
 def test_a_stalled_main_loop_stops_the_watchdog_pings(tmp_path, monkeypatch, fixtures,
-                                                      receiver, stream_codec):
+                                                      receiver):
     """Pings come from the main loop only: a source read that blocks silences them."""
 
     class StallingSource(ReplaySource):
