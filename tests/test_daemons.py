@@ -111,6 +111,13 @@ def test_clip_streams_through_both_services_and_sigterm_stops_them(tmp_path):
         wait_for(lambda: b"reload failed" in (tmp_path / "gateway.log").read_bytes(), 5,
                  "the reload error in the gateway log")
         assert gateway.poll() is None
+        # garbage at the decoder's port: counted, never fatal
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as rogue:
+            for junk in (b"", b"\x00" * 7, os.urandom(512), b"GET / HTTP/1.0\r\n\r\n"):
+                rogue.sendto(junk, ("127.0.0.1", port))
+        wait_for(lambda: any("unknown" in s for s in dec_notify.lines("STATUS=")), 5,
+                 "the decoder counting the garbage")
+        assert decoder.poll() is None
         assert stop(gateway) < 2.0
         wait_for(lambda: decoded_files(out), 5, "the decoded BVH")
         assert stop(decoder) < 2.0

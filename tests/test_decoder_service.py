@@ -1,0 +1,94 @@
+"""The decoder service in-process: a bounded stream table, idle timeout, hostile datagrams."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from gateway.config import parse_decoder_config
+from gateway.daemon.decoder import DecoderService
+from gateway.daemon.systemd import Notifier
+from gateway.formats import read_bvh
+from gateway.stream.encoder import StreamEncoder
+from gateway.stream.params import StreamParams
+
+
+@pytest.fixture
+def motion(fixtures):
+    return read_bvh(fixtures / "10_01_makehuman19.bvh").slice(0, 60)
+
+
+def datagrams_of(motion, stream_id, flush=True):
+    encoder = StreamEncoder(motion.skeleton, motion.fps, StreamParams(), stream_id)
+    out = [d for row in motion.channels for d in encoder.push(row)]
+    return out + (encoder.flush() if flush else [])
+
+
+def service(tmp_path, **sessions):
+    config = parse_decoder_config({"network": {"listen": "127.0.0.1:0"},
+                                   "sessions": {"output_dir": str(tmp_path), **sessions}})
+    return DecoderService(config, Notifier(""))
+
+
+def test_streams_are_kept_apart_and_the_table_is_bounded(tmp_path, motion):
+    decoder = service(tmp_path, max_streams=2)
+    streams = {sid: datagrams_of(motion, sid) for sid in (1, 2, 3)}
+    try:
+        for k in range(max(map(len, streams.values()))):
+            for sid in (1, 2, 3):
+                if k < len(streams[sid]):
+                    decoder.feed(streams[sid][k], now=0.0)
+            decoder.service_sessions(0.0)
+        assert decoder.rejected == len(streams[3])
+    finally:
+        decoder.receiver.close()
+    names = sorted(p.name for p in tmp_path.glob("stream-*.bvh"))
+    assert [n.split("-")[1] for n in names] == ["00000001", "00000002"]
+    for path in tmp_path.glob("stream-*.bvh"):
+        np.testing.assert_allclose(read_bvh(path).channels,
+                                   motion.channels.astype(np.float32), atol=1e-4)
+    assert "over the limit" in decoder.status_line(0.0)
+
+
+def test_a_silent_stream_is_closed_after_the_idle_timeout(tmp_path, motion):
+    decoder = service(tmp_path, idle_timeout_s=5.0)
+    try:
+        for d in datagrams_of(motion, 7, flush=False):  # no end-of-stream: the gateway died
+            decoder.feed(d, now=1.0)
+        decoder.service_sessions(1.0)
+        assert 7 in decoder.sessions and not list(tmp_path.glob("*.bvh"))
+        decoder.service_sessions(4.0)
+        assert 7 in decoder.sessions
+        decoder.service_sessions(6.5)
+        assert 7 not in decoder.sessions
+    finally:
+        decoder.receiver.close()
+    (summary,) = tmp_path.glob("stream-00000007-*.json")
+    info = json.loads(summary.read_text())
+    assert info["closed"] == "idle 5 s"
+    # the frames still in the dead encoder's interleave window never left it
+    assert motion.frames - StreamParams().span <= info["frames"] < motion.frames
+
+
+def test_hostile_datagrams_are_counted_and_never_raise(tmp_path, motion):
+    decoder = service(tmp_path)
+    good = datagrams_of(motion, 9)
+    rng = np.random.default_rng(0)
+    hostile = [b"", b"\x00", rng.bytes(600), good[3][:10], good[3][:-3],
+               good[3][:8] + rng.bytes(200), bytes(65507)]
+    try:
+        for d in hostile:
+            decoder.feed(d, now=0.0)
+        for d in good:
+            decoder.feed(d, now=0.0)
+            decoder.feed(d[:len(d) // 2], now=0.0)
+        decoder.service_sessions(0.0)
+    finally:
+        decoder.receiver.close()
+    (summary,) = tmp_path.glob("stream-00000009-*.json")
+    counters = json.loads(summary.read_text())["counters"]
+    assert counters["frames"] == motion.frames
+    assert counters["malformed"] >= len(good)
+    assert decoder.unknown >= 3
