@@ -16,7 +16,7 @@ from gateway.config import DecoderConfig, load_decoder_config
 from gateway.daemon import codec
 from gateway.daemon.service import Rate, Service
 from gateway.daemon.sinks import BvhSink, JsonForwarder
-from gateway.daemon.systemd import Notifier, datagram_socket_from_fd, listen_fds, set_level
+from gateway.daemon.systemd import Notifier, datagram_socket_from_fd, listen_fds
 from gateway.errors import GatewayError
 from gateway.fileio import write_atomic
 from gateway.stream.transport import UdpReceiver
@@ -216,27 +216,19 @@ class DecoderService(Service):
     # ------------------------------------------------------------ reload and status
 
     def _apply_reload(self) -> None:
-        self.reload_requested = False
-        if self._reload is None:
+        new = self.load_reloaded(self._reload)
+        if new is None:
             return
-        self.notifier.reloading()
-        try:
-            new = self._reload()
-        except GatewayError as exc:
-            self.log.error("reload failed, keeping the running configuration: %s", exc)
-        else:
-            if new.network.listen != self.config.network.listen and not self.activated:
-                self.log.warning("[network] listen changed to %s: takes effect on restart",
-                                 new.network.listen)
-            if new.forward != self.config.forward:
-                if self.forwarder is not None:
-                    self.forwarder.close()
-                self.forwarder = self._forwarder(new)
-            self.config = new
-            set_level(new.log.level)
-            self.status_interval_s = new.log.status_interval_s
-            self.report_interval_s = new.log.report_interval_s
-            self.log.info("reloaded %s", new.path)
+        if new.network.listen != self.config.network.listen and not self.activated:
+            self.log.warning("[network] listen changed to %s: takes effect on restart",
+                             new.network.listen)
+        if new.forward != self.config.forward:
+            if self.forwarder is not None:
+                self.forwarder.close()
+            self.forwarder = self._forwarder(new)
+        self.config = new
+        self.apply_log_settings(new.log)
+        self.log.info("reloaded %s", new.path)
         self.notifier.ready(self.status_line(time.monotonic()))
 
     def status_line(self, now: float) -> str:

@@ -9,7 +9,7 @@ from collections.abc import Callable
 from gateway.config import ConfigError, GatewayConfig, load_gateway_config
 from gateway.daemon import codec
 from gateway.daemon.service import Rate, Service
-from gateway.daemon.systemd import Notifier, set_level
+from gateway.daemon.systemd import Notifier
 from gateway.errors import GatewayError
 from gateway.sources.base import Source, SourceError, create_source
 from gateway.sources.reconnect import Reconnecting
@@ -141,22 +141,15 @@ class GatewayService(Service):
     # ------------------------------------------------------------ reload
 
     def _apply_reload(self) -> None:
-        self.reload_requested = False
-        if self._reload is None:
+        load = self._reload
+        new = self.load_reloaded(None if load is None else lambda: check_config(load()))
+        if new is None:
             return
-        self.notifier.reloading()
-        try:
-            new = check_config(self._reload())
-            source = build_source(new) if new.source != self.config.source else None
-        except GatewayError as exc:
-            self.log.error("reload failed, keeping the running configuration: %s", exc)
-            self.notifier.ready(self.status_line(time.monotonic()))
-            return
+        # constructs without opening: cannot fail after check_config built one the same way
+        source = build_source(new) if new.source != self.config.source else None
         old = self.config
         self.config = new
-        set_level(new.log.level)
-        self.status_interval_s = new.log.status_interval_s
-        self.report_interval_s = new.log.report_interval_s
+        self.apply_log_settings(new.log)
         if new.network != old.network:
             if self.sender is not None:
                 self.sender.close()

@@ -5,8 +5,12 @@ from __future__ import annotations
 import logging
 import signal
 import time
+from collections.abc import Callable
+from typing import Any
 
-from gateway.daemon.systemd import Notifier, watchdog_interval
+from gateway.config import LogSettings
+from gateway.daemon.systemd import Notifier, set_level, watchdog_interval
+from gateway.errors import GatewayError
 
 
 class Service:
@@ -65,6 +69,25 @@ class Service:
                 return
             self.tick(now)
             time.sleep(min(slice_s, end - now))
+
+    def load_reloaded(self, load: Callable[[], Any] | None) -> Any | None:
+        """The new configuration a SIGHUP asked for, or None (no loader, or it failed: then the
+        journal says why and the service carries on with what it has)."""
+        self.reload_requested = False
+        if load is None:
+            return None
+        self.notifier.reloading()
+        try:
+            return load()
+        except GatewayError as exc:
+            self.log.error("reload failed, keeping the running configuration: %s", exc)
+            self.notifier.ready(self.status_line(time.monotonic()))
+            return None
+
+    def apply_log_settings(self, log: LogSettings) -> None:
+        set_level(log.level)
+        self.status_interval_s = log.status_interval_s
+        self.report_interval_s = log.report_interval_s
 
     def status_line(self, now: float) -> str:
         raise NotImplementedError
