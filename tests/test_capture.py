@@ -93,3 +93,21 @@ def test_replay_command_streams_a_capture_to_a_udp_port(tmp_path, fixtures):
 def test_replay_rejects_a_bad_destination(tmp_path, fixtures, capsys):
     assert main(["replay", str(fixtures / "12_03_short.bvh"), "--to", "nowhere"]) == 2
     assert "--to 'nowhere': expected HOST:PORT" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name, kind", [("leap_three_claps_short.json", "replay"),
+                                        ("60_01_short.amc", "replay")])
+def test_replay_takes_leap_recordings_and_amc_too(fixtures, name, kind):
+    import argparse
+
+    from gateway.commands.daemon import replay_config
+    from gateway.daemon.gateway import build_source
+
+    args = argparse.Namespace(capture=fixtures / name, to="127.0.0.1:9", speed=2.0, loop=True,
+                              asf=fixtures / "60.asf" if name.endswith(".amc") else None,
+                              fps=30.0, config=None)
+    config = replay_config(args)
+    assert config.source.kind == kind and config.source.speed == 2.0
+    with build_source(config) as source:
+        frames = [source.read() for _ in range(3)]
+    assert all(f.channels.shape == (source.skeleton.num_channels,) for f in frames)
