@@ -12,15 +12,14 @@ import numpy as np
 
 from gateway.config import parse_address
 from gateway.fileio import fsync_dir
-from gateway.formats.bvh import format_bvh
+from gateway.formats.bvh import format_bvh, format_bvh_frames
 from gateway.skeleton.model import Motion, Skeleton
 
 
-def _bvh_text(skeleton: Skeleton, channels: np.ndarray, fps: float) -> tuple[str, str]:
-    """(hierarchy and MOTION header, frame lines) of a BVH file."""
-    text = format_bvh(Motion(skeleton, channels, 1.0 / fps))
-    cut = text.index("\n", text.index("\nFrame Time: ") + 1) + 1
-    return text[:cut], text[cut:]
+def _bvh_header(skeleton: Skeleton, fps: float, frames: int) -> str:
+    """HIERARCHY and the MOTION header of a BVH file of ``frames`` frames."""
+    text = format_bvh(Motion(skeleton, np.zeros((0, skeleton.num_channels)), 1.0 / fps))
+    return text.replace("\nFrames: 0\n", f"\nFrames: {frames}\n", 1)
 
 
 class BvhSink:
@@ -45,7 +44,7 @@ class BvhSink:
         channels = np.asarray(channels, dtype=np.float64).reshape(-1, self.skeleton.num_channels)
         if not len(channels):
             return
-        self._part.write(_bvh_text(self.skeleton, channels, self.fps)[1])
+        self._part.write(format_bvh_frames(channels))
         self._part.flush()
         self.frames += len(channels)
 
@@ -57,8 +56,7 @@ class BvhSink:
         if self.frames == 0:
             self._part_path.unlink(missing_ok=True)
             return None
-        header = _bvh_text(self.skeleton, np.zeros((0, self.skeleton.num_channels)), self.fps)[0]
-        header = header.replace("\nFrames: 0\n", f"\nFrames: {self.frames}\n", 1)
+        header = _bvh_header(self.skeleton, self.fps, self.frames)
         tmp = self.path.with_name(f".{self.path.name}.tmp")
         with (open(tmp, "w", encoding="utf-8") as out,
               open(self._part_path, encoding="utf-8") as part):

@@ -242,8 +242,17 @@ def format_bvh(motion: Motion) -> str:
 
     write_joint(0, 0)
     out.write(f"MOTION\nFrames: {motion.frames}\nFrame Time: {motion.frame_time:.10g}\n")
-    if motion.frames:
-        np.savetxt(out, motion.channels, fmt=_FLOAT_FORMAT, delimiter=" ")
+    out.write(format_bvh_frames(motion.channels))
+    return out.getvalue()
+
+
+def format_bvh_frames(channels: np.ndarray) -> str:
+    """The MOTION lines of ``(frames, channels)`` values, as :func:`format_bvh` writes them
+    (for writers that append frames progressively)."""
+    if not len(channels):
+        return ""
+    out = io.StringIO()
+    np.savetxt(out, np.asarray(channels, dtype=np.float64), fmt=_FLOAT_FORMAT, delimiter=" ")
     return out.getvalue()
 
 

@@ -1,0 +1,104 @@
+"""Decoder service cost: many concurrent streams through one DecoderService, BVH sinks included.
+
+Pre-encodes the bundled clip (resampled to 30 fps) once per stream id, drops DATA datagrams by
+the simulator's Gilbert trace when ``--loss`` > 0, then times, on one core, the service's own
+path: routing by stream id, per-stream decode, the BVH sinks and session close.  Reports µs per
+decoded frame and how many 30-fps streams one core could serve at that cost.
+
+    .venv/bin/python tools/bench_decoder_service.py [--streams 1 8 32] [--loss 0 0.3] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from gateway.config import parse_decoder_config  # noqa: E402
+from gateway.daemon.decoder import DecoderService  # noqa: E402
+from gateway.daemon.systemd import Notifier  # noqa: E402
+from gateway.formats import read_bvh  # noqa: E402
+from gateway.skeleton.resample import resample  # noqa: E402
+from gateway.stream.channel import loss_trace  # noqa: E402
+from gateway.stream.encoder import StreamEncoder  # noqa: E402
+from gateway.stream.params import StreamParams  # noqa: E402
+from gateway.stream.relay import is_data  # noqa: E402
+
+CLIP = ROOT / "firmware-config" / "clips" / "cmu_60_01_short.bvh"
+
+
+def encoded(motion, stream_id: int, loss: float, seed: int) -> list[bytes]:
+    encoder = StreamEncoder(motion.skeleton, motion.fps, StreamParams(), stream_id, seed=seed)
+    out = [d for row in motion.channels for d in encoder.push(row)] + encoder.flush()
+    if loss <= 0:
+        return out
+    trace = loss_trace("gilbert", len(out), loss, 12.0, seed)
+    kept, k = [], 0
+    for d in out:
+        if is_data(d):
+            k += 1
+            if trace[k - 1]:
+                continue
+        kept.append(d)
+    return kept
+
+
+def run(motion, streams: int, loss: float) -> dict:
+    feeds = [encoded(motion, 1000 + s, loss, s) for s in range(streams)]
+    with tempfile.TemporaryDirectory() as out:
+        config = parse_decoder_config({"network": {"listen": "127.0.0.1:0"},
+                                       "sessions": {"output_dir": out,
+                                                    "max_streams": max(streams, 1)}})
+        service = DecoderService(config, Notifier(""))
+        longest = max(map(len, feeds))
+        began = time.process_time()
+        for k in range(longest):  # interleave the streams as they would arrive
+            for feed in feeds:
+                if k < len(feed):
+                    service.feed(feed[k], now=0.0)
+            if k % 8 == 0:
+                service.service_sessions(0.0)
+        service.service_sessions(0.0)
+        for session in list(service.sessions.values()):
+            service.close_session(session, "benchmark end", 0.0)
+        cpu = time.process_time() - began
+        service.receiver.close()
+        frames = motion.frames * streams
+        written = sum(read_bvh(p).frames for p in Path(out).glob("stream-*.bvh"))
+    us = cpu / frames * 1e6
+    return {"streams": streams, "loss": loss, "frames": frames, "frames_written": written,
+            "datagrams": sum(map(len, feeds)), "cpu_s": cpu, "us_per_frame": us,
+            "streams_30fps_per_core": 1e6 / (us * 30.0)}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--streams", type=int, nargs="+", default=[1, 8, 32])
+    parser.add_argument("--loss", type=float, nargs="+", default=[0.0, 0.3])
+    parser.add_argument("--json", action="store_true")
+    parser.add_argument("--out", type=Path, default=ROOT / "out")
+    args = parser.parse_args()
+    motion = resample(read_bvh(CLIP), 30.0)
+    run(motion.slice(0, 60), 1, 0.3)  # warm-up: lazy imports (ldpc) are not part of the cost
+    rows = [run(motion, n, loss) for loss in args.loss for n in args.streams]
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "bench_decoder_service.json").write_text(json.dumps(rows, indent=1))
+    if args.json:
+        print(json.dumps(rows))
+        return 0
+    print(f"{'streams':>8} {'loss':>5} {'frames':>7} {'datagrams':>9} {'µs/frame':>9} "
+          f"{'30-fps streams/core':>20}")
+    for r in rows:
+        print(f"{r['streams']:>8} {r['loss']:>5.2f} {r['frames']:>7} {r['datagrams']:>9} "
+              f"{r['us_per_frame']:>9.0f} {r['streams_30fps_per_core']:>20.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
