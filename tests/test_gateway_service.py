@@ -79,6 +79,12 @@ def test_reload_keeps_the_old_config_on_error_and_restarts_the_stream_on_change(
         service.reload_requested = True
         wait_for(lambda: not service.reload_requested, 5, "the failed reload")
         assert service.config.stream.stream_id == 5 and service.stream_id == 5
+        # valid TOML, but the new destination does not resolve: refused as well
+        config_file.write_text(base.replace("127.0.0.1:", "no-such-host.invalid:")
+                               + "[stream]\nstream_id = 5\n")
+        service.reload_requested = True
+        wait_for(lambda: not service.reload_requested, 10, "the second failed reload")
+        assert "127.0.0.1" in service.config.network.destination
         config_file.write_text(base + "[stream]\nstream_id = 6\n")
         service.reload_requested = True
         wait_for(lambda: service.stream_id == 6, 5, "the new stream")

@@ -84,11 +84,11 @@ class GatewayService(Service):
                 self.log.warning("[%s] enabled = true is validated but not acted upon yet: "
                                  "that feature is not part of this build", section)
 
-    def _open_sender(self) -> None:
-        network = self.config.network
+    def _new_sender(self, config: GatewayConfig) -> UdpSender:
+        network = config.network
         destination = self._destination or network.destination
         try:
-            self.sender = UdpSender(destination, network.bind, network.dscp)
+            return UdpSender(destination, network.bind, network.dscp)
         except OSError as exc:
             raise GatewayError(f"cannot open the UDP socket to {destination}: {exc}") from None
 
@@ -142,18 +142,25 @@ class GatewayService(Service):
 
     def _apply_reload(self) -> None:
         load = self._reload
-        new = self.load_reloaded(None if load is None else lambda: check_config(load()))
-        if new is None:
-            return
-        # constructs without opening: cannot fail after check_config built one the same way
-        source = build_source(new) if new.source != self.config.source else None
         old = self.config
+
+        def prepare() -> tuple[GatewayConfig, Source | None, UdpSender | None]:
+            """Everything that can fail, before anything running is touched."""
+            new = check_config(load())
+            source = build_source(new) if new.source != old.source else None
+            sender = self._new_sender(new) if new.network != old.network else None
+            return new, source, sender
+
+        prepared = self.load_reloaded(None if load is None else prepare)
+        if prepared is None:
+            return
+        new, source, sender = prepared
         self.config = new
         self.apply_log_settings(new.log)
-        if new.network != old.network:
+        if sender is not None:
             if self.sender is not None:
                 self.sender.close()
-            self._open_sender()
+            self.sender = sender
         if source is not None:
             self._close_source()
             self.source = reconnecting(new, source)
@@ -216,7 +223,7 @@ class GatewayService(Service):
     def run(self, handle_signals: bool = True) -> int:
         if handle_signals:
             self.install_signals()
-        self._open_sender()
+        self.sender = self._new_sender(self.config)
         self.log.info("sending to %s", self._destination or self.config.network.destination)
         try:
             while not self.stop_requested and self.step():
