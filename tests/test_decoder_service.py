@@ -7,12 +7,13 @@ import json
 import numpy as np
 import pytest
 
-from gateway.config import parse_decoder_config
+from gateway.config import load_decoder_config, parse_decoder_config
 from gateway.daemon.decoder import DecoderService
 from gateway.daemon.systemd import Notifier
 from gateway.formats import read_bvh
 from gateway.stream.encoder import StreamEncoder
 from gateway.stream.params import StreamParams
+from gateway.stream.transport import UdpReceiver
 
 
 @pytest.fixture
@@ -92,3 +93,32 @@ def test_hostile_datagrams_are_counted_and_never_raise(tmp_path, motion):
     assert counters["frames"] == motion.frames
     assert counters["malformed"] >= len(good)
     assert decoder.unknown >= 3
+
+
+def test_reload_switches_forwarding_on_and_refuses_a_broken_file(tmp_path, motion):
+    config_file = tmp_path / "decoder.toml"
+    viewer = UdpReceiver("127.0.0.1:0")
+    base = f'[network]\nlisten = "127.0.0.1:0"\n[sessions]\noutput_dir = "{tmp_path}"\n'
+    config_file.write_text(base)
+    decoder = DecoderService(load_decoder_config(config_file), Notifier(""),
+                             reload=lambda: load_decoder_config(config_file))
+    try:
+        config_file.write_text(base + "[forward]\nenabled = true\ndestination = 'no-such-host.invalid:9'\n")
+        decoder.reload_requested = True
+        decoder.step(0.0)
+        assert decoder.forwarder is None and not decoder.config.forward.enabled
+        config_file.write_text(base + f"[forward]\nenabled = true\n"
+                               f"destination = '127.0.0.1:{viewer.address[1]}'\n")
+        decoder.reload_requested = True
+        decoder.step(0.0)
+        assert decoder.forwarder is not None
+        for d in datagrams_of(motion, 4):
+            decoder.feed(d, now=0.0)
+        decoder.service_sessions(0.0)
+        messages = [json.loads(d) for d, _ in viewer.receive(1.0, limit=10_000)]
+    finally:
+        decoder.receiver.close()
+        viewer.close()
+    frames = [m for m in messages if m["type"] == "frame"]
+    assert [m["frame"] for m in frames] == list(range(motion.frames))
+    assert messages[0]["type"] == "skeleton" and messages[0]["stream"] == 4

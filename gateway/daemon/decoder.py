@@ -85,7 +85,13 @@ class DecoderService(Service):
         self.completed: list[Path] = []
 
     def _forwarder(self, config: DecoderConfig) -> JsonForwarder | None:
-        return JsonForwarder(config.forward.destination) if config.forward.enabled else None
+        if not config.forward.enabled:
+            return None
+        try:
+            return JsonForwarder(config.forward.destination)
+        except OSError as exc:
+            raise GatewayError(f"{config.path}: [forward] destination = "
+                               f"{config.forward.destination!r}: {exc}") from None
 
     # ------------------------------------------------------------ sessions
 
@@ -216,16 +222,24 @@ class DecoderService(Service):
     # ------------------------------------------------------------ reload and status
 
     def _apply_reload(self) -> None:
-        new = self.load_reloaded(self._reload)
-        if new is None:
+        load, old = self._reload, self.config
+
+        def prepare() -> tuple[DecoderConfig, JsonForwarder | None]:
+            new = load()
+            changed = new.forward != old.forward
+            return new, (self._forwarder(new) if changed else self.forwarder)
+
+        prepared = self.load_reloaded(None if load is None else prepare)
+        if prepared is None:
             return
-        if new.network.listen != self.config.network.listen and not self.activated:
+        new, forwarder = prepared
+        if new.network.listen != old.network.listen and not self.activated:
             self.log.warning("[network] listen changed to %s: takes effect on restart",
                              new.network.listen)
-        if new.forward != self.config.forward:
+        if forwarder is not self.forwarder:
             if self.forwarder is not None:
                 self.forwarder.close()
-            self.forwarder = self._forwarder(new)
+            self.forwarder = forwarder
         self.config = new
         self.apply_log_settings(new.log)
         self.log.info("reloaded %s", new.path)
