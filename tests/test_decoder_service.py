@@ -103,7 +103,8 @@ def test_reload_switches_forwarding_on_and_refuses_a_broken_file(tmp_path, motio
     decoder = DecoderService(load_decoder_config(config_file), Notifier(""),
                              reload=lambda: load_decoder_config(config_file))
     try:
-        config_file.write_text(base + "[forward]\nenabled = true\ndestination = 'no-such-host.invalid:9'\n")
+        config_file.write_text(base + "[forward]\nenabled = true\n"
+                               "destination = 'no-such-host.invalid:9'\n")
         decoder.reload_requested = True
         decoder.step(0.0)
         assert decoder.forwarder is None and not decoder.config.forward.enabled
