@@ -281,9 +281,31 @@ def _source_backend(path: str, settings: SourceSettings, tables: dict) -> Source
             allowed = ", ".join(params) or "(none)"
             raise ConfigError(path, f"[source.{settings.kind}] unknown key {key!r}; "
                                     f"allowed keys: {allowed}")
+        _check_backend_type(path, f"[source.{settings.kind}] {key}", value, params[key])
         if "PathLike" in str(params[key].annotation) and isinstance(value, str):
             backend[key] = _resolve_path(path, value)
     return dataclasses.replace(settings, backend=backend)
+
+
+#: annotation words of backend constructors -> the TOML value types they accept
+_ANNOTATION_TYPES = {"bool": (bool,), "int": (int,), "float": (int, float), "str": (str,),
+                     "PathLike": (str,), "Path": (str,)}
+
+
+def _check_backend_type(path: str, where: str, value: Any, param: inspect.Parameter) -> None:
+    """Type-check a backend setting against its constructor annotation (when it has one)."""
+    words = str(param.annotation).replace("|", " ").replace(".", " ").split()
+    allowed = [t for w in words for t in _ANNOTATION_TYPES.get(w, ())]
+    if not allowed:
+        return
+    if isinstance(value, bool) and bool not in allowed:
+        ok = False
+    else:
+        ok = isinstance(value, tuple(allowed))
+    if not ok:
+        shown = [t for t in allowed if not (t is int and float in allowed)]
+        names = sorted({_TYPE_WORDS[t] for t in shown})
+        raise ConfigError(path, f"{where} = {value!r}: expected {' or '.join(names)}")
 
 
 def backend_parameters(kind: str) -> dict[str, inspect.Parameter]:

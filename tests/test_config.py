@@ -98,3 +98,28 @@ def test_parse_address():
     for bad in ("host", "h:99999", "h:x"):
         with pytest.raises(ValueError):
             parse_address(bad)
+
+
+def test_wire_format_limits_of_the_codec_are_config_errors_too(fixtures):
+    from gateway.daemon.gateway import check_config
+
+    clip = str(fixtures / "12_03_short.bvh")
+    config = parse_gateway_config({"source": {"replay": {"path": clip}},
+                                   "stream": {"syndrome_bits": 50}}, "g.toml")
+    with pytest.raises(ConfigError, match=r"^g\.toml: \[stream\]: .*syndrome_bits=50"):
+        check_config(config)
+    missing = parse_gateway_config({"source": {"replay": {"path": "/nonexistent.bvh"}}})
+    check_config(missing)  # constructing does not open: a missing clip is found at start
+
+
+@pytest.mark.parametrize("key, value, expected", [
+    ("loop", "yes", "[source.replay] loop = 'yes': expected true or false"),
+    ("fps", "30", "[source.replay] fps = '30': expected a number"),
+    ("fps", True, "[source.replay] fps = True: expected a number"),
+    ("path", 3, "[source.replay] path = 3: expected a string"),
+])
+def test_backend_settings_are_type_checked_from_the_constructor(key, value, expected):
+    settings = {"path": "clip.bvh", key: value}
+    with pytest.raises(ConfigError) as info:
+        parse_gateway_config({"source": {"replay": settings}}, "g.toml")
+    assert expected in str(info.value)
