@@ -1,0 +1,181 @@
+"""``gait enroll | match | eval``: enrol walkers, identify a clip, evaluate on a trial index."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from gateway.errors import GatewayError
+from gateway.formats import read_motion
+from gateway.gait.cycles import DEFAULT_SAMPLES
+from gateway.gait.dataset import index_templates, read_index
+from gateway.gait.gallery import Gallery, check_subject
+from gateway.gait.match import (
+    DEFAULT_DISTANCE,
+    DEFAULT_FEATURES,
+    DEFAULT_THRESHOLDS,
+    DISTANCES,
+    FEATURE_SETS,
+    SIDES_CHOICE,
+    Evaluation,
+    leave_one_trial_out,
+    motion_template,
+    open_set,
+    rank_subjects,
+)
+
+
+def _method_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--distance", choices=DISTANCES, default=DEFAULT_DISTANCE)
+    p.add_argument("--side", choices=SIDES_CHOICE, default="both")
+    p.add_argument("--features", choices=FEATURE_SETS, default=DEFAULT_FEATURES,
+                   help="dynamics = the thesis method; fused (default) adds static posture")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    gait = sub.add_parser("gait", help="gait recognition: enrol, match, evaluate")
+    gsub = gait.add_subparsers(dest="gait_command", metavar="{enroll,match,eval}", required=True)
+
+    p = gsub.add_parser("enroll", help="add a subject's walking clips to a gallery")
+    p.add_argument("--gallery", type=Path, required=True, help="gallery directory")
+    p.add_argument("--subject", required=True, help="subject id (also the file name)")
+    p.add_argument("clips", type=Path, nargs="+", metavar="CLIP")
+    p.add_argument("--asf", type=Path, help="skeleton for AMC clips")
+    p.add_argument("--samples", type=int, default=DEFAULT_SAMPLES, help="samples per cycle")
+    p.set_defaults(func=run_enroll)
+
+    p = gsub.add_parser("match", help="rank the gallery's subjects against a walking clip")
+    p.add_argument("--gallery", type=Path, required=True)
+    p.add_argument("clip", type=Path)
+    p.add_argument("--asf", type=Path, help="skeleton for an AMC clip")
+    p.add_argument("--threshold", type=float,
+                   help="open-set distance threshold (default: calibrated per feature set)")
+    p.add_argument("--top", type=int, default=5, help="subjects to list")
+    _method_options(p)
+    p.set_defaults(func=run_match)
+
+    p = gsub.add_parser("eval", help="rank-1 leave-one-trial-out and open-set trade-off")
+    p.add_argument("--index", type=Path, required=True, help="walk_index.csv")
+    p.add_argument("--samples", type=int, default=DEFAULT_SAMPLES, help="samples per cycle")
+    p.add_argument("--plot", type=Path, help="write the normalised confusion matrix PNG here")
+    _method_options(p)
+    p.set_defaults(func=run_eval)
+
+
+def run_enroll(args: argparse.Namespace) -> int:
+    check_subject(args.subject)
+    templates = []
+    for clip in args.clips:
+        motion = read_motion(clip, asf=args.asf)
+        templates.append(motion_template(motion, args.samples, args.subject, clip.stem))
+    path = Gallery(args.gallery).enroll(args.subject, templates)
+    for t in templates:
+        print(f"{t.source}: {t.cycles[0]} left + {t.cycles[1]} right cycles")
+    print(f"enrolled {len(templates)} template(s) for {args.subject} in {path}")
+    return 0
+
+
+def run_match(args: argparse.Namespace) -> int:
+    gallery = Gallery(args.gallery).templates()
+    if not gallery:
+        raise GatewayError(f"{args.gallery}: no enrolled subjects")
+    samples = {t.samples for t in gallery}
+    probe = motion_template(read_motion(args.clip, asf=args.asf), samples.pop())
+    threshold = args.threshold
+    if threshold is None:
+        threshold = DEFAULT_THRESHOLDS[args.features]
+    ranking = rank_subjects(probe, gallery, args.distance, args.side, args.features, threshold)
+    top = ranking[:max(args.top, 1)]
+    if args.json:
+        print(json.dumps({
+            "clip": str(args.clip), "features": args.features, "distance": args.distance,
+            "side": args.side, "threshold": threshold, "cycles": list(probe.cycles),
+            "match": top[0].subject if top[0].accepted else None,
+            "ranking": [{"subject": m.subject, "score": round(m.points, 6),
+                         "distance": round(m.distance, 6), "trial": m.trial,
+                         "accepted": m.accepted} for m in top]}))
+        return 0
+    print(f"{args.clip}: {probe.cycles[0]} left + {probe.cycles[1]} right cycles, "
+          f"features {args.features}, distance {args.distance}, side {args.side}")
+    print(f"  {'rank':>4}  {'subject':<16} {'score':>10} {'distance':>9}  trial")
+    for k, m in enumerate(top, start=1):
+        print(f"  {k:>4}  {m.subject:<16} {m.points:>10.3f} {m.distance:>9.3f}  {m.trial}")
+    verdict = (f"match: {top[0].subject}" if top[0].accepted
+               else "no match (best distance above threshold)")
+    print(f"  {verdict} (threshold {threshold:g})")
+    return 0
+
+
+def plot_confusion(evaluation: Evaluation, path: Path, title: str) -> None:
+    """Row-normalised confusion matrix (true subject × predicted subject) as a PNG."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise GatewayError("--plot needs matplotlib: pip install 'mocap-gateway[tools]'") from None
+    counts = evaluation.confusion.astype(float)
+    rows = counts.sum(axis=1, keepdims=True)
+    keep = rows[:, 0] > 0
+    norm = np.divide(counts, rows, out=np.zeros_like(counts), where=rows > 0)[keep]
+    fig, ax = plt.subplots(figsize=(9, 8))
+    image = ax.imshow(norm, vmin=0, vmax=1, cmap="Blues")
+    ax.set_xticks(range(len(evaluation.subjects)), evaluation.subjects, rotation=90, fontsize=6)
+    ax.set_yticks(range(int(keep.sum())), np.array(evaluation.subjects)[keep], fontsize=6)
+    ax.set_xlabel("predicted subject")
+    ax.set_ylabel("true subject (probe)")
+    ax.set_title(title, fontsize=9)
+    fig.colorbar(image, ax=ax, fraction=0.046, label="fraction of the subject's probes")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    rows = read_index(args.index)
+    templates, skipped = index_templates(rows, args.samples)
+    evaluation = leave_one_trial_out(templates, args.distance, args.side, args.features)
+    curve = open_set(templates, args.distance, args.side, args.features)
+    calibrated = curve.threshold_at(0.01)
+    default = DEFAULT_THRESHOLDS[args.features] if args.distance == DEFAULT_DISTANCE else None
+    at_default = curve.rates_at(default) if default is not None else None
+    title = (f"{args.features}, {args.distance}, side {args.side}: rank-1 "
+             f"{100 * evaluation.accuracy:.1f}% of {evaluation.probes} probes")
+    if args.plot:
+        plot_confusion(evaluation, args.plot, title)
+    if args.json:
+        print(json.dumps({
+            "index": str(args.index), "features": args.features, "distance": args.distance,
+            "side": args.side, "samples": args.samples, "trials": len(rows),
+            "templates": len(templates),
+            "skipped": [{"trial": r.trial, "reason": why} for r, why in skipped],
+            "rank1": evaluation.accuracy, "probes": evaluation.probes,
+            "per_subject": evaluation.per_subject,
+            "open_set": {"eer": curve.eer, "eer_threshold": curve.eer_threshold,
+                         "threshold_fmr_1pct": calibrated,
+                         "fnmr_at_fmr_1pct": curve.rates_at(calibrated)[1],
+                         "default_threshold": default,
+                         "fmr_fnmr_at_default": at_default,
+                         "curve": {"threshold": curve.thresholds.tolist(),
+                                   "fmr": curve.fmr.tolist(), "fnmr": curve.fnmr.tolist()}},
+            "plot": str(args.plot) if args.plot else None}))
+        return 0
+    print(f"{args.index}: {len(templates)} of {len(rows)} trials usable"
+          + (f" ({len(skipped)} without a full cycle of each foot)" if skipped else ""))
+    print(f"  {title}")
+    for subject, acc in evaluation.per_subject.items():
+        print(f"    subject {subject:<6} {100 * acc:5.1f}%")
+    print(f"  open set (leave-one-subject-out impostors): EER {100 * curve.eer:.1f}% at "
+          f"{curve.eer_threshold:.3f}; FMR <= 1% at threshold {calibrated:.3f} "
+          f"(FNMR {100 * curve.rates_at(calibrated)[1]:.1f}%)")
+    if at_default is not None:
+        print(f"  default threshold {default:g}: FMR {100 * at_default[0]:.1f}%, "
+              f"FNMR {100 * at_default[1]:.1f}%")
+    if args.plot:
+        print(f"  confusion matrix: {args.plot}")
+    return 0

@@ -1,0 +1,153 @@
+"""Gait cycles: heel strikes from force plates or from foot kinematics, resampled to gait %."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from gateway.errors import FormatError
+from gateway.gait import GaitError
+from gateway.gait.angles import SIDES, GaitKinematics
+
+#: Samples per cycle the thesis compares (Table 4.2): 106, 53 and 36.
+SAMPLE_COUNTS = (106, 53, 36)
+DEFAULT_SAMPLES = 106
+#: Newtons: the CSU convention for "foot off the ground" is ``F_y < τ``.
+DEFAULT_GRF_THRESHOLD = 20.0
+#: Plausible walking stride durations (s); a longer gap between heel strikes is a pause or a
+#: lost foot, not one cycle.
+MIN_CYCLE_S, MAX_CYCLE_S = 0.5, 4.0
+
+
+@dataclass(frozen=True)
+class Cycle:
+    """One gait cycle of one foot: heel strike at ``start`` to the next at ``end`` (seconds)."""
+
+    side: str
+    start: float
+    end: float
+
+    @property
+    def duration(self) -> float:
+        return self.end - self.start
+
+
+def _crossings(signal: np.ndarray, times: np.ndarray, level: float, rising: bool) -> np.ndarray:
+    """Times (linearly interpolated) where ``signal`` crosses ``level`` upward or downward."""
+    above = signal >= level
+    idx = np.flatnonzero(above[1:] & ~above[:-1]) if rising else \
+        np.flatnonzero(~above[1:] & above[:-1])
+    a, b = signal[idx], signal[idx + 1]
+    frac = np.where(b != a, (level - a) / np.where(b != a, b - a, 1.0), 0.0)
+    return times[idx] + frac * (times[idx + 1] - times[idx])
+
+
+def strikes_to_cycles(strikes: np.ndarray, side: str) -> list[Cycle]:
+    """Consecutive heel strikes of one foot → cycles; implausible durations are dropped."""
+    return [Cycle(side, float(a), float(b)) for a, b in zip(strikes[:-1], strikes[1:], strict=True)
+            if MIN_CYCLE_S <= b - a <= MAX_CYCLE_S]
+
+
+def read_vertical_grf(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """``time, F_y`` rows (CSU ``example_vertical_grf.csv``) → ``(times, force)``."""
+    times, force = [], []
+    try:
+        with open(path, encoding="utf-8") as handle:
+            for number, line in enumerate(handle, start=1):
+                if not line.strip() or line.lstrip().startswith("#"):
+                    continue
+                fields = line.strip().split(",")
+                if len(fields) != 2:
+                    raise FormatError(path, f"expected 'time,force', found {len(fields)} fields",
+                                      line=number)
+                try:
+                    times.append(float(fields[0]))
+                    force.append(float(fields[1]))
+                except ValueError:
+                    if number == 1:  # a header line
+                        continue
+                    raise FormatError(path, f"non-numeric value in {line.strip()[:40]!r}",
+                                      line=number) from None
+    except OSError as exc:
+        raise FormatError(path, f"cannot read: {exc.strerror or exc}") from None
+    if len(times) < 2:
+        raise FormatError(path, "fewer than two force samples")
+    return np.asarray(times), np.asarray(force)
+
+
+def grf_cycles(times: np.ndarray, force: np.ndarray, side: str = "right",
+               threshold: float = DEFAULT_GRF_THRESHOLD) -> list[Cycle]:
+    """Cycles of the foot on a force plate: heel strike where ``F_y`` rises through τ.
+
+    The stretch before the first strike and after the last is a partial cycle and is dropped.
+    """
+    return strikes_to_cycles(_crossings(force, times, threshold, rising=True), side)
+
+
+def leg_length(kin: GaitKinematics) -> float:
+    """Median pelvis-to-ankle distance: the length scale of the kinematic thresholds."""
+    ankles = kin.feet[:, :, 0].mean(axis=1)
+    return float(np.median(np.linalg.norm(kin.pelvis - ankles, axis=1)))
+
+
+def foot_contact_signal(kin: GaitKinematics, side: int) -> tuple[np.ndarray, float]:
+    """Per-frame contact score of one foot and its threshold: below the threshold the foot is
+    down. The score is the foot's horizontal speed (leg lengths per second) plus a penalty for
+    lifting the ankle off its lowest level, so a foot swinging through slowly does not count as
+    planted."""
+    scale = leg_length(kin)
+    ankle = kin.feet[:, side, 0]
+    horizontal = ankle - np.outer(ankle @ kin.up, kin.up)
+    speed = np.linalg.norm(np.gradient(horizontal, axis=0), axis=1) * kin.fps / scale
+    height = ankle @ kin.up
+    lift = (height - np.percentile(height, 5)) / scale
+    return speed + 4.0 * np.clip(lift - 0.05, 0.0, None), 0.5
+
+
+def kinematic_cycles(kin: GaitKinematics) -> list[Cycle]:
+    """Cycles of both feet from kinematics alone (no force plate): heel strike where the foot
+    comes to rest on the ground after a swing. Partial cycles at either end are dropped."""
+    if kin.frames < 4:
+        return []
+    times = np.arange(kin.frames) / kin.fps
+    min_swing = int(np.ceil(0.15 * kin.fps))
+    cycles = []
+    for side, name in enumerate(SIDES):
+        signal, level = foot_contact_signal(kin, side)
+        strikes = []
+        for t in _crossings(signal, times, level, rising=False):
+            # A strike needs a real swing before it (not jitter around the threshold).
+            k = int(np.floor(t * kin.fps))
+            before = signal[max(0, k - min_swing + 1):k + 1]
+            if len(before) == min_swing and (before >= level).all():
+                strikes.append(t)
+        cycles.extend(strikes_to_cycles(np.asarray(strikes), name))
+    return sorted(cycles, key=lambda c: c.start)
+
+
+def resample_cycle(curves: np.ndarray, fps: float, cycle: Cycle,
+                   samples: int = DEFAULT_SAMPLES) -> np.ndarray:
+    """``(frames, k)`` curves over one cycle → ``(samples, k)`` at 0..100 % of the cycle."""
+    if samples < 2:
+        raise GaitError(f"samples per cycle must be at least 2, not {samples}")
+    times = np.arange(curves.shape[0]) / fps
+    if cycle.start < times[0] or cycle.end > times[-1] + 1e-9:
+        raise GaitError(f"cycle {cycle.start:.3f}-{cycle.end:.3f} s lies outside the recording "
+                        f"(0-{times[-1]:.3f} s)")
+    at = np.linspace(cycle.start, cycle.end, samples)
+    return np.stack([np.interp(at, times, curves[:, k]) for k in range(curves.shape[1])], 1)
+
+
+def cycle_curves(kin: GaitKinematics, cycles: list[Cycle], samples: int = DEFAULT_SAMPLES
+                 ) -> dict[str, np.ndarray]:
+    """Per side, the side's three flexion curves over each of its cycles:
+    ``{"left": (cycles, samples, 3), "right": ...}`` (hip, knee, ankle)."""
+    out = {}
+    for k, side in enumerate(SIDES):
+        own = [c for c in cycles if c.side == side]
+        angles = kin.angles[:, 3 * k:3 * k + 3]
+        out[side] = (np.stack([resample_cycle(angles, kin.fps, c, samples) for c in own])
+                     if own else np.zeros((0, samples, 3)))
+    return out

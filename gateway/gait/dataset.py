@@ -1,0 +1,58 @@
+"""Walking-trial indexes (``walk_index.csv``): read them and turn their clips into templates."""
+
+from __future__ import annotations
+
+import csv
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from gateway.errors import FormatError, GatewayError
+from gateway.formats import read_motion
+from gateway.gait.cycles import DEFAULT_SAMPLES
+from gateway.gait.match import GaitTemplate, motion_template
+
+INDEX_FIELDS = ("subject", "trial", "path")
+
+
+@dataclass(frozen=True)
+class IndexedTrial:
+    subject: str
+    trial: str
+    path: Path
+
+
+def read_index(path: str | os.PathLike) -> list[IndexedTrial]:
+    """Rows of an index CSV with at least ``subject, trial, path`` (paths relative to it)."""
+    path = Path(path)
+    try:
+        with open(path, newline="", encoding="utf-8") as handle:
+            reader = csv.DictReader(handle)
+            missing = [f for f in INDEX_FIELDS if f not in (reader.fieldnames or [])]
+            if missing:
+                raise FormatError(path, f"missing column(s) {', '.join(missing)}", line=1)
+            rows = []
+            for row in reader:
+                if not all(row.get(f) for f in INDEX_FIELDS):
+                    raise FormatError(path, "empty subject, trial or path", line=reader.line_num)
+                rows.append(IndexedTrial(row["subject"], row["trial"],
+                                         path.parent / row["path"]))
+    except OSError as exc:
+        raise FormatError(path, f"cannot read: {exc.strerror or exc}") from None
+    if not rows:
+        raise FormatError(path, "the index lists no trials")
+    return rows
+
+
+def index_templates(rows: list[IndexedTrial], samples: int = DEFAULT_SAMPLES
+                    ) -> tuple[list[GaitTemplate], list[tuple[IndexedTrial, str]]]:
+    """Templates of the trials that hold a full cycle of each foot, and the ones skipped with
+    the reason (a short trial is skipped, not fatal: the index is a data set, not one clip)."""
+    templates, skipped = [], []
+    for row in rows:
+        try:
+            motion = read_motion(row.path)
+            templates.append(motion_template(motion, samples, row.subject, row.trial))
+        except GatewayError as exc:
+            skipped.append((row, str(exc)))
+    return templates, skipped

@@ -1,0 +1,127 @@
+"""The enrolment gallery: one versioned JSON file of biometric templates per subject, 0600."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+
+from gateway.errors import FormatError
+from gateway.fileio import write_atomic
+from gateway.gait import GaitError
+from gateway.gait.angles import CURVES, POSTURE_NAMES
+from gateway.gait.match import GaitTemplate
+
+FORMAT = "mocap-gateway/gait-gallery"
+VERSION = 1
+SUFFIX = ".gait.json"
+#: Templates identify people: only the owner may read them.
+FILE_MODE = 0o600
+DIR_MODE = 0o700
+_SUBJECT = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+
+
+def check_subject(subject: str) -> str:
+    """A subject id doubles as a file name: letters, digits, ``_ . -``, at most 64."""
+    if not _SUBJECT.match(subject or ""):
+        raise GaitError(f"subject id {subject!r} must be 1-64 letters, digits, '_', '.' or '-' "
+                        f"starting with a letter or digit")
+    return subject
+
+
+def template_to_json(t: GaitTemplate) -> dict:
+    return {"trial": t.trial, "source": t.source, "samples": t.samples,
+            "cycles": list(t.cycles),
+            "dynamics": {name: np.round(t.dynamics[k], 4).tolist()
+                         for k, name in enumerate(CURVES)},
+            "posture": np.round(t.posture, 4).tolist()}
+
+
+def template_from_json(subject: str, item: dict, path: Path, where: str) -> GaitTemplate:
+    try:
+        samples = int(item["samples"])
+        dynamics = np.array([item["dynamics"][name] for name in CURVES], dtype=float)
+        posture = np.array(item["posture"], dtype=float)
+        cycles = tuple(int(c) for c in item["cycles"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise FormatError(path, f"{where}: malformed template ({type(exc).__name__}: {exc})"
+                          ) from None
+    if dynamics.shape != (len(CURVES), samples):
+        raise FormatError(path, f"{where}.dynamics: expected {len(CURVES)} curves of {samples} "
+                          f"samples, found shape {dynamics.shape}")
+    if posture.shape != (len(POSTURE_NAMES),):
+        raise FormatError(path, f"{where}.posture: expected {len(POSTURE_NAMES)} values, found "
+                          f"{posture.shape[0] if posture.ndim else 0}")
+    if len(cycles) != 2:
+        raise FormatError(path, f"{where}.cycles: expected [left, right], found {cycles}")
+    return GaitTemplate(subject, str(item.get("trial", "")), dynamics, posture,
+                        (cycles[0], cycles[1]), str(item.get("source", "")))
+
+
+class Gallery:
+    """Enrolled templates in a directory, one ``SUBJECT.gait.json`` per person."""
+
+    def __init__(self, directory: str | os.PathLike) -> None:
+        self.directory = Path(directory)
+
+    def path_of(self, subject: str) -> Path:
+        return self.directory / f"{check_subject(subject)}{SUFFIX}"
+
+    def subjects(self) -> list[str]:
+        if not self.directory.is_dir():
+            return []
+        return sorted(p.name[:-len(SUFFIX)] for p in self.directory.glob(f"*{SUFFIX}"))
+
+    def read_subject(self, subject: str) -> list[GaitTemplate]:
+        path = self.path_of(subject)
+        if not path.exists():
+            return []
+        return read_gallery_file(path)
+
+    def templates(self) -> list[GaitTemplate]:
+        """Every enrolled template, subjects in name order."""
+        return [t for s in self.subjects() for t in self.read_subject(s)]
+
+    def enroll(self, subject: str, templates: list[GaitTemplate]) -> Path:
+        """Add templates to a subject's file (created 0600, replaced atomically)."""
+        path = self.path_of(subject)
+        if not templates:
+            raise GaitError(f"nothing to enrol for {subject!r}")
+        existing = self.read_subject(subject)
+        samples = {t.samples for t in existing + templates}
+        if len(samples) > 1:
+            raise GaitError(f"{path}: holds templates of {existing[0].samples} samples per "
+                            f"cycle; cannot add {templates[0].samples}")
+        self.directory.mkdir(mode=DIR_MODE, parents=True, exist_ok=True)
+        doc = {"format": FORMAT, "version": VERSION, "subject": subject,
+               "templates": [template_to_json(t) for t in existing + templates]}
+        write_atomic(path, (json.dumps(doc, indent=1) + "\n").encode("utf-8"), mode=FILE_MODE)
+        return path
+
+
+def read_gallery_file(path: str | os.PathLike) -> list[GaitTemplate]:
+    """Templates of one gallery file; a wrong format or version is a :class:`FormatError`."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise FormatError(path, f"cannot read: {exc.strerror or exc}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise FormatError(path, f"not a gallery file: {exc}") from None
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        found = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
+        raise FormatError(path, f"field 'format': expected {FORMAT!r}, found {found!r}")
+    if doc.get("version") != VERSION:
+        raise FormatError(path, f"field 'version': this build reads gallery version {VERSION}, "
+                          f"found {doc.get('version')!r} (re-enrol or upgrade)")
+    subject = doc.get("subject")
+    if not isinstance(subject, str) or not subject:
+        raise FormatError(path, f"field 'subject': expected a subject id, found {subject!r}")
+    items = doc.get("templates")
+    if not isinstance(items, list):
+        raise FormatError(path, "field 'templates': expected a list")
+    return [template_from_json(subject, item, path, f"templates[{k}]")
+            for k, item in enumerate(items)]

@@ -1,0 +1,341 @@
+"""Gait templates and matching: mean cycle curves, distances, per-joint ranks, Borda count."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gateway.gait import GaitError
+from gateway.gait.angles import CURVES, POSTURE_NAMES, GaitKinematics, motion_kinematics
+from gateway.gait.cycles import DEFAULT_SAMPLES, Cycle, cycle_curves, kinematic_cycles
+from gateway.skeleton.model import Motion
+
+DISTANCES = ("manhattan", "euclidean", "correlation")
+SIDES_CHOICE = ("both", "left", "right")
+#: ``dynamics`` is the thesis method (cycle curves alone, Borda over per-curve lists);
+#: ``posture`` the per-segment mean leans; ``fused`` a score-level fusion of both.
+FEATURE_SETS = ("dynamics", "posture", "fused")
+#: Score-level fusion: each block's distance over its typical impostor distance (medians on the
+#: shared AMASS walking set: 7.8° per cycle sample, 4.1° per lean), posture weighted 3:1 because
+#: it separates walkers better there (see tools/table_4.py for the ablation).
+FUSION_SCALES = {"dynamics": 7.8, "posture": 4.1}
+FUSION_WEIGHTS = {"dynamics": 0.25, "posture": 0.75}
+#: Open-set thresholds on :func:`match_distance` (Manhattan), per feature set: the largest that
+#: kept false matches at or below 1 % with leave-one-subject-out impostors on the shared AMASS
+#: walking set (``mocap-gateway gait eval`` and tools/table_4.py recompute them).
+DEFAULT_THRESHOLDS = {"dynamics": 1.85, "posture": 1.25, "fused": 0.36}
+DEFAULT_FEATURES = "fused"
+DEFAULT_DISTANCE = "manhattan"
+
+
+@dataclass
+class GaitTemplate:
+    """One trial's gait signature.
+
+    ``dynamics`` ``(6, samples)``: per curve (:data:`CURVES`) the mean over the trial's cycles of
+    that side, degrees by gait percentage; ``posture`` ``(P,)``: mean segment leans (degrees,
+    :data:`POSTURE_NAMES`) over the frames the cycles span; ``cycles`` per side the count.
+    """
+
+    subject: str
+    trial: str
+    dynamics: np.ndarray
+    posture: np.ndarray
+    cycles: tuple[int, int]
+    source: str = ""
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def samples(self) -> int:
+        return int(self.dynamics.shape[1])
+
+
+def build_template(kin: GaitKinematics, cycles: list[Cycle], samples: int = DEFAULT_SAMPLES,
+                   subject: str = "", trial: str = "", source: str = "") -> GaitTemplate:
+    """The template of a recording from its cycles; needs a full cycle of each foot."""
+    curves = cycle_curves(kin, cycles, samples)
+    counts = (len(curves["left"]), len(curves["right"]))
+    if min(counts) == 0:
+        raise GaitError(f"{source or 'recording'}: needs at least one full gait cycle of each "
+                        f"foot, found {counts[0]} left and {counts[1]} right")
+    dynamics = np.concatenate([curves["left"].mean(0).T, curves["right"].mean(0).T])
+    start = int(np.floor(min(c.start for c in cycles) * kin.fps))
+    stop = int(np.ceil(max(c.end for c in cycles) * kin.fps)) + 1
+    posture = kin.posture[start:stop].mean(axis=0)
+    return GaitTemplate(subject, trial, dynamics, posture, counts, source)
+
+
+def motion_template(motion: Motion, samples: int = DEFAULT_SAMPLES, subject: str = "",
+                    trial: str = "") -> GaitTemplate:
+    """Flexion angles → kinematic cycles → template, for a skeleton motion."""
+    kin = motion_kinematics(motion)
+    return build_template(kin, kinematic_cycles(kin), samples, subject, trial, motion.source)
+
+
+def curve_distance(a: np.ndarray, b: np.ndarray, distance: str) -> np.ndarray:
+    """Distance between curves along the last axis (broadcasting the others)."""
+    if distance == "manhattan":
+        return np.abs(a - b).sum(-1)
+    if distance == "euclidean":
+        return np.sqrt(((a - b) ** 2).sum(-1))
+    if distance == "correlation":
+        za = a - a.mean(-1, keepdims=True)
+        zb = b - b.mean(-1, keepdims=True)
+        den = np.linalg.norm(za, axis=-1) * np.linalg.norm(zb, axis=-1)
+        return 1.0 - (za * zb).sum(-1) / np.maximum(den, 1e-12)
+    raise GaitError(f"unknown distance {distance!r}: choose {', '.join(DISTANCES)}")
+
+
+def curve_rows(side: str) -> list[int]:
+    if side not in SIDES_CHOICE:
+        raise GaitError(f"unknown side {side!r}: choose {', '.join(SIDES_CHOICE)}")
+    return [k for k, name in enumerate(CURVES)
+            if side == "both" or name[0] == side[0]]
+
+
+def posture_columns(side: str) -> list[int]:
+    """Posture columns of one side (plus the midline segments), or all of them."""
+    if side == "both":
+        return list(range(len(POSTURE_NAMES)))
+    other = "r" if side == "left" else "l"
+    return [k for k, name in enumerate(POSTURE_NAMES)
+            if not any(part[0] == other and part[1:] in _LIMB_PARTS
+                       for part in name.split(".")[0].split("-"))]
+
+
+_LIMB_PARTS = {"hip", "knee", "ankle", "toe", "shoulder", "elbow", "wrist"}
+
+
+def _stack(templates: list[GaitTemplate], attr: str) -> np.ndarray:
+    return np.stack([getattr(t, attr) for t in templates])
+
+
+@dataclass
+class RankLists:
+    """Distances behind each rank-ordered list ``(lists, probes, gallery)``, each list's Borda
+    weight and whether it compares cycle curves (``True``) or posture leans."""
+
+    dists: np.ndarray
+    weights: np.ndarray
+    is_curve: np.ndarray
+    samples: int
+    distance: str
+
+
+def rank_list_distances(probes: list[GaitTemplate], gallery: list[GaitTemplate],
+                        distance: str = DEFAULT_DISTANCE, side: str = "both",
+                        features: str = DEFAULT_FEATURES) -> RankLists:
+    """The rank-ordered lists of a feature set: dynamics give one list per flexion curve,
+    posture one list over its leans (mean absolute difference)."""
+    if features not in FEATURE_SETS:
+        raise GaitError(f"unknown feature set {features!r}: choose {', '.join(FEATURE_SETS)}")
+    if not gallery:
+        raise GaitError("the gallery holds no templates")
+    samples = {t.samples for t in probes + gallery}
+    if features != "posture" and len(samples) > 1:
+        raise GaitError(f"templates differ in samples per cycle ({sorted(samples)}): "
+                        f"enrol and match with the same --samples")
+    lists, weights = [], []
+    if features in ("dynamics", "fused"):
+        rows = curve_rows(side)
+        p = _stack(probes, "dynamics")[:, rows]
+        g = _stack(gallery, "dynamics")[:, rows]
+        d = curve_distance(p[:, None], g[None], distance)  # (probes, gallery, curves)
+        lists.extend(np.moveaxis(d, -1, 0))
+        weights.extend([1.0 / len(rows)] * len(rows))
+    if features in ("posture", "fused"):
+        cols = posture_columns(side)
+        p = _stack(probes, "posture")[:, cols]
+        g = _stack(gallery, "posture")[:, cols]
+        lists.append(np.abs(p[:, None] - g[None]).mean(-1))
+        weights.append(1.0)
+    is_curve = np.array([True] * (len(lists) - (features != "dynamics")) +
+                        [False] * (features != "dynamics"))
+    return RankLists(np.stack(lists), np.asarray(weights), is_curve, probes[0].samples,
+                     distance)
+
+
+def borda_points(dists: np.ndarray, weights: np.ndarray | None = None,
+                 valid: np.ndarray | None = None) -> np.ndarray:
+    """Borda count over rank-ordered lists.
+
+    ``dists`` ``(lists, probes, gallery)``; in each list a probe's gallery entries are ranked by
+    distance and the entry at rank r (0 = nearest) of n earns n − r points, times the list's
+    weight. ``valid`` ``(probes, gallery)`` masks entries out of the ranking (leave-one-out).
+    Returns ``(probes, gallery)`` points, ``-inf`` where masked; higher is better.
+    """
+    lists, n_probe, n_gallery = dists.shape
+    weights = np.ones(lists) if weights is None else np.asarray(weights, dtype=float)
+    if valid is None:
+        valid = np.ones((n_probe, n_gallery), dtype=bool)
+    masked = np.where(valid[None], dists, np.inf)
+    ranks = np.argsort(np.argsort(masked, axis=-1, kind="stable"), axis=-1, kind="stable")
+    n = valid.sum(axis=1)[None, :, None]
+    points = (weights[:, None, None] * (n - ranks)).sum(axis=0)
+    return np.where(valid, points, -np.inf)
+
+
+def match_distance(lists: RankLists) -> np.ndarray:
+    """Open-set score ``(probes, gallery)``, lower is closer.
+
+    Unlike Borda points it does not depend on who else is enrolled, so one threshold holds as
+    the gallery grows. Dynamics: mean per-sample curve difference in degrees (Manhattan over
+    the samples, Euclidean over their square root; correlation distance unitless). Posture:
+    mean lean difference in degrees. Fused: the weighted sum of both over their scales.
+    """
+    scale = {"manhattan": lists.samples, "euclidean": np.sqrt(lists.samples),
+             "correlation": 1.0}[lists.distance]
+    blocks = {}
+    for name, mask in (("dynamics", lists.is_curve), ("posture", ~lists.is_curve)):
+        if mask.any():
+            w = lists.weights[mask]
+            d = lists.dists[mask] / (scale if name == "dynamics" else 1.0)
+            blocks[name] = (w[:, None, None] * d).sum(0) / w.sum()
+    if len(blocks) == 1:
+        return next(iter(blocks.values()))
+    return sum(FUSION_WEIGHTS[k] * v / FUSION_SCALES[k] for k, v in blocks.items())
+
+
+def ranking_scores(lists: RankLists, valid: np.ndarray | None = None) -> np.ndarray:
+    """Higher-is-better scores that order the gallery for each probe: Borda points for one
+    feature block (the thesis' aggregation), minus the fused distance for the fusion."""
+    if lists.is_curve.all() or not lists.is_curve.any():
+        return borda_points(lists.dists, lists.weights, valid)
+    score = -match_distance(lists)
+    return score if valid is None else np.where(valid, score, -np.inf)
+
+
+@dataclass
+class SubjectMatch:
+    """One subject in a ranking: the ranking score of its best template (Borda points, or minus
+    the fused distance), that template's open-set distance and whether it passes the
+    threshold."""
+
+    subject: str
+    points: float
+    distance: float
+    trial: str
+    accepted: bool = False
+
+
+def rank_subjects(probe: GaitTemplate, gallery: list[GaitTemplate],
+                  distance: str = DEFAULT_DISTANCE, side: str = "both",
+                  features: str = DEFAULT_FEATURES,
+                  threshold: float | None = None) -> list[SubjectMatch]:
+    """Gallery subjects best first (Borda over the per-list rankings of all templates; the
+    fused feature set ranks by fused distance)."""
+    lists = rank_list_distances([probe], gallery, distance, side, features)
+    points = ranking_scores(lists)[0]
+    degrees = match_distance(lists)[0]
+    best: dict[str, int] = {}
+    for k, template in enumerate(gallery):
+        j = best.get(template.subject)
+        if j is None or (points[k], -degrees[k]) > (points[j], -degrees[j]):
+            best[template.subject] = k
+    ranking = [SubjectMatch(s, float(points[k]), float(degrees[k]), gallery[k].trial)
+               for s, k in best.items()]
+    ranking.sort(key=lambda m: (-m.points, m.distance))
+    if threshold is not None and ranking:
+        ranking[0].accepted = ranking[0].distance <= threshold
+    return ranking
+
+
+@dataclass
+class Evaluation:
+    """Leave-one-trial-out rank-1 result over the probes whose subject has ≥ 2 trials."""
+
+    accuracy: float
+    probes: int
+    per_subject: dict[str, float]
+    subjects: list[str]
+    confusion: np.ndarray  # (subjects, subjects) counts, row = true subject
+    predictions: list[tuple[str, str, str]]  # (trial, true subject, predicted subject)
+
+
+def leave_one_trial_out(templates: list[GaitTemplate], distance: str = DEFAULT_DISTANCE,
+                        side: str = "both", features: str = DEFAULT_FEATURES) -> Evaluation:
+    """Rank-1 identification with each trial as the probe and every other trial as gallery
+    (all recordings of the probe's trial id are left out, whatever their skeleton)."""
+    subjects_of = np.array([t.subject for t in templates])
+    trials = np.array([t.trial for t in templates])
+    trial_count = {s: len(set(trials[subjects_of == s])) for s in set(subjects_of)}
+    probe_idx = [i for i, t in enumerate(templates) if trial_count[t.subject] >= 2]
+    if not probe_idx:
+        raise GaitError("no subject has two trials: nothing to evaluate leave-one-trial-out")
+    lists = rank_list_distances(templates, templates, distance, side, features)
+    valid = trials[None, :] != trials[:, None]
+    probe_lists = RankLists(lists.dists[:, probe_idx], lists.weights, lists.is_curve,
+                            lists.samples, lists.distance)
+    points = ranking_scores(probe_lists, valid[probe_idx])
+    order = sorted(set(subjects_of))
+    pos = {s: k for k, s in enumerate(order)}
+    confusion = np.zeros((len(order), len(order)), dtype=int)
+    predictions = []
+    for row, i in enumerate(probe_idx):
+        guess = subjects_of[int(np.argmax(points[row]))]
+        confusion[pos[subjects_of[i]], pos[guess]] += 1
+        predictions.append((templates[i].trial, str(subjects_of[i]), str(guess)))
+    hits = [p[1] == p[2] for p in predictions]
+    per_subject = {}
+    for s in order:
+        mine = [h for h, p in zip(hits, predictions, strict=True) if p[1] == s]
+        if mine:
+            per_subject[s] = float(np.mean(mine))
+    return Evaluation(float(np.mean(hits)), len(hits), per_subject, order, confusion,
+                      predictions)
+
+
+@dataclass
+class OpenSet:
+    """Open-set trade-off over thresholds on the match distance (lower = closer).
+
+    ``genuine`` per probe: its nearest template's distance when that template is the right
+    subject, else ``inf`` (a wrong first match can never count as a correct accept);
+    ``impostor`` per probe: the nearest distance once its subject is left out of the gallery.
+    """
+
+    genuine: np.ndarray
+    impostor: np.ndarray
+    thresholds: np.ndarray
+    fmr: np.ndarray
+    fnmr: np.ndarray
+    eer: float
+    eer_threshold: float
+
+    def threshold_at(self, fmr: float) -> float:
+        """The largest threshold whose false-match rate stays at or below ``fmr``."""
+        ok = self.thresholds[self.fmr <= fmr]
+        return float(ok.max()) if ok.size else 0.0
+
+    def rates_at(self, threshold: float) -> tuple[float, float]:
+        """(false-match rate, false-non-match rate) at a threshold."""
+        return (float(np.mean(self.impostor <= threshold)),
+                float(np.mean(~(self.genuine <= threshold))))
+
+
+def open_set(templates: list[GaitTemplate], distance: str = DEFAULT_DISTANCE,
+             side: str = "both", features: str = DEFAULT_FEATURES) -> OpenSet:
+    """Genuine scores leave-one-trial-out, impostor scores leave-one-subject-out."""
+    subjects = np.array([t.subject for t in templates])
+    trials = np.array([t.trial for t in templates])
+    trial_count = {s: len(set(trials[subjects == s])) for s in set(subjects)}
+    lists = rank_list_distances(templates, templates, distance, side, features)
+    d = match_distance(lists)
+    genuine, impostor = [], []
+    for i in range(len(templates)):
+        others = subjects != subjects[i]
+        if others.any():
+            impostor.append(float(d[i, others].min()))
+        if trial_count[subjects[i]] >= 2:
+            gallery = trials != trials[i]
+            j = np.flatnonzero(gallery)[np.argmin(d[i, gallery])]
+            genuine.append(float(d[i, j]) if subjects[j] == subjects[i] else np.inf)
+    genuine_a, impostor_a = np.asarray(genuine), np.asarray(impostor)
+    finite = np.concatenate([genuine_a[np.isfinite(genuine_a)], impostor_a])
+    thresholds = np.unique(np.concatenate([[0.0], finite]))
+    fmr = (impostor_a[None, :] <= thresholds[:, None]).mean(1)
+    fnmr = 1.0 - (genuine_a[None, :] <= thresholds[:, None]).mean(1)
+    k = int(np.argmin(np.abs(fmr - fnmr)))
+    return OpenSet(genuine_a, impostor_a, thresholds, fmr, fnmr,
+                   float(0.5 * (fmr[k] + fnmr[k])), float(thresholds[k]))
