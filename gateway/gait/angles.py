@@ -10,7 +10,7 @@ from scipy.signal import butter, filtfilt
 
 from gateway.errors import FormatError, SkeletonError
 from gateway.gait import GaitError
-from gateway.skeleton.kinematics import forward_kinematics
+from gateway.skeleton.kinematics import forward_kinematics, global_transforms
 from gateway.skeleton.model import Motion, Skeleton
 
 SIDES = ("left", "right")
@@ -20,13 +20,14 @@ CURVES = ("lhip", "lknee", "lankle", "rhip", "rknee", "rankle")
 #: hip, knee and ankle joint centres and a point on the forefoot.
 LANDMARKS = ("neck", "lhip", "lknee", "lankle", "ltoe", "rhip", "rknee", "rankle", "rtoe")
 
-#: Landmark -> joint name, per skeleton dialect. BVH joints sit at the proximal end of their bone
-#: (``lfemur`` is the hip centre), so each landmark is the joint whose bone starts there.
+#: Landmark -> joint name, per skeleton dialect (a joint's position is its frame's origin).
 SKELETON_MAPS: dict[str, dict[str, str]] = {
-    # CMU's own ASF bones and the CMU BVH conversion that keeps the ASF bone names.
-    "cmu": {"neck": "lowerneck", "lhip": "lfemur", "lknee": "ltibia", "lankle": "lfoot",
-            "ltoe": "ltoes", "rhip": "rfemur", "rknee": "rtibia", "rankle": "rfoot",
-            "rtoe": "rtoes"},
+    # CMU's ASF bone names (the ASF and the CMU BVH conversion that keeps them): a joint is
+    # named after the bone that ENDS there, so ``lhipjoint`` is the hip centre, ``lfemur`` the
+    # knee, ``ltibia`` the ankle and ``lfoot`` the ball of the foot.
+    "cmu": {"neck": "lowerneck", "lhip": "lhipjoint", "lknee": "lfemur", "lankle": "ltibia",
+            "ltoe": "lfoot", "rhip": "rhipjoint", "rknee": "rfemur", "rankle": "rtibia",
+            "rtoe": "rfoot"},
     # AMASS refits (SMPL 22-joint template, Z-up world after the root rotation).
     "amass": {"neck": "lowerneck", "lhip": "lhip", "lknee": "lknee", "lankle": "lankle",
               "ltoe": "ltoe", "rhip": "rhip", "rknee": "rknee", "rankle": "rankle",
@@ -49,9 +50,9 @@ SKELETON_MAPS: dict[str, dict[str, str]] = {
 POSTURE_LANDMARKS = ("pelvis", "chest", "head", "lshoulder", "lelbow", "lwrist",
                      "rshoulder", "relbow", "rwrist")
 POSTURE_MAPS: dict[str, dict[str, str]] = {
-    "cmu": {"pelvis": "root", "chest": "thorax", "head": "head", "lshoulder": "lhumerus",
-            "lelbow": "lradius", "lwrist": "lwrist", "rshoulder": "rhumerus",
-            "relbow": "rradius", "rwrist": "rwrist"},
+    "cmu": {"pelvis": "root", "chest": "upperback", "head": "upperneck",
+            "lshoulder": "lclavicle", "lelbow": "lhumerus", "lwrist": "lradius",
+            "rshoulder": "rclavicle", "relbow": "rhumerus", "rwrist": "rradius"},
     "amass": {"pelvis": "root", "chest": "chest", "head": "upperneck", "lshoulder": "lshoulder",
               "lelbow": "lelbow", "lwrist": "lwrist", "rshoulder": "rshoulder",
               "relbow": "relbow", "rwrist": "rwrist"},
@@ -177,7 +178,7 @@ def sagittal_angles(trunk: np.ndarray, hip: np.ndarray, knee: np.ndarray, ankle:
     return np.stack([
         _segment_angle(hat, thigh),
         -_segment_angle(thigh, shank),
-        90.0 - _segment_angle(shank, foot),
+        (90.0 - _segment_angle(shank, foot) + 180.0) % 360.0 - 180.0,
     ], axis=1)
 
 
@@ -220,13 +221,34 @@ def positions_kinematics(positions: np.ndarray, names: list[str], fps: float,
                           0.5 * (lh + rh), up, forward, fps, dialect)
 
 
+#: Dialects whose files carry each ASF bone's own rotation on the joint at the bone's END (CMU's
+#: ASF-named BVH keeps the AMC values per bone name): plain BVH forward kinematics would turn
+#: the femur with the hip-joint bone (never rotated) and the tibia with the femur's angles.
+BONE_ROTATES_ITSELF = {"cmu"}
+
+
+def skeleton_positions(skeleton: Skeleton, channels: np.ndarray, dialect: str) -> np.ndarray:
+    """World joint positions ``(frames, joints, 3)`` with the dialect's bone semantics."""
+    if dialect not in BONE_ROTATES_ITSELF:
+        return forward_kinematics(skeleton, channels)
+    world_r, world_p = global_transforms(skeleton, channels)
+    # ASF semantics: bone j runs from its parent's end along its own rotated direction.
+    out = np.empty_like(world_p)
+    for j, parent in enumerate(skeleton.parents):
+        if parent < 0:
+            out[:, j] = world_p[:, j]
+        else:
+            out[:, j] = out[:, parent] + world_r[:, j] @ skeleton.offsets[j]
+    return out
+
+
 def motion_kinematics(motion: Motion, cutoff_hz: float | None = DEFAULT_CUTOFF_HZ
                       ) -> GaitKinematics:
     """Flexion angles of a skeleton motion (any dialect in :data:`SKELETON_MAPS`)."""
     dialect = detect_dialect(motion.skeleton)
     if motion.frames == 0:
         raise SkeletonError(f"{motion.source or 'motion'}: no frames to measure gait on")
-    positions = forward_kinematics(motion)
+    positions = skeleton_positions(motion.skeleton, motion.channels, dialect)
     return positions_kinematics(positions, motion.skeleton.names, motion.fps, dialect, cutoff_hz)
 
 

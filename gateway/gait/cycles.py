@@ -34,20 +34,45 @@ class Cycle:
         return self.end - self.start
 
 
-def _crossings(signal: np.ndarray, times: np.ndarray, level: float, rising: bool) -> np.ndarray:
-    """Times (linearly interpolated) where ``signal`` crosses ``level`` upward or downward."""
+def _crossings(signal: np.ndarray, times: np.ndarray, level: float, rising: bool
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Times (linearly interpolated) where ``signal`` crosses ``level`` upward or downward, and
+    the index of the sample just before each crossing."""
     above = signal >= level
     idx = np.flatnonzero(above[1:] & ~above[:-1]) if rising else \
         np.flatnonzero(~above[1:] & above[:-1])
     a, b = signal[idx], signal[idx + 1]
     frac = np.where(b != a, (level - a) / np.where(b != a, b - a, 1.0), 0.0)
-    return times[idx] + frac * (times[idx + 1] - times[idx])
+    return times[idx] + frac * (times[idx + 1] - times[idx]), idx
+
+
+#: Debounce (s): a foot must have been off the ground this long before a heel strike and stay
+#: down this long after it, so a force blip or jitter around the threshold is no strike.
+MIN_SWING_S, MIN_STANCE_S = 0.1, 0.05
+
+
+def debounced_strikes(contact: np.ndarray, onsets: tuple[np.ndarray, np.ndarray],
+                      fps: float) -> np.ndarray:
+    """The contact onsets (times, sample before) preceded by a swing and followed by a stance."""
+    swing = max(1, int(np.ceil(MIN_SWING_S * fps)))
+    stance = max(1, int(np.ceil(MIN_STANCE_S * fps)))
+    keep = []
+    for t, k in zip(*onsets, strict=True):
+        before, after = contact[max(0, k - swing + 1):k + 1], contact[k + 1:k + 1 + stance]
+        if len(before) == swing and not before.any() and len(after) == stance and after.all():
+            keep.append(t)
+    return np.asarray(keep)
 
 
 def strikes_to_cycles(strikes: np.ndarray, side: str) -> list[Cycle]:
-    """Consecutive heel strikes of one foot → cycles; implausible durations are dropped."""
-    return [Cycle(side, float(a), float(b)) for a, b in zip(strikes[:-1], strikes[1:], strict=True)
-            if MIN_CYCLE_S <= b - a <= MAX_CYCLE_S]
+    """Consecutive heel strikes of one foot → cycles. Implausible durations are dropped, and so
+    is a stride far off the recording's median (a missed strike makes one "cycle" of two)."""
+    spans = [(float(a), float(b)) for a, b in zip(strikes[:-1], strikes[1:], strict=True)
+             if MIN_CYCLE_S <= b - a <= MAX_CYCLE_S]
+    if len(spans) >= 3:
+        median = float(np.median([b - a for a, b in spans]))
+        spans = [(a, b) for a, b in spans if 0.6 * median <= b - a <= 1.5 * median]
+    return [Cycle(side, a, b) for a, b in spans]
 
 
 def read_vertical_grf(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
@@ -83,7 +108,10 @@ def grf_cycles(times: np.ndarray, force: np.ndarray, side: str = "right",
 
     The stretch before the first strike and after the last is a partial cycle and is dropped.
     """
-    return strikes_to_cycles(_crossings(force, times, threshold, rising=True), side)
+    fps = 1.0 / float(np.median(np.diff(times)))
+    onsets = _crossings(force, times, threshold, rising=True)
+    strikes = debounced_strikes(force >= threshold, onsets, fps)
+    return strikes_to_cycles(strikes, side)
 
 
 def leg_length(kin: GaitKinematics) -> float:
@@ -112,18 +140,12 @@ def kinematic_cycles(kin: GaitKinematics) -> list[Cycle]:
     if kin.frames < 4:
         return []
     times = np.arange(kin.frames) / kin.fps
-    min_swing = int(np.ceil(0.15 * kin.fps))
     cycles = []
     for side, name in enumerate(SIDES):
         signal, level = foot_contact_signal(kin, side)
-        strikes = []
-        for t in _crossings(signal, times, level, rising=False):
-            # A strike needs a real swing before it (not jitter around the threshold).
-            k = int(np.floor(t * kin.fps))
-            before = signal[max(0, k - min_swing + 1):k + 1]
-            if len(before) == min_swing and (before >= level).all():
-                strikes.append(t)
-        cycles.extend(strikes_to_cycles(np.asarray(strikes), name))
+        onsets = _crossings(signal, times, level, rising=False)
+        strikes = debounced_strikes(signal < level, onsets, kin.fps)
+        cycles.extend(strikes_to_cycles(strikes, name))
     return sorted(cycles, key=lambda c: c.start)
 
 

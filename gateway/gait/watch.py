@@ -1,0 +1,141 @@
+"""Online gait watching: find walking cycles in a live skeleton stream and flag gallery matches."""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from gateway.gait import GaitError
+from gateway.gait.angles import detect_dialect, positions_kinematics, skeleton_positions
+from gateway.gait.cycles import MAX_CYCLE_S, kinematic_cycles, leg_length
+from gateway.gait.gallery import Gallery
+from gateway.gait.match import (
+    DEFAULT_DISTANCE,
+    DEFAULT_FEATURES,
+    DEFAULT_THRESHOLDS,
+    GaitTemplate,
+    build_template,
+    rank_subjects,
+)
+from gateway.skeleton.model import Skeleton
+
+log = logging.getLogger(__name__)
+
+#: Seconds of stream kept for analysis: room for two strides of each foot at a slow walk.
+WINDOW_S = 6.0
+#: Seconds between analyses of the window.
+HOP_S = 0.5
+#: A walker's pelvis travels; stepping on the spot (or a frozen pose) is not a gait sample.
+MIN_TRAVEL_LEGS_PER_S = 0.2
+
+
+@dataclass(frozen=True)
+class MatchEvent:
+    """A flagged match: who, the open-set distance (lower = closer) and the stream time (s) at
+    the heel strike that closed the newest cycle it rests on."""
+
+    subject: str
+    score: float
+    time: float
+    cycles: tuple[int, int] = (0, 0)
+
+
+class GaitWatcher:
+    """Feed frames with :meth:`push`; get :class:`MatchEvent` s when walking matches a subject.
+
+    ``gallery`` is a :class:`Gallery` or a list of templates; ``threshold`` the open-set
+    distance (default: the calibrated one of the feature set). Frames are channel vectors of
+    ``skeleton`` at ``fps``; time counts from the first frame unless ``push`` is given times.
+    """
+
+    def __init__(self, skeleton: Skeleton, fps: float, gallery: Gallery | list[GaitTemplate],
+                 threshold: float | None = None, features: str = DEFAULT_FEATURES,
+                 distance: str = DEFAULT_DISTANCE) -> None:
+        if fps <= 0:
+            raise GaitError(f"frame rate must be positive, not {fps}")
+        self.skeleton = skeleton
+        self.dialect = detect_dialect(skeleton)
+        self.fps = float(fps)
+        self.templates = gallery.templates() if isinstance(gallery, Gallery) else list(gallery)
+        if not self.templates:
+            raise GaitError("the gait gallery is empty: enrol someone first")
+        self.samples = self.templates[0].samples
+        self.features = features
+        self.distance = distance
+        self.threshold = DEFAULT_THRESHOLDS[features] if threshold is None else float(threshold)
+        self._window = int(round(WINDOW_S * self.fps))
+        self._hop = max(1, int(round(HOP_S * self.fps)))
+        self._frames: deque[np.ndarray] = deque(maxlen=self._window)
+        self._times: deque[float] = deque(maxlen=self._window)
+        self._count = 0
+        self._since = 0
+        self._last_cycle_end = -np.inf
+        self.analyses = 0
+        self.rejected = 0
+
+    def push(self, channels: np.ndarray, time: float | None = None) -> list[MatchEvent]:
+        """Add one frame ``(channels,)`` or several ``(frames, channels)``; return new events."""
+        block = np.asarray(channels, dtype=np.float64)
+        if block.ndim == 1:
+            block = block[None]
+        if block.ndim != 2 or block.shape[1] != self.skeleton.num_channels:
+            raise GaitError(f"expected frames of {self.skeleton.num_channels} channels, got "
+                            f"shape {np.shape(channels)}")
+        events = []
+        for k, frame in enumerate(block):
+            if time is None:
+                t = self._count / self.fps
+            else:
+                t = float(time) + k / self.fps
+            self._frames.append(frame)
+            self._times.append(t)
+            self._count += 1
+            self._since += 1
+            if self._since >= self._hop and len(self._frames) >= 2 * self._hop:
+                self._since = 0
+                event = self._analyse()
+                if event is not None:
+                    events.append(event)
+        return events
+
+    def _analyse(self) -> MatchEvent | None:
+        self.analyses += 1
+        channels = np.stack(self._frames)
+        if not np.isfinite(channels).all():
+            self.rejected += 1
+            return None
+        positions = skeleton_positions(self.skeleton, channels, self.dialect)
+        kin = positions_kinematics(positions, self.skeleton.names, self.fps, self.dialect)
+        cycles = kinematic_cycles(kin)
+        t0 = self._times[0]
+        # The newest stride of each foot: recent enough to be this walker now, and only once a
+        # cycle has closed that no earlier event used.
+        recent = []
+        for side in ("left", "right"):
+            own = [c for c in cycles if c.side == side]
+            recent.extend(own[-2:])
+        sides = {c.side for c in recent}
+        if sides != {"left", "right"}:
+            return None
+        newest = t0 + max(c.end for c in recent)
+        if newest <= self._last_cycle_end + 1e-9:
+            return None
+        span = (min(c.start for c in recent), max(c.end for c in recent))
+        a, b = int(span[0] * self.fps), min(int(np.ceil(span[1] * self.fps)), kin.frames - 1)
+        step = np.diff(kin.pelvis[a:b + 1], axis=0)
+        travel = np.linalg.norm(step - np.outer(step @ kin.up, kin.up), axis=1).sum()
+        if travel < MIN_TRAVEL_LEGS_PER_S * leg_length(kin) * (span[1] - span[0]) \
+                or span[1] - span[0] > 2 * MAX_CYCLE_S:
+            return None
+        probe = build_template(kin, recent, self.samples, source="live")
+        self._last_cycle_end = newest
+        best = rank_subjects(probe, self.templates, self.distance, "both", self.features,
+                             self.threshold)[0]
+        if not best.accepted:
+            log.debug("gait: best %s at %.3f above threshold %.3f", best.subject,
+                      best.distance, self.threshold)
+            return None
+        return MatchEvent(best.subject, best.distance, newest, probe.cycles)
