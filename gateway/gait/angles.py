@@ -69,16 +69,24 @@ POSTURE_MAPS: dict[str, dict[str, str]] = {
 for _dialect, _extra in POSTURE_MAPS.items():
     SKELETON_MAPS[_dialect].update(_extra)
 ALL_LANDMARKS = LANDMARKS + POSTURE_LANDMARKS
-#: Body segments whose mean inclination is the static posture: (from, to) landmarks.
+#: Body segments whose mean lean is the static posture: (from, to) landmarks, each with the
+#: spread (degrees, standard deviation between people) of its forward and leftward lean.
+#: The spreads are population statistics of the 102 usable trials of the shared AMASS walking set
+#: (no labels used; tools/table_4.py prints them afresh): they put a head that droops 7° and a
+#: pelvis that tilts 1° on one scale, so no segment dominates the posture distance.
 POSTURE_SEGMENTS = (
-    ("pelvis", "chest"), ("chest", "neck"), ("neck", "head"),
-    ("neck", "lshoulder"), ("lshoulder", "lelbow"), ("lelbow", "lwrist"),
-    ("neck", "rshoulder"), ("rshoulder", "relbow"), ("relbow", "rwrist"),
-    ("lhip", "lknee"), ("lknee", "lankle"), ("lankle", "ltoe"),
-    ("rhip", "rknee"), ("rknee", "rankle"), ("rankle", "rtoe"),
+    ("pelvis", "chest", 2.9, 1.0), ("chest", "neck", 2.9, 1.8), ("neck", "head", 7.0, 3.3),
+    ("neck", "lshoulder", 3.8, 2.6), ("lshoulder", "lelbow", 5.3, 5.3),
+    ("lelbow", "lwrist", 4.3, 5.4),
+    ("neck", "rshoulder", 2.8, 4.1), ("rshoulder", "relbow", 5.5, 5.5),
+    ("relbow", "rwrist", 5.2, 5.1),
+    ("lhip", "lknee", 3.0, 2.0), ("lknee", "lankle", 2.9, 2.0), ("lankle", "ltoe", 5.4, 7.8),
+    ("rhip", "rknee", 2.8, 2.5), ("rknee", "rankle", 3.6, 1.8), ("rankle", "rtoe", 4.3, 5.7),
 )
 #: Posture columns: each segment's forward and leftward lean (degrees from the vertical plane).
-POSTURE_NAMES = tuple(f"{a}-{b}.{axis}" for a, b in POSTURE_SEGMENTS for axis in ("fwd", "left"))
+POSTURE_NAMES = tuple(f"{a}-{b}.{axis}" for a, b, _, _ in POSTURE_SEGMENTS
+                      for axis in ("fwd", "left"))
+POSTURE_SPREAD_DEG = np.array([v for _, _, f, l in POSTURE_SEGMENTS for v in (f, l)])
 
 #: CSU sagittal marker set (GaitAnalysisToolKit ``rawdata.txt``), right side only.
 CSU_MARKERS = ("RSHO", "RGTRO", "RLEK", "RLM", "RHEE", "RMT5")
@@ -212,7 +220,7 @@ def positions_kinematics(positions: np.ndarray, names: list[str], fps: float,
     at = {name: points[:, i] for i, name in enumerate(ALL_LANDMARKS)}
     leftward = np.cross(up, forward)
     leans = []
-    for a, b in POSTURE_SEGMENTS:
+    for a, b, _, _ in POSTURE_SEGMENTS:
         bone = at[b] - at[a]
         bone /= np.maximum(np.linalg.norm(bone, axis=1, keepdims=True), 1e-12)
         for axis in (forward, leftward):

@@ -7,7 +7,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from gateway.gait import GaitError
-from gateway.gait.angles import CURVES, POSTURE_NAMES, GaitKinematics, motion_kinematics
+from gateway.gait.angles import (
+    CURVES,
+    POSTURE_NAMES,
+    POSTURE_SPREAD_DEG,
+    GaitKinematics,
+    motion_kinematics,
+)
 from gateway.gait.cycles import DEFAULT_SAMPLES, Cycle, cycle_curves, kinematic_cycles
 from gateway.skeleton.model import Motion
 
@@ -17,14 +23,14 @@ SIDES_CHOICE = ("both", "left", "right")
 #: ``posture`` the per-segment mean leans; ``fused`` a score-level fusion of both.
 FEATURE_SETS = ("dynamics", "posture", "fused")
 #: Score-level fusion: each block's distance over its typical impostor distance (medians on the
-#: shared AMASS walking set: 7.8° per cycle sample, 4.1° per lean), posture weighted 3:1 because
-#: it separates walkers better there (see tools/table_4.py for the ablation).
-FUSION_SCALES = {"dynamics": 7.8, "posture": 4.1}
+#: shared AMASS walking set: 7.7° per cycle sample, 1.05 spreads per lean), posture weighted 3:1
+#: because it separates walkers better there (see tools/table_4.py for the ablation).
+FUSION_SCALES = {"dynamics": 7.7, "posture": 1.05}
 FUSION_WEIGHTS = {"dynamics": 0.25, "posture": 0.75}
 #: Open-set thresholds on :func:`match_distance` (Manhattan), per feature set: the largest that
 #: kept false matches at or below 1 % with leave-one-subject-out impostors on the shared AMASS
 #: walking set (``mocap-gateway gait eval`` and tools/table_4.py recompute them).
-DEFAULT_THRESHOLDS = {"dynamics": 1.85, "posture": 1.25, "fused": 0.36}
+DEFAULT_THRESHOLDS = {"dynamics": 1.85, "posture": 0.37, "fused": 0.36}
 DEFAULT_FEATURES = "fused"
 DEFAULT_DISTANCE = "manhattan"
 
@@ -127,7 +133,8 @@ def rank_list_distances(probes: list[GaitTemplate], gallery: list[GaitTemplate],
                         distance: str = DEFAULT_DISTANCE, side: str = "both",
                         features: str = DEFAULT_FEATURES) -> RankLists:
     """The rank-ordered lists of a feature set: dynamics give one list per flexion curve,
-    posture one list over its leans (mean absolute difference)."""
+    posture one list over its leans (mean absolute difference in units of each lean's spread
+    between people)."""
     if features not in FEATURE_SETS:
         raise GaitError(f"unknown feature set {features!r}: choose {', '.join(FEATURE_SETS)}")
     if not gallery:
@@ -148,7 +155,8 @@ def rank_list_distances(probes: list[GaitTemplate], gallery: list[GaitTemplate],
         cols = posture_columns(side)
         p = _stack(probes, "posture")[:, cols]
         g = _stack(gallery, "posture")[:, cols]
-        lists.append(np.abs(p[:, None] - g[None]).mean(-1))
+        spread = POSTURE_SPREAD_DEG[cols]
+        lists.append((np.abs(p[:, None] - g[None]) / spread).mean(-1))
         weights.append(1.0)
     is_curve = np.array([True] * (len(lists) - (features != "dynamics")) +
                         [False] * (features != "dynamics"))
@@ -182,7 +190,7 @@ def match_distance(lists: RankLists) -> np.ndarray:
     Unlike Borda points it does not depend on who else is enrolled, so one threshold holds as
     the gallery grows. Dynamics: mean per-sample curve difference in degrees (Manhattan over
     the samples, Euclidean over their square root; correlation distance unitless). Posture:
-    mean lean difference in degrees. Fused: the weighted sum of both over their scales.
+    mean lean difference in spreads. Fused: the weighted sum of both over their scales.
     """
     scale = {"manhattan": lists.samples, "euclidean": np.sqrt(lists.samples),
              "correlation": 1.0}[lists.distance]

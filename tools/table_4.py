@@ -1,0 +1,237 @@
+"""Thesis chapter 4 on the shared AMASS walking set: rank-1 (Borda), SVM table, open-set curve.
+
+    .venv/bin/python tools/table_4.py [--index ../shared/data/amass-cmu/walk/walk_index.csv]
+                                      [--out out/] [--json] [--folds 10] [--no-svm]
+
+Rank-1 is leave-one-trial-out over the probes whose subject has at least two trials, for each
+distance, side and feature set (dynamics = the thesis method). The SVM table is one-vs-rest,
+linear, 10-fold cross-validation over single strides (a left and the next right cycle) at 106,
+53 and 36 samples per cycle, with folds by stride as the thesis (strides of one trial may sit
+in both train and test) and grouped by trial (they may not). Open set: genuine scores
+leave-one-trial-out, impostors leave-one-subject-out; FMR/FNMR curve and EER.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from gateway.commands.gait import plot_confusion  # noqa: E402
+from gateway.errors import GatewayError  # noqa: E402
+from gateway.formats import read_motion  # noqa: E402
+from gateway.gait.angles import GaitKinematics, motion_kinematics  # noqa: E402
+from gateway.gait.cycles import SAMPLE_COUNTS, Cycle, kinematic_cycles, resample_cycle  # noqa: E402
+from gateway.gait.dataset import read_index  # noqa: E402
+from gateway.gait.match import (  # noqa: E402
+    DEFAULT_THRESHOLDS,
+    DISTANCES,
+    FEATURE_SETS,
+    SIDES_CHOICE,
+    build_template,
+    leave_one_trial_out,
+    open_set,
+)
+
+DEFAULT_INDEX = ROOT.parent / "shared" / "data" / "amass-cmu" / "walk" / "walk_index.csv"
+#: Thesis figures (CSU perturbed-walking set, dynamics only), for the tables' side column.
+THESIS_RANK1 = {("manhattan", "both"): 1.0, ("euclidean", "both"): 0.978,
+                ("correlation", "both"): 0.78, ("manhattan", "right"): 0.89}
+THESIS_SVM = {106: (0.946, 0.009), 53: (0.931, 0.018), 36: (0.929, 0.0125)}
+
+
+def load(index: Path) -> tuple[list, list]:
+    rows = read_index(index)
+    trials, skipped = [], []
+    for row in rows:
+        try:
+            kin = motion_kinematics(read_motion(row.path))
+        except GatewayError as exc:
+            skipped.append((row.trial, str(exc)))
+            continue
+        trials.append((row, kin, kinematic_cycles(kin)))
+    return trials, skipped
+
+
+def templates_at(trials: list, samples: int) -> tuple[list, list]:
+    out, skipped = [], []
+    for row, kin, cycles in trials:
+        try:
+            out.append(build_template(kin, cycles, samples, row.subject, row.trial,
+                                      str(row.path)))
+        except GatewayError as exc:
+            skipped.append((row.trial, str(exc)))
+    return out, skipped
+
+
+def strides(kin: GaitKinematics, cycles: list[Cycle], samples: int
+            ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(dynamics 6×samples flattened, posture) per stride: a left cycle and the right cycle
+    starting next within it."""
+    lefts = [c for c in cycles if c.side == "left"]
+    rights = [c for c in cycles if c.side == "right"]
+    out = []
+    for left in lefts:
+        right = next((r for r in rights if left.start <= r.start < left.end), None)
+        if right is None:
+            continue
+        dyn = np.concatenate([resample_cycle(kin.angles[:, :3], kin.fps, left, samples).T,
+                              resample_cycle(kin.angles[:, 3:], kin.fps, right, samples).T])
+        a, b = int(left.start * kin.fps), int(np.ceil(right.end * kin.fps)) + 1
+        out.append((dyn.ravel(), kin.posture[a:b].mean(axis=0)))
+    return out
+
+
+def svm_table(trials: list, folds: int) -> list[dict]:
+    from sklearn.model_selection import GroupKFold, StratifiedKFold, cross_val_score
+    from sklearn.multiclass import OneVsRestClassifier
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+    from sklearn.svm import SVC
+
+    rows = []
+    for samples in SAMPLE_COUNTS:
+        dyn, post, labels, groups = [], [], [], []
+        for row, kin, cycles in trials:
+            for d, p in strides(kin, cycles, samples):
+                dyn.append(d)
+                post.append(p)
+                labels.append(row.subject)
+                groups.append(row.trial)
+        y = np.array(labels)
+        # only subjects with enough strides for every fold to see them
+        keep = np.isin(y, [s for s in set(y) if (y == s).sum() >= folds])
+        features = {"dynamics": np.array(dyn), "posture": np.array(post),
+                    "fused": np.hstack([np.array(dyn), np.array(post)])}
+        for name, x in features.items():
+            model = make_pipeline(StandardScaler(),
+                                  OneVsRestClassifier(SVC(kernel="linear", C=1.0)))
+            strat = cross_val_score(model, x[keep], y[keep],
+                                    cv=StratifiedKFold(folds, shuffle=True, random_state=0))
+            grouped = cross_val_score(model, x[keep], y[keep], groups=np.array(groups)[keep],
+                                      cv=GroupKFold(folds))
+            rows.append({"samples": samples, "features": name, "strides": int(keep.sum()),
+                         "subjects": len(set(y[keep])),
+                         "accuracy": float(strat.mean()), "std": float(strat.std()),
+                         "accuracy_by_trial": float(grouped.mean()),
+                         "std_by_trial": float(grouped.std()),
+                         "thesis": THESIS_SVM[samples] if name == "dynamics" else None})
+    return rows
+
+
+def plot_open_set(curves: dict, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 5))
+    for name, curve in curves.items():
+        ax.plot(100 * curve.fmr, 100 * curve.fnmr, label=f"{name} (EER {100 * curve.eer:.1f}%)")
+        fmr, fnmr = curve.rates_at(DEFAULT_THRESHOLDS[name])
+        ax.plot([100 * fmr], [100 * fnmr], "o", color=ax.lines[-1].get_color())
+    ax.plot([0, 100], [0, 100], ":", color="grey", lw=0.8)
+    ax.set_xlabel("false-match rate (%)")
+    ax.set_ylabel("false-non-match rate (%)")
+    ax.set_xlim(0, 60)
+    ax.set_ylim(0, 100)
+    ax.set_title("open set, AMASS CMU walks: impostors leave-one-subject-out\n"
+                 "dots: default thresholds", fontsize=9)
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--index", type=Path, default=DEFAULT_INDEX)
+    parser.add_argument("--out", type=Path, default=ROOT / "out")
+    parser.add_argument("--json", action="store_true")
+    parser.add_argument("--folds", type=int, default=10)
+    parser.add_argument("--no-svm", action="store_true", help="skip the SVM table")
+    args = parser.parse_args(argv)
+    if not args.index.exists():
+        print(f"table_4: {args.index} not found (the shared walking set); nothing to do",
+              file=sys.stderr)
+        return 2
+    args.out.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    trials, unreadable = load(args.index)
+    templates, skipped = templates_at(trials, 106)
+    rank1 = []
+    for features in FEATURE_SETS:
+        for distance in DISTANCES:
+            for side in SIDES_CHOICE:
+                e = leave_one_trial_out(templates, distance, side, features)
+                rank1.append({"features": features, "distance": distance, "side": side,
+                              "rank1": e.accuracy, "probes": e.probes,
+                              "thesis": THESIS_RANK1.get((distance, side))
+                              if features == "dynamics" else None})
+    default = leave_one_trial_out(templates)
+    plot_confusion(default, args.out / "table_4_confusion.png",
+                   f"fused (default), manhattan: rank-1 {100 * default.accuracy:.1f}% "
+                   f"of {default.probes} probes")
+    curves = {f: open_set(templates, features=f) for f in FEATURE_SETS}
+    plot_open_set(curves, args.out / "table_4_open_set.png")
+    open_rows = []
+    for name, curve in curves.items():
+        tau = curve.threshold_at(0.01)
+        open_rows.append({
+            "features": name, "eer": curve.eer, "eer_threshold": curve.eer_threshold,
+            "threshold_fmr_1pct": tau, "fnmr_at_fmr_1pct": curve.rates_at(tau)[1],
+            "default_threshold": DEFAULT_THRESHOLDS[name],
+            "fmr_at_default": curve.rates_at(DEFAULT_THRESHOLDS[name])[0],
+            "fnmr_at_default": curve.rates_at(DEFAULT_THRESHOLDS[name])[1],
+            "genuine": len(curve.genuine), "impostor": len(curve.impostor)})
+    svm = [] if args.no_svm else svm_table(trials, args.folds)
+    elapsed = time.perf_counter() - started
+    report = {"index": str(args.index), "trials": len(trials) + len(unreadable),
+              "templates": len(templates), "skipped": skipped + unreadable,
+              "rank1": rank1, "svm": svm, "open_set": open_rows, "seconds": elapsed,
+              "machine": f"{platform.machine()} {platform.python_version()}",
+              "plots": [str(args.out / "table_4_confusion.png"),
+                        str(args.out / "table_4_open_set.png")]}
+    (args.out / "table_4.json").write_text(json.dumps(report, indent=1))
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    print(f"{args.index}: {len(templates)} of {report['trials']} trials with a full cycle of "
+          f"each foot; skipped {', '.join(t for t, _ in report['skipped']) or 'none'}")
+    print(f"\nRank-1, leave-one-trial-out, Borda ({rank1[0]['probes']} probes, 106 samples)")
+    print(f"  {'features':<9} {'distance':<12} {'side':<6} {'ours':>7} {'thesis':>7}")
+    for r in rank1:
+        thesis = f"{100 * r['thesis']:6.1f}%" if r["thesis"] is not None else "      -"
+        print(f"  {r['features']:<9} {r['distance']:<12} {r['side']:<6} "
+              f"{100 * r['rank1']:6.1f}% {thesis}")
+    if svm:
+        print(f"\nSVM one-vs-rest (linear), {args.folds}-fold CV over strides")
+        print(f"  {'samples':>7} {'features':<9} {'strides':>7} {'subj':>4} "
+              f"{'by stride':>15} {'by trial':>15} {'thesis':>15}")
+        for r in svm:
+            thesis = (f"{r['thesis'][0]:.3f} ± {r['thesis'][1]:.3f}" if r["thesis"]
+                      else "-")
+            print(f"  {r['samples']:>7} {r['features']:<9} {r['strides']:>7} "
+                  f"{r['subjects']:>4} {r['accuracy']:.3f} ± {r['std']:.3f}   "
+                  f"{r['accuracy_by_trial']:.3f} ± {r['std_by_trial']:.3f} {thesis:>15}")
+    print("\nOpen set (Manhattan; impostors leave-one-subject-out)")
+    print(f"  {'features':<9} {'EER':>6} {'tau@1%':>7} {'FNMR@1%':>8} {'default':>8} "
+          f"{'FMR':>6} {'FNMR':>6}")
+    for r in open_rows:
+        print(f"  {r['features']:<9} {100 * r['eer']:5.1f}% {r['threshold_fmr_1pct']:7.3f} "
+              f"{100 * r['fnmr_at_fmr_1pct']:7.1f}% {r['default_threshold']:8.3f} "
+              f"{100 * r['fmr_at_default']:5.1f}% {100 * r['fnmr_at_default']:5.1f}%")
+    print(f"\n{elapsed:.1f} s on {report['machine']}; plots and JSON in {args.out}/")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
