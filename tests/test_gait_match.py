@@ -203,3 +203,19 @@ def test_watcher_ignores_standing_and_bad_frames(walks):
     broken[::7] = np.nan
     assert watcher.push(broken) == []
     assert watcher.rejected > 0
+
+
+def test_watcher_on_a_held_out_shared_walk(shared_data):
+    # Gallery: every shared walking trial but 35_07; stream 35_07 frame by frame as the
+    # daemon would. Subject 35's other trials must be the ones flagged, and nobody else.
+    from gateway.gait.dataset import index_templates, read_index
+
+    rows = read_index(shared_data / "amass-cmu" / "walk" / "walk_index.csv")
+    held_out = next(r for r in rows if r.trial == "35_07")
+    gallery, _ = index_templates([r for r in rows if r.trial != "35_07"])
+    motion = read_bvh(held_out.path)
+    watcher = GaitWatcher(motion.skeleton, motion.fps, gallery)
+    events = []
+    for frame in motion.channels:
+        events.extend(watcher.push(frame))
+    assert events and {e.subject for e in events} == {"35"}

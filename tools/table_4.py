@@ -28,7 +28,12 @@ sys.path.insert(0, str(ROOT))
 from gateway.commands.gait import plot_confusion  # noqa: E402
 from gateway.errors import GatewayError  # noqa: E402
 from gateway.formats import read_motion  # noqa: E402
-from gateway.gait.angles import GaitKinematics, motion_kinematics  # noqa: E402
+from gateway.gait.angles import (  # noqa: E402
+    POSTURE_NAMES,
+    POSTURE_SPREAD_DEG,
+    GaitKinematics,
+    motion_kinematics,
+)
 from gateway.gait.cycles import SAMPLE_COUNTS, Cycle, kinematic_cycles, resample_cycle  # noqa: E402
 from gateway.gait.dataset import read_index  # noqa: E402
 from gateway.gait.match import (  # noqa: E402
@@ -192,11 +197,16 @@ def main(argv: list[str] | None = None) -> int:
             "fmr_at_default": curve.rates_at(DEFAULT_THRESHOLDS[name])[0],
             "fnmr_at_default": curve.rates_at(DEFAULT_THRESHOLDS[name])[1],
             "genuine": len(curve.genuine), "impostor": len(curve.impostor)})
+    # The posture scales in gateway/gait/angles.py are this set's between-trial spreads.
+    spread = np.stack([t.posture for t in templates]).std(axis=0)
+    spreads = {n: [round(float(a), 2), float(b)]
+               for n, a, b in zip(POSTURE_NAMES, spread, POSTURE_SPREAD_DEG, strict=True)}
     svm = [] if args.no_svm else svm_table(trials, args.folds)
     elapsed = time.perf_counter() - started
     report = {"index": str(args.index), "trials": len(trials) + len(unreadable),
               "templates": len(templates), "skipped": skipped + unreadable,
               "rank1": rank1, "svm": svm, "open_set": open_rows, "seconds": elapsed,
+              "posture_spread_deg": spreads,
               "machine": f"{platform.machine()} {platform.python_version()}",
               "plots": [str(args.out / "table_4_confusion.png"),
                         str(args.out / "table_4_open_set.png")]}
@@ -229,6 +239,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {r['features']:<9} {100 * r['eer']:5.1f}% {r['threshold_fmr_1pct']:7.3f} "
               f"{100 * r['fnmr_at_fmr_1pct']:7.1f}% {r['default_threshold']:8.3f} "
               f"{100 * r['fmr_at_default']:5.1f}% {100 * r['fnmr_at_default']:5.1f}%")
+    worst = max(spreads.items(), key=lambda kv: abs(kv[1][0] - kv[1][1]))
+    print(f"\nPosture spreads measured here vs the built-in scales: largest difference "
+          f"{worst[0]} {worst[1][0]:.2f}° vs {worst[1][1]:.1f}°")
     print(f"\n{elapsed:.1f} s on {report['machine']}; plots and JSON in {args.out}/")
     return 0
 

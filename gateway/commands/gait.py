@@ -120,10 +120,11 @@ def plot_confusion(evaluation: Evaluation, path: Path, title: str) -> None:
         raise GatewayError("--plot needs matplotlib: pip install 'mocap-gateway[tools]'") from None
     counts = evaluation.confusion.astype(float)
     rows = counts.sum(axis=1, keepdims=True)
+    # rows: subjects that were probed; columns: every enrolled subject a probe could be given
     keep = rows[:, 0] > 0
     norm = np.divide(counts, rows, out=np.zeros_like(counts), where=rows > 0)[keep]
-    fig, ax = plt.subplots(figsize=(9, 8))
-    image = ax.imshow(norm, vmin=0, vmax=1, cmap="Blues")
+    fig, ax = plt.subplots(figsize=(10, 5 + 0.12 * int(keep.sum())))
+    image = ax.imshow(norm, vmin=0, vmax=1, cmap="Blues", aspect="auto")
     ax.set_xticks(range(len(evaluation.subjects)), evaluation.subjects, rotation=90, fontsize=6)
     ax.set_yticks(range(int(keep.sum())), np.array(evaluation.subjects)[keep], fontsize=6)
     ax.set_xlabel("predicted subject")
