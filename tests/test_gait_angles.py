@@ -16,6 +16,7 @@ from gateway.gait.angles import (
     marker_angles,
     motion_kinematics,
     read_csu_markers,
+    skeleton_positions,
 )
 from gateway.gait.cycles import (
     Cycle,
@@ -25,6 +26,7 @@ from gateway.gait.cycles import (
     read_vertical_grf,
     resample_cycle,
 )
+from gateway.skeleton.kinematics import forward_kinematics
 
 
 def test_csu_angles_match_reference_within_2_degrees(fixtures):
@@ -95,8 +97,15 @@ def test_walking_angles_are_physiological(fixtures, name):
 
 def test_cmu_bone_semantics_give_forward_bending_knees(fixtures):
     # The ASF-named BVH rotates each bone by its own joint's channels; read as plain BVH the
-    # knee would bend backwards (negative flexion) through the whole salsa clip.
-    kin = motion_kinematics(read_bvh(fixtures / "cmu_60_01_short.bvh"))
+    # knee never moves relative to the pelvis and bends backwards through the salsa clip.
+    motion = read_bvh(fixtures / "cmu_60_01_short.bvh")
+    plain = forward_kinematics(motion)
+    s = motion.skeleton
+    hip_to_knee = plain[:, s.index("lfemur")] - plain[:, s.index("lhipjoint")]
+    assert np.ptp(np.linalg.norm(hip_to_knee, axis=1)) < 1e-9  # rigid: not a real femur
+    positions = skeleton_positions(s, motion.channels, "cmu")
+    assert not np.allclose(positions, plain)
+    kin = motion_kinematics(motion)
     knee = kin.angles[:, [1, 4]]
     assert knee.min() > -5 and knee.max() > 20
 

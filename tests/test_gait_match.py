@@ -187,6 +187,7 @@ def test_watcher_flags_the_enrolled_walker_frame_by_frame(walks):
     times = [e.time for e in events]
     assert times == sorted(times) and len(set(times)) == len(times)  # one per new stride
     assert 1.5 < times[0] < m12.duration
+    assert json.loads(json.dumps(events[0].as_dict()))["subject"] == "12"
     # an impostor gallery flags nobody
     watcher = GaitWatcher(m12.skeleton, m12.fps, [t02], threshold=0.3)
     assert watcher.push(m12.channels) == []

@@ -229,18 +229,15 @@ def positions_kinematics(positions: np.ndarray, names: list[str], fps: float,
                           0.5 * (lh + rh), up, forward, fps, dialect)
 
 
-#: Dialects whose files carry each ASF bone's own rotation on the joint at the bone's END (CMU's
-#: ASF-named BVH keeps the AMC values per bone name): plain BVH forward kinematics would turn
-#: the femur with the hip-joint bone (never rotated) and the tibia with the femur's angles.
-BONE_ROTATES_ITSELF = {"cmu"}
+#: Dialects that may carry each ASF bone's own rotation on the joint at the bone's END (CMU's
+#: ASF-named BVH keeps the AMC values per bone name): plain BVH forward kinematics would then
+#: turn the femur with the hip-joint bone (which never rotates) and the tibia with the femur.
+ASF_NAMED = {"cmu"}
 
 
-def skeleton_positions(skeleton: Skeleton, channels: np.ndarray, dialect: str) -> np.ndarray:
-    """World joint positions ``(frames, joints, 3)`` with the dialect's bone semantics."""
-    if dialect not in BONE_ROTATES_ITSELF:
-        return forward_kinematics(skeleton, channels)
-    world_r, world_p = global_transforms(skeleton, channels)
-    # ASF semantics: bone j runs from its parent's end along its own rotated direction.
+def asf_bone_positions(world_r: np.ndarray, world_p: np.ndarray, skeleton: Skeleton
+                       ) -> np.ndarray:
+    """Joint positions when each offset is a bone turned by its OWN joint's world rotation."""
     out = np.empty_like(world_p)
     for j, parent in enumerate(skeleton.parents):
         if parent < 0:
@@ -248,6 +245,28 @@ def skeleton_positions(skeleton: Skeleton, channels: np.ndarray, dialect: str) -
         else:
             out[:, j] = out[:, parent] + world_r[:, j] @ skeleton.offsets[j]
     return out
+
+
+def skeleton_positions(skeleton: Skeleton, channels: np.ndarray, dialect: str) -> np.ndarray:
+    """World joint positions ``(frames, joints, 3)``, choosing the bone semantics that moves.
+
+    For ASF-named skeletons the knee is tested: if under plain BVH kinematics it never moves
+    relative to the pelvis, the file uses ASF bone semantics (one rotation per bone, carried by
+    the joint where the bone ends) and the positions are recomputed that way. A reader that
+    already maps bones onto plain BVH joints passes the test and keeps plain kinematics.
+    """
+    if dialect not in ASF_NAMED:
+        return forward_kinematics(skeleton, channels)
+    world_r, world_p = global_transforms(skeleton, channels)
+    mapping = SKELETON_MAPS[dialect]
+    root = int(np.flatnonzero(skeleton.parents < 0)[0])
+    thigh = np.stack([world_p[:, skeleton.index(mapping[f"{s}knee"])] -
+                      world_p[:, skeleton.index(mapping[f"{s}hip"])] for s in "lr"], 1)
+    in_pelvis = np.einsum("fba,fsb->fsa", world_r[:, root], thigh)
+    scale = max(float(np.linalg.norm(skeleton.offsets, axis=1).max()), 1e-12)
+    if len(channels) > 1 and np.ptp(in_pelvis, axis=0).max() > 1e-6 * scale:
+        return world_p
+    return asf_bone_positions(world_r, world_p, skeleton)
 
 
 def motion_kinematics(motion: Motion, cutoff_hz: float | None = DEFAULT_CUTOFF_HZ

@@ -42,6 +42,11 @@ class MatchEvent:
     time: float
     cycles: tuple[int, int] = (0, 0)
 
+    def as_dict(self) -> dict:
+        """The event as the daemon logs and sends it (JSON-ready)."""
+        return {"event": "gait_match", "subject": self.subject, "score": round(self.score, 6),
+                "time": round(self.time, 6), "cycles": list(self.cycles)}
+
 
 class GaitWatcher:
     """Feed frames with :meth:`push`; get :class:`MatchEvent` s when walking matches a subject.
@@ -96,7 +101,12 @@ class GaitWatcher:
             self._since += 1
             if self._since >= self._hop and len(self._frames) >= 2 * self._hop:
                 self._since = 0
-                event = self._analyse()
+                try:
+                    event = self._analyse()
+                except GaitError as exc:  # an odd window is skipped, never fatal
+                    self.rejected += 1
+                    log.debug("gait: window skipped: %s", exc)
+                    event = None
                 if event is not None:
                     events.append(event)
         return events
