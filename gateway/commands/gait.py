@@ -53,7 +53,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("clip", type=Path)
     p.add_argument("--asf", type=Path, help="skeleton for an AMC clip")
     p.add_argument("--threshold", type=float,
-                   help="open-set distance threshold (default: calibrated per feature set)")
+                   help="open-set distance threshold (default: the one calibrated with the "
+                   "Manhattan distance for the feature set)")
     p.add_argument("--top", type=int, default=5, help="subjects to list")
     _method_options(p)
     p.set_defaults(func=run_match)
@@ -61,7 +62,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = gsub.add_parser("eval", help="rank-1 leave-one-trial-out and open-set trade-off")
     p.add_argument("--index", type=Path, required=True, help="walk_index.csv")
     p.add_argument("--samples", type=int, default=DEFAULT_SAMPLES, help="samples per cycle")
-    p.add_argument("--plot", type=Path, help="write the normalised confusion matrix PNG here")
+    p.add_argument("--plot", type=Path, nargs="?", const=Path("out") / "gait_confusion.png",
+                   metavar="PNG", help="write the normalised confusion matrix as a PNG "
+                   "(default out/gait_confusion.png)")
     _method_options(p)
     p.set_defaults(func=run_eval)
 

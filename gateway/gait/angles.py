@@ -214,7 +214,7 @@ def positions_kinematics(positions: np.ndarray, names: list[str], fps: float,
         return np.stack([(p * forward).sum(1), p @ up], axis=1)
 
     # No heel joint in these skeletons: the foot axis runs ankle→toe, a constant offset from the
-    # heel→toe axis of the marker model that cancels in every comparison between recordings.
+    # heel→toe axis of the marker model that cancels between recordings of one skeleton.
     left = sagittal_angles(plane(neck), plane(lh), plane(lk), plane(la), plane(la), plane(lt))
     right = sagittal_angles(plane(neck), plane(rh), plane(rk), plane(ra), plane(ra), plane(rt))
     at = {name: points[:, i] for i, name in enumerate(ALL_LANDMARKS)}
