@@ -111,9 +111,11 @@ def svm_table(trials: list, folds: int) -> list[dict]:
                 post.append(p)
                 labels.append(row.subject)
                 groups.append(row.trial)
-        y = np.array(labels)
-        # only subjects with enough strides for every fold to see them
+        y, g = np.array(labels), np.array(groups)
+        # only subjects with enough strides for every fold to see them; grouped by trial, only
+        # those with two trials or more (else the test trial's subject was never trained on)
         keep = np.isin(y, [s for s in set(y) if (y == s).sum() >= folds])
+        keep_g = keep & np.isin(y, [s for s in set(y) if len(set(g[y == s])) >= 2])
         features = {"dynamics": np.array(dyn), "posture": np.array(post),
                     "fused": np.hstack([np.array(dyn), np.array(post)])}
         for name, x in features.items():
@@ -121,10 +123,11 @@ def svm_table(trials: list, folds: int) -> list[dict]:
                                   OneVsRestClassifier(SVC(kernel="linear", C=1.0)))
             strat = cross_val_score(model, x[keep], y[keep],
                                     cv=StratifiedKFold(folds, shuffle=True, random_state=0))
-            grouped = cross_val_score(model, x[keep], y[keep], groups=np.array(groups)[keep],
-                                      cv=GroupKFold(folds))
+            grouped = cross_val_score(model, x[keep_g], y[keep_g], groups=g[keep_g],
+                                      cv=GroupKFold(min(folds, len(set(g[keep_g])))))
             rows.append({"samples": samples, "features": name, "strides": int(keep.sum()),
                          "subjects": len(set(y[keep])),
+                         "subjects_by_trial": len(set(y[keep_g])),
                          "accuracy": float(strat.mean()), "std": float(strat.std()),
                          "accuracy_by_trial": float(grouped.mean()),
                          "std_by_trial": float(grouped.std()),
@@ -225,13 +228,14 @@ def main(argv: list[str] | None = None) -> int:
     if svm:
         print(f"\nSVM one-vs-rest (linear), {args.folds}-fold CV over strides")
         print(f"  {'samples':>7} {'features':<9} {'strides':>7} {'subj':>4} "
-              f"{'by stride':>15} {'by trial':>15} {'thesis':>15}")
+              f"{'by stride':>15} {'by trial (subj)':>20} {'thesis':>15}")
         for r in svm:
             thesis = (f"{r['thesis'][0]:.3f} ± {r['thesis'][1]:.3f}" if r["thesis"]
                       else "-")
             print(f"  {r['samples']:>7} {r['features']:<9} {r['strides']:>7} "
                   f"{r['subjects']:>4} {r['accuracy']:.3f} ± {r['std']:.3f}   "
-                  f"{r['accuracy_by_trial']:.3f} ± {r['std_by_trial']:.3f} {thesis:>15}")
+                  f"{r['accuracy_by_trial']:.3f} ± {r['std_by_trial']:.3f} "
+                  f"({r['subjects_by_trial']:>2}) {thesis:>15}")
     print("\nOpen set (Manhattan; impostors leave-one-subject-out)")
     print(f"  {'features':<9} {'EER':>6} {'tau@1%':>7} {'FNMR@1%':>8} {'default':>8} "
           f"{'FMR':>6} {'FNMR':>6}")
