@@ -6,4 +6,5 @@ COMMAND_MODULES = [
     "gateway.commands.keys",
     "gateway.commands.keypoints",
     "gateway.commands.simulate",
+    "gateway.commands.gait",
 ]
