@@ -19,8 +19,9 @@ from gateway.skeleton.kinematics import (
     forward_kinematics,
     global_transforms,
     local_rotations,
+    own_bone_positions,
 )
-from gateway.skeleton.model import CMU_UNIT_CM, Joint, Motion, Skeleton
+from gateway.skeleton.model import CMU_UNIT_CM, Motion
 
 CMU_FPS = 60.0  # subject 60's salsa takes
 
@@ -147,23 +148,6 @@ def test_root_order_decides_the_amc_columns(fixtures, tmp_path, amc):
 
 # -- the cross-check with the BVH conversion of the same take ---------------------------------
 
-def _bones_turned_by_their_own_rotation(bvh: Motion) -> Motion:
-    """``cmu_60_01.bvh`` with every offset moved one joint down the chain (see asfamc's module
-    docstring): joint X takes its parent's offset, an end site its joint's."""
-    sk = bvh.skeleton
-    joints = []
-    for j, joint in enumerate(sk.joints):
-        parent = joint.parent
-        if j == 0:
-            offset = joint.offset
-        elif joint.is_end_site:
-            offset = sk.joints[parent].offset
-        else:
-            offset = sk.joints[parent].offset if parent > 0 else (0.0, 0.0, 0.0)
-        joints.append(Joint(joint.name, parent, offset, joint.channels, joint.is_end_site))
-    return Motion(Skeleton(joints, sk.name), bvh.channels, bvh.frame_time)
-
-
 def _cross_check(amc: Motion, bvh: Motion) -> tuple[float, float]:
     """Max and mean per-joint distance in mm, every joint and end site matched by name."""
     assert amc.frames == bvh.frames
@@ -175,11 +159,14 @@ def _cross_check(amc: Motion, bvh: Motion) -> tuple[float, float]:
     rot_asf = global_transforms(amc.skeleton, amc.channels)[0][:, idx]
     rot_bvh = global_transforms(bvh.skeleton, bvh.channels)[0]
     np.testing.assert_allclose(rot_bvh, rot_asf, atol=1e-5)
-    fixed = forward_kinematics(_bones_turned_by_their_own_rotation(bvh))
-    dist_mm = np.linalg.norm(forward_kinematics(amc)[:, idx] - fixed, axis=-1) * CMU_UNIT_CM * 10
-    # The BVH's own positions put its joint X at the end of bone X: compare those too, to
-    # record that they are not the same positions (one joint of rotation is missing).
+    # The BVH's joint X is the end of bone X, turned by its own rotation (see asfamc's module
+    # docstring): with that reading every joint and end site lands on the ASF's.
     ends = bone_end_joints(amc.skeleton)
+    fixed = own_bone_positions(bvh.skeleton, bvh.channels)
+    at_ends = [ends.get(n, amc.skeleton.index(n)) for n in names]
+    dist_mm = np.linalg.norm(forward_kinematics(amc)[:, at_ends] - fixed,
+                             axis=-1) * CMU_UNIT_CM * 10
+    # Plain BVH kinematics of the same file does not (one joint of rotation is missing).
     real = [n for n in names if n in ends]
     raw = forward_kinematics(bvh)[:, [bvh.skeleton.index(n) for n in real]]
     raw_mm = np.linalg.norm(forward_kinematics(amc)[:, [ends[n] for n in real]] - raw,

@@ -10,7 +10,11 @@ from scipy.signal import butter, filtfilt
 
 from gateway.errors import FormatError, SkeletonError
 from gateway.gait import GaitError
-from gateway.skeleton.kinematics import forward_kinematics, global_transforms
+from gateway.skeleton.kinematics import (
+    forward_kinematics,
+    global_transforms,
+    own_bone_positions,
+)
 from gateway.skeleton.model import Motion, Skeleton
 
 SIDES = ("left", "right")
@@ -235,18 +239,6 @@ def positions_kinematics(positions: np.ndarray, names: list[str], fps: float,
 ASF_NAMED = {"cmu"}
 
 
-def asf_bone_positions(world_r: np.ndarray, world_p: np.ndarray, skeleton: Skeleton
-                       ) -> np.ndarray:
-    """Joint positions when each offset is a bone turned by its OWN joint's world rotation."""
-    out = np.empty_like(world_p)
-    for j, parent in enumerate(skeleton.parents):
-        if parent < 0:
-            out[:, j] = world_p[:, j]
-        else:
-            out[:, j] = out[:, parent] + world_r[:, j] @ skeleton.offsets[j]
-    return out
-
-
 def skeleton_positions(skeleton: Skeleton, channels: np.ndarray, dialect: str) -> np.ndarray:
     """World joint positions ``(frames, joints, 3)``, choosing the bone semantics that moves.
 
@@ -266,7 +258,7 @@ def skeleton_positions(skeleton: Skeleton, channels: np.ndarray, dialect: str) -
     scale = max(float(np.linalg.norm(skeleton.offsets, axis=1).max()), 1e-12)
     if len(channels) > 1 and np.ptp(in_pelvis, axis=0).max() > 1e-6 * scale:
         return world_p
-    return asf_bone_positions(world_r, world_p, skeleton)
+    return own_bone_positions(skeleton, channels, (world_r, world_p))
 
 
 def motion_kinematics(motion: Motion, cutoff_hz: float | None = DEFAULT_CUTOFF_HZ

@@ -88,6 +88,26 @@ def forward_kinematics(motion: Motion | Skeleton, channels: np.ndarray | None = 
     return global_transforms(skeleton, channels)[1]
 
 
+def own_bone_positions(skeleton: Skeleton, channels: np.ndarray,
+                       transforms: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """``(frames, joints, 3)`` positions when each joint's offset is a bone turned by that
+    joint's OWN world rotation, not its parent's.
+
+    CMU's ASF-named BVH conversions (``cmu_60_01.bvh``) are written this way: joint X sits at
+    the end of ASF bone X and carries bone X's rotation, so plain BVH kinematics turns every
+    bone by its parent's rotation, one joint too high up the chain.  ``transforms`` takes
+    already computed ``global_transforms(skeleton, channels)``.
+    """
+    world_r, world_p = transforms or global_transforms(skeleton, channels)
+    out = np.empty_like(world_p)
+    for j, parent in enumerate(skeleton.parents):
+        if parent < 0:
+            out[:, j] = world_p[:, j]
+        else:
+            out[:, j] = out[:, parent] + world_r[:, j] @ skeleton.offsets[j]
+    return out
+
+
 def matrices_to_euler(mats: np.ndarray, order: str) -> np.ndarray:
     """``(..., 3, 3)`` rotations to ``(..., 3)`` intrinsic Euler angles in degrees, in ``order``.
 
