@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from gateway.errors import GatewayError
+from gateway.gait.match import DEFAULT_DISTANCE, DEFAULT_FEATURES, DISTANCES, FEATURE_SETS
 
 
 class ConfigError(GatewayError, ValueError):
@@ -124,12 +125,17 @@ class ClipSettings:
 
 @dataclass(frozen=True)
 class GaitSettings:
-    """``[gait]``: gait matching (validated only: the gait feature plugs in here)."""
+    """``[gait]``: watch the live stream for walking and flag gallery matches."""
 
     enabled: bool = opt(False)
+    #: directory of enrolled ``SUBJECT.gait.json`` files (``mocap-gateway gait enroll``)
     gallery: str = opt("")
-    window_s: float = opt(4.0, above=0.0, maxval=600.0)
-    max_distance: float = opt(1.0, above=0.0, maxval=1e6)
+    features: str = opt(DEFAULT_FEATURES, choices=FEATURE_SETS)
+    distance: str = opt(DEFAULT_DISTANCE, choices=DISTANCES)
+    #: open-set distance under which a match is flagged; 0: the feature set's calibrated one
+    threshold: float = opt(0.0, minval=0.0, maxval=1e6)
+    #: ``HOST:PORT`` that receives each match event as a JSON datagram; empty: log only
+    events_to: str = opt("")
 
 
 @dataclass(frozen=True)
@@ -355,6 +361,11 @@ def _check_gateway(config: GatewayConfig) -> GatewayConfig:
     clips = dataclasses.replace(config.clips,
                                 directory=_resolve_path(path, config.clips.directory))
     gait = dataclasses.replace(config.gait, gallery=_resolve_path(path, config.gait.gallery))
+    if gait.events_to:
+        _address(path, "[gait] events_to", gait.events_to)
+    if gait.enabled and not gait.gallery:
+        raise ConfigError(path, "[gait] enabled = true needs gallery = DIRECTORY (the enrolled "
+                                "templates)")
     return dataclasses.replace(config, clips=clips, gait=gait)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 
@@ -9,10 +10,11 @@ import numpy as np
 import pytest
 from daemon_helpers import NotifyListener, wait_for
 
-from gateway.config import parse_gateway_config
+from gateway.config import ConfigError, parse_gateway_config
 from gateway.daemon import codec
-from gateway.daemon.gateway import GatewayService
+from gateway.daemon.gateway import GatewayService, check_config
 from gateway.daemon.systemd import Notifier
+from gateway.formats import read_bvh
 from gateway.sources.base import SkeletonFrame, SourceUnavailable
 from gateway.sources.replay import ReplaySource
 from gateway.stream.transport import UdpReceiver
@@ -125,3 +127,38 @@ def test_a_stalled_main_loop_stops_the_watchdog_pings(tmp_path, monkeypatch, fix
     gaps = np.diff(listener.times("WATCHDOG=1"))
     assert gaps.max() >= 0.5           # silent while the loop was stuck
     assert np.median(gaps) < 0.1       # every ~20 ms otherwise
+
+
+def test_gait_matches_of_the_live_stream_are_logged_and_sent(fixtures, receiver, tmp_path,
+                                                            caplog):
+    from gateway.gait.gallery import Gallery
+    from gateway.gait.match import motion_template
+
+    walk = read_bvh(fixtures / "12_03.bvh")
+    Gallery(tmp_path / "gallery").enroll("12", [motion_template(walk, 106, "12", "12_03")])
+    Gallery(tmp_path / "gallery").enroll(
+        "02", [motion_template(read_bvh(fixtures / "02_02_daz.bvh"), 106, "02", "02_02")])
+    events = UdpReceiver("127.0.0.1:0")
+    config = parse_gateway_config({
+        "source": {"speed": 50.0, "replay": {"path": str(fixtures / "12_03.bvh")}},
+        "network": {"destination": f"127.0.0.1:{receiver.address[1]}"},
+        "gait": {"enabled": True, "gallery": str(tmp_path / "gallery"), "threshold": 0.3,
+                 "events_to": f"127.0.0.1:{events.address[1]}"}}, str(tmp_path / "g.toml"))
+    check_config(config)
+    with caplog.at_level("INFO", logger="gateway.gait"):
+        assert GatewayService(config).run(handle_signals=False) == 0
+    got = [json.loads(d) for d, _ in events.receive(1.0)]
+    events.close()
+    assert got and {e["subject"] for e in got} == {"12"}
+    assert all(e["event"] == "gait_match" and 0 <= e["score"] <= 0.3 for e in got)
+    assert sum("gait match" in r.message for r in caplog.records) == len(got)
+
+
+def test_gait_needs_an_enrolled_gallery(fixtures, tmp_path):
+    config = parse_gateway_config({
+        "source": {"replay": {"path": str(fixtures / "12_03.bvh")}},
+        "gait": {"enabled": True, "gallery": str(tmp_path / "empty")}}, "g.toml")
+    with pytest.raises(ConfigError, match=r"\[gait\] gallery = .*no enrolled subject"):
+        check_config(config)
+    with pytest.raises(ConfigError, match=r"\[gait\] enabled = true needs gallery"):
+        parse_gateway_config({"gait": {"enabled": True}}, "g.toml")

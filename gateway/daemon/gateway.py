@@ -8,6 +8,7 @@ from collections.abc import Callable
 
 from gateway.config import ConfigError, GatewayConfig, load_gateway_config
 from gateway.daemon import codec
+from gateway.daemon.gait import GaitTap, check_gallery
 from gateway.daemon.service import Rate, Service
 from gateway.daemon.systemd import Notifier
 from gateway.errors import GatewayError
@@ -43,6 +44,7 @@ def check_config(config: GatewayConfig) -> GatewayConfig:
         codec.stream_params(config.stream)
     except GatewayError as exc:
         raise ConfigError(config.path, f"[stream]: {exc}") from None
+    check_gallery(config)
     return config
 
 
@@ -66,6 +68,7 @@ class GatewayService(Service):
         self.sender: UdpSender | None = None
         self.encoder = None
         self.encoder_key: tuple | None = None
+        self.gait: GaitTap | None = None
         self.stream_id = 0
         self.source_open = False
         self.source_state = "closed"
@@ -79,7 +82,7 @@ class GatewayService(Service):
     # ------------------------------------------------------------ pieces
 
     def _warn_unwired(self, config: GatewayConfig) -> None:
-        for section in ("clips", "gait", "board"):
+        for section in ("clips", "board"):
             if getattr(config, section).enabled:
                 self.log.warning("[%s] enabled = true is validated but not acted upon yet: "
                                  "that feature is not part of this build", section)
@@ -104,6 +107,9 @@ class GatewayService(Service):
                                          self.config.stream, self.stream_id)
         self.encoder_key = key
         self.anchor = None
+        if self.config.gait.enabled:
+            self.gait = GaitTap(self.config.gait, self.source.skeleton, self.source.nominal_fps,
+                                self.stream_id)
         self.log.info("stream %08x: %s source, %d channels at %.3f fps, method %s",
                       self.stream_id, self.config.source.kind,
                       self.source.skeleton.num_channels, self.source.nominal_fps,
@@ -125,6 +131,9 @@ class GatewayService(Service):
             self.log.info("stream %08x ended after %d frames", self.stream_id, self.frames.count)
             self.encoder = None
             self.encoder_key = None
+        if self.gait is not None:
+            self.gait.close()
+            self.gait = None
 
     def _pace(self, timestamp: float) -> None:
         now = time.monotonic()
@@ -164,7 +173,7 @@ class GatewayService(Service):
         if source is not None:
             self._close_source()
             self.source = reconnecting(new, source)
-        if new.stream != old.stream:
+        if new.stream != old.stream or new.gait != old.gait:
             self._end_stream()  # the next frame starts a stream with the new parameters
         self._warn_unwired(new)
         changed = [f.name for f in dataclasses.fields(new)
@@ -181,7 +190,8 @@ class GatewayService(Service):
                 f"{self.datagrams.per_second(now):.1f} datagrams/s; stream "
                 f"{self.stream_id:08x}; source {self.config.source.kind} {self.source_state}; "
                 f"{self.frames.count} frames, {self.datagrams.count} datagrams, "
-                f"{kbps:.1f} kB sent")
+                f"{kbps:.1f} kB sent" + (f"; gait matches {self.gait.matches}" if self.gait
+                                         else ""))
 
     def _ready(self, now: float) -> None:
         """READY=1 once: the socket is bound (run() opens it first) and the source is open."""
@@ -217,6 +227,8 @@ class GatewayService(Service):
         if self.stop_requested:
             return False
         self._send(self.encoder.push(frame.channels))
+        if self.gait is not None:
+            self.gait.push(frame.channels, frame.timestamp)
         self.frames.add()
         return True
 

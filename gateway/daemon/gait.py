@@ -1,0 +1,70 @@
+"""The gateway's gait tap: live frames → GaitWatcher → match events (journal line, datagram)."""
+
+from __future__ import annotations
+
+import json
+import logging
+
+import numpy as np
+
+from gateway.config import ConfigError, GaitSettings, GatewayConfig
+from gateway.gait import GaitError
+from gateway.gait.gallery import Gallery
+from gateway.gait.watch import GaitWatcher
+from gateway.skeleton.model import Skeleton
+from gateway.stream.transport import UdpSender
+
+log = logging.getLogger("gateway.gait")
+
+
+def check_gallery(config: GatewayConfig) -> None:
+    """With ``[gait] enabled``, the gallery must hold someone to match against."""
+    settings = config.gait
+    if settings.enabled and not Gallery(settings.gallery).subjects():
+        raise ConfigError(config.path, f"[gait] gallery = {settings.gallery!r}: no enrolled "
+                                       "subject there (mocap-gateway gait enroll)")
+
+
+class GaitTap:
+    """Watches one stream; a skeleton the gait analysis cannot read disables it for that
+    stream with one error line, never the gateway."""
+
+    def __init__(self, settings: GaitSettings, skeleton: Skeleton, fps: float,
+                 stream_id: int) -> None:
+        self.settings = settings
+        self.stream_id = stream_id
+        self.matches = 0
+        self.sender = None
+        if settings.events_to:
+            try:
+                self.sender = UdpSender(settings.events_to)
+            except OSError as exc:
+                log.error("[gait] events_to = %s: %s; match events go to the journal only",
+                          settings.events_to, exc)
+        try:
+            self.watcher: GaitWatcher | None = GaitWatcher(
+                skeleton, fps, Gallery(settings.gallery), threshold=settings.threshold or None,
+                features=settings.features, distance=settings.distance)
+        except GaitError as exc:
+            log.error("stream %08x: gait watching off: %s", stream_id, exc)
+            self.watcher = None
+
+    def push(self, channels: np.ndarray, timestamp: float) -> None:
+        if self.watcher is None:
+            return
+        try:
+            events = self.watcher.push(channels, timestamp)
+        except GaitError as exc:
+            log.error("stream %08x: gait watching off: %s", self.stream_id, exc)
+            self.watcher = None
+            return
+        for event in events:
+            self.matches += 1
+            record = {**event.as_dict(), "stream": self.stream_id}
+            log.info("gait match %s", json.dumps(record))
+            if self.sender is not None:
+                self.sender.send([json.dumps(record).encode()])
+
+    def close(self) -> None:
+        if self.sender is not None:
+            self.sender.close()
