@@ -140,14 +140,13 @@ class GaitSettings:
 
 @dataclass(frozen=True)
 class BoardSettings:
-    """``[board]``: LED, button and IMU (validated only: the board feature plugs in here)."""
+    """``[board]``: the status LED and the button (gpiod v2, chip found by label).  The camera
+    mount's IMU belongs to the camera source (``[source.depthai] imu_bus``...), which uses it."""
 
     enabled: bool = opt(False)
     gpiochip: str = opt("pinctrl-bcm2835")
     led_line: int = opt(17, minval=0, maxval=1023)
     button_line: int = opt(27, minval=0, maxval=1023)
-    i2c_bus: int = opt(1, minval=0, maxval=255)
-    imu_address: int = opt(0x68, minval=0x03, maxval=0x77)
 
 
 @dataclass(frozen=True)

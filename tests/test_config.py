@@ -47,7 +47,7 @@ def test_shipped_defaults_load_and_match_the_dataclass_defaults():
     ({"network": {"destination": "localhost"}}, "[network] destination = 'localhost': expected"
                                                 " HOST:PORT"),
     ({"network": {"dscp": 64}}, "dscp = 64: must be between 0 and 63"),
-    ({"board": {"imu_address": 0x80}}, "[board] imu_address = 128: must be between 3 and 119"),
+    ({"board": {"led_line": 2048}}, "[board] led_line = 2048: must be between 0 and 1023"),
     ({"clips": {"quota": 1}}, "[clips] unknown key 'quota'"),
     ({"streams": {}}, "unknown section [streams]; allowed sections: [source], [stream]"),
     ({"stream": 3}, "[stream] must be a table"),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 
 import numpy as np
 
@@ -34,6 +35,7 @@ class GaitTap:
         self.settings = settings
         self.stream_id = stream_id
         self.matches = 0
+        self.enrolled = 0
         self.sender = None
         if settings.events_to:
             try:
@@ -64,6 +66,26 @@ class GaitTap:
             log.info("gait match %s", json.dumps(record))
             if self.sender is not None:
                 self.sender.send([json.dumps(record).encode()])
+
+    def enrol_current_walker(self, subject: str | None = None) -> str | None:
+        """The board's long press: enrol whoever walked through the recent window as a new
+        subject (``walker-<UTC time>``), in the gallery and in the live matcher.  Returns the
+        subject id, or None (logged) when there was no full stride of each foot to enrol."""
+        if self.watcher is None:
+            log.warning("enrol: gait watching is off for stream %08x", self.stream_id)
+            return None
+        subject = subject or time.strftime("walker-%Y%m%dT%H%M%SZ", time.gmtime())
+        try:
+            template = self.watcher.current_template(subject)
+            path = Gallery(self.settings.gallery).enroll(subject, [template])
+        except (GaitError, OSError) as exc:
+            log.warning("enrol: nobody to enrol: %s", exc)
+            return None
+        self.watcher.enrol(template)
+        self.enrolled += 1
+        log.info("enrolled %s from the live stream (%d+%d strides) in %s", subject,
+                 *template.cycles, path)
+        return subject
 
     def close(self) -> None:
         if self.sender is not None:

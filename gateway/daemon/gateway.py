@@ -8,6 +8,7 @@ from collections.abc import Callable
 
 from gateway.config import ConfigError, GatewayConfig, load_gateway_config
 from gateway.daemon import codec
+from gateway.daemon.board import BoardTap
 from gateway.daemon.gait import GaitTap, check_gallery
 from gateway.daemon.service import Rate, Service
 from gateway.daemon.systemd import Notifier
@@ -59,8 +60,9 @@ class GatewayService(Service):
 
     def __init__(self, config: GatewayConfig, notifier: Notifier | None = None,
                  reload: Callable[[], GatewayConfig] | None = None,
-                 destination: str | None = None) -> None:
+                 destination: str | None = None, board_backend=None) -> None:
         super().__init__(notifier, config.log.status_interval_s, config.log.report_interval_s)
+        self._board_backend = board_backend  # None: the real gpiod backend
         self.config = config
         self._reload = reload
         self._destination = destination
@@ -77,12 +79,36 @@ class GatewayService(Service):
         self.datagrams = Rate()
         self.ready_sent = False
         self.finished = False
+        self.frame_valid = True
+        self.board: BoardTap | None = None
+        self._open_board(config)
         self._warn_unwired(config)
 
     # ------------------------------------------------------------ pieces
 
+    def _open_board(self, config: GatewayConfig) -> None:
+        if self.board is not None:
+            self.board.close()
+            self.board = None
+        if config.board.enabled:
+            self.board = BoardTap(config.board, backend=self._board_backend)
+            self.board.on("toggle_recording", self._toggle_recording)
+            self.board.on("enrol_walker", self._enrol_walker)
+
+    def _toggle_recording(self) -> None:
+        self.log.warning("button: clip recording needs [clips] enabled; ignored")
+
+    def _recording(self) -> bool:
+        return False
+
+    def _enrol_walker(self) -> None:
+        if self.gait is None:
+            self.log.warning("button: enrolling a walker needs [gait] enabled; ignored")
+            return
+        self.gait.enrol_current_walker()
+
     def _warn_unwired(self, config: GatewayConfig) -> None:
-        for section in ("clips", "board"):
+        for section in ("clips",):
             if getattr(config, section).enabled:
                 self.log.warning("[%s] enabled = true is validated but not acted upon yet: "
                                  "that feature is not part of this build", section)
@@ -173,6 +199,8 @@ class GatewayService(Service):
         if source is not None:
             self._close_source()
             self.source = reconnecting(new, source)
+        if new.board != old.board:
+            self._open_board(new)
         if new.stream != old.stream or new.gait != old.gait:
             self._end_stream()  # the next frame starts a stream with the new parameters
         self._warn_unwired(new)
@@ -190,8 +218,9 @@ class GatewayService(Service):
                 f"{self.datagrams.per_second(now):.1f} datagrams/s; stream "
                 f"{self.stream_id:08x}; source {self.config.source.kind} {self.source_state}; "
                 f"{self.frames.count} frames, {self.datagrams.count} datagrams, "
-                f"{kbps:.1f} kB sent" + (f"; gait matches {self.gait.matches}" if self.gait
-                                         else ""))
+                f"{kbps:.1f} kB sent"
+                + (f"; gait matches {self.gait.matches}" if self.gait else "")
+                + (f"; {self.board.status()}" if self.board else ""))
 
     def _ready(self, now: float) -> None:
         """READY=1 once: the socket is bound (run() opens it first) and the source is open."""
@@ -203,6 +232,8 @@ class GatewayService(Service):
         """One iteration of the main loop; False once the stream is over."""
         now = time.monotonic()
         self.tick(now)
+        if self.board is not None:
+            self.board.tick()
         if self.reload_requested:
             self._apply_reload()
         if not self.source_open:
@@ -215,6 +246,9 @@ class GatewayService(Service):
             frame = self.source.read(timeout=timeout)
         except TimeoutError:
             self.source_state = "stalled" if self.source.state == "open" else self.source.state
+            if self.board is not None:
+                self.board.update(self.source.state if self.source_state != "stalled"
+                                  else "open", frame_valid=False)
             return True
         if frame is None:
             self.log.info("source %s finished", self.config.source.kind)
@@ -223,6 +257,9 @@ class GatewayService(Service):
         self._ensure_encoder()
         self._ready(now)
         self.source_state = self.source.state
+        self.frame_valid = frame.valid
+        if self.board is not None:
+            self.board.update(self.source.state, frame.valid, recording=self._recording())
         self._pace(frame.timestamp)
         if self.stop_requested:
             return False
@@ -246,6 +283,8 @@ class GatewayService(Service):
             self._close_source()
             if self.sender is not None:
                 self.sender.close()
+            if self.board is not None:
+                self.board.close()
             self.log.info("stopped: %s", self.status_line(time.monotonic()))
         return 0
 

@@ -111,6 +111,20 @@ class GaitWatcher:
                     events.append(event)
         return events
 
+    def current_template(self, subject: str, trial: str = "live") -> GaitTemplate:
+        """A template of whoever walked through the recent window (the board's long press
+        enrols them); raises :class:`GaitError` when the window holds no full stride of each
+        foot."""
+        if len(self._frames) < 2:
+            raise GaitError("no live frames yet to enrol from")
+        positions = skeleton_positions(self.skeleton, np.stack(self._frames), self.dialect)
+        kin = positions_kinematics(positions, self.skeleton.names, self.fps, self.dialect)
+        return build_template(kin, kinematic_cycles(kin), self.samples, subject, trial, "live")
+
+    def enrol(self, template: GaitTemplate) -> None:
+        """Match against ``template`` from now on too."""
+        self.templates.append(template)
+
     def _analyse(self) -> MatchEvent | None:
         self.analyses += 1
         channels = np.stack(self._frames)

@@ -1,0 +1,81 @@
+"""The gateway's board tap: the status LED follows the stream, the button drives clips and gait."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+
+from gateway.board.gpio import ACTIONS, Button, GpiodBackend, GpioError, StatusLed, source_pattern
+from gateway.config import BoardSettings
+
+log = logging.getLogger("gateway.board")
+
+
+class BoardTap:
+    """LED and button on the board.  A board that cannot be opened (no chip with that label,
+    a line in use, gpiod v1) is logged once and the gateway streams on without it."""
+
+    def __init__(self, settings: BoardSettings, backend=None,
+                 clock: Callable[[], float] = time.monotonic,
+                 clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
+        self.settings = settings
+        self.led: StatusLed | None = None
+        self.button: Button | None = None
+        self.error = ""
+        try:
+            backend = backend if backend is not None else GpiodBackend()
+            self.led = StatusLed(backend, settings.gpiochip, settings.led_line, clock)
+            self.button = Button(backend, settings.gpiochip, settings.button_line,
+                                 clock_ns=clock_ns)
+        except GpioError as exc:
+            self.error = str(exc)
+            log.error("[board] off: %s", exc)
+            self.close()
+
+    @property
+    def active(self) -> bool:
+        return self.led is not None
+
+    def on(self, action: str, callback: Callable[[], object]) -> None:
+        """Run ``callback`` on a button action (``toggle_recording``, ``enrol_walker``)."""
+        if action not in ACTIONS.values():
+            raise GpioError(f"unknown button action {action!r}")
+        if self.button is not None:
+            self.button.subscribe(action, callback)
+
+    def update(self, source_state: str, frame_valid: bool = True,
+               recording: bool = False) -> None:
+        """Show the stream's state: a recording clip wins over plain streaming."""
+        if self.led is None:
+            return
+        pattern = source_pattern(source_state, frame_valid)
+        if recording and pattern == "streaming":
+            pattern = "recording"
+        self.led.show(pattern)
+
+    def fail(self) -> None:
+        """The gateway hit an error it cannot stream through (shown until the next update)."""
+        if self.led is not None:
+            self.led.show("error")
+
+    def tick(self) -> list[str]:
+        """Call from the main loop: blink the LED, handle button edges; returns fired actions."""
+        if self.led is None:
+            return []
+        self.led.tick()
+        return self.button.poll(0.0) if self.button is not None else []
+
+    def status(self) -> str:
+        if self.led is None:
+            return f"board off ({self.error})" if self.error else "board off"
+        return f"led {self.led.pattern}"
+
+    def close(self) -> None:
+        for part in (self.led, self.button):
+            if part is not None:
+                try:
+                    part.close()
+                except (GpioError, OSError) as exc:
+                    log.warning("[board] closing: %s", exc)
+        self.led = self.button = None
