@@ -95,7 +95,8 @@ def main() -> int:
             params = StreamParams(method=method)
             enc_us, per_frame = bench_encode(motion, params, args.repeat)
             for loss in (0.0, 0.4, 0.6):
-                for bp in (("numpy", "ldpc") if method == "ildpc" and loss else ("numpy",)):
+                lossy_ldpc = method == "ildpc" and loss
+                for bp in (("ldpc", "numpy", "ldpc-osd") if lossy_ldpc else ("ldpc",)):
                     dec_us, counters = bench_decode(motion, per_frame, loss, bp, args.repeat)
                     rows.append({"fps": fps, "method": method, "loss": loss, "bp": bp,
                                  "frames": motion.frames, "encode_us_per_frame": enc_us,
