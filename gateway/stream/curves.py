@@ -2,23 +2,25 @@
 
 The decoder keeps a ``(frames, slots, 3)`` grid of keyframe values with a ``(frames, slots)``
 mask of which are known (received or repaired).  A missing keyframe is estimated on each of its
-three channels by a cubic Hermite (Catmull–Rom) segment between the nearest known keyframes
-before and after it, with tangents from their own neighbours — the thesis's Bezier curve
-through the neighbours.  With a neighbour on one side only, the curve holds that value.
-The estimate comes with an expected error, which sets the LDPC priors.
+three channels by a cubic Hermite segment between the nearest known keyframes before and
+after it, with tangents from their own neighbours (the slope of the parabola through three):
+the thesis's Bezier curve through the neighbours.  With a neighbour on one side only, the
+curve holds that value.  The estimate comes with an expected error, which sets the LDPC priors.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-# Expected-error model, from interpolation errors measured on CMU clips (see the module tests):
-# error grows with the distance to the nearest known keyframe and with how fast and how curved
-# the channel is there.
+# Expected-error model (hand-set constants): the error grows with the distance to the nearest
+# known keyframe and with how fast and how curved the channel is there.  On AMASS 60_01 at 40 %
+# loss the measured |error|/sigma has median 0.4 and 90th percentile 2; BP's success rate moved
+# only from 51 % to 58 % when sigma was scaled by 0.25 … 8, so the constants are not critical.
+# A one-sided neighbour (hold) gets a wide sigma: 20 % of the value's scale per frame of gap.
 _SIGMA_SLOPE = 0.6
 _SIGMA_CURVE = 1.5
 _SIGMA_FLOOR_REL = 1e-5
-_SIGMA_HOLD = 2.0
+_SIGMA_HOLD_PER_FRAME = 0.2
 #: Frames searched on each side of a missing keyframe for its neighbours.
 _BAND = 96
 
@@ -68,10 +70,18 @@ def interpolate(values: np.ndarray, known: np.ndarray, rows: np.ndarray, cols: n
     both = has_p & has_n
     span = np.where(both, t2 - t1, 1.0)
     chord = (v2 - v1) / span[:, None]
-    m1 = np.where(((p2 >= 0) & both)[:, None],
-                  (v2 - v0) / np.where(both & (p2 >= 0), t2 - t0, 1.0)[:, None], chord)
-    m2 = np.where(((n2 < T) & both)[:, None],
-                  (v3 - v1) / np.where(both & (n2 < T), t3 - t1, 1.0)[:, None], chord)
+
+    def tangent(ta, va, tb, vb, tc, vc, ok):
+        """Slope at tb of the parabola through three keyframes (exact on quadratics at any
+        spacing), or the chord where the outer neighbour is missing."""
+        ok = ok & both
+        d_ab = np.where(ok, tb - ta, 1.0)[:, None]
+        d_bc = np.where(ok, tc - tb, 1.0)[:, None]
+        slope = ((vb - va) / d_ab * d_bc + (vc - vb) / d_bc * d_ab) / (d_ab + d_bc)
+        return np.where(ok[:, None], slope, chord)
+
+    m1 = tangent(t0, v0, t1, v1, t2, v2, p2 >= 0)
+    m2 = tangent(t1, v1, t2, v2, t3, v3, n2 < T)
     s = ((t - t1) / span)[:, None]
     h00 = 2 * s**3 - 3 * s**2 + 1
     h10 = s**3 - 2 * s**2 + s
@@ -92,5 +102,5 @@ def interpolate(values: np.ndarray, known: np.ndarray, rows: np.ndarray, cols: n
     sigma = (_SIGMA_SLOPE * gap * rate + _SIGMA_CURVE * np.abs(cubic - linear)
              + _SIGMA_FLOOR_REL * (1.0 + np.abs(est)))
     one_sided = ~both[:, None]
-    sigma = np.where(one_sided, _SIGMA_HOLD * (1.0 + np.abs(est)) * 0.1 * gap, sigma)
+    sigma = np.where(one_sided, _SIGMA_HOLD_PER_FRAME * (1.0 + np.abs(est)) * gap, sigma)
     return est.astype(np.float32), sigma
