@@ -224,3 +224,27 @@ def test_simulation_reports_measured_loss_and_same_trace_for_every_method(motion
     none = simulate(motion, StreamParams(method="ildpc", interleave_window=16, syndrome_offset=8,
                                          lookahead=8), loss=0.0, burst=12)
     assert none.stats["rmse_cm"] < 1e-4 and none.stats["loss_rate"] == 0
+
+
+def test_finish_on_idle_flushes_but_a_resumed_stream_keeps_decoding(motion):
+    params = StreamParams(method="interleaved", interleave_window=8, lookahead=4)
+    enc = StreamEncoder(motion.skeleton, motion.fps, params, 4)
+    dec = StreamDecoder(batch_frames=1)
+    out = []
+    for frame in motion.channels[:60]:
+        for d in enc.push(frame):
+            dec.feed(d)
+    out += dec.finish()  # idle: everything received so far comes out
+    assert out[-1][0] >= 50 and not dec.ended
+    for frame in motion.channels[60:]:
+        for d in enc.push(frame):
+            dec.feed(d)
+        out += dec.pop_ready()
+    for d in enc.flush():
+        dec.feed(d)
+    out += dec.finish()
+    got = dict(out)
+    assert dec.ended and max(got) == motion.frames - 1
+    assert dec.counters["late"] > 0  # the fragments of frames flushed early came too late
+    for k in range(70, motion.frames):
+        np.testing.assert_array_equal(got[k], motion.channels[k].astype(np.float32))

@@ -230,6 +230,9 @@ class StreamDecoder:
             last = self.clock - self.hold
             if last - self.next_out + 1 < self.batch_frames:
                 return
+        self._decode_through(last)
+
+    def _decode_through(self, last: int) -> None:
         if last - self.next_out > MAX_GAP_FRAMES:
             # A clock far ahead (a long outage or a restarted encoder): do not invent hours of
             # held frames; skip to where the keyframes are.
@@ -284,14 +287,12 @@ class StreamDecoder:
         return ready
 
     def finish(self) -> list[tuple[int, np.ndarray]]:
-        """Everything left (at END_OF_STREAM or when the stream went idle)."""
+        """Everything left (at END_OF_STREAM or when the stream went idle).  Without an
+        END_OF_STREAM the decoder stays open: frames after the ones flushed still decode."""
         if self.params is not None:
             last = (self._end_frames - 1 if self._end_frames is not None
                     else self._newest_frame())
-            if last >= self.next_out:
-                self.ended = True
-                self._end_frames = last + 1
-                self._advance(self.clock)
+            self._decode_through(last)
         return self.pop_ready()
 
     def _newest_frame(self) -> int:
