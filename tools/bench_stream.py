@@ -114,10 +114,10 @@ def main() -> int:
         return 0
     print(f"{args.clip.name}: {doc['joints']} joints, {args.frames} frames, one core, "
           f"{doc['machine']}")
-    print(f"{'fps':>5} {'method':<12} {'loss':>5} {'bp':<6} {'encode µs/f':>12} "
+    print(f"{'fps':>5} {'method':<12} {'loss':>5} {'bp':<8} {'encode µs/f':>12} "
           f"{'decode µs/f':>12} {'ldpc fixed':>10} {'interp':>8}")
     for r in rows:
-        print(f"{r['fps']:5.0f} {r['method']:<12} {r['loss']:5.0%} {r['bp']:<6} "
+        print(f"{r['fps']:5.0f} {r['method']:<12} {r['loss']:5.0%} {r['bp']:<8} "
               f"{r['encode_us_per_frame']:12.1f} {r['decode_us_per_frame']:12.1f} "
               f"{r['recovered_ldpc']:10d} {r['interpolated']:8d}")
     return 0
