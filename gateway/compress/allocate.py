@@ -1,0 +1,228 @@
+"""How much precision each channel gets: positional leverage and the thesis's allocation
+heuristic (Fig. 3.3).
+
+A rotation near the root moves every joint below it, so one degree of error there costs far more
+joint-position error than one degree at a wrist.  :func:`channel_leverage` measures, frame by
+frame, how far the joints move per unit of each channel (the analytic Jacobian of forward
+kinematics, averaged over joints); the compressor weights each channel's spline fit and
+quantisation step by it.  :func:`optimise_allocation` then runs the thesis's heuristic: move
+smoothing from the channel that costs least when smoothed more to the one that gains most when
+smoothed less, at constant file size.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from gateway.skeleton.kinematics import global_transforms
+from gateway.skeleton.model import POSITION_CHANNELS, Skeleton
+
+_AXES = {"X": np.array([1.0, 0.0, 0.0]), "Y": np.array([0.0, 1.0, 0.0]),
+         "Z": np.array([0.0, 0.0, 1.0])}
+
+
+def descendants(skeleton: Skeleton) -> list[set[int]]:
+    """For each joint, the set of joints strictly below it."""
+    below: list[set[int]] = [set() for _ in skeleton.joints]
+    for j in range(len(skeleton.joints) - 1, 0, -1):
+        parent = int(skeleton.parents[j])
+        below[parent] |= below[j] | {j}
+    return below
+
+
+def channel_leverage(skeleton: Skeleton, channels: np.ndarray, joints=None) -> np.ndarray:
+    """``(frames, channels)``: mean displacement of ``joints`` (default: real joints) per unit
+    change of each channel (file length unit per degree for rotations, per unit for positions).
+
+    It is ``(1/|joints|) Σ_d |ω × (p_d − p_j)|`` for a rotation channel of joint ``j`` about the
+    world axis ``ω``, and the fraction of joints moved for a position channel.
+    """
+    channels = np.asarray(channels, dtype=np.float64)
+    joints = skeleton.real_joints if joints is None else list(joints)
+    chosen = np.zeros(len(skeleton), dtype=bool)
+    chosen[joints] = True
+    world_r, world_p = global_transforms(skeleton, channels)
+    frames = channels.shape[0]
+    out = np.zeros((frames, skeleton.num_channels))
+    below = descendants(skeleton)
+    scale = 1.0 / max(len(joints), 1)
+    for j, joint in enumerate(skeleton.joints):
+        if not joint.channels:
+            continue
+        moved = sorted(d for d in below[j] if chosen[d])
+        start = int(skeleton.channel_starts[j])
+        parent = int(skeleton.parents[j])
+        frame = (world_r[:, parent] if parent >= 0
+                 else np.broadcast_to(np.eye(3), (frames, 3, 3))).copy()
+        if joint.axis is not None:
+            frame = frame @ np.asarray(joint.axis, dtype=np.float64)
+        rel = world_p[:, moved] - world_p[:, j][:, None, :]
+        for k, name in enumerate(joint.channels):
+            if name in POSITION_CHANNELS:
+                out[:, start + k] = (len(moved) + int(chosen[j])) * scale
+                continue
+            axis = frame @ _AXES[name[0]]  # (frames, 3): this channel's world rotation axis
+            if moved:
+                arm = np.linalg.norm(np.cross(axis[:, None, :], rel), axis=-1)
+                out[:, start + k] = arm.sum(axis=1) * scale * (np.pi / 180.0)
+            angle = channels[:, start + k]
+            frame = frame @ Rotation.from_euler(name[0], angle[:, None], degrees=True).as_matrix()
+    return out
+
+
+def fit_weights(leverage: np.ndarray, floor: float = 0.1) -> np.ndarray:
+    """Per-frame weights for the spline fits: the leverage, held above ``floor`` × its mean so
+    frames where a channel happens to move nothing still constrain the curve a little."""
+    mean = leverage.mean(axis=0)
+    global_floor = 1e-6 * max(float(mean.max(initial=0.0)), 1e-12)
+    low = np.maximum(floor * mean, global_floor)
+    return np.maximum(leverage, low[None, :])
+
+
+@dataclass
+class AllocationResult:
+    """The heuristic's outcome: per-channel log-smoothing offsets and its trace."""
+
+    offsets: np.ndarray
+    cost: float
+    iterations: int
+    history: list[float] = field(default_factory=list)
+    sizes: list[int] = field(default_factory=list)
+    evaluations: int = 0
+
+
+def optimise_allocation(
+    offsets: np.ndarray,
+    cost: Callable[[np.ndarray], float],
+    size: Callable[[np.ndarray], int],
+    target_size: int,
+    alpha: float = 0.5,
+    max_iter: int = 20,
+    max_count: int = 3,
+    epsilon: float = 1e-4,
+    progress: Callable[[int, int, float], None] | None = None,
+    cost_delta: Callable[[np.ndarray, int, float], float] | None = None,
+) -> AllocationResult:
+    """The thesis's heuristic (Fig. 3.3) over per-channel smoothing settings.
+
+    ``offsets[i]`` is channel ``i``'s smoothing in log units (its tolerance is scaled by
+    ``exp(offsets[i])``; ``S_0`` is the caller's start, e.g. all zeros = one ``smo`` for every
+    channel).  Each iteration evaluates ``ΔCost+[i]`` (channel ``i`` smoothed more by ``α``) and
+    ``ΔCost−[i]`` (smoothed less), takes ``i+`` = the channel that costs least when smoothed more
+    and ``i−`` = the one that gains most when smoothed less, and lets a local search pick
+    ``α+, α− ≤ α`` so that ``size`` stays within ``target_size``.  A move is kept when the cost
+    falls by more than ``epsilon`` (relative); the search stops after ``max_iter`` iterations or
+    ``max_count`` iterations in a row without such a gain.  ``cost_delta(offsets, i, step)``
+    may supply the cost of a one-channel change faster than ``cost`` can.
+    """
+    s = np.asarray(offsets, dtype=np.float64).copy()
+    n = len(s)
+    current = cost(s)
+    history, sizes = [current], [size(s)]
+    evaluations = 1
+    stale = 0
+    iterations = 0
+    tabu: set[tuple[int, int]] = set()
+
+    def one_channel(i: int, step: float) -> float:
+        if cost_delta is not None:
+            return cost_delta(s, i, step)
+        trial = s.copy()
+        trial[i] += step
+        return cost(trial)
+
+    for iteration in range(max_iter):
+        iterations = iteration + 1
+        plus = np.array([one_channel(i, alpha) - current for i in range(n)])
+        minus = np.array([current - one_channel(i, -alpha) for i in range(n)])
+        evaluations += 2 * n
+        moved = False
+        # Try pairs best-first; a pair that failed before is not tried again at this state.
+        for i_plus in np.argsort(plus, kind="stable")[:3]:
+            for i_minus in np.argsort(-minus, kind="stable")[:3]:
+                if i_plus == i_minus or (int(i_plus), int(i_minus)) in tabu:
+                    continue
+                trial = _local_optimisation(s, int(i_plus), int(i_minus), alpha, size,
+                                            target_size)
+                evaluations += 8
+                if trial is None:
+                    tabu.add((int(i_plus), int(i_minus)))
+                    continue
+                value = cost(trial)
+                evaluations += 1
+                if value < current * (1.0 - epsilon):
+                    s, current = trial, value
+                    moved = True
+                    tabu.clear()
+                    break
+                tabu.add((int(i_plus), int(i_minus)))
+            if moved:
+                break
+        history.append(current)
+        sizes.append(size(s))
+        if progress is not None:
+            progress(iterations, max_iter, current)
+        stale = 0 if moved else stale + 1
+        if stale >= max_count:
+            break
+    return AllocationResult(s, current, iterations, history, sizes, evaluations)
+
+
+def _local_optimisation(s: np.ndarray, i_plus: int, i_minus: int, alpha: float,
+                        size: Callable[[np.ndarray], int], target_size: int,
+                        steps: int = 6) -> np.ndarray | None:
+    """Smooth ``i_plus`` more by ``α`` and ``i_minus`` less by the largest ``α− ≤ α`` (bisection)
+    that keeps the file within ``target_size``; None when no ``α− > 0`` fits."""
+    base = s.copy()
+    base[i_plus] += alpha
+    trial = base.copy()
+    trial[i_minus] -= alpha
+    if size(trial) <= target_size:
+        return trial
+    lo, hi, best = 0.0, alpha, None
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        trial = base.copy()
+        trial[i_minus] -= mid
+        if size(trial) <= target_size:
+            best, lo = trial, mid
+        else:
+            hi = mid
+    return best
+
+
+def lagrangian_allocation(distortion: np.ndarray, rate: np.ndarray, budget: float,
+                          iterations: int = 50) -> np.ndarray:
+    """Equal-slope choice among per-channel options: ``distortion[c, k]`` and ``rate[c, k]``
+    (any units) of option ``k`` for channel ``c``; returns the option index per channel that
+    minimises ``Σ D + λ Σ R`` for the smallest ``λ`` whose total rate fits ``budget``."""
+    distortion = np.asarray(distortion, dtype=np.float64)
+    rate = np.asarray(rate, dtype=np.float64)
+
+    def choose(lam: float) -> np.ndarray:
+        return choose_at_slope(distortion, rate, lam)
+
+    def total(choice: np.ndarray) -> float:
+        return float(rate[np.arange(len(choice)), choice].sum())
+
+    lo, hi = 0.0, 1.0
+    while total(choose(hi)) > budget and hi < 1e30:
+        hi *= 4.0
+    if total(choose(hi)) > budget:
+        return np.argmin(rate, axis=1)
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        if total(choose(mid)) > budget:
+            lo = mid
+        else:
+            hi = mid
+    return choose(hi)
+
+
+def choose_at_slope(distortion: np.ndarray, rate: np.ndarray, lam: float) -> np.ndarray:
+    """Per channel, the option minimising ``D + λ·R``."""
+    return np.argmin(np.asarray(distortion) + lam * np.asarray(rate), axis=1)

@@ -1,0 +1,448 @@
+"""The compressed clip file (``.mgc``): layout, writer and a reader that never trusts its input.
+
+Layout (all integers little-endian; ``varint`` = unsigned LEB128)::
+
+    offset  size     field
+    0       4        magic  b"MGC\\x1a"
+    4       1        version (1)
+    5       1        flags (0; reserved)
+    6       8        frame time, seconds (float64)
+    14      4        length unit in cm (float32; NaN when unknown)
+    18      varint   frame count F
+            varint   skeleton block length, then the block: raw DEFLATE of
+                       varint J, skeleton name (UTF-8) NUL, u8 D (offset decimals; 255 = the
+                       offsets are float32), then per joint: name NUL, varint parent+1,
+                       u8 flags (1 = end site, 2 = fixed axis), u8 channel count, one u8 code
+                       per channel (index in Xposition Yposition Zposition Xrotation Yrotation
+                       Zrotation), offset as 3 zigzag varints of value×10^D (or 3×float32),
+                       axis 9×float32 when flag 2
+            varint   number of re-expressed joints, then per joint: varint joint index, u8
+                       Euler order code (index in XYZ XZY YXZ YZX ZXY ZYX) the joint's rotation
+                       channels are coded in (the decoder converts back to the file's order)
+            varint   number of PCA channel groups G, then per group: varint member count n,
+                       n varint channel indices, varint component count K, mean n×float32,
+                       basis n×K×float32 (row-major)
+            varint   coded payload length, then the payload: one adaptive range-coded stream
+                       holding the per-channel records one after another (see below)
+    end−4   4        CRC-32 of every byte before it
+
+The coded channels are the skeleton's channels that belong to no PCA group, in skeleton
+order, followed by each group's K components.  A channel record is: interior knot count, the
+knot gaps, the quantisation step code (step = 2^(code/8), delta from the previous
+channel's code), the coefficient predictor, then one residual per coefficient.  The count is
+sent as ``2·n + u``: with ``u = 1`` the ``n`` knots are evenly spaced (``spline.uniform_knots``)
+and no gaps follow.  All channels
+share one coded stream (one model per kind of symbol) because a flush costs ~5 bytes and a
+clip has ~70 channels: per-channel streams would cost more than a whole channel at 60:1.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import struct
+import zlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gateway.compress.entropy import IntModel, RangeDecoder, RangeEncoder
+from gateway.compress.represent import ORDERS
+from gateway.compress.spline import (
+    PREDICTORS,
+    ChannelCurve,
+    degree_for,
+    undo_prediction,
+    uniform_knots,
+)
+from gateway.errors import FormatError, GatewayError, SkeletonError
+from gateway.skeleton.model import KNOWN_CHANNELS, Joint, Skeleton
+
+MAGIC = b"MGC\x1a"
+VERSION = 1
+_CHANNEL_CODES = ("Xposition", "Yposition", "Zposition", "Xrotation", "Yrotation", "Zrotation")
+assert set(_CHANNEL_CODES) == set(KNOWN_CHANNELS)
+
+#: Step codes the format accepts: step = 2 ** (code / STEP_CODES_PER_OCTAVE).
+STEP_CODES_PER_OCTAVE = 8
+STEP_CODE_RANGE = (-320, 160)
+#: Most frames a clip may hold (about 15 hours at 120 fps); bounds what a reader allocates.
+MAX_FRAMES = 1 << 23
+
+
+def step_code(step: float) -> int:
+    """The format's code of the largest representable step not above ``step``."""
+    code = math.floor(math.log2(step) * STEP_CODES_PER_OCTAVE + 1e-9)
+    return int(min(max(code, STEP_CODE_RANGE[0]), STEP_CODE_RANGE[1]))
+
+
+def step_value(code: int) -> float:
+    return 2.0 ** (code / STEP_CODES_PER_OCTAVE)
+
+
+@dataclass
+class ChannelGroup:
+    """A PCA-coded group of channels: ``channels[:, members] ≈ mean + components @ basis.T``."""
+
+    members: np.ndarray  # (n,) channel indices
+    mean: np.ndarray  # (n,) float32
+    basis: np.ndarray  # (n, K) float32
+
+
+@dataclass
+class Clip:
+    """Everything a clip file holds, before entropy coding / after decoding."""
+
+    skeleton: Skeleton
+    frame_time: float
+    frames: int
+    unit_cm: float | None
+    curves: list[ChannelCurve]
+    groups: list[ChannelGroup] = field(default_factory=list)
+    orders: dict[int, str] = field(default_factory=dict)
+
+
+# -- writing ----------------------------------------------------------------------------------
+
+def _varint(n: int) -> bytes:
+    if n < 0:
+        raise ValueError(f"varint cannot hold {n}")
+    out = bytearray()
+    while True:
+        byte = n & 0x7F
+        n >>= 7
+        if n:
+            out.append(byte | 0x80)
+        else:
+            out.append(byte)
+            return bytes(out)
+
+
+def _zigzag(n: int) -> bytes:
+    return _varint(2 * n if n >= 0 else -2 * n - 1)
+
+
+def offset_decimals(offsets: np.ndarray) -> int | None:
+    """The fewest decimals that write every offset exactly (text formats give ≤ 6), or None."""
+    for d in range(10):
+        scaled = np.asarray(offsets, dtype=np.float64) * 10.0**d
+        if np.all(np.abs(scaled) < 2.0**52) and np.all(np.abs(scaled - np.round(scaled)) < 1e-6):
+            return d
+    return None
+
+
+def skeleton_bytes(skeleton: Skeleton) -> bytes:
+    """The skeleton block before DEFLATE (see the module docstring)."""
+    out = bytearray(_varint(len(skeleton.joints)))
+    out += skeleton.name.encode("utf-8") + b"\0"
+    decimals = offset_decimals(skeleton.offsets)
+    out.append(255 if decimals is None else decimals)
+    for joint in skeleton.joints:
+        name = joint.name.encode("utf-8")
+        if b"\0" in name:
+            raise SkeletonError(f"joint name {joint.name!r} contains NUL")
+        out += name + b"\0"
+        out += _varint(joint.parent + 1)
+        out.append((1 if joint.is_end_site else 0) | (2 if joint.axis is not None else 0))
+        out.append(len(joint.channels))
+        out += bytes(_CHANNEL_CODES.index(c) for c in joint.channels)
+        if decimals is None:
+            out += struct.pack("<3f", *joint.offset)
+        else:
+            out += b"".join(_zigzag(int(round(v * 10.0**decimals))) for v in joint.offset)
+        if joint.axis is not None:
+            out += np.asarray(joint.axis, dtype="<f4").tobytes()
+    return bytes(out)
+
+
+def _deflate(data: bytes) -> bytes:
+    c = zlib.compressobj(9, zlib.DEFLATED, -15, 9)
+    return c.compress(data) + c.flush()
+
+
+class _Models:
+    """The adaptive models of one payload, in the order the records use them."""
+
+    def __init__(self) -> None:
+        self.count = IntModel(signed=False)
+        self.gap = IntModel(signed=False)
+        self.step = IntModel(signed=True)
+        self.predictor = IntModel(signed=False, context_bits=1)
+        self.start = IntModel(signed=True)
+        self.residual = IntModel(signed=True, context_bits=3)
+
+
+def encode_payload(curves: list[ChannelCurve], frames: int) -> bytes:
+    """Range-code every channel record into one byte string."""
+    enc = RangeEncoder()
+    models = _Models()
+    previous_code = 0
+    for curve in curves:
+        if curve.degree != degree_for(frames):
+            raise ValueError(f"curve degree {curve.degree} does not fit {frames} frames")
+        knots = np.asarray(curve.knots, dtype=np.int64)
+        models.count.encode(enc, 2 * len(knots) + int(curve.uniform))
+        last = 0
+        for k in knots if not curve.uniform else ():
+            models.gap.encode(enc, int(k) - last - 1)
+            last = int(k)
+        code = step_code(curve.step)
+        if not math.isclose(step_value(code), curve.step, rel_tol=1e-12):
+            raise ValueError(f"step {curve.step} is not on the format's grid; use step_value()")
+        models.step.encode(enc, code - previous_code)
+        previous_code = code
+        models.predictor.encode(enc, curve.predictor)
+        residuals = curve.residuals()
+        for i, r in enumerate(residuals.tolist()):
+            (models.start if i < max(curve.predictor, 1) else models.residual).encode(enc, r)
+    return enc.finish()
+
+
+def encode_clip(clip: Clip) -> bytes:
+    """The complete clip file."""
+    if not 0 < clip.frames <= MAX_FRAMES:
+        raise GatewayError(f"a clip holds 1 to {MAX_FRAMES} frames, not {clip.frames}")
+    unit = float("nan") if clip.unit_cm is None else float(clip.unit_cm)
+    out = bytearray(MAGIC)
+    out += bytes([VERSION, 0])
+    out += struct.pack("<df", float(clip.frame_time), unit)
+    out += _varint(clip.frames)
+    block = _deflate(skeleton_bytes(clip.skeleton))
+    out += _varint(len(block)) + block
+    out += _varint(len(clip.orders))
+    for j, order in sorted(clip.orders.items()):
+        out += _varint(j) + bytes([ORDERS.index(order)])
+    out += _varint(len(clip.groups))
+    for group in clip.groups:
+        members = np.asarray(group.members, dtype=np.int64)
+        out += _varint(len(members)) + b"".join(_varint(int(m)) for m in members)
+        out += _varint(group.basis.shape[1])
+        out += np.asarray(group.mean, dtype="<f4").tobytes()
+        out += np.asarray(group.basis, dtype="<f4").tobytes()
+    payload = encode_payload(clip.curves, clip.frames)
+    out += _varint(len(payload)) + payload
+    out += struct.pack("<I", zlib.crc32(out))
+    return bytes(out)
+
+
+# -- reading ----------------------------------------------------------------------------------
+
+class _Reader:
+    """Bounds-checked reads from a byte string; every failure names the byte offset."""
+
+    def __init__(self, data: bytes, path, base: int = 0, what: str = "clip") -> None:
+        self.data = data
+        self.path = path
+        self.pos = 0
+        self.base = base
+        self.what = what
+
+    def error(self, message: str, at: int | None = None) -> FormatError:
+        return FormatError(self.path, message, offset=self.base + (self.pos if at is None else at))
+
+    def take(self, n: int, field_name: str) -> bytes:
+        if n < 0 or self.pos + n > len(self.data):
+            raise self.error(f"{self.what} ends inside {field_name} (needs {n} bytes, "
+                             f"{len(self.data) - self.pos} left)")
+        chunk = self.data[self.pos : self.pos + n]
+        self.pos += n
+        return chunk
+
+    def varint(self, field_name: str, limit: int) -> int:
+        start = self.pos
+        value, shift = 0, 0
+        while True:
+            byte = self.take(1, field_name)[0]
+            value |= (byte & 0x7F) << shift
+            shift += 7
+            if not byte & 0x80:
+                break
+            if shift > 63:
+                raise self.error(f"{field_name}: varint too long", at=start)
+        if value > limit:
+            raise self.error(f"{field_name} is {value}, more than {limit}", at=start)
+        return value
+
+    def zigzag(self, field_name: str) -> int:
+        n = self.varint(field_name, 1 << 60)
+        return n >> 1 if not n & 1 else -((n + 1) >> 1)
+
+    def cstring(self, field_name: str) -> str:
+        end = self.data.find(b"\0", self.pos)
+        if end < 0:
+            raise self.error(f"{self.what} ends inside {field_name} (no terminating NUL)")
+        raw = self.take(end - self.pos + 1, field_name)[:-1]
+        try:
+            return raw.decode("utf-8")
+        except UnicodeDecodeError:
+            raise self.error(f"{field_name} is not UTF-8", at=self.pos - len(raw) - 1) from None
+
+    def floats(self, count: int, field_name: str) -> np.ndarray:
+        start = self.pos
+        values = np.frombuffer(self.take(4 * count, field_name), dtype="<f4").astype(np.float64)
+        if not np.all(np.isfinite(values)):
+            raise self.error(f"{field_name} holds a non-finite number", at=start)
+        return values
+
+
+def _parse_skeleton(block: bytes, path, base: int) -> Skeleton:
+    r = _Reader(block, path, base, what="skeleton block")
+    count = r.varint("joint count", 1 << 16)
+    if count == 0:
+        raise r.error("skeleton block has no joints")
+    name = r.cstring("skeleton name")
+    decimals = r.take(1, "offset decimals")[0]
+    if decimals > 9 and decimals != 255:
+        raise r.error(f"offset decimals {decimals} is neither 0…9 nor 255", at=r.pos - 1)
+    joints = []
+    for index in range(count):
+        start = r.pos
+        jname = r.cstring(f"joint {index} name")
+        parent = r.varint(f"joint {jname!r} parent", index) - 1
+        flags = r.take(1, f"joint {jname!r} flags")[0]
+        if flags & ~3:
+            raise r.error(f"joint {jname!r}: unknown flags {flags:#x}", at=r.pos - 1)
+        nch = r.take(1, f"joint {jname!r} channel count")[0]
+        codes = r.take(nch, f"joint {jname!r} channels")
+        if any(c >= len(_CHANNEL_CODES) for c in codes):
+            raise r.error(f"joint {jname!r}: unknown channel code in {list(codes)}",
+                          at=r.pos - nch)
+        if decimals == 255:
+            offset = tuple(r.floats(3, f"joint {jname!r} offset").tolist())
+        else:
+            offset = tuple(r.zigzag(f"joint {jname!r} offset") / 10.0**decimals
+                           for _ in range(3))
+        axis = None
+        if flags & 2:
+            axis = tuple(tuple(row) for row in r.floats(9, f"joint {jname!r} axis")
+                         .reshape(3, 3).tolist())
+        try:
+            joints.append(Joint(jname, parent, offset, tuple(_CHANNEL_CODES[c] for c in codes),
+                                bool(flags & 1), axis))
+        except (TypeError, ValueError) as exc:
+            raise r.error(f"joint {jname!r}: {exc}", at=start) from None
+    if r.pos != len(block):
+        raise r.error(f"{len(block) - r.pos} unexpected bytes after the skeleton")
+    try:
+        return Skeleton(joints, name=name)
+    except SkeletonError as exc:
+        raise FormatError(path, f"embedded skeleton is invalid: {exc}", offset=base) from None
+
+
+def _decode_payload(data: bytes, count: int, frames: int, path, base: int) -> list[ChannelCurve]:
+    dec = RangeDecoder(data, path, base)
+    models = _Models()
+    degree = degree_for(frames)
+    max_knots = max(frames - 2, 0)
+    curves = []
+    previous_code = 0
+    for channel in range(count):
+        at = dec.offset
+
+        def bad(message: str, at=at, channel=channel) -> FormatError:
+            return FormatError(path, f"coded channel {channel}: {message}", offset=at)
+
+        n = models.count.decode(dec)
+        uniform, n = bool(n & 1), n >> 1
+        if n > max_knots:
+            raise bad(f"{n} knots for {frames} frames")
+        if uniform:
+            knots = uniform_knots(frames, n)
+        else:
+            knots = np.empty(n, dtype=np.int64)
+            last = 0
+            for i in range(n):
+                last += models.gap.decode(dec) + 1
+                if last >= frames - 1:
+                    raise bad(f"knot at frame {last} is outside (0, {frames - 1})")
+                knots[i] = last
+        code = previous_code + models.step.decode(dec)
+        if not STEP_CODE_RANGE[0] <= code <= STEP_CODE_RANGE[1]:
+            raise bad(f"quantisation step code {code} outside {STEP_CODE_RANGE}")
+        previous_code = code
+        predictor = models.predictor.decode(dec)
+        if predictor not in PREDICTORS:
+            raise bad(f"unknown coefficient predictor {predictor}")
+        ncoef = n + degree + 1 if degree else 1
+        residuals = np.empty(ncoef, dtype=np.int64)
+        for i in range(ncoef):
+            residuals[i] = (models.start if i < max(predictor, 1) else models.residual).decode(dec)
+        q = undo_prediction(residuals, predictor)
+        if q.size and np.max(np.abs(q)) > (1 << 52):
+            raise bad("coefficient out of range")
+        curves.append(ChannelCurve(degree, knots, step_value(code), q, predictor, uniform))
+    return curves
+
+
+def decode_clip(data: bytes, path: str | os.PathLike | None = None) -> Clip:
+    """Parse and check a clip file; anything malformed raises :class:`FormatError` at an offset."""
+    data = bytes(data)
+    r = _Reader(data, path)
+    if len(data) < 4 or data[:4] != MAGIC:
+        raise r.error(f"not a clip file: magic {data[:4]!r}, expected {MAGIC!r}", at=0)
+    if len(data) < 23:
+        raise r.error(f"clip file is truncated: {len(data)} bytes", at=len(data))
+    stored = struct.unpack("<I", data[-4:])[0]
+    if zlib.crc32(data[:-4]) != stored:
+        raise r.error("checksum mismatch: the clip is corrupt or truncated", at=len(data) - 4)
+    r.data = data[:-4]
+    r.take(4, "magic")
+    version = r.take(1, "version")[0]
+    if version != VERSION:
+        raise r.error(f"clip format version {version} is not supported (this reader: "
+                      f"{VERSION})", at=4)
+    flags = r.take(1, "flags")[0]
+    if flags:
+        raise r.error(f"unknown header flags {flags:#x}", at=5)
+    frame_time, unit = struct.unpack("<df", r.take(12, "frame time and unit"))
+    if not (math.isfinite(frame_time) and frame_time > 0):
+        raise r.error(f"frame time {frame_time!r} is not a positive number", at=6)
+    if not (math.isnan(unit) or (math.isfinite(unit) and unit > 0)):
+        raise r.error(f"length unit {unit!r} cm is not positive", at=14)
+    frames = r.varint("frame count", MAX_FRAMES)
+    if frames == 0:
+        raise r.error("clip has no frames", at=18)
+    size = r.varint("skeleton block length", len(data))
+    block_at = r.pos
+    packed = r.take(size, "skeleton block")
+    try:
+        inflater = zlib.decompressobj(-15)
+        block = inflater.decompress(packed, 1 << 22)
+        if inflater.unconsumed_tail or not inflater.eof:
+            raise zlib.error("skeleton block does not end where its length says")
+    except zlib.error as exc:
+        raise r.error(f"skeleton block does not inflate: {exc}", at=block_at) from None
+    skeleton = _parse_skeleton(block, path, block_at)
+    orders = {}
+    for _ in range(r.varint("re-expressed joint count", len(skeleton.joints))):
+        at = r.pos
+        j = r.varint("re-expressed joint", len(skeleton.joints) - 1)
+        code = r.take(1, "Euler order code")[0]
+        joint = skeleton.joints[j]
+        if code >= len(ORDERS) or len(set(joint.rotation_order)) != 3 or joint.axis is not None:
+            raise r.error(f"joint {joint.name!r} cannot be coded in Euler order code {code}",
+                          at=at)
+        orders[j] = ORDERS[code]
+    ngroups = r.varint("PCA group count", skeleton.num_channels)
+    groups, grouped = [], set()
+    for g in range(ngroups):
+        at = r.pos
+        n = r.varint(f"group {g} member count", skeleton.num_channels)
+        members = np.array([r.varint(f"group {g} member", skeleton.num_channels - 1)
+                            for _ in range(n)], dtype=np.int64)
+        if grouped & set(members.tolist()) or len(set(members.tolist())) != n:
+            raise r.error(f"group {g} repeats a channel", at=at)
+        grouped |= set(members.tolist())
+        k = r.varint(f"group {g} component count", n)
+        mean = r.floats(n, f"group {g} mean")
+        basis = r.floats(n * k, f"group {g} basis").reshape(n, k)
+        groups.append(ChannelGroup(members, mean, basis))
+    count = skeleton.num_channels - len(grouped) + sum(g.basis.shape[1] for g in groups)
+    size = r.varint("payload length", len(data))
+    payload_at = r.pos
+    payload = r.take(size, "coded payload")
+    if r.pos != len(r.data):
+        raise r.error(f"{len(r.data) - r.pos} unexpected bytes before the checksum")
+    curves = _decode_payload(payload, count, frames, path, payload_at)
+    return Clip(skeleton, frame_time, frames, None if math.isnan(unit) else float(unit),
+                curves, groups, orders)

@@ -1,0 +1,473 @@
+"""Clip compression end to end: motion → leverage-weighted spline channels → clip file, and back.
+
+One tolerance ``τ`` (in the file's length unit) sets every channel: channel ``i`` is smoothed
+until its leverage-weighted residual is ``τ·exp(a_i)`` RMS and its coefficients are quantised
+with a step of ``β·τ·exp(a_i)`` in joint-position terms.  ``fixed`` uses ``a = 0`` (one setting
+for every channel); ``optimized`` starts there and runs the thesis's heuristic over ``a``.  A
+target ratio or error is met by bisection on ``τ``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gateway.compress.allocate import (
+    channel_leverage,
+    fit_weights,
+    choose_at_slope,
+    lagrangian_allocation,
+    optimise_allocation,
+)
+from gateway.compress.clipfile import (
+    ChannelGroup,
+    Clip,
+    decode_clip,
+    encode_clip,
+    step_code,
+    step_value,
+)
+from gateway.compress.pca import GroupPCA, fit_group
+from gateway.compress.represent import choose_orders, convert_channels, recoded_skeleton
+from gateway.compress.spline import (
+    ChannelCurve,
+    fit_channel,
+    fit_knots,
+    residual_cost,
+    uniform_channel,
+)
+from gateway.errors import GatewayError
+from gateway.skeleton.kinematics import forward_kinematics
+from gateway.skeleton.model import Motion, Skeleton, guess_unit_cm
+
+#: ``fixed``: one smoothing for every channel (the thesis's S_0); ``optimized``: the thesis's
+#: heuristic from there; ``rd``: equal-slope choice among fitted and evenly-knotted curves.
+METHODS = ("fixed", "optimized", "rd")
+
+#: Quantisation step relative to the smoothing tolerance (measured best on 17_10 and 85_12).
+DEFAULT_BETA = 2.0
+#: Frames the allocation heuristic measures distortion on (equally spaced, as the thesis does).
+SAMPLE_FRAMES = 120
+
+
+class CompressionError(GatewayError):
+    """A compression request that cannot be met (bad target, empty motion...)."""
+
+
+def continuous_euler(skeleton: Skeleton, channels: np.ndarray) -> np.ndarray:
+    """Channels with every three-axis Euler joint re-expressed as the equivalent angle triple
+    nearest the previous frame's (±360° shifts, and ``(a+180°, 180°−b, c+180°)``), so curves have
+    no wrap-around jumps for the splines to chase.  Forward kinematics is unchanged."""
+    out = np.array(channels, dtype=np.float64, copy=True)
+    cols = []
+    for j, joint in enumerate(skeleton.joints):
+        rot = [int(skeleton.channel_starts[j]) + k for k, c in enumerate(joint.channels)
+               if c.endswith("rotation")]
+        if len(rot) == 3 and len(set(joint.rotation_order)) == 3:
+            cols.append(rot)
+    if not cols or out.shape[0] == 0:
+        return out
+    idx = np.array(cols)  # (J, 3)
+    angles = out[:, idx]  # (F, J, 3)
+    alt = angles + np.array([180.0, 0.0, 180.0])
+    alt[..., 1] = 180.0 - angles[..., 1]
+    result = np.empty_like(angles)
+    prev = angles[0]
+    for f in range(angles.shape[0]):
+        a = angles[f] + 360.0 * np.round((prev - angles[f]) / 360.0)
+        b = alt[f] + 360.0 * np.round((prev - alt[f]) / 360.0)
+        take_b = np.sum((b - prev) ** 2, axis=1) < np.sum((a - prev) ** 2, axis=1)
+        prev = np.where(take_b[:, None], b, a)
+        result[f] = prev
+    out[:, idx] = result
+    return out
+
+
+@dataclass
+class RDTable:
+    """Candidate curves per coded channel: ``distortion[c, k]``, ``rate[c, k]`` (bits)."""
+
+    distortion: np.ndarray
+    rate: np.ndarray
+    curves: list[list[ChannelCurve]]
+
+    def pick(self, choice: np.ndarray) -> list[ChannelCurve]:
+        return [self.curves[i][int(k)] for i, k in enumerate(choice)]
+
+
+@dataclass
+class CompressResult:
+    """A compressed clip and what it cost."""
+
+    data: bytes
+    method: str
+    ratio: float
+    rmse_cm: float
+    rmse_end_cm: float
+    max_error_cm: float
+    iterations: int
+    seconds: float
+    tolerance: float
+    offsets: np.ndarray
+    history: list[float] = field(default_factory=list)
+
+    def summary(self) -> dict:
+        """The fields ``compress --json`` prints."""
+        return {
+            "method": self.method,
+            "bytes": len(self.data),
+            "ratio": round(self.ratio, 4),
+            "rmse_cm": round(self.rmse_cm, 6),
+            "rmse_end_cm": round(self.rmse_end_cm, 6),
+            "max_error_cm": round(self.max_error_cm, 6),
+            "iterations": self.iterations,
+            "seconds": round(self.seconds, 4),
+        }
+
+
+def raw_bytes(motion: Motion) -> int:
+    """The ratio's numerator: float32 channel data, frames × channels × 4."""
+    return motion.frames * motion.skeleton.num_channels * 4
+
+
+class ClipCompressor:
+    """Compresses one motion; holds what every trial encoding shares (leverage, weights,
+    reference positions) so that searches over ``τ`` and the heuristic stay cheap."""
+
+    def __init__(self, motion: Motion, unit_cm: float | None = None,
+                 groups: list[list[int]] | None = None, pca_variance: float = 0.95,
+                 beta: float = DEFAULT_BETA, cost_joints: str = "end",
+                 recode: bool = True) -> None:
+        if motion.frames == 0:
+            raise CompressionError(f"{motion.source or 'motion'} has no frames to compress")
+        if not np.all(np.isfinite(motion.channels)):
+            raise CompressionError(f"{motion.source or 'motion'} holds non-finite channel values")
+        self.motion = motion
+        self.skeleton = motion.skeleton
+        self.unit_cm = unit_cm or motion.unit_cm or guess_unit_cm(self.skeleton)[0]
+        self.frames = motion.frames
+        self.beta = beta
+        self.orders = choose_orders(self.skeleton, motion.channels) if recode else {}
+        # every trial works in the coded skeleton; only the decoder goes back to file orders
+        self.coded_skeleton = recoded_skeleton(self.skeleton, self.orders)
+        self.channels = continuous_euler(
+            self.coded_skeleton,
+            convert_channels(self.skeleton, self.coded_skeleton, motion.channels))
+        self.pca: list[GroupPCA] = [fit_group(self.channels, g, pca_variance)
+                                    for g in (groups or [])]
+        grouped = {int(m) for p in self.pca for m in p.members}
+        self.plain = [c for c in range(self.skeleton.num_channels) if c not in grouped]
+        leverage = channel_leverage(self.coded_skeleton, self.channels)
+        coded = [self.channels[:, self.plain]]
+        coded_lev = [leverage[:, self.plain]]
+        for p in self.pca:
+            coded.append(p.project(self.channels))
+            member_lev = leverage[:, p.members]  # (F, n)
+            coded_lev.append(np.sqrt((member_lev**2) @ (p.basis**2)))
+        self.coded = np.concatenate(coded, axis=1)
+        self.weights = fit_weights(np.concatenate(coded_lev, axis=1))
+        self.weight_rms = np.sqrt(np.mean(self.weights**2, axis=0))
+        self.span = np.ptp(self.coded, axis=0)
+        self.positions = forward_kinematics(self.skeleton, motion.channels)
+        count = min(SAMPLE_FRAMES, self.frames)
+        self.sample = np.unique(np.linspace(0, self.frames - 1, count).round().astype(int))
+        self.cost_joints = (self.skeleton.end_effectors if cost_joints == "end"
+                            else self.skeleton.real_joints)
+        self._cache: dict[tuple, tuple[ChannelCurve, np.ndarray]] = {}
+        self._knots: dict[tuple, np.ndarray] = {}
+
+    @property
+    def num_coded(self) -> int:
+        return self.coded.shape[1]
+
+    # -- one channel ---------------------------------------------------------------------------
+    def knots(self, i: int, tolerance: float) -> np.ndarray:
+        """FITPACK's knots for channel ``i`` at a weighted RMS residual of ``tolerance``."""
+        key = (i, float(tolerance))
+        hit = self._knots.get(key)
+        if hit is None:
+            hit = fit_knots(self.coded[:, i], self.frames * tolerance**2, self.weights[:, i])
+            self._knots[key] = hit
+        return hit
+
+    def curve(self, i: int, tolerance: float, beta: float | None = None
+              ) -> tuple[ChannelCurve, np.ndarray]:
+        """Channel ``i``'s curve at ``tolerance`` (quantisation step ``β``·tolerance in
+        joint-position terms) and its decoded values (cached)."""
+        beta = self.beta if beta is None else float(beta)
+        key = (i, float(tolerance), beta)
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit
+        step = self._step(i, tolerance, beta)
+        curve = fit_channel(self.coded[:, i], 0.0, step, self.weights[:, i],
+                            knots=self.knots(i, tolerance))
+        values = curve.evaluate(self.frames)
+        if len(self._cache) > 50000:
+            self._cache.clear()
+            self._knots.clear()
+        self._cache[key] = (curve, values)
+        return curve, values
+
+    def _step(self, i: int, tolerance: float, beta: float) -> float:
+        step = beta * tolerance / self.weight_rms[i]
+        # A step wider than the channel's span buys nothing; keep integers small for the coder.
+        step = min(step, max(self.span[i], 1e-3 * (abs(float(self.coded[0, i])) + 1.0)))
+        return step_value(step_code(step))
+
+    def tolerances(self, tau: float, offsets: np.ndarray | None) -> np.ndarray:
+        a = np.zeros(self.num_coded) if offsets is None else np.asarray(offsets)
+        return tau * np.exp(a)
+
+    def build(self, tau: float, offsets: np.ndarray | None = None,
+              betas: np.ndarray | None = None) -> tuple[list[ChannelCurve], np.ndarray]:
+        """Curves and decoded coded-channel values ``(frames, coded)`` for one setting."""
+        tols = self.tolerances(tau, offsets)
+        if betas is None:
+            betas = np.full(self.num_coded, self.beta)
+        curves, values = zip(*(self.curve(i, t, b) for i, (t, b) in
+                               enumerate(zip(tols, betas, strict=True))), strict=True)
+        return list(curves), np.stack(values, axis=1)
+
+    def rd_options(self, tau: float, levels=range(-8, 9), betas=(1.0, 2.0, 3.0),
+                   uniform_steps=(-2, 0, 2)) -> RDTable:
+        """Every channel's candidate curves with their distortion and estimated bits.
+
+        Options: FITPACK knots at tolerances ``τ·2^(k/2)`` with steps ``β``, and evenly spaced
+        knots (nothing to code but their count) at 30 counts × a few steps around ``τ``.
+        Distortion is the channel's own leverage-weighted mean squared error."""
+        fitted = [(0.5 * k * math.log(2.0), b) for k in levels for b in betas]
+        counts = np.unique(np.round(np.geomspace(1, max(self.frames / 2, 1), 30)).astype(int))
+        counts = counts[counts <= self.frames - 2]
+        uniform = [(int(n), 0.5 * k * math.log(2.0)) for n in counts for k in uniform_steps]
+        n = self.num_coded
+        dist = np.empty((n, len(fitted) + len(uniform)))
+        rate = np.empty_like(dist)
+        choices: list[list[ChannelCurve]] = []
+        for i in range(n):
+            w = self.weights[:, i]
+            row = [self.curve(i, tau * math.exp(a), b) for a, b in fitted]
+            for count, a in uniform:
+                curve = uniform_channel(self.coded[:, i], count,
+                                        self._step(i, tau * math.exp(a), self.beta), w)
+                row.append((curve, curve.evaluate(self.frames)))
+            for o, (curve, values) in enumerate(row):
+                dist[i, o] = np.mean((w * (values - self.coded[:, i])) ** 2)
+                rate[i, o] = estimated_bits(curve)
+            choices.append([curve for curve, _ in row])
+        return RDTable(dist, rate, choices)
+
+    def rd_for_size(self, table: RDTable, target_bytes: int) -> list[ChannelCurve]:
+        """The equal-slope choice whose file is as large as possible within ``target_bytes``."""
+        budget_bits = 8.0 * target_bytes
+        best = None
+        for _ in range(8):
+            curves = table.pick(lagrangian_allocation(table.distortion, table.rate, budget_bits))
+            actual = len(self.encode(curves))
+            if actual <= target_bytes and (best is None or actual > best[0]):
+                best = (actual, curves)
+            if target_bytes * 0.995 <= actual <= target_bytes:
+                break
+            # the estimate is off by a near-constant factor: rescale the budget and solve again
+            budget_bits *= target_bytes / actual
+        if best is None:
+            raise CompressionError(f"cannot fit the clip into {target_bytes} bytes")
+        return best[1]
+
+    def rd_for_error(self, table: RDTable, max_rmse_cm: float, steps: int = 40
+                     ) -> list[ChannelCurve]:
+        """The cheapest equal-slope choice whose RMSE stays within ``max_rmse_cm``."""
+        def error(lam: float) -> tuple[float, list[ChannelCurve]]:
+            curves = table.pick(choose_at_slope(table.distortion, table.rate, lam))
+            values = np.stack([c.evaluate(self.frames) for c in curves], axis=1)
+            return self.distortion(values) * self.unit_cm, curves
+
+        lo, hi = -60.0, 10.0  # log λ: distortion in squared file units per bit
+        best = error(math.exp(lo))[1]
+        for _ in range(steps):
+            mid = 0.5 * (lo + hi)
+            value, curves = error(math.exp(mid))
+            if value <= max_rmse_cm:
+                lo, best = mid, curves
+            else:
+                hi = mid
+        return best
+
+    # -- whole clip ----------------------------------------------------------------------------
+    def clip(self, curves: list[ChannelCurve]) -> Clip:
+        groups = [ChannelGroup(p.members, p.mean, p.basis) for p in self.pca]
+        return Clip(self.skeleton, self.motion.frame_time, self.frames, self.unit_cm,
+                    curves, groups, self.orders)
+
+    def encode(self, curves: list[ChannelCurve]) -> bytes:
+        return encode_clip(self.clip(curves))
+
+    def decoded_channels(self, coded_values: np.ndarray) -> np.ndarray:
+        return channels_from_coded(self.skeleton.num_channels, self.plain, self.pca,
+                                   coded_values)
+
+    def distortion(self, coded_values: np.ndarray, frames=None, joints=None) -> float:
+        """Mean joint distance (file unit) between the original and decoded motion."""
+        rows = slice(None) if frames is None else frames
+        channels = self.decoded_channels(coded_values[rows])
+        positions = forward_kinematics(self.coded_skeleton, channels)
+        reference = self.positions[rows]
+        joints = self.skeleton.real_joints if joints is None else joints
+        return float(np.mean(np.linalg.norm(positions[:, joints] - reference[:, joints],
+                                            axis=-1)))
+
+    def report(self, coded_values: np.ndarray) -> tuple[float, float, float]:
+        """(RMSE, RMSE_End, maximum joint error), all frames, in cm."""
+        channels = self.decoded_channels(coded_values)
+        d = np.linalg.norm(forward_kinematics(self.coded_skeleton, channels) - self.positions,
+                           axis=-1)
+        u = self.unit_cm
+        return (float(d[:, self.skeleton.real_joints].mean()) * u,
+                float(d[:, self.skeleton.end_effectors].mean()) * u,
+                float(d[:, self.skeleton.real_joints].max()) * u)
+
+    def size(self, tau: float, offsets: np.ndarray | None = None) -> int:
+        return len(self.encode(self.build(tau, offsets)[0]))
+
+    # -- searches ------------------------------------------------------------------------------
+    def _bisect(self, too_big: Callable[[float], bool], progress=None, steps: int = 22) -> float:
+        """Smallest-log-step bisection: the smallest ``τ`` for which ``too_big`` is False."""
+        extent = float(np.ptp(self.positions.reshape(-1, 3), axis=0).max()) or 1.0
+        lo, hi = math.log(extent * 1e-7), math.log(extent * 0.5)
+        if too_big(math.exp(hi)):
+            return math.exp(hi)
+        for k in range(steps):
+            mid = 0.5 * (lo + hi)
+            if too_big(math.exp(mid)):
+                lo = mid
+            else:
+                hi = mid
+            if progress:
+                progress(k + 1, steps)
+        return math.exp(hi)
+
+    def tau_for_size(self, target_bytes: int, offsets=None, progress=None) -> float:
+        return self._bisect(lambda t: self.size(t, offsets) > target_bytes, progress)
+
+    def tau_for_error(self, max_rmse_cm: float, offsets=None, progress=None) -> float:
+        def too_big(t: float) -> bool:
+            return self.distortion(self.build(t, offsets)[1]) * self.unit_cm > max_rmse_cm
+
+        # bigger τ = bigger error: bisect on "error acceptable" turned around
+        extent = float(np.ptp(self.positions.reshape(-1, 3), axis=0).max()) or 1.0
+        lo, hi = math.log(extent * 1e-7), math.log(extent * 0.5)
+        for k in range(22):
+            mid = 0.5 * (lo + hi)
+            if too_big(math.exp(mid)):
+                hi = mid
+            else:
+                lo = mid
+            if progress:
+                progress(k + 1, 22)
+        return math.exp(lo)
+
+
+def estimated_bits(curve: ChannelCurve) -> float:
+    """A quick bit count of one channel record (for allocation; the coder decides the truth)."""
+    bits = residual_cost(curve.residuals()) + 8.0
+    if not curve.uniform:
+        bits += residual_cost(np.diff(np.concatenate([[0], curve.knots])) - 1)
+    return bits
+
+
+def channels_from_coded(num_channels: int, plain: list[int], pca: list, coded: np.ndarray
+                        ) -> np.ndarray:
+    """Skeleton channels ``(frames, C)`` from coded channels (plain ones, then PCA components)."""
+    out = np.zeros((coded.shape[0], num_channels))
+    out[:, plain] = coded[:, : len(plain)]
+    at = len(plain)
+    for p in pca:
+        k = p.basis.shape[1]
+        out[:, p.members] = p.mean + coded[:, at : at + k] @ p.basis.T
+        at += k
+    return out
+
+
+def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float | None = None,
+             tolerance: float | None = None, method: str = "fixed",
+             unit_cm: float | None = None, groups: list[list[int]] | None = None,
+             max_iter: int = 20, alpha: float = 0.5, cost: str = "end",
+             beta: float = DEFAULT_BETA,
+             progress: Callable[[str, int, int], None] | None = None) -> CompressResult:
+    """Compress ``motion`` to a clip file at a target ``ratio`` or RMSE (``max_error_cm``), or
+    at a given ``tolerance`` (file unit; no search: what the live clip store uses)."""
+    started = time.perf_counter()
+    if method not in METHODS:
+        raise CompressionError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    given = [x is not None for x in (ratio, max_error_cm, tolerance)]
+    if sum(given) != 1:
+        raise CompressionError("give exactly one of a ratio, a maximum error or a tolerance")
+    if ratio is not None and not (math.isfinite(ratio) and ratio > 1.0):
+        raise CompressionError(f"ratio must be a number above 1, got {ratio}")
+    if max_error_cm is not None and not (math.isfinite(max_error_cm) and max_error_cm > 0):
+        raise CompressionError(f"maximum error must be a positive number of cm, "
+                               f"got {max_error_cm}")
+    if tolerance is not None and not (math.isfinite(tolerance) and tolerance > 0):
+        raise CompressionError(f"tolerance must be positive, got {tolerance}")
+    comp = ClipCompressor(motion, unit_cm=unit_cm, groups=groups, beta=beta, cost_joints=cost)
+
+    def stage(name: str):
+        return (lambda k, n: progress(name, k, n)) if progress else None
+
+    target = int(raw_bytes(motion) / ratio) if ratio is not None else None
+    if ratio is not None:
+        tau = comp.tau_for_size(target, progress=stage("search"))
+    elif max_error_cm is not None:
+        tau = comp.tau_for_error(max_error_cm, progress=stage("search"))
+    else:
+        tau = float(tolerance)
+    offsets = np.zeros(comp.num_coded)
+    iterations, history = 0, []
+    if method == "optimized":
+        budget = target if target is not None else comp.size(tau)
+        joints = comp.cost_joints
+
+        def cost_of(a: np.ndarray) -> float:
+            return comp.distortion(comp.build(tau, a)[1], comp.sample, joints)
+
+        result = optimise_allocation(
+            offsets, cost_of, lambda a: comp.size(tau, a), budget, alpha=alpha,
+            max_iter=max_iter, progress=(lambda k, n, c: progress("optimize", k, n))
+            if progress else None)
+        offsets, iterations, history = result.offsets, result.iterations, result.history
+        if max_error_cm is not None:
+            # the heuristic lowered the error at this size; spend the slack on a larger τ
+            tau = comp.tau_for_error(max_error_cm, offsets)
+    if method == "rd":
+        table = comp.rd_options(tau)
+        if max_error_cm is not None:
+            curves = comp.rd_for_error(table, max_error_cm)
+        else:
+            curves = comp.rd_for_size(table, target if target is not None else comp.size(tau))
+        values = np.stack([c.evaluate(comp.frames) for c in curves], axis=1)
+    else:
+        curves, values = comp.build(tau, offsets)
+    data = comp.encode(curves)
+    rmse_cm, rmse_end_cm, max_cm = comp.report(values)
+    return CompressResult(data, method, raw_bytes(motion) / len(data), rmse_cm, rmse_end_cm,
+                          max_cm, iterations, time.perf_counter() - started, tau, offsets,
+                          [h * comp.unit_cm for h in history])
+
+
+def decompress(data: bytes, path=None, source: str = "") -> Motion:
+    """Decode a clip file into a :class:`Motion` (channels in the embedded skeleton's layout)."""
+    clip = decode_clip(data, path)
+    values = np.stack([c.evaluate(clip.frames) for c in clip.curves], axis=1) \
+        if clip.curves else np.zeros((clip.frames, 0))
+    grouped = {int(m) for g in clip.groups for m in g.members}
+    plain = [c for c in range(clip.skeleton.num_channels) if c not in grouped]
+    channels = channels_from_coded(clip.skeleton.num_channels, plain, clip.groups, values)
+    if clip.orders:
+        channels = convert_channels(recoded_skeleton(clip.skeleton, clip.orders), clip.skeleton,
+                                    channels)
+    return Motion(clip.skeleton, channels, clip.frame_time, clip.unit_cm,
+                  source or (str(path) if path else ""), {"clip_bytes": len(data)})

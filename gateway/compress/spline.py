@@ -1,0 +1,170 @@
+"""Keyframe reduction of one channel: Dierckx smoothing splines (FITPACK) with quantised
+coefficients.
+
+A channel ``c(i)`` sampled at frames ``i = 0 … F−1`` is replaced by a cubic B-spline ``s`` whose
+knots FITPACK's ``curfit`` chooses so that ``Σ (w(i)·(c(i) − s(i)))² ≤ smo`` (the thesis's
+criterion, with optional per-frame weights).  FITPACK places knots on data points, so the knots
+are whole frame numbers and travel as small integer gaps.  The coefficients are then refitted by
+weighted least squares on those knots (never worse than the smoothed ones) and quantised with a
+per-channel step; the integers are predicted from their predecessors and only the prediction
+residuals reach the entropy coder.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.interpolate import splev, splrep
+
+DEGREE = 3
+
+#: Coefficient predictors: 0 = none, 1 = previous value, 2 = linear extrapolation.
+PREDICTORS = (0, 1, 2)
+
+
+@dataclass
+class ChannelCurve:
+    """One channel as the clip file stores it.
+
+    ``knots`` are the interior knots (frame numbers, strictly increasing, inside ``(0, F−1)``;
+    ``uniform`` ones are implied by their count, see :func:`uniform_knots`);
+    ``coefficients`` the quantised B-spline coefficients (``len(knots) + degree + 1`` integers;
+    value = integer × ``step``); ``predictor`` says how the residuals were formed.
+    """
+
+    degree: int
+    knots: np.ndarray
+    step: float
+    coefficients: np.ndarray
+    predictor: int = 1
+    uniform: bool = False
+
+    @property
+    def num_keyframes(self) -> int:
+        return int(len(self.coefficients))
+
+    def knot_vector(self, frames: int) -> np.ndarray:
+        end = float(max(frames - 1, 0))
+        k = self.degree
+        return np.concatenate(
+            [np.zeros(k + 1), np.asarray(self.knots, dtype=np.float64), np.full(k + 1, end)]
+        )
+
+    def evaluate(self, frames: int) -> np.ndarray:
+        """The channel's decoded values at every frame, ``(frames,)``."""
+        values = np.asarray(self.coefficients, dtype=np.float64) * self.step
+        if self.degree == 0:
+            return np.full(frames, values[0])
+        x = np.arange(frames, dtype=np.float64)
+        return splev(x, (self.knot_vector(frames), values, self.degree))
+
+    def residuals(self) -> np.ndarray:
+        return predict_residuals(self.coefficients, self.predictor)
+
+
+def uniform_knots(frames: int, count: int) -> np.ndarray:
+    """``count`` interior knots spread evenly over frames ``0 … F−1`` (integer arithmetic, so
+    encoder and decoder agree bit for bit); needs ``count ≤ F − 2``."""
+    j = np.arange(1, count + 1, dtype=np.int64)
+    return ((frames - 1) * j + (count + 1) // 2) // (count + 1)
+
+
+def uniform_channel(values: np.ndarray, count: int, step: float,
+                    weights: np.ndarray | None = None) -> ChannelCurve:
+    """Least-squares spline on ``count`` evenly spaced knots (no knot positions to code)."""
+    values = np.asarray(values, dtype=np.float64)
+    count = max(0, min(count, len(values) - 2))
+    knots = uniform_knots(len(values), count)
+    coefficients = least_squares(values, knots, weights)
+    q = np.round(coefficients / step).astype(np.int64)
+    return ChannelCurve(degree_for(len(values)), knots, float(step), q, best_predictor(q), True)
+
+
+def degree_for(frames: int) -> int:
+    return max(0, min(DEGREE, frames - 1))
+
+
+def fit_knots(values: np.ndarray, smoothing: float,
+              weights: np.ndarray | None = None) -> np.ndarray:
+    """Interior knots (whole frame numbers) FITPACK chooses for ``Σ (w·(c − s))² ≤ smoothing``."""
+    frames = len(values)
+    k = degree_for(frames)
+    if k == 0:
+        return np.zeros(0, dtype=np.int64)
+    x = np.arange(frames, dtype=np.float64)
+    t, _, _ = splrep(x, values, w=weights, k=k, s=max(float(smoothing), 0.0))
+    interior = t[k + 1 : len(t) - k - 1]
+    knots = np.round(interior).astype(np.int64)
+    # curfit puts knots on data points; the rounding only removes floating-point noise
+    return np.unique(knots[(knots > 0) & (knots < frames - 1)])
+
+
+def least_squares(values: np.ndarray, knots: np.ndarray, weights: np.ndarray | None = None
+                  ) -> np.ndarray:
+    """Weighted least-squares B-spline coefficients for fixed interior ``knots``."""
+    frames = len(values)
+    k = degree_for(frames)
+    if k == 0:
+        return np.asarray(values[:1], dtype=np.float64)
+    x = np.arange(frames, dtype=np.float64)
+    if len(knots) == 0:
+        t, c, _ = splrep(x, values, w=weights, k=k, s=np.inf)
+    else:
+        t, c, _ = splrep(x, values, w=weights, k=k, task=-1, t=np.asarray(knots, dtype=float))
+    return np.asarray(c[: len(t) - k - 1], dtype=np.float64)
+
+
+def predict_residuals(q: np.ndarray, predictor: int) -> np.ndarray:
+    """Integer residuals of ``q`` after prediction from the already-decoded predecessors."""
+    q = np.asarray(q, dtype=np.int64)
+    r = q.copy()
+    if predictor >= 1 and len(q) > 1:
+        r[1:] = q[1:] - q[:-1]
+    if predictor == 2 and len(q) > 2:
+        r[2:] = q[2:] - 2 * q[1:-1] + q[:-2]
+    return r
+
+
+def undo_prediction(r: np.ndarray, predictor: int) -> np.ndarray:
+    r = np.asarray(r, dtype=np.int64)
+    if predictor == 0 or len(r) == 0:
+        return r.copy()
+    if predictor == 1:
+        return np.cumsum(r)
+    q = np.empty_like(r)
+    q[0] = r[0]
+    if len(r) > 1:
+        q[1] = q[0] + r[1]
+    for i in range(2, len(r)):
+        q[i] = r[i] + 2 * q[i - 1] - q[i - 2]
+    return q
+
+
+def residual_cost(r: np.ndarray) -> float:
+    """A rough bit count of residuals under an Exp-Golomb-like code (chooses the predictor)."""
+    mag = np.abs(np.asarray(r, dtype=np.float64))
+    return float(np.sum(1.0 + 2.0 * np.log2(1.0 + mag)))
+
+
+def best_predictor(q: np.ndarray) -> int:
+    costs = [residual_cost(predict_residuals(q, p)) for p in PREDICTORS]
+    return int(PREDICTORS[int(np.argmin(costs))])
+
+
+def fit_channel(values: np.ndarray, smoothing: float, step: float,
+                weights: np.ndarray | None = None, knots: np.ndarray | None = None
+                ) -> ChannelCurve:
+    """Reduce one channel to a quantised smoothing spline.
+
+    ``smoothing`` is the thesis's ``smo`` (bound on the weighted squared residual sum),
+    ``step`` the coefficient quantisation step in the channel's unit.  Pass ``knots`` to reuse a
+    knot set found before (the allocation heuristic re-quantises without refitting).
+    """
+    values = np.asarray(values, dtype=np.float64)
+    if knots is None:
+        knots = fit_knots(values, smoothing, weights)
+    coefficients = least_squares(values, knots, weights)
+    q = np.round(coefficients / step).astype(np.int64)
+    return ChannelCurve(degree_for(len(values)), np.asarray(knots, dtype=np.int64), float(step),
+                        q, best_predictor(q))
