@@ -3,4 +3,5 @@
 #: Modules that add subcommands, in the order ``--help`` lists them.
 COMMAND_MODULES = [
     "gateway.commands.motion",
+    "gateway.commands.clips",
 ]

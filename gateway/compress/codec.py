@@ -18,8 +18,8 @@ import numpy as np
 
 from gateway.compress.allocate import (
     channel_leverage,
-    fit_weights,
     choose_at_slope,
+    fit_weights,
     lagrangian_allocation,
     optimise_allocation,
 )
@@ -278,24 +278,22 @@ class ClipCompressor:
             raise CompressionError(f"cannot fit the clip into {target_bytes} bytes")
         return best[1]
 
-    def rd_for_error(self, table: RDTable, max_rmse_cm: float, steps: int = 40
+    def rd_for_error(self, table: RDTable, max_rmse_cm: float, progress=None
                      ) -> list[ChannelCurve]:
         """The cheapest equal-slope choice whose RMSE stays within ``max_rmse_cm``."""
-        def error(lam: float) -> tuple[float, list[ChannelCurve]]:
-            curves = table.pick(choose_at_slope(table.distortion, table.rate, lam))
-            values = np.stack([c.evaluate(self.frames) for c in curves], axis=1)
-            return self.distortion(values) * self.unit_cm, curves
+        def error(lam: float) -> float:
+            return self.distortion(self.values(table.pick(
+                choose_at_slope(table.distortion, table.rate, lam)))) * self.unit_cm
 
-        lo, hi = -60.0, 10.0  # log λ: distortion in squared file units per bit
-        best = error(math.exp(lo))[1]
-        for _ in range(steps):
-            mid = 0.5 * (lo + hi)
-            value, curves = error(math.exp(mid))
-            if value <= max_rmse_cm:
-                lo, best = mid, curves
-            else:
-                hi = mid
-        return best
+        # slope scale: squared file units per bit for this error spread over the channels
+        start = (max_rmse_cm / self.unit_cm) ** 2 / (self.num_coded * 100.0)
+        lam = search_log(error, max_rmse_cm, start, (start * 1e-12, start * 1e12),
+                         increasing=True, slack=0.01, progress=progress)
+        return table.pick(choose_at_slope(table.distortion, table.rate, lam))
+
+    def values(self, curves: list[ChannelCurve]) -> np.ndarray:
+        """Decoded coded-channel values ``(frames, coded)`` of a list of curves."""
+        return np.stack([c.evaluate(self.frames) for c in curves], axis=1)
 
     # -- whole clip ----------------------------------------------------------------------------
     def clip(self, curves: list[ChannelCurve]) -> Clip:
@@ -334,41 +332,82 @@ class ClipCompressor:
         return len(self.encode(self.build(tau, offsets)[0]))
 
     # -- searches ------------------------------------------------------------------------------
-    def _bisect(self, too_big: Callable[[float], bool], progress=None, steps: int = 22) -> float:
-        """Smallest-log-step bisection: the smallest ``τ`` for which ``too_big`` is False."""
-        extent = float(np.ptp(self.positions.reshape(-1, 3), axis=0).max()) or 1.0
-        lo, hi = math.log(extent * 1e-7), math.log(extent * 0.5)
-        if too_big(math.exp(hi)):
-            return math.exp(hi)
-        for k in range(steps):
-            mid = 0.5 * (lo + hi)
-            if too_big(math.exp(mid)):
-                lo = mid
-            else:
-                hi = mid
-            if progress:
-                progress(k + 1, steps)
-        return math.exp(hi)
+    def _extent(self) -> float:
+        return float(np.ptp(self.positions.reshape(-1, 3), axis=0).max()) or 1.0
 
     def tau_for_size(self, target_bytes: int, offsets=None, progress=None) -> float:
-        return self._bisect(lambda t: self.size(t, offsets) > target_bytes, progress)
+        """The smallest ``τ`` whose file fits ``target_bytes`` (within 1%)."""
+        return search_log(lambda t: self.size(t, offsets), target_bytes, 0.003 * self._extent(),
+                          (1e-8 * self._extent(), self._extent()), increasing=False,
+                          slack=0.01, progress=progress)
 
     def tau_for_error(self, max_rmse_cm: float, offsets=None, progress=None) -> float:
-        def too_big(t: float) -> bool:
-            return self.distortion(self.build(t, offsets)[1]) * self.unit_cm > max_rmse_cm
+        """The largest ``τ`` whose RMSE stays within ``max_rmse_cm`` (within 1%)."""
+        def error(t: float) -> float:
+            return self.distortion(self.build(t, offsets)[1]) * self.unit_cm
 
-        # bigger τ = bigger error: bisect on "error acceptable" turned around
-        extent = float(np.ptp(self.positions.reshape(-1, 3), axis=0).max()) or 1.0
-        lo, hi = math.log(extent * 1e-7), math.log(extent * 0.5)
-        for k in range(22):
-            mid = 0.5 * (lo + hi)
-            if too_big(math.exp(mid)):
-                hi = mid
-            else:
-                lo = mid
-            if progress:
-                progress(k + 1, 22)
-        return math.exp(lo)
+        return search_log(error, max_rmse_cm, max_rmse_cm / self.unit_cm,
+                          (1e-8 * self._extent(), self._extent()), increasing=True,
+                          slack=0.01, progress=progress)
+
+
+def search_log(f: Callable[[float], float], target: float, start: float,
+               bounds: tuple[float, float], increasing: bool, slack: float = 0.01,
+               steps: int = 30, progress=None) -> float:
+    """Find ``x`` with ``f(x) ≤ target`` and ``f(x) ≥ (1 − slack)·target`` for a monotone ``f``
+    (``increasing`` or not), by the Illinois method on ``log f`` against ``log x``.  Returns the
+    best feasible ``x`` found (the bound on the feasible side when none is)."""
+    def g(x: float) -> float:
+        value = f(math.exp(x))
+        return math.log(max(value, 1e-300)) - math.log(target)
+
+    lo, hi = math.log(bounds[0]), math.log(bounds[1])
+    feasible = lo if increasing else hi  # tiny τ keeps the error, huge τ the size, in bounds
+    x0 = min(max(math.log(start), lo), hi)
+    g0 = g(x0)
+    best = x0 if g0 <= 0 else None
+    if g0 <= 0 and g0 >= math.log(1 - slack):
+        return math.exp(x0)
+    # bracket: walk by factors of 4 until the sign changes
+    step = math.log(4.0) * (1 if (g0 < 0) == increasing else -1)
+    x1, g1 = x0, g0
+    for k in range(steps):
+        x1 = min(max(x1 + step, lo), hi)
+        g1 = g(x1)
+        if progress:
+            progress(k + 1, steps)
+        if g1 <= 0 and (best is None or (x1 > best) == increasing):
+            best = x1
+        if (g1 <= 0) != (g0 <= 0) or x1 in (lo, hi):
+            break
+        x0, g0 = x1, g1
+    if (g1 <= 0) == (g0 <= 0):
+        return math.exp(best) if best is not None else math.exp(feasible)
+    a, ga, b, gb = x0, g0, x1, g1
+    side = 0
+    for k in range(steps):
+        x = b - gb * (b - a) / (gb - ga) if gb != ga else 0.5 * (a + b)
+        gx = g(x)
+        if progress:
+            progress(k + 1, steps)
+        if gx <= 0 and (best is None or (x > best) == increasing):
+            best = x
+        if gx <= 0 and gx >= math.log(1 - slack):
+            return math.exp(x)
+        if (gx <= 0) == (gb <= 0):
+            b, gb = x, gx
+            if side == -1:
+                ga *= 0.5
+            side = -1
+        else:
+            a, ga = b, gb
+            b, gb = x, gx
+            if side == 1:
+                gb *= 0.5
+            side = 1
+        if abs(b - a) < 1e-6:
+            break
+    return math.exp(best) if best is not None else math.exp(feasible)
 
 
 def estimated_bits(curve: ChannelCurve) -> float:
@@ -445,10 +484,10 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
     if method == "rd":
         table = comp.rd_options(tau)
         if max_error_cm is not None:
-            curves = comp.rd_for_error(table, max_error_cm)
+            curves = comp.rd_for_error(table, max_error_cm, progress=stage("allocate"))
         else:
             curves = comp.rd_for_size(table, target if target is not None else comp.size(tau))
-        values = np.stack([c.evaluate(comp.frames) for c in curves], axis=1)
+        values = comp.values(curves)
     else:
         curves, values = comp.build(tau, offsets)
     data = comp.encode(curves)

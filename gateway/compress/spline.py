@@ -12,6 +12,7 @@ residuals reach the entropy coder.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -93,7 +94,10 @@ def fit_knots(values: np.ndarray, smoothing: float,
     if k == 0:
         return np.zeros(0, dtype=np.int64)
     x = np.arange(frames, dtype=np.float64)
-    t, _, _ = splrep(x, values, w=weights, k=k, s=max(float(smoothing), 0.0))
+    with warnings.catch_warnings():
+        # tiny smoothing targets make curfit stop at its iteration cap; the knots are still good
+        warnings.simplefilter("ignore", RuntimeWarning)
+        t, _, _ = splrep(x, values, w=weights, k=k, s=max(float(smoothing), 0.0))
     interior = t[k + 1 : len(t) - k - 1]
     knots = np.round(interior).astype(np.int64)
     # curfit puts knots on data points; the rounding only removes floating-point noise

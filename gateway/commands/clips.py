@@ -1,0 +1,91 @@
+"""``compress`` and ``decompress``: motion files to compressed clips (``.mgc``) and back."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from gateway.compress.codec import METHODS, compress, decompress, raw_bytes
+from gateway.errors import FormatError, GatewayError
+from gateway.fileio import write_atomic
+from gateway.formats import read_motion, write_bvh
+from gateway.progress import ProgressBar
+from gateway.skeleton.kinematics import bake_axes
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("compress", help="compress a motion file into a clip (.mgc)")
+    p.add_argument("input", type=Path)
+    p.add_argument("-o", "--output", type=Path, required=True, help="clip file to write")
+    target = p.add_mutually_exclusive_group(required=True)
+    target.add_argument("--ratio", type=float, help="compression ratio to reach (raw float32 "
+                        "channel bytes ÷ file bytes)")
+    target.add_argument("--max-error", type=float, metavar="CM",
+                        help="largest RMSE (mean joint position error) allowed, in cm")
+    p.add_argument("--method", choices=METHODS, default="fixed",
+                   help="fixed: one smoothing for all channels; optimized: the thesis's "
+                   "allocation heuristic; rd: equal-slope allocation (best)")
+    p.add_argument("--iterations", type=int, default=20, help="heuristic's MaxIter")
+    p.add_argument("--unit-cm", type=float, help="file length unit in cm (default: from the "
+                   "file, else guessed from the skeleton)")
+    p.add_argument("--asf", type=Path, help="skeleton for an AMC input")
+    p.add_argument("--json", action="store_true", help="print one JSON object, no progress bar")
+    p.set_defaults(func=run_compress)
+
+    p = sub.add_parser("decompress", help="decode a clip (.mgc) into a BVH file")
+    p.add_argument("input", type=Path)
+    p.add_argument("-o", "--output", type=Path, required=True, help="BVH file to write")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=run_decompress)
+
+
+def run_compress(args: argparse.Namespace) -> int:
+    if args.iterations < 1:
+        raise GatewayError(f"--iterations must be at least 1, got {args.iterations}")
+    if args.unit_cm is not None and not args.unit_cm > 0:
+        raise GatewayError(f"--unit-cm must be positive, got {args.unit_cm}")
+    motion = read_motion(args.input, asf=args.asf)
+    if motion.skeleton.has_axes:
+        motion = bake_axes(motion)  # BVH (what decompress writes) cannot carry fixed axes
+    bar = ProgressBar(enabled=not args.json)
+    try:
+        result = compress(motion, ratio=args.ratio, max_error_cm=args.max_error,
+                          method=args.method, unit_cm=args.unit_cm, max_iter=args.iterations,
+                          progress=bar)
+    finally:
+        bar.close()
+    write_atomic(args.output, result.data)
+    info = {"input": str(args.input), "output": str(args.output),
+            "raw_bytes": raw_bytes(motion), **result.summary()}
+    if args.json:
+        print(json.dumps(info))
+    else:
+        print(f"wrote {args.output}: {info['bytes']} bytes, ratio {info['ratio']:.2f}:1, "
+              f"RMSE {info['rmse_cm']:.4f} cm (end effectors {info['rmse_end_cm']:.4f} cm, "
+              f"max {info['max_error_cm']:.3f} cm), {args.method}, "
+              f"{info['iterations']} iterations, {info['seconds']:.2f} s")
+    return 0
+
+
+def run_decompress(args: argparse.Namespace) -> int:
+    started = time.perf_counter()
+    try:
+        data = args.input.read_bytes()
+    except OSError as exc:
+        raise FormatError(args.input, f"cannot read: {exc.strerror or exc}") from None
+    motion = decompress(data, path=args.input)
+    seconds = time.perf_counter() - started
+    write_bvh(motion, args.output)
+    info = {"input": str(args.input), "output": str(args.output), "frames": motion.frames,
+            "fps": round(motion.fps, 6), "channels": motion.skeleton.num_channels,
+            "ratio": round(raw_bytes(motion) / len(data), 4), "seconds": round(seconds, 4)}
+    if args.json:
+        print(json.dumps(info))
+    else:
+        print(f"wrote {args.output}: {motion.frames} frames at {motion.fps:.3f} fps, "
+              f"{len(motion.skeleton.real_joints)} joints (decoded in {seconds:.3f} s)")
+    return 0
+
+
