@@ -12,7 +12,8 @@ Layout (all integers little-endian; ``varint`` = unsigned LEB128)::
             varint   skeleton block length, then the block: raw DEFLATE of
                        varint J, skeleton name (UTF-8) NUL, u8 D (offset decimals; 255 = the
                        offsets are float32), then per joint: name NUL, varint parent+1,
-                       u8 flags (1 = end site, 2 = fixed axis), u8 channel count, one u8 code
+                       u8 flags (1 = end site, 2 = fixed axis, 4/8/16 = offset x/y/z is
+                       −0.0), u8 channel count, one u8 code
                        per channel (index in Xposition Yposition Zposition Xrotation Yrotation
                        Zrotation), offset as 3 zigzag varints of value×10^D (or 3×float32),
                        axis 9×float32 when flag 2
@@ -143,7 +144,11 @@ def skeleton_bytes(skeleton: Skeleton) -> bytes:
             raise SkeletonError(f"joint name {joint.name!r} contains NUL")
         out += name + b"\0"
         out += _varint(joint.parent + 1)
-        out.append((1 if joint.is_end_site else 0) | (2 if joint.axis is not None else 0))
+        # bits 2-4 keep the sign of zero offsets ("-0.000000" in a BVH file) bit-exact
+        negative_zero = sum(4 << k for k, v in enumerate(joint.offset)
+                            if v == 0.0 and np.signbit(v))
+        out.append((1 if joint.is_end_site else 0) | (2 if joint.axis is not None else 0)
+                   | negative_zero)
         out.append(len(joint.channels))
         out += bytes(_CHANNEL_CODES.index(c) for c in joint.channels)
         if decimals is None:
@@ -300,7 +305,7 @@ def _parse_skeleton(block: bytes, path, base: int) -> Skeleton:
         jname = r.cstring(f"joint {index} name")
         parent = r.varint(f"joint {jname!r} parent", index) - 1
         flags = r.take(1, f"joint {jname!r} flags")[0]
-        if flags & ~3:
+        if flags & ~31:
             raise r.error(f"joint {jname!r}: unknown flags {flags:#x}", at=r.pos - 1)
         nch = r.take(1, f"joint {jname!r} channel count")[0]
         codes = r.take(nch, f"joint {jname!r} channels")
@@ -312,6 +317,8 @@ def _parse_skeleton(block: bytes, path, base: int) -> Skeleton:
         else:
             offset = tuple(r.zigzag(f"joint {jname!r} offset") / 10.0**decimals
                            for _ in range(3))
+        offset = tuple(-0.0 if flags & (4 << k) and v == 0.0 else v
+                       for k, v in enumerate(offset))
         axis = None
         if flags & 2:
             axis = tuple(tuple(row) for row in r.floats(9, f"joint {jname!r} axis")

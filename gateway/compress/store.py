@@ -1,0 +1,376 @@
+"""The daemon's clip store: segments the live skeleton stream into clips, compresses them in the
+background, writes them crash-safely under a disk quota, and keeps an index.
+
+The live loop only calls :meth:`ClipStore.push` (append one frame; O(1), never waits) and, for
+the board's button, :meth:`start_clip` / :meth:`stop_clip`.  A finished segment goes into a
+bounded queue; when the queue is full the segment is dropped and counted, so compression can
+fall behind without ever delaying streaming.  One worker thread compresses (in a child process
+when ``worker="process"``, so the pure-Python coder never competes for the GIL), writes each
+clip atomically (temporary file, fsync, rename, fsync directory), records it in ``index.json``
+(also atomic), and deletes the oldest clips while the store is over its quota.  A failed write
+(ENOSPC, EIO...) drops that clip, logs and counts it; the store carries on.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import errno
+import json
+import logging
+import multiprocessing
+import os
+import queue
+import threading
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+from gateway.compress.clipfile import decode_clip
+from gateway.compress.codec import METHODS, compress
+from gateway.errors import FormatError, GatewayError
+from gateway.fileio import write_atomic
+from gateway.skeleton.model import Motion, Skeleton
+
+log = logging.getLogger(__name__)
+
+INDEX_NAME = "index.json"
+CLIP_SUFFIX = ".mgc"
+
+
+class ClipStoreError(GatewayError):
+    """A clip store setting that cannot work (bad directory, quota, segment length...)."""
+
+
+@dataclass
+class ClipStoreSettings:
+    """The ``[clips]`` config section.  Exactly one of ``ratio`` / ``max_error_cm``."""
+
+    directory: str
+    quota_bytes: int
+    segment_frames: int | None = None  # None: clips are started/stopped by the button
+    method: str = "fixed"
+    ratio: float | None = None
+    max_error_cm: float | None = 1.0
+    queue_clips: int = 4
+    worker: str = "thread"  # or "process"
+    min_frames: int = 2
+
+    @classmethod
+    def from_mapping(cls, section: dict) -> ClipStoreSettings:
+        """Build from a parsed config section; unknown keys and bad values are errors."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(section) - known)
+        if unknown:
+            raise ClipStoreError(f"[clips]: unknown option(s) {', '.join(unknown)}; "
+                                 f"known: {', '.join(sorted(known))}")
+        values = dict(section)
+        if "ratio" in values and "max_error_cm" not in values:
+            values["max_error_cm"] = None
+        settings = cls(**values)
+        settings.validate()
+        return settings
+
+    def validate(self) -> None:
+        def bad(name: str, why: str) -> ClipStoreError:
+            return ClipStoreError(f"[clips] {name} = {getattr(self, name)!r}: {why}")
+
+        if not isinstance(self.quota_bytes, int) or self.quota_bytes <= 0:
+            raise bad("quota_bytes", "must be a positive integer")
+        if self.segment_frames is not None and (
+                not isinstance(self.segment_frames, int) or self.segment_frames < 2):
+            raise bad("segment_frames", "must be an integer ≥ 2 (or absent for button clips)")
+        if self.method not in METHODS:
+            raise bad("method", f"must be one of {', '.join(METHODS)}")
+        if (self.ratio is None) == (self.max_error_cm is None):
+            raise ClipStoreError("[clips]: give exactly one of ratio and max_error_cm")
+        if self.ratio is not None and not self.ratio > 1:
+            raise bad("ratio", "must be above 1")
+        if self.max_error_cm is not None and not self.max_error_cm > 0:
+            raise bad("max_error_cm", "must be positive")
+        if not isinstance(self.queue_clips, int) or self.queue_clips < 1:
+            raise bad("queue_clips", "must be an integer ≥ 1")
+        if self.worker not in ("thread", "process"):
+            raise bad("worker", "must be 'thread' or 'process'")
+        if not isinstance(self.min_frames, int) or self.min_frames < 2:
+            raise bad("min_frames", "must be an integer ≥ 2")
+
+
+@dataclass
+class ClipInfo:
+    """One index entry."""
+
+    name: str
+    sequence: int
+    started: float  # source timestamp of the first frame (or wall clock when none was given)
+    frames: int
+    fps: float
+    bytes: int
+    ratio: float
+    rmse_cm: float
+
+
+COUNTERS = (
+    "frames_pushed", "frames_ignored", "frames_rejected", "clips_queued", "clips_written",
+    "clips_dropped_queue_full", "clips_dropped_no_space", "clips_dropped_too_short",
+    "clips_dropped_oversize", "clips_failed", "clips_deleted_quota",
+)
+
+
+def _compress_job(motion: Motion, method: str, ratio, max_error_cm) -> tuple[bytes, float, float]:
+    result = compress(motion, ratio=ratio, max_error_cm=max_error_cm, method=method)
+    return result.data, result.ratio, result.rmse_cm
+
+
+class ClipStore:
+    """See the module docstring.  ``clock`` stamps clips pushed without timestamps."""
+
+    def __init__(self, settings: ClipStoreSettings, skeleton: Skeleton, frame_time: float,
+                 unit_cm: float | None = None, clock=time.time) -> None:
+        settings.validate()
+        self.settings = settings
+        self.directory = Path(settings.directory)
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ClipStoreError(f"[clips] directory {self.directory}: cannot create: "
+                                 f"{exc.strerror or exc}") from None
+        if not os.access(self.directory, os.W_OK):
+            raise ClipStoreError(f"[clips] directory {self.directory} is not writable")
+        self.skeleton = skeleton
+        self.frame_time = frame_time
+        self.unit_cm = unit_cm
+        self.clock = clock
+        self.counters = dict.fromkeys(COUNTERS, 0)
+        self._lock = threading.Lock()  # guards counters, index and the segment buffer
+        self._buffer: list[np.ndarray] = []
+        self._started: float | None = None
+        self._recording = settings.segment_frames is not None
+        self._queue: queue.Queue = queue.Queue(maxsize=settings.queue_clips)
+        self._index: list[ClipInfo] = []
+        self._executor = None
+        if settings.worker == "process":
+            self._executor = concurrent.futures.ProcessPoolExecutor(
+                max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+        self._recover()
+        self._worker = threading.Thread(target=self._run, name="clip-store", daemon=True)
+        self._worker.start()
+
+    # -- live loop side (cheap, never blocks) ----------------------------------------------------
+    def push(self, frame_channels: np.ndarray, timestamp: float | None = None) -> None:
+        """Append one frame ``(channels,)`` to the current clip (when recording)."""
+        frame = np.asarray(frame_channels, dtype=np.float64)
+        with self._lock:
+            if frame.shape != (self.skeleton.num_channels,) or not np.all(np.isfinite(frame)):
+                self.counters["frames_rejected"] += 1
+                if self.counters["frames_rejected"] in (1, 10, 100) or \
+                        self.counters["frames_rejected"] % 1000 == 0:
+                    log.warning("clip store: rejected frame of shape %s (%d so far)",
+                                frame.shape, self.counters["frames_rejected"])
+                return
+            if not self._recording:
+                self.counters["frames_ignored"] += 1
+                return
+            self.counters["frames_pushed"] += 1
+            if not self._buffer:
+                self._started = self.clock() if timestamp is None else float(timestamp)
+            self._buffer.append(frame)
+            full = (self.settings.segment_frames is not None
+                    and len(self._buffer) >= self.settings.segment_frames)
+        if full:
+            self._finish_segment()
+
+    def start_clip(self) -> None:
+        """Button pressed: start a clip (ends the one in progress, if any)."""
+        self._finish_segment()
+        with self._lock:
+            self._recording = True
+
+    def stop_clip(self) -> None:
+        """Button pressed again: close the clip in progress and queue it for compression."""
+        self._finish_segment()
+        with self._lock:
+            self._recording = self.settings.segment_frames is not None
+
+    @property
+    def recording(self) -> bool:
+        return self._recording
+
+    def _finish_segment(self) -> None:
+        with self._lock:
+            frames, started = self._buffer, self._started
+            self._buffer, self._started = [], None
+            if not frames:
+                return
+            if len(frames) < self.settings.min_frames:
+                self.counters["clips_dropped_too_short"] += 1
+                return
+            try:
+                self._queue.put_nowait((np.stack(frames), started))
+                self.counters["clips_queued"] += 1
+            except queue.Full:
+                self.counters["clips_dropped_queue_full"] += 1
+                log.warning("clip store: compressor busy, dropped a %d-frame clip", len(frames))
+
+    # -- status --------------------------------------------------------------------------------
+    def stats(self) -> dict:
+        """Counters plus what is stored now."""
+        with self._lock:
+            out = dict(self.counters)
+            out["clips_stored"] = len(self._index)
+            out["bytes_stored"] = sum(c.bytes for c in self._index)
+            out["queue_depth"] = self._queue.qsize()
+            out["quota_bytes"] = self.settings.quota_bytes
+        return out
+
+    def status(self) -> str:
+        """One short phrase for systemd's ``STATUS=``."""
+        s = self.stats()
+        dropped = (s["clips_dropped_queue_full"] + s["clips_dropped_no_space"]
+                   + s["clips_failed"] + s["clips_dropped_oversize"])
+        return (f"clips {s['clips_stored']} ({s['bytes_stored'] // 1024} KiB of "
+                f"{s['quota_bytes'] // 1024} KiB), queued {s['queue_depth']}, dropped {dropped}")
+
+    def clips(self) -> list[ClipInfo]:
+        """The index, oldest first."""
+        with self._lock:
+            return list(self._index)
+
+    def path_of(self, info: ClipInfo) -> Path:
+        return self.directory / info.name
+
+    # -- shutdown ------------------------------------------------------------------------------
+    def close(self, timeout: float | None = 30.0, flush: bool = True) -> None:
+        """Queue the clip in progress (when ``flush``), let the worker finish, and stop it."""
+        if flush:
+            self._finish_segment()
+        self._queue.put(None)  # blocking is fine here: we are shutting down, not streaming
+        self._worker.join(timeout)
+        if self._executor is not None:
+            self._executor.shutdown(wait=True, cancel_futures=True)
+
+    def wait_idle(self, timeout: float = 30.0) -> bool:
+        """Block until every queued clip has been handled (for tests and shutdown)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self._queue.unfinished_tasks == 0:
+                return True
+            time.sleep(0.01)
+        return False
+
+    # -- worker side ---------------------------------------------------------------------------
+    def _run(self) -> None:
+        while True:
+            job = self._queue.get()
+            try:
+                if job is None:
+                    return
+                self._store(*job)
+            except Exception:  # the worker must survive anything one clip does
+                with self._lock:
+                    self.counters["clips_failed"] += 1
+                log.exception("clip store: clip failed")
+            finally:
+                self._queue.task_done()
+
+    def _store(self, channels: np.ndarray, started: float) -> None:
+        motion = Motion(self.skeleton, channels, self.frame_time, self.unit_cm, "live")
+        s = self.settings
+        if self._executor is not None:
+            data, ratio, rmse_cm = self._executor.submit(
+                _compress_job, motion, s.method, s.ratio, s.max_error_cm).result()
+        else:
+            data, ratio, rmse_cm = _compress_job(motion, s.method, s.ratio, s.max_error_cm)
+        if len(data) > s.quota_bytes:
+            with self._lock:
+                self.counters["clips_dropped_oversize"] += 1
+            log.warning("clip store: a %d-byte clip is larger than the quota", len(data))
+            return
+        with self._lock:
+            sequence = 1 + max((c.sequence for c in self._index), default=0)
+        stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime(started))
+        name = f"clip-{sequence:06d}-{stamp}{CLIP_SUFFIX}"
+        # make room first so that a full disk because of old clips is not a reason to drop
+        self._enforce_quota(extra=len(data))
+        try:
+            write_atomic(self.directory / name, data)
+        except OSError as exc:
+            key = "clips_dropped_no_space" if exc.errno in (errno.ENOSPC, errno.EDQUOT) \
+                else "clips_failed"
+            with self._lock:
+                self.counters[key] += 1
+            log.error("clip store: could not write %s (%s); clip dropped", name,
+                      exc.strerror or exc)
+            return
+        info = ClipInfo(name, sequence, float(started), channels.shape[0],
+                        1.0 / self.frame_time, len(data), ratio, rmse_cm)
+        with self._lock:
+            self._index.append(info)
+            self.counters["clips_written"] += 1
+        self._save_index()
+
+    def _enforce_quota(self, extra: int = 0) -> None:
+        while True:
+            with self._lock:
+                used = sum(c.bytes for c in self._index)
+                if used + extra <= self.settings.quota_bytes or not self._index:
+                    return
+                oldest = self._index.pop(0)
+                self.counters["clips_deleted_quota"] += 1
+            try:
+                (self.directory / oldest.name).unlink()
+            except FileNotFoundError:
+                pass
+            except OSError as exc:
+                log.error("clip store: cannot delete %s: %s", oldest.name, exc.strerror or exc)
+            self._save_index()
+
+    def _save_index(self) -> None:
+        with self._lock:
+            entries = [asdict(c) for c in self._index]
+        data = json.dumps({"version": 1, "clips": entries}, indent=1).encode()
+        try:
+            write_atomic(self.directory / INDEX_NAME, data)
+        except OSError as exc:
+            # the clips themselves are safe; the index is rebuilt from them on the next start
+            log.error("clip store: cannot write the index: %s", exc.strerror or exc)
+
+    # -- start-up ------------------------------------------------------------------------------
+    def _recover(self) -> None:
+        """Load the index and make it agree with the directory: remove temporary files a crash
+        left behind, drop entries whose file is gone, and add complete clips the index missed
+        (a crash between a clip's rename and the index update)."""
+        for stale in self.directory.glob(".*.tmp"):
+            try:
+                stale.unlink()
+            except OSError:
+                pass
+        entries: dict[str, ClipInfo] = {}
+        try:
+            raw = json.loads((self.directory / INDEX_NAME).read_text())
+            for item in raw.get("clips", []):
+                info = ClipInfo(**item)
+                entries[info.name] = info
+        except FileNotFoundError:
+            pass
+        except (ValueError, TypeError, KeyError, AttributeError) as exc:
+            log.warning("clip store: index unreadable (%s); rebuilding it from the clips", exc)
+        present = {p.name for p in self.directory.glob(f"clip-*{CLIP_SUFFIX}")}
+        index = [c for n, c in entries.items() if n in present]
+        for name in sorted(present - set(entries)):
+            path = self.directory / name
+            try:
+                data = path.read_bytes()
+                clip = decode_clip(data, path)
+                sequence = int(name.split("-")[1])
+            except (OSError, FormatError, ValueError, IndexError) as exc:
+                log.warning("clip store: ignoring %s: %s", name, exc)
+                continue
+            raw_bytes = clip.frames * clip.skeleton.num_channels * 4
+            index.append(ClipInfo(name, sequence, path.stat().st_mtime, clip.frames,
+                                  1.0 / clip.frame_time, len(data), raw_bytes / len(data),
+                                  float("nan")))
+        index.sort(key=lambda c: c.sequence)
+        self._index = index
+        self._save_index()

@@ -1,0 +1,98 @@
+"""The clip file: round trip, and every corrupt or truncated clip is a FormatError at an offset."""
+
+from __future__ import annotations
+
+import struct
+import zlib
+
+import numpy as np
+import pytest
+
+from gateway.compress.clipfile import MAGIC, decode_clip
+from gateway.compress.codec import compress, decompress, raw_bytes
+from gateway.errors import FormatError
+from gateway.formats import read_bvh
+from gateway.metrics import rmse
+from gateway.skeleton.model import guess_unit_cm
+
+
+@pytest.fixture(scope="module")
+def motion():
+    from tests.conftest import FIXTURES
+
+    return read_bvh(FIXTURES / "cmu_60_01_short.bvh").slice(0, 120)
+
+
+@pytest.fixture(scope="module")
+def clip(motion):
+    return compress(motion, ratio=15, method="fixed")
+
+
+def _with_crc(body: bytes) -> bytes:
+    return body + struct.pack("<I", zlib.crc32(body))
+
+
+def test_round_trip_keeps_skeleton_rate_and_meets_ratio(motion, clip):
+    decoded = decompress(clip.data)
+    assert decoded.skeleton.fingerprint() == motion.skeleton.fingerprint()  # offsets exact
+    assert decoded.frames == motion.frames
+    assert decoded.frame_time == pytest.approx(motion.frame_time)
+    assert raw_bytes(motion) / len(clip.data) >= 15
+    assert clip.ratio == pytest.approx(raw_bytes(motion) / len(clip.data))
+    unit = guess_unit_cm(motion.skeleton)[0]
+    assert rmse(motion, decoded, unit_cm=unit) == pytest.approx(clip.rmse_cm, rel=1e-6)
+
+
+def test_header_fields(clip):
+    data = clip.data
+    assert data[:4] == MAGIC and data[4] == 1
+    assert struct.unpack("<I", data[-4:])[0] == zlib.crc32(data[:-4])
+
+
+def test_every_truncation_is_a_format_error(clip):
+    data = clip.data
+    for n in list(range(0, 40)) + list(range(40, len(data), max(1, len(data) // 60))):
+        with pytest.raises(FormatError) as info:
+            decode_clip(data[:n], "t.mgc")
+        assert info.value.offset is not None
+
+
+def test_bit_flips_fail_the_checksum(clip):
+    data = bytearray(clip.data)
+    for pos in range(0, len(data), max(1, len(data) // 50)):
+        bad = bytearray(data)
+        bad[pos] ^= 0x10
+        with pytest.raises(FormatError) as info:
+            decode_clip(bytes(bad))
+        assert info.value.offset is not None
+
+
+def test_corruption_behind_a_valid_checksum_never_crashes(clip):
+    """A writer bug or a forged file: the checksum passes, the content is garbage.  The reader
+    must still answer with a FormatError (or a valid clip), never an IndexError/numpy crash."""
+    rng = np.random.default_rng(7)
+    body = clip.data[:-4]
+    outcomes = {"ok": 0, "error": 0}
+    for _ in range(300):
+        bad = bytearray(body)
+        for pos in rng.integers(6, len(bad), size=rng.integers(1, 4)):
+            bad[pos] = int(rng.integers(0, 256))
+        try:
+            decoded = decode_clip(_with_crc(bytes(bad)))
+        except FormatError as exc:
+            assert exc.offset is not None and 0 <= exc.offset <= len(bad) + 4
+            outcomes["error"] += 1
+        else:
+            assert decoded.frames > 0
+            outcomes["ok"] += 1
+    assert outcomes["error"] > 0
+
+
+def test_wrong_magic_and_version(clip):
+    with pytest.raises(FormatError, match="not a clip file"):
+        decode_clip(b"HIERARCHY\n" + clip.data[10:])
+    body = bytearray(clip.data[:-4])
+    body[4] = 9
+    with pytest.raises(FormatError, match="version 9") as info:
+        decode_clip(_with_crc(bytes(body)), "v.mgc")
+    assert info.value.offset == 4

@@ -1,0 +1,155 @@
+"""Compression end to end on a real CMU fixture: targets met, methods ordered, transforms exact."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gateway.compress.allocate import channel_leverage, lagrangian_allocation, optimise_allocation
+from gateway.compress.codec import ClipCompressor, compress, continuous_euler, decompress
+from gateway.compress.pca import fit_group, rotation_channels_of
+from gateway.compress.represent import choose_orders, convert_channels, recoded_skeleton
+from gateway.errors import GatewayError
+from gateway.formats import read_bvh
+from gateway.metrics import rmse
+from gateway.skeleton.kinematics import forward_kinematics
+from gateway.skeleton.model import guess_unit_cm
+from tests.conftest import FIXTURES
+
+
+@pytest.fixture(scope="module")
+def motion():
+    return read_bvh(FIXTURES / "cmu_60_01_short.bvh").slice(0, 120)
+
+
+@pytest.fixture(scope="module")
+def walk():
+    return read_bvh(FIXTURES / "12_03_short.bvh")
+
+
+def test_representation_changes_keep_forward_kinematics(walk):
+    p = forward_kinematics(walk)
+    smooth = continuous_euler(walk.skeleton, walk.channels)
+    assert np.allclose(forward_kinematics(walk.skeleton, smooth), p, atol=1e-9)
+    orders = {j: "XZY" for j, joint in enumerate(walk.skeleton.joints)
+              if len(joint.rotation_order) == 3}
+    coded = recoded_skeleton(walk.skeleton, orders)
+    there = convert_channels(walk.skeleton, coded, walk.channels)
+    back = convert_channels(coded, walk.skeleton, there)
+    assert np.allclose(forward_kinematics(coded, there), p, atol=1e-7)
+    assert np.allclose(forward_kinematics(walk.skeleton, back), p, atol=1e-7)
+
+
+def test_gimbal_lock_joint_is_reexpressed(walk):
+    channels = walk.channels.copy()
+    j = walk.skeleton.index(walk.skeleton.names[2])
+    cols = [int(walk.skeleton.channel_starts[j]) + k for k in range(3)]
+    channels[:, cols[1]] = np.linspace(60, 89, walk.frames)  # middle angle towards ±90°
+    assert j in choose_orders(walk.skeleton, channels)
+
+
+def test_leverage_matches_finite_differences(motion):
+    sk, ch = motion.skeleton, motion.channels[:5]
+    lev = channel_leverage(sk, ch)
+    base = forward_kinematics(sk, ch)[:, sk.real_joints]
+    for c in (0, 3, 7, 20, 40):
+        moved = ch.copy()
+        moved[:, c] += 1e-4
+        d = np.linalg.norm(forward_kinematics(sk, moved)[:, sk.real_joints] - base, axis=-1)
+        assert np.allclose(d.mean(axis=1) / 1e-4, lev[:, c], rtol=1e-2, atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def at_25(motion):
+    return {m: compress(motion, ratio=25, method=m) for m in ("fixed", "rd")}
+
+
+@pytest.mark.parametrize("method", ["fixed", "rd"])
+def test_ratio_target_met(motion, at_25, method):
+    result = at_25[method]
+    assert result.ratio >= 25 and result.ratio < 25 * 1.05
+    decoded = decompress(result.data)
+    unit = guess_unit_cm(motion.skeleton)[0]
+    assert rmse(motion, decoded, unit_cm=unit) == pytest.approx(result.rmse_cm, rel=1e-6)
+    assert result.rmse_cm > 0 and result.max_error_cm >= result.rmse_cm
+
+
+def test_rd_beats_fixed_at_the_same_size(at_25):
+    assert at_25["rd"].rmse_cm < at_25["fixed"].rmse_cm
+
+
+def test_max_error_target_met(motion):
+    for method in ("fixed", "rd"):
+        result = compress(motion, max_error_cm=0.5, method=method)
+        assert result.rmse_cm <= 0.5
+        assert result.rmse_cm >= 0.4  # and not far better than asked (it would waste bytes)
+
+
+def test_optimized_never_worse_and_history_descends(motion, at_25):
+    fixed = at_25["fixed"]
+    opt = compress(motion, ratio=25, method="optimized", max_iter=2)
+    assert opt.ratio >= 25
+    assert all(b <= a for a, b in zip(opt.history, opt.history[1:], strict=False))
+    assert opt.iterations >= 1 and len(opt.history) == opt.iterations + 1
+    assert opt.rmse_cm <= fixed.rmse_cm * 1.1  # the heuristic optimises RMSE_End, not RMSE
+
+
+def test_bad_requests():
+    m = read_bvh(FIXTURES / "cmu_60_01_short.bvh").slice(0, 10)
+    with pytest.raises(GatewayError):
+        compress(m, ratio=0.5)
+    with pytest.raises(GatewayError):
+        compress(m)
+    with pytest.raises(GatewayError):
+        compress(m, ratio=10, method="zip")
+    bad = m.with_channels(np.where(np.arange(m.skeleton.num_channels) == 3, np.nan, m.channels))
+    with pytest.raises(GatewayError, match="non-finite"):
+        compress(bad, ratio=10)
+
+
+def test_pca_group_of_body_channels(motion):
+    """The correlated-group PCA on body channels (the hand skeleton is not there yet): keeps
+    ≥ 95% of the variance with fewer components, and the clip decodes through it."""
+    sk = motion.skeleton
+    names = [n for n in sk.names if "leg" in n.lower() or "foot" in n.lower()
+             or "knee" in n.lower() or "hip" in n.lower()][:4] or sk.names[1:5]
+    group = rotation_channels_of(sk, names)
+    pca = fit_group(motion.channels, group, 0.95)
+    assert pca.explained >= 0.95 and pca.num_components < len(group)
+    recon = pca.reconstruct(pca.project(motion.channels))
+    resid = np.sum((recon - motion.channels[:, group]) ** 2)
+    total = np.sum((motion.channels[:, group] - motion.channels[:, group].mean(0)) ** 2)
+    assert resid <= 0.05 * total + 1e-9
+    comp = ClipCompressor(motion, groups=[group])
+    assert comp.num_coded == sk.num_channels - len(group) + pca.num_components
+    result = compress(motion, ratio=20, groups=[group])
+    decoded = decompress(result.data)
+    assert decoded.channels.shape == motion.channels.shape
+    unit = guess_unit_cm(motion.skeleton)[0]
+    assert rmse(motion, decoded, unit_cm=unit) == pytest.approx(result.rmse_cm, rel=1e-6)
+
+
+def test_allocation_heuristic_on_a_known_problem():
+    """Two channels, cost Σ w_i·exp(s_i), size Σ −s_i: moving smoothing from the cheap channel
+    to the expensive one at constant size must lower the cost."""
+    w = np.array([1.0, 10.0, 3.0])
+
+    def cost(s):
+        return float(np.sum(w * np.exp(s)))
+
+    def size(s):
+        return int(round(-100 * np.sum(s)))
+
+    result = optimise_allocation(np.zeros(3), cost, size, size(np.zeros(3)), alpha=0.3,
+                                 max_iter=15, max_count=3)
+    assert result.cost < cost(np.zeros(3)) * 0.9
+    assert size(result.offsets) <= 0
+    assert result.offsets[1] < result.offsets[0]  # the heavy channel is smoothed less
+
+
+def test_lagrangian_allocation_equal_slopes():
+    # channel 0 buys a lot of distortion per bit, channel 1 little
+    dist = np.array([[100.0, 10.0, 1.0], [5.0, 4.0, 3.9]])
+    rate = np.array([[0.0, 10.0, 20.0], [0.0, 10.0, 20.0]])
+    assert lagrangian_allocation(dist, rate, 20).tolist() == [2, 0]
+    assert lagrangian_allocation(dist, rate, 10).tolist() == [1, 0]
