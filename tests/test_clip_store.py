@@ -31,8 +31,7 @@ def motion():
 
 
 def _store(directory, motion, **settings) -> ClipStore:
-    values = {"directory": str(directory), "quota_bytes": 10_000_000, "segment_frames": 40,
-              "max_error_cm": 2.0}
+    values = {"directory": str(directory), "quota_bytes": 10_000_000, "segment_frames": 40}
     values.update(settings)
     return ClipStore(ClipStoreSettings(**values), motion.skeleton, motion.frame_time)
 
@@ -187,7 +186,7 @@ CHILD = textwrap.dedent("""
     fileio.os.fsync = fsync
     m = read_bvh(sys.argv[2])
     s = ClipStore(ClipStoreSettings(directory=sys.argv[1], quota_bytes=10**7,
-                                    segment_frames=40, max_error_cm=2.0), m.skeleton, m.frame_time)
+                                    segment_frames=40), m.skeleton, m.frame_time)
     for f in range(80):
         s.push(m.channels[f])
     s.close()
@@ -243,6 +242,9 @@ def test_settings_are_checked(tmp_path):
     with pytest.raises(ClipStoreError, match="exactly one"):
         ClipStoreSettings.from_mapping({"directory": str(tmp_path), "quota_bytes": 1000,
                                         "ratio": 20, "max_error_cm": 1.0})
+    with pytest.raises(ClipStoreError, match="tolerance_cm"):
+        ClipStoreSettings.from_mapping({"directory": str(tmp_path), "quota_bytes": 1000,
+                                        "tolerance_cm": -1.0})
     with pytest.raises(ClipStoreError, match="quota_bytes"):
         ClipStoreSettings.from_mapping({"directory": str(tmp_path), "quota_bytes": 0})
     ok = ClipStoreSettings.from_mapping({"directory": str(tmp_path), "quota_bytes": 1000,

@@ -94,6 +94,13 @@ def test_optimized_never_worse_and_history_descends(motion, at_25):
     assert opt.rmse_cm <= fixed.rmse_cm * 1.1  # the heuristic optimises RMSE_End, not RMSE
 
 
+def test_tolerance_is_one_pass_and_scales_the_error(motion):
+    loose = compress(motion, tolerance_cm=2.0)
+    tight = compress(motion, tolerance_cm=0.2)
+    assert tight.rmse_cm < loose.rmse_cm and len(tight.data) > len(loose.data)
+    assert 0.05 < tight.rmse_cm < 2.0
+
+
 def test_bad_requests():
     m = read_bvh(FIXTURES / "cmu_60_01_short.bvh").slice(0, 10)
     with pytest.raises(GatewayError):

@@ -342,13 +342,22 @@ class ClipCompressor:
                           slack=0.01, progress=progress)
 
     def tau_for_error(self, max_rmse_cm: float, offsets=None, progress=None) -> float:
-        """The largest ``τ`` whose RMSE stays within ``max_rmse_cm`` (within 1%)."""
-        def error(t: float) -> float:
-            return self.distortion(self.build(t, offsets)[1]) * self.unit_cm
+        """The largest ``τ`` whose RMSE stays within ``max_rmse_cm`` (within ~1%).
 
-        return search_log(error, max_rmse_cm, max_rmse_cm / self.unit_cm,
-                          (1e-8 * self._extent(), self._extent()), increasing=True,
-                          slack=0.01, progress=progress)
+        The search measures the error on the sampled frames (cheap), then checks all frames
+        and tightens ``τ`` until the whole clip meets the bound."""
+        def error(t: float, frames=self.sample) -> float:
+            return self.distortion(self.build(t, offsets)[1], frames) * self.unit_cm
+
+        tau = search_log(error, max_rmse_cm, max_rmse_cm / self.unit_cm,
+                         (1e-8 * self._extent(), self._extent()), increasing=True,
+                         slack=0.01, progress=progress)
+        for _ in range(8):
+            full = error(tau, None)
+            if full <= max_rmse_cm:
+                break
+            tau *= 0.98 * max_rmse_cm / full
+        return tau
 
 
 def search_log(f: Callable[[float], float], target: float, start: float,
@@ -432,17 +441,19 @@ def channels_from_coded(num_channels: int, plain: list[int], pca: list, coded: n
 
 
 def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float | None = None,
-             tolerance: float | None = None, method: str = "fixed",
+             tolerance_cm: float | None = None, method: str = "fixed",
              unit_cm: float | None = None, groups: list[list[int]] | None = None,
              max_iter: int = 20, alpha: float = 0.5, cost: str = "end",
              beta: float = DEFAULT_BETA,
              progress: Callable[[str, int, int], None] | None = None) -> CompressResult:
     """Compress ``motion`` to a clip file at a target ``ratio`` or RMSE (``max_error_cm``), or
-    at a given ``tolerance`` (file unit; no search: what the live clip store uses)."""
+    at a given per-channel smoothing ``tolerance_cm`` (no search, the fastest: for the live clip
+    store).  Channel errors add up over the skeleton, so the RMSE is several times the
+    tolerance (5–13× on the CMU and AMASS clips; tools/table_3_1.py prints it)."""
     started = time.perf_counter()
     if method not in METHODS:
         raise CompressionError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
-    given = [x is not None for x in (ratio, max_error_cm, tolerance)]
+    given = [x is not None for x in (ratio, max_error_cm, tolerance_cm)]
     if sum(given) != 1:
         raise CompressionError("give exactly one of a ratio, a maximum error or a tolerance")
     if ratio is not None and not (math.isfinite(ratio) and ratio > 1.0):
@@ -450,8 +461,8 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
     if max_error_cm is not None and not (math.isfinite(max_error_cm) and max_error_cm > 0):
         raise CompressionError(f"maximum error must be a positive number of cm, "
                                f"got {max_error_cm}")
-    if tolerance is not None and not (math.isfinite(tolerance) and tolerance > 0):
-        raise CompressionError(f"tolerance must be positive, got {tolerance}")
+    if tolerance_cm is not None and not (math.isfinite(tolerance_cm) and tolerance_cm > 0):
+        raise CompressionError(f"tolerance must be a positive number of cm, got {tolerance_cm}")
     comp = ClipCompressor(motion, unit_cm=unit_cm, groups=groups, beta=beta, cost_joints=cost)
 
     def stage(name: str):
@@ -463,7 +474,7 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
     elif max_error_cm is not None:
         tau = comp.tau_for_error(max_error_cm, progress=stage("search"))
     else:
-        tau = float(tolerance)
+        tau = float(tolerance_cm) / comp.unit_cm
     offsets = np.zeros(comp.num_coded)
     iterations, history = 0, []
     if method == "optimized":

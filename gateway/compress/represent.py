@@ -35,15 +35,18 @@ def choose_orders(skeleton: Skeleton, channels: np.ndarray) -> dict[int, str]:
     if channels.shape[0] == 0:
         return {}
     local = local_rotations(skeleton, channels)
+    joints = [j for j, joint in enumerate(skeleton.joints) if _three_axis(joint)]
+    if not joints:
+        return {}
+    # one conversion per order for all joints at once: (orders, joints) worst middle angle
+    worst = np.array([np.abs(matrices_to_euler(local[:, joints], o)[..., 1]).max(axis=0)
+                      for o in ORDERS])
     chosen = {}
-    for j, joint in enumerate(skeleton.joints):
-        if not _three_axis(joint):
-            continue
-        worst = {o: float(np.abs(matrices_to_euler(local[:, j], o)[:, 1]).max()) for o in ORDERS}
-        own = worst[joint.rotation_order]
-        best = min(ORDERS, key=lambda o: worst[o])
-        if own > SWITCH_ABOVE and worst[best] < own - SWITCH_GAIN:
-            chosen[j] = best
+    for k, j in enumerate(joints):
+        own = worst[ORDERS.index(skeleton.joints[j].rotation_order), k]
+        best = int(np.argmin(worst[:, k]))
+        if own > SWITCH_ABOVE and worst[best, k] < own - SWITCH_GAIN:
+            chosen[j] = ORDERS[best]
     return chosen
 
 

@@ -45,14 +45,16 @@ class ClipStoreError(GatewayError):
 
 @dataclass
 class ClipStoreSettings:
-    """The ``[clips]`` config section.  Exactly one of ``ratio`` / ``max_error_cm``."""
+    """The ``[clips]`` config section.  Exactly one of ``tolerance_cm`` (fastest: one pass, no
+    search), ``max_error_cm`` (RMSE bound, searched) and ``ratio``."""
 
     directory: str
     quota_bytes: int
     segment_frames: int | None = None  # None: clips are started/stopped by the button
     method: str = "fixed"
     ratio: float | None = None
-    max_error_cm: float | None = 1.0
+    max_error_cm: float | None = None
+    tolerance_cm: float | None = 0.1  # about 1 cm RMSE on AMASS body clips
     queue_clips: int = 4
     worker: str = "thread"  # or "process"
     min_frames: int = 2
@@ -66,8 +68,8 @@ class ClipStoreSettings:
             raise ClipStoreError(f"[clips]: unknown option(s) {', '.join(unknown)}; "
                                  f"known: {', '.join(sorted(known))}")
         values = dict(section)
-        if "ratio" in values and "max_error_cm" not in values:
-            values["max_error_cm"] = None
+        if {"ratio", "max_error_cm"} & set(values) and "tolerance_cm" not in values:
+            values["tolerance_cm"] = None  # the default target gives way to the one given
         settings = cls(**values)
         settings.validate()
         return settings
@@ -83,12 +85,16 @@ class ClipStoreSettings:
             raise bad("segment_frames", "must be an integer ≥ 2 (or absent for button clips)")
         if self.method not in METHODS:
             raise bad("method", f"must be one of {', '.join(METHODS)}")
-        if (self.ratio is None) == (self.max_error_cm is None):
-            raise ClipStoreError("[clips]: give exactly one of ratio and max_error_cm")
+        targets = [x for x in (self.ratio, self.max_error_cm, self.tolerance_cm) if x is not None]
+        if len(targets) != 1:
+            raise ClipStoreError("[clips]: give exactly one of ratio, max_error_cm and "
+                                 "tolerance_cm")
         if self.ratio is not None and not self.ratio > 1:
             raise bad("ratio", "must be above 1")
         if self.max_error_cm is not None and not self.max_error_cm > 0:
             raise bad("max_error_cm", "must be positive")
+        if self.tolerance_cm is not None and not self.tolerance_cm > 0:
+            raise bad("tolerance_cm", "must be positive")
         if not isinstance(self.queue_clips, int) or self.queue_clips < 1:
             raise bad("queue_clips", "must be an integer ≥ 1")
         if self.worker not in ("thread", "process"):
@@ -118,8 +124,9 @@ COUNTERS = (
 )
 
 
-def _compress_job(motion: Motion, method: str, ratio, max_error_cm) -> tuple[bytes, float, float]:
-    result = compress(motion, ratio=ratio, max_error_cm=max_error_cm, method=method)
+def _compress_job(motion: Motion, settings: ClipStoreSettings) -> tuple[bytes, float, float]:
+    result = compress(motion, ratio=settings.ratio, max_error_cm=settings.max_error_cm,
+                      tolerance_cm=settings.tolerance_cm, method=settings.method)
     return result.data, result.ratio, result.rmse_cm
 
 
@@ -278,10 +285,9 @@ class ClipStore:
         motion = Motion(self.skeleton, channels, self.frame_time, self.unit_cm, "live")
         s = self.settings
         if self._executor is not None:
-            data, ratio, rmse_cm = self._executor.submit(
-                _compress_job, motion, s.method, s.ratio, s.max_error_cm).result()
+            data, ratio, rmse_cm = self._executor.submit(_compress_job, motion, s).result()
         else:
-            data, ratio, rmse_cm = _compress_job(motion, s.method, s.ratio, s.max_error_cm)
+            data, ratio, rmse_cm = _compress_job(motion, s)
         if len(data) > s.quota_bytes:
             with self._lock:
                 self.counters["clips_dropped_oversize"] += 1
