@@ -213,7 +213,7 @@ def lagrangian_allocation(distortion: np.ndarray, rate: np.ndarray, budget: floa
     while total(choose(hi)) > budget and hi < 1e30:
         hi *= 4.0
     if total(choose(hi)) > budget:
-        return np.argmin(rate, axis=1)
+        return np.argmin(rate, axis=1)  # the budget is below every choice: the cheapest
     for _ in range(iterations):
         mid = 0.5 * (lo + hi)
         if total(choose(mid)) > budget:
@@ -224,5 +224,7 @@ def lagrangian_allocation(distortion: np.ndarray, rate: np.ndarray, budget: floa
 
 
 def choose_at_slope(distortion: np.ndarray, rate: np.ndarray, lam: float) -> np.ndarray:
-    """Per channel, the option minimising ``D + λ·R``."""
-    return np.argmin(np.asarray(distortion) + lam * np.asarray(rate), axis=1)
+    """Per channel, the option minimising ``D + λ·R`` (options with infinite cost never win)."""
+    with np.errstate(invalid="ignore"):
+        total = np.asarray(distortion) + lam * np.asarray(rate)
+    return np.argmin(np.where(np.isnan(total), np.inf, total), axis=1)

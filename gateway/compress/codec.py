@@ -234,15 +234,17 @@ class ClipCompressor:
         return list(curves), np.stack(values, axis=1)
 
     def rd_options(self, tau: float, levels=range(-8, 9), betas=(1.0, 2.0, 3.0),
-                   uniform_steps=(-2, 0, 2)) -> RDTable:
+                   uniform_steps=(-3, -2, -1, 0, 1, 2)) -> RDTable:
         """Every channel's candidate curves with their distortion and estimated bits.
 
         Options: FITPACK knots at tolerances ``τ·2^(k/2)`` with steps ``β``, and evenly spaced
-        knots (nothing to code but their count) at 30 counts × a few steps around ``τ``.
+        knots (nothing to code but their count) at 36 counts up to one per frame × a few steps
+        around ``τ``.
         Distortion is the channel's own leverage-weighted mean squared error."""
         fitted = [(0.5 * k * math.log(2.0), b) for k in levels for b in betas]
-        counts = np.unique(np.round(np.geomspace(1, max(self.frames / 2, 1), 30)).astype(int))
-        counts = counts[counts <= self.frames - 2]
+        most = max(self.frames - 4, 1)  # one coefficient per frame at most (Schoenberg–Whitney)
+        counts = np.unique(np.round(np.geomspace(1, most, 36)).astype(int))
+        counts = counts[counts <= self.frames - 4]
         uniform = [(int(n), 0.5 * k * math.log(2.0)) for n in counts for k in uniform_steps]
         n = self.num_coded
         dist = np.empty((n, len(fitted) + len(uniform)))
@@ -252,10 +254,17 @@ class ClipCompressor:
             w = self.weights[:, i]
             row = [self.curve(i, tau * math.exp(a), b) for a, b in fitted]
             for count, a in uniform:
-                curve = uniform_channel(self.coded[:, i], count,
-                                        self._step(i, tau * math.exp(a), self.beta), w)
+                try:
+                    curve = uniform_channel(self.coded[:, i], count,
+                                            self._step(i, tau * math.exp(a), self.beta), w)
+                except ValueError:
+                    row.append((None, None))
+                    continue
                 row.append((curve, curve.evaluate(self.frames)))
             for o, (curve, values) in enumerate(row):
+                if curve is None:  # an option that does not exist: never chosen
+                    dist[i, o], rate[i, o] = np.inf, np.inf
+                    continue
                 dist[i, o] = np.mean((w * (values - self.coded[:, i])) ** 2)
                 rate[i, o] = estimated_bits(curve)
             choices.append([curve for curve, _ in row])
@@ -265,7 +274,7 @@ class ClipCompressor:
         """The equal-slope choice whose file is as large as possible within ``target_bytes``."""
         budget_bits = 8.0 * target_bytes
         best = None
-        for _ in range(8):
+        for _ in range(12):
             curves = table.pick(lagrangian_allocation(table.distortion, table.rate, budget_bits))
             actual = len(self.encode(curves))
             if actual <= target_bytes and (best is None or actual > best[0]):
@@ -273,7 +282,8 @@ class ClipCompressor:
             if target_bytes * 0.995 <= actual <= target_bytes:
                 break
             # the estimate is off by a near-constant factor: rescale the budget and solve again
-            budget_bits *= target_bytes / actual
+            # (a little below when over, so a choice stuck one byte too large moves on)
+            budget_bits *= target_bytes / actual * (0.997 if actual > target_bytes else 1.0)
         if best is None:
             raise CompressionError(f"cannot fit the clip into {target_bytes} bytes")
         return best[1]

@@ -75,11 +75,24 @@ def uniform_channel(values: np.ndarray, count: int, step: float,
                     weights: np.ndarray | None = None) -> ChannelCurve:
     """Least-squares spline on ``count`` evenly spaced knots (no knot positions to code)."""
     values = np.asarray(values, dtype=np.float64)
-    count = max(0, min(count, len(values) - 2))
+    count = max(0, min(count, len(values) - 4))  # no more coefficients than frames
     knots = uniform_knots(len(values), count)
     coefficients = least_squares(values, knots, weights)
-    q = np.round(coefficients / step).astype(np.int64)
+    scale = np.max(np.abs(values), initial=0.0) + 1.0
+    if not np.all(np.isfinite(coefficients)) or np.max(np.abs(coefficients)) > 1e3 * scale:
+        # nearly one knot per frame: the system is (close to) singular and FITPACK blows up
+        raise ValueError(f"{count} evenly spaced knots do not fit {len(values)} frames")
+    q = quantise(coefficients, step)
     return ChannelCurve(degree_for(len(values)), knots, float(step), q, best_predictor(q), True)
+
+
+def quantise(coefficients: np.ndarray, step: float) -> np.ndarray:
+    """Integers ``round(c / step)``; a value beyond what the clip format holds is an error."""
+    scaled = np.asarray(coefficients, dtype=np.float64) / step
+    if not np.all(np.abs(scaled) < 2.0**50):
+        raise ValueError(f"coefficients up to {np.max(np.abs(coefficients)):.3g} are too large "
+                         f"for a step of {step:.3g}")
+    return np.round(scaled).astype(np.int64)
 
 
 def degree_for(frames: int) -> int:
@@ -169,6 +182,6 @@ def fit_channel(values: np.ndarray, smoothing: float, step: float,
     if knots is None:
         knots = fit_knots(values, smoothing, weights)
     coefficients = least_squares(values, knots, weights)
-    q = np.round(coefficients / step).astype(np.int64)
+    q = quantise(coefficients, step)
     return ChannelCurve(degree_for(len(values)), np.asarray(knots, dtype=np.int64), float(step),
                         q, best_predictor(q))
