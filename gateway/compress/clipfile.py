@@ -9,14 +9,16 @@ Layout (all integers little-endian; ``varint`` = unsigned LEB128)::
     6       8        frame time, seconds (float64)
     14      4        length unit in cm (float32; NaN when unknown)
     18      varint   frame count F
-            varint   skeleton block length, then the block: raw DEFLATE of
-                       varint J, skeleton name (UTF-8) NUL, u8 D (offset decimals; 255 = the
-                       offsets are float32), then per joint: name NUL, varint parent+1,
-                       u8 flags (1 = end site, 2 = fixed axis, 4/8/16 = offset x/y/z is
-                       −0.0), u8 channel count, one u8 code
-                       per channel (index in Xposition Yposition Zposition Xrotation Yrotation
-                       Zrotation), offset as 3 zigzag varints of value×10^D (or 3×float32),
-                       axis 9×float32 when flag 2
+            varint   skeleton block length, then the block: varint n, n bytes of raw
+                       DEFLATE of the names (skeleton name, then each joint's, UTF-8,
+                       NUL-separated; an end site called "<parent>_end" is an empty name),
+                       then a range-coded stream (same coder as the payload): J, D (offset
+                       decimals; 255 = offsets are float32 bit patterns), and per joint:
+                       index−1−parent (not for the root), flags (1 = end site, 2 = fixed
+                       axis, 4/8/16 = offset x/y/z is −0.0), channel count, one code per
+                       channel (index in Xposition Yposition Zposition Xrotation Yrotation
+                       Zrotation), the offset as 3 integers value×10^D (or 3×32 raw bits),
+                       the axis as 9×32 raw float32 bits when flag 2
             varint   number of re-expressed joints, then per joint: varint joint index, u8
                        Euler order code (index in XYZ XZY YXZ YZX ZXY ZYX) the joint's rotation
                        channels are coded in (the decoder converts back to the file's order)
@@ -132,32 +134,54 @@ def offset_decimals(offsets: np.ndarray) -> int | None:
     return None
 
 
-def skeleton_bytes(skeleton: Skeleton) -> bytes:
-    """The skeleton block before DEFLATE (see the module docstring)."""
-    out = bytearray(_varint(len(skeleton.joints)))
-    out += skeleton.name.encode("utf-8") + b"\0"
-    decimals = offset_decimals(skeleton.offsets)
-    out.append(255 if decimals is None else decimals)
-    for joint in skeleton.joints:
-        name = joint.name.encode("utf-8")
-        if b"\0" in name:
+def _default_site_name(skeleton_names: list[str], parents: list[int], j: int) -> str:
+    return f"{skeleton_names[parents[j]]}_end"
+
+
+class _SkeletonModels:
+    def __init__(self) -> None:
+        self.small = IntModel(signed=False, context_bits=1)
+        self.parent = IntModel(signed=False)
+        self.offset = IntModel(signed=True, context_bits=3)
+
+
+def skeleton_block(skeleton: Skeleton) -> bytes:
+    """The embedded skeleton (see the module docstring): deflated names, range-coded rest."""
+    names = [skeleton.name]
+    parents = [j.parent for j in skeleton.joints]
+    all_names = skeleton.names
+    for j, joint in enumerate(skeleton.joints):
+        if "\0" in joint.name or "\0" in skeleton.name:
             raise SkeletonError(f"joint name {joint.name!r} contains NUL")
-        out += name + b"\0"
-        out += _varint(joint.parent + 1)
+        default = joint.is_end_site and joint.name == _default_site_name(all_names, parents, j)
+        names.append("" if default else joint.name)
+    packed = _deflate("\0".join(names).encode("utf-8"))
+    enc = RangeEncoder()
+    m = _SkeletonModels()
+    decimals = offset_decimals(skeleton.offsets)
+    m.small.encode(enc, len(skeleton.joints))
+    m.small.encode(enc, 255 if decimals is None else decimals)
+    for j, joint in enumerate(skeleton.joints):
+        if j:
+            m.parent.encode(enc, j - 1 - joint.parent)
         # bits 2-4 keep the sign of zero offsets ("-0.000000" in a BVH file) bit-exact
         negative_zero = sum(4 << k for k, v in enumerate(joint.offset)
                             if v == 0.0 and np.signbit(v))
-        out.append((1 if joint.is_end_site else 0) | (2 if joint.axis is not None else 0)
-                   | negative_zero)
-        out.append(len(joint.channels))
-        out += bytes(_CHANNEL_CODES.index(c) for c in joint.channels)
+        m.small.encode(enc, (1 if joint.is_end_site else 0) | (2 if joint.axis is not None else 0)
+                       | negative_zero)
+        m.small.encode(enc, len(joint.channels))
+        for c in joint.channels:
+            m.small.encode(enc, _CHANNEL_CODES.index(c))
         if decimals is None:
-            out += struct.pack("<3f", *joint.offset)
+            for word in struct.unpack("<3I", struct.pack("<3f", *joint.offset)):
+                enc.encode_direct(word, 32)
         else:
-            out += b"".join(_zigzag(int(round(v * 10.0**decimals))) for v in joint.offset)
+            for v in joint.offset:
+                m.offset.encode(enc, int(round(v * 10.0**decimals)))
         if joint.axis is not None:
-            out += np.asarray(joint.axis, dtype="<f4").tobytes()
-    return bytes(out)
+            for word in np.asarray(joint.axis, dtype="<f4").view("<u4").ravel().tolist():
+                enc.encode_direct(word, 32)
+    return _varint(len(packed)) + packed + enc.finish()
 
 
 def _deflate(data: bytes) -> bytes:
@@ -212,7 +236,7 @@ def encode_clip(clip: Clip) -> bytes:
     out += bytes([VERSION, 0])
     out += struct.pack("<df", float(clip.frame_time), unit)
     out += _varint(clip.frames)
-    block = _deflate(skeleton_bytes(clip.skeleton))
+    block = skeleton_block(clip.skeleton)
     out += _varint(len(block)) + block
     out += _varint(len(clip.orders))
     for j, order in sorted(clip.orders.items()):
@@ -292,46 +316,71 @@ class _Reader:
 
 def _parse_skeleton(block: bytes, path, base: int) -> Skeleton:
     r = _Reader(block, path, base, what="skeleton block")
-    count = r.varint("joint count", 1 << 16)
-    if count == 0:
-        raise r.error("skeleton block has no joints")
-    name = r.cstring("skeleton name")
-    decimals = r.take(1, "offset decimals")[0]
+    size = r.varint("joint names length", len(block))
+    names_at = r.pos
+    packed = r.take(size, "joint names")
+    try:
+        inflater = zlib.decompressobj(-15)
+        text = inflater.decompress(packed, 1 << 22)
+        if inflater.unconsumed_tail or not inflater.eof:
+            raise zlib.error("the names do not end where their length says")
+        names = text.decode("utf-8").split("\0")
+    except (zlib.error, UnicodeDecodeError) as exc:
+        raise r.error(f"joint names do not inflate: {exc}", at=names_at) from None
+    dec = RangeDecoder(block[r.pos :], path, base + r.pos)
+    m = _SkeletonModels()
+
+    def bad(message: str) -> FormatError:
+        return FormatError(path, f"embedded skeleton: {message}", offset=dec.offset)
+
+    count = m.small.decode(dec)
+    if count == 0 or count != len(names) - 1:
+        raise bad(f"{count} joints but {len(names) - 1} names")
+    decimals = m.small.decode(dec)
     if decimals > 9 and decimals != 255:
-        raise r.error(f"offset decimals {decimals} is neither 0…9 nor 255", at=r.pos - 1)
-    joints = []
+        raise bad(f"offset decimals {decimals} is neither 0…9 nor 255")
+    joints: list[Joint] = []
+    parents: list[int] = []
+    resolved: list[str] = []
     for index in range(count):
-        start = r.pos
-        jname = r.cstring(f"joint {index} name")
-        parent = r.varint(f"joint {jname!r} parent", index) - 1
-        flags = r.take(1, f"joint {jname!r} flags")[0]
+        parent = index - 1 - m.parent.decode(dec) if index else -1
+        if index and parent < 0:
+            raise bad(f"joint {index} has a parent before the root")
+        flags = m.small.decode(dec)
         if flags & ~31:
-            raise r.error(f"joint {jname!r}: unknown flags {flags:#x}", at=r.pos - 1)
-        nch = r.take(1, f"joint {jname!r} channel count")[0]
-        codes = r.take(nch, f"joint {jname!r} channels")
+            raise bad(f"joint {index}: unknown flags {flags:#x}")
+        nch = m.small.decode(dec)
+        if nch > len(_CHANNEL_CODES):
+            raise bad(f"joint {index}: {nch} channels")
+        codes = [m.small.decode(dec) for _ in range(nch)]
         if any(c >= len(_CHANNEL_CODES) for c in codes):
-            raise r.error(f"joint {jname!r}: unknown channel code in {list(codes)}",
-                          at=r.pos - nch)
+            raise bad(f"joint {index}: unknown channel code in {codes}")
         if decimals == 255:
-            offset = tuple(r.floats(3, f"joint {jname!r} offset").tolist())
+            words = [dec.decode_direct(32) for _ in range(3)]
+            offset = struct.unpack("<3f", struct.pack("<3I", *words))
         else:
-            offset = tuple(r.zigzag(f"joint {jname!r} offset") / 10.0**decimals
-                           for _ in range(3))
+            offset = tuple(m.offset.decode(dec) / 10.0**decimals for _ in range(3))
         offset = tuple(-0.0 if flags & (4 << k) and v == 0.0 else v
                        for k, v in enumerate(offset))
         axis = None
         if flags & 2:
-            axis = tuple(tuple(row) for row in r.floats(9, f"joint {jname!r} axis")
-                         .reshape(3, 3).tolist())
-        try:
-            joints.append(Joint(jname, parent, offset, tuple(_CHANNEL_CODES[c] for c in codes),
-                                bool(flags & 1), axis))
-        except (TypeError, ValueError) as exc:
-            raise r.error(f"joint {jname!r}: {exc}", at=start) from None
-    if r.pos != len(block):
-        raise r.error(f"{len(block) - r.pos} unexpected bytes after the skeleton")
+            words = [dec.decode_direct(32) for _ in range(9)]
+            with np.errstate(invalid="ignore"):  # NaN patterns are rejected just below
+                axis = tuple(tuple(row) for row in np.array(words, dtype="<u4").view("<f4")
+                             .astype(np.float64).reshape(3, 3).tolist())
+        if not all(np.isfinite(offset)) or (axis is not None and not np.all(np.isfinite(axis))):
+            raise bad(f"joint {index}: non-finite offset or axis")
+        parents.append(parent)
+        name = names[index + 1]
+        if not name:
+            if not flags & 1 or parent < 0:
+                raise bad(f"joint {index} has no name")
+            name = f"{resolved[parent]}_end"
+        resolved.append(name)
+        joints.append(Joint(name, parent, offset, tuple(_CHANNEL_CODES[c] for c in codes),
+                            bool(flags & 1), axis))
     try:
-        return Skeleton(joints, name=name)
+        return Skeleton(joints, name=names[0])
     except SkeletonError as exc:
         raise FormatError(path, f"embedded skeleton is invalid: {exc}", offset=base) from None
 
@@ -411,14 +460,7 @@ def decode_clip(data: bytes, path: str | os.PathLike | None = None) -> Clip:
         raise r.error("clip has no frames", at=18)
     size = r.varint("skeleton block length", len(data))
     block_at = r.pos
-    packed = r.take(size, "skeleton block")
-    try:
-        inflater = zlib.decompressobj(-15)
-        block = inflater.decompress(packed, 1 << 22)
-        if inflater.unconsumed_tail or not inflater.eof:
-            raise zlib.error("skeleton block does not end where its length says")
-    except zlib.error as exc:
-        raise r.error(f"skeleton block does not inflate: {exc}", at=block_at) from None
+    block = r.take(size, "skeleton block")
     skeleton = _parse_skeleton(block, path, block_at)
     orders = {}
     for _ in range(r.varint("re-expressed joint count", len(skeleton.joints))):
