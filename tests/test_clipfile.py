@@ -96,3 +96,29 @@ def test_wrong_magic_and_version(clip):
     with pytest.raises(FormatError, match="version 9") as info:
         decode_clip(_with_crc(bytes(body)), "v.mgc")
     assert info.value.offset == 4
+
+
+def test_skeleton_with_axes_and_inexact_offsets_round_trips(motion):
+    from dataclasses import replace
+
+    from gateway.compress.clipfile import Clip, encode_clip
+    from gateway.compress.spline import fit_channel
+    from gateway.skeleton.model import Skeleton
+
+    c, s = np.cos(0.3), np.sin(0.3)
+    joints = list(motion.skeleton.joints)
+    joints[1] = replace(joints[1], offset=(1 / 3, -0.0, 2.0),
+                        axis=((c, -s, 0.0), (s, c, 0.0), (0.0, 0.0, 1.0)))
+    joints[2] = replace(joints[2], name="renamed_site_like")
+    skeleton = Skeleton(joints, name="odd")
+    curves = [fit_channel(motion.channels[:, i], 1.0, 2.0**-7)
+              for i in range(skeleton.num_channels)]
+    clip = decode_clip(encode_clip(Clip(skeleton, 0.01, motion.frames, None, curves)))
+    j1 = clip.skeleton.joints[1]
+    assert j1.offset[0] == pytest.approx(1 / 3, rel=1e-7) and np.signbit(j1.offset[1])
+    assert np.allclose(j1.axis, joints[1].axis, atol=1e-7)
+    assert clip.skeleton.names == skeleton.names and clip.unit_cm is None
+    def sites(sk):
+        return [(e.name, e.parent, e.offset) for e in sk.joints if e.is_end_site]
+
+    assert sites(clip.skeleton) == sites(skeleton)

@@ -118,11 +118,14 @@ def main(argv=None) -> int:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--quick", action="store_true", help="fewer rate–distortion points")
     ap.add_argument("--iterations", type=int, default=20, help="heuristic MaxIter")
+    ap.add_argument("--acl-default", action="store_true",
+                    help="also match ACL's default (0.003 cm; slow: knots nearly every frame)")
     ap.add_argument("--rd-iterations", type=int, default=4,
                     help="heuristic MaxIter for the rate–distortion curve's points")
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     report = {"machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+              "command": " ".join(["tools/table_3_1.py", *(argv or sys.argv[1:])]),
               "python": platform.python_version(), "clips": {}}
     motions = {}
     for name, (ratio, th_fixed, th_heur, goal) in CLIPS.items():
@@ -140,6 +143,8 @@ def main(argv=None) -> int:
                   file=sys.stderr)
         entry["acl"] = {}
         for setting, (acl_ratio, acl_err) in ACL[name].items():
+            if setting == "default" and not args.acl_default:
+                continue
             ours = run(motion, max_error_cm=acl_err, method="rd")
             entry["acl"][setting] = {"acl_ratio": acl_ratio, "acl_error_cm": acl_err,
                                      "goal_ratio": ACL_GOAL.get(setting), "ours": ours}
@@ -155,7 +160,8 @@ def main(argv=None) -> int:
     if motions:
         minute = one_minute(list(motions.values()))
         speed = {}
-        for label, kw in (("store default: fixed, max error 1 cm", {"max_error_cm": 1.0}),
+        for label, kw in (("store default: fixed, tolerance 0.1 cm", {"tolerance_cm": 0.1}),
+                          ("fixed, max error 1 cm", {"max_error_cm": 1.0}),
                           ("fixed, ratio 62", {"ratio": 62.0}),
                           ("rd, ratio 62", {"ratio": 62.0, "method": "rd"})):
             r = run(minute, **kw)
