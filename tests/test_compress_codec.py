@@ -160,3 +160,13 @@ def test_lagrangian_allocation_equal_slopes():
     rate = np.array([[0.0, 10.0, 20.0], [0.0, 10.0, 20.0]])
     assert lagrangian_allocation(dist, rate, 20).tolist() == [2, 0]
     assert lagrangian_allocation(dist, rate, 10).tolist() == [1, 0]
+
+
+def test_very_short_clips_and_unreachable_ratio():
+    m = read_bvh(FIXTURES / "cmu_60_01_short.bvh")
+    for frames in (1, 2, 3, 5):
+        for method in ("fixed", "rd"):
+            result = compress(m.slice(0, frames), tolerance_cm=0.1, method=method)
+            assert decompress(result.data).frames == frames
+    with pytest.raises(GatewayError, match="out of reach"):
+        compress(m.slice(0, 2), ratio=3)

@@ -502,16 +502,26 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
         if max_error_cm is not None:
             # the heuristic lowered the error at this size; spend the slack on a larger τ
             tau = comp.tau_for_error(max_error_cm, offsets)
+    curves = None
     if method == "rd":
         table = comp.rd_options(tau)
-        if max_error_cm is not None:
-            curves = comp.rd_for_error(table, max_error_cm, progress=stage("allocate"))
-        else:
-            curves = comp.rd_for_size(table, target if target is not None else comp.size(tau))
-        values = comp.values(curves)
-    else:
+        try:
+            if max_error_cm is not None:
+                curves = comp.rd_for_error(table, max_error_cm, progress=stage("allocate"))
+            else:
+                curves = comp.rd_for_size(table, target if target is not None
+                                          else comp.size(tau))
+            values = comp.values(curves)
+        except CompressionError:
+            curves = None  # a clip too short for any choice to fit: the fixed curves do
+    if curves is None:
         curves, values = comp.build(tau, offsets)
     data = comp.encode(curves)
+    if target is not None and len(data) > target:
+        raise CompressionError(
+            f"{motion.source or 'motion'}: {ratio}:1 is out of reach; the smallest clip is "
+            f"{len(data)} bytes ({raw_bytes(motion) / len(data):.2f}:1; the skeleton alone "
+            f"takes a few hundred bytes)")
     rmse_cm, rmse_end_cm, max_cm = comp.report(values)
     return CompressResult(data, method, raw_bytes(motion) / len(data), rmse_cm, rmse_end_cm,
                           max_cm, iterations, time.perf_counter() - started, tau, offsets,
