@@ -51,14 +51,20 @@ def load(name: str):
 
 
 def run(motion, **kw) -> dict:
+    cpu = time.process_time()
     result = compress(motion, unit_cm=UNIT_CM, **kw)
-    started = time.perf_counter()
+    cpu = time.process_time() - cpu
+    started, decode_cpu = time.perf_counter(), time.process_time()
     decoded = decompress(result.data)
     decode_s = time.perf_counter() - started
+    decode_cpu = time.process_time() - decode_cpu
     check = rmse(motion, decoded, unit_cm=UNIT_CM)
     out = result.summary()
-    out.update(decode_seconds=round(decode_s, 4), rmse_check_cm=round(check, 6),
+    # the machine is shared: CPU seconds say what the code costs, wall seconds what we waited
+    out.update(decode_seconds=round(decode_s, 4), decode_cpu_seconds=round(decode_cpu, 4),
+               cpu_seconds=round(cpu, 4), rmse_check_cm=round(check, 6),
                realtime=round(motion.duration / result.seconds, 2),
+               realtime_cpu=round(motion.duration / max(cpu, 1e-9), 2),
                history_cm=[round(h, 5) for h in result.history])
     return out
 
@@ -120,6 +126,9 @@ def main(argv=None) -> int:
     ap.add_argument("--iterations", type=int, default=20, help="heuristic MaxIter")
     ap.add_argument("--acl-default", action="store_true",
                     help="also match ACL's default (0.003 cm; slow: knots nearly every frame)")
+    ap.add_argument("--speed-only", action="store_true",
+                    help="only the one-minute speed measurements (merged into an existing "
+                    "table_3_1.json under --out)")
     ap.add_argument("--rd-iterations", type=int, default=4,
                     help="heuristic MaxIter for the rate–distortion curve's points")
     args = ap.parse_args(argv)
@@ -128,11 +137,16 @@ def main(argv=None) -> int:
               "command": " ".join(["tools/table_3_1.py", *(argv or sys.argv[1:])]),
               "python": platform.python_version(), "clips": {}}
     motions = {}
+    previous = args.out / "table_3_1.json"
+    if args.speed_only and previous.exists():
+        report = {**json.loads(previous.read_text()), "machine": report["machine"]}
     for name, (ratio, th_fixed, th_heur, goal) in CLIPS.items():
         motion = load(name)
         if motion is None:
             continue
         motions[name] = motion
+        if args.speed_only:
+            continue
         entry = {"frames": motion.frames, "duration_s": motion.duration,
                  "raw_bytes": raw_bytes(motion), "ratio": ratio,
                  "thesis": {"fixed_cm": th_fixed, "heuristic_cm": th_heur}, "goal_cm": goal}
@@ -166,7 +180,9 @@ def main(argv=None) -> int:
                           ("rd, ratio 62", {"ratio": 62.0, "method": "rd"})):
             r = run(minute, **kw)
             speed[label] = {"compress_s": r["seconds"], "realtime": r["realtime"],
-                            "decompress_s": r["decode_seconds"], "ratio": r["ratio"],
+                            "compress_cpu_s": r["cpu_seconds"], "realtime_cpu": r["realtime_cpu"],
+                            "decompress_s": r["decode_seconds"],
+                            "decompress_cpu_s": r["decode_cpu_seconds"], "ratio": r["ratio"],
                             "rmse_cm": r["rmse_cm"]}
         report["one_minute"] = speed
     (args.out / "table_3_1.json").write_text(json.dumps(report, indent=1))
@@ -182,7 +198,7 @@ def print_tables(report: dict) -> None:
     print(f"machine: {report['machine']}, Python {report['python']}")
     print("\nTable 3.1/3.2 — RMSE (cm) at the thesis's ratios")
     print(f"{'clip':6} {'method':10} {'ratio':>8} {'RMSE':>7} {'RMSE_End':>9} {'max':>7} "
-          f"{'thesis':>7} {'goal':>6} {'iter':>5} {'sec':>7} {'×rt':>6}")
+          f"{'thesis':>7} {'goal':>6} {'iter':>5} {'CPU s':>7} {'×rt':>6}")
     for name, e in report["clips"].items():
         for method, thesis in (("fixed", e["thesis"]["fixed_cm"]),
                                ("optimized", e["thesis"]["heuristic_cm"]), ("rd", None)):
@@ -190,7 +206,8 @@ def print_tables(report: dict) -> None:
             print(f"{name:6} {method:10} {r['ratio']:7.2f}: {r['rmse_cm']:7.3f} "
                   f"{r['rmse_end_cm']:9.3f} {r['max_error_cm']:7.2f} "
                   f"{thesis if thesis else '':>7} {e['goal_cm'] if method == 'rd' else '':>6} "
-                  f"{r['iterations']:5d} {r['seconds']:7.2f} {r['realtime']:6.1f}")
+                  f"{r['iterations']:5d} {r.get('cpu_seconds', r['seconds']):7.2f} "
+                  f"{r.get('realtime_cpu', r['realtime']):6.1f}")
         print(f"{'':6} optimized/fixed = {e['optimized']['rmse_cm'] / e['fixed']['rmse_cm']:.3f}"
               f" (goal ≤ 0.9; thesis {e['thesis']['heuristic_cm'] / e['thesis']['fixed_cm']:.2f})")
     print("\nAgainst ACL (ratio at ACL's mean error; ours: rd with --max-error)")
@@ -210,9 +227,10 @@ def print_tables(report: dict) -> None:
     if "one_minute" in report:
         print("\nOne-minute clip (30 fps)")
         for label, s in report["one_minute"].items():
-            print(f"  {label:38s} compress {s['compress_s']:6.2f} s ({s['realtime']:5.1f}× real "
-                  f"time), decompress {s['decompress_s']:.3f} s, {s['ratio']:.1f}:1, "
-                  f"{s['rmse_cm']:.3f} cm")
+            print(f"  {label:40s} compress {s['compress_cpu_s']:6.2f} s CPU "
+                  f"({s['realtime_cpu']:5.1f}× real time; wall {s['compress_s']:.2f} s), "
+                  f"decompress {s['decompress_cpu_s']:.3f} s CPU (wall {s['decompress_s']:.3f} s)"
+                  f", {s['ratio']:.1f}:1, {s['rmse_cm']:.3f} cm")
 
 
 def draw(report: dict, out: Path) -> None:
