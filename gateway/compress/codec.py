@@ -3,8 +3,12 @@
 One tolerance ``τ`` (in the file's length unit) sets every channel: channel ``i`` is smoothed
 until its leverage-weighted residual is ``τ·exp(a_i)`` RMS and its coefficients are quantised
 with a step of ``β·τ·exp(a_i)`` in joint-position terms.  ``fixed`` uses ``a = 0`` (one setting
-for every channel); ``optimized`` starts there and runs the thesis's heuristic over ``a``.  A
-target ratio or error is met by bisection on ``τ``.
+for every channel); ``optimized`` starts there and runs the thesis's heuristic over ``a``.
+``rd`` tabulates, per channel, curves at many tolerances and steps (FITPACK knots, and evenly
+spaced knots that cost nothing to code) and picks one per channel at a common distortion–rate
+slope λ.  A target ratio or error is met by a log-space root search on ``τ`` (or λ).  Joints
+near gimbal lock are coded in another Euler order (``represent``) and every Euler joint is made
+continuous first, so no spline chases a ±360° wrap.
 """
 
 from __future__ import annotations
@@ -48,7 +52,8 @@ from gateway.skeleton.model import Motion, Skeleton, guess_unit_cm
 #: heuristic from there; ``rd``: equal-slope choice among fitted and evenly-knotted curves.
 METHODS = ("fixed", "optimized", "rd")
 
-#: Quantisation step relative to the smoothing tolerance (measured best on 17_10 and 85_12).
+#: Quantisation step relative to the smoothing tolerance (on 17_10 at 62:1, fixed: β = 1, 2, 3
+#: gave 3.49, 3.40, 3.68 cm).
 DEFAULT_BETA = 2.0
 #: Frames the allocation heuristic measures distortion on (equally spaced, as the thesis does).
 SAMPLE_FRAMES = 120
