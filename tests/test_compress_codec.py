@@ -170,3 +170,24 @@ def test_very_short_clips_and_unreachable_ratio():
             assert decompress(result.data).frames == frames
     with pytest.raises(GatewayError, match="out of reach"):
         compress(m.slice(0, 2), ratio=3)
+
+
+def test_finger_groups_of_a_hand_skeleton():
+    from gateway.compress.pca import finger_groups
+    from gateway.skeleton.model import Joint, Skeleton
+
+    rot = ("Zrotation", "Xrotation", "Yrotation")
+    joints = [Joint("palm", -1, (0, 0, 0), ("Xposition", "Yposition", "Zposition") + rot)]
+    for finger in ("thumb", "index", "middle"):
+        parent = 0
+        for k in range(3):
+            joints.append(Joint(f"{finger}{k}", parent, (0, 1, 0), rot if k == 0
+                                else ("Xrotation",)))
+            parent = len(joints) - 1
+        joints.append(Joint(f"{finger}_end", parent, (0, 1, 0), (), True))
+    sk = Skeleton(joints, "hand")
+    groups = finger_groups(sk)
+    assert len(groups) == 1 and len(groups[0]) == 3 * 5
+    assert all(sk.channel_labels[c].split(".")[1].endswith("rotation") for c in groups[0])
+    # CMU's hand stubs (one "fingers" and one "thumb" joint per hand) are left alone
+    assert finger_groups(read_bvh(FIXTURES / "cmu_60_01_short.bvh").skeleton) == []

@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 from gateway.compress.codec import METHODS, compress, decompress, raw_bytes
+from gateway.compress.pca import finger_groups
 from gateway.errors import FormatError, GatewayError
 from gateway.fileio import write_atomic
 from gateway.formats import read_motion, write_bvh
@@ -30,6 +31,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--iterations", type=int, default=20, help="heuristic's MaxIter")
     p.add_argument("--unit-cm", type=float, help="file length unit in cm (default: from the "
                    "file, else guessed from the skeleton)")
+    p.add_argument("--pca", choices=("fingers", "none"), default="none",
+                   help="fingers: code each hand's finger channels as the principal components "
+                   "keeping 95%% of their variance (for hand skeletons)")
     p.add_argument("--asf", type=Path, help="skeleton for an AMC input")
     p.add_argument("--json", action="store_true", help="print one JSON object, no progress bar")
     p.set_defaults(func=run_compress)
@@ -53,6 +57,7 @@ def run_compress(args: argparse.Namespace) -> int:
     try:
         result = compress(motion, ratio=args.ratio, max_error_cm=args.max_error,
                           method=args.method, unit_cm=args.unit_cm, max_iter=args.iterations,
+                          groups=finger_groups(motion.skeleton) if args.pca == "fingers" else None,
                           progress=bar)
     finally:
         bar.close()

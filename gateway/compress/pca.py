@@ -13,6 +13,8 @@ from gateway.skeleton.model import ROTATION_CHANNELS, Skeleton
 
 #: Joint-name fragments that mark a finger joint (Leap-style and common BVH hand rigs).
 FINGER_WORDS = ("thumb", "index", "middle", "ring", "pinky", "little", "finger")
+#: Fewest rotation channels a hand's group needs (a Leap-style hand has 5 fingers × 5 DOF).
+MIN_GROUP_CHANNELS = 10
 
 
 @dataclass
@@ -93,6 +95,7 @@ def finger_groups(skeleton: Skeleton) -> list[list[int]]:
     groups = []
     for joints in by_hand.values():
         columns = rotation_channels_of(skeleton, [skeleton.joints[j].name for j in joints])
-        if len(columns) >= 2:
+        # a stub (CMU's one "fingers" and one "thumb" joint) is too small to gain from PCA
+        if len(columns) >= MIN_GROUP_CHANNELS:
             groups.append(columns)
     return groups

@@ -29,6 +29,7 @@ import numpy as np
 
 from gateway.compress.clipfile import decode_clip
 from gateway.compress.codec import METHODS, compress
+from gateway.compress.pca import finger_groups
 from gateway.errors import FormatError, GatewayError
 from gateway.fileio import write_atomic
 from gateway.skeleton.model import Motion, Skeleton
@@ -57,6 +58,7 @@ class ClipStoreSettings:
     tolerance_cm: float | None = 0.1  # about 1 cm RMSE on AMASS body clips
     queue_clips: int = 4
     worker: str = "thread"  # or "process"
+    pca_fingers: bool = False  # hand skeletons: code finger channels as principal components
     min_frames: int = 2
 
     @classmethod
@@ -99,6 +101,8 @@ class ClipStoreSettings:
             raise bad("queue_clips", "must be an integer ≥ 1")
         if self.worker not in ("thread", "process"):
             raise bad("worker", "must be 'thread' or 'process'")
+        if not isinstance(self.pca_fingers, bool):
+            raise bad("pca_fingers", "must be true or false")
         if not isinstance(self.min_frames, int) or self.min_frames < 2:
             raise bad("min_frames", "must be an integer ≥ 2")
 
@@ -126,7 +130,8 @@ COUNTERS = (
 
 def _compress_job(motion: Motion, settings: ClipStoreSettings) -> tuple[bytes, float, float]:
     result = compress(motion, ratio=settings.ratio, max_error_cm=settings.max_error_cm,
-                      tolerance_cm=settings.tolerance_cm, method=settings.method)
+                      tolerance_cm=settings.tolerance_cm, method=settings.method,
+                      groups=finger_groups(motion.skeleton) if settings.pca_fingers else None)
     return result.data, result.ratio, result.rmse_cm
 
 
