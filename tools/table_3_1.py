@@ -126,6 +126,8 @@ def main(argv=None) -> int:
     ap.add_argument("--iterations", type=int, default=20, help="heuristic MaxIter")
     ap.add_argument("--acl-default", action="store_true",
                     help="also match ACL's default (0.003 cm; slow: knots nearly every frame)")
+    ap.add_argument("--no-curve", action="store_true",
+                    help="reuse the rate–distortion points of an existing table_3_1.json")
     ap.add_argument("--speed-only", action="store_true",
                     help="only the one-minute speed measurements (merged into an existing "
                     "table_3_1.json under --out)")
@@ -167,9 +169,14 @@ def main(argv=None) -> int:
         entry["coder"] = coder_vs_lzma(compress(motion, ratio=ratio, method="rd",
                                                 unit_cm=UNIT_CM).data)
         ratios = (10, 30, 62, 100) if args.quick else RD_RATIOS
-        entry["rate_distortion"] = {
-            m: [[r, run(motion, ratio=r, method=m, max_iter=args.rd_iterations)["rmse_cm"]]
-                for r in ratios] for m in ("fixed", "optimized", "rd")}
+        if args.no_curve and previous.exists():
+            old = json.loads(previous.read_text()).get("clips", {}).get(name, {})
+            ratios = () if "rate_distortion" in old else ratios
+            entry["rate_distortion"] = old.get("rate_distortion", {})
+        if ratios:
+            entry["rate_distortion"] = {
+                m: [[r, run(motion, ratio=r, method=m, max_iter=args.rd_iterations)["rmse_cm"]]
+                    for r in ratios] for m in ("fixed", "optimized", "rd")}
         report["clips"][name] = entry
     if motions:
         minute = one_minute(list(motions.values()))
