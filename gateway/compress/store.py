@@ -55,7 +55,7 @@ class ClipStoreSettings:
     method: str = "fixed"
     ratio: float | None = None
     max_error_cm: float | None = None
-    tolerance_cm: float | None = 0.1  # about 1 cm RMSE on AMASS body clips
+    tolerance_cm: float | None = 0.1  # ~1.5 cm RMSE, 33:1 on a minute of AMASS (benchmark)
     queue_clips: int = 4
     worker: str = "thread"  # or "process"
     pca_fingers: bool = False  # hand skeletons: code finger channels as principal components
