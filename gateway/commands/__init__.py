@@ -8,4 +8,5 @@ COMMAND_MODULES = [
     "gateway.commands.simulate",
     "gateway.commands.gait",
     "gateway.commands.daemon",
+    "gateway.commands.clips",
 ]
