@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from gateway.compress.codec import METHODS as CLIP_METHODS
 from gateway.errors import GatewayError
 from gateway.gait.match import DEFAULT_DISTANCE, DEFAULT_FEATURES, DISTANCES, FEATURE_SETS
 
@@ -115,12 +116,26 @@ class ReceiverNetwork:
 
 @dataclass(frozen=True)
 class ClipSettings:
-    """``[clips]``: the clip store (validated only: the clip-store feature plugs in here)."""
+    """``[clips]``: compressed clips of the live stream on the board's storage.
+
+    Exactly one quality target is non-zero: ``tolerance_cm`` (one pass, fastest: the live
+    default), ``max_error_cm`` (mean joint error bound, searched) or ``ratio``."""
 
     enabled: bool = opt(False)
+    #: empty: ``$STATE_DIRECTORY/clips`` (systemd), else ``clips`` beside the config
     directory: str = opt("")
     quota_mb: float = opt(256.0, above=0.0, maxval=1e6)
-    segment_s: float = opt(10.0, above=0.0, maxval=3600.0)
+    #: clip length; 0: clips only start and stop on the board's button
+    segment_s: float = opt(10.0, minval=0.0, maxval=3600.0)
+    method: str = opt("fixed", choices=CLIP_METHODS)
+    tolerance_cm: float = opt(0.1, minval=0.0, maxval=100.0)
+    max_error_cm: float = opt(0.0, minval=0.0, maxval=100.0)
+    ratio: float = opt(0.0, minval=0.0, maxval=1e4)
+    #: "thread" shares the interpreter with streaming; "process" isolates the coder
+    worker: str = opt("thread", choices=("thread", "process"))
+    queue_clips: int = opt(4, minval=1, maxval=64)
+    #: hand skeletons: code finger channels as principal components
+    pca_fingers: bool = opt(False)
 
 
 @dataclass(frozen=True)
@@ -357,6 +372,12 @@ def _check_gateway(config: GatewayConfig) -> GatewayConfig:
     if stream.syndrome_offset > stream.interleave_window:
         raise ConfigError(path, f"[stream] syndrome_offset = {stream.syndrome_offset}: must be "
                                 f"at most interleave_window ({stream.interleave_window})")
+    targets = [k for k in ("tolerance_cm", "max_error_cm", "ratio") if getattr(config.clips, k)]
+    if len(targets) != 1:
+        raise ConfigError(path, "[clips]: set exactly one of tolerance_cm, max_error_cm and "
+                                f"ratio to a non-zero value (set: {', '.join(targets) or 'none'})")
+    if config.clips.ratio and config.clips.ratio <= 1:
+        raise ConfigError(path, f"[clips] ratio = {config.clips.ratio}: must be above 1")
     clips = dataclasses.replace(config.clips,
                                 directory=_resolve_path(path, config.clips.directory))
     gait = dataclasses.replace(config.gait, gallery=_resolve_path(path, config.gait.gallery))

@@ -9,6 +9,7 @@ from collections.abc import Callable
 from gateway.config import ConfigError, GatewayConfig, load_gateway_config
 from gateway.daemon import codec
 from gateway.daemon.board import BoardTap
+from gateway.daemon.clips import ClipTap, check_clips
 from gateway.daemon.gait import GaitTap, check_gallery
 from gateway.daemon.service import Rate, Service
 from gateway.daemon.systemd import Notifier
@@ -46,6 +47,7 @@ def check_config(config: GatewayConfig) -> GatewayConfig:
     except GatewayError as exc:
         raise ConfigError(config.path, f"[stream]: {exc}") from None
     check_gallery(config)
+    check_clips(config.path, config.clips)
     return config
 
 
@@ -71,6 +73,7 @@ class GatewayService(Service):
         self.encoder = None
         self.encoder_key: tuple | None = None
         self.gait: GaitTap | None = None
+        self.clips: ClipTap | None = None
         self.stream_id = 0
         self.source_open = False
         self.source_state = "closed"
@@ -82,7 +85,6 @@ class GatewayService(Service):
         self.frame_valid = True
         self.board: BoardTap | None = None
         self._open_board(config)
-        self._warn_unwired(config)
 
     # ------------------------------------------------------------ pieces
 
@@ -96,22 +98,19 @@ class GatewayService(Service):
             self.board.on("enrol_walker", self._enrol_walker)
 
     def _toggle_recording(self) -> None:
-        self.log.warning("button: clip recording needs [clips] enabled; ignored")
+        if self.clips is None:
+            self.log.warning("button: clip recording needs [clips] enabled; ignored")
+            return
+        self.clips.toggle()
 
     def _recording(self) -> bool:
-        return False
+        return self.clips is not None and self.clips.recording
 
     def _enrol_walker(self) -> None:
         if self.gait is None:
             self.log.warning("button: enrolling a walker needs [gait] enabled; ignored")
             return
         self.gait.enrol_current_walker()
-
-    def _warn_unwired(self, config: GatewayConfig) -> None:
-        for section in ("clips",):
-            if getattr(config, section).enabled:
-                self.log.warning("[%s] enabled = true is validated but not acted upon yet: "
-                                 "that feature is not part of this build", section)
 
     def _new_sender(self, config: GatewayConfig) -> UdpSender:
         network = config.network
@@ -136,10 +135,18 @@ class GatewayService(Service):
         if self.config.gait.enabled:
             self.gait = GaitTap(self.config.gait, self.source.skeleton, self.source.nominal_fps,
                                 self.stream_id)
+        if self.config.clips.enabled:
+            self.clips = ClipTap(self.config.clips, self.source.skeleton,
+                                 self.source.nominal_fps, self._unit_cm(), self.stream_id)
         self.log.info("stream %08x: %s source, %d channels at %.3f fps, method %s",
                       self.stream_id, self.config.source.kind,
                       self.source.skeleton.num_channels, self.source.nominal_fps,
                       self.config.stream.method)
+
+    def _unit_cm(self) -> float | None:
+        """The source's length unit, when it knows it (a replayed file does)."""
+        motion = getattr(self.source.inner, "motion", None)
+        return getattr(motion, "unit_cm", None)
 
     def _close_source(self) -> None:
         if self.source_open:
@@ -160,6 +167,9 @@ class GatewayService(Service):
         if self.gait is not None:
             self.gait.close()
             self.gait = None
+        if self.clips is not None:
+            self.clips.close()
+            self.clips = None
 
     def _pace(self, timestamp: float) -> None:
         now = time.monotonic()
@@ -201,9 +211,8 @@ class GatewayService(Service):
             self.source = reconnecting(new, source)
         if new.board != old.board:
             self._open_board(new)
-        if new.stream != old.stream or new.gait != old.gait:
+        if new.stream != old.stream or new.gait != old.gait or new.clips != old.clips:
             self._end_stream()  # the next frame starts a stream with the new parameters
-        self._warn_unwired(new)
         changed = [f.name for f in dataclasses.fields(new)
                    if f.name != "path" and getattr(new, f.name) != getattr(old, f.name)]
         self.log.info("reloaded %s (changed: %s)", new.path, ", ".join(changed) or "nothing")
@@ -220,6 +229,7 @@ class GatewayService(Service):
                 f"{self.frames.count} frames, {self.datagrams.count} datagrams, "
                 f"{kbps:.1f} kB sent"
                 + (f"; gait matches {self.gait.matches}" if self.gait else "")
+                + (f"; {self.clips.status()}" if self.clips else "")
                 + (f"; {self.board.status()}" if self.board else ""))
 
     def _ready(self, now: float) -> None:
@@ -266,6 +276,8 @@ class GatewayService(Service):
         self._send(self.encoder.push(frame.channels))
         if self.gait is not None:
             self.gait.push(frame.channels, frame.timestamp)
+        if self.clips is not None:
+            self.clips.push(frame.channels, frame.timestamp)
         self.frames.add()
         return True
 

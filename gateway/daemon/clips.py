@@ -1,0 +1,99 @@
+"""The gateway's clip tap: live frames → the compressed clip store, one store per stream."""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+
+from gateway.compress.store import ClipStore, ClipStoreError, ClipStoreSettings
+from gateway.config import ClipSettings, ConfigError
+from gateway.skeleton.model import Skeleton
+
+log = logging.getLogger("gateway.clips")
+
+#: how long a stop waits for the clip in progress to be compressed and written
+CLOSE_TIMEOUT_S = 1.0
+
+
+def clip_directory(settings: ClipSettings) -> Path:
+    """``[clips] directory``, else systemd's ``$STATE_DIRECTORY/clips``, else ``./clips``."""
+    if settings.directory:
+        return Path(settings.directory)
+    state = os.environ.get("STATE_DIRECTORY", "").split(":")[0]
+    return Path(state or ".") / "clips"
+
+
+def store_settings(settings: ClipSettings, fps: float) -> ClipStoreSettings:
+    """The clip store's settings for a stream at ``fps``."""
+    return ClipStoreSettings(
+        directory=str(clip_directory(settings)),
+        quota_bytes=int(settings.quota_mb * 1e6),
+        segment_frames=max(2, round(settings.segment_s * fps)) if settings.segment_s else None,
+        method=settings.method,
+        tolerance_cm=settings.tolerance_cm or None,
+        max_error_cm=settings.max_error_cm or None,
+        ratio=settings.ratio or None,
+        queue_clips=settings.queue_clips,
+        worker=settings.worker,
+        pca_fingers=settings.pca_fingers,
+    )
+
+
+def check_clips(config_path: str, settings: ClipSettings) -> None:
+    """A start or reload with ``[clips] enabled`` must be able to write its directory."""
+    if not settings.enabled:
+        return
+    directory = clip_directory(settings)
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(config_path, f"[clips] directory = {str(directory)!r}: cannot create: "
+                                       f"{exc.strerror or exc}") from None
+    if not os.access(directory, os.W_OK):
+        raise ConfigError(config_path, f"[clips] directory = {str(directory)!r}: not writable")
+
+
+class ClipTap:
+    """Feeds one stream's frames to a clip store.  A store that cannot start is logged and
+    the gateway streams on without clips."""
+
+    def __init__(self, settings: ClipSettings, skeleton: Skeleton, fps: float,
+                 unit_cm: float | None, stream_id: int) -> None:
+        self.stream_id = stream_id
+        self.store: ClipStore | None = None
+        try:
+            self.store = ClipStore(store_settings(settings, fps), skeleton, 1.0 / fps, unit_cm)
+        except ClipStoreError as exc:
+            log.error("stream %08x: clips off: %s", stream_id, exc)
+
+    @property
+    def recording(self) -> bool:
+        return self.store is not None and self.store.recording
+
+    def push(self, channels: np.ndarray, timestamp: float) -> None:
+        if self.store is not None:
+            self.store.push(channels, timestamp)
+
+    def toggle(self) -> None:
+        """The board's short press: start a clip, or close the one being recorded."""
+        if self.store is None:
+            return
+        if self.store.recording:
+            self.store.stop_clip()
+            log.info("button: clip closed; compressing it")
+        else:
+            self.store.start_clip()
+            log.info("button: clip started")
+
+    def status(self) -> str:
+        return self.store.status() if self.store is not None else "clips off"
+
+    def close(self) -> None:
+        """Queue the clip in progress and give the worker a moment to write it."""
+        if self.store is not None:
+            self.store.close(timeout=CLOSE_TIMEOUT_S)
+            log.info("stream %08x: %s", self.stream_id, self.store.status())
+            self.store = None
