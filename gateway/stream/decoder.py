@@ -27,8 +27,18 @@ log = logging.getLogger(__name__)
 MAX_PENDING = 4096
 #: A jump of the send clock beyond this many frames restarts the grid instead of filling it.
 MAX_GAP_FRAMES = 100_000
+#: Stream descriptions being reassembled at once; more (forged parts) evict the oldest.
+MAX_PARTIAL_DESCRIPTIONS = 8
+#: Parts a stream description may have (a 31-joint skeleton needs 2 of 512 bytes).
+MAX_HEADER_PARTS = 256
 COUNTERS = ("datagrams", "received", "duplicate", "late", "lost", "recovered_ldpc",
-            "interpolated", "malformed", "wrong_stream", "header_parts", "frames", "skipped")
+            "interpolated", "malformed", "wrong_stream", "header_parts", "frames", "skipped",
+            "data_packets", "end_packets", "pending_overflow")
+#: ``malformed_<reason>`` counts of a reassembled description, not of one datagram: every
+#: datagram is counted once under ``malformed_<other reason>``, ``wrong_stream``,
+#: ``header_parts``, ``data_packets``, ``end_packets``, ``pending_overflow`` or held pending.
+DESCRIPTION_REASONS = ("header_blob", "header_content", "header_params", "header_changed",
+                       "header_evicted")
 
 
 class StreamDecoder:
@@ -106,16 +116,27 @@ class StreamDecoder:
         elif self.params is None:
             if len(self._pending) < MAX_PENDING:
                 self._pending.append(bytes(datagram))
+            else:
+                self.counters["pending_overflow"] += 1
         elif isinstance(pkt, packet.DataPacket):
             self._data(pkt)
         else:
             self._end(pkt)
 
     def _header_part(self, part: packet.HeaderPart) -> None:
+        if part.parts > MAX_HEADER_PARTS:
+            self._drop("header_size", f"a description of {part.parts} parts")
+            return
         self.counters["header_parts"] += 1
         if self.params is not None and part.blob_crc == self._description_crc:
             return  # the periodic repeat of the header we have
-        chunks = self._parts.setdefault(part.blob_crc, {})
+        chunks = self._parts.get(part.blob_crc)
+        if chunks is None:
+            # Bounded: CRC-valid parts of descriptions that never complete must not pile up.
+            while len(self._parts) >= MAX_PARTIAL_DESCRIPTIONS:
+                del self._parts[next(iter(self._parts))]
+                self._drop("header_evicted", "an incomplete stream description")
+            chunks = self._parts[part.blob_crc] = {}
         chunks[part.part] = part.chunk
         if len(chunks) < part.parts:
             return
@@ -155,6 +176,7 @@ class StreamDecoder:
             self._feed(d, self.last_arrival)
 
     def _end(self, end: packet.EndOfStream) -> None:
+        self.counters["end_packets"] += 1
         self._end_frames = end.frames
         self.ended = True
         self._advance(max(self.clock, end.clock))
@@ -177,6 +199,7 @@ class StreamDecoder:
         if not valid.all():
             self._drop("fragment", f"{np.count_nonzero(~valid)} of {n} fragments invalid")
             return
+        self.counters["data_packets"] += 1
         self._advance_clock(pkt.clock)
         late = t < self.next_out
         self.counters["late"] += int(np.count_nonzero(late))
@@ -276,6 +299,17 @@ class StreamDecoder:
         self.fallback = frame_values[-1].astype(np.float64)
         self.counters["frames"] += len(rows)
         self.next_out = last + 1
+
+    def datagram_outcomes(self) -> dict[str, int]:
+        """Where each datagram fed went, one outcome each: sums to ``counters["datagrams"]``."""
+        out = {k: self.counters[k] for k in ("data_packets", "end_packets", "header_parts",
+                                             "wrong_stream", "pending_overflow")}
+        out["pending"] = len(self._pending)
+        for key, value in self.counters.items():
+            reason = key.removeprefix("malformed_")
+            if reason != key and reason not in DESCRIPTION_REASONS:
+                out[key] = value
+        return out
 
     # -- output ---------------------------------------------------------------------------------
     def pop_ready(self) -> list[tuple[int, np.ndarray]]:
