@@ -46,7 +46,7 @@ from gateway.stream.decoder import StreamDecoder  # noqa: E402
 from gateway.stream.encoder import StreamEncoder  # noqa: E402
 
 CLIP = ROOT / "tests" / "fixtures" / "cmu_60_01_short.bvh"
-#: one real datagram in this many, the rest hostile
+#: one real datagram in this many by default, the rest hostile
 REAL_EVERY = 25
 #: header fields a forger may set: (offset, struct format)
 FIELDS = [(2, ">B"), (3, ">B"), (4, ">I"), (8, ">I"), (12, ">I"), (16, ">H")]
@@ -149,7 +149,7 @@ class ErrorCount(logging.Handler):
 
 
 def fuzz_method(method: str, count: int, seed: int, key: auth.Key | None,
-                errors: ErrorCount) -> dict:
+                real_every: int = REAL_EVERY) -> dict:
     """Feed ``count`` datagrams (real and hostile) to decoders of one method."""
     rng = random.Random(seed)
     stream_id = 0x5EED0000 + METHODS.index(method)
@@ -174,9 +174,10 @@ def fuzz_method(method: str, count: int, seed: int, key: auth.Key | None,
         opener = auth.Opener(key) if key else None
         position = 0
         while fed < count and position < len(stream):
-            if i % REAL_EVERY == 0:
+            if i % real_every == 0:
                 datagram, kind = stream[position], "real"
                 position += 1
+                frames += len(decoder.pop_ready())  # as a live decoder would
                 if sealer:
                     datagram = sealer.seal(datagram)
                     sealed_pool.append(datagram)
@@ -230,7 +231,11 @@ def fuzz_method(method: str, count: int, seed: int, key: auth.Key | None,
 
 def envelope_mutation(kind: str, rng: random.Random, mutator: Mutator, sealer: auth.Sealer,
                       sealed: list[bytes], key: auth.Key) -> bytes:
-    base = bytearray(rng.choice(sealed) if sealed else sealer.seal(rng.choice(mutator.pool)))
+    if kind in ("env_flip", "env_truncate", "env_key_id", "env_mode") or not sealed:
+        # a fresh counter, so the replay window does not refuse it before authentication does
+        base = bytearray(sealer.seal(rng.choice(mutator.pool)))
+    else:
+        base = bytearray(rng.choice(sealed))
     if kind == "env_random":
         return (auth.MAGIC + bytes([auth.VERSION]) if rng.random() < 0.5 else b"") + \
             rng.randbytes(rng.randrange(0, 600))
@@ -254,7 +259,7 @@ def envelope_mutation(kind: str, rng: random.Random, mutator: Mutator, sealer: a
 
 
 def fuzz(count: int, methods: tuple[str, ...] = METHODS, key: auth.Key | None = None,
-         seed: int = 0) -> dict:
+         seed: int = 0, real_every: int = REAL_EVERY) -> dict:
     """``count`` datagrams split over ``methods``; the summary the report and table use."""
     errors = ErrorCount()
     stream_log = logging.getLogger("gateway.stream")
@@ -262,7 +267,7 @@ def fuzz(count: int, methods: tuple[str, ...] = METHODS, key: auth.Key | None = 
     propagate, stream_log.propagate = stream_log.propagate, False
     try:
         share = [count // len(methods) + (i < count % len(methods)) for i in range(len(methods))]
-        rows = [fuzz_method(m, n, seed + i, key, errors)
+        rows = [fuzz_method(m, n, seed + i, key, real_every)
                 for i, (m, n) in enumerate(zip(methods, share, strict=True))]
     finally:
         stream_log.removeHandler(errors)
@@ -302,11 +307,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--key", help="key file: datagrams go through auth.Opener first")
     ap.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--real-every", type=int, default=REAL_EVERY,
+                    help="one datagram of the real stream in this many")
     ap.add_argument("--json", action="store_true", help="print JSON instead of the table")
     ap.add_argument("--out", default="out", help="directory for fuzz_decoder.json")
     args = ap.parse_args(argv)
     key = auth.read_key_file(args.key) if args.key else None
-    result = fuzz(args.count, tuple(args.methods), key, args.seed)
+    result = fuzz(args.count, tuple(args.methods), key, args.seed, max(1, args.real_every))
     result["machine"] = (f"{platform.machine()} {os.cpu_count()} cpu, "
                          f"Python {platform.python_version()}")
     result["command"] = " ".join(["tools/fuzz_decoder.py", *(argv or sys.argv[1:])])
