@@ -6,4 +6,6 @@ COMMAND_MODULES = [
     "gateway.commands.keys",
     "gateway.commands.keypoints",
     "gateway.commands.simulate",
+    "gateway.commands.gait",
+    "gateway.commands.daemon",
 ]

@@ -1,0 +1,258 @@
+"""The gateway service: source → stream encoder → UDP, paced by the frames' own timestamps."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+
+from gateway.config import ConfigError, GatewayConfig, load_gateway_config
+from gateway.daemon import codec
+from gateway.daemon.gait import GaitTap, check_gallery
+from gateway.daemon.service import Rate, Service
+from gateway.daemon.systemd import Notifier
+from gateway.errors import GatewayError
+from gateway.sources.base import Source, SourceError, create_source
+from gateway.sources.reconnect import Reconnecting
+from gateway.stream.transport import UdpSender
+
+#: Off the source's clock by this much (a stall, a reconnect, a clock that restarted):
+#: re-anchor pacing instead of bursting a backlog out or sleeping through a jump.
+MAX_LAG_S = 0.5
+
+
+def build_source(config: GatewayConfig) -> Source:
+    """The configured source, constructed but not opened; bad settings raise ConfigError."""
+    settings = config.source
+    try:
+        return create_source(settings.kind, **settings.backend)
+    except (TypeError, SourceError) as exc:
+        raise ConfigError(config.path, f"[source.{settings.kind}]: {exc}") from None
+
+
+def reconnecting(config: GatewayConfig, source: Source) -> Reconnecting:
+    """``source`` reopened with the configured backoff whenever it goes away."""
+    return Reconnecting(source, first_delay=config.source.reconnect_min_s,
+                        max_delay=config.source.reconnect_max_s)
+
+
+def check_config(config: GatewayConfig) -> GatewayConfig:
+    """Everything a start or a reload must prove before it touches the running stream: the
+    source constructs and the wire-format parameters are acceptable to the codec."""
+    build_source(config)
+    try:
+        codec.stream_params(config.stream)
+    except GatewayError as exc:
+        raise ConfigError(config.path, f"[stream]: {exc}") from None
+    check_gallery(config)
+    return config
+
+
+def load_checked(path: str) -> GatewayConfig:
+    return check_config(load_gateway_config(path))
+
+
+class GatewayService(Service):
+    """Runs one stream from the configured source until stopped or the source ends."""
+
+    name = "gateway"
+
+    def __init__(self, config: GatewayConfig, notifier: Notifier | None = None,
+                 reload: Callable[[], GatewayConfig] | None = None,
+                 destination: str | None = None) -> None:
+        super().__init__(notifier, config.log.status_interval_s, config.log.report_interval_s)
+        self.config = config
+        self._reload = reload
+        self._destination = destination
+        self.source = reconnecting(config, build_source(config))
+        self.sender: UdpSender | None = None
+        self.encoder = None
+        self.encoder_key: tuple | None = None
+        self.gait: GaitTap | None = None
+        self.stream_id = 0
+        self.source_open = False
+        self.source_state = "closed"
+        self.anchor: tuple[float, float] | None = None  # (source time, monotonic time)
+        self.frames = Rate()
+        self.datagrams = Rate()
+        self.ready_sent = False
+        self.finished = False
+        self._warn_unwired(config)
+
+    # ------------------------------------------------------------ pieces
+
+    def _warn_unwired(self, config: GatewayConfig) -> None:
+        for section in ("clips", "board"):
+            if getattr(config, section).enabled:
+                self.log.warning("[%s] enabled = true is validated but not acted upon yet: "
+                                 "that feature is not part of this build", section)
+
+    def _new_sender(self, config: GatewayConfig) -> UdpSender:
+        network = config.network
+        destination = self._destination or network.destination
+        try:
+            return UdpSender(destination, network.bind, network.dscp)
+        except OSError as exc:
+            raise GatewayError(f"cannot open the UDP socket to {destination}: {exc}") from None
+
+    def _ensure_encoder(self) -> None:
+        """A stream for the source as it is now: a new one when its skeleton, rate or the
+        [stream] settings changed (a different device came back, or a reload)."""
+        key = (self.source.skeleton.fingerprint(), self.source.nominal_fps, self.config.stream)
+        if key == self.encoder_key:
+            return
+        self._end_stream()
+        self.stream_id = codec.new_stream_id(self.config.stream)
+        self.encoder = codec.new_encoder(self.source.skeleton, self.source.nominal_fps,
+                                         self.config.stream, self.stream_id)
+        self.encoder_key = key
+        self.anchor = None
+        if self.config.gait.enabled:
+            self.gait = GaitTap(self.config.gait, self.source.skeleton, self.source.nominal_fps,
+                                self.stream_id)
+        self.log.info("stream %08x: %s source, %d channels at %.3f fps, method %s",
+                      self.stream_id, self.config.source.kind,
+                      self.source.skeleton.num_channels, self.source.nominal_fps,
+                      self.config.stream.method)
+
+    def _close_source(self) -> None:
+        if self.source_open:
+            self.source.close()
+            self.source_open = False
+
+    def _send(self, datagrams: list[bytes]) -> None:
+        if datagrams and self.sender is not None:
+            self.datagrams.add(self.sender.send(datagrams))
+
+    def _end_stream(self) -> None:
+        """Drain the interleave window and send end-of-stream."""
+        if self.encoder is not None:
+            self._send(self.encoder.flush())
+            self.log.info("stream %08x ended after %d frames", self.stream_id, self.frames.count)
+            self.encoder = None
+            self.encoder_key = None
+        if self.gait is not None:
+            self.gait.close()
+            self.gait = None
+
+    def _pace(self, timestamp: float) -> None:
+        now = time.monotonic()
+        if self.anchor is None:
+            self.anchor = (timestamp, now)
+        due = self.anchor[1] + (timestamp - self.anchor[0]) / self.config.source.speed
+        if abs(due - now) > MAX_LAG_S:
+            # a stall, a reconnect or a source whose clock restarted: follow it from here
+            self.anchor = (timestamp, now)
+            return
+        if due > now:
+            self.sleep(due - now)
+
+    # ------------------------------------------------------------ reload
+
+    def _apply_reload(self) -> None:
+        load = self._reload
+        old = self.config
+
+        def prepare() -> tuple[GatewayConfig, Source | None, UdpSender | None]:
+            """Everything that can fail, before anything running is touched."""
+            new = check_config(load())
+            source = build_source(new) if new.source != old.source else None
+            sender = self._new_sender(new) if new.network != old.network else None
+            return new, source, sender
+
+        prepared = self.load_reloaded(None if load is None else prepare)
+        if prepared is None:
+            return
+        new, source, sender = prepared
+        self.config = new
+        self.apply_log_settings(new.log)
+        if sender is not None:
+            if self.sender is not None:
+                self.sender.close()
+            self.sender = sender
+        if source is not None:
+            self._close_source()
+            self.source = reconnecting(new, source)
+        if new.stream != old.stream or new.gait != old.gait:
+            self._end_stream()  # the next frame starts a stream with the new parameters
+        self._warn_unwired(new)
+        changed = [f.name for f in dataclasses.fields(new)
+                   if f.name != "path" and getattr(new, f.name) != getattr(old, f.name)]
+        self.log.info("reloaded %s (changed: %s)", new.path, ", ".join(changed) or "nothing")
+        self.notifier.ready(self.status_line(time.monotonic()))
+
+    # ------------------------------------------------------------ the loop
+
+    def status_line(self, now: float) -> str:
+        sender = self.sender
+        kbps = (sender.bytes / 1000.0) if sender else 0.0
+        return (f"{self.frames.per_second(now):.1f} frames/s, "
+                f"{self.datagrams.per_second(now):.1f} datagrams/s; stream "
+                f"{self.stream_id:08x}; source {self.config.source.kind} {self.source_state}; "
+                f"{self.frames.count} frames, {self.datagrams.count} datagrams, "
+                f"{kbps:.1f} kB sent" + (f"; gait matches {self.gait.matches}" if self.gait
+                                         else ""))
+
+    def _ready(self, now: float) -> None:
+        """READY=1 once: the socket is bound (run() opens it first) and the source is open."""
+        if not self.ready_sent:
+            self.notifier.ready(self.status_line(now))
+            self.ready_sent = True
+
+    def step(self) -> bool:
+        """One iteration of the main loop; False once the stream is over."""
+        now = time.monotonic()
+        self.tick(now)
+        if self.reload_requested:
+            self._apply_reload()
+        if not self.source_open:
+            self.source.open()  # never raises SourceUnavailable: it retries with backoff
+            self.source_open = True
+            if self.source.state != "reconnecting":
+                self._ready(now)
+        timeout = min(0.25, self.config.source.read_timeout_s)
+        try:
+            frame = self.source.read(timeout=timeout)
+        except TimeoutError:
+            self.source_state = "stalled" if self.source.state == "open" else self.source.state
+            return True
+        if frame is None:
+            self.log.info("source %s finished", self.config.source.kind)
+            self.finished = True
+            return False
+        self._ensure_encoder()
+        self._ready(now)
+        self.source_state = self.source.state
+        self._pace(frame.timestamp)
+        if self.stop_requested:
+            return False
+        self._send(self.encoder.push(frame.channels))
+        if self.gait is not None:
+            self.gait.push(frame.channels, frame.timestamp)
+        self.frames.add()
+        return True
+
+    def run(self, handle_signals: bool = True) -> int:
+        if handle_signals:
+            self.install_signals()
+        self.sender = self._new_sender(self.config)
+        self.log.info("sending to %s", self._destination or self.config.network.destination)
+        try:
+            while not self.stop_requested and self.step():
+                pass
+        finally:
+            self.notifier.stopping()
+            self._end_stream()
+            self._close_source()
+            if self.sender is not None:
+                self.sender.close()
+            self.log.info("stopped: %s", self.status_line(time.monotonic()))
+        return 0
+
+
+def run_gateway(config_path: str, destination: str | None = None) -> int:
+    """``mocap-gateway run``: load the config (errors stop us with exit 2) and serve."""
+    config = load_checked(config_path)
+    service = GatewayService(config, reload=lambda: load_gateway_config(config_path),
+                             destination=destination)
+    return service.run()
