@@ -151,6 +151,20 @@ class BoardSettings:
 
 
 @dataclass(frozen=True)
+class AuthSettings:
+    """``[auth]``: the pre-shared key file (mode 0600, made by ``mocap-gateway keygen``) that
+    seals every datagram; empty sends and accepts unauthenticated datagrams.  ``encrypt``:
+    ChaCha20-Poly1305 (the default) or HMAC-SHA256 only; both ends must agree."""
+
+    key_file: str = opt("")
+    encrypt: bool = opt(True)
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.key_file)
+
+
+@dataclass(frozen=True)
 class LogSettings:
     """``[log]``: log level and how often ``STATUS=`` and counter lines are refreshed."""
 
@@ -187,6 +201,7 @@ class GatewayConfig:
     clips: ClipSettings = field(default_factory=ClipSettings)
     gait: GaitSettings = field(default_factory=GaitSettings)
     board: BoardSettings = field(default_factory=BoardSettings)
+    auth: AuthSettings = field(default_factory=AuthSettings)
     log: LogSettings = field(default_factory=LogSettings)
 
 
@@ -196,6 +211,7 @@ class DecoderConfig:
     network: ReceiverNetwork = field(default_factory=ReceiverNetwork)
     sessions: SessionSettings = field(default_factory=SessionSettings)
     forward: ForwardSettings = field(default_factory=ForwardSettings)
+    auth: AuthSettings = field(default_factory=AuthSettings)
     log: LogSettings = field(default_factory=LogSettings)
 
 
@@ -366,7 +382,11 @@ def _check_gateway(config: GatewayConfig) -> GatewayConfig:
     if gait.enabled and not gait.gallery:
         raise ConfigError(path, "[gait] enabled = true needs gallery = DIRECTORY (the enrolled "
                                 "templates)")
-    return dataclasses.replace(config, clips=clips, gait=gait)
+    return dataclasses.replace(config, clips=clips, gait=gait, auth=_auth(path, config.auth))
+
+
+def _auth(path: str, auth: AuthSettings) -> AuthSettings:
+    return dataclasses.replace(auth, key_file=_resolve_path(path, auth.key_file))
 
 
 def _check_decoder(config: DecoderConfig) -> DecoderConfig:
@@ -375,7 +395,7 @@ def _check_decoder(config: DecoderConfig) -> DecoderConfig:
     _address(path, "[forward] destination", config.forward.destination)
     sessions = dataclasses.replace(
         config.sessions, output_dir=_resolve_path(path, config.sessions.output_dir))
-    return dataclasses.replace(config, sessions=sessions)
+    return dataclasses.replace(config, sessions=sessions, auth=_auth(path, config.auth))
 
 
 def parse_gateway_config(data: dict, path: str = "<gateway.toml>") -> GatewayConfig:

@@ -125,11 +125,11 @@ def test_a_flood_of_source_addresses_keeps_the_failure_table_bounded():
 
 
 def test_key_file_settings(tmp_path):
-    assert authlink.load_key(authlink.AuthSettings()) is None
+    assert authlink.load_key("") is None
     path = tmp_path / "k.key"
     key = auth.generate_key(9)
     auth.write_key_file(path, key)
-    assert authlink.load_key(authlink.AuthSettings(str(path))) == key
+    assert authlink.load_key(str(path)) == key
     path.chmod(0o644)
     with pytest.raises(auth.KeyFileError, match=r"\[auth\] key_file: .*mode 0644.*0600"):
-        authlink.load_key(authlink.AuthSettings(str(path)))
+        authlink.load_key(str(path))

@@ -19,6 +19,7 @@ from gateway.daemon.sinks import BvhSink, JsonForwarder
 from gateway.daemon.systemd import Notifier, datagram_socket_from_fd, listen_fds
 from gateway.errors import GatewayError
 from gateway.fileio import write_atomic
+from gateway.stream.authlink import LinkOpener, load_key
 from gateway.stream.transport import UdpReceiver
 
 #: Counters shown in STATUS= per stream (the decoder may count more; the log shows them all).
@@ -69,6 +70,7 @@ class DecoderService(Service):
         super().__init__(notifier, config.log.status_interval_s, config.log.report_interval_s)
         self.config = config
         self._reload = reload
+        self.opener = self._opener(config)  # before the socket: a bad key file stops us first
         try:
             self.receiver = UdpReceiver(config.network.listen, sock=sock,
                                         receive_buffer_bytes=config.network.receive_buffer_bytes)
@@ -83,6 +85,13 @@ class DecoderService(Service):
         self.stragglers = 0  # datagrams of a stream that already ended
         self.frames = Rate()
         self.completed: list[Path] = []
+
+    def _opener(self, config: DecoderConfig) -> LinkOpener | None:
+        key = load_key(config.auth.key_file)
+        if key is None:
+            return None
+        return LinkOpener(key, config.auth.encrypt, logger=self.log,
+                          log_interval_s=config.log.report_interval_s)
 
     def _forwarder(self, config: DecoderConfig) -> JsonForwarder | None:
         if not config.forward.enabled:
@@ -256,6 +265,9 @@ class DecoderService(Service):
         dropped = self.unknown + self.rejected
         if dropped:
             parts.append(f"dropped {self.unknown} unknown, {self.rejected} over the limit")
+        if self.opener is not None and self.opener.refused:
+            refused = sum(self.opener.refused.values())
+            parts.append(f"refused {refused} unauthenticated or forged")
         return "; ".join(parts)
 
     def report(self, now: float) -> None:
@@ -265,13 +277,20 @@ class DecoderService(Service):
         if self.unknown or self.rejected or self.stragglers:
             self.log.info("not ours: %d datagrams; over the stream limit: %d; after end: %d",
                           self.unknown, self.rejected, self.stragglers)
+        if self.opener is not None and self.opener.refused:
+            self.log.info("authentication: %s", _counters_text(self.opener.counters()))
 
     # ------------------------------------------------------------ the loop
 
     def step(self, timeout: float = 0.1) -> None:
         batch = self.receiver.receive(timeout)
         now = time.monotonic()
-        for datagram, _ in batch:
+        opener = self.opener
+        for datagram, peer in batch:
+            if opener is not None:
+                datagram = opener.open(datagram, peer, now)
+                if datagram is None:
+                    continue  # counted and (once per address per interval) logged
             self.feed(datagram, now)
         self.service_sessions(now)
         self.tick(now)

@@ -14,6 +14,7 @@ from gateway.daemon.systemd import Notifier
 from gateway.errors import GatewayError
 from gateway.sources.base import Source, SourceError, create_source
 from gateway.sources.reconnect import Reconnecting
+from gateway.stream.authlink import LinkSealer, load_key, stream_max_payload
 from gateway.stream.transport import UdpSender
 
 #: Off the source's clock by this much (a stall, a reconnect, a clock that restarted):
@@ -36,16 +37,32 @@ def reconnecting(config: GatewayConfig, source: Source) -> Reconnecting:
                         max_delay=config.source.reconnect_max_s)
 
 
+def stream_settings(config: GatewayConfig):
+    """``[stream]`` as sent: with ``[auth]`` the payload shrinks by the envelope, so sealed
+    datagrams stay within ``max_payload`` bytes."""
+    if not config.auth.enabled:
+        return config.stream
+    limit = stream_max_payload(True, config.stream.max_payload)
+    return dataclasses.replace(config.stream, max_payload=limit)
+
+
 def check_config(config: GatewayConfig) -> GatewayConfig:
     """Everything a start or a reload must prove before it touches the running stream: the
-    source constructs and the wire-format parameters are acceptable to the codec."""
+    source constructs, the wire-format parameters are acceptable to the codec and the key
+    file (if any) is private and well formed."""
     build_source(config)
     try:
-        codec.stream_params(config.stream)
+        codec.stream_params(stream_settings(config))
     except GatewayError as exc:
         raise ConfigError(config.path, f"[stream]: {exc}") from None
     check_gallery(config)
+    load_key(config.auth.key_file)
     return config
+
+
+def new_sealer(config: GatewayConfig) -> LinkSealer | None:
+    key = load_key(config.auth.key_file)
+    return LinkSealer(key, config.auth.encrypt) if key is not None else None
 
 
 def load_checked(path: str) -> GatewayConfig:
@@ -66,6 +83,7 @@ class GatewayService(Service):
         self._destination = destination
         self.source = reconnecting(config, build_source(config))
         self.sender: UdpSender | None = None
+        self.sealer = new_sealer(config)
         self.encoder = None
         self.encoder_key: tuple | None = None
         self.gait: GaitTap | None = None
@@ -98,22 +116,29 @@ class GatewayService(Service):
     def _ensure_encoder(self) -> None:
         """A stream for the source as it is now: a new one when its skeleton, rate or the
         [stream] settings changed (a different device came back, or a reload)."""
-        key = (self.source.skeleton.fingerprint(), self.source.nominal_fps, self.config.stream)
+        settings = stream_settings(self.config)
+        key = (self.source.skeleton.fingerprint(), self.source.nominal_fps, settings)
         if key == self.encoder_key:
             return
         self._end_stream()
-        self.stream_id = codec.new_stream_id(self.config.stream)
+        self.stream_id = codec.new_stream_id(settings)
         self.encoder = codec.new_encoder(self.source.skeleton, self.source.nominal_fps,
-                                         self.config.stream, self.stream_id)
+                                         settings, self.stream_id)
         self.encoder_key = key
         self.anchor = None
         if self.config.gait.enabled:
             self.gait = GaitTap(self.config.gait, self.source.skeleton, self.source.nominal_fps,
                                 self.stream_id)
-        self.log.info("stream %08x: %s source, %d channels at %.3f fps, method %s",
+        self.log.info("stream %08x: %s source, %d channels at %.3f fps, method %s, %s",
                       self.stream_id, self.config.source.kind,
                       self.source.skeleton.num_channels, self.source.nominal_fps,
-                      self.config.stream.method)
+                      self.config.stream.method, self._auth_text())
+
+    def _auth_text(self) -> str:
+        if self.sealer is None:
+            return "unauthenticated"
+        mode = "encrypted" if self.config.auth.encrypt else "authenticated (HMAC)"
+        return f"{mode}, session {self.sealer.session:08x}"
 
     def _close_source(self) -> None:
         if self.source_open:
@@ -122,6 +147,8 @@ class GatewayService(Service):
 
     def _send(self, datagrams: list[bytes]) -> None:
         if datagrams and self.sender is not None:
+            if self.sealer is not None:
+                datagrams = self.sealer.seal(datagrams)
             self.datagrams.add(self.sender.send(datagrams))
 
     def _end_stream(self) -> None:
@@ -153,17 +180,21 @@ class GatewayService(Service):
         load = self._reload
         old = self.config
 
-        def prepare() -> tuple[GatewayConfig, Source | None, UdpSender | None]:
+        def prepare():
             """Everything that can fail, before anything running is touched."""
             new = check_config(load())
             source = build_source(new) if new.source != old.source else None
             sender = self._new_sender(new) if new.network != old.network else None
-            return new, source, sender
+            sealer = new_sealer(new) if new.auth != old.auth else self.sealer
+            return new, source, sender, sealer
 
         prepared = self.load_reloaded(None if load is None else prepare)
         if prepared is None:
             return
-        new, source, sender = prepared
+        new, source, sender, sealer = prepared
+        if sealer is not self.sealer:
+            self._end_stream()  # under the old key; the next frame starts a new stream
+            self.sealer = sealer
         self.config = new
         self.apply_log_settings(new.log)
         if sender is not None:

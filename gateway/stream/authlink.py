@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import logging
 from collections import Counter, OrderedDict
-from dataclasses import dataclass
 
 from gateway import auth
 from gateway.errors import GatewayError
@@ -43,24 +42,12 @@ def stream_max_payload(authenticated: bool, datagram_limit: int = DATAGRAM_LIMIT
     return datagram_limit - auth.OVERHEAD if authenticated else datagram_limit
 
 
-@dataclass(frozen=True)
-class AuthSettings:
-    """The ``[auth]`` section: ``key_file`` (empty = no authentication) and ``encrypt``."""
-
-    key_file: str = ""
-    encrypt: bool = True
-
-    @property
-    def enabled(self) -> bool:
-        return bool(self.key_file)
-
-
-def load_key(settings: AuthSettings) -> auth.Key | None:
-    """The key the settings name, refusing a file others can read (``auth.KeyFileError``)."""
-    if not settings.enabled:
+def load_key(key_file: str) -> auth.Key | None:
+    """The key of ``[auth] key_file`` (None when empty), refusing a file others can read."""
+    if not key_file:
         return None
     try:
-        return auth.read_key_file(settings.key_file)
+        return auth.read_key_file(key_file)
     except auth.KeyFileError as exc:
         raise auth.KeyFileError(f"[auth] key_file: {exc}") from None
 
