@@ -1,0 +1,187 @@
+"""Flood: a running decoder service gets 10x the nominal datagram rate with random stream ids
+while one real stream (a gateway service replaying a clip) flows into it.
+
+Twice, with real processes on loopback: once without the flood (baseline), once with.  The
+flood is the real stream's own datagrams with a fresh random stream id each and a correct
+CRC-32C, so each looks like the start of a new stream.  Reported: the rates, the largest
+stream table the decoder's STATUS showed (against ``[sessions] max_streams``), the decoder's
+peak resident memory (VmHWM) and the real stream's decoded RMSE in both runs.  ``--auth``
+runs both services with a key: the flood then fails authentication.
+
+    .venv/bin/python tools/flood.py [--factor 10] [--seconds 6] [--auth] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import random
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+TOOLS = Path(__file__).resolve().parent
+sys.path.insert(0, str(TOOLS.parent))
+sys.path.insert(0, str(TOOLS))
+
+from fuzz_decoder import reseal  # noqa: E402
+from harness import (  # noqa: E402
+    CLIP,
+    Daemon,
+    check_outputs,
+    decoder_toml,
+    free_udp_port,
+    gateway_toml,
+    wait_for,
+)
+
+from gateway import auth  # noqa: E402
+from gateway.formats import read_bvh  # noqa: E402
+from gateway.metrics import rmse  # noqa: E402
+from gateway.skeleton.model import guess_unit_cm  # noqa: E402
+from gateway.stream import StreamParams, authlink  # noqa: E402
+from gateway.stream.encoder import StreamEncoder  # noqa: E402
+
+MAX_STREAMS = 64
+
+
+def real_datagrams(authenticated: bool) -> tuple[list[bytes], float]:
+    """The clip's datagrams as the gateway sends them, and their nominal rate per second."""
+    motion = read_bvh(CLIP)
+    params = StreamParams(max_payload=authlink.stream_max_payload(authenticated),
+                          header_interval_s=0.5)
+    encoder = StreamEncoder(motion.skeleton, motion.fps, params, stream_id=1)
+    datagrams = [d for frame in motion.channels for d in encoder.push(frame)]
+    return datagrams, len(datagrams) / motion.duration
+
+
+def decoded_rmse_cm(path: Path) -> tuple[float, int]:
+    original = read_bvh(CLIP)
+    decoded = read_bvh(path)
+    laps = np.concatenate([original.channels] * (decoded.frames // original.frames + 1))
+    reference = original.with_channels(laps[: decoded.frames])
+    return rmse(reference, decoded, unit_cm=guess_unit_cm(original.skeleton)[0]), decoded.frames
+
+
+def one_run(work: Path, factor: float, seconds: float, key_file: str | None, seed: int) -> dict:
+    work = work.resolve()
+    work.mkdir(parents=True, exist_ok=True)
+    out = work / "decoded"
+    port = free_udp_port()
+    (work / "decoder.toml").write_text(decoder_toml(port, out, idle=2.0,
+                                                    max_streams=MAX_STREAMS, key_file=key_file))
+    (work / "gateway.toml").write_text(gateway_toml(port, key_file=key_file))
+    pool, nominal = real_datagrams(key_file is not None)
+    rate = factor * nominal
+    rng = random.Random(seed)
+    decoder = Daemon("decode", work / "decoder.toml", work / "decoder.log").ready()
+    gateway = None
+    sent = 0
+    peak_rss = peak_streams = 0
+    samples = []
+    try:
+        gateway = Daemon("run", work / "gateway.toml", work / "gateway.log").ready()
+        wait_for(lambda: decoder.status_numbers(r": frames (\d+)") and
+                 max(decoder.status_numbers(r": frames (\d+)")) > 30, 15, "the real stream")
+        import socket
+
+        flood = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        began = time.monotonic()
+        next_sample = began
+        while (now := time.monotonic()) < began + seconds:
+            due = int((now - began) * rate)
+            while sent < due:
+                d = bytearray(rng.choice(pool))
+                d[4:8] = rng.getrandbits(32).to_bytes(4, "big")
+                flood.sendto(reseal(d), ("127.0.0.1", port))
+                sent += 1
+            if now >= next_sample:
+                rss, hwm = decoder.memory_kb()
+                samples.append(rss)
+                peak_rss = max(peak_rss, hwm)
+                next_sample = now + 0.2
+            time.sleep(0.005)
+        flood_seconds = time.monotonic() - began
+        flood.close()
+        peak_streams = max(decoder.status_numbers(r"STATUS=(\d+) streams"), default=0)
+        rss, hwm = decoder.memory_kb()
+        peak_rss = max(peak_rss, hwm)
+        gateway.stop()
+        gateway = None
+        wait_for(lambda: any(f["closed"] == "end of stream"
+                             for f in check_outputs(out)["files"]), 15, "the real stream's file")
+        over_limit = max(decoder.status_numbers(r"(\d+) over the limit"), default=0)
+        refused = max(decoder.status_numbers(r"refused (\d+)"), default=0)
+        decoder.stop()
+    finally:
+        for d in (gateway, decoder):
+            if d is not None:
+                d.close()
+    outputs = check_outputs(out)
+    real = next(f for f in outputs["files"] if f["closed"] == "end of stream")
+    error_cm, frames = decoded_rmse_cm(Path(real["path"]))
+    return {"factor": factor, "nominal_rate": nominal, "flood_rate": sent / flood_seconds,
+            "flood_datagrams": sent, "seconds": flood_seconds, "peak_streams": peak_streams,
+            "max_streams": MAX_STREAMS, "peak_rss_mb": peak_rss / 1024,
+            "rss_first_last_mb": [samples[0] / 1024, samples[-1] / 1024] if samples else None,
+            "over_limit": over_limit, "refused_by_auth": refused, "real_frames": frames,
+            "real_rmse_cm": error_cm, "real_counters": real["counters"],
+            "files": len(outputs["files"]), "corrupt": len(outputs["corrupt"])}
+
+
+def flood(work: Path, factor: float = 10.0, seconds: float = 6.0, authenticated: bool = False,
+          seed: int = 0) -> dict:
+    key_file = None
+    work = work.resolve()
+    work.mkdir(parents=True, exist_ok=True)
+    if authenticated:
+        key_file = str(work / "link.key")
+        if not os.path.exists(key_file):
+            auth.write_key_file(key_file, auth.generate_key())
+    baseline = one_run(work / "baseline", 0.0, seconds, key_file, seed)
+    flooded = one_run(work / "flood", factor, seconds, key_file, seed)
+    return {"authenticated": authenticated, "baseline": baseline, "flood": flooded,
+            "rmse_unchanged": abs(flooded["real_rmse_cm"] - baseline["real_rmse_cm"]) < 1e-6,
+            "table_bounded": flooded["peak_streams"] <= MAX_STREAMS}
+
+
+def print_table(result: dict) -> None:
+    print(f"{'run':<10}{'nominal/s':>10}{'flood/s':>9}{'streams':>9}{'peak RSS':>10}"
+          f"{'frames':>8}{'RMSE cm':>10}{'over limit':>11}{'auth refused':>13}")
+    for name in ("baseline", "flood"):
+        r = result[name]
+        print(f"{name:<10}{r['nominal_rate']:>10.0f}{r['flood_rate']:>9.0f}"
+              f"{r['peak_streams']:>5}/{r['max_streams']:<3}{r['peak_rss_mb']:>8.0f}MB"
+              f"{r['real_frames']:>8}{r['real_rmse_cm']:>10.2g}{r['over_limit']:>11}"
+              f"{r['refused_by_auth']:>13}")
+    print(f"stream table bounded: {result['table_bounded']}; real stream RMSE unchanged: "
+          f"{result['rmse_unchanged']}; {'with' if result['authenticated'] else 'without'} [auth]")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--factor", type=float, default=10.0, help="flood rate / nominal rate")
+    ap.add_argument("--seconds", type=float, default=6.0, help="how long the flood lasts")
+    ap.add_argument("--auth", action="store_true", help="both services with a key")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--out", default="out")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    work = out / ("flood-auth" if args.auth else "flood")
+    result = flood(work, args.factor, args.seconds, args.auth, args.seed)
+    result["machine"] = f"{platform.machine()} {os.cpu_count()} cpu"
+    (out / f"{work.name}.json").write_text(json.dumps(result, indent=1) + "\n")
+    if args.json:
+        print(json.dumps(result, indent=1))
+    else:
+        print_table(result)
+    return 0 if result["table_bounded"] and result["rmse_unchanged"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,194 @@
+"""Shared by the hardening tools: run the two services as real processes on loopback, listen to
+their sd_notify STATUS lines, read their memory, and check the files they leave."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+CLIP = ROOT / "tests" / "fixtures" / "cmu_60_01_short.bvh"
+
+
+class Notify:
+    """systemd's side of sd_notify: collects the ``KEY=value`` lines a service sends."""
+
+    def __init__(self, directory: Path, name: str) -> None:
+        self.path = Path(tempfile.mkdtemp(prefix="ntf", dir="/tmp")) / f"{name}.sock"
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(str(self.path))
+        self.sock.settimeout(0.05)
+        self.messages: list[tuple[float, str]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data = self.sock.recv(65536)
+            except (TimeoutError, OSError):
+                continue
+            now = time.monotonic()
+            self.messages.extend((now, line) for line in data.decode().split("\n"))
+
+    def lines(self, prefix: str = "") -> list[str]:
+        return [m for _, m in list(self.messages) if m.startswith(prefix)]
+
+    def last_status(self) -> str:
+        status = self.lines("STATUS=")
+        return status[-1] if status else ""
+
+    def close(self) -> None:
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        self._thread.join()
+        self.sock.close()
+        self.path.unlink(missing_ok=True)
+        self.path.parent.rmdir()
+
+
+def wait_for(predicate, timeout: float, what: str) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return
+        time.sleep(0.02)
+    raise TimeoutError(f"timed out after {timeout} s waiting for {what}")
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def auth_section(key_file: str | None) -> str:
+    return f'[auth]\nkey_file = "{key_file}"\n' if key_file else ""
+
+
+def decoder_toml(port: int, out: Path, idle: float = 2.0, max_streams: int = 64,
+                 key_file: str | None = None) -> str:
+    return f"""
+[network]
+listen = "127.0.0.1:{port}"
+[sessions]
+output_dir = "{out}"
+idle_timeout_s = {idle}
+max_streams = {max_streams}
+[log]
+status_interval_s = 0.1
+report_interval_s = 30.0
+{auth_section(key_file)}"""
+
+
+def gateway_toml(port: int, source: str | None = None, speed: float = 1.0, loop: bool = True,
+                 key_file: str | None = None, stream: str = "") -> str:
+    if source is None:
+        source = (f'kind = "replay"\nspeed = {speed}\nreconnect_min_s = 0.1\n'
+                  f'[source.replay]\npath = "{CLIP}"\nloop = {str(loop).lower()}\n')
+    return f"""
+[source]
+{source}
+[network]
+destination = "127.0.0.1:{port}"
+[stream]
+header_interval_s = 0.5
+{stream}
+[log]
+status_interval_s = 0.1
+{auth_section(key_file)}"""
+
+
+class Daemon:
+    """``mocap-gateway COMMAND --config FILE`` as a process with its own notify socket."""
+
+    def __init__(self, command: str, config: Path, log: Path) -> None:
+        self.notify = Notify(config.parent, command)
+        env = {k: v for k, v in os.environ.items()
+               if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "LISTEN_FDS", "LISTEN_PID")}
+        env.update(NOTIFY_SOCKET=str(self.notify.path), PYTHONUNBUFFERED="1",
+                   OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+        self.log_path = log
+        self._log = open(log, "ab")
+        self.proc = subprocess.Popen([sys.executable, "-m", "gateway", command, "--config",
+                                      str(config)], env=env, cwd=ROOT, stdout=self._log,
+                                     stderr=subprocess.STDOUT)
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def ready(self, timeout: float = 15.0) -> Daemon:
+        wait_for(lambda: "READY=1" in self.notify.lines() or self.proc.poll() is not None,
+                 timeout, f"READY=1 from {self.log_path.name}")
+        if self.proc.poll() is not None:
+            raise RuntimeError(f"{self.log_path.name} exited: {self.log_path.read_text()[-800:]}")
+        return self
+
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = 10.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+        try:
+            return self.proc.wait(timeout=timeout)
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        if not self._log.closed:
+            self._log.close()
+        self.notify.close()
+
+    def memory_kb(self) -> tuple[int, int]:
+        """(VmRSS, VmHWM = peak resident set) of the process, in kB."""
+        fields = {}
+        with open(f"/proc/{self.pid}/status") as handle:
+            for line in handle:
+                name, _, value = line.partition(":")
+                if name in ("VmRSS", "VmHWM"):
+                    fields[name] = int(value.split()[0])
+        return fields["VmRSS"], fields["VmHWM"]
+
+    def status_numbers(self, pattern: str) -> list[int]:
+        """Every integer ``pattern``'s first group matched across the STATUS lines."""
+        return [int(m) for s in self.notify.lines("STATUS=") for m in re.findall(pattern, s)]
+
+
+def check_outputs(out: Path) -> dict:
+    """The decoded files a decoder left: each BVH must parse, have a summary naming it with the
+    same frame count; partial (hidden) files are counted separately (a crash leaves them)."""
+    import json
+
+    from gateway.errors import GatewayError
+    from gateway.formats import read_bvh
+
+    files, corrupt, frames, hidden = [], [], 0, []
+    for path in sorted(out.glob("stream-*.bvh")):
+        try:
+            motion = read_bvh(path)
+            summary = json.loads(path.with_suffix(".json").read_text())
+            if summary["frames"] != motion.frames or summary["bvh"] != path.name:
+                raise ValueError(f"summary says {summary['frames']} frames, file has "
+                                 f"{motion.frames}")
+        except (GatewayError, OSError, ValueError, KeyError) as exc:
+            corrupt.append(f"{path.name}: {exc}")
+            continue
+        files.append({"path": str(path), "frames": motion.frames,
+                      "first_frame": summary["first_frame"], "closed": summary["closed"],
+                      "stream_id": summary["stream_id"], "counters": summary["counters"],
+                      "fps": summary["fps"]})
+        frames += motion.frames
+    hidden = sorted(p.name for p in out.glob(".*"))
+    return {"files": files, "corrupt": corrupt, "frames": frames, "partial_hidden": hidden}

@@ -1,0 +1,103 @@
+"""Reliability report (issue 10): fuzzing, flood and fault scenarios in one table.
+
+Runs ``fuzz_decoder`` (plain and through the authenticated envelope), ``flood`` (without and
+with ``[auth]``) and every ``faults`` scenario, then prints one table against the goals: 0
+crashes, bounded memory, 0 corrupt files, frames lost only while a process is down.
+
+    .venv/bin/python tools/reliability_report.py [--fuzz-count 1000000] [--flood-seconds 6]
+                                                  [--json] [--out out]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+from pathlib import Path
+
+TOOLS = Path(__file__).resolve().parent
+sys.path.insert(0, str(TOOLS.parent))
+sys.path.insert(0, str(TOOLS))
+
+import faults  # noqa: E402
+import flood  # noqa: E402
+import fuzz_decoder  # noqa: E402
+
+from gateway import auth  # noqa: E402
+
+
+def collect(fuzz_count: int, flood_seconds: float, out: Path, scenarios: list[str]) -> dict:
+    fuzzing = [fuzz_decoder.fuzz(fuzz_count),
+               fuzz_decoder.fuzz(fuzz_count, key=auth.generate_key())]
+    floods = [flood.flood(out / "report-flood", seconds=flood_seconds),
+              flood.flood(out / "report-flood-auth", seconds=flood_seconds, authenticated=True)]
+    rows = faults.run(scenarios, out / "report-faults")
+    return {"fuzz": fuzzing, "flood": floods, "faults": rows,
+            "machine": f"{platform.machine()} {os.cpu_count()} cpu, "
+                       f"Python {platform.python_version()}"}
+
+
+def table(report: dict) -> list[tuple[str, str, str]]:
+    """``(check, measured, verdict)`` rows."""
+    rows = []
+    for f in report["fuzz"]:
+        where = "decoder behind auth.Opener" if f["authenticated"] else "decoder"
+        rows.append((f"fuzz: {where}",
+                     f"{f['datagrams']:,} datagrams at {f['rate']:,.0f}/s, {f['crashes']} "
+                     f"crashes, {f['unaccounted']} unaccounted, peak RSS {f['peak_rss_mb']:.0f} MB",
+                     "met" if f["crashes"] == 0 and f["unaccounted"] == 0 else "MISSED"))
+    for f in report["flood"]:
+        r = f["flood"]
+        base = f["baseline"]
+        rows.append((f"flood {'with' if f['authenticated'] else 'without'} [auth]",
+                     f"{r['flood_rate']:,.0f}/s ({r['flood_rate'] / r['nominal_rate']:.1f}x "
+                     f"nominal {r['nominal_rate']:.0f}/s), table {r['peak_streams']}/"
+                     f"{r['max_streams']}, peak RSS {r['peak_rss_mb']:.0f} MB (baseline "
+                     f"{base['peak_rss_mb']:.0f}), RMSE {r['real_rmse_cm']:.2g} cm (baseline "
+                     f"{base['real_rmse_cm']:.2g})",
+                     "met" if f["table_bounded"] and f["rmse_unchanged"] else "MISSED"))
+    for s in report["faults"]:
+        if s["ok"] is None:
+            rows.append((f"fault: {s['scenario']}", s["notes"], "not run"))
+            continue
+        lost = "-" if s["frames_lost"] is None else s["frames_lost"]
+        rows.append((f"fault: {s['scenario']}",
+                     f"down {s['down_s']} s, frames lost {lost}, files {s['files']}, corrupt "
+                     f"{s['corrupt']}; {s['notes']}", "met" if s["ok"] else "MISSED"))
+    return rows
+
+
+def print_table(report: dict) -> None:
+    rows = table(report)
+    width = max(len(r[0]) for r in rows)
+    print(f"{'check':<{width}}  {'verdict':<8} measured")
+    for check, measured, verdict in rows:
+        print(f"{check:<{width}}  {verdict:<8} {measured}")
+    print(f"machine: {report['machine']}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--fuzz-count", type=int, default=1_000_000)
+    ap.add_argument("--flood-seconds", type=float, default=6.0)
+    ap.add_argument("--scenarios", nargs="+", choices=list(faults.SCENARIOS),
+                    default=list(faults.SCENARIOS))
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--out", default="out")
+    args = ap.parse_args(argv)
+    out = Path(args.out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    report = collect(args.fuzz_count, args.flood_seconds, out, args.scenarios)
+    report["table"] = table(report)
+    (out / "reliability_report.json").write_text(json.dumps(report, indent=1) + "\n")
+    if args.json:
+        print(json.dumps(report, indent=1))
+    else:
+        print_table(report)
+    return 0 if all(v != "MISSED" for _, _, v in report["table"]) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
