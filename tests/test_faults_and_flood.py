@@ -1,0 +1,65 @@
+"""Faults and a flood with real processes (tools/faults.py, tools/flood.py at small sizes):
+no corrupt file, frames lost only while a process is down, a bounded stream table."""
+
+from __future__ import annotations
+
+import signal
+import sys
+from pathlib import Path
+
+import pytest
+
+TOOLS = Path(__file__).resolve().parents[1] / "tools"
+
+
+@pytest.fixture(scope="module")
+def tools():
+    sys.path.insert(0, str(TOOLS))
+    try:
+        import faults
+        import flood
+
+        yield faults, flood
+    finally:
+        sys.path.remove(str(TOOLS))
+
+
+def _assert_clean(row):
+    assert row["ok"], row
+    assert row["corrupt"] == 0 and row["files"] >= 1
+    assert row["frames_lost"] <= row["loss_budget"]
+
+
+def test_gateway_killed_mid_stream_the_decoder_closes_the_old_file_and_opens_a_new(tools,
+                                                                                   tmp_path):
+    faults, _ = tools
+    row = faults.gateway_restart(tmp_path / "g", signal.SIGKILL)
+    _assert_clean(row)
+    old, new = faults._in_session_order(row["detail"]["files"], tmp_path / "g" / "decoder.log")
+    assert old["closed"] == "idle 1 s" and new["closed"] == "end of stream"
+    assert old["stream_id"] != new["stream_id"] and not row["partial_hidden"]
+
+
+def test_decoder_restarted_the_gateway_keeps_sending_and_the_new_one_joins(tools, tmp_path):
+    faults, _ = tools
+    row = faults.decoder_restart(tmp_path / "d", signal.SIGTERM)
+    _assert_clean(row)
+    first, second = row["detail"]["files"]
+    assert first["stream_id"] == second["stream_id"]
+    assert first["closed"] == "shutdown" and second["first_frame"] > first["frames"]
+
+
+def test_source_unplugged_and_replugged_the_gateway_stays_up(tools, tmp_path):
+    faults, _ = tools
+    row = faults.source_unplug(tmp_path / "s", unplugged_s=0.5)
+    _assert_clean(row)
+
+
+def test_flood_of_random_stream_ids_keeps_the_table_bounded_and_the_stream_exact(tools,
+                                                                                  tmp_path):
+    _, flood = tools
+    run = flood.one_run(tmp_path, factor=10.0, seconds=1.5, key_file=None, seed=3)
+    assert run["flood_rate"] > 9 * run["nominal_rate"]
+    assert run["peak_streams"] <= run["max_streams"] and run["over_limit"] > 0
+    assert run["corrupt"] == 0
+    assert run["real_rmse_cm"] < 1e-4  # float32 rounding only: no frame of it was lost
