@@ -35,18 +35,22 @@ def test_gateway_killed_mid_stream_the_decoder_closes_the_old_file_and_opens_a_n
     faults, _ = tools
     row = faults.gateway_restart(tmp_path / "g", signal.SIGKILL)
     _assert_clean(row)
-    old, new = faults._in_session_order(row["detail"]["files"], tmp_path / "g" / "decoder.log")
+    old, new = faults.in_session_order(row["detail"]["files"], tmp_path / "g" / "decoder.log")
     assert old["closed"] == "idle 1 s" and new["closed"] == "end of stream"
     assert old["stream_id"] != new["stream_id"] and not row["partial_hidden"]
 
 
-def test_decoder_restarted_the_gateway_keeps_sending_and_the_new_one_joins(tools, tmp_path):
+def test_decoder_killed_the_gateway_keeps_sending_the_new_one_joins_and_recovers_the_old_file(
+        tools, tmp_path):
+    # SIGKILL rather than a restart's SIGTERM: the same joining, plus the recovery of the file
+    # the killed decoder could not finish (tools/faults.py runs both)
     faults, _ = tools
-    row = faults.decoder_restart(tmp_path / "d", signal.SIGTERM)
+    row = faults.decoder_restart(tmp_path / "d", signal.SIGKILL)
     _assert_clean(row)
-    first, second = row["detail"]["files"]
-    assert first["stream_id"] == second["stream_id"]
-    assert first["closed"] == "shutdown" and second["first_frame"] > first["frames"]
+    first, second = faults.in_session_order(row["detail"]["files"])
+    assert first["stream_id"] == second["stream_id"] and not row["partial_hidden"]
+    assert first["closed"] == "recovered after a crash"
+    assert second["first_frame"] >= first["first_frame"] + first["frames"]
 
 
 def test_source_unplugged_and_replugged_the_gateway_stays_up(tools, tmp_path):

@@ -54,7 +54,7 @@ def _streams_seen(decoder_log: Path) -> list[str]:
     return re.findall(r"stream ([0-9a-f]{8}): new session", decoder_log.read_text())
 
 
-def _in_session_order(files: list[dict], *logs: Path) -> list[dict]:
+def in_session_order(files: list[dict], *logs: Path) -> list[dict]:
     """Files in the order their sessions opened (by the decoders' logs; the same stream id may
     have a file per decoder run, and those follow by first frame)."""
     order = [int(s, 16) for log in logs for s in _streams_seen(log)]
@@ -117,7 +117,7 @@ def gateway_restart(work: Path, sig: int = signal.SIGKILL) -> dict:
     finally:
         for d in (*gateways, decoder):
             d.close()
-    files = _in_session_order(check_outputs(out)["files"], work / "decoder.log")
+    files = in_session_order(check_outputs(out)["files"], work / "decoder.log")
     first = files[0] if files else {"frames": 0, "closed": "missing"}
     if sig == signal.SIGTERM:  # clean: the first stream ended and was written whole
         lost_tail = 0 if first["closed"] == "end of stream" else pushed_first
@@ -157,19 +157,21 @@ def decoder_restart(work: Path, sig: int = signal.SIGTERM) -> dict:
         for d in (gateway, *decoders):
             if d is not None:
                 d.close()
-    files = _in_session_order(check_outputs(out)["files"], work / "dec1.log", work / "dec2.log")
+    files = in_session_order(check_outputs(out)["files"], work / "dec1.log", work / "dec2.log")
     last = files[-1] if files else None
-    if sig == signal.SIGTERM and len(files) == 2:
+    if len(files) >= 2:  # the first file: closed at shutdown, or recovered after the kill
         lost = last["first_frame"] - (files[0]["first_frame"] + files[0]["frames"])
-    else:  # a killed decoder never finished its file: everything before the join is lost
+    else:  # the first session's frames never became a file
         lost = last["first_frame"] if last else -1
     ok = kept_sending and last is not None and last["first_frame"] > 0
     how = "SIGTERM" if sig == signal.SIGTERM else "SIGKILL"
     hidden = check_outputs(out)["partial_hidden"]
     notes = (f"gateway kept sending; new decoder joined at frame {last['first_frame']}"
              if last else "no file")
+    if len(files) >= 2:
+        notes += f"; old file '{files[0]['closed']}'"
     if hidden:
-        notes += f"; {len(hidden)} hidden partial file(s) left by the kill"
+        notes += f"; {len(hidden)} hidden partial file(s) left"
     return _result(f"decoder {how} + restart", out, lost, down_s, ok, notes)
 
 

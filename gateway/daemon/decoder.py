@@ -15,7 +15,7 @@ import numpy as np
 from gateway.config import DecoderConfig, load_decoder_config
 from gateway.daemon import codec
 from gateway.daemon.service import Rate, Service
-from gateway.daemon.sinks import BvhSink, JsonForwarder
+from gateway.daemon.sinks import BvhSink, JsonForwarder, recover_partial
 from gateway.daemon.systemd import Notifier, datagram_socket_from_fd, listen_fds
 from gateway.errors import GatewayError
 from gateway.fileio import write_atomic
@@ -177,11 +177,36 @@ class DecoderService(Service):
         path = directory / f"stream-{session.stream_id:08x}-{stamp}.bvh"
         try:
             directory.mkdir(parents=True, exist_ok=True)
-            return BvhSink(path, session.decoder.skeleton, session.decoder.fps)
+            meta = {"stream_id": session.stream_id, "first_frame": session.first_index,
+                    "fps": session.decoder.fps,
+                    "opened_utc": session.opened_utc.strftime("%Y-%m-%dT%H:%M:%SZ")}
+            return BvhSink(path, session.decoder.skeleton, session.decoder.fps, meta)
         except OSError as exc:
             self.log.error("stream %08x: cannot write %s (%s); not recording it",
                            session.stream_id, path, exc)
             return None
+
+    def recover(self) -> list[Path]:
+        """Finish the files of sessions a killed decoder left half-written (hidden parts)."""
+        directory = output_directory(self.config)
+        if not directory.is_dir():
+            return []
+        try:
+            recovered = recover_partial(directory)
+        except OSError as exc:
+            self.log.error("cannot recover partial files in %s: %s", directory, exc)
+            return []
+        for path, meta, frames in recovered:
+            summary = {**meta, "bvh": path.name, "frames": frames,
+                       "closed": "recovered after a crash", "counters": {}}
+            try:
+                write_atomic(path.with_suffix(".json"),
+                             (json.dumps(summary, indent=1) + "\n").encode())
+            except OSError as exc:
+                self.log.error("%s: cannot write its summary: %s", path, exc)
+            self.log.warning("recovered %d frames of a session a crash interrupted: %s",
+                             frames, path)
+        return [path for path, _, _ in recovered]
 
     def close_session(self, session: Session, reason: str, now: float) -> Path | None:
         self._deliver(session, session.decoder.finish())
@@ -300,6 +325,7 @@ class DecoderService(Service):
     def run(self, handle_signals: bool = True) -> int:
         if handle_signals:
             self.install_signals()
+        self.completed.extend(self.recover())
         where = "socket-activated fd" if self.activated else self.config.network.listen
         address = self.receiver.address
         self.log.info("listening on %s (%s)", address, where)

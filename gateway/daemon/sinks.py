@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import shutil
@@ -11,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from gateway.config import parse_address
-from gateway.fileio import fsync_dir
+from gateway.fileio import fsync_dir, write_atomic
 from gateway.formats.bvh import format_bvh, format_bvh_frames
 from gateway.skeleton.model import Motion, Skeleton
 
@@ -31,13 +32,21 @@ class BvhSink:
     crash leaves only hidden partial files, never a BVH whose header disagrees with its body.
     """
 
-    def __init__(self, path: str | os.PathLike, skeleton: Skeleton, fps: float) -> None:
+    def __init__(self, path: str | os.PathLike, skeleton: Skeleton, fps: float,
+                 meta: dict | None = None) -> None:
+        """``meta`` (JSON-able) is kept beside the part, for :func:`recover_partial`."""
         self.path = Path(path)
         self.skeleton = skeleton
         self.fps = fps
         self.frames = 0
         self._part_path = self.path.with_name(f".{self.path.name}.frames.part")
+        self._header_path = self.path.with_name(f".{self.path.name}.header")
+        # What finishing the file after a crash needs: the hierarchy and whose frames these are.
+        write_atomic(self._header_path, json.dumps(
+            {"header": _bvh_header(skeleton, fps, 0), "meta": meta or {}}).encode())
         self._part = open(self._part_path, "w", encoding="utf-8")
+        # Held while we write; the kernel drops it when we die, telling recovery the part is free.
+        fcntl.flock(self._part.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
 
     def write(self, channels: np.ndarray) -> None:
         """Append ``(frames, channels)`` decoded values."""
@@ -55,6 +64,7 @@ class BvhSink:
         self._part.close()
         if self.frames == 0:
             self._part_path.unlink(missing_ok=True)
+            self._header_path.unlink(missing_ok=True)
             return None
         header = _bvh_header(self.skeleton, self.fps, self.frames)
         tmp = self.path.with_name(f".{self.path.name}.tmp")
@@ -67,7 +77,40 @@ class BvhSink:
         os.replace(tmp, self.path)
         fsync_dir(self.path.parent)
         self._part_path.unlink(missing_ok=True)
+        self._header_path.unlink(missing_ok=True)
         return self.path
+
+
+def recover_partial(directory: str | os.PathLike) -> list[tuple[Path, dict, int]]:
+    """Finish the BVH files a killed writer left as hidden parts: ``(path, meta, frames)``.
+
+    Only complete frame lines are kept (a kill mid-line loses that line).  A part another
+    process still holds (its lock) is left alone, and so is one without its header file.
+    """
+    recovered = []
+    for part in sorted(Path(directory).glob(".*.frames.part")):
+        name = part.name[1:-len(".frames.part")]
+        header_path = part.with_name(f".{name}.header")
+        target = part.with_name(name)
+        try:
+            with open(part, encoding="utf-8") as handle:
+                try:
+                    fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except BlockingIOError:
+                    continue  # a live writer
+                text = handle.read()
+            doc = json.loads(header_path.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            continue
+        complete = text[: text.rfind("\n") + 1]
+        frames = complete.count("\n")
+        if frames and not target.exists():
+            header = doc["header"].replace("\nFrames: 0\n", f"\nFrames: {frames}\n", 1)
+            write_atomic(target, (header + complete).encode("utf-8"))
+            recovered.append((target, doc.get("meta", {}), frames))
+        part.unlink(missing_ok=True)
+        header_path.unlink(missing_ok=True)
+    return recovered
 
 
 class JsonForwarder:
