@@ -18,6 +18,7 @@ import json
 import os
 import platform
 import random
+import socket
 import sys
 import time
 from pathlib import Path
@@ -67,7 +68,10 @@ def decoded_rmse_cm(path: Path) -> tuple[float, int]:
     return rmse(reference, decoded, unit_cm=guess_unit_cm(original.skeleton)[0]), decoded.frames
 
 
-def one_run(work: Path, factor: float, seconds: float, key_file: str | None, seed: int) -> dict:
+def one_run(work: Path, factor: float, seconds: float, key_file: str | None, seed: int,
+            late_start: bool = False) -> dict:
+    """One decoder and one gateway process; with ``late_start`` the gateway starts only once
+    the flood has run a second (can a stream still get into a table the flood has filled?)."""
     work = work.resolve()
     work.mkdir(parents=True, exist_ok=True)
     out = work / "decoded"
@@ -84,15 +88,16 @@ def one_run(work: Path, factor: float, seconds: float, key_file: str | None, see
     peak_rss = peak_streams = 0
     samples = []
     try:
-        gateway = Daemon("run", work / "gateway.toml", work / "gateway.log").ready()
-        wait_for(lambda: decoder.status_numbers(r": frames (\d+)") and
-                 max(decoder.status_numbers(r": frames (\d+)")) > 30, 15, "the real stream")
-        import socket
-
+        if not late_start:
+            gateway = Daemon("run", work / "gateway.toml", work / "gateway.log").ready()
+            wait_for(lambda: max(decoder.status_numbers(r": frames (\d+)"), default=0) > 30, 15,
+                     "the real stream")
         flood = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         began = time.monotonic()
         next_sample = began
         while (now := time.monotonic()) < began + seconds:
+            if gateway is None and now > began + 1.0:  # not waiting for it: the flood goes on
+                gateway = Daemon("run", work / "gateway.toml", work / "gateway.log")
             due = int((now - began) * rate)
             while sent < due:
                 d = bytearray(rng.choice(pool))
@@ -107,13 +112,22 @@ def one_run(work: Path, factor: float, seconds: float, key_file: str | None, see
             time.sleep(0.005)
         flood_seconds = time.monotonic() - began
         flood.close()
+        overlap = gateway is not None and "READY=1" in gateway.notify.lines()
+        if gateway is not None:
+            gateway.ready()
+            wait_for(lambda: max(decoder.status_numbers(r": frames (\d+)"), default=0) > 30, 15,
+                     "the real stream after the flood")
         peak_streams = max(decoder.status_numbers(r"STATUS=(\d+) streams"), default=0)
         rss, hwm = decoder.memory_kb()
         peak_rss = max(peak_rss, hwm)
         gateway.stop()
         gateway = None
-        wait_for(lambda: any(f["closed"] == "end of stream"
-                             for f in check_outputs(out)["files"]), 15, "the real stream's file")
+        try:
+            wait_for(lambda: any(f["closed"] == "end of stream"
+                                 for f in check_outputs(out)["files"]), 15,
+                     "the real stream's file")
+        except TimeoutError:
+            pass  # it never got into the table: reported below
         over_limit = max(decoder.status_numbers(r"(\d+) over the limit"), default=0)
         refused = max(decoder.status_numbers(r"refused (\d+)"), default=0)
         decoder.stop()
@@ -122,14 +136,18 @@ def one_run(work: Path, factor: float, seconds: float, key_file: str | None, see
             if d is not None:
                 d.close()
     outputs = check_outputs(out)
-    real = next(f for f in outputs["files"] if f["closed"] == "end of stream")
-    error_cm, frames = decoded_rmse_cm(Path(real["path"]))
-    return {"factor": factor, "nominal_rate": nominal, "flood_rate": sent / flood_seconds,
+    real = next((f for f in outputs["files"] if f["closed"] == "end of stream"), None)
+    error_cm, frames = decoded_rmse_cm(Path(real["path"])) if real else (float("nan"), 0)
+    evicted = max(decoder.status_numbers(r"evicted (\d+)"), default=0)
+    return {"factor": factor, "late_start": late_start, "evicted": evicted,
+            "real_first_frame": real["first_frame"] if real else None,
+            "streamed_during_flood": overlap,
+            "nominal_rate": nominal, "flood_rate": sent / flood_seconds,
             "flood_datagrams": sent, "seconds": flood_seconds, "peak_streams": peak_streams,
             "max_streams": MAX_STREAMS, "peak_rss_mb": peak_rss / 1024,
             "rss_first_last_mb": [samples[0] / 1024, samples[-1] / 1024] if samples else None,
             "over_limit": over_limit, "refused_by_auth": refused, "real_frames": frames,
-            "real_rmse_cm": error_cm, "real_counters": real["counters"],
+            "real_rmse_cm": error_cm, "real_counters": real["counters"] if real else None,
             "files": len(outputs["files"]), "corrupt": len(outputs["corrupt"])}
 
 
@@ -144,22 +162,26 @@ def flood(work: Path, factor: float = 10.0, seconds: float = 6.0, authenticated:
             auth.write_key_file(key_file, auth.generate_key())
     baseline = one_run(work / "baseline", 0.0, seconds, key_file, seed)
     flooded = one_run(work / "flood", factor, seconds, key_file, seed)
+    late = one_run(work / "late", factor, seconds, key_file, seed, late_start=True)
+    same = [abs(r["real_rmse_cm"] - baseline["real_rmse_cm"]) < 1e-6 for r in (flooded, late)]
     return {"authenticated": authenticated, "baseline": baseline, "flood": flooded,
-            "rmse_unchanged": abs(flooded["real_rmse_cm"] - baseline["real_rmse_cm"]) < 1e-6,
-            "table_bounded": flooded["peak_streams"] <= MAX_STREAMS}
+            "late_start": late, "rmse_unchanged": same[0], "late_stream_decoded": same[1],
+            "table_bounded": max(flooded["peak_streams"], late["peak_streams"]) <= MAX_STREAMS}
 
 
 def print_table(result: dict) -> None:
     print(f"{'run':<10}{'nominal/s':>10}{'flood/s':>9}{'streams':>9}{'peak RSS':>10}"
           f"{'frames':>8}{'RMSE cm':>10}{'over limit':>11}{'auth refused':>13}")
-    for name in ("baseline", "flood"):
+    for name in ("baseline", "flood", "late_start"):
         r = result[name]
         print(f"{name:<10}{r['nominal_rate']:>10.0f}{r['flood_rate']:>9.0f}"
               f"{r['peak_streams']:>5}/{r['max_streams']:<3}{r['peak_rss_mb']:>8.0f}MB"
               f"{r['real_frames']:>8}{r['real_rmse_cm']:>10.2g}{r['over_limit']:>11}"
               f"{r['refused_by_auth']:>13}")
     print(f"stream table bounded: {result['table_bounded']}; real stream RMSE unchanged: "
-          f"{result['rmse_unchanged']}; {'with' if result['authenticated'] else 'without'} [auth]")
+          f"{result['rmse_unchanged']}; a stream starting mid-flood decoded: "
+          f"{result['late_stream_decoded']}; "
+          f"{'with' if result['authenticated'] else 'without'} [auth]")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -180,7 +202,8 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(result, indent=1))
     else:
         print_table(result)
-    return 0 if result["table_bounded"] and result["rmse_unchanged"] else 1
+    ok = result["table_bounded"] and result["rmse_unchanged"] and result["late_stream_decoded"]
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":

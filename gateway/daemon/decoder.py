@@ -82,6 +82,7 @@ class DecoderService(Service):
         self.forwarder = self._forwarder(config)
         self.unknown = 0     # datagrams that carry no stream id of ours
         self.rejected = 0    # datagrams of new streams while the table was full
+        self.evicted = 0     # sessions without a stream header dropped to make room
         self.stragglers = 0  # datagrams of a stream that already ended
         self.frames = Rate()
         self.completed: list[Path] = []
@@ -111,15 +112,28 @@ class DecoderService(Service):
         if stream_id in self.ended:
             self.stragglers += 1
             return None
-        if len(self.sessions) >= self.config.sessions.max_streams:
+        if len(self.sessions) >= self.config.sessions.max_streams and not self._evict_unjoined():
             if self.rejected == 0:
                 self.log.warning("stream table full (%d streams): datagrams of new streams "
                                  "are dropped", len(self.sessions))
             self.rejected += 1
             return None
         session = self.sessions[stream_id] = Session(stream_id, now)
-        self.log.info("stream %08x: new session", stream_id)
+        # announced once its stream header arrives (see feed): a flood of random stream ids
+        # would otherwise be a flood of log lines
+        self.log.debug("stream %08x: datagrams of an unknown stream", stream_id)
         return session
+
+    def _evict_unjoined(self) -> bool:
+        """Make room by dropping the longest-silent session still without a stream header, so
+        datagrams under random stream ids cannot hold the table against a real stream."""
+        unjoined = [s for s in self.sessions.values() if s.decoder.skeleton is None]
+        if not unjoined:
+            return False
+        victim = min(unjoined, key=lambda s: s.last_seen)
+        del self.sessions[victim.stream_id]
+        self.evicted += 1
+        return True
 
     def feed(self, datagram: bytes, now: float) -> None:
         """Route one datagram to its stream; anything malformed is counted, never raised."""
@@ -134,11 +148,14 @@ class DecoderService(Service):
         if session is None:
             return
         session.last_seen = now
+        joined = session.decoder.skeleton is not None
         try:
             session.decoder.feed(datagram, now=now)
         except Exception as exc:  # noqa: BLE001 - the decoder promises not to raise; be sure
             self.log.error("stream %08x: decoder raised on a datagram (%s); dropped",
                            stream_id, exc)
+        if not joined and session.decoder.skeleton is not None:
+            self.log.info("stream %08x: new session", stream_id)
 
     def _deliver(self, session: Session, frames: list[tuple[int, np.ndarray]]) -> None:
         decoder = session.decoder
@@ -281,7 +298,9 @@ class DecoderService(Service):
 
     def status_line(self, now: float) -> str:
         parts = [f"{len(self.sessions)} streams, {self.frames.per_second(now):.1f} frames/s"]
-        for session in list(self.sessions.values())[:4]:
+        # streams that joined first: under a flood the headerless ones are mostly garbage
+        shown_sessions = sorted(self.sessions.values(), key=lambda s: s.decoder.skeleton is None)
+        for session in shown_sessions[:4]:
             counters = session.counters()
             shown = " ".join(f"{k} {counters[k]}" for k in STATUS_COUNTERS if k in counters)
             parts.append(f"{session.stream_id:08x}: frames {session.frames} {shown}")
@@ -290,6 +309,8 @@ class DecoderService(Service):
         dropped = self.unknown + self.rejected
         if dropped:
             parts.append(f"dropped {self.unknown} unknown, {self.rejected} over the limit")
+        if self.evicted:
+            parts.append(f"evicted {self.evicted} headerless")
         if self.opener is not None and self.opener.refused:
             refused = sum(self.opener.refused.values())
             parts.append(f"refused {refused} unauthenticated or forged")
