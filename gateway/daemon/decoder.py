@@ -24,6 +24,8 @@ from gateway.stream.transport import UdpReceiver
 
 #: Counters shown in STATUS= per stream (the decoder may count more; the log shows them all).
 STATUS_COUNTERS = ("received", "lost", "recovered_ldpc", "interpolated", "late", "malformed")
+#: A session without a stream header that has been silent this long may give its place up.
+UNJOINED_GRACE_S = 0.25
 #: How long an ended stream's id is remembered, so its stragglers do not open a new session.
 ENDED_MEMORY_S = 2.0
 
@@ -112,7 +114,8 @@ class DecoderService(Service):
         if stream_id in self.ended:
             self.stragglers += 1
             return None
-        if len(self.sessions) >= self.config.sessions.max_streams and not self._evict_unjoined():
+        if (len(self.sessions) >= self.config.sessions.max_streams
+                and not self._evict_unjoined(now)):
             if self.rejected == 0:
                 self.log.warning("stream table full (%d streams): datagrams of new streams "
                                  "are dropped", len(self.sessions))
@@ -124,10 +127,13 @@ class DecoderService(Service):
         self.log.debug("stream %08x: datagrams of an unknown stream", stream_id)
         return session
 
-    def _evict_unjoined(self) -> bool:
-        """Make room by dropping the longest-silent session still without a stream header, so
-        datagrams under random stream ids cannot hold the table against a real stream."""
-        unjoined = [s for s in self.sessions.values() if s.decoder.skeleton is None]
+    def _evict_unjoined(self, now: float) -> bool:
+        """Make room by dropping the longest-silent session still without a stream header and
+        silent for ``UNJOINED_GRACE_S``, so datagrams under random stream ids cannot hold the
+        table against a real stream (which sends on, and joins at its next header), while
+        real streams that start together are still served first come, first served."""
+        unjoined = [s for s in self.sessions.values()
+                    if s.decoder.skeleton is None and now - s.last_seen > UNJOINED_GRACE_S]
         if not unjoined:
             return False
         victim = min(unjoined, key=lambda s: s.last_seen)
