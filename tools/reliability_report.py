@@ -58,6 +58,15 @@ def table(report: dict) -> list[tuple[str, str, str]]:
                      f"{base['peak_rss_mb']:.0f}), RMSE {r['real_rmse_cm']:.2g} cm (baseline "
                      f"{base['real_rmse_cm']:.2g})",
                      "met" if f["table_bounded"] and f["rmse_unchanged"] else "MISSED"))
+        late = f.get("late_start")
+        if late:
+            rows.append((f"  stream starting mid-flood{' [auth]' if f['authenticated'] else ''}",
+                         f"joined at frame {late['real_first_frame']}, {late['real_frames']} "
+                         f"frames, RMSE {late['real_rmse_cm']:.2g} cm, {late['evicted']} "
+                         f"headerless sessions evicted, table {late['peak_streams']}/"
+                         f"{late['max_streams']}",
+                         "met" if late["real_frames"] and late["real_rmse_cm"] < 0.1
+                         else "MISSED"))
     for s in report["faults"]:
         if s["ok"] is None:
             rows.append((f"fault: {s['scenario']}", s["notes"], "not run"))
@@ -84,14 +93,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--flood-seconds", type=float, default=6.0)
     ap.add_argument("--scenarios", nargs="+", choices=list(faults.SCENARIOS),
                     default=list(faults.SCENARIOS))
+    ap.add_argument("--from-json", type=Path, help="print the table of an earlier run's JSON")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--out", default="out")
     args = ap.parse_args(argv)
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    report = collect(args.fuzz_count, args.flood_seconds, out, args.scenarios)
+    if args.from_json:
+        report = json.loads(args.from_json.read_text())
+    else:
+        report = collect(args.fuzz_count, args.flood_seconds, out, args.scenarios)
     report["table"] = table(report)
-    (out / "reliability_report.json").write_text(json.dumps(report, indent=1) + "\n")
+    if not args.from_json:
+        (out / "reliability_report.json").write_text(json.dumps(report, indent=1) + "\n")
     if args.json:
         print(json.dumps(report, indent=1))
     else:
