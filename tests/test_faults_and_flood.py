@@ -70,7 +70,6 @@ def test_a_stream_starting_inside_a_flood_of_random_ids_gets_in_and_decodes_exac
     if not run["streamed_during_flood"]:
         pytest.skip("the gateway took the whole flood to start on this loaded machine")
     # in during the flood, from its first frames: only datagrams sent before it won a place
-    # are lost, and the stream's repair covers them (tools/flood.py shows a stream already
-    # flowing keeps its float32-exact RMSE)
+    # are lost (its first frames may be estimated from little), then it is float32-exact
     assert run["real_first_frame"] is not None and run["real_first_frame"] < 60
-    assert run["real_rmse_cm"] < 0.1
+    assert run["real_frames"] > 90 and run["real_rmse_after_1s_cm"] < 1e-4

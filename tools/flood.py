@@ -60,12 +60,16 @@ def real_datagrams(authenticated: bool) -> tuple[list[bytes], float]:
     return datagrams, len(datagrams) / motion.duration
 
 
-def decoded_rmse_cm(path: Path) -> tuple[float, int]:
+def decoded_rmse_cm(path: Path, skip: int = 0) -> tuple[float, int]:
+    """RMSE of a decoded file of the looping clip (from frame ``skip`` on), and its frames."""
     original = read_bvh(CLIP)
     decoded = read_bvh(path)
     laps = np.concatenate([original.channels] * (decoded.frames // original.frames + 1))
-    reference = original.with_channels(laps[: decoded.frames])
-    return rmse(reference, decoded, unit_cm=guess_unit_cm(original.skeleton)[0]), decoded.frames
+    reference = original.with_channels(laps[skip: decoded.frames])
+    if len(reference.channels) == 0:
+        return float("nan"), decoded.frames
+    return (rmse(reference, decoded.slice(skip, decoded.frames),
+                 unit_cm=guess_unit_cm(original.skeleton)[0]), decoded.frames)
 
 
 def one_run(work: Path, factor: float, seconds: float, key_file: str | None, seed: int,
@@ -138,6 +142,8 @@ def one_run(work: Path, factor: float, seconds: float, key_file: str | None, see
     outputs = check_outputs(out)
     real = next((f for f in outputs["files"] if f["closed"] == "end of stream"), None)
     error_cm, frames = decoded_rmse_cm(Path(real["path"])) if real else (float("nan"), 0)
+    # a stream joining mid-flood may lose its first datagrams: how exact is it once in?
+    after_cm = decoded_rmse_cm(Path(real["path"]), skip=60)[0] if real else float("nan")
     evicted = max(decoder.status_numbers(r"evicted (\d+)"), default=0)
     return {"factor": factor, "late_start": late_start, "evicted": evicted,
             "real_first_frame": real["first_frame"] if real else None,
@@ -147,7 +153,8 @@ def one_run(work: Path, factor: float, seconds: float, key_file: str | None, see
             "max_streams": MAX_STREAMS, "peak_rss_mb": peak_rss / 1024,
             "rss_first_last_mb": [samples[0] / 1024, samples[-1] / 1024] if samples else None,
             "over_limit": over_limit, "refused_by_auth": refused, "real_frames": frames,
-            "real_rmse_cm": error_cm, "real_counters": real["counters"] if real else None,
+            "real_rmse_cm": error_cm, "real_rmse_after_1s_cm": after_cm,
+            "real_counters": real["counters"] if real else None,
             "files": len(outputs["files"]), "corrupt": len(outputs["corrupt"])}
 
 
