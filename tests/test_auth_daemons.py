@@ -46,15 +46,15 @@ destination = "127.0.0.1:{gateway_port}"
 {auth_section}""")
 
 
-@pytest.mark.parametrize("command", ["run", "decode"])
-def test_a_key_file_others_can_read_stops_the_service_saying_why(tmp_path, command):
+@pytest.mark.parametrize("command, check", [("run", False), ("decode", False), ("decode", True)])
+def test_a_key_file_others_can_read_stops_the_service_saying_why(tmp_path, command, check):
     key_file = tmp_path / "gateway.key"
     auth.write_key_file(key_file, auth.generate_key())
     key_file.chmod(0o640)
     _configs(tmp_path, key_file, free_udp_port(), free_udp_port())
     result = subprocess.run([sys.executable, "-m", "gateway", command, "--config",
                              str(tmp_path / ("gateway.toml" if command == "run" else
-                                             "decoder.toml"))],
+                                             "decoder.toml")), *(["--check"] if check else [])],
                             capture_output=True, text=True, cwd=ROOT, timeout=30)
     assert result.returncode == 2
     (line,) = result.stderr.strip().splitlines()

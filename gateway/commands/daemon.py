@@ -86,8 +86,10 @@ def run_run(args: argparse.Namespace) -> int:
 def run_decode(args: argparse.Namespace) -> int:
     from gateway.config import load_decoder_config
     from gateway.daemon.decoder import run_decoder
+    from gateway.stream.authlink import load_key
 
     config = load_decoder_config(args.config)
+    load_key(config.auth.key_file)  # a key file others can read is refused here too
     if args.check:
         print(f"{args.config}: OK")
         return 0
