@@ -15,14 +15,17 @@ import numpy as np
 from gateway.config import DecoderConfig, load_decoder_config
 from gateway.daemon import codec
 from gateway.daemon.service import Rate, Service
-from gateway.daemon.sinks import BvhSink, JsonForwarder
+from gateway.daemon.sinks import BvhSink, JsonForwarder, recover_partial
 from gateway.daemon.systemd import Notifier, datagram_socket_from_fd, listen_fds
 from gateway.errors import GatewayError
 from gateway.fileio import write_atomic
+from gateway.stream.authlink import LinkOpener, load_key
 from gateway.stream.transport import UdpReceiver
 
 #: Counters shown in STATUS= per stream (the decoder may count more; the log shows them all).
 STATUS_COUNTERS = ("received", "lost", "recovered_ldpc", "interpolated", "late", "malformed")
+#: A session without a stream header that has been silent this long may give its place up.
+UNJOINED_GRACE_S = 0.25
 #: How long an ended stream's id is remembered, so its stragglers do not open a new session.
 ENDED_MEMORY_S = 2.0
 
@@ -69,6 +72,7 @@ class DecoderService(Service):
         super().__init__(notifier, config.log.status_interval_s, config.log.report_interval_s)
         self.config = config
         self._reload = reload
+        self.opener = self._opener(config)  # before the socket: a bad key file stops us first
         try:
             self.receiver = UdpReceiver(config.network.listen, sock=sock,
                                         receive_buffer_bytes=config.network.receive_buffer_bytes)
@@ -80,9 +84,17 @@ class DecoderService(Service):
         self.forwarder = self._forwarder(config)
         self.unknown = 0     # datagrams that carry no stream id of ours
         self.rejected = 0    # datagrams of new streams while the table was full
+        self.evicted = 0     # sessions without a stream header dropped to make room
         self.stragglers = 0  # datagrams of a stream that already ended
         self.frames = Rate()
         self.completed: list[Path] = []
+
+    def _opener(self, config: DecoderConfig) -> LinkOpener | None:
+        key = load_key(config.auth.key_file)
+        if key is None:
+            return None
+        return LinkOpener(key, config.auth.encrypt, logger=self.log,
+                          log_interval_s=config.log.report_interval_s)
 
     def _forwarder(self, config: DecoderConfig) -> JsonForwarder | None:
         if not config.forward.enabled:
@@ -102,15 +114,32 @@ class DecoderService(Service):
         if stream_id in self.ended:
             self.stragglers += 1
             return None
-        if len(self.sessions) >= self.config.sessions.max_streams:
+        if (len(self.sessions) >= self.config.sessions.max_streams
+                and not self._evict_unjoined(now)):
             if self.rejected == 0:
                 self.log.warning("stream table full (%d streams): datagrams of new streams "
                                  "are dropped", len(self.sessions))
             self.rejected += 1
             return None
         session = self.sessions[stream_id] = Session(stream_id, now)
-        self.log.info("stream %08x: new session", stream_id)
+        # announced once its stream header arrives (see feed): a flood of random stream ids
+        # would otherwise be a flood of log lines
+        self.log.debug("stream %08x: datagrams of an unknown stream", stream_id)
         return session
+
+    def _evict_unjoined(self, now: float) -> bool:
+        """Make room by dropping the longest-silent session still without a stream header and
+        silent for ``UNJOINED_GRACE_S``, so datagrams under random stream ids cannot hold the
+        table against a real stream (which sends on, and joins at its next header), while
+        real streams that start together are still served first come, first served."""
+        unjoined = [s for s in self.sessions.values()
+                    if s.decoder.skeleton is None and now - s.last_seen > UNJOINED_GRACE_S]
+        if not unjoined:
+            return False
+        victim = min(unjoined, key=lambda s: s.last_seen)
+        del self.sessions[victim.stream_id]
+        self.evicted += 1
+        return True
 
     def feed(self, datagram: bytes, now: float) -> None:
         """Route one datagram to its stream; anything malformed is counted, never raised."""
@@ -125,11 +154,14 @@ class DecoderService(Service):
         if session is None:
             return
         session.last_seen = now
+        joined = session.decoder.skeleton is not None
         try:
             session.decoder.feed(datagram, now=now)
         except Exception as exc:  # noqa: BLE001 - the decoder promises not to raise; be sure
             self.log.error("stream %08x: decoder raised on a datagram (%s); dropped",
                            stream_id, exc)
+        if not joined and session.decoder.skeleton is not None:
+            self.log.info("stream %08x: new session", stream_id)
 
     def _deliver(self, session: Session, frames: list[tuple[int, np.ndarray]]) -> None:
         decoder = session.decoder
@@ -168,11 +200,36 @@ class DecoderService(Service):
         path = directory / f"stream-{session.stream_id:08x}-{stamp}.bvh"
         try:
             directory.mkdir(parents=True, exist_ok=True)
-            return BvhSink(path, session.decoder.skeleton, session.decoder.fps)
+            meta = {"stream_id": session.stream_id, "first_frame": session.first_index,
+                    "fps": session.decoder.fps,
+                    "opened_utc": session.opened_utc.strftime("%Y-%m-%dT%H:%M:%SZ")}
+            return BvhSink(path, session.decoder.skeleton, session.decoder.fps, meta)
         except OSError as exc:
             self.log.error("stream %08x: cannot write %s (%s); not recording it",
                            session.stream_id, path, exc)
             return None
+
+    def recover(self) -> list[Path]:
+        """Finish the files of sessions a killed decoder left half-written (hidden parts)."""
+        directory = output_directory(self.config)
+        if not directory.is_dir():
+            return []
+        try:
+            recovered = recover_partial(directory)
+        except OSError as exc:
+            self.log.error("cannot recover partial files in %s: %s", directory, exc)
+            return []
+        for path, meta, frames in recovered:
+            summary = {**meta, "bvh": path.name, "frames": frames,
+                       "closed": "recovered after a crash", "counters": {}}
+            try:
+                write_atomic(path.with_suffix(".json"),
+                             (json.dumps(summary, indent=1) + "\n").encode())
+            except OSError as exc:
+                self.log.error("%s: cannot write its summary: %s", path, exc)
+            self.log.warning("recovered %d frames of a session a crash interrupted: %s",
+                             frames, path)
+        return [path for path, _, _ in recovered]
 
     def close_session(self, session: Session, reason: str, now: float) -> Path | None:
         self._deliver(session, session.decoder.finish())
@@ -247,7 +304,9 @@ class DecoderService(Service):
 
     def status_line(self, now: float) -> str:
         parts = [f"{len(self.sessions)} streams, {self.frames.per_second(now):.1f} frames/s"]
-        for session in list(self.sessions.values())[:4]:
+        # streams that joined first: under a flood the headerless ones are mostly garbage
+        shown_sessions = sorted(self.sessions.values(), key=lambda s: s.decoder.skeleton is None)
+        for session in shown_sessions[:4]:
             counters = session.counters()
             shown = " ".join(f"{k} {counters[k]}" for k in STATUS_COUNTERS if k in counters)
             parts.append(f"{session.stream_id:08x}: frames {session.frames} {shown}")
@@ -256,6 +315,11 @@ class DecoderService(Service):
         dropped = self.unknown + self.rejected
         if dropped:
             parts.append(f"dropped {self.unknown} unknown, {self.rejected} over the limit")
+        if self.evicted:
+            parts.append(f"evicted {self.evicted} headerless")
+        if self.opener is not None and self.opener.refused:
+            refused = sum(self.opener.refused.values())
+            parts.append(f"refused {refused} unauthenticated or forged")
         return "; ".join(parts)
 
     def report(self, now: float) -> None:
@@ -265,13 +329,20 @@ class DecoderService(Service):
         if self.unknown or self.rejected or self.stragglers:
             self.log.info("not ours: %d datagrams; over the stream limit: %d; after end: %d",
                           self.unknown, self.rejected, self.stragglers)
+        if self.opener is not None and self.opener.refused:
+            self.log.info("authentication: %s", _counters_text(self.opener.counters()))
 
     # ------------------------------------------------------------ the loop
 
     def step(self, timeout: float = 0.1) -> None:
         batch = self.receiver.receive(timeout)
         now = time.monotonic()
-        for datagram, _ in batch:
+        opener = self.opener
+        for datagram, peer in batch:
+            if opener is not None:
+                datagram = opener.open(datagram, peer, now)
+                if datagram is None:
+                    continue  # counted and (once per address per interval) logged
             self.feed(datagram, now)
         self.service_sessions(now)
         self.tick(now)
@@ -281,6 +352,7 @@ class DecoderService(Service):
     def run(self, handle_signals: bool = True) -> int:
         if handle_signals:
             self.install_signals()
+        self.completed.extend(self.recover())
         where = "socket-activated fd" if self.activated else self.config.network.listen
         address = self.receiver.address
         self.log.info("listening on %s (%s)", address, where)

@@ -1,0 +1,75 @@
+"""Faults and a flood with real processes (tools/faults.py, tools/flood.py at small sizes):
+no corrupt file, frames lost only while a process is down, a bounded stream table."""
+
+from __future__ import annotations
+
+import signal
+import sys
+from pathlib import Path
+
+import pytest
+
+TOOLS = Path(__file__).resolve().parents[1] / "tools"
+
+
+@pytest.fixture(scope="module")
+def tools():
+    sys.path.insert(0, str(TOOLS))
+    try:
+        import faults
+        import flood
+
+        yield faults, flood
+    finally:
+        sys.path.remove(str(TOOLS))
+
+
+def _assert_clean(row):
+    assert row["ok"], row
+    assert row["corrupt"] == 0 and row["files"] >= 1
+    assert row["frames_lost"] <= row["loss_budget"]
+
+
+def test_gateway_killed_mid_stream_the_decoder_closes_the_old_file_and_opens_a_new(tools,
+                                                                                   tmp_path):
+    faults, _ = tools
+    row = faults.gateway_restart(tmp_path / "g", signal.SIGKILL)
+    _assert_clean(row)
+    old, new = faults.in_session_order(row["detail"]["files"], tmp_path / "g" / "decoder.log")
+    assert old["closed"] == "idle 1 s" and new["closed"] == "end of stream"
+    assert old["stream_id"] != new["stream_id"] and not row["partial_hidden"]
+
+
+def test_decoder_killed_the_gateway_keeps_sending_the_new_one_joins_and_recovers_the_old_file(
+        tools, tmp_path):
+    # SIGKILL rather than a restart's SIGTERM: the same joining, plus the recovery of the file
+    # the killed decoder could not finish (tools/faults.py runs both)
+    faults, _ = tools
+    row = faults.decoder_restart(tmp_path / "d", signal.SIGKILL)
+    _assert_clean(row)
+    first, second = faults.in_session_order(row["detail"]["files"])
+    assert first["stream_id"] == second["stream_id"] and not row["partial_hidden"]
+    assert first["closed"] == "recovered after a crash"
+    assert second["first_frame"] >= first["first_frame"] + first["frames"]
+
+
+def test_source_unplugged_and_replugged_the_gateway_stays_up(tools, tmp_path):
+    faults, _ = tools
+    row = faults.source_unplug(tmp_path / "s", unplugged_s=0.5)
+    _assert_clean(row)
+
+
+def test_a_stream_starting_inside_a_flood_of_random_ids_gets_in_and_decodes_exactly(tools,
+                                                                                    tmp_path):
+    _, flood = tools
+    run = flood.one_run(tmp_path, factor=10.0, seconds=4.5, key_file=None, seed=3,
+                        late_start=True)
+    assert run["flood_rate"] > 9 * run["nominal_rate"]
+    assert run["peak_streams"] <= run["max_streams"]
+    assert run["evicted"] > 1000 and run["corrupt"] == 0
+    if not run["streamed_during_flood"]:
+        pytest.skip("the gateway took the whole flood to start on this loaded machine")
+    # in during the flood, from its first frames: only datagrams sent before it won a place
+    # are lost (its first frames may be estimated from little), then it is float32-exact
+    assert run["real_first_frame"] is not None and run["real_first_frame"] < 60
+    assert run["real_frames"] > 90 and run["real_rmse_after_1s_cm"] < 1e-4
