@@ -144,6 +144,7 @@ def test_disk_full_drops_that_clip_and_streaming_goes_on(tmp_path, motion, monke
     store.close()
     stats = store.stats()
     assert stats["clips_dropped_no_space"] == 1 and stats["clips_written"] == 1
+    assert store.status().endswith("dropped 1 (1 no space)")  # what STATUS= shows
     assert [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")] == []
     assert len(_visible(tmp_path)) == 2  # the second clip and the index
 

@@ -1,5 +1,5 @@
 """Faults and a flood with real processes (tools/faults.py, tools/flood.py at small sizes):
-no corrupt file, frames lost only while a process is down, a bounded stream table."""
+no corrupt file or clip, frames lost only while a process is down, a bounded stream table."""
 
 from __future__ import annotations
 
@@ -57,6 +57,35 @@ def test_source_unplugged_and_replugged_the_gateway_stays_up(tools, tmp_path):
     faults, _ = tools
     row = faults.source_unplug(tmp_path / "s", unplugged_s=0.5)
     _assert_clean(row)
+
+
+def test_gateway_killed_while_writing_a_clip_leaves_only_whole_clips_and_restarts_clean(
+        tools, tmp_path):
+    faults, _ = tools
+    row = faults.clip_kill(tmp_path / "k")
+    assert row["ok"], row
+    after_kill = row["detail"]["after_kill"]
+    # the kill did land mid-write: the temporary file is there, hidden, and not a clip
+    assert [n for n in after_kill["partial_hidden"] if n.startswith(".clip-")]
+    assert not after_kill["corrupt"] and len(after_kill["clips"]) == 2
+    # the restart removed it, wrote on with new sequence numbers, and the index agrees
+    assert row["corrupt"] == 0 and not row["partial_hidden"] and row["files"] >= 4
+    kept = {c["name"] for c in after_kill["clips"]}
+    assert kept <= {c["name"] for c in row["detail"]["clips"]}
+    # what the kill cost the clips: the held clip and the segment being filled, no more
+    assert 60 <= row["frames_lost"] <= 60 * 3
+
+
+def test_full_disk_drops_clips_counted_and_logged_while_streaming_goes_on(tools, tmp_path):
+    faults, _ = tools
+    row = faults.clip_enospc(tmp_path / "e")
+    if row.get("skipped"):
+        pytest.skip(row["notes"])
+    assert row["ok"], row
+    assert row["clips_dropped"] >= 2 and row["frames_lost"] == 0 and row["corrupt"] == 0
+    full = row["detail"]["while_full"]
+    assert not full["corrupt"] and not [n for n in full["partial_hidden"] if n.endswith(".tmp")]
+    assert row["files"] > len(full["clips"])  # clips again once space was freed
 
 
 def test_a_stream_starting_inside_a_flood_of_random_ids_gets_in_and_decodes_exactly(tools,

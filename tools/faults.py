@@ -9,6 +9,11 @@ continues across the fault (decoder faults: the gap between the two files); acro
 restart the new stream starts again at frame 0, so the loss is the frames the first stream
 pushed (its last STATUS) but never wrote, plus the source's frames while no gateway ran.
 
+The clip store's scenarios run the gateway with ``[clips]`` on (1 s segments): SIGKILL while a
+clip is being written (then a restart), and a full disk (a small real tmpfs; needs root, else
+the row says it did not run).  Their files are the visible ``clip-*.mgc``: each must decode and
+``index.json`` must list exactly those (``corrupt`` otherwise).
+
     .venv/bin/python tools/faults.py [--only NAME ...] [--json]
 """
 
@@ -21,6 +26,7 @@ import platform
 import re
 import shutil
 import signal
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -33,7 +39,9 @@ from harness import (  # noqa: E402
     CLIP,
     ROOT,
     Daemon,
+    check_clips,
     check_outputs,
+    clips_section,
     decoder_toml,
     free_udp_port,
     gateway_toml,
@@ -220,15 +228,156 @@ def source_unplug(work: Path, unplugged_s: float = 1.0) -> dict:
     return _result("source unplug + replug", out, gaps, down_s, ok, notes)
 
 
-def clip_store(work: Path) -> dict:
-    """SIGKILL and ENOSPC during a clip write: needs the clip store (branch ``compress``)."""
-    import importlib.util
+def _clip_numbers(gateway: Daemon) -> dict:
+    """The clip store's counters from the gateway's last STATUS line."""
+    m = re.search(r"clips (\d+) \(.*dropped (\d+) \((\d+) no space\)", gateway.notify.last_status())
+    stored, dropped, no_space = (int(g) for g in m.groups()) if m else (0, 0, 0)
+    return {"stored": stored, "dropped": dropped, "no_space": no_space}
 
-    landed = importlib.util.find_spec("gateway.compress") is not None
-    return {"scenario": "clip write SIGKILL / ENOSPC", "frames_lost": None, "down_s": None,
-            "files": None, "corrupt": None, "partial_hidden": [], "frames_written": None,
-            "ok": None, "notes": "clip store on main but not scripted here" if landed else
-            "not run: the clip store (branch compress) is not on this branch", "detail": {}}
+
+def _clip_result(name: str, ok: bool, lost: int, lost_what: str, down_s: float, clips: dict,
+                 dropped: int, notes: str, **extra) -> dict:
+    corrupt = len(clips["corrupt"]) + len(clips["index_mismatch"])
+    if clips["corrupt"]:
+        notes += f"; CORRUPT visible clip(s): {'; '.join(clips['corrupt'])}"
+    if clips["index_mismatch"]:
+        notes += f"; INDEX DISAGREES: {'; '.join(clips['index_mismatch'])}"
+    return {"scenario": name, "frames_lost": lost, "lost_what": lost_what,
+            "down_s": round(down_s, 2), "files": len(clips["clips"]), "corrupt": corrupt,
+            "clips_dropped": dropped,
+            "partial_hidden": clips["partial_hidden"], "frames_written": clips["frames"],
+            "ok": ok and corrupt == 0, "notes": notes, "detail": {**clips, **extra}}
+
+
+def _clip_setup(work: Path) -> tuple[Path, Path]:
+    if work.exists():
+        shutil.rmtree(work)
+    work.mkdir(parents=True)
+    return work, work / "clips"
+
+
+def clip_kill(work: Path, hold_clip: int = 3) -> dict:
+    """The gateway is SIGKILLed while it writes a clip (``tools/faultinject`` holds that clip's
+    fsync so the kill lands between the temporary file's last byte and its rename); then
+    restarted.  ``frames lost`` counts the frames the killed gateway pushed that are in no
+    clip: the held clip, the segments queued behind it and the one being filled."""
+    work, clips_dir = _clip_setup(work)
+    (work / "gateway.toml").write_text(gateway_toml(free_udp_port(),
+                                                    extra=clips_section(clips_dir)))
+    inject = {"PYTHONPATH": str(TOOLS / "faultinject"),
+              "MOCAP_FAULT_HOLD_CLIP_FSYNC": str(hold_clip)}
+    first = Daemon("run", work / "gateway.toml", work / "gw1.log", env=inject)
+    second = None
+    try:
+        first.ready()
+        wait_for(lambda: "FAULT: holding" in first.log_path.read_text(), 20,
+                 f"the gateway writing clip {hold_clip}")
+        time.sleep(0.2)  # a few more frames into the next segment
+        pushed = _pushed(first)
+        down = time.monotonic()
+        code = first.stop(signal.SIGKILL)
+        after_kill = check_clips(clips_dir)
+        killed_mid_write = any(n.startswith(".clip-") and n.endswith(".tmp")
+                               for n in after_kill["partial_hidden"])
+        second = Daemon("run", work / "gateway.toml", work / "gw2.log").ready()
+        down_s = time.monotonic() - down
+        before = len(after_kill["clips"])
+        wait_for(lambda: len(list(clips_dir.glob("clip-*.mgc"))) >= before + 2, 20,
+                 "clips from the restarted gateway")
+        left_at_start = check_clips(clips_dir)["partial_hidden"]
+        clean_stop = second.stop(signal.SIGTERM) == 0
+    finally:
+        for d in (first, second):
+            if d is not None:
+                d.close()
+    final = check_clips(clips_dir)
+    old = {c["name"] for c in after_kill["clips"]}
+    new_seq = [c["sequence"] for c in final["clips"] if c["name"] not in old]
+    lost = max(0, pushed - after_kill["frames"])
+    ok = (code == -signal.SIGKILL and killed_mid_write and not after_kill["corrupt"]
+          and not left_at_start and not final["partial_hidden"] and clean_stop
+          and old <= {c["name"] for c in final["clips"]} and len(new_seq) >= 2
+          and min(new_seq) > max((c["sequence"] for c in after_kill["clips"]), default=0))
+    how = "mid-write (its temporary file left hidden)" if killed_mid_write else "NOT mid-write"
+    cleaned = ("removed the leftover" if not left_at_start
+               else "LEFT " + ", ".join(left_at_start))
+    notes = (f"killed {how}; {before} whole clip(s) visible after the kill, all decode; the "
+             f"restart {cleaned} and wrote {len(new_seq)} more")
+    return _clip_result("clip write SIGKILL + restart", ok, lost, "clip frames", down_s, final, 1,
+                        notes,
+                        after_kill=after_kill, clean_stop=clean_stop)
+
+
+#: tmpfs page accounting: each file takes whole 4 KiB pages
+PAGE = 4096
+
+
+def clip_enospc(work: Path, size_kb: int = 64, free_pages: int = 3) -> dict:
+    """The clip directory is a small real tmpfs, filled by a ballast file to ``free_pages``
+    (index + a couple of clips), so the disk fills within seconds: the gateway must go on
+    streaming (the decoder keeps decoding), count and log each dropped clip, show no partial
+    clip, and write clips again once space is freed."""
+    work, clips_dir = _clip_setup(work)
+    clips_dir.mkdir()
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_kb}k", "tmpfs",
+                              str(clips_dir)], capture_output=True, text=True)
+    if mounted.returncode != 0:
+        why = (mounted.stderr or mounted.stdout).strip()
+        return {"scenario": "clip write ENOSPC (tmpfs)", "frames_lost": None, "down_s": None,
+                "files": None, "corrupt": None, "clips_dropped": None, "partial_hidden": [],
+                "frames_written": None, "ok": None, "skipped": True,
+                "notes": f"not run: cannot mount a {size_kb}k tmpfs here ({why})", "detail": {}}
+    decoder = gateway = None
+    try:
+        ballast = clips_dir / "ballast"
+        ballast.write_bytes(b"\0" * (size_kb * 1024 - free_pages * PAGE))
+        port = free_udp_port()
+        out = work / "decoded"
+        (work / "decoder.toml").write_text(decoder_toml(port, out))
+        (work / "gateway.toml").write_text(gateway_toml(port, extra=clips_section(clips_dir)))
+        decoder = Daemon("decode", work / "decoder.toml", work / "decoder.log").ready()
+        gateway = Daemon("run", work / "gateway.toml", work / "gateway.log").ready()
+        wait_for(lambda: _clip_numbers(gateway)["no_space"] >= 2, 20, "the disk to fill")
+        full = _clip_numbers(gateway)
+        decoded_at_full, pushed_at_full = _frames(decoder), _pushed(gateway)
+        time.sleep(1.0)  # streaming must go on against a full disk
+        streamed_on = (_frames(decoder) > decoded_at_full + 30
+                       and _pushed(gateway) > pushed_at_full + 30)
+        while_full = check_clips(clips_dir)
+        ballast.unlink()  # the operator frees space: clips must resume without a restart
+        wait_for(lambda: _clip_numbers(gateway)["stored"] > full["stored"], 10,
+                 "a clip after space was freed")
+        alive = gateway.proc.poll() is None
+        numbers = _clip_numbers(gateway)
+        code = gateway.stop(signal.SIGTERM)
+        gateway_log = gateway.log_path.read_text()
+        wait_for(lambda: check_outputs(out)["files"], 10, "the decoded file")
+        decoder.stop()
+    finally:
+        for d in (gateway, decoder):
+            if d is not None:
+                d.close()
+        final = check_clips(clips_dir)
+        subprocess.run(["umount", str(clips_dir)], check=False, capture_output=True)
+    m = re.search(r"stream [0-9a-f]{8} ended after (\d+) frames", gateway_log)
+    sent = int(m.group(1)) if m else -1
+    decoded = check_outputs(out)
+    lost = sent - decoded["frames"] if m else -1
+    logged = gateway_log.count("No space left on device")
+    dropped = re.findall(r"dropped \d+ \((\d+) no space\)", gateway_log)
+    no_space = int(dropped[-1]) if dropped else numbers["no_space"]
+    ok = (streamed_on and alive and code == 0 and lost == 0 and not decoded["corrupt"]
+          and not while_full["corrupt"] and logged >= no_space >= 2
+          and not [n for n in while_full["partial_hidden"] if n.endswith(".tmp")])
+    notes = (f"disk full after {full['stored']} clip(s); gateway streamed on "
+             f"({'decoder kept decoding' if streamed_on else 'STREAM STALLED'}), "
+             f"{no_space} clips dropped for no space, {logged} logged, no partial clip; "
+             f"writing resumed once space was freed; decoded file "
+             f"{'whole' if lost == 0 else f'short by {lost} frames'}")
+    # the index could not be rewritten while the disk was full: only the final state must agree
+    return _clip_result("clip write ENOSPC (tmpfs)", ok, lost, "stream frames", 0.0, final,
+                        no_space, notes,
+                        while_full=while_full, decoded=decoded)
 
 
 SCENARIOS = {
@@ -237,7 +386,8 @@ SCENARIOS = {
     "decoder_restart": lambda w: decoder_restart(w / "decoder_restart", signal.SIGTERM),
     "decoder_kill": lambda w: decoder_restart(w / "decoder_kill", signal.SIGKILL),
     "source_unplug": lambda w: source_unplug(w / "source_unplug"),
-    "clip_store": clip_store,
+    "clip_kill": lambda w: clip_kill(w / "clip_kill"),
+    "clip_enospc": lambda w: clip_enospc(w / "clip_enospc"),
 }
 
 
@@ -254,13 +404,16 @@ def run(names: list[str], work: Path) -> list[dict]:
 
 
 def print_table(rows: list[dict]) -> None:
-    print(f"{'scenario':<28}{'ok':>5}{'down s':>8}{'lost':>6}{'files':>6}{'corrupt':>8}  notes")
+    print(f"{'scenario':<30}{'ok':>5}{'down s':>8}{'lost':>6}{'files':>6}{'corrupt':>8}"
+          f"{'dropped':>8}  notes")
     for r in rows:
         def show(v):
             return "-" if v is None else str(v)
-        print(f"{r['scenario']:<28}{show(r['ok']):>5}{show(r['down_s']):>8}"
-              f"{show(r['frames_lost']):>6}{show(r['files']):>6}{show(r['corrupt']):>8}  "
-              f"{r['notes']}")
+        print(f"{r['scenario']:<30}{show(r['ok']):>5}{show(r['down_s']):>8}"
+              f"{show(r['frames_lost']):>6}{show(r['files']):>6}{show(r['corrupt']):>8}"
+              f"{show(r.get('clips_dropped')):>8}  {r['notes']}")
+    print("lost: stream frames, except 'clip frames' for the clip kill (pushed, in no clip); "
+          "files: decoded BVH files, or visible clips; dropped: clips the store dropped")
 
 
 def main(argv: list[str] | None = None) -> int:

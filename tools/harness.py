@@ -72,6 +72,12 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
+def clips_section(directory: Path, segment_s: float = 1.0) -> str:
+    """``[clips]`` on, short segments, the one-pass coder on the streaming interpreter."""
+    return (f'[clips]\nenabled = true\ndirectory = "{directory}"\nsegment_s = {segment_s}\n'
+            f'worker = "thread"\n')
+
+
 def auth_section(key_file: str | None) -> str:
     return f'[auth]\nkey_file = "{key_file}"\n' if key_file else ""
 
@@ -92,7 +98,7 @@ report_interval_s = 30.0
 
 
 def gateway_toml(port: int, source: str | None = None, speed: float = 1.0, loop: bool = True,
-                 key_file: str | None = None, stream: str = "") -> str:
+                 key_file: str | None = None, stream: str = "", extra: str = "") -> str:
     if source is None:
         source = (f'kind = "replay"\nspeed = {speed}\nreconnect_min_s = 0.1\n'
                   f'[source.replay]\npath = "{CLIP}"\nloop = {str(loop).lower()}\n')
@@ -106,22 +112,25 @@ header_interval_s = 0.5
 {stream}
 [log]
 status_interval_s = 0.1
-{auth_section(key_file)}"""
+{auth_section(key_file)}
+{extra}"""
 
 
 class Daemon:
     """``mocap-gateway COMMAND --config FILE`` as a process with its own notify socket."""
 
-    def __init__(self, command: str, config: Path, log: Path) -> None:
+    def __init__(self, command: str, config: Path, log: Path,
+                 env: dict[str, str] | None = None) -> None:
+        """``env``: extra variables (a fault injector's, see ``tools/faultinject``)."""
         self.notify = Notify(config.parent, command)
-        env = {k: v for k, v in os.environ.items()
-               if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "LISTEN_FDS", "LISTEN_PID")}
-        env.update(NOTIFY_SOCKET=str(self.notify.path), PYTHONUNBUFFERED="1",
-                   OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+        environ = {k: v for k, v in os.environ.items()
+                   if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "LISTEN_FDS", "LISTEN_PID")}
+        environ.update(NOTIFY_SOCKET=str(self.notify.path), PYTHONUNBUFFERED="1",
+                       OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", **(env or {}))
         self.log_path = log
         self._log = open(log, "ab")
         self.proc = subprocess.Popen([sys.executable, "-m", "gateway", command, "--config",
-                                      str(config)], env=env, cwd=ROOT, stdout=self._log,
+                                      str(config)], env=environ, cwd=ROOT, stdout=self._log,
                                      stderr=subprocess.STDOUT)
 
     @property
@@ -192,3 +201,36 @@ def check_outputs(out: Path) -> dict:
         frames += motion.frames
     hidden = sorted(p.name for p in out.glob(".*"))
     return {"files": files, "corrupt": corrupt, "frames": frames, "partial_hidden": hidden}
+
+
+def check_clips(directory: Path) -> dict:
+    """The clip store's directory after a fault: every visible ``clip-*.mgc`` must decode
+    (``corrupt`` otherwise), ``index.json`` must list exactly the visible clips with their sizes
+    (``index_mismatch``); hidden temporary files (a write a kill interrupted) are listed."""
+    import json
+
+    from gateway.compress.clipfile import decode_clip
+    from gateway.errors import GatewayError
+
+    clips, corrupt, mismatch = [], [], []
+    for path in sorted(directory.glob("clip-*.mgc")):
+        try:
+            clip = decode_clip(path.read_bytes(), path)
+        except (GatewayError, OSError) as exc:
+            corrupt.append(f"{path.name}: {exc}")
+            continue
+        clips.append({"name": path.name, "frames": clip.frames, "bytes": path.stat().st_size,
+                      "sequence": int(path.name.split("-")[1])})
+    try:
+        index = {c["name"]: c["bytes"]
+                 for c in json.loads((directory / "index.json").read_text())["clips"]}
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        index = {}
+        mismatch.append(f"index.json: {exc}")
+    on_disk = {c["name"]: c["bytes"] for c in clips}
+    for name in sorted(set(index) | set(on_disk)):
+        if index.get(name) != on_disk.get(name):
+            mismatch.append(f"{name}: index {index.get(name)} bytes, file {on_disk.get(name)}")
+    hidden = sorted(p.name for p in directory.glob(".*"))
+    return {"clips": clips, "corrupt": corrupt, "index_mismatch": mismatch,
+            "partial_hidden": hidden, "frames": sum(c["frames"] for c in clips)}

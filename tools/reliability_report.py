@@ -72,9 +72,13 @@ def table(report: dict) -> list[tuple[str, str, str]]:
             rows.append((f"fault: {s['scenario']}", s["notes"], "not run"))
             continue
         lost = "-" if s["frames_lost"] is None else s["frames_lost"]
+        what = s.get("lost_what", "frames")
+        files = "clips" if "clips_dropped" in s else "files"
+        dropped = (f", clips dropped {s['clips_dropped']}" if s.get("clips_dropped") is not None
+                   else "")
         rows.append((f"fault: {s['scenario']}",
-                     f"down {s['down_s']} s, frames lost {lost}, files {s['files']}, corrupt "
-                     f"{s['corrupt']}; {s['notes']}", "met" if s["ok"] else "MISSED"))
+                     f"down {s['down_s']} s, {what} lost {lost}, {files} {s['files']}, corrupt "
+                     f"{s['corrupt']}{dropped}; {s['notes']}", "met" if s["ok"] else "MISSED"))
     return rows
 
 

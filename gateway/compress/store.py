@@ -241,8 +241,10 @@ class ClipStore:
         s = self.stats()
         dropped = (s["clips_dropped_queue_full"] + s["clips_dropped_no_space"]
                    + s["clips_failed"] + s["clips_dropped_oversize"])
+        # a full disk is the drop an operator must act on: named apart from the others
         return (f"clips {s['clips_stored']} ({s['bytes_stored'] // 1024} KiB of "
-                f"{s['quota_bytes'] // 1024} KiB), queued {s['queue_depth']}, dropped {dropped}")
+                f"{s['quota_bytes'] // 1024} KiB), queued {s['queue_depth']}, dropped {dropped}"
+                f" ({s['clips_dropped_no_space']} no space)")
 
     def clips(self) -> list[ClipInfo]:
         """The index, oldest first."""
