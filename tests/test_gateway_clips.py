@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 
 import pytest
@@ -37,6 +38,18 @@ def test_segments_become_clips_on_disk(tmp_path, fixtures):
     frames = [decode_clip(p.read_bytes(), p).frames for p in clips]
     assert frames == [60, 60, 60, 21]
     assert (tmp_path / "clips" / "index.json").exists()
+
+
+def test_clips_are_named_and_dated_by_the_wall_clock_not_the_source_clock(tmp_path, fixtures):
+    # a replay's timestamps start at 0: clips were once named 19700101T000000
+    before = time.time()
+    service, _ = _service(_config(tmp_path, fixtures, segment_s=2.0))
+    assert service.run(handle_signals=False) == 0
+    entries = json.loads((tmp_path / "clips" / "index.json").read_text())["clips"]
+    assert len(entries) == 4
+    for entry in entries:
+        assert before - 1 <= entry["started"] <= time.time() + 1
+        assert time.strftime("%Y%m%d", time.gmtime(entry["started"])) in entry["name"]
 
 
 def test_short_press_records_a_clip_and_the_led_says_so(tmp_path, fixtures):

@@ -73,9 +73,12 @@ class ClipTap:
     def recording(self) -> bool:
         return self.store is not None and self.store.recording
 
-    def push(self, channels: np.ndarray, timestamp: float) -> None:
+    def push(self, channels: np.ndarray) -> None:
+        # no source timestamp: sources count from their own start (a replay from 0, a Leap
+        # service from its boot), and the store names and dates clips by the time it is given,
+        # so the store's wall clock stamps each clip instead
         if self.store is not None:
-            self.store.push(channels, timestamp)
+            self.store.push(channels)
 
     def toggle(self) -> None:
         """The board's short press: start a clip, or close the one being recorded."""

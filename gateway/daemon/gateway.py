@@ -308,7 +308,7 @@ class GatewayService(Service):
         if self.gait is not None:
             self.gait.push(frame.channels, frame.timestamp)
         if self.clips is not None:
-            self.clips.push(frame.channels, frame.timestamp)
+            self.clips.push(frame.channels)
         self.frames.add()
         return True
 
