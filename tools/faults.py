@@ -304,8 +304,7 @@ def clip_kill(work: Path, hold_clip: int = 3) -> dict:
     notes = (f"killed {how}; {before} whole clip(s) visible after the kill, all decode; the "
              f"restart {cleaned} and wrote {len(new_seq)} more")
     return _clip_result("clip write SIGKILL + restart", ok, lost, "clip frames", down_s, final, 1,
-                        notes,
-                        after_kill=after_kill, clean_stop=clean_stop)
+                        notes, after_kill=after_kill, clean_stop=clean_stop)
 
 
 #: tmpfs page accounting: each file takes whole 4 KiB pages
@@ -363,21 +362,21 @@ def clip_enospc(work: Path, size_kb: int = 64, free_pages: int = 3) -> dict:
     sent = int(m.group(1)) if m else -1
     decoded = check_outputs(out)
     lost = sent - decoded["frames"] if m else -1
-    logged = gateway_log.count("No space left on device")
+    logged = gateway_log.count("(No space left on device); clip dropped")
     dropped = re.findall(r"dropped \d+ \((\d+) no space\)", gateway_log)
     no_space = int(dropped[-1]) if dropped else numbers["no_space"]
     ok = (streamed_on and alive and code == 0 and lost == 0 and not decoded["corrupt"]
-          and not while_full["corrupt"] and logged >= no_space >= 2
+          and not while_full["corrupt"] and logged == no_space >= 2
           and not [n for n in while_full["partial_hidden"] if n.endswith(".tmp")])
+    partial = "no partial clip" if not while_full["corrupt"] else "PARTIAL CLIP VISIBLE"
     notes = (f"disk full after {full['stored']} clip(s); gateway streamed on "
              f"({'decoder kept decoding' if streamed_on else 'STREAM STALLED'}), "
-             f"{no_space} clips dropped for no space, {logged} logged, no partial clip; "
+             f"{no_space} clips dropped for no space, {logged} logged, {partial}; "
              f"writing resumed once space was freed; decoded file "
              f"{'whole' if lost == 0 else f'short by {lost} frames'}")
     # the index could not be rewritten while the disk was full: only the final state must agree
     return _clip_result("clip write ENOSPC (tmpfs)", ok, lost, "stream frames", 0.0, final,
-                        no_space, notes,
-                        while_full=while_full, decoded=decoded)
+                        no_space, notes, while_full=while_full, decoded=decoded)
 
 
 SCENARIOS = {
