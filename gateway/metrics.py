@@ -33,25 +33,34 @@ def _reference(a, b) -> Motion:
 
 
 def rmse(a: Motion | np.ndarray, b: Motion | np.ndarray, joints=None,
-         unit_cm: float | None = None) -> float:
+         unit_cm: float | None = None, mask: np.ndarray | None = None) -> float:
     """The thesis RMSE: mean over frames and joints of the distance between joint positions.
 
     End sites are left out (they duplicate a joint or carry no motion of their own) unless
-    ``joints`` lists them.  Returns the file's unit, or centimetres when ``unit_cm`` is given.
+    ``joints`` lists them.  ``mask`` ``(frames, joints)`` keeps only the marked (frame, joint)
+    pairs (a hand that was not tracked has nothing to be compared with); NaN when none is.
+    Returns the file's unit, or centimetres when ``unit_cm`` is given.
     """
     d = joint_distances(a, b)
     if joints is None:
         joints = _reference(a, b).skeleton.real_joints
-    value = float(np.mean(d[:, joints])) if d.size else 0.0
+    if mask is not None:
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != d.shape:
+            raise SkeletonError(f"mask of shape {mask.shape} does not match {d.shape} distances")
+        kept = d[:, joints][mask[:, joints]]
+        value = float(np.mean(kept)) if kept.size else float("nan")
+    else:
+        value = float(np.mean(d[:, joints])) if d.size else 0.0
     return value * unit_cm if unit_cm is not None else value
 
 
 def rmse_end(a: Motion | np.ndarray, b: Motion | np.ndarray, joints=None,
-             unit_cm: float | None = None) -> float:
+             unit_cm: float | None = None, mask: np.ndarray | None = None) -> float:
     """RMSE over the end effectors only (chain tips: end sites, or leaf joints)."""
     if joints is None:
         joints = _reference(a, b).skeleton.end_effectors
-    return rmse(a, b, joints=joints, unit_cm=unit_cm)
+    return rmse(a, b, joints=joints, unit_cm=unit_cm, mask=mask)
 
 
 def rmse_cm(a: Motion, b: Motion) -> float:

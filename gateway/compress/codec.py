@@ -57,6 +57,9 @@ METHODS = ("fixed", "optimized", "rd")
 DEFAULT_BETA = 2.0
 #: Frames the allocation heuristic measures distortion on (equally spaced, as the thesis does).
 SAMPLE_FRAMES = 120
+#: Joints whose displacement weights each channel's fit: ``real`` (not end sites; the body
+#: tables' setting) or ``all`` (end sites too: fingertips for hands, whose RMSE_End is the goal).
+LEVERAGE_JOINTS = ("real", "all")
 
 
 class CompressionError(GatewayError):
@@ -146,7 +149,7 @@ class ClipCompressor:
     def __init__(self, motion: Motion, unit_cm: float | None = None,
                  groups: list[list[int]] | None = None, pca_variance: float = 0.95,
                  beta: float = DEFAULT_BETA, cost_joints: str = "end",
-                 recode: bool = True) -> None:
+                 recode: bool = True, leverage: str = "real") -> None:
         if motion.frames == 0:
             raise CompressionError(f"{motion.source or 'motion'} has no frames to compress")
         if not np.all(np.isfinite(motion.channels)):
@@ -166,7 +169,13 @@ class ClipCompressor:
                                     for g in (groups or [])]
         grouped = {int(m) for p in self.pca for m in p.members}
         self.plain = [c for c in range(self.skeleton.num_channels) if c not in grouped]
-        leverage = channel_leverage(self.coded_skeleton, self.channels)
+        if leverage not in LEVERAGE_JOINTS:
+            raise CompressionError(f"unknown leverage joints {leverage!r}; choose one of "
+                                   f"{', '.join(LEVERAGE_JOINTS)}")
+        # "real" leaves end sites out, so a channel that only moves an end site (a finger's
+        # last flexion moves only its tip) gets the floor weight and is coded nearly flat
+        leverage = channel_leverage(self.coded_skeleton, self.channels,
+                                    None if leverage == "real" else range(len(self.skeleton)))
         coded = [self.channels[:, self.plain]]
         coded_lev = [leverage[:, self.plain]]
         for p in self.pca:
@@ -257,7 +266,14 @@ class ClipCompressor:
         choices: list[list[ChannelCurve]] = []
         for i in range(n):
             w = self.weights[:, i]
-            row = [self.curve(i, tau * math.exp(a), b) for a, b in fitted]
+            row = []
+            for a, b in fitted:
+                try:
+                    row.append(self.curve(i, tau * math.exp(a), b))
+                except ValueError:
+                    # FITPACK put a knot on nearly every frame (a short clip at a tight
+                    # tolerance) and the refit on them is singular: no such option
+                    row.append((None, None))
             for count, a in uniform:
                 try:
                     curve = uniform_channel(self.coded[:, i], count,
@@ -459,12 +475,13 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
              tolerance_cm: float | None = None, method: str = "fixed",
              unit_cm: float | None = None, groups: list[list[int]] | None = None,
              max_iter: int = 20, alpha: float = 0.5, cost: str = "end",
-             beta: float = DEFAULT_BETA,
+             beta: float = DEFAULT_BETA, leverage: str = "real", pca_variance: float = 0.95,
              progress: Callable[[str, int, int], None] | None = None) -> CompressResult:
     """Compress ``motion`` to a clip file at a target ``ratio`` or RMSE (``max_error_cm``), or
     at a given per-channel smoothing ``tolerance_cm`` (no search, the fastest: for the live clip
     store).  Channel errors add up over the skeleton, so the RMSE is several times the
-    tolerance (5–13× on the CMU and AMASS clips; tools/table_3_1.py prints it)."""
+    tolerance (5–13× on the CMU and AMASS clips; tools/table_3_1.py prints it).
+    ``leverage="all"`` weights the fits by end-site displacement too (see ``LEVERAGE_JOINTS``)."""
     started = time.perf_counter()
     if method not in METHODS:
         raise CompressionError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
@@ -478,7 +495,8 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
                                f"got {max_error_cm}")
     if tolerance_cm is not None and not (math.isfinite(tolerance_cm) and tolerance_cm > 0):
         raise CompressionError(f"tolerance must be a positive number of cm, got {tolerance_cm}")
-    comp = ClipCompressor(motion, unit_cm=unit_cm, groups=groups, beta=beta, cost_joints=cost)
+    comp = ClipCompressor(motion, unit_cm=unit_cm, groups=groups, pca_variance=pca_variance,
+                          beta=beta, cost_joints=cost, leverage=leverage)
 
     def stage(name: str):
         return (lambda k, n: progress(name, k, n)) if progress else None

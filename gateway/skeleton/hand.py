@@ -392,5 +392,22 @@ def fit_recording(recording, model: HandModel | None = None,
     return HandFit(motion, model, valid)
 
 
+def tracked_joint_mask(skeleton: Skeleton, valid: np.ndarray) -> np.ndarray:
+    """``(F, J)`` True where a joint's hand was tracked in that frame (``valid`` ``(F, 2)``).
+
+    A hand's joints are its palm and everything below it; the channel-less ``Hands`` root (the
+    device origin) belongs to neither hand and is never marked, so errors measured under this
+    mask count only what the Leap actually reported."""
+    valid = np.asarray(valid, dtype=bool)
+    mask = np.zeros((valid.shape[0], len(skeleton.joints)), dtype=bool)
+    for s, side in enumerate(SIDES):
+        members = [j for j, name in enumerate(skeleton.names) if name.startswith(side)]
+        if not members:
+            raise SkeletonError(f"skeleton {skeleton.name!r} has no {side} hand joints")
+        mask[:, members] = valid[:, s, None]
+    return mask
+
+
 __all__ = ["HandDimensions", "HandFit", "HandFitter", "HandModel", "choose_orders",
-           "fit_recording", "measure_dimensions", "palm_frames"]
+           "fit_recording", "measure_dimensions", "palm_frames",
+           "tracked_joint_mask"]
