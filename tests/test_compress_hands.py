@@ -120,6 +120,12 @@ def test_cli_compress_reports_rmse_end_for_a_leap_recording(fixtures, tmp_path, 
     report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert math.isfinite(report["rmse_end_cm"]) and report["ratio"] >= 7.9
     assert decode_clip(out.read_bytes()).groups
+    runs = {}
+    for leverage in ("real", "all"):
+        assert main(["compress", str(fixtures / PINCH), "-o", str(out), "--ratio", "8",
+                     "--leverage", leverage, "--json"]) == 0
+        runs[leverage] = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert runs["all"]["rmse_end_cm"] < runs["real"]["rmse_end_cm"]
 
 
 def test_hands_table_runs_on_a_fixture(fixtures, tmp_path, capsys):

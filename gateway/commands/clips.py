@@ -7,7 +7,7 @@ import json
 import time
 from pathlib import Path
 
-from gateway.compress.codec import METHODS, compress, decompress, raw_bytes
+from gateway.compress.codec import LEVERAGE_JOINTS, METHODS, compress, decompress, raw_bytes
 from gateway.compress.pca import finger_groups
 from gateway.errors import FormatError, GatewayError
 from gateway.fileio import write_atomic
@@ -34,6 +34,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--pca", choices=("fingers", "none"), default="none",
                    help="fingers: code each hand's finger channels as the principal components "
                    "keeping 95%% of their variance (for hand skeletons)")
+    p.add_argument("--leverage", choices=LEVERAGE_JOINTS, default="real",
+                   help="joints whose displacement weights the fits: real (default) or all "
+                   "(end sites too: fingertips, for hand clips judged by RMSE_End)")
     p.add_argument("--asf", type=Path, help="skeleton for an AMC input")
     p.add_argument("--json", action="store_true", help="print one JSON object, no progress bar")
     p.set_defaults(func=run_compress)
@@ -58,7 +61,7 @@ def run_compress(args: argparse.Namespace) -> int:
         result = compress(motion, ratio=args.ratio, max_error_cm=args.max_error,
                           method=args.method, unit_cm=args.unit_cm, max_iter=args.iterations,
                           groups=finger_groups(motion.skeleton) if args.pca == "fingers" else None,
-                          progress=bar)
+                          leverage=args.leverage, progress=bar)
     finally:
         bar.close()
     write_atomic(args.output, result.data)
