@@ -5,6 +5,7 @@ rate–distortion curve, ACL's figures beside ours, range coder vs lzma, and spe
 
 Needs ../shared/data/amass-cmu/named (skips a clip that is absent).  Writes
 ``rate_distortion.png``, ``heuristic_iterations.png`` and ``table_3_1.json`` under --out.
+Hand clips (Leap recordings, finger PCA, RMSE_End over fingertips): tools/table_3_hands.py.
 """
 
 from __future__ import annotations
