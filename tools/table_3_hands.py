@@ -82,7 +82,7 @@ def recording_entry(path: Path, args, methods, leverages) -> dict | None:
              "tracked_share": [round(float(v), 3) for v in fit.valid.mean(axis=0)],
              "results": {}}
     # what the PCA's dropped variance alone costs: a near-lossless clip through the same path
-    floor = measure(motion, fit.valid, "fingers", variance=args.pca_variance,
+    floor = measure(motion, fit.valid, "fingers", "all", args.pca_variance,
                     tolerance_cm=FLOOR_TOLERANCE_CM)
     entry["pca_floor"] = {k: floor.get(k) for k in ("ratio", "rmse_mm", "rmse_end_mm", "error")
                           if k in floor}
@@ -140,7 +140,7 @@ def print_markdown(report: dict) -> None:
             print(f"{head} | {r['ratio']:.2f} "
                   f"| {r['rmse_cm']:.4f} | {r['rmse_mm']:.3f} | {r['rmse_end_cm']:.4f} "
                   f"| {r['rmse_end_mm']:.3f} | {comps} | {r['seconds']:.2f} |")
-    print(f"\nFinger PCA alone ({report['pca_variance']:.0%} of the variance; near-lossless "
+    print(f"\nFinger PCA alone ({report['pca_variance']:.1%} of the variance; near-lossless "
           f"clip, tolerance {FLOOR_TOLERANCE_CM} cm)\n")
     print("| recording | ratio | RMSE mm | RMSE_End mm |")
     print("|---|---:|---:|---:|")
