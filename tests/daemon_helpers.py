@@ -6,52 +6,19 @@ import os
 import socket
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
+
+from gateway.daemon.notify_listener import NotifyListener as _SharedListener
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-class NotifyListener:
-    """Plays systemd's side of sd_notify: a datagram socket collecting ``KEY=value`` lines."""
-
-    def __init__(self, path: Path | None = None, abstract: str | None = None) -> None:
-        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        if abstract is not None:
-            self.sock.bind(b"\0" + abstract.encode())
-            self.address = "@" + abstract
-        else:
-            self.sock.bind(str(path))
-            self.address = str(path)
-        self.sock.settimeout(0.05)
-        self.messages: list[tuple[float, str]] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                data = self.sock.recv(65536)
-            except (TimeoutError, OSError):
-                continue
-            for line in data.decode().split("\n"):
-                self.messages.append((time.monotonic(), line))
-
-    def lines(self, prefix: str = "") -> list[str]:
-        return [m for _, m in list(self.messages) if m.startswith(prefix)]
-
-    def times(self, line: str) -> list[float]:
-        return [t for t, m in list(self.messages) if m == line]
+class NotifyListener(_SharedListener):
+    """The package's notify listener plus a wait that fails the test on timeout."""
 
     def wait(self, line: str, timeout: float = 10.0) -> None:
         wait_for(lambda: line in self.lines(), timeout, f"{line!r} from {self.address}")
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join()
-        self.sock.close()
 
 
 def wait_for(predicate, timeout: float, what: str) -> None:

@@ -10,51 +10,29 @@ import socket
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from gateway.daemon.notify_listener import NotifyListener  # noqa: E402
+
 CLIP = ROOT / "tests" / "fixtures" / "cmu_60_01_short.bvh"
 
 
-class Notify:
-    """systemd's side of sd_notify: collects the ``KEY=value`` lines a service sends."""
+class Notify(NotifyListener):
+    """systemd's side of sd_notify on a socket in a private temporary directory."""
 
     def __init__(self, directory: Path, name: str) -> None:
         self.path = Path(tempfile.mkdtemp(prefix="ntf", dir="/tmp")) / f"{name}.sock"
-        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self.sock.bind(str(self.path))
-        self.sock.settimeout(0.05)
-        self.messages: list[tuple[float, str]] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                data = self.sock.recv(65536)
-            except (TimeoutError, OSError):
-                continue
-            now = time.monotonic()
-            self.messages.extend((now, line) for line in data.decode().split("\n"))
-
-    def lines(self, prefix: str = "") -> list[str]:
-        return [m for _, m in list(self.messages) if m.startswith(prefix)]
-
-    def last_status(self) -> str:
-        status = self.lines("STATUS=")
-        return status[-1] if status else ""
+        super().__init__(self.path)
 
     def close(self) -> None:
-        if self._stop.is_set():
-            return
-        self._stop.set()
-        self._thread.join()
-        self.sock.close()
+        super().close()
         self.path.unlink(missing_ok=True)
-        self.path.parent.rmdir()
+        if self.path.parent.exists():
+            self.path.parent.rmdir()
 
 
 def wait_for(predicate, timeout: float, what: str) -> None:
