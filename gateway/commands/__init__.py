@@ -6,4 +6,7 @@ COMMAND_MODULES = [
     "gateway.commands.keys",
     "gateway.commands.keypoints",
     "gateway.commands.simulate",
+    "gateway.commands.gait",
+    "gateway.commands.daemon",
+    "gateway.commands.clips",
 ]

@@ -1,0 +1,390 @@
+"""The decoder service: UDP → per-stream decoders → BVH files and a live JSON feed."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import time
+from collections.abc import Callable
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+
+from gateway.config import DecoderConfig, load_decoder_config
+from gateway.daemon import codec
+from gateway.daemon.service import Rate, Service
+from gateway.daemon.sinks import BvhSink, JsonForwarder, recover_partial
+from gateway.daemon.systemd import Notifier, datagram_socket_from_fd, listen_fds
+from gateway.errors import GatewayError
+from gateway.fileio import write_atomic
+from gateway.stream.authlink import LinkOpener, load_key
+from gateway.stream.transport import UdpReceiver
+
+#: Counters shown in STATUS= per stream (the decoder may count more; the log shows them all).
+STATUS_COUNTERS = ("received", "lost", "recovered_ldpc", "interpolated", "late", "malformed")
+#: A session without a stream header that has been silent this long may give its place up.
+UNJOINED_GRACE_S = 0.25
+#: How long an ended stream's id is remembered, so its stragglers do not open a new session.
+ENDED_MEMORY_S = 2.0
+
+
+def output_directory(config: DecoderConfig) -> Path:
+    if config.sessions.output_dir:
+        return Path(config.sessions.output_dir)
+    state = os.environ.get("STATE_DIRECTORY", "").split(":")[0]
+    return Path(state) if state else Path("decoded")
+
+
+class Session:
+    """One stream: its decoder, its sinks and when it was last heard from."""
+
+    def __init__(self, stream_id: int, now: float) -> None:
+        self.stream_id = stream_id
+        self.decoder = codec.new_decoder()
+        self.started = now
+        self.last_seen = now
+        self.bvh: BvhSink | None = None
+        self.next_index: int | None = None
+        self.first_index: int | None = None
+        self.opened_utc = datetime.now(UTC)
+        self.last_row: np.ndarray | None = None
+        self.frames = 0
+        self.gaps = 0
+
+    def counters(self) -> dict:
+        counters = dict(self.decoder.counters)
+        counters["frames"] = self.frames
+        if self.gaps:
+            counters["gap_frames"] = self.gaps
+        return counters
+
+
+class DecoderService(Service):
+    """Serves many concurrent streams from one datagram socket."""
+
+    name = "decoder"
+
+    def __init__(self, config: DecoderConfig, notifier: Notifier | None = None,
+                 sock: socket.socket | None = None,
+                 reload: Callable[[], DecoderConfig] | None = None) -> None:
+        super().__init__(notifier, config.log.status_interval_s, config.log.report_interval_s)
+        self.config = config
+        self._reload = reload
+        self.opener = self._opener(config)  # before the socket: a bad key file stops us first
+        try:
+            self.receiver = UdpReceiver(config.network.listen, sock=sock,
+                                        receive_buffer_bytes=config.network.receive_buffer_bytes)
+        except OSError as exc:
+            raise GatewayError(f"cannot listen on {config.network.listen}: {exc}") from None
+        self.activated = sock is not None
+        self.sessions: dict[int, Session] = {}
+        self.ended: dict[int, float] = {}
+        self.forwarder = self._forwarder(config)
+        self.unknown = 0     # datagrams that carry no stream id of ours
+        self.rejected = 0    # datagrams of new streams while the table was full
+        self.evicted = 0     # sessions without a stream header dropped to make room
+        self.stragglers = 0  # datagrams of a stream that already ended
+        self.frames = Rate()
+        self.completed: list[Path] = []
+
+    def _opener(self, config: DecoderConfig) -> LinkOpener | None:
+        key = load_key(config.auth.key_file)
+        if key is None:
+            return None
+        return LinkOpener(key, config.auth.encrypt, logger=self.log,
+                          log_interval_s=config.log.report_interval_s)
+
+    def _forwarder(self, config: DecoderConfig) -> JsonForwarder | None:
+        if not config.forward.enabled:
+            return None
+        try:
+            return JsonForwarder(config.forward.destination)
+        except OSError as exc:
+            raise GatewayError(f"{config.path}: [forward] destination = "
+                               f"{config.forward.destination!r}: {exc}") from None
+
+    # ------------------------------------------------------------ sessions
+
+    def _session(self, stream_id: int, now: float) -> Session | None:
+        session = self.sessions.get(stream_id)
+        if session is not None:
+            return session
+        if stream_id in self.ended:
+            self.stragglers += 1
+            return None
+        if (len(self.sessions) >= self.config.sessions.max_streams
+                and not self._evict_unjoined(now)):
+            if self.rejected == 0:
+                self.log.warning("stream table full (%d streams): datagrams of new streams "
+                                 "are dropped", len(self.sessions))
+            self.rejected += 1
+            return None
+        session = self.sessions[stream_id] = Session(stream_id, now)
+        # announced once its stream header arrives (see feed): a flood of random stream ids
+        # would otherwise be a flood of log lines
+        self.log.debug("stream %08x: datagrams of an unknown stream", stream_id)
+        return session
+
+    def _evict_unjoined(self, now: float) -> bool:
+        """Make room by dropping the longest-silent session still without a stream header and
+        silent for ``UNJOINED_GRACE_S``, so datagrams under random stream ids cannot hold the
+        table against a real stream (which sends on, and joins at its next header), while
+        real streams that start together are still served first come, first served."""
+        unjoined = [s for s in self.sessions.values()
+                    if s.decoder.skeleton is None and now - s.last_seen > UNJOINED_GRACE_S]
+        if not unjoined:
+            return False
+        victim = min(unjoined, key=lambda s: s.last_seen)
+        del self.sessions[victim.stream_id]
+        self.evicted += 1
+        return True
+
+    def feed(self, datagram: bytes, now: float) -> None:
+        """Route one datagram to its stream; anything malformed is counted, never raised."""
+        try:
+            stream_id = codec.stream_id_of(datagram)
+        except Exception:  # noqa: BLE001 - a hostile datagram must not stop the service
+            stream_id = None
+        if stream_id is None:
+            self.unknown += 1
+            return
+        session = self._session(stream_id, now)
+        if session is None:
+            return
+        session.last_seen = now
+        joined = session.decoder.skeleton is not None
+        try:
+            session.decoder.feed(datagram, now=now)
+        except Exception as exc:  # noqa: BLE001 - the decoder promises not to raise; be sure
+            self.log.error("stream %08x: decoder raised on a datagram (%s); dropped",
+                           stream_id, exc)
+        if not joined and session.decoder.skeleton is not None:
+            self.log.info("stream %08x: new session", stream_id)
+
+    def _deliver(self, session: Session, frames: list[tuple[int, np.ndarray]]) -> None:
+        decoder = session.decoder
+        if not frames or decoder.skeleton is None:
+            return
+        rows = []
+        for index, channels in frames:
+            if session.next_index is not None and index < session.next_index:
+                continue  # already delivered
+            if session.next_index is not None and index > session.next_index:
+                # hold the last pose over frames the decoder never produced
+                gap = index - session.next_index
+                rows.extend([session.last_row] * gap)
+                session.gaps += gap
+            if session.first_index is None:
+                session.first_index = index
+            session.last_row = np.asarray(channels, dtype=np.float64)
+            rows.append(session.last_row)
+            session.next_index = index + 1
+        if not rows:
+            return
+        block = np.stack(rows)
+        if session.bvh is None and self.config.sessions.bvh:
+            session.bvh = self._open_bvh(session)
+        if session.bvh is not None:
+            session.bvh.write(block)
+        if self.forwarder is not None:
+            start = session.next_index - len(block)
+            self.forwarder.frames(session.stream_id, decoder.skeleton, decoder.fps, start, block)
+        session.frames += len(block)
+        self.frames.add(len(block))
+
+    def _open_bvh(self, session: Session) -> BvhSink | None:
+        directory = output_directory(self.config)
+        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S")
+        path = directory / f"stream-{session.stream_id:08x}-{stamp}.bvh"
+        try:
+            directory.mkdir(parents=True, exist_ok=True)
+            meta = {"stream_id": session.stream_id, "first_frame": session.first_index,
+                    "fps": session.decoder.fps,
+                    "opened_utc": session.opened_utc.strftime("%Y-%m-%dT%H:%M:%SZ")}
+            return BvhSink(path, session.decoder.skeleton, session.decoder.fps, meta)
+        except OSError as exc:
+            self.log.error("stream %08x: cannot write %s (%s); not recording it",
+                           session.stream_id, path, exc)
+            return None
+
+    def recover(self) -> list[Path]:
+        """Finish the files of sessions a killed decoder left half-written (hidden parts)."""
+        directory = output_directory(self.config)
+        if not directory.is_dir():
+            return []
+        try:
+            recovered = recover_partial(directory)
+        except OSError as exc:
+            self.log.error("cannot recover partial files in %s: %s", directory, exc)
+            return []
+        for path, meta, frames in recovered:
+            summary = {**meta, "bvh": path.name, "frames": frames,
+                       "closed": "recovered after a crash", "counters": {}}
+            try:
+                write_atomic(path.with_suffix(".json"),
+                             (json.dumps(summary, indent=1) + "\n").encode())
+            except OSError as exc:
+                self.log.error("%s: cannot write its summary: %s", path, exc)
+            self.log.warning("recovered %d frames of a session a crash interrupted: %s",
+                             frames, path)
+        return [path for path, _, _ in recovered]
+
+    def close_session(self, session: Session, reason: str, now: float) -> Path | None:
+        self._deliver(session, session.decoder.finish())
+        path = None
+        if session.bvh is not None:
+            try:
+                path = session.bvh.close()
+            except OSError as exc:
+                self.log.error("stream %08x: cannot finish %s: %s", session.stream_id,
+                               session.bvh.path, exc)
+        del self.sessions[session.stream_id]
+        self.ended[session.stream_id] = now
+        if path is not None:
+            self.completed.append(path)
+            self._write_summary(session, path, reason)
+        self.log.info("stream %08x closed (%s) after %.1f s: %s%s", session.stream_id, reason,
+                      now - session.started, _counters_text(session.counters()),
+                      f"; wrote {path}" if path else "")
+        return path
+
+    def _write_summary(self, session: Session, bvh: Path, reason: str) -> None:
+        """``NAME.json`` beside the BVH: which stream frames it holds and how they fared."""
+        summary = {"stream_id": session.stream_id, "bvh": bvh.name,
+                   "first_frame": session.first_index, "frames": session.frames,
+                   "fps": session.decoder.fps, "closed": reason,
+                   "opened_utc": session.opened_utc.strftime("%Y-%m-%dT%H:%M:%SZ"),
+                   "closed_utc": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+                   "counters": session.counters()}
+        try:
+            write_atomic(bvh.with_suffix(".json"), (json.dumps(summary, indent=1) + "\n").encode())
+        except OSError as exc:
+            self.log.error("stream %08x: cannot write its summary: %s", session.stream_id, exc)
+
+    def service_sessions(self, now: float) -> None:
+        idle = self.config.sessions.idle_timeout_s
+        for session in list(self.sessions.values()):
+            self._deliver(session, session.decoder.pop_ready())
+            if session.decoder.ended:
+                self.close_session(session, "end of stream", now)
+            elif now - session.last_seen > idle:
+                self.close_session(session, f"idle {idle:g} s", now)
+        memory = min(ENDED_MEMORY_S, idle)
+        for stream_id, when in list(self.ended.items()):
+            if now - when > memory:
+                del self.ended[stream_id]
+
+    # ------------------------------------------------------------ reload and status
+
+    def _apply_reload(self) -> None:
+        load, old = self._reload, self.config
+
+        def prepare() -> tuple[DecoderConfig, JsonForwarder | None]:
+            new = load()
+            changed = new.forward != old.forward
+            return new, (self._forwarder(new) if changed else self.forwarder)
+
+        prepared = self.load_reloaded(None if load is None else prepare)
+        if prepared is None:
+            return
+        new, forwarder = prepared
+        if new.network.listen != old.network.listen and not self.activated:
+            self.log.warning("[network] listen changed to %s: takes effect on restart",
+                             new.network.listen)
+        if forwarder is not self.forwarder:
+            if self.forwarder is not None:
+                self.forwarder.close()
+            self.forwarder = forwarder
+        self.config = new
+        self.apply_log_settings(new.log)
+        self.log.info("reloaded %s", new.path)
+        self.notifier.ready(self.status_line(time.monotonic()))
+
+    def status_line(self, now: float) -> str:
+        parts = [f"{len(self.sessions)} streams, {self.frames.per_second(now):.1f} frames/s"]
+        # streams that joined first: under a flood the headerless ones are mostly garbage
+        shown_sessions = sorted(self.sessions.values(), key=lambda s: s.decoder.skeleton is None)
+        for session in shown_sessions[:4]:
+            counters = session.counters()
+            shown = " ".join(f"{k} {counters[k]}" for k in STATUS_COUNTERS if k in counters)
+            parts.append(f"{session.stream_id:08x}: frames {session.frames} {shown}")
+        if len(self.sessions) > 4:
+            parts.append(f"+{len(self.sessions) - 4} more")
+        dropped = self.unknown + self.rejected
+        if dropped:
+            parts.append(f"dropped {self.unknown} unknown, {self.rejected} over the limit")
+        if self.evicted:
+            parts.append(f"evicted {self.evicted} headerless")
+        if self.opener is not None and self.opener.refused:
+            refused = sum(self.opener.refused.values())
+            parts.append(f"refused {refused} unauthenticated or forged")
+        return "; ".join(parts)
+
+    def report(self, now: float) -> None:
+        for session in self.sessions.values():
+            self.log.info("stream %08x: %s", session.stream_id,
+                          _counters_text(session.counters()))
+        if self.unknown or self.rejected or self.stragglers:
+            self.log.info("not ours: %d datagrams; over the stream limit: %d; after end: %d",
+                          self.unknown, self.rejected, self.stragglers)
+        if self.opener is not None and self.opener.refused:
+            self.log.info("authentication: %s", _counters_text(self.opener.counters()))
+
+    # ------------------------------------------------------------ the loop
+
+    def step(self, timeout: float = 0.1) -> None:
+        batch = self.receiver.receive(timeout)
+        now = time.monotonic()
+        opener = self.opener
+        for datagram, peer in batch:
+            if opener is not None:
+                datagram = opener.open(datagram, peer, now)
+                if datagram is None:
+                    continue  # counted and (once per address per interval) logged
+            self.feed(datagram, now)
+        self.service_sessions(now)
+        self.tick(now)
+        if self.reload_requested:
+            self._apply_reload()
+
+    def run(self, handle_signals: bool = True) -> int:
+        if handle_signals:
+            self.install_signals()
+        self.completed.extend(self.recover())
+        where = "socket-activated fd" if self.activated else self.config.network.listen
+        address = self.receiver.address
+        self.log.info("listening on %s (%s)", address, where)
+        self.notifier.ready(f"listening on {address[0]}:{address[1]}")
+        try:
+            while not self.stop_requested:
+                self.step()
+        finally:
+            now = time.monotonic()
+            self.notifier.stopping()
+            for session in list(self.sessions.values()):
+                self.close_session(session, "shutdown", now)
+            if self.forwarder is not None:
+                self.forwarder.close()
+            self.receiver.close()
+        return 0
+
+
+def _counters_text(counters: dict) -> str:
+    return " ".join(f"{k}={v}" for k, v in counters.items())
+
+
+def run_decoder(config_path: str) -> int:
+    """``mocap-gateway decode``: socket-activated when systemd passes one, else bind."""
+    config = load_decoder_config(config_path)
+    codec.require_codec()
+    fds = listen_fds()
+    sock = None
+    if fds:
+        try:
+            sock = datagram_socket_from_fd(fds[0])
+        except OSError as exc:
+            raise GatewayError(f"socket activation: {exc}") from None
+    service = DecoderService(config, sock=sock, reload=lambda: load_decoder_config(config_path))
+    return service.run()
