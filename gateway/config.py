@@ -20,6 +20,8 @@ from typing import Any
 from gateway.compress.codec import METHODS as CLIP_METHODS
 from gateway.errors import GatewayError
 from gateway.gait.match import DEFAULT_DISTANCE, DEFAULT_FEATURES, DISTANCES, FEATURE_SETS
+from gateway.stream.params import METHODS as STREAM_METHODS
+from gateway.stream.params import PRESETS as STREAM_PRESETS
 
 
 class ConfigError(GatewayError, ValueError):
@@ -80,7 +82,16 @@ class SourceSettings:
 class StreamSettings:
     """``[stream]``: the wire format's parameters (thesis chapter 2 names)."""
 
-    method: str = opt("ildpc", choices=("simple", "interleaved", "ildpc"))
+    #: ``v2`` (compact keyframes, wire version 2) or the thesis's ``ildpc``, ``interleaved``,
+    #: ``simple``; the baselines ``repetition`` and ``erasure``
+    method: str = opt("v2", choices=STREAM_METHODS)
+    #: ``low-latency`` replaces method, interleave_window and lookahead (200 ms at 30 fps)
+    preset: str = opt("", choices=("", *STREAM_PRESETS))
+    #: bytes per second of the compact methods, headers included; 0 = automatic (about
+    #: what ``ildpc`` sends for the same skeleton and rate)
+    budget: float = opt(0.0, minval=0.0, maxval=10_000_000.0)
+    #: datagrams per frame of the compact methods; 0 = from the budget (~110-byte datagrams)
+    packets_per_frame: int = opt(0, minval=0, maxval=64)
     interleave_window: int = opt(30, minval=1, maxval=600)
     syndrome_offset: int = opt(15, minval=0, maxval=600)
     syndrome_bits: int = opt(96, minval=3, maxval=384)
@@ -385,7 +396,7 @@ def _check_gateway(config: GatewayConfig) -> GatewayConfig:
     if config.network.bind and ":" in config.network.bind:
         _address(path, "[network] bind", config.network.bind)
     stream = config.stream
-    if stream.syndrome_offset > stream.interleave_window:
+    if stream.method == "ildpc" and stream.syndrome_offset > stream.interleave_window:
         raise ConfigError(path, f"[stream] syndrome_offset = {stream.syndrome_offset}: must be "
                                 f"at most interleave_window ({stream.interleave_window})")
     targets = [k for k in ("tolerance_cm", "max_error_cm", "ratio") if getattr(config.clips, k)]

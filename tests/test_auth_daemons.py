@@ -12,9 +12,9 @@ import subprocess
 import sys
 import threading
 
-import numpy as np
 import pytest
 from daemon_helpers import ROOT, NotifyListener, daemon_env, free_udp_port, start, wait_for
+from wire_helpers import assert_lossless
 
 from gateway import auth
 from gateway.formats import read_bvh
@@ -126,8 +126,8 @@ def test_sealed_stream_decodes_exactly_and_attacks_are_refused_once_logged(tmp_p
         rogue.close()
         notify.close()
     (path,) = sorted((tmp_path / "decoded").glob("stream-*.bvh"))
-    np.testing.assert_allclose(read_bvh(path).channels,
-                               read_bvh(CLIP).channels.astype(np.float32), rtol=2e-7, atol=1e-5)
+    clip = read_bvh(CLIP)
+    assert_lossless(read_bvh(path).channels, clip.channels, clip.skeleton)
     log = (tmp_path / "decoder.log").read_text()
     refused = [line for line in log.splitlines() if "refused (" in line]
     assert len(refused) == 2, log  # the relay's address and the rogue's, once each

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from wire_helpers import assert_lossless
 
 from gateway import auth
 from gateway.formats import read_bvh
@@ -47,8 +48,8 @@ def test_sealed_stream_fits_512_bytes_and_decodes_bit_exact(stream, encrypt):
     assert opened == datagrams and opener.accepted == len(sealed)
     decoder, frames = _decode(opened)
     assert decoder.counters["malformed"] == 0
-    np.testing.assert_array_equal(np.stack([frames[i] for i in range(motion.frames)]),
-                                  motion.channels.astype(np.float32))
+    assert_lossless(np.stack([frames[i] for i in range(motion.frames)]), motion.channels,
+                    motion.skeleton)
 
 
 def test_sealing_a_full_size_stream_datagram_is_refused_clearly(stream):

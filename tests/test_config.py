@@ -37,8 +37,8 @@ def test_shipped_defaults_load_and_match_the_dataclass_defaults():
     ({"stream": {"interleave_window": True}}, "expected an integer"),
     ({"stream": {"interleave_window": 0}}, "interleave_window = 0: must be between 1 and 600"),
     ({"stream": {"method": "fec"}}, "method = 'fec': expected one of 'simple', 'interleaved'"),
-    ({"stream": {"syndrome_offset": 40}}, "syndrome_offset = 40: must be at most "
-                                          "interleave_window (30)"),
+    ({"stream": {"method": "ildpc", "syndrome_offset": 40}},
+     "syndrome_offset = 40: must be at most interleave_window (30)"),
     ({"source": {"speed": 0}}, "[source] speed = 0: must be greater than 0.0"),
     ({"source": {"kind": "kinect"}}, "[source] kind = 'kinect': expected one of"),
     ({"source": {"replay": {"path": "x.bvh", "rate": 3}}}, "[source.replay] unknown key 'rate'"
@@ -105,7 +105,8 @@ def test_wire_format_limits_of_the_codec_are_config_errors_too(fixtures):
 
     clip = str(fixtures / "12_03_short.bvh")
     config = parse_gateway_config({"source": {"replay": {"path": clip}},
-                                   "stream": {"syndrome_bits": 50}}, "g.toml")
+                                   "stream": {"method": "ildpc", "syndrome_bits": 50}},
+                                  "g.toml")
     with pytest.raises(ConfigError, match=r"^g\.toml: \[stream\]: .*syndrome_bits=50"):
         check_config(config)
     missing = parse_gateway_config({"source": {"replay": {"path": "/nonexistent.bvh"}}})
@@ -123,3 +124,25 @@ def test_backend_settings_are_type_checked_from_the_constructor(key, value, expe
     with pytest.raises(ConfigError) as info:
         parse_gateway_config({"source": {"replay": settings}}, "g.toml")
     assert expected in str(info.value)
+
+
+def test_stream_defaults_to_v2_and_the_low_latency_preset_applies():
+    from gateway.daemon import codec
+
+    default = codec.stream_params(parse_gateway_config({}).stream)
+    assert default.method == "v2" and default.budget == 0  # automatic
+    low = codec.stream_params(parse_gateway_config(
+        {"stream": {"preset": "low-latency", "budget": 20000}}).stream)
+    assert (low.method, low.interleave_window, low.lookahead, low.budget) == ("v2", 5, 2, 20000)
+    with pytest.raises(ConfigError, match="preset = 'fast': expected one of"):
+        parse_gateway_config({"stream": {"preset": "fast"}}, "g.toml")
+
+
+def test_a_budget_the_skeleton_cannot_fit_stops_the_gateway_naming_the_file(fixtures, tmp_path,
+                                                                          capsys):
+    config = tmp_path / "gateway.toml"
+    config.write_text(f'[source.replay]\npath = "{fixtures / "cmu_60_01_short.bvh"}"\n'
+                      '[stream]\nbudget = 5000.0\n[network]\ndestination = "127.0.0.1:9"\n')
+    assert main(["run", "--config", str(config)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert f"{config}: [stream]: stream parameter budget=5000: this skeleton needs" in err

@@ -22,6 +22,7 @@ from daemon_helpers import (
     start,
     wait_for,
 )
+from wire_helpers import assert_lossless
 
 from gateway.formats import read_bvh
 from gateway.metrics import rmse
@@ -83,9 +84,9 @@ def decoded_files(out):
     return sorted(p for p in out.glob("stream-*.bvh"))
 
 
-def assert_same_to_float32(decoded, original_channels):
-    expected = original_channels.astype(np.float32).astype(np.float64)
-    np.testing.assert_allclose(decoded, expected, rtol=2e-7, atol=1e-5)
+def assert_decoded_losslessly(decoded, original_channels):
+    """The daemons' default wire format (v2) decodes every channel to half a 16-bit step."""
+    assert_lossless(decoded, original_channels, read_bvh(CLIP).skeleton)
 
 
 def test_clip_streams_through_both_services_and_sigterm_stops_them(tmp_path):
@@ -141,7 +142,7 @@ def test_clip_streams_through_both_services_and_sigterm_stops_them(tmp_path):
     assert decoded.frames >= 300
     assert decoded.frame_time == pytest.approx(original.frame_time, rel=1e-6)
     laps = np.concatenate([original.channels] * (decoded.frames // original.frames + 1))
-    assert_same_to_float32(decoded.channels, laps[: decoded.frames])
+    assert_decoded_losslessly(decoded.channels, laps[: decoded.frames])
     assert not list(out.glob(".*")), "no partial files are left behind"
 
 
@@ -178,7 +179,7 @@ def test_socket_activated_decoder_reads_from_fd_3(tmp_path):
         notify.close()
     assert "socket-activated" in (tmp_path / "decoder.log").read_text()
     (path,) = decoded_files(out)
-    assert_same_to_float32(read_bvh(path).channels, read_bvh(CLIP).channels)
+    assert_decoded_losslessly(read_bvh(path).channels, read_bvh(CLIP).channels)
     summary = json.loads(path.with_suffix(".json").read_text())
     assert summary["first_frame"] == 0 and summary["frames"] == 240
     assert summary["closed"] == "end of stream" and summary["counters"]["malformed"] == 0
@@ -247,5 +248,6 @@ def test_lossy_relay_gives_the_rmse_simulate_predicts(tmp_path):
     summary = relay.loss.summary()
     assert summary["loss_rate"] == pytest.approx(predicted.stats["loss_rate"], abs=0.02)
     assert summary["loss_rate"] > 0.2
-    assert predicted.stats["rmse_cm"] > 0.1  # the loss did bite
+    # the loss did bite: v2 quantisation alone is ~0.01 cm on this clip
+    assert predicted.stats["rmse_cm"] > 0.02
     assert measured == pytest.approx(predicted.stats["rmse_cm"], rel=0.05)

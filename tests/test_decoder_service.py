@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from wire_helpers import assert_lossless
 
 from gateway.config import load_decoder_config, parse_decoder_config
 from gateway.daemon.decoder import DecoderService
@@ -48,8 +49,7 @@ def test_streams_are_kept_apart_and_the_table_is_bounded(tmp_path, motion):
     names = sorted(p.name for p in tmp_path.glob("stream-*.bvh"))
     assert [n.split("-")[1] for n in names] == ["00000001", "00000002"]
     for path in tmp_path.glob("stream-*.bvh"):
-        np.testing.assert_allclose(read_bvh(path).channels,
-                                   motion.channels.astype(np.float32), atol=1e-4)
+        assert_lossless(read_bvh(path).channels, motion.channels, motion.skeleton)
     assert "over the limit" in decoder.status_line(0.0)
 
 
@@ -69,8 +69,9 @@ def test_a_silent_stream_is_closed_after_the_idle_timeout(tmp_path, motion):
     (summary,) = tmp_path.glob("stream-00000007-*.json")
     info = json.loads(summary.read_text())
     assert info["closed"] == "idle 5 s"
-    # the frames still in the dead encoder's interleave window never left it
-    assert motion.frames - StreamParams().span <= info["frames"] < motion.frames
+    # frames still in the dead encoder's interleave window left it only in part (v2 sends a
+    # share of every frame at once): at most the clip, at least all but one window
+    assert motion.frames - StreamParams().span <= info["frames"] <= motion.frames
 
 
 def test_hostile_datagrams_are_counted_and_never_raise(tmp_path, motion):
@@ -93,6 +94,32 @@ def test_hostile_datagrams_are_counted_and_never_raise(tmp_path, motion):
     assert counters["frames"] == motion.frames
     assert counters["malformed"] >= len(good)
     assert decoder.unknown >= 3
+
+
+def test_a_forged_far_frame_index_cannot_make_the_session_write_minutes(tmp_path, motion):
+    """A checksum-valid keyframe datagram 10^5 frames ahead: the decoder restarts its grid
+    there and the session holds the last pose for at most MAX_HOLD_S, counting the rest."""
+    from gateway.daemon.decoder import MAX_HOLD_S
+    from gateway.stream import packet
+
+    decoder = service(tmp_path)
+    good = datagrams_of(motion, 11, flush=False)
+    p = packet.parse(next(d for d in reversed(good) if packet.is_data(d)))
+    forged = packet.serialize_compact(packet.CompactPacket(
+        p.stream_id, p.frame + 100_000, p.index, 0, p.skeleton_hash, p.body))
+    try:
+        for d in good + [forged]:
+            decoder.feed(d, now=0.0)
+        decoder.service_sessions(0.0)
+        decoder.service_sessions(100.0)  # idle: the session closes
+    finally:
+        decoder.receiver.close()
+    (summary,) = tmp_path.glob("stream-0000000b-*.json")
+    counters = json.loads(summary.read_text())["counters"]
+    assert counters["gap_frames"] <= MAX_HOLD_S * motion.fps
+    assert counters["gap_frames_not_held"] > 99_000
+    (path,) = tmp_path.glob("stream-0000000b-*.bvh")
+    assert read_bvh(path).frames < motion.frames + MAX_HOLD_S * motion.fps + 200
 
 
 def test_reload_switches_forwarding_on_and_refuses_a_broken_file(tmp_path, motion):

@@ -99,6 +99,7 @@ def test_a_stream_starting_inside_a_flood_of_random_ids_gets_in_and_decodes_exac
     if not run["streamed_during_flood"]:
         pytest.skip("the gateway took the whole flood to start on this loaded machine")
     # in during the flood, from its first frames: only datagrams sent before it won a place
-    # are lost (its first frames may be estimated from little), then it is float32-exact
+    # are lost (its first frames may be estimated from little), then it is exact to the wire's
+    # 16-bit quantisation (0.010 cm on this clip)
     assert run["real_first_frame"] is not None and run["real_first_frame"] < 60
-    assert run["real_frames"] > 90 and run["real_rmse_after_1s_cm"] < 1e-4
+    assert run["real_frames"] > 90 and run["real_rmse_after_1s_cm"] < 0.02

@@ -39,5 +39,6 @@ def test_simulate_bad_parameters_are_one_line_errors(fixtures, capsys):
     clip = str(fixtures / "cmu_60_01_short.bvh")
     assert main(["simulate", clip, "--loss", "1.5"]) == 2
     assert "--loss" in capsys.readouterr().err
-    assert main(["simulate", clip, "--interleave-window", "10", "--syndrome-offset", "20"]) == 2
+    assert main(["simulate", clip, "--method", "ildpc", "--interleave-window", "10",
+                 "--syndrome-offset", "20"]) == 2
     assert "syndrome_offset" in capsys.readouterr().err

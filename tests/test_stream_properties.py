@@ -9,7 +9,6 @@ import struct
 import tracemalloc
 from pathlib import Path
 
-import crc32c
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -26,12 +25,6 @@ QUICK = settings(max_examples=150, deadline=None,
                  suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
 u32 = st.integers(0, 2**32 - 1)
-
-
-def reseal(datagram: bytes) -> bytes:
-    """The datagram with a correct CRC-32C: garbage that passes the checksum."""
-    zeroed = datagram[:18] + b"\0\0\0\0" + datagram[22:]
-    return datagram[:18] + struct.pack(">I", crc32c.crc32c(zeroed)) + datagram[22:]
 
 
 @st.composite
@@ -80,7 +73,7 @@ def test_arbitrary_bytes_raise_only_packet_error(data, syndrome_bytes):
 def test_checksum_valid_garbage_parses_or_raises_packet_error(version, kind, sid, seq, clock,
                                                               count, body, syndrome_bytes):
     head = packet.HEADER.pack(packet.MAGIC, version, kind, sid, seq, clock, count, 0)
-    wire = reseal(head + body)
+    wire = packet.reseal(head + body)
     try:
         p = packet.parse(wire, syndrome_bytes)
     except packet.PacketError as exc:
@@ -102,7 +95,7 @@ def _joined(method: str) -> tuple[StreamDecoder, tuple[bytes, ...]]:
     cut = len(sent) // 2
     for d in sent[:cut]:
         decoder.feed(d)
-    assert decoder.params == params and decoder.counters["malformed"] == 0
+    assert decoder.params == encoder.params and decoder.counters["malformed"] == 0
     return decoder, tuple(sent[cut:])
 
 
@@ -127,10 +120,10 @@ def hostile(draw, stream: tuple[bytes, ...]):
                                             (12, ">I"), (16, ">H")]))
         value = draw(st.integers(0, 2 ** (8 * struct.calcsize(fmt)) - 1))
         base[offset:offset + struct.calcsize(fmt)] = struct.pack(fmt, value)
-        return reseal(bytes(base)) if how == "field_resealed" else bytes(base)
+        return packet.reseal(bytes(base)) if how == "field_resealed" else bytes(base)
     if how == "body_resealed":
         body = draw(st.binary(min_size=0, max_size=len(base)))
-        return reseal(bytes(base[:22]) + body)
+        return packet.reseal(bytes(base[:packet.HEADER_SIZE]) + body)
     return bytes(base)
 
 

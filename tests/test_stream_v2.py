@@ -10,6 +10,7 @@ from scipy.integrate import quad
 from scipy.stats import norm
 
 from gateway.formats import read_bvh
+from gateway.skeleton.resample import resample
 from gateway.stream import StreamParams, packet
 from gateway.stream.channel import loss_trace
 from gateway.stream.decoder import StreamDecoder
@@ -167,22 +168,23 @@ def test_reed_solomon_recovers_any_k_of_n():
 
 
 def test_v2_is_the_default_and_beats_the_thesis_at_its_bytes(motion, fixtures):
-    """40 % loss, burst 12, the full 240-frame fixture, four fixed loss traces."""
+    """The benchmark's key setting (60 % loss, burst 12, 30 fps) on the whole 240-frame fixture,
+    four fixed loss traces: v2 at no more bytes than ildpc has a fraction of its error."""
     assert StreamParams().method == "v2"
-    clip = read_bvh(fixtures / "cmu_60_01_short.bvh")
+    clip = resample(read_bvh(fixtures / "cmu_60_01_short.bvh"), 30.0)
     methods = {"simple": StreamParams(method="simple"), "ildpc": StreamParams(method="ildpc"),
-               "v2": StreamParams(budget=56_000.0)}
+               "v2": StreamParams(budget=26_000.0)}
     rmse: dict = {k: [] for k in methods}
     bytes_per_frame: dict = {}
     for seed in range(4):
-        trace = loss_trace("thesis", trace_length(clip.frames), 0.4, 12.0, seed)
+        trace = loss_trace("thesis", trace_length(clip.frames), 0.6, 12.0, seed)
         for name, params in methods.items():
             stats = run(clip, params, trace, seed=seed).stats
             rmse[name].append(stats["rmse_cm"])
             bytes_per_frame[name] = stats["bytes_per_frame"]
     mean = {k: float(np.mean(v)) for k, v in rmse.items()}
     assert bytes_per_frame["v2"] <= bytes_per_frame["ildpc"]
-    assert mean["v2"] < mean["ildpc"] < mean["simple"]
+    assert mean["v2"] < 0.5 * mean["ildpc"] and mean["ildpc"] < mean["simple"]
 
 
 def test_budget_and_latency_are_checked_and_reported(motion):
@@ -207,3 +209,52 @@ def test_simulate_command_runs_v2_with_a_budget(fixtures, tmp_path, capsys):
         fixtures / "cmu_60_01_short.bvh").skeleton.fingerprint()
     assert main(["simulate", str(fixtures / "cmu_60_01_short.bvh"), "--budget", "500"]) == 2
     assert "budget=500" in capsys.readouterr().err
+
+
+def test_automatic_budget_is_stated_in_the_header_and_kept(motion):
+    """budget = 0: AUTO_BYTES_PER_CHANNEL per channel per frame, made explicit in the stream
+    header (the decoder never recomputes it), and the steady-state traffic stays within it."""
+    from gateway.stream.params import AUTO_BYTES_PER_CHANNEL
+
+    params = StreamParams()
+    assert params.budget == 0
+    enc = StreamEncoder(motion.skeleton, motion.fps, params, 9)
+    expected = AUTO_BYTES_PER_CHANNEL * motion.skeleton.num_channels * motion.fps
+    assert enc.params.budget == pytest.approx(expected, abs=1)
+    steady = [d for f in motion.channels for d in enc.push(f)]
+    assert sum(map(len, steady)) / motion.frames <= enc.params.budget / motion.fps
+    dec, frames = _decode(steady + enc.flush())
+    assert dec.params == enc.params and len(frames) == motion.frames
+
+
+def test_a_forged_far_frame_index_restarts_the_grid_instead_of_inventing_frames(motion):
+    """A CRC-valid keyframe datagram claiming a frame 10^5 ahead: the decoder skips to it
+    (counted), decodes no invented frames, and stays fast."""
+    sent = _encode(motion, _params())
+    dec = StreamDecoder()
+    for d in sent[: len(sent) // 2]:
+        dec.feed(d)
+    before = len(dec.pop_ready())
+    real = next(d for d in sent[len(sent) // 2:] if packet.is_data(d))
+    p = packet.parse(real)
+    forged = packet.serialize_compact(packet.CompactPacket(
+        p.stream_id, p.frame + 100_000, p.index, 0, p.skeleton_hash, p.body))
+    dec.feed(forged)
+    invented = len(dec.pop_ready()) + len(dec.finish())
+    assert dec.counters["skipped"] > 99_000
+    assert invented < 200 and before > 0
+    assert dec.counters.get("malformed_internal", 0) == 0
+
+
+def test_a_fitted_hand_skeleton_streams_although_its_offsets_are_rounded_in_the_header(fixtures):
+    """Regression: the skeleton hash was taken from the encoder's own skeleton, whose fitted
+    offsets the stream header rounds, so a decoder dropped every datagram of a Leap hand."""
+    from wire_helpers import assert_lossless
+
+    from gateway.formats import read_motion
+
+    hand = read_motion(fixtures / "leap_three_claps_short.json")
+    dec, frames = _decode(_encode(hand, StreamParams()))
+    assert dec.counters["malformed"] == 0 and len(frames) == hand.frames
+    assert_lossless(np.stack([frames[i] for i in range(hand.frames)]), hand.channels,
+                    hand.skeleton)

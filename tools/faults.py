@@ -49,9 +49,10 @@ from harness import (  # noqa: E402
 )
 
 FPS = 60.0  # the clip's rate
-#: Frames a stream may lose beyond the downtime itself: the interleave window in flight (30)
-#: plus the wait for the next stream header (0.5 s) when a decoder joins.
-SLACK_FRAMES = 30 + 30
+#: Frames a stream may lose beyond the downtime itself: the interleave window in flight (30),
+#: the wait for the next stream header (0.5 s) when a decoder joins, and the v2 decoder's batch
+#: (up to 4 frames decoded together, gone with a killed process).
+SLACK_FRAMES = 30 + 30 + 4
 
 
 def _frames(decoder: Daemon) -> int:

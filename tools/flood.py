@@ -29,7 +29,6 @@ TOOLS = Path(__file__).resolve().parent
 sys.path.insert(0, str(TOOLS.parent))
 sys.path.insert(0, str(TOOLS))
 
-from fuzz_decoder import reseal  # noqa: E402
 from harness import (  # noqa: E402
     CLIP,
     Daemon,
@@ -44,7 +43,7 @@ from gateway import auth  # noqa: E402
 from gateway.formats import read_bvh  # noqa: E402
 from gateway.metrics import rmse  # noqa: E402
 from gateway.skeleton.model import guess_unit_cm  # noqa: E402
-from gateway.stream import StreamParams, authlink  # noqa: E402
+from gateway.stream import StreamParams, authlink, packet  # noqa: E402
 from gateway.stream.encoder import StreamEncoder  # noqa: E402
 
 MAX_STREAMS = 64
@@ -60,12 +59,14 @@ def real_datagrams(authenticated: bool) -> tuple[list[bytes], float]:
     return datagrams, len(datagrams) / motion.duration
 
 
-def decoded_rmse_cm(path: Path, skip: int = 0) -> tuple[float, int]:
-    """RMSE of a decoded file of the looping clip (from frame ``skip`` on), and its frames."""
+def decoded_rmse_cm(path: Path, skip: int = 0, first_frame: int = 0) -> tuple[float, int]:
+    """RMSE of a decoded file of the looping clip (from frame ``skip`` of the file on), and its
+    frames; the file's row 0 is stream frame ``first_frame``."""
     original = read_bvh(CLIP)
     decoded = read_bvh(path)
-    laps = np.concatenate([original.channels] * (decoded.frames // original.frames + 1))
-    reference = original.with_channels(laps[skip: decoded.frames])
+    end = first_frame + decoded.frames
+    laps = np.concatenate([original.channels] * (end // original.frames + 1))
+    reference = original.with_channels(laps[first_frame + skip: end])
     if len(reference.channels) == 0:
         return float("nan"), decoded.frames
     return (rmse(reference, decoded.slice(skip, decoded.frames),
@@ -106,7 +107,7 @@ def one_run(work: Path, factor: float, seconds: float, key_file: str | None, see
             while sent < due:
                 d = bytearray(rng.choice(pool))
                 d[4:8] = rng.getrandbits(32).to_bytes(4, "big")
-                flood.sendto(reseal(d), ("127.0.0.1", port))
+                flood.sendto(packet.reseal(d), ("127.0.0.1", port))
                 sent += 1
             if now >= next_sample:
                 rss, hwm = decoder.memory_kb()
@@ -141,9 +142,11 @@ def one_run(work: Path, factor: float, seconds: float, key_file: str | None, see
                 d.close()
     outputs = check_outputs(out)
     real = next((f for f in outputs["files"] if f["closed"] == "end of stream"), None)
-    error_cm, frames = decoded_rmse_cm(Path(real["path"])) if real else (float("nan"), 0)
+    first = real["first_frame"] if real else 0
+    error_cm, frames = (decoded_rmse_cm(Path(real["path"]), 0, first) if real
+                        else (float("nan"), 0))
     # a stream joining mid-flood may lose its first datagrams: how exact is it once in?
-    after_cm = decoded_rmse_cm(Path(real["path"]), skip=60)[0] if real else float("nan")
+    after_cm = decoded_rmse_cm(Path(real["path"]), 60, first)[0] if real else float("nan")
     evicted = max(decoder.status_numbers(r"evicted (\d+)"), default=0)
     return {"factor": factor, "late_start": late_start, "evicted": evicted,
             "real_first_frame": real["first_frame"] if real else None,

@@ -34,8 +34,6 @@ import time  # noqa: E402
 from collections import Counter  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-import crc32c  # noqa: E402
-
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -54,16 +52,6 @@ MUTATIONS = ("random", "truncate", "bit_flip", "wrong_length", "huge_count", "wr
              "wrong_type", "forged_field", "garbage_body", "forged_fragment", "replay")
 ENVELOPE_MUTATIONS = ("env_random", "env_flip", "env_truncate", "env_key_id", "env_mode",
                       "env_replay", "authentic_garbage")
-
-
-def reseal(datagram: bytes | bytearray) -> bytes:
-    """Give a mutated datagram a correct CRC-32C, so it reaches the checks behind it."""
-    d = bytearray(datagram)
-    if len(d) < packet.HEADER_SIZE:
-        return bytes(d)
-    d[18:22] = b"\0\0\0\0"
-    d[18:22] = struct.pack(">I", crc32c.crc32c(bytes(d)))
-    return bytes(d)
 
 
 def real_stream(method: str, stream_id: int) -> list[bytes]:
@@ -97,16 +85,16 @@ class Mutator:
                 base += rng.randbytes(rng.randrange(1, 40))
             else:
                 del base[rng.randrange(packet.HEADER_SIZE, len(base)):]
-            return reseal(base)
+            return packet.reseal(base)
         if kind == "huge_count":
             base[16:18] = struct.pack(">H", rng.choice([0xFFFF, 0x8000, 0, rng.randrange(65536)]))
-            return reseal(base)
+            return packet.reseal(base)
         if kind == "wrong_version":
             base[2] = rng.choice([0, 2, 3, 255, rng.randrange(256)])
-            return reseal(base)
+            return packet.reseal(base)
         if kind == "wrong_type":
             base[3] = rng.randrange(256)
-            return reseal(base)
+            return packet.reseal(base)
         if kind == "forged_field":
             for _ in range(rng.randrange(1, 4)):
                 offset, fmt = rng.choice(FIELDS)
@@ -117,9 +105,9 @@ class Mutator:
                 else:
                     value = rng.randrange(2 ** (8 * size))
                 struct.pack_into(fmt, base, offset, value)
-            return reseal(base)
+            return packet.reseal(base)
         if kind == "garbage_body":
-            return reseal(bytes(base[:packet.HEADER_SIZE])
+            return packet.reseal(bytes(base[:packet.HEADER_SIZE])
                           + rng.randbytes(max(0, len(base) - packet.HEADER_SIZE)))
         if kind == "forged_fragment":
             # overwrite bytes inside the body (joint ids, key times, floats, syndromes)
@@ -130,7 +118,7 @@ class Mutator:
                 span = min(len(base) - at, rng.choice([1, 2, 4]))
                 base[at:at + span] = rng.choice([b"\xff" * span, b"\0" * span,
                                                  b"\x7f\xc0\0\0"[:span], rng.randbytes(span)])
-            return reseal(base)
+            return packet.reseal(base)
         if kind == "replay":
             return bytes(base)
         raise ValueError(kind)

@@ -21,8 +21,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("clip", type=Path)
     p.add_argument("--asf", type=Path, help="skeleton for an AMC clip")
     p.add_argument("--method", choices=METHODS, default="v2")
-    p.add_argument("--budget", type=float, default=12_000.0,
-                   help="bytes per second for v2, repetition and erasure")
+    p.add_argument("--budget", type=float, default=0.0,
+                   help="bytes per second for v2, repetition and erasure (0: automatic, about "
+                        "what ildpc sends)")
     p.add_argument("--packets-per-frame", type=int, default=0, help="0: from the budget")
     p.add_argument("--lookahead", type=int, default=30, help="decoder lookahead (frames)")
     p.add_argument("--loss", type=float, default=0.6, help="requested loss rate (0..1)")

@@ -31,6 +31,10 @@ def stream_params(settings: StreamSettings):
 
     names = {f.name for f in dataclasses.fields(StreamParams)}
     given = {k: v for k, v in dataclasses.asdict(settings).items() if k in names}
+    if settings.preset:
+        return StreamParams.preset(settings.preset, **{
+            k: v for k, v in given.items()
+            if k not in ("method", "interleave_window", "lookahead")})
     return StreamParams(**given)
 
 

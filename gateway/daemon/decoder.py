@@ -28,6 +28,10 @@ STATUS_COUNTERS = ("received", "lost", "recovered_ldpc", "interpolated", "late",
 UNJOINED_GRACE_S = 0.25
 #: How long an ended stream's id is remembered, so its stragglers do not open a new session.
 ENDED_MEMORY_S = 2.0
+#: A gap in the decoded frame indices is bridged by holding the last pose for at most this
+#: long; a longer one (an outage, a restarted grid, a forged index) is counted, not written,
+#: so one datagram cannot make the service write minutes of frames.
+MAX_HOLD_S = 10.0
 
 
 def output_directory(config: DecoderConfig) -> Path:
@@ -52,12 +56,15 @@ class Session:
         self.last_row: np.ndarray | None = None
         self.frames = 0
         self.gaps = 0
+        self.unheld = 0
 
     def counters(self) -> dict:
         counters = dict(self.decoder.counters)
         counters["frames"] = self.frames
         if self.gaps:
             counters["gap_frames"] = self.gaps
+        if self.unheld:
+            counters["gap_frames_not_held"] = self.unheld
         return counters
 
 
@@ -174,8 +181,14 @@ class DecoderService(Service):
             if session.next_index is not None and index > session.next_index:
                 # hold the last pose over frames the decoder never produced
                 gap = index - session.next_index
-                rows.extend([session.last_row] * gap)
-                session.gaps += gap
+                held = min(gap, int(MAX_HOLD_S * (decoder.fps or 30.0)))
+                if held < gap:
+                    self.log.warning("stream %08x: %d frames missing after frame %d; the file "
+                                     "holds the last pose for %d and continues", session.stream_id,
+                                     gap, session.next_index - 1, held)
+                    session.unheld += gap - held
+                rows.extend([session.last_row] * held)
+                session.gaps += held
             if session.first_index is None:
                 session.first_index = index
             session.last_row = np.asarray(channels, dtype=np.float64)

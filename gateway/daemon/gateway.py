@@ -147,8 +147,11 @@ class GatewayService(Service):
             return
         self._end_stream()
         self.stream_id = codec.new_stream_id(settings)
-        self.encoder = codec.new_encoder(self.source.skeleton, self.source.nominal_fps,
-                                         settings, self.stream_id)
+        try:
+            self.encoder = codec.new_encoder(self.source.skeleton, self.source.nominal_fps,
+                                             settings, self.stream_id)
+        except GatewayError as exc:  # a budget this skeleton cannot fit: the file's fault
+            raise ConfigError(self.config.path, f"[stream]: {exc}") from None
         self.encoder_key = key
         self.anchor = None
         if self.config.gait.enabled:
@@ -212,6 +215,15 @@ class GatewayService(Service):
 
     # ------------------------------------------------------------ reload
 
+    def _trial_encoder(self, config: GatewayConfig) -> None:
+        """Prove the new ``[stream]`` fits the running source's skeleton (a v2 budget can be
+        too small for it) before the reload replaces anything."""
+        try:
+            codec.new_encoder(self.source.skeleton, self.source.nominal_fps,
+                              stream_settings(config), 1)
+        except GatewayError as exc:
+            raise ConfigError(config.path, f"[stream]: {exc}") from None
+
     def _apply_reload(self) -> None:
         load = self._reload
         old = self.config
@@ -222,6 +234,8 @@ class GatewayService(Service):
             source = build_source(new) if new.source != old.source else None
             sender = self._new_sender(new) if new.network != old.network else None
             sealer = new_sealer(new) if new.auth != old.auth else self.sealer
+            if source is None and self.source_open and new.stream != old.stream:
+                self._trial_encoder(new)
             return new, source, sender, sealer
 
         prepared = self.load_reloaded(None if load is None else prepare)

@@ -22,7 +22,7 @@ from gateway.skeleton.model import Skeleton, guess_unit_cm
 from gateway.stream import packet
 from gateway.stream.curves import interpolate, neighbours
 from gateway.stream.erasure import ReedSolomon
-from gateway.stream.params import StreamParams
+from gateway.stream.params import AUTO_BYTES_PER_CHANNEL, StreamParams
 from gateway.stream.quantise import Quantiser, default_translation_step
 from gateway.stream.rate import (
     NARROW,
@@ -44,14 +44,22 @@ ACCEPT = 0.999
 MAX_PEEL = 24
 #: Decoded frames kept before the next one to decode (anchors of the curves).
 CONTEXT = 48
-MAX_GAP_FRAMES = 100_000
+#: A frame index further than this ahead of the next frame to decode (a long outage, a
+#: restarted encoder, a forged index) restarts the grid there instead of interpolating
+#: across: bridging costs ~30 µs per frame, and a pose curve over minutes is fiction anyway.
+MAX_GAP_S = 10.0
 
 
-def resolve(params: StreamParams, skeleton: Skeleton) -> StreamParams:
-    """The parameters as the stream header states them (translation step made explicit)."""
-    if params.translation_step:
-        return params
-    return dataclasses.replace(params, translation_step=default_translation_step(skeleton))
+def resolve(params: StreamParams, skeleton: Skeleton, fps: float) -> StreamParams:
+    """The parameters as the stream header states them (translation step and an automatic
+    budget made explicit, so the decoder never recomputes them)."""
+    changes: dict = {}
+    if not params.translation_step:
+        changes["translation_step"] = default_translation_step(skeleton)
+    if not params.budget:
+        auto = AUTO_BYTES_PER_CHANNEL * skeleton.num_channels * fps
+        changes["budget"] = float(min(max(round(auto), 100), 10_000_000))
+    return dataclasses.replace(params, **changes) if changes else params
 
 
 def header_bytes_per_frame(description: bytes, params: StreamParams, fps: float) -> float:
@@ -72,11 +80,14 @@ def _plan(params: StreamParams, fps: float, quantiser: Quantiser, skeleton: Skel
 class CompactEncoder:
     def __init__(self, skeleton: Skeleton, fps: float, params: StreamParams, stream_id: int
                  ) -> None:
-        self.params = resolve(params, skeleton)
+        self.params = resolve(params, skeleton, fps)
         self.fps = fps
         self.stream_id = stream_id
-        self.quantiser = Quantiser(skeleton, self.params.translation_step, self.params.quant_bits)
         self.description = packet.describe_stream(skeleton, fps, self.params)
+        # Everything the decoder derives from the skeleton (hash, unit, layout) is derived here
+        # from the skeleton as the stream header describes it, offsets rounded as sent.
+        skeleton = packet.read_stream_description(self.description)[0]
+        self.quantiser = Quantiser(skeleton, self.params.translation_step, self.params.quant_bits)
         self.plan = _plan(self.params, fps, self.quantiser, skeleton, self.description)
         self.erasure = isinstance(self.plan, ErasurePlan)
         if self.erasure:
@@ -200,6 +211,7 @@ class CompactDecoder:
             self.drop, self.width = repair_fields(self.quantiser, params.method,
                                                   guess_unit_cm(skeleton)[0])
         self.hold = hold_frames(params)
+        self.max_gap = max(int(MAX_GAP_S * fps), 4 * (self.hold + params.interleave_window))
         W = params.interleave_window
         self.capacity = CONTEXT + self.hold + 2 * W + self.batch_frames + 64
         self.codes = np.zeros((self.capacity, C), dtype=np.int64)
@@ -239,6 +251,7 @@ class CompactDecoder:
             if p.blob_crc != self.description_crc:
                 self._drop("header_changed")
         elif isinstance(p, packet.EndOfStream):
+            self.counters["end_packets"] += 1
             self.end_frames = p.frames
             self.ended = True
             self._advance(max(self.clock, p.clock))
@@ -259,10 +272,9 @@ class CompactDecoder:
         if len(p.body) != expected:
             self._drop("length")
             return
-        if p.frame > self.clock + MAX_GAP_FRAMES:
-            self.counters["skipped"] += 1
-            return
-        self.counters["received"] += 1
+        self.counters["data_packets"] += 1
+        if p.frame - self.next_out > self.max_gap:
+            self._restart(p.frame)
         if p.frame > self.clock:
             self.clock = p.frame
         limit = p.frame - p.tail + 1 if p.tail else p.frame + 1  # frames below are real
@@ -289,6 +301,7 @@ class CompactDecoder:
         s = k == SYSTEMATIC
         dup = self.exact[r[s], c[s]]
         self.counters["duplicate"] += int(np.count_nonzero(dup))
+        self.counters["received"] += int(np.count_nonzero(~dup))  # channel values (v1: fragments)
         self.codes[r[s], c[s]] = v[s]
         self.exact[r[s], c[s]] = True
         for kind, grid, has in ((WIDE, self.coarse, self.has_coarse),
@@ -328,6 +341,28 @@ class CompactDecoder:
         self._store(frames, cells % self.channels, vals, np.zeros(len(vals), np.int64), limit)
 
     # -- the window -----------------------------------------------------------------------------
+    def _restart(self, frame: int) -> None:
+        """Start the grid over just before ``frame``: frames up to there are skipped (counted),
+        never invented; the new frames decode from their own keyframes."""
+        self._decode_held()
+        first = max(frame - self.hold - 2 * self.params.interleave_window, self.next_out)
+        self.counters["skipped"] += first - self.next_out
+        for a in (self.codes, self.exact, self.residue, self.has_repair, self.decided,
+                  self.reliable, self.coarse, self.has_coarse):
+            a[:] = 0
+        self.base = self.next_out = self.clock = self.start = first
+        self.anchor = None
+        if self.erasure:
+            self._windows.clear()
+
+    def _decode_held(self) -> None:
+        """Decode every frame up to the newest one anything was received for."""
+        rows = np.flatnonzero((self.exact | self.has_repair | self.has_coarse).any(axis=1))
+        last = int(self.base + rows[-1]) if rows.size else self.next_out - 1
+        while self.next_out <= last:
+            self._make_room(min(last, self.next_out + self.capacity // 2))
+            self._decode(self.next_out, min(last, self.base + self.capacity - 1))
+
     def _make_room(self, newest: int) -> None:
         if newest - self.base < self.capacity:
             return

@@ -177,6 +177,21 @@ def serialize_compact(p: CompactPacket) -> bytes:
     return bytes(datagram)
 
 
+def reseal(datagram: bytes | bytearray) -> bytes:
+    """The datagram with its CRC-32C recomputed over what it now holds (the CRC closes the
+    20-byte header of a v2 keyframe datagram, the 22-byte header of every other one): the
+    fuzzing tools and tests use it to make checksum-valid garbage that reaches the checks
+    behind the checksum.  Datagrams shorter than their header are returned unchanged."""
+    d = bytearray(datagram)
+    compact = len(d) > 3 and d[2] == COMPACT_VERSION and d[3] == COMPACT
+    end = COMPACT_HEADER_SIZE if compact else HEADER_SIZE
+    if len(d) < end:
+        return bytes(d)
+    d[end - 4:end] = b"\0\0\0\0"
+    d[end - 4:end] = crc32c.crc32c(bytes(d)).to_bytes(4, "big")
+    return bytes(d)
+
+
 def serialize(packet: Packet, version: int = VERSION) -> bytes:
     """One packet as a datagram; ``version`` 2 for the header and end of a compact stream."""
     if isinstance(packet, CompactPacket):

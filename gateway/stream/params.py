@@ -13,6 +13,10 @@ from gateway.errors import GatewayError
 THESIS_METHODS = ("simple", "interleaved", "ildpc")
 COMPACT_METHODS = ("v2", "repetition", "erasure")
 METHODS = THESIS_METHODS + COMPACT_METHODS
+#: The automatic budget of the compact methods: bytes per channel per frame, headers included.
+#: 10 is what ``ildpc`` spends per channel (a float32 value, its float32 syndrome and the
+#: fragment's share of ids, key time and datagram header): v2 at the thesis's bytes.
+AUTO_BYTES_PER_CHANNEL = 10.0
 VALUE_BITS = 96  # three float32 values per fragment
 
 
@@ -31,7 +35,9 @@ class StreamParams:
     missing keyframe has received neighbours on both sides.
 
     The compact methods (``v2``, ``repetition``, ``erasure``) spread each frame over packets
-    sent during ``interleave_window`` frames, send ``budget`` bytes per second in
+    sent during ``interleave_window`` frames, send ``budget`` bytes per second (0 = automatic:
+    ``AUTO_BYTES_PER_CHANNEL`` per channel per frame at the stream's rate, about what ``ildpc``
+    sends for the same skeleton) in
     ``packets_per_frame`` datagrams per frame (0 = chosen from the budget), quantise channels
     to ``quant_bits`` (rotations over ±180°, translations in steps of ``translation_step``
     skeleton units; 0 = 0.02 cm from the skeleton's unit, resolved by the encoder).
@@ -46,7 +52,7 @@ class StreamParams:
     max_payload: int = 512
     header_interval_s: float = 1.0
     lookahead: int = 30
-    budget: float = 12_000.0
+    budget: float = 0.0
     packets_per_frame: int = 0
     quant_bits: int = 16
     translation_step: float = 0.0
@@ -77,8 +83,8 @@ class StreamParams:
         if self.compact:
             if not 2 <= self.interleave_window <= 250:
                 raise bad("interleave_window", "compact methods need 2..250 frames")
-            if not 100 <= self.budget <= 10_000_000:
-                raise bad("budget", "expected 100..1e7 bytes per second")
+            if not (self.budget == 0 or 100 <= self.budget <= 10_000_000):
+                raise bad("budget", "expected 0 (automatic) or 100..1e7 bytes per second")
             if not 0 <= self.packets_per_frame <= 64:
                 raise bad("packets_per_frame", "expected 0 (auto) ..64")
             if self.quant_bits != 16:

@@ -60,9 +60,10 @@ class TraceLoss:
 
 
 def is_data(datagram: bytes) -> bool:
-    """True for a stream DATA datagram (keyframe fragments); False for control or garbage."""
+    """True for a well-formed keyframe datagram of either wire version; False for control or
+    garbage."""
     try:
-        return isinstance(packet.parse(datagram), packet.DataPacket)
+        return isinstance(packet.parse(datagram), (packet.DataPacket, packet.CompactPacket))
     except packet.PacketError:
         return False
 
