@@ -124,10 +124,10 @@ def test_gallery_files_are_private_atomic_and_versioned(walks, tmp_path):
     np.testing.assert_allclose(loaded[1].posture, t12.posture, atol=1e-4)
 
     doc = json.loads(path.read_text())
-    assert doc["format"] == FORMAT and doc["version"] == 1
-    doc["version"] = 2
+    assert doc["format"] == FORMAT and doc["version"] == 2
+    doc["version"] = 1  # angles not yet measured from the rest pose: re-enrol
     path.write_text(json.dumps(doc))
-    with pytest.raises(FormatError, match="'version'.*found 2"):
+    with pytest.raises(FormatError, match="'version'.*found 1.*re-enrol"):
         read_gallery_file(path)
     doc["format"] = "something-else"
     path.write_text(json.dumps(doc))

@@ -14,8 +14,12 @@ from gateway.gait.cycles import DEFAULT_SAMPLES
 from gateway.gait.dataset import index_templates, read_index
 from gateway.gait.gallery import Gallery, check_subject
 from gateway.gait.match import (
+    BORDA_LISTS,
+    CANDIDATES,
+    DEFAULT_CANDIDATES,
     DEFAULT_DISTANCE,
     DEFAULT_FEATURES,
+    DEFAULT_LISTS,
     DEFAULT_THRESHOLDS,
     DISTANCES,
     FEATURE_SETS,
@@ -33,6 +37,12 @@ def _method_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--side", choices=SIDES_CHOICE, default="both")
     p.add_argument("--features", choices=FEATURE_SETS, default=DEFAULT_FEATURES,
                    help="dynamics = the thesis method; fused (default) adds static posture")
+    p.add_argument("--candidates", choices=CANDIDATES, default=DEFAULT_CANDIDATES,
+                   help="what each Borda list ranks: enrolled subjects (default) or every "
+                   "template")
+    p.add_argument("--borda-lists", choices=BORDA_LISTS, default=DEFAULT_LISTS,
+                   help="one Borda list per joint (default; left and right together) or per "
+                   "curve")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -91,7 +101,8 @@ def run_match(args: argparse.Namespace) -> int:
     threshold = args.threshold
     if threshold is None:
         threshold = DEFAULT_THRESHOLDS[args.features]
-    ranking = rank_subjects(probe, gallery, args.distance, args.side, args.features, threshold)
+    ranking = rank_subjects(probe, gallery, args.distance, args.side, args.features, threshold,
+                            args.candidates, args.borda_lists)
     top = ranking[:max(args.top, 1)]
     if args.json:
         print(json.dumps({
@@ -143,7 +154,8 @@ def plot_confusion(evaluation: Evaluation, path: Path, title: str) -> None:
 def run_eval(args: argparse.Namespace) -> int:
     rows = read_index(args.index)
     templates, skipped = index_templates(rows, args.samples)
-    evaluation = leave_one_trial_out(templates, args.distance, args.side, args.features)
+    evaluation = leave_one_trial_out(templates, args.distance, args.side, args.features,
+                                     args.candidates, args.borda_lists)
     curve = open_set(templates, args.distance, args.side, args.features)
     calibrated = curve.threshold_at(0.01)
     default = DEFAULT_THRESHOLDS[args.features] if args.distance == DEFAULT_DISTANCE else None
@@ -155,7 +167,8 @@ def run_eval(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({
             "index": str(args.index), "features": args.features, "distance": args.distance,
-            "side": args.side, "samples": args.samples, "trials": len(rows),
+            "side": args.side, "candidates": args.candidates, "borda_lists": args.borda_lists,
+            "samples": args.samples, "trials": len(rows),
             "templates": len(templates),
             "skipped": [{"trial": r.trial, "reason": why} for r, why in skipped],
             "rank1": evaluation.accuracy, "probes": evaluation.probes,

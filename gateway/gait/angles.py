@@ -196,8 +196,13 @@ def sagittal_angles(trunk: np.ndarray, hip: np.ndarray, knee: np.ndarray, ankle:
 
 def positions_kinematics(positions: np.ndarray, names: list[str], fps: float,
                          dialect: str, cutoff_hz: float | None = DEFAULT_CUTOFF_HZ,
-                         up: np.ndarray | None = None) -> GaitKinematics:
-    """Flexion angles from world joint positions ``(frames, joints, 3)`` named by ``names``."""
+                         up: np.ndarray | None = None,
+                         neutral: np.ndarray | None = None) -> GaitKinematics:
+    """Flexion angles from world joint positions ``(frames, joints, 3)`` named by ``names``.
+
+    ``neutral`` ``(6,)`` is subtracted from the angles: the skeleton's own reading of standing
+    straight (:func:`neutral_angles`), so that 0° means the same posture whatever skeleton.
+    """
     mapping = SKELETON_MAPS[dialect]
     index = {n: i for i, n in enumerate(names)}
     points = positions[:, [index[mapping[k]] for k in ALL_LANDMARKS]].astype(np.float64)
@@ -221,6 +226,9 @@ def positions_kinematics(positions: np.ndarray, names: list[str], fps: float,
     # heel→toe axis of the marker model that cancels between recordings of one skeleton.
     left = sagittal_angles(plane(neck), plane(lh), plane(lk), plane(la), plane(la), plane(lt))
     right = sagittal_angles(plane(neck), plane(rh), plane(rk), plane(ra), plane(ra), plane(rt))
+    angles = np.concatenate([left, right], 1)
+    if neutral is not None:
+        angles = angles - np.asarray(neutral, dtype=np.float64)
     at = {name: points[:, i] for i, name in enumerate(ALL_LANDMARKS)}
     leftward = np.cross(up, forward)
     leans = []
@@ -229,7 +237,7 @@ def positions_kinematics(positions: np.ndarray, names: list[str], fps: float,
         bone /= np.maximum(np.linalg.norm(bone, axis=1, keepdims=True), 1e-12)
         for axis in (forward, leftward):
             leans.append(np.degrees(np.arcsin(np.clip((bone * axis).sum(1), -1.0, 1.0))))
-    return GaitKinematics(np.concatenate([left, right], 1), np.stack(leans, 1), feet,
+    return GaitKinematics(angles, np.stack(leans, 1), feet,
                           0.5 * (lh + rh), up, forward, fps, dialect)
 
 
@@ -261,14 +269,31 @@ def skeleton_positions(skeleton: Skeleton, channels: np.ndarray, dialect: str) -
     return own_bone_positions(skeleton, channels, (world_r, world_p))
 
 
+def neutral_angles(skeleton: Skeleton, dialect: str | None = None) -> np.ndarray:
+    """The six flexion angles ``(6,)`` of the skeleton's rest pose (every channel zero).
+
+    Every dialect here rests standing upright, but each skeleton places its joints its own
+    way: the AMASS template reads a 21° ankle (its toe joint sits below the ankle's level),
+    cgspeed's a 13° hip extension (its neck sits ahead of the hips), MakeHuman's a 90° ankle.
+    Subtracting the rest reading puts 0° at standing straight, as a static calibration trial
+    does in a gait lab, so curves of one walker in two skeletons line up; within one skeleton
+    it is a constant that distances between its recordings never see.
+    """
+    dialect = dialect or detect_dialect(skeleton)
+    rest = skeleton_positions(skeleton, np.zeros((1, skeleton.num_channels)), dialect)
+    return positions_kinematics(rest, skeleton.names, 1.0, dialect, None).angles[0]
+
+
 def motion_kinematics(motion: Motion, cutoff_hz: float | None = DEFAULT_CUTOFF_HZ
                       ) -> GaitKinematics:
-    """Flexion angles of a skeleton motion (any dialect in :data:`SKELETON_MAPS`)."""
+    """Flexion angles of a skeleton motion (any dialect in :data:`SKELETON_MAPS`), measured
+    from the skeleton's rest pose (:func:`neutral_angles`)."""
     dialect = detect_dialect(motion.skeleton)
     if motion.frames == 0:
         raise SkeletonError(f"{motion.source or 'motion'}: no frames to measure gait on")
     positions = skeleton_positions(motion.skeleton, motion.channels, dialect)
-    return positions_kinematics(positions, motion.skeleton.names, motion.fps, dialect, cutoff_hz)
+    return positions_kinematics(positions, motion.skeleton.names, motion.fps, dialect, cutoff_hz,
+                                neutral=neutral_angles(motion.skeleton, dialect))
 
 
 @dataclass

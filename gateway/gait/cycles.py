@@ -17,8 +17,9 @@ DEFAULT_SAMPLES = 106
 #: Newtons: the CSU convention for "foot off the ground" is ``F_y < τ``.
 DEFAULT_GRF_THRESHOLD = 20.0
 #: Plausible walking stride durations (s); a longer gap between heel strikes is a pause or a
-#: lost foot, not one cycle.
-MIN_CYCLE_S, MAX_CYCLE_S = 0.5, 4.0
+#: lost foot, not one cycle. Very slow walking is slower than one might think: CMU subject
+#: 132's "walk slow" takes a stride every 2.3-3.3 s (132_45/46/48) and 3.6-5.0 s (132_50).
+MIN_CYCLE_S, MAX_CYCLE_S = 0.5, 5.0
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,9 @@ from gateway.gait.angles import CURVES, POSTURE_NAMES
 from gateway.gait.match import GaitTemplate
 
 FORMAT = "mocap-gateway/gait-gallery"
-VERSION = 1
+#: Version 2: flexion angles are measured from the skeleton's rest pose (version 1 templates
+#: carried each skeleton's own offsets and would not line up with version 2 probes).
+VERSION = 2
 SUFFIX = ".gait.json"
 #: Templates identify people: only the owner may read them.
 FILE_MODE = 0o600

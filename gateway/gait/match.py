@@ -33,6 +33,18 @@ FUSION_WEIGHTS = {"dynamics": 0.25, "posture": 0.75}
 DEFAULT_THRESHOLDS = {"dynamics": 1.85, "posture": 0.37, "fused": 0.36}
 DEFAULT_FEATURES = "fused"
 DEFAULT_DISTANCE = "manhattan"
+#: The thesis' rank-ordered lists are per joint: hip, knee, ankle, each over the chosen side's
+#: curves (with both sides, a joint's distance is the mean of its left and right curve
+#: distances; left is still compared with left). ``curve`` keeps one list per flexion curve.
+BORDA_LISTS = ("joint", "curve")
+JOINTS = ("hip", "knee", "ankle")
+#: What the lists rank: enrolled subjects, each at its nearest template in that list, or every
+#: template. Ranking templates lets a subject with many trials fill the top of a list and push
+#: a walker with two trials down by as many places, so the Borda points of a candidate depend
+#: on how many trials the others happened to record; ranking subjects gives each one place.
+CANDIDATES = ("subject", "trial")
+DEFAULT_LISTS = "joint"
+DEFAULT_CANDIDATES = "subject"
 
 
 @dataclass
@@ -129,14 +141,26 @@ class RankLists:
     distance: str
 
 
+def joint_groups(side: str, borda_lists: str = DEFAULT_LISTS) -> list[list[int]]:
+    """Positions within :func:`curve_rows` of each rank-ordered list's curves."""
+    rows = curve_rows(side)
+    if borda_lists == "curve":
+        return [[k] for k in range(len(rows))]
+    if borda_lists != "joint":
+        raise GaitError(f"unknown Borda lists {borda_lists!r}: choose {', '.join(BORDA_LISTS)}")
+    return [[k for k, r in enumerate(rows) if CURVES[r][1:] == joint] for joint in JOINTS]
+
+
 def rank_list_distances(probes: list[GaitTemplate], gallery: list[GaitTemplate],
                         distance: str = DEFAULT_DISTANCE, side: str = "both",
-                        features: str = DEFAULT_FEATURES) -> RankLists:
-    """The rank-ordered lists of a feature set: dynamics give one list per flexion curve,
-    posture one list over its leans (mean absolute difference in units of each lean's spread
-    between people)."""
+                        features: str = DEFAULT_FEATURES,
+                        borda_lists: str = DEFAULT_LISTS) -> RankLists:
+    """The rank-ordered lists of a feature set: dynamics give one list per joint (or per
+    flexion curve, ``borda_lists="curve"``), posture one list over its leans (mean absolute
+    difference in units of each lean's spread between people)."""
     if features not in FEATURE_SETS:
         raise GaitError(f"unknown feature set {features!r}: choose {', '.join(FEATURE_SETS)}")
+    groups = joint_groups(side, borda_lists)
     if not gallery:
         raise GaitError("the gallery holds no templates")
     samples = {t.samples for t in probes + gallery}
@@ -149,8 +173,10 @@ def rank_list_distances(probes: list[GaitTemplate], gallery: list[GaitTemplate],
         p = _stack(probes, "dynamics")[:, rows]
         g = _stack(gallery, "dynamics")[:, rows]
         d = curve_distance(p[:, None], g[None], distance)  # (probes, gallery, curves)
-        lists.extend(np.moveaxis(d, -1, 0))
-        weights.extend([1.0 / len(rows)] * len(rows))
+        # a joint's distance is the mean over its curves, so the mean over the lists stays
+        # the mean per-curve distance match_distance reports in degrees
+        lists.extend(d[..., group].mean(-1) for group in groups)
+        weights.extend([1.0 / len(groups)] * len(groups))
     if features in ("posture", "fused"):
         cols = posture_columns(side)
         p = _stack(probes, "posture")[:, cols]
@@ -206,12 +232,61 @@ def match_distance(lists: RankLists) -> np.ndarray:
 
 
 def ranking_scores(lists: RankLists, valid: np.ndarray | None = None) -> np.ndarray:
-    """Higher-is-better scores that order the gallery for each probe: Borda points for one
-    feature block (the thesis' aggregation), minus the fused distance for the fusion."""
+    """Higher-is-better scores that order the gallery's templates for each probe: Borda
+    points over templates for one feature block, minus the fused distance for the fusion."""
     if lists.is_curve.all() or not lists.is_curve.any():
         return borda_points(lists.dists, lists.weights, valid)
     score = -match_distance(lists)
     return score if valid is None else np.where(valid, score, -np.inf)
+
+
+@dataclass
+class SubjectScores:
+    """Per probe and gallery subject: the ranking score (higher is better: Borda points, or
+    minus the fused distance) and the open-set distance of the subject's nearest template
+    (``inf`` and ``-inf`` where the subject has no template the probe may see)."""
+
+    subjects: list[str]
+    scores: np.ndarray   # (probes, subjects)
+    distance: np.ndarray  # (probes, subjects)
+    nearest: np.ndarray   # (probes, subjects) gallery index of that template, -1 if none
+
+    def order(self, probe: int) -> np.ndarray:
+        """Subject indices best first: by score, ties broken by the nearer template."""
+        return np.lexsort((self.distance[probe], -self.scores[probe]))
+
+
+def subject_scores(lists: RankLists, subjects: list[str] | np.ndarray,
+                   valid: np.ndarray | None = None,
+                   candidates: str = DEFAULT_CANDIDATES) -> SubjectScores:
+    """Score every gallery subject for every probe (``subjects`` names each gallery entry).
+
+    One feature block is aggregated by Borda count: with ``candidates="subject"`` each list
+    ranks the subjects, each at its nearest allowed template in that list (the thesis method);
+    with ``"trial"`` each list ranks the templates and a subject scores its best template's
+    points. The fusion ranks subjects by their nearest template's fused distance.
+    """
+    if candidates not in CANDIDATES:
+        raise GaitError(f"unknown Borda candidates {candidates!r}: choose "
+                        f"{', '.join(CANDIDATES)}")
+    subjects = np.asarray(subjects)
+    names = sorted(set(subjects.tolist()))
+    n_lists, n_probe, n_gallery = lists.dists.shape
+    valid = np.ones((n_probe, n_gallery), dtype=bool) if valid is None else valid
+    member = subjects[None, :] == np.array(names, dtype=subjects.dtype)[:, None]  # (S, gallery)
+    allowed = valid[:, None, :] & member[None]  # (probes, S, gallery)
+    seen = allowed.any(-1)
+    degrees = np.where(allowed, match_distance(lists)[:, None, :], np.inf)
+    nearest = np.where(seen, degrees.argmin(-1), -1)
+    distance = degrees.min(-1)
+    single = bool(lists.is_curve.all() or not lists.is_curve.any())
+    if single and candidates == "subject":
+        per_subject = np.where(allowed[None], lists.dists[:, :, None, :], np.inf).min(-1)
+        scores = borda_points(per_subject, lists.weights, seen)
+    else:
+        per_template = ranking_scores(lists, valid)
+        scores = np.where(allowed, per_template[:, None, :], -np.inf).max(-1)
+    return SubjectScores(names, scores, distance, nearest)
 
 
 @dataclass
@@ -230,20 +305,17 @@ class SubjectMatch:
 def rank_subjects(probe: GaitTemplate, gallery: list[GaitTemplate],
                   distance: str = DEFAULT_DISTANCE, side: str = "both",
                   features: str = DEFAULT_FEATURES,
-                  threshold: float | None = None) -> list[SubjectMatch]:
-    """Gallery subjects best first (Borda over the per-list rankings of all templates; the
-    fused feature set ranks by fused distance)."""
-    lists = rank_list_distances([probe], gallery, distance, side, features)
-    points = ranking_scores(lists)[0]
-    degrees = match_distance(lists)[0]
-    best: dict[str, int] = {}
-    for k, template in enumerate(gallery):
-        j = best.get(template.subject)
-        if j is None or (points[k], -degrees[k]) > (points[j], -degrees[j]):
-            best[template.subject] = k
-    ranking = [SubjectMatch(s, float(points[k]), float(degrees[k]), gallery[k].trial)
-               for s, k in best.items()]
-    ranking.sort(key=lambda m: (-m.points, m.distance))
+                  threshold: float | None = None,
+                  candidates: str = DEFAULT_CANDIDATES,
+                  borda_lists: str = DEFAULT_LISTS) -> list[SubjectMatch]:
+    """Gallery subjects best first (Borda over the per-joint rankings of the subjects; the
+    fused feature set ranks by fused distance). Each subject's distance and trial are its
+    nearest template's."""
+    lists = rank_list_distances([probe], gallery, distance, side, features, borda_lists)
+    scored = subject_scores(lists, [t.subject for t in gallery], candidates=candidates)
+    ranking = [SubjectMatch(scored.subjects[s], float(scored.scores[0, s]),
+                            float(scored.distance[0, s]), gallery[scored.nearest[0, s]].trial)
+               for s in scored.order(0)]
     if threshold is not None and ranking:
         ranking[0].accepted = ranking[0].distance <= threshold
     return ranking
@@ -262,7 +334,9 @@ class Evaluation:
 
 
 def leave_one_trial_out(templates: list[GaitTemplate], distance: str = DEFAULT_DISTANCE,
-                        side: str = "both", features: str = DEFAULT_FEATURES) -> Evaluation:
+                        side: str = "both", features: str = DEFAULT_FEATURES,
+                        candidates: str = DEFAULT_CANDIDATES,
+                        borda_lists: str = DEFAULT_LISTS) -> Evaluation:
     """Rank-1 identification with each trial as the probe and every other trial as gallery
     (all recordings of the probe's trial id are left out, whatever their skeleton)."""
     subjects_of = np.array([t.subject for t in templates])
@@ -271,17 +345,17 @@ def leave_one_trial_out(templates: list[GaitTemplate], distance: str = DEFAULT_D
     probe_idx = [i for i, t in enumerate(templates) if trial_count[t.subject] >= 2]
     if not probe_idx:
         raise GaitError("no subject has two trials: nothing to evaluate leave-one-trial-out")
-    lists = rank_list_distances(templates, templates, distance, side, features)
+    lists = rank_list_distances(templates, templates, distance, side, features, borda_lists)
     valid = trials[None, :] != trials[:, None]
     probe_lists = RankLists(lists.dists[:, probe_idx], lists.weights, lists.is_curve,
                             lists.samples, lists.distance)
-    points = ranking_scores(probe_lists, valid[probe_idx])
+    scored = subject_scores(probe_lists, subjects_of, valid[probe_idx], candidates)
     order = sorted(set(subjects_of))
     pos = {s: k for k, s in enumerate(order)}
     confusion = np.zeros((len(order), len(order)), dtype=int)
     predictions = []
     for row, i in enumerate(probe_idx):
-        guess = subjects_of[int(np.argmax(points[row]))]
+        guess = scored.subjects[int(scored.order(row)[0])]
         confusion[pos[subjects_of[i]], pos[guess]] += 1
         predictions.append((templates[i].trial, str(subjects_of[i]), str(guess)))
     hits = [p[1] == p[2] for p in predictions]

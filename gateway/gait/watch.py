@@ -9,7 +9,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from gateway.gait import GaitError
-from gateway.gait.angles import detect_dialect, positions_kinematics, skeleton_positions
+from gateway.gait.angles import (
+    detect_dialect,
+    neutral_angles,
+    positions_kinematics,
+    skeleton_positions,
+)
 from gateway.gait.cycles import MAX_CYCLE_S, kinematic_cycles, leg_length
 from gateway.gait.gallery import Gallery
 from gateway.gait.match import (
@@ -63,6 +68,7 @@ class GaitWatcher:
             raise GaitError(f"frame rate must be positive, not {fps}")
         self.skeleton = skeleton
         self.dialect = detect_dialect(skeleton)
+        self._neutral = neutral_angles(skeleton, self.dialect)
         self.fps = float(fps)
         self.templates = gallery.templates() if isinstance(gallery, Gallery) else list(gallery)
         if not self.templates:
@@ -118,7 +124,8 @@ class GaitWatcher:
         if len(self._frames) < 2:
             raise GaitError("no live frames yet to enrol from")
         positions = skeleton_positions(self.skeleton, np.stack(self._frames), self.dialect)
-        kin = positions_kinematics(positions, self.skeleton.names, self.fps, self.dialect)
+        kin = positions_kinematics(positions, self.skeleton.names, self.fps, self.dialect,
+                                   neutral=self._neutral)
         return build_template(kin, kinematic_cycles(kin), self.samples, subject, trial, "live")
 
     def enrol(self, template: GaitTemplate) -> None:
@@ -132,7 +139,8 @@ class GaitWatcher:
             self.rejected += 1
             return None
         positions = skeleton_positions(self.skeleton, channels, self.dialect)
-        kin = positions_kinematics(positions, self.skeleton.names, self.fps, self.dialect)
+        kin = positions_kinematics(positions, self.skeleton.names, self.fps, self.dialect,
+                                   neutral=self._neutral)
         cycles = kinematic_cycles(kin)
         t0 = self._times[0]
         # The newest stride of each foot: recent enough to be this walker now, and only once a
