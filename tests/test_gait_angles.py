@@ -15,6 +15,7 @@ from gateway.gait.angles import (
     detect_dialect,
     marker_angles,
     motion_kinematics,
+    neutral_angles,
     read_csu_markers,
     skeleton_positions,
 )
@@ -25,6 +26,7 @@ from gateway.gait.cycles import (
     kinematic_cycles,
     read_vertical_grf,
     resample_cycle,
+    strikes_to_cycles,
 )
 from gateway.skeleton.kinematics import forward_kinematics
 
@@ -176,3 +178,36 @@ def test_resample_outside_recording_is_an_error():
 def test_every_dialect_maps_every_landmark():
     keys = {frozenset(m) for m in SKELETON_MAPS.values()}
     assert len(keys) == 1
+
+
+@pytest.mark.parametrize("name, dialect", [("12_03.bvh", "cgspeed"), ("02_02_daz.bvh", "daz"),
+                                           ("10_01_makehuman19.bvh", "makehuman"),
+                                           ("cmu_60_01_short.bvh", "cmu")])
+def test_angles_are_measured_from_the_rest_pose(fixtures, name, dialect):
+    motion = read_bvh(fixtures / name)
+    rest = neutral_angles(motion.skeleton)
+    assert detect_dialect(motion.skeleton) == dialect and rest.shape == (len(CURVES),)
+    # the rest pose (every channel zero) reads 0° in every curve once its offsets are removed
+    still = motion.with_channels(np.zeros((40, motion.skeleton.num_channels)))
+    np.testing.assert_allclose(motion_kinematics(still).angles, 0.0, atol=1e-6)
+    # ... and the offsets are real: each skeleton has its own
+    if dialect == "cgspeed":
+        assert rest[0] == pytest.approx(-13.5, abs=0.5)  # its neck sits ahead of the hips
+    if dialect == "makehuman":
+        assert rest[2] == pytest.approx(90.0, abs=0.5)  # its foot end site points down
+    # symmetric rest skeletons: the left and right offsets agree
+    np.testing.assert_allclose(rest[:3], rest[3:], atol=1.0)
+
+
+def test_makehuman_ankle_no_longer_carries_90_degrees(fixtures):
+    kin = motion_kinematics(read_bvh(fixtures / "10_01_makehuman19.bvh"))
+    ankles = kin.angles[:, [2, 5]]
+    assert np.abs(np.median(ankles, axis=0)).max() < 45.0
+
+
+def test_slow_strides_are_cycles_but_pauses_are_not():
+    # CMU 132_50 ("walk slow") strikes every 4.2-4.4 s; a 6 s gap is a pause, not a stride
+    strikes = np.array([4.64, 9.02, 13.22, 16.8])
+    assert [round(c.duration, 2) for c in strikes_to_cycles(strikes, "left")] == \
+        [4.38, 4.2, 3.58]
+    assert strikes_to_cycles(np.array([1.0, 7.0]), "left") == []

@@ -17,12 +17,17 @@ from gateway.gait import GaitError
 from gateway.gait.gallery import FORMAT, Gallery, read_gallery_file
 from gateway.gait.match import (
     GaitTemplate,
+    RankLists,
     borda_points,
     curve_distance,
+    joint_groups,
     leave_one_trial_out,
+    match_distance,
     motion_template,
     open_set,
+    rank_list_distances,
     rank_subjects,
+    subject_scores,
 )
 from gateway.gait.watch import GaitWatcher, MatchEvent
 
@@ -61,6 +66,49 @@ def test_borda_count_by_hand():
     assert points[0] == 3.0 and points[2] == 3.0 and points[1] == -np.inf
     # weights scale each list's points
     assert borda_points(d, np.array([2.0, 0.0]))[0].tolist() == [6.0, 4.0, 2.0]
+
+
+def test_borda_lists_rank_subjects_not_their_trial_counts():
+    # A (one trial) is the nearest in hip and ankle; B recorded four trials, all nearer than A
+    # in the knee list. Ranking templates, B's trials fill the knee list and push A down three
+    # places; ranking subjects, each takes one place and A wins two lists of three.
+    hip = [0.1, 0.2, 0.3, 0.4, 0.5]
+    knee = [0.3, 0.1, 0.15, 0.2, 0.25]
+    ankle = [0.1, 0.2, 0.3, 0.4, 0.5]
+    lists = RankLists(np.array([[hip], [knee], [ankle]]), np.full(3, 1 / 3),
+                      np.ones(3, dtype=bool), 1, "manhattan")
+    who = ["A", "B", "B", "B", "B"]
+    by_subject = subject_scores(lists, who)
+    assert by_subject.subjects == ["A", "B"]
+    np.testing.assert_allclose(by_subject.scores[0], [5 / 3, 4 / 3])  # 2+1+2 vs 1+2+1
+    assert by_subject.subjects[by_subject.order(0)[0]] == "A"
+    by_trial = subject_scores(lists, who, candidates="trial")
+    np.testing.assert_allclose(by_trial.scores[0], [11 / 3, 13 / 3])  # 5+1+5 vs 4+5+4
+    assert by_trial.subjects[by_trial.order(0)[0]] == "B"
+    # distances are the nearest template's, whatever the candidates
+    np.testing.assert_allclose(by_subject.distance[0], [0.5 / 3, 0.5 / 3])
+    assert by_subject.nearest[0].tolist() == [0, 1]
+    # a subject whose every template is masked is no candidate
+    masked = subject_scores(lists, who, valid=np.array([[False, True, True, True, True]]))
+    assert masked.scores[0, 0] == -np.inf and masked.nearest[0, 0] == -1
+    with pytest.raises(GaitError, match="candidates"):
+        subject_scores(lists, who, candidates="people")
+
+
+def test_borda_lists_per_joint(walks):
+    _, _, t12, t02 = walks
+    assert joint_groups("both") == [[0, 3], [1, 4], [2, 5]]
+    assert joint_groups("right") == [[0], [1], [2]]
+    assert joint_groups("left", "curve") == [[0], [1], [2]]
+    with pytest.raises(GaitError, match="Borda lists"):
+        joint_groups("both", "limb")
+    joint = rank_list_distances([t12], [t02, t12], features="dynamics")
+    curve = rank_list_distances([t12], [t02, t12], features="dynamics", borda_lists="curve")
+    assert joint.dists.shape == (3, 1, 2) and curve.dists.shape == (6, 1, 2)
+    # a joint's list holds the mean of its left and right curve distances ...
+    np.testing.assert_allclose(joint.dists[1], 0.5 * (curve.dists[1] + curve.dists[4]))
+    # ... so the open-set distance does not depend on how the lists are cut
+    np.testing.assert_allclose(match_distance(joint), match_distance(curve))
 
 
 def _jitter(t: GaitTemplate, subject: str, trial: str, rng, scale: float) -> GaitTemplate:
@@ -107,6 +155,14 @@ def test_rank_subjects_threshold(walks):
     assert ranking[0].distance == pytest.approx(0.0) and ranking[0].accepted
     ranking = rank_subjects(t12, [t02], threshold=0.01)
     assert not ranking[0].accepted
+    # each subject is reported with its nearest template
+    ranking = rank_subjects(t12, [t02, t02, t12], features="dynamics", threshold=0.01)
+    assert [m.subject for m in ranking] == ["12", "02"] and ranking[0].accepted
+    for candidates in ("subject", "trial"):
+        for borda_lists in ("joint", "curve"):
+            best = rank_subjects(t02, [t12, t02], features="dynamics", candidates=candidates,
+                                 borda_lists=borda_lists)[0]
+            assert best.subject == "02" and best.distance == pytest.approx(0.0)
 
 
 def test_gallery_files_are_private_atomic_and_versioned(walks, tmp_path):
@@ -171,9 +227,26 @@ def test_cli_eval_on_shared_walks(shared_data, tmp_path, capsys):
     assert main(["gait", "eval", "--index", str(index), "--json", "--plot", str(png)]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["probes"] >= 80
-    assert out["rank1"] > 0.9  # fused default; the thesis method alone is near 0.8 here
+    assert out["rank1"] > 0.9  # fused default; the thesis method alone is near 0.87 here
     assert out["open_set"]["fmr_fnmr_at_default"][0] <= 0.01
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_thesis_method_on_shared_walks(shared_data):
+    # Issue 7's goal for the thesis method (dynamics, Manhattan, Borda): >= 85 % rank-1.
+    from gateway.gait.dataset import index_templates, read_index
+
+    rows = read_index(shared_data / "amass-cmu" / "walk" / "walk_index.csv")
+    templates, skipped = index_templates(rows)
+    # only the two takes shorter than a stride of each foot are unusable; 132_50's 4-5 s
+    # strides of very slow walking count
+    assert sorted(r.trial for r, _ in skipped) == ["08_07", "132_17"]
+    result = leave_one_trial_out(templates, "manhattan", "both", "dynamics")
+    assert result.probes == 85
+    assert result.accuracy >= 0.85
+    # ranking templates instead of subjects, with one list per curve, was the 81 % method
+    old = leave_one_trial_out(templates, "manhattan", "both", "dynamics", "trial", "curve")
+    assert old.accuracy < result.accuracy
 
 
 def test_watcher_flags_the_enrolled_walker_frame_by_frame(walks):
