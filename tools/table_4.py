@@ -8,7 +8,9 @@ distance, side and feature set (dynamics = the thesis method). The SVM table is 
 linear, 10-fold cross-validation over single strides (a left and the next right cycle) at 106,
 53 and 36 samples per cycle, with folds by stride as the thesis (strides of one trial may sit
 in both train and test) and grouped by trial (they may not). Open set: genuine scores
-leave-one-trial-out, impostors leave-one-subject-out; FMR/FNMR curve and EER.
+leave-one-trial-out, impostors leave-one-subject-out; FMR/FNMR curve and EER. The Borda block
+shows the thesis method with each reading of its rank-ordered lists (what they rank: subjects
+or templates; one list per joint or per curve) at 106/53/36 samples, and the probes it misses.
 """
 
 from __future__ import annotations
@@ -37,6 +39,8 @@ from gateway.gait.angles import (  # noqa: E402
 from gateway.gait.cycles import SAMPLE_COUNTS, Cycle, kinematic_cycles, resample_cycle  # noqa: E402
 from gateway.gait.dataset import read_index  # noqa: E402
 from gateway.gait.match import (  # noqa: E402
+    BORDA_LISTS,
+    CANDIDATES,
     DEFAULT_THRESHOLDS,
     DISTANCES,
     FEATURE_SETS,
@@ -184,6 +188,20 @@ def main(argv: list[str] | None = None) -> int:
                               "rank1": e.accuracy, "probes": e.probes,
                               "thesis": THESIS_RANK1.get((distance, side))
                               if features == "dynamics" else None})
+    borda = []
+    for samples in SAMPLE_COUNTS:
+        at = templates if samples == 106 else templates_at(trials, samples)[0]
+        for candidates in CANDIDATES:
+            for borda_lists in BORDA_LISTS:
+                for distance in ("manhattan", "euclidean"):
+                    e = leave_one_trial_out(at, distance, "both", "dynamics", candidates,
+                                            borda_lists)
+                    borda.append({"samples": samples, "candidates": candidates,
+                                  "borda_lists": borda_lists, "distance": distance,
+                                  "rank1": e.accuracy, "probes": e.probes})
+    thesis = leave_one_trial_out(templates, "manhattan", "both", "dynamics")
+    misses = [{"trial": t, "subject": s, "predicted": p} for t, s, p in thesis.predictions
+              if s != p]
     default = leave_one_trial_out(templates)
     plot_confusion(default, args.out / "table_4_confusion.png",
                    f"fused (default), manhattan: rank-1 {100 * default.accuracy:.1f}% "
@@ -208,7 +226,8 @@ def main(argv: list[str] | None = None) -> int:
     elapsed = time.perf_counter() - started
     report = {"index": str(args.index), "trials": len(trials) + len(unreadable),
               "templates": len(templates), "skipped": skipped + unreadable,
-              "rank1": rank1, "svm": svm, "open_set": open_rows, "seconds": elapsed,
+              "rank1": rank1, "borda_variants": borda, "thesis_method_misses": misses,
+              "svm": svm, "open_set": open_rows, "seconds": elapsed,
               "posture_spread_deg": spreads,
               "machine": f"{platform.machine()} {platform.python_version()}",
               "plots": [str(args.out / "table_4_confusion.png"),
@@ -225,6 +244,18 @@ def main(argv: list[str] | None = None) -> int:
         thesis = f"{100 * r['thesis']:6.1f}%" if r["thesis"] is not None else "      -"
         print(f"  {r['features']:<9} {r['distance']:<12} {r['side']:<6} "
               f"{100 * r['rank1']:6.1f}% {thesis}")
+    print("\nThe thesis method (dynamics, side both) by reading of the Borda lists "
+          "(default: subject, joint)")
+    print(f"  {'candidates':<10} {'lists':<6} " + " ".join(
+        f"{d[:6]}@{n:<4}" for n in SAMPLE_COUNTS for d in ("manhattan", "euclidean")))
+    for candidates in CANDIDATES:
+        for borda_lists in BORDA_LISTS:
+            cells = [r for r in borda if r["candidates"] == candidates
+                     and r["borda_lists"] == borda_lists]
+            print(f"  {candidates:<10} {borda_lists:<6} " + " ".join(
+                f"{100 * r['rank1']:9.1f}%" for r in cells))
+    print(f"  missed by dynamics/manhattan/both ({len(misses)} of {rank1[0]['probes']}): "
+          + ", ".join(f"{m['trial']}->{m['predicted']}" for m in misses))
     if svm:
         print(f"\nSVM one-vs-rest (linear), {args.folds}-fold CV over strides")
         print(f"  {'samples':>7} {'features':<9} {'strides':>7} {'subj':>4} "
