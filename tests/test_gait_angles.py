@@ -7,7 +7,7 @@ import pytest
 import scipy.io
 
 from gateway.errors import FormatError, SkeletonError
-from gateway.formats import read_bvh
+from gateway.formats import read_bvh, read_motion
 from gateway.formats.bvh import parse_bvh
 from gateway.gait.angles import (
     CURVES,
@@ -67,6 +67,19 @@ def test_csu_bad_row_names_line(fixtures, tmp_path):
 ])
 def test_dialects_detected(fixtures, name, dialect):
     assert detect_dialect(read_bvh(fixtures / name).skeleton) == dialect
+
+
+def test_amc_clip_reads_like_its_cmu_bvh(fixtures):
+    # The ASF/AMC reader puts each joint where its bone starts, CMU's BVH where it ends: the
+    # same bone names name different points. The same take must give the same angles.
+    amc = read_motion(fixtures / "60_01_short.amc", asf=fixtures / "60.asf", amc_fps=60.0)
+    bvh = read_bvh(fixtures / "cmu_60_01_short.bvh")
+    assert detect_dialect(amc.skeleton) == "asf" and detect_dialect(bvh.skeleton) == "cmu"
+    a, b = motion_kinematics(amc), motion_kinematics(bvh)
+    assert np.ptp(a.angles[:, 1]) > 20  # the knees bend (they read 0° throughout before)
+    assert amc.frames == bvh.frames  # both at 60 fps
+    np.testing.assert_allclose(a.angles, b.angles, atol=0.01)
+    np.testing.assert_allclose(a.posture, b.posture, atol=0.01)
 
 
 def test_amass_dialect_on_shared_walk(shared_data):

@@ -32,6 +32,12 @@ SKELETON_MAPS: dict[str, dict[str, str]] = {
     "cmu": {"neck": "lowerneck", "lhip": "lhipjoint", "lknee": "lfemur", "lankle": "ltibia",
             "ltoe": "lfoot", "rhip": "rhipjoint", "rknee": "rfemur", "rankle": "rtibia",
             "rtoe": "rfoot"},
+    # The same bones as the ASF/AMC reader builds them: a joint sits where its bone STARTS (it
+    # turns that bone), so ``lfemur`` is the hip centre, ``ltibia`` the knee, ``lfoot`` the
+    # ankle and ``ltoes`` the ball of the foot.
+    "asf": {"neck": "upperneck", "lhip": "lfemur", "lknee": "ltibia", "lankle": "lfoot",
+            "ltoe": "ltoes", "rhip": "rfemur", "rknee": "rtibia", "rankle": "rfoot",
+            "rtoe": "rtoes"},
     # AMASS refits (SMPL 22-joint template, Z-up world after the root rotation).
     "amass": {"neck": "lowerneck", "lhip": "lhip", "lknee": "lknee", "lankle": "lankle",
               "ltoe": "ltoe", "rhip": "rhip", "rknee": "rknee", "rankle": "rankle",
@@ -57,6 +63,9 @@ POSTURE_MAPS: dict[str, dict[str, str]] = {
     "cmu": {"pelvis": "root", "chest": "upperback", "head": "upperneck",
             "lshoulder": "lclavicle", "lelbow": "lhumerus", "lwrist": "lradius",
             "rshoulder": "rclavicle", "relbow": "rhumerus", "rwrist": "rradius"},
+    "asf": {"pelvis": "root", "chest": "thorax", "head": "head",
+            "lshoulder": "lhumerus", "lelbow": "lradius", "lwrist": "lwrist",
+            "rshoulder": "rhumerus", "relbow": "rradius", "rwrist": "rwrist"},
     "amass": {"pelvis": "root", "chest": "chest", "head": "upperneck", "lshoulder": "lshoulder",
               "lelbow": "lelbow", "lwrist": "lwrist", "rshoulder": "rshoulder",
               "relbow": "relbow", "rwrist": "rwrist"},
@@ -134,6 +143,8 @@ def detect_dialect(skeleton: Skeleton) -> str:
     for dialect, mapping in SKELETON_MAPS.items():
         missing = [mapping[k] for k in ALL_LANDMARKS if mapping[k] not in names]
         if not missing:
+            if dialect == "cmu" and _joints_start_bones(skeleton):
+                return "asf"
             return dialect
         if best_missing is None or len(missing) < len(best_missing):
             best, best_missing = dialect, missing
@@ -141,6 +152,16 @@ def detect_dialect(skeleton: Skeleton) -> str:
         f"skeleton {skeleton.name or '(unnamed)'!r} lacks gait joint(s) "
         f"{', '.join(repr(m) for m in best_missing)} (closest joint naming: {best}; "
         f"known: {', '.join(SKELETON_MAPS)})")
+
+
+def _joints_start_bones(skeleton: Skeleton) -> bool:
+    """Whether CMU bone names sit where their bone starts (the ASF/AMC reader: ``lhipjoint``
+    at the root, the femur's joint at the hip) rather than where it ends (CMU's BVH, whose
+    ``lhipjoint`` lies a hip bone away from the root)."""
+    offsets = np.linalg.norm(skeleton.offsets, axis=1)
+    scale = max(float(offsets.max()), 1e-12)
+    return bool(offsets[skeleton.index("lhipjoint")] < 1e-6 * scale
+                and offsets[skeleton.index("lfemur")] > 1e-3 * scale)
 
 
 def lowpass(x: np.ndarray, fps: float, cutoff_hz: float | None) -> np.ndarray:
