@@ -31,6 +31,7 @@ from gateway.commands.gait import plot_confusion  # noqa: E402
 from gateway.errors import GatewayError  # noqa: E402
 from gateway.formats import read_motion  # noqa: E402
 from gateway.gait.angles import (  # noqa: E402
+    CURVES,
     POSTURE_NAMES,
     POSTURE_SPREAD_DEG,
     GaitKinematics,
@@ -139,6 +140,42 @@ def svm_table(trials: list, folds: int) -> list[dict]:
     return rows
 
 
+def plot_misses(templates: list, misses: list[dict], path: Path) -> None:
+    """One row per missed probe: its six mean curves (black) against its subject's other
+    trials (blue) and the trials of the subject it was taken for (red)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not misses:
+        return
+    fig, axes = plt.subplots(len(misses), len(CURVES), figsize=(13, 1.9 * len(misses)),
+                             squeeze=False, sharex=True)
+    for row, miss in enumerate(misses):
+        probes = [t for t in templates if t.trial == miss["trial"]]
+        for col, name in enumerate(CURVES):
+            ax = axes[row, col]
+            for t in templates:
+                if t.trial == miss["trial"]:
+                    continue
+                if t.subject in (miss["subject"], miss["predicted"]):
+                    ax.plot(t.dynamics[col], lw=0.7, alpha=0.6,
+                            color="tab:blue" if t.subject == miss["subject"] else "tab:red")
+            for t in probes:
+                ax.plot(t.dynamics[col], color="black", lw=1.4)
+            if row == 0:
+                ax.set_title(name, fontsize=8)
+            if col == 0:
+                ax.set_ylabel(f"{miss['trial']}\n{miss['subject']}->{miss['predicted']}",
+                              fontsize=7)
+            ax.tick_params(labelsize=6)
+    fig.suptitle("thesis method's misses: probe (black), its subject's other trials (blue), "
+                 "the subject it was taken for (red); degrees by gait %", fontsize=9)
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.25 / len(misses)))
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
 def plot_open_set(curves: dict, path: Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -208,6 +245,7 @@ def main(argv: list[str] | None = None) -> int:
                    f"of {default.probes} probes")
     curves = {f: open_set(templates, features=f) for f in FEATURE_SETS}
     plot_open_set(curves, args.out / "table_4_open_set.png")
+    plot_misses(templates, misses, args.out / "table_4_misses.png")
     open_rows = []
     for name, curve in curves.items():
         tau = curve.threshold_at(0.01)
@@ -231,7 +269,8 @@ def main(argv: list[str] | None = None) -> int:
               "posture_spread_deg": spreads,
               "machine": f"{platform.machine()} {platform.python_version()}",
               "plots": [str(args.out / "table_4_confusion.png"),
-                        str(args.out / "table_4_open_set.png")]}
+                        str(args.out / "table_4_open_set.png"),
+                        str(args.out / "table_4_misses.png")]}
     (args.out / "table_4.json").write_text(json.dumps(report, indent=1))
     if args.json:
         print(json.dumps(report))
