@@ -32,6 +32,12 @@ SKELETON_MAPS: dict[str, dict[str, str]] = {
     "cmu": {"neck": "lowerneck", "lhip": "lhipjoint", "lknee": "lfemur", "lankle": "ltibia",
             "ltoe": "lfoot", "rhip": "rhipjoint", "rknee": "rfemur", "rankle": "rtibia",
             "rtoe": "rfoot"},
+    # The same bones as the ASF/AMC reader builds them: a joint sits where its bone STARTS (it
+    # turns that bone), so ``lfemur`` is the hip centre, ``ltibia`` the knee, ``lfoot`` the
+    # ankle and ``ltoes`` the ball of the foot.
+    "asf": {"neck": "upperneck", "lhip": "lfemur", "lknee": "ltibia", "lankle": "lfoot",
+            "ltoe": "ltoes", "rhip": "rfemur", "rknee": "rtibia", "rankle": "rfoot",
+            "rtoe": "rtoes"},
     # AMASS refits (SMPL 22-joint template, Z-up world after the root rotation).
     "amass": {"neck": "lowerneck", "lhip": "lhip", "lknee": "lknee", "lankle": "lankle",
               "ltoe": "ltoe", "rhip": "rhip", "rknee": "rknee", "rankle": "rankle",
@@ -57,6 +63,9 @@ POSTURE_MAPS: dict[str, dict[str, str]] = {
     "cmu": {"pelvis": "root", "chest": "upperback", "head": "upperneck",
             "lshoulder": "lclavicle", "lelbow": "lhumerus", "lwrist": "lradius",
             "rshoulder": "rclavicle", "relbow": "rhumerus", "rwrist": "rradius"},
+    "asf": {"pelvis": "root", "chest": "thorax", "head": "head",
+            "lshoulder": "lhumerus", "lelbow": "lradius", "lwrist": "lwrist",
+            "rshoulder": "rhumerus", "relbow": "rradius", "rwrist": "rwrist"},
     "amass": {"pelvis": "root", "chest": "chest", "head": "upperneck", "lshoulder": "lshoulder",
               "lelbow": "lelbow", "lwrist": "lwrist", "rshoulder": "rshoulder",
               "relbow": "relbow", "rwrist": "rwrist"},
@@ -134,6 +143,8 @@ def detect_dialect(skeleton: Skeleton) -> str:
     for dialect, mapping in SKELETON_MAPS.items():
         missing = [mapping[k] for k in ALL_LANDMARKS if mapping[k] not in names]
         if not missing:
+            if dialect == "cmu" and _joints_start_bones(skeleton):
+                return "asf"
             return dialect
         if best_missing is None or len(missing) < len(best_missing):
             best, best_missing = dialect, missing
@@ -141,6 +152,16 @@ def detect_dialect(skeleton: Skeleton) -> str:
         f"skeleton {skeleton.name or '(unnamed)'!r} lacks gait joint(s) "
         f"{', '.join(repr(m) for m in best_missing)} (closest joint naming: {best}; "
         f"known: {', '.join(SKELETON_MAPS)})")
+
+
+def _joints_start_bones(skeleton: Skeleton) -> bool:
+    """Whether CMU bone names sit where their bone starts (the ASF/AMC reader: ``lhipjoint``
+    at the root, the femur's joint at the hip) rather than where it ends (CMU's BVH, whose
+    ``lhipjoint`` lies a hip bone away from the root)."""
+    offsets = np.linalg.norm(skeleton.offsets, axis=1)
+    scale = max(float(offsets.max()), 1e-12)
+    return bool(offsets[skeleton.index("lhipjoint")] < 1e-6 * scale
+                and offsets[skeleton.index("lfemur")] > 1e-3 * scale)
 
 
 def lowpass(x: np.ndarray, fps: float, cutoff_hz: float | None) -> np.ndarray:
@@ -196,8 +217,13 @@ def sagittal_angles(trunk: np.ndarray, hip: np.ndarray, knee: np.ndarray, ankle:
 
 def positions_kinematics(positions: np.ndarray, names: list[str], fps: float,
                          dialect: str, cutoff_hz: float | None = DEFAULT_CUTOFF_HZ,
-                         up: np.ndarray | None = None) -> GaitKinematics:
-    """Flexion angles from world joint positions ``(frames, joints, 3)`` named by ``names``."""
+                         up: np.ndarray | None = None,
+                         neutral: np.ndarray | None = None) -> GaitKinematics:
+    """Flexion angles from world joint positions ``(frames, joints, 3)`` named by ``names``.
+
+    ``neutral`` ``(6,)`` is subtracted from the angles: the skeleton's own reading of standing
+    straight (:func:`neutral_angles`), so that 0° means the same posture whatever skeleton.
+    """
     mapping = SKELETON_MAPS[dialect]
     index = {n: i for i, n in enumerate(names)}
     points = positions[:, [index[mapping[k]] for k in ALL_LANDMARKS]].astype(np.float64)
@@ -221,6 +247,9 @@ def positions_kinematics(positions: np.ndarray, names: list[str], fps: float,
     # heel→toe axis of the marker model that cancels between recordings of one skeleton.
     left = sagittal_angles(plane(neck), plane(lh), plane(lk), plane(la), plane(la), plane(lt))
     right = sagittal_angles(plane(neck), plane(rh), plane(rk), plane(ra), plane(ra), plane(rt))
+    angles = np.concatenate([left, right], 1)
+    if neutral is not None:
+        angles = angles - np.asarray(neutral, dtype=np.float64)
     at = {name: points[:, i] for i, name in enumerate(ALL_LANDMARKS)}
     leftward = np.cross(up, forward)
     leans = []
@@ -229,7 +258,7 @@ def positions_kinematics(positions: np.ndarray, names: list[str], fps: float,
         bone /= np.maximum(np.linalg.norm(bone, axis=1, keepdims=True), 1e-12)
         for axis in (forward, leftward):
             leans.append(np.degrees(np.arcsin(np.clip((bone * axis).sum(1), -1.0, 1.0))))
-    return GaitKinematics(np.concatenate([left, right], 1), np.stack(leans, 1), feet,
+    return GaitKinematics(angles, np.stack(leans, 1), feet,
                           0.5 * (lh + rh), up, forward, fps, dialect)
 
 
@@ -261,14 +290,31 @@ def skeleton_positions(skeleton: Skeleton, channels: np.ndarray, dialect: str) -
     return own_bone_positions(skeleton, channels, (world_r, world_p))
 
 
+def neutral_angles(skeleton: Skeleton, dialect: str | None = None) -> np.ndarray:
+    """The six flexion angles ``(6,)`` of the skeleton's rest pose (every channel zero).
+
+    Every dialect here rests standing upright, but each skeleton places its joints its own
+    way: the AMASS template reads a 21° ankle (its toe joint sits below the ankle's level),
+    cgspeed's a 13° hip extension (its neck sits ahead of the hips), MakeHuman's a 90° ankle.
+    Subtracting the rest reading puts 0° at standing straight, as a static calibration trial
+    does in a gait lab, so curves of one walker in two skeletons line up; within one skeleton
+    it is a constant that distances between its recordings never see.
+    """
+    dialect = dialect or detect_dialect(skeleton)
+    rest = skeleton_positions(skeleton, np.zeros((1, skeleton.num_channels)), dialect)
+    return positions_kinematics(rest, skeleton.names, 1.0, dialect, None).angles[0]
+
+
 def motion_kinematics(motion: Motion, cutoff_hz: float | None = DEFAULT_CUTOFF_HZ
                       ) -> GaitKinematics:
-    """Flexion angles of a skeleton motion (any dialect in :data:`SKELETON_MAPS`)."""
+    """Flexion angles of a skeleton motion (any dialect in :data:`SKELETON_MAPS`), measured
+    from the skeleton's rest pose (:func:`neutral_angles`)."""
     dialect = detect_dialect(motion.skeleton)
     if motion.frames == 0:
         raise SkeletonError(f"{motion.source or 'motion'}: no frames to measure gait on")
     positions = skeleton_positions(motion.skeleton, motion.channels, dialect)
-    return positions_kinematics(positions, motion.skeleton.names, motion.fps, dialect, cutoff_hz)
+    return positions_kinematics(positions, motion.skeleton.names, motion.fps, dialect, cutoff_hz,
+                                neutral=neutral_angles(motion.skeleton, dialect))
 
 
 @dataclass
