@@ -147,7 +147,9 @@ class GaitSettings:
     gallery: str = opt("")
     features: str = opt(DEFAULT_FEATURES, choices=FEATURE_SETS)
     distance: str = opt(DEFAULT_DISTANCE, choices=DISTANCES)
-    #: open-set distance under which a match is flagged; 0: the feature set's calibrated one
+    #: open-set threshold: with a calibrated gallery (``gait calibrate``) the log-likelihood
+    #: ratio (nats) a match must reach, else the distance it must stay under; 0: the gallery's
+    #: calibrated one (else the feature set's built-in distance)
     threshold: float = opt(0.0, minval=0.0, maxval=1e6)
     #: ``HOST:PORT`` that receives each match event as a JSON datagram; empty: log only
     events_to: str = opt("")

@@ -8,7 +8,10 @@ distance, side and feature set (dynamics = the thesis method). The SVM table is 
 linear, 10-fold cross-validation over single strides (a left and the next right cycle) at 106,
 53 and 36 samples per cycle, with folds by stride as the thesis (strides of one trial may sit
 in both train and test) and grouped by trial (they may not). Open set: genuine scores
-leave-one-trial-out, impostors leave-one-subject-out; FMR/FNMR curve and EER.
+leave-one-trial-out, impostors leave-one-subject-out; FMR/FNMR curve and EER, for the raw
+match distance and for the population model's log-likelihood ratio (gateway/gait/likelihood.py,
+refitted without each probe's subject), with the 1 % FMR threshold checked on held-out
+subject folds.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ from gateway.gait.angles import (  # noqa: E402
 )
 from gateway.gait.cycles import SAMPLE_COUNTS, Cycle, kinematic_cycles, resample_cycle  # noqa: E402
 from gateway.gait.dataset import read_index  # noqa: E402
+from gateway.gait.likelihood import TARGET_FMR, evidence_curve  # noqa: E402
 from gateway.gait.match import (  # noqa: E402
     DEFAULT_THRESHOLDS,
     DISTANCES,
@@ -135,15 +139,21 @@ def svm_table(trials: list, folds: int) -> list[dict]:
     return rows
 
 
-def plot_open_set(curves: dict, path: Path) -> None:
+def plot_open_set(curves: dict, evidence: dict, path: Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.5, 5))
     for name, curve in curves.items():
-        ax.plot(100 * curve.fmr, 100 * curve.fnmr, label=f"{name} (EER {100 * curve.eer:.1f}%)")
+        ax.plot(100 * curve.fmr, 100 * curve.fnmr, ":",
+                label=f"{name}, distance (EER {100 * curve.eer:.1f}%)")
         fmr, fnmr = curve.rates_at(DEFAULT_THRESHOLDS[name])
+        ax.plot([100 * fmr], [100 * fnmr], "o", color=ax.lines[-1].get_color(), mfc="none")
+    for name, curve in evidence.items():
+        ax.plot(100 * curve.fmr, 100 * curve.fnmr,
+                label=f"{name}, population LLR (EER {100 * curve.eer:.1f}%)")
+        fmr, fnmr = curve.rates_at(curve.threshold_at(TARGET_FMR))
         ax.plot([100 * fmr], [100 * fnmr], "o", color=ax.lines[-1].get_color())
     ax.plot([0, 100], [0, 100], ":", color="grey", lw=0.8)
     ax.set_xlabel("false-match rate (%)")
@@ -151,8 +161,8 @@ def plot_open_set(curves: dict, path: Path) -> None:
     ax.set_xlim(0, 60)
     ax.set_ylim(0, 100)
     ax.set_title("open set, AMASS CMU walks: impostors leave-one-subject-out\n"
-                 "dots: default thresholds", fontsize=9)
-    ax.legend()
+                 "circles: built-in distance thresholds; dots: LLR at 1 % FMR", fontsize=9)
+    ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -189,7 +199,18 @@ def main(argv: list[str] | None = None) -> int:
                    f"fused (default), manhattan: rank-1 {100 * default.accuracy:.1f}% "
                    f"of {default.probes} probes")
     curves = {f: open_set(templates, features=f) for f in FEATURE_SETS}
-    plot_open_set(curves, args.out / "table_4_open_set.png")
+    evidence = {f: evidence_curve(templates, f) for f in FEATURE_SETS}
+    plot_open_set(curves, evidence, args.out / "table_4_open_set.png")
+    llr_rows = []
+    for name, curve in evidence.items():
+        tau = curve.threshold_at(TARGET_FMR)
+        held, taus = curve.held_out_fmr()
+        llr_rows.append({
+            "features": name, "eer": curve.eer, "threshold_fmr_1pct": tau,
+            "fmr_at_threshold": curve.rates_at(tau)[0],
+            "fnmr_at_threshold": curve.rates_at(tau)[1], "held_out_fmr": held,
+            "fold_thresholds": taus, "rank1_llr": float(np.isfinite(curve.genuine).mean()),
+            "genuine": len(curve.genuine), "impostor": len(curve.impostor)})
     open_rows = []
     for name, curve in curves.items():
         tau = curve.threshold_at(0.01)
@@ -208,7 +229,8 @@ def main(argv: list[str] | None = None) -> int:
     elapsed = time.perf_counter() - started
     report = {"index": str(args.index), "trials": len(trials) + len(unreadable),
               "templates": len(templates), "skipped": skipped + unreadable,
-              "rank1": rank1, "svm": svm, "open_set": open_rows, "seconds": elapsed,
+              "rank1": rank1, "svm": svm, "open_set": open_rows,
+              "open_set_llr": llr_rows, "seconds": elapsed,
               "posture_spread_deg": spreads,
               "machine": f"{platform.machine()} {platform.python_version()}",
               "plots": [str(args.out / "table_4_confusion.png"),
@@ -243,6 +265,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {r['features']:<9} {100 * r['eer']:5.1f}% {r['threshold_fmr_1pct']:7.3f} "
               f"{100 * r['fnmr_at_fmr_1pct']:7.1f}% {r['default_threshold']:8.3f} "
               f"{100 * r['fmr_at_default']:5.1f}% {100 * r['fnmr_at_default']:5.1f}%")
+    print("\nOpen set, population model (log-likelihood ratio; model refitted without each "
+          "probe's subject)")
+    print(f"  {'features':<9} {'EER':>6} {'tau@1%':>7} {'FMR':>6} {'FNMR':>6} "
+          f"{'held-out FMR':>12} {'rank-1':>7}")
+    for r in llr_rows:
+        print(f"  {r['features']:<9} {100 * r['eer']:5.1f}% {r['threshold_fmr_1pct']:7.2f} "
+              f"{100 * r['fmr_at_threshold']:5.1f}% {100 * r['fnmr_at_threshold']:5.1f}% "
+              f"{100 * r['held_out_fmr']:11.1f}% {100 * r['rank1_llr']:6.1f}%")
     worst = max(spreads.items(), key=lambda kv: abs(kv[1][0] - kv[1][1]))
     print(f"\nPosture spreads measured here vs the built-in scales: largest difference "
           f"{worst[0]} {worst[1][0]:.2f}° vs {worst[1][1]:.1f}°")

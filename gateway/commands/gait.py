@@ -13,6 +13,7 @@ from gateway.formats import read_motion
 from gateway.gait.cycles import DEFAULT_SAMPLES
 from gateway.gait.dataset import index_templates, read_index
 from gateway.gait.gallery import Gallery, check_subject
+from gateway.gait.likelihood import TARGET_FMR, calibrate, evidence_curve, rank_subjects_llr
 from gateway.gait.match import (
     DEFAULT_DISTANCE,
     DEFAULT_FEATURES,
@@ -38,7 +39,8 @@ def _method_options(p: argparse.ArgumentParser) -> None:
 
 def register(sub: argparse._SubParsersAction) -> None:
     gait = sub.add_parser("gait", help="gait recognition: enrol, match, evaluate")
-    gsub = gait.add_subparsers(dest="gait_command", metavar="{enroll,match,eval}", required=True)
+    gsub = gait.add_subparsers(dest="gait_command", metavar="{enroll,calibrate,match,eval}",
+                               required=True)
 
     p = gsub.add_parser("enroll", help="add a subject's walking clips to a gallery")
     p.add_argument("--gallery", type=Path, required=True, help="gallery directory")
@@ -48,13 +50,24 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--samples", type=int, default=DEFAULT_SAMPLES, help="samples per cycle")
     p.set_defaults(func=run_enroll)
 
+    p = gsub.add_parser("calibrate", help="fit the gallery's population model and open-set "
+                        "threshold on background walks (leave-one-subject-out)")
+    p.add_argument("--gallery", type=Path, required=True, help="gallery directory")
+    p.add_argument("--index", type=Path, required=True, help="background walk_index.csv")
+    p.add_argument("--samples", type=int, default=DEFAULT_SAMPLES, help="samples per cycle")
+    p.add_argument("--fmr", type=float, default=TARGET_FMR,
+                   help="false-match rate the stored thresholds keep (default 0.01)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=run_calibrate)
+
     p = gsub.add_parser("match", help="rank the gallery's subjects against a walking clip")
     p.add_argument("--gallery", type=Path, required=True)
     p.add_argument("clip", type=Path)
     p.add_argument("--asf", type=Path, help="skeleton for an AMC clip")
     p.add_argument("--threshold", type=float,
-                   help="open-set distance threshold (default: the one calibrated with the "
-                   "Manhattan distance for the feature set)")
+                   help="open-set threshold: log-likelihood ratio (nats) with a calibrated "
+                   "gallery, else Manhattan distance (default: the gallery's calibrated one, "
+                   "else the built-in one of the feature set)")
     p.add_argument("--top", type=int, default=5, help="subjects to list")
     _method_options(p)
     p.set_defaults(func=run_match)
@@ -65,6 +78,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plot", type=Path, nargs="?", const=Path("out") / "gait_confusion.png",
                    metavar="PNG", help="write the normalised confusion matrix as a PNG "
                    "(default out/gait_confusion.png)")
+    p.add_argument("--gallery", type=Path, help="a calibrated gallery whose stored threshold "
+                   "is judged on this index (else only the curve and a subject-fold check)")
     _method_options(p)
     p.set_defaults(func=run_eval)
 
@@ -82,21 +97,64 @@ def run_enroll(args: argparse.Namespace) -> int:
     return 0
 
 
+def run_calibrate(args: argparse.Namespace) -> int:
+    if not 0.0 < args.fmr < 1.0:
+        raise GatewayError(f"--fmr {args.fmr}: expected a rate between 0 and 1")
+    gallery = Gallery(args.gallery)
+    enrolled = {t.samples for t in gallery.templates()}
+    if enrolled and enrolled != {args.samples}:
+        raise GatewayError(f"{args.gallery}: enrolled templates have {sorted(enrolled)} "
+                           f"samples per cycle; calibrate with --samples {enrolled.pop()}")
+    templates, skipped = index_templates(read_index(args.index), args.samples)
+    models, rows = {}, []
+    for features in FEATURE_SETS:
+        model, curve = calibrate(templates, features, args.fmr)
+        models[features] = model
+        held, _ = curve.held_out_fmr(fmr=args.fmr)
+        fmr, fnmr = curve.rates_at(model.threshold)
+        rows.append({"features": features, "threshold": model.threshold, "eer": curve.eer,
+                     "fmr": fmr, "fnmr": fnmr, "held_out_fmr": held})
+    path = gallery.save_models(models, background=str(args.index))
+    if args.json:
+        print(json.dumps({"gallery": str(args.gallery), "model_file": str(path),
+                          "templates": len(templates), "skipped": len(skipped),
+                          "target_fmr": args.fmr, "models": rows}))
+        return 0
+    print(f"{args.index}: {len(templates)} background templates of "
+          f"{len({t.subject for t in templates})} subjects ({len(skipped)} skipped)")
+    print(f"  {'features':<9} {'threshold':>9} {'EER':>6} {'FMR':>6} {'FNMR':>6} "
+          f"{'FMR held out':>12}")
+    for r in rows:
+        print(f"  {r['features']:<9} {r['threshold']:9.3f} {100 * r['eer']:5.1f}% "
+              f"{100 * r['fmr']:5.1f}% {100 * r['fnmr']:5.1f}% {100 * r['held_out_fmr']:11.1f}%")
+    print(f"  population models and thresholds stored in {path}")
+    return 0
+
+
 def run_match(args: argparse.Namespace) -> int:
-    gallery = Gallery(args.gallery).templates()
+    store = Gallery(args.gallery)
+    gallery = store.templates()
     if not gallery:
         raise GatewayError(f"{args.gallery}: no enrolled subjects")
     samples = {t.samples for t in gallery}
     probe = motion_template(read_motion(args.clip, asf=args.asf), samples.pop())
-    threshold = args.threshold
-    if threshold is None:
-        threshold = DEFAULT_THRESHOLDS[args.features]
-    ranking = rank_subjects(probe, gallery, args.distance, args.side, args.features, threshold)
+    model = store.models().get(args.features) if args.side == "both" else None
+    if model is not None:
+        ranking = rank_subjects_llr(probe, gallery, model, args.threshold)
+        threshold = model.threshold if args.threshold is None else args.threshold
+    else:
+        threshold = args.threshold
+        if threshold is None:
+            threshold = DEFAULT_THRESHOLDS[args.features]
+        ranking = rank_subjects(probe, gallery, args.distance, args.side, args.features,
+                                threshold)
+    score = "evidence (log-likelihood ratio)" if model is not None else "distance"
     top = ranking[:max(args.top, 1)]
     if args.json:
         print(json.dumps({
             "clip": str(args.clip), "features": args.features, "distance": args.distance,
             "side": args.side, "threshold": threshold, "cycles": list(probe.cycles),
+            "open_set_score": "llr" if model is not None else "distance",
             "match": top[0].subject if top[0].accepted else None,
             "ranking": [{"subject": m.subject, "score": round(m.points, 6),
                          "distance": round(m.distance, 6), "trial": m.trial,
@@ -108,8 +166,8 @@ def run_match(args: argparse.Namespace) -> int:
     for k, m in enumerate(top, start=1):
         print(f"  {k:>4}  {m.subject:<16} {m.points:>10.3f} {m.distance:>9.3f}  {m.trial}")
     verdict = (f"match: {top[0].subject}" if top[0].accepted
-               else "no match (best distance above threshold)")
-    print(f"  {verdict} (threshold {threshold:g})")
+               else "no match (best below the open-set threshold)")
+    print(f"  {verdict} ({score} threshold {threshold:g})")
     return 0
 
 
@@ -148,6 +206,8 @@ def run_eval(args: argparse.Namespace) -> int:
     calibrated = curve.threshold_at(0.01)
     default = DEFAULT_THRESHOLDS[args.features] if args.distance == DEFAULT_DISTANCE else None
     at_default = curve.rates_at(default) if default is not None else None
+    evidence = evidence_report(templates, args.features, args.gallery) \
+        if args.side == "both" else None
     title = (f"{args.features}, {args.distance}, side {args.side}: rank-1 "
              f"{100 * evaluation.accuracy:.1f}% of {evaluation.probes} probes")
     if args.plot:
@@ -167,6 +227,7 @@ def run_eval(args: argparse.Namespace) -> int:
                          "fmr_fnmr_at_default": at_default,
                          "curve": {"threshold": curve.thresholds.tolist(),
                                    "fmr": curve.fmr.tolist(), "fnmr": curve.fnmr.tolist()}},
+            "open_set_llr": evidence,
             "plot": str(args.plot) if args.plot else None}))
         return 0
     print(f"{args.index}: {len(templates)} of {len(rows)} trials usable"
@@ -180,6 +241,37 @@ def run_eval(args: argparse.Namespace) -> int:
     if at_default is not None:
         print(f"  default threshold {default:g}: FMR {100 * at_default[0]:.1f}%, "
               f"FNMR {100 * at_default[1]:.1f}%")
+    if evidence is not None:
+        print(f"  open set, population model (log-likelihood ratio, refitted without each "
+              f"probe's subject): EER {100 * evidence['eer']:.1f}%; FMR <= 1% from "
+              f"{evidence['threshold_fmr_1pct']:.2f} nats (FNMR "
+              f"{100 * evidence['fnmr_at_fmr_1pct']:.1f}%); a threshold set on 4/5 of the "
+              f"subjects passes {100 * evidence['held_out_fmr']:.1f}% of the others' impostors")
+        if evidence["gallery_threshold"] is not None:
+            fmr, fnmr = evidence["fmr_fnmr_at_gallery"]
+            print(f"  {args.gallery} threshold {evidence['gallery_threshold']:.2f}: FMR "
+                  f"{100 * fmr:.1f}%, FNMR {100 * fnmr:.1f}%")
     if args.plot:
         print(f"  confusion matrix: {args.plot}")
     return 0
+
+
+def evidence_report(templates: list, features: str, gallery: Path | None) -> dict:
+    """The log-likelihood-ratio open set on an index, and a calibrated gallery's threshold
+    judged on it."""
+    curve = evidence_curve(templates, features)
+    tau = curve.threshold_at(TARGET_FMR)
+    held, _ = curve.held_out_fmr()
+    stored = None
+    if gallery is not None:
+        model = Gallery(gallery).models().get(features)
+        if model is None:
+            raise GatewayError(f"{gallery}: no {features} population model (gait calibrate)")
+        stored = model.threshold
+    return {"eer": curve.eer, "eer_threshold": curve.eer_threshold,
+            "threshold_fmr_1pct": tau, "fnmr_at_fmr_1pct": curve.rates_at(tau)[1],
+            "held_out_fmr": held, "gallery_threshold": stored,
+            "fmr_fnmr_at_gallery": curve.rates_at(stored) if stored is not None else None,
+            "genuine": len(curve.genuine), "impostor": len(curve.impostor),
+            "curve": {"threshold": curve.thresholds.tolist(), "fmr": curve.fmr.tolist(),
+                      "fnmr": curve.fnmr.tolist()}}

@@ -13,7 +13,8 @@ from gateway.errors import FormatError
 from gateway.fileio import write_atomic
 from gateway.gait import GaitError
 from gateway.gait.angles import CURVES, POSTURE_NAMES
-from gateway.gait.match import GaitTemplate
+from gateway.gait.likelihood import PopulationModel
+from gateway.gait.match import FEATURE_SETS, GaitTemplate
 
 FORMAT = "mocap-gateway/gait-gallery"
 VERSION = 1
@@ -21,6 +22,11 @@ SUFFIX = ".gait.json"
 #: Templates identify people: only the owner may read them.
 FILE_MODE = 0o600
 DIR_MODE = 0o700
+#: The population model (``gait calibrate``): fitted once on background walks, kept beside the
+#: subject files, never refitted as people enrol, so its threshold does not move with them.
+MODEL_FORMAT = "mocap-gateway/gait-model"
+MODEL_VERSION = 1
+MODEL_FILE = "population.gait-model.json"
 _SUBJECT = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 
@@ -85,6 +91,25 @@ class Gallery:
         """Every enrolled template, subjects in name order."""
         return [t for s in self.subjects() for t in self.read_subject(s)]
 
+    @property
+    def model_path(self) -> Path:
+        return self.directory / MODEL_FILE
+
+    def models(self) -> dict[str, PopulationModel]:
+        """The stored population models by feature set ({} when never calibrated)."""
+        if not self.model_path.exists():
+            return {}
+        return read_model_file(self.model_path)
+
+    def save_models(self, models: dict[str, PopulationModel], background: str = "") -> Path:
+        """Store population models (0600, atomic), replacing any earlier calibration."""
+        self.directory.mkdir(mode=DIR_MODE, parents=True, exist_ok=True)
+        doc = {"format": MODEL_FORMAT, "version": MODEL_VERSION, "background": background,
+               "models": {name: model_to_json(m) for name, m in models.items()}}
+        write_atomic(self.model_path, (json.dumps(doc) + "\n").encode("utf-8"),
+                     mode=FILE_MODE)
+        return self.model_path
+
     def enroll(self, subject: str, templates: list[GaitTemplate]) -> Path:
         """Add templates to a subject's file (created 0600, replaced atomically)."""
         path = self.path_of(subject)
@@ -125,3 +150,76 @@ def read_gallery_file(path: str | os.PathLike) -> list[GaitTemplate]:
         raise FormatError(path, "field 'templates': expected a list")
     return [template_from_json(subject, item, path, f"templates[{k}]")
             for k, item in enumerate(items)]
+
+
+def _floats(a: np.ndarray) -> list:
+    # 7 significant digits: far below the covariances' sampling error, half the file size
+    return np.vectorize(lambda v: float(f"{v:.7g}"), otypes=[float])(a).tolist()
+
+
+def model_to_json(m: PopulationModel) -> dict:
+    doc = {"features": m.features, "samples": m.samples, "threshold": m.threshold,
+           "subjects": m.subjects, "templates": m.templates, "mean": _floats(m.mean),
+           "within": _floats(m.within), "between": _floats(m.between)}
+    if m.basis is not None and m.dyn_mean is not None:
+        doc["dyn_mean"] = _floats(m.dyn_mean)
+        doc["basis"] = _floats(m.basis)
+    return doc
+
+
+def model_from_json(item: dict, path: Path, where: str) -> PopulationModel:
+    try:
+        features = str(item["features"])
+        mean = np.array(item["mean"], dtype=float)
+        within = np.array(item["within"], dtype=float)
+        between = np.array(item["between"], dtype=float)
+        dyn_mean = np.array(item["dyn_mean"], dtype=float) if "dyn_mean" in item else None
+        basis = np.array(item["basis"], dtype=float) if "basis" in item else None
+        model = PopulationModel(features, int(item["samples"]), mean, within, between,
+                                dyn_mean, basis, float(item["threshold"]),
+                                int(item.get("subjects", 0)), int(item.get("templates", 0)))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise FormatError(path, f"{where}: malformed model ({type(exc).__name__}: {exc})"
+                          ) from None
+    if features not in FEATURE_SETS:
+        raise FormatError(path, f"{where}.features: unknown feature set {features!r}")
+    dim = mean.shape[0] if mean.ndim == 1 else -1
+    if dim < 1 or within.shape != (dim, dim) or between.shape != (dim, dim):
+        raise FormatError(path, f"{where}: mean {mean.shape}, within {within.shape} and "
+                          f"between {between.shape} do not agree")
+    if (features != "posture") != (basis is not None):
+        raise FormatError(path, f"{where}.basis: the {features} model "
+                          f"{'needs' if features != 'posture' else 'has no use for'} one")
+    if basis is not None and (dyn_mean is None or basis.ndim != 2
+                              or basis.shape[0] != dyn_mean.shape[0]
+                              or basis.shape[0] != len(CURVES) * model.samples):
+        raise FormatError(path, f"{where}.basis: shape {basis.shape} does not fit "
+                          f"{len(CURVES)} curves of {model.samples} samples")
+    try:
+        np.linalg.cholesky(within)
+        np.linalg.cholesky(between)
+    except np.linalg.LinAlgError:
+        raise FormatError(path, f"{where}: a covariance is not positive definite") from None
+    return model
+
+
+def read_model_file(path: str | os.PathLike) -> dict[str, PopulationModel]:
+    """Population models of a gallery by feature set; a wrong format or version is a
+    :class:`FormatError`."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise FormatError(path, f"cannot read: {exc.strerror or exc}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise FormatError(path, f"not a gait model file: {exc}") from None
+    if not isinstance(doc, dict) or doc.get("format") != MODEL_FORMAT:
+        found = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
+        raise FormatError(path, f"field 'format': expected {MODEL_FORMAT!r}, found {found!r}")
+    if doc.get("version") != MODEL_VERSION:
+        raise FormatError(path, f"field 'version': this build reads model version "
+                          f"{MODEL_VERSION}, found {doc.get('version')!r} (run gait calibrate)")
+    items = doc.get("models")
+    if not isinstance(items, dict):
+        raise FormatError(path, "field 'models': expected an object by feature set")
+    return {name: model_from_json(item, path, f"models.{name}") for name, item in items.items()}

@@ -12,6 +12,7 @@ from gateway.gait import GaitError
 from gateway.gait.angles import detect_dialect, positions_kinematics, skeleton_positions
 from gateway.gait.cycles import MAX_CYCLE_S, kinematic_cycles, leg_length
 from gateway.gait.gallery import Gallery
+from gateway.gait.likelihood import PopulationModel, rank_subjects_llr
 from gateway.gait.match import (
     DEFAULT_DISTANCE,
     DEFAULT_FEATURES,
@@ -34,31 +35,39 @@ MIN_TRAVEL_LEGS_PER_S = 0.2
 
 @dataclass(frozen=True)
 class MatchEvent:
-    """A flagged match: who, the open-set distance (lower = closer) and the stream time (s) at
-    the heel strike that closed the newest cycle it rests on."""
+    """A flagged match: who, the open-set score (the log-likelihood ratio with a calibrated
+    gallery, higher = surer; else the match distance, lower = closer) and the stream time (s)
+    at the heel strike that closed the newest cycle it rests on."""
 
     subject: str
     score: float
     time: float
     cycles: tuple[int, int] = (0, 0)
+    #: ``llr`` (log-likelihood ratio, nats) or ``distance``
+    score_kind: str = "distance"
 
     def as_dict(self) -> dict:
         """The event as the daemon logs and sends it (JSON-ready)."""
         return {"event": "gait_match", "subject": self.subject, "score": round(self.score, 6),
-                "time": round(self.time, 6), "cycles": list(self.cycles)}
+                "score_kind": self.score_kind, "time": round(self.time, 6),
+                "cycles": list(self.cycles)}
 
 
 class GaitWatcher:
     """Feed frames with :meth:`push`; get :class:`MatchEvent` s when walking matches a subject.
 
-    ``gallery`` is a :class:`Gallery` or a list of templates; ``threshold`` the open-set
-    distance (default: the calibrated one of the feature set). Frames are channel vectors of
-    ``skeleton`` at ``fps``; time counts from the first frame unless ``push`` is given times.
+    ``gallery`` is a :class:`Gallery` or a list of templates.  With a population ``model``
+    (by default the calibrated gallery's, see ``gait calibrate``) the open-set score is its
+    log-likelihood ratio and ``threshold`` is in nats (default: the model's); without one it
+    is the match distance (default: the built-in threshold of the feature set).  Frames are
+    channel vectors of ``skeleton`` at ``fps``; time counts from the first frame unless
+    ``push`` is given times.
     """
 
     def __init__(self, skeleton: Skeleton, fps: float, gallery: Gallery | list[GaitTemplate],
                  threshold: float | None = None, features: str = DEFAULT_FEATURES,
-                 distance: str = DEFAULT_DISTANCE) -> None:
+                 distance: str = DEFAULT_DISTANCE,
+                 model: PopulationModel | None = None) -> None:
         if fps <= 0:
             raise GaitError(f"frame rate must be positive, not {fps}")
         self.skeleton = skeleton
@@ -70,7 +79,15 @@ class GaitWatcher:
         self.samples = self.templates[0].samples
         self.features = features
         self.distance = distance
-        self.threshold = DEFAULT_THRESHOLDS[features] if threshold is None else float(threshold)
+        if model is None and isinstance(gallery, Gallery):
+            model = gallery.models().get(features)
+        self.model = model
+        if threshold is not None:
+            self.threshold = float(threshold)
+        elif model is not None:
+            self.threshold = model.threshold
+        else:
+            self.threshold = DEFAULT_THRESHOLDS[features]
         self._window = int(round(WINDOW_S * self.fps))
         self._hop = max(1, int(round(HOP_S * self.fps)))
         self._frames: deque[np.ndarray] = deque(maxlen=self._window)
@@ -156,10 +173,16 @@ class GaitWatcher:
             return None
         probe = build_template(kin, recent, self.samples, source="live")
         self._last_cycle_end = newest
-        best = rank_subjects(probe, self.templates, self.distance, "both", self.features,
-                             self.threshold)[0]
+        if self.model is not None:
+            best = rank_subjects_llr(probe, self.templates, self.model, self.threshold)[0]
+            score = best.points
+        else:
+            best = rank_subjects(probe, self.templates, self.distance, "both", self.features,
+                                 self.threshold)[0]
+            score = best.distance
         if not best.accepted:
-            log.debug("gait: best %s at %.3f above threshold %.3f", best.subject,
-                      best.distance, self.threshold)
+            log.debug("gait: best %s at %.3f short of threshold %.3f", best.subject, score,
+                      self.threshold)
             return None
-        return MatchEvent(best.subject, best.distance, newest, probe.cycles)
+        return MatchEvent(best.subject, score, newest, probe.cycles,
+                          "llr" if self.model is not None else "distance")

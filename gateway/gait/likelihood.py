@@ -1,0 +1,278 @@
+"""Open-set gait scores: a two-covariance population model and same-walker log-likelihood ratios.
+
+Raw template distances do not make a threshold: two trials of a walker who changes speed lie
+farther apart than a tight walker's nearest impostor.  The population model says how people
+differ (between-subject covariance ``B``) and how one person's trials differ (within-subject
+covariance ``W``); the score of a probe ``x`` against an enrolled template ``y`` is
+
+    LLR = log p(x | same walker as y) − log p(x | someone from the population)
+
+with ``p(x | y) = N(m + C W⁻¹ (y − m), W + C)``, ``C = (B⁻¹ + W⁻¹)⁻¹`` and ``p(x) = N(m, B + W)``.
+A probe near a template in a crowded part of the population earns little evidence, one in a
+sparse part earns much, so one threshold (in nats) holds for every enrolled walker and does
+not depend on who else is enrolled.  The model is fitted on a background set of walks and
+stored in the gallery (:mod:`gateway.gait.model_file`), never refitted as people enrol.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from gateway.gait import GaitError
+from gateway.gait.angles import POSTURE_SPREAD_DEG
+from gateway.gait.match import FEATURE_SETS, GaitTemplate, SubjectMatch
+
+#: Principal components of the flattened cycle curves kept for the dynamics block: the
+#: background set has ~70 within-subject degrees of freedom, so a covariance of many more
+#: dimensions would be noise.
+DYNAMICS_COMPONENTS = 20
+#: Shrinkage of each covariance towards its own diagonal (scale-free, so the posture and
+#: dynamics blocks need no relative weight).
+SHRINK_WITHIN = 0.3
+SHRINK_BETWEEN = 0.3
+#: Target false-match rate of the stored default threshold (the issue's ≤ 1 %).
+TARGET_FMR = 0.01
+
+
+@dataclass
+class PopulationModel:
+    """How walkers differ, for one feature set: the feature map (posture in spreads, dynamics
+    projected on ``basis`` around ``dyn_mean``) and the Gaussian model on it."""
+
+    features: str
+    samples: int
+    mean: np.ndarray
+    within: np.ndarray
+    between: np.ndarray
+    dyn_mean: np.ndarray | None = None
+    basis: np.ndarray | None = None
+    threshold: float = 0.0
+    subjects: int = 0
+    templates: int = 0
+
+    def vectors(self, templates: list[GaitTemplate]) -> np.ndarray:
+        return feature_vectors(templates, self.features, self.dyn_mean, self.basis)
+
+    def scores(self, probes: list[GaitTemplate], gallery: list[GaitTemplate]) -> np.ndarray:
+        """``(probes, gallery)`` log-likelihood ratios, each gallery template enrolled alone."""
+        for t in probes + gallery:
+            if self.features != "posture" and t.samples != self.samples:
+                raise GaitError(f"the population model was fitted on {self.samples} samples "
+                                f"per cycle; template {t.trial or t.source!r} has {t.samples}")
+        return pair_llr(self.vectors(probes), self.vectors(gallery), self.mean, self.within,
+                        self.between)
+
+
+def feature_vectors(templates: list[GaitTemplate], features: str,
+                    dyn_mean: np.ndarray | None = None,
+                    basis: np.ndarray | None = None) -> np.ndarray:
+    """Rows of the model's feature space: posture leans in units of their population spread,
+    and/or the dynamics curves projected on the principal components ``basis``."""
+    if features not in FEATURE_SETS:
+        raise GaitError(f"unknown feature set {features!r}: choose {', '.join(FEATURE_SETS)}")
+    blocks = []
+    if features in ("posture", "fused"):
+        blocks.append(np.stack([t.posture for t in templates]) / POSTURE_SPREAD_DEG)
+    if features in ("dynamics", "fused"):
+        if basis is None or dyn_mean is None:
+            raise GaitError("the dynamics block needs its principal components")
+        flat = np.stack([t.dynamics.ravel() for t in templates])
+        blocks.append((flat - dyn_mean) @ basis)
+    return np.hstack(blocks)
+
+
+def _shrunk(cov: np.ndarray, amount: float) -> np.ndarray:
+    return (1.0 - amount) * cov + amount * np.diag(np.diag(cov))
+
+
+def within_between(x: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Pooled within-subject covariance (subjects with ≥ 2 templates), between-subject
+    covariance of the subject means less the within part each mean still carries, and the
+    within degrees of freedom."""
+    subjects = sorted(set(labels))
+    centred, counts, means = [], [], []
+    for s in subjects:
+        rows = x[labels == s]
+        means.append(rows.mean(0))
+        counts.append(len(rows))
+        if len(rows) >= 2:
+            centred.append(rows - rows.mean(0))
+    dof = sum(len(c) - 1 for c in centred)
+    if dof < 1:
+        raise GaitError("fitting a population model needs a subject with two templates")
+    c = np.concatenate(centred)
+    within = c.T @ c / dof
+    between = np.cov(np.stack(means).T) - within * float(np.mean(1.0 / np.asarray(counts)))
+    vals, vecs = np.linalg.eigh(between)
+    between = (vecs * np.maximum(vals, 1e-3 * vals.max())) @ vecs.T
+    return within, between, dof
+
+
+def fit_population(templates: list[GaitTemplate], features: str,
+                   components: int = DYNAMICS_COMPONENTS) -> PopulationModel:
+    """The model of ``features`` over a background set of templates (≥ 3 subjects)."""
+    labels = np.array([t.subject for t in templates])
+    if len(set(labels)) < 3:
+        raise GaitError(f"a population model needs walks of at least 3 subjects, "
+                        f"found {len(set(labels))}")
+    samples = {t.samples for t in templates}
+    if features != "posture" and len(samples) > 1:
+        raise GaitError(f"background templates differ in samples per cycle ({sorted(samples)})")
+    dyn_mean = basis = None
+    if features != "posture":
+        flat = np.stack([t.dynamics.ravel() for t in templates])
+        dyn_mean = flat.mean(0)
+        basis = principal_axes(flat - dyn_mean, components)
+    x = feature_vectors(templates, features, dyn_mean, basis)
+    within, between, _ = within_between(x, labels)
+    return PopulationModel(features, int(templates[0].samples), x.mean(0),
+                           _shrunk(within, SHRINK_WITHIN), _shrunk(between, SHRINK_BETWEEN),
+                           dyn_mean, basis, subjects=len(set(labels)), templates=len(templates))
+
+
+def principal_axes(centred: np.ndarray, components: int) -> np.ndarray:
+    """``(features, k)`` leading principal directions of ``(rows, features)`` centred rows,
+    through the small ``rows × rows`` Gram matrix (rows ≪ features here)."""
+    vals, vecs = np.linalg.eigh(centred @ centred.T)
+    order = np.argsort(vals)[::-1][:components]
+    order = order[vals[order] > 1e-9 * max(vals.max(), 1e-300)]
+    axes = centred.T @ vecs[:, order]
+    return axes / np.linalg.norm(axes, axis=0)
+
+
+def pair_llr(probes: np.ndarray, gallery: np.ndarray, mean: np.ndarray, within: np.ndarray,
+             between: np.ndarray) -> np.ndarray:
+    """Same-walker log-likelihood ratio of every probe row against every gallery row."""
+    w_inv = np.linalg.inv(within)
+    post = np.linalg.inv(np.linalg.inv(between) + w_inv)  # C: what one template tells of y
+    gain = post @ w_inv
+    same = np.linalg.cholesky(within + post)
+    pop = np.linalg.cholesky(between + within)
+    u = np.linalg.solve(same, (probes - mean).T).T
+    v = np.linalg.solve(same, gain @ (gallery - mean).T).T
+    near = ((u[:, None, :] - v[None]) ** 2).sum(-1)
+    far = (np.linalg.solve(pop, (probes - mean).T) ** 2).sum(0)
+    logdet = np.log(np.diag(same)).sum() - np.log(np.diag(pop)).sum()
+    return -0.5 * near + 0.5 * far[:, None] - logdet
+
+
+def rank_subjects_llr(probe: GaitTemplate, gallery: list[GaitTemplate], model: PopulationModel,
+                      threshold: float | None = None) -> list[SubjectMatch]:
+    """Gallery subjects by their best template's log-likelihood ratio (``points``; higher is
+    more likely the same walker); the first is accepted when it reaches the threshold
+    (default: the model's).  ``distance`` is minus the ratio, so lower stays closer."""
+    if not gallery:
+        raise GaitError("the gallery holds no templates")
+    llr = model.scores([probe], gallery)[0]
+    best: dict[str, int] = {}
+    for k, template in enumerate(gallery):
+        if template.subject not in best or llr[k] > llr[best[template.subject]]:
+            best[template.subject] = k
+    ranking = [SubjectMatch(s, float(llr[k]), float(-llr[k]), gallery[k].trial)
+               for s, k in best.items()]
+    ranking.sort(key=lambda m: -m.points)
+    limit = model.threshold if threshold is None else threshold
+    ranking[0].accepted = ranking[0].points >= limit
+    return ranking
+
+
+@dataclass
+class EvidenceCurve:
+    """Open-set trade-off over thresholds on the log-likelihood ratio (accept when ≥).
+
+    ``genuine`` per probe (leave-one-trial-out): the ratio of its best template when that one
+    is the right subject, ``-inf`` otherwise; ``impostor`` per probe (leave-one-subject-out, the
+    model refitted without the probe's subject): its best ratio over the other subjects.
+    ``impostor_subjects`` names each impostor probe's subject (for subject-fold checks).
+    """
+
+    genuine: np.ndarray
+    impostor: np.ndarray
+    impostor_subjects: np.ndarray
+    thresholds: np.ndarray
+    fmr: np.ndarray
+    fnmr: np.ndarray
+    eer: float
+    eer_threshold: float
+
+    def rates_at(self, threshold: float) -> tuple[float, float]:
+        """(false-match rate, false-non-match rate) at a threshold."""
+        return (float(np.mean(self.impostor >= threshold)),
+                float(np.mean(~(self.genuine >= threshold))))
+
+    def threshold_at(self, fmr: float = TARGET_FMR) -> float:
+        """The lowest threshold whose false-match rate stays at or below ``fmr``."""
+        return threshold_for(self.impostor, fmr)
+
+    def held_out_fmr(self, folds: int = 5, fmr: float = TARGET_FMR) -> tuple[float, list]:
+        """How a threshold calibrated on some walkers holds on others: subjects in ``folds``
+        groups; each group's impostor probes are judged at the threshold set (at ``fmr``) on
+        the other groups' impostor scores.  Returns the pooled false-match rate and the
+        per-fold thresholds."""
+        subjects = sorted(set(self.impostor_subjects))
+        fold_of = {s: k % folds for k, s in enumerate(subjects)}
+        fold = np.array([fold_of[s] for s in self.impostor_subjects])
+        hits, taus = 0, []
+        for k in range(folds):
+            test = fold == k
+            if not test.any():
+                continue
+            tau = threshold_for(self.impostor[~test], fmr)
+            taus.append(tau)
+            hits += int((self.impostor[test] >= tau).sum())
+        return hits / len(self.impostor), taus
+
+
+def threshold_for(impostor: np.ndarray, fmr: float) -> float:
+    """The lowest threshold at which at most ``fmr`` of these impostor scores pass."""
+    ranked = np.sort(impostor)[::-1]
+    allowed = int(np.floor(fmr * len(ranked) + 1e-9))
+    if allowed >= len(ranked):
+        return float(ranked[-1])
+    # just above the first impostor that must be refused
+    return float(np.nextafter(ranked[allowed], np.inf))
+
+
+def evidence_curve(templates: list[GaitTemplate], features: str,
+                   components: int = DYNAMICS_COMPONENTS) -> EvidenceCurve:
+    """Leave-one-subject-out: for each subject the model is refitted on everyone else, its
+    trials are scored against all other subjects' templates (impostors) and, one trial held
+    out at a time, against the rest of the gallery (genuine)."""
+    subjects = np.array([t.subject for t in templates])
+    trials = np.array([t.trial for t in templates])
+    trial_count = {s: len(set(trials[subjects == s])) for s in set(subjects)}
+    genuine, impostor, impostor_of = [], [], []
+    for s in sorted(set(subjects)):
+        train = subjects != s
+        model = fit_population([t for t, keep in zip(templates, train, strict=True) if keep],
+                               features, components)
+        mine = np.flatnonzero(~train)
+        llr = model.scores([templates[i] for i in mine], templates)
+        for row, i in enumerate(mine):
+            impostor.append(float(llr[row, train].max()))
+            impostor_of.append(s)
+            if trial_count[s] >= 2:
+                gallery = trials != trials[i]
+                j = np.flatnonzero(gallery)[np.argmax(llr[row, gallery])]
+                genuine.append(float(llr[row, j]) if subjects[j] == s else -np.inf)
+    gen, imp = np.asarray(genuine), np.asarray(impostor)
+    if not gen.size:
+        raise GaitError("no subject has two trials: no genuine scores to evaluate")
+    thresholds = np.unique(np.concatenate([gen[np.isfinite(gen)], imp]))
+    fmr = (imp[None, :] >= thresholds[:, None]).mean(1)
+    fnmr = 1.0 - (gen[None, :] >= thresholds[:, None]).mean(1)
+    k = int(np.argmin(np.abs(fmr - fnmr)))
+    return EvidenceCurve(gen, imp, np.asarray(impostor_of), thresholds, fmr, fnmr,
+                         float(0.5 * (fmr[k] + fnmr[k])), float(thresholds[k]))
+
+
+def calibrate(templates: list[GaitTemplate], features: str, fmr: float = TARGET_FMR,
+              components: int = DYNAMICS_COMPONENTS) -> tuple[PopulationModel, EvidenceCurve]:
+    """The model fitted on all background templates, with the threshold that kept false
+    matches at or below ``fmr`` leave-one-subject-out on them."""
+    curve = evidence_curve(templates, features, components)
+    model = fit_population(templates, features, components)
+    model.threshold = curve.threshold_at(fmr)
+    return model, curve

@@ -1,0 +1,206 @@
+"""Open set: the population model's log-likelihood ratio, leave-one-subject-out curves, the
+calibrated gallery (model file) and its use by ``gait match`` and the live watcher."""
+
+from __future__ import annotations
+
+import json
+import os
+import stat
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gateway.cli import main
+from gateway.errors import FormatError
+from gateway.formats import read_bvh
+from gateway.gait import GaitError, likelihood
+from gateway.gait.gallery import MODEL_FILE, MODEL_FORMAT, Gallery, read_model_file
+from gateway.gait.likelihood import (
+    calibrate,
+    evidence_curve,
+    fit_population,
+    pair_llr,
+    rank_subjects_llr,
+    threshold_for,
+)
+from gateway.gait.match import GaitTemplate, motion_template
+from gateway.gait.watch import GaitWatcher
+
+FIXTURES = Path(__file__).parent / "fixtures"
+
+
+@pytest.fixture(scope="module")
+def walks():
+    m12 = read_bvh(FIXTURES / "12_03.bvh")
+    return m12, motion_template(m12, 36, "12", "12_03"), \
+        motion_template(read_bvh(FIXTURES / "02_02_daz.bvh"), 36, "02", "02_02")
+
+
+def _population(walks, subjects: int = 8, trials: int = 3, seed: int = 3) -> list[GaitTemplate]:
+    """Walkers made from the two real templates: each subject a fixed offset (between-subject
+    spread), each trial that plus smaller noise (within-subject spread)."""
+    _, t12, t02 = walks
+    rng = np.random.default_rng(seed)
+    out = []
+    for s in range(subjects):
+        base = (t12, t02)[s % 2]
+        dyn = base.dynamics + rng.normal(0, 4.0, base.dynamics.shape)
+        post = base.posture + rng.normal(0, 3.0, base.posture.shape)
+        for k in range(trials):
+            out.append(GaitTemplate(f"s{s}", f"s{s}_{k}",
+                                    dyn + rng.normal(0, 1.0, dyn.shape),
+                                    post + rng.normal(0, 0.6, post.shape), base.cycles))
+    return out
+
+
+def _log_normal(x, mean, cov):
+    d = x - mean
+    return -0.5 * (d @ np.linalg.solve(cov, d) + np.linalg.slogdet(2 * np.pi * cov)[1])
+
+
+def test_pair_llr_is_the_two_covariance_likelihood_ratio():
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(4, 4)), rng.normal(size=(4, 4))
+    within, between = a @ a.T + np.eye(4), b @ b.T + np.eye(4)
+    mean = rng.normal(size=4)
+    probes, gallery = rng.normal(size=(3, 4)), rng.normal(size=(2, 4))
+    got = pair_llr(probes, gallery, mean, within, between)
+    post = np.linalg.inv(np.linalg.inv(between) + np.linalg.inv(within))
+    for i, x in enumerate(probes):
+        for j, y in enumerate(gallery):
+            centre = mean + post @ np.linalg.solve(within, y - mean)
+            want = (_log_normal(x, centre, within + post)
+                    - _log_normal(x, mean, between + within))
+            assert got[i, j] == pytest.approx(want, abs=1e-9)
+
+
+def test_same_walker_scores_high_and_strangers_low(walks):
+    templates = _population(walks)
+    for features in ("posture", "dynamics", "fused"):
+        model = fit_population(templates, features)
+        llr = model.scores(templates, templates)
+        same = np.equal.outer([t.subject for t in templates], [t.subject for t in templates])
+        off = ~np.eye(len(templates), dtype=bool)
+        assert llr[same & off].min() > llr[~same].max(), features
+
+
+def test_impostor_scores_never_see_the_probes_subject(walks, monkeypatch):
+    templates = _population(walks)
+    trained_on = []
+    real_fit = likelihood.fit_population
+
+    def spy(ts, features, components=likelihood.DYNAMICS_COMPONENTS):
+        trained_on.append({t.subject for t in ts})
+        return real_fit(ts, features, components)
+
+    monkeypatch.setattr(likelihood, "fit_population", spy)
+    curve = evidence_curve(templates, "posture")
+    subjects = sorted({t.subject for t in templates})
+    # one model per held-out subject, fitted on everyone else
+    assert [sorted(set(subjects) - s) for s in trained_on] == [[s] for s in subjects]
+    assert len(curve.impostor) == len(templates) and len(curve.genuine) == len(templates)
+    assert curve.eer == 0.0  # the synthetic walkers are well apart
+    tau = curve.threshold_at(0.0)
+    assert curve.rates_at(tau) == (0.0, 0.0)
+
+
+def test_threshold_for_allows_at_most_the_rate():
+    impostor = np.arange(100, dtype=float)  # scores 0..99
+    tau = threshold_for(impostor, 0.01)
+    assert np.sum(impostor >= tau) == 1  # 1 % of 100
+    assert np.sum(impostor >= threshold_for(impostor, 0.0)) == 0
+    assert np.sum(impostor >= threshold_for(impostor, 0.05)) == 5
+
+
+def test_held_out_fmr_judges_each_fold_on_the_others(walks):
+    curve = evidence_curve(_population(walks, subjects=10, trials=2), "posture")
+    held, taus = curve.held_out_fmr(folds=5, fmr=0.0)
+    assert len(taus) == 5 and 0.0 <= held <= 1.0
+    # a fold's threshold comes from the other folds' impostors only
+    subjects = sorted(set(curve.impostor_subjects))
+    first = np.isin(curve.impostor_subjects, subjects[0::5])
+    assert taus[0] == threshold_for(curve.impostor[~first], 0.0)
+
+
+def test_model_needs_enough_walkers(walks):
+    templates = _population(walks, subjects=2)
+    with pytest.raises(GaitError, match="at least 3 subjects"):
+        fit_population(templates, "posture")
+    single = [t for t in _population(walks, trials=1)]
+    with pytest.raises(GaitError, match="two templates"):
+        fit_population(single, "posture")
+
+
+def test_calibrated_gallery_round_trip(walks, tmp_path):
+    templates = _population(walks)
+    models = {f: calibrate(templates, f)[0] for f in ("posture", "fused")}
+    gallery = Gallery(tmp_path / "g")
+    path = gallery.save_models(models, background="synthetic")
+    assert path.name == MODEL_FILE
+    assert stat.S_IMODE(os.stat(path).st_mode) == 0o600
+    assert gallery.subjects() == []  # the model file is not a subject
+    loaded = gallery.models()
+    assert set(loaded) == {"posture", "fused"}
+    for name, model in models.items():
+        assert loaded[name].threshold == pytest.approx(model.threshold, rel=1e-6)
+        np.testing.assert_allclose(loaded[name].scores(templates[:3], templates),
+                                   model.scores(templates[:3], templates), rtol=1e-4, atol=1e-3)
+    doc = json.loads(path.read_text())
+    assert doc["format"] == MODEL_FORMAT and doc["version"] == 1
+    doc["models"]["fused"]["basis"] = [[0.0]]
+    path.write_text(json.dumps(doc))
+    with pytest.raises(FormatError, match=r"models\.fused\.basis"):
+        read_model_file(path)
+    doc["version"] = 9
+    path.write_text(json.dumps(doc))
+    with pytest.raises(FormatError, match="'version'.*found 9"):
+        gallery.models()
+
+
+def test_rank_subjects_llr_accepts_only_past_the_threshold(walks):
+    templates = _population(walks)
+    model = calibrate(templates, "posture")[0]
+    probe, gallery = templates[0], templates[1:]
+    ranking = rank_subjects_llr(probe, gallery, model)
+    assert ranking[0].subject == "s0" and ranking[0].accepted
+    assert ranking[0].distance == -ranking[0].points
+    assert not rank_subjects_llr(probe, gallery, model, threshold=ranking[0].points + 1)[0] \
+        .accepted
+    # the subject left out: the best stranger is refused
+    strangers = [t for t in gallery if t.subject != "s0"]
+    assert not rank_subjects_llr(probe, strangers, model)[0].accepted
+
+
+def test_watcher_uses_the_calibrated_gallery(walks, tmp_path):
+    m12, t12, _ = walks
+    templates = _population(walks)
+    gallery = Gallery(tmp_path / "g")
+    gallery.enroll("12", [GaitTemplate("12", "12_03", t12.dynamics, t12.posture, t12.cycles)])
+    model = calibrate(templates, "fused")[0]
+    gallery.save_models({"fused": model})
+    watcher = GaitWatcher(m12.skeleton, m12.fps, gallery)
+    assert watcher.model is not None and watcher.threshold == pytest.approx(model.threshold)
+    # a threshold the enrolled walker itself reaches: every event is an LLR match
+    watcher = GaitWatcher(m12.skeleton, m12.fps, gallery, threshold=-1e9)
+    events = watcher.push(m12.channels)
+    assert events and {e.subject for e in events} == {"12"}
+    assert all(e.as_dict()["score_kind"] == "llr" for e in events)
+
+
+def test_cli_calibrate_and_eval_on_shared_walks(shared_data, tmp_path, capsys):
+    index = shared_data / "amass-cmu" / "walk" / "walk_index.csv"
+    g = tmp_path / "gallery"
+    assert main(["gait", "calibrate", "--gallery", str(g), "--index", str(index),
+                 "--samples", "36", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    rows = {r["features"]: r for r in out["models"]}
+    assert set(rows) == {"dynamics", "posture", "fused"}
+    assert all(r["fmr"] <= 0.01 for r in rows.values())
+    # the learned score beats the raw posture distance (EER 25 %) by a wide margin
+    assert rows["posture"]["eer"] < 0.2
+    assert main(["gait", "eval", "--index", str(index), "--samples", "36", "--features",
+                 "posture", "--gallery", str(g), "--json"]) == 0
+    ev = json.loads(capsys.readouterr().out)["open_set_llr"]
+    assert ev["gallery_threshold"] == pytest.approx(rows["posture"]["threshold"])
+    assert ev["fmr_fnmr_at_gallery"][0] <= 0.01
