@@ -164,6 +164,8 @@ class BoardSettings:
     gpiochip: str = opt("pinctrl-bcm2835")
     led_line: int = opt(17, minval=0, maxval=1023)
     button_line: int = opt(27, minval=0, maxval=1023)
+    #: seconds the LED winks (0.2 s dark/lit flashes) on each gait match; 0: no pulse
+    match_pulse_s: float = opt(1.2, minval=0.0, maxval=10.0)
 
 
 @dataclass(frozen=True)

@@ -83,6 +83,33 @@ def test_led_pattern_sequence_for_a_source_failure(fixtures, flaky_feed):
     assert delivered > 100
 
 
+def test_match_pulse_winks_then_the_state_pattern_resumes():
+    clock = Clock()
+    chip = FakeChip("pinctrl-bcm2835", clock)
+    led = StatusLed(FakeBackend([chip]), "pinctrl-bcm2835", 17, clock)
+    led.show("streaming")
+    line = chip.lines[17]
+    assert line.value == Value.ACTIVE
+    led.pulse("match", 0.8)
+    assert line.value == Value.INACTIVE
+    lit = []
+    clock.sleep(0.05)
+    for _ in range(12):  # ticks mid-way through each 0.1 s, away from the step edges
+        led.tick()
+        lit.append(line.value == Value.ACTIVE)
+        clock.sleep(0.1)
+    # dark 0-0.2 s, lit 0.2-0.4, dark 0.4-0.6, lit 0.6-0.8, then steady streaming again
+    assert lit[:8] == [False, False, True, True, False, False, True, True]
+    assert all(lit[8:])
+    assert led.pattern == "streaming" and not led.pulsing and led.pulses == 1
+    # a state change during a pulse waits for the pulse to end
+    led.pulse("match", 0.4)
+    led.show("degraded")
+    assert line.value == Value.INACTIVE and led.pulsing
+    with pytest.raises(GpioError, match="unknown LED pulse"):
+        led.pulse("party", 1.0)
+
+
 def test_degraded_pattern_when_nobody_is_tracked():
     assert source_pattern("open", frame_valid=False) == "degraded"
     assert source_pattern("closed") == "off"

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import errno
+import logging
 import time
+
+from gpiod.line import Value
 
 from gateway.board.gpio import FakeBackend, FakeChip
 from gateway.config import parse_gateway_config
@@ -14,11 +18,12 @@ from gateway.gait.match import motion_template
 CHIP = "pinctrl-test"
 
 
-def _service(tmp_path, clip, gait: bool):
+def _service(tmp_path, clip, gait: bool, board: dict | None = None):
     config = {
         "source": {"speed": 100.0, "replay": {"path": str(clip)}},
         "network": {"destination": "127.0.0.1:9"},
-        "board": {"enabled": True, "gpiochip": CHIP, "led_line": 17, "button_line": 27},
+        "board": {"enabled": True, "gpiochip": CHIP, "led_line": 17, "button_line": 27,
+                  **(board or {})},
     }
     if gait:
         gallery = tmp_path / "gallery"
@@ -67,3 +72,61 @@ def test_missing_chip_leaves_the_gateway_streaming(tmp_path, fixtures):
     service = GatewayService(config, board_backend=FakeBackend([FakeChip(CHIP, time.monotonic)]))
     assert not service.board.active and "no-such-chip" in service.board.status()
     assert service.step() and service.frames.count == 1
+
+
+def _walk_until_matches(service, matches: int, limit: int = 5000) -> None:
+    for _ in range(limit):
+        assert service.step()
+        if service.gait.matches >= matches:
+            return
+    raise AssertionError(f"no {matches} gait matches in {limit} frames")
+
+
+def test_gait_match_pulses_the_led(tmp_path, fixtures):
+    service, chip = _service(tmp_path, fixtures / "12_03.bvh", gait=True)
+    led, line = service.board.led, chip.lines[17]
+    _walk_until_matches(service, 1)
+    assert led.pulses == 1 and led.pulsing
+    assert line.value == Value.INACTIVE  # the wink starts dark over a steady streaming LED
+    stamp = time.monotonic()
+    while led.pulsing:
+        time.sleep(0.05)
+        assert service.step()
+    # it lit again inside the pulse and streaming resumed steady afterwards
+    assert any(v == Value.ACTIVE and t >= stamp for t, v in line.history)
+    assert line.value == Value.ACTIVE and led.pattern == "streaming"
+    # every later match pulses too
+    _walk_until_matches(service, 2)
+    assert led.pulses == service.gait.matches
+
+
+def test_no_pulse_when_disabled(tmp_path, fixtures):
+    service, _ = _service(tmp_path, fixtures / "12_03.bvh", gait=True,
+                          board={"match_pulse_s": 0.0})
+    _walk_until_matches(service, 1)
+    assert service.board.led.pulses == 0
+
+
+def test_gpio_error_on_a_match_is_counted_and_the_gateway_carries_on(tmp_path, fixtures,
+                                                                      caplog):
+    caplog.set_level(logging.INFO, "gateway.board")
+    service, chip = _service(tmp_path, fixtures / "12_03.bvh", gait=True)
+    line = chip.lines[17]
+    working = line.set_value
+
+    def broken(offset, value):
+        raise OSError(errno.EIO, "Input/output error")
+
+    _walk_until_matches(service, 1)
+    frames = service.frames.count
+    line.set_value = broken  # the LED line fails from here on
+    _walk_until_matches(service, 2)
+    for _ in range(30):
+        assert service.step()
+    assert service.frames.count > frames + 30  # still streaming and matching
+    assert service.board.led_errors >= 2  # the pulse and the ticks after it
+    assert "LED errors" in service.board.status()
+    assert sum("LED line 17" in r.message for r in caplog.records) == 1  # logged once
+    line.set_value = working
+    assert service.step()
+    assert any("works again" in r.message for r in caplog.records)

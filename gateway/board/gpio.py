@@ -202,6 +202,11 @@ PATTERNS: dict[str, tuple[tuple[bool, float], ...]] = {
 }
 
 
+#: One-shot patterns played over the state pattern, then the state pattern resumes.  A gait
+#: match winks the LED: dark-lit flashes of 0.2 s, unlike any state pattern's rhythm.
+PULSES: dict[str, tuple[bool, float]] = {"match": (False, 0.2)}
+
+
 def source_pattern(state: str, frame_valid: bool = True) -> str:
     """The LED pattern for a source's ``state`` and whether its last frame was tracked."""
     if state == "open":
@@ -225,7 +230,22 @@ class StatusLed:
         self.pattern = "off"
         self.shown: list[str] = ["off"]  # every pattern change, for STATUS= and tests
         self._since = clock()
+        self._pulse: tuple[str, float, float] | None = None  # (name, start, end)
+        self.pulses = 0
         self.tick()
+
+    def pulse(self, name: str, seconds: float) -> None:
+        """Play the one-shot ``name`` (:data:`PULSES`) for ``seconds`` over the pattern."""
+        if name not in PULSES:
+            raise GpioError(f"unknown LED pulse {name!r}; expected one of {', '.join(PULSES)}")
+        now = self.clock()
+        self._pulse = (name, now, now + seconds)
+        self.pulses += 1
+        self.tick()
+
+    @property
+    def pulsing(self) -> bool:
+        return self._pulse is not None and self.clock() < self._pulse[2]
 
     def show(self, pattern: str) -> None:
         if pattern not in PATTERNS:
@@ -237,6 +257,15 @@ class StatusLed:
         self.tick()
 
     def tick(self) -> None:
+        if self._pulse is not None:
+            name, start, end = self._pulse
+            now = self.clock()
+            if now < end:
+                first, step = PULSES[name]
+                lit = first if int((now - start) / step) % 2 == 0 else not first
+                self.line.set_value(self.offset, self._on if lit else self._off)
+                return
+            self._pulse = None
         steps = PATTERNS[self.pattern]
         period = sum(d for _, d in steps)
         phase = (self.clock() - self._since) % period

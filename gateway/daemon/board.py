@@ -23,6 +23,8 @@ class BoardTap:
         self.led: StatusLed | None = None
         self.button: Button | None = None
         self.error = ""
+        self.led_errors = 0  # LED writes that failed; the gateway streams on regardless
+        self._failing = False
         try:
             backend = backend if backend is not None else GpiodBackend()
             self.led = StatusLed(backend, settings.gpiochip, settings.led_line, clock)
@@ -44,32 +46,57 @@ class BoardTap:
         if self.button is not None:
             self.button.subscribe(action, callback)
 
+    def _drive(self, write: Callable[[StatusLed], object]) -> bool:
+        """One LED write; a GPIO error is counted and logged (once per run of failures), never
+        raised: an LED is not worth a stream."""
+        if self.led is None:
+            return False
+        try:
+            write(self.led)
+        except (GpioError, OSError) as exc:
+            self.led_errors += 1
+            if not self._failing:
+                log.error("[board] LED line %d: %s (counting further errors)",
+                          self.settings.led_line, exc)
+            self._failing = True
+            return False
+        if self._failing:
+            log.info("[board] LED line %d works again after %d error(s)",
+                     self.settings.led_line, self.led_errors)
+            self._failing = False
+        return True
+
     def update(self, source_state: str, frame_valid: bool = True,
                recording: bool = False) -> None:
         """Show the stream's state: a recording clip wins over plain streaming."""
-        if self.led is None:
-            return
         pattern = source_pattern(source_state, frame_valid)
         if recording and pattern == "streaming":
             pattern = "recording"
-        self.led.show(pattern)
+        self._drive(lambda led: led.show(pattern))
 
     def fail(self) -> None:
         """The gateway hit an error it cannot stream through (shown until the next update)."""
-        if self.led is not None:
-            self.led.show("error")
+        self._drive(lambda led: led.show("error"))
+
+    def pulse_match(self) -> bool:
+        """Wink the LED for a gait match (``[board] match_pulse_s``; 0: no pulse).  Returns
+        whether the pulse started."""
+        if self.settings.match_pulse_s <= 0:
+            return False
+        return self._drive(lambda led: led.pulse("match", self.settings.match_pulse_s))
 
     def tick(self) -> list[str]:
         """Call from the main loop: blink the LED, handle button edges; returns fired actions."""
         if self.led is None:
             return []
-        self.led.tick()
+        self._drive(StatusLed.tick)
         return self.button.poll(0.0) if self.button is not None else []
 
     def status(self) -> str:
         if self.led is None:
             return f"board off ({self.error})" if self.error else "board off"
-        return f"led {self.led.pattern}"
+        errors = f", {self.led_errors} LED errors" if self.led_errors else ""
+        return f"led {self.led.pattern}{errors}"
 
     def close(self) -> None:
         for part in (self.led, self.button):

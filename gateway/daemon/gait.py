@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -31,9 +32,10 @@ class GaitTap:
     stream with one error line, never the gateway."""
 
     def __init__(self, settings: GaitSettings, skeleton: Skeleton, fps: float,
-                 stream_id: int) -> None:
+                 stream_id: int, on_match: Callable[[dict], object] | None = None) -> None:
         self.settings = settings
         self.stream_id = stream_id
+        self.on_match = on_match  # e.g. the board's LED pulse
         self.matches = 0
         self.enrolled = 0
         self.sender = None
@@ -66,6 +68,11 @@ class GaitTap:
             log.info("gait match %s", json.dumps(record))
             if self.sender is not None:
                 self.sender.send([json.dumps(record).encode()])
+            if self.on_match is not None:
+                try:
+                    self.on_match(record)
+                except Exception:  # a failing listener must not stop matching
+                    log.exception("gait match listener failed")
 
     def enrol_current_walker(self, subject: str | None = None) -> str | None:
         """The board's long press: enrol whoever walked through the recent window as a new

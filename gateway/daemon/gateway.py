@@ -153,7 +153,7 @@ class GatewayService(Service):
         self.anchor = None
         if self.config.gait.enabled:
             self.gait = GaitTap(self.config.gait, self.source.skeleton, self.source.nominal_fps,
-                                self.stream_id)
+                                self.stream_id, on_match=self._gait_matched)
         if self.config.clips.enabled:
             self.clips = ClipTap(self.config.clips, self.source.skeleton,
                                  self.source.nominal_fps, self._unit_cm(), self.stream_id)
@@ -161,6 +161,11 @@ class GatewayService(Service):
                       self.stream_id, self.config.source.kind,
                       self.source.skeleton.num_channels, self.source.nominal_fps,
                       self.config.stream.method, self._auth_text())
+
+    def _gait_matched(self, event: dict) -> None:
+        """A gait match: wink the board's LED (the journal line and datagram are the tap's)."""
+        if self.board is not None:
+            self.board.pulse_match()
 
     def _auth_text(self) -> str:
         if self.sealer is None:
