@@ -85,6 +85,17 @@ def test_same_walker_scores_high_and_strangers_low(walks):
         assert llr[same & off].min() > llr[~same].max(), features
 
 
+def test_fused_evidence_adds_the_blocks(walks):
+    templates = _population(walks)
+    parts = [fit_population(templates, b).scores(templates[:4], templates)
+             for b in ("posture", "dynamics")]
+    fused = fit_population(templates, "fused")
+    assert [b.block for b in fused.blocks] == ["posture", "dynamics"]
+    np.testing.assert_allclose(fused.scores(templates[:4], templates), parts[0] + parts[1])
+    with pytest.raises(GaitError, match="unknown feature set"):
+        fit_population(templates, "gait")
+
+
 def test_impostor_scores_never_see_the_probes_subject(walks, monkeypatch):
     templates = _population(walks)
     trained_on = []
@@ -148,10 +159,17 @@ def test_calibrated_gallery_round_trip(walks, tmp_path):
                                    model.scores(templates[:3], templates), rtol=1e-4, atol=1e-3)
     doc = json.loads(path.read_text())
     assert doc["format"] == MODEL_FORMAT and doc["version"] == 1
-    doc["models"]["fused"]["basis"] = [[0.0]]
+    good = json.loads(json.dumps(doc))
+    doc["models"]["fused"]["blocks"][1]["basis"] = [[0.0]]
     path.write_text(json.dumps(doc))
-    with pytest.raises(FormatError, match=r"models\.fused\.basis"):
+    with pytest.raises(FormatError, match=r"models\.fused\.blocks\[1\]\.basis"):
         read_model_file(path)
+    doc = json.loads(json.dumps(good))
+    doc["models"]["fused"]["blocks"] = doc["models"]["fused"]["blocks"][:1]
+    path.write_text(json.dumps(doc))
+    with pytest.raises(FormatError, match="needs posture, dynamics"):
+        read_model_file(path)
+    doc = json.loads(json.dumps(good))
     doc["version"] = 9
     path.write_text(json.dumps(doc))
     with pytest.raises(FormatError, match="'version'.*found 9"):

@@ -13,8 +13,8 @@ from gateway.errors import FormatError
 from gateway.fileio import write_atomic
 from gateway.gait import GaitError
 from gateway.gait.angles import CURVES, POSTURE_NAMES
-from gateway.gait.likelihood import PopulationModel
-from gateway.gait.match import FEATURE_SETS, GaitTemplate
+from gateway.gait.likelihood import BLOCKS, BlockModel, PopulationModel
+from gateway.gait.match import GaitTemplate
 
 FORMAT = "mocap-gateway/gait-gallery"
 VERSION = 1
@@ -158,49 +158,72 @@ def _floats(a: np.ndarray) -> list:
 
 
 def model_to_json(m: PopulationModel) -> dict:
-    doc = {"features": m.features, "samples": m.samples, "threshold": m.threshold,
-           "subjects": m.subjects, "templates": m.templates, "mean": _floats(m.mean),
-           "within": _floats(m.within), "between": _floats(m.between)}
-    if m.basis is not None and m.dyn_mean is not None:
-        doc["dyn_mean"] = _floats(m.dyn_mean)
-        doc["basis"] = _floats(m.basis)
-    return doc
+    blocks = []
+    for block in m.blocks:
+        doc = {"block": block.block, "samples": block.samples, "mean": _floats(block.mean),
+               "within": _floats(block.within), "between": _floats(block.between)}
+        if block.basis is not None and block.dyn_mean is not None:
+            doc["dyn_mean"] = _floats(block.dyn_mean)
+            doc["basis"] = _floats(block.basis)
+        blocks.append(doc)
+    return {"features": m.features, "threshold": m.threshold, "subjects": m.subjects,
+            "templates": m.templates, "blocks": blocks}
 
 
-def model_from_json(item: dict, path: Path, where: str) -> PopulationModel:
+def block_from_json(item: dict, path: Path, where: str) -> BlockModel:
     try:
-        features = str(item["features"])
+        block = str(item["block"])
+        samples = int(item["samples"])
         mean = np.array(item["mean"], dtype=float)
         within = np.array(item["within"], dtype=float)
         between = np.array(item["between"], dtype=float)
         dyn_mean = np.array(item["dyn_mean"], dtype=float) if "dyn_mean" in item else None
         basis = np.array(item["basis"], dtype=float) if "basis" in item else None
-        model = PopulationModel(features, int(item["samples"]), mean, within, between,
-                                dyn_mean, basis, float(item["threshold"]),
-                                int(item.get("subjects", 0)), int(item.get("templates", 0)))
     except (KeyError, TypeError, ValueError) as exc:
         raise FormatError(path, f"{where}: malformed model ({type(exc).__name__}: {exc})"
                           ) from None
-    if features not in FEATURE_SETS:
-        raise FormatError(path, f"{where}.features: unknown feature set {features!r}")
+    if block not in ("posture", "dynamics"):
+        raise FormatError(path, f"{where}.block: unknown feature block {block!r}")
     dim = mean.shape[0] if mean.ndim == 1 else -1
     if dim < 1 or within.shape != (dim, dim) or between.shape != (dim, dim):
         raise FormatError(path, f"{where}: mean {mean.shape}, within {within.shape} and "
                           f"between {between.shape} do not agree")
-    if (features != "posture") != (basis is not None):
-        raise FormatError(path, f"{where}.basis: the {features} model "
-                          f"{'needs' if features != 'posture' else 'has no use for'} one")
-    if basis is not None and (dyn_mean is None or basis.ndim != 2
-                              or basis.shape[0] != dyn_mean.shape[0]
-                              or basis.shape[0] != len(CURVES) * model.samples):
-        raise FormatError(path, f"{where}.basis: shape {basis.shape} does not fit "
-                          f"{len(CURVES)} curves of {model.samples} samples")
+    if block == "posture" and dim != len(POSTURE_NAMES):
+        raise FormatError(path, f"{where}.mean: {dim} posture values, expected "
+                          f"{len(POSTURE_NAMES)}")
+    if block == "dynamics" and (basis is None or dyn_mean is None or basis.ndim != 2
+                                or basis.shape != (len(CURVES) * samples, dim)
+                                or dyn_mean.shape != (len(CURVES) * samples,)):
+        found = None if basis is None else basis.shape
+        raise FormatError(path, f"{where}.basis: shape {found} does not map {len(CURVES)} "
+                          f"curves of {samples} samples onto {dim} components")
     try:
         np.linalg.cholesky(within)
         np.linalg.cholesky(between)
     except np.linalg.LinAlgError:
         raise FormatError(path, f"{where}: a covariance is not positive definite") from None
-    return model
+    return BlockModel(block, samples, mean, within, between, dyn_mean, basis)
+
+
+def model_from_json(item: dict, path: Path, where: str) -> PopulationModel:
+    try:
+        features = str(item["features"])
+        threshold = float(item["threshold"])
+        blocks = item["blocks"]
+        counts = int(item.get("subjects", 0)), int(item.get("templates", 0))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise FormatError(path, f"{where}: malformed model ({type(exc).__name__}: {exc})"
+                          ) from None
+    if features not in BLOCKS:
+        raise FormatError(path, f"{where}.features: unknown feature set {features!r}")
+    if not isinstance(blocks, list):
+        raise FormatError(path, f"{where}.blocks: expected a list")
+    parts = [block_from_json(b, path, f"{where}.blocks[{k}]") for k, b in enumerate(blocks)]
+    if tuple(b.block for b in parts) != BLOCKS[features]:
+        raise FormatError(path, f"{where}.blocks: the {features} model needs "
+                          f"{', '.join(BLOCKS[features])}, found "
+                          f"{', '.join(b.block for b in parts) or 'none'}")
+    return PopulationModel(features, parts, threshold, *counts)
 
 
 def read_model_file(path: str | os.PathLike) -> dict[str, PopulationModel]:

@@ -10,7 +10,8 @@ covariance ``W``); the score of a probe ``x`` against an enrolled template ``y``
 with ``p(x | y) = N(m + C W⁻¹ (y − m), W + C)``, ``C = (B⁻¹ + W⁻¹)⁻¹`` and ``p(x) = N(m, B + W)``.
 A probe near a template in a crowded part of the population earns little evidence, one in a
 sparse part earns much, so one threshold (in nats) holds for every enrolled walker and does
-not depend on who else is enrolled.  The model is fitted on a background set of walks and
+not depend on who else is enrolled.  Posture and dynamics are modelled as separate blocks and
+the fused score is the sum of their ratios.  The model is fitted on a background set of walks and
 stored in the gallery (:mod:`gateway.gait.model_file`), never refitted as people enrol.
 """
 
@@ -36,51 +37,58 @@ SHRINK_BETWEEN = 0.3
 TARGET_FMR = 0.01
 
 
-@dataclass
-class PopulationModel:
-    """How walkers differ, for one feature set: the feature map (posture in spreads, dynamics
-    projected on ``basis`` around ``dyn_mean``) and the Gaussian model on it."""
+#: The feature blocks a population model is made of; ``fused`` adds the two blocks' ratios
+#: (independent evidence: log-likelihood ratios of independent observations add, so the
+#: fusion needs no weight).
+BLOCKS = {"posture": ("posture",), "dynamics": ("dynamics",), "fused": ("posture", "dynamics")}
 
-    features: str
+
+@dataclass
+class BlockModel:
+    """How walkers differ in one feature block: the feature map (posture leans in units of
+    their population spread; dynamics curves projected on ``basis`` around ``dyn_mean``) and the
+    two-covariance Gaussian on it."""
+
+    block: str
     samples: int
     mean: np.ndarray
     within: np.ndarray
     between: np.ndarray
     dyn_mean: np.ndarray | None = None
     basis: np.ndarray | None = None
-    threshold: float = 0.0
-    subjects: int = 0
-    templates: int = 0
 
     def vectors(self, templates: list[GaitTemplate]) -> np.ndarray:
-        return feature_vectors(templates, self.features, self.dyn_mean, self.basis)
-
-    def scores(self, probes: list[GaitTemplate], gallery: list[GaitTemplate]) -> np.ndarray:
-        """``(probes, gallery)`` log-likelihood ratios, each gallery template enrolled alone."""
-        for t in probes + gallery:
-            if self.features != "posture" and t.samples != self.samples:
+        if self.block == "posture":
+            return np.stack([t.posture for t in templates]) / POSTURE_SPREAD_DEG
+        for t in templates:
+            if t.samples != self.samples:
                 raise GaitError(f"the population model was fitted on {self.samples} samples "
                                 f"per cycle; template {t.trial or t.source!r} has {t.samples}")
+        flat = np.stack([t.dynamics.ravel() for t in templates])
+        return (flat - self.dyn_mean) @ self.basis
+
+    def scores(self, probes: list[GaitTemplate], gallery: list[GaitTemplate]) -> np.ndarray:
         return pair_llr(self.vectors(probes), self.vectors(gallery), self.mean, self.within,
                         self.between)
 
 
-def feature_vectors(templates: list[GaitTemplate], features: str,
-                    dyn_mean: np.ndarray | None = None,
-                    basis: np.ndarray | None = None) -> np.ndarray:
-    """Rows of the model's feature space: posture leans in units of their population spread,
-    and/or the dynamics curves projected on the principal components ``basis``."""
-    if features not in FEATURE_SETS:
-        raise GaitError(f"unknown feature set {features!r}: choose {', '.join(FEATURE_SETS)}")
-    blocks = []
-    if features in ("posture", "fused"):
-        blocks.append(np.stack([t.posture for t in templates]) / POSTURE_SPREAD_DEG)
-    if features in ("dynamics", "fused"):
-        if basis is None or dyn_mean is None:
-            raise GaitError("the dynamics block needs its principal components")
-        flat = np.stack([t.dynamics.ravel() for t in templates])
-        blocks.append((flat - dyn_mean) @ basis)
-    return np.hstack(blocks)
+@dataclass
+class PopulationModel:
+    """A feature set's model: its blocks and the open-set threshold on their summed ratio."""
+
+    features: str
+    blocks: list[BlockModel]
+    threshold: float = 0.0
+    subjects: int = 0
+    templates: int = 0
+
+    @property
+    def samples(self) -> int:
+        return self.blocks[0].samples
+
+    def scores(self, probes: list[GaitTemplate], gallery: list[GaitTemplate]) -> np.ndarray:
+        """``(probes, gallery)`` log-likelihood ratios, each gallery template enrolled alone."""
+        return sum(block.scores(probes, gallery) for block in self.blocks)
 
 
 def _shrunk(cov: np.ndarray, amount: float) -> np.ndarray:
@@ -110,26 +118,38 @@ def within_between(x: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.nd
     return within, between, dof
 
 
+def fit_block(templates: list[GaitTemplate], block: str,
+              components: int = DYNAMICS_COMPONENTS) -> BlockModel:
+    labels = np.array([t.subject for t in templates])
+    samples = int(templates[0].samples)
+    model = BlockModel(block, samples, np.zeros(0), np.zeros((0, 0)), np.zeros((0, 0)))
+    if block == "dynamics":
+        counts = {t.samples for t in templates}
+        if len(counts) > 1:
+            raise GaitError(f"background templates differ in samples per cycle "
+                            f"({sorted(counts)})")
+        flat = np.stack([t.dynamics.ravel() for t in templates])
+        model.dyn_mean = flat.mean(0)
+        model.basis = principal_axes(flat - model.dyn_mean, components)
+    x = model.vectors(templates)
+    within, between, _ = within_between(x, labels)
+    model.mean = x.mean(0)
+    model.within = _shrunk(within, SHRINK_WITHIN)
+    model.between = _shrunk(between, SHRINK_BETWEEN)
+    return model
+
+
 def fit_population(templates: list[GaitTemplate], features: str,
                    components: int = DYNAMICS_COMPONENTS) -> PopulationModel:
     """The model of ``features`` over a background set of templates (≥ 3 subjects)."""
-    labels = np.array([t.subject for t in templates])
-    if len(set(labels)) < 3:
+    if features not in BLOCKS:
+        raise GaitError(f"unknown feature set {features!r}: choose {', '.join(FEATURE_SETS)}")
+    subjects = {t.subject for t in templates}
+    if len(subjects) < 3:
         raise GaitError(f"a population model needs walks of at least 3 subjects, "
-                        f"found {len(set(labels))}")
-    samples = {t.samples for t in templates}
-    if features != "posture" and len(samples) > 1:
-        raise GaitError(f"background templates differ in samples per cycle ({sorted(samples)})")
-    dyn_mean = basis = None
-    if features != "posture":
-        flat = np.stack([t.dynamics.ravel() for t in templates])
-        dyn_mean = flat.mean(0)
-        basis = principal_axes(flat - dyn_mean, components)
-    x = feature_vectors(templates, features, dyn_mean, basis)
-    within, between, _ = within_between(x, labels)
-    return PopulationModel(features, int(templates[0].samples), x.mean(0),
-                           _shrunk(within, SHRINK_WITHIN), _shrunk(between, SHRINK_BETWEEN),
-                           dyn_mean, basis, subjects=len(set(labels)), templates=len(templates))
+                        f"found {len(subjects)}")
+    blocks = [fit_block(templates, b, components) for b in BLOCKS[features]]
+    return PopulationModel(features, blocks, subjects=len(subjects), templates=len(templates))
 
 
 def principal_axes(centred: np.ndarray, components: int) -> np.ndarray:
