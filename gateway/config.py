@@ -149,8 +149,8 @@ class GaitSettings:
     distance: str = opt(DEFAULT_DISTANCE, choices=DISTANCES)
     #: open-set threshold: with a calibrated gallery (``gait calibrate``) the log-likelihood
     #: ratio (nats) a match must reach, else the distance it must stay under; 0: the gallery's
-    #: calibrated one (else the feature set's built-in distance)
-    threshold: float = opt(0.0, minval=0.0, maxval=1e6)
+    #: calibrated one (else the feature set's built-in distance); a ratio may be negative
+    threshold: float = opt(0.0, minval=-1e6, maxval=1e6)
     #: ``HOST:PORT`` that receives each match event as a JSON datagram; empty: log only
     events_to: str = opt("")
 

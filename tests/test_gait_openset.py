@@ -26,6 +26,7 @@ from gateway.gait.likelihood import (
 )
 from gateway.gait.match import GaitTemplate, motion_template
 from gateway.gait.watch import GaitWatcher
+from tests.gait_helpers import synthetic_walkers
 
 FIXTURES = Path(__file__).parent / "fixtures"
 
@@ -38,20 +39,7 @@ def walks():
 
 
 def _population(walks, subjects: int = 8, trials: int = 3, seed: int = 3) -> list[GaitTemplate]:
-    """Walkers made from the two real templates: each subject a fixed offset (between-subject
-    spread), each trial that plus smaller noise (within-subject spread)."""
-    _, t12, t02 = walks
-    rng = np.random.default_rng(seed)
-    out = []
-    for s in range(subjects):
-        base = (t12, t02)[s % 2]
-        dyn = base.dynamics + rng.normal(0, 4.0, base.dynamics.shape)
-        post = base.posture + rng.normal(0, 3.0, base.posture.shape)
-        for k in range(trials):
-            out.append(GaitTemplate(f"s{s}", f"s{s}_{k}",
-                                    dyn + rng.normal(0, 1.0, dyn.shape),
-                                    post + rng.normal(0, 0.6, post.shape), base.cycles))
-    return out
+    return synthetic_walkers([walks[1], walks[2]], subjects, trials, seed)
 
 
 def _log_normal(x, mean, cov):

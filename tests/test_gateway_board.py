@@ -6,19 +6,24 @@ import errno
 import logging
 import time
 
+import pytest
 from gpiod.line import Value
 
 from gateway.board.gpio import FakeBackend, FakeChip
 from gateway.config import parse_gateway_config
-from gateway.daemon.gateway import GatewayService
+from gateway.daemon.gateway import GatewayService, check_config
+from gateway.errors import FormatError
 from gateway.formats import read_bvh
 from gateway.gait.gallery import Gallery
+from gateway.gait.likelihood import calibrate
 from gateway.gait.match import motion_template
+from tests.gait_helpers import synthetic_walkers
 
 CHIP = "pinctrl-test"
 
 
-def _service(tmp_path, clip, gait: bool, board: dict | None = None):
+def _service(tmp_path, clip, gait: bool, board: dict | None = None, calibrated: bool = False,
+             threshold: float = 0.0):
     config = {
         "source": {"speed": 100.0, "replay": {"path": str(clip)}},
         "network": {"destination": "127.0.0.1:9"},
@@ -27,8 +32,13 @@ def _service(tmp_path, clip, gait: bool, board: dict | None = None):
     }
     if gait:
         gallery = tmp_path / "gallery"
-        Gallery(gallery).enroll("12", [motion_template(read_bvh(clip), subject="12")])
-        config["gait"] = {"enabled": True, "gallery": str(gallery)}
+        template = motion_template(read_bvh(clip), subject="12")
+        Gallery(gallery).enroll("12", [template])
+        if calibrated:
+            other = motion_template(read_bvh(clip.parent / "02_02_daz.bvh"), subject="02")
+            model, _ = calibrate(synthetic_walkers([template, other]), "fused")
+            Gallery(gallery).save_models({"fused": model})
+        config["gait"] = {"enabled": True, "gallery": str(gallery), "threshold": threshold}
     chip = FakeChip(CHIP, time.monotonic)
     service = GatewayService(parse_gateway_config(config), board_backend=FakeBackend([chip]))
     return service, chip
@@ -130,3 +140,28 @@ def test_gpio_error_on_a_match_is_counted_and_the_gateway_carries_on(tmp_path, f
     line.set_value = working
     assert service.step()
     assert any("works again" in r.message for r in caplog.records)
+
+
+def test_calibrated_gallery_sends_likelihood_ratio_events(tmp_path, fixtures, caplog):
+    caplog.set_level(logging.INFO, "gateway.gait")
+    # the synthetic background's threshold is strict for a live window; -1e6 nats accepts all
+    service, _ = _service(tmp_path, fixtures / "12_03.bvh", gait=True, calibrated=True,
+                          threshold=-1e6)
+    _walk_until_matches(service, 1)
+    assert service.gait.watcher.model is not None
+    assert service.board.led.pulses == service.gait.matches
+    lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("gait match")]
+    assert lines and '"score_kind": "llr"' in lines[0] and '"subject": "12"' in lines[0]
+
+
+def test_damaged_model_file_is_a_start_up_error(tmp_path, fixtures):
+    gallery = tmp_path / "gallery"
+    Gallery(gallery).enroll("12", [motion_template(read_bvh(fixtures / "12_03.bvh"),
+                                                   subject="12")])
+    (gallery / "population.gait-model.json").write_text("{}")
+    config = parse_gateway_config({
+        "source": {"replay": {"path": str(fixtures / "12_03.bvh")}},
+        "network": {"destination": "127.0.0.1:9"},
+        "gait": {"enabled": True, "gallery": str(gallery)}})
+    with pytest.raises(FormatError, match="population.gait-model.json.*'format'"):
+        check_config(config)

@@ -10,6 +10,7 @@ from collections.abc import Callable
 import numpy as np
 
 from gateway.config import ConfigError, GaitSettings, GatewayConfig
+from gateway.errors import FormatError
 from gateway.gait import GaitError
 from gateway.gait.gallery import Gallery
 from gateway.gait.watch import GaitWatcher
@@ -25,6 +26,8 @@ def check_gallery(config: GatewayConfig) -> None:
     if settings.enabled and not Gallery(settings.gallery).subjects():
         raise ConfigError(config.path, f"[gait] gallery = {settings.gallery!r}: no enrolled "
                                        "subject there (mocap-gateway gait enroll)")
+    if settings.enabled:
+        Gallery(settings.gallery).models()  # a damaged model file: a FormatError naming it
 
 
 class GaitTap:
@@ -49,9 +52,14 @@ class GaitTap:
             self.watcher: GaitWatcher | None = GaitWatcher(
                 skeleton, fps, Gallery(settings.gallery), threshold=settings.threshold or None,
                 features=settings.features, distance=settings.distance)
-        except GaitError as exc:
+        except (GaitError, FormatError) as exc:  # a gallery file spoilt since start-up
             log.error("stream %08x: gait watching off: %s", stream_id, exc)
             self.watcher = None
+        else:
+            if self.watcher.model is None:
+                log.warning("[gait] gallery = %s is not calibrated: matches are flagged on the "
+                            "raw distance (many walkers refused at 1 %% false matches); run "
+                            "mocap-gateway gait calibrate", settings.gallery)
 
     def push(self, channels: np.ndarray, timestamp: float) -> None:
         if self.watcher is None:

@@ -1,0 +1,24 @@
+"""Synthetic walker populations built from real gait templates, for population-model tests."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gateway.gait.match import GaitTemplate
+
+
+def synthetic_walkers(bases: list[GaitTemplate], subjects: int = 8, trials: int = 3,
+                      seed: int = 3) -> list[GaitTemplate]:
+    """Walkers made from real templates: each subject a fixed offset from one of ``bases``
+    (between-subject spread), each trial that plus smaller noise (within-subject spread)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for s in range(subjects):
+        base = bases[s % len(bases)]
+        dyn = base.dynamics + rng.normal(0, 4.0, base.dynamics.shape)
+        post = base.posture + rng.normal(0, 3.0, base.posture.shape)
+        for k in range(trials):
+            out.append(GaitTemplate(f"s{s}", f"s{s}_{k}",
+                                    dyn + rng.normal(0, 1.0, dyn.shape),
+                                    post + rng.normal(0, 0.6, post.shape), base.cycles))
+    return out
