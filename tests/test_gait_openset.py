@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from gait_helpers import synthetic_walkers
 
 from gateway.cli import main
 from gateway.errors import FormatError
@@ -20,13 +21,19 @@ from gateway.gait.likelihood import (
     calibrate,
     evidence_curve,
     fit_population,
+    leave_one_subject_out,
     pair_llr,
     rank_subjects_llr,
     threshold_for,
 )
-from gateway.gait.match import GaitTemplate, motion_template
+from gateway.gait.match import (
+    GaitTemplate,
+    match_distance,
+    motion_template,
+    open_set,
+    rank_list_distances,
+)
 from gateway.gait.watch import GaitWatcher
-from tests.gait_helpers import synthetic_walkers
 
 FIXTURES = Path(__file__).parent / "fixtures"
 
@@ -102,6 +109,17 @@ def test_impostor_scores_never_see_the_probes_subject(walks, monkeypatch):
     assert curve.eer == 0.0  # the synthetic walkers are well apart
     tau = curve.threshold_at(0.0)
     assert curve.rates_at(tau) == (0.0, 0.0)
+
+
+def test_the_protocol_reproduces_the_distance_open_set(walks):
+    # leave_one_subject_out with minus the raw distance is match.open_set with the sign flipped
+    templates = _population(walks, subjects=6, trials=2, seed=11)
+    d = match_distance(rank_list_distances(templates, templates, features="posture"))
+    generic = leave_one_subject_out(templates, lambda train, probes: -d[probes])
+    classic = open_set(templates, features="posture")
+    np.testing.assert_allclose(np.sort(-generic.impostor), np.sort(classic.impostor))
+    np.testing.assert_allclose(np.sort(-generic.genuine), np.sort(classic.genuine))
+    assert generic.eer == pytest.approx(classic.eer)
 
 
 def test_threshold_for_allows_at_most_the_rate():

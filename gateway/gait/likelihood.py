@@ -17,6 +17,7 @@ stored in the gallery (:mod:`gateway.gait.model_file`), never refitted as people
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -255,29 +256,45 @@ def threshold_for(impostor: np.ndarray, fmr: float) -> float:
     return float(np.nextafter(ranked[allowed], np.inf))
 
 
-def evidence_curve(templates: list[GaitTemplate], features: str,
-                   components: int = DYNAMICS_COMPONENTS) -> EvidenceCurve:
-    """Leave-one-subject-out: for each subject the model is refitted on everyone else, its
-    trials are scored against all other subjects' templates (impostors) and, one trial held
-    out at a time, against the rest of the gallery (genuine)."""
+def best_per_subject(row: np.ndarray, subjects: np.ndarray, mask: np.ndarray
+                     ) -> dict[str, float]:
+    """Each subject's best score (its closest template) among the ``mask`` ed templates."""
+    out: dict[str, float] = {}
+    for j in np.flatnonzero(mask):
+        if row[j] > out.get(subjects[j], -np.inf):
+            out[subjects[j]] = float(row[j])
+    return out
+
+
+def leave_one_subject_out(templates: list[GaitTemplate],
+                          score_rows: Callable[[np.ndarray, np.ndarray], np.ndarray],
+                          aggregate: Callable[[np.ndarray, np.ndarray], dict] | None = None
+                          ) -> EvidenceCurve:
+    """The open-set protocol for any score (higher = closer).  For each subject ``s``,
+    ``score_rows(train, probes)`` gives ``(probes, templates)`` scores of ``s``'s trials,
+    where anything fitted may only use the ``train`` templates (everyone but ``s``);
+    ``aggregate(row, mask)`` turns a row into per-subject scores over the masked gallery
+    (default: each subject's best template).  Impostor: the best other subject; genuine, one
+    trial held out at a time: the best subject's score when it is ``s``, else ``-inf``."""
     subjects = np.array([t.subject for t in templates])
     trials = np.array([t.trial for t in templates])
     trial_count = {s: len(set(trials[subjects == s])) for s in set(subjects)}
+    if aggregate is None:
+        def aggregate(row: np.ndarray, mask: np.ndarray) -> dict:
+            return best_per_subject(row, subjects, mask)
     genuine, impostor, impostor_of = [], [], []
     for s in sorted(set(subjects)):
         train = subjects != s
-        model = fit_population([t for t, keep in zip(templates, train, strict=True) if keep],
-                               features, components)
         mine = np.flatnonzero(~train)
-        llr = model.scores([templates[i] for i in mine], templates)
+        rows = score_rows(train, mine)
         for row, i in enumerate(mine):
-            impostor.append(float(llr[row, train].max()))
+            impostor.append(max(aggregate(rows[row], train).values()))
             impostor_of.append(s)
             if trial_count[s] >= 2:
-                gallery = trials != trials[i]
-                j = np.flatnonzero(gallery)[np.argmax(llr[row, gallery])]
-                genuine.append(float(llr[row, j]) if subjects[j] == s else -np.inf)
-    gen, imp = np.asarray(genuine), np.asarray(impostor)
+                by_subject = aggregate(rows[row], trials != trials[i])
+                best = max(by_subject, key=by_subject.get)
+                genuine.append(by_subject[best] if best == s else -np.inf)
+    gen, imp = np.asarray(genuine, dtype=float), np.asarray(impostor, dtype=float)
     if not gen.size:
         raise GaitError("no subject has two trials: no genuine scores to evaluate")
     thresholds = np.unique(np.concatenate([gen[np.isfinite(gen)], imp]))
@@ -286,6 +303,19 @@ def evidence_curve(templates: list[GaitTemplate], features: str,
     k = int(np.argmin(np.abs(fmr - fnmr)))
     return EvidenceCurve(gen, imp, np.asarray(impostor_of), thresholds, fmr, fnmr,
                          float(0.5 * (fmr[k] + fnmr[k])), float(thresholds[k]))
+
+
+def evidence_curve(templates: list[GaitTemplate], features: str,
+                   components: int = DYNAMICS_COMPONENTS) -> EvidenceCurve:
+    """The population model's open set: for each subject the model is refitted on everyone
+    else, its trials are scored against all other subjects' templates (impostors) and, one
+    trial held out at a time, against the rest of the gallery (genuine)."""
+    def score_rows(train: np.ndarray, probes: np.ndarray) -> np.ndarray:
+        model = fit_population([t for t, keep in zip(templates, train, strict=True) if keep],
+                               features, components)
+        return model.scores([templates[i] for i in probes], templates)
+
+    return leave_one_subject_out(templates, score_rows)
 
 
 def calibrate(templates: list[GaitTemplate], features: str, fmr: float = TARGET_FMR,

@@ -1,0 +1,198 @@
+"""Open-set gait scores compared on the shared walking set: raw distance, learned metrics,
+enrolment-spread normalisation, best-vs-second ratio and the population log-likelihood ratio.
+
+    .venv/bin/python tools/gait_open_set.py [--index walk_index.csv] [--samples 36]
+                                            [--out out/] [--json]
+
+One protocol for every score (gateway/gait/likelihood.py ``leave_one_subject_out``): impostor
+scores with the probe's subject out of the gallery AND out of everything fitted (metric,
+principal components, spread prior), genuine scores leave-one-trial-out.  Prints EER and the
+false-non-match rate at 1 % false matches (threshold read off this very curve: an optimistic
+operating point, see the held-out column for how a threshold carries to unseen walkers), and
+writes the FMR/FNMR curves as a PNG.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from gateway.gait.dataset import index_templates, read_index  # noqa: E402
+from gateway.gait.likelihood import (  # noqa: E402
+    BLOCKS,
+    TARGET_FMR,
+    best_per_subject,
+    evidence_curve,
+    fit_block,
+    leave_one_subject_out,
+)
+from gateway.gait.match import match_distance, rank_list_distances  # noqa: E402
+
+DEFAULT_INDEX = ROOT.parent / "shared" / "data" / "amass-cmu" / "walk" / "walk_index.csv"
+#: Pseudo-pairs of the pooled spread prior in the enrolment-spread normalisation.
+SPREAD_PRIOR_PAIRS = 3.0
+#: What each score needs at match time besides the enrolled templates.
+GALLERY_DEPENDENT = {"distance": "no", "mahalanobis": "no", "within-z": "no",
+                     "own-spread": "no (the subject's own templates)",
+                     "ratio": "yes (second-best enrolled subject)", "llr": "no"}
+
+
+def metric_rows(templates: list, features: str, diagonal: bool):
+    """Mahalanobis distance under the pooled within-subject covariance of the training
+    subjects (shrunk as the population model's), per block, blocks added."""
+    def rows(train: np.ndarray, probes: np.ndarray) -> np.ndarray:
+        kept = [t for t, k in zip(templates, train, strict=True) if k]
+        total = np.zeros((len(probes), len(templates)))
+        for name in BLOCKS[features]:
+            block = fit_block(kept, name)
+            x = block.vectors(templates)
+            w = np.diag(np.diag(block.within)) if diagonal else block.within
+            vals, vecs = np.linalg.eigh(w)
+            z = x @ (vecs / np.sqrt(vals))
+            total += ((z[probes, None, :] - z[None]) ** 2).mean(-1)
+        return -np.sqrt(total)
+    return rows
+
+
+def distances(templates: list, features: str) -> np.ndarray:
+    return match_distance(rank_list_distances(templates, templates, features=features))
+
+
+def own_spread(templates: list, d: np.ndarray):
+    """Distance to a subject's closest template over that subject's own enrolment spread
+    (mean distance between its templates, shrunk towards the training subjects' median)."""
+    subjects = np.array([t.subject for t in templates])
+    state = {}  # the fold's spread prior: rows() runs first for each held-out subject
+
+    def rows(train: np.ndarray, probes: np.ndarray) -> np.ndarray:
+        spreads = [spread_of(d, np.flatnonzero((subjects == s) & train))
+                   for s in set(subjects[train])]
+        state["prior"] = float(np.median([v for v, n in spreads if n]))
+        return -d[probes]
+
+    def aggregate(row: np.ndarray, mask: np.ndarray) -> dict:
+        out = {}
+        for s, best in best_per_subject(row, subjects, mask).items():
+            spread, pairs = spread_of(d, np.flatnonzero((subjects == s) & mask))
+            sigma = (SPREAD_PRIOR_PAIRS * state["prior"] + pairs * spread) / \
+                (SPREAD_PRIOR_PAIRS + pairs)
+            out[s] = best / sigma
+        return out
+    return rows, aggregate
+
+
+def spread_of(d: np.ndarray, idx: np.ndarray) -> tuple[float, int]:
+    if len(idx) < 2:
+        return 0.0, 0
+    pairs = d[np.ix_(idx, idx)][np.triu_indices(len(idx), 1)]
+    return float(pairs.mean()), len(pairs)
+
+
+def ratio(templates: list, d: np.ndarray):
+    """Best subject's distance over the second best subject's: only the top subject scores."""
+    subjects = np.array([t.subject for t in templates])
+
+    def aggregate(row: np.ndarray, mask: np.ndarray) -> dict:
+        ranked = sorted(best_per_subject(row, subjects, mask).items(), key=lambda kv: -kv[1])
+        (top, s1), (_, s2) = ranked[0], ranked[1]
+        d1, d2 = -s1, -s2  # the rows are minus distances
+        return {top: -d1 / max(d2, 1e-12)}
+    return (lambda train, probes: -d[probes]), aggregate
+
+
+def curves_for(templates: list, features: str) -> dict:
+    d = distances(templates, features)
+    spread_rows, spread_agg = own_spread(templates, d)
+    ratio_rows, ratio_agg = ratio(templates, d)
+    return {
+        "distance": leave_one_subject_out(templates, lambda train, probes: -d[probes]),
+        "mahalanobis": leave_one_subject_out(templates, metric_rows(templates, features, False)),
+        "within-z": leave_one_subject_out(templates, metric_rows(templates, features, True)),
+        "own-spread": leave_one_subject_out(templates, spread_rows, spread_agg),
+        "ratio": leave_one_subject_out(templates, ratio_rows, ratio_agg),
+        "llr": evidence_curve(templates, features),
+    }
+
+
+def plot(results: dict, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 4.5), sharey=True)
+    for ax, (features, curves) in zip(np.atleast_1d(axes), results.items(), strict=True):
+        for name, curve in curves.items():
+            ax.plot(100 * curve.fmr, 100 * curve.fnmr, lw=2 if name == "llr" else 1,
+                    label=f"{name} (EER {100 * curve.eer:.1f}%)")
+        ax.plot([0, 100], [0, 100], ":", color="grey", lw=0.8)
+        ax.set_xlim(0, 50)
+        ax.set_ylim(0, 100)
+        ax.set_title(features)
+        ax.set_xlabel("false-match rate (%)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    np.atleast_1d(axes)[0].set_ylabel("false-non-match rate (%)")
+    fig.suptitle("open set, AMASS CMU walks: impostors leave-one-subject-out (also out of "
+                 "every fit)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--index", type=Path, default=DEFAULT_INDEX)
+    parser.add_argument("--samples", type=int, default=36, help="samples per cycle")
+    parser.add_argument("--out", type=Path, default=ROOT / "out")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    if not args.index.exists():
+        print(f"gait_open_set: {args.index} not found (the shared walking set)", file=sys.stderr)
+        return 2
+    args.out.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    templates, skipped = index_templates(read_index(args.index), args.samples)
+    results = {f: curves_for(templates, f) for f in BLOCKS}
+    rows = []
+    for features, curves in results.items():
+        for name, curve in curves.items():
+            tau = curve.threshold_at(TARGET_FMR)
+            held, _ = curve.held_out_fmr()
+            rows.append({"features": features, "score": name, "eer": curve.eer,
+                         "fnmr_at_fmr_1pct": curve.rates_at(tau)[1],
+                         "fmr_at_threshold": curve.rates_at(tau)[0], "held_out_fmr": held,
+                         "rank1": float(np.isfinite(curve.genuine).mean()),
+                         "gallery_dependent": GALLERY_DEPENDENT[name]})
+    png = args.out / "gait_open_set.png"
+    plot(results, png)
+    elapsed = time.perf_counter() - started
+    report = {"index": str(args.index), "samples": args.samples, "templates": len(templates),
+              "skipped": len(skipped), "rows": rows, "seconds": elapsed, "plot": str(png),
+              "machine": f"{platform.machine()} {platform.python_version()}"}
+    (args.out / "gait_open_set.json").write_text(json.dumps(report, indent=1))
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    print(f"{args.index}: {len(templates)} templates, {args.samples} samples per cycle; "
+          f"genuine leave-one-trial-out, impostors leave-one-subject-out")
+    print(f"  {'features':<9} {'score':<12} {'EER':>6} {'FNMR@1%':>8} {'held-out FMR':>12} "
+          f"{'rank-1':>7}  gallery-dependent")
+    for r in rows:
+        print(f"  {r['features']:<9} {r['score']:<12} {100 * r['eer']:5.1f}% "
+              f"{100 * r['fnmr_at_fmr_1pct']:7.1f}% {100 * r['held_out_fmr']:11.1f}% "
+              f"{100 * r['rank1']:6.1f}%  {r['gallery_dependent']}")
+    print(f"\n{elapsed:.1f} s on {report['machine']}; curves in {png}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
