@@ -7,6 +7,7 @@ import logging
 import time
 
 import pytest
+from gait_helpers import synthetic_walkers
 from gpiod.line import Value
 
 from gateway.board.gpio import FakeBackend, FakeChip
@@ -17,7 +18,6 @@ from gateway.formats import read_bvh
 from gateway.gait.gallery import Gallery
 from gateway.gait.likelihood import calibrate
 from gateway.gait.match import motion_template
-from tests.gait_helpers import synthetic_walkers
 
 CHIP = "pinctrl-test"
 

@@ -127,21 +127,28 @@ class Gallery:
         return path
 
 
-def read_gallery_file(path: str | os.PathLike) -> list[GaitTemplate]:
-    """Templates of one gallery file; a wrong format or version is a :class:`FormatError`."""
-    path = Path(path)
+def read_versioned(path: Path, kind: str, fmt: str, version: int, remedy: str) -> dict:
+    """A JSON document whose ``format`` and ``version`` this build reads; anything else is a
+    :class:`FormatError` naming the file and field."""
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
     except OSError as exc:
         raise FormatError(path, f"cannot read: {exc.strerror or exc}") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise FormatError(path, f"not a gallery file: {exc}") from None
-    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        raise FormatError(path, f"not a {kind} file: {exc}") from None
+    if not isinstance(doc, dict) or doc.get("format") != fmt:
         found = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
-        raise FormatError(path, f"field 'format': expected {FORMAT!r}, found {found!r}")
-    if doc.get("version") != VERSION:
-        raise FormatError(path, f"field 'version': this build reads gallery version {VERSION}, "
-                          f"found {doc.get('version')!r} (re-enrol or upgrade)")
+        raise FormatError(path, f"field 'format': expected {fmt!r}, found {found!r}")
+    if doc.get("version") != version:
+        raise FormatError(path, f"field 'version': this build reads {kind} version {version}, "
+                          f"found {doc.get('version')!r} ({remedy})")
+    return doc
+
+
+def read_gallery_file(path: str | os.PathLike) -> list[GaitTemplate]:
+    """Templates of one gallery file; a wrong format or version is a :class:`FormatError`."""
+    path = Path(path)
+    doc = read_versioned(path, "gallery", FORMAT, VERSION, "re-enrol or upgrade")
     subject = doc.get("subject")
     if not isinstance(subject, str) or not subject:
         raise FormatError(path, f"field 'subject': expected a subject id, found {subject!r}")
@@ -230,18 +237,7 @@ def read_model_file(path: str | os.PathLike) -> dict[str, PopulationModel]:
     """Population models of a gallery by feature set; a wrong format or version is a
     :class:`FormatError`."""
     path = Path(path)
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise FormatError(path, f"cannot read: {exc.strerror or exc}") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise FormatError(path, f"not a gait model file: {exc}") from None
-    if not isinstance(doc, dict) or doc.get("format") != MODEL_FORMAT:
-        found = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
-        raise FormatError(path, f"field 'format': expected {MODEL_FORMAT!r}, found {found!r}")
-    if doc.get("version") != MODEL_VERSION:
-        raise FormatError(path, f"field 'version': this build reads model version "
-                          f"{MODEL_VERSION}, found {doc.get('version')!r} (run gait calibrate)")
+    doc = read_versioned(path, "model", MODEL_FORMAT, MODEL_VERSION, "run gait calibrate")
     items = doc.get("models")
     if not isinstance(items, dict):
         raise FormatError(path, "field 'models': expected an object by feature set")
