@@ -210,6 +210,11 @@ def test_watcher_uses_the_calibrated_gallery(walks, tmp_path):
     events = watcher.push(m12.channels)
     assert events and {e.subject for e in events} == {"12"}
     assert all(e.as_dict()["score_kind"] == "llr" for e in events)
+    # a model of another cycle resolution is refused up front, not window by window
+    other = calibrate([GaitTemplate(t.subject, t.trial, t.dynamics[:, ::2], t.posture,
+                                    t.cycles) for t in templates], "fused")[0]
+    with pytest.raises(GaitError, match="18 samples per cycle, its templates 36"):
+        GaitWatcher(m12.skeleton, m12.fps, [t12], model=other)
 
 
 def test_cli_calibrate_and_eval_on_shared_walks(shared_data, tmp_path, capsys):

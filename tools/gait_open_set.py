@@ -1,7 +1,7 @@
 """Open-set gait scores compared on the shared walking set: raw distance, learned metrics,
 enrolment-spread normalisation, best-vs-second ratio and the population log-likelihood ratio.
 
-    .venv/bin/python tools/gait_open_set.py [--index walk_index.csv] [--samples 36]
+    .venv/bin/python tools/gait_open_set.py [--index walk_index.csv] [--samples 106]
                                             [--out out/] [--json]
 
 One protocol for every score (gateway/gait/likelihood.py ``leave_one_subject_out``): impostor
@@ -151,7 +151,7 @@ def plot(results: dict, path: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--index", type=Path, default=DEFAULT_INDEX)
-    parser.add_argument("--samples", type=int, default=36, help="samples per cycle")
+    parser.add_argument("--samples", type=int, default=106, help="samples per cycle")
     parser.add_argument("--out", type=Path, default=ROOT / "out")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)

@@ -81,6 +81,10 @@ class GaitWatcher:
         self.distance = distance
         if model is None and isinstance(gallery, Gallery):
             model = gallery.models().get(features)
+        if model is not None and features != "posture" and model.samples != self.samples:
+            raise GaitError(f"the gallery's population model has {model.samples} samples per "
+                            f"cycle, its templates {self.samples}: re-run gait calibrate "
+                            f"--samples {self.samples}")
         self.model = model
         if threshold is not None:
             self.threshold = float(threshold)
