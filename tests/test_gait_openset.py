@@ -233,3 +233,21 @@ def test_cli_calibrate_and_eval_on_shared_walks(shared_data, tmp_path, capsys):
     ev = json.loads(capsys.readouterr().out)["open_set_llr"]
     assert ev["gallery_threshold"] == pytest.approx(rows["posture"]["threshold"])
     assert ev["fmr_fnmr_at_gallery"][0] <= 0.01
+
+
+def test_cli_match_with_a_calibrated_gallery(walks, tmp_path, capsys):
+    g = tmp_path / "gallery"
+    clip = FIXTURES / "12_03.bvh"
+    assert main(["gait", "enroll", "--gallery", str(g), "--subject", "12", "--samples", "36",
+                 str(clip)]) == 0
+    Gallery(g).save_models({"fused": calibrate(_population(walks), "fused")[0]})
+    capsys.readouterr()
+    assert main(["gait", "match", "--gallery", str(g), str(clip), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["open_set_score"] == "llr"
+    assert out["threshold"] == pytest.approx(Gallery(g).models()["fused"].threshold)
+    assert out["ranking"][0]["subject"] == "12"
+    # the same clip as enrolled: strong evidence, far past a zero-nat threshold
+    assert main(["gait", "match", "--gallery", str(g), str(clip), "--threshold", "0"]) == 0
+    text = capsys.readouterr().out
+    assert "LLR" in text and "match: 12" in text

@@ -162,9 +162,14 @@ def run_match(args: argparse.Namespace) -> int:
         return 0
     print(f"{args.clip}: {probe.cycles[0]} left + {probe.cycles[1]} right cycles, "
           f"features {args.features}, distance {args.distance}, side {args.side}")
-    print(f"  {'rank':>4}  {'subject':<16} {'score':>10} {'distance':>9}  trial")
-    for k, m in enumerate(top, start=1):
-        print(f"  {k:>4}  {m.subject:<16} {m.points:>10.3f} {m.distance:>9.3f}  {m.trial}")
+    if model is not None:  # one number: the evidence that it is the same walker
+        print(f"  {'rank':>4}  {'subject':<16} {'LLR':>10}  trial")
+        for k, m in enumerate(top, start=1):
+            print(f"  {k:>4}  {m.subject:<16} {m.points:>10.3f}  {m.trial}")
+    else:
+        print(f"  {'rank':>4}  {'subject':<16} {'score':>10} {'distance':>9}  trial")
+        for k, m in enumerate(top, start=1):
+            print(f"  {k:>4}  {m.subject:<16} {m.points:>10.3f} {m.distance:>9.3f}  {m.trial}")
     verdict = (f"match: {top[0].subject}" if top[0].accepted
                else "no match (best below the open-set threshold)")
     print(f"  {verdict} ({score} threshold {threshold:g})")
