@@ -32,6 +32,7 @@ from gateway.gait.match import (
     motion_template,
     open_set,
     rank_list_distances,
+    rank_subjects,
 )
 from gateway.gait.watch import GaitWatcher
 
@@ -188,8 +189,12 @@ def test_rank_subjects_llr_accepts_only_past_the_threshold(walks):
     probe, gallery = templates[0], templates[1:]
     ranking = rank_subjects_llr(probe, gallery, model)
     assert ranking[0].subject == "s0" and ranking[0].accepted
-    assert ranking[0].distance == -ranking[0].points
-    assert not rank_subjects_llr(probe, gallery, model, threshold=ranking[0].points + 1)[0] \
+    # identified as rank_subjects does; the evidence is each subject's best ratio
+    assert [m.subject for m in ranking] == \
+        [m.subject for m in rank_subjects(probe, gallery, features="posture")]
+    llr = model.scores([probe], gallery)[0]
+    assert ranking[0].evidence == pytest.approx(llr[:2].max())  # s0's two other trials
+    assert not rank_subjects_llr(probe, gallery, model, threshold=ranking[0].evidence + 1)[0] \
         .accepted
     # the subject left out: the best stranger is refused
     strangers = [t for t in gallery if t.subject != "s0"]

@@ -140,7 +140,7 @@ def run_match(args: argparse.Namespace) -> int:
     probe = motion_template(read_motion(args.clip, asf=args.asf), samples.pop())
     model = store.models().get(args.features) if args.side == "both" else None
     if model is not None:
-        ranking = rank_subjects_llr(probe, gallery, model, args.threshold)
+        ranking = rank_subjects_llr(probe, gallery, model, args.threshold, args.distance)
         threshold = model.threshold if args.threshold is None else args.threshold
     else:
         threshold = args.threshold
@@ -158,18 +158,17 @@ def run_match(args: argparse.Namespace) -> int:
             "match": top[0].subject if top[0].accepted else None,
             "ranking": [{"subject": m.subject, "score": round(m.points, 6),
                          "distance": round(m.distance, 6), "trial": m.trial,
-                         "accepted": m.accepted} for m in top]}))
+                         "accepted": m.accepted,
+                         **({"llr": round(m.evidence, 6)} if m.evidence is not None else {})}
+                        for m in top]}))
         return 0
     print(f"{args.clip}: {probe.cycles[0]} left + {probe.cycles[1]} right cycles, "
           f"features {args.features}, distance {args.distance}, side {args.side}")
-    if model is not None:  # one number: the evidence that it is the same walker
-        print(f"  {'rank':>4}  {'subject':<16} {'LLR':>10}  trial")
-        for k, m in enumerate(top, start=1):
-            print(f"  {k:>4}  {m.subject:<16} {m.points:>10.3f}  {m.trial}")
-    else:
-        print(f"  {'rank':>4}  {'subject':<16} {'score':>10} {'distance':>9}  trial")
-        for k, m in enumerate(top, start=1):
-            print(f"  {k:>4}  {m.subject:<16} {m.points:>10.3f} {m.distance:>9.3f}  {m.trial}")
+    llr = f" {'LLR':>9}" if model is not None else ""
+    print(f"  {'rank':>4}  {'subject':<16} {'score':>10} {'distance':>9}{llr}  trial")
+    for k, m in enumerate(top, start=1):
+        llr = f" {m.evidence:>9.3f}" if m.evidence is not None else ""
+        print(f"  {k:>4}  {m.subject:<16} {m.points:>10.3f} {m.distance:>9.3f}{llr}  {m.trial}")
     verdict = (f"match: {top[0].subject}" if top[0].accepted
                else "no match (best below the open-set threshold)")
     print(f"  {verdict} ({score} threshold {threshold:g})")

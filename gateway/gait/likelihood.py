@@ -24,7 +24,16 @@ import numpy as np
 
 from gateway.gait import GaitError
 from gateway.gait.angles import POSTURE_SPREAD_DEG
-from gateway.gait.match import FEATURE_SETS, GaitTemplate, SubjectMatch
+from gateway.gait.match import (
+    DEFAULT_DISTANCE,
+    FEATURE_SETS,
+    GaitTemplate,
+    RankLists,
+    SubjectMatch,
+    rank_list_distances,
+    rank_subjects,
+    ranking_scores,
+)
 
 #: Principal components of the flattened cycle curves kept for the dynamics block: the
 #: background set has ~70 within-subject degrees of freedom, so a covariance of many more
@@ -180,22 +189,19 @@ def pair_llr(probes: np.ndarray, gallery: np.ndarray, mean: np.ndarray, within: 
 
 
 def rank_subjects_llr(probe: GaitTemplate, gallery: list[GaitTemplate], model: PopulationModel,
-                      threshold: float | None = None) -> list[SubjectMatch]:
-    """Gallery subjects by their best template's log-likelihood ratio (``points``; higher is
-    more likely the same walker); the first is accepted when it reaches the threshold
-    (default: the model's).  ``distance`` is minus the ratio, so lower stays closer."""
-    if not gallery:
-        raise GaitError("the gallery holds no templates")
+                      threshold: float | None = None,
+                      distance: str = DEFAULT_DISTANCE) -> list[SubjectMatch]:
+    """Identify as :func:`rank_subjects` does (the feature set's own ranking), verify with the
+    model: each subject's ``evidence`` is its best template's log-likelihood ratio, and the
+    first subject is accepted when its evidence reaches the threshold (default: the
+    model's)."""
+    ranking = rank_subjects(probe, gallery, distance, "both", model.features)
     llr = model.scores([probe], gallery)[0]
-    best: dict[str, int] = {}
-    for k, template in enumerate(gallery):
-        if template.subject not in best or llr[k] > llr[best[template.subject]]:
-            best[template.subject] = k
-    ranking = [SubjectMatch(s, float(llr[k]), float(-llr[k]), gallery[k].trial)
-               for s, k in best.items()]
-    ranking.sort(key=lambda m: -m.points)
+    subjects = np.array([t.subject for t in gallery])
+    for match in ranking:
+        match.evidence = float(llr[subjects == match.subject].max())
     limit = model.threshold if threshold is None else threshold
-    ranking[0].accepted = ranking[0].points >= limit
+    ranking[0].accepted = ranking[0].evidence >= limit
     return ranking
 
 
@@ -268,32 +274,42 @@ def best_per_subject(row: np.ndarray, subjects: np.ndarray, mask: np.ndarray
 
 def leave_one_subject_out(templates: list[GaitTemplate],
                           score_rows: Callable[[np.ndarray, np.ndarray], np.ndarray],
-                          aggregate: Callable[[np.ndarray, np.ndarray], dict] | None = None
+                          aggregate: Callable[[np.ndarray, np.ndarray], dict] | None = None,
+                          ranking: Callable[[int, np.ndarray], np.ndarray] | None = None
                           ) -> EvidenceCurve:
     """The open-set protocol for any score (higher = closer).  For each subject ``s``,
     ``score_rows(train, probes)`` gives ``(probes, templates)`` scores of ``s``'s trials,
-    where anything fitted may only use the ``train`` templates (everyone but ``s``);
-    ``aggregate(row, mask)`` turns a row into per-subject scores over the masked gallery
-    (default: each subject's best template).  Impostor: the best other subject; genuine, one
-    trial held out at a time: the best subject's score when it is ``s``, else ``-inf``."""
+    where anything fitted may only use the ``train`` templates (everyone but ``s``).
+
+    A probe is identified over a gallery mask by ``ranking(probe, mask)`` (higher-is-better
+    per template, e.g. Borda points; default: the score itself) and scored by its top
+    subject's best template; or ``aggregate(row, mask)`` gives per-subject scores (the best
+    counts).  Impostor: the gallery is everyone but ``s``; genuine, one trial held out at a
+    time: the rest of the gallery, ``-inf`` when the top subject is not ``s``."""
     subjects = np.array([t.subject for t in templates])
     trials = np.array([t.trial for t in templates])
     trial_count = {s: len(set(trials[subjects == s])) for s in set(subjects)}
-    if aggregate is None:
-        def aggregate(row: np.ndarray, mask: np.ndarray) -> dict:
-            return best_per_subject(row, subjects, mask)
+
+    def judge(i: int, row: np.ndarray, mask: np.ndarray) -> tuple[str, float]:
+        if aggregate is not None:
+            by_subject = aggregate(row, mask)
+            top = max(by_subject, key=by_subject.get)
+            return top, by_subject[top]
+        order = ranking(i, mask) if ranking is not None else np.where(mask, row, -np.inf)
+        top = subjects[int(np.argmax(order))]
+        return top, float(row[mask & (subjects == top)].max())
+
     genuine, impostor, impostor_of = [], [], []
     for s in sorted(set(subjects)):
         train = subjects != s
         mine = np.flatnonzero(~train)
         rows = score_rows(train, mine)
         for row, i in enumerate(mine):
-            impostor.append(max(aggregate(rows[row], train).values()))
+            impostor.append(judge(i, rows[row], train)[1])
             impostor_of.append(s)
             if trial_count[s] >= 2:
-                by_subject = aggregate(rows[row], trials != trials[i])
-                best = max(by_subject, key=by_subject.get)
-                genuine.append(by_subject[best] if best == s else -np.inf)
+                top, score = judge(i, rows[row], trials != trials[i])
+                genuine.append(score if top == s else -np.inf)
     gen, imp = np.asarray(genuine, dtype=float), np.asarray(impostor, dtype=float)
     if not gen.size:
         raise GaitError("no subject has two trials: no genuine scores to evaluate")
@@ -305,17 +321,33 @@ def leave_one_subject_out(templates: list[GaitTemplate],
                          float(0.5 * (fmr[k] + fnmr[k])), float(thresholds[k]))
 
 
+def identification(templates: list[GaitTemplate], features: str,
+                   distance: str = DEFAULT_DISTANCE) -> Callable[[int, np.ndarray], np.ndarray]:
+    """``ranking(probe, mask)`` of the feature set's own identification (Borda points, or
+    minus the fused distance) over a masked gallery, as :func:`rank_subjects` ranks."""
+    lists = rank_list_distances(templates, templates, distance, "both", features)
+
+    def ranking(i: int, mask: np.ndarray) -> np.ndarray:
+        one = RankLists(lists.dists[:, [i]], lists.weights, lists.is_curve, lists.samples,
+                        lists.distance)
+        return ranking_scores(one, mask[None])[0]
+    return ranking
+
+
 def evidence_curve(templates: list[GaitTemplate], features: str,
-                   components: int = DYNAMICS_COMPONENTS) -> EvidenceCurve:
-    """The population model's open set: for each subject the model is refitted on everyone
-    else, its trials are scored against all other subjects' templates (impostors) and, one
-    trial held out at a time, against the rest of the gallery (genuine)."""
+                   components: int = DYNAMICS_COMPONENTS,
+                   distance: str = DEFAULT_DISTANCE) -> EvidenceCurve:
+    """The population model's open set as :func:`rank_subjects_llr` decides: for each subject
+    the model is refitted on everyone else; its trials are identified among all other
+    subjects' templates (impostors) and, one trial held out at a time, among the rest of the
+    gallery (genuine), and scored by the top subject's log-likelihood ratio."""
     def score_rows(train: np.ndarray, probes: np.ndarray) -> np.ndarray:
         model = fit_population([t for t, keep in zip(templates, train, strict=True) if keep],
                                features, components)
         return model.scores([templates[i] for i in probes], templates)
 
-    return leave_one_subject_out(templates, score_rows)
+    return leave_one_subject_out(templates, score_rows,
+                                 ranking=identification(templates, features, distance))
 
 
 def calibrate(templates: list[GaitTemplate], features: str, fmr: float = TARGET_FMR,

@@ -218,13 +218,15 @@ def ranking_scores(lists: RankLists, valid: np.ndarray | None = None) -> np.ndar
 class SubjectMatch:
     """One subject in a ranking: the ranking score of its best template (Borda points, or minus
     the fused distance), that template's open-set distance and whether it passes the
-    threshold."""
+    threshold; ``evidence``: with a population model, the subject's best same-walker
+    log-likelihood ratio (then the open-set score)."""
 
     subject: str
     points: float
     distance: float
     trial: str
     accepted: bool = False
+    evidence: float | None = None
 
 
 def rank_subjects(probe: GaitTemplate, gallery: list[GaitTemplate],

@@ -178,8 +178,9 @@ class GaitWatcher:
         probe = build_template(kin, recent, self.samples, source="live")
         self._last_cycle_end = newest
         if self.model is not None:
-            best = rank_subjects_llr(probe, self.templates, self.model, self.threshold)[0]
-            score = best.points
+            best = rank_subjects_llr(probe, self.templates, self.model, self.threshold,
+                                     self.distance)[0]
+            score = best.evidence
         else:
             best = rank_subjects(probe, self.templates, self.distance, "both", self.features,
                                  self.threshold)[0]
