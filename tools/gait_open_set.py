@@ -6,7 +6,9 @@ enrolment-spread normalisation, best-vs-second ratio and the population log-like
 
 One protocol for every score (gateway/gait/likelihood.py ``leave_one_subject_out``): impostor
 scores with the probe's subject out of the gallery AND out of everything fitted (metric,
-principal components, spread prior), genuine scores leave-one-trial-out.  Prints EER and the
+principal components, spread prior), genuine scores leave-one-trial-out.  ``llr`` identifies
+with the feature set's own ranking and verifies with the ratio (as ``gait match`` does with a
+calibrated gallery); the other scores identify and verify by themselves.  Prints EER and the
 false-non-match rate at 1 % false matches (threshold read off this very curve: an optimistic
 operating point, see the held-out column for how a threshold carries to unseen walkers), and
 writes the FMR/FNMR curves as a PNG.
