@@ -158,8 +158,10 @@ class GaitSettings:
     gallery: str = opt("")
     features: str = opt(DEFAULT_FEATURES, choices=FEATURE_SETS)
     distance: str = opt(DEFAULT_DISTANCE, choices=DISTANCES)
-    #: open-set distance under which a match is flagged; 0: the feature set's calibrated one
-    threshold: float = opt(0.0, minval=0.0, maxval=1e6)
+    #: open-set threshold: with a calibrated gallery (``gait calibrate``) the log-likelihood
+    #: ratio (nats) a match must reach, else the distance it must stay under; 0: the gallery's
+    #: calibrated one (else the feature set's built-in distance); a ratio may be negative
+    threshold: float = opt(0.0, minval=-1e6, maxval=1e6)
     #: ``HOST:PORT`` that receives each match event as a JSON datagram; empty: log only
     events_to: str = opt("")
 
@@ -173,6 +175,8 @@ class BoardSettings:
     gpiochip: str = opt("pinctrl-bcm2835")
     led_line: int = opt(17, minval=0, maxval=1023)
     button_line: int = opt(27, minval=0, maxval=1023)
+    #: seconds the LED winks (0.2 s dark/lit flashes) on each gait match; 0: no pulse
+    match_pulse_s: float = opt(1.2, minval=0.0, maxval=10.0)
 
 
 @dataclass(frozen=True)

@@ -5,10 +5,12 @@ from __future__ import annotations
 import json
 import logging
 import time
+from collections.abc import Callable
 
 import numpy as np
 
 from gateway.config import ConfigError, GaitSettings, GatewayConfig
+from gateway.errors import FormatError
 from gateway.gait import GaitError
 from gateway.gait.gallery import Gallery
 from gateway.gait.watch import GaitWatcher
@@ -24,6 +26,8 @@ def check_gallery(config: GatewayConfig) -> None:
     if settings.enabled and not Gallery(settings.gallery).subjects():
         raise ConfigError(config.path, f"[gait] gallery = {settings.gallery!r}: no enrolled "
                                        "subject there (mocap-gateway gait enroll)")
+    if settings.enabled:
+        Gallery(settings.gallery).models()  # a damaged model file: a FormatError naming it
 
 
 class GaitTap:
@@ -31,9 +35,10 @@ class GaitTap:
     stream with one error line, never the gateway."""
 
     def __init__(self, settings: GaitSettings, skeleton: Skeleton, fps: float,
-                 stream_id: int) -> None:
+                 stream_id: int, on_match: Callable[[dict], object] | None = None) -> None:
         self.settings = settings
         self.stream_id = stream_id
+        self.on_match = on_match  # e.g. the board's LED pulse
         self.matches = 0
         self.enrolled = 0
         self.sender = None
@@ -47,9 +52,14 @@ class GaitTap:
             self.watcher: GaitWatcher | None = GaitWatcher(
                 skeleton, fps, Gallery(settings.gallery), threshold=settings.threshold or None,
                 features=settings.features, distance=settings.distance)
-        except GaitError as exc:
+        except (GaitError, FormatError) as exc:  # a gallery file spoilt since start-up
             log.error("stream %08x: gait watching off: %s", stream_id, exc)
             self.watcher = None
+        else:
+            if self.watcher.model is None:
+                log.warning("[gait] gallery = %s is not calibrated: matches are flagged on the "
+                            "raw distance (many walkers refused at 1 %% false matches); run "
+                            "mocap-gateway gait calibrate", settings.gallery)
 
     def push(self, channels: np.ndarray, timestamp: float) -> None:
         if self.watcher is None:
@@ -66,6 +76,11 @@ class GaitTap:
             log.info("gait match %s", json.dumps(record))
             if self.sender is not None:
                 self.sender.send([json.dumps(record).encode()])
+            if self.on_match is not None:
+                try:
+                    self.on_match(record)
+                except Exception:  # a failing listener must not stop matching
+                    log.exception("gait match listener failed")
 
     def enrol_current_walker(self, subject: str | None = None) -> str | None:
         """The board's long press: enrol whoever walked through the recent window as a new

@@ -13,6 +13,7 @@ from gateway.errors import FormatError
 from gateway.fileio import write_atomic
 from gateway.gait import GaitError
 from gateway.gait.angles import CURVES, POSTURE_NAMES
+from gateway.gait.likelihood import BLOCKS, BlockModel, PopulationModel
 from gateway.gait.match import GaitTemplate
 
 FORMAT = "mocap-gateway/gait-gallery"
@@ -23,6 +24,11 @@ SUFFIX = ".gait.json"
 #: Templates identify people: only the owner may read them.
 FILE_MODE = 0o600
 DIR_MODE = 0o700
+#: The population model (``gait calibrate``): fitted once on background walks, kept beside the
+#: subject files, never refitted as people enrol, so its threshold does not move with them.
+MODEL_FORMAT = "mocap-gateway/gait-model"
+MODEL_VERSION = 1
+MODEL_FILE = "population.gait-model.json"
 _SUBJECT = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 
@@ -87,6 +93,25 @@ class Gallery:
         """Every enrolled template, subjects in name order."""
         return [t for s in self.subjects() for t in self.read_subject(s)]
 
+    @property
+    def model_path(self) -> Path:
+        return self.directory / MODEL_FILE
+
+    def models(self) -> dict[str, PopulationModel]:
+        """The stored population models by feature set ({} when never calibrated)."""
+        if not self.model_path.exists():
+            return {}
+        return read_model_file(self.model_path)
+
+    def save_models(self, models: dict[str, PopulationModel], background: str = "") -> Path:
+        """Store population models (0600, atomic), replacing any earlier calibration."""
+        self.directory.mkdir(mode=DIR_MODE, parents=True, exist_ok=True)
+        doc = {"format": MODEL_FORMAT, "version": MODEL_VERSION, "background": background,
+               "models": {name: model_to_json(m) for name, m in models.items()}}
+        write_atomic(self.model_path, (json.dumps(doc) + "\n").encode("utf-8"),
+                     mode=FILE_MODE)
+        return self.model_path
+
     def enroll(self, subject: str, templates: list[GaitTemplate]) -> Path:
         """Add templates to a subject's file (created 0600, replaced atomically)."""
         path = self.path_of(subject)
@@ -104,21 +129,28 @@ class Gallery:
         return path
 
 
-def read_gallery_file(path: str | os.PathLike) -> list[GaitTemplate]:
-    """Templates of one gallery file; a wrong format or version is a :class:`FormatError`."""
-    path = Path(path)
+def read_versioned(path: Path, kind: str, fmt: str, version: int, remedy: str) -> dict:
+    """A JSON document whose ``format`` and ``version`` this build reads; anything else is a
+    :class:`FormatError` naming the file and field."""
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
     except OSError as exc:
         raise FormatError(path, f"cannot read: {exc.strerror or exc}") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise FormatError(path, f"not a gallery file: {exc}") from None
-    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        raise FormatError(path, f"not a {kind} file: {exc}") from None
+    if not isinstance(doc, dict) or doc.get("format") != fmt:
         found = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
-        raise FormatError(path, f"field 'format': expected {FORMAT!r}, found {found!r}")
-    if doc.get("version") != VERSION:
-        raise FormatError(path, f"field 'version': this build reads gallery version {VERSION}, "
-                          f"found {doc.get('version')!r} (re-enrol or upgrade)")
+        raise FormatError(path, f"field 'format': expected {fmt!r}, found {found!r}")
+    if doc.get("version") != version:
+        raise FormatError(path, f"field 'version': this build reads {kind} version {version}, "
+                          f"found {doc.get('version')!r} ({remedy})")
+    return doc
+
+
+def read_gallery_file(path: str | os.PathLike) -> list[GaitTemplate]:
+    """Templates of one gallery file; a wrong format or version is a :class:`FormatError`."""
+    path = Path(path)
+    doc = read_versioned(path, "gallery", FORMAT, VERSION, "re-enrol or upgrade")
     subject = doc.get("subject")
     if not isinstance(subject, str) or not subject:
         raise FormatError(path, f"field 'subject': expected a subject id, found {subject!r}")
@@ -127,3 +159,88 @@ def read_gallery_file(path: str | os.PathLike) -> list[GaitTemplate]:
         raise FormatError(path, "field 'templates': expected a list")
     return [template_from_json(subject, item, path, f"templates[{k}]")
             for k, item in enumerate(items)]
+
+
+def _floats(a: np.ndarray) -> list:
+    # 7 significant digits: far below the covariances' sampling error, half the file size
+    return np.vectorize(lambda v: float(f"{v:.7g}"), otypes=[float])(a).tolist()
+
+
+def model_to_json(m: PopulationModel) -> dict:
+    blocks = []
+    for block in m.blocks:
+        doc = {"block": block.block, "samples": block.samples, "mean": _floats(block.mean),
+               "within": _floats(block.within), "between": _floats(block.between)}
+        if block.basis is not None and block.dyn_mean is not None:
+            doc["dyn_mean"] = _floats(block.dyn_mean)
+            doc["basis"] = _floats(block.basis)
+        blocks.append(doc)
+    return {"features": m.features, "threshold": m.threshold, "subjects": m.subjects,
+            "templates": m.templates, "blocks": blocks}
+
+
+def block_from_json(item: dict, path: Path, where: str) -> BlockModel:
+    try:
+        block = str(item["block"])
+        samples = int(item["samples"])
+        mean = np.array(item["mean"], dtype=float)
+        within = np.array(item["within"], dtype=float)
+        between = np.array(item["between"], dtype=float)
+        dyn_mean = np.array(item["dyn_mean"], dtype=float) if "dyn_mean" in item else None
+        basis = np.array(item["basis"], dtype=float) if "basis" in item else None
+    except (KeyError, TypeError, ValueError) as exc:
+        raise FormatError(path, f"{where}: malformed model ({type(exc).__name__}: {exc})"
+                          ) from None
+    if block not in ("posture", "dynamics"):
+        raise FormatError(path, f"{where}.block: unknown feature block {block!r}")
+    dim = mean.shape[0] if mean.ndim == 1 else -1
+    if dim < 1 or within.shape != (dim, dim) or between.shape != (dim, dim):
+        raise FormatError(path, f"{where}: mean {mean.shape}, within {within.shape} and "
+                          f"between {between.shape} do not agree")
+    if block == "posture" and dim != len(POSTURE_NAMES):
+        raise FormatError(path, f"{where}.mean: {dim} posture values, expected "
+                          f"{len(POSTURE_NAMES)}")
+    if block == "dynamics" and (basis is None or dyn_mean is None or basis.ndim != 2
+                                or basis.shape != (len(CURVES) * samples, dim)
+                                or dyn_mean.shape != (len(CURVES) * samples,)):
+        found = None if basis is None else basis.shape
+        raise FormatError(path, f"{where}.basis: shape {found} does not map {len(CURVES)} "
+                          f"curves of {samples} samples onto {dim} components")
+    try:
+        np.linalg.cholesky(within)
+        np.linalg.cholesky(between)
+    except np.linalg.LinAlgError:
+        raise FormatError(path, f"{where}: a covariance is not positive definite") from None
+    return BlockModel(block, samples, mean, within, between, dyn_mean, basis)
+
+
+def model_from_json(item: dict, path: Path, where: str) -> PopulationModel:
+    try:
+        features = str(item["features"])
+        threshold = float(item["threshold"])
+        blocks = item["blocks"]
+        counts = int(item.get("subjects", 0)), int(item.get("templates", 0))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise FormatError(path, f"{where}: malformed model ({type(exc).__name__}: {exc})"
+                          ) from None
+    if features not in BLOCKS:
+        raise FormatError(path, f"{where}.features: unknown feature set {features!r}")
+    if not isinstance(blocks, list):
+        raise FormatError(path, f"{where}.blocks: expected a list")
+    parts = [block_from_json(b, path, f"{where}.blocks[{k}]") for k, b in enumerate(blocks)]
+    if tuple(b.block for b in parts) != BLOCKS[features]:
+        raise FormatError(path, f"{where}.blocks: the {features} model needs "
+                          f"{', '.join(BLOCKS[features])}, found "
+                          f"{', '.join(b.block for b in parts) or 'none'}")
+    return PopulationModel(features, parts, threshold, *counts)
+
+
+def read_model_file(path: str | os.PathLike) -> dict[str, PopulationModel]:
+    """Population models of a gallery by feature set; a wrong format or version is a
+    :class:`FormatError`."""
+    path = Path(path)
+    doc = read_versioned(path, "model", MODEL_FORMAT, MODEL_VERSION, "run gait calibrate")
+    items = doc.get("models")
+    if not isinstance(items, dict):
+        raise FormatError(path, "field 'models': expected an object by feature set")
+    return {name: model_from_json(item, path, f"models.{name}") for name, item in items.items()}
