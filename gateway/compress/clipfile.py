@@ -49,7 +49,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gateway.compress.entropy import IntModel, RangeDecoder, RangeEncoder
+from gateway.compress.entropy import (
+    IntModel,
+    RangeDecoder,
+    RangeEncoder,
+    estimate_int_bits,
+)
 from gateway.compress.represent import ORDERS
 from gateway.compress.spline import (
     PREDICTORS,
@@ -225,6 +230,57 @@ def encode_payload(curves: list[ChannelCurve], frames: int) -> bytes:
         for i, r in enumerate(residuals.tolist()):
             (models.start if i < max(curve.predictor, 1) else models.residual).encode(enc, r)
     return enc.finish()
+
+
+#: (model, signed, context bits) of each kind of symbol; must match :class:`_Models`.
+_MODEL_KINDS = (("count", False, 2), ("gap", False, 2), ("step", True, 2),
+                ("predictor", False, 1), ("start", True, 2), ("residual", True, 3))
+#: Bytes the range coder's flush adds to a payload.
+_FLUSH_BYTES = 4
+
+
+def payload_bits(curves: list[ChannelCurve]) -> np.ndarray:
+    """Estimated bits of each channel record in the payload :func:`encode_payload` writes
+    (the coder's adaptive models replayed by ``entropy.estimate_int_bits``); the total plus a
+    few bytes of flush is the payload size to within ~0.5 %."""
+    streams: dict[str, list[np.ndarray]] = {name: [] for name, _, _ in _MODEL_KINDS}
+    owners: dict[str, list[np.ndarray]] = {name: [] for name, _, _ in _MODEL_KINDS}
+    previous_code = 0
+
+    def add(kind: str, values, channel: int) -> None:
+        values = np.asarray(values, dtype=np.int64).ravel()
+        streams[kind].append(values)
+        owners[kind].append(np.full(len(values), channel, dtype=np.int64))
+
+    for c, curve in enumerate(curves):
+        knots = np.asarray(curve.knots, dtype=np.int64)
+        add("count", [2 * len(knots) + int(curve.uniform)], c)
+        if not curve.uniform and len(knots):
+            add("gap", np.diff(knots, prepend=0) - 1, c)
+        code = step_code(curve.step)
+        add("step", [code - previous_code], c)
+        previous_code = code
+        add("predictor", [curve.predictor], c)
+        residuals = curve.residuals()
+        head = max(curve.predictor, 1)
+        add("start", residuals[:head], c)
+        add("residual", residuals[head:], c)
+    bits = np.zeros(len(curves))
+    for kind, signed, context_bits in _MODEL_KINDS:
+        if not streams[kind]:
+            continue
+        cost = estimate_int_bits(np.concatenate(streams[kind]), signed, context_bits)
+        bits += np.bincount(np.concatenate(owners[kind]), weights=cost, minlength=len(curves))
+    return bits
+
+
+def payload_bytes_estimate(bits: float) -> int:
+    """Estimated payload bytes for a total of ``bits`` (from :func:`payload_bits`)."""
+    return int(math.ceil(bits / 8.0)) + _FLUSH_BYTES
+
+
+def varint_size(n: int) -> int:
+    return len(_varint(n))
 
 
 def encode_clip(clip: Clip) -> bytes:

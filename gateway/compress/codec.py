@@ -32,8 +32,12 @@ from gateway.compress.clipfile import (
     Clip,
     decode_clip,
     encode_clip,
+    encode_payload,
+    payload_bits,
+    payload_bytes_estimate,
     step_code,
     step_value,
+    varint_size,
 )
 from gateway.compress.pca import GroupPCA, fit_group
 from gateway.compress.represent import choose_orders, convert_channels, recoded_skeleton
@@ -55,6 +59,15 @@ METHODS = ("fixed", "optimized", "rd")
 #: Quantisation step relative to the smoothing tolerance (on 17_10 at 62:1, fixed: β = 1, 2, 3
 #: gave 3.49, 3.40, 3.68 cm).
 DEFAULT_BETA = 2.0
+#: The estimated size aims this far below a byte target, so the coded file fits as well.
+SIZE_MARGIN = 0.0015
+#: Typical ``d log size / d log τ`` and ``d log RMSE / d log τ`` (17_10, 85_12: −0.8 … −1.0 and
+#: 0.9 … 1.1), for the searches' first steps.
+SIZE_SLOPE = -0.9
+ERROR_SLOPE = 1.0
+#: ``--max-error`` accepts an RMSE within this fraction below the bound (the RMSE moves in
+#: steps of ~1 % as knots come and go, so a narrower window costs extra whole-clip fits).
+ERROR_SLACK = 0.02
 #: Frames the allocation heuristic measures distortion on (equally spaced, as the thesis does).
 SAMPLE_FRAMES = 120
 #: Joints whose displacement weights each channel's fit: ``real`` (not end sites; the body
@@ -193,6 +206,8 @@ class ClipCompressor:
                             else self.skeleton.real_joints)
         self._cache: dict[tuple, tuple[ChannelCurve, np.ndarray]] = {}
         self._knots: dict[tuple, np.ndarray] = {}
+        # every byte of the file but the payload and its length: fixed for this motion
+        self._overhead = len(self.encode([])) - len(encode_payload([], self.frames)) - 1
 
     @property
     def num_coded(self) -> int:
@@ -359,7 +374,18 @@ class ClipCompressor:
                 float(d[:, self.skeleton.end_effectors].mean()) * u,
                 float(d[:, self.skeleton.real_joints].max()) * u)
 
+    def estimated_size(self, curves: list[ChannelCurve]) -> int:
+        """File bytes of ``curves`` without running the coder (``clipfile.payload_bits``;
+        within ~0.5 % of ``len(self.encode(curves))``)."""
+        payload = payload_bytes_estimate(float(payload_bits(curves).sum()))
+        return self._overhead + varint_size(payload) + payload
+
     def size(self, tau: float, offsets: np.ndarray | None = None) -> int:
+        """Estimated file bytes at one setting (the searches' measure; the coder runs once at
+        the end, see :meth:`fit_size`)."""
+        return self.estimated_size(self.build(tau, offsets)[0])
+
+    def encoded_size(self, tau: float, offsets: np.ndarray | None = None) -> int:
         return len(self.encode(self.build(tau, offsets)[0]))
 
     # -- searches ------------------------------------------------------------------------------
@@ -367,22 +393,39 @@ class ClipCompressor:
         return float(np.ptp(self.positions.reshape(-1, 3), axis=0).max()) or 1.0
 
     def tau_for_size(self, target_bytes: int, offsets=None, progress=None) -> float:
-        """The smallest ``τ`` whose file fits ``target_bytes`` (within 1%)."""
-        return search_log(lambda t: self.size(t, offsets), target_bytes, 0.003 * self._extent(),
+        """The smallest ``τ`` whose file fits ``target_bytes`` (within 1%).
+
+        The search runs on the estimated size, aimed a little below the target so that the
+        coded file fits too (:meth:`fit_size` corrects the rare miss)."""
+        aim = target_bytes * (1.0 - SIZE_MARGIN)
+        return search_log(lambda t: self.size(t, offsets), aim, 0.01 * self._extent(),
                           (1e-8 * self._extent(), self._extent()), increasing=False,
-                          slack=0.01, progress=progress)
+                          slack=0.01 - SIZE_MARGIN, progress=progress, slope=SIZE_SLOPE)
+
+    def fit_size(self, tau: float, target_bytes: int, offsets=None
+                 ) -> tuple[float, list[ChannelCurve], bytes]:
+        """Curves and coded file at ``τ``, with ``τ`` raised until the coded file fits
+        ``target_bytes`` when the estimate let it overshoot (each step by the measured excess)."""
+        for _ in range(8):
+            curves, _ = self.build(tau, offsets)
+            data = self.encode(curves)
+            if len(data) <= target_bytes:
+                break
+            tau *= (len(data) / target_bytes) ** (-1.0 / SIZE_SLOPE) * 1.002
+        return tau, curves, data
 
     def tau_for_error(self, max_rmse_cm: float, offsets=None, progress=None) -> float:
         """The largest ``τ`` whose RMSE stays within ``max_rmse_cm`` (within ~1%).
 
-        The search measures the error on the sampled frames (cheap), then checks all frames
-        and tightens ``τ`` until the whole clip meets the bound."""
-        def error(t: float, frames=self.sample) -> float:
+        The search measures the error on every frame (forward kinematics costs a fraction of
+        the fits each step needs; a sampled error made the final check tighten ``τ`` with more
+        fits), then checks and tightens ``τ`` until the whole clip meets the bound."""
+        def error(t: float, frames=None) -> float:
             return self.distortion(self.build(t, offsets)[1], frames) * self.unit_cm
 
         tau = search_log(error, max_rmse_cm, max_rmse_cm / self.unit_cm,
                          (1e-8 * self._extent(), self._extent()), increasing=True,
-                         slack=0.01, progress=progress)
+                         slack=ERROR_SLACK, progress=progress, slope=ERROR_SLOPE)
         for _ in range(8):
             full = error(tau, None)
             if full <= max_rmse_cm:
@@ -393,60 +436,66 @@ class ClipCompressor:
 
 def search_log(f: Callable[[float], float], target: float, start: float,
                bounds: tuple[float, float], increasing: bool, slack: float = 0.01,
-               steps: int = 30, progress=None) -> float:
+               steps: int = 30, progress=None, slope: float | None = None) -> float:
     """Find ``x`` with ``f(x) ≤ target`` and ``f(x) ≥ (1 − slack)·target`` for a monotone ``f``
-    (``increasing`` or not), by the Illinois method on ``log f`` against ``log x``.  Returns the
-    best feasible ``x`` found (the bound on the feasible side when none is)."""
-    def g(x: float) -> float:
-        value = f(math.exp(x))
-        return math.log(max(value, 1e-300)) - math.log(target)
+    (``increasing`` or not), by a safeguarded secant method on ``log f`` against ``log x``
+    aimed at the middle of that window.  Returns the best feasible ``x`` found (the bound on
+    the feasible side when none is).
 
+    ``slope`` is the usual ``d log f / d log x``: the first step is a Newton step on it (each
+    evaluation of ``f`` is a whole-clip fit, so the search should need two or three of them);
+    without it the first step is a factor of 4.  Once the root is bracketed, the steps are
+    regula falsi between the bracket's ends."""
+    middle = math.log(target) + math.log(1.0 - 0.5 * slack)
+    high = math.log(target) - middle  # g above this: infeasible
+    low = math.log(target) + math.log(1.0 - slack) - middle  # g below this: too far inside
     lo, hi = math.log(bounds[0]), math.log(bounds[1])
     feasible = lo if increasing else hi  # tiny τ keeps the error, huge τ the size, in bounds
+    sign = 1.0 if increasing else -1.0
+    best = None
+    below = above = None  # bracket: (x, g) with g < 0 and with g > 0
+
+    def g(x: float) -> float:
+        nonlocal best, below, above
+        value = math.log(max(f(math.exp(x)), 1e-300)) - middle
+        if value <= high and (best is None or (x > best) == increasing):
+            best = x
+        if value < 0 and (below is None or (x > below[0]) == increasing):
+            below = (x, value)
+        if value > 0 and (above is None or (x < above[0]) == increasing):
+            above = (x, value)
+        return value
+
     x0 = min(max(math.log(start), lo), hi)
     g0 = g(x0)
-    best = x0 if g0 <= 0 else None
-    if g0 <= 0 and g0 >= math.log(1 - slack):
+    if low <= g0 <= high:
         return math.exp(x0)
-    # bracket: walk by factors of 4 until the sign changes
-    step = math.log(4.0) * (1 if (g0 < 0) == increasing else -1)
-    x1, g1 = x0, g0
+    if slope:
+        x1 = x0 - g0 / slope
+    else:
+        x1 = x0 + math.log(4.0) * (1.0 if (g0 < 0) == increasing else -1.0)
     for k in range(steps):
-        x1 = min(max(x1 + step, lo), hi)
+        x1 = min(max(x1, x0 - math.log(16.0), lo), x0 + math.log(16.0), hi)
         g1 = g(x1)
         if progress:
             progress(k + 1, steps)
-        if g1 <= 0 and (best is None or (x1 > best) == increasing):
-            best = x1
-        if (g1 <= 0) != (g0 <= 0) or x1 in (lo, hi):
+        if low <= g1 <= high:
+            return math.exp(x1)
+        if below is not None and above is not None and abs(below[0] - above[0]) < 1e-7:
             break
-        x0, g0 = x1, g1
-    if (g1 <= 0) == (g0 <= 0):
-        return math.exp(best) if best is not None else math.exp(feasible)
-    a, ga, b, gb = x0, g0, x1, g1
-    side = 0
-    for k in range(steps):
-        x = b - gb * (b - a) / (gb - ga) if gb != ga else 0.5 * (a + b)
-        gx = g(x)
-        if progress:
-            progress(k + 1, steps)
-        if gx <= 0 and (best is None or (x > best) == increasing):
-            best = x
-        if gx <= 0 and gx >= math.log(1 - slack):
-            return math.exp(x)
-        if (gx <= 0) == (gb <= 0):
-            b, gb = x, gx
-            if side == -1:
-                ga *= 0.5
-            side = -1
+        if x1 in (lo, hi) and (g1 < 0) == ((x1 == hi) == increasing):
+            break  # the bound itself is on the feasible side and still short of the window
+        if below is not None and above is not None:
+            # bracketed: regula falsi between the bracket's ends (robust to the steps a
+            # knot count makes in f), kept off the ends so the bracket keeps shrinking
+            (xa, ga), (xb, gb) = below, above
+            x2 = xa - ga * (xb - xa) / (gb - ga)
+            x2 = min(max(x2, min(xa, xb) + 0.1 * abs(xb - xa)), max(xa, xb) - 0.1 * abs(xb - xa))
+        elif g1 != g0:
+            x2 = x1 - g1 * (x1 - x0) / (g1 - g0)
         else:
-            a, ga = b, gb
-            b, gb = x, gx
-            if side == 1:
-                gb *= 0.5
-            side = 1
-        if abs(b - a) < 1e-6:
-            break
+            x2 = x1 - g1 / (slope or sign)
+        x0, g0, x1 = x1, g1, x2
     return math.exp(best) if best is not None else math.exp(feasible)
 
 
@@ -525,7 +574,7 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
         if max_error_cm is not None:
             # the heuristic lowered the error at this size; spend the slack on a larger τ
             tau = comp.tau_for_error(max_error_cm, offsets)
-    curves = None
+    curves, data = None, None
     if method == "rd":
         table = comp.rd_options(tau)
         try:
@@ -534,12 +583,15 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
             else:
                 curves = comp.rd_for_size(table, target if target is not None
                                           else comp.size(tau))
-            values = comp.values(curves)
         except CompressionError:
             curves = None  # a clip too short for any choice to fit: the fixed curves do
-    if curves is None:
-        curves, values = comp.build(tau, offsets)
-    data = comp.encode(curves)
+    if curves is None and target is not None:
+        tau, curves, data = comp.fit_size(tau, target, offsets)
+    elif curves is None:
+        curves, _ = comp.build(tau, offsets)
+    if data is None:
+        data = comp.encode(curves)
+    values = comp.values(curves)
     if target is not None and len(data) > target:
         raise CompressionError(
             f"{motion.source or 'motion'}: {ratio}:1 is out of reach; the smallest clip is "

@@ -9,6 +9,8 @@ distribution of one kind of symbol (knot gaps, coefficient residuals...) across 
 
 from __future__ import annotations
 
+import numpy as np
+
 from gateway.errors import FormatError
 
 _PROB_BITS = 11
@@ -218,3 +220,98 @@ def decode_ints(data: bytes, count: int, signed: bool = True, path=None) -> list
     dec = RangeDecoder(data, path)
     model = IntModel(signed=signed)
     return [model.decode(dec) for _ in range(count)]
+
+
+# -- size estimation --------------------------------------------------------------------------
+# The searches over smoothing settings need the coded size of many candidate clips; running the
+# coder for each costs ~0.15 s per minute of motion.  The estimate below replays what the coder
+# does (the same binarisation, one adaptive probability per context) with numpy: each context's
+# probability follows an exponential moving average (the integer update without its rounding),
+# evaluated for all contexts at once by one blocked linear recurrence.  Measured against the
+# coder on the AMASS clips it is within ~0.5 % (tests/test_compress_entropy.py bounds it).
+
+_RATE = 1.0 - 2.0**-_MOVE_BITS
+_P_LOW = 31.0 / _PROB_ONE  # the integer update stops moving below 32 / above 2016
+_P_HIGH = 1.0 - _P_LOW
+
+
+def estimate_int_bits(values, signed: bool = True, context_bits: int = 2) -> np.ndarray:
+    """Bits each of ``values`` costs when coded in order by a fresh :class:`IntModel`
+    (estimated; the sum is the stream's size to within a few tenths of a percent)."""
+    v = np.asarray(values, dtype=np.int64).ravel()
+    count = len(v)
+    if count == 0:
+        return np.zeros(0)
+    if not signed and np.any(v < 0):
+        raise ValueError("unsigned model cannot code negative values")
+    mag = np.abs(v)
+    if np.any(mag >= 1 << MAX_BITS):
+        raise ValueError("integer too large for the clip coder")
+    nz = np.flatnonzero(mag)
+    n = np.zeros(count, dtype=np.int64)
+    n[nz] = np.floor(np.log2(mag[nz].astype(np.float64))).astype(np.int64) + 1
+    # events: (symbol, context, bit); contexts 0 = zero flag, 1 = sign, 2 + k = length bit k,
+    # 2 + MAX_BITS + 1 + (n << context_bits) + node = mantissa node
+    sym = [np.arange(count)]
+    ctx = [np.zeros(count, dtype=np.int64)]
+    bit = [(mag != 0).astype(np.int64)]
+    if signed:
+        sym.append(nz)
+        ctx.append(np.ones(len(nz), dtype=np.int64))
+        bit.append((v[nz] < 0).astype(np.int64))
+    nn = n[nz]
+    # unary length: bits 1 for k = 1..n−1, then 0 at k = n unless n = MAX_BITS
+    length_events = np.where(nn < MAX_BITS, nn, nn - 1)
+    owner = np.repeat(nz, length_events)
+    first = np.cumsum(length_events) - length_events
+    k = np.arange(len(owner)) - np.repeat(first, length_events) + 1
+    sym.append(owner)
+    ctx.append(2 + k)
+    bit.append((k < n[owner]).astype(np.int64))
+    modelled = np.minimum(nn - 1, context_bits)
+    owner = np.repeat(nz, modelled)
+    first = np.cumsum(modelled) - modelled
+    j = np.arange(len(owner)) - np.repeat(first, modelled)
+    no = n[owner]
+    node = mag[owner] >> (no - 1 - j)
+    sym.append(owner)
+    ctx.append(2 + MAX_BITS + 1 + (no << context_bits) + node)
+    bit.append((mag[owner] >> (no - 2 - j)) & 1)
+    sym_all = np.concatenate(sym)
+    ctx_all = np.concatenate(ctx)
+    bit_all = np.concatenate(bit)
+    # per context in symbol order (every context occurs at most once per symbol)
+    order = np.lexsort((sym_all, ctx_all))
+    c, b = ctx_all[order], bit_all[order]
+    zero = (1 - b).astype(np.float64)  # the model's probability is that of a 0
+    q = _moving_average(zero)
+    start = np.flatnonzero(np.concatenate([[True], c[1:] != c[:-1]]))
+    group_start = np.repeat(start, np.diff(np.concatenate([start, [len(c)]])))
+    age = np.arange(len(c)) - group_start
+    q_before = np.concatenate([[0.0], q[:-1]])
+    carried = np.where(group_start > 0, q_before[group_start], 0.0)
+    p = q_before + _RATE**age * (0.5 - carried)
+    p = np.clip(p, _P_LOW, _P_HIGH)
+    cost = -np.log2(np.where(b == 0, p, 1.0 - p))
+    bits = np.bincount(sym_all[order], weights=cost, minlength=count)
+    return bits + (n - 1 - np.minimum(n - 1, context_bits)).clip(min=0)  # direct bits: 1 each
+
+
+def _moving_average(u: np.ndarray, block: int = 256) -> np.ndarray:
+    """``q[k] = r·q[k−1] + (1 − r)·u[k]`` from ``q[−1] = 0`` with ``r = _RATE``: closed form
+    within blocks (scaled prefix sums stay within float range for 256 steps), carried across
+    blocks by a short loop."""
+    n = len(u)
+    blocks = -(-n // block)
+    padded = np.zeros(blocks * block)
+    padded[:n] = u
+    steps = np.arange(block)
+    grow = _RATE ** -steps.astype(np.float64)
+    shrink = _RATE ** steps.astype(np.float64)
+    local = (1.0 - _RATE) * np.cumsum(padded.reshape(blocks, block) * grow, axis=1) * shrink
+    carry = np.empty(blocks)
+    c, fade = 0.0, _RATE**block
+    for b, end in enumerate(local[:, -1].tolist()):
+        carry[b] = c
+        c = end + fade * c
+    return (local + carry[:, None] * (shrink * _RATE)).ravel()[:n]

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.interpolate import splev, splrep
 
+from gateway.compress.knots import dierckx_knots
+
 DEGREE = 3
 
 #: Coefficient predictors: 0 = none, 1 = previous value, 2 = linear extrapolation.
@@ -101,14 +103,20 @@ def degree_for(frames: int) -> int:
 
 def fit_knots(values: np.ndarray, smoothing: float,
               weights: np.ndarray | None = None) -> np.ndarray:
-    """Interior knots (whole frame numbers) FITPACK chooses for ``Σ (w·(c − s))² ≤ smoothing``."""
+    """Interior knots (whole frame numbers) FITPACK chooses for ``Σ (w·(c − s))² ≤ smoothing``
+    (its knot placement replayed by ``knots.dierckx_knots``, without the unused smoothing
+    solve)."""
     frames = len(values)
     k = degree_for(frames)
     if k == 0:
         return np.zeros(0, dtype=np.int64)
+    knots = dierckx_knots(values, smoothing, weights, k)
+    if knots is not None:
+        return knots
     x = np.arange(frames, dtype=np.float64)
     with warnings.catch_warnings():
-        # tiny smoothing targets make curfit stop at its iteration cap; the knots are still good
+        # interpolation (s = 0, or a knot on every frame) is left to FITPACK itself; tiny
+        # smoothing targets make curfit stop at its iteration cap; the knots are still good
         warnings.simplefilter("ignore", RuntimeWarning)
         t, _, _ = splrep(x, values, w=weights, k=k, s=max(float(smoothing), 0.0))
     interior = t[k + 1 : len(t) - k - 1]
