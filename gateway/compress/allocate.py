@@ -19,7 +19,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from gateway.skeleton.kinematics import global_transforms
-from gateway.skeleton.model import POSITION_CHANNELS, Skeleton
+from gateway.skeleton.model import POSITION_CHANNELS, ROTATION_CHANNELS, Skeleton
 
 _AXES = {"X": np.array([1.0, 0.0, 0.0]), "Y": np.array([0.0, 1.0, 0.0]),
          "Z": np.array([0.0, 0.0, 1.0])}
@@ -174,25 +174,112 @@ def optimise_allocation(
 
 def _local_optimisation(s: np.ndarray, i_plus: int, i_minus: int, alpha: float,
                         size: Callable[[np.ndarray], int], target_size: int,
-                        steps: int = 6) -> np.ndarray | None:
-    """Smooth ``i_plus`` more by ``α`` and ``i_minus`` less by the largest ``α− ≤ α`` (bisection)
-    that keeps the file within ``target_size``; None when no ``α− > 0`` fits."""
+                        steps: int = 4) -> np.ndarray | None:
+    """Smooth ``i_plus`` more by ``α`` and ``i_minus`` less by the largest ``α− ≤ α`` found
+    that keeps the file within ``target_size``; None when no ``α− > 0`` fits.
+
+    ``α− = α`` is tried first (its curve is the one ``ΔCost−`` measured); otherwise ``α−`` is
+    interpolated between the sizes at 0 and ``α`` (sizes change almost linearly over one step)
+    and pulled back until it fits, each try a single one-channel fit."""
     base = s.copy()
     base[i_plus] += alpha
     trial = base.copy()
     trial[i_minus] -= alpha
-    if size(trial) <= target_size:
+    full = size(trial)
+    if full <= target_size:
         return trial
-    lo, hi, best = 0.0, alpha, None
+    none = size(base)
+    if none > target_size or full <= none:
+        return None
+    step = alpha * (target_size - none) / (full - none)
     for _ in range(steps):
-        mid = 0.5 * (lo + hi)
+        if step <= 1e-3 * alpha:
+            return None
         trial = base.copy()
-        trial[i_minus] -= mid
-        if size(trial) <= target_size:
-            best, lo = trial, mid
+        trial[i_minus] -= step
+        got = size(trial)
+        if got <= target_size:
+            return trial
+        # still over: interpolate again between "none" and this try, a little inside
+        step *= 0.98 * (target_size - none) / max(got - none, 1e-9)
+    return None
+
+
+class SampledDistortion:
+    """Mean distance of some joints from their reference positions on a few frames, where the
+    cost of changing ONE channel is computed by turning (or shifting) just the subtree that
+    channel moves — the same number forward kinematics of the whole skeleton gives, at a
+    fraction of the cost (the heuristic asks for it twice per channel per iteration)."""
+
+    def __init__(self, skeleton: Skeleton, reference: np.ndarray, joints) -> None:
+        self.skeleton = skeleton
+        self.reference = np.asarray(reference, dtype=np.float64)  # (S, J, 3)
+        self.joints = np.asarray(list(joints), dtype=np.int64)
+        below = descendants(skeleton)
+        position = {j: k for k, j in enumerate(self.joints.tolist())}
+        # per joint: indices (into self.joints) of the cost joints it moves, itself included
+        self.moved = [np.array(sorted(position[d] for d in below[j] | {j} if d in position),
+                               dtype=np.int64) for j in range(len(skeleton))]
+        self.owner = np.empty(skeleton.num_channels, dtype=np.int64)
+        for j in range(len(skeleton)):
+            start = int(skeleton.channel_starts[j])
+            self.owner[start : start + len(skeleton.joints[j].channels)] = j
+        self.channels = None
+
+    def set_state(self, channels: np.ndarray) -> float:
+        """Take ``channels`` ``(S, C)`` (decoded, on the sampled frames) as the current state;
+        returns its cost."""
+        self.channels = np.array(channels, dtype=np.float64)
+        self.world_r, self.world_p = global_transforms(self.skeleton, self.channels)
+        self.dist = np.linalg.norm(self.world_p[:, self.joints] - self.reference[:, self.joints],
+                                   axis=-1)  # (S, K)
+        self.total = float(self.dist.sum())
+        return self.cost()
+
+    def cost(self) -> float:
+        return self.total / max(self.dist.size, 1)
+
+    def cost_with(self, channel: int, values: np.ndarray) -> float:
+        """The cost with skeleton channel ``channel`` replaced by ``values`` ``(S,)``."""
+        j = int(self.owner[channel])
+        moved = self.moved[j]
+        if not len(moved):
+            return self.cost()
+        joint = self.skeleton.joints[j]
+        parent = int(self.skeleton.parents[j])
+        frames = self.channels.shape[0]
+        parent_r = (self.world_r[:, parent] if parent >= 0
+                    else np.broadcast_to(np.eye(3), (frames, 3, 3)))
+        name = joint.channels[channel - int(self.skeleton.channel_starts[j])]
+        points = self.world_p[:, self.joints[moved]]  # (S, k, 3)
+        if name in POSITION_CHANNELS:
+            axis = np.zeros(3)
+            axis[POSITION_CHANNELS.index(name)] = 1.0
+            if joint.axis is not None:
+                return self._full_cost(channel, values)
+            shift = (values - self.channels[:, channel])[:, None] * (parent_r @ axis)
+            new = points + shift[:, None, :]
         else:
-            hi = mid
-    return best
+            if joint.axis is not None:
+                return self._full_cost(channel, values)
+            start = int(self.skeleton.channel_starts[j])
+            cols = [start + k for k, c in enumerate(joint.channels) if c in ROTATION_CHANNELS]
+            angles = self.channels[:, cols].copy()
+            angles[:, cols.index(channel)] = values
+            local = Rotation.from_euler(joint.rotation_order, angles, degrees=True).as_matrix()
+            turn = parent_r @ local @ np.swapaxes(self.world_r[:, j], 1, 2)  # new R_j · old R_jᵀ
+            pivot = self.world_p[:, j][:, None, :]
+            new = pivot + np.einsum("sab,skb->ska", turn, points - pivot)
+        dist = np.linalg.norm(new - self.reference[:, self.joints[moved]], axis=-1)
+        return (self.total - float(self.dist[:, moved].sum()) + float(dist.sum())) \
+            / max(self.dist.size, 1)
+
+    def _full_cost(self, channel: int, values: np.ndarray) -> float:
+        channels = self.channels.copy()
+        channels[:, channel] = values
+        _, world_p = global_transforms(self.skeleton, channels)
+        return float(np.mean(np.linalg.norm(world_p[:, self.joints]
+                                            - self.reference[:, self.joints], axis=-1)))
 
 
 def lagrangian_allocation(distortion: np.ndarray, rate: np.ndarray, budget: float,

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from gateway.compress.allocate import (
+    SampledDistortion,
     channel_leverage,
     choose_at_slope,
     fit_weights,
@@ -388,6 +389,63 @@ class ClipCompressor:
     def encoded_size(self, tau: float, offsets: np.ndarray | None = None) -> int:
         return len(self.encode(self.build(tau, offsets)[0]))
 
+    # -- the allocation heuristic --------------------------------------------------------------
+    def optimise(self, tau: float, budget: int, alpha: float = 0.5, max_iter: int = 20,
+                 progress=None):
+        """The thesis's heuristic (``allocate.optimise_allocation``) over per-channel offsets at
+        ``τ`` within ``budget`` bytes.  Distortion: the cost joints' mean error on the sampled
+        frames, one-channel changes priced by ``SampledDistortion`` (exact, no whole-skeleton
+        kinematics); size: the estimate of the anchor state plus the changed channels' own
+        estimated bits (re-anchored as the state moves away)."""
+        sampler = SampledDistortion(self.coded_skeleton, self.positions[self.sample],
+                                    self.cost_joints)
+        state: dict = {"key": None}
+
+        def decoded(a: np.ndarray) -> np.ndarray:
+            return self.decoded_channels(self.build(tau, a)[1][self.sample])
+
+        def ensure(a: np.ndarray) -> float:
+            key = a.tobytes()
+            if state["key"] != key:
+                state["cost"] = sampler.set_state(decoded(a))
+                state["key"] = key
+            return state["cost"]
+
+        def cost_delta(a: np.ndarray, i: int, step: float) -> float:
+            ensure(a)
+            if i >= len(self.plain):  # a PCA component moves several channels
+                trial = a.copy()
+                trial[i] += step
+                return self.distortion(self.build(tau, trial)[1], self.sample,
+                                       self.cost_joints)
+            values = self.curve(i, tau * math.exp(a[i] + step))[1][self.sample]
+            return sampler.cost_with(self.plain[i], values)
+
+        anchor: dict = {"offsets": None}
+        alone: dict[tuple, float] = {}
+
+        def bits_alone(i: int, a_i: float) -> float:
+            key = (i, float(a_i))
+            if key not in alone:
+                alone[key] = float(payload_bits([self.curve(i, tau * math.exp(a_i))[0]])[0])
+            return alone[key]
+
+        def size_of(a: np.ndarray) -> int:
+            ref = anchor["offsets"]
+            changed = [] if ref is None else np.flatnonzero(a != ref).tolist()
+            if ref is None or len(changed) > 4:
+                anchor["offsets"] = a.copy()
+                anchor["bits"] = float(payload_bits(self.build(tau, a)[0]).sum())
+                changed, ref = [], a
+            bits = anchor["bits"] + sum(bits_alone(i, a[i]) - bits_alone(i, ref[i])
+                                        for i in changed)
+            payload = payload_bytes_estimate(bits)
+            return self._overhead + varint_size(payload) + payload
+
+        return optimise_allocation(np.zeros(self.num_coded), ensure, size_of, budget,
+                                   alpha=alpha, max_iter=max_iter, progress=progress,
+                                   cost_delta=cost_delta)
+
     # -- searches ------------------------------------------------------------------------------
     def _extent(self) -> float:
         return float(np.ptp(self.positions.reshape(-1, 3), axis=0).max()) or 1.0
@@ -560,16 +618,11 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
     offsets = np.zeros(comp.num_coded)
     iterations, history = 0, []
     if method == "optimized":
-        budget = target if target is not None else comp.size(tau)
-        joints = comp.cost_joints
-
-        def cost_of(a: np.ndarray) -> float:
-            return comp.distortion(comp.build(tau, a)[1], comp.sample, joints)
-
-        result = optimise_allocation(
-            offsets, cost_of, lambda a: comp.size(tau, a), budget, alpha=alpha,
-            max_iter=max_iter, progress=(lambda k, n, c: progress("optimize", k, n))
-            if progress else None)
+        budget = (int(target * (1.0 - SIZE_MARGIN)) if target is not None
+                  else comp.size(tau))
+        result = comp.optimise(tau, budget, alpha=alpha, max_iter=max_iter,
+                               progress=(lambda k, n, c: progress("optimize", k, n))
+                               if progress else None)
         offsets, iterations, history = result.offsets, result.iterations, result.history
         if max_error_cm is not None:
             # the heuristic lowered the error at this size; spend the slack on a larger τ
