@@ -110,3 +110,26 @@ def test_searched_compression_is_deterministic_and_fits(kw):
         assert first.ratio >= kw["ratio"]
     else:
         assert first.rmse_cm <= kw["max_error_cm"]
+
+
+def test_alpha_schedule_refines_where_fixed_steps_stall():
+    """Cost Σ w_i·exp(s_i) at constant Σ s_i: the optimum is off the α grid, so halving α when
+    no pair gains gets closer to it than stopping does, and never ends worse."""
+    from gateway.compress.allocate import optimise_allocation
+
+    w = np.array([1.0, 10.0, 3.0, 5.0])
+    optimum = np.log(w.prod() ** 0.25 / w)  # equal w_i·exp(s_i), Σ s_i = 0
+
+    def cost(s):
+        return float(np.sum(w * np.exp(s)))
+
+    def size(s):
+        return int(round(-1000 * np.sum(s)))
+
+    plain = optimise_allocation(np.zeros(4), cost, size, 0, alpha=0.8, max_iter=40)
+    refined = optimise_allocation(np.zeros(4), cost, size, 0, alpha=0.8, max_iter=40,
+                                  min_alpha=0.05)
+    assert refined.cost <= plain.cost
+    assert refined.cost < cost(optimum) * 1.01
+    assert size(refined.offsets) <= 0
+    assert np.all(np.diff(refined.history) <= 0)

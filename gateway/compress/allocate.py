@@ -106,6 +106,9 @@ def optimise_allocation(
     epsilon: float = 1e-4,
     progress: Callable[[int, int, float], None] | None = None,
     cost_delta: Callable[[np.ndarray, int, float], float] | None = None,
+    moves_per_iteration: int = 1,
+    candidates: int = 3,
+    min_alpha: float | None = None,
 ) -> AllocationResult:
     """The thesis's heuristic (Fig. 3.3) over per-channel smoothing settings.
 
@@ -118,7 +121,12 @@ def optimise_allocation(
     falls by more than ``epsilon`` (relative); the search stops after ``max_iter`` iterations or
     ``max_count`` iterations in a row without such a gain.  ``cost_delta(offsets, i, step)``
     may supply the cost of a one-channel change faster than ``cost`` can.
+
+    Extensions (defaults = the thesis's method): ``moves_per_iteration`` pairs of distinct
+    channels may move in one iteration; ``candidates`` best ``i+`` and ``i−`` are tried;
+    ``min_alpha`` < ``α`` halves ``α`` after an iteration without a move, down to ``min_alpha``.
     """
+    min_alpha = alpha if min_alpha is None else min(float(min_alpha), alpha)
     s = np.asarray(offsets, dtype=np.float64).copy()
     n = len(s)
     current = cost(s)
@@ -140,33 +148,41 @@ def optimise_allocation(
         plus = np.array([one_channel(i, alpha) - current for i in range(n)])
         minus = np.array([current - one_channel(i, -alpha) for i in range(n)])
         evaluations += 2 * n
-        moved = False
+        moved = 0
+        used: set[int] = set()
         # Try pairs best-first; a pair that failed before is not tried again at this state.
-        for i_plus in np.argsort(plus, kind="stable")[:3]:
-            for i_minus in np.argsort(-minus, kind="stable")[:3]:
-                if i_plus == i_minus or (int(i_plus), int(i_minus)) in tabu:
+        # After a move, further pairs of untouched channels may move in the same iteration
+        # (their ΔCost estimates are still those of independent channels).
+        for i_plus in np.argsort(plus, kind="stable")[:candidates]:
+            if moved >= moves_per_iteration:
+                break
+            for i_minus in np.argsort(-minus, kind="stable")[:candidates]:
+                pair = (int(i_plus), int(i_minus))
+                if i_plus == i_minus or pair in tabu or used & set(pair):
                     continue
-                trial = _local_optimisation(s, int(i_plus), int(i_minus), alpha, size,
-                                            target_size)
+                trial = _local_optimisation(s, pair[0], pair[1], alpha, size, target_size)
                 evaluations += 8
                 if trial is None:
-                    tabu.add((int(i_plus), int(i_minus)))
+                    tabu.add(pair)
                     continue
                 value = cost(trial)
                 evaluations += 1
                 if value < current * (1.0 - epsilon):
                     s, current = trial, value
-                    moved = True
+                    moved += 1
+                    used |= set(pair)
                     tabu.clear()
                     break
-                tabu.add((int(i_plus), int(i_minus)))
-            if moved:
-                break
+                tabu.add(pair)
         history.append(current)
         sizes.append(size(s))
         if progress is not None:
             progress(iterations, max_iter, current)
         stale = 0 if moved else stale + 1
+        if not moved and alpha > min_alpha * (1 + 1e-9):
+            # no pair gains at this step size: refine it (the α schedule) before giving up
+            alpha = max(alpha * 0.5, min_alpha)
+            tabu.clear()
         if stale >= max_count:
             break
     return AllocationResult(s, current, iterations, history, sizes, evaluations)
@@ -174,35 +190,45 @@ def optimise_allocation(
 
 def _local_optimisation(s: np.ndarray, i_plus: int, i_minus: int, alpha: float,
                         size: Callable[[np.ndarray], int], target_size: int,
-                        steps: int = 4) -> np.ndarray | None:
-    """Smooth ``i_plus`` more by ``α`` and ``i_minus`` less by the largest ``α− ≤ α`` found
-    that keeps the file within ``target_size``; None when no ``α− > 0`` fits.
-
-    ``α− = α`` is tried first (its curve is the one ``ΔCost−`` measured); otherwise ``α−`` is
-    interpolated between the sizes at 0 and ``α`` (sizes change almost linearly over one step)
-    and pulled back until it fits, each try a single one-channel fit."""
+                        steps: int = 6) -> np.ndarray | None:
+    """Smooth ``i_plus`` more by ``α`` and ``i_minus`` less by the largest ``α− ≤ α`` (bisection)
+    that keeps the file within ``target_size``; None when no ``α− > 0`` fits.  (Three steps
+    instead of six cost 2 % of RMSE on 17_10 and 85_12.)"""
     base = s.copy()
     base[i_plus] += alpha
     trial = base.copy()
     trial[i_minus] -= alpha
-    full = size(trial)
-    if full <= target_size:
+    if size(trial) <= target_size:
         return trial
-    none = size(base)
-    if none > target_size or full <= none:
-        return None
-    step = alpha * (target_size - none) / (full - none)
+    lo, hi, best = 0.0, alpha, None
     for _ in range(steps):
-        if step <= 1e-3 * alpha:
-            return None
+        mid = 0.5 * (lo + hi)
         trial = base.copy()
-        trial[i_minus] -= step
-        got = size(trial)
-        if got <= target_size:
-            return trial
-        # still over: interpolate again between "none" and this try, a little inside
-        step *= 0.98 * (target_size - none) / max(got - none, 1e-9)
-    return None
+        trial[i_minus] -= mid
+        if size(trial) <= target_size:
+            best, lo = trial, mid
+        else:
+            hi = mid
+    return best
+
+
+def _euler_matrices(order: str, degrees: np.ndarray) -> np.ndarray:
+    """``(S, 3, 3)`` intrinsic rotations ``R = R_a·R_b·R_c`` for the axes of ``order`` (as
+    ``Rotation.from_euler(order.upper(), ...)``, without its per-call overhead)."""
+    rad = np.deg2rad(degrees)
+    out = np.broadcast_to(np.eye(3), (rad.shape[0], 3, 3)).copy()
+    for k, name in enumerate(order):
+        c, s = np.cos(rad[:, k]), np.sin(rad[:, k])
+        m = np.zeros((rad.shape[0], 3, 3))
+        a = "XYZ".index(name)
+        b, d = (a + 1) % 3, (a + 2) % 3
+        m[:, a, a] = 1.0
+        m[:, b, b] = c
+        m[:, d, d] = c
+        m[:, b, d] = -s
+        m[:, d, b] = s
+        out = out @ m
+    return out
 
 
 class SampledDistortion:
@@ -266,7 +292,7 @@ class SampledDistortion:
             cols = [start + k for k, c in enumerate(joint.channels) if c in ROTATION_CHANNELS]
             angles = self.channels[:, cols].copy()
             angles[:, cols.index(channel)] = values
-            local = Rotation.from_euler(joint.rotation_order, angles, degrees=True).as_matrix()
+            local = _euler_matrices(joint.rotation_order, angles)
             turn = parent_r @ local @ np.swapaxes(self.world_r[:, j], 1, 2)  # new R_j · old R_jᵀ
             pivot = self.world_p[:, j][:, None, :]
             new = pivot + np.einsum("sab,skb->ska", turn, points - pivot)

@@ -60,6 +60,11 @@ METHODS = ("fixed", "optimized", "rd")
 #: Quantisation step relative to the smoothing tolerance (on 17_10 at 62:1, fixed: β = 1, 2, 3
 #: gave 3.49, 3.40, 3.68 cm).
 DEFAULT_BETA = 2.0
+#: The heuristic's extensions by default (``allocate.optimise_allocation``): halve α (0.5) down
+#: to 0.125 when no pair gains instead of stopping.  On 17_10 at 62:1 / 85_12 at 58:1 with 20
+#: iterations: optimized/fixed RMSE 0.949 / 0.931 without, 0.921 / 0.918 with; more pairs per
+#: iteration lowered RMSE_End but not RMSE; a cost over all joints did worse on both.
+HEURISTIC_DEFAULTS = {"min_alpha": 0.125}
 #: The estimated size aims this far below a byte target, so the coded file fits as well.
 SIZE_MARGIN = 0.0015
 #: Typical ``d log size / d log τ`` and ``d log RMSE / d log τ`` (17_10, 85_12: −0.8 … −1.0 and
@@ -391,7 +396,7 @@ class ClipCompressor:
 
     # -- the allocation heuristic --------------------------------------------------------------
     def optimise(self, tau: float, budget: int, alpha: float = 0.5, max_iter: int = 20,
-                 progress=None):
+                 progress=None, **options):
         """The thesis's heuristic (``allocate.optimise_allocation``) over per-channel offsets at
         ``τ`` within ``budget`` bytes.  Distortion: the cost joints' mean error on the sampled
         frames, one-channel changes priced by ``SampledDistortion`` (exact, no whole-skeleton
@@ -444,7 +449,7 @@ class ClipCompressor:
 
         return optimise_allocation(np.zeros(self.num_coded), ensure, size_of, budget,
                                    alpha=alpha, max_iter=max_iter, progress=progress,
-                                   cost_delta=cost_delta)
+                                   cost_delta=cost_delta, **options)
 
     # -- searches ------------------------------------------------------------------------------
     def _extent(self) -> float:
@@ -583,7 +588,8 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
              unit_cm: float | None = None, groups: list[list[int]] | None = None,
              max_iter: int = 20, alpha: float = 0.5, cost: str = "end",
              beta: float = DEFAULT_BETA, leverage: str = "real", pca_variance: float = 0.95,
-             progress: Callable[[str, int, int], None] | None = None) -> CompressResult:
+             progress: Callable[[str, int, int], None] | None = None,
+             heuristic: dict | None = None) -> CompressResult:
     """Compress ``motion`` to a clip file at a target ``ratio`` or RMSE (``max_error_cm``), or
     at a given per-channel smoothing ``tolerance_cm`` (no search, the fastest: for the live clip
     store).  Channel errors add up over the skeleton, so the RMSE is several times the
@@ -622,7 +628,8 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
                   else comp.size(tau))
         result = comp.optimise(tau, budget, alpha=alpha, max_iter=max_iter,
                                progress=(lambda k, n, c: progress("optimize", k, n))
-                               if progress else None)
+                               if progress else None,
+                               **{**HEURISTIC_DEFAULTS, **(heuristic or {})})
         offsets, iterations, history = result.offsets, result.iterations, result.history
         if max_error_cm is not None:
             # the heuristic lowered the error at this size; spend the slack on a larger τ
