@@ -7,7 +7,15 @@ import json
 import time
 from pathlib import Path
 
-from gateway.compress.codec import LEVERAGE_JOINTS, METHODS, compress, decompress, raw_bytes
+from gateway.compress.codec import (
+    HEURISTIC_COSTS,
+    HEURISTIC_RANKS,
+    LEVERAGE_JOINTS,
+    METHODS,
+    compress,
+    decompress,
+    raw_bytes,
+)
 from gateway.compress.pca import finger_groups
 from gateway.errors import FormatError, GatewayError
 from gateway.fileio import write_atomic
@@ -29,6 +37,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="fixed: one smoothing for all channels; optimized: the thesis's "
                    "allocation heuristic; rd: equal-slope allocation (best)")
     p.add_argument("--iterations", type=int, default=20, help="heuristic's MaxIter")
+    p.add_argument("--heuristic-cost", choices=HEURISTIC_COSTS, default="all",
+                   help="distortion the optimized heuristic minimises on sampled frames: all "
+                   "joints (default; the reported RMSE) or end effectors (RMSE_End, the thesis)")
+    p.add_argument("--rank", choices=HEURISTIC_RANKS, default="per-bit",
+                   help="how the heuristic picks the channels to smooth more/less: by "
+                   "distortion change per bit (default) or by distortion change (the thesis)")
     p.add_argument("--unit-cm", type=float, help="file length unit in cm (default: from the "
                    "file, else guessed from the skeleton)")
     p.add_argument("--pca", choices=("fingers", "none"), default="none",
@@ -61,7 +75,8 @@ def run_compress(args: argparse.Namespace) -> int:
         result = compress(motion, ratio=args.ratio, max_error_cm=args.max_error,
                           method=args.method, unit_cm=args.unit_cm, max_iter=args.iterations,
                           groups=finger_groups(motion.skeleton) if args.pca == "fingers" else None,
-                          leverage=args.leverage, progress=bar)
+                          leverage=args.leverage, progress=bar, cost=args.heuristic_cost,
+                          heuristic={"rank": args.rank})
     finally:
         bar.close()
     write_atomic(args.output, result.data)

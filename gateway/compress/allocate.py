@@ -109,6 +109,7 @@ def optimise_allocation(
     moves_per_iteration: int = 1,
     candidates: int = 3,
     min_alpha: float | None = None,
+    rate_delta: Callable[[np.ndarray, int, float], float] | None = None,
 ) -> AllocationResult:
     """The thesis's heuristic (Fig. 3.3) over per-channel smoothing settings.
 
@@ -124,7 +125,9 @@ def optimise_allocation(
 
     Extensions (defaults = the thesis's method): ``moves_per_iteration`` pairs of distinct
     channels may move in one iteration; ``candidates`` best ``i+`` and ``i−`` are tried;
-    ``min_alpha`` < ``α`` halves ``α`` after an iteration without a move, down to ``min_alpha``.
+    ``min_alpha`` < ``α`` halves ``α`` after an iteration without a move, down to ``min_alpha``;
+    ``rate_delta(offsets, i, step)`` (the bits a one-channel change adds) ranks ``i+`` and
+    ``i−`` by cost per bit instead of by cost alone.
     """
     min_alpha = alpha if min_alpha is None else min(float(min_alpha), alpha)
     s = np.asarray(offsets, dtype=np.float64).copy()
@@ -148,6 +151,12 @@ def optimise_allocation(
         plus = np.array([one_channel(i, alpha) - current for i in range(n)])
         minus = np.array([current - one_channel(i, -alpha) for i in range(n)])
         evaluations += 2 * n
+        if rate_delta is not None:
+            # rank by cost per bit: the distortion a saved bit costs, the gain a spent bit buys
+            saved = np.array([-rate_delta(s, i, alpha) for i in range(n)])
+            spent = np.array([rate_delta(s, i, -alpha) for i in range(n)])
+            plus = np.where(saved > 0, plus / np.maximum(saved, 1e-9), np.inf)
+            minus = np.where(spent > 0, minus / np.maximum(spent, 1e-9), -np.inf)
         moved = 0
         used: set[int] = set()
         # Try pairs best-first; a pair that failed before is not tried again at this state.

@@ -60,10 +60,19 @@ METHODS = ("fixed", "optimized", "rd")
 #: Quantisation step relative to the smoothing tolerance (on 17_10 at 62:1, fixed: β = 1, 2, 3
 #: gave 3.49, 3.40, 3.68 cm).
 DEFAULT_BETA = 2.0
-#: The heuristic's extensions by default (``allocate.optimise_allocation``): halve α (0.5) down
-#: to 0.125 when no pair gains instead of stopping.  On 17_10 at 62:1 / 85_12 at 58:1 with 20
-#: iterations: optimized/fixed RMSE 0.949 / 0.931 without, 0.921 / 0.918 with; more pairs per
-#: iteration lowered RMSE_End but not RMSE; a cost over all joints did worse on both.
+#: Distortion the heuristic minimises: ``end`` = RMSE_End (the thesis), ``all`` = mean error
+#: of all joints (what the tables report and the goal judges; the default).
+HEURISTIC_COSTS = ("all", "end")
+#: How ``i+``/``i−`` are ranked: ``cost`` = by ΔCost (the thesis), ``per-bit`` = by ΔCost per
+#: bit saved/spent (the default).
+HEURISTIC_RANKS = ("per-bit", "cost")
+#: The heuristic's extensions of the thesis by default (``allocate.optimise_allocation``):
+#: halve α (0.5) down to 0.125 when no pair gains instead of stopping.  Measured on 17_10 at
+#: 62:1 / 85_12 at 58:1, 20 iterations, optimized/fixed RMSE: thesis method 0.949 / 0.931;
+#: + α schedule 0.921 / 0.918; + per-bit ranking 0.965 / 0.945 (RMSE_End 0.785 / 0.754: it
+#: serves the distortion it is given); + distortion over all joints 0.892 / 0.892 (default).
+#: More pairs per iteration lowered RMSE_End, not RMSE.  tools/table_3_1.py prints both the
+#: default and the thesis's own setting.
 HEURISTIC_DEFAULTS = {"min_alpha": 0.125}
 #: The estimated size aims this far below a byte target, so the coded file fits as well.
 SIZE_MARGIN = 0.0015
@@ -167,7 +176,7 @@ class ClipCompressor:
 
     def __init__(self, motion: Motion, unit_cm: float | None = None,
                  groups: list[list[int]] | None = None, pca_variance: float = 0.95,
-                 beta: float = DEFAULT_BETA, cost_joints: str = "end",
+                 beta: float = DEFAULT_BETA, cost_joints: str = "all",
                  recode: bool = True, leverage: str = "real") -> None:
         if motion.frames == 0:
             raise CompressionError(f"{motion.source or 'motion'} has no frames to compress")
@@ -188,6 +197,7 @@ class ClipCompressor:
                                     for g in (groups or [])]
         grouped = {int(m) for p in self.pca for m in p.members}
         self.plain = [c for c in range(self.skeleton.num_channels) if c not in grouped]
+        leverage_joints = leverage
         if leverage not in LEVERAGE_JOINTS:
             raise CompressionError(f"unknown leverage joints {leverage!r}; choose one of "
                                    f"{', '.join(LEVERAGE_JOINTS)}")
@@ -208,8 +218,14 @@ class ClipCompressor:
         self.positions = forward_kinematics(self.skeleton, motion.channels)
         count = min(SAMPLE_FRAMES, self.frames)
         self.sample = np.unique(np.linspace(0, self.frames - 1, count).round().astype(int))
+        if cost_joints not in HEURISTIC_COSTS:
+            raise CompressionError(f"unknown heuristic distortion {cost_joints!r}; choose one "
+                                   f"of {', '.join(HEURISTIC_COSTS)}")
+        # "all": the joints the fits are weighted by (real joints, or every joint with
+        # leverage="all", so fingertips count for hand clips)
         self.cost_joints = (self.skeleton.end_effectors if cost_joints == "end"
-                            else self.skeleton.real_joints)
+                            else self.skeleton.real_joints if leverage_joints == "real"
+                            else list(range(len(self.skeleton))))
         self._cache: dict[tuple, tuple[ChannelCurve, np.ndarray]] = {}
         self._knots: dict[tuple, np.ndarray] = {}
         # every byte of the file but the payload and its length: fixed for this motion
@@ -447,6 +463,13 @@ class ClipCompressor:
             payload = payload_bytes_estimate(bits)
             return self._overhead + varint_size(payload) + payload
 
+        rank = options.pop("rank", "per-bit")
+        if rank not in HEURISTIC_RANKS:
+            raise CompressionError(f"unknown heuristic ranking {rank!r}; choose one of "
+                                   f"{', '.join(HEURISTIC_RANKS)}")
+        if rank == "per-bit":
+            options["rate_delta"] = lambda a, i, step: bits_alone(i, a[i] + step) \
+                - bits_alone(i, a[i])
         return optimise_allocation(np.zeros(self.num_coded), ensure, size_of, budget,
                                    alpha=alpha, max_iter=max_iter, progress=progress,
                                    cost_delta=cost_delta, **options)
@@ -455,13 +478,14 @@ class ClipCompressor:
     def _extent(self) -> float:
         return float(np.ptp(self.positions.reshape(-1, 3), axis=0).max()) or 1.0
 
-    def tau_for_size(self, target_bytes: int, offsets=None, progress=None) -> float:
+    def tau_for_size(self, target_bytes: int, offsets=None, progress=None,
+                     start: float | None = None) -> float:
         """The smallest ``τ`` whose file fits ``target_bytes`` (within 1%).
 
         The search runs on the estimated size, aimed a little below the target so that the
         coded file fits too (:meth:`fit_size` corrects the rare miss)."""
         aim = target_bytes * (1.0 - SIZE_MARGIN)
-        return search_log(lambda t: self.size(t, offsets), aim, 0.01 * self._extent(),
+        return search_log(lambda t: self.size(t, offsets), aim, start or 0.01 * self._extent(),
                           (1e-8 * self._extent(), self._extent()), increasing=False,
                           slack=0.01 - SIZE_MARGIN, progress=progress, slope=SIZE_SLOPE)
 
@@ -586,7 +610,7 @@ def channels_from_coded(num_channels: int, plain: list[int], pca: list, coded: n
 def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float | None = None,
              tolerance_cm: float | None = None, method: str = "fixed",
              unit_cm: float | None = None, groups: list[list[int]] | None = None,
-             max_iter: int = 20, alpha: float = 0.5, cost: str = "end",
+             max_iter: int = 20, alpha: float = 0.5, cost: str = "all",
              beta: float = DEFAULT_BETA, leverage: str = "real", pca_variance: float = 0.95,
              progress: Callable[[str, int, int], None] | None = None,
              heuristic: dict | None = None) -> CompressResult:
@@ -634,6 +658,10 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
         if max_error_cm is not None:
             # the heuristic lowered the error at this size; spend the slack on a larger τ
             tau = comp.tau_for_error(max_error_cm, offsets)
+        elif target is not None and comp.size(tau, offsets) < target * (1.0 - 0.01):
+            # the moves left bytes unspent (bisection stops short, some moves save bits):
+            # spend them on a smaller τ for every channel
+            tau = comp.tau_for_size(target, offsets, start=tau)
     curves, data = None, None
     if method == "rd":
         table = comp.rd_options(tau)
