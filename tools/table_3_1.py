@@ -41,6 +41,10 @@ ACL = {
 }
 ACL_GOAL = {"0.1 cm": 8.0, "1 cm": 12.0}
 RD_RATIOS = (5, 10, 20, 30, 45, 62, 80, 100)
+#: The heuristic exactly as the thesis sets it (RMSE_End, i+/i− by ΔCost), beside the default
+#: (all joints, ranked per bit; see codec.HEURISTIC_DEFAULTS).
+THESIS_HEURISTIC = "optimized (thesis setting)"
+THESIS_SETTING = {"method": "optimized", "cost": "end", "heuristic": {"rank": "cost"}}
 
 
 def load(name: str):
@@ -153,8 +157,9 @@ def main(argv=None) -> int:
         entry = {"frames": motion.frames, "duration_s": motion.duration,
                  "raw_bytes": raw_bytes(motion), "ratio": ratio,
                  "thesis": {"fixed_cm": th_fixed, "heuristic_cm": th_heur}, "goal_cm": goal}
-        for method in ("fixed", "optimized", "rd"):
-            entry[method] = run(motion, ratio=ratio, method=method, max_iter=args.iterations)
+        for method in ("fixed", "optimized", "rd", THESIS_HEURISTIC):
+            kw = THESIS_SETTING if method == THESIS_HEURISTIC else {"method": method}
+            entry[method] = run(motion, ratio=ratio, max_iter=args.iterations, **kw)
             print(f"{name} {method:9s} {entry[method]['ratio']:.2f}:1 "
                   f"{entry[method]['rmse_cm']:.3f} cm ({entry[method]['seconds']:.1f} s)",
                   file=sys.stderr)
@@ -185,6 +190,7 @@ def main(argv=None) -> int:
         for label, kw in (("store default: fixed, tolerance 0.1 cm", {"tolerance_cm": 0.1}),
                           ("fixed, max error 1 cm", {"max_error_cm": 1.0}),
                           ("fixed, ratio 62", {"ratio": 62.0}),
+                          ("optimized, ratio 62", {"ratio": 62.0, "method": "optimized"}),
                           ("rd, ratio 62", {"ratio": 62.0, "method": "rd"})):
             r = run(minute, **kw)
             speed[label] = {"compress_s": r["seconds"], "realtime": r["realtime"],
@@ -209,15 +215,24 @@ def print_tables(report: dict) -> None:
           f"{'thesis':>7} {'goal':>6} {'iter':>5} {'CPU s':>7} {'×rt':>6}")
     for name, e in report["clips"].items():
         for method, thesis in (("fixed", e["thesis"]["fixed_cm"]),
-                               ("optimized", e["thesis"]["heuristic_cm"]), ("rd", None)):
+                               ("optimized", e["thesis"]["heuristic_cm"]), ("rd", None),
+                               (THESIS_HEURISTIC, None)):
+            if method not in e:
+                continue
             r = e[method]
-            print(f"{name:6} {method:10} {r['ratio']:7.2f}: {r['rmse_cm']:7.3f} "
+            label = "opt.thesis" if method == THESIS_HEURISTIC else method
+            print(f"{name:6} {label:10} {r['ratio']:7.2f}: {r['rmse_cm']:7.3f} "
                   f"{r['rmse_end_cm']:9.3f} {r['max_error_cm']:7.2f} "
                   f"{thesis if thesis else '':>7} {e['goal_cm'] if method == 'rd' else '':>6} "
                   f"{r['iterations']:5d} {r.get('cpu_seconds', r['seconds']):7.2f} "
                   f"{r.get('realtime_cpu', r['realtime']):6.1f}")
         print(f"{'':6} optimized/fixed = {e['optimized']['rmse_cm'] / e['fixed']['rmse_cm']:.3f}"
-              f" (goal ≤ 0.9; thesis {e['thesis']['heuristic_cm'] / e['thesis']['fixed_cm']:.2f})")
+              f" (goal ≤ 0.9; thesis {e['thesis']['heuristic_cm'] / e['thesis']['fixed_cm']:.2f})"
+              f"; RMSE_End {e['optimized']['rmse_end_cm'] / e['fixed']['rmse_end_cm']:.3f}")
+        if THESIS_HEURISTIC in e:
+            t = e[THESIS_HEURISTIC]
+            print(f"{'':6} thesis setting/fixed = {t['rmse_cm'] / e['fixed']['rmse_cm']:.3f}"
+                  f"; RMSE_End {t['rmse_end_cm'] / e['fixed']['rmse_end_cm']:.3f}")
     print("\nAgainst ACL (ratio at ACL's mean error; ours: rd with --max-error)")
     print(f"{'clip':6} {'setting':8} {'ACL':>12} {'ours':>18} {'goal':>7}")
     for name, e in report["clips"].items():
@@ -233,7 +248,7 @@ def print_tables(report: dict) -> None:
               f"{c['range_coder_bytes']} B, lzma raw {c['lzma_raw_bytes']} B, xz "
               f"{c['xz_bytes']} B")
     if "one_minute" in report:
-        print("\nOne-minute clip (30 fps)")
+        print("\nOne-minute clip (30 fps; per clip and more settings: tools/bench_compress.py)")
         for label, s in report["one_minute"].items():
             print(f"  {label:40s} compress {s['compress_cpu_s']:6.2f} s CPU "
                   f"({s['realtime_cpu']:5.1f}× real time; wall {s['compress_s']:.2f} s), "
@@ -269,10 +284,15 @@ def draw(report: dict, out: Path) -> None:
     plt.close(fig)
     fig, ax = plt.subplots(figsize=(6, 4))
     for name, e in report["clips"].items():
-        h = e["optimized"]["history_cm"]
-        ax.plot(range(len(h)), np.array(h) / h[0], "o-", label=f"{name} ({h[0]:.2f} cm at 0)")
+        for method, style, what in (("optimized", "o-", "all joints"),
+                                    (THESIS_HEURISTIC, "s--", "RMSE_End, thesis setting")):
+            if method not in e:
+                continue
+            h = e[method]["history_cm"]
+            ax.plot(range(len(h)), np.array(h) / h[0], style,
+                    label=f"{name} {what} ({h[0]:.2f} cm at 0)")
     ax.set_xlabel("iteration")
-    ax.set_ylabel("RMSE_End on sampled frames / initial")
+    ax.set_ylabel("heuristic distortion on sampled frames / initial")
     ax.set_title("Allocation heuristic (thesis Fig. 3.5)")
     ax.grid(True, alpha=0.3)
     ax.legend()

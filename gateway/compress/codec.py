@@ -479,7 +479,7 @@ class ClipCompressor:
         return float(np.ptp(self.positions.reshape(-1, 3), axis=0).max()) or 1.0
 
     def tau_for_size(self, target_bytes: int, offsets=None, progress=None,
-                     start: float | None = None) -> float:
+                     start: float | None = None, slack: float = 0.01) -> float:
         """The smallest ``τ`` whose file fits ``target_bytes`` (within 1%).
 
         The search runs on the estimated size, aimed a little below the target so that the
@@ -487,7 +487,7 @@ class ClipCompressor:
         aim = target_bytes * (1.0 - SIZE_MARGIN)
         return search_log(lambda t: self.size(t, offsets), aim, start or 0.01 * self._extent(),
                           (1e-8 * self._extent(), self._extent()), increasing=False,
-                          slack=0.01 - SIZE_MARGIN, progress=progress, slope=SIZE_SLOPE)
+                          slack=slack - SIZE_MARGIN, progress=progress, slope=SIZE_SLOPE)
 
     def fit_size(self, tau: float, target_bytes: int, offsets=None
                  ) -> tuple[float, list[ChannelCurve], bytes]:
@@ -501,7 +501,8 @@ class ClipCompressor:
             tau *= (len(data) / target_bytes) ** (-1.0 / SIZE_SLOPE) * 1.002
         return tau, curves, data
 
-    def tau_for_error(self, max_rmse_cm: float, offsets=None, progress=None) -> float:
+    def tau_for_error(self, max_rmse_cm: float, offsets=None, progress=None,
+                      slack: float = ERROR_SLACK, start: float | None = None) -> float:
         """The largest ``τ`` whose RMSE stays within ``max_rmse_cm`` (within ~1%).
 
         The search measures the error on every frame (forward kinematics costs a fraction of
@@ -510,9 +511,10 @@ class ClipCompressor:
         def error(t: float, frames=None) -> float:
             return self.distortion(self.build(t, offsets)[1], frames) * self.unit_cm
 
-        tau = search_log(error, max_rmse_cm, max_rmse_cm / self.unit_cm,
+        # the RMSE is 5–13× the per-channel tolerance (see compress()): start at 8×
+        tau = search_log(error, max_rmse_cm, start or max_rmse_cm / self.unit_cm / 8.0,
                          (1e-8 * self._extent(), self._extent()), increasing=True,
-                         slack=ERROR_SLACK, progress=progress, slope=ERROR_SLOPE)
+                         slack=slack, progress=progress, slope=ERROR_SLOPE)
         for _ in range(8):
             full = error(tau, None)
             if full <= max_rmse_cm:
@@ -640,9 +642,12 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
 
     target = int(raw_bytes(motion) / ratio) if ratio is not None else None
     if ratio is not None:
-        tau = comp.tau_for_size(target, progress=stage("search"))
+        # the heuristic refills the size at the end, so its start needs only a rough τ
+        tau = comp.tau_for_size(target, progress=stage("search"),
+                                slack=0.05 if method == "optimized" else 0.01)
     elif max_error_cm is not None:
-        tau = comp.tau_for_error(max_error_cm, progress=stage("search"))
+        tau = comp.tau_for_error(max_error_cm, progress=stage("search"),
+                                 slack=0.05 if method == "optimized" else ERROR_SLACK)
     else:
         tau = float(tolerance_cm) / comp.unit_cm
     offsets = np.zeros(comp.num_coded)
@@ -657,7 +662,7 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
         offsets, iterations, history = result.offsets, result.iterations, result.history
         if max_error_cm is not None:
             # the heuristic lowered the error at this size; spend the slack on a larger τ
-            tau = comp.tau_for_error(max_error_cm, offsets)
+            tau = comp.tau_for_error(max_error_cm, offsets, start=tau)
         elif target is not None and comp.size(tau, offsets) < target * (1.0 - 0.01):
             # the moves left bytes unspent (bisection stops short, some moves save bits):
             # spend them on a smaller τ for every channel
