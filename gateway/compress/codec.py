@@ -75,11 +75,14 @@ HEURISTIC_RANKS = ("per-bit", "cost")
 #: default and the thesis's own setting.
 HEURISTIC_DEFAULTS = {"min_alpha": 0.125}
 #: The estimated size aims this far below a byte target, so the coded file fits as well.
-SIZE_MARGIN = 0.0015
+SIZE_MARGIN = 0.001
+#: A ratio target accepts a file this fraction below the target size (the RMSE grows ~1.1 %
+#: per 1 % of size, so the window is narrow; each step of the search is one whole-clip fit).
+SIZE_SLACK = 0.005
 #: Typical ``d log size / d log τ`` and ``d log RMSE / d log τ`` (17_10, 85_12: −0.8 … −1.0 and
 #: 0.9 … 1.1), for the searches' first steps.
-SIZE_SLOPE = -0.9
-ERROR_SLOPE = 1.0
+SIZE_SLOPE = -0.75
+ERROR_SLOPE = 0.9
 #: ``--max-error`` accepts an RMSE within this fraction below the bound (the RMSE moves in
 #: steps of ~1 % as knots come and go, so a narrower window costs extra whole-clip fits).
 ERROR_SLACK = 0.02
@@ -479,8 +482,8 @@ class ClipCompressor:
         return float(np.ptp(self.positions.reshape(-1, 3), axis=0).max()) or 1.0
 
     def tau_for_size(self, target_bytes: int, offsets=None, progress=None,
-                     start: float | None = None, slack: float = 0.01) -> float:
-        """The smallest ``τ`` whose file fits ``target_bytes`` (within 1%).
+                     start: float | None = None, slack: float = SIZE_SLACK) -> float:
+        """The smallest ``τ`` whose file fits ``target_bytes`` (within ``slack``).
 
         The search runs on the estimated size, aimed a little below the target so that the
         coded file fits too (:meth:`fit_size` corrects the rare miss)."""
@@ -644,7 +647,7 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
     if ratio is not None:
         # the heuristic refills the size at the end, so its start needs only a rough τ
         tau = comp.tau_for_size(target, progress=stage("search"),
-                                slack=0.05 if method == "optimized" else 0.01)
+                                slack=0.05 if method == "optimized" else SIZE_SLACK)
     elif max_error_cm is not None:
         tau = comp.tau_for_error(max_error_cm, progress=stage("search"),
                                  slack=0.05 if method == "optimized" else ERROR_SLACK)
