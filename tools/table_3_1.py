@@ -23,6 +23,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench_compress import minute_of  # noqa: E402
+
 from gateway.compress.clipfile import decode_clip  # noqa: E402
 from gateway.compress.codec import compress, decompress, raw_bytes  # noqa: E402
 from gateway.compress.entropy import encode_ints  # noqa: E402
@@ -116,11 +118,7 @@ def coder_vs_lzma(data: bytes) -> dict:
 
 def one_minute(motions) -> object:
     """A 60 s motion at 30 fps from the clips back to back (same AMASS skeleton)."""
-    frames = np.concatenate([m.channels for m in motions])
-    first = motions[0]
-    need = int(round(60.0 / first.frame_time))
-    reps = int(np.ceil(need / len(frames)))
-    return first.with_channels(np.concatenate([frames] * reps)[:need])
+    return minute_of(motions)
 
 
 def main(argv=None) -> int:

@@ -8,7 +8,8 @@ for every channel); ``optimized`` starts there and runs the thesis's heuristic o
 spaced knots that cost nothing to code) and picks one per channel at a common distortion–rate
 slope λ.  A target ratio or error is met by a log-space root search on ``τ`` (or λ).  Joints
 near gimbal lock are coded in another Euler order (``represent``) and every Euler joint is made
-continuous first, so no spline chases a ±360° wrap.
+continuous first, so no spline chases a ±360° wrap.  The searches measure sizes with the
+coder's numpy estimate (``clipfile.payload_bits``) and code the file once at the end.
 """
 
 from __future__ import annotations
@@ -623,7 +624,10 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
     at a given per-channel smoothing ``tolerance_cm`` (no search, the fastest: for the live clip
     store).  Channel errors add up over the skeleton, so the RMSE is several times the
     tolerance (5–13× on the CMU and AMASS clips; tools/table_3_1.py prints it).
-    ``leverage="all"`` weights the fits by end-site displacement too (see ``LEVERAGE_JOINTS``)."""
+    ``leverage="all"`` weights the fits by end-site displacement too (see ``LEVERAGE_JOINTS``).
+    ``cost`` is the distortion the ``optimized`` heuristic minimises and ``heuristic`` its
+    options (``HEURISTIC_COSTS``, ``HEURISTIC_DEFAULTS``; ``{"rank": "cost"}`` with
+    ``cost="end"`` is the thesis's own setting)."""
     started = time.perf_counter()
     if method not in METHODS:
         raise CompressionError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
