@@ -78,8 +78,9 @@ HEURISTIC_DEFAULTS = {"min_alpha": 0.125}
 #: The estimated size aims this far below a byte target, so the coded file fits as well.
 SIZE_MARGIN = 0.001
 #: A ratio target accepts a file this fraction below the target size (the RMSE grows ~1.1 %
-#: per 1 % of size, so the window is narrow; each step of the search is one whole-clip fit).
-SIZE_SLACK = 0.005
+#: per 1 % of size, but one knot moves the size by ~0.5 %: a 0.5 % window cost 1–2 more
+#: whole-clip fits on 17_10).
+SIZE_SLACK = 0.01
 #: Typical ``d log size / d log τ`` and ``d log RMSE / d log τ`` (17_10, 85_12: −0.8 … −1.0 and
 #: 0.9 … 1.1), for the searches' first steps.
 SIZE_SLOPE = -0.75
@@ -583,7 +584,8 @@ def search_log(f: Callable[[float], float], target: float, start: float,
             # knot count makes in f), kept off the ends so the bracket keeps shrinking
             (xa, ga), (xb, gb) = below, above
             x2 = xa - ga * (xb - xa) / (gb - ga)
-            x2 = min(max(x2, min(xa, xb) + 0.1 * abs(xb - xa)), max(xa, xb) - 0.1 * abs(xb - xa))
+            x2 = min(max(x2, min(xa, xb) + 0.02 * abs(xb - xa)),
+                     max(xa, xb) - 0.02 * abs(xb - xa))
         elif g1 != g0:
             x2 = x1 - g1 * (x1 - x0) / (g1 - g0)
         else:
