@@ -73,7 +73,8 @@ HEURISTIC_RANKS = ("per-bit", "cost")
 #: + α schedule 0.921 / 0.918; + per-bit ranking 0.965 / 0.945 (RMSE_End 0.785 / 0.754: it
 #: serves the distortion it is given); + distortion over all joints 0.892 / 0.892 (default).
 #: More pairs per iteration lowered RMSE_End, not RMSE.  tools/table_3_1.py prints both the
-#: default and the thesis's own setting.
+#: default and the thesis's own setting (at the final search settings: 0.889 / 0.883 and, with
+#: the α schedule, 0.954 / 0.884).
 HEURISTIC_DEFAULTS = {"min_alpha": 0.125}
 #: The estimated size aims this far below a byte target, so the coded file fits as well.
 SIZE_MARGIN = 0.001
