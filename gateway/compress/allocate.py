@@ -19,7 +19,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from gateway.skeleton.kinematics import global_transforms
-from gateway.skeleton.model import POSITION_CHANNELS, Skeleton
+from gateway.skeleton.model import POSITION_CHANNELS, ROTATION_CHANNELS, Skeleton
 
 _AXES = {"X": np.array([1.0, 0.0, 0.0]), "Y": np.array([0.0, 1.0, 0.0]),
          "Z": np.array([0.0, 0.0, 1.0])}
@@ -106,6 +106,10 @@ def optimise_allocation(
     epsilon: float = 1e-4,
     progress: Callable[[int, int, float], None] | None = None,
     cost_delta: Callable[[np.ndarray, int, float], float] | None = None,
+    moves_per_iteration: int = 1,
+    candidates: int = 3,
+    min_alpha: float | None = None,
+    rate_delta: Callable[[np.ndarray, int, float], float] | None = None,
 ) -> AllocationResult:
     """The thesis's heuristic (Fig. 3.3) over per-channel smoothing settings.
 
@@ -118,7 +122,14 @@ def optimise_allocation(
     falls by more than ``epsilon`` (relative); the search stops after ``max_iter`` iterations or
     ``max_count`` iterations in a row without such a gain.  ``cost_delta(offsets, i, step)``
     may supply the cost of a one-channel change faster than ``cost`` can.
+
+    Extensions (defaults = the thesis's method): ``moves_per_iteration`` pairs of distinct
+    channels may move in one iteration; ``candidates`` best ``i+`` and ``i−`` are tried;
+    ``min_alpha`` < ``α`` halves ``α`` after an iteration without a move, down to ``min_alpha``;
+    ``rate_delta(offsets, i, step)`` (the bits a one-channel change adds) ranks ``i+`` and
+    ``i−`` by cost per bit instead of by cost alone.
     """
+    min_alpha = alpha if min_alpha is None else min(float(min_alpha), alpha)
     s = np.asarray(offsets, dtype=np.float64).copy()
     n = len(s)
     current = cost(s)
@@ -140,33 +151,47 @@ def optimise_allocation(
         plus = np.array([one_channel(i, alpha) - current for i in range(n)])
         minus = np.array([current - one_channel(i, -alpha) for i in range(n)])
         evaluations += 2 * n
-        moved = False
+        if rate_delta is not None:
+            # rank by cost per bit: the distortion a saved bit costs, the gain a spent bit buys
+            saved = np.array([-rate_delta(s, i, alpha) for i in range(n)])
+            spent = np.array([rate_delta(s, i, -alpha) for i in range(n)])
+            plus = np.where(saved > 0, plus / np.maximum(saved, 1e-9), np.inf)
+            minus = np.where(spent > 0, minus / np.maximum(spent, 1e-9), -np.inf)
+        moved = 0
+        used: set[int] = set()
         # Try pairs best-first; a pair that failed before is not tried again at this state.
-        for i_plus in np.argsort(plus, kind="stable")[:3]:
-            for i_minus in np.argsort(-minus, kind="stable")[:3]:
-                if i_plus == i_minus or (int(i_plus), int(i_minus)) in tabu:
+        # After a move, further pairs of untouched channels may move in the same iteration
+        # (their ΔCost estimates are still those of independent channels).
+        for i_plus in np.argsort(plus, kind="stable")[:candidates]:
+            if moved >= moves_per_iteration:
+                break
+            for i_minus in np.argsort(-minus, kind="stable")[:candidates]:
+                pair = (int(i_plus), int(i_minus))
+                if i_plus == i_minus or pair in tabu or used & set(pair):
                     continue
-                trial = _local_optimisation(s, int(i_plus), int(i_minus), alpha, size,
-                                            target_size)
+                trial = _local_optimisation(s, pair[0], pair[1], alpha, size, target_size)
                 evaluations += 8
                 if trial is None:
-                    tabu.add((int(i_plus), int(i_minus)))
+                    tabu.add(pair)
                     continue
                 value = cost(trial)
                 evaluations += 1
                 if value < current * (1.0 - epsilon):
                     s, current = trial, value
-                    moved = True
+                    moved += 1
+                    used |= set(pair)
                     tabu.clear()
                     break
-                tabu.add((int(i_plus), int(i_minus)))
-            if moved:
-                break
+                tabu.add(pair)
         history.append(current)
         sizes.append(size(s))
         if progress is not None:
             progress(iterations, max_iter, current)
         stale = 0 if moved else stale + 1
+        if not moved and alpha > min_alpha * (1 + 1e-9):
+            # no pair gains at this step size: refine it (the α schedule) before giving up
+            alpha = max(alpha * 0.5, min_alpha)
+            tabu.clear()
         if stale >= max_count:
             break
     return AllocationResult(s, current, iterations, history, sizes, evaluations)
@@ -176,7 +201,8 @@ def _local_optimisation(s: np.ndarray, i_plus: int, i_minus: int, alpha: float,
                         size: Callable[[np.ndarray], int], target_size: int,
                         steps: int = 6) -> np.ndarray | None:
     """Smooth ``i_plus`` more by ``α`` and ``i_minus`` less by the largest ``α− ≤ α`` (bisection)
-    that keeps the file within ``target_size``; None when no ``α− > 0`` fits."""
+    that keeps the file within ``target_size``; None when no ``α− > 0`` fits.  (Three steps
+    instead of six cost 2 % of RMSE on 17_10 and 85_12.)"""
     base = s.copy()
     base[i_plus] += alpha
     trial = base.copy()
@@ -193,6 +219,102 @@ def _local_optimisation(s: np.ndarray, i_plus: int, i_minus: int, alpha: float,
         else:
             hi = mid
     return best
+
+
+def _euler_matrices(order: str, degrees: np.ndarray) -> np.ndarray:
+    """``(S, 3, 3)`` intrinsic rotations ``R = R_a·R_b·R_c`` for the axes of ``order`` (as
+    ``Rotation.from_euler(order.upper(), ...)``, without its per-call overhead)."""
+    rad = np.deg2rad(degrees)
+    out = np.broadcast_to(np.eye(3), (rad.shape[0], 3, 3)).copy()
+    for k, name in enumerate(order):
+        c, s = np.cos(rad[:, k]), np.sin(rad[:, k])
+        m = np.zeros((rad.shape[0], 3, 3))
+        a = "XYZ".index(name)
+        b, d = (a + 1) % 3, (a + 2) % 3
+        m[:, a, a] = 1.0
+        m[:, b, b] = c
+        m[:, d, d] = c
+        m[:, b, d] = -s
+        m[:, d, b] = s
+        out = out @ m
+    return out
+
+
+class SampledDistortion:
+    """Mean distance of some joints from their reference positions on a few frames, where the
+    cost of changing ONE channel is computed by turning (or shifting) just the subtree that
+    channel moves — the same number forward kinematics of the whole skeleton gives, at a
+    fraction of the cost (the heuristic asks for it twice per channel per iteration)."""
+
+    def __init__(self, skeleton: Skeleton, reference: np.ndarray, joints) -> None:
+        self.skeleton = skeleton
+        self.reference = np.asarray(reference, dtype=np.float64)  # (S, J, 3)
+        self.joints = np.asarray(list(joints), dtype=np.int64)
+        below = descendants(skeleton)
+        position = {j: k for k, j in enumerate(self.joints.tolist())}
+        # per joint: indices (into self.joints) of the cost joints it moves, itself included
+        self.moved = [np.array(sorted(position[d] for d in below[j] | {j} if d in position),
+                               dtype=np.int64) for j in range(len(skeleton))]
+        self.owner = np.empty(skeleton.num_channels, dtype=np.int64)
+        for j in range(len(skeleton)):
+            start = int(skeleton.channel_starts[j])
+            self.owner[start : start + len(skeleton.joints[j].channels)] = j
+        self.channels = None
+
+    def set_state(self, channels: np.ndarray) -> float:
+        """Take ``channels`` ``(S, C)`` (decoded, on the sampled frames) as the current state;
+        returns its cost."""
+        self.channels = np.array(channels, dtype=np.float64)
+        self.world_r, self.world_p = global_transforms(self.skeleton, self.channels)
+        self.dist = np.linalg.norm(self.world_p[:, self.joints] - self.reference[:, self.joints],
+                                   axis=-1)  # (S, K)
+        self.total = float(self.dist.sum())
+        return self.cost()
+
+    def cost(self) -> float:
+        return self.total / max(self.dist.size, 1)
+
+    def cost_with(self, channel: int, values: np.ndarray) -> float:
+        """The cost with skeleton channel ``channel`` replaced by ``values`` ``(S,)``."""
+        j = int(self.owner[channel])
+        moved = self.moved[j]
+        if not len(moved):
+            return self.cost()
+        joint = self.skeleton.joints[j]
+        parent = int(self.skeleton.parents[j])
+        frames = self.channels.shape[0]
+        parent_r = (self.world_r[:, parent] if parent >= 0
+                    else np.broadcast_to(np.eye(3), (frames, 3, 3)))
+        name = joint.channels[channel - int(self.skeleton.channel_starts[j])]
+        points = self.world_p[:, self.joints[moved]]  # (S, k, 3)
+        if name in POSITION_CHANNELS:
+            axis = np.zeros(3)
+            axis[POSITION_CHANNELS.index(name)] = 1.0
+            if joint.axis is not None:
+                return self._full_cost(channel, values)
+            shift = (values - self.channels[:, channel])[:, None] * (parent_r @ axis)
+            new = points + shift[:, None, :]
+        else:
+            if joint.axis is not None:
+                return self._full_cost(channel, values)
+            start = int(self.skeleton.channel_starts[j])
+            cols = [start + k for k, c in enumerate(joint.channels) if c in ROTATION_CHANNELS]
+            angles = self.channels[:, cols].copy()
+            angles[:, cols.index(channel)] = values
+            local = _euler_matrices(joint.rotation_order, angles)
+            turn = parent_r @ local @ np.swapaxes(self.world_r[:, j], 1, 2)  # new R_j · old R_jᵀ
+            pivot = self.world_p[:, j][:, None, :]
+            new = pivot + np.einsum("sab,skb->ska", turn, points - pivot)
+        dist = np.linalg.norm(new - self.reference[:, self.joints[moved]], axis=-1)
+        return (self.total - float(self.dist[:, moved].sum()) + float(dist.sum())) \
+            / max(self.dist.size, 1)
+
+    def _full_cost(self, channel: int, values: np.ndarray) -> float:
+        channels = self.channels.copy()
+        channels[:, channel] = values
+        _, world_p = global_transforms(self.skeleton, channels)
+        return float(np.mean(np.linalg.norm(world_p[:, self.joints]
+                                            - self.reference[:, self.joints], axis=-1)))
 
 
 def lagrangian_allocation(distortion: np.ndarray, rate: np.ndarray, budget: float,

@@ -8,7 +8,8 @@ for every channel); ``optimized`` starts there and runs the thesis's heuristic o
 spaced knots that cost nothing to code) and picks one per channel at a common distortion–rate
 slope λ.  A target ratio or error is met by a log-space root search on ``τ`` (or λ).  Joints
 near gimbal lock are coded in another Euler order (``represent``) and every Euler joint is made
-continuous first, so no spline chases a ±360° wrap.
+continuous first, so no spline chases a ±360° wrap.  The searches measure sizes with the
+coder's numpy estimate (``clipfile.payload_bits``) and code the file once at the end.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from gateway.compress.allocate import (
+    SampledDistortion,
     channel_leverage,
     choose_at_slope,
     fit_weights,
@@ -32,8 +34,12 @@ from gateway.compress.clipfile import (
     Clip,
     decode_clip,
     encode_clip,
+    encode_payload,
+    payload_bits,
+    payload_bytes_estimate,
     step_code,
     step_value,
+    varint_size,
 )
 from gateway.compress.pca import GroupPCA, fit_group
 from gateway.compress.represent import choose_orders, convert_channels, recoded_skeleton
@@ -55,6 +61,34 @@ METHODS = ("fixed", "optimized", "rd")
 #: Quantisation step relative to the smoothing tolerance (on 17_10 at 62:1, fixed: β = 1, 2, 3
 #: gave 3.49, 3.40, 3.68 cm).
 DEFAULT_BETA = 2.0
+#: Distortion the heuristic minimises: ``end`` = RMSE_End (the thesis), ``all`` = mean error
+#: of all joints (what the tables report and the goal judges; the default).
+HEURISTIC_COSTS = ("all", "end")
+#: How ``i+``/``i−`` are ranked: ``cost`` = by ΔCost (the thesis), ``per-bit`` = by ΔCost per
+#: bit saved/spent (the default).
+HEURISTIC_RANKS = ("per-bit", "cost")
+#: The heuristic's extensions of the thesis by default (``allocate.optimise_allocation``):
+#: halve α (0.5) down to 0.125 when no pair gains instead of stopping.  Measured on 17_10 at
+#: 62:1 / 85_12 at 58:1, 20 iterations, optimized/fixed RMSE: thesis method 0.949 / 0.931;
+#: + α schedule 0.921 / 0.918; + per-bit ranking 0.965 / 0.945 (RMSE_End 0.785 / 0.754: it
+#: serves the distortion it is given); + distortion over all joints 0.892 / 0.892 (default).
+#: More pairs per iteration lowered RMSE_End, not RMSE.  tools/table_3_1.py prints both the
+#: default and the thesis's own setting (at the final search settings: 0.889 / 0.883 and, with
+#: the α schedule, 0.954 / 0.884).
+HEURISTIC_DEFAULTS = {"min_alpha": 0.125}
+#: The estimated size aims this far below a byte target, so the coded file fits as well.
+SIZE_MARGIN = 0.001
+#: A ratio target accepts a file this fraction below the target size (the RMSE grows ~1.1 %
+#: per 1 % of size, but one knot moves the size by ~0.5 %: a 0.5 % window cost 1–2 more
+#: whole-clip fits on 17_10).
+SIZE_SLACK = 0.01
+#: Typical ``d log size / d log τ`` and ``d log RMSE / d log τ`` (17_10, 85_12: −0.8 … −1.0 and
+#: 0.9 … 1.1), for the searches' first steps.
+SIZE_SLOPE = -0.75
+ERROR_SLOPE = 0.9
+#: ``--max-error`` accepts an RMSE within this fraction below the bound (the RMSE moves in
+#: steps of ~1 % as knots come and go, so a narrower window costs extra whole-clip fits).
+ERROR_SLACK = 0.02
 #: Frames the allocation heuristic measures distortion on (equally spaced, as the thesis does).
 SAMPLE_FRAMES = 120
 #: Joints whose displacement weights each channel's fit: ``real`` (not end sites; the body
@@ -148,7 +182,7 @@ class ClipCompressor:
 
     def __init__(self, motion: Motion, unit_cm: float | None = None,
                  groups: list[list[int]] | None = None, pca_variance: float = 0.95,
-                 beta: float = DEFAULT_BETA, cost_joints: str = "end",
+                 beta: float = DEFAULT_BETA, cost_joints: str = "all",
                  recode: bool = True, leverage: str = "real") -> None:
         if motion.frames == 0:
             raise CompressionError(f"{motion.source or 'motion'} has no frames to compress")
@@ -169,6 +203,7 @@ class ClipCompressor:
                                     for g in (groups or [])]
         grouped = {int(m) for p in self.pca for m in p.members}
         self.plain = [c for c in range(self.skeleton.num_channels) if c not in grouped]
+        leverage_joints = leverage
         if leverage not in LEVERAGE_JOINTS:
             raise CompressionError(f"unknown leverage joints {leverage!r}; choose one of "
                                    f"{', '.join(LEVERAGE_JOINTS)}")
@@ -189,10 +224,18 @@ class ClipCompressor:
         self.positions = forward_kinematics(self.skeleton, motion.channels)
         count = min(SAMPLE_FRAMES, self.frames)
         self.sample = np.unique(np.linspace(0, self.frames - 1, count).round().astype(int))
+        if cost_joints not in HEURISTIC_COSTS:
+            raise CompressionError(f"unknown heuristic distortion {cost_joints!r}; choose one "
+                                   f"of {', '.join(HEURISTIC_COSTS)}")
+        # "all": the joints the fits are weighted by (real joints, or every joint with
+        # leverage="all", so fingertips count for hand clips)
         self.cost_joints = (self.skeleton.end_effectors if cost_joints == "end"
-                            else self.skeleton.real_joints)
+                            else self.skeleton.real_joints if leverage_joints == "real"
+                            else list(range(len(self.skeleton))))
         self._cache: dict[tuple, tuple[ChannelCurve, np.ndarray]] = {}
         self._knots: dict[tuple, np.ndarray] = {}
+        # every byte of the file but the payload and its length: fixed for this motion
+        self._overhead = len(self.encode([])) - len(encode_payload([], self.frames)) - 1
 
     @property
     def num_coded(self) -> int:
@@ -359,30 +402,125 @@ class ClipCompressor:
                 float(d[:, self.skeleton.end_effectors].mean()) * u,
                 float(d[:, self.skeleton.real_joints].max()) * u)
 
+    def estimated_size(self, curves: list[ChannelCurve]) -> int:
+        """File bytes of ``curves`` without running the coder (``clipfile.payload_bits``;
+        within ~0.5 % of ``len(self.encode(curves))``)."""
+        payload = payload_bytes_estimate(float(payload_bits(curves).sum()))
+        return self._overhead + varint_size(payload) + payload
+
     def size(self, tau: float, offsets: np.ndarray | None = None) -> int:
+        """Estimated file bytes at one setting (the searches' measure; the coder runs once at
+        the end, see :meth:`fit_size`)."""
+        return self.estimated_size(self.build(tau, offsets)[0])
+
+    def encoded_size(self, tau: float, offsets: np.ndarray | None = None) -> int:
         return len(self.encode(self.build(tau, offsets)[0]))
+
+    # -- the allocation heuristic --------------------------------------------------------------
+    def optimise(self, tau: float, budget: int, alpha: float = 0.5, max_iter: int = 20,
+                 progress=None, **options):
+        """The thesis's heuristic (``allocate.optimise_allocation``) over per-channel offsets at
+        ``τ`` within ``budget`` bytes.  Distortion: the cost joints' mean error on the sampled
+        frames, one-channel changes priced by ``SampledDistortion`` (exact, no whole-skeleton
+        kinematics); size: the estimate of the anchor state plus the changed channels' own
+        estimated bits (re-anchored as the state moves away)."""
+        sampler = SampledDistortion(self.coded_skeleton, self.positions[self.sample],
+                                    self.cost_joints)
+        state: dict = {"key": None}
+
+        def decoded(a: np.ndarray) -> np.ndarray:
+            return self.decoded_channels(self.build(tau, a)[1][self.sample])
+
+        def ensure(a: np.ndarray) -> float:
+            key = a.tobytes()
+            if state["key"] != key:
+                state["cost"] = sampler.set_state(decoded(a))
+                state["key"] = key
+            return state["cost"]
+
+        def cost_delta(a: np.ndarray, i: int, step: float) -> float:
+            ensure(a)
+            if i >= len(self.plain):  # a PCA component moves several channels
+                trial = a.copy()
+                trial[i] += step
+                return self.distortion(self.build(tau, trial)[1], self.sample,
+                                       self.cost_joints)
+            values = self.curve(i, tau * math.exp(a[i] + step))[1][self.sample]
+            return sampler.cost_with(self.plain[i], values)
+
+        anchor: dict = {"offsets": None}
+        alone: dict[tuple, float] = {}
+
+        def bits_alone(i: int, a_i: float) -> float:
+            key = (i, float(a_i))
+            if key not in alone:
+                alone[key] = float(payload_bits([self.curve(i, tau * math.exp(a_i))[0]])[0])
+            return alone[key]
+
+        def size_of(a: np.ndarray) -> int:
+            ref = anchor["offsets"]
+            changed = [] if ref is None else np.flatnonzero(a != ref).tolist()
+            if ref is None or len(changed) > 4:
+                anchor["offsets"] = a.copy()
+                anchor["bits"] = float(payload_bits(self.build(tau, a)[0]).sum())
+                changed, ref = [], a
+            bits = anchor["bits"] + sum(bits_alone(i, a[i]) - bits_alone(i, ref[i])
+                                        for i in changed)
+            payload = payload_bytes_estimate(bits)
+            return self._overhead + varint_size(payload) + payload
+
+        rank = options.pop("rank", "per-bit")
+        if rank not in HEURISTIC_RANKS:
+            raise CompressionError(f"unknown heuristic ranking {rank!r}; choose one of "
+                                   f"{', '.join(HEURISTIC_RANKS)}")
+        if rank == "per-bit":
+            options["rate_delta"] = lambda a, i, step: bits_alone(i, a[i] + step) \
+                - bits_alone(i, a[i])
+        return optimise_allocation(np.zeros(self.num_coded), ensure, size_of, budget,
+                                   alpha=alpha, max_iter=max_iter, progress=progress,
+                                   cost_delta=cost_delta, **options)
 
     # -- searches ------------------------------------------------------------------------------
     def _extent(self) -> float:
         return float(np.ptp(self.positions.reshape(-1, 3), axis=0).max()) or 1.0
 
-    def tau_for_size(self, target_bytes: int, offsets=None, progress=None) -> float:
-        """The smallest ``τ`` whose file fits ``target_bytes`` (within 1%)."""
-        return search_log(lambda t: self.size(t, offsets), target_bytes, 0.003 * self._extent(),
-                          (1e-8 * self._extent(), self._extent()), increasing=False,
-                          slack=0.01, progress=progress)
+    def tau_for_size(self, target_bytes: int, offsets=None, progress=None,
+                     start: float | None = None, slack: float = SIZE_SLACK) -> float:
+        """The smallest ``τ`` whose file fits ``target_bytes`` (within ``slack``).
 
-    def tau_for_error(self, max_rmse_cm: float, offsets=None, progress=None) -> float:
+        The search runs on the estimated size, aimed a little below the target so that the
+        coded file fits too (:meth:`fit_size` corrects the rare miss)."""
+        aim = target_bytes * (1.0 - SIZE_MARGIN)
+        return search_log(lambda t: self.size(t, offsets), aim, start or 0.01 * self._extent(),
+                          (1e-8 * self._extent(), self._extent()), increasing=False,
+                          slack=slack - SIZE_MARGIN, progress=progress, slope=SIZE_SLOPE)
+
+    def fit_size(self, tau: float, target_bytes: int, offsets=None
+                 ) -> tuple[float, list[ChannelCurve], bytes]:
+        """Curves and coded file at ``τ``, with ``τ`` raised until the coded file fits
+        ``target_bytes`` when the estimate let it overshoot (each step by the measured excess)."""
+        for _ in range(8):
+            curves, _ = self.build(tau, offsets)
+            data = self.encode(curves)
+            if len(data) <= target_bytes:
+                break
+            tau *= (len(data) / target_bytes) ** (-1.0 / SIZE_SLOPE) * 1.002
+        return tau, curves, data
+
+    def tau_for_error(self, max_rmse_cm: float, offsets=None, progress=None,
+                      slack: float = ERROR_SLACK, start: float | None = None) -> float:
         """The largest ``τ`` whose RMSE stays within ``max_rmse_cm`` (within ~1%).
 
-        The search measures the error on the sampled frames (cheap), then checks all frames
-        and tightens ``τ`` until the whole clip meets the bound."""
-        def error(t: float, frames=self.sample) -> float:
+        The search measures the error on every frame (forward kinematics costs a fraction of
+        the fits each step needs; a sampled error made the final check tighten ``τ`` with more
+        fits), then checks and tightens ``τ`` until the whole clip meets the bound."""
+        def error(t: float, frames=None) -> float:
             return self.distortion(self.build(t, offsets)[1], frames) * self.unit_cm
 
-        tau = search_log(error, max_rmse_cm, max_rmse_cm / self.unit_cm,
+        # the RMSE is 5–13× the per-channel tolerance (see compress()): start at 8×
+        tau = search_log(error, max_rmse_cm, start or max_rmse_cm / self.unit_cm / 8.0,
                          (1e-8 * self._extent(), self._extent()), increasing=True,
-                         slack=0.01, progress=progress)
+                         slack=slack, progress=progress, slope=ERROR_SLOPE)
         for _ in range(8):
             full = error(tau, None)
             if full <= max_rmse_cm:
@@ -393,60 +531,67 @@ class ClipCompressor:
 
 def search_log(f: Callable[[float], float], target: float, start: float,
                bounds: tuple[float, float], increasing: bool, slack: float = 0.01,
-               steps: int = 30, progress=None) -> float:
+               steps: int = 30, progress=None, slope: float | None = None) -> float:
     """Find ``x`` with ``f(x) ≤ target`` and ``f(x) ≥ (1 − slack)·target`` for a monotone ``f``
-    (``increasing`` or not), by the Illinois method on ``log f`` against ``log x``.  Returns the
-    best feasible ``x`` found (the bound on the feasible side when none is)."""
-    def g(x: float) -> float:
-        value = f(math.exp(x))
-        return math.log(max(value, 1e-300)) - math.log(target)
+    (``increasing`` or not), by a safeguarded secant method on ``log f`` against ``log x``
+    aimed at the middle of that window.  Returns the best feasible ``x`` found (the bound on
+    the feasible side when none is).
 
+    ``slope`` is the usual ``d log f / d log x``: the first step is a Newton step on it (each
+    evaluation of ``f`` is a whole-clip fit, so the search should need two or three of them);
+    without it the first step is a factor of 4.  Once the root is bracketed, the steps are
+    regula falsi between the bracket's ends."""
+    middle = math.log(target) + math.log(1.0 - 0.5 * slack)
+    high = math.log(target) - middle  # g above this: infeasible
+    low = math.log(target) + math.log(1.0 - slack) - middle  # g below this: too far inside
     lo, hi = math.log(bounds[0]), math.log(bounds[1])
     feasible = lo if increasing else hi  # tiny τ keeps the error, huge τ the size, in bounds
+    sign = 1.0 if increasing else -1.0
+    best = None
+    below = above = None  # bracket: (x, g) with g < 0 and with g > 0
+
+    def g(x: float) -> float:
+        nonlocal best, below, above
+        value = math.log(max(f(math.exp(x)), 1e-300)) - middle
+        if value <= high and (best is None or (x > best) == increasing):
+            best = x
+        if value < 0 and (below is None or (x > below[0]) == increasing):
+            below = (x, value)
+        if value > 0 and (above is None or (x < above[0]) == increasing):
+            above = (x, value)
+        return value
+
     x0 = min(max(math.log(start), lo), hi)
     g0 = g(x0)
-    best = x0 if g0 <= 0 else None
-    if g0 <= 0 and g0 >= math.log(1 - slack):
+    if low <= g0 <= high:
         return math.exp(x0)
-    # bracket: walk by factors of 4 until the sign changes
-    step = math.log(4.0) * (1 if (g0 < 0) == increasing else -1)
-    x1, g1 = x0, g0
+    if slope:
+        x1 = x0 - g0 / slope
+    else:
+        x1 = x0 + math.log(4.0) * (1.0 if (g0 < 0) == increasing else -1.0)
     for k in range(steps):
-        x1 = min(max(x1 + step, lo), hi)
+        x1 = min(max(x1, x0 - math.log(16.0), lo), x0 + math.log(16.0), hi)
         g1 = g(x1)
         if progress:
             progress(k + 1, steps)
-        if g1 <= 0 and (best is None or (x1 > best) == increasing):
-            best = x1
-        if (g1 <= 0) != (g0 <= 0) or x1 in (lo, hi):
+        if low <= g1 <= high:
+            return math.exp(x1)
+        if below is not None and above is not None and abs(below[0] - above[0]) < 1e-7:
             break
-        x0, g0 = x1, g1
-    if (g1 <= 0) == (g0 <= 0):
-        return math.exp(best) if best is not None else math.exp(feasible)
-    a, ga, b, gb = x0, g0, x1, g1
-    side = 0
-    for k in range(steps):
-        x = b - gb * (b - a) / (gb - ga) if gb != ga else 0.5 * (a + b)
-        gx = g(x)
-        if progress:
-            progress(k + 1, steps)
-        if gx <= 0 and (best is None or (x > best) == increasing):
-            best = x
-        if gx <= 0 and gx >= math.log(1 - slack):
-            return math.exp(x)
-        if (gx <= 0) == (gb <= 0):
-            b, gb = x, gx
-            if side == -1:
-                ga *= 0.5
-            side = -1
+        if x1 in (lo, hi) and (g1 < 0) == ((x1 == hi) == increasing):
+            break  # the bound itself is on the feasible side and still short of the window
+        if below is not None and above is not None:
+            # bracketed: regula falsi between the bracket's ends (robust to the steps a
+            # knot count makes in f), kept off the ends so the bracket keeps shrinking
+            (xa, ga), (xb, gb) = below, above
+            x2 = xa - ga * (xb - xa) / (gb - ga)
+            x2 = min(max(x2, min(xa, xb) + 0.02 * abs(xb - xa)),
+                     max(xa, xb) - 0.02 * abs(xb - xa))
+        elif g1 != g0:
+            x2 = x1 - g1 * (x1 - x0) / (g1 - g0)
         else:
-            a, ga = b, gb
-            b, gb = x, gx
-            if side == 1:
-                gb *= 0.5
-            side = 1
-        if abs(b - a) < 1e-6:
-            break
+            x2 = x1 - g1 / (slope or sign)
+        x0, g0, x1 = x1, g1, x2
     return math.exp(best) if best is not None else math.exp(feasible)
 
 
@@ -474,14 +619,18 @@ def channels_from_coded(num_channels: int, plain: list[int], pca: list, coded: n
 def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float | None = None,
              tolerance_cm: float | None = None, method: str = "fixed",
              unit_cm: float | None = None, groups: list[list[int]] | None = None,
-             max_iter: int = 20, alpha: float = 0.5, cost: str = "end",
+             max_iter: int = 20, alpha: float = 0.5, cost: str = "all",
              beta: float = DEFAULT_BETA, leverage: str = "real", pca_variance: float = 0.95,
-             progress: Callable[[str, int, int], None] | None = None) -> CompressResult:
+             progress: Callable[[str, int, int], None] | None = None,
+             heuristic: dict | None = None) -> CompressResult:
     """Compress ``motion`` to a clip file at a target ``ratio`` or RMSE (``max_error_cm``), or
     at a given per-channel smoothing ``tolerance_cm`` (no search, the fastest: for the live clip
     store).  Channel errors add up over the skeleton, so the RMSE is several times the
     tolerance (5–13× on the CMU and AMASS clips; tools/table_3_1.py prints it).
-    ``leverage="all"`` weights the fits by end-site displacement too (see ``LEVERAGE_JOINTS``)."""
+    ``leverage="all"`` weights the fits by end-site displacement too (see ``LEVERAGE_JOINTS``).
+    ``cost`` is the distortion the ``optimized`` heuristic minimises and ``heuristic`` its
+    options (``HEURISTIC_COSTS``, ``HEURISTIC_DEFAULTS``; ``{"rank": "cost"}`` with
+    ``cost="end"`` is the thesis's own setting)."""
     started = time.perf_counter()
     if method not in METHODS:
         raise CompressionError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
@@ -503,29 +652,32 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
 
     target = int(raw_bytes(motion) / ratio) if ratio is not None else None
     if ratio is not None:
-        tau = comp.tau_for_size(target, progress=stage("search"))
+        # the heuristic refills the size at the end, so its start needs only a rough τ
+        tau = comp.tau_for_size(target, progress=stage("search"),
+                                slack=0.05 if method == "optimized" else SIZE_SLACK)
     elif max_error_cm is not None:
-        tau = comp.tau_for_error(max_error_cm, progress=stage("search"))
+        tau = comp.tau_for_error(max_error_cm, progress=stage("search"),
+                                 slack=0.05 if method == "optimized" else ERROR_SLACK)
     else:
         tau = float(tolerance_cm) / comp.unit_cm
     offsets = np.zeros(comp.num_coded)
     iterations, history = 0, []
     if method == "optimized":
-        budget = target if target is not None else comp.size(tau)
-        joints = comp.cost_joints
-
-        def cost_of(a: np.ndarray) -> float:
-            return comp.distortion(comp.build(tau, a)[1], comp.sample, joints)
-
-        result = optimise_allocation(
-            offsets, cost_of, lambda a: comp.size(tau, a), budget, alpha=alpha,
-            max_iter=max_iter, progress=(lambda k, n, c: progress("optimize", k, n))
-            if progress else None)
+        budget = (int(target * (1.0 - SIZE_MARGIN)) if target is not None
+                  else comp.size(tau))
+        result = comp.optimise(tau, budget, alpha=alpha, max_iter=max_iter,
+                               progress=(lambda k, n, c: progress("optimize", k, n))
+                               if progress else None,
+                               **{**HEURISTIC_DEFAULTS, **(heuristic or {})})
         offsets, iterations, history = result.offsets, result.iterations, result.history
         if max_error_cm is not None:
             # the heuristic lowered the error at this size; spend the slack on a larger τ
-            tau = comp.tau_for_error(max_error_cm, offsets)
-    curves = None
+            tau = comp.tau_for_error(max_error_cm, offsets, start=tau)
+        elif target is not None and comp.size(tau, offsets) < target * (1.0 - 0.01):
+            # the moves left bytes unspent (bisection stops short, some moves save bits):
+            # spend them on a smaller τ for every channel
+            tau = comp.tau_for_size(target, offsets, start=tau)
+    curves, data = None, None
     if method == "rd":
         table = comp.rd_options(tau)
         try:
@@ -534,12 +686,15 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
             else:
                 curves = comp.rd_for_size(table, target if target is not None
                                           else comp.size(tau))
-            values = comp.values(curves)
         except CompressionError:
             curves = None  # a clip too short for any choice to fit: the fixed curves do
-    if curves is None:
-        curves, values = comp.build(tau, offsets)
-    data = comp.encode(curves)
+    if curves is None and target is not None:
+        tau, curves, data = comp.fit_size(tau, target, offsets)
+    elif curves is None:
+        curves, _ = comp.build(tau, offsets)
+    if data is None:
+        data = comp.encode(curves)
+    values = comp.values(curves)
     if target is not None and len(data) > target:
         raise CompressionError(
             f"{motion.source or 'motion'}: {ratio}:1 is out of reach; the smallest clip is "
