@@ -27,6 +27,7 @@ from gateway.compress.allocate import (
     lagrangian_allocation,
     optimise_allocation,
 )
+from gateway.compress.balance import balanced_leverage, joint_leverage, joint_weights
 from gateway.compress.clipfile import (
     ChannelGroup,
     Clip,
@@ -176,23 +177,29 @@ class ClipCompressor:
         # last flexion moves only its tip) gets the floor weight and is coded nearly flat
         leverage = channel_leverage(self.coded_skeleton, self.channels,
                                     None if leverage == "real" else range(len(self.skeleton)))
-        coded = [self.channels[:, self.plain]]
-        coded_lev = [leverage[:, self.plain]]
-        for p in self.pca:
-            coded.append(p.project(self.channels))
-            member_lev = leverage[:, p.members]  # (F, n)
-            coded_lev.append(np.sqrt((member_lev**2) @ (p.basis**2)))
-        self.coded = np.concatenate(coded, axis=1)
-        self.weights = fit_weights(np.concatenate(coded_lev, axis=1))
-        self.weight_rms = np.sqrt(np.mean(self.weights**2, axis=0))
+        self.coded = np.concatenate([self.channels[:, self.plain]]
+                                    + [p.project(self.channels) for p in self.pca], axis=1)
+        self._cache: dict[tuple, tuple[ChannelCurve, np.ndarray]] = {}
+        self._knots: dict[tuple, np.ndarray] = {}
+        self.use_leverage(leverage)
         self.span = np.ptp(self.coded, axis=0)
         self.positions = forward_kinematics(self.skeleton, motion.channels)
         count = min(SAMPLE_FRAMES, self.frames)
         self.sample = np.unique(np.linspace(0, self.frames - 1, count).round().astype(int))
         self.cost_joints = (self.skeleton.end_effectors if cost_joints == "end"
                             else self.skeleton.real_joints)
-        self._cache: dict[tuple, tuple[ChannelCurve, np.ndarray]] = {}
-        self._knots: dict[tuple, np.ndarray] = {}
+
+    def use_leverage(self, leverage: np.ndarray) -> None:
+        """Weight the fits by ``(frames, skeleton channels)`` leverage (PCA components get
+        their members' leverage through the basis); forgets every cached fit."""
+        coded_lev = [leverage[:, self.plain]]
+        for p in self.pca:
+            member_lev = leverage[:, p.members]  # (F, n)
+            coded_lev.append(np.sqrt((member_lev**2) @ (p.basis**2)))
+        self.weights = fit_weights(np.concatenate(coded_lev, axis=1))
+        self.weight_rms = np.sqrt(np.mean(self.weights**2, axis=0))
+        self._cache.clear()
+        self._knots.clear()
 
     @property
     def num_coded(self) -> int:
@@ -348,6 +355,13 @@ class ClipCompressor:
         joints = self.skeleton.real_joints if joints is None else joints
         return float(np.mean(np.linalg.norm(positions[:, joints] - reference[:, joints],
                                             axis=-1)))
+
+    def joint_errors(self, coded_values: np.ndarray) -> np.ndarray:
+        """Mean distance (file unit) of each real joint between original and decoded motion."""
+        channels = self.decoded_channels(coded_values)
+        d = np.linalg.norm(forward_kinematics(self.coded_skeleton, channels) - self.positions,
+                           axis=-1)
+        return d[:, self.skeleton.real_joints].mean(axis=0)
 
     def report(self, coded_values: np.ndarray) -> tuple[float, float, float]:
         """(RMSE, RMSE_End, maximum joint error), all frames, in cm."""
@@ -527,16 +541,12 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
             tau = comp.tau_for_error(max_error_cm, offsets)
     curves = None
     if method == "rd":
-        table = comp.rd_options(tau)
-        try:
-            if max_error_cm is not None:
-                curves = comp.rd_for_error(table, max_error_cm, progress=stage("allocate"))
-            else:
-                curves = comp.rd_for_size(table, target if target is not None
-                                          else comp.size(tau))
+        size = None if max_error_cm is not None else (target if target is not None
+                                                      else comp.size(tau))
+        curves = rd_balanced(comp, tau, size, max_error_cm, balance=leverage == "real"
+                             and not groups, progress=stage("allocate"))
+        if curves is not None:
             values = comp.values(curves)
-        except CompressionError:
-            curves = None  # a clip too short for any choice to fit: the fixed curves do
     if curves is None:
         curves, values = comp.build(tau, offsets)
     data = comp.encode(curves)
@@ -549,6 +559,44 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
     return CompressResult(data, method, raw_bytes(motion) / len(data), rmse_cm, rmse_end_cm,
                           max_cm, iterations, time.perf_counter() - started, tau, offsets,
                           [h * comp.unit_cm for h in history])
+
+
+def rd_curves(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: float | None,
+              progress=None) -> list[ChannelCurve] | None:
+    """``rd``'s equal-slope choice for a file size or an error bound; None when no choice fits
+    (a clip too short: the fixed curves do)."""
+    table = comp.rd_options(tau)
+    try:
+        if max_error_cm is not None:
+            return comp.rd_for_error(table, max_error_cm, progress=progress)
+        return comp.rd_for_size(table, size)
+    except CompressionError:
+        return None
+
+
+def rd_balanced(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: float | None,
+                balance: bool = True, progress=None) -> list[ChannelCurve] | None:
+    """``rd`` with error-balanced fit weights (``balance``): a first allocation on the
+    root-mean-square leverage over joints, a second with joints weighted by the inverse of the
+    first one's per-joint error; the better of the two (smaller error at a size, smaller file
+    at an error bound).  On 17_10 at 62:1 the two passes took the RMSE from 2.006 cm (mean
+    leverage, one pass) to 1.83 cm."""
+    if not balance:
+        return rd_curves(comp, tau, size, max_error_cm, progress)
+    per_joint = joint_leverage(comp.coded_skeleton, comp.channels, comp.skeleton.real_joints)
+    best, best_key = None, None
+    weights = None
+    for _ in range(2):
+        comp.use_leverage(balanced_leverage(per_joint, weights))
+        curves = rd_curves(comp, tau, size, max_error_cm, progress)
+        if curves is None:
+            return best
+        values = comp.values(curves)
+        key = len(comp.encode(curves)) if max_error_cm is not None else comp.distortion(values)
+        if best_key is None or key < best_key:
+            best, best_key = curves, key
+        weights = joint_weights(comp.joint_errors(values))
+    return best
 
 
 def decompress(data: bytes, path=None, source: str = "") -> Motion:

@@ -1,0 +1,58 @@
+"""Error-balanced leverage: per-joint leverage adds up to the channel leverage, joint weights
+follow the inverse error, and the balanced rd allocation keeps its better pass."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gateway.compress.allocate import channel_leverage
+from gateway.compress.balance import (
+    MAX_JOINT_WEIGHT,
+    balanced_leverage,
+    joint_leverage,
+    joint_weights,
+)
+from gateway.compress.codec import ClipCompressor, raw_bytes, rd_balanced, rd_curves
+from gateway.formats import read_bvh
+from tests.conftest import FIXTURES
+
+
+@pytest.fixture(scope="module")
+def motion():
+    return read_bvh(FIXTURES / "cmu_60_01_short.bvh").slice(0, 90)
+
+
+def test_joint_leverage_averages_to_channel_leverage(motion):
+    sk = motion.skeleton
+    per = joint_leverage(sk, motion.channels[:10], sk.real_joints)
+    assert per.shape == (len(sk.real_joints), 10, sk.num_channels)
+    assert np.allclose(per.mean(axis=0), channel_leverage(sk, motion.channels[:10]))
+    rms = balanced_leverage(per)
+    assert np.allclose(rms, np.sqrt(np.mean(per**2, axis=0)))
+    # doubling one joint's weight raises exactly the channels that move it
+    u = np.ones(per.shape[0])
+    u[3] = 2.0
+    raised = balanced_leverage(per, u) > rms + 1e-12
+    assert np.array_equal(raised, (per[3] > 0) & (rms > 0))
+
+
+def test_joint_weights_follow_inverse_error():
+    u = joint_weights(np.array([1.0, 2.0, 4.0]))
+    assert np.allclose(u * np.array([1.0, 2.0, 4.0]), 7.0 / 3.0)
+    clipped = joint_weights(np.array([0.0, 1.0, 1.0]))
+    assert clipped[0] == pytest.approx(MAX_JOINT_WEIGHT)
+    assert np.array_equal(joint_weights(np.zeros(3)), np.ones(3))
+
+
+def test_balanced_rd_keeps_its_better_pass(motion):
+    comp = ClipCompressor(motion)
+    target = int(raw_bytes(motion) / 20)
+    tau = comp.tau_for_size(target)
+    per = joint_leverage(comp.coded_skeleton, comp.channels, comp.skeleton.real_joints)
+    comp.use_leverage(balanced_leverage(per))
+    first = rd_curves(comp, tau, target, None)
+    first_error = comp.distortion(comp.values(first))
+    best = rd_balanced(comp, tau, target, None)
+    assert len(comp.encode(best)) <= target
+    assert comp.distortion(comp.values(best)) <= first_error + 1e-12
