@@ -5,7 +5,8 @@ Layout (all integers little-endian; ``varint`` = unsigned LEB128)::
     offset  size     field
     0       4        magic  b"MGC\\x1a"
     4       1        version (1)
-    5       1        flags (0; reserved)
+    5       1        flags: bit 0 = the payload holds predicted channels (see below);
+                       other bits reserved (0)
     6       8        frame time, seconds (float64)
     14      4        length unit in cm (float32; NaN when unknown)
     18      varint   frame count F
@@ -34,7 +35,9 @@ order, followed by each group's K components.  A channel record is: interior kno
 knot gaps, the quantisation step code (step = 2^(code/8), delta from the previous
 channel's code), the coefficient predictor, then one residual per coefficient.  The count is
 sent as ``2·n + u``: with ``u = 1`` the ``n`` knots are evenly spaced (``spline.uniform_knots``)
-and no gaps follow.  All channels
+and no gaps follow.  With flag bit 0 the records are instead predicted channels
+(``predictive.encode_payload``: predictor, step code delta, count of residuals up to the last
+non-zero one, then the residuals, one per frame).  All channels
 share one coded stream (one model per kind of symbol) because a flush costs ~5 bytes and a
 clip has ~70 channels: per-channel streams would cost more than a whole channel at 60:1.
 """
@@ -49,7 +52,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from gateway.compress import predictive
 from gateway.compress.entropy import IntModel, RangeDecoder, RangeEncoder
+from gateway.compress.predictive import PredictedChannel
 from gateway.compress.represent import ORDERS
 from gateway.compress.spline import (
     PREDICTORS,
@@ -63,6 +68,9 @@ from gateway.skeleton.model import KNOWN_CHANNELS, Joint, Skeleton
 
 MAGIC = b"MGC\x1a"
 VERSION = 1
+#: Header flag: the payload holds predicted channels, not spline curves (readers before the
+#: predictive method reject such a file as "unknown header flags 0x1", at offset 5).
+FLAG_PREDICTED = 1
 _CHANNEL_CODES = ("Xposition", "Yposition", "Zposition", "Xrotation", "Yrotation", "Zrotation")
 assert set(_CHANNEL_CODES) == set(KNOWN_CHANNELS)
 
@@ -100,7 +108,7 @@ class Clip:
     frame_time: float
     frames: int
     unit_cm: float | None
-    curves: list[ChannelCurve]
+    curves: list  # ChannelCurve, or PredictedChannel with flag bit 0
     groups: list[ChannelGroup] = field(default_factory=list)
     orders: dict[int, str] = field(default_factory=dict)
 
@@ -232,8 +240,11 @@ def encode_clip(clip: Clip) -> bytes:
     if not 0 < clip.frames <= MAX_FRAMES:
         raise GatewayError(f"a clip holds 1 to {MAX_FRAMES} frames, not {clip.frames}")
     unit = float("nan") if clip.unit_cm is None else float(clip.unit_cm)
+    predicted = any(isinstance(c, PredictedChannel) for c in clip.curves)
+    if predicted and not all(isinstance(c, PredictedChannel) for c in clip.curves):
+        raise ValueError("a clip holds either spline curves or predicted channels, not both")
     out = bytearray(MAGIC)
-    out += bytes([VERSION, 0])
+    out += bytes([VERSION, FLAG_PREDICTED if predicted else 0])
     out += struct.pack("<df", float(clip.frame_time), unit)
     out += _varint(clip.frames)
     block = skeleton_block(clip.skeleton)
@@ -248,7 +259,8 @@ def encode_clip(clip: Clip) -> bytes:
         out += _varint(group.basis.shape[1])
         out += np.asarray(group.mean, dtype="<f4").tobytes()
         out += np.asarray(group.basis, dtype="<f4").tobytes()
-    payload = encode_payload(clip.curves, clip.frames)
+    payload = (predictive.encode_payload(clip.curves, clip.frames, step_code) if predicted
+               else encode_payload(clip.curves, clip.frames))
     out += _varint(len(payload)) + payload
     out += struct.pack("<I", zlib.crc32(out))
     return bytes(out)
@@ -448,7 +460,7 @@ def decode_clip(data: bytes, path: str | os.PathLike | None = None) -> Clip:
         raise r.error(f"clip format version {version} is not supported (this reader: "
                       f"{VERSION})", at=4)
     flags = r.take(1, "flags")[0]
-    if flags:
+    if flags & ~FLAG_PREDICTED:
         raise r.error(f"unknown header flags {flags:#x}", at=5)
     frame_time, unit = struct.unpack("<df", r.take(12, "frame time and unit"))
     if not (math.isfinite(frame_time) and frame_time > 0):
@@ -492,6 +504,10 @@ def decode_clip(data: bytes, path: str | os.PathLike | None = None) -> Clip:
     payload = r.take(size, "coded payload")
     if r.pos != len(r.data):
         raise r.error(f"{len(r.data) - r.pos} unexpected bytes before the checksum")
-    curves = _decode_payload(payload, count, frames, path, payload_at)
+    if flags & FLAG_PREDICTED:
+        curves = predictive.decode_payload(payload, count, frames, path, payload_at, step_value,
+                                           STEP_CODE_RANGE)
+    else:
+        curves = _decode_payload(payload, count, frames, path, payload_at)
     return Clip(skeleton, frame_time, frames, None if math.isnan(unit) else float(unit),
                 curves, groups, orders)

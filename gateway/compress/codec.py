@@ -27,7 +27,12 @@ from gateway.compress.allocate import (
     lagrangian_allocation,
     optimise_allocation,
 )
-from gateway.compress.balance import balanced_leverage, joint_leverage, joint_weights
+from gateway.compress.balance import (
+    balanced_leverage,
+    joint_leverage,
+    joint_weights,
+    position_jacobian,
+)
 from gateway.compress.clipfile import (
     ChannelGroup,
     Clip,
@@ -37,6 +42,7 @@ from gateway.compress.clipfile import (
     step_value,
 )
 from gateway.compress.pca import GroupPCA, fit_group
+from gateway.compress.predictive import PredictedChannel, encode_channels
 from gateway.compress.represent import choose_orders, convert_channels, recoded_skeleton
 from gateway.compress.spline import (
     ChannelCurve,
@@ -51,7 +57,9 @@ from gateway.skeleton.model import Motion, Skeleton, guess_unit_cm
 
 #: ``fixed``: one smoothing for every channel (the thesis's S_0); ``optimized``: the thesis's
 #: heuristic from there; ``rd``: equal-slope choice among fitted and evenly-knotted curves.
-METHODS = ("fixed", "optimized", "rd")
+#: ``predictive``: frame-by-frame prediction residuals with error compensation down the
+#: skeleton (the high-fidelity end, ``--max-error`` ≲ 0.3 cm; poor at high ratios).
+METHODS = ("fixed", "optimized", "rd", "predictive")
 
 #: Quantisation step relative to the smoothing tolerance (on 17_10 at 62:1, fixed: β = 1, 2, 3
 #: gave 3.49, 3.40, 3.68 cm).
@@ -516,6 +524,25 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
         return (lambda k, n: progress(name, k, n)) if progress else None
 
     target = int(raw_bytes(motion) / ratio) if ratio is not None else None
+    if method == "predictive":
+        if groups:
+            raise CompressionError("the predictive method codes channels one by one; it takes "
+                                   "no PCA groups")
+        joints = (comp.skeleton.real_joints if leverage == "real"
+                  else list(range(len(comp.skeleton))))
+        channels, evaluations = predictive_channels(
+            comp, joints, target, max_error_cm,
+            None if tolerance_cm is None else beta * tolerance_cm / comp.unit_cm,
+            progress=stage("search"))
+        values = comp.values(channels)
+        data = comp.encode(channels)
+        if target is not None and len(data) > target:
+            raise CompressionError(f"{motion.source or 'motion'}: {ratio}:1 is out of reach for "
+                                   f"the predictive method (smallest clip {len(data)} bytes)")
+        rmse_cm, rmse_end_cm, max_cm = comp.report(values)
+        return CompressResult(data, method, raw_bytes(motion) / len(data), rmse_cm, rmse_end_cm,
+                              max_cm, evaluations, time.perf_counter() - started, 0.0,
+                              np.zeros(comp.num_coded))
     if ratio is not None:
         tau = comp.tau_for_size(target, progress=stage("search"))
     elif max_error_cm is not None:
@@ -597,6 +624,43 @@ def rd_balanced(comp: ClipCompressor, tau: float, size: int | None, max_error_cm
             best, best_key = curves, key
         weights = joint_weights(comp.joint_errors(values))
     return best
+
+
+def predictive_channels(comp: ClipCompressor, joints, target_bytes: int | None,
+                        max_error_cm: float | None, scale: float | None = None, progress=None
+                        ) -> tuple[list[PredictedChannel], int]:
+    """Channels coded by prediction with the one step scale ``s`` (joint displacement per
+    quantisation step) that meets the size or the error bound, or the given ``scale``; and the
+    number of trial encodings.  Steps are ``s / w_c`` with ``w_c`` the channel's RMS leverage
+    over ``joints``; the encoder compensates ancestors' errors through the position Jacobian."""
+    jacobian = position_jacobian(comp.coded_skeleton, comp.channels, joints)
+    comp.use_leverage(balanced_leverage(np.linalg.norm(jacobian, axis=-1).transpose(1, 0, 2)))
+    trials = 0
+    magnitude = np.max(np.abs(comp.coded), axis=0) + 1e-9
+
+    def code(s: float) -> list[PredictedChannel]:
+        nonlocal trials
+        trials += 1
+        # no step so fine that a channel's integers outgrow the coder (|Y| < 2^37)
+        steps = [step_value(max(step_code(s / w), step_code(top * 2.0**-37) + 1))
+                 for w, top in zip(comp.weight_rms, magnitude, strict=True)]
+        return encode_channels(comp.coded, np.array(steps), jacobian)
+
+    if scale is not None:
+        return code(scale), trials
+    extent = comp._extent()
+    bounds = (1e-9 * extent, extent)
+    if max_error_cm is not None:
+        def error(s: float) -> float:
+            return comp.distortion(comp.values(code(s))) * comp.unit_cm
+
+        # measured on the AMASS clips: the mean joint error comes out close to s itself
+        s = search_log(error, max_error_cm, max_error_cm / comp.unit_cm, bounds,
+                       increasing=True, slack=0.01, progress=progress)
+    else:
+        s = search_log(lambda s: len(comp.encode(code(s))), target_bytes, 1e-3 * extent,
+                       bounds, increasing=False, slack=0.01, progress=progress)
+    return code(s), trials
 
 
 def decompress(data: bytes, path=None, source: str = "") -> Motion:
