@@ -56,3 +56,17 @@ def test_balanced_rd_keeps_its_better_pass(motion):
     best = rd_balanced(comp, tau, target, None)
     assert len(comp.encode(best)) <= target
     assert comp.distortion(comp.values(best)) <= first_error + 1e-12
+
+
+def test_compensated_refit_lowers_the_joint_error(motion):
+    from gateway.compress.balance import position_jacobian
+    from gateway.compress.codec import compensated_curves
+
+    comp = ClipCompressor(motion)
+    tau = comp.tau_for_size(int(raw_bytes(motion) / 20))
+    curves, values = comp.build(tau)
+    jac = position_jacobian(comp.coded_skeleton, comp.channels, comp.skeleton.real_joints)
+    shaped = compensated_curves(comp, curves, jac)
+    assert [len(c.coefficients) for c in shaped] == [len(c.coefficients) for c in curves]
+    assert [c.step for c in shaped] == [c.step for c in curves]
+    assert comp.distortion(comp.values(shaped)) < 0.95 * comp.distortion(values)

@@ -84,3 +84,19 @@ def balanced_leverage(per_joint: np.ndarray, weights: np.ndarray | None = None) 
     per_joint = np.asarray(per_joint, dtype=np.float64)
     u = np.ones(per_joint.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
     return np.sqrt(np.einsum("j,jfc->fc", u, per_joint**2) / max(per_joint.shape[0], 1))
+
+
+def error_correction(jacobian: np.ndarray, error: np.ndarray, limit: float,
+                     joint_weights: np.ndarray | None = None) -> np.ndarray:
+    """``(frames,)`` change of one channel that best cancels (weighted least squares,
+    linearised) the joint displacement ``error`` ``(frames, joints, 3)`` already made by
+    channels coded before it; ``jacobian`` is that channel's ``(frames, joints, 3)``.  Held
+    within ``±limit``: a channel that barely moves the joints would need a huge swing to
+    cancel anything."""
+    u = (np.ones(jacobian.shape[1]) if joint_weights is None
+         else np.asarray(joint_weights, dtype=np.float64))
+    den = np.einsum("d,fda,fda->f", u, jacobian, jacobian)
+    num = np.einsum("d,fda,fda->f", u, jacobian, error)
+    moves = den > 1e-12 * max(float(den.max(initial=0.0)), 1e-300)
+    shift = np.where(moves, num / np.where(moves, den, 1.0), 0.0)
+    return -np.clip(shift, -limit, limit)

@@ -29,7 +29,7 @@ from gateway.compress.allocate import (
 )
 from gateway.compress.balance import (
     balanced_leverage,
-    joint_leverage,
+    error_correction,
     joint_weights,
     position_jacobian,
 )
@@ -42,12 +42,15 @@ from gateway.compress.clipfile import (
     step_value,
 )
 from gateway.compress.pca import GroupPCA, fit_group
-from gateway.compress.predictive import PredictedChannel, encode_channels
+from gateway.compress.predictive import MAX_CORRECTION, PredictedChannel, encode_channels
 from gateway.compress.represent import choose_orders, convert_channels, recoded_skeleton
 from gateway.compress.spline import (
     ChannelCurve,
+    best_predictor,
     fit_channel,
     fit_knots,
+    least_squares,
+    quantise,
     residual_cost,
     uniform_channel,
 )
@@ -589,16 +592,58 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
 
 
 def rd_curves(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: float | None,
-              progress=None) -> list[ChannelCurve] | None:
+              progress=None, jacobian: np.ndarray | None = None) -> list[ChannelCurve] | None:
     """``rd``'s equal-slope choice for a file size or an error bound; None when no choice fits
-    (a clip too short: the fixed curves do)."""
+    (a clip too short: the fixed curves do).  With a ``jacobian`` (size targets only) the
+    chosen curves are refitted root first to cancel their ancestors' joint error
+    (:func:`compensated_curves`), the choice shrunk until the refitted file fits."""
     table = comp.rd_options(tau)
     try:
         if max_error_cm is not None:
             return comp.rd_for_error(table, max_error_cm, progress=progress)
-        return comp.rd_for_size(table, size)
+        curves = comp.rd_for_size(table, size)
     except CompressionError:
         return None
+    if jacobian is None:
+        return curves
+    best, best_error = curves, comp.distortion(comp.values(curves))
+    budget = size
+    for _ in range(6):
+        shaped = compensated_curves(comp, curves, jacobian)
+        actual = len(comp.encode(shaped))
+        if actual <= size:
+            error = comp.distortion(comp.values(shaped))
+            if error < best_error:
+                best, best_error = shaped, error
+            if actual >= 0.99 * size:
+                break
+        # the refit costs a little rate: ask the allocation for that much less
+        budget = int(budget * size / actual * (0.998 if actual > size else 1.0))
+        try:
+            curves = comp.rd_for_size(table, budget)
+        except CompressionError:
+            break
+    return best
+
+
+def compensated_curves(comp: ClipCompressor, curves: list[ChannelCurve],
+                       jacobian: np.ndarray) -> list[ChannelCurve]:
+    """The curves refitted in skeleton order (same knots and steps), each to its channel plus
+    the correction that best cancels the joint error the channels before it left (at most
+    ``predictive.MAX_CORRECTION`` steps).  On 17_10 at 62:1: 1.83 → 1.55 cm before the
+    allocation gives back the extra bytes."""
+    error = np.zeros((comp.frames, jacobian.shape[1], 3))
+    out = []
+    for c, curve in enumerate(curves):
+        x = comp.coded[:, c]
+        if curve.degree and len(curve.coefficients) > curve.degree + 1:
+            target = x + error_correction(jacobian[:, :, c], error, MAX_CORRECTION * curve.step)
+            q = quantise(least_squares(target, curve.knots, comp.weights[:, c]), curve.step)
+            curve = ChannelCurve(curve.degree, curve.knots, curve.step, q, best_predictor(q),
+                                 curve.uniform)
+        out.append(curve)
+        error += jacobian[:, :, c] * (curve.evaluate(comp.frames) - x)[:, None, None]
+    return out
 
 
 def rd_balanced(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: float | None,
@@ -610,12 +655,13 @@ def rd_balanced(comp: ClipCompressor, tau: float, size: int | None, max_error_cm
     leverage, one pass) to 1.83 cm."""
     if not balance:
         return rd_curves(comp, tau, size, max_error_cm, progress)
-    per_joint = joint_leverage(comp.coded_skeleton, comp.channels, comp.skeleton.real_joints)
+    jacobian = position_jacobian(comp.coded_skeleton, comp.channels, comp.skeleton.real_joints)
+    per_joint = np.linalg.norm(jacobian, axis=-1).transpose(1, 0, 2)
     best, best_key = None, None
     weights = None
     for _ in range(2):
         comp.use_leverage(balanced_leverage(per_joint, weights))
-        curves = rd_curves(comp, tau, size, max_error_cm, progress)
+        curves = rd_curves(comp, tau, size, max_error_cm, progress, jacobian)
         if curves is None:
             return best
         values = comp.values(curves)

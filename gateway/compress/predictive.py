@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gateway.compress.balance import error_correction
 from gateway.compress.entropy import IntModel, RangeDecoder, RangeEncoder
 from gateway.errors import FormatError
 
@@ -174,8 +175,7 @@ def encode_channels(values: np.ndarray, steps: np.ndarray, jacobian: np.ndarray 
     values = np.asarray(values, dtype=np.float64)
     frames, count = values.shape
     if jacobian is not None:
-        u = (np.ones(jacobian.shape[1]) if joint_weights is None
-             else np.asarray(joint_weights, dtype=np.float64))
+        u = joint_weights
         error = np.zeros((frames, jacobian.shape[1], 3))
     channels = []
     for c in range(count):
@@ -183,14 +183,7 @@ def encode_channels(values: np.ndarray, steps: np.ndarray, jacobian: np.ndarray 
         target = x
         step = float(steps[c])
         if jacobian is not None:
-            jc = jacobian[:, :, c]  # (F, D, 3)
-            den = np.einsum("d,fda,fda->f", u, jc, jc)
-            num = np.einsum("d,fda,fda->f", u, jc, error)
-            moves = den > 1e-12 * max(float(den.max(initial=0.0)), 1e-300)
-            shift = np.where(moves, num / np.where(moves, den, 1.0), 0.0)
-            # a channel that barely moves the joints would need a huge swing to cancel
-            # anything: bound the correction to a few of its own steps
-            target = x - np.clip(shift, -MAX_CORRECTION * step, MAX_CORRECTION * step)
+            target = x + error_correction(jacobian[:, :, c], error, MAX_CORRECTION * step, u)
         if not np.all(np.abs(target) < 2.0**50 * step):
             raise ValueError(f"channel {c} needs integers beyond 2^50 at a step of {step:.3g}")
         predictor, coefficients = choose_predictor(target, step)
