@@ -122,3 +122,39 @@ def test_skeleton_with_axes_and_inexact_offsets_round_trips(motion):
         return [(e.name, e.parent, e.offset) for e in sk.joints if e.is_end_site]
 
     assert sites(clip.skeleton) == sites(skeleton)
+
+
+def _varint_bytes(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        out.append((n & 0x7F) | (0x80 if n >> 7 else 0))
+        n >>= 7
+        if not n:
+            return bytes(out)
+
+
+def test_names_use_the_preset_dictionary_and_clips_without_it_still_decode(motion, clip):
+    from gateway.compress.clipfile import FLAG_NAME_DICTIONARY, skeleton_block
+
+    data = clip.data
+    assert data[5] & FLAG_NAME_DICTIONARY
+    plain = skeleton_block(motion.skeleton)
+    assert len(skeleton_block(motion.skeleton, True)) < len(plain) - 50
+    # rebuild the same clip as a writer without the dictionary would have (flag 0)
+    at = 18 + len(_varint_bytes(motion.frames))
+    length, shift, pos = 0, 0, at
+    while True:
+        byte = data[pos]
+        length |= (byte & 0x7F) << shift
+        shift += 7
+        pos += 1
+        if not byte & 0x80:
+            break
+    old = bytearray(data[:at]) + _varint_bytes(len(plain)) + plain + data[pos + length : -4]
+    old[5] &= ~FLAG_NAME_DICTIONARY
+    decoded = decode_clip(_with_crc(bytes(old)))
+    assert decoded.skeleton.fingerprint() == motion.skeleton.fingerprint()
+    assert decoded.skeleton.names == motion.skeleton.names
+    new = decode_clip(data)
+    assert all(np.array_equal(a.coefficients, b.coefficients)
+               for a, b in zip(decoded.curves, new.curves, strict=True))

@@ -87,7 +87,7 @@ def test_jacobian_matches_finite_differences(motion):
 
 
 def test_round_trip_meets_the_error_bound(motion, clip):
-    assert clip.data[5] == FLAG_PREDICTED
+    assert clip.data[5] & FLAG_PREDICTED
     decoded = decompress(clip.data)
     unit = guess_unit_cm(motion.skeleton)[0]
     assert rmse(motion, decoded, unit_cm=unit) == pytest.approx(clip.rmse_cm, rel=1e-6)
@@ -110,7 +110,7 @@ def test_corrupt_predicted_clips_are_format_errors(clip):
             decode_clip(data[:n], "p.mgc")
         assert info.value.offset is not None
     body = bytearray(data[:-4])
-    body[5] = 0x3
+    body[5] = 0x7
     with pytest.raises(FormatError, match="flags") as info:
         decode_clip(_with_crc(bytes(body)))
     assert info.value.offset == 5

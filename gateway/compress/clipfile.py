@@ -6,7 +6,8 @@ Layout (all integers little-endian; ``varint`` = unsigned LEB128)::
     0       4        magic  b"MGC\\x1a"
     4       1        version (1)
     5       1        flags: bit 0 = the payload holds predicted channels (see below);
-                       other bits reserved (0)
+                       bit 1 = the joint names were deflated with NAME_DICTIONARY as
+                       preset dictionary; other bits reserved (0)
     6       8        frame time, seconds (float64)
     14      4        length unit in cm (float32; NaN when unknown)
     18      varint   frame count F
@@ -71,6 +72,33 @@ VERSION = 1
 #: Header flag: the payload holds predicted channels, not spline curves (readers before the
 #: predictive method reject such a file as "unknown header flags 0x1", at offset 5).
 FLAG_PREDICTED = 1
+#: Header flag: the joint names were deflated with :data:`NAME_DICTIONARY` as preset
+#: dictionary (the writer sets it when that is shorter).
+FLAG_NAME_DICTIONARY = 2
+#: Joint names common in motion files (Mixamo, SMPL, CMU ASF/BVH and its AMASS export, the
+#: project's hand model), the preset dictionary for deflating a clip's names: on the AMASS
+#: skeleton it takes the names from 116 bytes to a few dozen, 3 % of a clip at 62:1.  Part of
+#: the format: never change it (a new dictionary needs a new flag).
+NAME_DICTIONARY = "\0".join((
+    "Hips", "Spine", "Spine1", "Spine2", "Neck", "Head", "HeadTop_End", "LeftShoulder",
+    "LeftArm", "LeftForeArm", "LeftHand", "RightShoulder", "RightArm", "RightForeArm",
+    "RightHand", "LeftUpLeg", "LeftLeg", "LeftFoot", "LeftToeBase", "LeftToe_End",
+    "RightUpLeg", "RightLeg", "RightFoot", "RightToeBase", "RightToe_End",
+    "Pelvis", "L_Hip", "R_Hip", "Spine3", "L_Knee", "R_Knee", "L_Ankle", "R_Ankle", "L_Foot",
+    "R_Foot", "L_Collar", "R_Collar", "L_Shoulder", "R_Shoulder", "L_Elbow", "R_Elbow",
+    "L_Wrist", "R_Wrist", "L_Hand", "R_Hand",
+    "LeftPalm", "LeftThumbMCP", "LeftThumbPIP", "LeftThumbDIP", "LeftThumbTip",
+    "LeftIndexMCP", "LeftMiddleMCP", "LeftRingMCP", "LeftPinkyMCP",
+    "RightPalm", "RightThumbMCP", "RightIndexMCP", "RightMiddleMCP", "RightRingMCP",
+    "RightPinkyMCP", "_end",
+    "root", "lhipjoint", "lfemur", "ltibia", "lfoot", "ltoes", "rhipjoint", "rfemur",
+    "rtibia", "rfoot", "rtoes", "lowerback", "upperback", "thorax", "lowerneck", "upperneck",
+    "head", "lclavicle", "lhumerus", "lradius", "lwrist", "lhand", "lfingers", "lthumb",
+    "rclavicle", "rhumerus", "rradius", "rwrist", "rhand", "rfingers", "rthumb",
+    "_poses", "root", "lhip", "lknee", "lankle", "ltoe", "rhip", "rknee", "rankle", "rtoe",
+    "lowerback", "upperback", "chest", "lowerneck", "upperneck", "lclavicle", "lshoulder",
+    "lelbow", "lwrist", "rclavicle", "rshoulder", "relbow", "rwrist",
+)).encode("ascii")
 _CHANNEL_CODES = ("Xposition", "Yposition", "Zposition", "Xrotation", "Yrotation", "Zrotation")
 assert set(_CHANNEL_CODES) == set(KNOWN_CHANNELS)
 
@@ -153,8 +181,9 @@ class _SkeletonModels:
         self.offset = IntModel(signed=True, context_bits=3)
 
 
-def skeleton_block(skeleton: Skeleton) -> bytes:
-    """The embedded skeleton (see the module docstring): deflated names, range-coded rest."""
+def skeleton_block(skeleton: Skeleton, dictionary: bool = False) -> bytes:
+    """The embedded skeleton (see the module docstring): deflated names (with the preset
+    :data:`NAME_DICTIONARY` when ``dictionary``), range-coded rest."""
     names = [skeleton.name]
     parents = [j.parent for j in skeleton.joints]
     all_names = skeleton.names
@@ -163,7 +192,7 @@ def skeleton_block(skeleton: Skeleton) -> bytes:
             raise SkeletonError(f"joint name {joint.name!r} contains NUL")
         default = joint.is_end_site and joint.name == _default_site_name(all_names, parents, j)
         names.append("" if default else joint.name)
-    packed = _deflate("\0".join(names).encode("utf-8"))
+    packed = _deflate("\0".join(names).encode("utf-8"), dictionary)
     enc = RangeEncoder()
     m = _SkeletonModels()
     decimals = offset_decimals(skeleton.offsets)
@@ -192,8 +221,9 @@ def skeleton_block(skeleton: Skeleton) -> bytes:
     return _varint(len(packed)) + packed + enc.finish()
 
 
-def _deflate(data: bytes) -> bytes:
-    c = zlib.compressobj(9, zlib.DEFLATED, -15, 9)
+def _deflate(data: bytes, dictionary: bool = False) -> bytes:
+    c = (zlib.compressobj(9, zlib.DEFLATED, -15, 9, zdict=NAME_DICTIONARY) if dictionary
+         else zlib.compressobj(9, zlib.DEFLATED, -15, 9))
     return c.compress(data) + c.flush()
 
 
@@ -243,11 +273,14 @@ def encode_clip(clip: Clip) -> bytes:
     predicted = any(isinstance(c, PredictedChannel) for c in clip.curves)
     if predicted and not all(isinstance(c, PredictedChannel) for c in clip.curves):
         raise ValueError("a clip holds either spline curves or predicted channels, not both")
+    plain, preset = skeleton_block(clip.skeleton), skeleton_block(clip.skeleton, True)
+    block = preset if len(preset) < len(plain) else plain
+    flags = (FLAG_PREDICTED if predicted else 0) | (FLAG_NAME_DICTIONARY if block is preset
+                                                     else 0)
     out = bytearray(MAGIC)
-    out += bytes([VERSION, FLAG_PREDICTED if predicted else 0])
+    out += bytes([VERSION, flags])
     out += struct.pack("<df", float(clip.frame_time), unit)
     out += _varint(clip.frames)
-    block = skeleton_block(clip.skeleton)
     out += _varint(len(block)) + block
     out += _varint(len(clip.orders))
     for j, order in sorted(clip.orders.items()):
@@ -326,13 +359,14 @@ class _Reader:
         return values
 
 
-def _parse_skeleton(block: bytes, path, base: int) -> Skeleton:
+def _parse_skeleton(block: bytes, path, base: int, dictionary: bool = False) -> Skeleton:
     r = _Reader(block, path, base, what="skeleton block")
     size = r.varint("joint names length", len(block))
     names_at = r.pos
     packed = r.take(size, "joint names")
     try:
-        inflater = zlib.decompressobj(-15)
+        inflater = (zlib.decompressobj(-15, zdict=NAME_DICTIONARY) if dictionary
+                    else zlib.decompressobj(-15))
         text = inflater.decompress(packed, 1 << 22)
         if inflater.unconsumed_tail or not inflater.eof:
             raise zlib.error("the names do not end where their length says")
@@ -460,7 +494,7 @@ def decode_clip(data: bytes, path: str | os.PathLike | None = None) -> Clip:
         raise r.error(f"clip format version {version} is not supported (this reader: "
                       f"{VERSION})", at=4)
     flags = r.take(1, "flags")[0]
-    if flags & ~FLAG_PREDICTED:
+    if flags & ~(FLAG_PREDICTED | FLAG_NAME_DICTIONARY):
         raise r.error(f"unknown header flags {flags:#x}", at=5)
     frame_time, unit = struct.unpack("<df", r.take(12, "frame time and unit"))
     if not (math.isfinite(frame_time) and frame_time > 0):
@@ -473,7 +507,7 @@ def decode_clip(data: bytes, path: str | os.PathLike | None = None) -> Clip:
     size = r.varint("skeleton block length", len(data))
     block_at = r.pos
     block = r.take(size, "skeleton block")
-    skeleton = _parse_skeleton(block, path, block_at)
+    skeleton = _parse_skeleton(block, path, block_at, bool(flags & FLAG_NAME_DICTIONARY))
     orders = {}
     for _ in range(r.varint("re-expressed joint count", len(skeleton.joints))):
         at = r.pos

@@ -67,6 +67,12 @@ METHODS = ("fixed", "optimized", "rd", "predictive")
 #: Quantisation step relative to the smoothing tolerance (on 17_10 at 62:1, fixed: β = 1, 2, 3
 #: gave 3.49, 3.40, 3.68 cm).
 DEFAULT_BETA = 2.0
+#: Gauss–Seidel sweeps of ``rd``'s error-compensating refit (17_10 at 62:1: 1, 2, 5 sweeps
+#: gave 1.47, 1.43, 1.38 cm; each costs about one second there).
+COMPENSATION_SWEEPS = 8
+#: Allocation passes of balanced ``rd`` (the first on RMS leverage, each next one with joints
+#: weighted by the inverse of the previous pass's per-joint error).
+PASSES = 3
 #: Frames the allocation heuristic measures distortion on (equally spaced, as the thesis does).
 SAMPLE_FRAMES = 120
 #: Joints whose displacement weights each channel's fit: ``real`` (not end sites; the body
@@ -592,7 +598,8 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
 
 
 def rd_curves(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: float | None,
-              progress=None, jacobian: np.ndarray | None = None) -> list[ChannelCurve] | None:
+              progress=None, jacobian: np.ndarray | None = None, joint_weights=None
+              ) -> list[ChannelCurve] | None:
     """``rd``'s equal-slope choice for a file size or an error bound; None when no choice fits
     (a clip too short: the fixed curves do).  With a ``jacobian`` (size targets only) the
     chosen curves are refitted root first to cancel their ancestors' joint error
@@ -609,7 +616,7 @@ def rd_curves(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: 
     best, best_error = curves, comp.distortion(comp.values(curves))
     budget = size
     for _ in range(6):
-        shaped = compensated_curves(comp, curves, jacobian)
+        shaped = compensated_curves(comp, curves, jacobian, joint_weights=joint_weights)
         actual = len(comp.encode(shaped))
         if actual <= size:
             error = comp.distortion(comp.values(shaped))
@@ -626,42 +633,53 @@ def rd_curves(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: 
     return best
 
 
-def compensated_curves(comp: ClipCompressor, curves: list[ChannelCurve],
-                       jacobian: np.ndarray) -> list[ChannelCurve]:
-    """The curves refitted in skeleton order (same knots and steps), each to its channel plus
-    the correction that best cancels the joint error the channels before it left (at most
-    ``predictive.MAX_CORRECTION`` steps).  On 17_10 at 62:1: 1.83 → 1.55 cm before the
-    allocation gives back the extra bytes."""
+def compensated_curves(comp: ClipCompressor, curves: list[ChannelCurve], jacobian: np.ndarray,
+                       sweeps: int = COMPENSATION_SWEEPS, joint_weights=None
+                       ) -> list[ChannelCurve]:
+    """The curves refitted (same knots and steps) so that the channels together cancel each
+    other's joint error: Gauss–Seidel sweeps in skeleton order, each channel refitted to its
+    own values plus the correction that best cancels (linearised, at most
+    ``predictive.MAX_CORRECTION`` steps) the joint error all the other channels leave.  On
+    17_10 at 62:1 (before the allocation gives back the few extra bytes): one root-first pass
+    1.83 → 1.55 cm, five more sweeps 1.38 cm."""
+    out = list(curves)
+    values = comp.values(out)
+    # the first sweep goes root first and sees only the channels already refitted (each one
+    # cancels what its ancestors left); later sweeps see every other channel
     error = np.zeros((comp.frames, jacobian.shape[1], 3))
-    out = []
-    for c, curve in enumerate(curves):
-        x = comp.coded[:, c]
-        if curve.degree and len(curve.coefficients) > curve.degree + 1:
-            target = x + error_correction(jacobian[:, :, c], error, MAX_CORRECTION * curve.step)
-            q = quantise(least_squares(target, curve.knots, comp.weights[:, c]), curve.step)
-            curve = ChannelCurve(curve.degree, curve.knots, curve.step, q, best_predictor(q),
-                                 curve.uniform)
-        out.append(curve)
-        error += jacobian[:, :, c] * (curve.evaluate(comp.frames) - x)[:, None, None]
+    for sweep in range(sweeps):
+        for c, curve in enumerate(out):
+            x = comp.coded[:, c]
+            rest = error - (jacobian[:, :, c] * (values[:, c] - x)[:, None, None] if sweep
+                            else 0.0)
+            if curve.degree and len(curve.coefficients) > curve.degree + 1:
+                target = x + error_correction(jacobian[:, :, c], rest,
+                                              MAX_CORRECTION * curve.step, joint_weights)
+                q = quantise(least_squares(target, curve.knots, comp.weights[:, c]), curve.step)
+                out[c] = ChannelCurve(curve.degree, curve.knots, curve.step, q,
+                                      best_predictor(q), curve.uniform)
+                values[:, c] = out[c].evaluate(comp.frames)
+            error = rest + jacobian[:, :, c] * (values[:, c] - x)[:, None, None]
     return out
 
 
 def rd_balanced(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: float | None,
                 balance: bool = True, progress=None) -> list[ChannelCurve] | None:
     """``rd`` with error-balanced fit weights (``balance``): a first allocation on the
-    root-mean-square leverage over joints, a second with joints weighted by the inverse of the
-    first one's per-joint error; the better of the two (smaller error at a size, smaller file
-    at an error bound).  On 17_10 at 62:1 the two passes took the RMSE from 2.006 cm (mean
-    leverage, one pass) to 1.83 cm."""
+    root-mean-square leverage over joints, then ``PASSES − 1`` more with joints weighted by the
+    inverse of the previous pass's per-joint error (and the error-compensating refit for size
+    targets); the best pass is kept (smaller error at a size, smaller file at an error bound).
+    On 17_10 at 62:1, without the refit, two passes took the RMSE from 2.006 cm (mean
+    leverage, one pass) to 1.83 cm; with it, three passes give 1.33 cm (two: 1.38)."""
     if not balance:
         return rd_curves(comp, tau, size, max_error_cm, progress)
     jacobian = position_jacobian(comp.coded_skeleton, comp.channels, comp.skeleton.real_joints)
     per_joint = np.linalg.norm(jacobian, axis=-1).transpose(1, 0, 2)
     best, best_key = None, None
     weights = None
-    for _ in range(2):
+    for _ in range(PASSES):
         comp.use_leverage(balanced_leverage(per_joint, weights))
-        curves = rd_curves(comp, tau, size, max_error_cm, progress, jacobian)
+        curves = rd_curves(comp, tau, size, max_error_cm, progress, jacobian, weights)
         if curves is None:
             return best
         values = comp.values(curves)
