@@ -53,3 +53,18 @@ def test_compress_needs_a_target(tmp_path, capsys):
     except SystemExit as exc:
         assert exc.code == 2
     assert "--ratio" in capsys.readouterr().err
+
+
+def test_predictive_method_through_the_cli(tmp_path, capsys):
+    src = FIXTURES / "10_01_makehuman19.bvh"
+    out = tmp_path / "p.mgc"
+    assert main(["compress", str(src), "-o", str(out), "--max-error", "0.03",
+                 "--method", "predictive", "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["method"] == "predictive" and 0.02 < info["rmse_cm"] <= 0.03
+    bvh = tmp_path / "p.bvh"
+    assert main(["decompress", str(out), "-o", str(bvh)]) == 0
+    original, decoded = read_bvh(src), read_bvh(bvh)
+    unit = guess_unit_cm(original.skeleton)[0]
+    # the BVH text keeps 6 decimals: the decoded file's error matches the reported one
+    assert abs(rmse(original, decoded, unit_cm=unit) - info["rmse_cm"]) < 2e-3

@@ -2,6 +2,7 @@
 rate–distortion curve, ACL's figures beside ours, range coder vs lzma, and speed.
 
     .venv/bin/python tools/table_3_1.py [--out out/] [--json] [--quick] [--iterations 20]
+        [--skip curve --skip speed]
 
 Needs ../shared/data/amass-cmu/named (skips a clip that is absent).  Writes
 ``rate_distortion.png``, ``heuristic_iterations.png`` and ``table_3_1.json`` under --out.
@@ -41,6 +42,10 @@ ACL = {
 }
 ACL_GOAL = {"0.1 cm": 8.0, "1 cm": 12.0}
 RD_RATIOS = (5, 10, 20, 30, 45, 62, 80, 100)
+#: Methods run at ACL's errors (``--max-error``): rd, and predictive (the high-fidelity end).
+ACL_METHODS = ("rd", "predictive")
+#: Error bounds (cm) of the predictive method's points on the rate–distortion curve.
+PREDICTIVE_ERRORS = (0.01, 0.03, 0.1, 0.3, 1.0)
 
 
 def load(name: str):
@@ -61,6 +66,7 @@ def run(motion, **kw) -> dict:
     decode_cpu = time.process_time() - decode_cpu
     check = rmse(motion, decoded, unit_cm=UNIT_CM)
     out = result.summary()
+    out["_data"] = result.data  # popped before the report is written
     # the machine is shared: CPU seconds say what the code costs, wall seconds what we waited
     out.update(decode_seconds=round(decode_s, 4), decode_cpu_seconds=round(decode_cpu, 4),
                cpu_seconds=round(cpu, 4), rmse_check_cm=round(check, 6),
@@ -132,6 +138,9 @@ def main(argv=None) -> int:
     ap.add_argument("--speed-only", action="store_true",
                     help="only the one-minute speed measurements (merged into an existing "
                     "table_3_1.json under --out)")
+    ap.add_argument("--skip", action="append", choices=("curve", "speed"), default=[],
+                    help="leave out the rate–distortion curve or the one-minute speed runs "
+                    "(repeatable)")
     ap.add_argument("--rd-iterations", type=int, default=4,
                     help="heuristic MaxIter for the rate–distortion curve's points")
     args = ap.parse_args(argv)
@@ -155,6 +164,7 @@ def main(argv=None) -> int:
                  "thesis": {"fixed_cm": th_fixed, "heuristic_cm": th_heur}, "goal_cm": goal}
         for method in ("fixed", "optimized", "rd"):
             entry[method] = run(motion, ratio=ratio, method=method, max_iter=args.iterations)
+            rd_data = entry[method].pop("_data")
             print(f"{name} {method:9s} {entry[method]['ratio']:.2f}:1 "
                   f"{entry[method]['rmse_cm']:.3f} cm ({entry[method]['seconds']:.1f} s)",
                   file=sys.stderr)
@@ -162,15 +172,20 @@ def main(argv=None) -> int:
         for setting, (acl_ratio, acl_err) in ACL[name].items():
             if setting == "default" and not args.acl_default:
                 continue
-            ours = run(motion, max_error_cm=acl_err, method="rd")
-            entry["acl"][setting] = {"acl_ratio": acl_ratio, "acl_error_cm": acl_err,
-                                     "goal_ratio": ACL_GOAL.get(setting), "ours": ours}
-            print(f"{name} ACL {setting}: ours {ours['ratio']:.2f}:1 at {ours['rmse_cm']:.4f} cm",
-                  file=sys.stderr)
-        entry["coder"] = coder_vs_lzma(compress(motion, ratio=ratio, method="rd",
-                                                unit_cm=UNIT_CM).data)
+            row = {"acl_ratio": acl_ratio, "acl_error_cm": acl_err,
+                   "goal_ratio": ACL_GOAL.get(setting)}
+            for method in ACL_METHODS:
+                row[method] = run(motion, max_error_cm=acl_err, method=method)
+                row[method].pop("_data")
+                print(f"{name} ACL {setting}: {method} {row[method]['ratio']:.2f}:1 at "
+                      f"{row[method]['rmse_cm']:.4f} cm", file=sys.stderr)
+            entry["acl"][setting] = row
+        entry["coder"] = coder_vs_lzma(rd_data)  # the rd clip at the table ratio
         ratios = (10, 30, 62, 100) if args.quick else RD_RATIOS
-        if args.no_curve and previous.exists():
+        if "curve" in args.skip:
+            ratios = ()
+            entry["rate_distortion"] = {}
+        elif args.no_curve and previous.exists():
             old = json.loads(previous.read_text()).get("clips", {}).get(name, {})
             ratios = () if "rate_distortion" in old else ratios
             entry["rate_distortion"] = old.get("rate_distortion", {})
@@ -178,8 +193,12 @@ def main(argv=None) -> int:
             entry["rate_distortion"] = {
                 m: [[r, run(motion, ratio=r, method=m, max_iter=args.rd_iterations)["rmse_cm"]]
                     for r in ratios] for m in ("fixed", "optimized", "rd")}
+            # the predictive method's own range: the high-fidelity end
+            entry["rate_distortion"]["predictive"] = [
+                [round(p["ratio"], 3), p["rmse_cm"]] for p in
+                (run(motion, max_error_cm=e, method="predictive") for e in PREDICTIVE_ERRORS)]
         report["clips"][name] = entry
-    if motions:
+    if motions and "speed" not in args.skip:
         minute = one_minute(list(motions.values()))
         speed = {}
         for label, kw in (("store default: fixed, tolerance 0.1 cm", {"tolerance_cm": 0.1}),
@@ -218,14 +237,15 @@ def print_tables(report: dict) -> None:
                   f"{r.get('realtime_cpu', r['realtime']):6.1f}")
         print(f"{'':6} optimized/fixed = {e['optimized']['rmse_cm'] / e['fixed']['rmse_cm']:.3f}"
               f" (goal ≤ 0.9; thesis {e['thesis']['heuristic_cm'] / e['thesis']['fixed_cm']:.2f})")
-    print("\nAgainst ACL (ratio at ACL's mean error; ours: rd with --max-error)")
-    print(f"{'clip':6} {'setting':8} {'ACL':>12} {'ours':>18} {'goal':>7}")
+    print("\nAgainst ACL (ratio at ACL's mean error; ours: --max-error with each method)")
+    print(f"{'clip':6} {'setting':8} {'ACL':>12} {'method':>11} {'ours':>18} {'goal':>7}")
     for name, e in report["clips"].items():
         for setting, a in e["acl"].items():
-            o = a["ours"]
             goal = f"≥{a['goal_ratio']:.0f}:1" if a["goal_ratio"] else ""
-            print(f"{name:6} {setting:8} {a['acl_ratio']:5.2f}:1 {a['acl_error_cm']:.3f}"
-                  f" {o['ratio']:7.2f}:1 {o['rmse_cm']:.4f} cm {goal:>7}")
+            for method in ACL_METHODS:
+                o = a[method]
+                print(f"{name:6} {setting:8} {a['acl_ratio']:5.2f}:1 {a['acl_error_cm']:.3f}"
+                      f" {method:>11} {o['ratio']:7.2f}:1 {o['rmse_cm']:.4f} cm {goal:>7}")
     print("\nEntropy coder on the same symbols (rd clip at the table ratio)")
     for name, e in report["clips"].items():
         c = e["coder"]
@@ -251,7 +271,7 @@ def draw(report: dict, out: Path) -> None:
         print("matplotlib not installed (pip install -e '.[tools]'): no PNGs", file=sys.stderr)
         return
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    styles = {"fixed": "o--", "optimized": "s-", "rd": "^-"}
+    styles = {"fixed": "o--", "optimized": "s-", "rd": "^-", "predictive": "d:"}
     for name, e in report["clips"].items():
         for method, points in e["rate_distortion"].items():
             r, d = zip(*points, strict=True)

@@ -27,7 +27,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         help="largest RMSE (mean joint position error) allowed, in cm")
     p.add_argument("--method", choices=METHODS, default="fixed",
                    help="fixed: one smoothing for all channels; optimized: the thesis's "
-                   "allocation heuristic; rd: equal-slope allocation (best)")
+                   "allocation heuristic; rd: equal-slope allocation (best from ~10:1 up); "
+                   "predictive: frame-by-frame prediction (best at --max-error ≲ 0.3 cm)")
     p.add_argument("--iterations", type=int, default=20, help="heuristic's MaxIter")
     p.add_argument("--unit-cm", type=float, help="file length unit in cm (default: from the "
                    "file, else guessed from the skeleton)")

@@ -579,8 +579,11 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
     if method == "rd":
         size = None if max_error_cm is not None else (target if target is not None
                                                       else comp.size(tau))
+        # at an error bound the balance bought nothing measurable (17_10 at 0.03 cm: 6.15 vs
+        # 6.14:1) and costs three allocations: size targets only
         curves = rd_balanced(comp, tau, size, max_error_cm, balance=leverage == "real"
-                             and not groups, progress=stage("allocate"))
+                             and not groups and max_error_cm is None,
+                             progress=stage("allocate"))
         if curves is not None:
             values = comp.values(curves)
     if curves is None:
