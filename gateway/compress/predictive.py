@@ -210,7 +210,7 @@ class _Models:
         self.step = IntModel(signed=True)
         self.length = IntModel(signed=False)
         self.first = IntModel(signed=True)
-        self.residual = [IntModel(signed=True, context_bits=3)
+        self.residual = [IntModel(signed=True, context_bits=2)
                          for _ in range(len(_CONTEXT_EDGES) + 1)]
 
 
