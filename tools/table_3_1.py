@@ -283,7 +283,8 @@ def draw(report: dict, out: Path) -> None:
     ax.set_yscale("log")
     ax.set_title("Rate–distortion (× = thesis fixed / heuristic)")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    if ax.get_legend_handles_labels()[0]:  # nothing to label with --skip curve
+        ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out / "rate_distortion.png", dpi=120)
     plt.close(fig)
