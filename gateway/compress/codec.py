@@ -29,6 +29,12 @@ from gateway.compress.allocate import (
     lagrangian_allocation,
     optimise_allocation,
 )
+from gateway.compress.balance import (
+    balanced_leverage,
+    error_correction,
+    joint_weights,
+    position_jacobian,
+)
 from gateway.compress.clipfile import (
     ChannelGroup,
     Clip,
@@ -42,11 +48,15 @@ from gateway.compress.clipfile import (
     varint_size,
 )
 from gateway.compress.pca import GroupPCA, fit_group
+from gateway.compress.predictive import MAX_CORRECTION, PredictedChannel, encode_channels
 from gateway.compress.represent import choose_orders, convert_channels, recoded_skeleton
 from gateway.compress.spline import (
     ChannelCurve,
+    best_predictor,
     fit_channel,
     fit_knots,
+    least_squares,
+    quantise,
     residual_cost,
     uniform_channel,
 )
@@ -56,7 +66,9 @@ from gateway.skeleton.model import Motion, Skeleton, guess_unit_cm
 
 #: ``fixed``: one smoothing for every channel (the thesis's S_0); ``optimized``: the thesis's
 #: heuristic from there; ``rd``: equal-slope choice among fitted and evenly-knotted curves.
-METHODS = ("fixed", "optimized", "rd")
+#: ``predictive``: frame-by-frame prediction residuals with error compensation down the
+#: skeleton (the high-fidelity end, ``--max-error`` ≲ 0.3 cm; poor at high ratios).
+METHODS = ("fixed", "optimized", "rd", "predictive")
 
 #: Quantisation step relative to the smoothing tolerance (on 17_10 at 62:1, fixed: β = 1, 2, 3
 #: gave 3.49, 3.40, 3.68 cm).
@@ -89,6 +101,12 @@ ERROR_SLOPE = 0.9
 #: ``--max-error`` accepts an RMSE within this fraction below the bound (the RMSE moves in
 #: steps of ~1 % as knots come and go, so a narrower window costs extra whole-clip fits).
 ERROR_SLACK = 0.02
+#: Gauss–Seidel sweeps of ``rd``'s error-compensating refit (17_10 at 62:1: 1, 2, 5 sweeps
+#: gave 1.47, 1.43, 1.38 cm; each costs about one second there).
+COMPENSATION_SWEEPS = 8
+#: Allocation passes of balanced ``rd`` (the first on RMS leverage, each next one with joints
+#: weighted by the inverse of the previous pass's per-joint error).
+PASSES = 3
 #: Frames the allocation heuristic measures distortion on (equally spaced, as the thesis does).
 SAMPLE_FRAMES = 120
 #: Joints whose displacement weights each channel's fit: ``real`` (not end sites; the body
@@ -211,15 +229,11 @@ class ClipCompressor:
         # last flexion moves only its tip) gets the floor weight and is coded nearly flat
         leverage = channel_leverage(self.coded_skeleton, self.channels,
                                     None if leverage == "real" else range(len(self.skeleton)))
-        coded = [self.channels[:, self.plain]]
-        coded_lev = [leverage[:, self.plain]]
-        for p in self.pca:
-            coded.append(p.project(self.channels))
-            member_lev = leverage[:, p.members]  # (F, n)
-            coded_lev.append(np.sqrt((member_lev**2) @ (p.basis**2)))
-        self.coded = np.concatenate(coded, axis=1)
-        self.weights = fit_weights(np.concatenate(coded_lev, axis=1))
-        self.weight_rms = np.sqrt(np.mean(self.weights**2, axis=0))
+        self.coded = np.concatenate([self.channels[:, self.plain]]
+                                    + [p.project(self.channels) for p in self.pca], axis=1)
+        self._cache: dict[tuple, tuple[ChannelCurve, np.ndarray]] = {}
+        self._knots: dict[tuple, np.ndarray] = {}
+        self.use_leverage(leverage)
         self.span = np.ptp(self.coded, axis=0)
         self.positions = forward_kinematics(self.skeleton, motion.channels)
         count = min(SAMPLE_FRAMES, self.frames)
@@ -232,10 +246,20 @@ class ClipCompressor:
         self.cost_joints = (self.skeleton.end_effectors if cost_joints == "end"
                             else self.skeleton.real_joints if leverage_joints == "real"
                             else list(range(len(self.skeleton))))
-        self._cache: dict[tuple, tuple[ChannelCurve, np.ndarray]] = {}
-        self._knots: dict[tuple, np.ndarray] = {}
         # every byte of the file but the payload and its length: fixed for this motion
         self._overhead = len(self.encode([])) - len(encode_payload([], self.frames)) - 1
+
+    def use_leverage(self, leverage: np.ndarray) -> None:
+        """Weight the fits by ``(frames, skeleton channels)`` leverage (PCA components get
+        their members' leverage through the basis); forgets every cached fit."""
+        coded_lev = [leverage[:, self.plain]]
+        for p in self.pca:
+            member_lev = leverage[:, p.members]  # (F, n)
+            coded_lev.append(np.sqrt((member_lev**2) @ (p.basis**2)))
+        self.weights = fit_weights(np.concatenate(coded_lev, axis=1))
+        self.weight_rms = np.sqrt(np.mean(self.weights**2, axis=0))
+        self._cache.clear()
+        self._knots.clear()
 
     @property
     def num_coded(self) -> int:
@@ -391,6 +415,13 @@ class ClipCompressor:
         joints = self.skeleton.real_joints if joints is None else joints
         return float(np.mean(np.linalg.norm(positions[:, joints] - reference[:, joints],
                                             axis=-1)))
+
+    def joint_errors(self, coded_values: np.ndarray) -> np.ndarray:
+        """Mean distance (file unit) of each real joint between original and decoded motion."""
+        channels = self.decoded_channels(coded_values)
+        d = np.linalg.norm(forward_kinematics(self.coded_skeleton, channels) - self.positions,
+                           axis=-1)
+        return d[:, self.skeleton.real_joints].mean(axis=0)
 
     def report(self, coded_values: np.ndarray) -> tuple[float, float, float]:
         """(RMSE, RMSE_End, maximum joint error), all frames, in cm."""
@@ -651,6 +682,25 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
         return (lambda k, n: progress(name, k, n)) if progress else None
 
     target = int(raw_bytes(motion) / ratio) if ratio is not None else None
+    if method == "predictive":
+        if groups:
+            raise CompressionError("the predictive method codes channels one by one; it takes "
+                                   "no PCA groups")
+        joints = (comp.skeleton.real_joints if leverage == "real"
+                  else list(range(len(comp.skeleton))))
+        channels, evaluations = predictive_channels(
+            comp, joints, target, max_error_cm,
+            None if tolerance_cm is None else beta * tolerance_cm / comp.unit_cm,
+            progress=stage("search"))
+        values = comp.values(channels)
+        data = comp.encode(channels)
+        if target is not None and len(data) > target:
+            raise CompressionError(f"{motion.source or 'motion'}: {ratio}:1 is out of reach for "
+                                   f"the predictive method (smallest clip {len(data)} bytes)")
+        rmse_cm, rmse_end_cm, max_cm = comp.report(values)
+        return CompressResult(data, method, raw_bytes(motion) / len(data), rmse_cm, rmse_end_cm,
+                              max_cm, evaluations, time.perf_counter() - started, 0.0,
+                              np.zeros(comp.num_coded))
     if ratio is not None:
         # the heuristic refills the size at the end, so its start needs only a rough τ
         tau = comp.tau_for_size(target, progress=stage("search"),
@@ -679,13 +729,14 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
             tau = comp.tau_for_size(target, offsets, start=tau)
     curves, data = None, None
     if method == "rd":
-        table = comp.rd_options(tau)
+        size = None if max_error_cm is not None else (target if target is not None
+                                                      else comp.size(tau))
+        # at an error bound the balance bought nothing measurable (17_10 at 0.03 cm: 6.15 vs
+        # 6.14:1) and costs three allocations: size targets only
         try:
-            if max_error_cm is not None:
-                curves = comp.rd_for_error(table, max_error_cm, progress=stage("allocate"))
-            else:
-                curves = comp.rd_for_size(table, target if target is not None
-                                          else comp.size(tau))
+            curves = rd_balanced(comp, tau, size, max_error_cm, balance=leverage == "real"
+                                 and not groups and max_error_cm is None,
+                                 progress=stage("allocate"))
         except CompressionError:
             curves = None  # a clip too short for any choice to fit: the fixed curves do
     if curves is None and target is not None:
@@ -704,6 +755,136 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
     return CompressResult(data, method, raw_bytes(motion) / len(data), rmse_cm, rmse_end_cm,
                           max_cm, iterations, time.perf_counter() - started, tau, offsets,
                           [h * comp.unit_cm for h in history])
+
+
+def rd_curves(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: float | None,
+              progress=None, jacobian: np.ndarray | None = None, joint_weights=None
+              ) -> list[ChannelCurve] | None:
+    """``rd``'s equal-slope choice for a file size or an error bound; None when no choice fits
+    (a clip too short: the fixed curves do).  With a ``jacobian`` (size targets only) the
+    chosen curves are refitted root first to cancel their ancestors' joint error
+    (:func:`compensated_curves`), the choice shrunk until the refitted file fits."""
+    table = comp.rd_options(tau)
+    try:
+        if max_error_cm is not None:
+            return comp.rd_for_error(table, max_error_cm, progress=progress)
+        curves = comp.rd_for_size(table, size)
+    except CompressionError:
+        return None
+    if jacobian is None:
+        return curves
+    best, best_error = curves, comp.distortion(comp.values(curves))
+    budget = size
+    for _ in range(6):
+        shaped = compensated_curves(comp, curves, jacobian, joint_weights=joint_weights)
+        actual = len(comp.encode(shaped))
+        if actual <= size:
+            error = comp.distortion(comp.values(shaped))
+            if error < best_error:
+                best, best_error = shaped, error
+            if actual >= 0.99 * size:
+                break
+        # the refit costs a little rate: ask the allocation for that much less
+        budget = int(budget * size / actual * (0.998 if actual > size else 1.0))
+        try:
+            curves = comp.rd_for_size(table, budget)
+        except CompressionError:
+            break
+    return best
+
+
+def compensated_curves(comp: ClipCompressor, curves: list[ChannelCurve], jacobian: np.ndarray,
+                       sweeps: int = COMPENSATION_SWEEPS, joint_weights=None
+                       ) -> list[ChannelCurve]:
+    """The curves refitted (same knots and steps) so that the channels together cancel each
+    other's joint error: Gauss–Seidel sweeps in skeleton order, each channel refitted to its
+    own values plus the correction that best cancels (linearised, at most
+    ``predictive.MAX_CORRECTION`` steps) the joint error all the other channels leave.  On
+    17_10 at 62:1 (before the allocation gives back the few extra bytes): one root-first pass
+    1.83 → 1.55 cm, five more sweeps 1.38 cm."""
+    out = list(curves)
+    values = comp.values(out)
+    # the first sweep goes root first and sees only the channels already refitted (each one
+    # cancels what its ancestors left); later sweeps see every other channel
+    error = np.zeros((comp.frames, jacobian.shape[1], 3))
+    for sweep in range(sweeps):
+        for c, curve in enumerate(out):
+            x = comp.coded[:, c]
+            rest = error - (jacobian[:, :, c] * (values[:, c] - x)[:, None, None] if sweep
+                            else 0.0)
+            if curve.degree and len(curve.coefficients) > curve.degree + 1:
+                target = x + error_correction(jacobian[:, :, c], rest,
+                                              MAX_CORRECTION * curve.step, joint_weights)
+                q = quantise(least_squares(target, curve.knots, comp.weights[:, c]), curve.step)
+                out[c] = ChannelCurve(curve.degree, curve.knots, curve.step, q,
+                                      best_predictor(q), curve.uniform)
+                values[:, c] = out[c].evaluate(comp.frames)
+            error = rest + jacobian[:, :, c] * (values[:, c] - x)[:, None, None]
+    return out
+
+
+def rd_balanced(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: float | None,
+                balance: bool = True, progress=None) -> list[ChannelCurve] | None:
+    """``rd`` with error-balanced fit weights (``balance``): a first allocation on the
+    root-mean-square leverage over joints, then ``PASSES − 1`` more with joints weighted by the
+    inverse of the previous pass's per-joint error (and the error-compensating refit for size
+    targets); the best pass is kept (smaller error at a size, smaller file at an error bound).
+    On 17_10 at 62:1, without the refit, two passes took the RMSE from 2.006 cm (mean
+    leverage, one pass) to 1.83 cm; with it, three passes give 1.33 cm (two: 1.38)."""
+    if not balance:
+        return rd_curves(comp, tau, size, max_error_cm, progress)
+    jacobian = position_jacobian(comp.coded_skeleton, comp.channels, comp.skeleton.real_joints)
+    per_joint = np.linalg.norm(jacobian, axis=-1).transpose(1, 0, 2)
+    best, best_key = None, None
+    weights = None
+    for _ in range(PASSES):
+        comp.use_leverage(balanced_leverage(per_joint, weights))
+        curves = rd_curves(comp, tau, size, max_error_cm, progress, jacobian, weights)
+        if curves is None:
+            return best
+        values = comp.values(curves)
+        key = len(comp.encode(curves)) if max_error_cm is not None else comp.distortion(values)
+        if best_key is None or key < best_key:
+            best, best_key = curves, key
+        weights = joint_weights(comp.joint_errors(values))
+    return best
+
+
+def predictive_channels(comp: ClipCompressor, joints, target_bytes: int | None,
+                        max_error_cm: float | None, scale: float | None = None, progress=None
+                        ) -> tuple[list[PredictedChannel], int]:
+    """Channels coded by prediction with the one step scale ``s`` (joint displacement per
+    quantisation step) that meets the size or the error bound, or the given ``scale``; and the
+    number of trial encodings.  Steps are ``s / w_c`` with ``w_c`` the channel's RMS leverage
+    over ``joints``; the encoder compensates ancestors' errors through the position Jacobian."""
+    jacobian = position_jacobian(comp.coded_skeleton, comp.channels, joints)
+    comp.use_leverage(balanced_leverage(np.linalg.norm(jacobian, axis=-1).transpose(1, 0, 2)))
+    trials = 0
+    magnitude = np.max(np.abs(comp.coded), axis=0) + 1e-9
+
+    def code(s: float) -> list[PredictedChannel]:
+        nonlocal trials
+        trials += 1
+        # no step so fine that a channel's integers outgrow the coder (|Y| < 2^37)
+        steps = [step_value(max(step_code(s / w), step_code(top * 2.0**-37) + 1))
+                 for w, top in zip(comp.weight_rms, magnitude, strict=True)]
+        return encode_channels(comp.coded, np.array(steps), jacobian)
+
+    if scale is not None:
+        return code(scale), trials
+    extent = comp._extent()
+    bounds = (1e-9 * extent, extent)
+    if max_error_cm is not None:
+        def error(s: float) -> float:
+            return comp.distortion(comp.values(code(s))) * comp.unit_cm
+
+        # measured on the AMASS clips: the mean joint error comes out close to s itself
+        s = search_log(error, max_error_cm, max_error_cm / comp.unit_cm, bounds,
+                       increasing=True, slack=0.01, progress=progress)
+    else:
+        s = search_log(lambda s: len(comp.encode(code(s))), target_bytes, 1e-3 * extent,
+                       bounds, increasing=False, slack=0.01, progress=progress)
+    return code(s), trials
 
 
 def decompress(data: bytes, path=None, source: str = "") -> Motion:

@@ -1,0 +1,102 @@
+"""Error-balanced channel leverage: fit weights that make an equal-slope allocation minimise the
+mean joint distance (the clip's RMSE as the project defines it) instead of a squared error.
+
+The reported error is a mean of Euclidean distances over joints.  A squared-error allocation
+spends bits where errors are largest; for a mean of distances, a joint's marginal cost of extra
+squared error is ``1 / (2·|e_d|)``, so joints that are already accurate (root, hips, spine)
+deserve more weight than the chain ends that carry the accumulated error.  With per-joint
+leverage ``L_d[f, c]`` (displacement of joint ``d`` per unit of channel ``c``) the weight of
+channel ``c`` becomes ``sqrt(Σ_d u_d·L_d²/|D|)`` with ``u_d = mean(e)/e_d`` from a first
+allocation's per-joint errors ``e_d``; ``u = 1`` gives the root-mean-square leverage.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from gateway.compress.allocate import channel_leverage, descendants
+from gateway.skeleton.kinematics import global_transforms
+from gateway.skeleton.model import POSITION_CHANNELS, Skeleton
+
+_AXES = {"X": np.array([1.0, 0.0, 0.0]), "Y": np.array([0.0, 1.0, 0.0]),
+         "Z": np.array([0.0, 0.0, 1.0])}
+
+#: Per-joint weights are kept within this factor of their mean, so a joint with (nearly) no
+#: error cannot claim every bit.
+MAX_JOINT_WEIGHT = 20.0
+
+
+def joint_leverage(skeleton: Skeleton, channels: np.ndarray, joints) -> np.ndarray:
+    """``(joints, frames, channels)``: displacement of each joint per unit of each channel."""
+    return np.stack([channel_leverage(skeleton, channels, [int(d)]) for d in joints])
+
+
+def position_jacobian(skeleton: Skeleton, channels: np.ndarray, joints) -> np.ndarray:
+    """``(frames, joints, channels, 3)``: world displacement of each listed joint per unit of
+    each channel (per degree for rotations: ``ω × (p_d − p_j)·π/180`` about the channel's world
+    axis ``ω``; the parent's world axis for a position channel)."""
+    channels = np.asarray(channels, dtype=np.float64)
+    joints = [int(d) for d in joints]
+    where = {d: k for k, d in enumerate(joints)}
+    world_r, world_p = global_transforms(skeleton, channels)
+    frames = channels.shape[0]
+    out = np.zeros((frames, len(joints), skeleton.num_channels, 3))
+    below = descendants(skeleton)
+    for j, joint in enumerate(skeleton.joints):
+        if not joint.channels:
+            continue
+        start = int(skeleton.channel_starts[j])
+        parent = int(skeleton.parents[j])
+        frame = (world_r[:, parent] if parent >= 0
+                 else np.broadcast_to(np.eye(3), (frames, 3, 3))).copy()
+        if joint.axis is not None:
+            frame = frame @ np.asarray(joint.axis, dtype=np.float64)
+        moved = [d for d in sorted(below[j]) if d in where]
+        cols = [where[d] for d in moved]
+        rel = world_p[:, moved] - world_p[:, j][:, None, :]
+        for k, name in enumerate(joint.channels):
+            axis = frame @ _AXES[name[0]]  # (frames, 3)
+            if name in POSITION_CHANNELS:
+                out[:, cols + ([where[j]] if j in where else []), start + k] = axis[:, None, :]
+                continue
+            if moved:
+                out[:, cols, start + k] = np.cross(axis[:, None, :], rel) * (np.pi / 180.0)
+            frame = frame @ Rotation.from_euler(name[0], channels[:, start + k][:, None],
+                                                degrees=True).as_matrix()
+    return out
+
+
+def joint_weights(joint_error: np.ndarray) -> np.ndarray:
+    """``u_d = mean(e)/e_d`` from per-joint mean errors ``e_d`` (``e_d`` held above
+    ``mean(e)/MAX_JOINT_WEIGHT``).  Not renormalised: ``rd``'s step grid is relative to the
+    weights, and this scale (mean u ≥ 1) is the one measured."""
+    e = np.asarray(joint_error, dtype=np.float64)
+    mean = float(e.mean()) if e.size else 0.0
+    if not mean > 0.0:
+        return np.ones_like(e)
+    u = mean / np.maximum(e, mean / MAX_JOINT_WEIGHT)
+    return u
+
+
+def balanced_leverage(per_joint: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """``(frames, channels)`` leverage ``sqrt(Σ_d u_d·L_d² / |D|)`` (``u = 1`` when omitted)."""
+    per_joint = np.asarray(per_joint, dtype=np.float64)
+    u = np.ones(per_joint.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
+    return np.sqrt(np.einsum("j,jfc->fc", u, per_joint**2) / max(per_joint.shape[0], 1))
+
+
+def error_correction(jacobian: np.ndarray, error: np.ndarray, limit: float,
+                     joint_weights: np.ndarray | None = None) -> np.ndarray:
+    """``(frames,)`` change of one channel that best cancels (weighted least squares,
+    linearised) the joint displacement ``error`` ``(frames, joints, 3)`` already made by
+    channels coded before it; ``jacobian`` is that channel's ``(frames, joints, 3)``.  Held
+    within ``±limit``: a channel that barely moves the joints would need a huge swing to
+    cancel anything."""
+    u = (np.ones(jacobian.shape[1]) if joint_weights is None
+         else np.asarray(joint_weights, dtype=np.float64))
+    den = np.einsum("d,fda,fda->f", u, jacobian, jacobian)
+    num = np.einsum("d,fda,fda->f", u, jacobian, error)
+    moves = den > 1e-12 * max(float(den.max(initial=0.0)), 1e-300)
+    shift = np.where(moves, num / np.where(moves, den, 1.0), 0.0)
+    return -np.clip(shift, -limit, limit)
