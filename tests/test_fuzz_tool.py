@@ -25,14 +25,15 @@ def fuzz_tool():
 @pytest.mark.parametrize("with_key", [False, True])
 def test_fuzzer_finds_no_crash_and_accounts_for_every_datagram(fuzz_tool, tmp_path, with_key,
                                                                capsys):
-    args = ["--count", "4500", "--real-every", "6", "--out", str(tmp_path), "--json"]
+    # 750 datagrams per method (7 methods)
+    args = ["--count", "5250", "--real-every", "6", "--out", str(tmp_path), "--json"]
     if with_key:
         auth.write_key_file(tmp_path / "k.key", auth.generate_key())
         args += ["--key", str(tmp_path / "k.key")]
     assert fuzz_tool.main(args) == 0
     result = json.loads(capsys.readouterr().out)
     assert result == json.loads((tmp_path / "fuzz_decoder.json").read_text())
-    assert result["datagrams"] == 4500 and result["crashes"] == 0
+    assert result["datagrams"] == 5250 and result["crashes"] == 0
     assert result["unaccounted"] == 0
     kinds = set(fuzz_tool.MUTATIONS) | ({"real"} | set(fuzz_tool.ENVELOPE_MUTATIONS)
                                         if with_key else {"real"})

@@ -41,6 +41,8 @@ SETTINGS = [(0.2, 12.0), (0.4, 12.0), (0.6, 12.0), (0.78, 28.0), (0.74, 35.0)]
 #: Budgets (bytes/s at 30 fps): ≈ ildpc's bytes per frame, about half, and near the least.
 BUDGETS = {"full": 22_500.0, "half": 11_000.0, "quarter": 7_000.0}
 DECODER_BATCH = 4
+#: Rows per v2-ldpc syndrome copy (of a 6-channel group's 96 code bits).
+LDPC_ROWS = 48
 
 
 def methods() -> dict[str, StreamParams]:
@@ -52,6 +54,9 @@ def methods() -> dict[str, StreamParams]:
         out[f"repetition@{name}"] = StreamParams(method="repetition", budget=budget)
         out[f"v2@{name}"] = StreamParams(method="v2", budget=budget)
     out["v2-lowlat@half"] = StreamParams.preset("low-latency", budget=BUDGETS["half"])
+    for name in ("full", "half"):
+        out[f"v2-ldpc@{name}"] = StreamParams(method="v2-ldpc", budget=BUDGETS[name],
+                                              syndrome_bits=LDPC_ROWS)
     return out
 
 

@@ -22,6 +22,7 @@ from gateway.skeleton.model import Skeleton, guess_unit_cm
 from gateway.stream import packet
 from gateway.stream.curves import interpolate, neighbours
 from gateway.stream.erasure import ReedSolomon
+from gateway.stream.groupcode import GROUP_CHANNELS, GroupSyndromeCode
 from gateway.stream.params import AUTO_BYTES_PER_CHANNEL, StreamParams
 from gateway.stream.quantise import Quantiser, default_translation_step
 from gateway.stream.rate import (
@@ -69,6 +70,23 @@ def header_bytes_per_frame(description: bytes, params: StreamParams, fps: float)
     return size / (params.header_interval_s * fps)
 
 
+def _group_code(plan) -> tuple[GroupSyndromeCode | None, np.ndarray, np.ndarray]:
+    """``v2-ldpc``'s syndrome code and the ``(groups, 6)`` channel table (padding: channel of
+    the group's first slot, ``present`` False)."""
+    if isinstance(plan, ErasurePlan) or not plan.syndrome_bits:
+        return None, np.zeros((0, GROUP_CHANNELS), np.int64), np.zeros((0, GROUP_CHANNELS), bool)
+    G = len(plan.groups)
+    chans = np.zeros((G, GROUP_CHANNELS), np.int64)
+    present = np.zeros((G, GROUP_CHANNELS), bool)
+    for g, members in enumerate(plan.groups):
+        chans[g] = members[0]
+        chans[g, :len(members)] = members
+        present[g, :len(members)] = True
+    code = GroupSyndromeCode(plan.syndrome_bits, int(plan.copies.max(initial=1)),
+                             plan.column_weight, plan.seed, plan.gray)
+    return code, chans, present
+
+
 def _plan(params: StreamParams, fps: float, quantiser: Quantiser, skeleton: Skeleton,
           description: bytes):
     overhead = header_bytes_per_frame(description, params, fps)
@@ -93,6 +111,7 @@ class CompactEncoder:
         if self.erasure:
             self.rs = ReedSolomon(self.plan.k, self.plan.m)
             self._window_packets: np.ndarray | None = None
+        self.code, self.group_chans, self.group_present = _group_code(self.plan)
         W = self.params.interleave_window
         self._ring = 2 * W + 2
         self._codes = np.zeros((self._ring, self.quantiser.num_channels), dtype=np.uint16)
@@ -132,8 +151,18 @@ class CompactEncoder:
             frames = n - f["delay"]
             codes = self._codes[frames % self._ring, f["channel"]]
             codes = np.where((frames >= 0) & (frames < self.frame), codes, 0)
-            out.append(self._compact(n, i, tail, self.plan.pack(i, codes)))
+            out.append(self._compact(n, i, tail, self.plan.pack(i, codes, self._syndromes(n, f))))
         return out
+
+    def _syndromes(self, n: int, f: dict) -> np.ndarray | None:
+        """``v2-ldpc``: syndrome bits of the group pieces of a packet at slot ``n``."""
+        if self.code is None or not len(f["syn_group"]):
+            return None
+        frames = n - f["syn_delay"]
+        g = f["syn_group"]
+        codes = self._codes[(frames % self._ring)[:, None], self.group_chans[g]]
+        real = ((frames >= 0) & (frames < self.frame))[:, None] & self.group_present[g]
+        return self.code.syndrome(self.code.words(codes, real), f["syn_copy"])
 
     def _erasure_slot(self, n: int, tail: int) -> list[bytes]:
         plan, W, N = self.plan, self.plan.window, self.plan.packets
@@ -224,6 +253,17 @@ class CompactDecoder:
         # Decided keyframes that were received or repaired (not interpolated): only these
         # anchor the estimates of later frames, so a guess never vouches for a coset decision.
         self.reliable = np.zeros((self.capacity, C), dtype=bool)
+        self.code, self.group_chans, self.group_present = _group_code(self.plan)
+        G, R = len(self.group_chans), self.code.copies if self.code else 0
+        rows = self.code.rows if self.code else 0
+        # v2-ldpc: received syndrome bits per frame and group (mother-matrix order), and which
+        # copies arrived.
+        self.syn = np.zeros((self.capacity, G, R * rows), dtype=np.uint8)
+        self.has_syn = np.zeros((self.capacity, G, R), dtype=bool)
+        # Codes BP repaired (kept in ``codes``: a verified repair is not redone each batch) and
+        # what a failed attempt had (copies, nearest known frames): retried only when it changes.
+        self.repaired = np.zeros((self.capacity, C), dtype=bool)
+        self.failed = np.zeros((self.capacity, G, 3), dtype=np.int64)
         self.model = ResidualModel(C)
         self.fallback = np.zeros((C, 1))
         self.anchor: np.ndarray | None = None
@@ -285,6 +325,9 @@ class CompactDecoder:
             frames = p.frame - f["delay"]
             vals = plan.unpack(p.index, p.body)
             self._store(frames, f["channel"], vals, f["kind"], limit)
+            if self.code is not None and len(f["syn_group"]):
+                self._store_syndromes(p.frame - f["syn_delay"], f["syn_group"], f["syn_copy"],
+                                      plan.unpack_syndromes(p.index, p.body), limit)
         self._advance(self.clock)
 
     def _store(self, frames, chans, vals, kinds, limit: int) -> None:
@@ -309,6 +352,22 @@ class CompactDecoder:
             w = k == kind
             grid[r[w], c[w]] = v[w]
             has[r[w], c[w]] = True
+
+    def _store_syndromes(self, frames, groups, copies, bits, limit: int) -> None:
+        ok = (frames >= self.start) & (frames < limit) & (copies < self.code.copies)
+        late = ok & (frames < self.next_out)
+        self.counters["late"] += int(np.count_nonzero(late))
+        ok &= ~late
+        if not ok.any():
+            return
+        self._make_room(int(frames[ok].max()))
+        rows = frames - self.base
+        ok &= rows < self.capacity
+        r, g, k = rows[ok], groups[ok], copies[ok]
+        m = self.code.rows
+        cols = k[:, None] * m + np.arange(m)
+        self.syn[r[:, None], g[:, None], cols] = bits[ok]
+        self.has_syn[r, g, k] = True
 
     def _erasure_packet(self, p: packet.CompactPacket, limit: int) -> None:
         plan, W = self.plan, self.plan.window
@@ -341,14 +400,19 @@ class CompactDecoder:
         self._store(frames, cells % self.channels, vals, np.zeros(len(vals), np.int64), limit)
 
     # -- the window -----------------------------------------------------------------------------
+    def _grids(self) -> tuple[np.ndarray, ...]:
+        """Every per-frame array of the grid (row = frame − base)."""
+        return (self.codes, self.exact, self.residue, self.has_repair, self.decided,
+                self.reliable, self.coarse, self.has_coarse, self.syn, self.has_syn,
+                self.repaired, self.failed)
+
     def _restart(self, frame: int) -> None:
         """Start the grid over just before ``frame``: frames up to there are skipped (counted),
         never invented; the new frames decode from their own keyframes."""
         self._decode_held()
         first = max(frame - self.hold - 2 * self.params.interleave_window, self.next_out)
         self.counters["skipped"] += first - self.next_out
-        for a in (self.codes, self.exact, self.residue, self.has_repair, self.decided,
-                  self.reliable, self.coarse, self.has_coarse):
+        for a in self._grids():
             a[:] = 0
         self.base = self.next_out = self.clock = self.start = first
         self.anchor = None
@@ -357,7 +421,8 @@ class CompactDecoder:
 
     def _decode_held(self) -> None:
         """Decode every frame up to the newest one anything was received for."""
-        rows = np.flatnonzero((self.exact | self.has_repair | self.has_coarse).any(axis=1))
+        rows = np.flatnonzero((self.exact | self.has_repair | self.has_coarse).any(axis=1)
+                              | self.has_syn.any(axis=(1, 2)))
         last = int(self.base + rows[-1]) if rows.size else self.next_out - 1
         while self.next_out <= last:
             self._make_room(min(last, self.next_out + self.capacity // 2))
@@ -370,8 +435,7 @@ class CompactDecoder:
         shift = keep_from - self.base
         if shift <= 0:
             return
-        for a in (self.codes, self.exact, self.residue, self.has_repair, self.decided,
-                  self.reliable, self.coarse, self.has_coarse):
+        for a in self._grids():
             a[:-shift] = a[shift:]
             a[-shift:] = 0
         self.base = keep_from
@@ -402,11 +466,12 @@ class CompactDecoder:
         vals[:decided_rows] = self.decided[lo:lo + decided_rows]
         # Wide repairs join the chain as the middle code of their cell: with them the chain is
         # dense, so a fast channel cannot turn by half a turn between two links.
-        ex = self.exact[lo + decided_rows:hi] | self.has_coarse[lo + decided_rows:hi]
-        known = self.exact[lo:hi] | self.has_coarse[lo:hi]
+        exact = self.exact[lo + decided_rows:hi] | self.repaired[lo + decided_rows:hi]
+        ex = exact | self.has_coarse[lo + decided_rows:hi]
+        known = self.exact[lo:hi] | self.has_coarse[lo:hi] | self.repaired[lo:hi]
         known[:decided_rows] = self.reliable[lo:lo + decided_rows]
         if ex.size:
-            codes = np.where(self.exact[lo + decided_rows:hi], self.codes[lo + decided_rows:hi],
+            codes = np.where(exact, self.codes[lo + decided_rows:hi],
                              self._coarse_codes(self.coarse[lo + decided_rows:hi]))
             if decided_rows:
                 ref = vals[decided_rows - 1]
@@ -437,7 +502,9 @@ class CompactDecoder:
         if not self.erasure:
             self._refine_wide(vals, known, exact, lo, hi, first - self.base - lo)
         out_lo, out_hi = first - self.base - lo, last - self.base - lo + 1
-        if not self.erasure:
+        if self.code is not None:
+            self._peel_ldpc(vals, known, lo, first - self.base - lo)
+        elif not self.erasure:
             self._peel(vals, known, lo, hi)
         # Keyframes repaired (wide copies, coset syndromes, erasure decoding) count as recovered.
         self.counters["recovered_ldpc"] += int(np.count_nonzero(known[out_lo:out_hi]
@@ -495,12 +562,7 @@ class CompactDecoder:
             r, c = np.nonzero(cand & ~known)
             if len(r) == 0:
                 return
-            est, _ = interpolate(vals[:, :, None], known, r, c, self.fallback)
-            p2, p1, n1, n2 = (a[r, c] for a in neighbours(known))
-            before = np.where(p1 >= 0, r - p1, np.inf)
-            after = np.where(n1 < len(known), n1 - r, np.inf)
-            local = local_curvature(vals, p2, p1, n1, n2, c)
-            sigma = self.model.sigma(c, before, after, local)
+            est, sigma = self._estimate(vals, known, r, c)
             w = wide[r, c]  # a wide repair is unambiguous: prefer it
             residue = np.where(w, self.coarse[lo:hi][r, c], self.residue[lo:hi][r, c])
             width = np.where(w, full - self.drop[c], self.width[c])
@@ -512,6 +574,54 @@ class CompactDecoder:
             vals[r[ok], c[ok]] = value[ok]
             known[r[ok], c[ok]] = True
 
+    def _estimate(self, vals: np.ndarray, known: np.ndarray, r: np.ndarray, c: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        """Spline estimate of unknown cells ``(r, c)`` from the known ones and its spread."""
+        est, _ = interpolate(vals[:, :, None], known, r, c, self.fallback)
+        p2, p1, n1, n2 = (a[r, c] for a in neighbours(known))
+        before = np.where(p1 >= 0, r - p1, np.inf)
+        after = np.where(n1 < len(known), n1 - r, np.inf)
+        local = local_curvature(vals, p2, p1, n1, n2, c)
+        return est[:, 0].astype(np.float64), self.model.sigma(c, before, after, local)
+
+    def _peel_ldpc(self, vals: np.ndarray, known: np.ndarray, lo: int, undecided: int) -> None:
+        """v2-ldpc: BP-decode lost groups that have syndromes, from the edges of each gap
+        inward (a round's repairs anchor the next round's estimates); vals/known in place."""
+        T = len(vals)
+        have, syn = self.has_syn[lo:lo + T], self.syn[lo:lo + T]
+        failed = self.failed[lo:lo + T]
+        chans, present = self.group_chans, self.group_present
+        for _ in range(MAX_PEEL):
+            lost = ~(known[:, chans] | ~present[None]).all(axis=2)
+            cand = have.any(axis=2) & lost
+            cand[:undecided] = False
+            tr, tg = np.nonzero(cand)
+            _, p1, n1, _ = (a[tr, chans[tg, 0]] for a in neighbours(known))
+            sig = np.stack([have[tr, tg].sum(axis=1), p1 + lo, n1 + lo], axis=1)
+            new = ~(failed[tr, tg] == sig).all(axis=1)
+            tr, tg, sig = tr[new], tg[new], sig[new]
+            if len(tr) == 0:
+                return
+            gc = chans[tg]  # (N, 6)
+            r = np.repeat(tr, GROUP_CHANNELS)
+            c = gc.reshape(-1)
+            k = known[r, c]
+            mu = vals[r, c].astype(np.float64)
+            sigma = np.full(len(r), 1e-3)
+            if (~k).any():
+                mu[~k], sigma[~k] = self._estimate(vals, known, r[~k], c[~k])
+            codes, ok = self.code.decode(mu.reshape(gc.shape), sigma.reshape(gc.shape),
+                                         present[tg], syn[tr, tg], have[tr, tg])
+            failed[tr[~ok], tg[~ok]] = sig[~ok]
+            if not ok.any():
+                return
+            sel = np.repeat(ok, GROUP_CHANNELS) & present[tg].reshape(-1)
+            vals[r[sel], c[sel]] = codes.reshape(-1)[sel]
+            known[r[sel], c[sel]] = True
+            self.codes[lo + r[sel], c[sel]] = codes.reshape(-1)[sel].astype(np.int64) % (
+                1 << self.quantiser.bits)
+            self.repaired[lo + r[sel], c[sel]] = True
+
     # -- output ---------------------------------------------------------------------------------
     def pop_ready(self) -> list[tuple[int, np.ndarray]]:
         ready, self._ready = self._ready, []
@@ -519,7 +629,8 @@ class CompactDecoder:
 
     def finish(self) -> list[tuple[int, np.ndarray]]:
         if self.end_frames is None:
-            rows = np.flatnonzero((self.exact | self.has_repair).any(axis=1))
+            rows = np.flatnonzero((self.exact | self.has_repair).any(axis=1)
+                                  | self.has_syn.any(axis=(1, 2)))
             newest = int(self.base + rows[-1]) if rows.size else self.next_out - 1
             self.end_frames = max(newest + 1, self.next_out)
         self.ended = True

@@ -157,6 +157,20 @@ class SyndromeDecoder:
             ok &= np.all(near, axis=1)
         return values, ok
 
+    def decode_bits(self, p_one: np.ndarray, syndrome: np.ndarray,
+                    known: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Words from soft bits: ``p_one`` (N, columns) P(bit = 1), ``syndrome`` (N, rows) of the
+        true words, ``known`` (N, rows) which syndrome rows arrived (None = all) → (words (N,
+        columns) uint8, converged (N,) bool: the word meets every known row)."""
+        p = np.asarray(p_one, dtype=np.float64)
+        hard = (p > 0.5).astype(np.uint8)
+        if len(p) == 0:
+            return hard, np.zeros(0, dtype=bool)
+        prior = np.clip(np.minimum(p, 1.0 - p), 1e-12, 0.5)
+        target = syndrome.astype(np.uint8) ^ syndromes(self.H, hard)
+        errors, ok = self._decode_numpy(prior, target, known)
+        return hard ^ errors, ok
+
     def _decode_ldpc(self, prior: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self._bp is None:
             from ldpc import BpDecoder, BpOsdDecoder
@@ -209,12 +223,14 @@ class SyndromeDecoder:
         others *= np.where(negative, np.float32(-MIN_SUM_SCALE), np.float32(MIN_SUM_SCALE))
         return others
 
-    def _decode_numpy(self, prior: np.ndarray, target: np.ndarray
-                      ) -> tuple[np.ndarray, np.ndarray]:
+    def _decode_numpy(self, prior: np.ndarray, target: np.ndarray,
+                      known: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         t = self._tanner
         llr = (np.log1p(-prior) - np.log(prior)).astype(np.float32)  # > 0: bit probably right
         errors = (llr < 0).astype(np.uint8)
-        ok = ~np.any(syndromes(self.H, errors) ^ target, axis=1)
+        # Rows not received are erased checks: they send nothing and need not be met.
+        care = np.ones(target.shape, dtype=bool) if known is None else known.astype(bool)
+        ok = ~np.any((syndromes(self.H, errors) ^ target) & care, axis=1)
         active = np.flatnonzero(~ok)
         if active.size == 0:
             return errors, ok
@@ -222,15 +238,20 @@ class SyndromeDecoder:
         L = llr[active]
         flip = target[active].astype(bool)[:, :, None]
         goal = target[active]
+        mask = None if known is None else care[active].astype(np.float32)[:, :, None]
         q = L[:, t.edge_var].reshape(len(active), m, w)  # variable→check, grouped by check
         for _ in range(self.max_iter):
-            r = self._check_update(q, flip).reshape(len(active), -1)
+            r = self._check_update(q, flip)
+            if mask is not None:
+                r = r * mask
+            r = r.reshape(len(active), -1)
             incoming = r[:, t.var_edges]  # (N, columns, column_weight)
             total = L.copy()
             for i in range(incoming.shape[2]):
                 total += incoming[:, :, i]
             hard = (total < 0).astype(np.uint8)
-            done = ~np.any(syndromes(self.H, hard) ^ goal, axis=1)
+            miss = syndromes(self.H, hard) ^ goal
+            done = ~np.any(miss if mask is None else miss & (mask[:, :, 0] > 0), axis=1)
             if done.any():
                 errors[active[done]] = hard[done]
                 ok[active[done]] = True
@@ -238,6 +259,7 @@ class SyndromeDecoder:
                     break
                 keep = ~done
                 active, L, flip, goal = active[keep], L[keep], flip[keep], goal[keep]
+                mask = None if mask is None else mask[keep]
                 total, incoming = total[keep], incoming[keep]
             by_var = (total[:, :, None] - incoming).reshape(len(active), -1)
             q = by_var[:, t.var_order_to_edge].reshape(len(active), m, w)

@@ -9,9 +9,10 @@ from gateway.errors import GatewayError
 
 #: The thesis's methods (wire version 1) and the compact v2 family (quantised keyframes,
 #: implicit layout): ``v2`` protects them with side-information syndromes, ``repetition``
-#: with plain copies and ``erasure`` with a Reed–Solomon code over packets (baselines).
+#: with plain copies and ``erasure`` with a Reed–Solomon code over packets (baselines);
+#: ``v2-ldpc`` with LDPC syndromes of channel groups decoded by belief propagation.
 THESIS_METHODS = ("simple", "interleaved", "ildpc")
-COMPACT_METHODS = ("v2", "repetition", "erasure")
+COMPACT_METHODS = ("v2", "repetition", "erasure", "v2-ldpc")
 METHODS = THESIS_METHODS + COMPACT_METHODS
 #: The automatic budget of the compact methods: bytes per channel per frame, headers included.
 #: 10 is what ``ildpc`` spends per channel (a float32 value, its float32 syndrome and the
@@ -30,7 +31,8 @@ class StreamParams:
 
     ``interleave_window`` (D_I) frames: fragments are sent in random order within it.
     ``syndrome_offset`` (D_L): the fragment of time t carries the syndrome of time t + D_L.
-    ``syndrome_bits``: rows of the Gallager parity-check matrix (96 = as many as value bits).
+    ``syndrome_bits``: rows of the Gallager parity-check matrix (96 = as many as value bits);
+    for ``v2-ldpc`` the rows of each repair copy of a 6-channel group (96 code bits).
     ``lookahead``: frames a decoder waits after a frame's window closed, so the spline fill of a
     missing keyframe has received neighbours on both sides.
 
@@ -71,7 +73,7 @@ class StreamParams:
             raise bad("lookahead", "expected 0..10000 frames")
         if not 1 <= self.column_weight <= 12:
             raise bad("column_weight", "expected 1..12")
-        if self.uses_ldpc:
+        if self.uses_ldpc or self.method == "v2-ldpc":
             m, w = self.syndrome_bits, self.column_weight
             if not 1 <= m <= 4 * VALUE_BITS or m % w or (VALUE_BITS * w) % m:
                 raise bad("syndrome_bits", f"a regular Gallager matrix of 96 columns and column "

@@ -8,7 +8,9 @@ copies of one keyframe travel in packets far apart in the sequence (loss is per 
 bursty).  A ``v2`` repair is a coset syndrome: bits [drop, drop + width) of the code, sized so
 the decoder's estimate pins the rest — high bits are implied where interpolation is within
 ±window/2, the ``drop`` low bits are below the repair's resolution.  ``repetition`` repairs are
-full copies.  The ``erasure`` plan (Reed–Solomon over a window's packets) lives here too.
+full copies.  ``v2-ldpc`` repairs are LDPC syndromes (``syndrome_bits`` rows) of a group's
+96 code bits, decoded by belief propagation from the estimate.  The ``erasure`` plan
+(Reed–Solomon over a window's packets) lives here too.
 """
 
 from __future__ import annotations
@@ -30,6 +32,10 @@ TRANSLATION_CELL_CM = 0.05
 #: Field kinds: a full code, a wide repair (all bits above ``drop``: no ambiguity, only a
 #: coarser cell) and a narrow repair (a coset syndrome the side information must resolve).
 SYSTEMATIC, WIDE, NARROW = 0, 1, 2
+#: A ``v2-ldpc`` repair: an LDPC syndrome of a whole group's codes (``groupcode``).
+SYNDROME = 3
+#: ``v2-ldpc`` words are Gray codes (measured against natural binary: see groupcode).
+SYNDROME_GRAY = True
 #: Every this-many-th repair copy is narrow (the rest wide).
 NARROW_EVERY = 1000
 CHANNELS_PER_PIECE = 6
@@ -85,6 +91,10 @@ class PiecePlan:
         G = len(groups)
         drop, width = repair_fields(quantiser, params.method, unit_cm)
         full = quantiser.bits
+        self.groups = groups
+        self.syndrome_bits = params.syndrome_bits if params.method == "v2-ldpc" else 0
+        self.gray = SYNDROME_GRAY
+        self.column_weight, self.seed = params.column_weight, params.ldpc_seed
         systematic = G and sum(full * len(g) for g in groups)
         if budget_bits < systematic:
             need = math.ceil((systematic / 8 + self.packets * (COMPACT_HEADER_SIZE + 1)
@@ -101,10 +111,14 @@ class PiecePlan:
         def kind(r: int) -> int:  # copies alternate wide and narrow; repetition: full copies
             if r == 0 or params.method == "repetition":
                 return SYSTEMATIC
+            if self.syndrome_bits:
+                return SYNDROME
             return WIDE if r % NARROW_EVERY else NARROW
 
         def price(g: int, r: int) -> int:
             k = kind(r)
+            if k == SYNDROME:
+                return self.syndrome_bits
             return full * len(groups[g]) if k == SYSTEMATIC else (
                 cost_wide[g] if k == WIDE else cost[g])
 
@@ -126,6 +140,7 @@ class PiecePlan:
                 delay = int((phase + r / n) * D) % D
                 pieces.append((g, r, delay, price(g, r)))
         self.repairs = int(copies.sum())
+        self.copies = copies
         # Balance the pieces over the packets: largest first, each to the emptiest packet.
         fill = np.zeros(self.packets, dtype=np.int64)
         assign: list[list[tuple[int, int, int, int]]] = [[] for _ in range(self.packets)]
@@ -136,8 +151,12 @@ class PiecePlan:
         self.fields = []
         for plist in assign:
             delay, chan, dr, wd, kd = [], [], [], [], []
+            syn = []  # (group, copy − 1, delay): sent after the code fields
             for g, r, d, _ in plist:
                 k = kind(r)
+                if k == SYNDROME:
+                    syn.append((g, r - 1, d))
+                    continue
                 for c in groups[g]:
                     delay.append(d)
                     chan.append(c)
@@ -153,24 +172,36 @@ class PiecePlan:
             f["starts"] = starts
             # Bit j of a field (most significant first) has weight 2^(width − 1 − j).
             f["bit_shift"] = (np.repeat(starts + w, w) - 1 - np.arange(int(w.sum())))
-            f["nbits"] = int(w.sum())
+            syn_arr = np.array(syn, np.int64).reshape(-1, 3)
+            f["syn_group"], f["syn_copy"], f["syn_delay"] = syn_arr.T
+            f["code_bits"] = int(w.sum())
+            f["nbits"] = f["code_bits"] + len(syn) * self.syndrome_bits
             f["nbytes"] = (f["nbits"] + 7) // 8
             self.fields.append(f)
         self.bytes_per_slot = sum(f["nbytes"] + COMPACT_HEADER_SIZE for f in self.fields)
 
-    def pack(self, i: int, codes: np.ndarray) -> bytes:
-        """Body of packet ``i`` from the ``(len(fields),)`` codes of its fields."""
+    def pack(self, i: int, codes: np.ndarray, syndromes: np.ndarray | None = None) -> bytes:
+        """Body of packet ``i`` from the ``(len(fields),)`` codes of its fields and, for
+        ``v2-ldpc``, the ``(len(syn_group), syndrome_bits)`` syndrome bits of its pieces."""
         f = self.fields[i]
         vals = (codes.astype(np.int64) >> f["drop"]) & ((1 << f["width"]) - 1)
-        bits = (vals[f["bit_field"]] >> f["bit_shift"]) & 1
-        return np.packbits(bits.astype(np.uint8)).tobytes()
+        bits = ((vals[f["bit_field"]] >> f["bit_shift"]) & 1).astype(np.uint8)
+        if syndromes is not None and len(f["syn_group"]):
+            bits = np.concatenate([bits, np.asarray(syndromes, np.uint8).reshape(-1)])
+        return np.packbits(bits).tobytes()
 
     def unpack(self, i: int, body: bytes) -> np.ndarray:
         """Inverse of :meth:`pack`: the field values (repairs still shifted down)."""
         f = self.fields[i]
-        bits = np.unpackbits(np.frombuffer(body, dtype=np.uint8), count=f["nbits"])
+        bits = np.unpackbits(np.frombuffer(body, dtype=np.uint8), count=f["code_bits"])
         weighted = bits.astype(np.int64) << f["bit_shift"]
         return np.add.reduceat(weighted, f["starts"]) if len(f["starts"]) else weighted[:0]
+
+    def unpack_syndromes(self, i: int, body: bytes) -> np.ndarray:
+        """The ``(len(syn_group), syndrome_bits)`` syndrome bits of packet ``i``."""
+        f = self.fields[i]
+        bits = np.unpackbits(np.frombuffer(body, dtype=np.uint8), count=f["nbits"])
+        return bits[f["code_bits"]:].reshape(len(f["syn_group"]), self.syndrome_bits)
 
 
 class ErasurePlan:
