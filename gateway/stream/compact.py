@@ -41,6 +41,11 @@ log = logging.getLogger(__name__)
 
 #: A coset decision is kept when the side information gives it this posterior probability.
 ACCEPT = 0.999
+#: The residual model's spread, made for near-certain coset decisions (safety ×2, the worse of
+#: the local and the running curvature), is ~10× too wide as a BP prior: measured on 60_01 (60 %
+#: loss, burst 12, 300 frames, seeds 3–4, 96 rows) ×0.05 0.28 cm, ×0.1 0.30, ×0.2 0.46,
+#: ×0.35 0.54, ×1 far worse; ×0.02 turns overconfident on 85_14 (BP converges to wrong words).
+BP_SIGMA_SCALE = 0.1
 #: Peeling rounds per decode (each round can extend every gap's known edges by one frame).
 MAX_PEEL = 24
 #: Decoded frames kept before the next one to decode (anchors of the curves).
@@ -330,16 +335,25 @@ class CompactDecoder:
                                       plan.unpack_syndromes(p.index, p.body), limit)
         self._advance(self.clock)
 
-    def _store(self, frames, chans, vals, kinds, limit: int) -> None:
-        ok = (frames >= self.start) & (frames < limit)
+    def _admit(self, frames: np.ndarray, ok: np.ndarray, limit: int
+               ) -> tuple[np.ndarray, np.ndarray] | None:
+        """Grid rows of the pieces for ``frames`` that are real, not late and fit (None: none);
+        late ones are counted."""
+        ok = ok & (frames >= self.start) & (frames < limit)
         late = ok & (frames < self.next_out)
         self.counters["late"] += int(np.count_nonzero(late))
         ok &= ~late
         if not ok.any():
-            return
+            return None
         self._make_room(int(frames[ok].max()))
         rows = frames - self.base
-        ok &= rows < self.capacity
+        return rows, ok & (rows < self.capacity)
+
+    def _store(self, frames, chans, vals, kinds, limit: int) -> None:
+        admitted = self._admit(frames, np.ones(len(frames), dtype=bool), limit)
+        if admitted is None:
+            return
+        rows, ok = admitted
         r, c, v, k = rows[ok], chans[ok], vals[ok], kinds[ok]
         s = k == SYSTEMATIC
         dup = self.exact[r[s], c[s]]
@@ -354,15 +368,10 @@ class CompactDecoder:
             has[r[w], c[w]] = True
 
     def _store_syndromes(self, frames, groups, copies, bits, limit: int) -> None:
-        ok = (frames >= self.start) & (frames < limit) & (copies < self.code.copies)
-        late = ok & (frames < self.next_out)
-        self.counters["late"] += int(np.count_nonzero(late))
-        ok &= ~late
-        if not ok.any():
+        admitted = self._admit(frames, copies < self.code.copies, limit)
+        if admitted is None:
             return
-        self._make_room(int(frames[ok].max()))
-        rows = frames - self.base
-        ok &= rows < self.capacity
+        rows, ok = admitted
         r, g, k = rows[ok], groups[ok], copies[ok]
         m = self.code.rows
         cols = k[:, None] * m + np.arange(m)
@@ -610,6 +619,7 @@ class CompactDecoder:
             sigma = np.full(len(r), 1e-3)
             if (~k).any():
                 mu[~k], sigma[~k] = self._estimate(vals, known, r[~k], c[~k])
+                sigma[~k] *= BP_SIGMA_SCALE
             codes, ok = self.code.decode(mu.reshape(gc.shape), sigma.reshape(gc.shape),
                                          present[tg], syn[tr, tg], have[tr, tg])
             failed[tr[~ok], tg[~ok]] = sig[~ok]
