@@ -1,4 +1,5 @@
-"""Benchmark: RMSE vs bytes and loss of simple, ildpc, the erasure baseline, repetition and v2.
+"""Benchmark: RMSE vs bytes and loss of simple, ildpc, the erasure baseline, repetition, v2 and
+v2-ldpc (BP syndromes).
 
 Clips 85_14, 60_01 and the subject-36 uneven-terrain stand-in (AMASS, 30 fps); loss 20/40/60 %
 at mean burst 12 and the thesis's perceptual settings (78 %/28, 74 %/35); each seed draws one
@@ -41,8 +42,9 @@ SETTINGS = [(0.2, 12.0), (0.4, 12.0), (0.6, 12.0), (0.78, 28.0), (0.74, 35.0)]
 #: Budgets (bytes/s at 30 fps): ≈ ildpc's bytes per frame, about half, and near the least.
 BUDGETS = {"full": 22_500.0, "half": 11_000.0, "quarter": 7_000.0}
 DECODER_BATCH = 4
-#: Rows per v2-ldpc syndrome copy (of a 6-channel group's 96 code bits).
-LDPC_ROWS = 48
+#: Rows per v2-ldpc syndrome copy (of a 6-channel group's 96 code bits): 96 measured best of
+#: 48/72/96 (85_14, 60 %/12, 300 frames, 2 seeds: 4.6 / 3.0 / 1.3 cm).
+LDPC_ROWS = 96
 
 
 def methods() -> dict[str, StreamParams]:
