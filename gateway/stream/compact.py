@@ -606,7 +606,8 @@ class CompactDecoder:
             cand[:undecided] = False
             tr, tg = np.nonzero(cand)
             _, p1, n1, _ = (a[tr, chans[tg, 0]] for a in neighbours(known))
-            sig = np.stack([have[tr, tg].sum(axis=1), p1 + lo, n1 + lo], axis=1)
+            at = lo + self.base  # frame numbers: the grid may shift between decodes
+            sig = np.stack([have[tr, tg].sum(axis=1), p1 + at, n1 + at], axis=1)
             new = ~(failed[tr, tg] == sig).all(axis=1)
             tr, tg, sig = tr[new], tg[new], sig[new]
             if len(tr) == 0:
