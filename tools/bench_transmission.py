@@ -28,6 +28,8 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from report import publish  # noqa: E402
+
 from gateway.formats import read_bvh  # noqa: E402
 from gateway.skeleton.resample import resample  # noqa: E402
 from gateway.stream.channel import loss_trace  # noqa: E402
@@ -277,16 +279,7 @@ def main() -> int:
     stem = "bench_transmission" + (f"_{args.tag}" if args.tag else "")
     md = markdown(table, meta) + "\nGoals: " + json.dumps(doc["goals"]) + \
         f"\n\nRun took {meta['seconds']} s.\n"
-    (args.out / f"{stem}.md").write_text(md)
-    (args.out / f"{stem}.json").write_text(json.dumps(doc, indent=1))
-    try:
-        plot(table, args.out / f"{stem}.png")
-    except ImportError:
-        print("matplotlib missing (pip install -e '.[tools]'): no PNG", file=sys.stderr)
-    if args.json:
-        print(json.dumps({k: v for k, v in doc.items() if k != "per_seed"}))
-    else:
-        print(md)
+    publish(args.out, stem, md, doc, lambda png: plot(table, png), args.json)
     return 0
 
 

@@ -16,7 +16,6 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse  # noqa: E402
-import json  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from multiprocessing import Pool  # noqa: E402
@@ -26,6 +25,8 @@ import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from report import publish  # noqa: E402
 
 from gateway.formats import read_bvh  # noqa: E402
 from gateway.skeleton.resample import resample  # noqa: E402
@@ -239,16 +240,7 @@ def main() -> int:
         f"{k}: paired {'yes' if v['ildpc_below_simple_by_2se_paired'] else 'NO'}, unpaired "
         f"{'yes' if v['ildpc_below_simple_by_2se_unpaired'] else 'NO'}"
         for k, v in checks.items()) + f". Run took {meta['seconds']} s.\n"
-    (args.out / "table_2_1.md").write_text(md)
-    (args.out / "table_2_1.json").write_text(json.dumps(doc, indent=1))
-    try:
-        plot(table, args.out / "table_2_1.png")
-    except ImportError:
-        print("matplotlib missing (pip install -e '.[tools]'): no PNG", file=sys.stderr)
-    if args.json:
-        print(json.dumps({k: v for k, v in doc.items() if k != "per_seed"}))
-    else:
-        print(md)
+    publish(args.out, "table_2_1", md, doc, lambda png: plot(table, png), args.json)
     return 0
 
 
