@@ -147,11 +147,7 @@ class GatewayService(Service):
             return
         self._end_stream()
         self.stream_id = codec.new_stream_id(settings)
-        try:
-            self.encoder = codec.new_encoder(self.source.skeleton, self.source.nominal_fps,
-                                             settings, self.stream_id)
-        except GatewayError as exc:  # a budget this skeleton cannot fit: the file's fault
-            raise ConfigError(self.config.path, f"[stream]: {exc}") from None
+        self.encoder = self._new_encoder(self.config, self.stream_id)
         self.encoder_key = key
         self.anchor = None
         if self.config.gait.enabled:
@@ -220,12 +216,12 @@ class GatewayService(Service):
 
     # ------------------------------------------------------------ reload
 
-    def _trial_encoder(self, config: GatewayConfig) -> None:
-        """Prove the new ``[stream]`` fits the running source's skeleton (a v2 budget can be
-        too small for it) before the reload replaces anything."""
+    def _new_encoder(self, config: GatewayConfig, stream_id: int):
+        """An encoder of ``config``'s ``[stream]`` for the running source; a v2 budget this
+        skeleton cannot fit is the file's fault, so it is a ConfigError naming the file."""
         try:
-            codec.new_encoder(self.source.skeleton, self.source.nominal_fps,
-                              stream_settings(config), 1)
+            return codec.new_encoder(self.source.skeleton, self.source.nominal_fps,
+                                     stream_settings(config), stream_id)
         except GatewayError as exc:
             raise ConfigError(config.path, f"[stream]: {exc}") from None
 
@@ -240,7 +236,7 @@ class GatewayService(Service):
             sender = self._new_sender(new) if new.network != old.network else None
             sealer = new_sealer(new) if new.auth != old.auth else self.sealer
             if source is None and self.source_open and new.stream != old.stream:
-                self._trial_encoder(new)
+                self._new_encoder(new, 1)  # it fits the running source before anything moves
             return new, source, sender, sealer
 
         prepared = self.load_reloaded(None if load is None else prepare)
