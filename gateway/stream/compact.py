@@ -432,10 +432,7 @@ class CompactDecoder:
         """Decode every frame up to the newest one anything was received for."""
         rows = np.flatnonzero((self.exact | self.has_repair | self.has_coarse).any(axis=1)
                               | self.has_syn.any(axis=(1, 2)))
-        last = int(self.base + rows[-1]) if rows.size else self.next_out - 1
-        while self.next_out <= last:
-            self._make_room(min(last, self.next_out + self.capacity // 2))
-            self._decode(self.next_out, min(last, self.base + self.capacity - 1))
+        self._decode_through(int(self.base + rows[-1]) if rows.size else self.next_out - 1)
 
     def _make_room(self, newest: int) -> None:
         if newest - self.base < self.capacity:
@@ -456,10 +453,13 @@ class CompactDecoder:
             last = clock - self.hold
             if last - self.next_out + 1 < self.batch_frames:
                 return
+        self._decode_through(last)
+
+    def _decode_through(self, last: int) -> None:
+        """Decode frames next_out..last, a window's worth at a time."""
         while self.next_out <= last:
             self._make_room(min(last, self.next_out + self.capacity // 2))
-            stop = min(last, self.base + self.capacity - 1)
-            self._decode(self.next_out, stop)
+            self._decode(self.next_out, min(last, self.base + self.capacity - 1))
 
     def _coarse_codes(self, coarse: np.ndarray) -> np.ndarray:
         if self.erasure:
