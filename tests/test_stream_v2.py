@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from scipy.integrate import quad
 from scipy.stats import norm
+from wire_helpers import wrapped_error_steps
 
 from gateway.formats import read_bvh
 from gateway.skeleton.resample import resample
@@ -50,13 +51,6 @@ def _decode(datagrams):
     return dec, dict(out + dec.finish())
 
 
-def _wrapped_error(motion, q: Quantiser, got: np.ndarray) -> np.ndarray:
-    """|decoded − original| per channel, rotations compared modulo a turn, in steps."""
-    d = got - motion
-    d = np.where(q.translation, d, (d + 180.0) % 360.0 - 180.0)
-    return np.abs(d) / q.step
-
-
 def test_quantiser_round_trip_within_half_a_step(motion):
     q = Quantiser(motion.skeleton, translation_step=0.01)
     rng = np.random.default_rng(0)
@@ -64,7 +58,7 @@ def test_quantiser_round_trip_within_half_a_step(motion):
     codes = q.codes(values)
     assert codes.dtype == np.uint16
     back = q.values(q.unwrap(codes, values / q.step))
-    assert np.all(_wrapped_error(values, q, back) <= 0.5 + 1e-9)
+    assert np.all(wrapped_error_steps(values, back, q) <= 0.5 + 1e-9)
     # Unwrapping follows a continuous curve across ±180° and a wrap of the translation range.
     ramp = np.linspace(-170, 530, 200)
     u = q.unwrap(q.codes(np.tile(ramp[:, None], q.num_channels))[:, 3],
@@ -79,7 +73,8 @@ def test_no_loss_is_the_quantisation_alone(motion, method):
     dec, got = _decode(datagrams)
     assert sorted(got) == list(range(motion.frames))
     q = Quantiser(motion.skeleton, dec.params.translation_step)
-    err = _wrapped_error(motion.channels, q, np.stack([got[i] for i in range(motion.frames)]))
+    err = wrapped_error_steps(motion.channels, np.stack([got[i] for i in range(motion.frames)]),
+                              q)
     assert err.max() <= 0.5 + 1e-6
     assert dec.counters["malformed"] == 0 and dec.counters["lost"] == 0
 
@@ -100,7 +95,8 @@ def test_joins_mid_stream_after_a_header_repeat(motion):
     assert min(got) <= first_header and max(got) == motion.frames - 1
     q = Quantiser(motion.skeleton, dec.params.translation_step)
     frames = range(first_header, motion.frames)
-    err = _wrapped_error(motion.channels[first_header:], q, np.stack([got[i] for i in frames]))
+    err = wrapped_error_steps(motion.channels[first_header:],
+                              np.stack([got[i] for i in frames]), q)
     assert err.max() <= 0.5 + 1e-6
 
 
