@@ -31,10 +31,11 @@ def stream_params(settings: StreamSettings):
 
     names = {f.name for f in dataclasses.fields(StreamParams)}
     given = {k: v for k, v in dataclasses.asdict(settings).items() if k in names}
-    if settings.preset:
+    if settings.preset:  # the preset's own keys win over the section's
+        from gateway.stream.params import PRESETS
+
         return StreamParams.preset(settings.preset, **{
-            k: v for k, v in given.items()
-            if k not in ("method", "interleave_window", "lookahead")})
+            k: v for k, v in given.items() if k not in PRESETS[settings.preset]})
     return StreamParams(**given)
 
 
