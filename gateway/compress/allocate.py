@@ -110,6 +110,7 @@ def optimise_allocation(
     candidates: int = 3,
     min_alpha: float | None = None,
     rate_delta: Callable[[np.ndarray, int, float], float] | None = None,
+    prefetch: Callable[[np.ndarray, tuple[float, ...]], None] | None = None,
 ) -> AllocationResult:
     """The thesis's heuristic (Fig. 3.3) over per-channel smoothing settings.
 
@@ -127,7 +128,8 @@ def optimise_allocation(
     channels may move in one iteration; ``candidates`` best ``i+`` and ``i−`` are tried;
     ``min_alpha`` < ``α`` halves ``α`` after an iteration without a move, down to ``min_alpha``;
     ``rate_delta(offsets, i, step)`` (the bits a one-channel change adds) ranks ``i+`` and
-    ``i−`` by cost per bit instead of by cost alone.
+    ``i−`` by cost per bit instead of by cost alone.  ``prefetch(offsets, steps)`` is told
+    before every channel is priced at each of ``steps``, so the caller can fit them together.
     """
     min_alpha = alpha if min_alpha is None else min(float(min_alpha), alpha)
     s = np.asarray(offsets, dtype=np.float64).copy()
@@ -148,6 +150,8 @@ def optimise_allocation(
 
     for iteration in range(max_iter):
         iterations = iteration + 1
+        if prefetch is not None:
+            prefetch(s, (alpha, -alpha))
         plus = np.array([one_channel(i, alpha) - current for i in range(n)])
         minus = np.array([current - one_channel(i, -alpha) for i in range(n)])
         evaluations += 2 * n

@@ -53,8 +53,8 @@ from gateway.compress.represent import choose_orders, convert_channels, recoded_
 from gateway.compress.spline import (
     ChannelCurve,
     best_predictor,
-    fit_channel,
-    fit_knots,
+    fit_channels,
+    fit_knot_sets,
     least_squares,
     quantise,
     residual_cost,
@@ -233,6 +233,7 @@ class ClipCompressor:
                                     + [p.project(self.channels) for p in self.pca], axis=1)
         self._cache: dict[tuple, tuple[ChannelCurve, np.ndarray]] = {}
         self._knots: dict[tuple, np.ndarray] = {}
+        self._stages: dict[tuple, tuple] = {}
         self.use_leverage(leverage)
         self.span = np.ptp(self.coded, axis=0)
         self.positions = forward_kinematics(self.skeleton, motion.channels)
@@ -260,6 +261,7 @@ class ClipCompressor:
         self.weight_rms = np.sqrt(np.mean(self.weights**2, axis=0))
         self._cache.clear()
         self._knots.clear()
+        self._stages.clear()
 
     @property
     def num_coded(self) -> int:
@@ -268,31 +270,44 @@ class ClipCompressor:
     # -- one channel ---------------------------------------------------------------------------
     def knots(self, i: int, tolerance: float) -> np.ndarray:
         """FITPACK's knots for channel ``i`` at a weighted RMS residual of ``tolerance``."""
-        key = (i, float(tolerance))
-        hit = self._knots.get(key)
-        if hit is None:
-            hit = fit_knots(self.coded[:, i], self.frames * tolerance**2, self.weights[:, i])
-            self._knots[key] = hit
-        return hit
+        self._place([(i, float(tolerance))])
+        return self._knots[(i, float(tolerance))]
+
+    def _place(self, wanted: list[tuple[int, float]]) -> None:
+        """Knots for every ``(channel, tolerance)`` not cached yet, placed together (their
+        replays' stage fits remembered in ``_stages``: nearby tolerances share them)."""
+        need = [key for key in dict.fromkeys(wanted) if key not in self._knots]
+        if not need:
+            return
+        rows = [i for i, _ in need]
+        placed = fit_knot_sets(self.coded[:, rows].T, [self.frames * t**2 for _, t in need],
+                               self.weights[:, rows].T, memo=self._stages, keys=rows)
+        self._knots.update(zip(need, placed, strict=True))
 
     def curve(self, i: int, tolerance: float, beta: float | None = None
               ) -> tuple[ChannelCurve, np.ndarray]:
         """Channel ``i``'s curve at ``tolerance`` (quantisation step ``β``·tolerance in
         joint-position terms) and its decoded values (cached)."""
         beta = self.beta if beta is None else float(beta)
-        key = (i, float(tolerance), beta)
-        hit = self._cache.get(key)
-        if hit is not None:
-            return hit
-        step = self._step(i, tolerance, beta)
-        curve = fit_channel(self.coded[:, i], 0.0, step, self.weights[:, i],
-                            knots=self.knots(i, tolerance))
-        values = curve.evaluate(self.frames)
-        if len(self._cache) > 50000:
+        self.prefetch([(i, float(tolerance), beta)])
+        return self._cache[(i, float(tolerance), beta)]
+
+    def prefetch(self, wanted: list[tuple[int, float, float]]) -> None:
+        """Fit the curves of every ``(channel, tolerance, β)`` not cached yet, all together
+        (``spline.fit_channels``; one at a time costs several times more)."""
+        missing = [key for key in dict.fromkeys(wanted) if key not in self._cache]
+        if not missing:
+            return
+        if len(self._cache) > 50000 or len(self._stages) > 200000:
             self._cache.clear()
             self._knots.clear()
-        self._cache[key] = (curve, values)
-        return curve, values
+            self._stages.clear()
+        self._place([(i, t) for i, t, _ in missing])
+        rows = [i for i, _, _ in missing]
+        fitted = fit_channels(self.coded[:, rows].T, [self._knots[(i, t)] for i, t, _ in missing],
+                              [self._step(i, t, b) for i, t, b in missing],
+                              self.weights[:, rows].T)
+        self._cache.update(zip(missing, fitted, strict=True))
 
     def _step(self, i: int, tolerance: float, beta: float) -> float:
         step = beta * tolerance / self.weight_rms[i]
@@ -310,6 +325,8 @@ class ClipCompressor:
         tols = self.tolerances(tau, offsets)
         if betas is None:
             betas = np.full(self.num_coded, self.beta)
+        self.prefetch([(i, float(t), float(b)) for i, (t, b) in
+                       enumerate(zip(tols, betas, strict=True))])
         curves, values = zip(*(self.curve(i, t, b) for i, (t, b) in
                                enumerate(zip(tols, betas, strict=True))), strict=True)
         return list(curves), np.stack(values, axis=1)
@@ -507,9 +524,13 @@ class ClipCompressor:
         if rank == "per-bit":
             options["rate_delta"] = lambda a, i, step: bits_alone(i, a[i] + step) \
                 - bits_alone(i, a[i])
+        def prefetch(a: np.ndarray, steps) -> None:
+            self.prefetch([(i, tau * math.exp(a[i] + step), self.beta) for step in steps
+                           for i in range(len(self.plain))])
+
         return optimise_allocation(np.zeros(self.num_coded), ensure, size_of, budget,
                                    alpha=alpha, max_iter=max_iter, progress=progress,
-                                   cost_delta=cost_delta, **options)
+                                   cost_delta=cost_delta, prefetch=prefetch, **options)
 
     # -- searches ------------------------------------------------------------------------------
     def _extent(self) -> float:

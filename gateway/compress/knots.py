@@ -5,10 +5,13 @@ is largest until the least-squares spline meets ``Σ (w·(y − s))² ≤ smo``;
 the smoothing parameter ``p`` of the smoothing spline on those knots.  The compressor keeps only
 the knots (it refits the coefficients by least squares and quantises them), but part 2 costs
 ``O(maxit · n²)`` Givens rotations for ``n`` knots — 60–80 % of the time of a fit at the
-ratios the clip tables use.  :func:`dierckx_knots` replays part 1 exactly as ``fpcurf`` does
-(the same least-squares solver, FITPACK's own ``curfit`` with ``iopt = −1``; the same rule for
-how many knots to add; ``fpknot``'s choice of interval and data point) and stops where part 2
-would begin, so it returns the knots ``splrep`` would have placed.
+ratios the clip tables use.  :func:`dierckx_knots` replays part 1 as ``fpcurf`` does (the
+same rule for how many knots to add; ``fpknot``'s choice of interval and data point) and stops
+where part 2 would begin, so it returns the knots ``splrep`` would have placed.  The stage fits
+are the same least-squares splines ``curfit`` (``iopt = −1``) computes, solved through their
+banded normal equations (``bspline``) for many channels at once (:func:`place_knots`); they
+agree with FITPACK's Givens solve to ~1e-12, so a knot decision differs only where ``fp`` sits
+on a threshold to that precision.
 """
 
 from __future__ import annotations
@@ -17,6 +20,8 @@ import heapq
 
 import numpy as np
 from scipy.interpolate import splev, splrep
+
+from gateway.compress.bspline import FrameBasis, SingularFit
 
 #: FITPACK's relative tolerance on ``fp − s`` (``curfit`` fixes it at 0.001).
 TOLERANCE = 1e-3
@@ -28,45 +33,110 @@ def dierckx_knots(values: np.ndarray, smoothing: float, weights: np.ndarray | No
     k=degree, s=smoothing)``; None when FITPACK would interpolate (``s ≤ 0`` or as many knots as
     data points), which the caller leaves to ``splrep``."""
     y = np.asarray(values, dtype=np.float64)
-    m = len(y)
-    s = float(smoothing)
-    if s <= 0.0 or m <= degree + 1:
-        return None
-    w = np.ones(m) if weights is None else np.asarray(weights, dtype=np.float64)
-    x = np.arange(m, dtype=np.float64)
+    w = None if weights is None else np.asarray(weights, dtype=np.float64)[None, :]
+    return place_knots(y[None, :], [smoothing], w, degree)[0]
+
+
+def place_knots(values: np.ndarray, smoothings, weights: np.ndarray | None = None,
+                degree: int = 3, memo: dict | None = None, keys=None
+                ) -> list[np.ndarray | None]:
+    """:func:`dierckx_knots` for ``C`` channels at once: ``values`` and ``weights`` are
+    ``(C, m)``, ``smoothings`` one ``s`` per channel.  The replays run in step, each stage's
+    least-squares fits of all channels still adding knots solved together
+    (``bspline.FrameBasis``).
+
+    ``memo`` (a dict the caller keeps, with hashable ``keys[c]`` naming each channel's data and
+    weights) remembers each stage's residuals by knot set: replays of one channel at nearby
+    ``s`` share their first stages (while ``fp ≫ s`` the knot count just doubles), so those are
+    not fitted again.  It changes no result."""
+    y = np.atleast_2d(np.asarray(values, dtype=np.float64))
+    channels, m = y.shape
+    w = np.ones_like(y) if weights is None else np.atleast_2d(np.asarray(weights,
+                                                                          dtype=np.float64))
+    s = np.asarray(smoothings, dtype=np.float64).reshape(channels)
     k = degree
+    result: list[np.ndarray | None] = [None] * channels
+    if m <= k + 1:
+        return result
     nmax_interior = m - k - 1  # n = nmax: an interpolating spline
-    acc = TOLERANCE * s
-    knots: list[int] = []
-    fpold, nplus, first = 0.0, 0, True
+    keys = list(range(channels)) if keys is None else list(keys)
+    memo = {} if memo is None else memo
+    knots: list[list[int]] = [[] for _ in range(channels)]
+    fpold = [0.0] * channels
+    nplus = [0] * channels
+    active = [c for c in range(channels) if s[c] > 0.0]
     for _ in range(m):
-        (t, c, _), fp, _, _ = splrep(x, y, w=w, k=k, t=np.asarray(knots, dtype=np.float64),
-                                     full_output=1)
-        fpms = fp - s
-        if abs(fpms) < acc or fpms < 0.0:
-            return np.asarray(knots, dtype=np.int64)
-        if len(knots) == nmax_interior:
-            return None
-        if first:  # the polynomial (no interior knot) was not enough: start with one knot
-            nplus, first = 1, False
+        if not active:
+            break
+        fits = _stage_fits(y, w, k, [(c, keys[c], knots[c]) for c in active], memo)
+        still = []
+        for c in active:
+            fp, fpint = fits[c]
+            acc = TOLERANCE * s[c]
+            fpms = fp - s[c]
+            if abs(fpms) < acc or fpms < 0.0:
+                result[c] = np.asarray(knots[c], dtype=np.int64)
+                continue
+            if len(knots[c]) == nmax_interior:
+                continue  # interpolation: None
+            if not knots[c] and nplus[c] == 0:
+                nplus[c] = 1  # the polynomial (no interior knot) was not enough: one knot
+            else:
+                npl1 = nplus[c] * 2
+                if fpold[c] - fp > acc:
+                    npl1 = int(nplus[c] * fpms / (fpold[c] - fp))  # Fortran truncates to zero
+                nplus[c] = min(nplus[c] * 2, max(npl1, nplus[c] // 2, 1))
+            fpold[c] = fp
+            knots[c] = _add_knots(knots[c], fpint, nplus[c], m, nmax_interior)
+            if len(knots[c]) < nmax_interior:
+                still.append(c)
+        active = still
+    return result
+
+
+def _stage_fits(y: np.ndarray, w: np.ndarray, k: int, stages, memo: dict) -> dict:
+    """``fp`` and ``fpint`` (see :func:`_interval_residuals`) of the least-squares spline of each
+    ``(channel, key, knots)``, from ``memo`` or fitted together."""
+    out, todo = {}, []
+    for c, key, kn in stages:
+        hit = memo.get((key, tuple(kn)))
+        if hit is None:
+            todo.append((c, key, kn))
         else:
-            npl1 = nplus * 2
-            if fpold - fp > acc:
-                npl1 = int(nplus * fpms / (fpold - fp))  # Fortran truncates toward zero
-            nplus = min(nplus * 2, max(npl1, nplus // 2, 1))
-        fpold = fp
-        knots = _add_knots(knots, _interval_residuals(x, y, w, (t, c, k), knots), nplus, m,
-                           nmax_interior)
-        if len(knots) == nmax_interior:
-            return None
-    return None
+            out[c] = hit
+    if not todo:
+        return out
+    rows = [c for c, _, _ in todo]
+    try:
+        fitted = fitted_values(y[rows], w[rows], [kn for _, _, kn in todo], k)
+    except SingularFit:
+        fitted = np.stack([_fitted_one(y[c], w[c], kn, k) for c, _, kn in todo])
+    r = (w[rows] * (fitted - y[rows])) ** 2
+    for row, (c, key, kn) in enumerate(todo):
+        out[c] = memo[(key, tuple(kn))] = (float(r[row].sum()), _interval_residuals(r[row], kn))
+    return out
 
 
-def _interval_residuals(x, y, w, tck, knots: list[int]) -> np.ndarray:
-    """``fpint``: the squared weighted residual of each knot interval, a point that lies on a
-    knot counting half to each side (as ``fpcurf`` splits it)."""
-    r = (w * (splev(x, tck) - y)) ** 2
-    bounds = np.concatenate([[0], np.asarray(knots, dtype=np.int64), [len(y) - 1]])
+def fitted_values(y: np.ndarray, w: np.ndarray, knot_sets, k: int) -> np.ndarray:
+    """``(C, m)`` least-squares splines of the rows of ``y`` (weights ``w``) on their knots."""
+    basis = FrameBasis(y.shape[1], knot_sets, k)
+    return basis.evaluate(basis.least_squares(y, w * w))
+
+
+def _fitted_one(y: np.ndarray, w: np.ndarray, knots, k: int) -> np.ndarray:
+    """One channel's least-squares spline, FITPACK's rank-revealing solve if numpy's fails."""
+    try:
+        return fitted_values(y[None, :], w[None, :], [knots], k)[0]
+    except SingularFit:
+        x = np.arange(len(y), dtype=np.float64)
+        tck = splrep(x, y, w=w, k=k, t=np.asarray(knots, dtype=np.float64))
+        return splev(x, tck)
+
+
+def _interval_residuals(r: np.ndarray, knots: list[int]) -> np.ndarray:
+    """``fpint``: the squared weighted residual ``r`` summed over each knot interval, a point
+    that lies on a knot counting half to each side (as ``fpcurf`` splits it)."""
+    bounds = np.concatenate([[0], np.asarray(knots, dtype=np.int64), [len(r) - 1]])
     total = np.concatenate([[0.0], np.cumsum(r)])
     fpint = total[bounds[1:] + 1] - total[bounds[:-1]]
     if knots:

@@ -18,7 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.interpolate import splev, splrep
 
-from gateway.compress.knots import dierckx_knots
+from gateway.compress.bspline import FrameBasis, SingularFit
+from gateway.compress.knots import place_knots
 
 DEGREE = 3
 
@@ -106,13 +107,29 @@ def fit_knots(values: np.ndarray, smoothing: float,
     """Interior knots (whole frame numbers) FITPACK chooses for ``Σ (w·(c − s))² ≤ smoothing``
     (its knot placement replayed by ``knots.dierckx_knots``, without the unused smoothing
     solve)."""
-    frames = len(values)
+    w = None if weights is None else np.asarray(weights, dtype=np.float64)[None, :]
+    return fit_knot_sets(np.asarray(values, dtype=np.float64)[None, :], [smoothing], w)[0]
+
+
+def fit_knot_sets(values: np.ndarray, smoothings, weights: np.ndarray | None = None,
+                  memo: dict | None = None, keys=None) -> list[np.ndarray]:
+    """:func:`fit_knots` for the rows of ``values`` ``(C, F)`` (weights ``(C, F)``), one
+    smoothing each, placed together (``knots.place_knots``, whose ``memo`` and ``keys`` this
+    passes on)."""
+    values = np.atleast_2d(np.asarray(values, dtype=np.float64))
+    channels, frames = values.shape
     k = degree_for(frames)
     if k == 0:
-        return np.zeros(0, dtype=np.int64)
-    knots = dierckx_knots(values, smoothing, weights, k)
-    if knots is not None:
-        return knots
+        return [np.zeros(0, dtype=np.int64) for _ in range(channels)]
+    placed = place_knots(values, smoothings, weights, k, memo=memo, keys=keys)
+    return [knots if knots is not None
+            else _fitpack_knots(values[c], float(np.ravel(smoothings)[c]),
+                                None if weights is None else weights[c], k)
+            for c, knots in enumerate(placed)]
+
+
+def _fitpack_knots(values: np.ndarray, smoothing: float, weights, k: int) -> np.ndarray:
+    frames = len(values)
     x = np.arange(frames, dtype=np.float64)
     with warnings.catch_warnings():
         # interpolation (s = 0, or a knot on every frame) is left to FITPACK itself; tiny
@@ -193,3 +210,35 @@ def fit_channel(values: np.ndarray, smoothing: float, step: float,
     q = quantise(coefficients, step)
     return ChannelCurve(degree_for(len(values)), np.asarray(knots, dtype=np.int64), float(step),
                         q, best_predictor(q))
+
+
+def fit_channels(values: np.ndarray, knot_sets: list[np.ndarray], steps,
+                 weights: np.ndarray | None = None) -> list[tuple[ChannelCurve, np.ndarray]]:
+    """:func:`fit_channel` on given knots for the rows of ``values`` ``(C, F)`` at once (the
+    least-squares fits solved together, ``bspline.FrameBasis``), each with its decoded values
+    ``(F,)``.  A singular system is left to FITPACK, channel by channel."""
+    values = np.atleast_2d(np.asarray(values, dtype=np.float64))
+    channels, frames = values.shape
+    k = degree_for(frames)
+    steps = np.asarray(steps, dtype=np.float64).reshape(channels)
+    knot_sets = [np.asarray(kn, dtype=np.int64) for kn in knot_sets]
+    if k == 0 or channels == 0:
+        return [_fit_one(values[c], knot_sets[c], steps[c],
+                         None if weights is None else weights[c]) for c in range(channels)]
+    basis = FrameBasis(frames, knot_sets, k)
+    try:
+        coefficients = basis.split(basis.least_squares(
+            values, None if weights is None else np.asarray(weights) ** 2))
+    except SingularFit:
+        return [_fit_one(values[c], knot_sets[c], steps[c],
+                         None if weights is None else weights[c]) for c in range(channels)]
+    quantised = [quantise(c, step) for c, step in zip(coefficients, steps, strict=True)]
+    decoded = basis.evaluate(np.concatenate([q * step for q, step in
+                                             zip(quantised, steps, strict=True)]))
+    return [(ChannelCurve(k, knot_sets[c], float(steps[c]), quantised[c],
+                          best_predictor(quantised[c])), decoded[c]) for c in range(channels)]
+
+
+def _fit_one(values, knots, step, weights) -> tuple[ChannelCurve, np.ndarray]:
+    curve = fit_channel(values, 0.0, step, weights, knots=knots)
+    return curve, curve.evaluate(len(values))
