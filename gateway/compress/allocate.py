@@ -16,9 +16,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from gateway.skeleton.kinematics import global_transforms
+from gateway.skeleton.kinematics import euler_matrices, global_transforms
 from gateway.skeleton.model import POSITION_CHANNELS, ROTATION_CHANNELS, Skeleton
 
 _AXES = {"X": np.array([1.0, 0.0, 0.0]), "Y": np.array([0.0, 1.0, 0.0]),
@@ -70,7 +69,7 @@ def channel_leverage(skeleton: Skeleton, channels: np.ndarray, joints=None) -> n
                 arm = np.linalg.norm(np.cross(axis[:, None, :], rel), axis=-1)
                 out[:, start + k] = arm.sum(axis=1) * scale * (np.pi / 180.0)
             angle = channels[:, start + k]
-            frame = frame @ Rotation.from_euler(name[0], angle[:, None], degrees=True).as_matrix()
+            frame = frame @ euler_matrices(name[0], angle[:, None])
     return out
 
 
@@ -225,25 +224,6 @@ def _local_optimisation(s: np.ndarray, i_plus: int, i_minus: int, alpha: float,
     return best
 
 
-def _euler_matrices(order: str, degrees: np.ndarray) -> np.ndarray:
-    """``(S, 3, 3)`` intrinsic rotations ``R = R_a·R_b·R_c`` for the axes of ``order`` (as
-    ``Rotation.from_euler(order.upper(), ...)``, without its per-call overhead)."""
-    rad = np.deg2rad(degrees)
-    out = np.broadcast_to(np.eye(3), (rad.shape[0], 3, 3)).copy()
-    for k, name in enumerate(order):
-        c, s = np.cos(rad[:, k]), np.sin(rad[:, k])
-        m = np.zeros((rad.shape[0], 3, 3))
-        a = "XYZ".index(name)
-        b, d = (a + 1) % 3, (a + 2) % 3
-        m[:, a, a] = 1.0
-        m[:, b, b] = c
-        m[:, d, d] = c
-        m[:, b, d] = -s
-        m[:, d, b] = s
-        out = out @ m
-    return out
-
-
 class SampledDistortion:
     """Mean distance of some joints from their reference positions on a few frames, where the
     cost of changing ONE channel is computed by turning (or shifting) just the subtree that
@@ -305,7 +285,7 @@ class SampledDistortion:
             cols = [start + k for k, c in enumerate(joint.channels) if c in ROTATION_CHANNELS]
             angles = self.channels[:, cols].copy()
             angles[:, cols.index(channel)] = values
-            local = _euler_matrices(joint.rotation_order, angles)
+            local = euler_matrices(joint.rotation_order, angles)
             turn = parent_r @ local @ np.swapaxes(self.world_r[:, j], 1, 2)  # new R_j · old R_jᵀ
             pivot = self.world_p[:, j][:, None, :]
             new = pivot + np.einsum("sab,skb->ska", turn, points - pivot)

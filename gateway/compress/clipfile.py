@@ -277,10 +277,11 @@ _MODEL_KINDS = (("count", False, 2), ("gap", False, 2), ("step", True, 2),
 _FLUSH_BYTES = 4
 
 
-def payload_bits(curves: list[ChannelCurve]) -> np.ndarray:
+def payload_bits(curves: list[ChannelCurve], alone: bool = False) -> np.ndarray:
     """Estimated bits of each channel record in the payload :func:`encode_payload` writes
     (the coder's adaptive models replayed by ``entropy.estimate_int_bits``); the total plus a
-    few bytes of flush is the payload size to within ~0.5 %."""
+    few bytes of flush is the payload size to within ~0.5 %.  ``alone``: each record's bits
+    as the only record of a payload (``payload_bits([curve])`` for each, in one pass)."""
     streams: dict[str, list[np.ndarray]] = {name: [] for name, _, _ in _MODEL_KINDS}
     owners: dict[str, list[np.ndarray]] = {name: [] for name, _, _ in _MODEL_KINDS}
     previous_code = 0
@@ -291,6 +292,8 @@ def payload_bits(curves: list[ChannelCurve]) -> np.ndarray:
         owners[kind].append(np.full(len(values), channel, dtype=np.int64))
 
     for c, curve in enumerate(curves):
+        if alone:
+            previous_code = 0
         knots = np.asarray(curve.knots, dtype=np.int64)
         add("count", [2 * len(knots) + int(curve.uniform)], c)
         if not curve.uniform and len(knots):
@@ -307,7 +310,8 @@ def payload_bits(curves: list[ChannelCurve]) -> np.ndarray:
     for kind, signed, context_bits in _MODEL_KINDS:
         if not streams[kind]:
             continue
-        cost = estimate_int_bits(np.concatenate(streams[kind]), signed, context_bits)
+        cost = estimate_int_bits(np.concatenate(streams[kind]), signed, context_bits,
+                                 np.concatenate(owners[kind]) if alone else None)
         bits += np.bincount(np.concatenate(owners[kind]), weights=cost, minlength=len(curves))
     return bits
 

@@ -525,8 +525,13 @@ class ClipCompressor:
             options["rate_delta"] = lambda a, i, step: bits_alone(i, a[i] + step) \
                 - bits_alone(i, a[i])
         def prefetch(a: np.ndarray, steps) -> None:
-            self.prefetch([(i, tau * math.exp(a[i] + step), self.beta) for step in steps
-                           for i in range(len(self.plain))])
+            wanted = [(i, float(a[i] + step)) for step in steps for i in range(len(self.plain))]
+            self.prefetch([(i, tau * math.exp(a_i), self.beta) for i, a_i in wanted])
+            new = [key for key in dict.fromkeys(wanted) if key not in alone]
+            if new:
+                bits = payload_bits([self.curve(i, tau * math.exp(a_i))[0] for i, a_i in new],
+                                    alone=True)
+                alone.update(zip(new, bits.tolist(), strict=True))
 
         return optimise_allocation(np.zeros(self.num_coded), ensure, size_of, budget,
                                    alpha=alpha, max_iter=max_iter, progress=progress,

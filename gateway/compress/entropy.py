@@ -235,9 +235,12 @@ _P_LOW = 31.0 / _PROB_ONE  # the integer update stops moving below 32 / above 20
 _P_HIGH = 1.0 - _P_LOW
 
 
-def estimate_int_bits(values, signed: bool = True, context_bits: int = 2) -> np.ndarray:
+def estimate_int_bits(values, signed: bool = True, context_bits: int = 2,
+                      groups=None) -> np.ndarray:
     """Bits each of ``values`` costs when coded in order by a fresh :class:`IntModel`
-    (estimated; the sum is the stream's size to within a few tenths of a percent)."""
+    (estimated; the sum is the stream's size to within a few tenths of a percent).  With
+    ``groups`` (a non-negative integer per value) each group is coded by its own fresh model,
+    as if each were a stream of its own."""
     v = np.asarray(values, dtype=np.int64).ravel()
     count = len(v)
     if count == 0:
@@ -280,6 +283,9 @@ def estimate_int_bits(values, signed: bool = True, context_bits: int = 2) -> np.
     sym_all = np.concatenate(sym)
     ctx_all = np.concatenate(ctx)
     bit_all = np.concatenate(bit)
+    if groups is not None:  # one model per group: its contexts apart from every other group's
+        span = int(ctx_all.max()) + 1
+        ctx_all = ctx_all + span * np.asarray(groups, dtype=np.int64).ravel()[sym_all]
     # per context in symbol order (every context occurs at most once per symbol)
     order = np.lexsort((sym_all, ctx_all))
     c, b = ctx_all[order], bit_all[order]

@@ -38,9 +38,12 @@ def choose_orders(skeleton: Skeleton, channels: np.ndarray) -> dict[int, str]:
     joints = [j for j, joint in enumerate(skeleton.joints) if _three_axis(joint)]
     if not joints:
         return {}
-    # one conversion per order for all joints at once: (orders, joints) worst middle angle
-    worst = np.array([np.abs(matrices_to_euler(local[:, joints], o)[..., 1]).max(axis=0)
-                      for o in ORDERS])
+    # (orders, joints) worst middle angle: for R = R_a·R_b·R_c with distinct axes,
+    # R[a, c] = ±sin(middle), so its size needs no Euler conversion
+    mats = local[:, joints]
+    worst = np.array([np.degrees(np.arcsin(np.clip(
+        np.abs(mats[:, :, "XYZ".index(o[0]), "XYZ".index(o[2])]).max(axis=0), 0.0, 1.0)))
+        for o in ORDERS])
     chosen = {}
     for k, j in enumerate(joints):
         own = worst[ORDERS.index(skeleton.joints[j].rotation_order), k]

@@ -20,6 +20,26 @@ def _rotation_columns(joint: Joint, start: int) -> list[int]:
     return [start + k for k, c in enumerate(joint.channels) if c in ROTATION_CHANNELS]
 
 
+def euler_matrices(order: str, degrees: np.ndarray) -> np.ndarray:
+    """``(n, 3, 3)`` intrinsic rotations ``R = R_a·R_b·R_c`` for the axes of ``order`` from
+    ``(n, len(order))`` angles in degrees (as ``Rotation.from_euler(order.upper(), ...)``,
+    without its per-call cost: a few times faster on a minute of frames)."""
+    rad = np.deg2rad(np.asarray(degrees, dtype=np.float64))
+    out = None
+    for k, name in enumerate(order.upper()):
+        c, s = np.cos(rad[:, k]), np.sin(rad[:, k])
+        m = np.zeros((rad.shape[0], 3, 3))
+        a = "XYZ".index(name)
+        b, d = (a + 1) % 3, (a + 2) % 3
+        m[:, a, a] = 1.0
+        m[:, b, b] = c
+        m[:, d, d] = c
+        m[:, b, d] = -s
+        m[:, d, b] = s
+        out = m if out is None else out @ m
+    return out if out is not None else np.broadcast_to(np.eye(3), (rad.shape[0], 3, 3)).copy()
+
+
 def local_rotations(skeleton: Skeleton, channels: np.ndarray) -> np.ndarray:
     """``(frames, joints, 3, 3)`` rotation of each joint relative to its parent."""
     channels = np.asarray(channels, dtype=np.float64)
@@ -35,7 +55,7 @@ def local_rotations(skeleton: Skeleton, channels: np.ndarray) -> np.ndarray:
         idx = [j for j, _ in members]
         cols = np.array([c for _, c in members])  # (k, len(order))
         angles = channels[:, cols]  # (frames, k, len(order))
-        mats = Rotation.from_euler(order, angles.reshape(-1, len(order)), degrees=True).as_matrix()
+        mats = euler_matrices(order, angles.reshape(-1, len(order)))
         out[:, idx] = mats.reshape(frames, len(idx), 3, 3)
     for j, joint in enumerate(skeleton.joints):
         if joint.axis is not None:
