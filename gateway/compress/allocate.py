@@ -110,6 +110,7 @@ def optimise_allocation(
     min_alpha: float | None = None,
     rate_delta: Callable[[np.ndarray, int, float], float] | None = None,
     prefetch: Callable[[np.ndarray, tuple[float, ...]], None] | None = None,
+    cost_deltas: Callable[[np.ndarray, float], np.ndarray] | None = None,
 ) -> AllocationResult:
     """The thesis's heuristic (Fig. 3.3) over per-channel smoothing settings.
 
@@ -128,7 +129,8 @@ def optimise_allocation(
     ``min_alpha`` < ``α`` halves ``α`` after an iteration without a move, down to ``min_alpha``;
     ``rate_delta(offsets, i, step)`` (the bits a one-channel change adds) ranks ``i+`` and
     ``i−`` by cost per bit instead of by cost alone.  ``prefetch(offsets, steps)`` is told
-    before every channel is priced at each of ``steps``, so the caller can fit them together.
+    before every channel is priced at each of ``steps``, so the caller can fit them together;
+    ``cost_deltas(offsets, step)`` may price every channel's one-channel change at once.
     """
     min_alpha = alpha if min_alpha is None else min(float(min_alpha), alpha)
     s = np.asarray(offsets, dtype=np.float64).copy()
@@ -151,9 +153,18 @@ def optimise_allocation(
         iterations = iteration + 1
         if prefetch is not None:
             prefetch(s, (alpha, -alpha))
-        plus = np.array([one_channel(i, alpha) - current for i in range(n)])
-        minus = np.array([current - one_channel(i, -alpha) for i in range(n)])
+        if cost_deltas is not None:
+            plus = cost_deltas(s, alpha) - current
+            minus = current - cost_deltas(s, -alpha)
+        else:
+            plus = np.array([one_channel(i, alpha) - current for i in range(n)])
+            minus = np.array([current - one_channel(i, -alpha) for i in range(n)])
         evaluations += 2 * n
+        # differences within rounding noise of the cost are ties (broken by channel order), so
+        # the ranking does not hang on how the sums happened to be rounded
+        noise = 1e-12 * abs(current)
+        plus = np.round(plus / noise) * noise if noise > 0 else plus
+        minus = np.round(minus / noise) * noise if noise > 0 else minus
         if rate_delta is not None:
             # rank by cost per bit: the distortion a saved bit costs, the gain a spent bit buys
             saved = np.array([-rate_delta(s, i, alpha) for i in range(n)])
@@ -292,6 +303,51 @@ class SampledDistortion:
         dist = np.linalg.norm(new - self.reference[:, self.joints[moved]], axis=-1)
         return (self.total - float(self.dist[:, moved].sum()) + float(dist.sum())) \
             / max(self.dist.size, 1)
+
+    def costs_with(self, channels, values: np.ndarray) -> np.ndarray:
+        """:meth:`cost_with` for many one-channel changes at once: ``channels[v]`` replaced by
+        ``values[v]`` ``(S,)`` (each change on its own); the rotations of one joint's changes
+        are turned together."""
+        channels = [int(c) for c in channels]
+        values = np.asarray(values, dtype=np.float64)
+        out = np.empty(len(channels))
+        by_joint: dict[int, list[int]] = {}
+        for v, c in enumerate(channels):
+            by_joint.setdefault(int(self.owner[c]), []).append(v)
+        size = max(self.dist.size, 1)
+        for j, group in by_joint.items():
+            joint = self.skeleton.joints[j]
+            moved = self.moved[j]
+            rotations = [v for v in group
+                         if joint.channels[channels[v] - int(self.skeleton.channel_starts[j])]
+                         in ROTATION_CHANNELS]
+            if not len(moved) or joint.axis is not None or len(rotations) < 2:
+                for v in group:
+                    out[v] = self.cost_with(channels[v], values[v])
+                continue
+            for v in group:
+                if v not in rotations:
+                    out[v] = self.cost_with(channels[v], values[v])
+            start = int(self.skeleton.channel_starts[j])
+            cols = [start + k for k, c in enumerate(joint.channels) if c in ROTATION_CHANNELS]
+            angles = np.repeat(self.channels[None, :, cols], len(rotations), axis=0)  # (V, S, 3)
+            for row, v in enumerate(rotations):
+                angles[row, :, cols.index(channels[v])] = values[v]
+            frames = self.channels.shape[0]
+            local = euler_matrices(joint.rotation_order, angles.reshape(-1, len(cols)))
+            parent = int(self.skeleton.parents[j])
+            parent_r = (self.world_r[:, parent] if parent >= 0
+                        else np.broadcast_to(np.eye(3), (frames, 3, 3)))
+            # new R_j · old R_jᵀ for every variant
+            turn = parent_r[None] @ local.reshape(len(rotations), frames, 3, 3) \
+                @ np.swapaxes(self.world_r[:, j], 1, 2)[None]
+            pivot = self.world_p[:, j][:, None, :]
+            points = self.world_p[:, self.joints[moved]] - pivot  # (S, k, 3)
+            new = pivot[None] + np.einsum("vsab,skb->vska", turn, points)
+            dist = np.linalg.norm(new - self.reference[None][:, :, self.joints[moved]], axis=-1)
+            base = self.total - float(self.dist[:, moved].sum())
+            out[rotations] = (base + dist.reshape(len(rotations), -1).sum(axis=1)) / size
+        return out
 
     def _full_cost(self, channel: int, values: np.ndarray) -> float:
         channels = self.channels.copy()

@@ -52,33 +52,30 @@ class FrameBasis:
         self.num_coefficients = lengths + k + 1
         self.offsets = np.concatenate([[0], np.cumsum(self.num_coefficients)])
         C, F = self.channels, frames
-        # interval of each frame: how many interior knots are ≤ it (the last frame belongs to
-        # the last interval, which FITPACK closes on the right)
-        marks = np.zeros((C, F + 1), dtype=np.int64)
         owner = np.repeat(np.arange(C), lengths)
         flat_knots = np.concatenate(knot_sets) if C else np.zeros(0, dtype=np.int64)
-        np.add.at(marks, (owner, flat_knots), 1)
-        interval = np.cumsum(marks[:, :F], axis=1)
-        interval[:, F - 1] = lengths
-        # interval starts (flat frame index), per channel: frame 0, then each interior knot
+        # interval starts (flat frame index), per channel: frame 0, then each interior knot (the
+        # last frame belongs to the last interval, which FITPACK closes on the right)
         self.interval_count = lengths + 1
         self.interval_offsets = np.concatenate([[0], np.cumsum(self.interval_count)])
         starts = np.empty(int(self.interval_offsets[-1]), dtype=np.int64)
-        starts[self.interval_offsets[:-1]] = np.arange(C) * F
-        at = np.delete(np.arange(len(starts)), self.interval_offsets[:-1])
-        starts[at] = flat_knots + owner * F
+        heads = self.interval_offsets[:-1]
+        starts[heads] = np.arange(C) * F
+        rest = np.ones(len(starts), dtype=bool)
+        rest[heads] = False
+        starts[rest] = flat_knots + owner * F
         self.interval_starts = starts
+        spans = np.diff(np.append(starts, C * F))
         # first coefficient (in the stacked numbering) of each interval and of each frame
-        local = np.arange(len(starts)) - np.repeat(self.interval_offsets[:-1], lengths + 1)
+        local = np.arange(len(starts)) - np.repeat(heads, lengths + 1)
         self.interval_first = local + np.repeat(self.offsets[:-1], lengths + 1)
-        self.first = (interval + self.offsets[:-1, None]).ravel()
+        self.first = np.repeat(self.interval_first, spans)
         # de Boor's recurrence; the knots it reads are constant over an interval, so they are
         # gathered once per interval and spread over its frames
         t_all = np.concatenate([knot_vector(F, kn, k) for kn in knot_sets]) if C else \
             np.zeros(0)
         t_offsets = np.concatenate([[0], np.cumsum(lengths + 2 * k + 2)])
         base = local + k + np.repeat(t_offsets[:-1], lengths + 1)  # t index of each interval
-        spans = np.diff(np.append(starts, C * F))
         near = {d: np.repeat(t_all[base + d], spans) for d in range(1 - k, k + 1)}
         x = np.tile(np.arange(F, dtype=np.float64), C)
         h = [np.ones(C * F)]
@@ -120,7 +117,11 @@ class FrameBasis:
         h = self.values
         wh = h if w2 is None else [w2 * v for v in h]
         pairs = [(a, b) for a in range(k + 1) for b in range(a, k + 1)]
-        terms = np.stack([wh[a] * h[b] for a, b in pairs] + [v * y for v in wh])
+        terms = np.empty((len(pairs) + k + 1, len(y)))
+        for p, (a, b) in enumerate(pairs):
+            np.multiply(wh[a], h[b], out=terms[p])
+        for a in range(k + 1):
+            np.multiply(wh[a], y, out=terms[len(pairs) + a])
         sums = np.add.reduceat(terms, self.interval_starts, axis=1)  # (terms, intervals)
         n = int(self.offsets[-1])
         band = np.zeros((k + 1, n))  # solveh_banded's upper form: band[k + i − j, j] = A[i, j]

@@ -524,8 +524,19 @@ class ClipCompressor:
         if rank == "per-bit":
             options["rate_delta"] = lambda a, i, step: bits_alone(i, a[i] + step) \
                 - bits_alone(i, a[i])
+        def cost_deltas(a: np.ndarray, step: float) -> np.ndarray:
+            ensure(a)
+            plain = len(self.plain)
+            values = [self.curve(i, tau * math.exp(a[i] + step))[1][self.sample]
+                      for i in range(plain)]
+            out = np.empty(self.num_coded)
+            out[:plain] = sampler.costs_with(self.plain, np.array(values).reshape(plain, -1))
+            out[plain:] = [cost_delta(a, i, step) for i in range(plain, self.num_coded)]
+            return out
+
         def prefetch(a: np.ndarray, steps) -> None:
-            wanted = [(i, float(a[i] + step)) for step in steps for i in range(len(self.plain))]
+            wanted = [(i, float(a[i] + step)) for step in (0.0, *steps)
+                      for i in range(len(self.plain))]
             self.prefetch([(i, tau * math.exp(a_i), self.beta) for i, a_i in wanted])
             new = [key for key in dict.fromkeys(wanted) if key not in alone]
             if new:
@@ -535,7 +546,8 @@ class ClipCompressor:
 
         return optimise_allocation(np.zeros(self.num_coded), ensure, size_of, budget,
                                    alpha=alpha, max_iter=max_iter, progress=progress,
-                                   cost_delta=cost_delta, prefetch=prefetch, **options)
+                                   cost_delta=cost_delta, prefetch=prefetch,
+                                   cost_deltas=cost_deltas, **options)
 
     # -- searches ------------------------------------------------------------------------------
     def _extent(self) -> float:

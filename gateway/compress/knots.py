@@ -61,7 +61,7 @@ def place_knots(values: np.ndarray, smoothings, weights: np.ndarray | None = Non
     nmax_interior = m - k - 1  # n = nmax: an interpolating spline
     keys = list(range(channels)) if keys is None else list(keys)
     memo = {} if memo is None else memo
-    knots: list[list[int]] = [[] for _ in range(channels)]
+    knots = [np.zeros(0, dtype=np.int64) for _ in range(channels)]
     fpold = [0.0] * channels
     nplus = [0] * channels
     active = [c for c in range(channels) if s[c] > 0.0]
@@ -75,11 +75,11 @@ def place_knots(values: np.ndarray, smoothings, weights: np.ndarray | None = Non
             acc = TOLERANCE * s[c]
             fpms = fp - s[c]
             if abs(fpms) < acc or fpms < 0.0:
-                result[c] = np.asarray(knots[c], dtype=np.int64)
+                result[c] = knots[c]
                 continue
             if len(knots[c]) == nmax_interior:
                 continue  # interpolation: None
-            if not knots[c] and nplus[c] == 0:
+            if not len(knots[c]) and nplus[c] == 0:
                 nplus[c] = 1  # the polynomial (no interior knot) was not enough: one knot
             else:
                 npl1 = nplus[c] * 2
@@ -95,11 +95,12 @@ def place_knots(values: np.ndarray, smoothings, weights: np.ndarray | None = Non
 
 
 def _stage_fits(y: np.ndarray, w: np.ndarray, k: int, stages, memo: dict) -> dict:
-    """``fp`` and ``fpint`` (see :func:`_interval_residuals`) of the least-squares spline of each
-    ``(channel, key, knots)``, from ``memo`` or fitted together."""
+    """``fp`` and ``fpint`` (the squared weighted residual of each knot interval, a point on a
+    knot counting half to each side, as ``fpcurf`` splits it) of the least-squares spline of
+    each ``(channel, key, knots)``, from ``memo`` or fitted together."""
     out, todo = {}, []
     for c, key, kn in stages:
-        hit = memo.get((key, tuple(kn)))
+        hit = memo.get((key, kn.tobytes()))
         if hit is None:
             todo.append((c, key, kn))
         else:
@@ -107,67 +108,102 @@ def _stage_fits(y: np.ndarray, w: np.ndarray, k: int, stages, memo: dict) -> dic
     if not todo:
         return out
     rows = [c for c, _, _ in todo]
+    basis = FrameBasis(y.shape[1], [kn for _, _, kn in todo], k)
     try:
-        fitted = fitted_values(y[rows], w[rows], [kn for _, _, kn in todo], k)
+        fitted = basis.evaluate(basis.least_squares(y[rows], w[rows] ** 2))
     except SingularFit:
         fitted = np.stack([_fitted_one(y[c], w[c], kn, k) for c, _, kn in todo])
-    r = (w[rows] * (fitted - y[rows])) ** 2
+    r = ((w[rows] * (fitted - y[rows])) ** 2).ravel()
+    fpint = basis.per_interval(r)
+    # a point on an interior knot starts its interval: give half of it to the one before
+    inner = np.delete(np.arange(len(fpint)), basis.interval_offsets[:-1])
+    half = 0.5 * r[basis.interval_starts[inner]]
+    fpint[inner] -= half
+    fpint[inner - 1] += half
+    fp = np.add.reduceat(r, np.arange(len(rows)) * y.shape[1])
     for row, (c, key, kn) in enumerate(todo):
-        out[c] = memo[(key, tuple(kn))] = (float(r[row].sum()), _interval_residuals(r[row], kn))
+        a, b = basis.interval_offsets[row], basis.interval_offsets[row + 1]
+        out[c] = memo[(key, kn.tobytes())] = (float(fp[row]), fpint[a:b])
     return out
-
-
-def fitted_values(y: np.ndarray, w: np.ndarray, knot_sets, k: int) -> np.ndarray:
-    """``(C, m)`` least-squares splines of the rows of ``y`` (weights ``w``) on their knots."""
-    basis = FrameBasis(y.shape[1], knot_sets, k)
-    return basis.evaluate(basis.least_squares(y, w * w))
 
 
 def _fitted_one(y: np.ndarray, w: np.ndarray, knots, k: int) -> np.ndarray:
     """One channel's least-squares spline, FITPACK's rank-revealing solve if numpy's fails."""
     try:
-        return fitted_values(y[None, :], w[None, :], [knots], k)[0]
+        basis = FrameBasis(len(y), [knots], k)
+        return basis.evaluate(basis.least_squares(y[None, :], w[None, :] ** 2))[0]
     except SingularFit:
         x = np.arange(len(y), dtype=np.float64)
         tck = splrep(x, y, w=w, k=k, t=np.asarray(knots, dtype=np.float64))
         return splev(x, tck)
 
 
-def _interval_residuals(r: np.ndarray, knots: list[int]) -> np.ndarray:
-    """``fpint``: the squared weighted residual ``r`` summed over each knot interval, a point
-    that lies on a knot counting half to each side (as ``fpcurf`` splits it)."""
-    bounds = np.concatenate([[0], np.asarray(knots, dtype=np.int64), [len(r) - 1]])
-    total = np.concatenate([[0.0], np.cumsum(r)])
-    fpint = total[bounds[1:] + 1] - total[bounds[:-1]]
-    if knots:
-        half = 0.5 * r[bounds[1:-1]]
-        fpint[1:] -= half
-        fpint[:-1] -= half
-    return fpint
-
-
-def _add_knots(knots: list[int], fpint: np.ndarray, count: int, m: int, limit: int
-               ) -> list[int]:
+def _add_knots(knots: np.ndarray, fpint: np.ndarray, count: int, m: int, limit: int
+               ) -> np.ndarray:
     """``count`` calls of ``fpknot``: split the interval of largest residual (the first of equal
     ones) that still has a data point inside, at its middle data point, sharing its residual
     between the halves in proportion to their data points."""
-    starts = [0, *knots]
-    ends = [*knots, m - 1]
+    count = min(count, limit - len(knots))
+    starts = np.concatenate([[0], knots])
+    inner = np.concatenate([knots, [m - 1]]) - starts - 1
+    open_ = np.flatnonzero((inner > 0) & (fpint > 0.0))
+    # only the ``count`` largest intervals (the heap's order: residual, then start) or halves
+    # of them can be split in ``count`` steps: a half is smaller than its whole
+    order = open_[np.lexsort((starts[open_], -fpint[open_]))[:max(count, 0)]]
+    neg, start, inside = -fpint[order], starts[order], inner[order]
+    if count > _HEAP_LIMIT:
+        added = _split_together(neg, start, inside, count)
+    else:
+        added = _split_one_by_one(neg, start, inside, count)
+    return np.sort(np.concatenate([knots, np.asarray(added, dtype=np.int64)]))
+
+
+#: Up to this many knots per step, ``fpknot``'s splits are replayed on a heap; beyond, by
+#: :func:`_split_together`.
+_HEAP_LIMIT = 12
+
+
+def _split_one_by_one(neg, start, inside, count: int) -> list[int]:
     # heap entries: (−residual, first data index, inner data points); the start orders ties
-    heap = [(-f, a, b - a - 1) for f, a, b in zip(fpint.tolist(), starts, ends, strict=True)
-            if b - a - 1 > 0 and f > 0.0]
+    heap = list(zip(neg.tolist(), start.tolist(), inside.tolist(), strict=True))
     heapq.heapify(heap)
     added: list[int] = []
     for _ in range(count):
-        if not heap or len(knots) + len(added) >= limit:
+        if not heap:
             break
-        neg, start, inner = heapq.heappop(heap)
-        half = inner // 2 + 1
-        knot = start + half
-        left, right = half - 1, inner - half
+        neg_f, first, n = heapq.heappop(heap)
+        half = n // 2 + 1
+        left, right = half - 1, n - half
         if left > 0:
-            heapq.heappush(heap, (neg * left / inner, start, left))
+            heapq.heappush(heap, (neg_f * left / n, first, left))
         if right > 0:
-            heapq.heappush(heap, (neg * right / inner, knot, right))
-        added.append(knot)
-    return sorted(knots + added)
+            heapq.heappush(heap, (neg_f * right / n, first + half, right))
+        added.append(first + half)
+    return added
+
+
+def _split_together(neg, start, inside, count: int) -> np.ndarray:
+    """The heap's ``count`` pops at once.  A piece's children always sort after it, so the pops
+    are the first ``count`` pieces of the whole split tree in the heap's order; the tree is
+    grown level by level (children's residuals by the heap's own arithmetic) and pruned below
+    the ``count``-th residual found so far."""
+    levels = [(neg, start, inside)]
+    frontier = levels[0]
+    total = len(neg)
+    while len(frontier[0]):
+        f, a, n = frontier
+        half = n // 2 + 1
+        left, right = half - 1, n - half
+        f2 = np.concatenate([f * left / n, f * right / n])
+        a2 = np.concatenate([a, a + half])
+        n2 = np.concatenate([left, right])
+        keep = n2 > 0
+        if total >= count:  # nothing below the count-th residual so far can still be popped
+            bound = np.partition(np.concatenate([lv[0] for lv in levels]), count - 1)[count - 1]
+            keep &= f2 <= bound
+        frontier = (f2[keep], a2[keep], n2[keep])
+        levels.append(frontier)
+        total += len(frontier[0])
+    f, a, n = (np.concatenate([lv[i] for lv in levels]) for i in range(3))
+    chosen = np.lexsort((n, a, f))[:count]
+    return a[chosen] + n[chosen] // 2 + 1
