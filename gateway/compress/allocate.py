@@ -254,6 +254,9 @@ class SampledDistortion:
         for j in range(len(skeleton)):
             start = int(skeleton.channel_starts[j])
             self.owner[start : start + len(skeleton.joints[j].channels)] = j
+        self.rotation_columns = [
+            [int(skeleton.channel_starts[j]) + k for k, c in enumerate(joint.channels)
+             if c in ROTATION_CHANNELS] for j, joint in enumerate(skeleton.joints)]
         self.channels = None
 
     def set_state(self, channels: np.ndarray) -> float:
@@ -264,6 +267,7 @@ class SampledDistortion:
         self.dist = np.linalg.norm(self.world_p[:, self.joints] - self.reference[:, self.joints],
                                    axis=-1)  # (S, K)
         self.total = float(self.dist.sum())
+        self.moved_total = [float(self.dist[:, m].sum()) for m in self.moved]
         return self.cost()
 
     def cost(self) -> float:
@@ -306,47 +310,66 @@ class SampledDistortion:
 
     def costs_with(self, channels, values: np.ndarray) -> np.ndarray:
         """:meth:`cost_with` for many one-channel changes at once: ``channels[v]`` replaced by
-        ``values[v]`` ``(S,)`` (each change on its own); the rotations of one joint's changes
-        are turned together."""
-        channels = [int(c) for c in channels]
+        ``values[v]`` ``(S,)``, each change on its own.  Every change is a rigid motion of its
+        joint's subtree (a turn about the joint, or a shift); all of them are applied to all
+        their moved points in one pass."""
+        channels = np.asarray(channels, dtype=np.int64)
         values = np.asarray(values, dtype=np.float64)
-        out = np.empty(len(channels))
-        by_joint: dict[int, list[int]] = {}
-        for v, c in enumerate(channels):
-            by_joint.setdefault(int(self.owner[c]), []).append(v)
-        size = max(self.dist.size, 1)
-        for j, group in by_joint.items():
+        count = len(channels)
+        out = np.full(count, self.cost())
+        frames = self.channels.shape[0]
+        owner = self.owner[channels]
+        turn = np.broadcast_to(np.eye(3), (count, frames, 3, 3)).copy()
+        shift = np.zeros((count, frames, 3))
+        # world rotation of each joint's parent (identity above the root)
+        parent_r = np.concatenate([self.world_r, np.broadcast_to(np.eye(3), (frames, 1, 3, 3))],
+                                  axis=1)[:, self.skeleton.parents]
+        done = np.zeros(count, dtype=bool)
+        by_order: dict[str, list[int]] = {}
+        for v, (c, j) in enumerate(zip(channels.tolist(), owner.tolist(), strict=True)):
             joint = self.skeleton.joints[j]
-            moved = self.moved[j]
-            rotations = [v for v in group
-                         if joint.channels[channels[v] - int(self.skeleton.channel_starts[j])]
-                         in ROTATION_CHANNELS]
-            if not len(moved) or joint.axis is not None or len(rotations) < 2:
-                for v in group:
-                    out[v] = self.cost_with(channels[v], values[v])
+            if not len(self.moved[j]):
+                done[v] = True
                 continue
-            for v in group:
-                if v not in rotations:
-                    out[v] = self.cost_with(channels[v], values[v])
-            start = int(self.skeleton.channel_starts[j])
-            cols = [start + k for k, c in enumerate(joint.channels) if c in ROTATION_CHANNELS]
-            angles = np.repeat(self.channels[None, :, cols], len(rotations), axis=0)  # (V, S, 3)
-            for row, v in enumerate(rotations):
-                angles[row, :, cols.index(channels[v])] = values[v]
-            frames = self.channels.shape[0]
-            local = euler_matrices(joint.rotation_order, angles.reshape(-1, len(cols)))
-            parent = int(self.skeleton.parents[j])
-            parent_r = (self.world_r[:, parent] if parent >= 0
-                        else np.broadcast_to(np.eye(3), (frames, 3, 3)))
-            # new R_j · old R_jᵀ for every variant
-            turn = parent_r[None] @ local.reshape(len(rotations), frames, 3, 3) \
-                @ np.swapaxes(self.world_r[:, j], 1, 2)[None]
-            pivot = self.world_p[:, j][:, None, :]
-            points = self.world_p[:, self.joints[moved]] - pivot  # (S, k, 3)
-            new = pivot[None] + np.einsum("vsab,skb->vska", turn, points)
-            dist = np.linalg.norm(new - self.reference[None][:, :, self.joints[moved]], axis=-1)
-            base = self.total - float(self.dist[:, moved].sum())
-            out[rotations] = (base + dist.reshape(len(rotations), -1).sum(axis=1)) / size
+            if joint.axis is not None:
+                out[v] = self._full_cost(c, values[v])
+                done[v] = True
+                continue
+            name = joint.channels[c - int(self.skeleton.channel_starts[j])]
+            if name in POSITION_CHANNELS:
+                axis = np.zeros(3)
+                axis[POSITION_CHANNELS.index(name)] = 1.0
+                shift[v] = (values[v] - self.channels[:, c])[:, None] * (parent_r[:, j] @ axis)
+            else:
+                by_order.setdefault(joint.rotation_order, []).append(v)
+        for order, group in by_order.items():
+            angles = np.empty((len(group), frames, len(order)))
+            for row, v in enumerate(group):
+                c, j = int(channels[v]), int(owner[v])
+                cols = self.rotation_columns[j]
+                angles[row] = self.channels[:, cols]
+                angles[row, :, cols.index(c)] = values[v]
+            local = euler_matrices(order, angles.reshape(-1, len(order))).reshape(
+                len(group), frames, 3, 3)
+            j = owner[group]
+            # new R_j · old R_jᵀ
+            turn[group] = np.swapaxes(parent_r[:, j], 0, 1) @ local \
+                @ np.swapaxes(np.swapaxes(self.world_r[:, j], 0, 1), 2, 3)
+        live = np.flatnonzero(~done)
+        if not len(live):
+            return out
+        sizes = np.array([len(self.moved[j]) for j in owner[live].tolist()])
+        variant = np.repeat(live, sizes)  # one row per (change, moved point)
+        point = np.concatenate([self.moved[j] for j in owner[live].tolist()])
+        cost_joint = self.joints[point]
+        pivot = self.world_p[:, owner[variant]]  # (S, P, 3)
+        moved = self.world_p[:, cost_joint] - pivot
+        new = pivot + np.einsum("psab,spb->spa", turn[variant], moved) \
+            + np.swapaxes(shift[variant], 0, 1)
+        dist = np.linalg.norm(new - self.reference[:, cost_joint], axis=-1).sum(axis=0)
+        new_sum = np.bincount(variant, weights=dist, minlength=count)[live]
+        old_sum = np.array([self.moved_total[j] for j in owner[live].tolist()])
+        out[live] = (self.total - old_sum + new_sum) / max(self.dist.size, 1)
         return out
 
     def _full_cost(self, channel: int, values: np.ndarray) -> float:

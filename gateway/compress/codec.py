@@ -55,6 +55,7 @@ from gateway.compress.spline import (
     best_predictor,
     fit_channels,
     fit_knot_sets,
+    knot_set_coefficients,
     least_squares,
     quantise,
     residual_cost,
@@ -304,9 +305,12 @@ class ClipCompressor:
             self._stages.clear()
         self._place([(i, t) for i, t, _ in missing])
         rows = [i for i, _, _ in missing]
-        fitted = fit_channels(self.coded[:, rows].T, [self._knots[(i, t)] for i, t, _ in missing],
+        knots = [self._knots[(i, t)] for i, t, _ in missing]
+        fitted = fit_channels(self.coded[:, rows].T, knots,
                               [self._step(i, t, b) for i, t, b in missing],
-                              self.weights[:, rows].T)
+                              self.weights[:, rows].T,
+                              [knot_set_coefficients(self._stages, i, kn)
+                               for i, kn in zip(rows, knots, strict=True)])
         self._cache.update(zip(missing, fitted, strict=True))
 
     def _step(self, i: int, tolerance: float, beta: float) -> float:

@@ -71,7 +71,7 @@ def place_knots(values: np.ndarray, smoothings, weights: np.ndarray | None = Non
         fits = _stage_fits(y, w, k, [(c, keys[c], knots[c]) for c in active], memo)
         still = []
         for c in active:
-            fp, fpint = fits[c]
+            fp, fpint, _ = fits[c]
             acc = TOLERANCE * s[c]
             fpms = fp - s[c]
             if abs(fpms) < acc or fpms < 0.0:
@@ -110,9 +110,12 @@ def _stage_fits(y: np.ndarray, w: np.ndarray, k: int, stages, memo: dict) -> dic
     rows = [c for c, _, _ in todo]
     basis = FrameBasis(y.shape[1], [kn for _, _, kn in todo], k)
     try:
-        fitted = basis.evaluate(basis.least_squares(y[rows], w[rows] ** 2))
+        stacked = basis.least_squares(y[rows], w[rows] ** 2)
+        fitted = basis.evaluate(stacked)
+        coefficients = basis.split(stacked)
     except SingularFit:
         fitted = np.stack([_fitted_one(y[c], w[c], kn, k) for c, _, kn in todo])
+        coefficients = [None] * len(todo)
     r = ((w[rows] * (fitted - y[rows])) ** 2).ravel()
     fpint = basis.per_interval(r)
     # a point on an interior knot starts its interval: give half of it to the one before
@@ -123,8 +126,16 @@ def _stage_fits(y: np.ndarray, w: np.ndarray, k: int, stages, memo: dict) -> dic
     fp = np.add.reduceat(r, np.arange(len(rows)) * y.shape[1])
     for row, (c, key, kn) in enumerate(todo):
         a, b = basis.interval_offsets[row], basis.interval_offsets[row + 1]
-        out[c] = memo[(key, kn.tobytes())] = (float(fp[row]), fpint[a:b])
+        out[c] = memo[(key, kn.tobytes())] = (float(fp[row]), fpint[a:b], coefficients[row])
     return out
+
+
+def stage_coefficients(memo: dict, key, knots: np.ndarray) -> np.ndarray | None:
+    """The least-squares coefficients a :func:`place_knots` replay with this ``memo`` fitted on
+    ``knots`` for channel ``key`` (its final stage is the least-squares spline on the knots it
+    returns), or None when it did not fit them (or FITPACK did)."""
+    hit = memo.get((key, np.asarray(knots, dtype=np.int64).tobytes()))
+    return None if hit is None else hit[2]
 
 
 def _fitted_one(y: np.ndarray, w: np.ndarray, knots, k: int) -> np.ndarray:

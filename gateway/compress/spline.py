@@ -19,7 +19,7 @@ import numpy as np
 from scipy.interpolate import splev, splrep
 
 from gateway.compress.bspline import FrameBasis, SingularFit
-from gateway.compress.knots import place_knots
+from gateway.compress.knots import place_knots, stage_coefficients
 
 DEGREE = 3
 
@@ -128,6 +128,12 @@ def fit_knot_sets(values: np.ndarray, smoothings, weights: np.ndarray | None = N
             for c, knots in enumerate(placed)]
 
 
+def knot_set_coefficients(memo: dict, key, knots: np.ndarray) -> np.ndarray | None:
+    """The least-squares coefficients :func:`fit_knot_sets` (with this ``memo``) fitted on the
+    ``knots`` it placed for channel ``key``, if it did (``knots.stage_coefficients``)."""
+    return stage_coefficients(memo, key, knots)
+
+
 def _fitpack_knots(values: np.ndarray, smoothing: float, weights, k: int) -> np.ndarray:
     frames = len(values)
     x = np.arange(frames, dtype=np.float64)
@@ -213,10 +219,13 @@ def fit_channel(values: np.ndarray, smoothing: float, step: float,
 
 
 def fit_channels(values: np.ndarray, knot_sets: list[np.ndarray], steps,
-                 weights: np.ndarray | None = None) -> list[tuple[ChannelCurve, np.ndarray]]:
+                 weights: np.ndarray | None = None, coefficients=None
+                 ) -> list[tuple[ChannelCurve, np.ndarray]]:
     """:func:`fit_channel` on given knots for the rows of ``values`` ``(C, F)`` at once (the
     least-squares fits solved together, ``bspline.FrameBasis``), each with its decoded values
-    ``(F,)``.  A singular system is left to FITPACK, channel by channel."""
+    ``(F,)``.  ``coefficients[c]``, when not None, is channel ``c``'s least-squares fit on its
+    knots already (``knots.stage_coefficients``).  A singular system is left to FITPACK,
+    channel by channel."""
     values = np.atleast_2d(np.asarray(values, dtype=np.float64))
     channels, frames = values.shape
     k = degree_for(frames)
@@ -226,12 +235,16 @@ def fit_channels(values: np.ndarray, knot_sets: list[np.ndarray], steps,
         return [_fit_one(values[c], knot_sets[c], steps[c],
                          None if weights is None else weights[c]) for c in range(channels)]
     basis = FrameBasis(frames, knot_sets, k)
-    try:
-        coefficients = basis.split(basis.least_squares(
-            values, None if weights is None else np.asarray(weights) ** 2))
-    except SingularFit:
-        return [_fit_one(values[c], knot_sets[c], steps[c],
-                         None if weights is None else weights[c]) for c in range(channels)]
+    given = [None] * channels if coefficients is None else list(coefficients)
+    if any(c is None for c in given):
+        try:
+            solved = basis.split(basis.least_squares(
+                values, None if weights is None else np.asarray(weights) ** 2))
+        except SingularFit:
+            return [_fit_one(values[c], knot_sets[c], steps[c],
+                             None if weights is None else weights[c]) for c in range(channels)]
+        given = [s if g is None else g for g, s in zip(given, solved, strict=True)]
+    coefficients = given
     quantised = [quantise(c, step) for c, step in zip(coefficients, steps, strict=True)]
     decoded = basis.evaluate(np.concatenate([q * step for q, step in
                                              zip(quantised, steps, strict=True)]))
