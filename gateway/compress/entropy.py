@@ -286,8 +286,11 @@ def estimate_int_bits(values, signed: bool = True, context_bits: int = 2,
     if groups is not None:  # one model per group: its contexts apart from every other group's
         span = int(ctx_all.max()) + 1
         ctx_all = ctx_all + span * np.asarray(groups, dtype=np.int64).ravel()[sym_all]
-    # per context in symbol order (every context occurs at most once per symbol)
-    order = np.lexsort((sym_all, ctx_all))
+    # per context in symbol order (every context occurs at most once per symbol, and each
+    # context's events were appended in symbol order: a stable sort by context is enough, a
+    # radix sort when the contexts fit 16 bits)
+    key = ctx_all.astype(np.uint16) if ctx_all.max() < 1 << 16 else ctx_all
+    order = np.argsort(key, kind="stable")
     c, b = ctx_all[order], bit_all[order]
     zero = (1 - b).astype(np.float64)  # the model's probability is that of a 0
     q = _moving_average(zero)
@@ -296,7 +299,8 @@ def estimate_int_bits(values, signed: bool = True, context_bits: int = 2,
     age = np.arange(len(c)) - group_start
     q_before = np.concatenate([[0.0], q[:-1]])
     carried = np.where(group_start > 0, q_before[group_start], 0.0)
-    p = q_before + _RATE**age * (0.5 - carried)
+    # one power per age, looked up (a power per event was a third of the estimate's time)
+    p = q_before + (_RATE ** np.arange(int(age.max()) + 1))[age] * (0.5 - carried)
     p = np.clip(p, _P_LOW, _P_HIGH)
     cost = -np.log2(np.where(b == 0, p, 1.0 - p))
     bits = np.bincount(sym_all[order], weights=cost, minlength=count)
