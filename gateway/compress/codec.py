@@ -289,9 +289,12 @@ class ClipCompressor:
               ) -> tuple[ChannelCurve, np.ndarray]:
         """Channel ``i``'s curve at ``tolerance`` (quantisation step ``β``·tolerance in
         joint-position terms) and its decoded values (cached)."""
-        beta = self.beta if beta is None else float(beta)
-        self.prefetch([(i, float(tolerance), beta)])
-        return self._cache[(i, float(tolerance), beta)]
+        key = (i, float(tolerance), self.beta if beta is None else float(beta))
+        hit = self._cache.get(key)
+        if hit is None:
+            self.prefetch([key])
+            hit = self._cache[key]
+        return hit
 
     def prefetch(self, wanted: list[tuple[int, float, float]]) -> None:
         """Fit the curves of every ``(channel, tolerance, β)`` not cached yet, all together

@@ -171,7 +171,7 @@ def _add_knots(knots: np.ndarray, fpint: np.ndarray, count: int, m: int, limit: 
 
 #: Up to this many knots per step, ``fpknot``'s splits are replayed on a heap; beyond, by
 #: :func:`_split_together`.
-_HEAP_LIMIT = 12
+_HEAP_LIMIT = 128
 
 
 def _split_one_by_one(neg, start, inside, count: int) -> list[int]:
