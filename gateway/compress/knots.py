@@ -114,7 +114,7 @@ def _stage_fits(y: np.ndarray, w: np.ndarray, k: int, stages, memo: dict) -> dic
         fitted = basis.evaluate(stacked)
         coefficients = basis.split(stacked)
     except SingularFit:
-        fitted = np.stack([_fitted_one(y[c], w[c], kn, k) for c, _, kn in todo])
+        fitted = np.stack([least_squares_fit(y[c], w[c], kn, k) for c, _, kn in todo])
         coefficients = [None] * len(todo)
     r = ((w[rows] * (fitted - y[rows])) ** 2).ravel()
     fpint = basis.per_interval(r)
@@ -138,8 +138,9 @@ def stage_coefficients(memo: dict, key, knots: np.ndarray) -> np.ndarray | None:
     return None if hit is None else hit[2]
 
 
-def _fitted_one(y: np.ndarray, w: np.ndarray, knots, k: int) -> np.ndarray:
-    """One channel's least-squares spline, FITPACK's rank-revealing solve if numpy's fails."""
+def least_squares_fit(y: np.ndarray, w: np.ndarray, knots, k: int) -> np.ndarray:
+    """One channel's least-squares spline values; FITPACK's rank-revealing solve when the
+    normal equations are singular."""
     try:
         basis = FrameBasis(len(y), [knots], k)
         return basis.evaluate(basis.least_squares(y[None, :], w[None, :] ** 2))[0]
@@ -163,18 +164,20 @@ def _add_knots(knots: np.ndarray, fpint: np.ndarray, count: int, m: int, limit: 
     order = open_[np.lexsort((starts[open_], -fpint[open_]))[:max(count, 0)]]
     neg, start, inside = -fpint[order], starts[order], inner[order]
     if count > _HEAP_LIMIT:
-        added = _split_together(neg, start, inside, count)
+        added = split_together(neg, start, inside, count)
     else:
-        added = _split_one_by_one(neg, start, inside, count)
+        added = split_by_heap(neg, start, inside, count)
     return np.sort(np.concatenate([knots, np.asarray(added, dtype=np.int64)]))
 
 
 #: Up to this many knots per step, ``fpknot``'s splits are replayed on a heap; beyond, by
-#: :func:`_split_together`.
+#: :func:`split_together`.
 _HEAP_LIMIT = 128
 
 
-def _split_one_by_one(neg, start, inside, count: int) -> list[int]:
+def split_by_heap(neg, start, inside, count: int) -> list[int]:
+    """``fpknot``'s ``count`` splits of intervals (``−residual``, first data index, inner data
+    points) one by one on a heap; returns the new knots in the order they were added."""
     # heap entries: (−residual, first data index, inner data points); the start orders ties
     heap = list(zip(neg.tolist(), start.tolist(), inside.tolist(), strict=True))
     heapq.heapify(heap)
@@ -193,7 +196,7 @@ def _split_one_by_one(neg, start, inside, count: int) -> list[int]:
     return added
 
 
-def _split_together(neg, start, inside, count: int) -> np.ndarray:
+def split_together(neg, start, inside, count: int) -> np.ndarray:
     """The heap's ``count`` pops at once.  A piece's children always sort after it, so the pops
     are the first ``count`` pieces of the whole split tree in the heap's order; the tree is
     grown level by level (children's residuals by the heap's own arithmetic) and pruned below
