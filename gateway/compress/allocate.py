@@ -44,7 +44,7 @@ def channel_leverage(skeleton: Skeleton, channels: np.ndarray, joints=None) -> n
     joints = skeleton.real_joints if joints is None else list(joints)
     chosen = np.zeros(len(skeleton), dtype=bool)
     chosen[joints] = True
-    world_r, world_p = global_transforms(skeleton, channels)
+    world_r, world_p = global_transforms(skeleton, channels, fast=True)
     frames = channels.shape[0]
     out = np.zeros((frames, skeleton.num_channels))
     below = descendants(skeleton)
@@ -263,7 +263,7 @@ class SampledDistortion:
         """Take ``channels`` ``(S, C)`` (decoded, on the sampled frames) as the current state;
         returns its cost."""
         self.channels = np.array(channels, dtype=np.float64)
-        self.world_r, self.world_p = global_transforms(self.skeleton, self.channels)
+        self.world_r, self.world_p = global_transforms(self.skeleton, self.channels, fast=True)
         self.dist = np.linalg.norm(self.world_p[:, self.joints] - self.reference[:, self.joints],
                                    axis=-1)  # (S, K)
         self.total = float(self.dist.sum())
@@ -375,7 +375,7 @@ class SampledDistortion:
     def _full_cost(self, channel: int, values: np.ndarray) -> float:
         channels = self.channels.copy()
         channels[:, channel] = values
-        _, world_p = global_transforms(self.skeleton, channels)
+        _, world_p = global_transforms(self.skeleton, channels, fast=True)
         return float(np.mean(np.linalg.norm(world_p[:, self.joints]
                                             - self.reference[:, self.joints], axis=-1)))
 

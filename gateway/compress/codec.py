@@ -433,11 +433,13 @@ class ClipCompressor:
         return channels_from_coded(self.skeleton.num_channels, self.plain, self.pca,
                                    coded_values)
 
-    def distortion(self, coded_values: np.ndarray, frames=None, joints=None) -> float:
-        """Mean joint distance (file unit) between the original and decoded motion."""
+    def distortion(self, coded_values: np.ndarray, frames=None, joints=None,
+                   fast: bool = False) -> float:
+        """Mean joint distance (file unit) between the original and decoded motion
+        (``fast``: numpy Euler products, see ``kinematics.local_rotations``)."""
         rows = slice(None) if frames is None else frames
         channels = self.decoded_channels(coded_values[rows])
-        positions = forward_kinematics(self.coded_skeleton, channels)
+        positions = forward_kinematics(self.coded_skeleton, channels, fast=fast)
         reference = self.positions[rows]
         joints = self.skeleton.real_joints if joints is None else joints
         return float(np.mean(np.linalg.norm(positions[:, joints] - reference[:, joints],
@@ -502,7 +504,7 @@ class ClipCompressor:
                 trial = a.copy()
                 trial[i] += step
                 return self.distortion(self.build(tau, trial)[1], self.sample,
-                                       self.cost_joints)
+                                       self.cost_joints, fast=True)
             values = self.curve(i, tau * math.exp(a[i] + step))[1][self.sample]
             return sampler.cost_with(self.plain[i], values)
 
@@ -594,7 +596,7 @@ class ClipCompressor:
         the fits each step needs; a sampled error made the final check tighten ``τ`` with more
         fits), then checks and tightens ``τ`` until the whole clip meets the bound."""
         def error(t: float, frames=None) -> float:
-            return self.distortion(self.build(t, offsets)[1], frames) * self.unit_cm
+            return self.distortion(self.build(t, offsets)[1], frames, fast=True) * self.unit_cm
 
         # the RMSE is 5–13× the per-channel tolerance (see compress()): start at 8×
         tau = search_log(error, max_rmse_cm, start or max_rmse_cm / self.unit_cm / 8.0,

@@ -34,7 +34,7 @@ def choose_orders(skeleton: Skeleton, channels: np.ndarray) -> dict[int, str]:
     """Joints to re-express, ``{joint index: order}``; joints not listed keep the file order."""
     if channels.shape[0] == 0:
         return {}
-    local = local_rotations(skeleton, channels)
+    local = local_rotations(skeleton, channels, fast=True)  # only compared with thresholds
     joints = [j for j, joint in enumerate(skeleton.joints) if _three_axis(joint)]
     if not joints:
         return {}

@@ -40,8 +40,12 @@ def euler_matrices(order: str, degrees: np.ndarray) -> np.ndarray:
     return out if out is not None else np.broadcast_to(np.eye(3), (rad.shape[0], 3, 3)).copy()
 
 
-def local_rotations(skeleton: Skeleton, channels: np.ndarray) -> np.ndarray:
-    """``(frames, joints, 3, 3)`` rotation of each joint relative to its parent."""
+def local_rotations(skeleton: Skeleton, channels: np.ndarray, fast: bool = False) -> np.ndarray:
+    """``(frames, joints, 3, 3)`` rotation of each joint relative to its parent.
+
+    ``fast``: the Euler products in numpy (:func:`euler_matrices`, a few times faster; equal to
+    scipy's ``Rotation`` to ~1e-15 but not bit for bit, so callers whose output is compared
+    byte for byte keep the default)."""
     channels = np.asarray(channels, dtype=np.float64)
     frames = channels.shape[0]
     out = np.broadcast_to(np.eye(3), (frames, len(skeleton), 3, 3)).copy()
@@ -55,7 +59,9 @@ def local_rotations(skeleton: Skeleton, channels: np.ndarray) -> np.ndarray:
         idx = [j for j, _ in members]
         cols = np.array([c for _, c in members])  # (k, len(order))
         angles = channels[:, cols]  # (frames, k, len(order))
-        mats = euler_matrices(order, angles.reshape(-1, len(order)))
+        flat = angles.reshape(-1, len(order))
+        mats = (euler_matrices(order, flat) if fast
+                else Rotation.from_euler(order, flat, degrees=True).as_matrix())
         out[:, idx] = mats.reshape(frames, len(idx), 3, 3)
     for j, joint in enumerate(skeleton.joints):
         if joint.axis is not None:
@@ -76,9 +82,11 @@ def local_translations(skeleton: Skeleton, channels: np.ndarray) -> np.ndarray:
     return out
 
 
-def global_transforms(skeleton: Skeleton, channels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """World rotations ``(frames, joints, 3, 3)`` and positions ``(frames, joints, 3)``."""
-    local_r = local_rotations(skeleton, channels)
+def global_transforms(skeleton: Skeleton, channels: np.ndarray, fast: bool = False
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """World rotations ``(frames, joints, 3, 3)`` and positions ``(frames, joints, 3)``
+    (``fast``: see :func:`local_rotations`)."""
+    local_r = local_rotations(skeleton, channels, fast)
     local_t = local_translations(skeleton, channels)
     world_r = np.empty_like(local_r)
     world_p = np.empty_like(local_t)
@@ -94,10 +102,12 @@ def global_transforms(skeleton: Skeleton, channels: np.ndarray) -> tuple[np.ndar
     return world_r, world_p
 
 
-def forward_kinematics(motion: Motion | Skeleton, channels: np.ndarray | None = None) -> np.ndarray:
+def forward_kinematics(motion: Motion | Skeleton, channels: np.ndarray | None = None,
+                       fast: bool = False) -> np.ndarray:
     """``(frames, joints, 3)`` world positions of every joint, end sites included.
 
-    Call with a :class:`Motion`, or with a skeleton and a ``(frames, channels)`` array.
+    Call with a :class:`Motion`, or with a skeleton and a ``(frames, channels)`` array
+    (``fast``: see :func:`local_rotations`).
     """
     if isinstance(motion, Motion):
         skeleton, channels = motion.skeleton, motion.channels
@@ -105,7 +115,7 @@ def forward_kinematics(motion: Motion | Skeleton, channels: np.ndarray | None = 
         skeleton = motion
         if channels is None:
             raise TypeError("forward_kinematics(skeleton, channels) needs the channel array")
-    return global_transforms(skeleton, channels)[1]
+    return global_transforms(skeleton, channels, fast)[1]
 
 
 def own_bone_positions(skeleton: Skeleton, channels: np.ndarray,
