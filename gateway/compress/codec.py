@@ -452,11 +452,13 @@ class ClipCompressor:
                            axis=-1)
         return d[:, self.skeleton.real_joints].mean(axis=0)
 
-    def report(self, coded_values: np.ndarray) -> tuple[float, float, float]:
-        """(RMSE, RMSE_End, maximum joint error), all frames, in cm."""
+    def report(self, coded_values: np.ndarray, fast: bool = False
+               ) -> tuple[float, float, float]:
+        """(RMSE, RMSE_End, maximum joint error), all frames, in cm (``fast``: see
+        :meth:`distortion`)."""
         channels = self.decoded_channels(coded_values)
-        d = np.linalg.norm(forward_kinematics(self.coded_skeleton, channels) - self.positions,
-                           axis=-1)
+        d = np.linalg.norm(forward_kinematics(self.coded_skeleton, channels, fast=fast)
+                           - self.positions, axis=-1)
         u = self.unit_cm
         return (float(d[:, self.skeleton.real_joints].mean()) * u,
                 float(d[:, self.skeleton.end_effectors].mean()) * u,
@@ -801,7 +803,7 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
             f"{motion.source or 'motion'}: {ratio}:1 is out of reach; the smallest clip is "
             f"{len(data)} bytes ({raw_bytes(motion) / len(data):.2f}:1; the skeleton alone "
             f"takes a few hundred bytes)")
-    rmse_cm, rmse_end_cm, max_cm = comp.report(values)
+    rmse_cm, rmse_end_cm, max_cm = comp.report(values, fast=method in ("fixed", "optimized"))
     return CompressResult(data, method, raw_bytes(motion) / len(data), rmse_cm, rmse_end_cm,
                           max_cm, iterations, time.perf_counter() - started, tau, offsets,
                           [h * comp.unit_cm for h in history])
