@@ -364,9 +364,9 @@ class SampledDistortion:
         cost_joint = self.joints[point]
         pivot = self.world_p[:, owner[variant]]  # (S, P, 3)
         moved = self.world_p[:, cost_joint] - pivot
-        new = pivot + np.einsum("psab,spb->spa", turn[variant], moved) \
-            + np.swapaxes(shift[variant], 0, 1)
-        dist = np.linalg.norm(new - self.reference[:, cost_joint], axis=-1).sum(axis=0)
+        gap = pivot + np.einsum("psab,spb->spa", turn[variant], moved) \
+            + np.swapaxes(shift[variant], 0, 1) - self.reference[:, cost_joint]
+        dist = np.sqrt(np.einsum("spa,spa->sp", gap, gap)).sum(axis=0)
         new_sum = np.bincount(variant, weights=dist, minlength=count)[live]
         old_sum = np.array([self.moved_total[j] for j in owner[live].tolist()])
         out[live] = (self.total - old_sum + new_sum) / max(self.dist.size, 1)

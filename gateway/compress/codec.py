@@ -205,7 +205,11 @@ class ClipCompressor:
     def __init__(self, motion: Motion, unit_cm: float | None = None,
                  groups: list[list[int]] | None = None, pca_variance: float = 0.95,
                  beta: float = DEFAULT_BETA, cost_joints: str = "all",
-                 recode: bool = True, leverage: str = "real") -> None:
+                 recode: bool = True, leverage: str = "real",
+                 fast_kinematics: bool = False) -> None:
+        # fast_kinematics: numpy Euler products for the reference positions, the recoding and
+        # the reports (``kinematics.local_rotations``; equal to ~1e-15, not bit for bit)
+        self.fast = fast_kinematics
         if motion.frames == 0:
             raise CompressionError(f"{motion.source or 'motion'} has no frames to compress")
         if not np.all(np.isfinite(motion.channels)):
@@ -220,7 +224,8 @@ class ClipCompressor:
         self.coded_skeleton = recoded_skeleton(self.skeleton, self.orders)
         self.channels = continuous_euler(
             self.coded_skeleton,
-            convert_channels(self.skeleton, self.coded_skeleton, motion.channels))
+            convert_channels(self.skeleton, self.coded_skeleton, motion.channels,
+                             fast=self.fast))
         self.pca: list[GroupPCA] = [fit_group(self.channels, g, pca_variance)
                                     for g in (groups or [])]
         grouped = {int(m) for p in self.pca for m in p.members}
@@ -240,7 +245,7 @@ class ClipCompressor:
         self._stages: dict[tuple, tuple] = {}
         self.use_leverage(leverage)
         self.span = np.ptp(self.coded, axis=0)
-        self.positions = forward_kinematics(self.skeleton, motion.channels)
+        self.positions = forward_kinematics(self.skeleton, motion.channels, fast=self.fast)
         count = min(SAMPLE_FRAMES, self.frames)
         self.sample = np.unique(np.linspace(0, self.frames - 1, count).round().astype(int))
         if cost_joints not in HEURISTIC_COSTS:
@@ -439,7 +444,7 @@ class ClipCompressor:
         (``fast``: numpy Euler products, see ``kinematics.local_rotations``)."""
         rows = slice(None) if frames is None else frames
         channels = self.decoded_channels(coded_values[rows])
-        positions = forward_kinematics(self.coded_skeleton, channels, fast=fast)
+        positions = forward_kinematics(self.coded_skeleton, channels, fast=fast or self.fast)
         reference = self.positions[rows]
         joints = self.skeleton.real_joints if joints is None else joints
         return float(np.mean(np.linalg.norm(positions[:, joints] - reference[:, joints],
@@ -457,8 +462,8 @@ class ClipCompressor:
         """(RMSE, RMSE_End, maximum joint error), all frames, in cm (``fast``: see
         :meth:`distortion`)."""
         channels = self.decoded_channels(coded_values)
-        d = np.linalg.norm(forward_kinematics(self.coded_skeleton, channels, fast=fast)
-                           - self.positions, axis=-1)
+        d = np.linalg.norm(forward_kinematics(self.coded_skeleton, channels,
+                                              fast=fast or self.fast) - self.positions, axis=-1)
         u = self.unit_cm
         return (float(d[:, self.skeleton.real_joints].mean()) * u,
                 float(d[:, self.skeleton.end_effectors].mean()) * u,
@@ -728,7 +733,8 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
     if tolerance_cm is not None and not (math.isfinite(tolerance_cm) and tolerance_cm > 0):
         raise CompressionError(f"tolerance must be a positive number of cm, got {tolerance_cm}")
     comp = ClipCompressor(motion, unit_cm=unit_cm, groups=groups, pca_variance=pca_variance,
-                          beta=beta, cost_joints=cost, leverage=leverage)
+                          beta=beta, cost_joints=cost, leverage=leverage,
+                          fast_kinematics=method in ("fixed", "optimized"))
 
     def stage(name: str):
         return (lambda k, n: progress(name, k, n)) if progress else None
@@ -803,7 +809,7 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
             f"{motion.source or 'motion'}: {ratio}:1 is out of reach; the smallest clip is "
             f"{len(data)} bytes ({raw_bytes(motion) / len(data):.2f}:1; the skeleton alone "
             f"takes a few hundred bytes)")
-    rmse_cm, rmse_end_cm, max_cm = comp.report(values, fast=method in ("fixed", "optimized"))
+    rmse_cm, rmse_end_cm, max_cm = comp.report(values)
     return CompressResult(data, method, raw_bytes(motion) / len(data), rmse_cm, rmse_end_cm,
                           max_cm, iterations, time.perf_counter() - started, tau, offsets,
                           [h * comp.unit_cm for h in history])

@@ -67,8 +67,10 @@ def recoded_skeleton(skeleton: Skeleton, orders: dict[int, str]) -> Skeleton:
     return Skeleton(joints, name=skeleton.name)
 
 
-def convert_channels(source: Skeleton, target: Skeleton, channels: np.ndarray) -> np.ndarray:
-    """Channels of ``source`` re-expressed for ``target`` (same joints, maybe other orders)."""
+def convert_channels(source: Skeleton, target: Skeleton, channels: np.ndarray,
+                     fast: bool = False) -> np.ndarray:
+    """Channels of ``source`` re-expressed for ``target`` (same joints, maybe other orders;
+    ``fast``: see ``kinematics.local_rotations``)."""
     channels = np.asarray(channels, dtype=np.float64)
     out = np.empty((channels.shape[0], target.num_channels))
     local = None
@@ -78,7 +80,7 @@ def convert_channels(source: Skeleton, target: Skeleton, channels: np.ndarray) -
             out[:, t0 : t0 + len(tj.channels)] = channels[:, s0 : s0 + len(sj.channels)]
             continue
         if local is None:
-            local = local_rotations(source, channels)
+            local = local_rotations(source, channels, fast=fast)
         euler = matrices_to_euler(local[:, j], tj.rotation_order)
         for k, name in enumerate(tj.channels):
             if name in POSITION_CHANNELS:
