@@ -90,7 +90,9 @@ HEURISTIC_RANKS = ("per-bit", "cost")
 #: serves the distortion it is given); + distortion over all joints 0.892 / 0.892 (default).
 #: More pairs per iteration lowered RMSE_End, not RMSE.  tools/table_3_1.py prints both the
 #: default and the thesis's own setting (at the final search settings: 0.889 / 0.883 and, with
-#: the α schedule, 0.954 / 0.884).
+#: the α schedule, 0.954 / 0.884).  With the batched fits and ties within rounding noise
+#: broken by channel order (the heuristic's path hangs on such ties): 0.872 / 0.885, thesis
+#: setting 0.946 / 0.928 (before: 0.895 / 0.893 and 0.948 / 0.928).
 HEURISTIC_DEFAULTS = {"min_alpha": 0.125}
 #: The estimated size aims this far below a byte target, so the coded file fits as well.
 SIZE_MARGIN = 0.001
