@@ -242,6 +242,22 @@ def test_a_forged_far_frame_index_restarts_the_grid_instead_of_inventing_frames(
     assert dec.counters.get("malformed_internal", 0) == 0
 
 
+def test_a_stream_cut_off_without_its_end_packet_keeps_the_frames_only_repairs_hold(motion):
+    """Packets sent at frames 110–123 lost and no END_OF_STREAM: the newest frames survive only
+    in the later wide repairs; the decoder still ends at the stream's last frame and decodes
+    the same frames it decodes when the end packet does arrive."""
+    sent = _encode(motion, _params())
+    lost = [d for d in sent if packet.is_data(d) and 110 <= packet.parse(d).frame < 124]
+    kept = [d for d in sent if not any(d is x for x in lost)]
+    _, with_end = _decode(kept)
+    _, without = _decode([d for d in kept
+                          if not isinstance(packet.parse(d), packet.EndOfStream)])
+    assert sorted(with_end) == list(range(motion.frames))
+    assert sorted(without) == sorted(with_end)
+    for f in with_end:
+        np.testing.assert_array_equal(without[f], with_end[f])
+
+
 def test_a_fitted_hand_skeleton_streams_although_its_offsets_are_rounded_in_the_header(fixtures):
     """Regression: the skeleton hash was taken from the encoder's own skeleton, whose fitted
     offsets the stream header rounds, so a decoder dropped every datagram of a Leap hand."""

@@ -430,9 +430,14 @@ class CompactDecoder:
 
     def _decode_held(self) -> None:
         """Decode every frame up to the newest one anything was received for."""
+        self._decode_through(self._newest_received())
+
+    def _newest_received(self) -> int:
+        """The newest frame anything (keyframe code, repair of either width, syndrome) was
+        received for; ``next_out − 1`` when nothing is held."""
         rows = np.flatnonzero((self.exact | self.has_repair | self.has_coarse).any(axis=1)
                               | self.has_syn.any(axis=(1, 2)))
-        self._decode_through(int(self.base + rows[-1]) if rows.size else self.next_out - 1)
+        return int(self.base + rows[-1]) if rows.size else self.next_out - 1
 
     def _make_room(self, newest: int) -> None:
         if newest - self.base < self.capacity:
@@ -640,10 +645,7 @@ class CompactDecoder:
 
     def finish(self) -> list[tuple[int, np.ndarray]]:
         if self.end_frames is None:
-            rows = np.flatnonzero((self.exact | self.has_repair).any(axis=1)
-                                  | self.has_syn.any(axis=(1, 2)))
-            newest = int(self.base + rows[-1]) if rows.size else self.next_out - 1
-            self.end_frames = max(newest + 1, self.next_out)
+            self.end_frames = max(self._newest_received() + 1, self.next_out)
         self.ended = True
         self._advance(self.clock)
         return self.pop_ready()
