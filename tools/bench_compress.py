@@ -1,6 +1,7 @@
 """Compression speed on one-minute clips: CPU seconds, × real time, ratio and RMSE per method.
 
     .venv/bin/python tools/bench_compress.py [--clips 17_10,85_12,both] [--rd] [--repeat 1]
+                                             [--methods fixed,optimized,predictive,rd]
                                              [--out out/] [--json]
 
 Each clip (../shared/data/amass-cmu/named, skipped when absent) is looped to 60 s at its own
@@ -38,6 +39,10 @@ CONFIGS = {
     "fixed, max error 1 cm": {"max_error_cm": 1.0},
     "optimized, ratio 62": {"ratio": 62.0, "method": "optimized"},
     "optimized, max error 1 cm": {"max_error_cm": 1.0, "method": "optimized"},
+    # the ACL points of issue 6 (tools/table_3_1.py) and a ratio near the first of them
+    "predictive, max error 0.03 cm": {"max_error_cm": 0.03, "method": "predictive"},
+    "predictive, max error 0.3 cm": {"max_error_cm": 0.3, "method": "predictive"},
+    "predictive, ratio 8": {"ratio": 8.0, "method": "predictive"},
 }
 RD_CONFIGS = {"rd, ratio 62": {"ratio": 62.0, "method": "rd"}}
 
@@ -91,12 +96,18 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--clips", default="17_10,85_12,both")
     ap.add_argument("--rd", action="store_true", help="also the rd method (slow: offline use)")
+    ap.add_argument("--methods", default="",
+                    help="only the settings of these methods (comma-separated; default all)")
     ap.add_argument("--repeat", type=int, default=1, help="runs per point; the fastest counts")
     ap.add_argument("--out", type=Path, default=ROOT / "out")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     clips = load_clips([c.strip() for c in args.clips.split(",") if c.strip()])
     configs = {**CONFIGS, **(RD_CONFIGS if args.rd else {})}
+    methods = {m.strip() for m in args.methods.split(",") if m.strip()}
+    if methods:
+        configs = {label: kw for label, kw in configs.items()
+                   if kw.get("method", "fixed") in methods}
     report = {"machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
               "python": platform.python_version(),
               "command": " ".join(["tools/bench_compress.py", *(argv or sys.argv[1:])]),
@@ -117,12 +128,12 @@ def main(argv=None) -> int:
         return 0
     print(f"machine: {report['machine']}, Python {report['python']}; CPU seconds, best of "
           f"{max(args.repeat, 1)}; goal ≥ {GOAL_REALTIME:.0f}× real time, decompress < 1 s")
-    print(f"{'clip':6} {'setting':30} {'CPU s':>7} {'×rt':>6} {'wall s':>7} {'dec s':>6} "
+    print(f"{'clip':6} {'setting':31} {'CPU s':>7} {'×rt':>6} {'wall s':>7} {'dec s':>6} "
           f"{'ratio':>7} {'RMSE':>7} {'RMSE_End':>8} {'iter':>4}")
     for name, entry in report["clips"].items():
         for label, r in entry["runs"].items():
             flag = "" if r["realtime_cpu"] >= GOAL_REALTIME else " <"
-            print(f"{name:6} {label:30} {r['compress_cpu_s']:7.2f} {r['realtime_cpu']:6.1f} "
+            print(f"{name:6} {label:31} {r['compress_cpu_s']:7.2f} {r['realtime_cpu']:6.1f} "
                   f"{r['compress_wall_s']:7.2f} {r['decompress_cpu_s']:6.3f} "
                   f"{r['ratio']:6.2f}: {r['rmse_cm']:7.3f} {r['rmse_end_cm']:8.3f} "
                   f"{r['iterations']:4d}{flag}")

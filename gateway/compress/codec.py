@@ -48,7 +48,14 @@ from gateway.compress.clipfile import (
     varint_size,
 )
 from gateway.compress.pca import GroupPCA, fit_group
-from gateway.compress.predictive import MAX_CORRECTION, PredictedChannel, encode_channels
+from gateway.compress.predictive import (
+    MAX_CORRECTION,
+    ErrorFeedback,
+    PredictedChannel,
+    encode_channels,
+    quantised_error,
+)
+from gateway.compress.predictive import payload_bits as predicted_payload_bits
 from gateway.compress.represent import choose_orders, convert_channels, recoded_skeleton
 from gateway.compress.spline import (
     ChannelCurve,
@@ -562,7 +569,8 @@ class ClipCompressor:
 
 def search_log(f: Callable[[float], float], target: float, start: float,
                bounds: tuple[float, float], increasing: bool, slack: float = 0.01,
-               steps: int = 30, progress=None, slope: float | None = None) -> float:
+               steps: int = 30, progress=None, slope: float | None = None,
+               resolution: float = 1e-7) -> float:
     """Find ``x`` with ``f(x) ≤ target`` and ``f(x) ≥ (1 − slack)·target`` for a monotone ``f``
     (``increasing`` or not), by a safeguarded secant method on ``log f`` against ``log x``
     aimed at the middle of that window.  Returns the best feasible ``x`` found (the bound on
@@ -571,7 +579,8 @@ def search_log(f: Callable[[float], float], target: float, start: float,
     ``slope`` is the usual ``d log f / d log x``: the first step is a Newton step on it (each
     evaluation of ``f`` is a whole-clip fit, so the search should need two or three of them);
     without it the first step is a factor of 4.  Once the root is bracketed, the steps are
-    regula falsi between the bracket's ends."""
+    regula falsi between the bracket's ends, until they are ``resolution`` apart in ``log x``
+    (a staircase ``f`` may have no ``x`` in the window)."""
     middle = math.log(target) + math.log(1.0 - 0.5 * slack)
     high = math.log(target) - middle  # g above this: infeasible
     low = math.log(target) + math.log(1.0 - slack) - middle  # g below this: too far inside
@@ -607,7 +616,7 @@ def search_log(f: Callable[[float], float], target: float, start: float,
             progress(k + 1, steps)
         if low <= g1 <= high:
             return math.exp(x1)
-        if below is not None and above is not None and abs(below[0] - above[0]) < 1e-7:
+        if below is not None and above is not None and abs(below[0] - above[0]) < resolution:
             break
         if x1 in (lo, hi) and (g1 < 0) == ((x1 == hi) == increasing):
             break  # the bound itself is on the feasible side and still short of the window
@@ -688,12 +697,11 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
                                    "no PCA groups")
         joints = (comp.skeleton.real_joints if leverage == "real"
                   else list(range(len(comp.skeleton))))
-        channels, evaluations = predictive_channels(
+        channels, evaluations, data = predictive_channels(
             comp, joints, target, max_error_cm,
             None if tolerance_cm is None else beta * tolerance_cm / comp.unit_cm,
             progress=stage("search"))
         values = comp.values(channels)
-        data = comp.encode(channels)
         if target is not None and len(data) > target:
             raise CompressionError(f"{motion.source or 'motion'}: {ratio}:1 is out of reach for "
                                    f"the predictive method (smallest clip {len(data)} bytes)")
@@ -852,39 +860,92 @@ def rd_balanced(comp: ClipCompressor, tau: float, size: int | None, max_error_cm
 
 def predictive_channels(comp: ClipCompressor, joints, target_bytes: int | None,
                         max_error_cm: float | None, scale: float | None = None, progress=None
-                        ) -> tuple[list[PredictedChannel], int]:
+                        ) -> tuple[list[PredictedChannel], int, bytes]:
     """Channels coded by prediction with the one step scale ``s`` (joint displacement per
-    quantisation step) that meets the size or the error bound, or the given ``scale``; and the
-    number of trial encodings.  Steps are ``s / w_c`` with ``w_c`` the channel's RMS leverage
-    over ``joints``; the encoder compensates ancestors' errors through the position Jacobian."""
+    quantisation step) that meets the size or the error bound, or the given ``scale``; the
+    number of trial encodings; and the coded file.  Steps are ``s / w_c`` with ``w_c`` the
+    channel's RMS leverage over ``joints``; the encoder compensates ancestors' errors through
+    the position Jacobian.
+
+    The searches run on estimates and code once at the end: the error bound on the linearised
+    joint error the encoder leaves (within 0.3 % of the true error at 0.3 cm on the AMASS
+    clips, 0.01 % at 0.03 cm), the size on ``predictive.payload_bits``; the true error or
+    size of the result is then checked and the aim corrected by what it missed."""
     jacobian = position_jacobian(comp.coded_skeleton, comp.channels, joints)
     comp.use_leverage(balanced_leverage(np.linalg.norm(jacobian, axis=-1).transpose(1, 0, 2)))
+    feedback = ErrorFeedback(jacobian)
+    del jacobian  # ~36 KB a frame: the feedback keeps only each channel's subtree
+    real = set(comp.skeleton.real_joints)
+    judged = [k for k, d in enumerate(joints) if d in real]
     trials = 0
     magnitude = np.max(np.abs(comp.coded), axis=0) + 1e-9
+
+    def steps_at(s: float) -> np.ndarray:
+        # no step so fine that a channel's integers outgrow the coder (|Y| < 2^37)
+        return np.array([step_value(max(step_code(s / w), step_code(top * 2.0**-37) + 1))
+                         for w, top in zip(comp.weight_rms, magnitude, strict=True)])
 
     def code(s: float) -> list[PredictedChannel]:
         nonlocal trials
         trials += 1
-        # no step so fine that a channel's integers outgrow the coder (|Y| < 2^37)
-        steps = [step_value(max(step_code(s / w), step_code(top * 2.0**-37) + 1))
-                 for w, top in zip(comp.weight_rms, magnitude, strict=True)]
-        return encode_channels(comp.coded, np.array(steps), jacobian)
+        return encode_channels(comp.coded, steps_at(s), feedback)
 
     if scale is not None:
-        return code(scale), trials
+        channels = code(scale)
+        return channels, trials, comp.encode(channels)
     extent = comp._extent()
     bounds = (1e-9 * extent, extent)
+    # the error (or size) is a staircase in s (8 step codes an octave, one channel at a
+    # time): stop bisecting once s is pinned to 0.05 %
+    resolution = 5e-4
     if max_error_cm is not None:
-        def error(s: float) -> float:
-            return comp.distortion(comp.values(code(s))) * comp.unit_cm
+        estimates: dict[float, float] = {}
+
+        def estimate(s: float) -> float:
+            nonlocal trials
+            trials += 1
+            error = quantised_error(comp.coded, steps_at(s), feedback)[:, judged]
+            estimates[s] = float(np.mean(np.linalg.norm(error, axis=-1))) * comp.unit_cm
+            return estimates[s]
 
         # measured on the AMASS clips: the mean joint error comes out close to s itself
-        s = search_log(error, max_error_cm, max_error_cm / comp.unit_cm, bounds,
-                       increasing=True, slack=0.01, progress=progress)
-    else:
-        s = search_log(lambda s: len(comp.encode(code(s))), target_bytes, 1e-3 * extent,
-                       bounds, increasing=False, slack=0.01, progress=progress)
-    return code(s), trials
+        aim, s = max_error_cm, max_error_cm / comp.unit_cm
+        best = None
+        for _ in range(4):
+            s = search_log(estimate, aim, s, bounds, increasing=True, slack=0.01,
+                           progress=progress, resolution=resolution)
+            channels = code(s)
+            actual = comp.distortion(comp.values(channels)) * comp.unit_cm
+            guess = estimates[s] if s in estimates else estimate(s)
+            if actual <= max_error_cm and (best is None or s > best[0]):
+                best = (s, channels)
+            if actual <= max_error_cm and (actual >= (1.0 - 0.01) * max_error_cm
+                                           or abs(actual / guess - 1.0) < 0.002):
+                break  # in the window, or as close as the staircase lets the estimate get
+            # the linearisation missed: aim the estimate where the true error meets the bound
+            aim = max_error_cm * guess / actual
+        if best is None:
+            best = (s, channels)  # the bound is out of reach even at the finest steps
+        channels = best[1]
+        return channels, trials, comp.encode(channels)
+
+    def size(s: float) -> float:
+        bits = predicted_payload_bits(code(s), comp.frames, step_code)
+        payload = payload_bytes_estimate(bits)
+        return comp._overhead + varint_size(payload) + payload
+
+    aim = target_bytes * (1.0 - SIZE_MARGIN)
+    s = search_log(size, aim, 1e-3 * extent, bounds, increasing=False, slack=0.01,
+                   progress=progress, resolution=resolution)
+    for _ in range(8):
+        channels = code(s)
+        data = comp.encode(channels)
+        if len(data) <= target_bytes:
+            break
+        # the estimate let the file overshoot: widen the steps by the measured excess
+        # (bytes fall as s^-0.35 near 0.03 cm on the AMASS clips)
+        s *= (len(data) / target_bytes) ** 3.0 * 1.002
+    return channels, trials, data
 
 
 def decompress(data: bytes, path=None, source: str = "") -> Motion:

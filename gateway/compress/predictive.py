@@ -16,12 +16,11 @@ by about a third at the same steps.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from gateway.compress.balance import error_correction
-from gateway.compress.entropy import IntModel, RangeDecoder, RangeEncoder
+from gateway.compress.entropy import IntModel, RangeDecoder, RangeEncoder, estimate_int_bits
 from gateway.errors import FormatError
 
 #: Predictors: 0 = none, 1 = previous value, 2 = linear extrapolation, 3 = the previous value
@@ -37,6 +36,12 @@ LPC_COST_BITS = 28.0
 MAX_CORRECTION = 8.0
 #: Context buckets of ``|r[f−1]| + |r[f−2]|`` (upper bounds) for the residual models.
 _CONTEXT_EDGES = (0, 1, 2, 4, 8, 16, 32)
+#: The bucket of every ``|r[f−1]| + |r[f−2]|`` up to the last edge (above it: the last bucket).
+_BUCKET = [next(k for k, edge in enumerate(_CONTEXT_EDGES) if s <= edge)
+           for s in range(_CONTEXT_EDGES[-1] + 1)]
+#: (signed, context bits) of each record model of :class:`_Models` but the residuals'.
+_MODEL_SHAPES = {"predictor": (False, 1), "coefficient": (True, 2), "step": (True, 2),
+                 "length": (False, 2), "first": (True, 2)}
 
 
 @dataclass
@@ -47,8 +52,12 @@ class PredictedChannel:
     predictor: int
     residuals: np.ndarray  # (frames,) int64
     coefficients: tuple[int, int] = (0, 0)  # predictor 3's b1, b2
+    #: the integers ``Y`` when the encoder already has them (not part of the record)
+    known: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     def integers(self) -> np.ndarray:
+        if self.known is not None:
+            return self.known
         return undo_prediction(self.residuals, self.predictor, self.coefficients)
 
     def evaluate(self, frames: int) -> np.ndarray:
@@ -116,7 +125,21 @@ def _prediction(y1: int, y2: int, y3: int, f: int, predictor: int,
 
 def quantise_closed_loop(target: np.ndarray, predictor: int,
                          coefficients: tuple[int, int] = (0, 0)) -> np.ndarray:
-    """Residuals whose decoded integers follow ``target`` (in step units) to within ½."""
+    """Residuals whose decoded integers follow ``target`` (in step units) to within ½.
+
+    Every prediction is an integer, so ``p + round(t − p)`` is ``round(t)`` whatever ``p`` is,
+    except at an exact tie (``t`` half-way between integers), where Python's rounding to even
+    depends on ``p``: the integers come from one vector rounding and only a channel with a
+    tie runs the frame-by-frame loop."""
+    t = np.asarray(target, dtype=np.float64)
+    y = np.rint(t)
+    if np.any(np.abs(t - y) == 0.5) or not np.all(np.abs(y) < 2.0**52):
+        return _closed_loop_frames(t, predictor, coefficients)
+    return prediction_residuals(y.astype(np.int64), predictor, coefficients)
+
+
+def _closed_loop_frames(target: np.ndarray, predictor: int,
+                        coefficients: tuple[int, int]) -> np.ndarray:
     out = np.empty(len(target), dtype=np.int64)
     y1 = y2 = y3 = 0
     for f, t in enumerate(np.asarray(target, dtype=np.float64).tolist()):
@@ -125,6 +148,29 @@ def quantise_closed_loop(target: np.ndarray, predictor: int,
         out[f] = q
         y3, y2, y1 = y2, y1, p + q
     return out
+
+
+def prediction_residuals(y: np.ndarray, predictor: int,
+                         coefficients: tuple[int, int] = (0, 0)) -> np.ndarray:
+    """The residuals that :func:`undo_prediction` turns back into the integers ``y`` (exact:
+    int64 when predictor 3's products cannot overflow, Python integers otherwise)."""
+    y = np.asarray(y, dtype=np.int64)
+    r = y.copy()
+    if predictor >= 1 and len(y) > 1:
+        r[1:] = y[1:] - y[:-1]
+    if predictor == 2 and len(y) > 2:
+        r[2:] = y[2:] - 2 * y[1:-1] + y[:-2]
+    if predictor == LPC and len(y) > 3:
+        d = np.diff(y)
+        b1, b2 = coefficients
+        if float(np.max(np.abs(d))) * (abs(b1) + abs(b2) + 1) < 2.0**62:
+            r[3:] = d[2:] - ((b1 * d[1:-1] + b2 * d[:-2] + (1 << (LPC_SHIFT - 1)))
+                             >> LPC_SHIFT)
+        else:
+            dl = d.tolist()
+            r[3:] = [dl[k] - ((b1 * dl[k - 1] + b2 * dl[k - 2] + (1 << (LPC_SHIFT - 1)))
+                              >> LPC_SHIFT) for k in range(2, len(dl))]
+    return r
 
 
 def lpc_coefficients(values: np.ndarray) -> tuple[int, int]:
@@ -148,68 +194,200 @@ def choose_predictor(values: np.ndarray, step: float) -> tuple[int, tuple[int, i
     """The predictor (and predictor 3's coefficients) whose open-loop residuals of
     ``round(values/step)`` look cheapest."""
     q = np.round(np.asarray(values, dtype=np.float64) / step).astype(np.int64)
+    predictor, coefficients, _ = cheapest_prediction(q)
+    return predictor, coefficients
+
+
+def cheapest_prediction(q: np.ndarray) -> tuple[int, tuple[int, int], np.ndarray]:
+    """The predictor whose residuals of the integers ``q`` look cheapest, its coefficients
+    and those residuals."""
     coefficients = lpc_coefficients(q)
-    costs = []
-    for p in PREDICTORS:
-        r = q.copy()
-        if p >= 1 and len(q) > 1:
-            r[1:] = q[1:] - q[:-1]
-        if p == 2 and len(q) > 2:
-            r[2:] = q[2:] - 2 * q[1:-1] + q[:-2]
-        if p == LPC and len(q) > 3:
-            d = np.diff(q)
-            b1, b2 = coefficients
-            r[3:] = d[2:] - ((b1 * d[1:-1] + b2 * d[:-2] + (1 << (LPC_SHIFT - 1))) >> LPC_SHIFT)
-        costs.append(residual_bits(r) + (LPC_COST_BITS if p == LPC else 0.0))
-    best = int(PREDICTORS[int(np.argmin(costs))])
-    return best, coefficients if best == LPC else (0, 0)
+    options = [prediction_residuals(q, p, coefficients) for p in PREDICTORS]
+    costs = [residual_bits(r) + (LPC_COST_BITS if p == LPC else 0.0)
+             for p, r in zip(PREDICTORS, options, strict=True)]
+    k = int(np.argmin(costs))
+    best = int(PREDICTORS[k])
+    return best, coefficients if best == LPC else (0, 0), options[k]
 
 
-def encode_channels(values: np.ndarray, steps: np.ndarray, jacobian: np.ndarray | None = None,
+class ErrorFeedback:
+    """The position Jacobian ``(frames, joints, channels, 3)`` prepared for the encoder's
+    error compensation: per channel only the rows of the joints it moves (a channel moves its
+    own subtree, a contiguous run of joints in BVH order), with their weighted squared norm.
+
+    Each channel's correction (see :func:`encode_channels`) then costs a product over its
+    subtree rather than over the whole skeleton, and the Jacobian need not be kept."""
+
+    def __init__(self, jacobian: np.ndarray, joint_weights: np.ndarray | None = None) -> None:
+        jacobian = np.asarray(jacobian, dtype=np.float64)
+        frames, joints, count, _ = jacobian.shape
+        self.frames, self.joints, self.count = frames, joints, count
+        u = None if joint_weights is None else np.asarray(joint_weights, dtype=np.float64)
+        self._rows: list = []
+        self._moves: list[np.ndarray] = []  # (frames, 3k): displacement per unit of channel
+        self._weighted: list[np.ndarray] = []  # the same weighted by the joints' weights
+        self._den: list[np.ndarray] = []
+        self._active: list[np.ndarray] = []
+        for c in range(count):
+            block = jacobian[:, :, c, :]
+            rows = np.flatnonzero(np.any(block != 0.0, axis=(0, 2)))
+            if len(rows) and rows[-1] - rows[0] + 1 == len(rows):
+                rows = slice(int(rows[0]), int(rows[-1]) + 1)
+            moves = np.ascontiguousarray(block[:, rows]).reshape(frames, -1)
+            weighted = moves if u is None else moves * np.repeat(u[rows], 3)
+            den = np.einsum("fk,fk->f", weighted, moves)
+            self._rows.append(rows)
+            self._moves.append(moves)
+            self._weighted.append(weighted)
+            self._den.append(den)
+            self._active.append(den > 1e-12 * max(float(den.max(initial=0.0)), 1e-300))
+
+    def zeros(self) -> np.ndarray:
+        """A fresh ``(frames, joints, 3)`` joint displacement."""
+        return np.zeros((self.frames, self.joints, 3))
+
+    def correction(self, c: int, error: np.ndarray, limit: float) -> np.ndarray:
+        """``(frames,)`` change of channel ``c`` that best cancels (weighted least squares,
+        linearised) the joint displacement ``error`` left by the channels before it, held
+        within ``±limit`` (a channel that barely moves the joints would need a huge swing)."""
+        moves = self._moves[c]
+        if moves.shape[1] == 0:
+            return np.zeros(self.frames)
+        e = error[:, self._rows[c]].reshape(self.frames, -1)
+        num = np.einsum("fk,fk->f", self._weighted[c], e)
+        active = self._active[c]
+        shift = np.where(active, num / np.where(active, self._den[c], 1.0), 0.0)
+        return -np.clip(shift, -limit, limit)
+
+    def add(self, c: int, error: np.ndarray, change: np.ndarray) -> None:
+        """Add to ``error`` (in place) the joint displacement of changing channel ``c`` by
+        ``change`` ``(frames,)``."""
+        moves = self._moves[c]
+        if moves.shape[1]:
+            rows = self._rows[c]
+            error[:, rows] += (moves * change[:, None]).reshape(self.frames, -1, 3)
+
+
+def encode_channels(values: np.ndarray, steps: np.ndarray,
+                    jacobian: np.ndarray | ErrorFeedback | None = None,
                     joint_weights: np.ndarray | None = None) -> list[PredictedChannel]:
     """Code ``values`` ``(frames, channels)`` with per-channel ``steps``.
 
     With ``jacobian`` ``(frames, joints, channels, 3)`` (rows of joints the error is judged
-    on), each channel in turn aims at the value that cancels, in the least-squares sense
+    on; or the :class:`ErrorFeedback` made from it, which a search over steps should build
+    once), each channel in turn aims at the value that cancels, in the least-squares sense
     weighted by ``joint_weights``, the joint displacement the channels before it left behind."""
+    channels, _ = _code(values, steps, _feedback(jacobian, joint_weights), predict=True)
+    return channels
+
+
+def quantised_error(values: np.ndarray, steps: np.ndarray,
+                    jacobian: np.ndarray | ErrorFeedback) -> np.ndarray:
+    """The linearised joint displacement ``(frames, joints, 3)`` that :func:`encode_channels`
+    leaves with these steps (the residuals are not formed: what a search over the error needs;
+    an exact tie in the rounding may go the other way than in the coded channel)."""
+    _, error = _code(values, steps, _feedback(jacobian, None), predict=False)
+    return error
+
+
+def _feedback(jacobian, joint_weights) -> ErrorFeedback | None:
+    if jacobian is None or isinstance(jacobian, ErrorFeedback):
+        return jacobian
+    return ErrorFeedback(jacobian, joint_weights)
+
+
+def _code(values: np.ndarray, steps: np.ndarray, feedback: ErrorFeedback | None,
+          predict: bool) -> tuple[list[PredictedChannel], np.ndarray | None]:
     values = np.asarray(values, dtype=np.float64)
     frames, count = values.shape
-    if jacobian is not None:
-        u = joint_weights
-        error = np.zeros((frames, jacobian.shape[1], 3))
+    error = feedback.zeros() if feedback is not None else None
     channels = []
     for c in range(count):
         x = values[:, c]
         target = x
         step = float(steps[c])
-        if jacobian is not None:
-            target = x + error_correction(jacobian[:, :, c], error, MAX_CORRECTION * step, u)
+        if feedback is not None:
+            target = x + feedback.correction(c, error, MAX_CORRECTION * step)
         if not np.all(np.abs(target) < 2.0**50 * step):
             raise ValueError(f"channel {c} needs integers beyond 2^50 at a step of {step:.3g}")
-        predictor, coefficients = choose_predictor(target, step)
-        residuals = quantise_closed_loop(target / step, predictor, coefficients)
-        channel = PredictedChannel(step, predictor, residuals, coefficients)
-        channels.append(channel)
-        if jacobian is not None:
-            error += jacobian[:, :, c] * (channel.evaluate(frames) - x)[:, None, None]
-    return channels
+        t = target / step
+        y = np.rint(t)
+        if predict:
+            q = y.astype(np.int64)
+            predictor, coefficients, residuals = cheapest_prediction(q)
+            if np.any(np.abs(t - y) == 0.5):
+                # a tie: the closed loop rounds it to even relative to the prediction
+                residuals = _closed_loop_frames(t, predictor, coefficients)
+                q = undo_prediction(residuals, predictor, coefficients)
+                y = q.astype(np.float64)
+            channels.append(PredictedChannel(step, predictor, residuals, coefficients, q))
+        if feedback is not None:
+            feedback.add(c, error, y * step - x)
+    return channels, error
+
+
+def payload_bits(channels: list[PredictedChannel], frames: int, step_code) -> float:
+    """Estimated bits of the payload :func:`encode_payload` writes (each of its models
+    replayed by ``entropy.estimate_int_bits``), without running the coder."""
+    streams: dict[str, list] = {"predictor": [], "coefficient": [], "step": [], "length": [],
+                                "first": []}
+    residuals: list[np.ndarray] = []
+    contexts: list[np.ndarray] = []
+    previous = 0
+    for ch in channels:
+        r = np.asarray(ch.residuals, dtype=np.int64)
+        streams["predictor"].append(ch.predictor)
+        if ch.predictor == LPC:
+            streams["coefficient"].extend(int(b) for b in ch.coefficients)
+        code = step_code(ch.step)
+        streams["step"].append(code - previous)
+        previous = code
+        length = _coded_length(r)
+        streams["length"].append(length)
+        if length:
+            streams["first"].append(int(r[0]))
+            residuals.append(r[1:length])
+            contexts.append(residual_contexts(r[:length])[1:])
+    bits = 0.0
+    for name, values in streams.items():
+        model = _MODEL_SHAPES[name]
+        bits += float(estimate_int_bits(values, *model).sum()) if values else 0.0
+    if residuals:
+        r, k = np.concatenate(residuals), np.concatenate(contexts)
+        for bucket in range(len(_CONTEXT_EDGES) + 1):
+            chosen = r[k == bucket]
+            if len(chosen):
+                bits += float(estimate_int_bits(chosen, True, 2).sum())
+    return bits
+
+
+def residual_contexts(r: np.ndarray) -> np.ndarray:
+    """The context bucket of each residual: of ``|r[f−1]| + |r[f−2]|`` (0 before the start)."""
+    mag = np.abs(np.asarray(r, dtype=np.int64))
+    s = np.zeros(len(mag), dtype=np.int64)
+    s[1:] += mag[:-1]
+    s[2:] += mag[:-2]
+    return np.searchsorted(np.array(_CONTEXT_EDGES), s, side="left")
+
+
+def _coded_length(r: np.ndarray) -> int:
+    nz = np.flatnonzero(r)
+    return int(nz[-1]) + 1 if len(nz) else 0
 
 
 def _context(a: int, b: int) -> int:
     s = abs(a) + abs(b)
-    for k, edge in enumerate(_CONTEXT_EDGES):
-        if s <= edge:
-            return k
-    return len(_CONTEXT_EDGES)
+    return _BUCKET[s] if s <= _CONTEXT_EDGES[-1] else len(_CONTEXT_EDGES)
 
 
 class _Models:
     def __init__(self) -> None:
-        self.predictor = IntModel(signed=False, context_bits=1)
-        self.coefficient = IntModel(signed=True, context_bits=2)
-        self.step = IntModel(signed=True)
-        self.length = IntModel(signed=False)
-        self.first = IntModel(signed=True)
+        shapes = _MODEL_SHAPES
+        self.predictor = IntModel(*shapes["predictor"])
+        self.coefficient = IntModel(*shapes["coefficient"])
+        self.step = IntModel(*shapes["step"])
+        self.length = IntModel(*shapes["length"])
+        self.first = IntModel(*shapes["first"])
         self.residual = [IntModel(signed=True, context_bits=2)
                          for _ in range(len(_CONTEXT_EDGES) + 1)]
 
@@ -232,13 +410,15 @@ def encode_payload(channels: list[PredictedChannel], frames: int, step_code) -> 
         code = step_code(ch.step)
         m.step.encode(enc, code - previous)
         previous = code
-        nz = np.flatnonzero(r)
-        length = int(nz[-1]) + 1 if len(nz) else 0
+        length = _coded_length(r)
         m.length.encode(enc, length)
-        a = b = 0
-        for f, v in enumerate(r[:length].tolist()):
-            (m.first if f == 0 else m.residual[_context(a, b)]).encode(enc, v)
-            b, a = a, v
+        if not length:
+            continue
+        m.first.encode(enc, int(r[0]))
+        models = m.residual
+        for v, k in zip(r[1:length].tolist(), residual_contexts(r[:length])[1:].tolist(),
+                        strict=True):
+            models[k].encode(enc, v)
     return enc.finish()
 
 
