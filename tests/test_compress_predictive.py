@@ -1,5 +1,6 @@
 """The predictive method: closed-loop prediction is exact, the error compensation lowers the
-joint error at the same steps, targets are met, and corrupt predicted clips are FormatErrors."""
+joint error at the same steps, targets are met, corrupt predicted clips are FormatErrors, and the
+vectorised encoder gives what the frame-by-frame one gave, bit for bit."""
 
 from __future__ import annotations
 
@@ -9,15 +10,22 @@ import zlib
 import numpy as np
 import pytest
 
-from gateway.compress.balance import position_jacobian
-from gateway.compress.clipfile import FLAG_PREDICTED, decode_clip
+from gateway.compress.balance import balanced_leverage, error_correction, position_jacobian
+from gateway.compress.clipfile import FLAG_PREDICTED, decode_clip, step_code, step_value
 from gateway.compress.codec import ClipCompressor, CompressionError, compress, decompress, raw_bytes
 from gateway.compress.predictive import (
     LPC,
+    MAX_CORRECTION,
     PREDICTORS,
+    ErrorFeedback,
+    choose_predictor,
     encode_channels,
+    encode_payload,
     integers_in_range,
+    payload_bits,
+    prediction_residuals,
     quantise_closed_loop,
+    quantised_error,
     undo_prediction,
 )
 from gateway.errors import FormatError
@@ -128,3 +136,119 @@ def test_corrupt_predicted_clips_are_format_errors(clip):
         else:
             assert decoded.frames > 0
     assert errors > 0
+
+
+# -- the vectorised encoder against the frame-by-frame one it replaced ---------------------------
+
+def _reference_prediction(y1, y2, y3, f, predictor, coefficients):
+    if predictor == 0 or f == 0:
+        return 0
+    if predictor == 1 or f == 1:
+        return y1
+    if predictor == 2:
+        return 2 * y1 - y2
+    if f == 2:
+        return y1
+    b1, b2 = coefficients
+    return y1 + ((b1 * (y1 - y2) + b2 * (y2 - y3) + (1 << 11)) >> 12)
+
+
+def _reference_closed_loop(target, predictor, coefficients=(0, 0)):
+    """The closed loop frame by frame, on Python integers (the encoder before vectorising)."""
+    out, y1, y2, y3 = [], 0, 0, 0
+    for f, t in enumerate(np.asarray(target, dtype=np.float64).tolist()):
+        p = _reference_prediction(y1, y2, y3, f, predictor, coefficients)
+        q = round(t - p)
+        out.append(q)
+        y3, y2, y1 = y2, y1, p + q
+    return np.array(out, dtype=np.int64)
+
+
+def _reference_encoder(values, steps, jacobian):
+    """Root-first error compensation through the whole Jacobian, then the closed loop."""
+    frames, count = values.shape
+    error = np.zeros((frames, jacobian.shape[1], 3))
+    out = []
+    for c in range(count):
+        x, step = values[:, c], float(steps[c])
+        target = x + error_correction(jacobian[:, :, c], error, MAX_CORRECTION * step)
+        predictor, coefficients = choose_predictor(target, step)
+        r = _reference_closed_loop(target / step, predictor, coefficients)
+        out.append((predictor, coefficients, r))
+        y = undo_prediction(r, predictor, coefficients).astype(np.float64) * step
+        error += jacobian[:, :, c] * (y - x)[:, None, None]
+    return out
+
+
+@pytest.fixture(scope="module")
+def coded(motion):
+    comp = ClipCompressor(motion)
+    jac = position_jacobian(comp.coded_skeleton, comp.channels, comp.skeleton.real_joints)
+    return comp, jac
+
+
+@pytest.mark.parametrize("scale", [0.002, 0.05])
+def test_vectorised_encoder_is_the_frame_by_frame_one(coded, scale):
+    comp, jac = coded
+    steps = np.array([step_value(step_code(scale / w)) for w in comp.weight_rms])
+    ours = encode_channels(comp.coded, steps, ErrorFeedback(jac))
+    ref = _reference_encoder(comp.coded, steps, jac)
+    assert len({ch.predictor for ch in ours}) > 1  # the fixture exercises several predictors
+    for ch, (predictor, coefficients, r) in zip(ours, ref, strict=True):
+        assert (ch.predictor, ch.coefficients) == (predictor, coefficients)
+        assert np.array_equal(ch.residuals, r)
+        # the integers the encoder kept are those the decoder rebuilds
+        assert np.array_equal(ch.integers(),
+                              undo_prediction(ch.residuals, ch.predictor, ch.coefficients))
+    # the error-only pass (the error search's) leaves the same joint displacement
+    error = quantised_error(comp.coded, steps, ErrorFeedback(jac))
+    decoded = np.stack([ch.evaluate(comp.frames) for ch in ours], axis=1)
+    linear = np.einsum("fdca,fc->fda", jac, decoded - comp.coded)
+    assert np.allclose(error, linear, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("predictor", PREDICTORS)
+def test_vector_closed_loop_matches_the_frame_loop_with_ties_and_huge_integers(predictor):
+    rng = np.random.default_rng(10 + predictor)
+    coefficients = (5000, -1500) if predictor == LPC else (0, 0)
+    smooth = np.cumsum(np.cumsum(rng.normal(0, 3, 200))) + 1e4
+    ties = np.round(smooth) + 0.5  # every value half-way: rounding to even follows p
+    for target in (smooth, ties):
+        r = quantise_closed_loop(target, predictor, coefficients)
+        assert np.array_equal(r, _reference_closed_loop(target, predictor, coefficients))
+        y = undo_prediction(r, predictor, coefficients)
+        assert np.array_equal(prediction_residuals(y, predictor, coefficients), r)
+    # integers whose predictor-3 products overflow int64: Python integers take over
+    big = (30000, -29000) if predictor == LPC else (0, 0)
+    y = np.cumsum(rng.integers(-(2**48), 2**48, 200))
+    assert float(np.max(np.abs(np.diff(y)))) * (30000 + 29000) > 2.0**63
+    yl = [0, 0, 0] + y.tolist()
+    expected = [yl[f + 3] - _reference_prediction(yl[f + 2], yl[f + 1], yl[f], f, predictor, big)
+                for f in range(len(y))]
+    r = prediction_residuals(y, predictor, big)
+    assert r.tolist() == expected
+    assert np.array_equal(undo_prediction(r, predictor, big), y)
+
+
+def test_feedback_leverage_is_the_balanced_leverage(coded):
+    _, jac = coded
+    per_joint = np.linalg.norm(jac, axis=-1).transpose(1, 0, 2)
+    assert np.allclose(ErrorFeedback(jac).leverage, balanced_leverage(per_joint), rtol=1e-12)
+
+
+@pytest.mark.parametrize("scale", [0.002, 0.05])
+def test_payload_estimate_is_close_to_the_coded_payload(coded, scale):
+    comp, jac = coded
+    steps = np.array([step_value(step_code(scale / w)) for w in comp.weight_rms])
+    channels = encode_channels(comp.coded, steps, ErrorFeedback(jac))
+    actual = len(encode_payload(channels, comp.frames, step_code))
+    assert payload_bits(channels, comp.frames, step_code) / 8 == pytest.approx(actual, rel=0.01)
+
+
+def test_encoder_writes_the_clip_the_frame_by_frame_encoder_wrote(fixtures, motion):
+    # committed clip from the encoder before vectorising (tests/fixtures/README.md)
+    old = (fixtures / "cmu_60_01_short_predictive.mgc").read_bytes()
+    assert compress(motion, tolerance_cm=0.02, method="predictive").data == old
+    decoded = decompress(old)
+    assert decoded.frames == motion.frames
+    assert rmse(motion, decoded, unit_cm=guess_unit_cm(motion.skeleton)[0]) < 0.05

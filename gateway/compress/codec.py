@@ -697,15 +697,14 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
                                    "no PCA groups")
         joints = (comp.skeleton.real_joints if leverage == "real"
                   else list(range(len(comp.skeleton))))
-        channels, evaluations, data = predictive_channels(
+        channels, evaluations, data, report = predictive_channels(
             comp, joints, target, max_error_cm,
             None if tolerance_cm is None else beta * tolerance_cm / comp.unit_cm,
             progress=stage("search"))
-        values = comp.values(channels)
         if target is not None and len(data) > target:
             raise CompressionError(f"{motion.source or 'motion'}: {ratio}:1 is out of reach for "
                                    f"the predictive method (smallest clip {len(data)} bytes)")
-        rmse_cm, rmse_end_cm, max_cm = comp.report(values)
+        rmse_cm, rmse_end_cm, max_cm = report or comp.report(comp.values(channels))
         return CompressResult(data, method, raw_bytes(motion) / len(data), rmse_cm, rmse_end_cm,
                               max_cm, evaluations, time.perf_counter() - started, 0.0,
                               np.zeros(comp.num_coded))
@@ -860,10 +859,11 @@ def rd_balanced(comp: ClipCompressor, tau: float, size: int | None, max_error_cm
 
 def predictive_channels(comp: ClipCompressor, joints, target_bytes: int | None,
                         max_error_cm: float | None, scale: float | None = None, progress=None
-                        ) -> tuple[list[PredictedChannel], int, bytes]:
+                        ) -> tuple[list[PredictedChannel], int, bytes, tuple | None]:
     """Channels coded by prediction with the one step scale ``s`` (joint displacement per
     quantisation step) that meets the size or the error bound, or the given ``scale``; the
-    number of trial encodings; and the coded file.  Steps are ``s / w_c`` with ``w_c`` the
+    number of trial encodings; the coded file; and its ``comp.report`` when the search made
+    it (at an error bound).  Steps are ``s / w_c`` with ``w_c`` the
     channel's RMS leverage over ``joints``; the encoder compensates ancestors' errors through
     the position Jacobian.
 
@@ -871,10 +871,8 @@ def predictive_channels(comp: ClipCompressor, joints, target_bytes: int | None,
     joint error the encoder leaves (within 0.3 % of the true error at 0.3 cm on the AMASS
     clips, 0.01 % at 0.03 cm), the size on ``predictive.payload_bits``; the true error or
     size of the result is then checked and the aim corrected by what it missed."""
-    jacobian = position_jacobian(comp.coded_skeleton, comp.channels, joints)
-    comp.use_leverage(balanced_leverage(np.linalg.norm(jacobian, axis=-1).transpose(1, 0, 2)))
-    feedback = ErrorFeedback(jacobian)
-    del jacobian  # ~36 KB a frame: the feedback keeps only each channel's subtree
+    feedback = ErrorFeedback(position_jacobian(comp.coded_skeleton, comp.channels, joints))
+    comp.use_leverage(feedback.leverage)
     real = set(comp.skeleton.real_joints)
     judged = [k for k, d in enumerate(joints) if d in real]
     trials = 0
@@ -892,7 +890,7 @@ def predictive_channels(comp: ClipCompressor, joints, target_bytes: int | None,
 
     if scale is not None:
         channels = code(scale)
-        return channels, trials, comp.encode(channels)
+        return channels, trials, comp.encode(channels), None
     extent = comp._extent()
     bounds = (1e-9 * extent, extent)
     # the error (or size) is a staircase in s (8 step codes an octave, one channel at a
@@ -915,19 +913,20 @@ def predictive_channels(comp: ClipCompressor, joints, target_bytes: int | None,
             s = search_log(estimate, aim, s, bounds, increasing=True, slack=0.01,
                            progress=progress, resolution=resolution)
             channels = code(s)
-            actual = comp.distortion(comp.values(channels)) * comp.unit_cm
+            report = comp.report(comp.values(channels))
+            actual = report[0]
             guess = estimates[s] if s in estimates else estimate(s)
             if actual <= max_error_cm and (best is None or s > best[0]):
-                best = (s, channels)
+                best = (s, channels, report)
             if actual <= max_error_cm and (actual >= (1.0 - 0.01) * max_error_cm
                                            or abs(actual / guess - 1.0) < 0.002):
                 break  # in the window, or as close as the staircase lets the estimate get
             # the linearisation missed: aim the estimate where the true error meets the bound
             aim = max_error_cm * guess / actual
         if best is None:
-            best = (s, channels)  # the bound is out of reach even at the finest steps
-        channels = best[1]
-        return channels, trials, comp.encode(channels)
+            best = (s, channels, report)  # the bound is out of reach even at the finest steps
+        _, channels, report = best
+        return channels, trials, comp.encode(channels), report
 
     def size(s: float) -> float:
         bits = predicted_payload_bits(code(s), comp.frames, step_code)
@@ -945,7 +944,7 @@ def predictive_channels(comp: ClipCompressor, joints, target_bytes: int | None,
         # the estimate let the file overshoot: widen the steps by the measured excess
         # (bytes fall as s^-0.35 near 0.03 cm on the AMASS clips)
         s *= (len(data) / target_bytes) ** 3.0 * 1.002
-    return channels, trials, data
+    return channels, trials, data, None
 
 
 def decompress(data: bytes, path=None, source: str = "") -> Motion:

@@ -228,19 +228,24 @@ class ErrorFeedback:
         self._weighted: list[np.ndarray] = []  # the same weighted by the joints' weights
         self._den: list[np.ndarray] = []
         self._active: list[np.ndarray] = []
+        squared = np.empty((frames, count))
+        moved = (jacobian != 0.0).any(axis=0).any(axis=-1)  # (joints, channels)
         for c in range(count):
-            block = jacobian[:, :, c, :]
-            rows = np.flatnonzero(np.any(block != 0.0, axis=(0, 2)))
+            rows = np.flatnonzero(moved[:, c])
             if len(rows) and rows[-1] - rows[0] + 1 == len(rows):
                 rows = slice(int(rows[0]), int(rows[-1]) + 1)
-            moves = np.ascontiguousarray(block[:, rows]).reshape(frames, -1)
+            moves = np.ascontiguousarray(jacobian[:, rows, c, :]).reshape(frames, -1)
+            squared[:, c] = np.einsum("fk,fk->f", moves, moves)
             weighted = moves if u is None else moves * np.repeat(u[rows], 3)
-            den = np.einsum("fk,fk->f", weighted, moves)
+            den = squared[:, c] if u is None else np.einsum("fk,fk->f", weighted, moves)
             self._rows.append(rows)
             self._moves.append(moves)
             self._weighted.append(weighted)
             self._den.append(den)
             self._active.append(den > 1e-12 * max(float(den.max(initial=0.0)), 1e-300))
+        #: ``(frames, channels)`` root-mean-square displacement of the joints per unit of each
+        #: channel (``balance.balanced_leverage`` of the Jacobian's norms, unweighted)
+        self.leverage = np.sqrt(squared / max(joints, 1))
 
     def zeros(self) -> np.ndarray:
         """A fresh ``(frames, joints, 3)`` joint displacement."""
