@@ -104,6 +104,8 @@ SIZE_SLACK = 0.01
 #: Typical ``d log size / d log τ`` and ``d log RMSE / d log τ`` (17_10, 85_12: −0.8 … −1.0 and
 #: 0.9 … 1.1), for the searches' first steps.
 SIZE_SLOPE = -0.75
+#: The same for the predictive method's step scale (the AMASS clips, 0.03–0.3 cm).
+PREDICTIVE_SIZE_SLOPE = -0.35
 ERROR_SLOPE = 0.9
 #: ``--max-error`` accepts an RMSE within this fraction below the bound (the RMSE moves in
 #: steps of ~1 % as knots come and go, so a narrower window costs extra whole-clip fits).
@@ -928,22 +930,25 @@ def predictive_channels(comp: ClipCompressor, joints, target_bytes: int | None,
         _, channels, report = best
         return channels, trials, comp.encode(channels), report
 
+    coded: dict[float, list[PredictedChannel]] = {}
+
     def size(s: float) -> float:
-        bits = predicted_payload_bits(code(s), comp.frames, step_code)
-        payload = payload_bytes_estimate(bits)
+        coded.clear()  # only the last trial is kept: it is usually the one chosen
+        coded[s] = code(s)
+        payload = payload_bytes_estimate(predicted_payload_bits(coded[s], comp.frames,
+                                                                step_code))
         return comp._overhead + varint_size(payload) + payload
 
     aim = target_bytes * (1.0 - SIZE_MARGIN)
     s = search_log(size, aim, 1e-3 * extent, bounds, increasing=False, slack=0.01,
-                   progress=progress, resolution=resolution)
+                   progress=progress, resolution=resolution, slope=PREDICTIVE_SIZE_SLOPE)
     for _ in range(8):
-        channels = code(s)
+        channels = coded[s] if s in coded else code(s)
         data = comp.encode(channels)
         if len(data) <= target_bytes:
             break
         # the estimate let the file overshoot: widen the steps by the measured excess
-        # (bytes fall as s^-0.35 near 0.03 cm on the AMASS clips)
-        s *= (len(data) / target_bytes) ** 3.0 * 1.002
+        s *= (len(data) / target_bytes) ** (-1.0 / PREDICTIVE_SIZE_SLOPE) * 1.002
     return channels, trials, data, None
 
 
