@@ -5,13 +5,17 @@ each coded channel is sent frame by frame as closed-loop linear-prediction resid
 0, 1 or 2: none, previous value, linear extrapolation) quantised with a step ``Δ_c = s / w_c``
 where ``w_c`` is the channel's position leverage, so one scale ``s`` sets every channel in
 joint-position terms.  Prediction runs on the integers ``Y`` (value = ``Y·Δ``), so decoder and
-encoder agree bit for bit.
+encoder agree bit for bit; and since every prediction is an integer, the closed loop's integers
+are the rounded targets themselves, so the encoder rounds a whole channel at once and forms its
+residuals as vectors (only an exact half-way tie needs the frame-by-frame loop).
 
 The encoder also shapes the error across the skeleton: channels are coded root first, and each
 channel aims not at its own value but at the value that best cancels (linearised, through the
 position Jacobian) the position error its ancestors' quantisation has already left on the
 joints it moves.  The decoder does not know or care; on 17_10 this lowers the mean joint error
-by about a third at the same steps.
+by about a third at the same steps.  Channels stay sequential (each aims at what those before
+it left), but each one's correction only involves the joints of its own subtree
+(:class:`ErrorFeedback`).
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from gateway.compress.entropy import IntModel, RangeDecoder, RangeEncoder, estimate_int_bits
+from gateway.compress.spline import predict_residuals
 from gateway.errors import FormatError
 
 #: Predictors: 0 = none, 1 = previous value, 2 = linear extrapolation, 3 = the previous value
@@ -155,11 +160,8 @@ def prediction_residuals(y: np.ndarray, predictor: int,
     """The residuals that :func:`undo_prediction` turns back into the integers ``y`` (exact:
     int64 when predictor 3's products cannot overflow, Python integers otherwise)."""
     y = np.asarray(y, dtype=np.int64)
-    r = y.copy()
-    if predictor >= 1 and len(y) > 1:
-        r[1:] = y[1:] - y[:-1]
-    if predictor == 2 and len(y) > 2:
-        r[2:] = y[2:] - 2 * y[1:-1] + y[:-2]
+    # predictor 3 starts from the first differences (its first three residuals are theirs)
+    r = predict_residuals(y, 1 if predictor == LPC else predictor)
     if predictor == LPC and len(y) > 3:
         d = np.diff(y)
         b1, b2 = coefficients
