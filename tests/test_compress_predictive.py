@@ -10,6 +10,7 @@ import zlib
 import numpy as np
 import pytest
 
+from gateway.compress import codec
 from gateway.compress.balance import balanced_leverage, error_correction, position_jacobian
 from gateway.compress.clipfile import FLAG_PREDICTED, decode_clip, step_code, step_value
 from gateway.compress.codec import ClipCompressor, CompressionError, compress, decompress, raw_bytes
@@ -252,3 +253,21 @@ def test_encoder_writes_the_clip_the_frame_by_frame_encoder_wrote(fixtures, moti
     decoded = decompress(old)
     assert decoded.frames == motion.frames
     assert rmse(motion, decoded, unit_cm=guess_unit_cm(motion.skeleton)[0]) < 0.05
+
+
+@pytest.mark.parametrize("bound", [0.01, 0.3, 5.0, 40.0])
+def test_error_bound_holds_where_the_linearised_error_is_far_off(motion, bound):
+    # at tens of cm the joint error is far from linear in the steps: the search on the
+    # linearised estimate must still hand back a clip within the bound
+    result = compress(motion, max_error_cm=bound, method="predictive")
+    assert result.rmse_cm <= bound
+    assert result.rmse_cm > 0.9 * bound
+
+
+def test_error_bound_holds_when_the_estimate_is_useless(motion, monkeypatch):
+    # an estimate that sees no error sends the search to the coarsest steps: the check on
+    # the true error must pull s back within the bound
+    monkeypatch.setattr(codec, "quantised_error", lambda values, steps, feedback:
+                        np.zeros((values.shape[0], feedback.joints, 3)))
+    result = compress(motion, max_error_cm=0.3, method="predictive")
+    assert 0.0 < result.rmse_cm <= 0.3

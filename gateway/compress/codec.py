@@ -923,8 +923,20 @@ def predictive_channels(comp: ClipCompressor, joints, target_bytes: int | None,
             if actual <= max_error_cm and (actual >= (1.0 - 0.01) * max_error_cm
                                            or abs(actual / guess - 1.0) < 0.002):
                 break  # in the window, or as close as the staircase lets the estimate get
+            if not guess > 0.0:
+                break  # nothing to scale the aim by: the loop below shrinks s instead
             # the linearisation missed: aim the estimate where the true error meets the bound
             aim = max_error_cm * guess / actual
+        for _ in range(8):
+            if best is not None or s <= bounds[0]:
+                break
+            # still over the bound (a strongly non-linear clip): shrink s on the true error
+            s = max(s * 0.98 * max_error_cm / actual, bounds[0])
+            channels = code(s)
+            report = comp.report(comp.values(channels))
+            actual = report[0]
+            if actual <= max_error_cm:
+                best = (s, channels, report)
         if best is None:
             best = (s, channels, report)  # the bound is out of reach even at the finest steps
         _, channels, report = best
