@@ -48,7 +48,14 @@ from gateway.compress.clipfile import (
     varint_size,
 )
 from gateway.compress.pca import GroupPCA, fit_group
-from gateway.compress.predictive import MAX_CORRECTION, PredictedChannel, encode_channels
+from gateway.compress.predictive import (
+    MAX_CORRECTION,
+    ErrorFeedback,
+    PredictedChannel,
+    encode_channels,
+    quantised_error,
+)
+from gateway.compress.predictive import payload_bits as predicted_payload_bits
 from gateway.compress.represent import choose_orders, convert_channels, recoded_skeleton
 from gateway.compress.spline import (
     ChannelCurve,
@@ -97,6 +104,8 @@ SIZE_SLACK = 0.01
 #: Typical ``d log size / d log τ`` and ``d log RMSE / d log τ`` (17_10, 85_12: −0.8 … −1.0 and
 #: 0.9 … 1.1), for the searches' first steps.
 SIZE_SLOPE = -0.75
+#: The same for the predictive method's step scale (the AMASS clips, 0.03–0.3 cm).
+PREDICTIVE_SIZE_SLOPE = -0.35
 ERROR_SLOPE = 0.9
 #: ``--max-error`` accepts an RMSE within this fraction below the bound (the RMSE moves in
 #: steps of ~1 % as knots come and go, so a narrower window costs extra whole-clip fits).
@@ -562,7 +571,8 @@ class ClipCompressor:
 
 def search_log(f: Callable[[float], float], target: float, start: float,
                bounds: tuple[float, float], increasing: bool, slack: float = 0.01,
-               steps: int = 30, progress=None, slope: float | None = None) -> float:
+               steps: int = 30, progress=None, slope: float | None = None,
+               resolution: float = 1e-7) -> float:
     """Find ``x`` with ``f(x) ≤ target`` and ``f(x) ≥ (1 − slack)·target`` for a monotone ``f``
     (``increasing`` or not), by a safeguarded secant method on ``log f`` against ``log x``
     aimed at the middle of that window.  Returns the best feasible ``x`` found (the bound on
@@ -571,7 +581,8 @@ def search_log(f: Callable[[float], float], target: float, start: float,
     ``slope`` is the usual ``d log f / d log x``: the first step is a Newton step on it (each
     evaluation of ``f`` is a whole-clip fit, so the search should need two or three of them);
     without it the first step is a factor of 4.  Once the root is bracketed, the steps are
-    regula falsi between the bracket's ends."""
+    regula falsi between the bracket's ends, until they are ``resolution`` apart in ``log x``
+    (a staircase ``f`` may have no ``x`` in the window)."""
     middle = math.log(target) + math.log(1.0 - 0.5 * slack)
     high = math.log(target) - middle  # g above this: infeasible
     low = math.log(target) + math.log(1.0 - slack) - middle  # g below this: too far inside
@@ -607,7 +618,7 @@ def search_log(f: Callable[[float], float], target: float, start: float,
             progress(k + 1, steps)
         if low <= g1 <= high:
             return math.exp(x1)
-        if below is not None and above is not None and abs(below[0] - above[0]) < 1e-7:
+        if below is not None and above is not None and abs(below[0] - above[0]) < resolution:
             break
         if x1 in (lo, hi) and (g1 < 0) == ((x1 == hi) == increasing):
             break  # the bound itself is on the feasible side and still short of the window
@@ -688,16 +699,14 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
                                    "no PCA groups")
         joints = (comp.skeleton.real_joints if leverage == "real"
                   else list(range(len(comp.skeleton))))
-        channels, evaluations = predictive_channels(
+        channels, evaluations, data, report = predictive_channels(
             comp, joints, target, max_error_cm,
             None if tolerance_cm is None else beta * tolerance_cm / comp.unit_cm,
             progress=stage("search"))
-        values = comp.values(channels)
-        data = comp.encode(channels)
         if target is not None and len(data) > target:
             raise CompressionError(f"{motion.source or 'motion'}: {ratio}:1 is out of reach for "
                                    f"the predictive method (smallest clip {len(data)} bytes)")
-        rmse_cm, rmse_end_cm, max_cm = comp.report(values)
+        rmse_cm, rmse_end_cm, max_cm = report or comp.report(comp.values(channels))
         return CompressResult(data, method, raw_bytes(motion) / len(data), rmse_cm, rmse_end_cm,
                               max_cm, evaluations, time.perf_counter() - started, 0.0,
                               np.zeros(comp.num_coded))
@@ -852,39 +861,107 @@ def rd_balanced(comp: ClipCompressor, tau: float, size: int | None, max_error_cm
 
 def predictive_channels(comp: ClipCompressor, joints, target_bytes: int | None,
                         max_error_cm: float | None, scale: float | None = None, progress=None
-                        ) -> tuple[list[PredictedChannel], int]:
+                        ) -> tuple[list[PredictedChannel], int, bytes, tuple | None]:
     """Channels coded by prediction with the one step scale ``s`` (joint displacement per
-    quantisation step) that meets the size or the error bound, or the given ``scale``; and the
-    number of trial encodings.  Steps are ``s / w_c`` with ``w_c`` the channel's RMS leverage
-    over ``joints``; the encoder compensates ancestors' errors through the position Jacobian."""
-    jacobian = position_jacobian(comp.coded_skeleton, comp.channels, joints)
-    comp.use_leverage(balanced_leverage(np.linalg.norm(jacobian, axis=-1).transpose(1, 0, 2)))
+    quantisation step) that meets the size or the error bound, or the given ``scale``; the
+    number of trial encodings; the coded file; and its ``comp.report`` when the search made
+    it (at an error bound).  Steps are ``s / w_c`` with ``w_c`` the
+    channel's RMS leverage over ``joints``; the encoder compensates ancestors' errors through
+    the position Jacobian.
+
+    The searches run on estimates and code once at the end: the error bound on the linearised
+    joint error the encoder leaves (within 0.3 % of the true error at 0.3 cm on the AMASS
+    clips, 0.01 % at 0.03 cm), the size on ``predictive.payload_bits``; the true error or
+    size of the result is then checked and the aim corrected by what it missed."""
+    feedback = ErrorFeedback(position_jacobian(comp.coded_skeleton, comp.channels, joints))
+    comp.use_leverage(feedback.leverage)
+    real = set(comp.skeleton.real_joints)
+    judged = [k for k, d in enumerate(joints) if d in real]
     trials = 0
     magnitude = np.max(np.abs(comp.coded), axis=0) + 1e-9
+
+    def steps_at(s: float) -> np.ndarray:
+        # no step so fine that a channel's integers outgrow the coder (|Y| < 2^37)
+        return np.array([step_value(max(step_code(s / w), step_code(top * 2.0**-37) + 1))
+                         for w, top in zip(comp.weight_rms, magnitude, strict=True)])
 
     def code(s: float) -> list[PredictedChannel]:
         nonlocal trials
         trials += 1
-        # no step so fine that a channel's integers outgrow the coder (|Y| < 2^37)
-        steps = [step_value(max(step_code(s / w), step_code(top * 2.0**-37) + 1))
-                 for w, top in zip(comp.weight_rms, magnitude, strict=True)]
-        return encode_channels(comp.coded, np.array(steps), jacobian)
+        return encode_channels(comp.coded, steps_at(s), feedback)
 
     if scale is not None:
-        return code(scale), trials
+        channels = code(scale)
+        return channels, trials, comp.encode(channels), None
     extent = comp._extent()
     bounds = (1e-9 * extent, extent)
+    # the error (or size) is a staircase in s (8 step codes an octave, one channel at a
+    # time): stop bisecting once s is pinned to 0.05 %
+    resolution = 5e-4
     if max_error_cm is not None:
-        def error(s: float) -> float:
-            return comp.distortion(comp.values(code(s))) * comp.unit_cm
+        estimates: dict[float, float] = {}
+
+        def estimate(s: float) -> float:
+            nonlocal trials
+            trials += 1
+            error = quantised_error(comp.coded, steps_at(s), feedback)[:, judged]
+            estimates[s] = float(np.mean(np.linalg.norm(error, axis=-1))) * comp.unit_cm
+            return estimates[s]
 
         # measured on the AMASS clips: the mean joint error comes out close to s itself
-        s = search_log(error, max_error_cm, max_error_cm / comp.unit_cm, bounds,
-                       increasing=True, slack=0.01, progress=progress)
-    else:
-        s = search_log(lambda s: len(comp.encode(code(s))), target_bytes, 1e-3 * extent,
-                       bounds, increasing=False, slack=0.01, progress=progress)
-    return code(s), trials
+        aim, s = max_error_cm, max_error_cm / comp.unit_cm
+        best = None
+        for _ in range(4):
+            s = search_log(estimate, aim, s, bounds, increasing=True, slack=0.01,
+                           progress=progress, resolution=resolution)
+            channels = code(s)
+            report = comp.report(comp.values(channels))
+            actual = report[0]
+            guess = estimates[s] if s in estimates else estimate(s)
+            if actual <= max_error_cm and (best is None or s > best[0]):
+                best = (s, channels, report)
+            if actual <= max_error_cm and (actual >= (1.0 - 0.01) * max_error_cm
+                                           or abs(actual / guess - 1.0) < 0.002):
+                break  # in the window, or as close as the staircase lets the estimate get
+            if not guess > 0.0:
+                break  # nothing to scale the aim by: the loop below shrinks s instead
+            # the linearisation missed: aim the estimate where the true error meets the bound
+            aim = max_error_cm * guess / actual
+        for _ in range(8):
+            if best is not None or s <= bounds[0]:
+                break
+            # still over the bound (a strongly non-linear clip): shrink s on the true error
+            s = max(s * 0.98 * max_error_cm / actual, bounds[0])
+            channels = code(s)
+            report = comp.report(comp.values(channels))
+            actual = report[0]
+            if actual <= max_error_cm:
+                best = (s, channels, report)
+        if best is None:
+            best = (s, channels, report)  # the bound is out of reach even at the finest steps
+        _, channels, report = best
+        return channels, trials, comp.encode(channels), report
+
+    coded: dict[float, list[PredictedChannel]] = {}
+
+    def size(s: float) -> float:
+        coded.clear()  # only the last trial is kept: it is usually the one chosen
+        coded[s] = code(s)
+        payload = payload_bytes_estimate(predicted_payload_bits(coded[s], comp.frames,
+                                                                step_code))
+        return comp._overhead + varint_size(payload) + payload
+
+    aim = target_bytes * (1.0 - SIZE_MARGIN)
+    s = search_log(size, aim, 1e-3 * extent, bounds, increasing=False, slack=0.01,
+                   progress=progress, resolution=resolution, slope=PREDICTIVE_SIZE_SLOPE)
+    for _ in range(8):
+        channels = coded[s] if s in coded else code(s)
+        data = comp.encode(channels)
+        if len(data) <= target_bytes:
+            break
+        # the estimate let the file overshoot: widen the steps by the measured excess
+        s *= (len(data) / target_bytes) ** (-1.0 / PREDICTIVE_SIZE_SLOPE) * 1.002
+    return channels, trials, data, None
 
 
 def decompress(data: bytes, path=None, source: str = "") -> Motion:
