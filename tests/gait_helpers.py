@@ -10,15 +10,19 @@ from gateway.gait.match import GaitTemplate
 def synthetic_walkers(bases: list[GaitTemplate], subjects: int = 8, trials: int = 3,
                       seed: int = 3) -> list[GaitTemplate]:
     """Walkers made from real templates: each subject a fixed offset from one of ``bases``
-    (between-subject spread), each trial that plus smaller noise (within-subject spread)."""
+    (between-subject spread), each trial that plus smaller noise (within-subject spread); the
+    tempo (log speed, log stride) likewise, around a plain walk when a base carries none."""
     rng = np.random.default_rng(seed)
     out = []
     for s in range(subjects):
         base = bases[s % len(bases)]
         dyn = base.dynamics + rng.normal(0, 4.0, base.dynamics.shape)
         post = base.posture + rng.normal(0, 3.0, base.posture.shape)
+        pace = (base.tempo if base.tempo is not None else np.log([1.8, 1.1])) + \
+            rng.normal(0, 0.15, 2)
         for k in range(trials):
             out.append(GaitTemplate(f"s{s}", f"s{s}_{k}",
                                     dyn + rng.normal(0, 1.0, dyn.shape),
-                                    post + rng.normal(0, 0.6, post.shape), base.cycles))
+                                    post + rng.normal(0, 0.6, post.shape), base.cycles,
+                                    tempo=pace + rng.normal(0, 0.03, 2)))
     return out

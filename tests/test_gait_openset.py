@@ -86,7 +86,9 @@ def test_fused_evidence_adds_the_blocks(walks):
     parts = [fit_population(templates, b).scores(templates[:4], templates)
              for b in ("posture", "dynamics")]
     fused = fit_population(templates, "fused")
-    assert [b.block for b in fused.blocks] == ["posture", "dynamics"]
+    assert [b.block for b in fused.blocks] == ["posture", "dynamics", "tempo"]
+    assert [b.block for b in fit_population(templates, "dynamics").blocks] == \
+        ["dynamics", "tempo"]
     np.testing.assert_allclose(fused.scores(templates[:4], templates), parts[0] + parts[1])
     with pytest.raises(GaitError, match="unknown feature set"):
         fit_population(templates, "gait")
@@ -165,7 +167,7 @@ def test_calibrated_gallery_round_trip(walks, tmp_path):
         np.testing.assert_allclose(loaded[name].scores(templates[:3], templates),
                                    model.scores(templates[:3], templates), rtol=1e-4, atol=1e-3)
     doc = json.loads(path.read_text())
-    assert doc["format"] == MODEL_FORMAT and doc["version"] == 1
+    assert doc["format"] == MODEL_FORMAT and doc["version"] == 2
     good = json.loads(json.dumps(doc))
     doc["models"]["fused"]["blocks"][1]["basis"] = [[0.0]]
     path.write_text(json.dumps(doc))
@@ -217,7 +219,7 @@ def test_watcher_uses_the_calibrated_gallery(walks, tmp_path):
     assert all(e.as_dict()["score_kind"] == "llr" for e in events)
     # a model of another cycle resolution is refused up front, not window by window
     other = calibrate([GaitTemplate(t.subject, t.trial, t.dynamics[:, ::2], t.posture,
-                                    t.cycles) for t in templates], "fused")[0]
+                                    t.cycles, tempo=t.tempo) for t in templates], "fused")[0]
     with pytest.raises(GaitError, match="18 samples per cycle, its templates 36"):
         GaitWatcher(m12.skeleton, m12.fps, [t12], model=other)
 
@@ -256,3 +258,72 @@ def test_cli_match_with_a_calibrated_gallery(walks, tmp_path, capsys):
     assert main(["gait", "match", "--gallery", str(g), str(clip), "--threshold", "0"]) == 0
     text = capsys.readouterr().out
     assert "LLR" in text and "match: 12" in text
+
+
+def test_tempo_is_speed_in_leg_lengths_and_stride_time(walks):
+    from gateway.gait.angles import motion_kinematics
+    from gateway.gait.cycles import gait_tempo, kinematic_cycles
+
+    m12, t12, _ = walks
+    kin = motion_kinematics(m12)
+    cycles = kinematic_cycles(kin)
+    speed, stride = np.exp(gait_tempo(kin, cycles))
+    assert stride == pytest.approx(np.median([c.duration for c in cycles]))
+    assert 0.5 < speed < 3.0 and 0.8 < stride < 1.6  # a plain walk
+    np.testing.assert_allclose(t12.tempo, gait_tempo(kin, cycles))
+    # the skeleton's unit cancels: the same walk in centimetres has the same tempo
+    kin.pelvis, kin.feet = kin.pelvis * 100, kin.feet * 100
+    np.testing.assert_allclose(gait_tempo(kin, cycles), t12.tempo, atol=1e-9)
+    with pytest.raises(GaitError, match="no gait cycles"):
+        gait_tempo(kin, [])
+
+
+def test_a_template_without_tempo_gets_no_tempo_evidence(walks):
+    templates = _population(walks)
+    model = fit_population(templates, "fused")
+    bare = [GaitTemplate(t.subject, t.trial, t.dynamics, t.posture, t.cycles)
+            for t in templates[:3]]
+    tempo = model.blocks[2]
+    assert tempo.block == "tempo"
+    assert np.all(tempo.scores(bare, templates) == 0.0)
+    assert np.any(tempo.scores(templates[:3], templates) != 0.0)
+    without = sum(b.scores(templates[:3], templates) for b in model.blocks[:2])
+    np.testing.assert_allclose(model.scores(bare, templates), without)
+    with pytest.raises(GaitError, match="carry no tempo"):
+        fit_population([GaitTemplate(t.subject, t.trial, t.dynamics, t.posture, t.cycles)
+                        for t in templates], "dynamics")
+
+
+def test_gallery_keeps_the_tempo_and_reads_files_without_it(walks, tmp_path):
+    _, t12, _ = walks
+    gallery = Gallery(tmp_path / "g")
+    path = gallery.enroll("12", [t12])
+    np.testing.assert_allclose(gallery.read_subject("12")[0].tempo, t12.tempo, atol=1e-6)
+    doc = json.loads(path.read_text())
+    del doc["templates"][0]["tempo"]  # a file enrolled before the tempo was kept
+    path.write_text(json.dumps(doc))
+    assert gallery.read_subject("12")[0].tempo is None
+    doc["templates"][0]["tempo"] = [0.1, float("nan")]
+    path.write_text(json.dumps(doc))
+    with pytest.raises(FormatError, match=r"templates\[0\]\.tempo"):
+        gallery.read_subject("12")
+
+
+def test_open_set_identifies_as_the_closed_set_table(shared_data):
+    # one identification path: the genuine probes the open-set curve identifies correctly are
+    # exactly the rank-1 hits of the Borda table (dynamics: the thesis method)
+    from gateway.gait.dataset import index_templates, read_index
+    from gateway.gait.match import leave_one_trial_out
+
+    index = shared_data / "amass-cmu" / "walk" / "walk_index.csv"
+    templates, _ = index_templates(read_index(index), 36)
+    closed = leave_one_trial_out(templates, features="dynamics")
+    curve = evidence_curve(templates, "dynamics")
+    subjects = [t.subject for t in templates]
+    trials = {s: {t.trial for t in templates if t.subject == s} for s in subjects}
+    probes = [i for i, s in enumerate(subjects) if len(trials[s]) >= 2]
+    closed_hit = {i: true == guess
+                  for i, (_, true, guess) in zip(probes, closed.predictions, strict=True)}
+    open_hit = dict(zip(curve.genuine_probes.tolist(), np.isfinite(curve.genuine).tolist(),
+                        strict=True))
+    assert open_hit == closed_hit

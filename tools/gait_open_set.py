@@ -1,5 +1,6 @@
 """Open-set gait scores compared on the shared walking set: raw distance, learned metrics,
-enrolment-spread normalisation, best-vs-second ratio and the population log-likelihood ratio.
+enrolment-spread normalisation, best-vs-second ratio and the population log-likelihood ratio
+(with and without its tempo block, cohort-normalised, and with a subject's trials as one set).
 
     .venv/bin/python tools/gait_open_set.py [--index walk_index.csv] [--samples 106]
                                             [--out out/] [--json]
@@ -8,7 +9,12 @@ One protocol for every score (gateway/gait/likelihood.py ``leave_one_subject_out
 scores with the probe's subject out of the gallery AND out of everything fitted (metric,
 principal components, spread prior), genuine scores leave-one-trial-out.  ``llr`` identifies
 with the feature set's own ranking and verifies with the ratio (as ``gait match`` does with a
-calibrated gallery); the other scores identify and verify by themselves.  Prints EER and the
+calibrated gallery), and so do its variants: ``llr-no-tempo`` (posture and cycle curves only),
+``llr-snorm`` (symmetric score normalisation against a cohort of the training subjects'
+templates), ``llr-set`` (the enrolled subject's templates as one set: the two-covariance
+posterior of the walker given all of them); the other scores identify and verify by themselves.
+The EER's 90 % interval comes from resampling subjects (their genuine and impostor scores
+together) with replacement.  Prints EER and the
 false-non-match rate at 1 % false matches (threshold read off this very curve: an optimistic
 operating point, see the held-out column for how a threshold carries to unseen walkers), and
 writes the FMR/FNMR curves as a PNG.
@@ -32,9 +38,12 @@ from gateway.gait.dataset import index_templates, read_index  # noqa: E402
 from gateway.gait.likelihood import (  # noqa: E402
     BLOCKS,
     TARGET_FMR,
+    EvidenceCurve,
     best_per_subject,
     evidence_curve,
+    evidence_from,
     fit_block,
+    identification,
     leave_one_subject_out,
 )
 from gateway.gait.match import match_distance, rank_list_distances  # noqa: E402
@@ -45,7 +54,11 @@ SPREAD_PRIOR_PAIRS = 3.0
 #: What each score needs at match time besides the enrolled templates.
 GALLERY_DEPENDENT = {"distance": "no", "mahalanobis": "no", "within-z": "no",
                      "own-spread": "no (the subject's own templates)",
-                     "ratio": "yes (second-best enrolled subject)", "llr": "no"}
+                     "ratio": "yes (second-best enrolled subject)", "llr": "no",
+                     "llr-no-tempo": "no", "llr-snorm": "no (a fixed background cohort)",
+                     "llr-set": "no (the subject's own templates)"}
+#: Subject resamplings behind the EER interval.
+BOOTSTRAP = 500
 
 
 def metric_rows(templates: list, features: str, diagonal: bool):
@@ -111,11 +124,84 @@ def ratio(templates: list, d: np.ndarray):
     return (lambda train, probes: -d[probes]), aggregate
 
 
+def llr_variant(templates: list, features: str, variant: str):
+    """``score_rows`` of a population-model variant: ``no-tempo`` drops the tempo block,
+    ``snorm`` normalises each ratio by the probe's and the template's ratios against a cohort
+    (the training subjects other than the template's), ``set`` scores a subject by the
+    posterior of its walker given all its enrolled templates (the probe's own trial left
+    out)."""
+    subjects = np.array([t.subject for t in templates])
+    trials = np.array([t.trial for t in templates])
+    names = [b for b in BLOCKS[features] if not (variant == "no-tempo" and b == "tempo")]
+
+    def rows(train: np.ndarray, probes: np.ndarray) -> np.ndarray:
+        kept = [t for t, k in zip(templates, train, strict=True) if k]
+        blocks = [fit_block(kept, name) for name in names]
+        if variant != "set":
+            full = sum(b.scores(templates, templates) for b in blocks)
+            if variant != "snorm":
+                return full[probes]
+            out = np.empty((len(probes), len(templates)))
+            for r, i in enumerate(probes):
+                for j in range(len(templates)):
+                    cohort = train & (subjects != subjects[j])
+                    a, b = full[i, cohort], full[j, cohort]
+                    out[r, j] = 0.5 * ((full[i, j] - a.mean()) / a.std() +
+                                       (full[i, j] - b.mean()) / b.std())
+            return out
+        out = np.empty((len(probes), len(templates)))
+        for r, i in enumerate(probes):
+            for s in set(subjects):
+                enrolled = np.flatnonzero((subjects == s) & (trials != trials[i]))
+                if enrolled.size:
+                    out[r, subjects == s] = sum(
+                        set_llr(b, [templates[i]], [templates[k] for k in enrolled])
+                        for b in blocks)
+        return out
+    return rows
+
+
+def set_llr(block, probe: list, enrolled: list) -> float:
+    """Two-covariance ratio of a probe against n templates of one walker: the walker's mean
+    given them is ``N(C W⁻¹ Σ(y − m), C)``, ``C = (B⁻¹ + n W⁻¹)⁻¹``."""
+    x, y = block.vectors(probe)[0], block.vectors(enrolled)
+    y = y[np.isfinite(y).all(1)]
+    if not np.isfinite(x).all() or not len(y):
+        return 0.0
+    w_inv = np.linalg.inv(block.within)
+    post = np.linalg.inv(np.linalg.inv(block.between) + len(y) * w_inv)
+    centre = block.mean + post @ w_inv @ (y - block.mean).sum(0)
+
+    def log_normal(v: np.ndarray, cov: np.ndarray) -> float:
+        low = np.linalg.cholesky(cov)
+        z = np.linalg.solve(low, v)
+        return float(-0.5 * z @ z - np.log(np.diag(low)).sum())
+    return log_normal(x - centre, block.within + post) - \
+        log_normal(x - block.mean, block.between + block.within)
+
+
+def eer_interval(curve: EvidenceCurve, subjects: np.ndarray, rounds: int = BOOTSTRAP,
+                 seed: int = 0) -> tuple[float, float]:
+    """90 % interval of the EER over subject resamplings (a subject brings all its scores)."""
+    rng = np.random.default_rng(seed)
+    names = sorted(set(curve.impostor_subjects))
+    genuine_of = subjects[curve.genuine_probes]
+    eers = []
+    for _ in range(rounds):
+        pick = rng.choice(names, len(names))
+        gen = np.concatenate([curve.genuine[genuine_of == s] for s in pick])
+        if not gen.size:
+            continue
+        imp = np.concatenate([curve.impostor[curve.impostor_subjects == s] for s in pick])
+        eers.append(evidence_from(gen, imp, np.zeros(len(imp))).eer)
+    return float(np.percentile(eers, 5)), float(np.percentile(eers, 95))
+
+
 def curves_for(templates: list, features: str) -> dict:
     d = distances(templates, features)
     spread_rows, spread_agg = own_spread(templates, d)
     ratio_rows, ratio_agg = ratio(templates, d)
-    return {
+    out = {
         "distance": leave_one_subject_out(templates, lambda train, probes: -d[probes]),
         "mahalanobis": leave_one_subject_out(templates, metric_rows(templates, features, False)),
         "within-z": leave_one_subject_out(templates, metric_rows(templates, features, True)),
@@ -123,6 +209,11 @@ def curves_for(templates: list, features: str) -> dict:
         "ratio": leave_one_subject_out(templates, ratio_rows, ratio_agg),
         "llr": evidence_curve(templates, features),
     }
+    identify = identification(templates, features)
+    for variant in (("no-tempo",) if "tempo" in BLOCKS[features] else ()) + ("snorm", "set"):
+        out[f"llr-{variant}"] = leave_one_subject_out(
+            templates, llr_variant(templates, features, variant), identify=identify)
+    return out
 
 
 def plot(results: dict, path: Path) -> None:
@@ -134,6 +225,7 @@ def plot(results: dict, path: Path) -> None:
     for ax, (features, curves) in zip(np.atleast_1d(axes), results.items(), strict=True):
         for name, curve in curves.items():
             ax.plot(100 * curve.fmr, 100 * curve.fnmr, lw=2 if name == "llr" else 1,
+                    ls="--" if name.startswith("llr-") else "-",
                     label=f"{name} (EER {100 * curve.eer:.1f}%)")
         ax.plot([0, 100], [0, 100], ":", color="grey", lw=0.8)
         ax.set_xlim(0, 50)
@@ -164,12 +256,15 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     templates, skipped = index_templates(read_index(args.index), args.samples)
     results = {f: curves_for(templates, f) for f in BLOCKS}
+    subjects = np.array([t.subject for t in templates])
     rows = []
     for features, curves in results.items():
         for name, curve in curves.items():
             tau = curve.threshold_at(TARGET_FMR)
             held, _ = curve.held_out_fmr()
+            low, high = eer_interval(curve, subjects)
             rows.append({"features": features, "score": name, "eer": curve.eer,
+                         "eer_90pct": [low, high],
                          "fnmr_at_fmr_1pct": curve.rates_at(tau)[1],
                          "fmr_at_threshold": curve.rates_at(tau)[0], "held_out_fmr": held,
                          "rank1": float(np.isfinite(curve.genuine).mean()),
@@ -186,10 +281,12 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(f"{args.index}: {len(templates)} templates, {args.samples} samples per cycle; "
           f"genuine leave-one-trial-out, impostors leave-one-subject-out")
-    print(f"  {'features':<9} {'score':<12} {'EER':>6} {'FNMR@1%':>8} {'held-out FMR':>12} "
-          f"{'rank-1':>7}  gallery-dependent")
+    print(f"  {'features':<9} {'score':<13} {'EER':>6} {'90% (subjects)':>14} {'FNMR@1%':>8} "
+          f"{'held-out FMR':>12} {'rank-1':>7}  gallery-dependent")
     for r in rows:
-        print(f"  {r['features']:<9} {r['score']:<12} {100 * r['eer']:5.1f}% "
+        low, high = r["eer_90pct"]
+        print(f"  {r['features']:<9} {r['score']:<13} {100 * r['eer']:5.1f}% "
+              f"{100 * low:6.1f}-{100 * high:4.1f}% "
               f"{100 * r['fnmr_at_fmr_1pct']:7.1f}% {100 * r['held_out_fmr']:11.1f}% "
               f"{100 * r['rank1']:6.1f}%  {r['gallery_dependent']}")
     print(f"\n{elapsed:.1f} s on {report['machine']}; curves in {png}")

@@ -121,6 +121,22 @@ def leg_length(kin: GaitKinematics) -> float:
     return float(np.median(np.linalg.norm(kin.pelvis - ankles, axis=1)))
 
 
+def gait_tempo(kin: GaitKinematics, cycles: list[Cycle]) -> np.ndarray:
+    """``(2,)`` the walk's tempo over the frames its cycles span: log walking speed (horizontal
+    pelvis path in leg lengths per second, so skeleton units cancel) and log median stride
+    duration (s).  Logs, because people vary in proportion: 10 % faster is one step whether
+    the walker strolls or hurries."""
+    if not cycles:
+        raise GaitError("no gait cycles to measure the tempo of")
+    start, stop = min(c.start for c in cycles), max(c.end for c in cycles)
+    a, b = int(np.floor(start * kin.fps)), min(int(np.ceil(stop * kin.fps)), kin.frames - 1)
+    step = np.diff(kin.pelvis[a:b + 1], axis=0)
+    travel = np.linalg.norm(step - np.outer(step @ kin.up, kin.up), axis=1).sum()
+    speed = travel / max((b - a) / kin.fps, 1e-9) / max(leg_length(kin), 1e-12)
+    stride = float(np.median([c.duration for c in cycles]))
+    return np.log(np.array([max(speed, 1e-6), stride]))
+
+
 def foot_contact_signal(kin: GaitKinematics, side: int) -> tuple[np.ndarray, float]:
     """Per-frame contact score of one foot and its threshold: below the threshold the foot is
     down. The score is the foot's horizontal speed (leg lengths per second) plus a penalty for

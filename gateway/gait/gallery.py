@@ -18,8 +18,11 @@ from gateway.gait.match import GaitTemplate
 
 FORMAT = "mocap-gateway/gait-gallery"
 #: Version 2: flexion angles are measured from the skeleton's rest pose (version 1 templates
-#: carried each skeleton's own offsets and would not line up with version 2 probes).
+#: carried each skeleton's own offsets and would not line up with version 2 probes).  Templates
+#: may carry a ``tempo`` (log speed, log stride); files written before it was kept read on,
+#: their tempo evidence left out.
 VERSION = 2
+TEMPO_SIZE = 2
 SUFFIX = ".gait.json"
 #: Templates identify people: only the owner may read them.
 FILE_MODE = 0o600
@@ -27,7 +30,8 @@ DIR_MODE = 0o700
 #: The population model (``gait calibrate``): fitted once on background walks, kept beside the
 #: subject files, never refitted as people enrol, so its threshold does not move with them.
 MODEL_FORMAT = "mocap-gateway/gait-model"
-MODEL_VERSION = 1
+#: Version 2: the dynamics and fused models have a tempo block (speed and stride duration).
+MODEL_VERSION = 2
 MODEL_FILE = "population.gait-model.json"
 _SUBJECT = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
@@ -41,11 +45,14 @@ def check_subject(subject: str) -> str:
 
 
 def template_to_json(t: GaitTemplate) -> dict:
-    return {"trial": t.trial, "source": t.source, "samples": t.samples,
-            "cycles": list(t.cycles),
-            "dynamics": {name: np.round(t.dynamics[k], 4).tolist()
-                         for k, name in enumerate(CURVES)},
-            "posture": np.round(t.posture, 4).tolist()}
+    doc = {"trial": t.trial, "source": t.source, "samples": t.samples,
+           "cycles": list(t.cycles),
+           "dynamics": {name: np.round(t.dynamics[k], 4).tolist()
+                        for k, name in enumerate(CURVES)},
+           "posture": np.round(t.posture, 4).tolist()}
+    if t.tempo is not None:
+        doc["tempo"] = np.round(t.tempo, 6).tolist()
+    return doc
 
 
 def template_from_json(subject: str, item: dict, path: Path, where: str) -> GaitTemplate:
@@ -54,6 +61,7 @@ def template_from_json(subject: str, item: dict, path: Path, where: str) -> Gait
         dynamics = np.array([item["dynamics"][name] for name in CURVES], dtype=float)
         posture = np.array(item["posture"], dtype=float)
         cycles = tuple(int(c) for c in item["cycles"])
+        tempo = np.array(item["tempo"], dtype=float) if "tempo" in item else None
     except (KeyError, TypeError, ValueError) as exc:
         raise FormatError(path, f"{where}: malformed template ({type(exc).__name__}: {exc})"
                           ) from None
@@ -65,8 +73,11 @@ def template_from_json(subject: str, item: dict, path: Path, where: str) -> Gait
                           f"{posture.shape[0] if posture.ndim else 0}")
     if len(cycles) != 2:
         raise FormatError(path, f"{where}.cycles: expected [left, right], found {cycles}")
+    if tempo is not None and (tempo.shape != (TEMPO_SIZE,) or not np.isfinite(tempo).all()):
+        raise FormatError(path, f"{where}.tempo: expected {TEMPO_SIZE} finite values (log speed, "
+                          f"log stride), found {tempo.tolist()}")
     return GaitTemplate(subject, str(item.get("trial", "")), dynamics, posture,
-                        (cycles[0], cycles[1]), str(item.get("source", "")))
+                        (cycles[0], cycles[1]), str(item.get("source", "")), tempo=tempo)
 
 
 class Gallery:
@@ -191,15 +202,15 @@ def block_from_json(item: dict, path: Path, where: str) -> BlockModel:
     except (KeyError, TypeError, ValueError) as exc:
         raise FormatError(path, f"{where}: malformed model ({type(exc).__name__}: {exc})"
                           ) from None
-    if block not in ("posture", "dynamics"):
+    if block not in ("posture", "dynamics", "tempo"):
         raise FormatError(path, f"{where}.block: unknown feature block {block!r}")
     dim = mean.shape[0] if mean.ndim == 1 else -1
     if dim < 1 or within.shape != (dim, dim) or between.shape != (dim, dim):
         raise FormatError(path, f"{where}: mean {mean.shape}, within {within.shape} and "
                           f"between {between.shape} do not agree")
-    if block == "posture" and dim != len(POSTURE_NAMES):
-        raise FormatError(path, f"{where}.mean: {dim} posture values, expected "
-                          f"{len(POSTURE_NAMES)}")
+    expected = {"posture": len(POSTURE_NAMES), "tempo": TEMPO_SIZE}.get(block)
+    if expected is not None and dim != expected:
+        raise FormatError(path, f"{where}.mean: {dim} {block} values, expected {expected}")
     if block == "dynamics" and (basis is None or dyn_mean is None or basis.ndim != 2
                                 or basis.shape != (len(CURVES) * samples, dim)
                                 or dyn_mean.shape != (len(CURVES) * samples,)):

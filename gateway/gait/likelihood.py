@@ -18,21 +18,23 @@ stored in the gallery (:mod:`gateway.gait.model_file`), never refitted as people
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from gateway.gait import GaitError
 from gateway.gait.angles import POSTURE_SPREAD_DEG
 from gateway.gait.match import (
+    DEFAULT_CANDIDATES,
     DEFAULT_DISTANCE,
+    DEFAULT_LISTS,
     FEATURE_SETS,
     GaitTemplate,
     RankLists,
     SubjectMatch,
     rank_list_distances,
     rank_subjects,
-    ranking_scores,
+    subject_scores,
 )
 
 #: Principal components of the flattened cycle curves kept for the dynamics block: the
@@ -47,10 +49,13 @@ SHRINK_BETWEEN = 0.3
 TARGET_FMR = 0.01
 
 
-#: The feature blocks a population model is made of; ``fused`` adds the two blocks' ratios
+#: The feature blocks a population model is made of; a feature set adds its blocks' ratios
 #: (independent evidence: log-likelihood ratios of independent observations add, so the
-#: fusion needs no weight).
-BLOCKS = {"posture": ("posture",), "dynamics": ("dynamics",), "fused": ("posture", "dynamics")}
+#: fusion needs no weight).  ``tempo`` (log walking speed, log stride duration) belongs to the
+#: dynamics: how fast a person walks and at what cadence is part of their gait, and the model
+#: weighs it by how much it differs between people against how much one person varies it.
+BLOCKS = {"posture": ("posture",), "dynamics": ("dynamics", "tempo"),
+          "fused": ("posture", "dynamics", "tempo")}
 
 
 @dataclass
@@ -68,8 +73,12 @@ class BlockModel:
     basis: np.ndarray | None = None
 
     def vectors(self, templates: list[GaitTemplate]) -> np.ndarray:
+        """Feature rows of the block; a template without a tempo gives a row of NaN."""
         if self.block == "posture":
             return np.stack([t.posture for t in templates]) / POSTURE_SPREAD_DEG
+        if self.block == "tempo":
+            return np.stack([np.full(2, np.nan) if t.tempo is None else t.tempo
+                             for t in templates])
         for t in templates:
             if t.samples != self.samples:
                 raise GaitError(f"the population model was fitted on {self.samples} samples "
@@ -78,8 +87,15 @@ class BlockModel:
         return (flat - self.dyn_mean) @ self.basis
 
     def scores(self, probes: list[GaitTemplate], gallery: list[GaitTemplate]) -> np.ndarray:
-        return pair_llr(self.vectors(probes), self.vectors(gallery), self.mean, self.within,
-                        self.between)
+        """``(probes, gallery)`` ratios; 0 where either side lacks the block's features (a
+        missing observation, marginalised out, is no evidence either way)."""
+        p, g = self.vectors(probes), self.vectors(gallery)
+        seen_p, seen_g = np.isfinite(p).all(1), np.isfinite(g).all(1)
+        out = np.zeros((len(p), len(g)))
+        if seen_p.any() and seen_g.any():
+            out[np.ix_(seen_p, seen_g)] = pair_llr(p[seen_p], g[seen_g], self.mean,
+                                                   self.within, self.between)
+        return out
 
 
 @dataclass
@@ -141,6 +157,12 @@ def fit_block(templates: list[GaitTemplate], block: str,
         flat = np.stack([t.dynamics.ravel() for t in templates])
         model.dyn_mean = flat.mean(0)
         model.basis = principal_axes(flat - model.dyn_mean, components)
+    if block == "tempo":
+        templates = [t for t in templates if t.tempo is not None]
+        labels = np.array([t.subject for t in templates])
+        if not templates:
+            raise GaitError("the background templates carry no tempo (speed and stride "
+                            "duration): build them from the clips again")
     x = model.vectors(templates)
     within, between, _ = within_between(x, labels)
     model.mean = x.mean(0)
@@ -223,6 +245,8 @@ class EvidenceCurve:
     fnmr: np.ndarray
     eer: float
     eer_threshold: float
+    #: template index of each genuine probe (in the order of ``genuine``)
+    genuine_probes: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
 
     def rates_at(self, threshold: float) -> tuple[float, float]:
         """(false-match rate, false-non-match rate) at a threshold."""
@@ -275,17 +299,17 @@ def best_per_subject(row: np.ndarray, subjects: np.ndarray, mask: np.ndarray
 def leave_one_subject_out(templates: list[GaitTemplate],
                           score_rows: Callable[[np.ndarray, np.ndarray], np.ndarray],
                           aggregate: Callable[[np.ndarray, np.ndarray], dict] | None = None,
-                          ranking: Callable[[int, np.ndarray], np.ndarray] | None = None
+                          identify: Callable[[int, np.ndarray], str] | None = None
                           ) -> EvidenceCurve:
     """The open-set protocol for any score (higher = closer).  For each subject ``s``,
     ``score_rows(train, probes)`` gives ``(probes, templates)`` scores of ``s``'s trials,
     where anything fitted may only use the ``train`` templates (everyone but ``s``).
 
-    A probe is identified over a gallery mask by ``ranking(probe, mask)`` (higher-is-better
-    per template, e.g. Borda points; default: the score itself) and scored by its top
-    subject's best template; or ``aggregate(row, mask)`` gives per-subject scores (the best
-    counts).  Impostor: the gallery is everyone but ``s``; genuine, one trial held out at a
-    time: the rest of the gallery, ``-inf`` when the top subject is not ``s``."""
+    A probe is identified over a gallery mask by ``identify(probe, mask)`` (the subject ranked
+    first, e.g. by Borda count; default: the subject of the best-scoring template) and scored
+    by that subject's best template; or ``aggregate(row, mask)`` gives per-subject scores (the
+    best counts).  Impostor: the gallery is everyone but ``s``; genuine, one trial held out at
+    a time: the rest of the gallery, ``-inf`` when the top subject is not ``s``."""
     subjects = np.array([t.subject for t in templates])
     trials = np.array([t.trial for t in templates])
     trial_count = {s: len(set(trials[subjects == s])) for s in set(subjects)}
@@ -295,11 +319,13 @@ def leave_one_subject_out(templates: list[GaitTemplate],
             by_subject = aggregate(row, mask)
             top = max(by_subject, key=by_subject.get)
             return top, by_subject[top]
-        order = ranking(i, mask) if ranking is not None else np.where(mask, row, -np.inf)
-        top = subjects[int(np.argmax(order))]
+        if identify is not None:
+            top = identify(i, mask)
+        else:
+            top = subjects[int(np.argmax(np.where(mask, row, -np.inf)))]
         return top, float(row[mask & (subjects == top)].max())
 
-    genuine, impostor, impostor_of = [], [], []
+    genuine, impostor, impostor_of, genuine_of = [], [], [], []
     for s in sorted(set(subjects)):
         train = subjects != s
         mine = np.flatnonzero(~train)
@@ -310,28 +336,42 @@ def leave_one_subject_out(templates: list[GaitTemplate],
             if trial_count[s] >= 2:
                 top, score = judge(i, rows[row], trials != trials[i])
                 genuine.append(score if top == s else -np.inf)
+                genuine_of.append(i)
     gen, imp = np.asarray(genuine, dtype=float), np.asarray(impostor, dtype=float)
     if not gen.size:
         raise GaitError("no subject has two trials: no genuine scores to evaluate")
+    return evidence_from(gen, imp, np.asarray(impostor_of), np.asarray(genuine_of, dtype=int))
+
+
+def evidence_from(genuine: np.ndarray, impostor: np.ndarray, impostor_subjects: np.ndarray,
+                  genuine_probes: np.ndarray | None = None) -> EvidenceCurve:
+    """The trade-off curve and equal error rate of genuine and impostor scores."""
+    gen, imp = np.asarray(genuine, dtype=float), np.asarray(impostor, dtype=float)
     thresholds = np.unique(np.concatenate([gen[np.isfinite(gen)], imp]))
     fmr = (imp[None, :] >= thresholds[:, None]).mean(1)
     fnmr = 1.0 - (gen[None, :] >= thresholds[:, None]).mean(1)
     k = int(np.argmin(np.abs(fmr - fnmr)))
-    return EvidenceCurve(gen, imp, np.asarray(impostor_of), thresholds, fmr, fnmr,
-                         float(0.5 * (fmr[k] + fnmr[k])), float(thresholds[k]))
+    probes = np.zeros(0, dtype=int) if genuine_probes is None else genuine_probes
+    return EvidenceCurve(gen, imp, np.asarray(impostor_subjects), thresholds, fmr, fnmr,
+                         float(0.5 * (fmr[k] + fnmr[k])), float(thresholds[k]), probes)
 
 
 def identification(templates: list[GaitTemplate], features: str,
-                   distance: str = DEFAULT_DISTANCE) -> Callable[[int, np.ndarray], np.ndarray]:
-    """``ranking(probe, mask)`` of the feature set's own identification (Borda points, or
-    minus the fused distance) over a masked gallery, as :func:`rank_subjects` ranks."""
-    lists = rank_list_distances(templates, templates, distance, "both", features)
+                   distance: str = DEFAULT_DISTANCE, candidates: str = DEFAULT_CANDIDATES,
+                   borda_lists: str = DEFAULT_LISTS) -> Callable[[int, np.ndarray], str]:
+    """``identify(probe, mask)``: the subject :func:`rank_subjects` puts first for template
+    ``probe`` over the masked gallery (Borda count over the subjects for one feature block,
+    the fused distance for the fusion): one identification path for the closed-set table,
+    ``gait match`` and the open-set curves."""
+    lists = rank_list_distances(templates, templates, distance, "both", features, borda_lists)
+    subjects = [t.subject for t in templates]
 
-    def ranking(i: int, mask: np.ndarray) -> np.ndarray:
+    def identify(i: int, mask: np.ndarray) -> str:
         one = RankLists(lists.dists[:, [i]], lists.weights, lists.is_curve, lists.samples,
                         lists.distance)
-        return ranking_scores(one, mask[None])[0]
-    return ranking
+        scored = subject_scores(one, subjects, mask[None], candidates)
+        return scored.subjects[int(scored.order(0)[0])]
+    return identify
 
 
 def evidence_curve(templates: list[GaitTemplate], features: str,
@@ -347,7 +387,7 @@ def evidence_curve(templates: list[GaitTemplate], features: str,
         return model.scores([templates[i] for i in probes], templates)
 
     return leave_one_subject_out(templates, score_rows,
-                                 ranking=identification(templates, features, distance))
+                                 identify=identification(templates, features, distance))
 
 
 def calibrate(templates: list[GaitTemplate], features: str, fmr: float = TARGET_FMR,

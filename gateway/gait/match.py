@@ -14,7 +14,13 @@ from gateway.gait.angles import (
     GaitKinematics,
     motion_kinematics,
 )
-from gateway.gait.cycles import DEFAULT_SAMPLES, Cycle, cycle_curves, kinematic_cycles
+from gateway.gait.cycles import (
+    DEFAULT_SAMPLES,
+    Cycle,
+    cycle_curves,
+    gait_tempo,
+    kinematic_cycles,
+)
 from gateway.skeleton.model import Motion
 
 DISTANCES = ("manhattan", "euclidean", "correlation")
@@ -53,7 +59,9 @@ class GaitTemplate:
 
     ``dynamics`` ``(6, samples)``: per curve (:data:`CURVES`) the mean over the trial's cycles of
     that side, degrees by gait percentage; ``posture`` ``(P,)``: mean segment leans (degrees,
-    :data:`POSTURE_NAMES`) over the frames the cycles span; ``cycles`` per side the count.
+    :data:`POSTURE_NAMES`) over the frames the cycles span; ``cycles`` per side the count;
+    ``tempo`` ``(2,)`` log walking speed and log stride duration (:func:`gait_tempo`), ``None``
+    for templates enrolled before it was kept (the population model then leaves it out).
     """
 
     subject: str
@@ -63,6 +71,7 @@ class GaitTemplate:
     cycles: tuple[int, int]
     source: str = ""
     meta: dict = field(default_factory=dict)
+    tempo: np.ndarray | None = None
 
     @property
     def samples(self) -> int:
@@ -81,7 +90,8 @@ def build_template(kin: GaitKinematics, cycles: list[Cycle], samples: int = DEFA
     start = int(np.floor(min(c.start for c in cycles) * kin.fps))
     stop = int(np.ceil(max(c.end for c in cycles) * kin.fps)) + 1
     posture = kin.posture[start:stop].mean(axis=0)
-    return GaitTemplate(subject, trial, dynamics, posture, counts, source)
+    return GaitTemplate(subject, trial, dynamics, posture, counts, source,
+                        tempo=gait_tempo(kin, cycles))
 
 
 def motion_template(motion: Motion, samples: int = DEFAULT_SAMPLES, subject: str = "",
