@@ -197,6 +197,17 @@ def eer_interval(curve: EvidenceCurve, subjects: np.ndarray, rounds: int = BOOTS
     return float(np.percentile(eers, 5)), float(np.percentile(eers, 95))
 
 
+def same_person(pairs: list[str]) -> dict[str, str]:
+    """``["A=B", ...]`` → subject id renames (B becomes A)."""
+    out = {}
+    for pair in pairs:
+        a, sep, b = pair.partition("=")
+        if not sep or not a or not b:
+            raise SystemExit(f"gait_open_set: --same-person {pair!r}: expected A=B")
+        out[b] = a
+    return out
+
+
 def curves_for(templates: list, features: str) -> dict:
     d = distances(templates, features)
     spread_rows, spread_agg = own_spread(templates, d)
@@ -248,6 +259,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--samples", type=int, default=106, help="samples per cycle")
     parser.add_argument("--out", type=Path, default=ROOT / "out")
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--same-person", action="append", default=[], metavar="A=B",
+                        help="sensitivity check, not a result: count subject ids A and B as one "
+                        "walker (CMU notes that one person may appear under several subject "
+                        "numbers); repeatable")
     args = parser.parse_args(argv)
     if not args.index.exists():
         print(f"gait_open_set: {args.index} not found (the shared walking set)", file=sys.stderr)
@@ -255,6 +270,9 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     templates, skipped = index_templates(read_index(args.index), args.samples)
+    merged = same_person(args.same_person)
+    for t in templates:
+        t.subject = merged.get(t.subject, t.subject)
     results = {f: curves_for(templates, f) for f in BLOCKS}
     subjects = np.array([t.subject for t in templates])
     rows = []
@@ -273,6 +291,7 @@ def main(argv: list[str] | None = None) -> int:
     plot(results, png)
     elapsed = time.perf_counter() - started
     report = {"index": str(args.index), "samples": args.samples, "templates": len(templates),
+              "same_person": merged,
               "skipped": len(skipped), "rows": rows, "seconds": elapsed, "plot": str(png),
               "machine": f"{platform.machine()} {platform.python_version()}"}
     (args.out / "gait_open_set.json").write_text(json.dumps(report, indent=1))
@@ -281,6 +300,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(f"{args.index}: {len(templates)} templates, {args.samples} samples per cycle; "
           f"genuine leave-one-trial-out, impostors leave-one-subject-out")
+    if merged:
+        print("  SENSITIVITY CHECK, not the result: subjects counted as one walker: "
+              + ", ".join(f"{b}={a}" for b, a in merged.items()))
     print(f"  {'features':<9} {'score':<13} {'EER':>6} {'90% (subjects)':>14} {'FNMR@1%':>8} "
           f"{'held-out FMR':>12} {'rank-1':>7}  gallery-dependent")
     for r in rows:

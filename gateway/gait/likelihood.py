@@ -10,9 +10,10 @@ covariance ``W``); the score of a probe ``x`` against an enrolled template ``y``
 with ``p(x | y) = N(m + C W⁻¹ (y − m), W + C)``, ``C = (B⁻¹ + W⁻¹)⁻¹`` and ``p(x) = N(m, B + W)``.
 A probe near a template in a crowded part of the population earns little evidence, one in a
 sparse part earns much, so one threshold (in nats) holds for every enrolled walker and does
-not depend on who else is enrolled.  Posture and dynamics are modelled as separate blocks and
-the fused score is the sum of their ratios.  The model is fitted on a background set of walks and
-stored in the gallery (:mod:`gateway.gait.model_file`), never refitted as people enrol.
+not depend on who else is enrolled.  Posture, cycle curves and tempo (speed, stride duration)
+are modelled as separate blocks and a feature set's score is the sum of its blocks' ratios.
+The model is fitted on a background set of walks and stored in the gallery
+(:mod:`gateway.gait.gallery`), never refitted as people enrol.
 """
 
 from __future__ import annotations
