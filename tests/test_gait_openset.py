@@ -327,3 +327,39 @@ def test_open_set_identifies_as_the_closed_set_table(shared_data):
     open_hit = dict(zip(curve.genuine_probes.tolist(), np.isfinite(curve.genuine).tolist(),
                         strict=True))
     assert open_hit == closed_hit
+
+
+def _open_set_tool():
+    import importlib.util
+
+    tool = Path(__file__).resolve().parents[1] / "tools" / "gait_open_set.py"
+    spec = importlib.util.spec_from_file_location("gait_open_set", tool)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_open_set_tool_variants(walks):
+    tool = _open_set_tool()
+    templates = _population(walks, subjects=6, trials=3, seed=5)
+    for block in fit_population(templates, "fused").blocks:
+        # a set of one template is the pair ratio; more templates of the walker sharpen it
+        for j in (1, 4):
+            assert tool.set_llr(block, [templates[0]], [templates[j]]) == \
+                pytest.approx(block.scores([templates[0]], [templates[j]])[0, 0], abs=1e-8)
+    posture = fit_population(templates, "posture").blocks[0]
+    pair = posture.scores([templates[0]], templates[1:3]).max()
+    assert tool.set_llr(posture, [templates[0]], templates[1:3]) > pair - 1.0
+    # every variant keeps the protocol: one impostor per trial, genuine for subjects with two
+    for variant in ("no-tempo", "snorm", "set"):
+        curve = leave_one_subject_out(templates, tool.llr_variant(templates, "fused", variant))
+        assert len(curve.impostor) == len(curve.genuine) == len(templates)
+        assert np.isfinite(curve.impostor).all(), variant
+        # (S-norm is left unjudged: with two base walkers every cohort is bimodal)
+        assert variant == "snorm" or curve.eer <= 0.1, variant
+    low, high = tool.eer_interval(evidence_curve(templates, "fused"),
+                                  np.array([t.subject for t in templates]), rounds=50)
+    assert 0.0 <= low <= high <= 1.0
+    assert tool.same_person(["39=08", "35=06"]) == {"08": "39", "06": "35"}
+    with pytest.raises(SystemExit, match="expected A=B"):
+        tool.same_person(["39"])
