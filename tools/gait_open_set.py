@@ -3,7 +3,8 @@ enrolment-spread normalisation, best-vs-second ratio and the population log-like
 (with and without its tempo block, cohort-normalised, and with a subject's trials as one set).
 
     .venv/bin/python tools/gait_open_set.py [--index walk_index.csv] [--samples 106]
-                                            [--out out/] [--json]
+                                            [--out out/] [--json] [--live]
+                                            [--same-person A=B ...]
 
 One protocol for every score (gateway/gait/likelihood.py ``leave_one_subject_out``): impostor
 scores with the probe's subject out of the gallery AND out of everything fitted (metric,
@@ -34,6 +35,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from gateway.formats import read_motion  # noqa: E402
 from gateway.gait.dataset import index_templates, read_index  # noqa: E402
 from gateway.gait.likelihood import (  # noqa: E402
     BLOCKS,
@@ -43,10 +45,12 @@ from gateway.gait.likelihood import (  # noqa: E402
     evidence_curve,
     evidence_from,
     fit_block,
+    fit_population,
     identification,
     leave_one_subject_out,
 )
 from gateway.gait.match import match_distance, rank_list_distances  # noqa: E402
+from gateway.gait.watch import WINDOW_S, GaitWatcher  # noqa: E402
 
 DEFAULT_INDEX = ROOT.parent / "shared" / "data" / "amass-cmu" / "walk" / "walk_index.csv"
 #: Pseudo-pairs of the pooled spread prior in the enrolment-spread normalisation.
@@ -197,6 +201,47 @@ def eer_interval(curve: EvidenceCurve, subjects: np.ndarray, rounds: int = BOOTS
     return float(np.percentile(eers, 5)), float(np.percentile(eers, 95))
 
 
+def live_windows(templates: list, features: str, threshold: float) -> dict:
+    """Each trial streamed through :class:`GaitWatcher` as the daemon runs it, every analysed
+    window scored (threshold −∞): impostor windows against everyone else, genuine windows
+    against the other trials (``-inf`` when the top subject is wrong); the model refitted
+    without the trial's subject.  Rates weigh each trial equally (long walks give many
+    windows)."""
+    subjects = np.array([t.subject for t in templates])
+    trials = np.array([t.trial for t in templates])
+    gen, imp, gen_w, imp_w = [], [], [], []
+    for s in sorted(set(subjects)):
+        train = subjects != s
+        model = fit_population([t for t, k in zip(templates, train, strict=True) if k],
+                               features)
+        several = len(set(trials[~train])) >= 2
+        for i in np.flatnonzero(~train):
+            motion = read_motion(templates[i].source)
+            galleries = [("impostor", train)] + \
+                ([("genuine", trials != trials[i])] if several else [])
+            for kind, mask in galleries:
+                watcher = GaitWatcher(motion.skeleton, motion.fps,
+                                      [t for t, k in zip(templates, mask, strict=True) if k],
+                                      threshold=-np.inf, features=features, model=model)
+                events = watcher.push(motion.channels)
+                if kind == "impostor":
+                    imp.extend(e.score for e in events)
+                    imp_w.extend([1.0 / max(len(events), 1)] * len(events))
+                else:
+                    gen.extend(e.score if e.subject == s else -np.inf for e in events)
+                    gen_w.extend([1.0 / max(len(events), 1)] * len(events))
+    gen_a, imp_a = np.asarray(gen), np.asarray(imp)
+    gw, iw = np.asarray(gen_w) / np.sum(gen_w), np.asarray(imp_w) / np.sum(imp_w)
+    levels = np.unique(np.concatenate([gen_a[np.isfinite(gen_a)], imp_a]))
+    fmr = np.array([iw[imp_a >= t].sum() for t in levels])
+    fnmr = np.array([gw[~(gen_a >= t)].sum() for t in levels])
+    k = int(np.argmin(np.abs(fmr - fnmr)))
+    return {"window_s": WINDOW_S, "genuine_windows": len(gen_a),
+            "impostor_windows": len(imp_a), "eer": float(0.5 * (fmr[k] + fnmr[k])),
+            "threshold": threshold, "fmr": float(iw[imp_a >= threshold].sum()),
+            "fnmr": float(gw[~(gen_a >= threshold)].sum())}
+
+
 def same_person(pairs: list[str]) -> dict[str, str]:
     """``["A=B", ...]`` → subject id renames (B becomes A)."""
     out = {}
@@ -263,6 +308,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="sensitivity check, not a result: count subject ids A and B as one "
                         "walker (CMU notes that one person may appear under several subject "
                         "numbers); repeatable")
+    parser.add_argument("--live", action="store_true",
+                        help="also stream every trial through the live watcher (the daemon's "
+                        "path) and score each analysed window")
     args = parser.parse_args(argv)
     if not args.index.exists():
         print(f"gait_open_set: {args.index} not found (the shared walking set)", file=sys.stderr)
@@ -287,12 +335,18 @@ def main(argv: list[str] | None = None) -> int:
                          "fmr_at_threshold": curve.rates_at(tau)[0], "held_out_fmr": held,
                          "rank1": float(np.isfinite(curve.genuine).mean()),
                          "gallery_dependent": GALLERY_DEPENDENT[name]})
+    features_live = "fused"
+    live = None
+    if args.live:
+        tau = results[features_live]["llr"].threshold_at(TARGET_FMR)
+        live = live_windows(templates, features_live, tau)
     png = args.out / "gait_open_set.png"
     plot(results, png)
     elapsed = time.perf_counter() - started
     report = {"index": str(args.index), "samples": args.samples, "templates": len(templates),
               "same_person": merged,
-              "skipped": len(skipped), "rows": rows, "seconds": elapsed, "plot": str(png),
+              "skipped": len(skipped), "rows": rows, "live": live, "seconds": elapsed,
+              "plot": str(png),
               "machine": f"{platform.machine()} {platform.python_version()}"}
     (args.out / "gait_open_set.json").write_text(json.dumps(report, indent=1))
     if args.json:
@@ -311,6 +365,14 @@ def main(argv: list[str] | None = None) -> int:
               f"{100 * low:6.1f}-{100 * high:4.1f}% "
               f"{100 * r['fnmr_at_fmr_1pct']:7.1f}% {100 * r['held_out_fmr']:11.1f}% "
               f"{100 * r['rank1']:6.1f}%  {r['gallery_dependent']}")
+    if live is not None:
+        print(f"\nLive windows (GaitWatcher, the daemon's path: the newest two strides of each "
+              f"foot in a {live['window_s']:.0f}-s window; {features_live} model refitted without "
+              f"each trial's subject; each trial weighs the same): {live['genuine_windows']} "
+              f"genuine, {live['impostor_windows']} impostor windows")
+        print(f"  EER {100 * live['eer']:.1f}%; at the whole-trial 1 %-FMR threshold "
+              f"{live['threshold']:.2f} nats: FMR {100 * live['fmr']:.1f}%, "
+              f"FNMR {100 * live['fnmr']:.1f}%")
     print(f"\n{elapsed:.1f} s on {report['machine']}; curves in {png}")
     return 0
 
