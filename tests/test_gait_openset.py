@@ -363,3 +363,27 @@ def test_open_set_tool_variants(walks):
     assert tool.same_person(["39=08", "35=06"]) == {"08": "39", "06": "35"}
     with pytest.raises(SystemExit, match="expected A=B"):
         tool.same_person(["39"])
+
+
+def test_open_set_tool_live_windows(shared_data, tmp_path):
+    # the daemon's path on real walks: four subjects, two trials each, every trial streamed
+    # through the watcher against the others
+    tool = _open_set_tool()
+    walk = shared_data / "amass-cmu" / "walk"
+    chosen = ["07_01", "07_02", "35_01", "35_02", "39_01", "39_02", "132_18", "132_20"]
+    index = tmp_path / "index.csv"
+    index.write_text("subject,trial,path\n" + "".join(
+        f"{t.split('_')[0]},{t},{walk / t.split('_')[0] / (t + '_poses.bvh')}\n"
+        for t in chosen))
+    from gateway.gait.dataset import index_templates, read_index
+
+    templates, skipped = index_templates(read_index(index), 36)
+    assert not skipped
+    accept_all = tool.live_windows(templates, "fused", threshold=-1e9)
+    # every trial is streamed once against strangers and once against its subject's other trial
+    assert accept_all["genuine_windows"] == accept_all["impostor_windows"] > len(templates)
+    assert accept_all["fmr"] == pytest.approx(1.0)  # the rates weigh trials to a total of 1
+    assert accept_all["fnmr"] < 0.25  # only windows identified as someone else
+    refuse_all = tool.live_windows(templates, "fused", threshold=1e9)
+    assert (refuse_all["fmr"], refuse_all["fnmr"]) == (0.0, pytest.approx(1.0))
+    assert refuse_all["eer"] == accept_all["eer"] < 0.5
