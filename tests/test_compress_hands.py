@@ -95,17 +95,17 @@ def test_fingertip_leverage_codes_the_last_flexion(pinch):
 def test_rd_skips_a_fitted_option_fitpack_cannot_refit(pinch, monkeypatch):
     """On dense knot sets the least-squares refit can be singular (seen on the shared
     Waiting-110fps recording at 20:1); rd must drop that option, not crash."""
-    original = ClipCompressor.curve
+    original = ClipCompressor.fitted_coefficients
 
-    def fragile(self, i, tolerance, beta=None):
+    def fragile(self, i, tolerance):
         if tolerance < self._probe_tau:
             raise ValueError("coefficients up to 1e21 are too large for a step of 0.001")
-        return original(self, i, tolerance, beta)
+        return original(self, i, tolerance)
 
     monkeypatch.setattr(ClipCompressor, "_probe_tau", 0.0, raising=False)
     comp = ClipCompressor(pinch.motion, unit_cm=0.1)
     tau = comp.tau_for_size(int(pinch.motion.frames * pinch.motion.skeleton.num_channels * 4 / 8))
-    monkeypatch.setattr(ClipCompressor, "curve", fragile)
+    monkeypatch.setattr(ClipCompressor, "fitted_coefficients", fragile)
     monkeypatch.setattr(ClipCompressor, "_probe_tau", tau * 0.9, raising=False)
     table = comp.rd_options(tau)
     assert np.isinf(table.distortion[:, 0]).all()  # τ·2^-4: the refused options

@@ -35,6 +35,7 @@ from gateway.compress.balance import (
     joint_weights,
     position_jacobian,
 )
+from gateway.compress.candidates import Basis, predictor_costs
 from gateway.compress.clipfile import (
     ChannelGroup,
     Clip,
@@ -53,12 +54,13 @@ from gateway.compress.represent import choose_orders, convert_channels, recoded_
 from gateway.compress.spline import (
     ChannelCurve,
     best_predictor,
+    degree_for,
     fit_channel,
     fit_knots,
     least_squares,
     quantise,
     residual_cost,
-    uniform_channel,
+    uniform_knots,
 )
 from gateway.errors import GatewayError
 from gateway.skeleton.kinematics import forward_kinematics
@@ -149,14 +151,17 @@ def continuous_euler(skeleton: Skeleton, channels: np.ndarray) -> np.ndarray:
 
 @dataclass
 class RDTable:
-    """Candidate curves per coded channel: ``distortion[c, k]``, ``rate[c, k]`` (bits)."""
+    """Candidate curves per coded channel: ``distortion[c, k]``, ``rate[c, k]`` (bits); option
+    ``k`` of channel ``c`` is ``options[c][k]`` = ``(knots, step, integers, predictor,
+    uniform)`` (None for an option that does not exist), a curve only once picked."""
 
     distortion: np.ndarray
     rate: np.ndarray
-    curves: list[list[ChannelCurve]]
+    options: list[list[tuple | None]]
+    degree: int
 
     def pick(self, choice: np.ndarray) -> list[ChannelCurve]:
-        return [self.curves[i][int(k)] for i, k in enumerate(choice)]
+        return [ChannelCurve(self.degree, *self.options[i][int(k)]) for i, k in enumerate(choice)]
 
 
 @dataclass
@@ -320,43 +325,85 @@ class ClipCompressor:
 
         Options: FITPACK knots at tolerances ``τ·2^(k/2)`` with steps ``β``, and evenly spaced
         knots (nothing to code but their count) at 36 counts up to one per frame × a few steps
-        around ``τ``.
+        around ``τ``.  Each knot set is fitted once and quantised at its steps together
+        (:mod:`candidates`); the options are the curves :meth:`curve` and
+        ``spline.uniform_channel`` give.
         Distortion is the channel's own leverage-weighted mean squared error."""
-        fitted = [(0.5 * k * math.log(2.0), b) for k in levels for b in betas]
         most = max(self.frames - 4, 1)  # one coefficient per frame at most (Schoenberg–Whitney)
         counts = np.unique(np.round(np.geomspace(1, most, 36)).astype(int))
         counts = counts[counts <= self.frames - 4]
-        uniform = [(int(n), 0.5 * k * math.log(2.0)) for n in counts for k in uniform_steps]
         n = self.num_coded
-        dist = np.empty((n, len(fitted) + len(uniform)))
-        rate = np.empty_like(dist)
-        choices: list[list[ChannelCurve]] = []
+        width = len(levels) * len(betas) + len(counts) * len(uniform_steps)
+        dist = np.full((n, width), np.inf)
+        rate = np.full((n, width), np.inf)
+        options: list[list] = []
+        degree = degree_for(self.frames)
+        uniform_bases = {int(c): Basis(self.frames, uniform_knots(self.frames, int(c)), degree)
+                         for c in counts}
         for i in range(n):
-            w = self.weights[:, i]
-            row = []
-            for a, b in fitted:
+            w, x = self.weights[:, i], self.coded[:, i]
+            row: list = []
+            for k in levels:
+                tol = tau * math.exp(0.5 * k * math.log(2.0))
+                steps = [self._step(i, tol, b) for b in betas]
                 try:
-                    row.append(self.curve(i, tau * math.exp(a), b))
+                    knots, coefficients = self.fitted_coefficients(i, tol)
                 except ValueError:
                     # FITPACK put a knot on nearly every frame (a short clip at a tight
                     # tolerance) and the refit on them is singular: no such option
-                    row.append((None, None))
-            for count, a in uniform:
+                    knots, coefficients = None, None
+                self._tabulate(i, row, dist, rate, knots, False, coefficients, steps,
+                               None if knots is None else Basis(self.frames, knots, degree))
+            for count in counts:
+                knots = uniform_knots(self.frames, int(count))
+                steps = [self._step(i, tau * math.exp(0.5 * k * math.log(2.0)), self.beta)
+                         for k in uniform_steps]
                 try:
-                    curve = uniform_channel(self.coded[:, i], count,
-                                            self._step(i, tau * math.exp(a), self.beta), w)
+                    coefficients = least_squares(x, knots, w)
                 except ValueError:
-                    row.append((None, None))
-                    continue
-                row.append((curve, curve.evaluate(self.frames)))
-            for o, (curve, values) in enumerate(row):
-                if curve is None:  # an option that does not exist: never chosen
-                    dist[i, o], rate[i, o] = np.inf, np.inf
-                    continue
-                dist[i, o] = np.mean((w * (values - self.coded[:, i])) ** 2)
-                rate[i, o] = estimated_bits(curve)
-            choices.append([curve for curve, _ in row])
-        return RDTable(dist, rate, choices)
+                    coefficients = np.array([np.inf])
+                scale = np.max(np.abs(x), initial=0.0) + 1.0
+                if not np.all(np.isfinite(coefficients)) \
+                        or np.max(np.abs(coefficients)) > 1e3 * scale:
+                    # nearly one knot per frame: singular (as spline.uniform_channel refuses)
+                    coefficients = None
+                self._tabulate(i, row, dist, rate, knots, True, coefficients, steps,
+                               uniform_bases[int(count)])
+            options.append(row)
+        return RDTable(dist, rate, options, degree)
+
+    def fitted_coefficients(self, i: int, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+        """FITPACK's knots for channel ``i`` at ``tolerance`` and the weighted least-squares
+        coefficients on them (unquantised; as :meth:`curve` fits them)."""
+        knots = self.knots(i, tolerance)
+        return knots, least_squares(self.coded[:, i], knots, self.weights[:, i])
+
+    def _tabulate(self, i: int, row: list, dist: np.ndarray, rate: np.ndarray, knots,
+                  uniform: bool, coefficients, steps: list[float], basis) -> None:
+        """Append one knot set's options (one per step) to channel ``i``'s ``row`` and fill
+        their distortion and bits (left infinite when the set or a step does not exist)."""
+        at = len(row)
+        if coefficients is None:
+            row.extend([None] * len(steps))
+            return
+        steps_arr = np.asarray(steps, dtype=np.float64)
+        scaled = np.asarray(coefficients, dtype=np.float64)[None, :] / steps_arr[:, None]
+        ok = np.all(np.abs(scaled) < 2.0**50, axis=1)  # what spline.quantise accepts
+        q = np.round(np.where(ok[:, None], scaled, 0.0)).astype(np.int64)
+        predictors, bits = predictor_costs(q)
+        bits = bits + 8.0
+        if not uniform:
+            bits += residual_cost(np.diff(np.concatenate([[0], knots])) - 1)
+        values = basis.evaluate(q * steps_arr[:, None])
+        w, x = self.weights[:, i], self.coded[:, i]
+        d = np.mean((w[None, :] * (values - x[None, :])) ** 2, axis=1)
+        knots = np.asarray(knots, dtype=np.int64)
+        for s, step in enumerate(steps):
+            if not ok[s]:
+                row.append(None)
+                continue
+            row.append((knots, float(step), q[s], int(predictors[s]), uniform))
+            dist[i, at + s], rate[i, at + s] = d[s], bits[s]
 
     def rd_for_size(self, table: RDTable, target_bytes: int) -> list[ChannelCurve]:
         """The equal-slope choice whose file is as large as possible within ``target_bytes``."""
