@@ -70,3 +70,71 @@ def test_compensated_refit_lowers_the_joint_error(motion):
     assert [len(c.coefficients) for c in shaped] == [len(c.coefficients) for c in curves]
     assert [c.step for c in shaped] == [c.step for c in curves]
     assert comp.distortion(comp.values(shaped)) < 0.95 * comp.distortion(values)
+
+
+def _reference_compensation(comp, curves, jacobian, sweeps, joint_weights=None):
+    """The refit as first written: whole-skeleton Jacobian slices and FITPACK's solver."""
+    from gateway.compress.balance import error_correction
+    from gateway.compress.predictive import MAX_CORRECTION
+    from gateway.compress.spline import ChannelCurve, best_predictor, least_squares, quantise
+
+    out = list(curves)
+    values = comp.values(out)
+    error = np.zeros((comp.frames, jacobian.shape[1], 3))
+    for sweep in range(sweeps):
+        for c, curve in enumerate(out):
+            x = comp.coded[:, c]
+            rest = error - (jacobian[:, :, c] * (values[:, c] - x)[:, None, None] if sweep
+                            else 0.0)
+            if curve.degree and len(curve.coefficients) > curve.degree + 1:
+                target = x + error_correction(jacobian[:, :, c], rest,
+                                              MAX_CORRECTION * curve.step, joint_weights)
+                q = quantise(least_squares(target, curve.knots, comp.weights[:, c]), curve.step)
+                out[c] = ChannelCurve(curve.degree, curve.knots, curve.step, q,
+                                      best_predictor(q), curve.uniform)
+                values[:, c] = out[c].evaluate(comp.frames)
+            error = rest + jacobian[:, :, c] * (values[:, c] - x)[:, None, None]
+    return out
+
+
+@pytest.mark.parametrize("weighted", [False, True])
+def test_block_refit_equals_the_whole_skeleton_gauss_seidel(motion, weighted):
+    from gateway.compress.balance import ChannelJacobian, position_jacobian
+    from gateway.compress.codec import compensated_curves
+
+    comp = ClipCompressor(motion)
+    tau = comp.tau_for_size(int(raw_bytes(motion) / 20))
+    curves, _ = comp.build(tau)
+    jac = position_jacobian(comp.coded_skeleton, comp.channels, comp.skeleton.real_joints)
+    u = (np.linspace(0.5, 3.0, jac.shape[1]) if weighted else None)
+    old = _reference_compensation(comp, curves, jac, 3, u)
+    new = compensated_curves(comp, curves, ChannelJacobian(jac), sweeps=3, joint_weights=u)
+    # normal equations and Givens rotations agree to rounding; a coefficient exactly half a
+    # step from two integers may round the other way, nothing more
+    diff = np.concatenate([a.coefficients - b.coefficients for a, b in zip(old, new,
+                                                                            strict=True)])
+    assert np.abs(diff).max() <= 1 and np.count_nonzero(diff) <= 0.01 * diff.size
+    assert [c.predictor for c in new] == [best_predictor_of(c) for c in new]
+    assert comp.distortion(comp.values(new)) == pytest.approx(
+        comp.distortion(comp.values(old)), rel=1e-3)
+
+
+def best_predictor_of(curve):
+    from gateway.compress.spline import best_predictor
+
+    return best_predictor(curve.coefficients)
+
+
+def test_channel_jacobian_blocks_hold_every_nonzero_column(motion):
+    from gateway.compress.balance import ChannelJacobian, position_jacobian
+
+    sk = motion.skeleton
+    jac = position_jacobian(sk, motion.channels[:20], sk.real_joints)
+    blocks = ChannelJacobian(jac)
+    for c in range(sk.num_channels):
+        rebuilt = np.zeros_like(jac[:, :, c])
+        rebuilt[:, blocks.columns[c]] = blocks.blocks[c]
+        assert np.array_equal(rebuilt, jac[:, :, c])
+    # the root's channels move every joint, a wrist's only the hand below it
+    assert blocks.blocks[0].shape[1] == len(sk.real_joints)
+    assert min(b.shape[1] for b in blocks.blocks) < len(sk.real_joints) // 4

@@ -100,3 +100,49 @@ def error_correction(jacobian: np.ndarray, error: np.ndarray, limit: float,
     moves = den > 1e-12 * max(float(den.max(initial=0.0)), 1e-300)
     shift = np.where(moves, num / np.where(moves, den, 1.0), 0.0)
     return -np.clip(shift, -limit, limit)
+
+
+class ChannelJacobian:
+    """A position Jacobian ``(frames, joints, channels, 3)`` kept per channel as the block of
+    the joints it moves (a channel near the hands moves a few joints, not the skeleton), with
+    the joint-weighted norms :func:`error_correction` needs for every correction."""
+
+    def __init__(self, jacobian: np.ndarray) -> None:
+        jacobian = np.asarray(jacobian, dtype=np.float64)
+        self.frames, self.joints, channels, _ = jacobian.shape
+        self.columns: list[slice | np.ndarray] = []
+        self.blocks: list[np.ndarray] = []
+        for c in range(channels):
+            moved = np.flatnonzero(np.any(jacobian[:, :, c] != 0.0, axis=(0, 2)))
+            contiguous = len(moved) and moved[-1] - moved[0] + 1 == len(moved)
+            cols = slice(int(moved[0]), int(moved[-1]) + 1) if contiguous else moved
+            self.columns.append(cols)
+            self.blocks.append(np.ascontiguousarray(jacobian[:, cols, c]))
+        self.use_weights(None)
+
+    def use_weights(self, joint_weights: np.ndarray | None) -> None:
+        """Weight joints by ``u`` (None: all 1) in the corrections that follow."""
+        u = (np.ones(self.joints) if joint_weights is None
+             else np.asarray(joint_weights, dtype=np.float64))
+        self.weighted, self.norms = [], []
+        for cols, block in zip(self.columns, self.blocks, strict=True):
+            uj = block * u[cols][None, :, None]
+            self.weighted.append(uj)
+            self.norms.append(np.einsum("fda,fda->f", uj, block))
+
+    def correction(self, c: int, error: np.ndarray, own: np.ndarray | None, limit: float
+                   ) -> np.ndarray:
+        """:func:`error_correction` for channel ``c`` against the joint error ``error``
+        ``(frames, joints, 3)`` of all channels, from which channel ``c``'s own change
+        ``own`` ``(frames,)`` (None: not in it yet) is taken out first."""
+        den = self.norms[c]
+        num = np.einsum("fda,fda->f", self.weighted[c], error[:, self.columns[c]])
+        if own is not None:
+            num = num - den * own
+        moves = den > 1e-12 * max(float(den.max(initial=0.0)), 1e-300)
+        shift = np.where(moves, num / np.where(moves, den, 1.0), 0.0)
+        return -np.clip(shift, -limit, limit)
+
+    def add(self, c: int, error: np.ndarray, change: np.ndarray) -> None:
+        """Add channel ``c``'s joint displacement for a change ``(frames,)`` to ``error``."""
+        error[:, self.columns[c]] += self.blocks[c] * change[:, None, None]

@@ -30,12 +30,12 @@ from gateway.compress.allocate import (
     optimise_allocation,
 )
 from gateway.compress.balance import (
+    ChannelJacobian,
     balanced_leverage,
-    error_correction,
     joint_weights,
     position_jacobian,
 )
-from gateway.compress.candidates import Basis, predictor_costs
+from gateway.compress.candidates import BandedFit, Basis, predictor_costs
 from gateway.compress.clipfile import (
     ChannelGroup,
     Clip,
@@ -160,8 +160,11 @@ class RDTable:
     options: list[list[tuple | None]]
     degree: int
 
+    def curve(self, channel: int, option: int) -> ChannelCurve:
+        return ChannelCurve(self.degree, *self.options[channel][option])
+
     def pick(self, choice: np.ndarray) -> list[ChannelCurve]:
-        return [ChannelCurve(self.degree, *self.options[i][int(k)]) for i, k in enumerate(choice)]
+        return [self.curve(i, int(k)) for i, k in enumerate(choice)]
 
 
 @dataclass
@@ -805,7 +808,8 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
 
 
 def rd_curves(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: float | None,
-              progress=None, jacobian: np.ndarray | None = None, joint_weights=None
+              progress=None, jacobian: np.ndarray | ChannelJacobian | None = None,
+              joint_weights=None
               ) -> list[ChannelCurve] | None:
     """``rd``'s equal-slope choice for a file size or an error bound; None when no choice fits
     (a clip too short: the fixed curves do).  With a ``jacobian`` (size targets only) the
@@ -840,7 +844,8 @@ def rd_curves(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: 
     return best
 
 
-def compensated_curves(comp: ClipCompressor, curves: list[ChannelCurve], jacobian: np.ndarray,
+def compensated_curves(comp: ClipCompressor, curves: list[ChannelCurve],
+                       jacobian: np.ndarray | ChannelJacobian,
                        sweeps: int = COMPENSATION_SWEEPS, joint_weights=None
                        ) -> list[ChannelCurve]:
     """The curves refitted (same knots and steps) so that the channels together cancel each
@@ -848,26 +853,55 @@ def compensated_curves(comp: ClipCompressor, curves: list[ChannelCurve], jacobia
     own values plus the correction that best cancels (linearised, at most
     ``predictive.MAX_CORRECTION`` steps) the joint error all the other channels leave.  On
     17_10 at 62:1 (before the allocation gives back the few extra bytes): one root-first pass
-    1.83 → 1.55 cm, five more sweeps 1.38 cm."""
-    out = list(curves)
-    values = comp.values(out)
+    1.83 → 1.55 cm, five more sweeps 1.38 cm.  ``jacobian`` is a ``position_jacobian`` or a
+    :class:`ChannelJacobian` of it (whose joint weights ``joint_weights`` then replaces);
+    each channel's least-squares system is factored once for all sweeps."""
+    if not isinstance(jacobian, ChannelJacobian):
+        jacobian = ChannelJacobian(jacobian)
+    jacobian.use_weights(joint_weights)
+    values = comp.values(curves)
+    integers = [c.coefficients for c in curves]
+    fits: dict[int, BandedFit | None] = {}
     # the first sweep goes root first and sees only the channels already refitted (each one
     # cancels what its ancestors left); later sweeps see every other channel
-    error = np.zeros((comp.frames, jacobian.shape[1], 3))
+    error = np.zeros((comp.frames, jacobian.joints, 3))
     for sweep in range(sweeps):
-        for c, curve in enumerate(out):
+        for c, curve in enumerate(curves):
             x = comp.coded[:, c]
-            rest = error - (jacobian[:, :, c] * (values[:, c] - x)[:, None, None] if sweep
-                            else 0.0)
+            own = values[:, c] - x if sweep else None
             if curve.degree and len(curve.coefficients) > curve.degree + 1:
-                target = x + error_correction(jacobian[:, :, c], rest,
-                                              MAX_CORRECTION * curve.step, joint_weights)
-                q = quantise(least_squares(target, curve.knots, comp.weights[:, c]), curve.step)
-                out[c] = ChannelCurve(curve.degree, curve.knots, curve.step, q,
-                                      best_predictor(q), curve.uniform)
-                values[:, c] = out[c].evaluate(comp.frames)
-            error = rest + jacobian[:, :, c] * (values[:, c] - x)[:, None, None]
-    return out
+                if c not in fits:
+                    fits[c] = refit_system(comp, c, curve)
+                target = x + jacobian.correction(c, error, own, MAX_CORRECTION * curve.step)
+                fit = fits[c]
+                if fit is None:
+                    q = quantise(least_squares(target, curve.knots, comp.weights[:, c]),
+                                 curve.step)
+                    new = ChannelCurve(curve.degree, curve.knots, curve.step, q).evaluate(
+                        comp.frames)
+                else:
+                    q = quantise(fit.solve(target), curve.step)
+                    new = fit.basis.evaluate(q * curve.step)
+                integers[c] = q
+                values[:, c] = new
+            change = values[:, c] - x
+            jacobian.add(c, error, change if own is None else change - own)
+    return [c if q is c.coefficients else
+            ChannelCurve(c.degree, c.knots, c.step, q, best_predictor(q), c.uniform)
+            for c, q in zip(curves, integers, strict=True)]
+
+
+def refit_system(comp: ClipCompressor, c: int, curve: ChannelCurve) -> BandedFit | None:
+    """Channel ``c``'s weighted least-squares system on ``curve``'s knots, factored; None when
+    it is too ill-conditioned for normal equations (FITPACK's own solver then refits)."""
+    try:
+        fit = BandedFit(Basis(comp.frames, curve.knots, curve.degree), comp.weights[:, c])
+    except np.linalg.LinAlgError:
+        return None
+    diagonal = fit.factor[-1] ** 2
+    if diagonal.min() < 1e-10 * diagonal.max():
+        return None
+    return fit
 
 
 def rd_balanced(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: float | None,
@@ -882,6 +916,7 @@ def rd_balanced(comp: ClipCompressor, tau: float, size: int | None, max_error_cm
         return rd_curves(comp, tau, size, max_error_cm, progress)
     jacobian = position_jacobian(comp.coded_skeleton, comp.channels, comp.skeleton.real_joints)
     per_joint = np.linalg.norm(jacobian, axis=-1).transpose(1, 0, 2)
+    jacobian = ChannelJacobian(jacobian)
     best, best_key = None, None
     weights = None
     for _ in range(PASSES):

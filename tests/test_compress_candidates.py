@@ -1,0 +1,93 @@
+"""Candidate curves in batches: the basis, the banded least squares and the bit costs agree with
+the one-curve functions they stand in for, and rd's table holds exactly the curves
+``ClipCompressor.curve`` and ``uniform_channel`` give."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from gateway.compress.candidates import BandedFit, Basis, predictor_costs
+from gateway.compress.codec import ClipCompressor, estimated_bits, raw_bytes
+from gateway.compress.spline import (
+    ChannelCurve,
+    best_predictor,
+    least_squares,
+    predict_residuals,
+    residual_cost,
+    uniform_channel,
+    uniform_knots,
+)
+from gateway.formats import read_bvh
+from tests.conftest import FIXTURES
+
+
+@pytest.fixture(scope="module")
+def comp():
+    return ClipCompressor(read_bvh(FIXTURES / "cmu_60_01_short.bvh").slice(0, 120))
+
+
+@pytest.mark.parametrize("knots", [[], [7, 30, 31, 55, 90], list(uniform_knots(120, 40))])
+def test_basis_and_banded_fit_match_fitpack(comp, knots):
+    knots = np.asarray(knots, dtype=np.int64)
+    x, w = comp.coded[:, 4], comp.weights[:, 4]
+    basis = Basis(comp.frames, knots, 3)
+    fit = BandedFit(basis, w)
+    c = fit.solve(x)
+    assert np.allclose(c, least_squares(x, knots, w), rtol=1e-8, atol=1e-9)
+    q = np.round(c * 10).astype(np.int64)
+    curve = ChannelCurve(3, knots, 0.1, q)
+    assert np.allclose(basis.evaluate(q * 0.1), curve.evaluate(comp.frames), atol=1e-12)
+    # rows evaluate independently
+    both = basis.evaluate(np.stack([q * 0.1, -q * 0.1]))
+    assert np.allclose(both[1], -both[0])
+
+
+def test_predictor_costs_are_best_predictor_row_by_row():
+    rng = np.random.default_rng(3)
+    q = np.cumsum(rng.integers(-4, 5, size=(9, 12)), axis=1)
+    q[0] = 0  # ties: the first predictor wins, as np.argmin in best_predictor
+    q[1] = np.arange(12) * 7  # a line: the linear predictor
+    predictors, costs = predictor_costs(q)
+    for row, p, cost in zip(q, predictors, costs, strict=True):
+        assert p == best_predictor(row)
+        assert cost == pytest.approx(residual_cost(predict_residuals(row, p)), rel=1e-12)
+    assert predictors[0] == 0 and predictors[1] == 2
+
+
+def test_rd_table_holds_the_one_curve_fits(comp):
+    tau = comp.tau_for_size(int(raw_bytes(comp.motion) / 20))
+    levels, betas, steps = range(-2, 3), (1.0, 2.0), (-1, 0, 1)
+    table = comp.rd_options(tau, levels=levels, betas=betas, uniform_steps=steps)
+    most = max(comp.frames - 4, 1)
+    counts = np.unique(np.round(np.geomspace(1, most, 36)).astype(int))
+    refused = 0
+    for i in (0, 7, comp.num_coded - 1):
+        expected = [comp.curve(i, tau * math.exp(0.5 * k * math.log(2.0)), b)[0]
+                    for k in levels for b in betas]
+        for n in counts:
+            for k in steps:
+                step = comp._step(i, tau * math.exp(0.5 * k * math.log(2.0)), comp.beta)
+                try:
+                    expected.append(uniform_channel(comp.coded[:, i], int(n), step,
+                                                    comp.weights[:, i]))
+                except ValueError:  # a knot on nearly every frame: singular
+                    expected.append(None)
+        assert table.distortion.shape[1] == len(expected)
+        refused += expected.count(None)
+        for o, want in enumerate(expected):
+            if want is None:
+                assert table.options[i][o] is None and np.isinf(table.distortion[i, o])
+                continue
+            got = table.curve(i, o)
+            assert np.array_equal(got.knots, want.knots) and got.step == want.step
+            assert np.array_equal(got.coefficients, want.coefficients)
+            assert (got.predictor, got.uniform, got.degree) == \
+                (want.predictor, want.uniform, want.degree)
+            assert table.rate[i, o] == pytest.approx(estimated_bits(want), rel=1e-12)
+            values = want.evaluate(comp.frames)
+            d = np.mean((comp.weights[:, i] * (values - comp.coded[:, i])) ** 2)
+            assert table.distortion[i, o] == pytest.approx(d, rel=1e-9)
+    assert refused  # singular knot sets are refused in the table too
