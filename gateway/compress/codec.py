@@ -106,6 +106,15 @@ ERROR_SLACK = 0.02
 #: Gauss–Seidel sweeps of ``rd``'s error-compensating refit (17_10 at 62:1: 1, 2, 5 sweeps
 #: gave 1.47, 1.43, 1.38 cm; each costs about one second there).
 COMPENSATION_SWEEPS = 8
+#: ``rd``'s FITPACK tolerances ``τ·2^(k/2)``.  On 17_10 at 62:1 and 85_12 at 58:1 the choice
+#: never took k outside −3…2 from the earlier −8…8 (same files, 35 % less time: the tight
+#: tolerances place the most knots); at ACL's errors it moved one ratio by 0.2 % (85_12 at
+#: 0.031 cm: 6.707 → 6.696:1, at 0.0310 → 0.0308 cm).
+RD_LEVELS = range(-3, 3)
+#: Balanced ``rd``'s later passes refit on the knots the first pass's FITPACK runs placed
+#: (only the weights change between passes; FITPACK's knot placement was 60 % of the time):
+#: 17_10 at 62:1 1.286 → 1.281 cm, 85_12 at 58:1 1.394 cm either way.
+REUSE_KNOTS = True
 #: Allocation passes of balanced ``rd`` (the first on RMS leverage, each next one with joints
 #: weighted by the inverse of the previous pass's per-joint error).
 PASSES = 3
@@ -257,9 +266,10 @@ class ClipCompressor:
         # every byte of the file but the payload and its length: fixed for this motion
         self._overhead = len(self.encode([])) - len(encode_payload([], self.frames)) - 1
 
-    def use_leverage(self, leverage: np.ndarray) -> None:
+    def use_leverage(self, leverage: np.ndarray, keep_knots: bool = False) -> None:
         """Weight the fits by ``(frames, skeleton channels)`` leverage (PCA components get
-        their members' leverage through the basis); forgets every cached fit."""
+        their members' leverage through the basis); forgets every cached fit (but the FITPACK
+        knots with ``keep_knots``: those the old weights placed are reused)."""
         coded_lev = [leverage[:, self.plain]]
         for p in self.pca:
             member_lev = leverage[:, p.members]  # (F, n)
@@ -267,7 +277,8 @@ class ClipCompressor:
         self.weights = fit_weights(np.concatenate(coded_lev, axis=1))
         self.weight_rms = np.sqrt(np.mean(self.weights**2, axis=0))
         self._cache.clear()
-        self._knots.clear()
+        if not keep_knots:
+            self._knots.clear()
 
     @property
     def num_coded(self) -> int:
@@ -322,14 +333,14 @@ class ClipCompressor:
                                enumerate(zip(tols, betas, strict=True))), strict=True)
         return list(curves), np.stack(values, axis=1)
 
-    def rd_options(self, tau: float, levels=range(-8, 9), betas=(1.0, 2.0, 3.0),
+    def rd_options(self, tau: float, levels=RD_LEVELS, betas=(1.0, 2.0, 3.0),
                    uniform_steps=(-3, -2, -1, 0, 1, 2)) -> RDTable:
         """Every channel's candidate curves with their distortion and estimated bits.
 
-        Options: FITPACK knots at tolerances ``τ·2^(k/2)`` with steps ``β``, and evenly spaced
-        knots (nothing to code but their count) at 36 counts up to one per frame × a few steps
-        around ``τ``.  Each knot set is fitted once and quantised at its steps together
-        (:mod:`candidates`); the options are the curves :meth:`curve` and
+        Options: FITPACK knots at tolerances ``τ·2^(k/2)`` (``RD_LEVELS``) with steps ``β``,
+        and evenly spaced knots (nothing to code but their count) at 36 counts up to one per
+        frame × a few steps around ``τ``.  Each knot set is fitted once and quantised at its
+        steps together (:mod:`candidates`); the options are the curves :meth:`curve` and
         ``spline.uniform_channel`` give.
         Distortion is the channel's own leverage-weighted mean squared error."""
         most = max(self.frames - 4, 1)  # one coefficient per frame at most (Schoenberg–Whitney)
@@ -412,13 +423,20 @@ class ClipCompressor:
         """The equal-slope choice whose file is as large as possible within ``target_bytes``."""
         budget_bits = 8.0 * target_bytes
         best = None
-        for _ in range(12):
+        factor = 1.0  # coded ÷ estimated bytes of the last coded choice
+        for k in range(12):
             curves = table.pick(lagrangian_allocation(table.distortion, table.rate, budget_bits))
-            actual = len(self.encode(curves))
-            if actual <= target_bytes and (best is None or actual > best[0]):
-                best = (actual, curves)
-            if target_bytes * 0.995 <= actual <= target_bytes:
-                break
+            estimate = self.estimated_size(curves)
+            actual = estimate * factor
+            # the coder (a whole-file pass) runs only on choices the estimate puts near the
+            # target (a tenth of the time of coding every trial on a one-minute clip)
+            if k >= 6 or target_bytes * 0.99 <= actual <= target_bytes * 1.005:
+                actual = len(self.encode(curves))
+                factor = actual / estimate
+                if actual <= target_bytes and (best is None or actual > best[0]):
+                    best = (actual, curves)
+                if target_bytes * 0.995 <= actual <= target_bytes:
+                    break
             # the estimate is off by a near-constant factor: rescale the budget and solve again
             # (a little below when over, so a choice stuck one byte too large moves on)
             budget_bits *= target_bytes / actual * (0.997 if actual > target_bytes else 1.0)
@@ -919,8 +937,8 @@ def rd_balanced(comp: ClipCompressor, tau: float, size: int | None, max_error_cm
     jacobian = ChannelJacobian(jacobian)
     best, best_key = None, None
     weights = None
-    for _ in range(PASSES):
-        comp.use_leverage(balanced_leverage(per_joint, weights))
+    for k in range(PASSES):
+        comp.use_leverage(balanced_leverage(per_joint, weights), keep_knots=k > 0 and REUSE_KNOTS)
         curves = rd_curves(comp, tau, size, max_error_cm, progress, jacobian, weights)
         if curves is None:
             return best
