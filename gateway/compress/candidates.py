@@ -51,6 +51,54 @@ class Basis:
         return np.einsum("fa,...fa->...f", self.values, c[..., self._rows])
 
 
+#: Normal equations square the condition number; a factor whose smallest pivot falls this far
+#: below its largest is left to FITPACK's Givens rotations (dense knot sets, near-singular).
+MIN_PIVOT_RATIO = 1e-10
+
+
+def _band(basis: Basis, w2: np.ndarray) -> np.ndarray:
+    """Upper band ``(degree + 1, size, ...)`` of ``Bᵀ·diag(w²)·B`` for weights ``w2``
+    ``(F, ...)``: ``band[k − d, j] = N[j − d, j]``."""
+    k, m = basis.degree, basis.size
+    v, s = basis.values, basis.start
+    columns = int(np.prod(w2.shape[1:], dtype=np.int64))
+    flat = w2.reshape(len(s), columns)
+    band = np.zeros((k + 1, m * columns))
+    for d in range(k + 1):
+        for a in range(k + 1 - d):
+            # frame f adds to row s_f + a + d of every column: one bincount for all columns
+            rows = ((s + a + d)[:, None] * columns + np.arange(columns)).ravel()
+            band[k - d] += np.bincount(rows, weights=((v[:, a] * v[:, a + d])[:, None]
+                                                      * flat).ravel(), minlength=m * columns)
+    return band.reshape((k + 1, m) + w2.shape[1:])
+
+
+def fit_channels(basis: Basis, weights: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Weighted least-squares coefficients ``(C, size)`` of ``values`` ``(F, C)`` with weights
+    ``(F, C)``, all on one basis (one band assembly for every channel); a row is NaN where the
+    system is too ill-conditioned for normal equations (``MIN_PIVOT_RATIO``)."""
+    w2 = np.asarray(weights, dtype=np.float64) ** 2
+    band = _band(basis, w2)
+    wy = w2 * np.asarray(values, dtype=np.float64)
+    columns = wy.shape[1]
+    rhs = np.zeros(basis.size * columns)
+    for a in range(basis.degree + 1):
+        rows = ((basis.start + a)[:, None] * columns + np.arange(columns)).ravel()
+        rhs += np.bincount(rows, weights=(basis.values[:, a : a + 1] * wy).ravel(),
+                           minlength=basis.size * columns)
+    rhs = rhs.reshape(basis.size, columns)
+    out = np.full((wy.shape[1], basis.size), np.nan)
+    for c in range(wy.shape[1]):
+        try:
+            factor = cholesky_banded(band[:, :, c], lower=False)
+        except np.linalg.LinAlgError:
+            continue
+        pivots = factor[-1] ** 2
+        if pivots.min() >= MIN_PIVOT_RATIO * pivots.max():
+            out[c] = cho_solve_banded((factor, False), rhs[:, c])
+    return out
+
+
 class BandedFit:
     """Weighted least squares ``min Σ (w·(y − B c))²`` on one basis and one weight vector; the
     banded normal matrix is factored once, so each further right-hand side costs one
@@ -58,16 +106,14 @@ class BandedFit:
 
     def __init__(self, basis: Basis, weights: np.ndarray) -> None:
         self.basis = basis
-        w2 = np.asarray(weights, dtype=np.float64) ** 2
-        self._w2 = w2
-        k, m = basis.degree, basis.size
-        band = np.zeros((k + 1, m))  # upper form: band[k − d, j] = N[j − d, j]
-        v, s = basis.values, basis.start
-        for d in range(k + 1):
-            for a in range(k + 1 - d):
-                band[k - d] += np.bincount(s + a + d, weights=w2 * v[:, a] * v[:, a + d],
-                                           minlength=m)
-        self.factor = cholesky_banded(band, lower=False)
+        self._w2 = np.asarray(weights, dtype=np.float64) ** 2
+        self.factor = cholesky_banded(_band(basis, self._w2), lower=False)
+
+    @property
+    def conditioned(self) -> bool:
+        """Whether normal equations are safe here (else use ``spline.least_squares``)."""
+        pivots = self.factor[-1] ** 2
+        return bool(pivots.min() >= MIN_PIVOT_RATIO * pivots.max())
 
     def solve(self, y: np.ndarray) -> np.ndarray:
         """Coefficients ``(size,)`` of the fit to ``y`` ``(F,)``."""

@@ -35,7 +35,7 @@ from gateway.compress.balance import (
     joint_weights,
     position_jacobian,
 )
-from gateway.compress.candidates import BandedFit, Basis, predictor_costs
+from gateway.compress.candidates import BandedFit, Basis, fit_channels, predictor_costs
 from gateway.compress.clipfile import (
     ChannelGroup,
     Clip,
@@ -348,43 +348,44 @@ class ClipCompressor:
         counts = counts[counts <= self.frames - 4]
         n = self.num_coded
         width = len(levels) * len(betas) + len(counts) * len(uniform_steps)
-        dist = np.full((n, width), np.inf)
-        rate = np.full((n, width), np.inf)
-        options: list[list] = []
-        degree = degree_for(self.frames)
-        uniform_bases = {int(c): Basis(self.frames, uniform_knots(self.frames, int(c)), degree)
-                         for c in counts}
-        for i in range(n):
-            w, x = self.weights[:, i], self.coded[:, i]
-            row: list = []
-            for k in levels:
-                tol = tau * math.exp(0.5 * k * math.log(2.0))
-                steps = [self._step(i, tol, b) for b in betas]
+        table = RDTable(np.full((n, width), np.inf), np.full((n, width), np.inf),
+                        [[None] * width for _ in range(n)], degree_for(self.frames))
+        at = 0
+        for k in levels:
+            tol = tau * math.exp(0.5 * k * math.log(2.0))
+            for i in range(n):
+                steps = np.array([[self._step(i, tol, b) for b in betas]])
                 try:
                     knots, coefficients = self.fitted_coefficients(i, tol)
                 except ValueError:
                     # FITPACK put a knot on nearly every frame (a short clip at a tight
                     # tolerance) and the refit on them is singular: no such option
-                    knots, coefficients = None, None
-                self._tabulate(i, row, dist, rate, knots, False, coefficients, steps,
-                               None if knots is None else Basis(self.frames, knots, degree))
-            for count in counts:
-                knots = uniform_knots(self.frames, int(count))
-                steps = [self._step(i, tau * math.exp(0.5 * k * math.log(2.0)), self.beta)
-                         for k in uniform_steps]
+                    continue
+                self._tabulate(table, np.array([i]), at, knots, False,
+                               np.asarray(coefficients, dtype=np.float64)[None, :], steps,
+                               Basis(self.frames, knots, table.degree))
+            at += len(betas)
+        everyone = np.arange(n)
+        for count in counts:
+            knots = uniform_knots(self.frames, int(count))
+            basis = Basis(self.frames, knots, table.degree)
+            coefficients = fit_channels(basis, self.weights, self.coded)
+            for i in np.flatnonzero(np.isnan(coefficients[:, 0])):
+                # too ill-conditioned for normal equations: FITPACK's own solver decides
                 try:
-                    coefficients = least_squares(x, knots, w)
+                    coefficients[i] = least_squares(self.coded[:, i], knots, self.weights[:, i])
                 except ValueError:
-                    coefficients = np.array([np.inf])
-                scale = np.max(np.abs(x), initial=0.0) + 1.0
-                if not np.all(np.isfinite(coefficients)) \
-                        or np.max(np.abs(coefficients)) > 1e3 * scale:
-                    # nearly one knot per frame: singular (as spline.uniform_channel refuses)
-                    coefficients = None
-                self._tabulate(i, row, dist, rate, knots, True, coefficients, steps,
-                               uniform_bases[int(count)])
-            options.append(row)
-        return RDTable(dist, rate, options, degree)
+                    coefficients[i] = np.inf
+            scale = np.max(np.abs(self.coded), axis=0) + 1.0
+            with np.errstate(invalid="ignore"):
+                blown = ~np.all(np.abs(coefficients) <= 1e3 * scale[:, None], axis=1)
+            # nearly one knot per frame: singular (as spline.uniform_channel refuses)
+            coefficients[blown] = np.nan
+            steps = np.array([[self._step(i, tau * math.exp(0.5 * k * math.log(2.0)), self.beta)
+                               for k in uniform_steps] for i in range(n)])
+            self._tabulate(table, everyone, at, knots, True, coefficients, steps, basis)
+            at += len(uniform_steps)
+        return table
 
     def fitted_coefficients(self, i: int, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
         """FITPACK's knots for channel ``i`` at ``tolerance`` and the weighted least-squares
@@ -392,32 +393,33 @@ class ClipCompressor:
         knots = self.knots(i, tolerance)
         return knots, least_squares(self.coded[:, i], knots, self.weights[:, i])
 
-    def _tabulate(self, i: int, row: list, dist: np.ndarray, rate: np.ndarray, knots,
-                  uniform: bool, coefficients, steps: list[float], basis) -> None:
-        """Append one knot set's options (one per step) to channel ``i``'s ``row`` and fill
-        their distortion and bits (left infinite when the set or a step does not exist)."""
-        at = len(row)
-        if coefficients is None:
-            row.extend([None] * len(steps))
-            return
-        steps_arr = np.asarray(steps, dtype=np.float64)
-        scaled = np.asarray(coefficients, dtype=np.float64)[None, :] / steps_arr[:, None]
-        ok = np.all(np.abs(scaled) < 2.0**50, axis=1)  # what spline.quantise accepts
-        q = np.round(np.where(ok[:, None], scaled, 0.0)).astype(np.int64)
-        predictors, bits = predictor_costs(q)
-        bits = bits + 8.0
+    def _tabulate(self, table: RDTable, channels: np.ndarray, at: int, knots, uniform: bool,
+                  coefficients: np.ndarray, steps: np.ndarray, basis: Basis) -> None:
+        """Fill ``table``'s options ``at …`` of ``channels`` with one knot set quantised at
+        each channel's ``steps`` ``(channels, S)``: distortion, bits and the option itself
+        (left out where the set does not exist, a NaN row of ``coefficients``, or a step is
+        too fine for the format)."""
+        scaled = coefficients[:, None, :] / steps[:, :, None]  # (channels, S, size)
+        with np.errstate(invalid="ignore"):
+            ok = np.all(np.abs(scaled) < 2.0**50, axis=2)  # what spline.quantise accepts
+        q = np.round(np.where(ok[:, :, None], scaled, 0.0)).astype(np.int64)
+        predictors, bits = predictor_costs(q.reshape(-1, q.shape[2]))
+        predictors, bits = predictors.reshape(ok.shape), bits.reshape(ok.shape) + 8.0
         if not uniform:
             bits += residual_cost(np.diff(np.concatenate([[0], knots])) - 1)
-        values = basis.evaluate(q * steps_arr[:, None])
-        w, x = self.weights[:, i], self.coded[:, i]
-        d = np.mean((w[None, :] * (values - x[None, :])) ** 2, axis=1)
+        values = basis.evaluate(q * steps[:, :, None])  # (channels, S, F)
+        w = self.weights[:, channels].T[:, None, :]
+        x = self.coded[:, channels].T[:, None, :]
+        d = np.mean((w * (values - x)) ** 2, axis=2)
         knots = np.asarray(knots, dtype=np.int64)
-        for s, step in enumerate(steps):
-            if not ok[s]:
-                row.append(None)
-                continue
-            row.append((knots, float(step), q[s], int(predictors[s]), uniform))
-            dist[i, at + s], rate[i, at + s] = d[s], bits[s]
+        cols = slice(at, at + steps.shape[1])
+        table.distortion[channels, cols] = np.where(ok, d, np.inf)
+        table.rate[channels, cols] = np.where(ok, bits, np.inf)
+        for r, c in enumerate(channels.tolist()):
+            row = table.options[c]
+            for s in np.flatnonzero(ok[r]).tolist():
+                row[at + s] = (knots, float(steps[r, s]), q[r, s], int(predictors[r, s]),
+                               uniform)
 
     def rd_for_size(self, table: RDTable, target_bytes: int) -> list[ChannelCurve]:
         """The equal-slope choice whose file is as large as possible within ``target_bytes``."""
