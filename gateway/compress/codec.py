@@ -875,7 +875,9 @@ def compensated_curves(comp: ClipCompressor, curves: list[ChannelCurve],
     17_10 at 62:1 (before the allocation gives back the few extra bytes): one root-first pass
     1.83 → 1.55 cm, five more sweeps 1.38 cm.  ``jacobian`` is a ``position_jacobian`` or a
     :class:`ChannelJacobian` of it (whose joint weights ``joint_weights`` then replaces);
-    each channel's least-squares system is factored once for all sweeps."""
+    each channel's least-squares system is factored once for all sweeps, and the sweeps stop
+    at a fixed point (no quantised coefficient moved; rare on the table clips, where a
+    coefficient or two keeps flipping through all 8)."""
     if not isinstance(jacobian, ChannelJacobian):
         jacobian = ChannelJacobian(jacobian)
     jacobian.use_weights(joint_weights)
@@ -886,6 +888,7 @@ def compensated_curves(comp: ClipCompressor, curves: list[ChannelCurve],
     # cancels what its ancestors left); later sweeps see every other channel
     error = np.zeros((comp.frames, jacobian.joints, 3))
     for sweep in range(sweeps):
+        moved = False
         for c, curve in enumerate(curves):
             x = comp.coded[:, c]
             own = values[:, c] - x if sweep else None
@@ -902,10 +905,13 @@ def compensated_curves(comp: ClipCompressor, curves: list[ChannelCurve],
                 else:
                     q = quantise(fit.solve(target), curve.step)
                     new = fit.basis.evaluate(q * curve.step)
+                moved = moved or not np.array_equal(q, integers[c])
                 integers[c] = q
                 values[:, c] = new
             change = values[:, c] - x
             jacobian.add(c, error, change if own is None else change - own)
+        if sweep and not moved:
+            break  # no integer moved: every further sweep would repeat this one exactly
     return [c if q is c.coefficients else
             ChannelCurve(c.degree, c.knots, c.step, q, best_predictor(q), c.uniform)
             for c, q in zip(curves, integers, strict=True)]
