@@ -138,3 +138,17 @@ def test_channel_jacobian_blocks_hold_every_nonzero_column(motion):
     # the root's channels move every joint, a wrist's only the hand below it
     assert blocks.blocks[0].shape[1] == len(sk.real_joints)
     assert min(b.shape[1] for b in blocks.blocks) < len(sk.real_joints) // 4
+
+
+def test_jacobian_and_leverage_walk_the_hierarchy_alike(motion):
+    from gateway.compress.balance import position_jacobian
+
+    sk = motion.skeleton
+    jac = position_jacobian(sk, motion.channels[:12], sk.real_joints)
+    # the leverage is the joints' mean displacement: |J| averaged over the listed joints
+    assert np.allclose(np.linalg.norm(jac, axis=-1).mean(axis=1),
+                       channel_leverage(sk, motion.channels[:12]))
+    # frame by frame: the rows of a frame sample are the sample's own Jacobian
+    sample = [0, 5, 11]
+    assert np.array_equal(position_jacobian(sk, motion.channels[sample], sk.real_joints),
+                          jac[sample])

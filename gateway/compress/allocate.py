@@ -12,7 +12,7 @@ smoothed less, at constant file size.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,22 +34,19 @@ def descendants(skeleton: Skeleton) -> list[set[int]]:
     return below
 
 
-def channel_leverage(skeleton: Skeleton, channels: np.ndarray, joints=None) -> np.ndarray:
-    """``(frames, channels)``: mean displacement of ``joints`` (default: real joints) per unit
-    change of each channel (file length unit per degree for rotations, per unit for positions).
-
-    It is ``(1/|joints|) Σ_d |ω × (p_d − p_j)|`` for a rotation channel of joint ``j`` about the
-    world axis ``ω``, and the fraction of joints moved for a position channel.
-    """
+def channel_motions(skeleton: Skeleton, channels: np.ndarray, joints
+                    ) -> Iterator[tuple[int, int, str, np.ndarray, list[int], np.ndarray]]:
+    """Down the hierarchy, per channel: ``(column, joint j, channel name, world axis
+    (frames, 3), listed joints strictly below j, their positions relative to j
+    (frames, moved, 3))``.  The axis is the channel's world rotation axis ``ω`` (the parent's
+    world axis for a position channel); a joint at ``p_d`` moves ``ω × (p_d − p_j)`` per
+    radian of a rotation channel and ``ω`` per unit of a position channel."""
     channels = np.asarray(channels, dtype=np.float64)
-    joints = skeleton.real_joints if joints is None else list(joints)
     chosen = np.zeros(len(skeleton), dtype=bool)
-    chosen[joints] = True
+    chosen[list(joints)] = True
     world_r, world_p = global_transforms(skeleton, channels)
     frames = channels.shape[0]
-    out = np.zeros((frames, skeleton.num_channels))
     below = descendants(skeleton)
-    scale = 1.0 / max(len(joints), 1)
     for j, joint in enumerate(skeleton.joints):
         if not joint.channels:
             continue
@@ -62,15 +59,30 @@ def channel_leverage(skeleton: Skeleton, channels: np.ndarray, joints=None) -> n
             frame = frame @ np.asarray(joint.axis, dtype=np.float64)
         rel = world_p[:, moved] - world_p[:, j][:, None, :]
         for k, name in enumerate(joint.channels):
-            if name in POSITION_CHANNELS:
-                out[:, start + k] = (len(moved) + int(chosen[j])) * scale
-                continue
-            axis = frame @ _AXES[name[0]]  # (frames, 3): this channel's world rotation axis
-            if moved:
-                arm = np.linalg.norm(np.cross(axis[:, None, :], rel), axis=-1)
-                out[:, start + k] = arm.sum(axis=1) * scale * (np.pi / 180.0)
-            angle = channels[:, start + k]
-            frame = frame @ Rotation.from_euler(name[0], angle[:, None], degrees=True).as_matrix()
+            yield start + k, j, name, frame @ _AXES[name[0]], moved, rel
+            if name not in POSITION_CHANNELS:
+                angle = channels[:, start + k]
+                frame = frame @ Rotation.from_euler(name[0], angle[:, None],
+                                                    degrees=True).as_matrix()
+
+
+def channel_leverage(skeleton: Skeleton, channels: np.ndarray, joints=None) -> np.ndarray:
+    """``(frames, channels)``: mean displacement of ``joints`` (default: real joints) per unit
+    change of each channel (file length unit per degree for rotations, per unit for positions).
+
+    It is ``(1/|joints|) Σ_d |ω × (p_d − p_j)|`` for a rotation channel of joint ``j`` about the
+    world axis ``ω``, and the fraction of joints moved for a position channel.
+    """
+    joints = skeleton.real_joints if joints is None else list(joints)
+    out = np.zeros((np.shape(channels)[0], skeleton.num_channels))
+    scale = 1.0 / max(len(joints), 1)
+    listed = set(joints)
+    for column, j, name, axis, moved, rel in channel_motions(skeleton, channels, joints):
+        if name in POSITION_CHANNELS:
+            out[:, column] = (len(moved) + int(j in listed)) * scale
+        elif moved:
+            arm = np.linalg.norm(np.cross(axis[:, None, :], rel), axis=-1)
+            out[:, column] = arm.sum(axis=1) * scale * (np.pi / 180.0)
     return out
 
 

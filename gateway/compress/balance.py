@@ -13,14 +13,9 @@ allocation's per-joint errors ``e_d``; ``u = 1`` gives the root-mean-square leve
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from gateway.compress.allocate import channel_leverage, descendants
-from gateway.skeleton.kinematics import global_transforms
+from gateway.compress.allocate import channel_leverage, channel_motions
 from gateway.skeleton.model import POSITION_CHANNELS, Skeleton
-
-_AXES = {"X": np.array([1.0, 0.0, 0.0]), "Y": np.array([0.0, 1.0, 0.0]),
-         "Z": np.array([0.0, 0.0, 1.0])}
 
 #: Per-joint weights are kept within this factor of their mean, so a joint with (nearly) no
 #: error cannot claim every bit.
@@ -36,34 +31,15 @@ def position_jacobian(skeleton: Skeleton, channels: np.ndarray, joints) -> np.nd
     """``(frames, joints, channels, 3)``: world displacement of each listed joint per unit of
     each channel (per degree for rotations: ``ω × (p_d − p_j)·π/180`` about the channel's world
     axis ``ω``; the parent's world axis for a position channel)."""
-    channels = np.asarray(channels, dtype=np.float64)
     joints = [int(d) for d in joints]
     where = {d: k for k, d in enumerate(joints)}
-    world_r, world_p = global_transforms(skeleton, channels)
-    frames = channels.shape[0]
-    out = np.zeros((frames, len(joints), skeleton.num_channels, 3))
-    below = descendants(skeleton)
-    for j, joint in enumerate(skeleton.joints):
-        if not joint.channels:
-            continue
-        start = int(skeleton.channel_starts[j])
-        parent = int(skeleton.parents[j])
-        frame = (world_r[:, parent] if parent >= 0
-                 else np.broadcast_to(np.eye(3), (frames, 3, 3))).copy()
-        if joint.axis is not None:
-            frame = frame @ np.asarray(joint.axis, dtype=np.float64)
-        moved = [d for d in sorted(below[j]) if d in where]
+    out = np.zeros((np.shape(channels)[0], len(joints), skeleton.num_channels, 3))
+    for column, j, name, axis, moved, rel in channel_motions(skeleton, channels, joints):
         cols = [where[d] for d in moved]
-        rel = world_p[:, moved] - world_p[:, j][:, None, :]
-        for k, name in enumerate(joint.channels):
-            axis = frame @ _AXES[name[0]]  # (frames, 3)
-            if name in POSITION_CHANNELS:
-                out[:, cols + ([where[j]] if j in where else []), start + k] = axis[:, None, :]
-                continue
-            if moved:
-                out[:, cols, start + k] = np.cross(axis[:, None, :], rel) * (np.pi / 180.0)
-            frame = frame @ Rotation.from_euler(name[0], channels[:, start + k][:, None],
-                                                degrees=True).as_matrix()
+        if name in POSITION_CHANNELS:
+            out[:, cols + ([where[j]] if j in where else []), column] = axis[:, None, :]
+        elif moved:
+            out[:, cols, column] = np.cross(axis[:, None, :], rel) * (np.pi / 180.0)
     return out
 
 
