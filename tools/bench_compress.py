@@ -39,7 +39,8 @@ CONFIGS = {
     "optimized, ratio 62": {"ratio": 62.0, "method": "optimized"},
     "optimized, max error 1 cm": {"max_error_cm": 1.0, "method": "optimized"},
 }
-RD_CONFIGS = {"rd, ratio 62": {"ratio": 62.0, "method": "rd"}}
+RD_CONFIGS = {"rd, ratio 62": {"ratio": 62.0, "method": "rd"},
+              "rd, max error 1 cm": {"max_error_cm": 1.0, "method": "rd"}}
 
 
 def minute_of(motions) -> object:
