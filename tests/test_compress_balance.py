@@ -108,7 +108,7 @@ def test_block_refit_equals_the_whole_skeleton_gauss_seidel(motion, weighted):
     jac = position_jacobian(comp.coded_skeleton, comp.channels, comp.skeleton.real_joints)
     u = (np.linspace(0.5, 3.0, jac.shape[1]) if weighted else None)
     old = _reference_compensation(comp, curves, jac, 3, u)
-    new = compensated_curves(comp, curves, ChannelJacobian(jac), sweeps=3, joint_weights=u)
+    new = compensated_curves(comp, curves, ChannelJacobian.of(jac), sweeps=3, joint_weights=u)
     # normal equations and Givens rotations agree to rounding; a coefficient exactly half a
     # step from two integers may round the other way, nothing more
     diff = np.concatenate([a.coefficients - b.coefficients for a, b in zip(old, new,
@@ -130,14 +130,17 @@ def test_channel_jacobian_blocks_hold_every_nonzero_column(motion):
 
     sk = motion.skeleton
     jac = position_jacobian(sk, motion.channels[:20], sk.real_joints)
-    blocks = ChannelJacobian(jac)
-    for c in range(sk.num_channels):
-        rebuilt = np.zeros_like(jac[:, :, c])
-        rebuilt[:, blocks.columns[c]] = blocks.blocks[c]
-        assert np.array_equal(rebuilt, jac[:, :, c])
-    # the root's channels move every joint, a wrist's only the hand below it
-    assert blocks.blocks[0].shape[1] == len(sk.real_joints)
-    assert min(b.shape[1] for b in blocks.blocks) < len(sk.real_joints) // 4
+    for blocks in (ChannelJacobian.of(jac),
+                   ChannelJacobian.of_motion(sk, motion.channels[:20], sk.real_joints)):
+        for c in range(sk.num_channels):
+            rebuilt = np.zeros_like(jac[:, :, c])
+            rebuilt[:, blocks.columns[c]] = blocks.blocks[c]
+            assert np.array_equal(rebuilt, jac[:, :, c])
+        # the root's channels move every joint, a wrist's only the hand below it
+        assert blocks.blocks[0].shape[1] == len(sk.real_joints)
+        assert min(b.shape[1] for b in blocks.blocks) < len(sk.real_joints) // 4
+        assert np.array_equal(blocks.joint_leverage(),
+                              np.linalg.norm(jac, axis=-1).transpose(1, 0, 2))
 
 
 def test_jacobian_and_leverage_walk_the_hierarchy_alike(motion):

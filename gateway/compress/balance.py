@@ -81,20 +81,65 @@ def error_correction(jacobian: np.ndarray, error: np.ndarray, limit: float,
 class ChannelJacobian:
     """A position Jacobian ``(frames, joints, channels, 3)`` kept per channel as the block of
     the joints it moves (a channel near the hands moves a few joints, not the skeleton), with
-    the joint-weighted norms :func:`error_correction` needs for every correction."""
+    the joint-weighted norms :func:`error_correction` needs for every correction.  Built from
+    the motion (:meth:`of_motion`: on AMASS about a third of the whole array's 36 KB per frame)
+    or from a :func:`position_jacobian` (:meth:`of`)."""
 
-    def __init__(self, jacobian: np.ndarray) -> None:
-        jacobian = np.asarray(jacobian, dtype=np.float64)
-        self.frames, self.joints, channels, _ = jacobian.shape
-        self.columns: list[slice | np.ndarray] = []
-        self.blocks: list[np.ndarray] = []
-        for c in range(channels):
-            moved = np.flatnonzero(np.any(jacobian[:, :, c] != 0.0, axis=(0, 2)))
-            contiguous = len(moved) and moved[-1] - moved[0] + 1 == len(moved)
-            cols = slice(int(moved[0]), int(moved[-1]) + 1) if contiguous else moved
-            self.columns.append(cols)
-            self.blocks.append(np.ascontiguousarray(jacobian[:, cols, c]))
+    def __init__(self, frames: int, joints: int, columns: list, blocks: list[np.ndarray]) -> None:
+        self.frames, self.joints = frames, joints
+        self.columns: list[slice | np.ndarray] = columns  # per channel: its joints' columns
+        self.blocks: list[np.ndarray] = blocks  # per channel: (frames, its joints, 3)
         self.use_weights(None)
+
+    @staticmethod
+    def _columns(moved: np.ndarray) -> slice | np.ndarray:
+        """A slice (a view, no copy) where the columns are contiguous, as down a hierarchy."""
+        if len(moved) and moved[-1] - moved[0] + 1 == len(moved):
+            return slice(int(moved[0]), int(moved[-1]) + 1)
+        return moved
+
+    @classmethod
+    def of(cls, jacobian: np.ndarray) -> ChannelJacobian:
+        """The blocks of a whole ``position_jacobian`` array (its nonzero joint columns)."""
+        jacobian = np.asarray(jacobian, dtype=np.float64)
+        frames, joints, channels, _ = jacobian.shape
+        columns, blocks = [], []
+        for c in range(channels):
+            cols = cls._columns(np.flatnonzero(np.any(jacobian[:, :, c] != 0.0, axis=(0, 2))))
+            columns.append(cols)
+            blocks.append(np.ascontiguousarray(jacobian[:, cols, c]))
+        return cls(frames, joints, columns, blocks)
+
+    @classmethod
+    def of_motion(cls, skeleton: Skeleton, channels: np.ndarray, joints) -> ChannelJacobian:
+        """:func:`position_jacobian`'s blocks, without the whole array."""
+        joints = [int(d) for d in joints]
+        where = {d: k for k, d in enumerate(joints)}
+        frames = np.shape(channels)[0]
+        columns: list = [np.zeros(0, dtype=np.int64)] * skeleton.num_channels
+        blocks = [np.zeros((frames, 0, 3))] * skeleton.num_channels
+        for column, j, name, axis, moved, rel in channel_motions(skeleton, channels, joints):
+            index = np.array([where[d] for d in moved], dtype=np.int64)
+            if name in POSITION_CHANNELS:
+                index = np.sort(np.append(index, where[j])) if j in where else index
+                block = np.repeat(axis[:, None, :], len(index), axis=1)
+            elif len(index):
+                order = np.argsort(index, kind="stable")
+                index = index[order]
+                block = (np.cross(axis[:, None, :], rel) * (np.pi / 180.0))[:, order]
+            else:
+                continue
+            columns[column] = cls._columns(index)
+            blocks[column] = np.ascontiguousarray(block)
+        return cls(frames, len(joints), columns, blocks)
+
+    def joint_leverage(self) -> np.ndarray:
+        """``(joints, frames, channels)``: each joint's displacement per unit of each channel
+        (``|J|``, as :func:`joint_leverage` gives it)."""
+        out = np.zeros((self.joints, self.frames, len(self.blocks)))
+        for c, (cols, block) in enumerate(zip(self.columns, self.blocks, strict=True)):
+            out[cols, :, c] = np.linalg.norm(block, axis=-1).T
+        return out
 
     def use_weights(self, joint_weights: np.ndarray | None) -> None:
         """Weight joints by ``u`` (None: all 1) in the corrections that follow."""

@@ -879,7 +879,7 @@ def compensated_curves(comp: ClipCompressor, curves: list[ChannelCurve],
     at a fixed point (no quantised coefficient moved; rare on the table clips, where a
     coefficient or two keeps flipping through all 8)."""
     if not isinstance(jacobian, ChannelJacobian):
-        jacobian = ChannelJacobian(jacobian)
+        jacobian = ChannelJacobian.of(jacobian)
     jacobian.use_weights(joint_weights)
     values = comp.values(curves)
     integers = [c.coefficients for c in curves]
@@ -940,9 +940,9 @@ def rd_balanced(comp: ClipCompressor, tau: float, size: int | None, max_error_cm
     leverage, one pass) to 1.83 cm; with it, three passes give 1.33 cm (two: 1.38)."""
     if not balance:
         return rd_curves(comp, tau, size, max_error_cm, progress)
-    jacobian = position_jacobian(comp.coded_skeleton, comp.channels, comp.skeleton.real_joints)
-    per_joint = np.linalg.norm(jacobian, axis=-1).transpose(1, 0, 2)
-    jacobian = ChannelJacobian(jacobian)
+    jacobian = ChannelJacobian.of_motion(comp.coded_skeleton, comp.channels,
+                                         comp.skeleton.real_joints)
+    per_joint = jacobian.joint_leverage()
     best, best_key = None, None
     weights = None
     for k in range(PASSES):
