@@ -108,13 +108,17 @@ ERROR_SLACK = 0.02
 COMPENSATION_SWEEPS = 8
 #: ``rd``'s FITPACK tolerances ``τ·2^(k/2)``.  On 17_10 at 62:1 and 85_12 at 58:1 the choice
 #: never took k outside −3…2 from the earlier −8…8 (same files, 35 % less time: the tight
-#: tolerances place the most knots); at ACL's errors it moved one ratio by 0.2 % (85_12 at
-#: 0.031 cm: 6.707 → 6.696:1, at 0.0310 → 0.0308 cm).
+#: tolerances place the most knots); at ACL's errors the ratios moved by 0.2 % at most, and
+#: by 0.02 % with the narrower ``RD_ERROR_SLACK``.
 RD_LEVELS = range(-3, 3)
 #: Balanced ``rd``'s later passes refit on the knots the first pass's FITPACK runs placed
 #: (only the weights change between passes; FITPACK's knot placement was 60 % of the time):
 #: 17_10 at 62:1 1.286 → 1.281 cm, 85_12 at 58:1 1.394 cm either way.
 REUSE_KNOTS = True
+#: ``rd`` at an error bound accepts an RMSE within this fraction below it (each try is one
+#: choice at a slope and one forward kinematics, no fit: cheap).  0.01 → 0.003 took 85_12 at
+#: 0.031 cm from 6.696 to 6.707:1 (the ratio −8…8 levels had), the other ACL points ±0.02 %.
+RD_ERROR_SLACK = 0.003
 #: Allocation passes of balanced ``rd`` (the first on RMS leverage, each next one with joints
 #: weighted by the inverse of the previous pass's per-joint error).
 PASSES = 3
@@ -456,7 +460,7 @@ class ClipCompressor:
         # slope scale: squared file units per bit for this error spread over the channels
         start = (max_rmse_cm / self.unit_cm) ** 2 / (self.num_coded * 100.0)
         lam = search_log(error, max_rmse_cm, start, (start * 1e-12, start * 1e12),
-                         increasing=True, slack=0.01, progress=progress)
+                         increasing=True, slack=RD_ERROR_SLACK, progress=progress)
         return table.pick(choose_at_slope(table.distortion, table.rate, lam))
 
     def values(self, curves: list[ChannelCurve]) -> np.ndarray:
