@@ -954,11 +954,12 @@ def rd_balanced(comp: ClipCompressor, tau: float, size: int | None, max_error_cm
         curves = rd_curves(comp, tau, size, max_error_cm, progress, jacobian, weights)
         if curves is None:
             return best
-        values = comp.values(curves)
-        key = len(comp.encode(curves)) if max_error_cm is not None else comp.distortion(values)
+        # one forward kinematics for both: the distortion is the mean of the joints' errors
+        errors = comp.joint_errors(comp.values(curves))
+        key = len(comp.encode(curves)) if max_error_cm is not None else float(errors.mean())
         if best_key is None or key < best_key:
             best, best_key = curves, key
-        weights = joint_weights(comp.joint_errors(values))
+        weights = joint_weights(errors)
     return best
 
 
