@@ -91,3 +91,18 @@ def test_rd_table_holds_the_one_curve_fits(comp):
             d = np.mean((comp.weights[:, i] * (values - comp.coded[:, i])) ** 2)
             assert table.distortion[i, o] == pytest.approx(d, rel=1e-9)
     assert refused  # singular knot sets are refused in the table too
+
+
+@pytest.mark.parametrize("frames,knots,degree", [(50, [5, 9, 20, 33, 40], 3), (50, [], 3),
+                                                 (120, list(uniform_knots(120, 116)), 3),
+                                                 (7, [3], 2), (30, [10, 11, 12], 1)])
+def test_basis_rows_are_scipys_design_matrix(frames, knots, degree):
+    from scipy.interpolate import BSpline
+
+    from gateway.compress.candidates import basis_rows, knot_vector
+
+    t = knot_vector(frames, np.asarray(knots), degree)
+    design = BSpline.design_matrix(np.arange(frames, dtype=np.float64), t, degree)
+    start, values = basis_rows(frames, t, degree)
+    assert np.array_equal(start, design.indices.reshape(frames, degree + 1)[:, 0])
+    assert np.allclose(values, design.data.reshape(frames, degree + 1), rtol=0, atol=1e-14)

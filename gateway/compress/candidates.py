@@ -12,7 +12,6 @@ choice; :class:`BandedFit` solves the same weighted problem as ``spline.least_sq
 from __future__ import annotations
 
 import numpy as np
-from scipy.interpolate import BSpline
 from scipy.linalg import cho_solve_banded, cholesky_banded
 
 from gateway.compress.spline import PREDICTORS
@@ -23,6 +22,30 @@ def knot_vector(frames: int, knots: np.ndarray, degree: int) -> np.ndarray:
     end = float(max(frames - 1, 0))
     return np.concatenate([np.zeros(degree + 1), np.asarray(knots, dtype=np.float64),
                            np.full(degree + 1, end)])
+
+
+def basis_rows(frames: int, t: np.ndarray, degree: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(start (F,), values (F, degree + 1))`` of the B-splines on knot vector ``t`` at frames
+    ``0 … F−1``: de Boor's recurrence for every frame at once (as
+    ``BSpline.design_matrix``, whose per-call set-up is most of its cost here)."""
+    x = np.arange(frames, dtype=np.float64)
+    k = degree
+    last = len(t) - k - 2  # the last non-empty interval: the end frame belongs to it
+    mu = np.clip(np.searchsorted(t, x, side="right") - 1, k, last)
+    values = np.zeros((frames, k + 1))
+    values[:, 0] = 1.0
+    left = np.empty((frames, k + 1))
+    right = np.empty((frames, k + 1))
+    for r in range(1, k + 1):
+        left[:, r] = x - t[mu + 1 - r]
+        right[:, r] = t[mu + r] - x
+        saved = np.zeros(frames)
+        for j in range(r):
+            temp = values[:, j] / (right[:, j + 1] + left[:, r - j])
+            values[:, j] = saved + right[:, j + 1] * temp
+            saved = left[:, r - j] * temp
+        values[:, r] = saved
+    return (mu - k).astype(np.int64), values
 
 
 class Basis:
@@ -36,12 +59,8 @@ class Basis:
             self.start = np.zeros(frames, dtype=np.int64)
             self.values = np.ones((frames, 1))
             return
-        x = np.arange(frames, dtype=np.float64)
-        design = BSpline.design_matrix(x, knot_vector(frames, knots, degree), degree)
-        width = degree + 1
-        self.start = design.indices.reshape(frames, width)[:, 0].astype(np.int64)
-        self.values = design.data.reshape(frames, width)
-        self._rows = self.start[:, None] + np.arange(width)
+        self.start, self.values = basis_rows(frames, knot_vector(frames, knots, degree), degree)
+        self._rows = self.start[:, None] + np.arange(degree + 1)
 
     def evaluate(self, coefficients: np.ndarray) -> np.ndarray:
         """Values ``(..., F)`` of coefficient rows ``(..., size)``."""
