@@ -139,8 +139,11 @@ def test_channel_jacobian_blocks_hold_every_nonzero_column(motion):
         # the root's channels move every joint, a wrist's only the hand below it
         assert blocks.blocks[0].shape[1] == len(sk.real_joints)
         assert min(b.shape[1] for b in blocks.blocks) < len(sk.real_joints) // 4
-        assert np.array_equal(blocks.joint_leverage(),
-                              np.linalg.norm(jac, axis=-1).transpose(1, 0, 2))
+        per_joint = np.linalg.norm(jac, axis=-1).transpose(1, 0, 2)
+        u = np.linspace(0.5, 2.0, len(sk.real_joints))
+        for weights in (None, u):
+            assert np.allclose(blocks.balanced_leverage(weights),
+                               balanced_leverage(per_joint, weights), rtol=1e-12, atol=0)
 
 
 def test_jacobian_and_leverage_walk_the_hierarchy_alike(motion):

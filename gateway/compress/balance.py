@@ -89,6 +89,7 @@ class ChannelJacobian:
         self.frames, self.joints = frames, joints
         self.columns: list[slice | np.ndarray] = columns  # per channel: its joints' columns
         self.blocks: list[np.ndarray] = blocks  # per channel: (frames, its joints, 3)
+        self._squares: list[np.ndarray] | None = None  # per channel: |J_d|², (frames, joints)
         self.use_weights(None)
 
     @staticmethod
@@ -133,13 +134,16 @@ class ChannelJacobian:
             blocks[column] = np.ascontiguousarray(block)
         return cls(frames, len(joints), columns, blocks)
 
-    def joint_leverage(self) -> np.ndarray:
-        """``(joints, frames, channels)``: each joint's displacement per unit of each channel
-        (``|J|``, as :func:`joint_leverage` gives it)."""
-        out = np.zeros((self.joints, self.frames, len(self.blocks)))
-        for c, (cols, block) in enumerate(zip(self.columns, self.blocks, strict=True)):
-            out[cols, :, c] = np.linalg.norm(block, axis=-1).T
-        return out
+    def balanced_leverage(self, weights: np.ndarray | None = None) -> np.ndarray:
+        """:func:`balanced_leverage` of this Jacobian's joint leverage, from the blocks (no
+        ``(joints, frames, channels)`` array)."""
+        u = np.ones(self.joints) if weights is None else np.asarray(weights, dtype=np.float64)
+        if self._squares is None:
+            self._squares = [np.linalg.norm(b, axis=-1) ** 2 for b in self.blocks]
+        out = np.zeros((self.frames, len(self.blocks)))
+        for c, (cols, sq) in enumerate(zip(self.columns, self._squares, strict=True)):
+            out[:, c] = sq @ u[cols]
+        return np.sqrt(out / max(self.joints, 1))
 
     def use_weights(self, joint_weights: np.ndarray | None) -> None:
         """Weight joints by ``u`` (None: all 1) in the corrections that follow."""

@@ -946,11 +946,10 @@ def rd_balanced(comp: ClipCompressor, tau: float, size: int | None, max_error_cm
         return rd_curves(comp, tau, size, max_error_cm, progress)
     jacobian = ChannelJacobian.of_motion(comp.coded_skeleton, comp.channels,
                                          comp.skeleton.real_joints)
-    per_joint = jacobian.joint_leverage()
     best, best_key = None, None
     weights = None
     for k in range(PASSES):
-        comp.use_leverage(balanced_leverage(per_joint, weights), keep_knots=k > 0 and REUSE_KNOTS)
+        comp.use_leverage(jacobian.balanced_leverage(weights), keep_knots=k > 0 and REUSE_KNOTS)
         curves = rd_curves(comp, tau, size, max_error_cm, progress, jacobian, weights)
         if curves is None:
             return best
