@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.linalg import cho_solve_banded, cholesky_banded
+from scipy.sparse import csr_array
 
 from gateway.compress.spline import PREDICTORS
 
@@ -60,14 +61,19 @@ class Basis:
             self.values = np.ones((frames, 1))
             return
         self.start, self.values = basis_rows(frames, knot_vector(frames, knots, degree), degree)
-        self._rows = self.start[:, None] + np.arange(degree + 1)
+        width = degree + 1
+        # the design matrix, sparse: a product with it is many times faster than a gather
+        self._design = csr_array(
+            (self.values.ravel(), (self.start[:, None] + np.arange(width)).ravel(),
+             np.arange(0, frames * width + 1, width)), shape=(frames, self.size))
 
     def evaluate(self, coefficients: np.ndarray) -> np.ndarray:
         """Values ``(..., F)`` of coefficient rows ``(..., size)``."""
         c = np.asarray(coefficients, dtype=np.float64)
         if self.degree == 0:
             return np.repeat(c[..., :1], self.frames, axis=-1)
-        return np.einsum("fa,...fa->...f", self.values, c[..., self._rows])
+        rows = c.reshape(-1, self.size)
+        return (self._design @ rows.T).T.reshape(c.shape[:-1] + (self.frames,))
 
 
 #: Normal equations square the condition number; a factor whose smallest pivot falls this far
