@@ -59,8 +59,9 @@ class Basis:
         if degree == 0:  # one constant (a one-frame clip)
             self.start = np.zeros(frames, dtype=np.int64)
             self.values = np.ones((frames, 1))
-            return
-        self.start, self.values = basis_rows(frames, knot_vector(frames, knots, degree), degree)
+        else:
+            self.start, self.values = basis_rows(frames, knot_vector(frames, knots, degree),
+                                                 degree)
         width = degree + 1
         # the design matrix, sparse: a product with it is many times faster than a gather
         self._design = csr_array(
@@ -70,10 +71,22 @@ class Basis:
     def evaluate(self, coefficients: np.ndarray) -> np.ndarray:
         """Values ``(..., F)`` of coefficient rows ``(..., size)``."""
         c = np.asarray(coefficients, dtype=np.float64)
-        if self.degree == 0:
-            return np.repeat(c[..., :1], self.frames, axis=-1)
         rows = c.reshape(-1, self.size)
         return (self._design @ rows.T).T.reshape(c.shape[:-1] + (self.frames,))
+
+    def gather(self, y: np.ndarray) -> np.ndarray:
+        """``Bᵀ·y`` ``(size, ...)`` for frame values ``y`` ``(F, ...)``."""
+        flat = np.asarray(y, dtype=np.float64).reshape(self.frames, -1)
+        return (self._design.T @ flat).reshape((self.size,) + np.shape(y)[1:])
+
+    def products(self, d: int) -> csr_array:
+        """``(size, F)``: entry ``(j, f)`` is ``B[f, j]·B[f, j + d]`` (band ``d`` of
+        ``Bᵀ·diag(w²)·B`` is this times ``w²``)."""
+        width = self.degree + 1 - d
+        return csr_array(((self.values[:, :width] * self.values[:, d:]).ravel(),
+                          ((self.start[:, None] + np.arange(width)).ravel(),
+                           np.repeat(np.arange(self.frames), width))),
+                         shape=(self.size, self.frames))
 
 
 #: Normal equations square the condition number; a factor whose smallest pivot falls this far
@@ -83,18 +96,12 @@ MIN_PIVOT_RATIO = 1e-10
 
 def _band(basis: Basis, w2: np.ndarray) -> np.ndarray:
     """Upper band ``(degree + 1, size, ...)`` of ``Bᵀ·diag(w²)·B`` for weights ``w2``
-    ``(F, ...)``: ``band[k − d, j] = N[j − d, j]``."""
+    ``(F, ...)``: ``band[k − d, j] = N[j − d, j]`` (one sparse product per band)."""
     k, m = basis.degree, basis.size
-    v, s = basis.values, basis.start
-    columns = int(np.prod(w2.shape[1:], dtype=np.int64))
-    flat = w2.reshape(len(s), columns)
-    band = np.zeros((k + 1, m * columns))
+    flat = w2.reshape(basis.frames, -1)
+    band = np.zeros((k + 1, m, flat.shape[1]))
     for d in range(k + 1):
-        for a in range(k + 1 - d):
-            # frame f adds to row s_f + a + d of every column: one bincount for all columns
-            rows = ((s + a + d)[:, None] * columns + np.arange(columns)).ravel()
-            band[k - d] += np.bincount(rows, weights=((v[:, a] * v[:, a + d])[:, None]
-                                                      * flat).ravel(), minlength=m * columns)
+        band[k - d, d:] = (basis.products(d) @ flat)[: m - d]
     return band.reshape((k + 1, m) + w2.shape[1:])
 
 
@@ -105,13 +112,7 @@ def fit_channels(basis: Basis, weights: np.ndarray, values: np.ndarray) -> np.nd
     w2 = np.asarray(weights, dtype=np.float64) ** 2
     band = _band(basis, w2)
     wy = w2 * np.asarray(values, dtype=np.float64)
-    columns = wy.shape[1]
-    rhs = np.zeros(basis.size * columns)
-    for a in range(basis.degree + 1):
-        rows = ((basis.start + a)[:, None] * columns + np.arange(columns)).ravel()
-        rhs += np.bincount(rows, weights=(basis.values[:, a : a + 1] * wy).ravel(),
-                           minlength=basis.size * columns)
-    rhs = rhs.reshape(basis.size, columns)
+    rhs = basis.gather(wy)
     out = np.full((wy.shape[1], basis.size), np.nan)
     for c in range(wy.shape[1]):
         try:
@@ -142,11 +143,7 @@ class BandedFit:
 
     def solve(self, y: np.ndarray) -> np.ndarray:
         """Coefficients ``(size,)`` of the fit to ``y`` ``(F,)``."""
-        b = self.basis
-        rhs = np.zeros(b.size)
-        wy = self._w2 * np.asarray(y, dtype=np.float64)
-        for a in range(b.degree + 1):
-            rhs += np.bincount(b.start + a, weights=wy * b.values[:, a], minlength=b.size)
+        rhs = self.basis.gather(self._w2 * np.asarray(y, dtype=np.float64))
         return cho_solve_banded((self.factor, False), rhs)
 
 
