@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.linalg import cho_solve_banded, cholesky_banded
+from scipy.linalg.lapack import dpbtrs
 from scipy.sparse import csr_array
 
 from gateway.compress.spline import PREDICTORS
@@ -67,6 +68,7 @@ class Basis:
         self._design = csr_array(
             (self.values.ravel(), (self.start[:, None] + np.arange(width)).ravel(),
              np.arange(0, frames * width + 1, width)), shape=(frames, self.size))
+        self._transposed: csr_array | None = None
 
     def evaluate(self, coefficients: np.ndarray) -> np.ndarray:
         """Values ``(..., F)`` of coefficient rows ``(..., size)``."""
@@ -76,8 +78,10 @@ class Basis:
 
     def gather(self, y: np.ndarray) -> np.ndarray:
         """``Bᵀ·y`` ``(size, ...)`` for frame values ``y`` ``(F, ...)``."""
+        if self._transposed is None:
+            self._transposed = self._design.T.tocsr()
         flat = np.asarray(y, dtype=np.float64).reshape(self.frames, -1)
-        return (self._design.T @ flat).reshape((self.size,) + np.shape(y)[1:])
+        return (self._transposed @ flat).reshape((self.size,) + np.shape(y)[1:])
 
     def products(self, d: int) -> csr_array:
         """``(size, F)``: entry ``(j, f)`` is ``B[f, j]·B[f, j + d]`` (band ``d`` of
@@ -144,7 +148,11 @@ class BandedFit:
     def solve(self, y: np.ndarray) -> np.ndarray:
         """Coefficients ``(size,)`` of the fit to ``y`` ``(F,)``."""
         rhs = self.basis.gather(self._w2 * np.asarray(y, dtype=np.float64))
-        return cho_solve_banded((self.factor, False), rhs)
+        # LAPACK's banded Cholesky solve itself: cho_solve_banded's checks cost more than it
+        x, info = dpbtrs(self.factor, rhs[:, None], lower=0)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"dpbtrs failed ({info})")
+        return x[:, 0]
 
 
 def predictor_costs(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

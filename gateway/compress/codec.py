@@ -850,8 +850,10 @@ def rd_curves(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: 
         return curves
     best, best_error = curves, comp.distortion(comp.values(curves))
     budget = size
+    systems: dict = {}  # the weights are fixed here: a knot set's factored system serves again
     for _ in range(6):
-        shaped = compensated_curves(comp, curves, jacobian, joint_weights=joint_weights)
+        shaped = compensated_curves(comp, curves, jacobian, joint_weights=joint_weights,
+                                    systems=systems)
         actual = len(comp.encode(shaped))
         if actual <= size:
             error = comp.distortion(comp.values(shaped))
@@ -870,8 +872,8 @@ def rd_curves(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: 
 
 def compensated_curves(comp: ClipCompressor, curves: list[ChannelCurve],
                        jacobian: np.ndarray | ChannelJacobian,
-                       sweeps: int = COMPENSATION_SWEEPS, joint_weights=None
-                       ) -> list[ChannelCurve]:
+                       sweeps: int = COMPENSATION_SWEEPS, joint_weights=None,
+                       systems: dict | None = None) -> list[ChannelCurve]:
     """The curves refitted (same knots and steps) so that the channels together cancel each
     other's joint error: Gauss–Seidel sweeps in skeleton order, each channel refitted to its
     own values plus the correction that best cancels (linearised, at most
@@ -879,15 +881,17 @@ def compensated_curves(comp: ClipCompressor, curves: list[ChannelCurve],
     17_10 at 62:1 (before the allocation gives back the few extra bytes): one root-first pass
     1.83 → 1.55 cm, five more sweeps 1.38 cm.  ``jacobian`` is a ``position_jacobian`` or a
     :class:`ChannelJacobian` of it (whose joint weights ``joint_weights`` then replaces);
-    each channel's least-squares system is factored once for all sweeps, and the sweeps stop
-    at a fixed point (no quantised coefficient moved; rare on the table clips, where a
-    coefficient or two keeps flipping through all 8)."""
+    each channel's least-squares system is factored once for all sweeps (and kept in
+    ``systems``, ``{(channel, degree, knots): fit}``, for calls with the same weights), and
+    the sweeps stop at a fixed point (no quantised coefficient moved; rare on the table
+    clips, where a coefficient or two keeps flipping through all 8)."""
     if not isinstance(jacobian, ChannelJacobian):
         jacobian = ChannelJacobian.of(jacobian)
     jacobian.use_weights(joint_weights)
     values = comp.values(curves)
     integers = [c.coefficients for c in curves]
     fits: dict[int, BandedFit | None] = {}
+    systems = {} if systems is None else systems
     # the first sweep goes root first and sees only the channels already refitted (each one
     # cancels what its ancestors left); later sweeps see every other channel
     error = np.zeros((comp.frames, jacobian.joints, 3))
@@ -898,7 +902,10 @@ def compensated_curves(comp: ClipCompressor, curves: list[ChannelCurve],
             own = values[:, c] - x if sweep else None
             if curve.degree and len(curve.coefficients) > curve.degree + 1:
                 if c not in fits:
-                    fits[c] = refit_system(comp, c, curve)
+                    key = (c, curve.degree, np.asarray(curve.knots).tobytes())
+                    if key not in systems:
+                        systems[key] = refit_system(comp, c, curve)
+                    fits[c] = systems[key]
                 target = x + jacobian.correction(c, error, own, MAX_CORRECTION * curve.step)
                 fit = fits[c]
                 if fit is None:
