@@ -44,7 +44,8 @@ CONFIGS = {
     "predictive, max error 0.3 cm": {"max_error_cm": 0.3, "method": "predictive"},
     "predictive, ratio 8": {"ratio": 8.0, "method": "predictive"},
 }
-RD_CONFIGS = {"rd, ratio 62": {"ratio": 62.0, "method": "rd"}}
+RD_CONFIGS = {"rd, ratio 62": {"ratio": 62.0, "method": "rd"},
+              "rd, max error 1 cm": {"max_error_cm": 1.0, "method": "rd"}}
 
 
 def minute_of(motions) -> object:

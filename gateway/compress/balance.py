@@ -13,14 +13,9 @@ allocation's per-joint errors ``e_d``; ``u = 1`` gives the root-mean-square leve
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from gateway.compress.allocate import channel_leverage, descendants
-from gateway.skeleton.kinematics import global_transforms
+from gateway.compress.allocate import channel_leverage, channel_motions
 from gateway.skeleton.model import POSITION_CHANNELS, Skeleton
-
-_AXES = {"X": np.array([1.0, 0.0, 0.0]), "Y": np.array([0.0, 1.0, 0.0]),
-         "Z": np.array([0.0, 0.0, 1.0])}
 
 #: Per-joint weights are kept within this factor of their mean, so a joint with (nearly) no
 #: error cannot claim every bit.
@@ -36,34 +31,15 @@ def position_jacobian(skeleton: Skeleton, channels: np.ndarray, joints) -> np.nd
     """``(frames, joints, channels, 3)``: world displacement of each listed joint per unit of
     each channel (per degree for rotations: ``ω × (p_d − p_j)·π/180`` about the channel's world
     axis ``ω``; the parent's world axis for a position channel)."""
-    channels = np.asarray(channels, dtype=np.float64)
     joints = [int(d) for d in joints]
     where = {d: k for k, d in enumerate(joints)}
-    world_r, world_p = global_transforms(skeleton, channels)
-    frames = channels.shape[0]
-    out = np.zeros((frames, len(joints), skeleton.num_channels, 3))
-    below = descendants(skeleton)
-    for j, joint in enumerate(skeleton.joints):
-        if not joint.channels:
-            continue
-        start = int(skeleton.channel_starts[j])
-        parent = int(skeleton.parents[j])
-        frame = (world_r[:, parent] if parent >= 0
-                 else np.broadcast_to(np.eye(3), (frames, 3, 3))).copy()
-        if joint.axis is not None:
-            frame = frame @ np.asarray(joint.axis, dtype=np.float64)
-        moved = [d for d in sorted(below[j]) if d in where]
+    out = np.zeros((np.shape(channels)[0], len(joints), skeleton.num_channels, 3))
+    for column, j, name, axis, moved, rel in channel_motions(skeleton, channels, joints):
         cols = [where[d] for d in moved]
-        rel = world_p[:, moved] - world_p[:, j][:, None, :]
-        for k, name in enumerate(joint.channels):
-            axis = frame @ _AXES[name[0]]  # (frames, 3)
-            if name in POSITION_CHANNELS:
-                out[:, cols + ([where[j]] if j in where else []), start + k] = axis[:, None, :]
-                continue
-            if moved:
-                out[:, cols, start + k] = np.cross(axis[:, None, :], rel) * (np.pi / 180.0)
-            frame = frame @ Rotation.from_euler(name[0], channels[:, start + k][:, None],
-                                                degrees=True).as_matrix()
+        if name in POSITION_CHANNELS:
+            out[:, cols + ([where[j]] if j in where else []), column] = axis[:, None, :]
+        elif moved:
+            out[:, cols, column] = np.cross(axis[:, None, :], rel) * (np.pi / 180.0)
     return out
 
 
@@ -100,3 +76,98 @@ def error_correction(jacobian: np.ndarray, error: np.ndarray, limit: float,
     moves = den > 1e-12 * max(float(den.max(initial=0.0)), 1e-300)
     shift = np.where(moves, num / np.where(moves, den, 1.0), 0.0)
     return -np.clip(shift, -limit, limit)
+
+
+class ChannelJacobian:
+    """A position Jacobian ``(frames, joints, channels, 3)`` kept per channel as the block of
+    the joints it moves (a channel near the hands moves a few joints, not the skeleton), with
+    the joint-weighted norms :func:`error_correction` needs for every correction.  Built from
+    the motion (:meth:`of_motion`: on AMASS about a third of the whole array's 36 KB per frame)
+    or from a :func:`position_jacobian` (:meth:`of`)."""
+
+    def __init__(self, frames: int, joints: int, columns: list, blocks: list[np.ndarray]) -> None:
+        self.frames, self.joints = frames, joints
+        self.columns: list[slice | np.ndarray] = columns  # per channel: its joints' columns
+        self.blocks: list[np.ndarray] = blocks  # per channel: (frames, its joints, 3)
+        self._squares: list[np.ndarray] | None = None  # per channel: |J_d|², (frames, joints)
+        self.use_weights(None)
+
+    @staticmethod
+    def _columns(moved: np.ndarray) -> slice | np.ndarray:
+        """A slice (a view, no copy) where the columns are contiguous, as down a hierarchy."""
+        if len(moved) and moved[-1] - moved[0] + 1 == len(moved):
+            return slice(int(moved[0]), int(moved[-1]) + 1)
+        return moved
+
+    @classmethod
+    def of(cls, jacobian: np.ndarray) -> ChannelJacobian:
+        """The blocks of a whole ``position_jacobian`` array (its nonzero joint columns)."""
+        jacobian = np.asarray(jacobian, dtype=np.float64)
+        frames, joints, channels, _ = jacobian.shape
+        columns, blocks = [], []
+        for c in range(channels):
+            cols = cls._columns(np.flatnonzero(np.any(jacobian[:, :, c] != 0.0, axis=(0, 2))))
+            columns.append(cols)
+            blocks.append(np.ascontiguousarray(jacobian[:, cols, c]))
+        return cls(frames, joints, columns, blocks)
+
+    @classmethod
+    def of_motion(cls, skeleton: Skeleton, channels: np.ndarray, joints) -> ChannelJacobian:
+        """:func:`position_jacobian`'s blocks, without the whole array."""
+        joints = [int(d) for d in joints]
+        where = {d: k for k, d in enumerate(joints)}
+        frames = np.shape(channels)[0]
+        columns: list = [np.zeros(0, dtype=np.int64)] * skeleton.num_channels
+        blocks = [np.zeros((frames, 0, 3))] * skeleton.num_channels
+        for column, j, name, axis, moved, rel in channel_motions(skeleton, channels, joints):
+            index = np.array([where[d] for d in moved], dtype=np.int64)
+            if name in POSITION_CHANNELS:
+                index = np.sort(np.append(index, where[j])) if j in where else index
+                block = np.repeat(axis[:, None, :], len(index), axis=1)
+            elif len(index):
+                order = np.argsort(index, kind="stable")
+                index = index[order]
+                block = (np.cross(axis[:, None, :], rel) * (np.pi / 180.0))[:, order]
+            else:
+                continue
+            columns[column] = cls._columns(index)
+            blocks[column] = np.ascontiguousarray(block)
+        return cls(frames, len(joints), columns, blocks)
+
+    def balanced_leverage(self, weights: np.ndarray | None = None) -> np.ndarray:
+        """:func:`balanced_leverage` of this Jacobian's joint leverage, from the blocks (no
+        ``(joints, frames, channels)`` array)."""
+        u = np.ones(self.joints) if weights is None else np.asarray(weights, dtype=np.float64)
+        if self._squares is None:
+            self._squares = [np.linalg.norm(b, axis=-1) ** 2 for b in self.blocks]
+        out = np.zeros((self.frames, len(self.blocks)))
+        for c, (cols, sq) in enumerate(zip(self.columns, self._squares, strict=True)):
+            out[:, c] = sq @ u[cols]
+        return np.sqrt(out / max(self.joints, 1))
+
+    def use_weights(self, joint_weights: np.ndarray | None) -> None:
+        """Weight joints by ``u`` (None: all 1) in the corrections that follow."""
+        u = (np.ones(self.joints) if joint_weights is None
+             else np.asarray(joint_weights, dtype=np.float64))
+        self.weighted, self.norms = [], []
+        for cols, block in zip(self.columns, self.blocks, strict=True):
+            uj = block * u[cols][None, :, None]
+            self.weighted.append(uj)
+            self.norms.append(np.einsum("fda,fda->f", uj, block))
+
+    def correction(self, c: int, error: np.ndarray, own: np.ndarray | None, limit: float
+                   ) -> np.ndarray:
+        """:func:`error_correction` for channel ``c`` against the joint error ``error``
+        ``(frames, joints, 3)`` of all channels, from which channel ``c``'s own change
+        ``own`` ``(frames,)`` (None: not in it yet) is taken out first."""
+        den = self.norms[c]
+        num = np.einsum("fda,fda->f", self.weighted[c], error[:, self.columns[c]])
+        if own is not None:
+            num = num - den * own
+        moves = den > 1e-12 * max(float(den.max(initial=0.0)), 1e-300)
+        shift = np.where(moves, num / np.where(moves, den, 1.0), 0.0)
+        return -np.clip(shift, -limit, limit)
+
+    def add(self, c: int, error: np.ndarray, change: np.ndarray) -> None:
+        """Add channel ``c``'s joint displacement for a change ``(frames,)`` to ``error``."""
+        error[:, self.columns[c]] += self.blocks[c] * change[:, None, None]

@@ -1,0 +1,174 @@
+"""Many candidate curves of one channel at once: B-spline basis rows, fixed-knot weighted least
+squares through banded normal equations, and the quantised candidates' values and bit costs.
+
+``rd`` tabulates hundreds of candidate curves per channel; most share a knot set and differ
+only in the quantisation step, so the basis, the least-squares solve and the decoded values of a
+knot set are computed once and the steps become rows of one array.  The values equal
+``ChannelCurve.evaluate`` and the bit costs ``spline.residual_cost`` of ``best_predictor``'s
+choice; :class:`BandedFit` solves the same weighted problem as ``spline.least_squares``
+(FITPACK, Givens rotations) with a banded Cholesky factor that later solves reuse.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.linalg import cho_solve_banded, cholesky_banded
+from scipy.linalg.lapack import dpbtrs
+from scipy.sparse import csr_array
+
+from gateway.compress.spline import PREDICTORS
+
+
+def knot_vector(frames: int, knots: np.ndarray, degree: int) -> np.ndarray:
+    """The full knot vector of a clip curve (as ``ChannelCurve.knot_vector``)."""
+    end = float(max(frames - 1, 0))
+    return np.concatenate([np.zeros(degree + 1), np.asarray(knots, dtype=np.float64),
+                           np.full(degree + 1, end)])
+
+
+def basis_rows(frames: int, t: np.ndarray, degree: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(start (F,), values (F, degree + 1))`` of the B-splines on knot vector ``t`` at frames
+    ``0 … F−1``: de Boor's recurrence for every frame at once (as
+    ``BSpline.design_matrix``, whose per-call set-up is most of its cost here)."""
+    x = np.arange(frames, dtype=np.float64)
+    k = degree
+    last = len(t) - k - 2  # the last non-empty interval: the end frame belongs to it
+    mu = np.clip(np.searchsorted(t, x, side="right") - 1, k, last)
+    values = np.zeros((frames, k + 1))
+    values[:, 0] = 1.0
+    left = np.empty((frames, k + 1))
+    right = np.empty((frames, k + 1))
+    for r in range(1, k + 1):
+        left[:, r] = x - t[mu + 1 - r]
+        right[:, r] = t[mu + r] - x
+        saved = np.zeros(frames)
+        for j in range(r):
+            temp = values[:, j] / (right[:, j + 1] + left[:, r - j])
+            values[:, j] = saved + right[:, j + 1] * temp
+            saved = left[:, r - j] * temp
+        values[:, r] = saved
+    return (mu - k).astype(np.int64), values
+
+
+class Basis:
+    """The B-spline basis of one knot set on frames ``0 … F−1``: frame ``f`` is touched by the
+    ``degree + 1`` coefficients from ``start[f]`` on, with weights ``values[f]``."""
+
+    def __init__(self, frames: int, knots: np.ndarray, degree: int) -> None:
+        self.frames, self.degree = frames, degree
+        self.size = len(knots) + degree + 1
+        if degree == 0:  # one constant (a one-frame clip)
+            self.start = np.zeros(frames, dtype=np.int64)
+            self.values = np.ones((frames, 1))
+        else:
+            self.start, self.values = basis_rows(frames, knot_vector(frames, knots, degree),
+                                                 degree)
+        width = degree + 1
+        # the design matrix, sparse: a product with it is many times faster than a gather
+        self._design = csr_array(
+            (self.values.ravel(), (self.start[:, None] + np.arange(width)).ravel(),
+             np.arange(0, frames * width + 1, width)), shape=(frames, self.size))
+        self._transposed: csr_array | None = None
+
+    def evaluate(self, coefficients: np.ndarray) -> np.ndarray:
+        """Values ``(..., F)`` of coefficient rows ``(..., size)``."""
+        c = np.asarray(coefficients, dtype=np.float64)
+        rows = c.reshape(-1, self.size)
+        return (self._design @ rows.T).T.reshape(c.shape[:-1] + (self.frames,))
+
+    def gather(self, y: np.ndarray) -> np.ndarray:
+        """``Bᵀ·y`` ``(size, ...)`` for frame values ``y`` ``(F, ...)``."""
+        if self._transposed is None:
+            self._transposed = self._design.T.tocsr()
+        flat = np.asarray(y, dtype=np.float64).reshape(self.frames, -1)
+        return (self._transposed @ flat).reshape((self.size,) + np.shape(y)[1:])
+
+    def products(self, d: int) -> csr_array:
+        """``(size, F)``: entry ``(j, f)`` is ``B[f, j]·B[f, j + d]`` (band ``d`` of
+        ``Bᵀ·diag(w²)·B`` is this times ``w²``)."""
+        width = self.degree + 1 - d
+        return csr_array(((self.values[:, :width] * self.values[:, d:]).ravel(),
+                          ((self.start[:, None] + np.arange(width)).ravel(),
+                           np.repeat(np.arange(self.frames), width))),
+                         shape=(self.size, self.frames))
+
+
+#: Normal equations square the condition number; a factor whose smallest pivot falls this far
+#: below its largest is left to FITPACK's Givens rotations (dense knot sets, near-singular).
+MIN_PIVOT_RATIO = 1e-10
+
+
+def _band(basis: Basis, w2: np.ndarray) -> np.ndarray:
+    """Upper band ``(degree + 1, size, ...)`` of ``Bᵀ·diag(w²)·B`` for weights ``w2``
+    ``(F, ...)``: ``band[k − d, j] = N[j − d, j]`` (one sparse product per band)."""
+    k, m = basis.degree, basis.size
+    flat = w2.reshape(basis.frames, -1)
+    band = np.zeros((k + 1, m, flat.shape[1]))
+    for d in range(k + 1):
+        band[k - d, d:] = (basis.products(d) @ flat)[: m - d]
+    return band.reshape((k + 1, m) + w2.shape[1:])
+
+
+def fit_channels(basis: Basis, weights: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Weighted least-squares coefficients ``(C, size)`` of ``values`` ``(F, C)`` with weights
+    ``(F, C)``, all on one basis (one band assembly for every channel); a row is NaN where the
+    system is too ill-conditioned for normal equations (``MIN_PIVOT_RATIO``)."""
+    w2 = np.asarray(weights, dtype=np.float64) ** 2
+    band = _band(basis, w2)
+    wy = w2 * np.asarray(values, dtype=np.float64)
+    rhs = basis.gather(wy)
+    out = np.full((wy.shape[1], basis.size), np.nan)
+    for c in range(wy.shape[1]):
+        try:
+            factor = cholesky_banded(band[:, :, c], lower=False)
+        except np.linalg.LinAlgError:
+            continue
+        pivots = factor[-1] ** 2
+        if pivots.min() >= MIN_PIVOT_RATIO * pivots.max():
+            out[c] = cho_solve_banded((factor, False), rhs[:, c])
+    return out
+
+
+class BandedFit:
+    """Weighted least squares ``min Σ (w·(y − B c))²`` on one basis and one weight vector; the
+    banded normal matrix is factored once, so each further right-hand side costs one
+    back-substitution."""
+
+    def __init__(self, basis: Basis, weights: np.ndarray) -> None:
+        self.basis = basis
+        self._w2 = np.asarray(weights, dtype=np.float64) ** 2
+        self.factor = cholesky_banded(_band(basis, self._w2), lower=False)
+
+    @property
+    def conditioned(self) -> bool:
+        """Whether normal equations are safe here (else use ``spline.least_squares``)."""
+        pivots = self.factor[-1] ** 2
+        return bool(pivots.min() >= MIN_PIVOT_RATIO * pivots.max())
+
+    def solve(self, y: np.ndarray) -> np.ndarray:
+        """Coefficients ``(size,)`` of the fit to ``y`` ``(F,)``."""
+        rhs = self.basis.gather(self._w2 * np.asarray(y, dtype=np.float64))
+        # LAPACK's banded Cholesky solve itself: cho_solve_banded's checks cost more than it
+        x, info = dpbtrs(self.factor, rhs[:, None], lower=0)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"dpbtrs failed ({info})")
+        return x[:, 0]
+
+
+def predictor_costs(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For integer coefficient rows ``q`` ``(S, m)``: each row's best predictor and its
+    residual cost (``spline.best_predictor`` and ``spline.residual_cost``, row by row)."""
+    q = np.asarray(q, dtype=np.int64)
+    residuals = {0: q}
+    r1 = q.copy()
+    if q.shape[1] > 1:
+        r1[:, 1:] = q[:, 1:] - q[:, :-1]
+    residuals[1] = r1
+    r2 = r1.copy()
+    if q.shape[1] > 2:
+        r2[:, 2:] = q[:, 2:] - 2 * q[:, 1:-1] + q[:, :-2]
+    residuals[2] = r2
+    costs = np.stack([np.sum(1.0 + 2.0 * np.log2(1.0 + np.abs(residuals[p].astype(np.float64))),
+                             axis=1) for p in PREDICTORS], axis=1)
+    best = np.argmin(costs, axis=1)
+    return np.asarray(PREDICTORS)[best], costs[np.arange(len(q)), best]
