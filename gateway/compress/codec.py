@@ -31,7 +31,6 @@ from gateway.compress.allocate import (
 )
 from gateway.compress.balance import (
     ChannelJacobian,
-    balanced_leverage,
     joint_weights,
     position_jacobian,
 )
