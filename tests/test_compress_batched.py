@@ -24,7 +24,7 @@ from gateway.compress.knots import (
     split_together,
     stage_coefficients,
 )
-from gateway.compress.spline import fit_channel, fit_channels, fit_knot_sets
+from gateway.compress.spline import fit_channel, fit_curves, fit_knot_sets
 from gateway.formats import read_bvh
 from gateway.skeleton.kinematics import euler_matrices
 from tests.conftest import FIXTURES
@@ -112,7 +112,7 @@ def test_batched_curves_are_the_one_by_one_curves(comp):
     rows = list(range(comp.num_coded))
     knots = fit_knot_sets(comp.coded.T, [comp.frames * tau**2] * len(rows), comp.weights.T)
     steps = [comp.curve(i, tau)[0].step for i in rows]  # the codec's steps
-    batched = fit_channels(comp.coded.T, knots, steps, comp.weights.T)
+    batched = fit_curves(comp.coded.T, knots, steps, comp.weights.T)
     differing = 0
     for i, (curve, values) in zip(rows, batched, strict=True):
         ref = fit_channel(comp.coded[:, i], 0.0, steps[i], comp.weights[:, i], knots=knots[i])

@@ -10,7 +10,7 @@ slope λ.  A target ratio or error is met by a log-space root search on ``τ`` (
 near gimbal lock are coded in another Euler order (``represent``) and every Euler joint is made
 continuous first, so no spline chases a ±360° wrap.  The searches measure sizes with the
 coder's numpy estimate (``clipfile.payload_bits``) and code the file once at the end.  Curves
-are fitted many channels at a time (``spline.fit_knot_sets``/``fit_channels``: Dierckx's knot
+are fitted many channels at a time (``spline.fit_knot_sets``/``fit_curves``: Dierckx's knot
 replay and the least-squares fits of all channels in one banded solve per stage), and the
 heuristic's ±α probes of every channel are fitted, priced and sized together.
 """
@@ -33,11 +33,11 @@ from gateway.compress.allocate import (
     optimise_allocation,
 )
 from gateway.compress.balance import (
-    balanced_leverage,
-    error_correction,
+    ChannelJacobian,
     joint_weights,
     position_jacobian,
 )
+from gateway.compress.candidates import BandedFit, Basis, fit_channels, predictor_costs
 from gateway.compress.clipfile import (
     ChannelGroup,
     Clip,
@@ -51,18 +51,26 @@ from gateway.compress.clipfile import (
     varint_size,
 )
 from gateway.compress.pca import GroupPCA, fit_group
-from gateway.compress.predictive import MAX_CORRECTION, PredictedChannel, encode_channels
+from gateway.compress.predictive import (
+    MAX_CORRECTION,
+    ErrorFeedback,
+    PredictedChannel,
+    encode_channels,
+    quantised_error,
+)
+from gateway.compress.predictive import payload_bits as predicted_payload_bits
 from gateway.compress.represent import choose_orders, convert_channels, recoded_skeleton
 from gateway.compress.spline import (
     ChannelCurve,
     best_predictor,
-    fit_channels,
+    degree_for,
+    fit_curves,
     fit_knot_sets,
     knot_set_coefficients,
     least_squares,
     quantise,
     residual_cost,
-    uniform_channel,
+    uniform_knots,
 )
 from gateway.errors import GatewayError
 from gateway.skeleton.kinematics import forward_kinematics
@@ -103,6 +111,8 @@ SIZE_SLACK = 0.01
 #: Typical ``d log size / d log τ`` and ``d log RMSE / d log τ`` (17_10, 85_12: −0.8 … −1.0 and
 #: 0.9 … 1.1), for the searches' first steps.
 SIZE_SLOPE = -0.75
+#: The same for the predictive method's step scale (the AMASS clips, 0.03–0.3 cm).
+PREDICTIVE_SIZE_SLOPE = -0.35
 ERROR_SLOPE = 0.9
 #: ``--max-error`` accepts an RMSE within this fraction below the bound (the RMSE moves in
 #: steps of ~1 % as knots come and go, so a narrower window costs extra whole-clip fits).
@@ -110,6 +120,19 @@ ERROR_SLACK = 0.02
 #: Gauss–Seidel sweeps of ``rd``'s error-compensating refit (17_10 at 62:1: 1, 2, 5 sweeps
 #: gave 1.47, 1.43, 1.38 cm; each costs about one second there).
 COMPENSATION_SWEEPS = 8
+#: ``rd``'s FITPACK tolerances ``τ·2^(k/2)``.  On 17_10 at 62:1 and 85_12 at 58:1 the choice
+#: never took k outside −3…2 from the earlier −8…8 (same files, 35 % less time: the tight
+#: tolerances place the most knots); at ACL's errors the ratios moved by 0.2 % at most, and
+#: by 0.02 % with the narrower ``RD_ERROR_SLACK``.
+RD_LEVELS = range(-3, 3)
+#: Balanced ``rd``'s later passes refit on the knots the first pass's FITPACK runs placed
+#: (only the weights change between passes; FITPACK's knot placement was 60 % of the time):
+#: 17_10 at 62:1 1.286 → 1.281 cm, 85_12 at 58:1 1.394 cm either way.
+REUSE_KNOTS = True
+#: ``rd`` at an error bound accepts an RMSE within this fraction below it (each try is one
+#: choice at a slope and one forward kinematics, no fit: cheap).  0.01 → 0.003 took 85_12 at
+#: 0.031 cm from 6.696 to 6.707:1 (the ratio −8…8 levels had), the other ACL points ±0.02 %.
+RD_ERROR_SLACK = 0.003
 #: Allocation passes of balanced ``rd`` (the first on RMS leverage, each next one with joints
 #: weighted by the inverse of the previous pass's per-joint error).
 PASSES = 3
@@ -155,14 +178,20 @@ def continuous_euler(skeleton: Skeleton, channels: np.ndarray) -> np.ndarray:
 
 @dataclass
 class RDTable:
-    """Candidate curves per coded channel: ``distortion[c, k]``, ``rate[c, k]`` (bits)."""
+    """Candidate curves per coded channel: ``distortion[c, k]``, ``rate[c, k]`` (bits); option
+    ``k`` of channel ``c`` is ``options[c][k]`` = ``(knots, step, integers, predictor,
+    uniform)`` (None for an option that does not exist), a curve only once picked."""
 
     distortion: np.ndarray
     rate: np.ndarray
-    curves: list[list[ChannelCurve]]
+    options: list[list[tuple | None]]
+    degree: int
+
+    def curve(self, channel: int, option: int) -> ChannelCurve:
+        return ChannelCurve(self.degree, *self.options[channel][option])
 
     def pick(self, choice: np.ndarray) -> list[ChannelCurve]:
-        return [self.curves[i][int(k)] for i, k in enumerate(choice)]
+        return [self.curve(i, int(k)) for i, k in enumerate(choice)]
 
 
 @dataclass
@@ -239,7 +268,8 @@ class ClipCompressor:
         # "real" leaves end sites out, so a channel that only moves an end site (a finger's
         # last flexion moves only its tip) gets the floor weight and is coded nearly flat
         leverage = channel_leverage(self.coded_skeleton, self.channels,
-                                    None if leverage == "real" else range(len(self.skeleton)))
+                                    None if leverage == "real" else range(len(self.skeleton)),
+                                    fast=self.fast)
         self.coded = np.concatenate([self.channels[:, self.plain]]
                                     + [p.project(self.channels) for p in self.pca], axis=1)
         self._cache: dict[tuple, tuple[ChannelCurve, np.ndarray]] = {}
@@ -261,9 +291,10 @@ class ClipCompressor:
         # every byte of the file but the payload and its length: fixed for this motion
         self._overhead = len(self.encode([])) - len(encode_payload([], self.frames)) - 1
 
-    def use_leverage(self, leverage: np.ndarray) -> None:
+    def use_leverage(self, leverage: np.ndarray, keep_knots: bool = False) -> None:
         """Weight the fits by ``(frames, skeleton channels)`` leverage (PCA components get
-        their members' leverage through the basis); forgets every cached fit."""
+        their members' leverage through the basis); forgets every cached fit (but the FITPACK
+        knots with ``keep_knots``: those the old weights placed are reused)."""
         coded_lev = [leverage[:, self.plain]]
         for p in self.pca:
             member_lev = leverage[:, p.members]  # (F, n)
@@ -271,8 +302,9 @@ class ClipCompressor:
         self.weights = fit_weights(np.concatenate(coded_lev, axis=1))
         self.weight_rms = np.sqrt(np.mean(self.weights**2, axis=0))
         self._cache.clear()
-        self._knots.clear()
-        self._stages.clear()
+        self._stages.clear()  # the replays' stage fits belong to the old weights
+        if not keep_knots:
+            self._knots.clear()
 
     @property
     def num_coded(self) -> int:
@@ -308,7 +340,7 @@ class ClipCompressor:
 
     def prefetch(self, wanted: list[tuple[int, float, float]]) -> None:
         """Fit the curves of every ``(channel, tolerance, β)`` not cached yet, all together
-        (``spline.fit_channels``; one at a time costs several times more)."""
+        (``spline.fit_curves``; one at a time costs several times more)."""
         missing = [key for key in dict.fromkeys(wanted) if key not in self._cache]
         if not missing:
             return
@@ -319,7 +351,7 @@ class ClipCompressor:
         self._place([(i, t) for i, t, _ in missing])
         rows = [i for i, _, _ in missing]
         knots = [self._knots[(i, t)] for i, t, _ in missing]
-        fitted = fit_channels(self.coded[:, rows].T, knots,
+        fitted = fit_curves(self.coded[:, rows].T, knots,
                               [self._step(i, t, b) for i, t, b in missing],
                               self.weights[:, rows].T,
                               [knot_set_coefficients(self._stages, i, kn)
@@ -348,61 +380,112 @@ class ClipCompressor:
                                enumerate(zip(tols, betas, strict=True))), strict=True)
         return list(curves), np.stack(values, axis=1)
 
-    def rd_options(self, tau: float, levels=range(-8, 9), betas=(1.0, 2.0, 3.0),
+    def rd_options(self, tau: float, levels=RD_LEVELS, betas=(1.0, 2.0, 3.0),
                    uniform_steps=(-3, -2, -1, 0, 1, 2)) -> RDTable:
         """Every channel's candidate curves with their distortion and estimated bits.
 
-        Options: FITPACK knots at tolerances ``τ·2^(k/2)`` with steps ``β``, and evenly spaced
-        knots (nothing to code but their count) at 36 counts up to one per frame × a few steps
-        around ``τ``.
+        Options: FITPACK knots at tolerances ``τ·2^(k/2)`` (``RD_LEVELS``) with steps ``β``,
+        and evenly spaced knots (nothing to code but their count) at 36 counts up to one per
+        frame × a few steps around ``τ``.  Each knot set is fitted once and quantised at its
+        steps together (:mod:`candidates`); the options are the curves :meth:`curve` and
+        ``spline.uniform_channel`` give.
         Distortion is the channel's own leverage-weighted mean squared error."""
-        fitted = [(0.5 * k * math.log(2.0), b) for k in levels for b in betas]
         most = max(self.frames - 4, 1)  # one coefficient per frame at most (Schoenberg–Whitney)
         counts = np.unique(np.round(np.geomspace(1, most, 36)).astype(int))
         counts = counts[counts <= self.frames - 4]
-        uniform = [(int(n), 0.5 * k * math.log(2.0)) for n in counts for k in uniform_steps]
         n = self.num_coded
-        dist = np.empty((n, len(fitted) + len(uniform)))
-        rate = np.empty_like(dist)
-        choices: list[list[ChannelCurve]] = []
-        for i in range(n):
-            w = self.weights[:, i]
-            row = []
-            for a, b in fitted:
+        width = len(levels) * len(betas) + len(counts) * len(uniform_steps)
+        table = RDTable(np.full((n, width), np.inf), np.full((n, width), np.inf),
+                        [[None] * width for _ in range(n)], degree_for(self.frames))
+        at = 0
+        for k in levels:
+            tol = tau * math.exp(0.5 * k * math.log(2.0))
+            for i in range(n):
+                steps = np.array([[self._step(i, tol, b) for b in betas]])
                 try:
-                    row.append(self.curve(i, tau * math.exp(a), b))
+                    knots, coefficients = self.fitted_coefficients(i, tol)
                 except ValueError:
                     # FITPACK put a knot on nearly every frame (a short clip at a tight
                     # tolerance) and the refit on them is singular: no such option
-                    row.append((None, None))
-            for count, a in uniform:
+                    continue
+                self._tabulate(table, np.array([i]), at, knots, False,
+                               np.asarray(coefficients, dtype=np.float64)[None, :], steps,
+                               Basis(self.frames, knots, table.degree))
+            at += len(betas)
+        everyone = np.arange(n)
+        for count in counts:
+            knots = uniform_knots(self.frames, int(count))
+            basis = Basis(self.frames, knots, table.degree)
+            coefficients = fit_channels(basis, self.weights, self.coded)
+            for i in np.flatnonzero(np.isnan(coefficients[:, 0])):
+                # too ill-conditioned for normal equations: FITPACK's own solver decides
                 try:
-                    curve = uniform_channel(self.coded[:, i], count,
-                                            self._step(i, tau * math.exp(a), self.beta), w)
+                    coefficients[i] = least_squares(self.coded[:, i], knots, self.weights[:, i])
                 except ValueError:
-                    row.append((None, None))
-                    continue
-                row.append((curve, curve.evaluate(self.frames)))
-            for o, (curve, values) in enumerate(row):
-                if curve is None:  # an option that does not exist: never chosen
-                    dist[i, o], rate[i, o] = np.inf, np.inf
-                    continue
-                dist[i, o] = np.mean((w * (values - self.coded[:, i])) ** 2)
-                rate[i, o] = estimated_bits(curve)
-            choices.append([curve for curve, _ in row])
-        return RDTable(dist, rate, choices)
+                    coefficients[i] = np.inf
+            scale = np.max(np.abs(self.coded), axis=0) + 1.0
+            with np.errstate(invalid="ignore"):
+                blown = ~np.all(np.abs(coefficients) <= 1e3 * scale[:, None], axis=1)
+            # nearly one knot per frame: singular (as spline.uniform_channel refuses)
+            coefficients[blown] = np.nan
+            steps = np.array([[self._step(i, tau * math.exp(0.5 * k * math.log(2.0)), self.beta)
+                               for k in uniform_steps] for i in range(n)])
+            self._tabulate(table, everyone, at, knots, True, coefficients, steps, basis)
+            at += len(uniform_steps)
+        return table
+
+    def fitted_coefficients(self, i: int, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+        """FITPACK's knots for channel ``i`` at ``tolerance`` and the weighted least-squares
+        coefficients on them (unquantised; as :meth:`curve` fits them)."""
+        knots = self.knots(i, tolerance)
+        return knots, least_squares(self.coded[:, i], knots, self.weights[:, i])
+
+    def _tabulate(self, table: RDTable, channels: np.ndarray, at: int, knots, uniform: bool,
+                  coefficients: np.ndarray, steps: np.ndarray, basis: Basis) -> None:
+        """Fill ``table``'s options ``at …`` of ``channels`` with one knot set quantised at
+        each channel's ``steps`` ``(channels, S)``: distortion, bits and the option itself
+        (left out where the set does not exist, a NaN row of ``coefficients``, or a step is
+        too fine for the format)."""
+        scaled = coefficients[:, None, :] / steps[:, :, None]  # (channels, S, size)
+        with np.errstate(invalid="ignore"):
+            ok = np.all(np.abs(scaled) < 2.0**50, axis=2)  # what spline.quantise accepts
+        q = np.round(np.where(ok[:, :, None], scaled, 0.0)).astype(np.int64)
+        predictors, bits = predictor_costs(q.reshape(-1, q.shape[2]))
+        predictors, bits = predictors.reshape(ok.shape), bits.reshape(ok.shape) + 8.0
+        if not uniform:
+            bits += residual_cost(np.diff(np.concatenate([[0], knots])) - 1)
+        values = basis.evaluate(q * steps[:, :, None])  # (channels, S, F)
+        w = self.weights[:, channels].T[:, None, :]
+        x = self.coded[:, channels].T[:, None, :]
+        d = np.mean((w * (values - x)) ** 2, axis=2)
+        knots = np.asarray(knots, dtype=np.int64)
+        cols = slice(at, at + steps.shape[1])
+        table.distortion[channels, cols] = np.where(ok, d, np.inf)
+        table.rate[channels, cols] = np.where(ok, bits, np.inf)
+        for r, c in enumerate(channels.tolist()):
+            row = table.options[c]
+            for s in np.flatnonzero(ok[r]).tolist():
+                row[at + s] = (knots, float(steps[r, s]), q[r, s], int(predictors[r, s]),
+                               uniform)
 
     def rd_for_size(self, table: RDTable, target_bytes: int) -> list[ChannelCurve]:
         """The equal-slope choice whose file is as large as possible within ``target_bytes``."""
         budget_bits = 8.0 * target_bytes
         best = None
-        for _ in range(12):
+        factor = 1.0  # coded ÷ estimated bytes of the last coded choice
+        for k in range(12):
             curves = table.pick(lagrangian_allocation(table.distortion, table.rate, budget_bits))
-            actual = len(self.encode(curves))
-            if actual <= target_bytes and (best is None or actual > best[0]):
-                best = (actual, curves)
-            if target_bytes * 0.995 <= actual <= target_bytes:
-                break
+            estimate = self.estimated_size(curves)
+            actual = estimate * factor
+            # the coder (a whole-file pass) runs only on choices the estimate puts near the
+            # target (a tenth of the time of coding every trial on a one-minute clip)
+            if k >= 6 or target_bytes * 0.99 <= actual <= target_bytes * 1.005:
+                actual = len(self.encode(curves))
+                factor = actual / estimate
+                if actual <= target_bytes and (best is None or actual > best[0]):
+                    best = (actual, curves)
+                if target_bytes * 0.995 <= actual <= target_bytes:
+                    break
             # the estimate is off by a near-constant factor: rescale the budget and solve again
             # (a little below when over, so a choice stuck one byte too large moves on)
             budget_bits *= target_bytes / actual * (0.997 if actual > target_bytes else 1.0)
@@ -420,7 +503,7 @@ class ClipCompressor:
         # slope scale: squared file units per bit for this error spread over the channels
         start = (max_rmse_cm / self.unit_cm) ** 2 / (self.num_coded * 100.0)
         lam = search_log(error, max_rmse_cm, start, (start * 1e-12, start * 1e12),
-                         increasing=True, slack=0.01, progress=progress)
+                         increasing=True, slack=RD_ERROR_SLACK, progress=progress)
         return table.pick(choose_at_slope(table.distortion, table.rate, lam))
 
     def values(self, curves: list[ChannelCurve]) -> np.ndarray:
@@ -621,7 +704,8 @@ class ClipCompressor:
 
 def search_log(f: Callable[[float], float], target: float, start: float,
                bounds: tuple[float, float], increasing: bool, slack: float = 0.01,
-               steps: int = 30, progress=None, slope: float | None = None) -> float:
+               steps: int = 30, progress=None, slope: float | None = None,
+               resolution: float = 1e-7) -> float:
     """Find ``x`` with ``f(x) ≤ target`` and ``f(x) ≥ (1 − slack)·target`` for a monotone ``f``
     (``increasing`` or not), by a safeguarded secant method on ``log f`` against ``log x``
     aimed at the middle of that window.  Returns the best feasible ``x`` found (the bound on
@@ -630,7 +714,8 @@ def search_log(f: Callable[[float], float], target: float, start: float,
     ``slope`` is the usual ``d log f / d log x``: the first step is a Newton step on it (each
     evaluation of ``f`` is a whole-clip fit, so the search should need two or three of them);
     without it the first step is a factor of 4.  Once the root is bracketed, the steps are
-    regula falsi between the bracket's ends."""
+    regula falsi between the bracket's ends, until they are ``resolution`` apart in ``log x``
+    (a staircase ``f`` may have no ``x`` in the window)."""
     middle = math.log(target) + math.log(1.0 - 0.5 * slack)
     high = math.log(target) - middle  # g above this: infeasible
     low = math.log(target) + math.log(1.0 - slack) - middle  # g below this: too far inside
@@ -666,7 +751,7 @@ def search_log(f: Callable[[float], float], target: float, start: float,
             progress(k + 1, steps)
         if low <= g1 <= high:
             return math.exp(x1)
-        if below is not None and above is not None and abs(below[0] - above[0]) < 1e-7:
+        if below is not None and above is not None and abs(below[0] - above[0]) < resolution:
             break
         if x1 in (lo, hi) and (g1 < 0) == ((x1 == hi) == increasing):
             break  # the bound itself is on the feasible side and still short of the window
@@ -748,16 +833,14 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
                                    "no PCA groups")
         joints = (comp.skeleton.real_joints if leverage == "real"
                   else list(range(len(comp.skeleton))))
-        channels, evaluations = predictive_channels(
+        channels, evaluations, data, report = predictive_channels(
             comp, joints, target, max_error_cm,
             None if tolerance_cm is None else beta * tolerance_cm / comp.unit_cm,
             progress=stage("search"))
-        values = comp.values(channels)
-        data = comp.encode(channels)
         if target is not None and len(data) > target:
             raise CompressionError(f"{motion.source or 'motion'}: {ratio}:1 is out of reach for "
                                    f"the predictive method (smallest clip {len(data)} bytes)")
-        rmse_cm, rmse_end_cm, max_cm = comp.report(values)
+        rmse_cm, rmse_end_cm, max_cm = report or comp.report(comp.values(channels))
         return CompressResult(data, method, raw_bytes(motion) / len(data), rmse_cm, rmse_end_cm,
                               max_cm, evaluations, time.perf_counter() - started, 0.0,
                               np.zeros(comp.num_coded))
@@ -818,7 +901,8 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
 
 
 def rd_curves(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: float | None,
-              progress=None, jacobian: np.ndarray | None = None, joint_weights=None
+              progress=None, jacobian: np.ndarray | ChannelJacobian | None = None,
+              joint_weights=None
               ) -> list[ChannelCurve] | None:
     """``rd``'s equal-slope choice for a file size or an error bound; None when no choice fits
     (a clip too short: the fixed curves do).  With a ``jacobian`` (size targets only) the
@@ -835,8 +919,10 @@ def rd_curves(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: 
         return curves
     best, best_error = curves, comp.distortion(comp.values(curves))
     budget = size
+    systems: dict = {}  # the weights are fixed here: a knot set's factored system serves again
     for _ in range(6):
-        shaped = compensated_curves(comp, curves, jacobian, joint_weights=joint_weights)
+        shaped = compensated_curves(comp, curves, jacobian, joint_weights=joint_weights,
+                                    systems=systems)
         actual = len(comp.encode(shaped))
         if actual <= size:
             error = comp.distortion(comp.values(shaped))
@@ -853,34 +939,75 @@ def rd_curves(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: 
     return best
 
 
-def compensated_curves(comp: ClipCompressor, curves: list[ChannelCurve], jacobian: np.ndarray,
-                       sweeps: int = COMPENSATION_SWEEPS, joint_weights=None
-                       ) -> list[ChannelCurve]:
+def compensated_curves(comp: ClipCompressor, curves: list[ChannelCurve],
+                       jacobian: np.ndarray | ChannelJacobian,
+                       sweeps: int = COMPENSATION_SWEEPS, joint_weights=None,
+                       systems: dict | None = None) -> list[ChannelCurve]:
     """The curves refitted (same knots and steps) so that the channels together cancel each
     other's joint error: Gauss–Seidel sweeps in skeleton order, each channel refitted to its
     own values plus the correction that best cancels (linearised, at most
     ``predictive.MAX_CORRECTION`` steps) the joint error all the other channels leave.  On
     17_10 at 62:1 (before the allocation gives back the few extra bytes): one root-first pass
-    1.83 → 1.55 cm, five more sweeps 1.38 cm."""
-    out = list(curves)
-    values = comp.values(out)
+    1.83 → 1.55 cm, five more sweeps 1.38 cm.  ``jacobian`` is a ``position_jacobian`` or a
+    :class:`ChannelJacobian` of it (whose joint weights ``joint_weights`` then replaces);
+    each channel's least-squares system is factored once for all sweeps (and kept in
+    ``systems``, ``{(channel, degree, knots): fit}``, for calls with the same weights), and
+    the sweeps stop at a fixed point (no quantised coefficient moved; rare on the table
+    clips, where a coefficient or two keeps flipping through all 8)."""
+    if not isinstance(jacobian, ChannelJacobian):
+        jacobian = ChannelJacobian.of(jacobian)
+    jacobian.use_weights(joint_weights)
+    values = comp.values(curves)
+    integers = [c.coefficients for c in curves]
+    fits: dict[int, BandedFit | None] = {}
+    systems = {} if systems is None else systems
     # the first sweep goes root first and sees only the channels already refitted (each one
     # cancels what its ancestors left); later sweeps see every other channel
-    error = np.zeros((comp.frames, jacobian.shape[1], 3))
+    error = np.zeros((comp.frames, jacobian.joints, 3))
     for sweep in range(sweeps):
-        for c, curve in enumerate(out):
+        moved = False
+        for c, curve in enumerate(curves):
             x = comp.coded[:, c]
-            rest = error - (jacobian[:, :, c] * (values[:, c] - x)[:, None, None] if sweep
-                            else 0.0)
+            own = values[:, c] - x if sweep else None
             if curve.degree and len(curve.coefficients) > curve.degree + 1:
-                target = x + error_correction(jacobian[:, :, c], rest,
-                                              MAX_CORRECTION * curve.step, joint_weights)
-                q = quantise(least_squares(target, curve.knots, comp.weights[:, c]), curve.step)
-                out[c] = ChannelCurve(curve.degree, curve.knots, curve.step, q,
-                                      best_predictor(q), curve.uniform)
-                values[:, c] = out[c].evaluate(comp.frames)
-            error = rest + jacobian[:, :, c] * (values[:, c] - x)[:, None, None]
-    return out
+                if c not in fits:
+                    key = (c, curve.degree, np.asarray(curve.knots).tobytes())
+                    if key not in systems:
+                        systems[key] = refit_system(comp, c, curve)
+                    fits[c] = systems[key]
+                target = x + jacobian.correction(c, error, own, MAX_CORRECTION * curve.step)
+                fit = fits[c]
+                if fit is None:
+                    q = quantise(least_squares(target, curve.knots, comp.weights[:, c]),
+                                 curve.step)
+                    new = ChannelCurve(curve.degree, curve.knots, curve.step, q).evaluate(
+                        comp.frames)
+                else:
+                    q = quantise(fit.solve(target), curve.step)
+                    new = fit.basis.evaluate(q * curve.step)
+                moved = moved or not np.array_equal(q, integers[c])
+                integers[c] = q
+                values[:, c] = new
+            change = values[:, c] - x
+            jacobian.add(c, error, change if own is None else change - own)
+        if sweep and not moved:
+            break  # no integer moved: every further sweep would repeat this one exactly
+    return [c if q is c.coefficients else
+            ChannelCurve(c.degree, c.knots, c.step, q, best_predictor(q), c.uniform)
+            for c, q in zip(curves, integers, strict=True)]
+
+
+def refit_system(comp: ClipCompressor, c: int, curve: ChannelCurve) -> BandedFit | None:
+    """Channel ``c``'s weighted least-squares system on ``curve``'s knots, factored; None when
+    it is too ill-conditioned for normal equations (FITPACK's own solver then refits)."""
+    try:
+        fit = BandedFit(Basis(comp.frames, curve.knots, curve.degree), comp.weights[:, c])
+    except np.linalg.LinAlgError:
+        return None
+    diagonal = fit.factor[-1] ** 2
+    if diagonal.min() < 1e-10 * diagonal.max():
+        return None
+    return fit
 
 
 def rd_balanced(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: float | None,
@@ -893,58 +1020,127 @@ def rd_balanced(comp: ClipCompressor, tau: float, size: int | None, max_error_cm
     leverage, one pass) to 1.83 cm; with it, three passes give 1.33 cm (two: 1.38)."""
     if not balance:
         return rd_curves(comp, tau, size, max_error_cm, progress)
-    jacobian = position_jacobian(comp.coded_skeleton, comp.channels, comp.skeleton.real_joints)
-    per_joint = np.linalg.norm(jacobian, axis=-1).transpose(1, 0, 2)
+    jacobian = ChannelJacobian.of_motion(comp.coded_skeleton, comp.channels,
+                                         comp.skeleton.real_joints)
     best, best_key = None, None
     weights = None
-    for _ in range(PASSES):
-        comp.use_leverage(balanced_leverage(per_joint, weights))
+    for k in range(PASSES):
+        comp.use_leverage(jacobian.balanced_leverage(weights), keep_knots=k > 0 and REUSE_KNOTS)
         curves = rd_curves(comp, tau, size, max_error_cm, progress, jacobian, weights)
         if curves is None:
             return best
-        values = comp.values(curves)
-        key = len(comp.encode(curves)) if max_error_cm is not None else comp.distortion(values)
+        # one forward kinematics for both: the distortion is the mean of the joints' errors
+        errors = comp.joint_errors(comp.values(curves))
+        key = len(comp.encode(curves)) if max_error_cm is not None else float(errors.mean())
         if best_key is None or key < best_key:
             best, best_key = curves, key
-        weights = joint_weights(comp.joint_errors(values))
+        weights = joint_weights(errors)
     return best
 
 
 def predictive_channels(comp: ClipCompressor, joints, target_bytes: int | None,
                         max_error_cm: float | None, scale: float | None = None, progress=None
-                        ) -> tuple[list[PredictedChannel], int]:
+                        ) -> tuple[list[PredictedChannel], int, bytes, tuple | None]:
     """Channels coded by prediction with the one step scale ``s`` (joint displacement per
-    quantisation step) that meets the size or the error bound, or the given ``scale``; and the
-    number of trial encodings.  Steps are ``s / w_c`` with ``w_c`` the channel's RMS leverage
-    over ``joints``; the encoder compensates ancestors' errors through the position Jacobian."""
-    jacobian = position_jacobian(comp.coded_skeleton, comp.channels, joints)
-    comp.use_leverage(balanced_leverage(np.linalg.norm(jacobian, axis=-1).transpose(1, 0, 2)))
+    quantisation step) that meets the size or the error bound, or the given ``scale``; the
+    number of trial encodings; the coded file; and its ``comp.report`` when the search made
+    it (at an error bound).  Steps are ``s / w_c`` with ``w_c`` the
+    channel's RMS leverage over ``joints``; the encoder compensates ancestors' errors through
+    the position Jacobian.
+
+    The searches run on estimates and code once at the end: the error bound on the linearised
+    joint error the encoder leaves (within 0.3 % of the true error at 0.3 cm on the AMASS
+    clips, 0.01 % at 0.03 cm), the size on ``predictive.payload_bits``; the true error or
+    size of the result is then checked and the aim corrected by what it missed."""
+    feedback = ErrorFeedback(position_jacobian(comp.coded_skeleton, comp.channels, joints))
+    comp.use_leverage(feedback.leverage)
+    real = set(comp.skeleton.real_joints)
+    judged = [k for k, d in enumerate(joints) if d in real]
     trials = 0
     magnitude = np.max(np.abs(comp.coded), axis=0) + 1e-9
+
+    def steps_at(s: float) -> np.ndarray:
+        # no step so fine that a channel's integers outgrow the coder (|Y| < 2^37)
+        return np.array([step_value(max(step_code(s / w), step_code(top * 2.0**-37) + 1))
+                         for w, top in zip(comp.weight_rms, magnitude, strict=True)])
 
     def code(s: float) -> list[PredictedChannel]:
         nonlocal trials
         trials += 1
-        # no step so fine that a channel's integers outgrow the coder (|Y| < 2^37)
-        steps = [step_value(max(step_code(s / w), step_code(top * 2.0**-37) + 1))
-                 for w, top in zip(comp.weight_rms, magnitude, strict=True)]
-        return encode_channels(comp.coded, np.array(steps), jacobian)
+        return encode_channels(comp.coded, steps_at(s), feedback)
 
     if scale is not None:
-        return code(scale), trials
+        channels = code(scale)
+        return channels, trials, comp.encode(channels), None
     extent = comp._extent()
     bounds = (1e-9 * extent, extent)
+    # the error (or size) is a staircase in s (8 step codes an octave, one channel at a
+    # time): stop bisecting once s is pinned to 0.05 %
+    resolution = 5e-4
     if max_error_cm is not None:
-        def error(s: float) -> float:
-            return comp.distortion(comp.values(code(s))) * comp.unit_cm
+        estimates: dict[float, float] = {}
+
+        def estimate(s: float) -> float:
+            nonlocal trials
+            trials += 1
+            error = quantised_error(comp.coded, steps_at(s), feedback)[:, judged]
+            estimates[s] = float(np.mean(np.linalg.norm(error, axis=-1))) * comp.unit_cm
+            return estimates[s]
 
         # measured on the AMASS clips: the mean joint error comes out close to s itself
-        s = search_log(error, max_error_cm, max_error_cm / comp.unit_cm, bounds,
-                       increasing=True, slack=0.01, progress=progress)
-    else:
-        s = search_log(lambda s: len(comp.encode(code(s))), target_bytes, 1e-3 * extent,
-                       bounds, increasing=False, slack=0.01, progress=progress)
-    return code(s), trials
+        aim, s = max_error_cm, max_error_cm / comp.unit_cm
+        best = None
+        for _ in range(4):
+            s = search_log(estimate, aim, s, bounds, increasing=True, slack=0.01,
+                           progress=progress, resolution=resolution)
+            channels = code(s)
+            report = comp.report(comp.values(channels))
+            actual = report[0]
+            guess = estimates[s] if s in estimates else estimate(s)
+            if actual <= max_error_cm and (best is None or s > best[0]):
+                best = (s, channels, report)
+            if actual <= max_error_cm and (actual >= (1.0 - 0.01) * max_error_cm
+                                           or abs(actual / guess - 1.0) < 0.002):
+                break  # in the window, or as close as the staircase lets the estimate get
+            if not guess > 0.0:
+                break  # nothing to scale the aim by: the loop below shrinks s instead
+            # the linearisation missed: aim the estimate where the true error meets the bound
+            aim = max_error_cm * guess / actual
+        for _ in range(8):
+            if best is not None or s <= bounds[0]:
+                break
+            # still over the bound (a strongly non-linear clip): shrink s on the true error
+            s = max(s * 0.98 * max_error_cm / actual, bounds[0])
+            channels = code(s)
+            report = comp.report(comp.values(channels))
+            actual = report[0]
+            if actual <= max_error_cm:
+                best = (s, channels, report)
+        if best is None:
+            best = (s, channels, report)  # the bound is out of reach even at the finest steps
+        _, channels, report = best
+        return channels, trials, comp.encode(channels), report
+
+    coded: dict[float, list[PredictedChannel]] = {}
+
+    def size(s: float) -> float:
+        coded.clear()  # only the last trial is kept: it is usually the one chosen
+        coded[s] = code(s)
+        payload = payload_bytes_estimate(predicted_payload_bits(coded[s], comp.frames,
+                                                                step_code))
+        return comp._overhead + varint_size(payload) + payload
+
+    aim = target_bytes * (1.0 - SIZE_MARGIN)
+    s = search_log(size, aim, 1e-3 * extent, bounds, increasing=False, slack=0.01,
+                   progress=progress, resolution=resolution, slope=PREDICTIVE_SIZE_SLOPE)
+    for _ in range(8):
+        channels = coded[s] if s in coded else code(s)
+        data = comp.encode(channels)
+        if len(data) <= target_bytes:
+            break
+        # the estimate let the file overshoot: widen the steps by the measured excess
+        s *= (len(data) / target_bytes) ** (-1.0 / PREDICTIVE_SIZE_SLOPE) * 1.002
+    return channels, trials, data, None
 
 
 def decompress(data: bytes, path=None, source: str = "") -> Motion:

@@ -218,7 +218,7 @@ def fit_channel(values: np.ndarray, smoothing: float, step: float,
                         q, best_predictor(q))
 
 
-def fit_channels(values: np.ndarray, knot_sets: list[np.ndarray], steps,
+def fit_curves(values: np.ndarray, knot_sets: list[np.ndarray], steps,
                  weights: np.ndarray | None = None, coefficients=None
                  ) -> list[tuple[ChannelCurve, np.ndarray]]:
     """:func:`fit_channel` on given knots for the rows of ``values`` ``(C, F)`` at once (the
