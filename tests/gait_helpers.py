@@ -26,3 +26,21 @@ def synthetic_walkers(bases: list[GaitTemplate], subjects: int = 8, trials: int 
                                     post + rng.normal(0, 0.6, post.shape), base.cycles,
                                     tempo=pace + rng.normal(0, 0.03, 2)))
     return out
+
+
+def synthetic_windows(walkers: list[GaitTemplate], per_trial: int = 4, seed: int = 5
+                      ) -> list[GaitTemplate]:
+    """Live windows of synthetic trials: each a noisier sample of its trial (two strides
+    instead of the whole walk), labelled with the trial's subject and trial."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for t in walkers:
+        pace = t.tempo if t.tempo is not None else np.log([1.8, 1.1])
+        for k in range(per_trial):
+            window = GaitTemplate(t.subject, t.trial,
+                                  t.dynamics + rng.normal(0, 1.5, t.dynamics.shape),
+                                  t.posture + rng.normal(0, 0.9, t.posture.shape), t.cycles,
+                                  tempo=pace + rng.normal(0, 0.05, 2))
+            window.meta["time"] = 1.0 + k
+            out.append(window)
+    return out

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from gait_helpers import synthetic_walkers
+from gait_helpers import synthetic_walkers, synthetic_windows
 
 from gateway.cli import main
 from gateway.errors import FormatError
@@ -19,12 +19,15 @@ from gateway.gait import GaitError, likelihood
 from gateway.gait.gallery import MODEL_FILE, MODEL_FORMAT, Gallery, read_model_file
 from gateway.gait.likelihood import (
     calibrate,
+    calibrate_live,
     evidence_curve,
     fit_population,
     leave_one_subject_out,
     pair_llr,
     rank_subjects_llr,
+    score_windows,
     threshold_for,
+    window_within,
 )
 from gateway.gait.match import (
     GaitTemplate,
@@ -34,7 +37,7 @@ from gateway.gait.match import (
     rank_list_distances,
     rank_subjects,
 )
-from gateway.gait.watch import GaitWatcher
+from gateway.gait.watch import GaitWatcher, window_templates
 
 FIXTURES = Path(__file__).parent / "fixtures"
 
@@ -48,6 +51,14 @@ def walks():
 
 def _population(walks, subjects: int = 8, trials: int = 3, seed: int = 3) -> list[GaitTemplate]:
     return synthetic_walkers([walks[1], walks[2]], subjects, trials, seed)
+
+
+def _calibrated(templates: list[GaitTemplate], features: str):
+    """A model calibrated for clips and for live windows (synthetic ones) as gait calibrate
+    stores it."""
+    model, _ = calibrate(templates, features)
+    calibrate_live(model, templates, synthetic_windows(templates))
+    return model
 
 
 def _log_normal(x, mean, cov):
@@ -68,6 +79,16 @@ def test_pair_llr_is_the_two_covariance_likelihood_ratio():
             centre = mean + post @ np.linalg.solve(within, y - mean)
             want = (_log_normal(x, centre, within + post)
                     - _log_normal(x, mean, between + within))
+            assert got[i, j] == pytest.approx(want, abs=1e-9)
+    # a noisier probe (a live window): p(x | y) = N(centre, W_win + C), p(x) = N(m, B + W_win)
+    c = rng.normal(size=(4, 4))
+    window = within + c @ c.T
+    got = pair_llr(probes, gallery, mean, within, between, window)
+    for i, x in enumerate(probes):
+        for j, y in enumerate(gallery):
+            centre = mean + post @ np.linalg.solve(within, y - mean)
+            want = (_log_normal(x, centre, window + post)
+                    - _log_normal(x, mean, between + window))
             assert got[i, j] == pytest.approx(want, abs=1e-9)
 
 
@@ -133,6 +154,57 @@ def test_threshold_for_allows_at_most_the_rate():
     assert np.sum(impostor >= threshold_for(impostor, 0.05)) == 5
 
 
+def test_weighted_threshold_counts_each_trial_once():
+    # one trial's 9 windows weigh as much as the other trial's one window
+    impostor = np.array([5.0] * 9 + [1.0] + list(np.arange(98, dtype=float) - 100))
+    weights = np.array([1 / 9] * 9 + [1.0] * 99)
+    tau = threshold_for(impostor, 0.01, weights)
+    assert np.sum(impostor >= tau) == 9 and tau <= 5.0  # the 9 windows are 1 % of 100 trials
+    assert threshold_for(impostor, 0.005, weights) > 5.0
+    assert threshold_for(impostor, 0.01) > 5.0  # unweighted, the 9 windows are 8 %
+
+
+def test_window_within_fits_window_noise_and_weighs_trials_alike(walks):
+    templates = _population(walks)
+    windows = synthetic_windows(templates)
+    for block in fit_population(templates, "fused").blocks:
+        fitted = window_within(block, windows)
+        # windows scatter about their walker by the trial's spread and their own
+        assert np.trace(fitted) > 1.2 * np.trace(block.within), block.block
+        # a trial that gave more windows does not weigh more
+        again = window_within(block, windows + [w for w in windows if w.trial == "s0_0"] * 5)
+        np.testing.assert_allclose(again, fitted, rtol=1e-9, atol=1e-12)
+    with pytest.raises(GaitError, match="two trials"):
+        window_within(block, [w for w in windows if w.trial.endswith("_0")])
+
+
+def test_calibrate_live_keeps_the_protocol(walks, monkeypatch):
+    templates = _population(walks)
+    windows = synthetic_windows(templates)
+    fitted_on = []
+    real_fit = likelihood.fit_population
+
+    def spy(ts, features, components=likelihood.DYNAMICS_COMPONENTS, windows=None):
+        fitted_on.append(({t.subject for t in ts}, {w.subject for w in windows or ()}))
+        return real_fit(ts, features, components, windows)
+
+    monkeypatch.setattr(likelihood, "fit_population", spy)
+    model = fit_population(templates, "fused")
+    curve = calibrate_live(model, templates, windows).curve()
+    subjects = sorted({t.subject for t in templates})
+    # one model per held-out subject: neither its trials nor its windows
+    assert [(sorted(set(subjects) - a), sorted(set(subjects) - b))
+            for a, b in fitted_on] == [([s], [s]) for s in subjects]
+    assert len(curve.impostor) == len(curve.genuine) == len(windows)
+    assert model.live and model.windows == len(windows)
+    assert curve.rates_at(model.live_threshold)[0] <= 0.01
+    assert curve.threshold_at(0.01) == model.live_threshold
+    # judged as the whole-trial model would, the noisier windows claim more than they show:
+    # ratios of larger magnitude
+    whole = score_windows(templates, windows, "fused", live=False)
+    assert np.median(np.abs(whole.impostor)) > 2 * np.median(np.abs(curve.impostor))
+
+
 def test_held_out_fmr_judges_each_fold_on_the_others(walks):
     curve = evidence_curve(_population(walks, subjects=10, trials=2), "posture")
     held, taus = curve.held_out_fmr(folds=5, fmr=0.0)
@@ -154,7 +226,7 @@ def test_model_needs_enough_walkers(walks):
 
 def test_calibrated_gallery_round_trip(walks, tmp_path):
     templates = _population(walks)
-    models = {f: calibrate(templates, f)[0] for f in ("posture", "fused")}
+    models = {f: _calibrated(templates, f) for f in ("posture", "fused")}
     gallery = Gallery(tmp_path / "g")
     path = gallery.save_models(models, background="synthetic")
     assert path.name == MODEL_FILE
@@ -164,10 +236,13 @@ def test_calibrated_gallery_round_trip(walks, tmp_path):
     assert set(loaded) == {"posture", "fused"}
     for name, model in models.items():
         assert loaded[name].threshold == pytest.approx(model.threshold, rel=1e-6)
-        np.testing.assert_allclose(loaded[name].scores(templates[:3], templates),
-                                   model.scores(templates[:3], templates), rtol=1e-4, atol=1e-3)
+        assert loaded[name].live_threshold == pytest.approx(model.live_threshold, rel=1e-6)
+        for live in (False, True):
+            np.testing.assert_allclose(loaded[name].scores(templates[:3], templates, live),
+                                       model.scores(templates[:3], templates, live),
+                                       rtol=1e-4, atol=1e-3)
     doc = json.loads(path.read_text())
-    assert doc["format"] == MODEL_FORMAT and doc["version"] == 2
+    assert doc["format"] == MODEL_FORMAT and doc["version"] == 3
     good = json.loads(json.dumps(doc))
     doc["models"]["fused"]["blocks"][1]["basis"] = [[0.0]]
     path.write_text(json.dumps(doc))
@@ -179,10 +254,18 @@ def test_calibrated_gallery_round_trip(walks, tmp_path):
     with pytest.raises(FormatError, match="needs posture, dynamics"):
         read_model_file(path)
     doc = json.loads(json.dumps(good))
-    doc["version"] = 9
+    doc["models"]["fused"]["blocks"][0]["window_within"] = [[1.0]]
     path.write_text(json.dumps(doc))
-    with pytest.raises(FormatError, match="'version'.*found 9"):
+    with pytest.raises(FormatError, match=r"models\.fused\.blocks\[0\]: .*window_within"):
+        read_model_file(path)
+    doc = json.loads(json.dumps(good))
+    doc["version"] = 2  # fitted on whole trials only: its threshold is wrong for live windows
+    path.write_text(json.dumps(doc))
+    with pytest.raises(FormatError, match="'version'.*found 2.*run gait calibrate"):
         gallery.models()
+    # a model without its live part is not stored (the daemon would have no threshold)
+    with pytest.raises(GaitError, match="no live-window part"):
+        gallery.save_models({"posture": calibrate(templates, "posture")[0]})
 
 
 def test_rank_subjects_llr_accepts_only_past_the_threshold(walks):
@@ -208,15 +291,27 @@ def test_watcher_uses_the_calibrated_gallery(walks, tmp_path):
     templates = _population(walks)
     gallery = Gallery(tmp_path / "g")
     gallery.enroll("12", [GaitTemplate("12", "12_03", t12.dynamics, t12.posture, t12.cycles)])
-    model = calibrate(templates, "fused")[0]
+    model = _calibrated(templates, "fused")
     gallery.save_models({"fused": model})
     watcher = GaitWatcher(m12.skeleton, m12.fps, gallery)
-    assert watcher.model is not None and watcher.threshold == pytest.approx(model.threshold)
+    # the daemon judges windows: the live threshold, not the whole-trial one
+    assert watcher.model is not None and watcher.model.live
+    assert watcher.threshold == pytest.approx(model.live_threshold, rel=1e-6)
+    assert model.live_threshold != pytest.approx(model.threshold)
     # a threshold the enrolled walker itself reaches: every event is an LLR match
     watcher = GaitWatcher(m12.skeleton, m12.fps, gallery, threshold=-1e9)
     events = watcher.push(m12.channels)
     assert events and {e.subject for e in events} == {"12"}
     assert all(e.as_dict()["score_kind"] == "llr" for e in events)
+    # each event's score is the window's live ratio against the enrolled template
+    stored = gallery.models()["fused"]
+    windows = window_templates(m12, 36)
+    assert [w.meta["time"] for w in windows] == [e.time for e in events]
+    live = stored.scores(windows, gallery.templates(), live=True)[:, 0]
+    np.testing.assert_allclose([e.score for e in events], live, rtol=1e-9)
+    assert not np.allclose(live, stored.scores(windows, gallery.templates())[:, 0])
+    with pytest.raises(GaitError, match="no live-window part"):
+        GaitWatcher(m12.skeleton, m12.fps, [t12], model=calibrate(templates, "fused")[0])
     # a model of another cycle resolution is refused up front, not window by window
     other = calibrate([GaitTemplate(t.subject, t.trial, t.dynamics[:, ::2], t.posture,
                                     t.cycles, tempo=t.tempo) for t in templates], "fused")[0]
@@ -230,7 +325,7 @@ def test_cli_calibrate_and_eval_on_shared_walks(shared_data, tmp_path, capsys):
     assert main(["gait", "calibrate", "--gallery", str(g), "--index", str(index),
                  "--samples", "36", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    rows = {r["features"]: r for r in out["models"]}
+    rows = {r["features"]: r for r in out["models"] if r["probe"] == "trial"}
     assert set(rows) == {"dynamics", "posture", "fused"}
     assert all(r["fmr"] <= 0.01 for r in rows.values())
     # the learned score beats the raw posture distance (EER 25 %) by a wide margin
@@ -247,7 +342,7 @@ def test_cli_match_with_a_calibrated_gallery(walks, tmp_path, capsys):
     clip = FIXTURES / "12_03.bvh"
     assert main(["gait", "enroll", "--gallery", str(g), "--subject", "12", "--samples", "36",
                  str(clip)]) == 0
-    Gallery(g).save_models({"fused": calibrate(_population(walks), "fused")[0]})
+    Gallery(g).save_models({"fused": _calibrated(_population(walks), "fused")})
     capsys.readouterr()
     assert main(["gait", "match", "--gallery", str(g), str(clip), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
@@ -365,25 +460,61 @@ def test_open_set_tool_variants(walks):
         tool.same_person(["39"])
 
 
-def test_open_set_tool_live_windows(shared_data, tmp_path):
-    # the daemon's path on real walks: four subjects, two trials each, every trial streamed
-    # through the watcher against the others
-    tool = _open_set_tool()
+def _walk_subset(shared_data, tmp_path, chosen: list[str]) -> Path:
     walk = shared_data / "amass-cmu" / "walk"
-    chosen = ["07_01", "07_02", "35_01", "35_02", "39_01", "39_02", "132_18", "132_20"]
     index = tmp_path / "index.csv"
     index.write_text("subject,trial,path\n" + "".join(
         f"{t.split('_')[0]},{t},{walk / t.split('_')[0] / (t + '_poses.bvh')}\n"
         for t in chosen))
-    from gateway.gait.dataset import index_templates, read_index
+    return index
 
-    templates, skipped = index_templates(read_index(index), 36)
+
+#: Four subjects, two trials each, of the shared walks (91's and 111's are 13-18 s long:
+#: several non-overlapping windows)
+SUBSET = ["07_01", "07_02", "35_01", "35_02", "91_02", "91_04", "111_34", "111_35"]
+
+
+def test_open_set_tool_live_windows(shared_data, tmp_path):
+    # the daemon's path on real walks: every trial streamed through the watcher against the
+    # others
+    from gateway.gait.dataset import index_templates, index_windows, read_index
+
+    tool = _open_set_tool()
+    templates, skipped = index_templates(read_index(_walk_subset(shared_data, tmp_path,
+                                                                 SUBSET)), 36)
     assert not skipped
-    accept_all = tool.live_windows(templates, "fused", threshold=-1e9)
+    windows = index_windows(templates, 36)
+    assert {w.trial for w in windows} == set(SUBSET)
+    accept_all = tool.live_windows(templates, windows, "fused", threshold=-1e9)
     # every trial is streamed once against strangers and once against its subject's other trial
-    assert accept_all["genuine_windows"] == accept_all["impostor_windows"] > len(templates)
+    assert accept_all["genuine_windows"] == accept_all["impostor_windows"] == len(windows)
     assert accept_all["fmr"] == pytest.approx(1.0)  # the rates weigh trials to a total of 1
     assert accept_all["fnmr"] < 0.25  # only windows identified as someone else
-    refuse_all = tool.live_windows(templates, "fused", threshold=1e9)
+    refuse_all = tool.live_windows(templates, windows, "fused", threshold=1e9)
     assert (refuse_all["fmr"], refuse_all["fnmr"]) == (0.0, pytest.approx(1.0))
     assert refuse_all["eer"] == accept_all["eer"] < 0.5
+    report = tool.live_report(templates, evidence_curve(templates, "fused"), "fused", 36, 2)
+    # the streamed daemon path scores exactly the windows the calibration judged
+    assert report["streamed_equals_batch"]
+    before, after = report["rows"]
+    assert after["fmr"] <= 0.01 and after["threshold"] == report["live_threshold"]
+    assert before["threshold"] == report["trial_threshold"]
+    alone, summed = report["chains"]
+    assert alone["impostor"] == summed["impostor"] < len(windows)  # only closed chains
+
+
+def test_cli_calibrate_stores_a_live_threshold(shared_data, tmp_path, capsys):
+    g = tmp_path / "gallery"
+    index = _walk_subset(shared_data, tmp_path, SUBSET)
+    assert main(["gait", "calibrate", "--gallery", str(g), "--index", str(index),
+                 "--samples", "36", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    rows = {(r["features"], r["probe"]): r for r in out["models"]}
+    assert set(rows) == {(f, p) for f in ("dynamics", "posture", "fused")
+                         for p in ("trial", "window")}
+    assert all(r["fmr"] <= 0.01 for r in rows.values())
+    models = Gallery(g).models()
+    for f in ("dynamics", "posture", "fused"):
+        assert models[f].threshold == pytest.approx(rows[f, "trial"]["threshold"])
+        assert models[f].live_threshold == pytest.approx(rows[f, "window"]["threshold"])
+        assert models[f].windows == out["windows"] > len(SUBSET)

@@ -7,7 +7,7 @@ import logging
 import time
 
 import pytest
-from gait_helpers import synthetic_walkers
+from gait_helpers import synthetic_walkers, synthetic_windows
 from gpiod.line import Value
 
 from gateway.board.gpio import FakeBackend, FakeChip
@@ -16,7 +16,7 @@ from gateway.daemon.gateway import GatewayService, check_config
 from gateway.errors import FormatError
 from gateway.formats import read_bvh
 from gateway.gait.gallery import Gallery
-from gateway.gait.likelihood import calibrate
+from gateway.gait.likelihood import calibrate, calibrate_live
 from gateway.gait.match import motion_template
 
 CHIP = "pinctrl-test"
@@ -36,7 +36,9 @@ def _service(tmp_path, clip, gait: bool, board: dict | None = None, calibrated: 
         Gallery(gallery).enroll("12", [template])
         if calibrated:
             other = motion_template(read_bvh(clip.parent / "02_02_daz.bvh"), subject="02")
-            model, _ = calibrate(synthetic_walkers([template, other]), "fused")
+            background = synthetic_walkers([template, other])
+            model, _ = calibrate(background, "fused")
+            calibrate_live(model, background, synthetic_windows(background))
             Gallery(gallery).save_models({"fused": model})
         config["gait"] = {"enabled": True, "gallery": str(gallery), "threshold": threshold}
     chip = FakeChip(CHIP, time.monotonic)

@@ -36,18 +36,21 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from gateway.formats import read_motion  # noqa: E402
-from gateway.gait.dataset import index_templates, read_index  # noqa: E402
+from gateway.gait.dataset import index_templates, index_windows, read_index  # noqa: E402
 from gateway.gait.likelihood import (  # noqa: E402
     BLOCKS,
     TARGET_FMR,
     EvidenceCurve,
+    WindowScores,
     best_per_subject,
+    calibrate_live,
     evidence_curve,
     evidence_from,
     fit_block,
     fit_population,
     identification,
     leave_one_subject_out,
+    score_windows,
 )
 from gateway.gait.match import match_distance, rank_list_distances  # noqa: E402
 from gateway.gait.watch import WINDOW_S, GaitWatcher  # noqa: E402
@@ -201,19 +204,19 @@ def eer_interval(curve: EvidenceCurve, subjects: np.ndarray, rounds: int = BOOTS
     return float(np.percentile(eers, 5)), float(np.percentile(eers, 95))
 
 
-def live_windows(templates: list, features: str, threshold: float) -> dict:
+def live_windows(templates: list, windows: list, features: str, threshold: float) -> dict:
     """Each trial streamed through :class:`GaitWatcher` as the daemon runs it, every analysed
     window scored (threshold −∞): impostor windows against everyone else, genuine windows
-    against the other trials (``-inf`` when the top subject is wrong); the model refitted
-    without the trial's subject.  Rates weigh each trial equally (long walks give many
-    windows)."""
+    against the other trials (``-inf`` when the top subject is wrong); the model (and its live
+    part, fitted on the background ``windows``) refitted without the trial's subject.  Rates
+    weigh each trial equally (long walks give many windows)."""
     subjects = np.array([t.subject for t in templates])
     trials = np.array([t.trial for t in templates])
     gen, imp, gen_w, imp_w = [], [], [], []
     for s in sorted(set(subjects)):
         train = subjects != s
         model = fit_population([t for t, k in zip(templates, train, strict=True) if k],
-                               features)
+                               features, windows=[w for w in windows if w.subject != s])
         several = len(set(trials[~train])) >= 2
         for i in np.flatnonzero(~train):
             motion = read_motion(templates[i].source)
@@ -230,16 +233,111 @@ def live_windows(templates: list, features: str, threshold: float) -> dict:
                 else:
                     gen.extend(e.score if e.subject == s else -np.inf for e in events)
                     gen_w.extend([1.0 / max(len(events), 1)] * len(events))
-    gen_a, imp_a = np.asarray(gen), np.asarray(imp)
-    gw, iw = np.asarray(gen_w) / np.sum(gen_w), np.asarray(imp_w) / np.sum(imp_w)
-    levels = np.unique(np.concatenate([gen_a[np.isfinite(gen_a)], imp_a]))
-    fmr = np.array([iw[imp_a >= t].sum() for t in levels])
-    fnmr = np.array([gw[~(gen_a >= t)].sum() for t in levels])
-    k = int(np.argmin(np.abs(fmr - fnmr)))
-    return {"window_s": WINDOW_S, "genuine_windows": len(gen_a),
-            "impostor_windows": len(imp_a), "eer": float(0.5 * (fmr[k] + fnmr[k])),
-            "threshold": threshold, "fmr": float(iw[imp_a >= threshold].sum()),
-            "fnmr": float(gw[~(gen_a >= threshold)].sum())}
+    curve = evidence_from(np.asarray(gen), np.asarray(imp), np.zeros(len(imp)), None,
+                          np.asarray(gen_w), np.asarray(imp_w))
+    fmr, fnmr = curve.rates_at(threshold)
+    return {"window_s": WINDOW_S, "genuine_windows": len(gen), "impostor_windows": len(imp),
+            "eer": curve.eer, "threshold": threshold, "fmr": fmr, "fnmr": fnmr,
+            "genuine": gen, "impostor": imp}
+
+
+def window_chains(windows: list, k: int) -> list[list[int]]:
+    """For each window, it and up to ``k - 1`` earlier windows of its trial that do not
+    overlap (each ends before the next one starts): evidence from disjoint strides."""
+    out = []
+    for j, w in enumerate(windows):
+        chain, i = [j], j - 1
+        while len(chain) < k and i >= 0 and windows[i].trial == w.trial:
+            if windows[i].meta["time"] <= windows[chain[-1]].meta["start"] + 1e-9:
+                chain.append(i)
+            i -= 1
+        out.append(chain)
+    return out
+
+
+def chained_evidence(scores: WindowScores, k: int, summed: bool = True) -> EvidenceCurve:
+    """On the windows that close a chain of ``k`` non-overlapping windows of their trial: the
+    walker's evidence summed over the chain (the subject identified by the newest window), or
+    (``summed=False``) the newest window's alone, a like-for-like comparison.  Each trial's
+    windows share one trial's weight, so long trials count once."""
+    ws = scores.windows
+    chains = [c for c in window_chains(ws, k) if len(c) == k]
+    trials = [ws[c[0]].trial for c in chains]
+    weight = np.array([1.0 / trials.count(t) for t in trials])
+    imp, gen, has = [], [], []
+    for chain in chains:
+        j, used = chain[0], chain if summed else chain[:1]
+        top = scores.impostor_top[j]
+        imp.append(sum(scores.impostor_evidence[i][top] for i in used))
+        has.append(not np.isnan(scores.genuine[j]))
+        if has[-1]:
+            top = scores.genuine_top[j]
+            total = sum(scores.genuine_evidence[i][top] for i in used)
+            gen.append(total if top == ws[j].subject else -np.inf)
+    mask = np.asarray(has, dtype=bool)
+    return evidence_from(np.asarray(gen), np.asarray(imp),
+                         np.array([ws[c[0]].subject for c in chains]), None, weight[mask],
+                         weight)
+
+
+def live_report(templates: list, whole: EvidenceCurve, features: str, samples: int,
+                chain: int) -> dict:
+    """Live windows before (scored by the whole-trial model at its 1 %-FMR threshold, as the
+    daemon did) and after (the model's live part and the live threshold ``gait calibrate``
+    stores), the daemon's streamed path at that threshold, and evidence chained over
+    non-overlapping windows."""
+    windows = index_windows(templates, samples)
+    trial_tau = whole.threshold_at(TARGET_FMR)
+    before = score_windows(templates, windows, features, live=False).curve()
+    model = fit_population(templates, features)
+    after_scores = calibrate_live(model, templates, windows)  # what gait calibrate stores
+    after = after_scores.curve()
+    tau = model.live_threshold
+
+    def row(name: str, curve: EvidenceCurve, threshold: float) -> dict:
+        fmr, fnmr = curve.rates_at(threshold)
+        own = curve.threshold_at(TARGET_FMR)
+        return {"scoring": name, "eer": curve.eer, "threshold": threshold, "fmr": fmr,
+                "fnmr": fnmr, "held_out_fmr": curve.held_out_fmr()[0],
+                "fnmr_at_own_1pct": curve.rates_at(own)[1],
+                "genuine": len(curve.genuine), "impostor": len(curve.impostor)}
+    rows = [row("whole-trial model (before)", before, trial_tau),
+            row("live model (after)", after, tau)]
+    streamed = live_windows(templates, windows, features, tau)
+    chains = []
+    if chain > 1 and any(len(c) == chain for c in window_chains(windows, chain)):
+        for summed in (False, True):
+            curve = chained_evidence(after_scores, chain, summed)
+            name = (f"sum over {chain} disjoint windows" if summed
+                    else f"newest alone, same {chain}-window chains")
+            chains.append(row(name, curve, curve.threshold_at(TARGET_FMR)))
+    same = np.allclose(np.sort(streamed["impostor"]), np.sort(after_scores.impostor)) and \
+        np.allclose(np.sort(np.asarray(streamed["genuine"])),
+                    np.sort(after_scores.genuine[~np.isnan(after_scores.genuine)]))
+    return {"window_s": WINDOW_S, "windows": len(windows), "trial_threshold": trial_tau,
+            "live_threshold": tau, "rows": rows, "chains": chains,
+            "streamed": {k: v for k, v in streamed.items() if k not in ("genuine", "impostor")},
+            "streamed_equals_batch": bool(same)}
+
+
+def print_live(live: dict, features: str) -> None:
+    print(f"\nLive windows ({features}; the daemon's cutter: the newest two strides of each foot "
+          f"in a {live['window_s']:.0f}-s window; model refitted without each window's subject; "
+          f"each trial weighs the same): {live['windows']} windows")
+    print(f"  {'scoring':<40} {'EER':>6} {'threshold':>9} {'FMR':>6} {'FNMR':>6} "
+          f"{'held-out FMR':>12} {'FNMR@1% own':>11}")
+    for k, r in enumerate(live["rows"] + live["chains"]):
+        if k == len(live["rows"]):
+            print("  evidence over non-overlapping windows (an analysis, not the daemon's path; "
+                  "only windows that close a chain; threshold at 1 % FMR of its own):")
+        print(f"  {r['scoring']:<40} {100 * r['eer']:5.1f}% {r['threshold']:9.2f} "
+              f"{100 * r['fmr']:5.1f}% {100 * r['fnmr']:5.1f}% {100 * r['held_out_fmr']:11.1f}% "
+              f"{100 * r['fnmr_at_own_1pct']:10.1f}%")
+    s = live["streamed"]
+    print(f"  streamed through GaitWatcher at the stored live threshold {s['threshold']:.2f} "
+          f"nats: {s['genuine_windows']} genuine / {s['impostor_windows']} impostor windows, "
+          f"EER {100 * s['eer']:.1f}%, FMR {100 * s['fmr']:.1f}%, FNMR {100 * s['fnmr']:.1f}% "
+          f"(same scores as the batch rows: {live['streamed_equals_batch']})")
 
 
 def same_person(pairs: list[str]) -> dict[str, str]:
@@ -311,6 +409,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--live", action="store_true",
                         help="also stream every trial through the live watcher (the daemon's "
                         "path) and score each analysed window")
+    parser.add_argument("--chain", type=int, default=2, metavar="K",
+                        help="with --live: also sum the evidence of K non-overlapping windows "
+                        "of a walker (an analysis, not the daemon's path; default 2)")
     args = parser.parse_args(argv)
     if not args.index.exists():
         print(f"gait_open_set: {args.index} not found (the shared walking set)", file=sys.stderr)
@@ -338,8 +439,8 @@ def main(argv: list[str] | None = None) -> int:
     features_live = "fused"
     live = None
     if args.live:
-        tau = results[features_live]["llr"].threshold_at(TARGET_FMR)
-        live = live_windows(templates, features_live, tau)
+        live = live_report(templates, results[features_live]["llr"], features_live,
+                           args.samples, args.chain)
     png = args.out / "gait_open_set.png"
     plot(results, png)
     elapsed = time.perf_counter() - started
@@ -366,13 +467,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{100 * r['fnmr_at_fmr_1pct']:7.1f}% {100 * r['held_out_fmr']:11.1f}% "
               f"{100 * r['rank1']:6.1f}%  {r['gallery_dependent']}")
     if live is not None:
-        print(f"\nLive windows (GaitWatcher, the daemon's path: the newest two strides of each "
-              f"foot in a {live['window_s']:.0f}-s window; {features_live} model refitted without "
-              f"each trial's subject; each trial weighs the same): {live['genuine_windows']} "
-              f"genuine, {live['impostor_windows']} impostor windows")
-        print(f"  EER {100 * live['eer']:.1f}%; at the whole-trial 1 %-FMR threshold "
-              f"{live['threshold']:.2f} nats: FMR {100 * live['fmr']:.1f}%, "
-              f"FNMR {100 * live['fnmr']:.1f}%")
+        print_live(live, features_live)
     print(f"\n{elapsed:.1f} s on {report['machine']}; curves in {png}")
     return 0
 

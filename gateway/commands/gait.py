@@ -11,9 +11,15 @@ import numpy as np
 from gateway.errors import GatewayError
 from gateway.formats import read_motion
 from gateway.gait.cycles import DEFAULT_SAMPLES
-from gateway.gait.dataset import index_templates, read_index
+from gateway.gait.dataset import index_templates, index_windows, read_index
 from gateway.gait.gallery import Gallery, check_subject
-from gateway.gait.likelihood import TARGET_FMR, calibrate, evidence_curve, rank_subjects_llr
+from gateway.gait.likelihood import (
+    TARGET_FMR,
+    calibrate,
+    calibrate_live,
+    evidence_curve,
+    rank_subjects_llr,
+)
 from gateway.gait.match import (
     BORDA_LISTS,
     CANDIDATES,
@@ -116,28 +122,35 @@ def run_calibrate(args: argparse.Namespace) -> int:
         raise GatewayError(f"{args.gallery}: enrolled templates have {sorted(enrolled)} "
                            f"samples per cycle; calibrate with --samples {enrolled.pop()}")
     templates, skipped = index_templates(read_index(args.index), args.samples)
+    windows = index_windows(templates, args.samples)
     models, rows = {}, []
     for features in FEATURE_SETS:
         model, curve = calibrate(templates, features, args.fmr)
+        live = calibrate_live(model, templates, windows, args.fmr).curve()
         models[features] = model
-        held, _ = curve.held_out_fmr(fmr=args.fmr)
-        fmr, fnmr = curve.rates_at(model.threshold)
-        rows.append({"features": features, "threshold": model.threshold, "eer": curve.eer,
-                     "fmr": fmr, "fnmr": fnmr, "held_out_fmr": held})
+        for kind, c, tau in (("trial", curve, model.threshold),
+                             ("window", live, model.live_threshold)):
+            held, _ = c.held_out_fmr(fmr=args.fmr)
+            fmr, fnmr = c.rates_at(tau)
+            rows.append({"features": features, "probe": kind, "threshold": tau, "eer": c.eer,
+                         "fmr": fmr, "fnmr": fnmr, "held_out_fmr": held})
     path = gallery.save_models(models, background=str(args.index))
     if args.json:
         print(json.dumps({"gallery": str(args.gallery), "model_file": str(path),
-                          "templates": len(templates), "skipped": len(skipped),
-                          "target_fmr": args.fmr, "models": rows}))
+                          "templates": len(templates), "windows": len(windows),
+                          "skipped": len(skipped), "target_fmr": args.fmr, "models": rows}))
         return 0
     print(f"{args.index}: {len(templates)} background templates of "
-          f"{len({t.subject for t in templates})} subjects ({len(skipped)} skipped)")
-    print(f"  {'features':<9} {'threshold':>9} {'EER':>6} {'FMR':>6} {'FNMR':>6} "
+          f"{len({t.subject for t in templates})} subjects ({len(skipped)} skipped), "
+          f"{len(windows)} live windows (rates: each trial's windows weigh one trial)")
+    print(f"  {'features':<9} {'probe':<7} {'threshold':>9} {'EER':>6} {'FMR':>6} {'FNMR':>6} "
           f"{'FMR held out':>12}")
     for r in rows:
-        print(f"  {r['features']:<9} {r['threshold']:9.3f} {100 * r['eer']:5.1f}% "
-              f"{100 * r['fmr']:5.1f}% {100 * r['fnmr']:5.1f}% {100 * r['held_out_fmr']:11.1f}%")
-    print(f"  population models and thresholds stored in {path}")
+        print(f"  {r['features']:<9} {r['probe']:<7} {r['threshold']:9.3f} "
+              f"{100 * r['eer']:5.1f}% {100 * r['fmr']:5.1f}% {100 * r['fnmr']:5.1f}% "
+              f"{100 * r['held_out_fmr']:11.1f}%")
+    print(f"  population models and thresholds (clips: trial, the daemon: window) stored in "
+          f"{path}")
     return 0
 
 

@@ -11,6 +11,7 @@ from gateway.errors import FormatError, GatewayError
 from gateway.formats import read_motion
 from gateway.gait.cycles import DEFAULT_SAMPLES
 from gateway.gait.match import GaitTemplate, motion_template
+from gateway.gait.watch import window_templates
 
 INDEX_FIELDS = ("subject", "trial", "path")
 
@@ -56,3 +57,13 @@ def index_templates(rows: list[IndexedTrial], samples: int = DEFAULT_SAMPLES
         except GatewayError as exc:
             skipped.append((row, str(exc)))
     return templates, skipped
+
+
+def index_windows(templates: list[GaitTemplate], samples: int = DEFAULT_SAMPLES
+                  ) -> list[GaitTemplate]:
+    """The live windows the daemon's watcher would cut from each trial of ``templates`` (read
+    again from its source), labelled with the trial's subject and trial."""
+    out = []
+    for t in templates:
+        out.extend(window_templates(read_motion(t.source), samples, t.subject, t.trial))
+    return out

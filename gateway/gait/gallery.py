@@ -31,7 +31,9 @@ DIR_MODE = 0o700
 #: subject files, never refitted as people enrol, so its threshold does not move with them.
 MODEL_FORMAT = "mocap-gateway/gait-model"
 #: Version 2: the dynamics and fused models have a tempo block (speed and stride duration).
-MODEL_VERSION = 2
+#: Version 3: each model has a live-window part (every block's ``window_within``, fitted on
+#: window templates the daemon's watcher cuts, and ``live_threshold`` calibrated on them).
+MODEL_VERSION = 3
 MODEL_FILE = "population.gait-model.json"
 _SUBJECT = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
@@ -185,9 +187,16 @@ def model_to_json(m: PopulationModel) -> dict:
         if block.basis is not None and block.dyn_mean is not None:
             doc["dyn_mean"] = _floats(block.dyn_mean)
             doc["basis"] = _floats(block.basis)
+        if block.window_within is None:
+            raise GaitError(f"the {m.features} model has no live-window part to store: "
+                            f"calibrate it on background windows")
+        doc["window_within"] = _floats(block.window_within)
         blocks.append(doc)
-    return {"features": m.features, "threshold": m.threshold, "subjects": m.subjects,
-            "templates": m.templates, "blocks": blocks}
+    if m.live_threshold is None:
+        raise GaitError(f"the {m.features} model has no live threshold to store")
+    return {"features": m.features, "threshold": m.threshold,
+            "live_threshold": m.live_threshold, "subjects": m.subjects,
+            "templates": m.templates, "windows": m.windows, "blocks": blocks}
 
 
 def block_from_json(item: dict, path: Path, where: str) -> BlockModel:
@@ -197,6 +206,7 @@ def block_from_json(item: dict, path: Path, where: str) -> BlockModel:
         mean = np.array(item["mean"], dtype=float)
         within = np.array(item["within"], dtype=float)
         between = np.array(item["between"], dtype=float)
+        window = np.array(item["window_within"], dtype=float)
         dyn_mean = np.array(item["dyn_mean"], dtype=float) if "dyn_mean" in item else None
         basis = np.array(item["basis"], dtype=float) if "basis" in item else None
     except (KeyError, TypeError, ValueError) as exc:
@@ -205,9 +215,11 @@ def block_from_json(item: dict, path: Path, where: str) -> BlockModel:
     if block not in ("posture", "dynamics", "tempo"):
         raise FormatError(path, f"{where}.block: unknown feature block {block!r}")
     dim = mean.shape[0] if mean.ndim == 1 else -1
-    if dim < 1 or within.shape != (dim, dim) or between.shape != (dim, dim):
-        raise FormatError(path, f"{where}: mean {mean.shape}, within {within.shape} and "
-                          f"between {between.shape} do not agree")
+    if dim < 1 or within.shape != (dim, dim) or between.shape != (dim, dim) \
+            or window.shape != (dim, dim):
+        raise FormatError(path, f"{where}: mean {mean.shape}, within {within.shape}, "
+                          f"between {between.shape} and window_within {window.shape} do not "
+                          f"agree")
     expected = {"posture": len(POSTURE_NAMES), "tempo": TEMPO_SIZE}.get(block)
     if expected is not None and dim != expected:
         raise FormatError(path, f"{where}.mean: {dim} {block} values, expected {expected}")
@@ -220,17 +232,20 @@ def block_from_json(item: dict, path: Path, where: str) -> BlockModel:
     try:
         np.linalg.cholesky(within)
         np.linalg.cholesky(between)
+        np.linalg.cholesky(window)
     except np.linalg.LinAlgError:
         raise FormatError(path, f"{where}: a covariance is not positive definite") from None
-    return BlockModel(block, samples, mean, within, between, dyn_mean, basis)
+    return BlockModel(block, samples, mean, within, between, dyn_mean, basis, window)
 
 
 def model_from_json(item: dict, path: Path, where: str) -> PopulationModel:
     try:
         features = str(item["features"])
         threshold = float(item["threshold"])
+        live_threshold = float(item["live_threshold"])
         blocks = item["blocks"]
         counts = int(item.get("subjects", 0)), int(item.get("templates", 0))
+        windows = int(item.get("windows", 0))
     except (KeyError, TypeError, ValueError) as exc:
         raise FormatError(path, f"{where}: malformed model ({type(exc).__name__}: {exc})"
                           ) from None
@@ -243,7 +258,11 @@ def model_from_json(item: dict, path: Path, where: str) -> PopulationModel:
         raise FormatError(path, f"{where}.blocks: the {features} model needs "
                           f"{', '.join(BLOCKS[features])}, found "
                           f"{', '.join(b.block for b in parts) or 'none'}")
-    return PopulationModel(features, parts, threshold, *counts)
+    if not (np.isfinite(threshold) and np.isfinite(live_threshold)):
+        raise FormatError(path, f"{where}: thresholds must be finite, found {threshold} and "
+                          f"live_threshold {live_threshold}")
+    return PopulationModel(features, parts, threshold, *counts, live_threshold=live_threshold,
+                           windows=windows)
 
 
 def read_model_file(path: str | os.PathLike) -> dict[str, PopulationModel]:

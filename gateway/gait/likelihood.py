@@ -14,6 +14,14 @@ not depend on who else is enrolled.  Posture, cycle curves and tempo (speed, str
 are modelled as separate blocks and a feature set's score is the sum of its blocks' ratios.
 The model is fitted on a background set of walks and stored in the gallery
 (:mod:`gateway.gait.gallery`), never refitted as people enrol.
+
+A live window (the daemon's probe: two strides of each foot) is a noisier sample of its
+walker than a whole trial, so its ratio under the whole-trial ``W`` claims more than the
+window shows.  The model's live part is a second within-subject covariance ``W_win`` fitted
+on window templates cut from the background trials (:func:`gateway.gait.watch.window_templates`)
+and its own threshold, calibrated on windows; a window ``x`` against an enrolled template
+``y`` then scores with ``p(x | y) = N(m + C W⁻¹ (y − m), W_win + C)`` and ``p(x) = N(m, B +
+W_win)``.
 """
 
 from __future__ import annotations
@@ -72,6 +80,8 @@ class BlockModel:
     between: np.ndarray
     dyn_mean: np.ndarray | None = None
     basis: np.ndarray | None = None
+    #: within-subject covariance of a live window about its walker (None: not fitted)
+    window_within: np.ndarray | None = None
 
     def vectors(self, templates: list[GaitTemplate]) -> np.ndarray:
         """Feature rows of the block; a template without a tempo gives a row of NaN."""
@@ -87,15 +97,21 @@ class BlockModel:
         flat = np.stack([t.dynamics.ravel() for t in templates])
         return (flat - self.dyn_mean) @ self.basis
 
-    def scores(self, probes: list[GaitTemplate], gallery: list[GaitTemplate]) -> np.ndarray:
+    def scores(self, probes: list[GaitTemplate], gallery: list[GaitTemplate],
+               live: bool = False) -> np.ndarray:
         """``(probes, gallery)`` ratios; 0 where either side lacks the block's features (a
-        missing observation, marginalised out, is no evidence either way)."""
+        missing observation, marginalised out, is no evidence either way).  ``live``: the
+        probes are live windows (scored with :attr:`window_within`)."""
+        if live and self.window_within is None:
+            raise GaitError(f"the {self.block} block has no live-window part: run gait "
+                            f"calibrate")
         p, g = self.vectors(probes), self.vectors(gallery)
         seen_p, seen_g = np.isfinite(p).all(1), np.isfinite(g).all(1)
         out = np.zeros((len(p), len(g)))
         if seen_p.any() and seen_g.any():
-            out[np.ix_(seen_p, seen_g)] = pair_llr(p[seen_p], g[seen_g], self.mean,
-                                                   self.within, self.between)
+            out[np.ix_(seen_p, seen_g)] = pair_llr(
+                p[seen_p], g[seen_g], self.mean, self.within, self.between,
+                self.window_within if live else None)
         return out
 
 
@@ -108,14 +124,25 @@ class PopulationModel:
     threshold: float = 0.0
     subjects: int = 0
     templates: int = 0
+    #: the threshold for live windows (calibrated on windows), None until calibrated
+    live_threshold: float | None = None
+    #: background windows the live part was fitted on
+    windows: int = 0
 
     @property
     def samples(self) -> int:
         return self.blocks[0].samples
 
-    def scores(self, probes: list[GaitTemplate], gallery: list[GaitTemplate]) -> np.ndarray:
-        """``(probes, gallery)`` log-likelihood ratios, each gallery template enrolled alone."""
-        return sum(block.scores(probes, gallery) for block in self.blocks)
+    @property
+    def live(self) -> bool:
+        """Whether the model can score live windows (its live part is fitted)."""
+        return all(b.window_within is not None for b in self.blocks)
+
+    def scores(self, probes: list[GaitTemplate], gallery: list[GaitTemplate],
+               live: bool = False) -> np.ndarray:
+        """``(probes, gallery)`` log-likelihood ratios, each gallery template enrolled alone;
+        ``live``: the probes are live windows."""
+        return sum(block.scores(probes, gallery, live) for block in self.blocks)
 
 
 def _shrunk(cov: np.ndarray, amount: float) -> np.ndarray:
@@ -172,9 +199,41 @@ def fit_block(templates: list[GaitTemplate], block: str,
     return model
 
 
+def window_within(block: BlockModel, windows: list[GaitTemplate]) -> np.ndarray:
+    """Within-subject covariance of window templates about their walker, each trial weighing
+    the same however many windows it gave (windows of one trial overlap and share the day's
+    walk), over the subjects with windows of two or more trials: the weighted scatter about
+    each subject's mean over one degree of freedom per trial beyond the first, as
+    :func:`within_between` counts whole trials."""
+    if block.block == "tempo":
+        windows = [t for t in windows if t.tempo is not None]
+    x = block.vectors(windows)
+    subjects = np.array([t.subject for t in windows])
+    trials = np.array([t.trial for t in windows])
+    scatter, dof = np.zeros((x.shape[1], x.shape[1])), 0
+    for s in sorted(set(subjects)):
+        mine = subjects == s
+        own = sorted(set(trials[mine]))
+        if len(own) < 2:
+            continue
+        weight = np.zeros(len(x))
+        for trial in own:
+            rows = mine & (trials == trial)
+            weight[rows] = 1.0 / rows.sum()
+        centre = (weight[mine, None] * x[mine]).sum(0) / len(own)
+        d = x[mine] - centre
+        scatter += (weight[mine, None] * d).T @ d
+        dof += len(own) - 1
+    if dof < 1:
+        raise GaitError("fitting the live-window model needs windows of a subject's two trials")
+    return _shrunk(scatter / dof, SHRINK_WITHIN)
+
+
 def fit_population(templates: list[GaitTemplate], features: str,
-                   components: int = DYNAMICS_COMPONENTS) -> PopulationModel:
-    """The model of ``features`` over a background set of templates (≥ 3 subjects)."""
+                   components: int = DYNAMICS_COMPONENTS,
+                   windows: list[GaitTemplate] | None = None) -> PopulationModel:
+    """The model of ``features`` over a background set of templates (≥ 3 subjects); with
+    ``windows`` (live window templates of the same background walks) also its live part."""
     if features not in BLOCKS:
         raise GaitError(f"unknown feature set {features!r}: choose {', '.join(FEATURE_SETS)}")
     subjects = {t.subject for t in templates}
@@ -182,7 +241,11 @@ def fit_population(templates: list[GaitTemplate], features: str,
         raise GaitError(f"a population model needs walks of at least 3 subjects, "
                         f"found {len(subjects)}")
     blocks = [fit_block(templates, b, components) for b in BLOCKS[features]]
-    return PopulationModel(features, blocks, subjects=len(subjects), templates=len(templates))
+    if windows is not None:
+        for block in blocks:
+            block.window_within = window_within(block, windows)
+    return PopulationModel(features, blocks, subjects=len(subjects), templates=len(templates),
+                           windows=len(windows or ()))
 
 
 def principal_axes(centred: np.ndarray, components: int) -> np.ndarray:
@@ -196,13 +259,16 @@ def principal_axes(centred: np.ndarray, components: int) -> np.ndarray:
 
 
 def pair_llr(probes: np.ndarray, gallery: np.ndarray, mean: np.ndarray, within: np.ndarray,
-             between: np.ndarray) -> np.ndarray:
-    """Same-walker log-likelihood ratio of every probe row against every gallery row."""
+             between: np.ndarray, probe_within: np.ndarray | None = None) -> np.ndarray:
+    """Same-walker log-likelihood ratio of every probe row against every gallery row; the
+    probes scatter about their walker by ``probe_within`` (default: ``within``, as the
+    gallery templates do)."""
+    probe_within = within if probe_within is None else probe_within
     w_inv = np.linalg.inv(within)
     post = np.linalg.inv(np.linalg.inv(between) + w_inv)  # C: what one template tells of y
     gain = post @ w_inv
-    same = np.linalg.cholesky(within + post)
-    pop = np.linalg.cholesky(between + within)
+    same = np.linalg.cholesky(probe_within + post)
+    pop = np.linalg.cholesky(between + probe_within)
     u = np.linalg.solve(same, (probes - mean).T).T
     v = np.linalg.solve(same, gain @ (gallery - mean).T).T
     near = ((u[:, None, :] - v[None]) ** 2).sum(-1)
@@ -213,17 +279,22 @@ def pair_llr(probes: np.ndarray, gallery: np.ndarray, mean: np.ndarray, within: 
 
 def rank_subjects_llr(probe: GaitTemplate, gallery: list[GaitTemplate], model: PopulationModel,
                       threshold: float | None = None,
-                      distance: str = DEFAULT_DISTANCE, **ranking) -> list[SubjectMatch]:
+                      distance: str = DEFAULT_DISTANCE, live: bool = False,
+                      **ranking) -> list[SubjectMatch]:
     """Identify as :func:`rank_subjects` does (the feature set's own ranking), verify with the
     model: each subject's ``evidence`` is its best template's log-likelihood ratio, and the
     first subject is accepted when its evidence reaches the threshold (default: the
-    model's).  ``ranking`` passes the Borda options (``candidates``, ``borda_lists``) on."""
+    model's, for a ``live`` window probe its live threshold).  ``ranking`` passes the Borda
+    options (``candidates``, ``borda_lists``) on."""
     ranking = rank_subjects(probe, gallery, distance, "both", model.features, **ranking)
-    llr = model.scores([probe], gallery)[0]
+    llr = model.scores([probe], gallery, live)[0]
     subjects = np.array([t.subject for t in gallery])
     for match in ranking:
         match.evidence = float(llr[subjects == match.subject].max())
-    limit = model.threshold if threshold is None else threshold
+    if threshold is None and live and model.live_threshold is None:
+        raise GaitError("the population model has no live threshold: run gait calibrate")
+    limit = threshold if threshold is not None else \
+        (model.live_threshold if live else model.threshold)
     ranking[0].accepted = ranking[0].evidence >= limit
     return ranking
 
@@ -248,15 +319,23 @@ class EvidenceCurve:
     eer_threshold: float
     #: template index of each genuine probe (in the order of ``genuine``)
     genuine_probes: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    #: what each score weighs in the rates (live windows: each trial weighs the same however
+    #: many windows it gave); empty: every score alike
+    genuine_weights: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    impostor_weights: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    def _weights(self) -> tuple[np.ndarray, np.ndarray]:
+        return (normalised(self.genuine_weights, len(self.genuine)),
+                normalised(self.impostor_weights, len(self.impostor)))
 
     def rates_at(self, threshold: float) -> tuple[float, float]:
         """(false-match rate, false-non-match rate) at a threshold."""
-        return (float(np.mean(self.impostor >= threshold)),
-                float(np.mean(~(self.genuine >= threshold))))
+        return (float(share(self.impostor >= threshold, self.impostor_weights)),
+                float(share(~(self.genuine >= threshold), self.genuine_weights)))
 
     def threshold_at(self, fmr: float = TARGET_FMR) -> float:
         """The lowest threshold whose false-match rate stays at or below ``fmr``."""
-        return threshold_for(self.impostor, fmr)
+        return threshold_for(self.impostor, fmr, self._weights()[1])
 
     def held_out_fmr(self, folds: int = 5, fmr: float = TARGET_FMR) -> tuple[float, list]:
         """How a threshold calibrated on some walkers holds on others: subjects in ``folds``
@@ -266,21 +345,40 @@ class EvidenceCurve:
         subjects = sorted(set(self.impostor_subjects))
         fold_of = {s: k % folds for k, s in enumerate(subjects)}
         fold = np.array([fold_of[s] for s in self.impostor_subjects])
-        hits, taus = 0, []
+        weights = self._weights()[1]
+        hits, taus = 0.0, []
         for k in range(folds):
             test = fold == k
             if not test.any():
                 continue
-            tau = threshold_for(self.impostor[~test], fmr)
+            tau = threshold_for(self.impostor[~test], fmr, weights[~test])
             taus.append(tau)
-            hits += int((self.impostor[test] >= tau).sum())
-        return hits / len(self.impostor), taus
+            hits += float(weights[test & (self.impostor >= tau)].sum())
+        return hits, taus
 
 
-def threshold_for(impostor: np.ndarray, fmr: float) -> float:
-    """The lowest threshold at which at most ``fmr`` of these impostor scores pass."""
-    ranked = np.sort(impostor)[::-1]
-    allowed = int(np.floor(fmr * len(ranked) + 1e-9))
+def share(hits: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """The (weighted) fraction of ``hits`` along the last axis; unweighted, the plain mean."""
+    if len(weights) == 0:
+        return hits.mean(-1)
+    return hits @ normalised(weights, hits.shape[-1])
+
+
+def normalised(weights: np.ndarray, count: int) -> np.ndarray:
+    """Weights summing to one (every score alike when none are given)."""
+    w = np.ones(count) if len(weights) == 0 else np.asarray(weights, dtype=float)
+    return w / w.sum() if count else w
+
+
+def threshold_for(impostor: np.ndarray, fmr: float, weights: np.ndarray | None = None
+                  ) -> float:
+    """The lowest threshold at which at most ``fmr`` of these impostor scores (of their
+    weight, when weighted) pass."""
+    order = np.argsort(impostor, kind="stable")[::-1]
+    ranked = np.asarray(impostor)[order]
+    mass = np.cumsum(normalised(np.zeros(0) if weights is None else weights[order],
+                                len(ranked)))
+    allowed = int(np.searchsorted(mass, fmr + 1e-9, side="right"))
     if allowed >= len(ranked):
         return float(ranked[-1])
     # just above the first impostor that must be refused
@@ -345,16 +443,22 @@ def leave_one_subject_out(templates: list[GaitTemplate],
 
 
 def evidence_from(genuine: np.ndarray, impostor: np.ndarray, impostor_subjects: np.ndarray,
-                  genuine_probes: np.ndarray | None = None) -> EvidenceCurve:
-    """The trade-off curve and equal error rate of genuine and impostor scores."""
+                  genuine_probes: np.ndarray | None = None,
+                  genuine_weights: np.ndarray | None = None,
+                  impostor_weights: np.ndarray | None = None) -> EvidenceCurve:
+    """The trade-off curve and equal error rate of genuine and impostor scores (optionally
+    weighted, e.g. each trial's windows sharing one trial's weight)."""
     gen, imp = np.asarray(genuine, dtype=float), np.asarray(impostor, dtype=float)
+    gw = np.zeros(0) if genuine_weights is None else np.asarray(genuine_weights, dtype=float)
+    iw = np.zeros(0) if impostor_weights is None else np.asarray(impostor_weights, dtype=float)
     thresholds = np.unique(np.concatenate([gen[np.isfinite(gen)], imp]))
-    fmr = (imp[None, :] >= thresholds[:, None]).mean(1)
-    fnmr = 1.0 - (gen[None, :] >= thresholds[:, None]).mean(1)
+    fmr = share(imp[None, :] >= thresholds[:, None], iw)
+    fnmr = 1.0 - share(gen[None, :] >= thresholds[:, None], gw)
     k = int(np.argmin(np.abs(fmr - fnmr)))
     probes = np.zeros(0, dtype=int) if genuine_probes is None else genuine_probes
     return EvidenceCurve(gen, imp, np.asarray(impostor_subjects), thresholds, fmr, fnmr,
-                         float(0.5 * (fmr[k] + fnmr[k])), float(thresholds[k]), probes)
+                         float(0.5 * (fmr[k] + fnmr[k])), float(thresholds[k]), probes,
+                         gw, iw)
 
 
 def identification(templates: list[GaitTemplate], features: str,
@@ -399,3 +503,87 @@ def calibrate(templates: list[GaitTemplate], features: str, fmr: float = TARGET_
     model = fit_population(templates, features, components)
     model.threshold = curve.threshold_at(fmr)
     return model, curve
+
+
+@dataclass
+class WindowScores:
+    """Each background window's open-set judgement, leave-one-subject-out: ``impostor`` (its
+    subject out of the gallery and the model) and, for subjects with two trials, ``genuine``
+    (its own trial out of the gallery; ``-inf`` when identified as someone else), both the
+    identified subject's ratio; ``*_subject`` the identified subject and ``*_evidence`` every
+    subject's best ratio, for evidence carried across a walker's windows."""
+
+    windows: list[GaitTemplate]
+    impostor: np.ndarray
+    genuine: np.ndarray  # NaN where the window's subject has one trial
+    impostor_top: list[str]
+    genuine_top: list[str]
+    impostor_evidence: list[dict]
+    genuine_evidence: list[dict]
+
+    def curve(self) -> EvidenceCurve:
+        """Window-level trade-off, each trial's windows sharing one trial's weight."""
+        trials = [w.trial for w in self.windows]
+        counts = {t: trials.count(t) for t in trials}
+        weight = np.array([1.0 / counts[t] for t in trials])
+        has = ~np.isnan(self.genuine)
+        return evidence_from(self.genuine[has], self.impostor,
+                             np.array([w.subject for w in self.windows]),
+                             np.flatnonzero(has), weight[has], weight)
+
+
+def score_windows(templates: list[GaitTemplate], windows: list[GaitTemplate], features: str,
+                  components: int = DYNAMICS_COMPONENTS, distance: str = DEFAULT_DISTANCE,
+                  live: bool = True) -> WindowScores:
+    """Judge every background window as the daemon's watcher does
+    (:func:`rank_subjects_llr`: the feature set's ranking identifies, the top subject's best
+    ratio verifies), with the model refitted without the window's subject (its live part on
+    the other subjects' windows); ``live=False`` scores the windows with the whole-trial
+    model instead (as if they were trials)."""
+    subjects = np.array([t.subject for t in templates])
+    trials = np.array([t.trial for t in templates])
+    n = len(windows)
+    imp, gen = np.full(n, -np.inf), np.full(n, np.nan)
+    imp_top, gen_top = [""] * n, [""] * n
+    imp_ev: list[dict] = [{} for _ in range(n)]
+    gen_ev: list[dict] = [{} for _ in range(n)]
+    by_subject: dict[str, list[int]] = {}
+    for k, w in enumerate(windows):
+        by_subject.setdefault(w.subject, []).append(k)
+    for s, mine in sorted(by_subject.items()):
+        train = subjects != s
+        model = fit_population([t for t, k in zip(templates, train, strict=True) if k],
+                               features, components,
+                               windows=[w for w in windows if w.subject != s] if live else None)
+        probes = [windows[k] for k in mine]
+        llr = model.scores(probes, templates, live)
+        lists = rank_list_distances(probes, templates, distance, "both", features)
+        galleries = {"impostor": np.repeat(train[None], len(mine), 0)}
+        if len(set(trials[~train])) >= 2:
+            galleries["genuine"] = trials[None, :] != np.array([w.trial for w in probes])[:, None]
+        for kind, valid in galleries.items():
+            scored = subject_scores(lists, subjects, valid)
+            for row, k in enumerate(mine):
+                evidence = {name: float(llr[row, valid[row] & (subjects == name)].max())
+                            for name in set(subjects[valid[row]])}
+                top = scored.subjects[int(scored.order(row)[0])]
+                if kind == "impostor":
+                    imp[k], imp_top[k], imp_ev[k] = evidence[top], top, evidence
+                else:
+                    gen[k] = evidence[top] if top == s else -np.inf
+                    gen_top[k], gen_ev[k] = top, evidence
+    return WindowScores(windows, imp, gen, imp_top, gen_top, imp_ev, gen_ev)
+
+
+def calibrate_live(model: PopulationModel, templates: list[GaitTemplate],
+                   windows: list[GaitTemplate], fmr: float = TARGET_FMR,
+                   components: int = DYNAMICS_COMPONENTS) -> WindowScores:
+    """Fit ``model``'s live part on all background ``windows`` and set its live threshold
+    where false matches stayed at or below ``fmr`` of the windows (each trial weighing the
+    same) leave-one-subject-out; returns the windows' scores (``.curve()``: the trade-off)."""
+    scores = score_windows(templates, windows, model.features, components)
+    for block in model.blocks:
+        block.window_within = window_within(block, windows)
+    model.windows = len(windows)
+    model.live_threshold = scores.curve().threshold_at(fmr)
+    return scores

@@ -26,7 +26,7 @@ from gateway.gait.match import (
     build_template,
     rank_subjects,
 )
-from gateway.skeleton.model import Skeleton
+from gateway.skeleton.model import Motion, Skeleton
 
 log = logging.getLogger(__name__)
 
@@ -58,46 +58,24 @@ class MatchEvent:
                 "cycles": list(self.cycles)}
 
 
-class GaitWatcher:
-    """Feed frames with :meth:`push`; get :class:`MatchEvent` s when walking matches a subject.
+class WalkWindows:
+    """The analysis windows of a live stream: push frames, get a probe template each time a
+    window holds a new stride of each foot (the newest two strides of each foot in the last
+    :data:`WINDOW_S` seconds, the walker travelling).  One cutter for the daemon's watcher and
+    for calibration (:func:`window_templates`), so the model is fitted on the windows it judges.
+    Each probe's ``meta["time"]`` is the stream time of the heel strike that closed its newest
+    cycle, ``meta["start"]`` that of the strike opening its oldest."""
 
-    ``gallery`` is a :class:`Gallery` or a list of templates.  With a population ``model``
-    (by default the calibrated gallery's, see ``gait calibrate``) the open-set score is its
-    log-likelihood ratio and ``threshold`` is in nats (default: the model's); without one it
-    is the match distance (default: the built-in threshold of the feature set).  Frames are
-    channel vectors of ``skeleton`` at ``fps``; time counts from the first frame unless
-    ``push`` is given times.
-    """
-
-    def __init__(self, skeleton: Skeleton, fps: float, gallery: Gallery | list[GaitTemplate],
-                 threshold: float | None = None, features: str = DEFAULT_FEATURES,
-                 distance: str = DEFAULT_DISTANCE,
-                 model: PopulationModel | None = None) -> None:
+    def __init__(self, skeleton: Skeleton, fps: float, samples: int,
+                 subject: str = "", trial: str = "") -> None:
         if fps <= 0:
             raise GaitError(f"frame rate must be positive, not {fps}")
         self.skeleton = skeleton
         self.dialect = detect_dialect(skeleton)
         self._neutral = neutral_angles(skeleton, self.dialect)
         self.fps = float(fps)
-        self.templates = gallery.templates() if isinstance(gallery, Gallery) else list(gallery)
-        if not self.templates:
-            raise GaitError("the gait gallery is empty: enrol someone first")
-        self.samples = self.templates[0].samples
-        self.features = features
-        self.distance = distance
-        if model is None and isinstance(gallery, Gallery):
-            model = gallery.models().get(features)
-        if model is not None and features != "posture" and model.samples != self.samples:
-            raise GaitError(f"the gallery's population model has {model.samples} samples per "
-                            f"cycle, its templates {self.samples}: re-run gait calibrate "
-                            f"--samples {self.samples}")
-        self.model = model
-        if threshold is not None:
-            self.threshold = float(threshold)
-        elif model is not None:
-            self.threshold = model.threshold
-        else:
-            self.threshold = DEFAULT_THRESHOLDS[features]
+        self.samples = int(samples)
+        self.subject, self.trial = subject, trial
         self._window = int(round(WINDOW_S * self.fps))
         self._hop = max(1, int(round(HOP_S * self.fps)))
         self._frames: deque[np.ndarray] = deque(maxlen=self._window)
@@ -108,15 +86,15 @@ class GaitWatcher:
         self.analyses = 0
         self.rejected = 0
 
-    def push(self, channels: np.ndarray, time: float | None = None) -> list[MatchEvent]:
-        """Add one frame ``(channels,)`` or several ``(frames, channels)``; return new events."""
+    def push(self, channels: np.ndarray, time: float | None = None) -> list[GaitTemplate]:
+        """Add one frame ``(channels,)`` or several ``(frames, channels)``; return new probes."""
         block = np.asarray(channels, dtype=np.float64)
         if block.ndim == 1:
             block = block[None]
         if block.ndim != 2 or block.shape[1] != self.skeleton.num_channels:
             raise GaitError(f"expected frames of {self.skeleton.num_channels} channels, got "
                             f"shape {np.shape(channels)}")
-        events = []
+        probes = []
         for k, frame in enumerate(block):
             if time is None:
                 t = self._count / self.fps
@@ -129,43 +107,38 @@ class GaitWatcher:
             if self._since >= self._hop and len(self._frames) >= 2 * self._hop:
                 self._since = 0
                 try:
-                    event = self._analyse()
+                    probe = self._analyse()
                 except GaitError as exc:  # an odd window is skipped, never fatal
                     self.rejected += 1
                     log.debug("gait: window skipped: %s", exc)
-                    event = None
-                if event is not None:
-                    events.append(event)
-        return events
+                    probe = None
+                if probe is not None:
+                    probes.append(probe)
+        return probes
+
+    def _kinematics(self):
+        positions = skeleton_positions(self.skeleton, np.stack(self._frames), self.dialect)
+        return positions_kinematics(positions, self.skeleton.names, self.fps, self.dialect,
+                                    neutral=self._neutral)
 
     def current_template(self, subject: str, trial: str = "live") -> GaitTemplate:
-        """A template of whoever walked through the recent window (the board's long press
-        enrols them); raises :class:`GaitError` when the window holds no full stride of each
-        foot."""
+        """A template of whoever walked through the recent window; raises :class:`GaitError`
+        when the window holds no full stride of each foot."""
         if len(self._frames) < 2:
             raise GaitError("no live frames yet to enrol from")
-        positions = skeleton_positions(self.skeleton, np.stack(self._frames), self.dialect)
-        kin = positions_kinematics(positions, self.skeleton.names, self.fps, self.dialect,
-                                   neutral=self._neutral)
+        kin = self._kinematics()
         return build_template(kin, kinematic_cycles(kin), self.samples, subject, trial, "live")
 
-    def enrol(self, template: GaitTemplate) -> None:
-        """Match against ``template`` from now on too."""
-        self.templates.append(template)
-
-    def _analyse(self) -> MatchEvent | None:
+    def _analyse(self) -> GaitTemplate | None:
         self.analyses += 1
-        channels = np.stack(self._frames)
-        if not np.isfinite(channels).all():
+        if not np.isfinite(np.stack(self._frames)).all():
             self.rejected += 1
             return None
-        positions = skeleton_positions(self.skeleton, channels, self.dialect)
-        kin = positions_kinematics(positions, self.skeleton.names, self.fps, self.dialect,
-                                   neutral=self._neutral)
+        kin = self._kinematics()
         cycles = kinematic_cycles(kin)
         t0 = self._times[0]
         # The newest stride of each foot: recent enough to be this walker now, and only once a
-        # cycle has closed that no earlier event used.
+        # cycle has closed that no earlier probe used.
         recent = []
         for side in ("left", "right"):
             own = [c for c in cycles if c.side == side]
@@ -183,11 +156,95 @@ class GaitWatcher:
         if travel < MIN_TRAVEL_LEGS_PER_S * leg_length(kin) * (span[1] - span[0]) \
                 or span[1] - span[0] > 2 * MAX_CYCLE_S:
             return None
-        probe = build_template(kin, recent, self.samples, source="live")
+        probe = build_template(kin, recent, self.samples, self.subject, self.trial, "live")
+        probe.meta["time"] = newest
+        probe.meta["start"] = t0 + span[0]
         self._last_cycle_end = newest
+        return probe
+
+
+def window_templates(motion: Motion, samples: int, subject: str = "",
+                     trial: str = "") -> list[GaitTemplate]:
+    """Every window probe the daemon would analyse streaming ``motion``, labelled with the
+    walker and trial (the background windows the live part of the population model is
+    fitted and calibrated on)."""
+    return WalkWindows(motion.skeleton, motion.fps, samples, subject, trial).push(
+        motion.channels)
+
+
+class GaitWatcher:
+    """Feed frames with :meth:`push`; get :class:`MatchEvent` s when walking matches a subject.
+
+    ``gallery`` is a :class:`Gallery` or a list of templates.  With a population ``model``
+    (by default the calibrated gallery's, see ``gait calibrate``) the open-set score is its
+    log-likelihood ratio for a window probe (the model's live part, fitted on windows like
+    these) and ``threshold`` is in nats (default: the model's live threshold); without one it
+    is the match distance (default: the built-in threshold of the feature set).  Frames are
+    channel vectors of ``skeleton`` at ``fps``; time counts from the first frame unless
+    ``push`` is given times.
+    """
+
+    def __init__(self, skeleton: Skeleton, fps: float, gallery: Gallery | list[GaitTemplate],
+                 threshold: float | None = None, features: str = DEFAULT_FEATURES,
+                 distance: str = DEFAULT_DISTANCE,
+                 model: PopulationModel | None = None) -> None:
+        self.templates = gallery.templates() if isinstance(gallery, Gallery) else list(gallery)
+        if not self.templates:
+            raise GaitError("the gait gallery is empty: enrol someone first")
+        self.samples = self.templates[0].samples
+        self.windows = WalkWindows(skeleton, fps, self.samples)
+        self.skeleton = skeleton
+        self.fps = self.windows.fps
+        self.features = features
+        self.distance = distance
+        if model is None and isinstance(gallery, Gallery):
+            model = gallery.models().get(features)
+        if model is not None and features != "posture" and model.samples != self.samples:
+            raise GaitError(f"the gallery's population model has {model.samples} samples per "
+                            f"cycle, its templates {self.samples}: re-run gait calibrate "
+                            f"--samples {self.samples}")
+        if model is not None and not model.live:
+            raise GaitError("the population model has no live-window part: run gait "
+                            "calibrate")
+        self.model = model
+        if threshold is not None:
+            self.threshold = float(threshold)
+        elif model is not None:
+            self.threshold = model.live_threshold
+        else:
+            self.threshold = DEFAULT_THRESHOLDS[features]
+
+    @property
+    def analyses(self) -> int:
+        return self.windows.analyses
+
+    @property
+    def rejected(self) -> int:
+        return self.windows.rejected
+
+    def push(self, channels: np.ndarray, time: float | None = None) -> list[MatchEvent]:
+        """Add one frame ``(channels,)`` or several ``(frames, channels)``; return new events."""
+        events = []
+        for probe in self.windows.push(channels, time):
+            event = self._score(probe)
+            if event is not None:
+                events.append(event)
+        return events
+
+    def current_template(self, subject: str, trial: str = "live") -> GaitTemplate:
+        """A template of whoever walked through the recent window (the board's long press
+        enrols them); raises :class:`GaitError` when the window holds no full stride of each
+        foot."""
+        return self.windows.current_template(subject, trial)
+
+    def enrol(self, template: GaitTemplate) -> None:
+        """Match against ``template`` from now on too."""
+        self.templates.append(template)
+
+    def _score(self, probe: GaitTemplate) -> MatchEvent | None:
         if self.model is not None:
             best = rank_subjects_llr(probe, self.templates, self.model, self.threshold,
-                                     self.distance)[0]
+                                     self.distance, live=True)[0]
             score = best.evidence
         else:
             best = rank_subjects(probe, self.templates, self.distance, "both", self.features,
@@ -197,5 +254,5 @@ class GaitWatcher:
             log.debug("gait: best %s at %.3f short of threshold %.3f", best.subject, score,
                       self.threshold)
             return None
-        return MatchEvent(best.subject, score, newest, probe.cycles,
+        return MatchEvent(best.subject, score, probe.meta["time"], probe.cycles,
                           "llr" if self.model is not None else "distance")
