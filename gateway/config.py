@@ -159,8 +159,9 @@ class GaitSettings:
     features: str = opt(DEFAULT_FEATURES, choices=FEATURE_SETS)
     distance: str = opt(DEFAULT_DISTANCE, choices=DISTANCES)
     #: open-set threshold: with a calibrated gallery (``gait calibrate``) the log-likelihood
-    #: ratio (nats) a match must reach, else the distance it must stay under; 0: the gallery's
-    #: calibrated one (else the feature set's built-in distance); a ratio may be negative
+    #: ratio (nats) a live window's match must reach, else the distance it must stay under; 0:
+    #: the gallery's live-window threshold (calibrated on windows, not whole trials; else the
+    #: feature set's built-in distance); a ratio may be negative
     threshold: float = opt(0.0, minval=-1e6, maxval=1e6)
     #: ``HOST:PORT`` that receives each match event as a JSON datagram; empty: log only
     events_to: str = opt("")

@@ -50,6 +50,7 @@ from gateway.gait.likelihood import (  # noqa: E402
     fit_population,
     identification,
     leave_one_subject_out,
+    recording_weights,
     score_windows,
 )
 from gateway.gait.match import match_distance, rank_list_distances  # noqa: E402
@@ -242,12 +243,12 @@ def live_windows(templates: list, windows: list, features: str, threshold: float
 
 
 def window_chains(windows: list, k: int) -> list[list[int]]:
-    """For each window, it and up to ``k - 1`` earlier windows of its trial that do not
+    """For each window, it and up to ``k - 1`` earlier windows of its recording that do not
     overlap (each ends before the next one starts): evidence from disjoint strides."""
     out = []
     for j, w in enumerate(windows):
         chain, i = [j], j - 1
-        while len(chain) < k and i >= 0 and windows[i].trial == w.trial:
+        while len(chain) < k and i >= 0 and windows[i].source == w.source:
             if windows[i].meta["time"] <= windows[chain[-1]].meta["start"] + 1e-9:
                 chain.append(i)
             i -= 1
@@ -262,8 +263,7 @@ def chained_evidence(scores: WindowScores, k: int, summed: bool = True) -> Evide
     windows share one trial's weight, so long trials count once."""
     ws = scores.windows
     chains = [c for c in window_chains(ws, k) if len(c) == k]
-    trials = [ws[c[0]].trial for c in chains]
-    weight = np.array([1.0 / trials.count(t) for t in trials])
+    weight = recording_weights([ws[c[0]] for c in chains])
     imp, gen, has = [], [], []
     for chain in chains:
         j, used = chain[0], chain if summed else chain[:1]

@@ -522,14 +522,22 @@ class WindowScores:
     genuine_evidence: list[dict]
 
     def curve(self) -> EvidenceCurve:
-        """Window-level trade-off, each trial's windows sharing one trial's weight."""
-        trials = [w.trial for w in self.windows]
-        counts = {t: trials.count(t) for t in trials}
-        weight = np.array([1.0 / counts[t] for t in trials])
+        """Window-level trade-off, each recording's windows sharing one trial's weight."""
+        weight = recording_weights(self.windows)
         has = ~np.isnan(self.genuine)
         return evidence_from(self.genuine[has], self.impostor,
                              np.array([w.subject for w in self.windows]),
                              np.flatnonzero(has), weight[has], weight)
+
+
+def recording_weights(windows: list[GaitTemplate]) -> np.ndarray:
+    """Each window's weight when every recording (one take may come in two skeletons under
+    one trial id) weighs the same however many windows it gave."""
+    keys = [(w.trial, w.source) for w in windows]
+    counts: dict[tuple[str, str], int] = {}
+    for key in keys:
+        counts[key] = counts.get(key, 0) + 1
+    return np.array([1.0 / counts[key] for key in keys])
 
 
 def score_windows(templates: list[GaitTemplate], windows: list[GaitTemplate], features: str,

@@ -166,10 +166,13 @@ class WalkWindows:
 def window_templates(motion: Motion, samples: int, subject: str = "",
                      trial: str = "") -> list[GaitTemplate]:
     """Every window probe the daemon would analyse streaming ``motion``, labelled with the
-    walker and trial (the background windows the live part of the population model is
-    fitted and calibrated on)."""
-    return WalkWindows(motion.skeleton, motion.fps, samples, subject, trial).push(
+    walker and trial, their ``source`` the recording's (the background windows the live part
+    of the population model is fitted and calibrated on)."""
+    windows = WalkWindows(motion.skeleton, motion.fps, samples, subject, trial).push(
         motion.channels)
+    for w in windows:
+        w.source = motion.source
+    return windows
 
 
 class GaitWatcher:
