@@ -178,6 +178,29 @@ def test_window_within_fits_window_noise_and_weighs_trials_alike(walks):
         window_within(block, [w for w in windows if w.trial.endswith("_0")])
 
 
+def test_a_template_enrolled_live_counts_as_a_window(walks):
+    # the board's long press enrols a window: it tells of its walker what a window does
+    templates = _population(walks)
+    model = fit_population(templates, "posture", windows=synthetic_windows(templates))
+    block = model.blocks[0]
+    enrolled = GaitTemplate("s0", "live", templates[0].dynamics, templates[0].posture,
+                            (2, 2), source="live")
+    probes, clip = templates[1:3], templates[0]
+    x = block.vectors(probes)
+    for live in (False, True):
+        got = model.scores(probes, [clip, enrolled], live)
+        probe_w = block.window_within if live else None
+        np.testing.assert_allclose(got[:, 0], pair_llr(x, block.vectors([clip]), block.mean,
+                                                       block.within, block.between,
+                                                       probe_w)[:, 0])
+        np.testing.assert_allclose(got[:, 1], pair_llr(x, block.vectors([enrolled]),
+                                                       block.mean, block.window_within,
+                                                       block.between, probe_w)[:, 0])
+        # the same numbers from a clip claim more: the window-enrolled template is weaker
+        # evidence for its own walker
+        assert np.all(got[:, 0] > got[:, 1])
+
+
 def test_calibrate_live_keeps_the_protocol(walks, monkeypatch):
     templates = _population(walks)
     windows = synthetic_windows(templates)

@@ -38,6 +38,7 @@ from gateway.gait.match import (
     DEFAULT_DISTANCE,
     DEFAULT_LISTS,
     FEATURE_SETS,
+    LIVE_SOURCE,
     GaitTemplate,
     RankLists,
     SubjectMatch,
@@ -101,17 +102,24 @@ class BlockModel:
                live: bool = False) -> np.ndarray:
         """``(probes, gallery)`` ratios; 0 where either side lacks the block's features (a
         missing observation, marginalised out, is no evidence either way).  ``live``: the
-        probes are live windows (scored with :attr:`window_within`)."""
+        probes are live windows (scored with :attr:`window_within`); gallery templates enrolled
+        from the live stream (``source`` :data:`LIVE_SOURCE`) count as windows too."""
         if live and self.window_within is None:
             raise GaitError(f"the {self.block} block has no live-window part: run gait "
                             f"calibrate")
         p, g = self.vectors(probes), self.vectors(gallery)
         seen_p, seen_g = np.isfinite(p).all(1), np.isfinite(g).all(1)
+        # a template enrolled from the live stream is a window too: it tells of its walker
+        # what a window does (when the model knows that)
+        window_g = np.array([t.source == LIVE_SOURCE for t in gallery]) \
+            if self.window_within is not None else np.zeros(len(g), dtype=bool)
         out = np.zeros((len(p), len(g)))
-        if seen_p.any() and seen_g.any():
-            out[np.ix_(seen_p, seen_g)] = pair_llr(
-                p[seen_p], g[seen_g], self.mean, self.within, self.between,
-                self.window_within if live else None)
+        for kind, within in ((~window_g, self.within), (window_g, self.window_within)):
+            cols = seen_g & kind
+            if seen_p.any() and cols.any():
+                out[np.ix_(seen_p, cols)] = pair_llr(
+                    p[seen_p], g[cols], self.mean, within, self.between,
+                    self.window_within if live else None)
         return out
 
 
@@ -261,8 +269,8 @@ def principal_axes(centred: np.ndarray, components: int) -> np.ndarray:
 def pair_llr(probes: np.ndarray, gallery: np.ndarray, mean: np.ndarray, within: np.ndarray,
              between: np.ndarray, probe_within: np.ndarray | None = None) -> np.ndarray:
     """Same-walker log-likelihood ratio of every probe row against every gallery row; the
-    probes scatter about their walker by ``probe_within`` (default: ``within``, as the
-    gallery templates do)."""
+    gallery templates scatter about their walker by ``within``, the probes by
+    ``probe_within`` (default: ``within`` too)."""
     probe_within = within if probe_within is None else probe_within
     w_inv = np.linalg.inv(within)
     post = np.linalg.inv(np.linalg.inv(between) + w_inv)  # C: what one template tells of y
@@ -510,7 +518,7 @@ class WindowScores:
     """Each background window's open-set judgement, leave-one-subject-out: ``impostor`` (its
     subject out of the gallery and the model) and, for subjects with two trials, ``genuine``
     (its own trial out of the gallery; ``-inf`` when identified as someone else), both the
-    identified subject's ratio; ``*_subject`` the identified subject and ``*_evidence`` every
+    identified subject's ratio; ``*_top`` the identified subject and ``*_evidence`` every
     subject's best ratio, for evidence carried across a walker's windows."""
 
     windows: list[GaitTemplate]

@@ -38,6 +38,9 @@ FUSION_WEIGHTS = {"dynamics": 0.25, "posture": 0.75}
 #: walking set (``mocap-gateway gait eval`` and tools/table_4.py recompute them).
 DEFAULT_THRESHOLDS = {"dynamics": 1.85, "posture": 0.37, "fused": 0.36}
 DEFAULT_FEATURES = "fused"
+#: ``source`` of a template cut from the live stream (a window of two strides of each foot,
+#: e.g. enrolled by the board's long press) rather than built from a whole clip
+LIVE_SOURCE = "live"
 DEFAULT_DISTANCE = "manhattan"
 #: The thesis' rank-ordered lists are per joint: hip, knee, ankle, each over the chosen side's
 #: curves (with both sides, a joint's distance is the mean of its left and right curve

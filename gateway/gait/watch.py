@@ -22,6 +22,7 @@ from gateway.gait.match import (
     DEFAULT_DISTANCE,
     DEFAULT_FEATURES,
     DEFAULT_THRESHOLDS,
+    LIVE_SOURCE,
     GaitTemplate,
     build_template,
     rank_subjects,
@@ -127,7 +128,8 @@ class WalkWindows:
         if len(self._frames) < 2:
             raise GaitError("no live frames yet to enrol from")
         kin = self._kinematics()
-        return build_template(kin, kinematic_cycles(kin), self.samples, subject, trial, "live")
+        return build_template(kin, kinematic_cycles(kin), self.samples, subject, trial,
+                              LIVE_SOURCE)
 
     def _analyse(self) -> GaitTemplate | None:
         self.analyses += 1
@@ -156,7 +158,8 @@ class WalkWindows:
         if travel < MIN_TRAVEL_LEGS_PER_S * leg_length(kin) * (span[1] - span[0]) \
                 or span[1] - span[0] > 2 * MAX_CYCLE_S:
             return None
-        probe = build_template(kin, recent, self.samples, self.subject, self.trial, "live")
+        probe = build_template(kin, recent, self.samples, self.subject, self.trial,
+                               LIVE_SOURCE)
         probe.meta["time"] = newest
         probe.meta["start"] = t0 + span[0]
         self._last_cycle_end = newest
