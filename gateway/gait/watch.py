@@ -10,6 +10,7 @@ import numpy as np
 
 from gateway.gait import GaitError
 from gateway.gait.angles import (
+    ASF_NAMED,
     detect_dialect,
     neutral_angles,
     positions_kinematics,
@@ -27,6 +28,7 @@ from gateway.gait.match import (
     build_template,
     rank_subjects,
 )
+from gateway.skeleton.kinematics import forward_kinematics
 from gateway.skeleton.model import Motion, Skeleton
 
 log = logging.getLogger(__name__)
@@ -81,6 +83,11 @@ class WalkWindows:
         self._hop = max(1, int(round(HOP_S * self.fps)))
         self._frames: deque[np.ndarray] = deque(maxlen=self._window)
         self._times: deque[float] = deque(maxlen=self._window)
+        # Plain BVH kinematics is per frame: each frame's joint positions are computed once,
+        # not again in each of the ~12 windows it falls in.  (ASF-named skeletons choose their
+        # bone semantics from how the whole window moves, so they are recomputed per window.)
+        self._positions: deque[np.ndarray] | None = \
+            None if self.dialect in ASF_NAMED else deque(maxlen=self._window)
         self._count = 0
         self._since = 0
         self._last_cycle_end = -np.inf
@@ -95,6 +102,8 @@ class WalkWindows:
         if block.ndim != 2 or block.shape[1] != self.skeleton.num_channels:
             raise GaitError(f"expected frames of {self.skeleton.num_channels} channels, got "
                             f"shape {np.shape(channels)}")
+        positions = forward_kinematics(self.skeleton, block) \
+            if self._positions is not None else None
         probes = []
         for k, frame in enumerate(block):
             if time is None:
@@ -103,6 +112,8 @@ class WalkWindows:
                 t = float(time) + k / self.fps
             self._frames.append(frame)
             self._times.append(t)
+            if self._positions is not None:
+                self._positions.append(positions[k])
             self._count += 1
             self._since += 1
             if self._since >= self._hop and len(self._frames) >= 2 * self._hop:
@@ -118,7 +129,10 @@ class WalkWindows:
         return probes
 
     def _kinematics(self):
-        positions = skeleton_positions(self.skeleton, np.stack(self._frames), self.dialect)
+        if self._positions is not None:
+            positions = np.stack(self._positions)
+        else:
+            positions = skeleton_positions(self.skeleton, np.stack(self._frames), self.dialect)
         return positions_kinematics(positions, self.skeleton.names, self.fps, self.dialect,
                                     neutral=self._neutral)
 
