@@ -95,17 +95,38 @@ def test_fingertip_leverage_codes_the_last_flexion(pinch):
 def test_rd_skips_a_fitted_option_fitpack_cannot_refit(pinch, monkeypatch):
     """On dense knot sets the least-squares refit can be singular (seen on the shared
     Waiting-110fps recording at 20:1); rd must drop that option, not crash."""
-    original = ClipCompressor.fitted_coefficients
+    import gateway.compress.codec as codec
+    from gateway.compress.bspline import SingularFit
 
-    def fragile(self, i, tolerance):
-        if tolerance < self._probe_tau:
-            raise ValueError("coefficients up to 1e21 are too large for a step of 0.001")
-        return original(self, i, tolerance)
+    original = ClipCompressor.fitted_sets
+    state = {"probe": False}
 
+    def fragile(self, tolerance):
+        state["probe"] = tolerance < self._probe_tau
+        try:
+            return original(self, tolerance)
+        finally:
+            state["probe"] = False
+
+    def singular(*args, **kwargs):
+        raise SingularFit("singular")
+
+    def refused(*args, **kwargs):
+        raise ValueError("coefficients up to 1e21 are too large for a step of 0.001")
+
+    # below the probe tolerance every refit fails: the batched solve, then FITPACK's
+    for name, fail, works in (("knot_set_coefficients", lambda *a: None,
+                               codec.knot_set_coefficients),
+                              ("least_squares", refused, codec.least_squares)):
+        monkeypatch.setattr(codec, name, lambda *a, _f=fail, _w=works, **k:
+                            (_f if state["probe"] else _w)(*a, **k))
+    solve = codec.FrameBasis.least_squares
+    monkeypatch.setattr(codec.FrameBasis, "least_squares", lambda self, *a, **k:
+                        (singular if state["probe"] else solve)(self, *a, **k))
     monkeypatch.setattr(ClipCompressor, "_probe_tau", 0.0, raising=False)
     comp = ClipCompressor(pinch.motion, unit_cm=0.1)
     tau = comp.tau_for_size(int(pinch.motion.frames * pinch.motion.skeleton.num_channels * 4 / 8))
-    monkeypatch.setattr(ClipCompressor, "fitted_coefficients", fragile)
+    monkeypatch.setattr(ClipCompressor, "fitted_sets", fragile)
     monkeypatch.setattr(ClipCompressor, "_probe_tau", tau * 0.9, raising=False)
     table = comp.rd_options(tau)
     assert np.isinf(table.distortion[:, 0]).all()  # τ·2^-4: the refused options

@@ -172,3 +172,22 @@ def predictor_costs(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
                              axis=1) for p in PREDICTORS], axis=1)
     best = np.argmin(costs, axis=1)
     return np.asarray(PREDICTORS)[best], costs[np.arange(len(q)), best]
+
+
+def stacked_predictor_costs(q: np.ndarray, heads: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`predictor_costs` of coefficient rows laid end to end: ``q`` ``(S, N)`` holds
+    channel ``r``'s integers from ``heads[r]`` on (each at least three); returns
+    ``(S, channels)`` predictors and costs."""
+    q = np.asarray(q, dtype=np.int64)
+    r1 = q.copy()
+    r1[:, 1:] -= q[:, :-1]
+    r1[:, heads] = q[:, heads]
+    r2 = r1.copy()
+    r2[:, 2:] = q[:, 2:] - 2 * q[:, 1:-1] + q[:, :-2]
+    r2[:, heads] = r1[:, heads]
+    r2[:, heads + 1] = r1[:, heads + 1]
+    residuals = {0: q, 1: r1, 2: r2}
+    costs = np.stack([np.add.reduceat(1.0 + 2.0 * np.log2(1.0 + np.abs(
+        residuals[p].astype(np.float64))), heads, axis=1) for p in PREDICTORS], axis=2)
+    best = np.argmin(costs, axis=2)
+    return np.asarray(PREDICTORS)[best], np.take_along_axis(costs, best[..., None], 2)[..., 0]

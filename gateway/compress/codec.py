@@ -37,7 +37,14 @@ from gateway.compress.balance import (
     joint_weights,
     position_jacobian,
 )
-from gateway.compress.candidates import BandedFit, Basis, fit_channels, predictor_costs
+from gateway.compress.bspline import FrameBasis, SingularFit
+from gateway.compress.candidates import (
+    BandedFit,
+    Basis,
+    fit_channels,
+    predictor_costs,
+    stacked_predictor_costs,
+)
 from gateway.compress.clipfile import (
     ChannelGroup,
     Clip,
@@ -61,6 +68,7 @@ from gateway.compress.predictive import (
 from gateway.compress.predictive import payload_bits as predicted_payload_bits
 from gateway.compress.represent import choose_orders, convert_channels, recoded_skeleton
 from gateway.compress.spline import (
+    DEGREE,
     ChannelCurve,
     best_predictor,
     degree_for,
@@ -400,17 +408,18 @@ class ClipCompressor:
         at = 0
         for k in levels:
             tol = tau * math.exp(0.5 * k * math.log(2.0))
-            for i in range(n):
-                steps = np.array([[self._step(i, tol, b) for b in betas]])
-                try:
-                    knots, coefficients = self.fitted_coefficients(i, tol)
-                except ValueError:
-                    # FITPACK put a knot on nearly every frame (a short clip at a tight
-                    # tolerance) and the refit on them is singular: no such option
-                    continue
-                self._tabulate(table, np.array([i]), at, knots, False,
-                               np.asarray(coefficients, dtype=np.float64)[None, :], steps,
-                               Basis(self.frames, knots, table.degree))
+            steps = np.array([[self._step(i, tol, b) for b in betas] for i in range(n)])
+            fitted = self.fitted_sets(tol)
+            rows = [i for i, f in enumerate(fitted) if f is not None]
+            if table.degree == DEGREE:
+                self._tabulate_sets(table, np.array(rows, dtype=np.int64), at,
+                                    [fitted[i] for i in rows], steps[rows])
+            else:  # a clip of a few frames: one channel at a time
+                for i in rows:
+                    knots, coefficients = fitted[i]
+                    self._tabulate(table, np.array([i]), at, knots, False,
+                                   coefficients[None, :], steps[i : i + 1],
+                                   Basis(self.frames, knots, table.degree))
             at += len(betas)
         everyone = np.arange(n)
         for count in counts:
@@ -434,11 +443,73 @@ class ClipCompressor:
             at += len(uniform_steps)
         return table
 
-    def fitted_coefficients(self, i: int, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
-        """FITPACK's knots for channel ``i`` at ``tolerance`` and the weighted least-squares
-        coefficients on them (unquantised; as :meth:`curve` fits them)."""
-        knots = self.knots(i, tolerance)
-        return knots, least_squares(self.coded[:, i], knots, self.weights[:, i])
+    def fitted_sets(self, tolerance: float) -> list[tuple[np.ndarray, np.ndarray] | None]:
+        """Every coded channel's FITPACK knots at ``tolerance`` (placed together) and the
+        weighted least-squares coefficients on them (unquantised; as :meth:`curve` fits
+        them: the knot placement's last stage fit, else one banded solve for all); None for a
+        channel whose refit is singular even for FITPACK (a knot on nearly every frame)."""
+        n = self.num_coded
+        self._place([(i, float(tolerance)) for i in range(n)])
+        knots = [self._knots[(i, float(tolerance))] for i in range(n)]
+        given = [knot_set_coefficients(self._stages, i, kn) for i, kn in enumerate(knots)]
+        need = [i for i, c in enumerate(given) if c is None]
+        if need and degree_for(self.frames) > 0:
+            try:
+                basis = FrameBasis(self.frames, [knots[i] for i in need], degree_for(self.frames))
+                solved = basis.split(basis.least_squares(self.coded[:, need].T,
+                                                         self.weights[:, need].T ** 2))
+            except SingularFit:
+                solved = [None] * len(need)
+            for i, c in zip(need, solved, strict=True):
+                given[i] = c
+        out: list[tuple[np.ndarray, np.ndarray] | None] = []
+        for i, (kn, c) in enumerate(zip(knots, given, strict=True)):
+            if c is None:
+                try:
+                    c = least_squares(self.coded[:, i], kn, self.weights[:, i])
+                except ValueError:
+                    # FITPACK put a knot on nearly every frame (a short clip at a tight
+                    # tolerance) and the refit on them is singular: no such option
+                    out.append(None)
+                    continue
+            out.append((kn, np.asarray(c, dtype=np.float64)))
+        return out
+
+    def _tabulate_sets(self, table: RDTable, channels: np.ndarray, at: int,
+                       fitted: list[tuple[np.ndarray, np.ndarray]], steps: np.ndarray) -> None:
+        """:meth:`_tabulate` for channels each with its own (FITPACK) knot set, all at once
+        on one ``bspline.FrameBasis`` (cubic): ``fitted[r]`` = channel ``channels[r]``'s
+        ``(knots, coefficients)``, ``steps`` ``(channels, S)``."""
+        if not len(channels):
+            return
+        knot_sets = [np.asarray(kn, dtype=np.int64) for kn, _ in fitted]
+        basis = FrameBasis(self.frames, knot_sets, table.degree)
+        heads = basis.offsets[:-1]
+        owner = np.repeat(np.arange(len(channels)), basis.num_coefficients)
+        flat = np.concatenate([c for _, c in fitted])
+        scaled = flat[None, :] / steps[owner].T  # (S, all coefficients)
+        with np.errstate(invalid="ignore"):
+            fine = np.abs(scaled) < 2.0**50  # what spline.quantise accepts
+        ok = np.logical_and.reduceat(fine, heads, axis=1).T  # (channels, S)
+        q = np.round(np.where(fine, scaled, 0.0)).astype(np.int64)
+        predictors, bits = stacked_predictor_costs(q, heads)  # (S, channels)
+        bits = bits.T + 8.0 + np.array([residual_cost(np.diff(np.concatenate([[0], kn])) - 1)
+                                        for kn in knot_sets])[:, None]
+        w = self.weights[:, channels].T
+        x = self.coded[:, channels].T
+        d = np.empty(ok.shape)
+        for s in range(steps.shape[1]):
+            values = basis.evaluate(q[s] * steps[owner, s])
+            d[:, s] = np.mean((w * (values - x)) ** 2, axis=1)
+        cols = slice(at, at + steps.shape[1])
+        table.distortion[channels, cols] = np.where(ok, d, np.inf)
+        table.rate[channels, cols] = np.where(ok, bits, np.inf)
+        ends = basis.offsets[1:]
+        for r, c in enumerate(channels.tolist()):
+            row = table.options[c]
+            for s in np.flatnonzero(ok[r]).tolist():
+                row[at + s] = (knot_sets[r], float(steps[r, s]), q[s, heads[r]:ends[r]],
+                               int(predictors[s, r]), False)
 
     def _tabulate(self, table: RDTable, channels: np.ndarray, at: int, knots, uniform: bool,
                   coefficients: np.ndarray, steps: np.ndarray, basis: Basis) -> None:
