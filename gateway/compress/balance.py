@@ -112,14 +112,17 @@ class ChannelJacobian:
         return cls(frames, joints, columns, blocks)
 
     @classmethod
-    def of_motion(cls, skeleton: Skeleton, channels: np.ndarray, joints) -> ChannelJacobian:
-        """:func:`position_jacobian`'s blocks, without the whole array."""
+    def of_motion(cls, skeleton: Skeleton, channels: np.ndarray, joints, fast: bool = False
+                  ) -> ChannelJacobian:
+        """:func:`position_jacobian`'s blocks, without the whole array (``fast``: numpy Euler
+        products, see ``allocate.channel_motions``)."""
         joints = [int(d) for d in joints]
         where = {d: k for k, d in enumerate(joints)}
         frames = np.shape(channels)[0]
         columns: list = [np.zeros(0, dtype=np.int64)] * skeleton.num_channels
         blocks = [np.zeros((frames, 0, 3))] * skeleton.num_channels
-        for column, j, name, axis, moved, rel in channel_motions(skeleton, channels, joints):
+        for column, j, name, axis, moved, rel in channel_motions(skeleton, channels, joints,
+                                                                 fast):
             index = np.array([where[d] for d in moved], dtype=np.int64)
             if name in POSITION_CHANNELS:
                 index = np.sort(np.append(index, where[j])) if j in where else index

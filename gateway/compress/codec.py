@@ -141,6 +141,13 @@ REUSE_KNOTS = True
 #: choice at a slope and one forward kinematics, no fit: cheap).  0.01 → 0.003 took 85_12 at
 #: 0.031 cm from 6.696 to 6.707:1 (the ratio −8…8 levels had), the other ACL points ±0.02 %.
 RD_ERROR_SLACK = 0.003
+#: Worst relative error of the size estimate (``clipfile.payload_bits``) after scaling by the
+#: last coded file's coded ÷ estimated bytes: ``rd`` runs the coder (a whole-file pass, ~0.1 s
+#: on a one-minute clip) only on choices whose scaled estimate is this close to the byte
+#: target, where the estimate cannot tell fit from overshoot.  Measured on the one-minute
+#: 17_10 + 85_12 clip at 62:1: the raw estimate was 0.06–0.08 % above the coded size on all
+#: 20 coded choices, and the scaled one within 0.02 %.
+SIZE_ESTIMATE_ERROR = 0.002
 #: Allocation passes of balanced ``rd`` (the first on RMS leverage, each next one with joints
 #: weighted by the inverse of the previous pass's per-joint error).
 PASSES = 3
@@ -296,6 +303,9 @@ class ClipCompressor:
         self.cost_joints = (self.skeleton.end_effectors if cost_joints == "end"
                             else self.skeleton.real_joints if leverage_joints == "real"
                             else list(range(len(self.skeleton))))
+        self._coded: list[tuple[list[ChannelCurve], bytes]] = []  # the last files coded
+        self._size_factor = 1.0  # coded ÷ estimated bytes of the last choice coded
+        self.size_error = SIZE_ESTIMATE_ERROR
         # every byte of the file but the payload and its length: fixed for this motion
         self._overhead = len(self.encode([])) - len(encode_payload([], self.frames)) - 1
 
@@ -543,20 +553,15 @@ class ClipCompressor:
         """The equal-slope choice whose file is as large as possible within ``target_bytes``."""
         budget_bits = 8.0 * target_bytes
         best = None
-        factor = 1.0  # coded ÷ estimated bytes of the last coded choice
-        for k in range(12):
+        for _ in range(12):
             curves = table.pick(lagrangian_allocation(table.distortion, table.rate, budget_bits))
-            estimate = self.estimated_size(curves)
-            actual = estimate * factor
-            # the coder (a whole-file pass) runs only on choices the estimate puts near the
-            # target (a tenth of the time of coding every trial on a one-minute clip)
-            if k >= 6 or target_bytes * 0.99 <= actual <= target_bytes * 1.005:
-                actual = len(self.encode(curves))
-                factor = actual / estimate
-                if actual <= target_bytes and (best is None or actual > best[0]):
-                    best = (actual, curves)
-                if target_bytes * 0.995 <= actual <= target_bytes:
-                    break
+            # the coder (a whole-file pass) runs only on choices the estimate cannot place
+            # on one side of the target (``coded_size``)
+            actual = self.coded_size(curves, target_bytes)
+            if actual <= target_bytes and (best is None or actual > best[0]):
+                best = (actual, curves)
+            if target_bytes * 0.995 <= actual <= target_bytes:
+                break
             # the estimate is off by a near-constant factor: rescale the budget and solve again
             # (a little below when over, so a choice stuck one byte too large moves on)
             budget_bits *= target_bytes / actual * (0.997 if actual > target_bytes else 1.0)
@@ -588,7 +593,27 @@ class ClipCompressor:
                     curves, groups, self.orders)
 
     def encode(self, curves: list[ChannelCurve]) -> bytes:
-        return encode_clip(self.clip(curves))
+        """The clip file of ``curves`` (the last few files coded are kept: ``rd`` codes its
+        choice while it searches and the caller writes the same one)."""
+        for kept, data in self._coded:
+            if len(kept) == len(curves) and all(a is b for a, b in zip(kept, curves,
+                                                                       strict=True)):
+                return data
+        data = encode_clip(self.clip(curves))
+        self._coded = [(list(curves), data), *self._coded[:3]]
+        return data
+
+    def coded_size(self, curves: list[ChannelCurve], target_bytes: int) -> int:
+        """File bytes of ``curves`` as far as a ``target_bytes`` budget needs them: the
+        coder's exact count when the scaled estimate is within ``size_error`` of the target
+        (fit or overshoot hangs on it), else the scaled estimate."""
+        estimate = self.estimated_size(curves)
+        scaled = estimate * self._size_factor
+        if abs(scaled - target_bytes) > self.size_error * target_bytes:
+            return int(math.ceil(scaled))
+        actual = len(self.encode(curves))
+        self._size_factor = actual / estimate
+        return actual
 
     def decoded_channels(self, coded_values: np.ndarray) -> np.ndarray:
         return channels_from_coded(self.skeleton.num_channels, self.plain, self.pca,
@@ -609,8 +634,8 @@ class ClipCompressor:
     def joint_errors(self, coded_values: np.ndarray) -> np.ndarray:
         """Mean distance (file unit) of each real joint between original and decoded motion."""
         channels = self.decoded_channels(coded_values)
-        d = np.linalg.norm(forward_kinematics(self.coded_skeleton, channels) - self.positions,
-                           axis=-1)
+        d = np.linalg.norm(forward_kinematics(self.coded_skeleton, channels, fast=self.fast)
+                           - self.positions, axis=-1)
         return d[:, self.skeleton.real_joints].mean(axis=0)
 
     def report(self, coded_values: np.ndarray, fast: bool = False
@@ -892,7 +917,7 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
         raise CompressionError(f"tolerance must be a positive number of cm, got {tolerance_cm}")
     comp = ClipCompressor(motion, unit_cm=unit_cm, groups=groups, pca_variance=pca_variance,
                           beta=beta, cost_joints=cost, leverage=leverage,
-                          fast_kinematics=method in ("fixed", "optimized"))
+                          fast_kinematics=method in ("fixed", "optimized", "rd"))
 
     def stage(name: str):
         return (lambda k, n: progress(name, k, n)) if progress else None
@@ -947,10 +972,16 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
                                                       else comp.size(tau))
         # at an error bound the balance bought nothing measurable (17_10 at 0.03 cm: 6.15 vs
         # 6.14:1) and costs three allocations: size targets only
+        balance = leverage == "real" and not groups and max_error_cm is None
         try:
-            curves = rd_balanced(comp, tau, size, max_error_cm, balance=leverage == "real"
-                                 and not groups and max_error_cm is None,
+            curves = rd_balanced(comp, tau, size, max_error_cm, balance=balance,
                                  progress=stage("allocate"))
+            if curves is not None and size is not None and len(comp.encode(curves)) > size:
+                # the size estimate erred beyond SIZE_ESTIMATE_ERROR: again, coding every
+                # choice near the target
+                comp.size_error = math.inf
+                curves = rd_balanced(comp, tau, size, max_error_cm, balance=balance,
+                                     progress=stage("allocate"))
         except CompressionError:
             curves = None  # a clip too short for any choice to fit: the fixed curves do
     if curves is None and target is not None:
@@ -994,7 +1025,7 @@ def rd_curves(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: 
     for _ in range(6):
         shaped = compensated_curves(comp, curves, jacobian, joint_weights=joint_weights,
                                     systems=systems)
-        actual = len(comp.encode(shaped))
+        actual = comp.coded_size(shaped, size)
         if actual <= size:
             error = comp.distortion(comp.values(shaped))
             if error < best_error:
@@ -1092,7 +1123,7 @@ def rd_balanced(comp: ClipCompressor, tau: float, size: int | None, max_error_cm
     if not balance:
         return rd_curves(comp, tau, size, max_error_cm, progress)
     jacobian = ChannelJacobian.of_motion(comp.coded_skeleton, comp.channels,
-                                         comp.skeleton.real_joints)
+                                         comp.skeleton.real_joints, fast=comp.fast)
     best, best_key = None, None
     weights = None
     for k in range(PASSES):
