@@ -109,12 +109,20 @@ def _band(basis: Basis, w2: np.ndarray) -> np.ndarray:
     return band.reshape((k + 1, m) + w2.shape[1:])
 
 
-def fit_channels(basis: Basis, weights: np.ndarray, values: np.ndarray) -> np.ndarray:
+def normal_band(basis: Basis, weights: np.ndarray) -> np.ndarray:
+    """Upper band ``(degree + 1, size, C)`` of each channel's ``Bᵀ·diag(w²)·B`` for weights
+    ``(F, C)`` (``band[k − d, j] = N[j − d, j]``)."""
+    return _band(basis, np.asarray(weights, dtype=np.float64) ** 2)
+
+
+def fit_channels(basis: Basis, weights: np.ndarray, values: np.ndarray,
+                 band: np.ndarray | None = None) -> np.ndarray:
     """Weighted least-squares coefficients ``(C, size)`` of ``values`` ``(F, C)`` with weights
-    ``(F, C)``, all on one basis (one band assembly for every channel); a row is NaN where the
-    system is too ill-conditioned for normal equations (``MIN_PIVOT_RATIO``)."""
+    ``(F, C)``, all on one basis (one band assembly for every channel, or the given
+    :func:`normal_band`); a row is NaN where the system is too ill-conditioned for normal
+    equations (``MIN_PIVOT_RATIO``)."""
     w2 = np.asarray(weights, dtype=np.float64) ** 2
-    band = _band(basis, w2)
+    band = _band(basis, w2) if band is None else band
     wy = w2 * np.asarray(values, dtype=np.float64)
     rhs = basis.gather(wy)
     out = np.full((wy.shape[1], basis.size), np.nan)
@@ -127,6 +135,27 @@ def fit_channels(basis: Basis, weights: np.ndarray, values: np.ndarray) -> np.nd
         if pivots.min() >= MIN_PIVOT_RATIO * pivots.max():
             out[c] = cho_solve_banded((factor, False), rhs[:, c])
     return out
+
+
+def quantised_errors(basis: Basis, weights: np.ndarray, values: np.ndarray,
+                     coefficients: np.ndarray, deltas: np.ndarray, band: np.ndarray
+                     ) -> np.ndarray:
+    """Mean ``(w·(B(c + δ) − y))²`` over frames ``(C, S)`` for each channel's coefficients
+    ``c`` ``(C, size)`` moved by each of ``δ`` ``(C, S, size)`` (the quantisation errors),
+    without evaluating the ``C·S`` curves: with ``r = Bc − y``, the sum is
+    ``Σw²r² + 2δ·Bᵀw²r + δᵀNδ`` (``N`` the channel's :func:`normal_band`)."""
+    w2 = (np.asarray(weights, dtype=np.float64) ** 2).T  # (C, F)
+    r = basis.evaluate(coefficients) - np.asarray(values, dtype=np.float64).T  # (C, F)
+    total = np.sum(w2 * r * r, axis=1)[:, None]
+    g = basis.gather((w2 * r).T).T  # (C, size)
+    total = total + 2.0 * np.einsum("csm,cm->cs", deltas, g)
+    k = basis.degree
+    for d in range(k + 1):
+        upper = np.moveaxis(band[k - d, d:], -1, 0)  # (C, size − d): N[j − d, j]
+        term = np.einsum("cm,csm->cs", upper, deltas[:, :, d:] * deltas[:, :, : deltas.shape[2]
+                                                                         - d])
+        total = total + (term if d == 0 else 2.0 * term)
+    return total / basis.frames
 
 
 class BandedFit:

@@ -42,7 +42,9 @@ from gateway.compress.candidates import (
     BandedFit,
     Basis,
     fit_channels,
+    normal_band,
     predictor_costs,
+    quantised_errors,
     stacked_predictor_costs,
 )
 from gateway.compress.clipfile import (
@@ -435,7 +437,8 @@ class ClipCompressor:
         for count in counts:
             knots = uniform_knots(self.frames, int(count))
             basis = Basis(self.frames, knots, table.degree)
-            coefficients = fit_channels(basis, self.weights, self.coded)
+            band = normal_band(basis, self.weights)
+            coefficients = fit_channels(basis, self.weights, self.coded, band)
             for i in np.flatnonzero(np.isnan(coefficients[:, 0])):
                 # too ill-conditioned for normal equations: FITPACK's own solver decides
                 try:
@@ -449,7 +452,7 @@ class ClipCompressor:
             coefficients[blown] = np.nan
             steps = np.array([[self._step(i, tau * math.exp(0.5 * k * math.log(2.0)), self.beta)
                                for k in uniform_steps] for i in range(n)])
-            self._tabulate(table, everyone, at, knots, True, coefficients, steps, basis)
+            self._tabulate(table, everyone, at, knots, True, coefficients, steps, basis, band)
             at += len(uniform_steps)
         return table
 
@@ -522,7 +525,8 @@ class ClipCompressor:
                                int(predictors[s, r]), False)
 
     def _tabulate(self, table: RDTable, channels: np.ndarray, at: int, knots, uniform: bool,
-                  coefficients: np.ndarray, steps: np.ndarray, basis: Basis) -> None:
+                  coefficients: np.ndarray, steps: np.ndarray, basis: Basis,
+                  band: np.ndarray | None = None) -> None:
         """Fill ``table``'s options ``at …`` of ``channels`` with one knot set quantised at
         each channel's ``steps`` ``(channels, S)``: distortion, bits and the option itself
         (left out where the set does not exist, a NaN row of ``coefficients``, or a step is
@@ -535,10 +539,15 @@ class ClipCompressor:
         predictors, bits = predictors.reshape(ok.shape), bits.reshape(ok.shape) + 8.0
         if not uniform:
             bits += residual_cost(np.diff(np.concatenate([[0], knots])) - 1)
-        values = basis.evaluate(q * steps[:, :, None])  # (channels, S, F)
-        w = self.weights[:, channels].T[:, None, :]
-        x = self.coded[:, channels].T[:, None, :]
-        d = np.mean((w * (values - x)) ** 2, axis=2)
+        if band is None:
+            values = basis.evaluate(q * steps[:, :, None])  # (channels, S, F)
+            w = self.weights[:, channels].T[:, None, :]
+            x = self.coded[:, channels].T[:, None, :]
+            d = np.mean((w * (values - x)) ** 2, axis=2)
+        else:  # every channel's normal equations at hand: no curve evaluated per step
+            c = np.where(np.isfinite(coefficients), coefficients, 0.0)
+            d = quantised_errors(basis, self.weights[:, channels], self.coded[:, channels], c,
+                                 q * steps[:, :, None] - c[:, None, :], band[..., channels])
         knots = np.asarray(knots, dtype=np.int64)
         cols = slice(at, at + steps.shape[1])
         table.distortion[channels, cols] = np.where(ok, d, np.inf)
