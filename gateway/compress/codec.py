@@ -582,8 +582,14 @@ class ClipCompressor:
                      ) -> list[ChannelCurve]:
         """The cheapest equal-slope choice whose RMSE stays within ``max_rmse_cm``."""
         def error(lam: float) -> float:
-            return self.distortion(self.values(table.pick(
-                choose_at_slope(table.distortion, table.rate, lam)))) * self.unit_cm
+            choice = choose_at_slope(table.distortion, table.rate, lam)
+            for i, k in enumerate(choice.tolist()):
+                if (i, k) not in decoded:  # most channels keep their option from try to try
+                    decoded[(i, k)] = table.curve(i, k).evaluate(self.frames)
+            return self.distortion(np.stack([decoded[(i, k)] for i, k in
+                                             enumerate(choice.tolist())], axis=1)) * self.unit_cm
+
+        decoded: dict[tuple[int, int], np.ndarray] = {}
 
         # slope scale: squared file units per bit for this error spread over the channels
         start = (max_rmse_cm / self.unit_cm) ** 2 / (self.num_coded * 100.0)
