@@ -99,10 +99,11 @@ def test_rd_table_holds_the_one_curve_fits(comp):
 def test_basis_rows_are_scipys_design_matrix(frames, knots, degree):
     from scipy.interpolate import BSpline
 
-    from gateway.compress.candidates import basis_rows, knot_vector
+    from gateway.compress.bspline import knot_vector
 
     t = knot_vector(frames, np.asarray(knots), degree)
     design = BSpline.design_matrix(np.arange(frames, dtype=np.float64), t, degree)
-    start, values = basis_rows(frames, t, degree)
-    assert np.array_equal(start, design.indices.reshape(frames, degree + 1)[:, 0])
-    assert np.allclose(values, design.data.reshape(frames, degree + 1), rtol=0, atol=1e-14)
+    basis = Basis(frames, np.asarray(knots, dtype=np.int64), degree)
+    assert np.array_equal(basis.start, design.indices.reshape(frames, degree + 1)[:, 0])
+    assert np.allclose(basis.values, design.data.reshape(frames, degree + 1), rtol=0,
+                       atol=1e-14)

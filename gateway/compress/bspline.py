@@ -19,11 +19,45 @@ FITPACK for that channel.
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import LinAlgError, solveh_banded
+from scipy.linalg import LinAlgError, cholesky_banded
+from scipy.linalg.lapack import dpbtrs
+
+#: Normal equations square the condition number; a factor whose smallest pivot falls this far
+#: below its largest is left to FITPACK's Givens rotations (dense knot sets, near-singular) by
+#: callers that ask :func:`well_conditioned`.
+MIN_PIVOT_RATIO = 1e-10
 
 
 class SingularFit(ValueError):
     """The normal equations of a least-squares spline are not (numerically) positive definite."""
+
+
+def factor_normal(band: np.ndarray) -> np.ndarray:
+    """Upper banded Cholesky factor of normal equations in ``solveh_banded``'s upper form
+    (``band[k + i − j, j] = A[i, j]``); raises :class:`SingularFit` when not positive
+    definite."""
+    try:
+        return cholesky_banded(band, lower=False, check_finite=False)
+    except (LinAlgError, ValueError) as exc:
+        raise SingularFit(f"normal equations of {band.shape[1]} coefficients are "
+                          f"singular") from exc
+
+
+def well_conditioned(factor: np.ndarray) -> bool:
+    """Whether a :func:`factor_normal` factor's pivots stay within ``MIN_PIVOT_RATIO``."""
+    pivots = factor[-1] ** 2
+    return bool(pivots.min() >= MIN_PIVOT_RATIO * pivots.max())
+
+
+def solve_factored(factor: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """Solution ``(n, ...)`` of the factored system for right-hand sides ``(n, ...)`` (LAPACK's
+    banded Cholesky solve itself, as ``solveh_banded`` runs it after factoring: its checks
+    cost more than the solve here)."""
+    b = np.asarray(rhs, dtype=np.float64)
+    x, info = dpbtrs(factor, b.reshape(len(b), -1), lower=0)
+    if info != 0:
+        raise SingularFit(f"banded solve failed ({info})")
+    return x.reshape(b.shape)
 
 
 def knot_vector(frames: int, knots: np.ndarray, degree: int) -> np.ndarray:
@@ -132,8 +166,8 @@ class FrameBasis:
         for a in range(k + 1):
             rhs[first + a] += sums[len(pairs) + a]
         try:
-            c = solveh_banded(band, rhs, check_finite=False)
-        except (LinAlgError, ValueError) as exc:
+            c = solve_factored(factor_normal(band), rhs)
+        except SingularFit as exc:
             raise SingularFit(f"a least-squares spline over {self.frames} frames is "
                               f"singular") from exc
         if not np.all(np.isfinite(c)):

@@ -1,5 +1,8 @@
-"""Many candidate curves of one channel at once: B-spline basis rows, fixed-knot weighted least
-squares through banded normal equations, and the quantised candidates' values and bit costs.
+"""Many candidate curves of one channel at once: the B-spline basis of one knot set as a sparse
+design matrix, fixed-knot weighted least squares through banded normal equations, and the
+quantised candidates' values, errors and bit costs.  The basis rows, the factoring and the
+solves are :mod:`bspline`'s (which fits many knot sets at once); this module adds what serves
+one knot set shared by many channels and steps.
 
 ``rd`` tabulates hundreds of candidate curves per channel; most share a knot set and differ
 only in the quantisation step, so the basis, the least-squares solve and the decoded values of a
@@ -12,42 +15,16 @@ choice; :class:`BandedFit` solves the same weighted problem as ``spline.least_sq
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import cho_solve_banded, cholesky_banded
-from scipy.linalg.lapack import dpbtrs
 from scipy.sparse import csr_array
 
+from gateway.compress.bspline import (
+    FrameBasis,
+    SingularFit,
+    factor_normal,
+    solve_factored,
+    well_conditioned,
+)
 from gateway.compress.spline import PREDICTORS
-
-
-def knot_vector(frames: int, knots: np.ndarray, degree: int) -> np.ndarray:
-    """The full knot vector of a clip curve (as ``ChannelCurve.knot_vector``)."""
-    end = float(max(frames - 1, 0))
-    return np.concatenate([np.zeros(degree + 1), np.asarray(knots, dtype=np.float64),
-                           np.full(degree + 1, end)])
-
-
-def basis_rows(frames: int, t: np.ndarray, degree: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(start (F,), values (F, degree + 1))`` of the B-splines on knot vector ``t`` at frames
-    ``0 … F−1``: de Boor's recurrence for every frame at once (as
-    ``BSpline.design_matrix``, whose per-call set-up is most of its cost here)."""
-    x = np.arange(frames, dtype=np.float64)
-    k = degree
-    last = len(t) - k - 2  # the last non-empty interval: the end frame belongs to it
-    mu = np.clip(np.searchsorted(t, x, side="right") - 1, k, last)
-    values = np.zeros((frames, k + 1))
-    values[:, 0] = 1.0
-    left = np.empty((frames, k + 1))
-    right = np.empty((frames, k + 1))
-    for r in range(1, k + 1):
-        left[:, r] = x - t[mu + 1 - r]
-        right[:, r] = t[mu + r] - x
-        saved = np.zeros(frames)
-        for j in range(r):
-            temp = values[:, j] / (right[:, j + 1] + left[:, r - j])
-            values[:, j] = saved + right[:, j + 1] * temp
-            saved = left[:, r - j] * temp
-        values[:, r] = saved
-    return (mu - k).astype(np.int64), values
 
 
 class Basis:
@@ -60,9 +37,9 @@ class Basis:
         if degree == 0:  # one constant (a one-frame clip)
             self.start = np.zeros(frames, dtype=np.int64)
             self.values = np.ones((frames, 1))
-        else:
-            self.start, self.values = basis_rows(frames, knot_vector(frames, knots, degree),
-                                                 degree)
+        else:  # de Boor's recurrence over every frame (``bspline.FrameBasis``, one channel)
+            rows = FrameBasis(frames, [np.asarray(knots, dtype=np.int64)], degree)
+            self.start, self.values = rows.first, np.stack(rows.values, axis=1)
         width = degree + 1
         # the design matrix, sparse: a product with it is many times faster than a gather
         self._design = csr_array(
@@ -91,11 +68,6 @@ class Basis:
                           ((self.start[:, None] + np.arange(width)).ravel(),
                            np.repeat(np.arange(self.frames), width))),
                          shape=(self.size, self.frames))
-
-
-#: Normal equations square the condition number; a factor whose smallest pivot falls this far
-#: below its largest is left to FITPACK's Givens rotations (dense knot sets, near-singular).
-MIN_PIVOT_RATIO = 1e-10
 
 
 def _band(basis: Basis, w2: np.ndarray) -> np.ndarray:
@@ -128,12 +100,11 @@ def fit_channels(basis: Basis, weights: np.ndarray, values: np.ndarray,
     out = np.full((wy.shape[1], basis.size), np.nan)
     for c in range(wy.shape[1]):
         try:
-            factor = cholesky_banded(band[:, :, c], lower=False)
-        except np.linalg.LinAlgError:
+            factor = factor_normal(band[:, :, c])
+        except SingularFit:
             continue
-        pivots = factor[-1] ** 2
-        if pivots.min() >= MIN_PIVOT_RATIO * pivots.max():
-            out[c] = cho_solve_banded((factor, False), rhs[:, c])
+        if well_conditioned(factor):
+            out[c] = solve_factored(factor, rhs[:, c])
     return out
 
 
@@ -166,22 +137,17 @@ class BandedFit:
     def __init__(self, basis: Basis, weights: np.ndarray) -> None:
         self.basis = basis
         self._w2 = np.asarray(weights, dtype=np.float64) ** 2
-        self.factor = cholesky_banded(_band(basis, self._w2), lower=False)
+        self.factor = factor_normal(_band(basis, self._w2))
 
     @property
     def conditioned(self) -> bool:
         """Whether normal equations are safe here (else use ``spline.least_squares``)."""
-        pivots = self.factor[-1] ** 2
-        return bool(pivots.min() >= MIN_PIVOT_RATIO * pivots.max())
+        return well_conditioned(self.factor)
 
     def solve(self, y: np.ndarray) -> np.ndarray:
         """Coefficients ``(size,)`` of the fit to ``y`` ``(F,)``."""
-        rhs = self.basis.gather(self._w2 * np.asarray(y, dtype=np.float64))
-        # LAPACK's banded Cholesky solve itself: cho_solve_banded's checks cost more than it
-        x, info = dpbtrs(self.factor, rhs[:, None], lower=0)
-        if info != 0:
-            raise np.linalg.LinAlgError(f"dpbtrs failed ({info})")
-        return x[:, 0]
+        return solve_factored(self.factor, self.basis.gather(self._w2 * np.asarray(
+            y, dtype=np.float64)))
 
 
 def predictor_costs(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1119,12 +1119,9 @@ def refit_system(comp: ClipCompressor, c: int, curve: ChannelCurve) -> BandedFit
     it is too ill-conditioned for normal equations (FITPACK's own solver then refits)."""
     try:
         fit = BandedFit(Basis(comp.frames, curve.knots, curve.degree), comp.weights[:, c])
-    except np.linalg.LinAlgError:
+    except SingularFit:
         return None
-    diagonal = fit.factor[-1] ** 2
-    if diagonal.min() < 1e-10 * diagonal.max():
-        return None
-    return fit
+    return fit if fit.conditioned else None
 
 
 def rd_balanced(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: float | None,
