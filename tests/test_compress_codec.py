@@ -191,3 +191,41 @@ def test_finger_groups_of_a_hand_skeleton():
     assert all(sk.channel_labels[c].split(".")[1].endswith("rotation") for c in groups[0])
     # CMU's hand stubs (one "fingers" and one "thumb" joint per hand) are left alone
     assert finger_groups(read_bvh(FIXTURES / "cmu_60_01_short.bvh").skeleton) == []
+
+
+def test_rd_codes_the_file_only_where_the_estimate_cannot_decide(motion, monkeypatch):
+    import gateway.compress.codec as codec
+
+    comp = ClipCompressor(motion)
+    curves, _ = comp.build(comp.tau_for_size(int(motion.frames * motion.skeleton.num_channels
+                                                 * 4 / 20)))
+    coded = []
+    real = codec.encode_clip
+    monkeypatch.setattr(codec, "encode_clip", lambda clip: coded.append(1) or real(clip))
+    exact = len(real(comp.clip(curves)))
+    estimate = comp.estimated_size(curves)
+    far = int(exact * 1.05)
+    assert comp.coded_size(curves, far) == estimate and not coded  # clearly fits: no coding
+    assert comp.coded_size(curves, exact) == exact and len(coded) == 1
+    assert comp.coded_size(curves, exact - 1) == exact and len(coded) == 1  # kept, not recoded
+    assert comp.encode(list(curves)) == real(comp.clip(curves))
+
+
+def test_rd_reruns_coding_every_choice_when_the_estimate_misled_it(motion, monkeypatch):
+    """An estimate that says a choice fits when the coded file does not must not make
+    compress fail or overshoot: rd runs again, coding every choice near the target."""
+    import gateway.compress.codec as codec
+
+    honest = ClipCompressor.coded_size
+    # an estimate 3 % low that never asks the coder (while the size error is finite)
+    monkeypatch.setattr(ClipCompressor, "coded_size", lambda self, curves, target: (
+        honest(self, curves, target) if self.size_error == float("inf")
+        else int(self.estimated_size(curves) * 0.97)))
+    runs = []
+    balanced = codec.rd_balanced
+    monkeypatch.setattr(codec, "rd_balanced", lambda comp, *a, **k: runs.append(
+        comp.size_error) or balanced(comp, *a, **k))
+    target = 25.0
+    result = compress(motion, ratio=target, method="rd")
+    assert result.ratio >= target
+    assert len(runs) == 2 and runs[1] == float("inf")
