@@ -583,13 +583,18 @@ class ClipCompressor:
         """The cheapest equal-slope choice whose RMSE stays within ``max_rmse_cm``."""
         def error(lam: float) -> float:
             choice = choose_at_slope(table.distortion, table.rate, lam)
+            key = choice.tobytes()
+            if key in errors:  # the error is a staircase in λ: the search's last steps
+                return errors[key] * self.unit_cm  # often land on a tread measured already
             for i, k in enumerate(choice.tolist()):
                 if (i, k) not in decoded:  # most channels keep their option from try to try
                     decoded[(i, k)] = table.curve(i, k).evaluate(self.frames)
-            return self.distortion(np.stack([decoded[(i, k)] for i, k in
-                                             enumerate(choice.tolist())], axis=1)) * self.unit_cm
+            errors[key] = self.distortion(np.stack([decoded[(i, k)] for i, k in
+                                                    enumerate(choice.tolist())], axis=1))
+            return errors[key] * self.unit_cm
 
         decoded: dict[tuple[int, int], np.ndarray] = {}
+        errors: dict[bytes, float] = {}
 
         # slope scale: squared file units per bit for this error spread over the channels
         start = (max_rmse_cm / self.unit_cm) ** 2 / (self.num_coded * 100.0)
