@@ -9,7 +9,8 @@ spaced knots that cost nothing to code) and picks one per channel at a common di
 slope λ.  A target ratio or error is met by a log-space root search on ``τ`` (or λ).  Joints
 near gimbal lock are coded in another Euler order (``represent``) and every Euler joint is made
 continuous first, so no spline chases a ±360° wrap.  The searches measure sizes with the
-coder's numpy estimate (``clipfile.payload_bits``) and code the file once at the end.  Curves
+coder's numpy estimate (``clipfile.payload_bits``) and code the file once at the end
+(``rd``: wherever the estimate cannot tell fit from overshoot, ``SIZE_ESTIMATE_ERROR``).  Curves
 are fitted many channels at a time (``spline.fit_knot_sets``/``fit_curves``: Dierckx's knot
 replay and the least-squares fits of all channels in one banded solve per stage), and the
 heuristic's ±α probes of every channel are fitted, priced and sized together.
