@@ -1,5 +1,8 @@
-"""Many candidate curves of one channel at once: B-spline basis rows, fixed-knot weighted least
-squares through banded normal equations, and the quantised candidates' values and bit costs.
+"""Many candidate curves of one channel at once: the B-spline basis of one knot set as a sparse
+design matrix, fixed-knot weighted least squares through banded normal equations, and the
+quantised candidates' values, errors and bit costs.  The basis rows, the factoring and the
+solves are :mod:`bspline`'s (which fits many knot sets at once); this module adds what serves
+one knot set shared by many channels and steps.
 
 ``rd`` tabulates hundreds of candidate curves per channel; most share a knot set and differ
 only in the quantisation step, so the basis, the least-squares solve and the decoded values of a
@@ -12,42 +15,16 @@ choice; :class:`BandedFit` solves the same weighted problem as ``spline.least_sq
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import cho_solve_banded, cholesky_banded
-from scipy.linalg.lapack import dpbtrs
 from scipy.sparse import csr_array
 
+from gateway.compress.bspline import (
+    FrameBasis,
+    SingularFit,
+    factor_normal,
+    solve_factored,
+    well_conditioned,
+)
 from gateway.compress.spline import PREDICTORS
-
-
-def knot_vector(frames: int, knots: np.ndarray, degree: int) -> np.ndarray:
-    """The full knot vector of a clip curve (as ``ChannelCurve.knot_vector``)."""
-    end = float(max(frames - 1, 0))
-    return np.concatenate([np.zeros(degree + 1), np.asarray(knots, dtype=np.float64),
-                           np.full(degree + 1, end)])
-
-
-def basis_rows(frames: int, t: np.ndarray, degree: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(start (F,), values (F, degree + 1))`` of the B-splines on knot vector ``t`` at frames
-    ``0 … F−1``: de Boor's recurrence for every frame at once (as
-    ``BSpline.design_matrix``, whose per-call set-up is most of its cost here)."""
-    x = np.arange(frames, dtype=np.float64)
-    k = degree
-    last = len(t) - k - 2  # the last non-empty interval: the end frame belongs to it
-    mu = np.clip(np.searchsorted(t, x, side="right") - 1, k, last)
-    values = np.zeros((frames, k + 1))
-    values[:, 0] = 1.0
-    left = np.empty((frames, k + 1))
-    right = np.empty((frames, k + 1))
-    for r in range(1, k + 1):
-        left[:, r] = x - t[mu + 1 - r]
-        right[:, r] = t[mu + r] - x
-        saved = np.zeros(frames)
-        for j in range(r):
-            temp = values[:, j] / (right[:, j + 1] + left[:, r - j])
-            values[:, j] = saved + right[:, j + 1] * temp
-            saved = left[:, r - j] * temp
-        values[:, r] = saved
-    return (mu - k).astype(np.int64), values
 
 
 class Basis:
@@ -60,9 +37,9 @@ class Basis:
         if degree == 0:  # one constant (a one-frame clip)
             self.start = np.zeros(frames, dtype=np.int64)
             self.values = np.ones((frames, 1))
-        else:
-            self.start, self.values = basis_rows(frames, knot_vector(frames, knots, degree),
-                                                 degree)
+        else:  # de Boor's recurrence over every frame (``bspline.FrameBasis``, one channel)
+            rows = FrameBasis(frames, [np.asarray(knots, dtype=np.int64)], degree)
+            self.start, self.values = rows.first, np.stack(rows.values, axis=1)
         width = degree + 1
         # the design matrix, sparse: a product with it is many times faster than a gather
         self._design = csr_array(
@@ -93,11 +70,6 @@ class Basis:
                          shape=(self.size, self.frames))
 
 
-#: Normal equations square the condition number; a factor whose smallest pivot falls this far
-#: below its largest is left to FITPACK's Givens rotations (dense knot sets, near-singular).
-MIN_PIVOT_RATIO = 1e-10
-
-
 def _band(basis: Basis, w2: np.ndarray) -> np.ndarray:
     """Upper band ``(degree + 1, size, ...)`` of ``Bᵀ·diag(w²)·B`` for weights ``w2``
     ``(F, ...)``: ``band[k − d, j] = N[j − d, j]`` (one sparse product per band)."""
@@ -109,24 +81,52 @@ def _band(basis: Basis, w2: np.ndarray) -> np.ndarray:
     return band.reshape((k + 1, m) + w2.shape[1:])
 
 
-def fit_channels(basis: Basis, weights: np.ndarray, values: np.ndarray) -> np.ndarray:
+def normal_band(basis: Basis, weights: np.ndarray) -> np.ndarray:
+    """Upper band ``(degree + 1, size, C)`` of each channel's ``Bᵀ·diag(w²)·B`` for weights
+    ``(F, C)`` (``band[k − d, j] = N[j − d, j]``)."""
+    return _band(basis, np.asarray(weights, dtype=np.float64) ** 2)
+
+
+def fit_channels(basis: Basis, weights: np.ndarray, values: np.ndarray,
+                 band: np.ndarray | None = None) -> np.ndarray:
     """Weighted least-squares coefficients ``(C, size)`` of ``values`` ``(F, C)`` with weights
-    ``(F, C)``, all on one basis (one band assembly for every channel); a row is NaN where the
-    system is too ill-conditioned for normal equations (``MIN_PIVOT_RATIO``)."""
+    ``(F, C)``, all on one basis (one band assembly for every channel, or the given
+    :func:`normal_band`); a row is NaN where the system is too ill-conditioned for normal
+    equations (``MIN_PIVOT_RATIO``)."""
     w2 = np.asarray(weights, dtype=np.float64) ** 2
-    band = _band(basis, w2)
+    band = _band(basis, w2) if band is None else band
     wy = w2 * np.asarray(values, dtype=np.float64)
     rhs = basis.gather(wy)
     out = np.full((wy.shape[1], basis.size), np.nan)
     for c in range(wy.shape[1]):
         try:
-            factor = cholesky_banded(band[:, :, c], lower=False)
-        except np.linalg.LinAlgError:
+            factor = factor_normal(band[:, :, c])
+        except SingularFit:
             continue
-        pivots = factor[-1] ** 2
-        if pivots.min() >= MIN_PIVOT_RATIO * pivots.max():
-            out[c] = cho_solve_banded((factor, False), rhs[:, c])
+        if well_conditioned(factor):
+            out[c] = solve_factored(factor, rhs[:, c])
     return out
+
+
+def quantised_errors(basis: Basis, weights: np.ndarray, values: np.ndarray,
+                     coefficients: np.ndarray, deltas: np.ndarray, band: np.ndarray
+                     ) -> np.ndarray:
+    """Mean ``(w·(B(c + δ) − y))²`` over frames ``(C, S)`` for each channel's coefficients
+    ``c`` ``(C, size)`` moved by each of ``δ`` ``(C, S, size)`` (the quantisation errors),
+    without evaluating the ``C·S`` curves: with ``r = Bc − y``, the sum is
+    ``Σw²r² + 2δ·Bᵀw²r + δᵀNδ`` (``N`` the channel's :func:`normal_band`)."""
+    w2 = (np.asarray(weights, dtype=np.float64) ** 2).T  # (C, F)
+    r = basis.evaluate(coefficients) - np.asarray(values, dtype=np.float64).T  # (C, F)
+    total = np.sum(w2 * r * r, axis=1)[:, None]
+    g = basis.gather((w2 * r).T).T  # (C, size)
+    total = total + 2.0 * np.einsum("csm,cm->cs", deltas, g)
+    k = basis.degree
+    for d in range(k + 1):
+        upper = np.moveaxis(band[k - d, d:], -1, 0)  # (C, size − d): N[j − d, j]
+        term = np.einsum("cm,csm->cs", upper, deltas[:, :, d:] * deltas[:, :, : deltas.shape[2]
+                                                                         - d])
+        total = total + (term if d == 0 else 2.0 * term)
+    return total / basis.frames
 
 
 class BandedFit:
@@ -137,22 +137,17 @@ class BandedFit:
     def __init__(self, basis: Basis, weights: np.ndarray) -> None:
         self.basis = basis
         self._w2 = np.asarray(weights, dtype=np.float64) ** 2
-        self.factor = cholesky_banded(_band(basis, self._w2), lower=False)
+        self.factor = factor_normal(_band(basis, self._w2))
 
     @property
     def conditioned(self) -> bool:
         """Whether normal equations are safe here (else use ``spline.least_squares``)."""
-        pivots = self.factor[-1] ** 2
-        return bool(pivots.min() >= MIN_PIVOT_RATIO * pivots.max())
+        return well_conditioned(self.factor)
 
     def solve(self, y: np.ndarray) -> np.ndarray:
         """Coefficients ``(size,)`` of the fit to ``y`` ``(F,)``."""
-        rhs = self.basis.gather(self._w2 * np.asarray(y, dtype=np.float64))
-        # LAPACK's banded Cholesky solve itself: cho_solve_banded's checks cost more than it
-        x, info = dpbtrs(self.factor, rhs[:, None], lower=0)
-        if info != 0:
-            raise np.linalg.LinAlgError(f"dpbtrs failed ({info})")
-        return x[:, 0]
+        return solve_factored(self.factor, self.basis.gather(self._w2 * np.asarray(
+            y, dtype=np.float64)))
 
 
 def predictor_costs(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -172,3 +167,22 @@ def predictor_costs(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
                              axis=1) for p in PREDICTORS], axis=1)
     best = np.argmin(costs, axis=1)
     return np.asarray(PREDICTORS)[best], costs[np.arange(len(q)), best]
+
+
+def stacked_predictor_costs(q: np.ndarray, heads: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`predictor_costs` of coefficient rows laid end to end: ``q`` ``(S, N)`` holds
+    channel ``r``'s integers from ``heads[r]`` on (each at least three); returns
+    ``(S, channels)`` predictors and costs."""
+    q = np.asarray(q, dtype=np.int64)
+    r1 = q.copy()
+    r1[:, 1:] -= q[:, :-1]
+    r1[:, heads] = q[:, heads]
+    r2 = r1.copy()
+    r2[:, 2:] = q[:, 2:] - 2 * q[:, 1:-1] + q[:, :-2]
+    r2[:, heads] = r1[:, heads]
+    r2[:, heads + 1] = r1[:, heads + 1]
+    residuals = {0: q, 1: r1, 2: r2}
+    costs = np.stack([np.add.reduceat(1.0 + 2.0 * np.log2(1.0 + np.abs(
+        residuals[p].astype(np.float64))), heads, axis=1) for p in PREDICTORS], axis=2)
+    best = np.argmin(costs, axis=2)
+    return np.asarray(PREDICTORS)[best], np.take_along_axis(costs, best[..., None], 2)[..., 0]

@@ -9,7 +9,8 @@ spaced knots that cost nothing to code) and picks one per channel at a common di
 slope λ.  A target ratio or error is met by a log-space root search on ``τ`` (or λ).  Joints
 near gimbal lock are coded in another Euler order (``represent``) and every Euler joint is made
 continuous first, so no spline chases a ±360° wrap.  The searches measure sizes with the
-coder's numpy estimate (``clipfile.payload_bits``) and code the file once at the end.  Curves
+coder's numpy estimate (``clipfile.payload_bits``) and code the file once at the end
+(``rd``: wherever the estimate cannot tell fit from overshoot, ``SIZE_ESTIMATE_ERROR``).  Curves
 are fitted many channels at a time (``spline.fit_knot_sets``/``fit_curves``: Dierckx's knot
 replay and the least-squares fits of all channels in one banded solve per stage), and the
 heuristic's ±α probes of every channel are fitted, priced and sized together.
@@ -37,7 +38,16 @@ from gateway.compress.balance import (
     joint_weights,
     position_jacobian,
 )
-from gateway.compress.candidates import BandedFit, Basis, fit_channels, predictor_costs
+from gateway.compress.bspline import FrameBasis, SingularFit
+from gateway.compress.candidates import (
+    BandedFit,
+    Basis,
+    fit_channels,
+    normal_band,
+    predictor_costs,
+    quantised_errors,
+    stacked_predictor_costs,
+)
 from gateway.compress.clipfile import (
     ChannelGroup,
     Clip,
@@ -61,6 +71,7 @@ from gateway.compress.predictive import (
 from gateway.compress.predictive import payload_bits as predicted_payload_bits
 from gateway.compress.represent import choose_orders, convert_channels, recoded_skeleton
 from gateway.compress.spline import (
+    DEGREE,
     ChannelCurve,
     best_predictor,
     degree_for,
@@ -133,6 +144,13 @@ REUSE_KNOTS = True
 #: choice at a slope and one forward kinematics, no fit: cheap).  0.01 → 0.003 took 85_12 at
 #: 0.031 cm from 6.696 to 6.707:1 (the ratio −8…8 levels had), the other ACL points ±0.02 %.
 RD_ERROR_SLACK = 0.003
+#: Worst relative error of the size estimate (``clipfile.payload_bits``) after scaling by the
+#: last coded file's coded ÷ estimated bytes: ``rd`` runs the coder (a whole-file pass, ~0.1 s
+#: on a one-minute clip) only on choices whose scaled estimate is this close to the byte
+#: target, where the estimate cannot tell fit from overshoot.  Measured on the one-minute
+#: 17_10 + 85_12 clip at 62:1: the raw estimate was 0.06–0.08 % above the coded size on all
+#: 20 coded choices, and the scaled one within 0.02 %.
+SIZE_ESTIMATE_ERROR = 0.002
 #: Allocation passes of balanced ``rd`` (the first on RMS leverage, each next one with joints
 #: weighted by the inverse of the previous pass's per-joint error).
 PASSES = 3
@@ -288,6 +306,9 @@ class ClipCompressor:
         self.cost_joints = (self.skeleton.end_effectors if cost_joints == "end"
                             else self.skeleton.real_joints if leverage_joints == "real"
                             else list(range(len(self.skeleton))))
+        self._coded: list[tuple[list[ChannelCurve], bytes]] = []  # the last files coded
+        self._size_factor = 1.0  # coded ÷ estimated bytes of the last choice coded
+        self.size_error = SIZE_ESTIMATE_ERROR
         # every byte of the file but the payload and its length: fixed for this motion
         self._overhead = len(self.encode([])) - len(encode_payload([], self.frames)) - 1
 
@@ -400,23 +421,25 @@ class ClipCompressor:
         at = 0
         for k in levels:
             tol = tau * math.exp(0.5 * k * math.log(2.0))
-            for i in range(n):
-                steps = np.array([[self._step(i, tol, b) for b in betas]])
-                try:
-                    knots, coefficients = self.fitted_coefficients(i, tol)
-                except ValueError:
-                    # FITPACK put a knot on nearly every frame (a short clip at a tight
-                    # tolerance) and the refit on them is singular: no such option
-                    continue
-                self._tabulate(table, np.array([i]), at, knots, False,
-                               np.asarray(coefficients, dtype=np.float64)[None, :], steps,
-                               Basis(self.frames, knots, table.degree))
+            steps = np.array([[self._step(i, tol, b) for b in betas] for i in range(n)])
+            fitted = self.fitted_sets(tol)
+            rows = [i for i, f in enumerate(fitted) if f is not None]
+            if table.degree == DEGREE:
+                self._tabulate_sets(table, np.array(rows, dtype=np.int64), at,
+                                    [fitted[i] for i in rows], steps[rows])
+            else:  # a clip of a few frames: one channel at a time
+                for i in rows:
+                    knots, coefficients = fitted[i]
+                    self._tabulate(table, np.array([i]), at, knots, False,
+                                   coefficients[None, :], steps[i : i + 1],
+                                   Basis(self.frames, knots, table.degree))
             at += len(betas)
         everyone = np.arange(n)
         for count in counts:
             knots = uniform_knots(self.frames, int(count))
             basis = Basis(self.frames, knots, table.degree)
-            coefficients = fit_channels(basis, self.weights, self.coded)
+            band = normal_band(basis, self.weights)
+            coefficients = fit_channels(basis, self.weights, self.coded, band)
             for i in np.flatnonzero(np.isnan(coefficients[:, 0])):
                 # too ill-conditioned for normal equations: FITPACK's own solver decides
                 try:
@@ -430,18 +453,81 @@ class ClipCompressor:
             coefficients[blown] = np.nan
             steps = np.array([[self._step(i, tau * math.exp(0.5 * k * math.log(2.0)), self.beta)
                                for k in uniform_steps] for i in range(n)])
-            self._tabulate(table, everyone, at, knots, True, coefficients, steps, basis)
+            self._tabulate(table, everyone, at, knots, True, coefficients, steps, basis, band)
             at += len(uniform_steps)
         return table
 
-    def fitted_coefficients(self, i: int, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
-        """FITPACK's knots for channel ``i`` at ``tolerance`` and the weighted least-squares
-        coefficients on them (unquantised; as :meth:`curve` fits them)."""
-        knots = self.knots(i, tolerance)
-        return knots, least_squares(self.coded[:, i], knots, self.weights[:, i])
+    def fitted_sets(self, tolerance: float) -> list[tuple[np.ndarray, np.ndarray] | None]:
+        """Every coded channel's FITPACK knots at ``tolerance`` (placed together) and the
+        weighted least-squares coefficients on them (unquantised; as :meth:`curve` fits
+        them: the knot placement's last stage fit, else one banded solve for all); None for a
+        channel whose refit is singular even for FITPACK (a knot on nearly every frame)."""
+        n = self.num_coded
+        self._place([(i, float(tolerance)) for i in range(n)])
+        knots = [self._knots[(i, float(tolerance))] for i in range(n)]
+        given = [knot_set_coefficients(self._stages, i, kn) for i, kn in enumerate(knots)]
+        need = [i for i, c in enumerate(given) if c is None]
+        if need and degree_for(self.frames) > 0:
+            try:
+                basis = FrameBasis(self.frames, [knots[i] for i in need], degree_for(self.frames))
+                solved = basis.split(basis.least_squares(self.coded[:, need].T,
+                                                         self.weights[:, need].T ** 2))
+            except SingularFit:
+                solved = [None] * len(need)
+            for i, c in zip(need, solved, strict=True):
+                given[i] = c
+        out: list[tuple[np.ndarray, np.ndarray] | None] = []
+        for i, (kn, c) in enumerate(zip(knots, given, strict=True)):
+            if c is None:
+                try:
+                    c = least_squares(self.coded[:, i], kn, self.weights[:, i])
+                except ValueError:
+                    # FITPACK put a knot on nearly every frame (a short clip at a tight
+                    # tolerance) and the refit on them is singular: no such option
+                    out.append(None)
+                    continue
+            out.append((kn, np.asarray(c, dtype=np.float64)))
+        return out
+
+    def _tabulate_sets(self, table: RDTable, channels: np.ndarray, at: int,
+                       fitted: list[tuple[np.ndarray, np.ndarray]], steps: np.ndarray) -> None:
+        """:meth:`_tabulate` for channels each with its own (FITPACK) knot set, all at once
+        on one ``bspline.FrameBasis`` (cubic): ``fitted[r]`` = channel ``channels[r]``'s
+        ``(knots, coefficients)``, ``steps`` ``(channels, S)``."""
+        if not len(channels):
+            return
+        knot_sets = [np.asarray(kn, dtype=np.int64) for kn, _ in fitted]
+        basis = FrameBasis(self.frames, knot_sets, table.degree)
+        heads = basis.offsets[:-1]
+        owner = np.repeat(np.arange(len(channels)), basis.num_coefficients)
+        flat = np.concatenate([c for _, c in fitted])
+        scaled = flat[None, :] / steps[owner].T  # (S, all coefficients)
+        with np.errstate(invalid="ignore"):
+            fine = np.abs(scaled) < 2.0**50  # what spline.quantise accepts
+        ok = np.logical_and.reduceat(fine, heads, axis=1).T  # (channels, S)
+        q = np.round(np.where(fine, scaled, 0.0)).astype(np.int64)
+        predictors, bits = stacked_predictor_costs(q, heads)  # (S, channels)
+        bits = bits.T + 8.0 + np.array([residual_cost(np.diff(np.concatenate([[0], kn])) - 1)
+                                        for kn in knot_sets])[:, None]
+        w = self.weights[:, channels].T
+        x = self.coded[:, channels].T
+        d = np.empty(ok.shape)
+        for s in range(steps.shape[1]):
+            values = basis.evaluate(q[s] * steps[owner, s])
+            d[:, s] = np.mean((w * (values - x)) ** 2, axis=1)
+        cols = slice(at, at + steps.shape[1])
+        table.distortion[channels, cols] = np.where(ok, d, np.inf)
+        table.rate[channels, cols] = np.where(ok, bits, np.inf)
+        ends = basis.offsets[1:]
+        for r, c in enumerate(channels.tolist()):
+            row = table.options[c]
+            for s in np.flatnonzero(ok[r]).tolist():
+                row[at + s] = (knot_sets[r], float(steps[r, s]), q[s, heads[r]:ends[r]],
+                               int(predictors[s, r]), False)
 
     def _tabulate(self, table: RDTable, channels: np.ndarray, at: int, knots, uniform: bool,
-                  coefficients: np.ndarray, steps: np.ndarray, basis: Basis) -> None:
+                  coefficients: np.ndarray, steps: np.ndarray, basis: Basis,
+                  band: np.ndarray | None = None) -> None:
         """Fill ``table``'s options ``at …`` of ``channels`` with one knot set quantised at
         each channel's ``steps`` ``(channels, S)``: distortion, bits and the option itself
         (left out where the set does not exist, a NaN row of ``coefficients``, or a step is
@@ -454,10 +540,15 @@ class ClipCompressor:
         predictors, bits = predictors.reshape(ok.shape), bits.reshape(ok.shape) + 8.0
         if not uniform:
             bits += residual_cost(np.diff(np.concatenate([[0], knots])) - 1)
-        values = basis.evaluate(q * steps[:, :, None])  # (channels, S, F)
-        w = self.weights[:, channels].T[:, None, :]
-        x = self.coded[:, channels].T[:, None, :]
-        d = np.mean((w * (values - x)) ** 2, axis=2)
+        if band is None:
+            values = basis.evaluate(q * steps[:, :, None])  # (channels, S, F)
+            w = self.weights[:, channels].T[:, None, :]
+            x = self.coded[:, channels].T[:, None, :]
+            d = np.mean((w * (values - x)) ** 2, axis=2)
+        else:  # every channel's normal equations at hand: no curve evaluated per step
+            c = np.where(np.isfinite(coefficients), coefficients, 0.0)
+            d = quantised_errors(basis, self.weights[:, channels], self.coded[:, channels], c,
+                                 q * steps[:, :, None] - c[:, None, :], band[..., channels])
         knots = np.asarray(knots, dtype=np.int64)
         cols = slice(at, at + steps.shape[1])
         table.distortion[channels, cols] = np.where(ok, d, np.inf)
@@ -472,20 +563,15 @@ class ClipCompressor:
         """The equal-slope choice whose file is as large as possible within ``target_bytes``."""
         budget_bits = 8.0 * target_bytes
         best = None
-        factor = 1.0  # coded ÷ estimated bytes of the last coded choice
-        for k in range(12):
+        for _ in range(12):
             curves = table.pick(lagrangian_allocation(table.distortion, table.rate, budget_bits))
-            estimate = self.estimated_size(curves)
-            actual = estimate * factor
-            # the coder (a whole-file pass) runs only on choices the estimate puts near the
-            # target (a tenth of the time of coding every trial on a one-minute clip)
-            if k >= 6 or target_bytes * 0.99 <= actual <= target_bytes * 1.005:
-                actual = len(self.encode(curves))
-                factor = actual / estimate
-                if actual <= target_bytes and (best is None or actual > best[0]):
-                    best = (actual, curves)
-                if target_bytes * 0.995 <= actual <= target_bytes:
-                    break
+            # the coder (a whole-file pass) runs only on choices the estimate cannot place
+            # on one side of the target (``coded_size``)
+            actual = self.coded_size(curves, target_bytes)
+            if actual <= target_bytes and (best is None or actual > best[0]):
+                best = (actual, curves)
+            if target_bytes * 0.995 <= actual <= target_bytes:
+                break
             # the estimate is off by a near-constant factor: rescale the budget and solve again
             # (a little below when over, so a choice stuck one byte too large moves on)
             budget_bits *= target_bytes / actual * (0.997 if actual > target_bytes else 1.0)
@@ -497,8 +583,19 @@ class ClipCompressor:
                      ) -> list[ChannelCurve]:
         """The cheapest equal-slope choice whose RMSE stays within ``max_rmse_cm``."""
         def error(lam: float) -> float:
-            return self.distortion(self.values(table.pick(
-                choose_at_slope(table.distortion, table.rate, lam)))) * self.unit_cm
+            choice = choose_at_slope(table.distortion, table.rate, lam)
+            key = choice.tobytes()
+            if key in errors:  # the error is a staircase in λ: the search's last steps
+                return errors[key] * self.unit_cm  # often land on a tread measured already
+            for i, k in enumerate(choice.tolist()):
+                if (i, k) not in decoded:  # most channels keep their option from try to try
+                    decoded[(i, k)] = table.curve(i, k).evaluate(self.frames)
+            errors[key] = self.distortion(np.stack([decoded[(i, k)] for i, k in
+                                                    enumerate(choice.tolist())], axis=1))
+            return errors[key] * self.unit_cm
+
+        decoded: dict[tuple[int, int], np.ndarray] = {}
+        errors: dict[bytes, float] = {}
 
         # slope scale: squared file units per bit for this error spread over the channels
         start = (max_rmse_cm / self.unit_cm) ** 2 / (self.num_coded * 100.0)
@@ -517,7 +614,27 @@ class ClipCompressor:
                     curves, groups, self.orders)
 
     def encode(self, curves: list[ChannelCurve]) -> bytes:
-        return encode_clip(self.clip(curves))
+        """The clip file of ``curves`` (the last few files coded are kept: ``rd`` codes its
+        choice while it searches and the caller writes the same one)."""
+        for kept, data in self._coded:
+            if len(kept) == len(curves) and all(a is b for a, b in zip(kept, curves,
+                                                                       strict=True)):
+                return data
+        data = encode_clip(self.clip(curves))
+        self._coded = [(list(curves), data), *self._coded[:3]]
+        return data
+
+    def coded_size(self, curves: list[ChannelCurve], target_bytes: int) -> int:
+        """File bytes of ``curves`` as far as a ``target_bytes`` budget needs them: the
+        coder's exact count when the scaled estimate is within ``size_error`` of the target
+        (fit or overshoot hangs on it), else the scaled estimate."""
+        estimate = self.estimated_size(curves)
+        scaled = estimate * self._size_factor
+        if abs(scaled - target_bytes) > self.size_error * target_bytes:
+            return int(math.ceil(scaled))
+        actual = len(self.encode(curves))
+        self._size_factor = actual / estimate
+        return actual
 
     def decoded_channels(self, coded_values: np.ndarray) -> np.ndarray:
         return channels_from_coded(self.skeleton.num_channels, self.plain, self.pca,
@@ -538,8 +655,8 @@ class ClipCompressor:
     def joint_errors(self, coded_values: np.ndarray) -> np.ndarray:
         """Mean distance (file unit) of each real joint between original and decoded motion."""
         channels = self.decoded_channels(coded_values)
-        d = np.linalg.norm(forward_kinematics(self.coded_skeleton, channels) - self.positions,
-                           axis=-1)
+        d = np.linalg.norm(forward_kinematics(self.coded_skeleton, channels, fast=self.fast)
+                           - self.positions, axis=-1)
         return d[:, self.skeleton.real_joints].mean(axis=0)
 
     def report(self, coded_values: np.ndarray, fast: bool = False
@@ -821,7 +938,7 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
         raise CompressionError(f"tolerance must be a positive number of cm, got {tolerance_cm}")
     comp = ClipCompressor(motion, unit_cm=unit_cm, groups=groups, pca_variance=pca_variance,
                           beta=beta, cost_joints=cost, leverage=leverage,
-                          fast_kinematics=method in ("fixed", "optimized"))
+                          fast_kinematics=method in ("fixed", "optimized", "rd"))
 
     def stage(name: str):
         return (lambda k, n: progress(name, k, n)) if progress else None
@@ -876,10 +993,16 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
                                                       else comp.size(tau))
         # at an error bound the balance bought nothing measurable (17_10 at 0.03 cm: 6.15 vs
         # 6.14:1) and costs three allocations: size targets only
+        balance = leverage == "real" and not groups and max_error_cm is None
         try:
-            curves = rd_balanced(comp, tau, size, max_error_cm, balance=leverage == "real"
-                                 and not groups and max_error_cm is None,
+            curves = rd_balanced(comp, tau, size, max_error_cm, balance=balance,
                                  progress=stage("allocate"))
+            if curves is not None and size is not None and len(comp.encode(curves)) > size:
+                # the size estimate erred beyond SIZE_ESTIMATE_ERROR: again, coding every
+                # choice near the target
+                comp.size_error = math.inf
+                curves = rd_balanced(comp, tau, size, max_error_cm, balance=balance,
+                                     progress=stage("allocate"))
         except CompressionError:
             curves = None  # a clip too short for any choice to fit: the fixed curves do
     if curves is None and target is not None:
@@ -923,7 +1046,7 @@ def rd_curves(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: 
     for _ in range(6):
         shaped = compensated_curves(comp, curves, jacobian, joint_weights=joint_weights,
                                     systems=systems)
-        actual = len(comp.encode(shaped))
+        actual = comp.coded_size(shaped, size)
         if actual <= size:
             error = comp.distortion(comp.values(shaped))
             if error < best_error:
@@ -1002,12 +1125,9 @@ def refit_system(comp: ClipCompressor, c: int, curve: ChannelCurve) -> BandedFit
     it is too ill-conditioned for normal equations (FITPACK's own solver then refits)."""
     try:
         fit = BandedFit(Basis(comp.frames, curve.knots, curve.degree), comp.weights[:, c])
-    except np.linalg.LinAlgError:
+    except SingularFit:
         return None
-    diagonal = fit.factor[-1] ** 2
-    if diagonal.min() < 1e-10 * diagonal.max():
-        return None
-    return fit
+    return fit if fit.conditioned else None
 
 
 def rd_balanced(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: float | None,
@@ -1021,7 +1141,7 @@ def rd_balanced(comp: ClipCompressor, tau: float, size: int | None, max_error_cm
     if not balance:
         return rd_curves(comp, tau, size, max_error_cm, progress)
     jacobian = ChannelJacobian.of_motion(comp.coded_skeleton, comp.channels,
-                                         comp.skeleton.real_joints)
+                                         comp.skeleton.real_joints, fast=comp.fast)
     best, best_key = None, None
     weights = None
     for k in range(PASSES):
