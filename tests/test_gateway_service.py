@@ -154,6 +154,32 @@ def test_gait_matches_of_the_live_stream_are_logged_and_sent(fixtures, receiver,
     assert sum("gait match" in r.message for r in caplog.records) == len(got)
 
 
+def test_a_stale_gait_model_turns_watching_off_and_the_gateway_still_streams(fixtures, receiver,
+                                                                             tmp_path, caplog):
+    """A model file from an older release (or damaged): one error naming it, no gait events,
+    every frame still streamed."""
+    from gateway.gait.gallery import Gallery
+    from gateway.gait.match import motion_template
+
+    gallery = Gallery(tmp_path / "gallery")
+    gallery.enroll("12", [motion_template(read_bvh(fixtures / "12_03.bvh"), 106, "12", "12_03")])
+    gallery.model_path.write_text(json.dumps({"format": "mocap-gateway/gait-model",
+                                              "version": 1}))
+    config = parse_gateway_config({
+        "source": {"speed": 50.0, "replay": {"path": str(fixtures / "12_03.bvh")}},
+        "network": {"destination": f"127.0.0.1:{receiver.address[1]}"},
+        "gait": {"enabled": True, "gallery": str(tmp_path / "gallery")}},
+        str(tmp_path / "g.toml"))
+    with caplog.at_level("INFO", logger="gateway.gait"):
+        check_config(config)
+        assert GatewayService(config).run(handle_signals=False) == 0
+    errors = [r.message for r in caplog.records if r.levelname == "ERROR"]
+    assert errors and all("gait watching off" in m for m in errors)
+    assert str(gallery.model_path) in errors[0]
+    assert not [r for r in caplog.records if "gait match" in r.message]
+    assert receiver.receive(1.0)
+
+
 def test_gait_needs_an_enrolled_gallery(fixtures, tmp_path):
     config = parse_gateway_config({
         "source": {"replay": {"path": str(fixtures / "12_03.bvh")}},

@@ -27,7 +27,10 @@ def check_gallery(config: GatewayConfig) -> None:
         raise ConfigError(config.path, f"[gait] gallery = {settings.gallery!r}: no enrolled "
                                        "subject there (mocap-gateway gait enroll)")
     if settings.enabled:
-        Gallery(settings.gallery).models()  # a damaged model file: a FormatError naming it
+        try:
+            Gallery(settings.gallery).models()
+        except FormatError as exc:  # an old or damaged model file must not stop the streaming
+            log.error("[gait] gait watching off until the model is fixed: %s", exc)
 
 
 class GaitTap:
