@@ -398,6 +398,7 @@ class CompactDecoder:
             del self._windows[window]
         for old in [w for w in self._windows if w < window - 3]:
             del self._windows[old]
+        self._solved = {w for w in self._solved if w >= window - 3}  # bounded on a long stream
 
     def _erasure_cells(self, window: int, pid: int, body: np.ndarray, limit: int) -> None:
         plan = self.plan
