@@ -114,6 +114,9 @@ SIZE_SLOPE = -0.75
 #: The same for the predictive method's step scale (the AMASS clips, 0.03–0.3 cm).
 PREDICTIVE_SIZE_SLOPE = -0.35
 ERROR_SLOPE = 0.9
+#: ``--max-error`` with ``optimized`` probes ``τ`` = bound / this first (cm per cm; see
+#: ``ClipCompressor.heuristic_tau_for_error``).
+HEURISTIC_PROBE_FACTOR = 9.0
 #: ``--max-error`` accepts an RMSE within this fraction below the bound (the RMSE moves in
 #: steps of ~1 % as knots come and go, so a narrower window costs extra whole-clip fits).
 ERROR_SLACK = 0.02
@@ -313,8 +316,9 @@ class ClipCompressor:
     # -- one channel ---------------------------------------------------------------------------
     def knots(self, i: int, tolerance: float) -> np.ndarray:
         """FITPACK's knots for channel ``i`` at a weighted RMS residual of ``tolerance``."""
-        self._place([(i, float(tolerance))])
-        return self._knots[(i, float(tolerance))]
+        key = (i, tolerance_key(tolerance))
+        self._place([key])
+        return self._knots[key]
 
     def _place(self, wanted: list[tuple[int, float]]) -> None:
         """Knots for every ``(channel, tolerance)`` not cached yet, placed together (their
@@ -331,7 +335,7 @@ class ClipCompressor:
               ) -> tuple[ChannelCurve, np.ndarray]:
         """Channel ``i``'s curve at ``tolerance`` (quantisation step ``β``·tolerance in
         joint-position terms) and its decoded values (cached)."""
-        key = (i, float(tolerance), self.beta if beta is None else float(beta))
+        key = (i, tolerance_key(tolerance), self.beta if beta is None else float(beta))
         hit = self._cache.get(key)
         if hit is None:
             self.prefetch([key])
@@ -341,7 +345,9 @@ class ClipCompressor:
     def prefetch(self, wanted: list[tuple[int, float, float]]) -> None:
         """Fit the curves of every ``(channel, tolerance, β)`` not cached yet, all together
         (``spline.fit_curves``; one at a time costs several times more)."""
-        missing = [key for key in dict.fromkeys(wanted) if key not in self._cache]
+        missing = [key for key in dict.fromkeys((i, tolerance_key(t), float(b))
+                                                for i, t, b in wanted)
+                   if key not in self._cache]
         if not missing:
             return
         if len(self._cache) > 50000 or len(self._stages) > 200000:
@@ -681,25 +687,84 @@ class ClipCompressor:
         return tau, curves, data
 
     def tau_for_error(self, max_rmse_cm: float, offsets=None, progress=None,
-                      slack: float = ERROR_SLACK, start: float | None = None) -> float:
+                      slack: float = ERROR_SLACK, start: float | None = None,
+                      slope: float = ERROR_SLOPE) -> float:
         """The largest ``τ`` whose RMSE stays within ``max_rmse_cm`` (within ~1%).
 
         The search measures the error on every frame (forward kinematics costs a fraction of
         the fits each step needs; a sampled error made the final check tighten ``τ`` with more
-        fits), then checks and tightens ``τ`` until the whole clip meets the bound."""
-        def error(t: float, frames=None) -> float:
-            return self.distortion(self.build(t, offsets)[1], frames, fast=True) * self.unit_cm
+        fits), then checks and tightens ``τ`` until the whole clip meets the bound.  ``slope``
+        (``d log RMSE / d log τ``) sets the first step: a measured one saves a fit."""
+        measured: dict[float, float] = {}
 
-        # the RMSE is 5–13× the per-channel tolerance (see compress()): start at 8×
-        tau = search_log(error, max_rmse_cm, start or max_rmse_cm / self.unit_cm / 8.0,
+        def error(t: float) -> float:
+            if t not in measured:
+                measured[t] = self.error_cm(t, offsets)
+            return measured[t]
+
+        # the RMSE is 5–15× the per-channel tolerance (see compress()): start at 8×
+        tau = search_log(error, max_rmse_cm, start or self._error_start(max_rmse_cm),
                          (1e-8 * self._extent(), self._extent()), increasing=True,
-                         slack=slack, progress=progress, slope=ERROR_SLOPE)
+                         slack=slack, progress=progress, slope=slope)
         for _ in range(8):
-            full = error(tau, None)
+            full = error(tau)
             if full <= max_rmse_cm:
                 break
             tau *= 0.98 * max_rmse_cm / full
         return tau
+
+    def error_cm(self, tau: float, offsets=None) -> float:
+        """RMSE (cm, every frame and real joint) of the curves at one setting."""
+        return self.distortion(self.build(tau, offsets)[1], fast=True) * self.unit_cm
+
+    def _error_start(self, max_rmse_cm: float) -> float:
+        return max_rmse_cm / self.unit_cm / 8.0
+
+    def heuristic_tau_for_error(self, max_rmse_cm: float, progress=None,
+                                alpha: float = 0.5, aim: float = 0.975
+                                ) -> tuple[float, float]:
+        """A ``τ`` for the heuristic to start from at an error bound, and the measured
+        ``d log RMSE / d log τ`` (for the search after it).
+
+        The heuristic lowers the RMSE at a constant size and a search then raises ``τ`` to
+        the bound, so its start need only be near ``aim``·bound (on 17_10 starts from 0.42 to
+        0.62 × this one's ``τ`` gave ratios within ±2 %, no trend): one probe and a Newton step
+        (``ERROR_SLOPE``) give it.  When the probe's ``τ`` is ``τ·e^α`` or ``τ·e^(α/2)`` for a
+        ``τ`` within 20 % of that step, that ``τ`` is taken: the heuristic's first moves (and
+        those after it halves ``α``) price every channel at those tolerances, so the probe's
+        fits are its own."""
+        # the probe aims at the heuristic's τ·e^α for a typical RMSE of ~14× τ (the AMASS
+        # clips; 5–15× elsewhere, where the Newton step serves as well, only without the saving)
+        start = max_rmse_cm / self.unit_cm / HEURISTIC_PROBE_FACTOR
+        first = self.error_cm(start)
+        if progress:
+            progress(1, 1)
+        newton = start * (aim * max_rmse_cm / max(first, 1e-300)) ** (1.0 / ERROR_SLOPE)
+        newton = min(max(newton, 1e-8 * self._extent()), self._extent())
+        tau = newton
+        for level in (alpha, 0.5 * alpha):
+            snapped = start * math.exp(-level)
+            if abs(math.log(snapped / newton)) <= math.log(1.2):
+                tau = snapped
+                break
+        return tau, (start, first)
+
+    def measured_slope(self, probe: tuple[float, float], tau: float) -> float:
+        """``d log RMSE / d log τ`` between ``probe`` ``(τ, RMSE cm)`` and the fixed curves at
+        ``tau`` (``ERROR_SLOPE`` when they are too close to tell, kept within 0.5–1.5)."""
+        t0, e0 = probe
+        span = math.log(tau / t0)
+        if abs(span) < 0.05:
+            return ERROR_SLOPE
+        slope = math.log(self.error_cm(tau) / e0) / span
+        return min(max(slope, 0.5), 1.5) if math.isfinite(slope) else ERROR_SLOPE
+
+
+def tolerance_key(tolerance: float) -> float:
+    """``tolerance`` rounded to 12 significant digits: the tolerance every fit at it uses and
+    the key it is cached by, so that one reached two ways (``τ·e^a·e^b`` and ``τ·e^(a+b)``,
+    or the heuristic's ``τ·e^α`` and a search's probe) is one fit."""
+    return float(f"{float(tolerance):.12g}")
 
 
 def search_log(f: Callable[[float], float], target: float, start: float,
@@ -848,9 +913,11 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
         # the heuristic refills the size at the end, so its start needs only a rough τ
         tau = comp.tau_for_size(target, progress=stage("search"),
                                 slack=0.05 if method == "optimized" else SIZE_SLACK)
+    elif max_error_cm is not None and method == "optimized":
+        tau, probe = comp.heuristic_tau_for_error(max_error_cm, progress=stage("search"),
+                                                  alpha=alpha)
     elif max_error_cm is not None:
-        tau = comp.tau_for_error(max_error_cm, progress=stage("search"),
-                                 slack=0.05 if method == "optimized" else ERROR_SLACK)
+        tau = comp.tau_for_error(max_error_cm, progress=stage("search"))
     else:
         tau = float(tolerance_cm) / comp.unit_cm
     offsets = np.zeros(comp.num_coded)
@@ -865,7 +932,8 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
         offsets, iterations, history = result.offsets, result.iterations, result.history
         if max_error_cm is not None:
             # the heuristic lowered the error at this size; spend the slack on a larger τ
-            tau = comp.tau_for_error(max_error_cm, offsets, start=tau)
+            tau = comp.tau_for_error(max_error_cm, offsets, start=tau,
+                                     slope=comp.measured_slope(probe, tau))
         elif target is not None and comp.size(tau, offsets) < target * (1.0 - 0.01):
             # the moves left bytes unspent (bisection stops short, some moves save bits):
             # spend them on a smaller τ for every channel
