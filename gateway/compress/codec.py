@@ -117,6 +117,11 @@ ERROR_SLOPE = 0.9
 #: ``--max-error`` with ``optimized`` probes ``τ`` = bound / this first (cm per cm; see
 #: ``ClipCompressor.heuristic_tau_for_error``).
 HEURISTIC_PROBE_FACTOR = 9.0
+#: After the heuristic the RMSE rises faster with ``τ`` than the fixed curves' chord from that
+#: probe says (17_10, 85_12 and both at 1 cm: 0.97–1.25 × its slope); the first step after it
+#: takes the slope this much steeper, so it errs inside the ``ERROR_SLACK`` window, not past
+#: the bound (a miss costs one more whole-clip fit).
+POST_HEURISTIC_STEEPER = 1.1
 #: ``--max-error`` accepts an RMSE within this fraction below the bound (the RMSE moves in
 #: steps of ~1 % as knots come and go, so a narrower window costs extra whole-clip fits).
 ERROR_SLACK = 0.02
@@ -933,7 +938,8 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
         if max_error_cm is not None:
             # the heuristic lowered the error at this size; spend the slack on a larger τ
             tau = comp.tau_for_error(max_error_cm, offsets, start=tau,
-                                     slope=comp.measured_slope(probe, tau))
+                                     slope=comp.measured_slope(probe, tau)
+                                     * POST_HEURISTIC_STEEPER)
         elif target is not None and comp.size(tau, offsets) < target * (1.0 - 0.01):
             # the moves left bytes unspent (bisection stops short, some moves save bits):
             # spend them on a smaller τ for every channel
