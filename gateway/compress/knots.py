@@ -46,9 +46,10 @@ def place_knots(values: np.ndarray, smoothings, weights: np.ndarray | None = Non
     (``bspline.FrameBasis``).
 
     ``memo`` (a dict the caller keeps, with hashable ``keys[c]`` naming each channel's data and
-    weights) remembers each stage's residuals by knot set: replays of one channel at nearby
-    ``s`` share their first stages (while ``fp ≫ s`` the knot count just doubles), so those are
-    not fitted again.  It changes no result."""
+    weights) remembers each stage's residuals by knot set, and the knots it splits them into
+    by knot set and count: replays of one channel at nearby ``s`` share their first stages
+    (while ``fp ≫ s`` the knot count just doubles), so those are not fitted or split again.
+    It changes no result."""
     y = np.atleast_2d(np.asarray(values, dtype=np.float64))
     channels, m = y.shape
     w = np.ones_like(y) if weights is None else np.atleast_2d(np.asarray(weights,
@@ -87,7 +88,13 @@ def place_knots(values: np.ndarray, smoothings, weights: np.ndarray | None = Non
                     npl1 = int(nplus[c] * fpms / (fpold[c] - fp))  # Fortran truncates to zero
                 nplus[c] = min(nplus[c] * 2, max(npl1, nplus[c] // 2, 1))
             fpold[c] = fp
-            knots[c] = _add_knots(knots[c], fpint, nplus[c], m, nmax_interior)
+            # the next knots follow from this stage's (memoised) residuals and the count:
+            # replays sharing a stage share its split too
+            split = (keys[c], knots[c].tobytes(), nplus[c])
+            added = memo.get(split)
+            if added is None:
+                added = memo[split] = _add_knots(knots[c], fpint, nplus[c], m, nmax_interior)
+            knots[c] = added
             if len(knots[c]) < nmax_interior:
                 still.append(c)
         active = still
