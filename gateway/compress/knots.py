@@ -168,7 +168,8 @@ def _add_knots(knots: np.ndarray, fpint: np.ndarray, count: int, m: int, limit: 
     open_ = np.flatnonzero((inner > 0) & (fpint > 0.0))
     # only the ``count`` largest intervals (the heap's order: residual, then start) or halves
     # of them can be split in ``count`` steps: a half is smaller than its whole
-    order = open_[np.lexsort((starts[open_], -fpint[open_]))[:max(count, 0)]]
+    # (``open_`` is in start order, so a stable sort on the residual alone breaks ties so)
+    order = open_[np.argsort(-fpint[open_], kind="stable")[:max(count, 0)]]
     neg, start, inside = -fpint[order], starts[order], inner[order]
     if count > _HEAP_LIMIT:
         added = split_together(neg, start, inside, count)
