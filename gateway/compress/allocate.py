@@ -285,7 +285,30 @@ class SampledDistortion:
                                    axis=-1)  # (S, K)
         self.total = float(self.dist.sum())
         self.moved_total = [float(self.dist[:, m].sum()) for m in self.moved]
+        self._local = None  # costs_with's frames, made when first asked for
         return self.cost()
+
+    def _local_frames(self) -> tuple[list, list, np.ndarray, np.ndarray]:
+        """Per joint ``j``, in its parent's world frame about ``j``: the moved cost joints
+        ``R_pᵀ(p − p_j)`` and their references ``R_pᵀ(ref − p_j)`` ``(S, k, 3)``; and every
+        joint's parent rotation ``R_p`` and local rotation transposed ``L_jᵀ = R_jᵀ R_p``
+        ``(S, J, 3, 3)``.  A one-channel change turns ``L_j`` into ``L_j'`` (or shifts ``j``):
+        distances are the same in this frame, where the change is ``L_j' L_jᵀ`` alone."""
+        if self._local is None:
+            frames = self.channels.shape[0]
+            parent_r = np.concatenate(
+                [self.world_r, np.broadcast_to(np.eye(3), (frames, 1, 3, 3))],
+                axis=1)[:, self.skeleton.parents]
+            local_t = np.swapaxes(self.world_r, 2, 3) @ parent_r
+            points, refs = [], []
+            for j, moved in enumerate(self.moved):
+                cols = self.joints[moved]
+                pivot = self.world_p[:, j][:, None, :]
+                back = parent_r[:, j]  # R_p; rows of R_pᵀ·x are x·R_p
+                points.append(np.einsum("skb,sba->ska", self.world_p[:, cols] - pivot, back))
+                refs.append(np.einsum("skb,sba->ska", self.reference[:, cols] - pivot, back))
+            self._local = (points, refs, parent_r, local_t)
+        return self._local
 
     def cost(self) -> float:
         return self.total / max(self.dist.size, 1)
@@ -328,19 +351,18 @@ class SampledDistortion:
     def costs_with(self, channels, values: np.ndarray) -> np.ndarray:
         """:meth:`cost_with` for many one-channel changes at once: ``channels[v]`` replaced by
         ``values[v]`` ``(S,)``, each change on its own.  Every change is a rigid motion of its
-        joint's subtree (a turn about the joint, or a shift); all of them are applied to all
-        their moved points in one pass."""
+        joint's subtree (a turn about the joint, or a shift); distances are measured in the
+        joint's parent frame (:meth:`_local_frames`), where a turn is ``L' Lᵀ`` and a shift
+        is along the channel's own axis, all changes' moved points in one pass."""
         channels = np.asarray(channels, dtype=np.int64)
         values = np.asarray(values, dtype=np.float64)
         count = len(channels)
         out = np.full(count, self.cost())
         frames = self.channels.shape[0]
         owner = self.owner[channels]
+        points, refs, _, local_t = self._local_frames()
         turn = np.broadcast_to(np.eye(3), (count, frames, 3, 3)).copy()
         shift = np.zeros((count, frames, 3))
-        # world rotation of each joint's parent (identity above the root)
-        parent_r = np.concatenate([self.world_r, np.broadcast_to(np.eye(3), (frames, 1, 3, 3))],
-                                  axis=1)[:, self.skeleton.parents]
         done = np.zeros(count, dtype=bool)
         by_order: dict[str, list[int]] = {}
         for v, (c, j) in enumerate(zip(channels.tolist(), owner.tolist(), strict=True)):
@@ -354,9 +376,7 @@ class SampledDistortion:
                 continue
             name = joint.channels[c - int(self.skeleton.channel_starts[j])]
             if name in POSITION_CHANNELS:
-                axis = np.zeros(3)
-                axis[POSITION_CHANNELS.index(name)] = 1.0
-                shift[v] = (values[v] - self.channels[:, c])[:, None] * (parent_r[:, j] @ axis)
+                shift[v, :, POSITION_CHANNELS.index(name)] = values[v] - self.channels[:, c]
             else:
                 by_order.setdefault(joint.rotation_order, []).append(v)
         for order, group in by_order.items():
@@ -368,24 +388,20 @@ class SampledDistortion:
                 angles[row, :, cols.index(c)] = values[v]
             local = euler_matrices(order, angles.reshape(-1, len(order))).reshape(
                 len(group), frames, 3, 3)
-            j = owner[group]
-            # new R_j · old R_jᵀ
-            turn[group] = np.swapaxes(parent_r[:, j], 0, 1) @ local \
-                @ np.swapaxes(np.swapaxes(self.world_r[:, j], 0, 1), 2, 3)
+            turn[group] = local @ np.swapaxes(local_t[:, owner[group]], 0, 1)  # L' Lᵀ
         live = np.flatnonzero(~done)
         if not len(live):
             return out
-        sizes = np.array([len(self.moved[j]) for j in owner[live].tolist()])
+        joints_live = owner[live].tolist()
+        sizes = np.array([len(self.moved[j]) for j in joints_live])
         variant = np.repeat(live, sizes)  # one row per (change, moved point)
-        point = np.concatenate([self.moved[j] for j in owner[live].tolist()])
-        cost_joint = self.joints[point]
-        pivot = self.world_p[:, owner[variant]]  # (S, P, 3)
-        moved = self.world_p[:, cost_joint] - pivot
-        gap = pivot + np.einsum("psab,spb->spa", turn[variant], moved) \
-            + np.swapaxes(shift[variant], 0, 1) - self.reference[:, cost_joint]
+        moved = np.concatenate([points[j] for j in joints_live], axis=1)  # (S, P, 3)
+        reference = np.concatenate([refs[j] for j in joints_live], axis=1)
+        gap = np.einsum("psab,spb->spa", turn[variant], moved) \
+            + np.swapaxes(shift[variant], 0, 1) - reference
         dist = np.sqrt(np.einsum("spa,spa->sp", gap, gap)).sum(axis=0)
         new_sum = np.bincount(variant, weights=dist, minlength=count)[live]
-        old_sum = np.array([self.moved_total[j] for j in owner[live].tolist()])
+        old_sum = np.array([self.moved_total[j] for j in joints_live])
         out[live] = (self.total - old_sum + new_sum) / max(self.dist.size, 1)
         return out
 
