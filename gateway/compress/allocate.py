@@ -274,6 +274,22 @@ class SampledDistortion:
         self.rotation_columns = [
             [int(skeleton.channel_starts[j]) + k for k, c in enumerate(joint.channels)
              if c in ROTATION_CHANNELS] for j, joint in enumerate(skeleton.joints)]
+        # per channel, how costs_with prices changing it: (kind, detail) with kind "still"
+        # (moves no cost joint), "full" (an ASF axis: whole-skeleton kinematics), "shift"
+        # (detail: the axis) or "turn" (detail: the joint's rotation order)
+        self.change_kind: list[tuple[str, object]] = []
+        for c in range(skeleton.num_channels):
+            j = int(self.owner[c])
+            joint = skeleton.joints[j]
+            name = joint.channels[c - int(skeleton.channel_starts[j])]
+            if not len(self.moved[j]):
+                self.change_kind.append(("still", None))
+            elif joint.axis is not None:
+                self.change_kind.append(("full", None))
+            elif name in POSITION_CHANNELS:
+                self.change_kind.append(("shift", POSITION_CHANNELS.index(name)))
+            else:
+                self.change_kind.append(("turn", joint.rotation_order))
         self.channels = None
 
     def set_state(self, channels: np.ndarray) -> float:
@@ -365,27 +381,21 @@ class SampledDistortion:
         shift = np.zeros((count, frames, 3))
         done = np.zeros(count, dtype=bool)
         by_order: dict[str, list[int]] = {}
-        for v, (c, j) in enumerate(zip(channels.tolist(), owner.tolist(), strict=True)):
-            joint = self.skeleton.joints[j]
-            if not len(self.moved[j]):
-                done[v] = True
-                continue
-            if joint.axis is not None:
-                out[v] = self._full_cost(c, values[v])
-                done[v] = True
-                continue
-            name = joint.channels[c - int(self.skeleton.channel_starts[j])]
-            if name in POSITION_CHANNELS:
-                shift[v, :, POSITION_CHANNELS.index(name)] = values[v] - self.channels[:, c]
+        for v, c in enumerate(channels.tolist()):
+            kind, detail = self.change_kind[c]
+            if kind == "turn":
+                by_order.setdefault(detail, []).append(v)
+            elif kind == "shift":
+                shift[v, :, detail] = values[v] - self.channels[:, c]
             else:
-                by_order.setdefault(joint.rotation_order, []).append(v)
+                if kind == "full":
+                    out[v] = self._full_cost(c, values[v])
+                done[v] = True
         for order, group in by_order.items():
-            angles = np.empty((len(group), frames, len(order)))
-            for row, v in enumerate(group):
-                c, j = int(channels[v]), int(owner[v])
-                cols = self.rotation_columns[j]
-                angles[row] = self.channels[:, cols]
-                angles[row, :, cols.index(c)] = values[v]
+            cols = np.array([self.rotation_columns[j] for j in owner[group].tolist()])
+            angles = np.swapaxes(self.channels[:, cols], 0, 1)  # (G, S, rotations), a copy
+            changed = np.argmax(cols == channels[group][:, None], axis=1)
+            angles[np.arange(len(group)), :, changed] = values[group]
             local = euler_matrices(order, angles.reshape(-1, len(order))).reshape(
                 len(group), frames, 3, 3)
             turn[group] = local @ np.swapaxes(local_t[:, owner[group]], 0, 1)  # L' Lᵀ
