@@ -110,3 +110,11 @@ def test_split_memo_changes_no_knots(motion):
         alone = place_knots(y, s, w, 3)
         for a, b in zip(shared, alone, strict=True):
             assert (a is None and b is None) or np.array_equal(a, b)
+
+
+def test_optimized_max_error_on_a_still_pose(motion):
+    """A clip the first probe codes almost exactly: the steps stay finite and in bounds."""
+    still = motion.with_channels(np.repeat(motion.channels[:1], motion.frames, axis=0))
+    result = compress(still, max_error_cm=1.0, method="optimized", max_iter=4)
+    assert result.rmse_cm <= 1.0
+    assert rmse_cm(still, decompress(result.data)) <= 1.0 * (1 + 1e-9)

@@ -744,8 +744,11 @@ class ClipCompressor:
         first = self.error_cm(start)
         if progress:
             progress(1, 1)
-        newton = start * (aim * max_rmse_cm / max(first, 1e-300)) ** (1.0 / ERROR_SLOPE)
-        newton = min(max(newton, 1e-8 * self._extent()), self._extent())
+        # in logs: a clip the probe codes exactly (a still pose) sends the step to the bound
+        log_newton = math.log(start) + (math.log(aim * max_rmse_cm)
+                                        - math.log(max(first, 1e-300))) / ERROR_SLOPE
+        newton = math.exp(min(max(log_newton, math.log(1e-8 * self._extent())),
+                              math.log(self._extent())))
         tau = newton
         for level in (alpha, 0.5 * alpha):
             snapped = start * math.exp(-level)
@@ -761,7 +764,10 @@ class ClipCompressor:
         span = math.log(tau / t0)
         if abs(span) < 0.05:
             return ERROR_SLOPE
-        slope = math.log(self.error_cm(tau) / e0) / span
+        e1 = self.error_cm(tau)
+        if not (e0 > 0.0 and e1 > 0.0):
+            return ERROR_SLOPE
+        slope = math.log(e1 / e0) / span
         return min(max(slope, 0.5), 1.5) if math.isfinite(slope) else ERROR_SLOPE
 
 
