@@ -4,16 +4,15 @@ from __future__ import annotations
 
 import errno
 import logging
+import re
 import time
 
-import pytest
 from gait_helpers import synthetic_walkers, synthetic_windows
 from gpiod.line import Value
 
 from gateway.board.gpio import FakeBackend, FakeChip
 from gateway.config import parse_gateway_config
 from gateway.daemon.gateway import GatewayService, check_config
-from gateway.errors import FormatError
 from gateway.formats import read_bvh
 from gateway.gait.gallery import Gallery
 from gateway.gait.likelihood import calibrate, calibrate_live
@@ -156,7 +155,8 @@ def test_calibrated_gallery_sends_likelihood_ratio_events(tmp_path, fixtures, ca
     assert lines and '"score_kind": "llr"' in lines[0] and '"subject": "12"' in lines[0]
 
 
-def test_damaged_model_file_is_a_start_up_error(tmp_path, fixtures):
+def test_damaged_model_file_is_named_at_start_up_and_streaming_goes_on(tmp_path, fixtures,
+                                                                       caplog):
     gallery = tmp_path / "gallery"
     Gallery(gallery).enroll("12", [motion_template(read_bvh(fixtures / "12_03.bvh"),
                                                    subject="12")])
@@ -165,5 +165,7 @@ def test_damaged_model_file_is_a_start_up_error(tmp_path, fixtures):
         "source": {"replay": {"path": str(fixtures / "12_03.bvh")}},
         "network": {"destination": "127.0.0.1:9"},
         "gait": {"enabled": True, "gallery": str(gallery)}})
-    with pytest.raises(FormatError, match="population.gait-model.json.*'format'"):
-        check_config(config)
+    with caplog.at_level("ERROR", logger="gateway.gait"):
+        check_config(config)  # gait is optional: the gateway still starts
+    assert re.search(r"gait watching off.*population.gait-model.json.*'format'",
+                     caplog.text)
