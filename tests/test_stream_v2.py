@@ -242,6 +242,23 @@ def test_a_forged_far_frame_index_restarts_the_grid_instead_of_inventing_frames(
     assert dec.counters.get("malformed_internal", 0) == 0
 
 
+@pytest.mark.parametrize("method", ["v2", "erasure"])
+def test_a_forged_end_far_ahead_ends_the_stream_without_inventing_frames(motion, method):
+    """Regression: a CRC-valid END_OF_STREAM claiming 2^32 − 1 frames made the decoder invent
+    frames up to there (minutes of CPU, then the kernel's OOM killer)."""
+    sent = _encode(motion, _params(method))
+    dec = StreamDecoder()
+    for d in sent[: len(sent) // 2]:
+        dec.feed(d)
+    out = dec.pop_ready()
+    dec.feed(packet.serialize(packet.EndOfStream(5, 10**6, 2**32 - 1, 2**32 - 1)))
+    out += dec.pop_ready() + dec.finish()
+    assert dec.counters["skipped"] > 2**31
+    assert len(out) < motion.frames
+    assert [f for f, _ in out] == list(range(len(out)))
+    assert dec.counters.get("malformed_internal", 0) == 0
+
+
 def test_a_stream_cut_off_without_its_end_packet_keeps_the_frames_only_repairs_hold(motion):
     """Packets sent at frames 110–123 lost and no END_OF_STREAM: the newest frames survive only
     in the later wide repairs; the decoder still ends at the stream's last frame and decodes

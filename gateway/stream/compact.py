@@ -297,8 +297,15 @@ class CompactDecoder:
                 self._drop("header_changed")
         elif isinstance(p, packet.EndOfStream):
             self.counters["end_packets"] += 1
-            self.end_frames = p.frames
             self.ended = True
+            if p.frames - self.next_out > self.max_gap:
+                # An end far beyond anything held (forged, or after an outage longer than the
+                # grid): end at the newest frame received; the gap is skipped, never invented.
+                self._decode_held()
+                self.counters["skipped"] += p.frames - self.next_out
+                self.end_frames = self.next_out
+            else:
+                self.end_frames = p.frames
             self._advance(max(self.clock, p.clock))
         elif isinstance(p, packet.CompactPacket):
             self._compact(p)
