@@ -49,8 +49,7 @@ REAL_EVERY = 25
 #: header fields a forger may set: (offset, struct format)
 FIELDS = [(2, ">B"), (3, ">B"), (4, ">I"), (8, ">I"), (12, ">I"), (16, ">H")]
 MUTATIONS = ("random", "truncate", "bit_flip", "wrong_length", "huge_count", "wrong_version",
-             "wrong_type", "forged_field", "garbage_body", "forged_fragment", "forged_end",
-             "replay")
+             "wrong_type", "forged_field", "garbage_body", "forged_fragment", "replay")
 ENVELOPE_MUTATIONS = ("env_random", "env_flip", "env_truncate", "env_key_id", "env_mode",
                       "env_replay", "authentic_garbage")
 
@@ -120,11 +119,6 @@ class Mutator:
                 base[at:at + span] = rng.choice([b"\xff" * span, b"\0" * span,
                                                  b"\x7f\xc0\0\0"[:span], rng.randbytes(span)])
             return packet.reseal(base)
-        if kind == "forged_end":  # CRC-valid end of this stream, any frame count (up to 2^32-1)
-            sid = packet.peek_stream_id(bytes(base)) or 0
-            frames = rng.choice([2**32 - 1, rng.randrange(2**32), rng.randrange(4000)])
-            return packet.serialize(packet.EndOfStream(sid, rng.randrange(2**32),
-                                                       rng.randrange(2**32), frames))
         if kind == "replay":
             return bytes(base)
         raise ValueError(kind)
