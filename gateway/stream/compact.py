@@ -23,6 +23,7 @@ from gateway.stream import packet
 from gateway.stream.curves import interpolate, neighbours
 from gateway.stream.erasure import ReedSolomon
 from gateway.stream.groupcode import GROUP_CHANNELS, GroupSyndromeCode
+from gateway.stream.pacing import HeaderClock, pushed_frame
 from gateway.stream.params import AUTO_BYTES_PER_CHANNEL, StreamParams
 from gateway.stream.quantise import Quantiser, default_translation_step
 from gateway.stream.rate import (
@@ -123,7 +124,7 @@ class CompactEncoder:
         self.hash = packet.skeleton_hash(skeleton.fingerprint())
         self.frame = 0
         self.sequence = 0
-        self._next_header = 0.0
+        self._headers = HeaderClock(self.fps, self.params.header_interval_s)
         self.datagrams_sent = 0
         self.bytes_sent = 0
         self.ended = False
@@ -188,17 +189,9 @@ class CompactEncoder:
                               .tobytes()) for i in range(N)]
 
     def push(self, channels: np.ndarray) -> list[bytes]:
-        if self.ended:
-            raise RuntimeError("push after flush: the stream has ended")
-        channels = np.asarray(channels, dtype=np.float64)
-        if channels.shape != (self.quantiser.num_channels,):
-            raise ValueError(f"frame has shape {channels.shape}, the skeleton has "
-                             f"{self.quantiser.num_channels} channels")
+        channels = pushed_frame(channels, self.quantiser.num_channels, self.ended)
         n = self.frame
-        out: list[bytes] = []
-        if n / self.fps >= self._next_header:
-            out += self.header_datagrams()
-            self._next_header += self.params.header_interval_s
+        out = self.header_datagrams() if self._headers.due(n) else []
         self._codes[n % self._ring] = self.quantiser.codes(channels)
         self.frame = n + 1
         return out + self._count(self._slot(n))

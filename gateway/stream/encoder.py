@@ -14,6 +14,7 @@ from gateway.stream.compact import CompactEncoder
 from gateway.stream.interleave import Interleaver
 from gateway.stream.layout import FragmentLayout
 from gateway.stream.ldpc import float_bits, gallager_matrix, pack_syndromes, syndromes
+from gateway.stream.pacing import HeaderClock, pushed_frame
 from gateway.stream.params import StreamParams
 
 
@@ -55,7 +56,7 @@ class StreamEncoder:
         self.frame = 0  # index of the next frame pushed; also the send clock
         self.sequence = 0
         self._description = packet.describe_stream(skeleton, self.fps, params)
-        self._next_header = 0.0
+        self._headers = HeaderClock(self.fps, self.params.header_interval_s)
         self.datagrams_sent = 0
         self.bytes_sent = 0
         self.ended = False
@@ -121,17 +122,9 @@ class StreamEncoder:
         """One frame ``(C,)`` in skeleton channel order → the datagrams to send now."""
         if self._core is not None:
             return self._delegate(self._core.push, channels)
-        if self.ended:
-            raise RuntimeError("push after flush: the stream has ended")
-        channels = np.asarray(channels, dtype=np.float64)
-        if channels.shape != (self.layout.num_channels,):
-            raise ValueError(f"frame has shape {channels.shape}, the skeleton has "
-                             f"{self.layout.num_channels} channels")
+        channels = pushed_frame(channels, self.layout.num_channels, self.ended)
         n = self.frame
-        out: list[bytes] = []
-        if n / self.fps >= self._next_header:
-            out += self.header_datagrams()
-            self._next_header += self.params.header_interval_s
+        out = self.header_datagrams() if self._headers.due(n) else []
         values = self.layout.to_fragments(channels)
         self._values[n % self._ring] = values
         if self.H is not None:
