@@ -693,9 +693,6 @@ class ClipCompressor:
         the end, see :meth:`fit_size`)."""
         return self.estimated_size(self.build(tau, offsets)[0])
 
-    def encoded_size(self, tau: float, offsets: np.ndarray | None = None) -> int:
-        return len(self.encode(self.build(tau, offsets)[0]))
-
     # -- the allocation heuristic --------------------------------------------------------------
     def optimise(self, tau: float, budget: int, alpha: float = 0.5, max_iter: int = 20,
                  progress=None, **options):

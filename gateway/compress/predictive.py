@@ -324,7 +324,7 @@ def _code(values: np.ndarray, steps: np.ndarray, feedback: ErrorFeedback | None,
             predictor, coefficients, residuals = cheapest_prediction(q)
             if np.any(np.abs(t - y) == 0.5):
                 # a tie: the closed loop rounds it to even relative to the prediction
-                residuals = _closed_loop_frames(t, predictor, coefficients)
+                residuals = quantise_closed_loop(t, predictor, coefficients)
                 q = undo_prediction(residuals, predictor, coefficients)
                 y = q.astype(np.float64)
             channels.append(PredictedChannel(step, predictor, residuals, coefficients, q))
