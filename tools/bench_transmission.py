@@ -28,10 +28,8 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from report import publish  # noqa: E402
+from report import clip_at_30fps, publish  # noqa: E402
 
-from gateway.formats import read_bvh  # noqa: E402
-from gateway.skeleton.resample import resample  # noqa: E402
 from gateway.stream.channel import loss_trace  # noqa: E402
 from gateway.stream.params import StreamParams  # noqa: E402
 from gateway.stream.rate import added_delay_frames  # noqa: E402
@@ -72,21 +70,9 @@ def _bp() -> str:
         return "numpy"
 
 
-_motions: dict = {}
-
-
-def _motion(clip: str, max_frames: int | None):
-    if clip not in _motions:
-        m = read_bvh(CLIPS[clip])
-        if abs(m.fps - 30.0) > 1e-6:
-            m = resample(m, 30.0)
-        _motions[clip] = m.slice(0, max_frames) if max_frames else m
-    return _motions[clip]
-
-
 def one_seed(task: tuple) -> dict:
     clip, loss, burst, seed, max_frames = task
-    motion = _motion(clip, max_frames)
+    motion = clip_at_30fps(CLIPS[clip], max_frames)
     trace = loss_trace("thesis", trace_length(motion.frames), loss, burst, seed)
     out = {"clip": clip, "loss": loss, "burst": burst, "seed": seed}
     for name, params in methods().items():

@@ -1,4 +1,5 @@
-"""How the transmission benchmarks publish a run: Markdown, JSON and a PNG under --out."""
+"""What the transmission benchmarks share: their clips at 30 fps, and how a run is published
+(Markdown, JSON and a PNG under --out)."""
 
 from __future__ import annotations
 
@@ -6,6 +7,23 @@ import json
 import sys
 from collections.abc import Callable
 from pathlib import Path
+
+from gateway.formats import read_bvh
+from gateway.skeleton.resample import resample
+
+_clips: dict = {}
+
+
+def clip_at_30fps(path: Path, max_frames: int | None):
+    """The clip at ``path`` resampled to 30 fps (the thesis's rate), cut to ``max_frames``;
+    read once per process."""
+    key = (path, max_frames)
+    if key not in _clips:
+        m = read_bvh(path)
+        if abs(m.fps - 30.0) > 1e-6:
+            m = resample(m, 30.0)
+        _clips[key] = m.slice(0, max_frames) if max_frames else m
+    return _clips[key]
 
 
 def publish(out: Path, stem: str, md: str, doc: dict, plot: Callable[[Path], None],

@@ -26,10 +26,8 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from report import publish  # noqa: E402
+from report import clip_at_30fps, publish  # noqa: E402
 
-from gateway.formats import read_bvh  # noqa: E402
-from gateway.skeleton.resample import resample  # noqa: E402
 from gateway.stream.channel import loss_trace  # noqa: E402
 from gateway.stream.params import METHODS, StreamParams  # noqa: E402
 from gateway.stream.simulate import run, trace_length  # noqa: E402
@@ -57,23 +55,10 @@ PERCEPTUAL = {  # clip → (loss, burst); D_I = 90, D_L = 15; thesis mean scores
 VARIANTS = {"simple": ("simple", "ldpc"), "interleaved": ("interleaved", "ldpc"),
             "ildpc": ("ildpc", "ldpc"), "ildpc_osd": ("ildpc", "ldpc-osd")}
 
-_motions: dict = {}
-
-
-def _motion(clip: str, max_frames: int | None):
-    key = (clip, max_frames)
-    if key not in _motions:
-        m = read_bvh(CLIPS[clip])
-        if abs(m.fps - 30.0) > 1e-6:
-            m = resample(m, 30.0)
-        _motions[key] = m.slice(0, max_frames) if max_frames else m
-    return _motions[key]
-
-
 def one_seed(task: tuple) -> dict:
     """All three methods through one seeded loss trace."""
     clip, loss, burst, window, offset, seed, max_frames = task
-    motion = _motion(clip, max_frames)
+    motion = clip_at_30fps(CLIPS[clip], max_frames)
     trace = loss_trace("thesis", trace_length(motion.frames), loss, burst, seed)
     out = {"clip": clip, "loss": loss, "burst": burst, "window": window, "seed": seed}
     for name, (method, bp) in VARIANTS.items():
