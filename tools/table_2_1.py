@@ -29,7 +29,7 @@ sys.path.insert(0, str(ROOT))
 from report import clip_at_30fps, publish  # noqa: E402
 
 from gateway.stream.channel import loss_trace  # noqa: E402
-from gateway.stream.params import METHODS, StreamParams  # noqa: E402
+from gateway.stream.params import StreamParams  # noqa: E402
 from gateway.stream.simulate import run, trace_length  # noqa: E402
 
 NAMED = ROOT.parent / "shared" / "data" / "amass-cmu" / "named"
@@ -54,6 +54,8 @@ PERCEPTUAL = {  # clip → (loss, burst); D_I = 90, D_L = 15; thesis mean scores
 #: Columns: the thesis's three methods, plus I-LDPC with OSD-0 after BP (our extension).
 VARIANTS = {"simple": ("simple", "ldpc"), "interleaved": ("interleaved", "ldpc"),
             "ildpc": ("ildpc", "ldpc"), "ildpc_osd": ("ildpc", "ldpc-osd")}
+#: The thesis's three methods (the stream offers more since wire format v2).
+THESIS_METHODS = ("simple", "interleaved", "ildpc")
 
 def one_seed(task: tuple) -> dict:
     """All three methods through one seeded loss trace."""
@@ -112,8 +114,8 @@ def markdown(table: list[dict], perceptual: list[dict], meta: dict) -> str:
     ]
     for s in table:
         th = THESIS[(s["clip"], s["loss"])]
-        loss = np.mean([s[m]["loss_rate"]["mean"] for m in METHODS])
-        burst = np.mean([s[m]["mean_burst"]["mean"] for m in METHODS])
+        loss = np.mean([s[m]["loss_rate"]["mean"] for m in THESIS_METHODS])
+        burst = np.mean([s[m]["mean_burst"]["mean"] for m in THESIS_METHODS])
         d = s["ildpc_minus_simple"]
         lines.append(
             f"| {s['clip']} | {s['loss']:.0%} ({loss:.1%}) | 12 ({burst:.1f}) | "
@@ -126,8 +128,8 @@ def markdown(table: list[dict], perceptual: list[dict], meta: dict) -> str:
               "Δ I-LDPC−simple | ratio | thesis scores s / i / I-LDPC | I-LDPC+OSD |",
               "|---|---|---|---|---|---|---|---|---|---|"]
     for s in perceptual:
-        loss = np.mean([s[m]["loss_rate"]["mean"] for m in METHODS])
-        burst = np.mean([s[m]["mean_burst"]["mean"] for m in METHODS])
+        loss = np.mean([s[m]["loss_rate"]["mean"] for m in THESIS_METHODS])
+        burst = np.mean([s[m]["mean_burst"]["mean"] for m in THESIS_METHODS])
         d = s["ildpc_minus_simple"]
         sc = PERCEPTUAL[s["clip"]][2]
         lines.append(
@@ -136,7 +138,7 @@ def markdown(table: list[dict], perceptual: list[dict], meta: dict) -> str:
             f"{d['mean']:+.3f} ± {d['se']:.3f} | {s['ratio_ildpc_simple']:.2f} | "
             f"{sc[0]} / {sc[1]} / {sc[2]} | {_cell(s, 'ildpc_osd')} |")
     lines += ["", "Traffic (mean bytes per frame, all datagrams incl. headers): " + ", ".join(
-        f"{m} {table[0][m]['bytes_per_frame']['mean']:.0f}" for m in METHODS) +
+        f"{m} {table[0][m]['bytes_per_frame']['mean']:.0f}" for m in THESIS_METHODS) +
         f" ({table[0]['clip']}). Keyframes repaired by LDPC at 60 % loss: " + ", ".join(
         f"{s['clip']} {s['ildpc']['recovered_by_ldpc']['mean']:.0f} of "
         f"{s['ildpc']['keyframes_lost']['mean']:.0f} lost (+OSD "
