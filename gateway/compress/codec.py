@@ -142,8 +142,10 @@ COMPENSATION_SWEEPS = 8
 #: ``rd``'s FITPACK tolerances ``τ·2^(k/2)``.  On 17_10 at 62:1 and 85_12 at 58:1 the choice
 #: never took k outside −3…2 from the earlier −8…8 (same files, 35 % less time: the tight
 #: tolerances place the most knots); at ACL's errors the ratios moved by 0.2 % at most, and
-#: by 0.02 % with the narrower ``RD_ERROR_SLACK``.
-RD_LEVELS = range(-3, 3)
+#: by 0.02 % with the narrower ``RD_ERROR_SLACK``.  The tightest, k = −3, went too (its knot
+#: placement is the dearest): 17_10 at 62:1 1.289 → 1.281 cm, 85_12 at 58:1 the same file,
+#: the looped one-minute clips of both the same files; 85_12's ACL 1-cm row 15.95 → 15.94:1.
+RD_LEVELS = range(-2, 3)
 #: Balanced ``rd``'s later passes refit on the knots the first pass's FITPACK runs placed
 #: (only the weights change between passes; FITPACK's knot placement was 60 % of the time):
 #: 17_10 at 62:1 1.286 → 1.281 cm, 85_12 at 58:1 1.394 cm either way.
