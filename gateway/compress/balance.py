@@ -83,13 +83,23 @@ class ChannelJacobian:
     the joints it moves (a channel near the hands moves a few joints, not the skeleton), with
     the joint-weighted norms :func:`error_correction` needs for every correction.  Built from
     the motion (:meth:`of_motion`: on AMASS about a third of the whole array's 36 KB per frame)
-    or from a :func:`position_jacobian` (:meth:`of`)."""
+    or from a :func:`position_jacobian` (:meth:`of`).
+
+    The blocks are stored frames last, ``(its joints, 3, frames)``, and so is the joint error
+    the refit carries (:meth:`zero_error`): a channel's joints are then one contiguous run of
+    memory, and its correction and update stream through it (twice as fast as frames first on
+    the one-minute clips); :attr:`blocks` shows them frames first."""
 
     def __init__(self, frames: int, joints: int, columns: list, blocks: list[np.ndarray]) -> None:
         self.frames, self.joints = frames, joints
         self.columns: list[slice | np.ndarray] = columns  # per channel: its joints' columns
-        self.blocks: list[np.ndarray] = blocks  # per channel: (frames, its joints, 3)
+        # per channel: (its joints, 3, frames), and the (frames, its joints, 3) view of it
+        self.lanes = [np.ascontiguousarray(np.moveaxis(np.asarray(b, dtype=np.float64), 0, -1))
+                      for b in blocks]
+        self.blocks: list[np.ndarray] = [np.moveaxis(lane, -1, 0) for lane in self.lanes]
         self._squares: list[np.ndarray] | None = None  # per channel: |J_d|², (frames, joints)
+        self._scratch = np.empty((max((len(lane) for lane in self.lanes), default=0), 3,
+                                  frames))
         self.use_weights(None)
 
     @staticmethod
@@ -108,7 +118,7 @@ class ChannelJacobian:
         for c in range(channels):
             cols = cls._columns(np.flatnonzero(np.any(jacobian[:, :, c] != 0.0, axis=(0, 2))))
             columns.append(cols)
-            blocks.append(np.ascontiguousarray(jacobian[:, cols, c]))
+            blocks.append(jacobian[:, cols, c])
         return cls(frames, joints, columns, blocks)
 
     @classmethod
@@ -126,7 +136,7 @@ class ChannelJacobian:
             index = np.array([where[d] for d in moved], dtype=np.int64)
             if name in POSITION_CHANNELS:
                 index = np.sort(np.append(index, where[j])) if j in where else index
-                block = np.repeat(axis[:, None, :], len(index), axis=1)
+                block = np.broadcast_to(axis[:, None, :], (frames, len(index), 3))
             elif len(index):
                 order = np.argsort(index, kind="stable")
                 index = index[order]
@@ -134,7 +144,7 @@ class ChannelJacobian:
             else:
                 continue
             columns[column] = cls._columns(index)
-            blocks[column] = np.ascontiguousarray(block)
+            blocks[column] = block
         return cls(frames, len(joints), columns, blocks)
 
     def balanced_leverage(self, weights: np.ndarray | None = None) -> np.ndarray:
@@ -152,25 +162,42 @@ class ChannelJacobian:
         """Weight joints by ``u`` (None: all 1) in the corrections that follow."""
         u = (np.ones(self.joints) if joint_weights is None
              else np.asarray(joint_weights, dtype=np.float64))
-        self.weighted, self.norms = [], []
-        for cols, block in zip(self.columns, self.blocks, strict=True):
-            uj = block * u[cols][None, :, None]
+        self.weighted, self.norms, self._divisors = [], [], []
+        for cols, lane in zip(self.columns, self.lanes, strict=True):
+            uj = lane * u[cols][:, None, None]
+            den = np.einsum("daf,daf->f", uj, lane)
             self.weighted.append(uj)
-            self.norms.append(np.einsum("fda,fda->f", uj, block))
+            self.norms.append(den)
+            # frames where the channel moves (next to) nothing get no correction: 1/∞ = 0
+            moves = den > 1e-12 * max(float(den.max(initial=0.0)), 1e-300)
+            self._divisors.append(np.where(moves, den, np.inf))
+
+    def moves_joints(self, c: int) -> bool:
+        """Whether channel ``c`` moves any of the joints (else its correction is always 0)."""
+        return len(self.lanes[c]) > 0
+
+    def zero_error(self) -> np.ndarray:
+        """A joint error of nothing, in the layout :meth:`correction` and :meth:`add` take
+        (``(joints, 3, frames)``)."""
+        return np.zeros((self.joints, 3, self.frames))
 
     def correction(self, c: int, error: np.ndarray, own: np.ndarray | None, limit: float
                    ) -> np.ndarray:
-        """:func:`error_correction` for channel ``c`` against the joint error ``error``
-        ``(frames, joints, 3)`` of all channels, from which channel ``c``'s own change
+        """:func:`error_correction` for channel ``c`` against the joint error ``error`` (a
+        :meth:`zero_error` array) of all channels, from which channel ``c``'s own change
         ``own`` ``(frames,)`` (None: not in it yet) is taken out first."""
-        den = self.norms[c]
-        num = np.einsum("fda,fda->f", self.weighted[c], error[:, self.columns[c]])
+        shift = np.einsum("daf,daf->f", self.weighted[c], error[self.columns[c]])
         if own is not None:
-            num = num - den * own
-        moves = den > 1e-12 * max(float(den.max(initial=0.0)), 1e-300)
-        shift = np.where(moves, num / np.where(moves, den, 1.0), 0.0)
-        return -np.clip(shift, -limit, limit)
+            shift -= self.norms[c] * own
+        shift /= self._divisors[c]
+        np.clip(shift, -limit, limit, out=shift)
+        return np.negative(shift, out=shift)
 
     def add(self, c: int, error: np.ndarray, change: np.ndarray) -> None:
-        """Add channel ``c``'s joint displacement for a change ``(frames,)`` to ``error``."""
-        error[:, self.columns[c]] += self.blocks[c] * change[:, None, None]
+        """Add channel ``c``'s joint displacement for a change ``(frames,)`` to ``error`` (a
+        :meth:`zero_error` array)."""
+        lane = self.lanes[c]
+        if not len(lane):
+            return
+        moved = np.multiply(lane, change, out=self._scratch[: len(lane)])
+        error[self.columns[c]] += moved

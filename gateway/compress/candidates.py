@@ -134,10 +134,13 @@ class BandedFit:
     banded normal matrix is factored once, so each further right-hand side costs one
     back-substitution."""
 
-    def __init__(self, basis: Basis, weights: np.ndarray) -> None:
+    def __init__(self, basis: Basis, weights: np.ndarray, band: np.ndarray | None = None
+                 ) -> None:
+        # band: this channel's :func:`normal_band` when assembled already (many channels on
+        # one basis share one assembly)
         self.basis = basis
         self._w2 = np.asarray(weights, dtype=np.float64) ** 2
-        self.factor = factor_normal(_band(basis, self._w2))
+        self.factor = factor_normal(_band(basis, self._w2) if band is None else band)
 
     @property
     def conditioned(self) -> bool:

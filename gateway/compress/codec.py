@@ -139,6 +139,11 @@ ERROR_SLACK = 0.02
 #: Gauss–Seidel sweeps of ``rd``'s error-compensating refit (17_10 at 62:1: 1, 2, 5 sweeps
 #: gave 1.47, 1.43, 1.38 cm; each costs about one second there).
 COMPENSATION_SWEEPS = 8
+#: Rounds of ``rd``'s refit loop at most (refit, size check, a smaller budget).
+REFIT_ROUNDS = 6
+#: The first guess at the rate the refit adds (file bytes after ÷ before it), before any
+#: refit of the clip was measured (17_10, 85_12 at 62:1: 1.017–1.026 over 16 refits).
+REFIT_GROWTH = 1.02
 #: ``rd``'s FITPACK tolerances ``τ·2^(k/2)``.  On 17_10 at 62:1 and 85_12 at 58:1 the choice
 #: never took k outside −3…2 from the earlier −8…8 (same files, 35 % less time: the tight
 #: tolerances place the most knots); at ACL's errors the ratios moved by 0.2 % at most, and
@@ -1100,43 +1105,93 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
                           [h * comp.unit_cm for h in history])
 
 
+@dataclass
+class RefitMemory:
+    """What ``rd``'s error-compensating refit learned in one :func:`rd_curves` call, for the
+    next (balanced ``rd`` calls it once per pass, with new weights): the rate the last refit
+    added (file bytes after ÷ before it; similar from pass to pass, so a pass can start at the
+    budget that leaves room for it instead of at the target, and fit at once), the
+    B-spline bases of the knot sets met (they do not depend on the weights; evenly spaced
+    sets are shared by many channels), and the per-joint errors of the curves last returned
+    (None when not measured)."""
+
+    growth: float = REFIT_GROWTH
+    bases: dict = field(default_factory=dict)
+    errors: np.ndarray | None = None
+
+    def basis(self, frames: int, curve: ChannelCurve) -> Basis:
+        """The basis of ``curve``'s knots on ``frames`` frames (built once)."""
+        key = (frames, curve.degree, np.asarray(curve.knots, dtype=np.int64).tobytes())
+        hit = self.bases.get(key)
+        if hit is None:
+            hit = self.bases[key] = Basis(frames, curve.knots, curve.degree)
+        return hit
+
+
 def rd_curves(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: float | None,
               progress=None, jacobian: np.ndarray | ChannelJacobian | None = None,
-              joint_weights=None
+              joint_weights=None, memory: RefitMemory | None = None
               ) -> list[ChannelCurve] | None:
     """``rd``'s equal-slope choice for a file size or an error bound; None when no choice fits
     (a clip too short: the fixed curves do).  With a ``jacobian`` (size targets only) the
     chosen curves are refitted root first to cancel their ancestors' joint error
-    (:func:`compensated_curves`), the choice shrunk until the refitted file fits."""
+    (:func:`compensated_curves`), the choice shrunk until the refitted file fits; the first
+    choice is made at the budget ``memory`` suggests (see :class:`RefitMemory`, which this
+    updates)."""
     table = comp.rd_options(tau)
+    memory = RefitMemory() if memory is None else memory
+    memory.errors = None
     try:
         if max_error_cm is not None:
             return comp.rd_for_error(table, max_error_cm, progress=progress)
-        curves = comp.rd_for_size(table, size)
+        if jacobian is None:
+            return comp.rd_for_size(table, size)
+        budget = min(size, int(size / memory.growth))
+        try:
+            curves = comp.rd_for_size(table, budget)
+        except CompressionError:
+            budget = size  # a budget below the target may be out of reach where it is not
+            curves = comp.rd_for_size(table, budget)
     except CompressionError:
         return None
-    if jacobian is None:
-        return curves
-    best, best_error = curves, comp.distortion(comp.values(curves))
-    budget = size
+    if not isinstance(jacobian, ChannelJacobian):
+        jacobian = ChannelJacobian.of(jacobian)
+    best, best_error = curves, None
     systems: dict = {}  # the weights are fixed here: a knot set's factored system serves again
-    for _ in range(6):
-        shaped = compensated_curves(comp, curves, jacobian, joint_weights=joint_weights,
-                                    systems=systems)
+    for _ in range(REFIT_ROUNDS):
+        shaped, values = refitted_curves(comp, curves, jacobian, joint_weights=joint_weights,
+                                         systems=systems, memory=memory)
         actual = comp.coded_size(shaped, size)
+        # (the choice's size as rd_for_size measured it: from the coder's cache near budget)
+        memory.growth = actual / comp.coded_size(curves, budget)
         if actual <= size:
-            error = comp.distortion(comp.values(shaped))
-            if error < best_error:
-                best, best_error = shaped, error
+            errors = comp.joint_errors(values)
+            if best_error is None:  # the choice as allocated, before any refit
+                memory.errors = comp.joint_errors(curve_values(comp, best, memory))
+                best_error = float(memory.errors.mean())
+            if float(errors.mean()) < best_error:
+                best, best_error, memory.errors = shaped, float(errors.mean()), errors
             if actual >= 0.99 * size:
                 break
-        # the refit costs a little rate: ask the allocation for that much less
-        budget = int(budget * size / actual * (0.998 if actual > size else 1.0))
+        # the refit costs a little rate: ask the allocation for that much less (a little
+        # below when over: the choice's own size times the growth overshot, so this budget
+        # lies below it and the allocation moves on)
+        budget = int(size / memory.growth * (0.998 if actual > size else 1.0))
         try:
             curves = comp.rd_for_size(table, budget)
         except CompressionError:
             break
     return best
+
+
+def curve_values(comp: ClipCompressor, curves: list[ChannelCurve],
+                 memory: RefitMemory) -> np.ndarray:
+    """Decoded coded-channel values ``(frames, coded)`` of ``curves`` through ``memory``'s
+    bases (:meth:`ClipCompressor.values` to rounding, without a spline evaluation each)."""
+    out = np.empty((comp.frames, len(curves)))
+    for c, curve in enumerate(curves):
+        out[:, c] = memory.basis(comp.frames, curve).evaluate(curve.coefficients * curve.step)
+    return out
 
 
 def compensated_curves(comp: ClipCompressor, curves: list[ChannelCurve],
@@ -1156,32 +1211,40 @@ def compensated_curves(comp: ClipCompressor, curves: list[ChannelCurve],
     clips, where a coefficient or two keeps flipping through all 8)."""
     if not isinstance(jacobian, ChannelJacobian):
         jacobian = ChannelJacobian.of(jacobian)
+    return refitted_curves(comp, curves, jacobian, sweeps, joint_weights, systems)[0]
+
+
+def refitted_curves(comp: ClipCompressor, curves: list[ChannelCurve], jacobian: ChannelJacobian,
+                    sweeps: int = COMPENSATION_SWEEPS, joint_weights=None,
+                    systems: dict | None = None, memory: RefitMemory | None = None
+                    ) -> tuple[list[ChannelCurve], np.ndarray]:
+    """:func:`compensated_curves` and the refitted curves' decoded values ``(frames,
+    coded)`` (``memory`` keeps the bases between calls)."""
+    memory = RefitMemory() if memory is None else memory
     jacobian.use_weights(joint_weights)
-    values = comp.values(curves)
-    integers = [c.coefficients for c in curves]
-    fits: dict[int, BandedFit | None] = {}
     systems = {} if systems is None else systems
+    fits = refit_systems(comp, curves, systems, memory)
+    values = np.empty((comp.frames, len(curves)))
+    for c, curve in enumerate(curves):
+        if c not in fits:  # a refitted channel's first values come from its first refit
+            values[:, c] = memory.basis(comp.frames, curve).evaluate(
+                curve.coefficients * curve.step)
+    integers = [c.coefficients for c in curves]
     # the first sweep goes root first and sees only the channels already refitted (each one
     # cancels what its ancestors left); later sweeps see every other channel
-    error = np.zeros((comp.frames, jacobian.joints, 3))
+    error = jacobian.zero_error()
     for sweep in range(sweeps):
         moved = False
         for c, curve in enumerate(curves):
             x = comp.coded[:, c]
             own = values[:, c] - x if sweep else None
-            if curve.degree and len(curve.coefficients) > curve.degree + 1:
-                if c not in fits:
-                    key = (c, curve.degree, np.asarray(curve.knots).tobytes())
-                    if key not in systems:
-                        systems[key] = refit_system(comp, c, curve)
-                    fits[c] = systems[key]
+            if c in fits:
                 target = x + jacobian.correction(c, error, own, MAX_CORRECTION * curve.step)
                 fit = fits[c]
                 if fit is None:
                     q = quantise(least_squares(target, curve.knots, comp.weights[:, c]),
                                  curve.step)
-                    new = ChannelCurve(curve.degree, curve.knots, curve.step, q).evaluate(
-                        comp.frames)
+                    new = memory.basis(comp.frames, curve).evaluate(q * curve.step)
                 else:
                     q = quantise(fit.solve(target), curve.step)
                     new = fit.basis.evaluate(q * curve.step)
@@ -1194,14 +1257,41 @@ def compensated_curves(comp: ClipCompressor, curves: list[ChannelCurve],
             break  # no integer moved: every further sweep would repeat this one exactly
     return [c if q is c.coefficients else
             ChannelCurve(c.degree, c.knots, c.step, q, best_predictor(q), c.uniform)
-            for c, q in zip(curves, integers, strict=True)]
+            for c, q in zip(curves, integers, strict=True)], values
 
 
-def refit_system(comp: ClipCompressor, c: int, curve: ChannelCurve) -> BandedFit | None:
-    """Channel ``c``'s weighted least-squares system on ``curve``'s knots, factored; None when
-    it is too ill-conditioned for normal equations (FITPACK's own solver then refits)."""
+def refit_systems(comp: ClipCompressor, curves: list[ChannelCurve], systems: dict,
+                  memory: RefitMemory) -> dict[int, BandedFit | None]:
+    """The factored least-squares system of every channel the refit moves (more coefficients
+    than one polynomial piece): ``{channel: fit}``, None where normal equations are too
+    ill-conditioned (FITPACK's own solver then refits).  ``systems`` keeps them for calls with
+    the same weights, ``{(channel, degree, knots): fit}``; the channels new to it that share a
+    knot set have their normal equations assembled together."""
+    fits: dict[int, BandedFit | None] = {}
+    new: dict[tuple, list[int]] = {}
+    keys = {}
+    for c, curve in enumerate(curves):
+        if curve.degree and len(curve.coefficients) > curve.degree + 1:
+            keys[c] = (c, curve.degree, np.asarray(curve.knots).tobytes())
+            if keys[c] not in systems:
+                new.setdefault(keys[c][1:], []).append(c)
+    for channels in new.values():
+        basis = memory.basis(comp.frames, curves[channels[0]])
+        band = normal_band(basis, comp.weights[:, channels])
+        for r, c in enumerate(channels):
+            systems[keys[c]] = refit_system(comp, c, basis, band[..., r])
+    for c, key in keys.items():
+        fits[c] = systems[key]
+    return fits
+
+
+def refit_system(comp: ClipCompressor, c: int, basis: Basis, band: np.ndarray | None = None
+                 ) -> BandedFit | None:
+    """Channel ``c``'s weighted least-squares system on ``basis``, factored (``band``: its
+    normal equations when assembled already); None when it is too ill-conditioned for normal
+    equations (FITPACK's own solver then refits)."""
     try:
-        fit = BandedFit(Basis(comp.frames, curve.knots, curve.degree), comp.weights[:, c])
+        fit = BandedFit(basis, comp.weights[:, c], band)
     except SingularFit:
         return None
     return fit if fit.conditioned else None
@@ -1221,13 +1311,15 @@ def rd_balanced(comp: ClipCompressor, tau: float, size: int | None, max_error_cm
                                          comp.skeleton.real_joints, fast=comp.fast)
     best, best_key = None, None
     weights = None
+    memory = RefitMemory()  # what one pass's refit loop learned serves the next
     for k in range(PASSES):
         comp.use_leverage(jacobian.balanced_leverage(weights), keep_knots=k > 0 and REUSE_KNOTS)
-        curves = rd_curves(comp, tau, size, max_error_cm, progress, jacobian, weights)
+        curves = rd_curves(comp, tau, size, max_error_cm, progress, jacobian, weights, memory)
         if curves is None:
             return best
         # one forward kinematics for both: the distortion is the mean of the joints' errors
-        errors = comp.joint_errors(comp.values(curves))
+        errors = (memory.errors if memory.errors is not None
+                  else comp.joint_errors(comp.values(curves)))
         key = len(comp.encode(curves)) if max_error_cm is not None else float(errors.mean())
         if best_key is None or key < best_key:
             best, best_key = curves, key
