@@ -1156,7 +1156,10 @@ def rd_curves(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: 
         return None
     if not isinstance(jacobian, ChannelJacobian):
         jacobian = ChannelJacobian.of(jacobian)
-    best, best_error = curves, None
+    # the choice as allocated fits: it is the answer should no refit fit (the refit lowers
+    # the error by a quarter or more at the table ratios, so a refit that fits is not
+    # measured against it: that would cost a forward kinematics per pass)
+    best, best_error = curves, math.inf
     systems: dict = {}  # the weights are fixed here: a knot set's factored system serves again
     for _ in range(REFIT_ROUNDS):
         shaped, values = refitted_curves(comp, curves, jacobian, joint_weights=joint_weights,
@@ -1166,9 +1169,6 @@ def rd_curves(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: 
         memory.growth = actual / comp.coded_size(curves, budget)
         if actual <= size:
             errors = comp.joint_errors(values)
-            if best_error is None:  # the choice as allocated, before any refit
-                memory.errors = comp.joint_errors(curve_values(comp, best, memory))
-                best_error = float(memory.errors.mean())
             if float(errors.mean()) < best_error:
                 best, best_error, memory.errors = shaped, float(errors.mean()), errors
             if actual >= 0.99 * size:
@@ -1182,16 +1182,6 @@ def rd_curves(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: 
         except CompressionError:
             break
     return best
-
-
-def curve_values(comp: ClipCompressor, curves: list[ChannelCurve],
-                 memory: RefitMemory) -> np.ndarray:
-    """Decoded coded-channel values ``(frames, coded)`` of ``curves`` through ``memory``'s
-    bases (:meth:`ClipCompressor.values` to rounding, without a spline evaluation each)."""
-    out = np.empty((comp.frames, len(curves)))
-    for c, curve in enumerate(curves):
-        out[:, c] = memory.basis(comp.frames, curve).evaluate(curve.coefficients * curve.step)
-    return out
 
 
 def compensated_curves(comp: ClipCompressor, curves: list[ChannelCurve],
@@ -1224,10 +1214,12 @@ def refitted_curves(comp: ClipCompressor, curves: list[ChannelCurve], jacobian: 
     jacobian.use_weights(joint_weights)
     systems = {} if systems is None else systems
     fits = refit_systems(comp, curves, systems, memory)
-    values = np.empty((comp.frames, len(curves)))
+    # channel rows (coded, frames): each channel's frames lie together
+    coded = np.ascontiguousarray(comp.coded.T)
+    values = np.empty((len(curves), comp.frames))
     for c, curve in enumerate(curves):
         if c not in fits:  # a refitted channel's first values come from its first refit
-            values[:, c] = memory.basis(comp.frames, curve).evaluate(
+            values[c] = memory.basis(comp.frames, curve).evaluate(
                 curve.coefficients * curve.step)
     integers = [c.coefficients for c in curves]
     # the first sweep goes root first and sees only the channels already refitted (each one
@@ -1236,8 +1228,10 @@ def refitted_curves(comp: ClipCompressor, curves: list[ChannelCurve], jacobian: 
     for sweep in range(sweeps):
         moved = False
         for c, curve in enumerate(curves):
-            x = comp.coded[:, c]
-            own = values[:, c] - x if sweep else None
+            if sweep and c not in fits:
+                continue  # not refitted: its change is in the error already, whole
+            x = coded[c]
+            own = values[c] - x if sweep else None
             if c in fits:
                 target = x + jacobian.correction(c, error, own, MAX_CORRECTION * curve.step)
                 fit = fits[c]
@@ -1250,14 +1244,14 @@ def refitted_curves(comp: ClipCompressor, curves: list[ChannelCurve], jacobian: 
                     new = fit.basis.evaluate(q * curve.step)
                 moved = moved or not np.array_equal(q, integers[c])
                 integers[c] = q
-                values[:, c] = new
-            change = values[:, c] - x
+                values[c] = new
+            change = values[c] - x
             jacobian.add(c, error, change if own is None else change - own)
         if sweep and not moved:
             break  # no integer moved: every further sweep would repeat this one exactly
     return [c if q is c.coefficients else
             ChannelCurve(c.degree, c.knots, c.step, q, best_predictor(q), c.uniform)
-            for c, q in zip(curves, integers, strict=True)], values
+            for c, q in zip(curves, integers, strict=True)], values.T
 
 
 def refit_systems(comp: ClipCompressor, curves: list[ChannelCurve], systems: dict,
