@@ -142,7 +142,10 @@ COMPENSATION_SWEEPS = 8
 #: Rounds of ``rd``'s refit loop at most (refit, size check, a smaller budget).
 REFIT_ROUNDS = 6
 #: The first guess at the rate the refit adds (file bytes after ÷ before it), before any
-#: refit of the clip was measured (17_10, 85_12 at 62:1: 1.017–1.026 over 16 refits).
+#: refit of the clip was measured: the first pass's first choice is made at the target over
+#: this (the one-minute 17_10, 85_12, 60_01, 85_14 at 62:1: 1.014–1.026 over 28 refits; the
+#: later passes use the rate their previous pass measured).  With it and that carried rate,
+#: the three passes took 3 refits on each of those clips instead of 6–9.
 REFIT_GROWTH = 1.02
 #: ``rd``'s FITPACK tolerances ``τ·2^(k/2)``.  On 17_10 at 62:1 and 85_12 at 58:1 the choice
 #: never took k outside −3…2 from the earlier −8…8 (same files, 35 % less time: the tight
