@@ -114,9 +114,19 @@ def test_joint_error_layout_matches_the_whole_jacobian(setting):
         change = rng.normal(size=30)
         blocks.add(c, error, change)
         total += whole[:, :, c] * change[:, None, None]
-    # frames last: (joints, 3, frames)
-    assert np.allclose(np.moveaxis(error, -1, 0), total, rtol=0, atol=1e-12)
-
+    # frames last, (joints, 3, frames), in the refit's single precision
+    assert error.dtype == np.float32
+    scale = np.abs(total).max()
+    assert np.allclose(np.moveaxis(error, -1, 0), total, rtol=0, atol=1e-6 * scale)
     for c in (0, 7, whole.shape[2] - 1):
-        assert np.allclose(blocks.correction(c, error, None, 5.0),
-                           error_correction(whole[:, :, c], total, 5.0), rtol=1e-12, atol=1e-12)
+        got = blocks.correction(c, error, None, 5.0)
+        assert got.dtype == np.float64
+        assert np.allclose(got, error_correction(whole[:, :, c], total, 5.0), rtol=1e-5,
+                           atol=1e-6 * scale)
+    # with the channel's own change in the error taken out, as a sweep after the first does
+    own = rng.normal(size=30)
+    blocks.add(3, error, own)
+    total += whole[:, :, 3] * own[:, None, None]
+    rest = total - whole[:, :, 3] * own[:, None, None]
+    assert np.allclose(blocks.correction(3, error, own, 5.0),
+                       error_correction(whole[:, :, 3], rest, 5.0), rtol=1e-5, atol=1e-6 * scale)

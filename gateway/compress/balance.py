@@ -20,6 +20,12 @@ from gateway.skeleton.model import POSITION_CHANNELS, Skeleton
 #: Per-joint weights are kept within this factor of their mean, so a joint with (nearly) no
 #: error cannot claim every bit.
 MAX_JOINT_WEIGHT = 20.0
+#: Precision of the joint error a refit carries and of the blocks that update it: it only
+#: steers corrections that are then rounded to quantisation steps, and in single precision
+#: the correction and update read and write half the memory (the refit 15–25 % faster on the
+#: one-minute clips at 62:1; 17_10, 85_12, 60_01: the same integers as in double precision,
+#: 85_14: a few roundings went the other way, 1.823 → 1.833 cm at 62.3:1).
+REFIT_DTYPE = np.float32
 
 
 def joint_leverage(skeleton: Skeleton, channels: np.ndarray, joints) -> np.ndarray:
@@ -86,9 +92,9 @@ class ChannelJacobian:
     or from a :func:`position_jacobian` (:meth:`of`).
 
     The blocks are stored frames last, ``(its joints, 3, frames)``, and so is the joint error
-    the refit carries (:meth:`zero_error`): a channel's joints are then one contiguous run of
-    memory, and its correction and update stream through it (twice as fast as frames first on
-    the one-minute clips); :attr:`blocks` shows them frames first."""
+    the refit carries (:meth:`zero_error`, in ``REFIT_DTYPE``): a channel's joints are then one
+    contiguous run of memory, and its correction and update stream through it (twice as fast
+    as frames first on the one-minute clips); :attr:`blocks` shows them frames first."""
 
     def __init__(self, frames: int, joints: int, columns: list, blocks: list[np.ndarray]) -> None:
         self.frames, self.joints = frames, joints
@@ -98,8 +104,9 @@ class ChannelJacobian:
                       for b in blocks]
         self.blocks: list[np.ndarray] = [np.moveaxis(lane, -1, 0) for lane in self.lanes]
         self._squares: list[np.ndarray] | None = None  # per channel: |J_d|², (frames, joints)
+        self._refit_lanes = [lane.astype(REFIT_DTYPE) for lane in self.lanes]
         self._scratch = np.empty((max((len(lane) for lane in self.lanes), default=0), 3,
-                                  frames))
+                                  frames), dtype=REFIT_DTYPE)
         self.use_weights(None)
 
     @staticmethod
@@ -166,27 +173,24 @@ class ChannelJacobian:
         for cols, lane in zip(self.columns, self.lanes, strict=True):
             uj = lane * u[cols][:, None, None]
             den = np.einsum("daf,daf->f", uj, lane)
-            self.weighted.append(uj)
+            self.weighted.append(uj.astype(REFIT_DTYPE))
             self.norms.append(den)
             # frames where the channel moves (next to) nothing get no correction: 1/∞ = 0
             moves = den > 1e-12 * max(float(den.max(initial=0.0)), 1e-300)
             self._divisors.append(np.where(moves, den, np.inf))
 
-    def moves_joints(self, c: int) -> bool:
-        """Whether channel ``c`` moves any of the joints (else its correction is always 0)."""
-        return len(self.lanes[c]) > 0
-
     def zero_error(self) -> np.ndarray:
         """A joint error of nothing, in the layout :meth:`correction` and :meth:`add` take
         (``(joints, 3, frames)``)."""
-        return np.zeros((self.joints, 3, self.frames))
+        return np.zeros((self.joints, 3, self.frames), dtype=REFIT_DTYPE)
 
     def correction(self, c: int, error: np.ndarray, own: np.ndarray | None, limit: float
                    ) -> np.ndarray:
         """:func:`error_correction` for channel ``c`` against the joint error ``error`` (a
         :meth:`zero_error` array) of all channels, from which channel ``c``'s own change
         ``own`` ``(frames,)`` (None: not in it yet) is taken out first."""
-        shift = np.einsum("daf,daf->f", self.weighted[c], error[self.columns[c]])
+        shift = np.einsum("daf,daf->f", self.weighted[c], error[self.columns[c]]).astype(
+            np.float64)
         if own is not None:
             shift -= self.norms[c] * own
         shift /= self._divisors[c]
@@ -196,8 +200,8 @@ class ChannelJacobian:
     def add(self, c: int, error: np.ndarray, change: np.ndarray) -> None:
         """Add channel ``c``'s joint displacement for a change ``(frames,)`` to ``error`` (a
         :meth:`zero_error` array)."""
-        lane = self.lanes[c]
+        lane = self._refit_lanes[c]
         if not len(lane):
             return
-        moved = np.multiply(lane, change, out=self._scratch[: len(lane)])
+        moved = np.multiply(lane, change.astype(REFIT_DTYPE), out=self._scratch[: len(lane)])
         error[self.columns[c]] += moved
