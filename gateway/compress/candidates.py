@@ -18,6 +18,7 @@ import numpy as np
 from scipy.sparse import csr_array
 
 from gateway.compress.bspline import (
+    MIN_PIVOT_RATIO,
     FrameBasis,
     SingularFit,
     factor_normal,
@@ -46,6 +47,7 @@ class Basis:
             (self.values.ravel(), (self.start[:, None] + np.arange(width)).ravel(),
              np.arange(0, frames * width + 1, width)), shape=(frames, self.size))
         self._transposed: csr_array | None = None
+        self._products: dict[int, csr_array] = {}
 
     def evaluate(self, coefficients: np.ndarray) -> np.ndarray:
         """Values ``(..., F)`` of coefficient rows ``(..., size)``."""
@@ -62,12 +64,16 @@ class Basis:
 
     def products(self, d: int) -> csr_array:
         """``(size, F)``: entry ``(j, f)`` is ``B[f, j]·B[f, j + d]`` (band ``d`` of
-        ``Bᵀ·diag(w²)·B`` is this times ``w²``)."""
-        width = self.degree + 1 - d
-        return csr_array(((self.values[:, :width] * self.values[:, d:]).ravel(),
-                          ((self.start[:, None] + np.arange(width)).ravel(),
-                           np.repeat(np.arange(self.frames), width))),
-                         shape=(self.size, self.frames))
+        ``Bᵀ·diag(w²)·B`` is this times ``w²``; built once per basis)."""
+        product = self._products.get(d)
+        if product is None:
+            width = self.degree + 1 - d
+            product = csr_array(((self.values[:, :width] * self.values[:, d:]).ravel(),
+                                 ((self.start[:, None] + np.arange(width)).ravel(),
+                                  np.repeat(np.arange(self.frames), width))),
+                                shape=(self.size, self.frames))
+            self._products[d] = product
+        return product
 
 
 def _band(basis: Basis, w2: np.ndarray) -> np.ndarray:
@@ -97,8 +103,21 @@ def fit_channels(basis: Basis, weights: np.ndarray, values: np.ndarray,
     band = _band(basis, w2) if band is None else band
     wy = w2 * np.asarray(values, dtype=np.float64)
     rhs = basis.gather(wy)
-    out = np.full((wy.shape[1], basis.size), np.nan)
-    for c in range(wy.shape[1]):
+    channels, m = wy.shape[1], basis.size
+    # the channels' systems end to end are one banded system (block diagonal: each block's
+    # first rows of the upper band are zero), whose factor is every block's own factor
+    try:
+        factor = factor_normal(np.moveaxis(band, 2, 1).reshape(band.shape[0], channels * m))
+    except SingularFit:
+        factor = None  # some channel's system is singular: one at a time finds which
+    if factor is not None:
+        pivots = (factor[-1] ** 2).reshape(channels, m)
+        good = pivots.min(axis=1) >= MIN_PIVOT_RATIO * pivots.max(axis=1)
+        out = solve_factored(factor, rhs.T.ravel()).reshape(channels, m)
+        out[~good] = np.nan
+        return out
+    out = np.full((channels, m), np.nan)
+    for c in range(channels):
         try:
             factor = factor_normal(band[:, :, c])
         except SingularFit:
@@ -150,6 +169,21 @@ class BandedFit:
             y, dtype=np.float64)))
 
 
+#: ``spline.residual_cost``'s bits of each magnitude below this, looked up instead of a
+#: logarithm per residual (the same expression on the same integers: equal bit for bit).
+_MAGNITUDE_BITS = 1.0 + 2.0 * np.log2(1.0 + np.arange(4096, dtype=np.float64))
+
+
+def magnitude_bits(r: np.ndarray) -> np.ndarray:
+    """``1 + 2·log₂(1 + |r|)`` of integer residuals ``r`` (``spline.residual_cost`` per entry)."""
+    a = np.abs(r)
+    out = np.take(_MAGNITUDE_BITS, a, mode="clip")
+    big = a >= len(_MAGNITUDE_BITS)
+    if big.any():
+        out[big] = 1.0 + 2.0 * np.log2(1.0 + a[big].astype(np.float64))
+    return out
+
+
 def predictor_costs(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """For integer coefficient rows ``q`` ``(S, m)``: each row's best predictor and its
     residual cost (``spline.best_predictor`` and ``spline.residual_cost``, row by row)."""
@@ -163,8 +197,8 @@ def predictor_costs(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if q.shape[1] > 2:
         r2[:, 2:] = q[:, 2:] - 2 * q[:, 1:-1] + q[:, :-2]
     residuals[2] = r2
-    costs = np.stack([np.sum(1.0 + 2.0 * np.log2(1.0 + np.abs(residuals[p].astype(np.float64))),
-                             axis=1) for p in PREDICTORS], axis=1)
+    costs = np.stack([np.sum(magnitude_bits(residuals[p]), axis=1) for p in PREDICTORS],
+                     axis=1)
     best = np.argmin(costs, axis=1)
     return np.asarray(PREDICTORS)[best], costs[np.arange(len(q)), best]
 
@@ -182,7 +216,7 @@ def stacked_predictor_costs(q: np.ndarray, heads: np.ndarray) -> tuple[np.ndarra
     r2[:, heads] = r1[:, heads]
     r2[:, heads + 1] = r1[:, heads + 1]
     residuals = {0: q, 1: r1, 2: r2}
-    costs = np.stack([np.add.reduceat(1.0 + 2.0 * np.log2(1.0 + np.abs(
-        residuals[p].astype(np.float64))), heads, axis=1) for p in PREDICTORS], axis=2)
+    costs = np.stack([np.add.reduceat(magnitude_bits(residuals[p]), heads, axis=1)
+                      for p in PREDICTORS], axis=2)
     best = np.argmin(costs, axis=2)
     return np.asarray(PREDICTORS)[best], np.take_along_axis(costs, best[..., None], 2)[..., 0]

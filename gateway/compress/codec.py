@@ -301,6 +301,8 @@ class ClipCompressor:
         self._cache: dict[tuple, tuple[ChannelCurve, np.ndarray]] = {}
         self._knots: dict[tuple, np.ndarray] = {}
         self._stages: dict[tuple, tuple] = {}
+        self._uniform_bases: dict[tuple[int, int], Basis] = {}
+        self._frame_bases: dict[tuple, FrameBasis] = {}
         self.use_leverage(leverage)
         self.span = np.ptp(self.coded, axis=0)
         self.positions = forward_kinematics(self.skeleton, motion.channels, fast=self.fast)
@@ -446,9 +448,12 @@ class ClipCompressor:
                                    Basis(self.frames, knots, table.degree))
             at += len(betas)
         everyone = np.arange(n)
+        steps = np.array([[self._step(i, tau * math.exp(0.5 * k * math.log(2.0)), self.beta)
+                           for k in uniform_steps] for i in range(n)])
+        scale = np.max(np.abs(self.coded), axis=0) + 1.0
         for count in counts:
             knots = uniform_knots(self.frames, int(count))
-            basis = Basis(self.frames, knots, table.degree)
+            basis = self.uniform_basis(int(count), table.degree)
             band = normal_band(basis, self.weights)
             coefficients = fit_channels(basis, self.weights, self.coded, band)
             for i in np.flatnonzero(np.isnan(coefficients[:, 0])):
@@ -457,16 +462,37 @@ class ClipCompressor:
                     coefficients[i] = least_squares(self.coded[:, i], knots, self.weights[:, i])
                 except ValueError:
                     coefficients[i] = np.inf
-            scale = np.max(np.abs(self.coded), axis=0) + 1.0
             with np.errstate(invalid="ignore"):
                 blown = ~np.all(np.abs(coefficients) <= 1e3 * scale[:, None], axis=1)
             # nearly one knot per frame: singular (as spline.uniform_channel refuses)
             coefficients[blown] = np.nan
-            steps = np.array([[self._step(i, tau * math.exp(0.5 * k * math.log(2.0)), self.beta)
-                               for k in uniform_steps] for i in range(n)])
             self._tabulate(table, everyone, at, knots, True, coefficients, steps, basis, band)
             at += len(uniform_steps)
         return table
+
+    def uniform_basis(self, count: int, degree: int) -> Basis:
+        """The basis on ``count`` evenly spaced knots (the same for every weighting, so kept
+        across ``rd``'s passes)."""
+        key = (count, degree)
+        basis = self._uniform_bases.get(key)
+        if basis is None:
+            basis = Basis(self.frames, uniform_knots(self.frames, count), degree)
+            self._uniform_bases[key] = basis
+        return basis
+
+    def frame_basis(self, knot_sets: list[np.ndarray], degree: int) -> FrameBasis:
+        """``bspline.FrameBasis`` of these knot sets, kept while they recur (``rd``'s passes
+        after the first reuse the first pass's knots and tabulate them again)."""
+        key = (degree, np.array([len(kn) for kn in knot_sets]).tobytes(),
+               np.concatenate([np.asarray(kn, dtype=np.int64) for kn in knot_sets]
+                              + [np.zeros(0, dtype=np.int64)]).tobytes())
+        basis = self._frame_bases.get(key)
+        if basis is None:
+            if len(self._frame_bases) >= 2 * len(RD_LEVELS):
+                self._frame_bases.clear()
+            basis = FrameBasis(self.frames, knot_sets, degree)
+            self._frame_bases[key] = basis
+        return basis
 
     def fitted_sets(self, tolerance: float) -> list[tuple[np.ndarray, np.ndarray] | None]:
         """Every coded channel's FITPACK knots at ``tolerance`` (placed together) and the
@@ -480,7 +506,7 @@ class ClipCompressor:
         need = [i for i, c in enumerate(given) if c is None]
         if need and degree_for(self.frames) > 0:
             try:
-                basis = FrameBasis(self.frames, [knots[i] for i in need], degree_for(self.frames))
+                basis = self.frame_basis([knots[i] for i in need], degree_for(self.frames))
                 solved = basis.split(basis.least_squares(self.coded[:, need].T,
                                                          self.weights[:, need].T ** 2))
             except SingularFit:
@@ -508,7 +534,7 @@ class ClipCompressor:
         if not len(channels):
             return
         knot_sets = [np.asarray(kn, dtype=np.int64) for kn, _ in fitted]
-        basis = FrameBasis(self.frames, knot_sets, table.degree)
+        basis = self.frame_basis(knot_sets, table.degree)
         heads = basis.offsets[:-1]
         owner = np.repeat(np.arange(len(channels)), basis.num_coefficients)
         flat = np.concatenate([c for _, c in fitted])
