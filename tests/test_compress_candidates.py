@@ -9,7 +9,13 @@ import math
 import numpy as np
 import pytest
 
-from gateway.compress.candidates import BandedFit, Basis, predictor_costs
+from gateway.compress.candidates import (
+    BandedFit,
+    Basis,
+    fit_channels,
+    magnitude_bits,
+    predictor_costs,
+)
 from gateway.compress.codec import ClipCompressor, estimated_bits, raw_bytes
 from gateway.compress.spline import (
     ChannelCurve,
@@ -107,3 +113,49 @@ def test_basis_rows_are_scipys_design_matrix(frames, knots, degree):
     assert np.array_equal(basis.start, design.indices.reshape(frames, degree + 1)[:, 0])
     assert np.allclose(basis.values, design.data.reshape(frames, degree + 1), rtol=0,
                        atol=1e-14)
+
+
+def test_fit_channels_solves_each_channel_as_alone(comp):
+    basis = Basis(comp.frames, uniform_knots(comp.frames, 12), 3)
+    weights = comp.weights[:, :6].copy()
+    together = fit_channels(basis, weights, comp.coded[:, :6])
+    for c in range(6):
+        alone = BandedFit(basis, weights[:, c]).solve(comp.coded[:, c])
+        assert np.array_equal(together[c], alone)
+    # one channel without weight is singular: its row is NaN, the others are still solved
+    weights[:, 2] = 0.0
+    some = fit_channels(basis, weights, comp.coded[:, :6])
+    assert np.isnan(some[2]).all()
+    assert np.array_equal(np.delete(some, 2, axis=0), np.delete(together, 2, axis=0))
+
+
+def test_magnitude_bits_is_residual_cost_per_entry():
+    r = np.array([[0, 1, -1, 7, -4095, 4095, 4096, -4097, 2**40, -(2**52)]], dtype=np.int64)
+    bits = magnitude_bits(r)
+    assert bits.shape == r.shape
+    for got, x in zip(bits[0], r[0], strict=True):
+        assert got == residual_cost(np.array([x]))
+
+
+def test_rd_table_near_a_choice_keeps_its_neighbourhood(comp):
+    tau = comp.tau_for_size(int(raw_bytes(comp.motion) / 20))
+    full = comp.rd_options(tau)
+    chosen = comp.rd_for_size(full, int(raw_bytes(comp.motion) / 20))
+    near = comp.rd_options(tau, near=chosen)
+    most = max(comp.frames - 4, 1)
+    counts = np.unique(np.round(np.geomspace(1, most, 36)).astype(int))
+    wanted = comp.uniform_neighbourhood(counts, chosen)
+    assert wanted.any(axis=1).all() and not wanted.all()
+    fitpack = full.distortion.shape[1] - 6 * len(counts)
+    kept = np.concatenate([np.ones((comp.num_coded, fitpack), dtype=bool),
+                           np.repeat(wanted, 6, axis=1)], axis=1)
+    assert np.array_equal(near.distortion[kept], full.distortion[kept])
+    assert np.array_equal(near.rate[kept], full.rate[kept])
+    assert np.isinf(near.distortion[~kept]).all() and np.isinf(near.rate[~kept]).all()
+    for i in range(comp.num_coded):
+        for o in np.flatnonzero(~kept[i]):
+            assert near.options[i][o] is None
+        # each channel's own coefficient count is among the counts kept for it
+        sizes = counts[wanted[i]] + 4
+        assert np.min(np.abs(np.log(sizes) - np.log(len(chosen[i].coefficients)))) <= \
+            np.min(np.abs(np.log(counts + 4) - np.log(len(chosen[i].coefficients))))

@@ -148,6 +148,11 @@ RD_LEVELS = range(-3, 3)
 #: (only the weights change between passes; FITPACK's knot placement was 60 % of the time):
 #: 17_10 at 62:1 1.286 → 1.281 cm, 85_12 at 58:1 1.394 cm either way.
 REUSE_KNOTS = True
+#: Balanced ``rd``'s later passes tabulate evenly spaced knot counts only within this many
+#: (of the ~32 geometrically spaced ones) of each channel's previous coefficient count …
+NEAR_COUNTS = 6
+#: … and every count of at most this many coefficients.
+FEW_COEFFICIENTS = 20
 #: ``rd`` at an error bound accepts an RMSE within this fraction below it (each try is one
 #: choice at a slope and one forward kinematics, no fit: cheap).  0.01 → 0.003 took 85_12 at
 #: 0.031 cm from 6.696 to 6.707:1 (the ratio −8…8 levels had), the other ACL points ±0.02 %.
@@ -415,14 +420,17 @@ class ClipCompressor:
         return list(curves), np.stack(values, axis=1)
 
     def rd_options(self, tau: float, levels=RD_LEVELS, betas=(1.0, 2.0, 3.0),
-                   uniform_steps=(-3, -2, -1, 0, 1, 2)) -> RDTable:
+                   uniform_steps=(-3, -2, -1, 0, 1, 2),
+                   near: list[ChannelCurve] | None = None) -> RDTable:
         """Every channel's candidate curves with their distortion and estimated bits.
 
         Options: FITPACK knots at tolerances ``τ·2^(k/2)`` (``RD_LEVELS``) with steps ``β``,
         and evenly spaced knots (nothing to code but their count) at 36 counts up to one per
         frame × a few steps around ``τ``.  Each knot set is fitted once and quantised at its
         steps together (:mod:`candidates`); the options are the curves :meth:`curve` and
-        ``spline.uniform_channel`` give.
+        ``spline.uniform_channel`` give.  With ``near`` (a previous pass's curves, one per
+        coded channel) only the evenly spaced counts :meth:`uniform_neighbourhood` names
+        are tabulated (the others stay infinite: never chosen).
         Distortion is the channel's own leverage-weighted mean squared error."""
         most = max(self.frames - 4, 1)  # one coefficient per frame at most (Schoenberg–Whitney)
         counts = np.unique(np.round(np.geomspace(1, most, 36)).astype(int))
@@ -447,28 +455,55 @@ class ClipCompressor:
                                    coefficients[None, :], steps[i : i + 1],
                                    Basis(self.frames, knots, table.degree))
             at += len(betas)
-        everyone = np.arange(n)
         steps = np.array([[self._step(i, tau * math.exp(0.5 * k * math.log(2.0)), self.beta)
                            for k in uniform_steps] for i in range(n)])
         scale = np.max(np.abs(self.coded), axis=0) + 1.0
-        for count in counts:
-            knots = uniform_knots(self.frames, int(count))
-            basis = self.uniform_basis(int(count), table.degree)
-            band = normal_band(basis, self.weights)
-            coefficients = fit_channels(basis, self.weights, self.coded, band)
-            for i in np.flatnonzero(np.isnan(coefficients[:, 0])):
-                # too ill-conditioned for normal equations: FITPACK's own solver decides
-                try:
-                    coefficients[i] = least_squares(self.coded[:, i], knots, self.weights[:, i])
-                except ValueError:
-                    coefficients[i] = np.inf
-            with np.errstate(invalid="ignore"):
-                blown = ~np.all(np.abs(coefficients) <= 1e3 * scale[:, None], axis=1)
-            # nearly one knot per frame: singular (as spline.uniform_channel refuses)
-            coefficients[blown] = np.nan
-            self._tabulate(table, everyone, at, knots, True, coefficients, steps, basis, band)
+        wanted = self.uniform_neighbourhood(counts, near)
+        for j, count in enumerate(counts):
+            channels = np.flatnonzero(wanted[:, j])
+            if len(channels):
+                self._tabulate_uniform(table, channels, at, int(count), steps[channels],
+                                       scale[channels])
             at += len(uniform_steps)
         return table
+
+    def uniform_neighbourhood(self, counts: np.ndarray, near: list[ChannelCurve] | None
+                              ) -> np.ndarray:
+        """Which evenly spaced knot counts ``(coded, counts)`` :meth:`rd_options` tabulates:
+        all, or with ``near`` (the previous pass's curves) the few ``NEAR_COUNTS`` on either
+        side of each channel's coefficient count (whatever knots it had) and every count of
+        at most ``FEW_COEFFICIENTS`` coefficients (cheap, and where a channel that turned
+        nearly flat jumps to)."""
+        n = self.num_coded
+        if near is None or not len(counts):
+            return np.ones((n, len(counts)), dtype=bool)
+        sizes = np.log(counts + degree_for(self.frames) + 1.0)
+        had = np.log([max(len(c.coefficients), 1) for c in near])
+        centre = np.argmin(np.abs(had[:, None] - sizes[None, :]), axis=1)
+        index = np.arange(len(counts))
+        return ((np.abs(index[None, :] - centre[:, None]) <= NEAR_COUNTS)
+                | (counts + degree_for(self.frames) + 1 <= FEW_COEFFICIENTS)[None, :])
+
+    def _tabulate_uniform(self, table: RDTable, channels: np.ndarray, at: int, count: int,
+                          steps: np.ndarray, scale: np.ndarray) -> None:
+        """:meth:`_tabulate` of ``channels`` on ``count`` evenly spaced knots: one basis and
+        one banded solve for all of them (``scale``: each channel's largest value + 1)."""
+        knots = uniform_knots(self.frames, count)
+        basis = self.uniform_basis(count, table.degree)
+        weights, coded = self.weights[:, channels], self.coded[:, channels]
+        band = normal_band(basis, weights)
+        coefficients = fit_channels(basis, weights, coded, band)
+        for r in np.flatnonzero(np.isnan(coefficients[:, 0])):
+            # too ill-conditioned for normal equations: FITPACK's own solver decides
+            try:
+                coefficients[r] = least_squares(coded[:, r], knots, weights[:, r])
+            except ValueError:
+                coefficients[r] = np.inf
+        with np.errstate(invalid="ignore"):
+            blown = ~np.all(np.abs(coefficients) <= 1e3 * scale[:, None], axis=1)
+        # nearly one knot per frame: singular (as spline.uniform_channel refuses)
+        coefficients[blown] = np.nan
+        self._tabulate(table, channels, at, knots, True, coefficients, steps, basis, band)
 
     def uniform_basis(self, count: int, degree: int) -> Basis:
         """The basis on ``count`` evenly spaced knots (the same for every weighting, so kept
@@ -568,7 +603,7 @@ class ClipCompressor:
         """Fill ``table``'s options ``at …`` of ``channels`` with one knot set quantised at
         each channel's ``steps`` ``(channels, S)``: distortion, bits and the option itself
         (left out where the set does not exist, a NaN row of ``coefficients``, or a step is
-        too fine for the format)."""
+        too fine for the format); ``band``: the channels' :func:`normal_band`, if at hand."""
         scaled = coefficients[:, None, :] / steps[:, :, None]  # (channels, S, size)
         with np.errstate(invalid="ignore"):
             ok = np.all(np.abs(scaled) < 2.0**50, axis=2)  # what spline.quantise accepts
@@ -585,7 +620,7 @@ class ClipCompressor:
         else:  # every channel's normal equations at hand: no curve evaluated per step
             c = np.where(np.isfinite(coefficients), coefficients, 0.0)
             d = quantised_errors(basis, self.weights[:, channels], self.coded[:, channels], c,
-                                 q * steps[:, :, None] - c[:, None, :], band[..., channels])
+                                 q * steps[:, :, None] - c[:, None, :], band)
         knots = np.asarray(knots, dtype=np.int64)
         cols = slice(at, at + steps.shape[1])
         table.distortion[channels, cols] = np.where(ok, d, np.inf)
@@ -1128,13 +1163,14 @@ def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float 
 
 def rd_curves(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: float | None,
               progress=None, jacobian: np.ndarray | ChannelJacobian | None = None,
-              joint_weights=None
+              joint_weights=None, near: list[ChannelCurve] | None = None
               ) -> list[ChannelCurve] | None:
     """``rd``'s equal-slope choice for a file size or an error bound; None when no choice fits
     (a clip too short: the fixed curves do).  With a ``jacobian`` (size targets only) the
     chosen curves are refitted root first to cancel their ancestors' joint error
-    (:func:`compensated_curves`), the choice shrunk until the refitted file fits."""
-    table = comp.rd_options(tau)
+    (:func:`compensated_curves`), the choice shrunk until the refitted file fits.  ``near``:
+    the previous pass's curves (``ClipCompressor.rd_options`` tabulates around them)."""
+    table = comp.rd_options(tau, near=near)
     try:
         if max_error_cm is not None:
             return comp.rd_for_error(table, max_error_cm, progress=progress)
@@ -1246,10 +1282,11 @@ def rd_balanced(comp: ClipCompressor, tau: float, size: int | None, max_error_cm
     jacobian = ChannelJacobian.of_motion(comp.coded_skeleton, comp.channels,
                                          comp.skeleton.real_joints, fast=comp.fast)
     best, best_key = None, None
-    weights = None
+    weights, curves = None, None
     for k in range(PASSES):
         comp.use_leverage(jacobian.balanced_leverage(weights), keep_knots=k > 0 and REUSE_KNOTS)
-        curves = rd_curves(comp, tau, size, max_error_cm, progress, jacobian, weights)
+        curves = rd_curves(comp, tau, size, max_error_cm, progress, jacobian, weights,
+                           near=curves)
         if curves is None:
             return best
         # one forward kinematics for both: the distortion is the mean of the joints' errors
