@@ -66,7 +66,8 @@ def test_predictor_costs_are_best_predictor_row_by_row():
 def test_rd_table_holds_the_one_curve_fits(comp):
     tau = comp.tau_for_size(int(raw_bytes(comp.motion) / 20))
     levels, betas, steps = range(-2, 3), (1.0, 2.0), (-1, 0, 1)
-    table = comp.rd_options(tau, levels=levels, betas=betas, uniform_steps=steps)
+    table = comp.rd_options(tau, levels=levels, betas=betas, uniform_steps=steps,
+                            every_count=True)
     most = max(comp.frames - 4, 1)
     counts = np.unique(np.round(np.geomspace(1, most, 36)).astype(int))
     refused = 0
@@ -139,23 +140,32 @@ def test_magnitude_bits_is_residual_cost_per_entry():
 
 def test_rd_table_near_a_choice_keeps_its_neighbourhood(comp):
     tau = comp.tau_for_size(int(raw_bytes(comp.motion) / 20))
-    full = comp.rd_options(tau)
-    chosen = comp.rd_for_size(full, int(raw_bytes(comp.motion) / 20))
+    full = comp.rd_options(tau, every_count=True)
+    first = comp.rd_options(tau)
+    chosen = comp.rd_for_size(first, int(raw_bytes(comp.motion) / 20))
     near = comp.rd_options(tau, near=chosen)
     most = max(comp.frames - 4, 1)
     counts = np.unique(np.round(np.geomspace(1, most, 36)).astype(int))
-    wanted = comp.uniform_neighbourhood(counts, chosen)
-    assert wanted.any(axis=1).all() and not wanted.all()
     fitpack = full.distortion.shape[1] - 6 * len(counts)
-    kept = np.concatenate([np.ones((comp.num_coded, fitpack), dtype=bool),
-                           np.repeat(wanted, 6, axis=1)], axis=1)
-    assert np.array_equal(near.distortion[kept], full.distortion[kept])
-    assert np.array_equal(near.rate[kept], full.rate[kept])
-    assert np.isinf(near.distortion[~kept]).all() and np.isinf(near.rate[~kept]).all()
-    for i in range(comp.num_coded):
-        for o in np.flatnonzero(~kept[i]):
-            assert near.options[i][o] is None
-        # each channel's own coefficient count is among the counts kept for it
-        sizes = counts[wanted[i]] + 4
-        assert np.min(np.abs(np.log(sizes) - np.log(len(chosen[i].coefficients)))) <= \
-            np.min(np.abs(np.log(counts + 4) - np.log(len(chosen[i].coefficients))))
+    widest = [max(len(first.options[i][o][2]) for o in range(fitpack)
+                  if first.options[i][o] is not None) for i in range(comp.num_coded)]
+    for table, wanted in ((first, comp.uniform_neighbourhood(counts, None, np.array(widest))),
+                          (near, comp.uniform_neighbourhood(counts, chosen))):
+        assert wanted.any(axis=1).all() and not wanted.all()
+        kept = np.concatenate([np.ones((comp.num_coded, fitpack), dtype=bool),
+                               np.repeat(wanted, 6, axis=1)], axis=1)
+        assert np.array_equal(table.distortion[kept], full.distortion[kept])
+        assert np.array_equal(table.rate[kept], full.rate[kept])
+        assert np.isinf(table.distortion[~kept]).all() and np.isinf(table.rate[~kept]).all()
+        for i in range(comp.num_coded):
+            for o in np.flatnonzero(~kept[i]):
+                assert table.options[i][o] is None
+    capped = comp.uniform_neighbourhood(counts, None, np.array(widest))
+    for i, curve in enumerate(chosen):
+        # the first table goes a few counts beyond FITPACK's most coefficients
+        top = counts[capped[i]].max() + 4
+        assert top >= min(1.5 * widest[i], counts.max() + 4)
+        # each channel's own coefficient count is among the counts kept for it next pass
+        sizes = counts[comp.uniform_neighbourhood(counts, chosen)[i]] + 4
+        assert np.min(np.abs(np.log(sizes) - np.log(len(curve.coefficients)))) <= \
+            np.min(np.abs(np.log(counts + 4) - np.log(len(curve.coefficients))))

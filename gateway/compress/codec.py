@@ -421,7 +421,8 @@ class ClipCompressor:
 
     def rd_options(self, tau: float, levels=RD_LEVELS, betas=(1.0, 2.0, 3.0),
                    uniform_steps=(-3, -2, -1, 0, 1, 2),
-                   near: list[ChannelCurve] | None = None) -> RDTable:
+                   near: list[ChannelCurve] | None = None, every_count: bool = False
+                   ) -> RDTable:
         """Every channel's candidate curves with their distortion and estimated bits.
 
         Options: FITPACK knots at tolerances ``τ·2^(k/2)`` (``RD_LEVELS``) with steps ``β``,
@@ -429,8 +430,9 @@ class ClipCompressor:
         frame × a few steps around ``τ``.  Each knot set is fitted once and quantised at its
         steps together (:mod:`candidates`); the options are the curves :meth:`curve` and
         ``spline.uniform_channel`` give.  With ``near`` (a previous pass's curves, one per
-        coded channel) only the evenly spaced counts :meth:`uniform_neighbourhood` names
-        are tabulated (the others stay infinite: never chosen).
+        coded channel), and in any case up to a few counts above FITPACK's, only the evenly
+        spaced counts :meth:`uniform_neighbourhood` names are tabulated (the others stay
+        infinite: never chosen), unless ``every_count``.
         Distortion is the channel's own leverage-weighted mean squared error."""
         most = max(self.frames - 4, 1)  # one coefficient per frame at most (Schoenberg–Whitney)
         counts = np.unique(np.round(np.geomspace(1, most, 36)).astype(int))
@@ -440,11 +442,14 @@ class ClipCompressor:
         table = RDTable(np.full((n, width), np.inf), np.full((n, width), np.inf),
                         [[None] * width for _ in range(n)], degree_for(self.frames))
         at = 0
+        widest = np.zeros(n)  # each channel's most coefficients on FITPACK's knots
         for k in levels:
             tol = tau * math.exp(0.5 * k * math.log(2.0))
             steps = np.array([[self._step(i, tol, b) for b in betas] for i in range(n)])
             fitted = self.fitted_sets(tol)
             rows = [i for i, f in enumerate(fitted) if f is not None]
+            for i in rows:
+                widest[i] = max(widest[i], len(fitted[i][1]))
             if table.degree == DEGREE:
                 self._tabulate_sets(table, np.array(rows, dtype=np.int64), at,
                                     [fitted[i] for i in rows], steps[rows])
@@ -458,7 +463,8 @@ class ClipCompressor:
         steps = np.array([[self._step(i, tau * math.exp(0.5 * k * math.log(2.0)), self.beta)
                            for k in uniform_steps] for i in range(n)])
         scale = np.max(np.abs(self.coded), axis=0) + 1.0
-        wanted = self.uniform_neighbourhood(counts, near)
+        wanted = (np.ones((n, len(counts)), dtype=bool) if every_count
+                  else self.uniform_neighbourhood(counts, near, widest))
         for j, count in enumerate(counts):
             channels = np.flatnonzero(wanted[:, j])
             if len(channels):
@@ -467,20 +473,30 @@ class ClipCompressor:
             at += len(uniform_steps)
         return table
 
-    def uniform_neighbourhood(self, counts: np.ndarray, near: list[ChannelCurve] | None
-                              ) -> np.ndarray:
-        """Which evenly spaced knot counts ``(coded, counts)`` :meth:`rd_options` tabulates:
-        all, or with ``near`` (the previous pass's curves) the few ``NEAR_COUNTS`` on either
-        side of each channel's coefficient count (whatever knots it had) and every count of
-        at most ``FEW_COEFFICIENTS`` coefficients (cheap, and where a channel that turned
-        nearly flat jumps to)."""
+    def uniform_neighbourhood(self, counts: np.ndarray, near: list[ChannelCurve] | None,
+                              widest: np.ndarray | None = None) -> np.ndarray:
+        """Which evenly spaced knot counts ``(coded, counts)`` :meth:`rd_options` tabulates.
+        With ``near`` (the previous pass's curves): the few ``NEAR_COUNTS`` on either side of
+        each channel's coefficient count (whatever knots it had) and every count of at most
+        ``FEW_COEFFICIENTS`` coefficients (cheap, and where a channel that turned nearly flat
+        jumps to).  Else with ``widest`` (each channel's most coefficients on FITPACK's
+        knots; 0: none): every count up to ``NEAR_COUNTS`` above that many coefficients.
+        Else all."""
         n = self.num_coded
-        if near is None or not len(counts):
-            return np.ones((n, len(counts)), dtype=bool)
+        everything = np.ones((n, len(counts)), dtype=bool)
+        if (near is None and widest is None) or not len(counts):
+            return everything
         sizes = np.log(counts + degree_for(self.frames) + 1.0)
-        had = np.log([max(len(c.coefficients), 1) for c in near])
-        centre = np.argmin(np.abs(had[:, None] - sizes[None, :]), axis=1)
         index = np.arange(len(counts))
+
+        def nearest(coefficients) -> np.ndarray:
+            had = np.log(np.maximum(np.asarray(coefficients, dtype=np.float64), 1.0))
+            return np.argmin(np.abs(had[:, None] - sizes[None, :]), axis=1)
+
+        if near is None:
+            top = nearest(widest) + NEAR_COUNTS
+            return (index[None, :] <= top[:, None]) | (np.asarray(widest) <= 0)[:, None]
+        centre = nearest([len(c.coefficients) for c in near])
         return ((np.abs(index[None, :] - centre[:, None]) <= NEAR_COUNTS)
                 | (counts + degree_for(self.frames) + 1 <= FEW_COEFFICIENTS)[None, :])
 
