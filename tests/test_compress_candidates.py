@@ -86,7 +86,7 @@ def test_rd_table_holds_the_one_curve_fits(comp):
         refused += expected.count(None)
         for o, want in enumerate(expected):
             if want is None:
-                assert table.options[i][o] is None and np.isinf(table.distortion[i, o])
+                assert table.option(i, o) is None and np.isinf(table.distortion[i, o])
                 continue
             got = table.curve(i, o)
             assert np.array_equal(got.knots, want.knots) and got.step == want.step
@@ -147,8 +147,8 @@ def test_rd_table_near_a_choice_keeps_its_neighbourhood(comp):
     most = max(comp.frames - 4, 1)
     counts = np.unique(np.round(np.geomspace(1, most, 36)).astype(int))
     fitpack = full.distortion.shape[1] - 6 * len(counts)
-    widest = [max(len(first.options[i][o][2]) for o in range(fitpack)
-                  if first.options[i][o] is not None) for i in range(comp.num_coded)]
+    widest = [max(len(first.option(i, o)[2]) for o in range(fitpack)
+                  if first.option(i, o) is not None) for i in range(comp.num_coded)]
     for table, wanted in ((first, comp.uniform_neighbourhood(counts, None, np.array(widest))),
                           (near, comp.uniform_neighbourhood(counts, chosen))):
         assert wanted.any(axis=1).all() and not wanted.all()
@@ -159,7 +159,7 @@ def test_rd_table_near_a_choice_keeps_its_neighbourhood(comp):
         assert np.isinf(table.distortion[~kept]).all() and np.isinf(table.rate[~kept]).all()
         for i in range(comp.num_coded):
             for o in np.flatnonzero(~kept[i]):
-                assert table.options[i][o] is None
+                assert table.option(i, o) is None
     capped = comp.uniform_neighbourhood(counts, None, np.array(widest))
     for i, curve in enumerate(chosen):
         # the first table goes a few counts beyond FITPACK's most coefficients

@@ -208,18 +208,60 @@ def continuous_euler(skeleton: Skeleton, channels: np.ndarray) -> np.ndarray:
 
 
 @dataclass
+class OptionBlock:
+    """Options ``at … at + S − 1`` of some channels (row ``r`` of the block each): one knot set
+    (``knots``, shared) or one per row (``knot_sets``), quantised at ``steps`` ``(rows, S)``
+    to ``integers(r, s)`` with ``predictors`` ``(rows, S)``."""
+
+    at: int
+    steps: np.ndarray
+    predictors: np.ndarray
+    integers: Callable[[int, int], np.ndarray]
+    uniform: bool
+    knots: np.ndarray | None = None
+    knot_sets: list[np.ndarray] | None = None
+
+    def option(self, r: int, s: int) -> tuple:
+        knots = self.knots if self.knot_sets is None else self.knot_sets[r]
+        return (knots, float(self.steps[r, s]), self.integers(r, s), int(self.predictors[r, s]),
+                self.uniform)
+
+
 class RDTable:
     """Candidate curves per coded channel: ``distortion[c, k]``, ``rate[c, k]`` (bits); option
-    ``k`` of channel ``c`` is ``options[c][k]`` = ``(knots, step, integers, predictor,
-    uniform)`` (None for an option that does not exist), a curve only once picked."""
+    ``k`` of channel ``c`` is :meth:`option` ``(c, k)`` = ``(knots, step, integers,
+    predictor, uniform)`` (None for an option that does not exist), a curve only once picked.
+    The options are kept as the blocks they were tabulated in (:meth:`add`) and made into
+    tuples only when asked for: most are never picked."""
 
-    distortion: np.ndarray
-    rate: np.ndarray
-    options: list[list[tuple | None]]
-    degree: int
+    def __init__(self, channels: int, width: int, degree: int) -> None:
+        self.distortion = np.full((channels, width), np.inf)
+        self.rate = np.full((channels, width), np.inf)
+        self.degree = degree
+        self._blocks: list[OptionBlock] = []
+        self._block = np.full((channels, width), -1, dtype=np.int32)  # -1: no such option
+        self._row = np.zeros((channels, width), dtype=np.int32)
+
+    def add(self, channels: np.ndarray, block: OptionBlock, ok: np.ndarray,
+            distortion: np.ndarray, rate: np.ndarray) -> None:
+        """Enter ``block``'s options for ``channels`` (its rows, in order) where ``ok``
+        ``(rows, S)``, with their distortion and bits."""
+        cols = slice(block.at, block.at + block.steps.shape[1])
+        self.distortion[channels, cols] = np.where(ok, distortion, np.inf)
+        self.rate[channels, cols] = np.where(ok, rate, np.inf)
+        self._block[channels, cols] = np.where(ok, len(self._blocks), -1)
+        self._row[channels, cols] = np.arange(len(channels))[:, None]
+        self._blocks.append(block)
+
+    def option(self, channel: int, option: int) -> tuple | None:
+        b = int(self._block[channel, option])
+        if b < 0:
+            return None
+        block = self._blocks[b]
+        return block.option(int(self._row[channel, option]), option - block.at)
 
     def curve(self, channel: int, option: int) -> ChannelCurve:
-        return ChannelCurve(self.degree, *self.options[channel][option])
+        return ChannelCurve(self.degree, *self.option(channel, option))
 
     def pick(self, choice: np.ndarray) -> list[ChannelCurve]:
         return [self.curve(i, int(k)) for i, k in enumerate(choice)]
@@ -439,8 +481,7 @@ class ClipCompressor:
         counts = counts[counts <= self.frames - 4]
         n = self.num_coded
         width = len(levels) * len(betas) + len(counts) * len(uniform_steps)
-        table = RDTable(np.full((n, width), np.inf), np.full((n, width), np.inf),
-                        [[None] * width for _ in range(n)], degree_for(self.frames))
+        table = RDTable(n, width, degree_for(self.frames))
         at = 0
         widest = np.zeros(n)  # each channel's most coefficients on FITPACK's knots
         for k in levels:
@@ -603,15 +644,10 @@ class ClipCompressor:
         for s in range(steps.shape[1]):
             values = basis.evaluate(q[s] * steps[owner, s])
             d[:, s] = np.mean((w * (values - x)) ** 2, axis=1)
-        cols = slice(at, at + steps.shape[1])
-        table.distortion[channels, cols] = np.where(ok, d, np.inf)
-        table.rate[channels, cols] = np.where(ok, bits, np.inf)
         ends = basis.offsets[1:]
-        for r, c in enumerate(channels.tolist()):
-            row = table.options[c]
-            for s in np.flatnonzero(ok[r]).tolist():
-                row[at + s] = (knot_sets[r], float(steps[r, s]), q[s, heads[r]:ends[r]],
-                               int(predictors[s, r]), False)
+        table.add(channels, OptionBlock(at, steps, predictors.T,
+                                        lambda r, s: q[s, heads[r]:ends[r]], False,
+                                        knot_sets=knot_sets), ok, d, bits)
 
     def _tabulate(self, table: RDTable, channels: np.ndarray, at: int, knots, uniform: bool,
                   coefficients: np.ndarray, steps: np.ndarray, basis: Basis,
@@ -637,15 +673,8 @@ class ClipCompressor:
             c = np.where(np.isfinite(coefficients), coefficients, 0.0)
             d = quantised_errors(basis, self.weights[:, channels], self.coded[:, channels], c,
                                  q * steps[:, :, None] - c[:, None, :], band)
-        knots = np.asarray(knots, dtype=np.int64)
-        cols = slice(at, at + steps.shape[1])
-        table.distortion[channels, cols] = np.where(ok, d, np.inf)
-        table.rate[channels, cols] = np.where(ok, bits, np.inf)
-        for r, c in enumerate(channels.tolist()):
-            row = table.options[c]
-            for s in np.flatnonzero(ok[r]).tolist():
-                row[at + s] = (knots, float(steps[r, s]), q[r, s], int(predictors[r, s]),
-                               uniform)
+        table.add(channels, OptionBlock(at, steps, predictors, lambda r, s: q[r, s], uniform,
+                                        knots=np.asarray(knots, dtype=np.int64)), ok, d, bits)
 
     def rd_for_size(self, table: RDTable, target_bytes: int) -> list[ChannelCurve]:
         """The equal-slope choice whose file is as large as possible within ``target_bytes``."""
