@@ -129,7 +129,7 @@ def test_rd_skips_a_fitted_option_fitpack_cannot_refit(pinch, monkeypatch):
     monkeypatch.setattr(ClipCompressor, "fitted_sets", fragile)
     monkeypatch.setattr(ClipCompressor, "_probe_tau", tau * 0.9, raising=False)
     table = comp.rd_options(tau)
-    assert np.isinf(table.distortion[:, 0]).all()  # τ·2^-4: the refused options
+    assert np.isinf(table.distortion[:, 0]).all()  # the tightest level: refused
     assert np.isfinite(table.distortion.min(axis=1)).all()
 
 

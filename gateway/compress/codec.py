@@ -142,8 +142,12 @@ COMPENSATION_SWEEPS = 8
 #: ``rd``'s FITPACK tolerances ``τ·2^(k/2)``.  On 17_10 at 62:1 and 85_12 at 58:1 the choice
 #: never took k outside −3…2 from the earlier −8…8 (same files, 35 % less time: the tight
 #: tolerances place the most knots); at ACL's errors the ratios moved by 0.2 % at most, and
-#: by 0.02 % with the narrower ``RD_ERROR_SLACK``.
-RD_LEVELS = range(-3, 3)
+#: by 0.02 % with the narrower ``RD_ERROR_SLACK``.  −3 went too: every pick of it on the
+#: one-minute 17_10 and 85_12 at 62:1 was a tie with a looser level (a channel whose knots
+#: are the same at both); without it those files stay the same (and the 60_01, 85_14 ones),
+#: table_3_1's 17_10 goes 1.289 → 1.281 cm at 62.07:1, 85_12 is unchanged, the ACL points'
+#: ratios move by +0.06 % at most, and the first pass places no knots at the tightest level.
+RD_LEVELS = range(-2, 3)
 #: Balanced ``rd``'s later passes refit on the knots the first pass's FITPACK runs placed
 #: (only the weights change between passes; FITPACK's knot placement was 60 % of the time):
 #: 17_10 at 62:1 1.286 → 1.281 cm, 85_12 at 58:1 1.394 cm either way.
