@@ -169,3 +169,23 @@ def test_rd_table_near_a_choice_keeps_its_neighbourhood(comp):
         sizes = counts[comp.uniform_neighbourhood(counts, chosen)[i]] + 4
         assert np.min(np.abs(np.log(sizes) - np.log(len(curve.coefficients)))) <= \
             np.min(np.abs(np.log(counts + 4) - np.log(len(curve.coefficients))))
+
+
+@pytest.mark.parametrize("frames", [240, 5000])  # 5000: knot distances too wide to pack
+def test_frame_basis_rows_of_many_channels_are_scipys(frames):
+    from scipy.interpolate import BSpline
+
+    from gateway.compress.bspline import FrameBasis, knot_vector
+
+    rng = np.random.default_rng(5)
+    halves = [frames // 2, frames // 4, 3 * frames // 4]
+    sets = [np.sort(halves[:n]) for n in (0, 1, 2, 3)]  # shared interval shapes
+    sets += [np.sort(rng.choice(np.arange(1, frames - 1), size=9, replace=False))
+             for _ in range(3)]
+    sets.append(np.sort(np.array(halves)))
+    basis = FrameBasis(frames, sets, 3)
+    values = np.stack(basis.values, axis=1).reshape(len(sets), frames, 4)
+    for c, knots in enumerate(sets):
+        design = BSpline.design_matrix(np.arange(frames, dtype=np.float64),
+                                       knot_vector(frames, knots, 3), 3)
+        assert np.allclose(values[c], design.data.reshape(frames, 4), rtol=0, atol=1e-14)

@@ -104,24 +104,11 @@ class FrameBasis:
         local = np.arange(len(starts)) - np.repeat(heads, lengths + 1)
         self.interval_first = local + np.repeat(self.offsets[:-1], lengths + 1)
         self.first = np.repeat(self.interval_first, spans)
-        # de Boor's recurrence; the knots it reads are constant over an interval, so they are
-        # gathered once per interval and spread over its frames
         t_all = np.concatenate([knot_vector(F, kn, k) for kn in knot_sets]) if C else \
             np.zeros(0)
         t_offsets = np.concatenate([[0], np.cumsum(lengths + 2 * k + 2)])
         base = local + k + np.repeat(t_offsets[:-1], lengths + 1)  # t index of each interval
-        near = {d: np.repeat(t_all[base + d], spans) for d in range(1 - k, k + 1)}
-        x = np.tile(np.arange(F, dtype=np.float64), C)
-        h = [np.ones(C * F)]
-        for j in range(1, k + 1):
-            previous = h
-            h = [np.zeros(C * F)] + [None] * j
-            for i in range(1, j + 1):
-                right, left = near[i], near[i - j]
-                f = previous[i - 1] / (right - left)
-                h[i - 1] = h[i - 1] + f * (right - x)
-                h[i] = f * (x - left)
-        self.values = h  # k + 1 arrays of C·F
+        self.values = _interval_values(t_all, base, spans, k)  # k + 1 arrays of C·F
 
     def evaluate(self, coefficients: np.ndarray) -> np.ndarray:
         """The splines with these stacked coefficients at every frame, ``(C, F)``."""
@@ -173,3 +160,57 @@ class FrameBasis:
         if not np.all(np.isfinite(c)):
             raise SingularFit(f"a least-squares spline over {self.frames} frames is singular")
         return c
+
+
+def _interval_values(t_all: np.ndarray, base: np.ndarray, spans: np.ndarray, k: int
+                     ) -> list[np.ndarray]:
+    """The ``k + 1`` non-zero B-splines at every frame of intervals starting at knot
+    ``t_all[base]`` and ``spans`` frames long, flat over the intervals' frames.
+
+    An interval's values depend only on its length and its knots' distances from its start,
+    and the knot sets of a clip's channels repeat those a lot (FITPACK halves intervals: a
+    quarter of the frames are in distinct intervals on the table clips), so de Boor's
+    recurrence runs once per distinct interval, in frames from the interval start, and the
+    frames gather their rows from there.  Knots and frames are integers, so every difference
+    the recurrence takes is exact and each value is the one it gets in frame numbers."""
+    distinct = _distinct_intervals(t_all, base, spans, k)
+    first, which = (np.arange(len(base)), None) if distinct is None else distinct
+    lengths = spans[first]
+    at = base[first]
+    heads = np.concatenate([[0], np.cumsum(lengths)])
+    x = (np.arange(heads[-1]) - np.repeat(heads[:-1], lengths)).astype(np.float64)
+    near = {d: np.repeat(t_all[at + d] - t_all[at], lengths) for d in range(1 - k, k + 1)}
+    h = [np.ones(len(x))]
+    for j in range(1, k + 1):
+        previous = h
+        h = [np.zeros(len(x))] + [None] * j
+        for i in range(1, j + 1):
+            right, left = near[i], near[i - j]
+            f = previous[i - 1] / (right - left)
+            h[i - 1] = h[i - 1] + f * (right - x)
+            h[i] = f * (x - left)
+    if which is None:
+        return h
+    # frame f of an interval reads row heads[its distinct interval] + (f − its first frame)
+    firsts = np.concatenate([[0], np.cumsum(spans)])
+    rows = np.repeat(heads[which] - firsts[:-1], spans) + np.arange(firsts[-1])
+    return [v[rows] for v in h]
+
+
+def _distinct_intervals(t_all: np.ndarray, base: np.ndarray, spans: np.ndarray, k: int
+                        ) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(first, which)``: one interval of each distinct kind and each interval's kind
+    (``np.unique``'s index and inverse), the kind packed in one integer: the knot distances
+    the recurrence reads and whether the interval holds its right end (the last, closed one);
+    None when they do not fit 63 bits."""
+    t = np.asarray(t_all, dtype=np.int64)
+    start = t[base]
+    width = max(int(t.max(initial=0)) + 1, 1).bit_length()
+    if (2 * k - 1) * width + 1 > 63:
+        return None
+    key = np.zeros(len(base), dtype=np.int64)
+    for d in [*range(1 - k, 0), *range(1, k + 1)]:
+        key = (key << width) | np.abs(t[base + d] - start)
+    key = (key << 1) | (spans != t[base + 1] - start)
+    _, first, which = np.unique(key, return_index=True, return_inverse=True)
+    return first, which.ravel()
