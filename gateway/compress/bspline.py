@@ -138,12 +138,9 @@ class FrameBasis:
         h = self.values
         wh = h if w2 is None else [w2 * v for v in h]
         pairs = [(a, b) for a in range(k + 1) for b in range(a, k + 1)]
-        terms = np.empty((len(pairs) + k + 1, len(y)))
-        for p, (a, b) in enumerate(pairs):
-            np.multiply(wh[a], h[b], out=terms[p])
-        for a in range(k + 1):
-            np.multiply(wh[a], y, out=terms[len(pairs) + a])
-        sums = np.add.reduceat(terms, self.interval_starts, axis=1)  # (terms, intervals)
+        # one product at a time, summed per interval (no (terms, C·F) array to fill)
+        sums = [self.per_interval(wh[a] * h[b]) for a, b in pairs]
+        sums += [self.per_interval(wh[a] * y) for a in range(k + 1)]
         n = int(self.offsets[-1])
         band = np.zeros((k + 1, n))  # solveh_banded's upper form: band[k + i − j, j] = A[i, j]
         rhs = np.zeros(n)
