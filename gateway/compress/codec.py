@@ -157,6 +157,11 @@ REUSE_KNOTS = True
 NEAR_COUNTS = 6
 #: … and every count of at most this many coefficients.
 FEW_COEFFICIENTS = 20
+#: The first pass tabulates evenly spaced knot counts up to this many above each channel's
+#: most coefficients on FITPACK's knots (the tightest level's): with 3 and up the files of the
+#: 17_10, 85_12, 60_01, 85_14 minutes at 62:1 and of table_3_1 are those of the whole table;
+#: with 2, 17_10's change.
+ABOVE_FITPACK = 4
 #: ``rd`` at an error bound accepts an RMSE within this fraction below it (each try is one
 #: choice at a slope and one forward kinematics, no fit: cheap).  0.01 → 0.003 took 85_12 at
 #: 0.031 cm from 6.696 to 6.707:1 (the ratio −8…8 levels had), the other ACL points ±0.02 %.
@@ -525,7 +530,7 @@ class ClipCompressor:
         each channel's coefficient count (whatever knots it had) and every count of at most
         ``FEW_COEFFICIENTS`` coefficients (cheap, and where a channel that turned nearly flat
         jumps to).  Else with ``widest`` (each channel's most coefficients on FITPACK's
-        knots; 0: none): every count up to ``NEAR_COUNTS`` above that many coefficients.
+        knots; 0: none): every count up to ``ABOVE_FITPACK`` above that many coefficients.
         Else all."""
         n = self.num_coded
         everything = np.ones((n, len(counts)), dtype=bool)
@@ -539,7 +544,7 @@ class ClipCompressor:
             return np.argmin(np.abs(had[:, None] - sizes[None, :]), axis=1)
 
         if near is None:
-            top = nearest(widest) + NEAR_COUNTS
+            top = nearest(widest) + ABOVE_FITPACK
             return (index[None, :] <= top[:, None]) | (np.asarray(widest) <= 0)[:, None]
         centre = nearest([len(c.coefficients) for c in near])
         return ((np.abs(index[None, :] - centre[:, None]) <= NEAR_COUNTS)
