@@ -16,7 +16,7 @@ from gateway.compress.candidates import (
     magnitude_bits,
     predictor_costs,
 )
-from gateway.compress.codec import ClipCompressor, estimated_bits, raw_bytes
+from gateway.compress.codec import ABOVE_FITPACK, ClipCompressor, estimated_bits, raw_bytes
 from gateway.compress.spline import (
     ChannelCurve,
     best_predictor,
@@ -162,9 +162,10 @@ def test_rd_table_near_a_choice_keeps_its_neighbourhood(comp):
                 assert table.option(i, o) is None
     capped = comp.uniform_neighbourhood(counts, None, np.array(widest))
     for i, curve in enumerate(chosen):
-        # the first table goes a few counts beyond FITPACK's most coefficients
-        top = counts[capped[i]].max() + 4
-        assert top >= min(1.5 * widest[i], counts.max() + 4)
+        # the first table goes ABOVE_FITPACK counts beyond FITPACK's most coefficients
+        centre = np.argmin(np.abs(np.log(counts + 4) - np.log(widest[i])))
+        assert np.flatnonzero(capped[i]).max() == min(centre + ABOVE_FITPACK, len(counts) - 1)
+        assert capped[i, : centre + 1].all()
         # each channel's own coefficient count is among the counts kept for it next pass
         sizes = counts[comp.uniform_neighbourhood(counts, chosen)[i]] + 4
         assert np.min(np.abs(np.log(sizes) - np.log(len(curve.coefficients)))) <= \
