@@ -9,8 +9,14 @@ import math
 import numpy as np
 import pytest
 
-from gateway.compress.candidates import BandedFit, Basis, predictor_costs
-from gateway.compress.codec import ClipCompressor, estimated_bits, raw_bytes
+from gateway.compress.candidates import (
+    BandedFit,
+    Basis,
+    fit_channels,
+    magnitude_bits,
+    predictor_costs,
+)
+from gateway.compress.codec import ABOVE_FITPACK, ClipCompressor, estimated_bits, raw_bytes
 from gateway.compress.spline import (
     ChannelCurve,
     best_predictor,
@@ -60,7 +66,8 @@ def test_predictor_costs_are_best_predictor_row_by_row():
 def test_rd_table_holds_the_one_curve_fits(comp):
     tau = comp.tau_for_size(int(raw_bytes(comp.motion) / 20))
     levels, betas, steps = range(-2, 3), (1.0, 2.0), (-1, 0, 1)
-    table = comp.rd_options(tau, levels=levels, betas=betas, uniform_steps=steps)
+    table = comp.rd_options(tau, levels=levels, betas=betas, uniform_steps=steps,
+                            every_count=True)
     most = max(comp.frames - 4, 1)
     counts = np.unique(np.round(np.geomspace(1, most, 36)).astype(int))
     refused = 0
@@ -79,7 +86,7 @@ def test_rd_table_holds_the_one_curve_fits(comp):
         refused += expected.count(None)
         for o, want in enumerate(expected):
             if want is None:
-                assert table.options[i][o] is None and np.isinf(table.distortion[i, o])
+                assert table.option(i, o) is None and np.isinf(table.distortion[i, o])
                 continue
             got = table.curve(i, o)
             assert np.array_equal(got.knots, want.knots) and got.step == want.step
@@ -107,3 +114,79 @@ def test_basis_rows_are_scipys_design_matrix(frames, knots, degree):
     assert np.array_equal(basis.start, design.indices.reshape(frames, degree + 1)[:, 0])
     assert np.allclose(basis.values, design.data.reshape(frames, degree + 1), rtol=0,
                        atol=1e-14)
+
+
+def test_fit_channels_solves_each_channel_as_alone(comp):
+    basis = Basis(comp.frames, uniform_knots(comp.frames, 12), 3)
+    weights = comp.weights[:, :6].copy()
+    together = fit_channels(basis, weights, comp.coded[:, :6])
+    for c in range(6):
+        alone = BandedFit(basis, weights[:, c]).solve(comp.coded[:, c])
+        assert np.array_equal(together[c], alone)
+    # one channel without weight is singular: its row is NaN, the others are still solved
+    weights[:, 2] = 0.0
+    some = fit_channels(basis, weights, comp.coded[:, :6])
+    assert np.isnan(some[2]).all()
+    assert np.array_equal(np.delete(some, 2, axis=0), np.delete(together, 2, axis=0))
+
+
+def test_magnitude_bits_is_residual_cost_per_entry():
+    r = np.array([[0, 1, -1, 7, -4095, 4095, 4096, -4097, 2**40, -(2**52)]], dtype=np.int64)
+    bits = magnitude_bits(r)
+    assert bits.shape == r.shape
+    for got, x in zip(bits[0], r[0], strict=True):
+        assert got == residual_cost(np.array([x]))
+
+
+def test_rd_table_near_a_choice_keeps_its_neighbourhood(comp):
+    tau = comp.tau_for_size(int(raw_bytes(comp.motion) / 20))
+    full = comp.rd_options(tau, every_count=True)
+    first = comp.rd_options(tau)
+    chosen = comp.rd_for_size(first, int(raw_bytes(comp.motion) / 20))
+    near = comp.rd_options(tau, near=chosen)
+    most = max(comp.frames - 4, 1)
+    counts = np.unique(np.round(np.geomspace(1, most, 36)).astype(int))
+    fitpack = full.distortion.shape[1] - 6 * len(counts)
+    widest = [max(len(first.option(i, o)[2]) for o in range(fitpack)
+                  if first.option(i, o) is not None) for i in range(comp.num_coded)]
+    for table, wanted in ((first, comp.uniform_neighbourhood(counts, None, np.array(widest))),
+                          (near, comp.uniform_neighbourhood(counts, chosen))):
+        assert wanted.any(axis=1).all() and not wanted.all()
+        kept = np.concatenate([np.ones((comp.num_coded, fitpack), dtype=bool),
+                               np.repeat(wanted, 6, axis=1)], axis=1)
+        assert np.array_equal(table.distortion[kept], full.distortion[kept])
+        assert np.array_equal(table.rate[kept], full.rate[kept])
+        assert np.isinf(table.distortion[~kept]).all() and np.isinf(table.rate[~kept]).all()
+        for i in range(comp.num_coded):
+            for o in np.flatnonzero(~kept[i]):
+                assert table.option(i, o) is None
+    capped = comp.uniform_neighbourhood(counts, None, np.array(widest))
+    for i, curve in enumerate(chosen):
+        # the first table goes ABOVE_FITPACK counts beyond FITPACK's most coefficients
+        centre = np.argmin(np.abs(np.log(counts + 4) - np.log(widest[i])))
+        assert np.flatnonzero(capped[i]).max() == min(centre + ABOVE_FITPACK, len(counts) - 1)
+        assert capped[i, : centre + 1].all()
+        # each channel's own coefficient count is among the counts kept for it next pass
+        sizes = counts[comp.uniform_neighbourhood(counts, chosen)[i]] + 4
+        assert np.min(np.abs(np.log(sizes) - np.log(len(curve.coefficients)))) <= \
+            np.min(np.abs(np.log(counts + 4) - np.log(len(curve.coefficients))))
+
+
+@pytest.mark.parametrize("frames", [240, 5000])  # 5000: knot distances too wide to pack
+def test_frame_basis_rows_of_many_channels_are_scipys(frames):
+    from scipy.interpolate import BSpline
+
+    from gateway.compress.bspline import FrameBasis, knot_vector
+
+    rng = np.random.default_rng(5)
+    halves = [frames // 2, frames // 4, 3 * frames // 4]
+    sets = [np.sort(halves[:n]) for n in (0, 1, 2, 3)]  # shared interval shapes
+    sets += [np.sort(rng.choice(np.arange(1, frames - 1), size=9, replace=False))
+             for _ in range(3)]
+    sets.append(np.sort(np.array(halves)))
+    basis = FrameBasis(frames, sets, 3)
+    values = np.stack(basis.values, axis=1).reshape(len(sets), frames, 4)
+    for c, knots in enumerate(sets):
+        design = BSpline.design_matrix(np.arange(frames, dtype=np.float64),
+                                       knot_vector(frames, knots, 3), 3)
+        assert np.allclose(values[c], design.data.reshape(frames, 4), rtol=0, atol=1e-14)

@@ -150,14 +150,26 @@ REFIT_GROWTH = 1.02
 #: ``rd``'s FITPACK tolerances ``τ·2^(k/2)``.  On 17_10 at 62:1 and 85_12 at 58:1 the choice
 #: never took k outside −3…2 from the earlier −8…8 (same files, 35 % less time: the tight
 #: tolerances place the most knots); at ACL's errors the ratios moved by 0.2 % at most, and
-#: by 0.02 % with the narrower ``RD_ERROR_SLACK``.  The tightest, k = −3, went too (its knot
-#: placement is the dearest): 17_10 at 62:1 1.289 → 1.281 cm, 85_12 at 58:1 the same file,
-#: the looped one-minute clips of both the same files; 85_12's ACL 1-cm row 15.95 → 15.94:1.
+#: by 0.02 % with the narrower ``RD_ERROR_SLACK``.  −3 went too: every pick of it on the
+#: one-minute 17_10 and 85_12 at 62:1 was a tie with a looser level (a channel whose knots
+#: are the same at both); without it those files stay the same (and the 60_01, 85_14 ones),
+#: table_3_1's 17_10 goes 1.289 → 1.281 cm at 62.07:1, 85_12 is unchanged, the ACL points'
+#: ratios move by +0.06 % at most, and the first pass places no knots at the tightest level.
 RD_LEVELS = range(-2, 3)
 #: Balanced ``rd``'s later passes refit on the knots the first pass's FITPACK runs placed
 #: (only the weights change between passes; FITPACK's knot placement was 60 % of the time):
 #: 17_10 at 62:1 1.286 → 1.281 cm, 85_12 at 58:1 1.394 cm either way.
 REUSE_KNOTS = True
+#: Balanced ``rd``'s later passes tabulate evenly spaced knot counts only within this many
+#: (of the ~32 geometrically spaced ones) of each channel's previous coefficient count …
+NEAR_COUNTS = 6
+#: … and every count of at most this many coefficients.
+FEW_COEFFICIENTS = 20
+#: The first pass tabulates evenly spaced knot counts up to this many above each channel's
+#: most coefficients on FITPACK's knots (the tightest level's): with 3 and up the files of the
+#: 17_10, 85_12, 60_01, 85_14 minutes at 62:1 and of table_3_1 are those of the whole table;
+#: with 2, 17_10's change.
+ABOVE_FITPACK = 4
 #: ``rd`` at an error bound accepts an RMSE within this fraction below it (each try is one
 #: choice at a slope and one forward kinematics, no fit: cheap).  0.01 → 0.003 took 85_12 at
 #: 0.031 cm from 6.696 to 6.707:1 (the ratio −8…8 levels had), the other ACL points ±0.02 %.
@@ -213,18 +225,60 @@ def continuous_euler(skeleton: Skeleton, channels: np.ndarray) -> np.ndarray:
 
 
 @dataclass
+class OptionBlock:
+    """Options ``at … at + S − 1`` of some channels (row ``r`` of the block each): one knot set
+    (``knots``, shared) or one per row (``knot_sets``), quantised at ``steps`` ``(rows, S)``
+    to ``integers(r, s)`` with ``predictors`` ``(rows, S)``."""
+
+    at: int
+    steps: np.ndarray
+    predictors: np.ndarray
+    integers: Callable[[int, int], np.ndarray]
+    uniform: bool
+    knots: np.ndarray | None = None
+    knot_sets: list[np.ndarray] | None = None
+
+    def option(self, r: int, s: int) -> tuple:
+        knots = self.knots if self.knot_sets is None else self.knot_sets[r]
+        return (knots, float(self.steps[r, s]), self.integers(r, s), int(self.predictors[r, s]),
+                self.uniform)
+
+
 class RDTable:
     """Candidate curves per coded channel: ``distortion[c, k]``, ``rate[c, k]`` (bits); option
-    ``k`` of channel ``c`` is ``options[c][k]`` = ``(knots, step, integers, predictor,
-    uniform)`` (None for an option that does not exist), a curve only once picked."""
+    ``k`` of channel ``c`` is :meth:`option` ``(c, k)`` = ``(knots, step, integers,
+    predictor, uniform)`` (None for an option that does not exist), a curve only once picked.
+    The options are kept as the blocks they were tabulated in (:meth:`add`) and made into
+    tuples only when asked for: most are never picked."""
 
-    distortion: np.ndarray
-    rate: np.ndarray
-    options: list[list[tuple | None]]
-    degree: int
+    def __init__(self, channels: int, width: int, degree: int) -> None:
+        self.distortion = np.full((channels, width), np.inf)
+        self.rate = np.full((channels, width), np.inf)
+        self.degree = degree
+        self._blocks: list[OptionBlock] = []
+        self._block = np.full((channels, width), -1, dtype=np.int32)  # -1: no such option
+        self._row = np.zeros((channels, width), dtype=np.int32)
+
+    def add(self, channels: np.ndarray, block: OptionBlock, ok: np.ndarray,
+            distortion: np.ndarray, rate: np.ndarray) -> None:
+        """Enter ``block``'s options for ``channels`` (its rows, in order) where ``ok``
+        ``(rows, S)``, with their distortion and bits."""
+        cols = slice(block.at, block.at + block.steps.shape[1])
+        self.distortion[channels, cols] = np.where(ok, distortion, np.inf)
+        self.rate[channels, cols] = np.where(ok, rate, np.inf)
+        self._block[channels, cols] = np.where(ok, len(self._blocks), -1)
+        self._row[channels, cols] = np.arange(len(channels))[:, None]
+        self._blocks.append(block)
+
+    def option(self, channel: int, option: int) -> tuple | None:
+        b = int(self._block[channel, option])
+        if b < 0:
+            return None
+        block = self._blocks[b]
+        return block.option(int(self._row[channel, option]), option - block.at)
 
     def curve(self, channel: int, option: int) -> ChannelCurve:
-        return ChannelCurve(self.degree, *self.options[channel][option])
+        return ChannelCurve(self.degree, *self.option(channel, option))
 
     def pick(self, choice: np.ndarray) -> list[ChannelCurve]:
         return [self.curve(i, int(k)) for i, k in enumerate(choice)]
@@ -311,6 +365,8 @@ class ClipCompressor:
         self._cache: dict[tuple, tuple[ChannelCurve, np.ndarray]] = {}
         self._knots: dict[tuple, np.ndarray] = {}
         self._stages: dict[tuple, tuple] = {}
+        self._uniform_bases: dict[tuple[int, int], Basis] = {}
+        self._frame_bases: dict[tuple, FrameBasis] = {}
         self.use_leverage(leverage)
         self.span = np.ptp(self.coded, axis=0)
         self.positions = forward_kinematics(self.skeleton, motion.channels, fast=self.fast)
@@ -423,28 +479,35 @@ class ClipCompressor:
         return list(curves), np.stack(values, axis=1)
 
     def rd_options(self, tau: float, levels=RD_LEVELS, betas=(1.0, 2.0, 3.0),
-                   uniform_steps=(-3, -2, -1, 0, 1, 2)) -> RDTable:
+                   uniform_steps=(-3, -2, -1, 0, 1, 2),
+                   near: list[ChannelCurve] | None = None, every_count: bool = False
+                   ) -> RDTable:
         """Every channel's candidate curves with their distortion and estimated bits.
 
         Options: FITPACK knots at tolerances ``τ·2^(k/2)`` (``RD_LEVELS``) with steps ``β``,
         and evenly spaced knots (nothing to code but their count) at 36 counts up to one per
         frame × a few steps around ``τ``.  Each knot set is fitted once and quantised at its
         steps together (:mod:`candidates`); the options are the curves :meth:`curve` and
-        ``spline.uniform_channel`` give.
+        ``spline.uniform_channel`` give.  With ``near`` (a previous pass's curves, one per
+        coded channel), and in any case up to a few counts above FITPACK's, only the evenly
+        spaced counts :meth:`uniform_neighbourhood` names are tabulated (the others stay
+        infinite: never chosen), unless ``every_count``.
         Distortion is the channel's own leverage-weighted mean squared error."""
         most = max(self.frames - 4, 1)  # one coefficient per frame at most (Schoenberg–Whitney)
         counts = np.unique(np.round(np.geomspace(1, most, 36)).astype(int))
         counts = counts[counts <= self.frames - 4]
         n = self.num_coded
         width = len(levels) * len(betas) + len(counts) * len(uniform_steps)
-        table = RDTable(np.full((n, width), np.inf), np.full((n, width), np.inf),
-                        [[None] * width for _ in range(n)], degree_for(self.frames))
+        table = RDTable(n, width, degree_for(self.frames))
         at = 0
+        widest = np.zeros(n)  # each channel's most coefficients on FITPACK's knots
         for k in levels:
             tol = tau * math.exp(0.5 * k * math.log(2.0))
             steps = np.array([[self._step(i, tol, b) for b in betas] for i in range(n)])
             fitted = self.fitted_sets(tol)
             rows = [i for i, f in enumerate(fitted) if f is not None]
+            for i in rows:
+                widest[i] = max(widest[i], len(fitted[i][1]))
             if table.degree == DEGREE:
                 self._tabulate_sets(table, np.array(rows, dtype=np.int64), at,
                                     [fitted[i] for i in rows], steps[rows])
@@ -455,28 +518,90 @@ class ClipCompressor:
                                    coefficients[None, :], steps[i : i + 1],
                                    Basis(self.frames, knots, table.degree))
             at += len(betas)
-        everyone = np.arange(n)
-        for count in counts:
-            knots = uniform_knots(self.frames, int(count))
-            basis = Basis(self.frames, knots, table.degree)
-            band = normal_band(basis, self.weights)
-            coefficients = fit_channels(basis, self.weights, self.coded, band)
-            for i in np.flatnonzero(np.isnan(coefficients[:, 0])):
-                # too ill-conditioned for normal equations: FITPACK's own solver decides
-                try:
-                    coefficients[i] = least_squares(self.coded[:, i], knots, self.weights[:, i])
-                except ValueError:
-                    coefficients[i] = np.inf
-            scale = np.max(np.abs(self.coded), axis=0) + 1.0
-            with np.errstate(invalid="ignore"):
-                blown = ~np.all(np.abs(coefficients) <= 1e3 * scale[:, None], axis=1)
-            # nearly one knot per frame: singular (as spline.uniform_channel refuses)
-            coefficients[blown] = np.nan
-            steps = np.array([[self._step(i, tau * math.exp(0.5 * k * math.log(2.0)), self.beta)
-                               for k in uniform_steps] for i in range(n)])
-            self._tabulate(table, everyone, at, knots, True, coefficients, steps, basis, band)
+        steps = np.array([[self._step(i, tau * math.exp(0.5 * k * math.log(2.0)), self.beta)
+                           for k in uniform_steps] for i in range(n)])
+        scale = np.max(np.abs(self.coded), axis=0) + 1.0
+        wanted = (np.ones((n, len(counts)), dtype=bool) if every_count
+                  else self.uniform_neighbourhood(counts, near, widest))
+        for j, count in enumerate(counts):
+            channels = np.flatnonzero(wanted[:, j])
+            if len(channels):
+                self._tabulate_uniform(table, channels, at, int(count), steps[channels],
+                                       scale[channels])
             at += len(uniform_steps)
         return table
+
+    def uniform_neighbourhood(self, counts: np.ndarray, near: list[ChannelCurve] | None,
+                              widest: np.ndarray | None = None) -> np.ndarray:
+        """Which evenly spaced knot counts ``(coded, counts)`` :meth:`rd_options` tabulates.
+        With ``near`` (the previous pass's curves): the few ``NEAR_COUNTS`` on either side of
+        each channel's coefficient count (whatever knots it had) and every count of at most
+        ``FEW_COEFFICIENTS`` coefficients (cheap, and where a channel that turned nearly flat
+        jumps to).  Else with ``widest`` (each channel's most coefficients on FITPACK's
+        knots; 0: none): every count up to ``ABOVE_FITPACK`` above that many coefficients.
+        Else all."""
+        n = self.num_coded
+        everything = np.ones((n, len(counts)), dtype=bool)
+        if (near is None and widest is None) or not len(counts):
+            return everything
+        sizes = np.log(counts + degree_for(self.frames) + 1.0)
+        index = np.arange(len(counts))
+
+        def nearest(coefficients) -> np.ndarray:
+            had = np.log(np.maximum(np.asarray(coefficients, dtype=np.float64), 1.0))
+            return np.argmin(np.abs(had[:, None] - sizes[None, :]), axis=1)
+
+        if near is None:
+            top = nearest(widest) + ABOVE_FITPACK
+            return (index[None, :] <= top[:, None]) | (np.asarray(widest) <= 0)[:, None]
+        centre = nearest([len(c.coefficients) for c in near])
+        return ((np.abs(index[None, :] - centre[:, None]) <= NEAR_COUNTS)
+                | (counts + degree_for(self.frames) + 1 <= FEW_COEFFICIENTS)[None, :])
+
+    def _tabulate_uniform(self, table: RDTable, channels: np.ndarray, at: int, count: int,
+                          steps: np.ndarray, scale: np.ndarray) -> None:
+        """:meth:`_tabulate` of ``channels`` on ``count`` evenly spaced knots: one basis and
+        one banded solve for all of them (``scale``: each channel's largest value + 1)."""
+        knots = uniform_knots(self.frames, count)
+        basis = self.uniform_basis(count, table.degree)
+        weights, coded = self.weights[:, channels], self.coded[:, channels]
+        band = normal_band(basis, weights)
+        coefficients = fit_channels(basis, weights, coded, band)
+        for r in np.flatnonzero(np.isnan(coefficients[:, 0])):
+            # too ill-conditioned for normal equations: FITPACK's own solver decides
+            try:
+                coefficients[r] = least_squares(coded[:, r], knots, weights[:, r])
+            except ValueError:
+                coefficients[r] = np.inf
+        with np.errstate(invalid="ignore"):
+            blown = ~np.all(np.abs(coefficients) <= 1e3 * scale[:, None], axis=1)
+        # nearly one knot per frame: singular (as spline.uniform_channel refuses)
+        coefficients[blown] = np.nan
+        self._tabulate(table, channels, at, knots, True, coefficients, steps, basis, band)
+
+    def uniform_basis(self, count: int, degree: int) -> Basis:
+        """The basis on ``count`` evenly spaced knots (the same for every weighting, so kept
+        across ``rd``'s passes)."""
+        key = (count, degree)
+        basis = self._uniform_bases.get(key)
+        if basis is None:
+            basis = Basis(self.frames, uniform_knots(self.frames, count), degree)
+            self._uniform_bases[key] = basis
+        return basis
+
+    def frame_basis(self, knot_sets: list[np.ndarray], degree: int) -> FrameBasis:
+        """``bspline.FrameBasis`` of these knot sets, kept while they recur (``rd``'s passes
+        after the first reuse the first pass's knots and tabulate them again)."""
+        key = (degree, np.array([len(kn) for kn in knot_sets]).tobytes(),
+               np.concatenate([np.asarray(kn, dtype=np.int64) for kn in knot_sets]
+                              + [np.zeros(0, dtype=np.int64)]).tobytes())
+        basis = self._frame_bases.get(key)
+        if basis is None:
+            if len(self._frame_bases) >= 2 * len(RD_LEVELS):
+                self._frame_bases.clear()
+            basis = FrameBasis(self.frames, knot_sets, degree)
+            self._frame_bases[key] = basis
+        return basis
 
     def fitted_sets(self, tolerance: float) -> list[tuple[np.ndarray, np.ndarray] | None]:
         """Every coded channel's FITPACK knots at ``tolerance`` (placed together) and the
@@ -490,7 +615,7 @@ class ClipCompressor:
         need = [i for i, c in enumerate(given) if c is None]
         if need and degree_for(self.frames) > 0:
             try:
-                basis = FrameBasis(self.frames, [knots[i] for i in need], degree_for(self.frames))
+                basis = self.frame_basis([knots[i] for i in need], degree_for(self.frames))
                 solved = basis.split(basis.least_squares(self.coded[:, need].T,
                                                          self.weights[:, need].T ** 2))
             except SingularFit:
@@ -518,7 +643,7 @@ class ClipCompressor:
         if not len(channels):
             return
         knot_sets = [np.asarray(kn, dtype=np.int64) for kn, _ in fitted]
-        basis = FrameBasis(self.frames, knot_sets, table.degree)
+        basis = self.frame_basis(knot_sets, table.degree)
         heads = basis.offsets[:-1]
         owner = np.repeat(np.arange(len(channels)), basis.num_coefficients)
         flat = np.concatenate([c for _, c in fitted])
@@ -536,15 +661,10 @@ class ClipCompressor:
         for s in range(steps.shape[1]):
             values = basis.evaluate(q[s] * steps[owner, s])
             d[:, s] = np.mean((w * (values - x)) ** 2, axis=1)
-        cols = slice(at, at + steps.shape[1])
-        table.distortion[channels, cols] = np.where(ok, d, np.inf)
-        table.rate[channels, cols] = np.where(ok, bits, np.inf)
         ends = basis.offsets[1:]
-        for r, c in enumerate(channels.tolist()):
-            row = table.options[c]
-            for s in np.flatnonzero(ok[r]).tolist():
-                row[at + s] = (knot_sets[r], float(steps[r, s]), q[s, heads[r]:ends[r]],
-                               int(predictors[s, r]), False)
+        table.add(channels, OptionBlock(at, steps, predictors.T,
+                                        lambda r, s: q[s, heads[r]:ends[r]], False,
+                                        knot_sets=knot_sets), ok, d, bits)
 
     def _tabulate(self, table: RDTable, channels: np.ndarray, at: int, knots, uniform: bool,
                   coefficients: np.ndarray, steps: np.ndarray, basis: Basis,
@@ -552,7 +672,7 @@ class ClipCompressor:
         """Fill ``table``'s options ``at …`` of ``channels`` with one knot set quantised at
         each channel's ``steps`` ``(channels, S)``: distortion, bits and the option itself
         (left out where the set does not exist, a NaN row of ``coefficients``, or a step is
-        too fine for the format)."""
+        too fine for the format); ``band``: the channels' :func:`normal_band`, if at hand."""
         scaled = coefficients[:, None, :] / steps[:, :, None]  # (channels, S, size)
         with np.errstate(invalid="ignore"):
             ok = np.all(np.abs(scaled) < 2.0**50, axis=2)  # what spline.quantise accepts
@@ -569,16 +689,9 @@ class ClipCompressor:
         else:  # every channel's normal equations at hand: no curve evaluated per step
             c = np.where(np.isfinite(coefficients), coefficients, 0.0)
             d = quantised_errors(basis, self.weights[:, channels], self.coded[:, channels], c,
-                                 q * steps[:, :, None] - c[:, None, :], band[..., channels])
-        knots = np.asarray(knots, dtype=np.int64)
-        cols = slice(at, at + steps.shape[1])
-        table.distortion[channels, cols] = np.where(ok, d, np.inf)
-        table.rate[channels, cols] = np.where(ok, bits, np.inf)
-        for r, c in enumerate(channels.tolist()):
-            row = table.options[c]
-            for s in np.flatnonzero(ok[r]).tolist():
-                row[at + s] = (knots, float(steps[r, s]), q[r, s], int(predictors[r, s]),
-                               uniform)
+                                 q * steps[:, :, None] - c[:, None, :], band)
+        table.add(channels, OptionBlock(at, steps, predictors, lambda r, s: q[r, s], uniform,
+                                        knots=np.asarray(knots, dtype=np.int64)), ok, d, bits)
 
     def rd_for_size(self, table: RDTable, target_bytes: int) -> list[ChannelCurve]:
         """The equal-slope choice whose file is as large as possible within ``target_bytes``."""
@@ -1135,15 +1248,17 @@ class RefitMemory:
 
 def rd_curves(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: float | None,
               progress=None, jacobian: np.ndarray | ChannelJacobian | None = None,
-              joint_weights=None, memory: RefitMemory | None = None
+              joint_weights=None, near: list[ChannelCurve] | None = None,
+              memory: RefitMemory | None = None
               ) -> list[ChannelCurve] | None:
     """``rd``'s equal-slope choice for a file size or an error bound; None when no choice fits
     (a clip too short: the fixed curves do).  With a ``jacobian`` (size targets only) the
     chosen curves are refitted root first to cancel their ancestors' joint error
     (:func:`compensated_curves`), the choice shrunk until the refitted file fits; the first
     choice is made at the budget ``memory`` suggests (see :class:`RefitMemory`, which this
-    updates)."""
-    table = comp.rd_options(tau)
+    updates).  ``near``: the previous pass's curves (``ClipCompressor.rd_options`` tabulates
+    around them)."""
+    table = comp.rd_options(tau, near=near)
     memory = RefitMemory() if memory is None else memory
     memory.errors = None
     try:
@@ -1309,11 +1424,12 @@ def rd_balanced(comp: ClipCompressor, tau: float, size: int | None, max_error_cm
     jacobian = ChannelJacobian.of_motion(comp.coded_skeleton, comp.channels,
                                          comp.skeleton.real_joints, fast=comp.fast)
     best, best_key = None, None
-    weights = None
+    weights, curves = None, None
     memory = RefitMemory()  # what one pass's refit loop learned serves the next
     for k in range(PASSES):
         comp.use_leverage(jacobian.balanced_leverage(weights), keep_knots=k > 0 and REUSE_KNOTS)
-        curves = rd_curves(comp, tau, size, max_error_cm, progress, jacobian, weights, memory)
+        curves = rd_curves(comp, tau, size, max_error_cm, progress, jacobian, weights,
+                           near=curves, memory=memory)
         if curves is None:
             return best
         # one forward kinematics for both: the distortion is the mean of the joints' errors
