@@ -428,27 +428,117 @@ def lagrangian_allocation(distortion: np.ndarray, rate: np.ndarray, budget: floa
     """Equal-slope choice among per-channel options: ``distortion[c, k]`` and ``rate[c, k]``
     (any units) of option ``k`` for channel ``c``; returns the option index per channel that
     minimises ``Σ D + λ Σ R`` for the smallest ``λ`` whose total rate fits ``budget``."""
-    distortion = np.asarray(distortion, dtype=np.float64)
-    rate = np.asarray(rate, dtype=np.float64)
+    return EqualSlope(distortion, rate).allocate(budget, iterations)
 
-    def choose(lam: float) -> np.ndarray:
-        return choose_at_slope(distortion, rate, lam)
 
-    def total(choice: np.ndarray) -> float:
-        return float(rate[np.arange(len(choice)), choice].sum())
+#: An option more than this fraction of its channel's largest distortion above the channel's
+#: lower convex hull is never the choice at any slope (its ``D + λ·R`` exceeds the hull's by
+#: that much at every ``λ``, far beyond rounding): :class:`EqualSlope` drops it.
+HULL_TOLERANCE = 1e-6
 
-    lo, hi = 0.0, 1.0
-    while total(choose(hi)) > budget and hi < 1e30:
-        hi *= 4.0
-    if total(choose(hi)) > budget:
-        return np.argmin(rate, axis=1)  # the budget is below every choice: the cheapest
-    for _ in range(iterations):
-        mid = 0.5 * (lo + hi)
-        if total(choose(mid)) > budget:
-            lo = mid
-        else:
-            hi = mid
-    return choose(hi)
+
+class EqualSlope:
+    """:func:`lagrangian_allocation` and :func:`choose_at_slope` for one table, many times:
+    each channel keeps only its options on (or within rounding of) the lower convex hull of
+    its ``(rate, distortion)`` points, the only ones ``D + λ·R`` can pick for ``λ > 0``, so
+    each choice weighs ~20 options instead of the table's ~200 (same answers: the kept
+    options stay in index order, so ties still go to the lowest index as ``np.argmin``
+    breaks them)."""
+
+    def __init__(self, distortion: np.ndarray, rate: np.ndarray) -> None:
+        self.distortion = np.asarray(distortion, dtype=np.float64)
+        self.rate = np.asarray(rate, dtype=np.float64)
+        kept = _hull_options(self.distortion, self.rate)
+        width = max((len(k) for k in kept), default=0) or 1
+        # per channel its kept options, padded with infinite costs; a channel without a
+        # finite option keeps option 0 as it is (np.argmin over all-infinite costs takes it)
+        self.options = np.zeros((len(kept), width), dtype=np.int64)
+        self.d = np.full((len(kept), width), np.inf)
+        self.r = np.full((len(kept), width), np.inf)
+        for c, k in enumerate(kept):
+            if not len(k) and self.distortion.shape[1]:
+                k = np.zeros(1, dtype=np.int64)
+            self.options[c, : len(k)] = k
+            self.d[c, : len(k)] = self.distortion[c, k]
+            self.r[c, : len(k)] = self.rate[c, k]
+        self.rows = np.arange(len(kept))
+
+    def choose(self, lam: float) -> np.ndarray:
+        """:func:`choose_at_slope` of the whole table (``λ > 0``)."""
+        return self.options[self.rows, self._pick(lam)]
+
+    def _pick(self, lam: float) -> np.ndarray:
+        with np.errstate(invalid="ignore"):
+            total = self.d + lam * self.r
+        return np.argmin(np.where(np.isnan(total), np.inf, total), axis=1)
+
+    def _total(self, lam: float) -> float:
+        return float(self.r[self.rows, self._pick(lam)].sum())
+
+    def allocate(self, budget: float, iterations: int = 50) -> np.ndarray:
+        """:func:`lagrangian_allocation`'s choice (the same bisection on ``λ``)."""
+        lo, hi = 0.0, 1.0
+        while self._total(hi) > budget and hi < 1e30:
+            hi *= 4.0
+        if self._total(hi) > budget:
+            return np.argmin(self.rate, axis=1)  # the budget is below every choice: the cheapest
+        for _ in range(iterations):
+            mid = 0.5 * (lo + hi)
+            if self._total(mid) > budget:
+                lo = mid
+            else:
+                hi = mid
+        return self.choose(hi)
+
+
+def _hull_options(distortion: np.ndarray, rate: np.ndarray) -> list[np.ndarray]:
+    """Per channel (row), the indices (ascending) of the options a positive slope can choose:
+    those within ``HULL_TOLERANCE`` of the lower convex hull of the row's finite ``(rate,
+    distortion)`` points, between the cheapest and the most accurate, but for exact repeats
+    of an earlier option; and every option with a kept option's rate and a lower index (at a
+    slope so steep that ``λ·R`` swamps the distortion in floating point the two tie, and
+    ``np.argmin`` takes the lower index)."""
+    finite = np.isfinite(distortion) & np.isfinite(rate)
+    d = np.where(finite, distortion, np.inf)
+    r = np.where(finite, rate, np.inf)
+    order = np.lexsort((d, r), axis=1)  # per row: rate, then distortion, then index
+    rows = np.arange(len(d))[:, None]
+    ds, rs, live = d[rows, order], r[rows, order], finite[rows, order]
+    previous = np.concatenate([np.full((len(d), 1), np.inf), ds[:, :-1]], axis=1)
+    pareto = (ds < np.minimum.accumulate(previous, axis=1)) & live  # below every cheaper one
+    same_rate = np.zeros_like(live)
+    same_rate[:, 1:] = rs[:, 1:] == rs[:, :-1]
+    repeat = same_rate & (ds == previous)
+    scale = np.max(np.where(finite, np.abs(distortion), 0.0), axis=1, initial=0.0)
+    near = np.zeros_like(live)
+    for c in range(len(d)):
+        front = np.flatnonzero(pareto[c])
+        if not len(front):
+            continue
+        x, y = rs[c, front].tolist(), ds[c, front].tolist()
+        hull: list[int] = []
+        for k in range(len(x)):
+            while len(hull) >= 2:
+                a, b = hull[-2], hull[-1]
+                # b on or above the chord a–k: not a vertex
+                if (x[b] - x[a]) * (y[k] - y[a]) - (y[b] - y[a]) * (x[k] - x[a]) <= 0.0:
+                    hull.pop()
+                else:
+                    break
+            hull.append(k)
+        hx, hy = rs[c, front[hull]], ds[c, front[hull]]
+        with np.errstate(invalid="ignore"):
+            near[c] = live[c] & (rs[c] <= hx[-1]) & (
+                ds[c] - np.interp(rs[c], hx, hy) <= HULL_TOLERANCE * scale[c])
+    keep = near & ~repeat
+    # equal rates sit together in each row's order: one group each
+    group = (np.cumsum(~same_rate, axis=1) + rows * d.shape[1]).ravel()
+    last = np.full(d.size + len(d), -1)
+    np.maximum.at(last, group[keep.ravel()], order.ravel()[keep.ravel()])
+    keep |= live & (order < last[group].reshape(order.shape))
+    chosen = np.zeros_like(keep)
+    chosen[rows, order] = keep
+    return [np.flatnonzero(row) for row in chosen]
 
 
 def choose_at_slope(distortion: np.ndarray, rate: np.ndarray, lam: float) -> np.ndarray:

@@ -248,26 +248,36 @@ def encode_payload(curves: list[ChannelCurve], frames: int) -> bytes:
     """Range-code every channel record into one byte string."""
     enc = RangeEncoder()
     models = _Models()
+    order = [models.count, models.gap, models.step, models.predictor, models.start,
+             models.residual]
+    which: list[np.ndarray] = []
+    values: list[np.ndarray] = []
     previous_code = 0
     for curve in curves:
         if curve.degree != degree_for(frames):
             raise ValueError(f"curve degree {curve.degree} does not fit {frames} frames")
         knots = np.asarray(curve.knots, dtype=np.int64)
-        models.count.encode(enc, 2 * len(knots) + int(curve.uniform))
-        last = 0
-        for k in knots if not curve.uniform else ():
-            models.gap.encode(enc, int(k) - last - 1)
-            last = int(k)
         code = step_code(curve.step)
         if not math.isclose(step_value(code), curve.step, rel_tol=1e-12):
             raise ValueError(f"step {curve.step} is not on the format's grid; use step_value()")
-        models.step.encode(enc, code - previous_code)
+        gaps = np.diff(knots, prepend=0) - 1 if not curve.uniform else knots[:0]
+        residuals = np.asarray(curve.residuals(), dtype=np.int64)
+        head = min(max(curve.predictor, 1), len(residuals))
+        # the record's symbols in coding order, each with its model (an index in ``order``)
+        values += [np.array([2 * len(knots) + int(curve.uniform)]), gaps,
+                   np.array([code - previous_code, curve.predictor]), residuals]
+        which += [_RECORD_HEAD, np.full(len(gaps), 1), _RECORD_STEP,
+                  np.repeat([4, 5], [head, len(residuals) - head])]
         previous_code = code
-        models.predictor.encode(enc, curve.predictor)
-        residuals = curve.residuals()
-        for i, r in enumerate(residuals.tolist()):
-            (models.start if i < max(curve.predictor, 1) else models.residual).encode(enc, r)
+    if values:
+        enc.encode_ints(order, np.concatenate(which), np.concatenate(values))
     return enc.finish()
+
+
+#: Model indices (in ``encode_payload``'s ``order``) of a record's count, and of its step
+#: code delta and predictor.
+_RECORD_HEAD = np.array([0])
+_RECORD_STEP = np.array([2, 3])
 
 
 #: (model, signed, context bits) of each kind of symbol; must match :class:`_Models`.

@@ -18,6 +18,7 @@ heuristic's ±α probes of every channel are fitted, priced and sized together.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import time
 from collections.abc import Callable
@@ -26,11 +27,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from gateway.compress.allocate import (
+    EqualSlope,
     SampledDistortion,
     channel_leverage,
     choose_at_slope,
     fit_weights,
-    lagrangian_allocation,
     optimise_allocation,
 )
 from gateway.compress.balance import (
@@ -212,12 +213,27 @@ class RDTable:
     rate: np.ndarray
     options: list[list[tuple | None]]
     degree: int
+    # each option's curve, made once: a choice repeats most channels' options of the last
+    # one, and the caches keyed by curve (the size estimate, the coded file) then hit
+    _curves: dict[tuple[int, int], ChannelCurve] = field(default_factory=dict, repr=False)
+    _slopes: EqualSlope | None = field(default=None, repr=False)
 
     def curve(self, channel: int, option: int) -> ChannelCurve:
-        return ChannelCurve(self.degree, *self.options[channel][option])
+        key = (channel, option)
+        hit = self._curves.get(key)
+        if hit is None:
+            hit = self._curves[key] = ChannelCurve(self.degree, *self.options[channel][option])
+        return hit
 
     def pick(self, choice: np.ndarray) -> list[ChannelCurve]:
         return [self.curve(i, int(k)) for i, k in enumerate(choice)]
+
+    def allocation(self, budget_bits: float) -> np.ndarray:
+        """``allocate.lagrangian_allocation`` of this table (its hull options kept between
+        calls)."""
+        if self._slopes is None:
+            self._slopes = EqualSlope(self.distortion, self.rate)
+        return self._slopes.allocate(budget_bits)
 
 
 @dataclass
@@ -315,6 +331,12 @@ class ClipCompressor:
                             else self.skeleton.real_joints if leverage_joints == "real"
                             else list(range(len(self.skeleton))))
         self._coded: list[tuple[list[ChannelCurve], bytes]] = []  # the last files coded
+        # by the ids of the curves (each entry holds its curves, so no id is reused while it
+        # lives): the estimated file bytes of a choice, and each curve's decoded values
+        self._estimates: dict[tuple[int, ...], tuple[list[ChannelCurve], int]] = {}
+        self._evaluated: dict[int, tuple[ChannelCurve, np.ndarray]] = {}
+        # by the decoded values' bytes: the (frames, joints) distances to the reference
+        self._distances: dict[bytes, np.ndarray] = {}
         self._size_factor = 1.0  # coded ÷ estimated bytes of the last choice coded
         self.size_error = SIZE_ESTIMATE_ERROR
         # every byte of the file but the payload and its length: fixed for this motion
@@ -575,7 +597,7 @@ class ClipCompressor:
         budget_bits = 8.0 * target_bytes
         best = None
         for _ in range(12):
-            curves = table.pick(lagrangian_allocation(table.distortion, table.rate, budget_bits))
+            curves = table.pick(table.allocation(budget_bits))
             # the coder (a whole-file pass) runs only on choices the estimate cannot place
             # on one side of the target (``coded_size``)
             actual = self.coded_size(curves, target_bytes)
@@ -615,8 +637,18 @@ class ClipCompressor:
         return table.pick(choose_at_slope(table.distortion, table.rate, lam))
 
     def values(self, curves: list[ChannelCurve]) -> np.ndarray:
-        """Decoded coded-channel values ``(frames, coded)`` of a list of curves."""
-        return np.stack([c.evaluate(self.frames) for c in curves], axis=1)
+        """Decoded coded-channel values ``(frames, coded)`` of a list of curves (each curve
+        evaluated once: ``rd`` decodes the same choice for its error, its refit, its joint
+        weights and the report)."""
+        if len(self._evaluated) > 4000:
+            self._evaluated.clear()
+        columns = []
+        for c in curves:
+            hit = self._evaluated.get(id(c))
+            if hit is None or hit[0] is not c:
+                hit = self._evaluated[id(c)] = (c, c.evaluate(self.frames))
+            columns.append(hit[1])
+        return np.stack(columns, axis=1)
 
     # -- whole clip ----------------------------------------------------------------------------
     def clip(self, curves: list[ChannelCurve]) -> Clip:
@@ -655,28 +687,45 @@ class ClipCompressor:
                    fast: bool = False) -> float:
         """Mean joint distance (file unit) between the original and decoded motion
         (``fast``: numpy Euler products, see ``kinematics.local_rotations``)."""
+        joints = self.skeleton.real_joints if joints is None else joints
+        if frames is None and (fast or self.fast) == self.fast:
+            return float(np.mean(self.joint_distances(coded_values)[:, joints]))
         rows = slice(None) if frames is None else frames
         channels = self.decoded_channels(coded_values[rows])
         positions = forward_kinematics(self.coded_skeleton, channels, fast=fast or self.fast)
         reference = self.positions[rows]
-        joints = self.skeleton.real_joints if joints is None else joints
         return float(np.mean(np.linalg.norm(positions[:, joints] - reference[:, joints],
                                             axis=-1)))
 
+    def joint_distances(self, coded_values: np.ndarray) -> np.ndarray:
+        """``(frames, joints)`` distance (file unit) of every joint between the original and
+        the decoded motion (kept for the last few values: ``rd`` measures its best choice's
+        error, then its per-joint errors, then reports it)."""
+        values = np.ascontiguousarray(coded_values, dtype=np.float64)
+        key = hashlib.blake2b(values.tobytes(), digest_size=16,
+                              person=str(values.shape).encode()[:16]).digest()
+        hit = self._distances.get(key)
+        if hit is None:
+            channels = self.decoded_channels(values)
+            hit = np.linalg.norm(forward_kinematics(self.coded_skeleton, channels,
+                                                    fast=self.fast) - self.positions, axis=-1)
+            self._distances = {key: hit, **dict(list(self._distances.items())[:7])}
+        return hit
+
     def joint_errors(self, coded_values: np.ndarray) -> np.ndarray:
         """Mean distance (file unit) of each real joint between original and decoded motion."""
-        channels = self.decoded_channels(coded_values)
-        d = np.linalg.norm(forward_kinematics(self.coded_skeleton, channels, fast=self.fast)
-                           - self.positions, axis=-1)
-        return d[:, self.skeleton.real_joints].mean(axis=0)
+        return self.joint_distances(coded_values)[:, self.skeleton.real_joints].mean(axis=0)
 
     def report(self, coded_values: np.ndarray, fast: bool = False
                ) -> tuple[float, float, float]:
         """(RMSE, RMSE_End, maximum joint error), all frames, in cm (``fast``: see
         :meth:`distortion`)."""
-        channels = self.decoded_channels(coded_values)
-        d = np.linalg.norm(forward_kinematics(self.coded_skeleton, channels,
-                                              fast=fast or self.fast) - self.positions, axis=-1)
+        if (fast or self.fast) == self.fast:
+            d = self.joint_distances(coded_values)
+        else:
+            channels = self.decoded_channels(coded_values)
+            d = np.linalg.norm(forward_kinematics(self.coded_skeleton, channels, fast=True)
+                               - self.positions, axis=-1)
         u = self.unit_cm
         return (float(d[:, self.skeleton.real_joints].mean()) * u,
                 float(d[:, self.skeleton.end_effectors].mean()) * u,
@@ -684,9 +733,18 @@ class ClipCompressor:
 
     def estimated_size(self, curves: list[ChannelCurve]) -> int:
         """File bytes of ``curves`` without running the coder (``clipfile.payload_bits``;
-        within ~0.5 % of ``len(self.encode(curves))``)."""
+        within ~0.5 % of ``len(self.encode(curves))``; kept for the last choices: ``rd``'s
+        size search meets the same choice again and again)."""
+        key = tuple(map(id, curves))
+        hit = self._estimates.get(key)
+        if hit is not None and all(a is b for a, b in zip(hit[0], curves, strict=True)):
+            return hit[1]
         payload = payload_bytes_estimate(float(payload_bits(curves).sum()))
-        return self._overhead + varint_size(payload) + payload
+        size = self._overhead + varint_size(payload) + payload
+        if len(self._estimates) >= 64:
+            self._estimates.clear()
+        self._estimates[key] = (list(curves), size)
+        return size
 
     def size(self, tau: float, offsets: np.ndarray | None = None) -> int:
         """Estimated file bytes at one setting (the searches' measure; the coder runs once at

@@ -73,6 +73,66 @@ class RangeEncoder:
                 self.range = (self.range << 8) & _MASK32
                 self._shift_low()
 
+    def encode_ints(self, models: list[IntModel], which, values) -> None:
+        """``values[i]`` coded with ``models[which[i]]``, in order: the same bytes and model
+        states as calling ``models[which[i]].encode(self, values[i])`` for each ``i``, several
+        times faster (the binarisation is done with numpy, the coder runs one flat loop over
+        the binary decisions; the clip payload's ~13 000 integers took 0.06 s one by one).
+        Nothing is coded when a value does not fit its model (:meth:`IntModel.encode`'s
+        errors, raised before the first value)."""
+        which = np.asarray(which, dtype=np.int64).ravel()
+        values = np.asarray(values, dtype=np.int64).ravel()
+        if len(which) != len(values):
+            raise ValueError(f"{len(which)} model indices for {len(values)} values")
+        if not len(values):
+            return
+        contexts, bits = _binarise(models, which, values)
+        probs = [p for m in models for p in (*m.zero, *m.sign, *m.length, *m.mantissa)]
+        self._encode_decisions(probs, contexts.tolist(), bits.tolist())
+        at = 0
+        for m in models:
+            for table in (m.zero, m.sign, m.length, m.mantissa):
+                table[:] = probs[at : at + len(table)]
+                at += len(table)
+
+    def _encode_decisions(self, probs: list[int], contexts: list[int], bits: list[int]) -> None:
+        """:meth:`encode_bit` (``probs[c]``) for each ``c ≥ 0`` and one direct bit for each
+        ``c < 0``, inlined: the coder's state lives in locals for the whole run."""
+        low, rng, cache, cache_size, out = self.low, self.range, self.cache, self.cache_size, \
+            self.out
+        one, move, shift, top, mask = _PROB_ONE, _MOVE_BITS, _PROB_BITS, _TOP, _MASK32
+        for c, bit in zip(contexts, bits, strict=True):
+            if c >= 0:
+                p = probs[c]
+                bound = (rng >> shift) * p
+                if bit:
+                    low += bound
+                    rng -= bound
+                    probs[c] = p - (p >> move)
+                else:
+                    rng = bound
+                    probs[c] = p + ((one - p) >> move)
+            else:
+                rng >>= 1
+                if bit:
+                    low += rng
+            while rng < top:
+                rng = (rng << 8) & mask
+                # _shift_low
+                if low < 0xFF000000 or low > mask:
+                    carry = low >> 32
+                    temp = cache
+                    while True:
+                        out.append((temp + carry) & 0xFF)
+                        temp = 0xFF
+                        cache_size -= 1
+                        if cache_size == 0:
+                            break
+                    cache = (low >> 24) & 0xFF
+                cache_size += 1
+                low = (low & 0x00FFFFFF) << 8
+        self.low, self.range, self.cache, self.cache_size = low, rng, cache, cache_size
+
     def finish(self) -> bytes:
         for _ in range(5):
             self._shift_low()
@@ -205,6 +265,61 @@ class IntModel:
             mag = (mag << direct) | dec.decode_direct(direct)
         # the leading one is the top bit of ``node`` already
         return -mag if negative else mag
+
+
+def _binarise(models: list[IntModel], which: np.ndarray, values: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """The binary decisions :meth:`IntModel.encode` makes for ``values[i]`` with
+    ``models[which[i]]``, in coding order: each decision's index in the models' probability
+    tables laid end to end (``zero, sign, length, mantissa`` of each model in turn; −1 for a
+    direct bit) and its bit."""
+    sizes = [len(m.zero) + len(m.sign) + len(m.length) + len(m.mantissa) for m in models]
+    base = np.cumsum([0, *sizes[:-1]])[which]
+    signed = np.array([m.signed for m in models], dtype=bool)[which]
+    context_bits = np.array([m.context_bits for m in models], dtype=np.int64)[which]
+    bad = np.flatnonzero((values < 0) & ~signed)
+    mag = np.abs(values)
+    wide = np.flatnonzero((mag >= 1 << MAX_BITS) | (mag < 0))
+    if len(bad) and (not len(wide) or bad[0] < wide[0]):
+        raise ValueError(f"unsigned model cannot code {int(values[bad[0]])}")
+    if len(wide):
+        raise ValueError(f"integer {int(values[wide[0]])} too large for the clip coder")
+    nonzero = mag != 0
+    n = np.frexp(mag.astype(np.float64))[1].astype(np.int64)  # bit length (exact below 2^53)
+    sign = (nonzero & signed).astype(np.int64)
+    length = np.where(nonzero, n - 1 + (n < MAX_BITS), 0)
+    modelled = np.where(nonzero, np.minimum(n - 1, context_bits), 0)
+    direct = np.where(nonzero, n - 1 - modelled, 0)
+    events = 1 + sign + length + modelled + direct
+    start = np.cumsum(events) - events
+    contexts = np.empty(int(events.sum()), dtype=np.int64)
+    bits = np.empty(len(contexts), dtype=np.int64)
+    contexts[start] = base
+    bits[start] = nonzero
+    at = np.flatnonzero(sign)
+    contexts[start[at] + 1] = base[at] + 1
+    bits[start[at] + 1] = values[at] < 0
+    first = start + 1 + sign  # where each value's length bits begin
+    mantissa_base = 2 + MAX_BITS + 1  # the mantissa table's offset within a model
+
+    def runs(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        owner = np.repeat(np.arange(len(counts)), counts)
+        return owner, np.arange(len(owner)) - np.repeat(np.cumsum(counts) - counts, counts)
+
+    owner, k = runs(length)  # unary length: 1 for k = 1 … n−1, then 0 at n (below MAX_BITS)
+    contexts[first[owner] + k] = base[owner] + 2 + k + 1
+    bits[first[owner] + k] = k + 1 < n[owner]
+    first = first + length
+    owner, j = runs(modelled)
+    no = n[owner]
+    contexts[first[owner] + j] = (base[owner] + mantissa_base + (no << context_bits[owner])
+                                  + (mag[owner] >> (no - 1 - j)))
+    bits[first[owner] + j] = (mag[owner] >> (no - 2 - j)) & 1
+    first = first + modelled
+    owner, d = runs(direct)
+    contexts[first[owner] + d] = -1
+    bits[first[owner] + d] = (mag[owner] >> (direct[owner] - 1 - d)) & 1
+    return contexts, bits
 
 
 def encode_ints(values, signed: bool = True) -> bytes:
