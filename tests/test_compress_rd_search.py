@@ -168,3 +168,65 @@ def test_cached_distances_are_the_distances(table):
     moved[5, 3] += 0.5  # one value changed: not the cached distances
     assert comp.distortion(moved) != comp.distortion(values)
     assert math.isfinite(rmse_end)
+
+
+def frame_loop_euler(skeleton, channels):
+    """continuous_euler as one loop over frames (how it was first written)."""
+    out = np.array(channels, dtype=np.float64, copy=True)
+    cols = [[int(skeleton.channel_starts[j]) + k for k, c in enumerate(joint.channels)
+             if c.endswith("rotation")] for j, joint in enumerate(skeleton.joints)]
+    idx = np.array([c for c, joint in zip(cols, skeleton.joints, strict=True)
+                    if len(c) == 3 and len(set(joint.rotation_order)) == 3])
+    angles = out[:, idx]
+    alt = angles + np.array([180.0, 0.0, 180.0])
+    alt[..., 1] = 180.0 - angles[..., 1]
+    prev = angles[0]
+    for f in range(len(angles)):
+        a = angles[f] + 360.0 * np.round((prev - angles[f]) / 360.0)
+        b = alt[f] + 360.0 * np.round((prev - alt[f]) / 360.0)
+        take_b = np.sum((b - prev) ** 2, axis=1) < np.sum((a - prev) ** 2, axis=1)
+        prev = np.where(take_b[:, None], b, a)
+        out[f, idx] = prev
+    return out
+
+
+@pytest.mark.parametrize("noise", [0.0, 2.0, 60.0])
+def test_continuous_euler_is_the_frame_loop(noise):
+    from gateway.compress.codec import continuous_euler
+
+    m = read_bvh(FIXTURES / "12_03_short.bvh")
+    rng = np.random.default_rng(3)
+    # noise of 60° wraps and flips triples every few frames; 2° now and then
+    channels = m.channels + rng.normal(0.0, noise, m.channels.shape)
+    channels[100:140, 3:6] += 720.0  # whole turns in the file
+    mine, loop = continuous_euler(m.skeleton, channels), frame_loop_euler(m.skeleton, channels)
+    assert np.array_equal(mine.view(np.int64), loop.view(np.int64))  # -0.0 included
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_stream_events_join_to_the_whole_stream_estimate(seed):
+    from gateway.compress.entropy import IntEvents, estimate_int_bits
+
+    rng = np.random.default_rng(seed)
+    values = rng.integers(-1, 2, 3000) * (rng.integers(0, 2**40, 3000)
+                                          % rng.choice([2, 9, 300, 2**30], 3000))
+    pieces = np.split(values, np.sort(rng.integers(0, 3000, 7)))
+    joined = IntEvents.join([IntEvents.of(p, True, 3) for p in pieces]).costs()
+    whole = estimate_int_bits(values, True, 3)
+    assert np.array_equal(joined.view(np.int64), whole.view(np.int64))  # bit for bit
+
+
+def test_payload_bits_from_kept_records_are_the_payload_bits(table):
+    from gateway.compress.clipfile import payload_bits
+
+    comp, rd = table
+    records: dict = {}
+    for ratio in (8, 25, 60):
+        curves = rd.pick(rd.allocation(8.0 * raw_bytes(comp.motion) / ratio))
+        plain = payload_bits(curves)
+        for _ in range(2):  # first filling the records, then from them
+            kept = payload_bits(curves, records=records)
+            assert np.array_equal(kept.view(np.int64), plain.view(np.int64))
+    assert len(records) > len(curves)
+    assert np.array_equal(payload_bits(curves[:1], records=records),
+                          payload_bits(curves[:1]))

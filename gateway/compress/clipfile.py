@@ -55,6 +55,7 @@ import numpy as np
 
 from gateway.compress import predictive
 from gateway.compress.entropy import (
+    IntEvents,
     IntModel,
     RangeDecoder,
     RangeEncoder,
@@ -287,11 +288,17 @@ _MODEL_KINDS = (("count", False, 2), ("gap", False, 2), ("step", True, 2),
 _FLUSH_BYTES = 4
 
 
-def payload_bits(curves: list[ChannelCurve], alone: bool = False) -> np.ndarray:
+def payload_bits(curves: list[ChannelCurve], alone: bool = False,
+                 records: dict | None = None) -> np.ndarray:
     """Estimated bits of each channel record in the payload :func:`encode_payload` writes
     (the coder's adaptive models replayed by ``entropy.estimate_int_bits``); the total plus a
     few bytes of flush is the payload size to within ~0.5 %.  ``alone``: each record's bits
-    as the only record of a payload (``payload_bits([curve])`` for each, in one pass)."""
+    as the only record of a payload (``payload_bits([curve])`` for each, in one pass).
+    ``records``: a dict the caller keeps between calls, where each curve's symbols (its knot
+    gaps and residuals binarised) are kept by curve: the same numbers, several times fewer
+    binarised when the calls share most curves (as ``rd``'s choices do)."""
+    if records is not None and not alone:
+        return _payload_bits_by_record(curves, records)
     streams: dict[str, list[np.ndarray]] = {name: [] for name, _, _ in _MODEL_KINDS}
     owners: dict[str, list[np.ndarray]] = {name: [] for name, _, _ in _MODEL_KINDS}
     previous_code = 0
@@ -323,6 +330,79 @@ def payload_bits(curves: list[ChannelCurve], alone: bool = False) -> np.ndarray:
         cost = estimate_int_bits(np.concatenate(streams[kind]), signed, context_bits,
                                  np.concatenate(owners[kind]) if alone else None)
         bits += np.bincount(np.concatenate(owners[kind]), weights=cost, minlength=len(curves))
+    return bits
+
+
+@dataclass
+class _Record:
+    """One channel record's symbols as :func:`payload_bits` prices them: the count, step
+    code, predictor and start residuals, and the knot gaps' and other residuals' events."""
+
+    curve: ChannelCurve  # held, so the id it is kept by is not reused
+    count: int
+    code: int
+    predictor: int
+    start: np.ndarray
+    gaps: IntEvents | None
+    residuals: IntEvents
+
+    @classmethod
+    def of(cls, curve: ChannelCurve) -> _Record:
+        knots = np.asarray(curve.knots, dtype=np.int64)
+        residuals = curve.residuals()
+        head = max(curve.predictor, 1)
+        gaps = (_compact(IntEvents.of(np.diff(knots, prepend=0) - 1, *_SHAPES["gap"]))
+                if not curve.uniform and len(knots) else None)
+        return cls(curve, 2 * len(knots) + int(curve.uniform), step_code(curve.step),
+                   int(curve.predictor), np.asarray(residuals[:head], dtype=np.int64), gaps,
+                   _compact(IntEvents.of(residuals[head:], *_SHAPES["residual"])))
+
+
+def _compact(events: IntEvents) -> IntEvents:
+    """The events in the smallest integer types that hold them (kept for many curves)."""
+    context = events.context.astype(np.int16) if events.context.max(initial=0) < 1 << 15 \
+        else events.context
+    return IntEvents(events.symbol.astype(np.int32), context, events.bit.astype(np.int8),
+                     events.direct.astype(np.int8))
+
+
+_SHAPES = {name: (signed, context_bits) for name, signed, context_bits in _MODEL_KINDS}
+
+
+def _payload_bits_by_record(curves: list[ChannelCurve], records: dict) -> np.ndarray:
+    """:func:`payload_bits` (not ``alone``) from each curve's kept :class:`_Record`."""
+    if len(records) > 2000:
+        records.clear()
+    rows = []
+    for curve in curves:
+        record = records.get(id(curve))
+        if record is None or record.curve is not curve:
+            record = records[id(curve)] = _Record.of(curve)
+        rows.append(record)
+    n = len(curves)
+    every = np.arange(n)
+    codes = np.array([r.code for r in rows], dtype=np.int64)
+    start_owner = np.repeat(every, [len(r.start) for r in rows])
+    with_gaps = [c for c, r in enumerate(rows) if r.gaps is not None]
+    streams = {  # per kind: (events or values, owner of each symbol), in _MODEL_KINDS order
+        "count": (np.array([r.count for r in rows], dtype=np.int64), every),
+        "gap": (IntEvents.join([rows[c].gaps for c in with_gaps]) if with_gaps else None,
+                np.repeat(with_gaps, [len(rows[c].gaps.direct) for c in with_gaps])),
+        "step": (np.diff(codes, prepend=0), every),
+        "predictor": (np.array([r.predictor for r in rows], dtype=np.int64), every),
+        "start": (np.concatenate([r.start for r in rows]) if rows else np.zeros(0, np.int64),
+                  start_owner),
+        "residual": (IntEvents.join([r.residuals for r in rows]) if rows else None,
+                     np.repeat(every, [len(r.residuals.direct) for r in rows])),
+    }
+    bits = np.zeros(n)
+    for kind, signed, context_bits in _MODEL_KINDS:
+        symbols, owner = streams[kind]
+        if symbols is None or not n:
+            continue
+        cost = (symbols.costs() if isinstance(symbols, IntEvents)
+                else estimate_int_bits(symbols, signed, context_bits))
+        bits += np.bincount(owner, weights=cost, minlength=n)
     return bits
 
 

@@ -193,14 +193,51 @@ def continuous_euler(skeleton: Skeleton, channels: np.ndarray) -> np.ndarray:
     alt[..., 1] = 180.0 - angles[..., 1]
     result = np.empty_like(angles)
     prev = angles[0]
-    for f in range(angles.shape[0]):
-        a = angles[f] + 360.0 * np.round((prev - angles[f]) / 360.0)
-        b = alt[f] + 360.0 * np.round((prev - alt[f]) / 360.0)
-        take_b = np.sum((b - prev) ** 2, axis=1) < np.sum((a - prev) ** 2, axis=1)
-        prev = np.where(take_b[:, None], b, a)
-        result[f] = prev
+    f, window = 0, 16
+    while f < angles.shape[0]:
+        # frame by frame, each frame takes the triple nearest the one before; the frames up
+        # to the first that would take the other triple or another turn than its
+        # predecessor's are all known at once (exactly what the frame loop gives them),
+        # looked for in a window that grows while no frame misses
+        end = min(f + window, angles.shape[0])
+        done = _same_turn_run(angles[f:end], alt[f:end], prev, result[f:end])
+        f += done
+        if f == end:
+            prev = result[f - 1]
+            window = min(2 * window, 4096)
+            continue
+        prev = result[f - 1] if f else prev
+        window = 16
+        # the missed frame by the loop; where misses come thick (a joint near gimbal lock
+        # coded in its file order), the next frames too
+        for _ in range(min(1 if done >= 8 else 32, angles.shape[0] - f)):
+            a = angles[f] + 360.0 * np.round((prev - angles[f]) / 360.0)
+            b = alt[f] + 360.0 * np.round((prev - alt[f]) / 360.0)
+            take_b = np.sum((b - prev) ** 2, axis=1) < np.sum((a - prev) ** 2, axis=1)
+            prev = np.where(take_b[:, None], b, a)
+            result[f] = prev
+            f += 1
     out[:, idx] = result
     return out
+
+
+def _same_turn_run(angles: np.ndarray, alt: np.ndarray, prev: np.ndarray, result: np.ndarray
+                   ) -> int:
+    """:func:`continuous_euler`'s frame loop from ``prev`` over ``angles`` ``(F, J, 3)``
+    (``alt`` the other triples), vectorised: guesses every frame keeps the first triple,
+    shifted by the whole turns the wrapped differences add up to, and checks each frame
+    against its guessed predecessor as the loop would; writes ``result`` up to the first
+    frame the guess misses and returns how many frames that is."""
+    turns = np.round((np.concatenate([prev[None], angles[:-1]]) - angles) / 360.0)
+    guess = angles + 360.0 * np.cumsum(turns, axis=0)
+    before = np.concatenate([prev[None], guess[:-1]])
+    a = angles + 360.0 * np.round((before - angles) / 360.0)
+    b = alt + 360.0 * np.round((before - alt) / 360.0)
+    take_b = np.sum((b - before) ** 2, axis=2) < np.sum((a - before) ** 2, axis=2)
+    miss = np.any(take_b, axis=1) | np.any(a != guess, axis=(1, 2))
+    good = int(np.argmax(miss)) if miss.any() else len(angles)
+    result[:good] = a[:good]
+    return good
 
 
 @dataclass
@@ -335,6 +372,7 @@ class ClipCompressor:
         # lives): the estimated file bytes of a choice, and each curve's decoded values
         self._estimates: dict[tuple[int, ...], tuple[list[ChannelCurve], int]] = {}
         self._evaluated: dict[int, tuple[ChannelCurve, np.ndarray]] = {}
+        self._records: dict = {}  # clipfile.payload_bits's symbols of each curve
         # by the decoded values' bytes: the (frames, joints) distances to the reference
         self._distances: dict[bytes, np.ndarray] = {}
         self._size_factor = 1.0  # coded ÷ estimated bytes of the last choice coded
@@ -739,7 +777,8 @@ class ClipCompressor:
         hit = self._estimates.get(key)
         if hit is not None and all(a is b for a, b in zip(hit[0], curves, strict=True)):
             return hit[1]
-        payload = payload_bytes_estimate(float(payload_bits(curves).sum()))
+        payload = payload_bytes_estimate(float(payload_bits(curves, records=self._records)
+                                                     .sum()))
         size = self._overhead + varint_size(payload) + payload
         if len(self._estimates) >= 64:
             self._estimates.clear()

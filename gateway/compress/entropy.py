@@ -356,70 +356,108 @@ def estimate_int_bits(values, signed: bool = True, context_bits: int = 2,
     (estimated; the sum is the stream's size to within a few tenths of a percent).  With
     ``groups`` (a non-negative integer per value) each group is coded by its own fresh model,
     as if each were a stream of its own."""
-    v = np.asarray(values, dtype=np.int64).ravel()
-    count = len(v)
-    if count == 0:
-        return np.zeros(0)
-    if not signed and np.any(v < 0):
-        raise ValueError("unsigned model cannot code negative values")
-    mag = np.abs(v)
-    if np.any(mag >= 1 << MAX_BITS):
-        raise ValueError("integer too large for the clip coder")
-    nz = np.flatnonzero(mag)
-    n = np.zeros(count, dtype=np.int64)
-    n[nz] = np.floor(np.log2(mag[nz].astype(np.float64))).astype(np.int64) + 1
-    # events: (symbol, context, bit); contexts 0 = zero flag, 1 = sign, 2 + k = length bit k,
-    # 2 + MAX_BITS + 1 + (n << context_bits) + node = mantissa node
-    sym = [np.arange(count)]
-    ctx = [np.zeros(count, dtype=np.int64)]
-    bit = [(mag != 0).astype(np.int64)]
-    if signed:
-        sym.append(nz)
-        ctx.append(np.ones(len(nz), dtype=np.int64))
-        bit.append((v[nz] < 0).astype(np.int64))
-    nn = n[nz]
-    # unary length: bits 1 for k = 1..n−1, then 0 at k = n unless n = MAX_BITS
-    length_events = np.where(nn < MAX_BITS, nn, nn - 1)
-    owner = np.repeat(nz, length_events)
-    first = np.cumsum(length_events) - length_events
-    k = np.arange(len(owner)) - np.repeat(first, length_events) + 1
-    sym.append(owner)
-    ctx.append(2 + k)
-    bit.append((k < n[owner]).astype(np.int64))
-    modelled = np.minimum(nn - 1, context_bits)
-    owner = np.repeat(nz, modelled)
-    first = np.cumsum(modelled) - modelled
-    j = np.arange(len(owner)) - np.repeat(first, modelled)
-    no = n[owner]
-    node = mag[owner] >> (no - 1 - j)
-    sym.append(owner)
-    ctx.append(2 + MAX_BITS + 1 + (no << context_bits) + node)
-    bit.append((mag[owner] >> (no - 2 - j)) & 1)
-    sym_all = np.concatenate(sym)
-    ctx_all = np.concatenate(ctx)
-    bit_all = np.concatenate(bit)
-    if groups is not None:  # one model per group: its contexts apart from every other group's
-        span = int(ctx_all.max()) + 1
-        ctx_all = ctx_all + span * np.asarray(groups, dtype=np.int64).ravel()[sym_all]
-    # per context in symbol order (every context occurs at most once per symbol, and each
-    # context's events were appended in symbol order: a stable sort by context is enough, a
-    # radix sort when the contexts fit 16 bits)
-    key = ctx_all.astype(np.uint16) if ctx_all.max() < 1 << 16 else ctx_all
-    order = np.argsort(key, kind="stable")
-    c, b = ctx_all[order], bit_all[order]
-    zero = (1 - b).astype(np.float64)  # the model's probability is that of a 0
-    q = _moving_average(zero)
-    start = np.flatnonzero(np.concatenate([[True], c[1:] != c[:-1]]))
-    group_start = np.repeat(start, np.diff(np.concatenate([start, [len(c)]])))
-    age = np.arange(len(c)) - group_start
-    q_before = np.concatenate([[0.0], q[:-1]])
-    carried = np.where(group_start > 0, q_before[group_start], 0.0)
-    # one power per age, looked up (a power per event was a third of the estimate's time)
-    p = q_before + (_RATE ** np.arange(int(age.max()) + 1))[age] * (0.5 - carried)
-    p = np.clip(p, _P_LOW, _P_HIGH)
-    cost = -np.log2(np.where(b == 0, p, 1.0 - p))
-    bits = np.bincount(sym_all[order], weights=cost, minlength=count)
-    return bits + (n - 1 - np.minimum(n - 1, context_bits)).clip(min=0)  # direct bits: 1 each
+    events = IntEvents.of(values, signed, context_bits)
+    if groups is not None and len(events.context):
+        # one model per group: its contexts apart from every other group's
+        span = int(events.context.max()) + 1
+        events = IntEvents(events.symbol, events.context + span * np.asarray(
+            groups, dtype=np.int64).ravel()[events.symbol], events.bit, events.direct)
+    return events.costs()
+
+
+class IntEvents:
+    """The binary decisions an :class:`IntModel` makes coding a sequence of integers, as
+    :func:`estimate_int_bits` prices them: per decision its symbol, its context (0 = zero
+    flag, 1 = sign, 2 + k = length bit k, 2 + MAX_BITS + 1 + (n << context_bits) + node =
+    mantissa node) and its bit, grouped by kind of decision; and each symbol's direct bits.
+    The events of consecutive pieces of one stream are those of the pieces one after another
+    (:meth:`join`), so a piece's can be kept and the stream's priced without binarising
+    it again."""
+
+    def __init__(self, symbol: np.ndarray, context: np.ndarray, bit: np.ndarray,
+                 direct: np.ndarray) -> None:
+        self.symbol, self.context, self.bit, self.direct = symbol, context, bit, direct
+
+    @classmethod
+    def of(cls, values, signed: bool = True, context_bits: int = 2) -> IntEvents:
+        v = np.asarray(values, dtype=np.int64).ravel()
+        count = len(v)
+        if count == 0:
+            empty = np.zeros(0, dtype=np.int64)
+            return cls(empty, empty, empty, np.zeros(0, dtype=np.int64))
+        if not signed and np.any(v < 0):
+            raise ValueError("unsigned model cannot code negative values")
+        mag = np.abs(v)
+        if np.any(mag >= 1 << MAX_BITS):
+            raise ValueError("integer too large for the clip coder")
+        nz = np.flatnonzero(mag)
+        n = np.zeros(count, dtype=np.int64)
+        n[nz] = np.floor(np.log2(mag[nz].astype(np.float64))).astype(np.int64) + 1
+        sym = [np.arange(count)]
+        ctx = [np.zeros(count, dtype=np.int64)]
+        bit = [(mag != 0).astype(np.int64)]
+        if signed:
+            sym.append(nz)
+            ctx.append(np.ones(len(nz), dtype=np.int64))
+            bit.append((v[nz] < 0).astype(np.int64))
+        nn = n[nz]
+        # unary length: bits 1 for k = 1..n−1, then 0 at k = n unless n = MAX_BITS
+        length_events = np.where(nn < MAX_BITS, nn, nn - 1)
+        owner = np.repeat(nz, length_events)
+        first = np.cumsum(length_events) - length_events
+        k = np.arange(len(owner)) - np.repeat(first, length_events) + 1
+        sym.append(owner)
+        ctx.append(2 + k)
+        bit.append((k < n[owner]).astype(np.int64))
+        modelled = np.minimum(nn - 1, context_bits)
+        owner = np.repeat(nz, modelled)
+        first = np.cumsum(modelled) - modelled
+        j = np.arange(len(owner)) - np.repeat(first, modelled)
+        no = n[owner]
+        node = mag[owner] >> (no - 1 - j)
+        sym.append(owner)
+        ctx.append(2 + MAX_BITS + 1 + (no << context_bits) + node)
+        bit.append((mag[owner] >> (no - 2 - j)) & 1)
+        direct = (n - 1 - np.minimum(n - 1, context_bits)).clip(min=0)  # one bit each
+        return cls(np.concatenate(sym), np.concatenate(ctx), np.concatenate(bit), direct)
+
+    @classmethod
+    def join(cls, pieces: list[IntEvents]) -> IntEvents:
+        """The events of the pieces' streams coded one after another by one model."""
+        if len(pieces) == 1:
+            return pieces[0]
+        counts = np.array([len(p.direct) for p in pieces])
+        shift = np.repeat(np.cumsum(counts) - counts, [len(p.symbol) for p in pieces])
+        return cls(np.concatenate([p.symbol for p in pieces]) + shift,
+                   np.concatenate([p.context for p in pieces]),
+                   np.concatenate([p.bit for p in pieces]),
+                   np.concatenate([p.direct for p in pieces]))
+
+    def costs(self) -> np.ndarray:
+        """Estimated bits of each symbol (:func:`estimate_int_bits`)."""
+        count = len(self.direct)
+        if count == 0:
+            return np.zeros(0)
+        ctx_all, bit_all = self.context, self.bit
+        # per context in symbol order (every context occurs at most once per symbol, and
+        # each context's events were appended in symbol order: a stable sort by context is
+        # enough, a radix sort when the contexts fit 16 bits)
+        key = ctx_all.astype(np.uint16) if ctx_all.max() < 1 << 16 else ctx_all
+        order = np.argsort(key, kind="stable")
+        c, b = ctx_all[order], bit_all[order]
+        zero = (1 - b).astype(np.float64)  # the model's probability is that of a 0
+        q = _moving_average(zero)
+        start = np.flatnonzero(np.concatenate([[True], c[1:] != c[:-1]]))
+        group_start = np.repeat(start, np.diff(np.concatenate([start, [len(c)]])))
+        age = np.arange(len(c)) - group_start
+        q_before = np.concatenate([[0.0], q[:-1]])
+        carried = np.where(group_start > 0, q_before[group_start], 0.0)
+        # one power per age, looked up (a power per event was a third of the estimate's time)
+        p = q_before + (_RATE ** np.arange(int(age.max()) + 1))[age] * (0.5 - carried)
+        p = np.clip(p, _P_LOW, _P_HIGH)
+        cost = -np.log2(np.where(b == 0, p, 1.0 - p))
+        bits = np.bincount(self.symbol[order], weights=cost, minlength=count)
+        return bits + self.direct
 
 
 def _moving_average(u: np.ndarray, block: int = 256) -> np.ndarray:
