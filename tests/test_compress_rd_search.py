@@ -230,3 +230,28 @@ def test_payload_bits_from_kept_records_are_the_payload_bits(table):
     assert len(records) > len(curves)
     assert np.array_equal(payload_bits(curves[:1], records=records),
                           payload_bits(curves[:1]))
+
+
+def test_files_with_kept_skeleton_blocks_are_the_plain_files(table):
+    from dataclasses import replace
+
+    from gateway.compress.clipfile import decode_clip, encode_clip
+
+    comp, rd = table
+    clip = comp.clip(rd.pick(rd.allocation(8.0 * raw_bytes(comp.motion) / 25)))
+    assert clip.blocks is not None
+    data = encode_clip(clip)
+    assert data == encode_clip(replace(clip, blocks=None))
+    assert decode_clip(data).frames == comp.frames
+
+
+def test_channel_motions_of_one_motion_twice_are_the_same(motion):
+    from gateway.compress.allocate import channel_leverage
+
+    first = channel_leverage(motion.skeleton, motion.channels)
+    again = channel_leverage(motion.skeleton, motion.channels)  # from the kept transforms
+    other = motion.channels.copy()
+    other[:, 5] += 10.0
+    assert np.array_equal(first, again)
+    assert not np.array_equal(channel_leverage(motion.skeleton, other), first)
+    assert np.array_equal(channel_leverage(motion.skeleton, motion.channels), first)

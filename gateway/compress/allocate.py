@@ -12,6 +12,7 @@ smoothed less, at constant file size.
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
@@ -45,7 +46,7 @@ def channel_motions(skeleton: Skeleton, channels: np.ndarray, joints, fast: bool
     channels = np.asarray(channels, dtype=np.float64)
     chosen = np.zeros(len(skeleton), dtype=bool)
     chosen[list(joints)] = True
-    world_r, world_p = global_transforms(skeleton, channels, fast=fast)
+    world_r, world_p = _transforms(skeleton, channels, fast)
     frames = channels.shape[0]
     below = descendants(skeleton)
     for j, joint in enumerate(skeleton.joints):
@@ -66,6 +67,27 @@ def channel_motions(skeleton: Skeleton, channels: np.ndarray, joints, fast: bool
                 frame = frame @ (euler_matrices(name[0], angle[:, None]) if fast else
                                  Rotation.from_euler(name[0], angle[:, None],
                                                      degrees=True).as_matrix())
+
+
+_last_transforms: list = []  # [(skeleton, key, fast, world_r, world_p)]: the last motion's
+
+
+def _transforms(skeleton: Skeleton, channels: np.ndarray, fast: bool
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """``kinematics.global_transforms``, kept for the last motion: a compressor asks for the
+    same motion's channel motions twice (its leverage, then ``rd``'s position Jacobian)."""
+    values = np.ascontiguousarray(channels)
+    key = hashlib.blake2b(values.tobytes(), digest_size=16,
+                          person=str(values.shape).encode()[:16]).digest()
+    for held, k, f, world_r, world_p in _last_transforms:
+        if held is skeleton and k == key and f == fast:
+            return world_r, world_p
+    world_r, world_p = global_transforms(skeleton, values, fast=fast)
+    # read-only: the callers share them
+    world_r.flags.writeable = False
+    world_p.flags.writeable = False
+    _last_transforms[:] = [(skeleton, key, fast, world_r, world_p)]
+    return world_r, world_p
 
 
 def channel_leverage(skeleton: Skeleton, channels: np.ndarray, joints=None,

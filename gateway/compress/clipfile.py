@@ -145,6 +145,9 @@ class Clip:
     curves: list  # ChannelCurve, or PredictedChannel with flag bit 0
     groups: list[ChannelGroup] = field(default_factory=list)
     orders: dict[int, str] = field(default_factory=dict)
+    #: the skeleton's :func:`skeleton_blocks`, when the writer has them at hand (a compressor
+    #: codes many trial files of one skeleton)
+    blocks: tuple[bytes, bytes] | None = field(default=None, compare=False, repr=False)
 
 
 # -- writing ----------------------------------------------------------------------------------
@@ -225,6 +228,12 @@ def skeleton_block(skeleton: Skeleton, dictionary: bool = False) -> bytes:
             for word in np.asarray(joint.axis, dtype="<f4").view("<u4").ravel().tolist():
                 enc.encode_direct(word, 32)
     return _varint(len(packed)) + packed + enc.finish()
+
+
+def skeleton_blocks(skeleton: Skeleton) -> tuple[bytes, bytes]:
+    """The skeleton block without and with the preset name dictionary (the file takes the
+    shorter)."""
+    return skeleton_block(skeleton), skeleton_block(skeleton, True)
 
 
 def _deflate(data: bytes, dictionary: bool = False) -> bytes:
@@ -347,23 +356,32 @@ class _Record:
     residuals: IntEvents
 
     @classmethod
-    def of(cls, curve: ChannelCurve) -> _Record:
-        knots = np.asarray(curve.knots, dtype=np.int64)
-        residuals = curve.residuals()
-        head = max(curve.predictor, 1)
-        gaps = (_compact(IntEvents.of(np.diff(knots, prepend=0) - 1, *_SHAPES["gap"]))
-                if not curve.uniform and len(knots) else None)
-        return cls(curve, 2 * len(knots) + int(curve.uniform), step_code(curve.step),
-                   int(curve.predictor), np.asarray(residuals[:head], dtype=np.int64), gaps,
-                   _compact(IntEvents.of(residuals[head:], *_SHAPES["residual"])))
+    def of_curves(cls, curves: list[ChannelCurve]) -> list[_Record]:
+        """The records of ``curves``, binarised together (one curve at a time costs more
+        than the whole payload)."""
+        knots = [np.asarray(c.knots, dtype=np.int64) for c in curves]
+        residuals = [c.residuals() for c in curves]
+        heads = [max(c.predictor, 1) for c in curves]
+        rest = [r[h:] for r, h in zip(residuals, heads, strict=True)]
+        coded = [c for c, (curve, kn) in enumerate(zip(curves, knots, strict=True))
+                 if not curve.uniform and len(kn)]
+        gaps: list[IntEvents | None] = [None] * len(curves)
+        if coded:
+            values = [np.diff(knots[c], prepend=0) - 1 for c in coded]
+            for c, events in zip(coded, _split_events(values, "gap"), strict=True):
+                gaps[c] = events
+        return [cls(curve, 2 * len(kn) + int(curve.uniform), step_code(curve.step),
+                    int(curve.predictor), np.asarray(r[:h], dtype=np.int64), g, e)
+                for curve, kn, r, h, g, e in zip(curves, knots, residuals, heads, gaps,
+                                                 _split_events(rest, "residual"), strict=True)]
 
 
-def _compact(events: IntEvents) -> IntEvents:
-    """The events in the smallest integer types that hold them (kept for many curves)."""
-    context = events.context.astype(np.int16) if events.context.max(initial=0) < 1 << 15 \
-        else events.context
-    return IntEvents(events.symbol.astype(np.int32), context, events.bit.astype(np.int8),
-                     events.direct.astype(np.int8))
+def _split_events(pieces: list[np.ndarray], kind: str) -> list[IntEvents]:
+    """Each piece's events (``entropy.IntEvents``) for ``kind``'s model, in small types."""
+    whole = IntEvents.of(np.concatenate(pieces), *_SHAPES[kind])
+    whole = IntEvents(whole.symbol.astype(np.int32), whole.context.astype(np.int16),
+                      whole.bit.astype(np.int8), whole.direct.astype(np.int8))
+    return whole.split([len(p) for p in pieces])
 
 
 _SHAPES = {name: (signed, context_bits) for name, signed, context_bits in _MODEL_KINDS}
@@ -373,12 +391,15 @@ def _payload_bits_by_record(curves: list[ChannelCurve], records: dict) -> np.nda
     """:func:`payload_bits` (not ``alone``) from each curve's kept :class:`_Record`."""
     if len(records) > 2000:
         records.clear()
-    rows = []
+    rows: list[_Record | None] = []
     for curve in curves:
         record = records.get(id(curve))
-        if record is None or record.curve is not curve:
-            record = records[id(curve)] = _Record.of(curve)
-        rows.append(record)
+        rows.append(record if record is not None and record.curve is curve else None)
+    missing = [c for c, r in enumerate(rows) if r is None]
+    if missing:
+        for c, record in zip(missing, _Record.of_curves([curves[c] for c in missing]),
+                             strict=True):
+            rows[c] = records[id(curves[c])] = record
     n = len(curves)
     every = np.arange(n)
     codes = np.array([r.code for r in rows], dtype=np.int64)
@@ -423,7 +444,7 @@ def encode_clip(clip: Clip) -> bytes:
     predicted = any(isinstance(c, PredictedChannel) for c in clip.curves)
     if predicted and not all(isinstance(c, PredictedChannel) for c in clip.curves):
         raise ValueError("a clip holds either spline curves or predicted channels, not both")
-    plain, preset = skeleton_block(clip.skeleton), skeleton_block(clip.skeleton, True)
+    plain, preset = clip.blocks or skeleton_blocks(clip.skeleton)
     block = preset if len(preset) < len(plain) else plain
     flags = (FLAG_PREDICTED if predicted else 0) | (FLAG_NAME_DICTIONARY if block is preset
                                                      else 0)

@@ -57,6 +57,7 @@ from gateway.compress.clipfile import (
     encode_payload,
     payload_bits,
     payload_bytes_estimate,
+    skeleton_blocks,
     step_code,
     step_value,
     varint_size,
@@ -377,6 +378,7 @@ class ClipCompressor:
         self._distances: dict[bytes, np.ndarray] = {}
         self._size_factor = 1.0  # coded ÷ estimated bytes of the last choice coded
         self.size_error = SIZE_ESTIMATE_ERROR
+        self._blocks = skeleton_blocks(self.skeleton)  # every trial file embeds the same
         # every byte of the file but the payload and its length: fixed for this motion
         self._overhead = len(self.encode([])) - len(encode_payload([], self.frames)) - 1
 
@@ -692,7 +694,7 @@ class ClipCompressor:
     def clip(self, curves: list[ChannelCurve]) -> Clip:
         groups = [ChannelGroup(p.members, p.mean, p.basis) for p in self.pca]
         return Clip(self.skeleton, self.motion.frame_time, self.frames, self.unit_cm,
-                    curves, groups, self.orders)
+                    curves, groups, self.orders, self._blocks)
 
     def encode(self, curves: list[ChannelCurve]) -> bytes:
         """The clip file of ``curves`` (the last few files coded are kept: ``rd`` codes its

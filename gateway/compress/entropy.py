@@ -433,6 +433,20 @@ class IntEvents:
                    np.concatenate([p.bit for p in pieces]),
                    np.concatenate([p.direct for p in pieces]))
 
+    def split(self, lengths) -> list[IntEvents]:
+        """The events of consecutive pieces of ``lengths`` symbols of this stream, each as
+        :meth:`of` gives a piece alone (the inverse of :meth:`join`)."""
+        lengths = np.asarray(lengths, dtype=np.int64)
+        piece = np.repeat(np.arange(len(lengths)), lengths)[self.symbol]
+        order = np.argsort(piece, kind="stable")  # kinds of decision stay in order per piece
+        cuts = np.cumsum(np.bincount(piece, minlength=len(lengths)))[:-1]
+        first = np.cumsum(lengths) - lengths
+        return [IntEvents(sym - first[k], ctx, bit, direct)
+                for k, (sym, ctx, bit, direct) in enumerate(zip(
+                    np.split(self.symbol[order], cuts), np.split(self.context[order], cuts),
+                    np.split(self.bit[order], cuts), np.split(self.direct, first[1:]),
+                    strict=True))]
+
     def costs(self) -> np.ndarray:
         """Estimated bits of each symbol (:func:`estimate_int_bits`)."""
         count = len(self.direct)
