@@ -83,11 +83,16 @@ def _transforms(skeleton: Skeleton, channels: np.ndarray, fast: bool
         if held is skeleton and k == key and f == fast:
             return world_r, world_p
     world_r, world_p = global_transforms(skeleton, values, fast=fast)
-    # read-only: the callers share them
+    # read-only: the callers share them; a long motion's are not held after its compression
     world_r.flags.writeable = False
     world_p.flags.writeable = False
-    _last_transforms[:] = [(skeleton, key, fast, world_r, world_p)]
+    small = world_r.nbytes + world_p.nbytes <= _KEEP_TRANSFORM_BYTES
+    _last_transforms[:] = [(skeleton, key, fast, world_r, world_p)] if small else []
     return world_r, world_p
+
+
+#: Largest transforms kept (a minute at 30 fps of a 31-joint skeleton takes 5 MB).
+_KEEP_TRANSFORM_BYTES = 32 << 20
 
 
 def channel_leverage(skeleton: Skeleton, channels: np.ndarray, joints=None,
