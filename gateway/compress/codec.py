@@ -155,9 +155,9 @@ REUSE_KNOTS = True
 #: 0.031 cm from 6.696 to 6.707:1 (the ratio −8…8 levels had), the other ACL points ±0.02 %.
 RD_ERROR_SLACK = 0.003
 #: Worst relative error of the size estimate (``clipfile.payload_bits``) after scaling by the
-#: last coded file's coded ÷ estimated bytes: ``rd`` runs the coder (a whole-file pass, ~0.1 s
-#: on a one-minute clip) only on choices whose scaled estimate is this close to the byte
-#: target, where the estimate cannot tell fit from overshoot.  Measured on the one-minute
+#: last coded file's coded ÷ estimated bytes: ``rd`` runs the coder (a whole-file pass, ~0.02 s
+#: on a one-minute clip, 4× the estimate) only on choices whose scaled estimate is this close to
+#: the byte target, where the estimate cannot tell fit from overshoot.  Measured on the one-minute
 #: 17_10 + 85_12 clip at 62:1: the raw estimate was 0.06–0.08 % above the coded size on all
 #: 20 coded choices, and the scaled one within 0.02 %.
 SIZE_ESTIMATE_ERROR = 0.002

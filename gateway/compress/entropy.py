@@ -339,7 +339,8 @@ def decode_ints(data: bytes, count: int, signed: bool = True, path=None) -> list
 
 # -- size estimation --------------------------------------------------------------------------
 # The searches over smoothing settings need the coded size of many candidate clips; running the
-# coder for each costs ~0.15 s per minute of motion.  The estimate below replays what the coder
+# coder for each costs ~0.02 s per minute of motion (``encode_ints``; 0.06–0.1 s one integer at
+# a time), the estimate a fifth of that.  The estimate below replays what the coder
 # does (the same binarisation, one adaptive probability per context) with numpy: each context's
 # probability follows an exponential moving average (the integer update without its rounding),
 # evaluated for all contexts at once by one blocked linear recurrence.  Measured against the
