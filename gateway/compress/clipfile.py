@@ -385,12 +385,15 @@ def _split_events(pieces: list[np.ndarray], kind: str) -> list[IntEvents]:
 
 
 _SHAPES = {name: (signed, context_bits) for name, signed, context_bits in _MODEL_KINDS}
+#: Most residual decisions ``payload_bits`` keeps in its records (a one-minute clip's ``rd``
+#: keeps ~1000 curves of ~900).
+_KEPT_EVENTS = 4_000_000
 
 
 def _payload_bits_by_record(curves: list[ChannelCurve], records: dict) -> np.ndarray:
     """:func:`payload_bits` (not ``alone``) from each curve's kept :class:`_Record`."""
-    if len(records) > 2000:
-        records.clear()
+    if sum(len(r.residuals.context) for r in records.values()) > _KEPT_EVENTS:
+        records.clear()  # ~7 bytes an event
     rows: list[_Record | None] = []
     for curve in curves:
         record = records.get(id(curve))

@@ -161,6 +161,9 @@ RD_ERROR_SLACK = 0.003
 #: 17_10 + 85_12 clip at 62:1: the raw estimate was 0.06–0.08 % above the coded size on all
 #: 20 coded choices, and the scaled one within 0.02 %.
 SIZE_ESTIMATE_ERROR = 0.002
+#: Most bytes of decoded curve values a compressor keeps (``ClipCompressor.values``; a
+#: one-minute clip's ``rd`` decodes ~700 curves of 14 KB).
+KEPT_VALUES_BYTES = 32 << 20
 #: Allocation passes of balanced ``rd`` (the first on RMS leverage, each next one with joints
 #: weighted by the inverse of the previous pass's per-joint error).
 PASSES = 3
@@ -680,7 +683,7 @@ class ClipCompressor:
         """Decoded coded-channel values ``(frames, coded)`` of a list of curves (each curve
         evaluated once: ``rd`` decodes the same choice for its error, its refit, its joint
         weights and the report)."""
-        if len(self._evaluated) > 4000:
+        if len(self._evaluated) * self.frames * 8 > KEPT_VALUES_BYTES:
             self._evaluated.clear()
         columns = []
         for c in curves:
