@@ -12,6 +12,7 @@ smoothed less, at constant file size.
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
@@ -45,7 +46,7 @@ def channel_motions(skeleton: Skeleton, channels: np.ndarray, joints, fast: bool
     channels = np.asarray(channels, dtype=np.float64)
     chosen = np.zeros(len(skeleton), dtype=bool)
     chosen[list(joints)] = True
-    world_r, world_p = global_transforms(skeleton, channels, fast=fast)
+    world_r, world_p = _transforms(skeleton, channels, fast)
     frames = channels.shape[0]
     below = descendants(skeleton)
     for j, joint in enumerate(skeleton.joints):
@@ -66,6 +67,32 @@ def channel_motions(skeleton: Skeleton, channels: np.ndarray, joints, fast: bool
                 frame = frame @ (euler_matrices(name[0], angle[:, None]) if fast else
                                  Rotation.from_euler(name[0], angle[:, None],
                                                      degrees=True).as_matrix())
+
+
+_last_transforms: list = []  # [(skeleton, key, fast, world_r, world_p)]: the last motion's
+
+
+def _transforms(skeleton: Skeleton, channels: np.ndarray, fast: bool
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """``kinematics.global_transforms``, kept for the last motion: a compressor asks for the
+    same motion's channel motions twice (its leverage, then ``rd``'s position Jacobian)."""
+    values = np.ascontiguousarray(channels)
+    key = hashlib.blake2b(values.tobytes(), digest_size=16,
+                          person=str(values.shape).encode()[:16]).digest()
+    for held, k, f, world_r, world_p in _last_transforms:
+        if held is skeleton and k == key and f == fast:
+            return world_r, world_p
+    world_r, world_p = global_transforms(skeleton, values, fast=fast)
+    # read-only: the callers share them; a long motion's are not held after its compression
+    world_r.flags.writeable = False
+    world_p.flags.writeable = False
+    small = world_r.nbytes + world_p.nbytes <= _KEEP_TRANSFORM_BYTES
+    _last_transforms[:] = [(skeleton, key, fast, world_r, world_p)] if small else []
+    return world_r, world_p
+
+
+#: Largest transforms kept (a minute at 30 fps of a 31-joint skeleton takes 5 MB).
+_KEEP_TRANSFORM_BYTES = 32 << 20
 
 
 def channel_leverage(skeleton: Skeleton, channels: np.ndarray, joints=None,
@@ -428,27 +455,117 @@ def lagrangian_allocation(distortion: np.ndarray, rate: np.ndarray, budget: floa
     """Equal-slope choice among per-channel options: ``distortion[c, k]`` and ``rate[c, k]``
     (any units) of option ``k`` for channel ``c``; returns the option index per channel that
     minimises ``Σ D + λ Σ R`` for the smallest ``λ`` whose total rate fits ``budget``."""
-    distortion = np.asarray(distortion, dtype=np.float64)
-    rate = np.asarray(rate, dtype=np.float64)
+    return EqualSlope(distortion, rate).allocate(budget, iterations)
 
-    def choose(lam: float) -> np.ndarray:
-        return choose_at_slope(distortion, rate, lam)
 
-    def total(choice: np.ndarray) -> float:
-        return float(rate[np.arange(len(choice)), choice].sum())
+#: An option more than this fraction of its channel's largest distortion above the channel's
+#: lower convex hull is never the choice at any slope (its ``D + λ·R`` exceeds the hull's by
+#: that much at every ``λ``, far beyond rounding): :class:`EqualSlope` drops it.
+HULL_TOLERANCE = 1e-6
 
-    lo, hi = 0.0, 1.0
-    while total(choose(hi)) > budget and hi < 1e30:
-        hi *= 4.0
-    if total(choose(hi)) > budget:
-        return np.argmin(rate, axis=1)  # the budget is below every choice: the cheapest
-    for _ in range(iterations):
-        mid = 0.5 * (lo + hi)
-        if total(choose(mid)) > budget:
-            lo = mid
-        else:
-            hi = mid
-    return choose(hi)
+
+class EqualSlope:
+    """:func:`lagrangian_allocation` and :func:`choose_at_slope` for one table, many times:
+    each channel keeps only its options on (or within rounding of) the lower convex hull of
+    its ``(rate, distortion)`` points, the only ones ``D + λ·R`` can pick for ``λ > 0``, so
+    each choice weighs ~20 options instead of the table's ~200 (same answers: the kept
+    options stay in index order, so ties still go to the lowest index as ``np.argmin``
+    breaks them)."""
+
+    def __init__(self, distortion: np.ndarray, rate: np.ndarray) -> None:
+        self.distortion = np.asarray(distortion, dtype=np.float64)
+        self.rate = np.asarray(rate, dtype=np.float64)
+        kept = _hull_options(self.distortion, self.rate)
+        width = max((len(k) for k in kept), default=0) or 1
+        # per channel its kept options, padded with infinite costs; a channel without a
+        # finite option keeps option 0 as it is (np.argmin over all-infinite costs takes it)
+        self.options = np.zeros((len(kept), width), dtype=np.int64)
+        self.d = np.full((len(kept), width), np.inf)
+        self.r = np.full((len(kept), width), np.inf)
+        for c, k in enumerate(kept):
+            if not len(k) and self.distortion.shape[1]:
+                k = np.zeros(1, dtype=np.int64)
+            self.options[c, : len(k)] = k
+            self.d[c, : len(k)] = self.distortion[c, k]
+            self.r[c, : len(k)] = self.rate[c, k]
+        self.rows = np.arange(len(kept))
+
+    def choose(self, lam: float) -> np.ndarray:
+        """:func:`choose_at_slope` of the whole table (``λ > 0``)."""
+        return self.options[self.rows, self._pick(lam)]
+
+    def _pick(self, lam: float) -> np.ndarray:
+        with np.errstate(invalid="ignore"):
+            total = self.d + lam * self.r
+        return np.argmin(np.where(np.isnan(total), np.inf, total), axis=1)
+
+    def _total(self, lam: float) -> float:
+        return float(self.r[self.rows, self._pick(lam)].sum())
+
+    def allocate(self, budget: float, iterations: int = 50) -> np.ndarray:
+        """:func:`lagrangian_allocation`'s choice (the same bisection on ``λ``)."""
+        lo, hi = 0.0, 1.0
+        while self._total(hi) > budget and hi < 1e30:
+            hi *= 4.0
+        if self._total(hi) > budget:
+            return np.argmin(self.rate, axis=1)  # the budget is below every choice: the cheapest
+        for _ in range(iterations):
+            mid = 0.5 * (lo + hi)
+            if self._total(mid) > budget:
+                lo = mid
+            else:
+                hi = mid
+        return self.choose(hi)
+
+
+def _hull_options(distortion: np.ndarray, rate: np.ndarray) -> list[np.ndarray]:
+    """Per channel (row), the indices (ascending) of the options a positive slope can choose:
+    those within ``HULL_TOLERANCE`` of the lower convex hull of the row's finite ``(rate,
+    distortion)`` points, between the cheapest and the most accurate, but for exact repeats
+    of an earlier option; and every option with a kept option's rate and a lower index (at a
+    slope so steep that ``λ·R`` swamps the distortion in floating point the two tie, and
+    ``np.argmin`` takes the lower index)."""
+    finite = np.isfinite(distortion) & np.isfinite(rate)
+    d = np.where(finite, distortion, np.inf)
+    r = np.where(finite, rate, np.inf)
+    order = np.lexsort((d, r), axis=1)  # per row: rate, then distortion, then index
+    rows = np.arange(len(d))[:, None]
+    ds, rs, live = d[rows, order], r[rows, order], finite[rows, order]
+    previous = np.concatenate([np.full((len(d), 1), np.inf), ds[:, :-1]], axis=1)
+    pareto = (ds < np.minimum.accumulate(previous, axis=1)) & live  # below every cheaper one
+    same_rate = np.zeros_like(live)
+    same_rate[:, 1:] = rs[:, 1:] == rs[:, :-1]
+    repeat = same_rate & (ds == previous)
+    scale = np.max(np.where(finite, np.abs(distortion), 0.0), axis=1, initial=0.0)
+    near = np.zeros_like(live)
+    for c in range(len(d)):
+        front = np.flatnonzero(pareto[c])
+        if not len(front):
+            continue
+        x, y = rs[c, front].tolist(), ds[c, front].tolist()
+        hull: list[int] = []
+        for k in range(len(x)):
+            while len(hull) >= 2:
+                a, b = hull[-2], hull[-1]
+                # b on or above the chord a–k: not a vertex
+                if (x[b] - x[a]) * (y[k] - y[a]) - (y[b] - y[a]) * (x[k] - x[a]) <= 0.0:
+                    hull.pop()
+                else:
+                    break
+            hull.append(k)
+        hx, hy = rs[c, front[hull]], ds[c, front[hull]]
+        with np.errstate(invalid="ignore"):
+            near[c] = live[c] & (rs[c] <= hx[-1]) & (
+                ds[c] - np.interp(rs[c], hx, hy) <= HULL_TOLERANCE * scale[c])
+    keep = near & ~repeat
+    # equal rates sit together in each row's order: one group each
+    group = (np.cumsum(~same_rate, axis=1) + rows * d.shape[1]).ravel()
+    last = np.full(d.size + len(d), -1)
+    np.maximum.at(last, group[keep.ravel()], order.ravel()[keep.ravel()])
+    keep |= live & (order < last[group].reshape(order.shape))
+    chosen = np.zeros_like(keep)
+    chosen[rows, order] = keep
+    return [np.flatnonzero(row) for row in chosen]
 
 
 def choose_at_slope(distortion: np.ndarray, rate: np.ndarray, lam: float) -> np.ndarray:

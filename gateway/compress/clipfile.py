@@ -55,6 +55,7 @@ import numpy as np
 
 from gateway.compress import predictive
 from gateway.compress.entropy import (
+    IntEvents,
     IntModel,
     RangeDecoder,
     RangeEncoder,
@@ -144,6 +145,9 @@ class Clip:
     curves: list  # ChannelCurve, or PredictedChannel with flag bit 0
     groups: list[ChannelGroup] = field(default_factory=list)
     orders: dict[int, str] = field(default_factory=dict)
+    #: the skeleton's :func:`skeleton_blocks`, when the writer has them at hand (a compressor
+    #: codes many trial files of one skeleton)
+    blocks: tuple[bytes, bytes] | None = field(default=None, compare=False, repr=False)
 
 
 # -- writing ----------------------------------------------------------------------------------
@@ -226,6 +230,12 @@ def skeleton_block(skeleton: Skeleton, dictionary: bool = False) -> bytes:
     return _varint(len(packed)) + packed + enc.finish()
 
 
+def skeleton_blocks(skeleton: Skeleton) -> tuple[bytes, bytes]:
+    """The skeleton block without and with the preset name dictionary (the file takes the
+    shorter)."""
+    return skeleton_block(skeleton), skeleton_block(skeleton, True)
+
+
 def _deflate(data: bytes, dictionary: bool = False) -> bytes:
     c = (zlib.compressobj(9, zlib.DEFLATED, -15, 9, zdict=NAME_DICTIONARY) if dictionary
          else zlib.compressobj(9, zlib.DEFLATED, -15, 9))
@@ -248,26 +258,36 @@ def encode_payload(curves: list[ChannelCurve], frames: int) -> bytes:
     """Range-code every channel record into one byte string."""
     enc = RangeEncoder()
     models = _Models()
+    order = [models.count, models.gap, models.step, models.predictor, models.start,
+             models.residual]
+    which: list[np.ndarray] = []
+    values: list[np.ndarray] = []
     previous_code = 0
     for curve in curves:
         if curve.degree != degree_for(frames):
             raise ValueError(f"curve degree {curve.degree} does not fit {frames} frames")
         knots = np.asarray(curve.knots, dtype=np.int64)
-        models.count.encode(enc, 2 * len(knots) + int(curve.uniform))
-        last = 0
-        for k in knots if not curve.uniform else ():
-            models.gap.encode(enc, int(k) - last - 1)
-            last = int(k)
         code = step_code(curve.step)
         if not math.isclose(step_value(code), curve.step, rel_tol=1e-12):
             raise ValueError(f"step {curve.step} is not on the format's grid; use step_value()")
-        models.step.encode(enc, code - previous_code)
+        gaps = np.diff(knots, prepend=0) - 1 if not curve.uniform else knots[:0]
+        residuals = np.asarray(curve.residuals(), dtype=np.int64)
+        head = min(max(curve.predictor, 1), len(residuals))
+        # the record's symbols in coding order, each with its model (an index in ``order``)
+        values += [np.array([2 * len(knots) + int(curve.uniform)]), gaps,
+                   np.array([code - previous_code, curve.predictor]), residuals]
+        which += [_RECORD_HEAD, np.full(len(gaps), 1), _RECORD_STEP,
+                  np.repeat([4, 5], [head, len(residuals) - head])]
         previous_code = code
-        models.predictor.encode(enc, curve.predictor)
-        residuals = curve.residuals()
-        for i, r in enumerate(residuals.tolist()):
-            (models.start if i < max(curve.predictor, 1) else models.residual).encode(enc, r)
+    if values:
+        enc.encode_ints(order, np.concatenate(which), np.concatenate(values))
     return enc.finish()
+
+
+#: Model indices (in ``encode_payload``'s ``order``) of a record's count, and of its step
+#: code delta and predictor.
+_RECORD_HEAD = np.array([0])
+_RECORD_STEP = np.array([2, 3])
 
 
 #: (model, signed, context bits) of each kind of symbol; must match :class:`_Models`.
@@ -277,11 +297,17 @@ _MODEL_KINDS = (("count", False, 2), ("gap", False, 2), ("step", True, 2),
 _FLUSH_BYTES = 4
 
 
-def payload_bits(curves: list[ChannelCurve], alone: bool = False) -> np.ndarray:
+def payload_bits(curves: list[ChannelCurve], alone: bool = False,
+                 records: dict | None = None) -> np.ndarray:
     """Estimated bits of each channel record in the payload :func:`encode_payload` writes
     (the coder's adaptive models replayed by ``entropy.estimate_int_bits``); the total plus a
     few bytes of flush is the payload size to within ~0.5 %.  ``alone``: each record's bits
-    as the only record of a payload (``payload_bits([curve])`` for each, in one pass)."""
+    as the only record of a payload (``payload_bits([curve])`` for each, in one pass).
+    ``records``: a dict the caller keeps between calls, where each curve's symbols (its knot
+    gaps and residuals binarised) are kept by curve: the same numbers, several times fewer
+    binarised when the calls share most curves (as ``rd``'s choices do)."""
+    if records is not None and not alone:
+        return _payload_bits_by_record(curves, records)
     streams: dict[str, list[np.ndarray]] = {name: [] for name, _, _ in _MODEL_KINDS}
     owners: dict[str, list[np.ndarray]] = {name: [] for name, _, _ in _MODEL_KINDS}
     previous_code = 0
@@ -316,6 +342,94 @@ def payload_bits(curves: list[ChannelCurve], alone: bool = False) -> np.ndarray:
     return bits
 
 
+@dataclass
+class _Record:
+    """One channel record's symbols as :func:`payload_bits` prices them: the count, step
+    code, predictor and start residuals, and the knot gaps' and other residuals' events."""
+
+    curve: ChannelCurve  # held, so the id it is kept by is not reused
+    count: int
+    code: int
+    predictor: int
+    start: np.ndarray
+    gaps: IntEvents | None
+    residuals: IntEvents
+
+    @classmethod
+    def of_curves(cls, curves: list[ChannelCurve]) -> list[_Record]:
+        """The records of ``curves``, binarised together (one curve at a time costs more
+        than the whole payload)."""
+        knots = [np.asarray(c.knots, dtype=np.int64) for c in curves]
+        residuals = [c.residuals() for c in curves]
+        heads = [max(c.predictor, 1) for c in curves]
+        rest = [r[h:] for r, h in zip(residuals, heads, strict=True)]
+        coded = [c for c, (curve, kn) in enumerate(zip(curves, knots, strict=True))
+                 if not curve.uniform and len(kn)]
+        gaps: list[IntEvents | None] = [None] * len(curves)
+        if coded:
+            values = [np.diff(knots[c], prepend=0) - 1 for c in coded]
+            for c, events in zip(coded, _split_events(values, "gap"), strict=True):
+                gaps[c] = events
+        return [cls(curve, 2 * len(kn) + int(curve.uniform), step_code(curve.step),
+                    int(curve.predictor), np.asarray(r[:h], dtype=np.int64), g, e)
+                for curve, kn, r, h, g, e in zip(curves, knots, residuals, heads, gaps,
+                                                 _split_events(rest, "residual"), strict=True)]
+
+
+def _split_events(pieces: list[np.ndarray], kind: str) -> list[IntEvents]:
+    """Each piece's events (``entropy.IntEvents``) for ``kind``'s model, in small types."""
+    whole = IntEvents.of(np.concatenate(pieces), *_SHAPES[kind])
+    whole = IntEvents(whole.symbol.astype(np.int32), whole.context.astype(np.int16),
+                      whole.bit.astype(np.int8), whole.direct.astype(np.int8))
+    return whole.split([len(p) for p in pieces])
+
+
+_SHAPES = {name: (signed, context_bits) for name, signed, context_bits in _MODEL_KINDS}
+#: Most residual decisions ``payload_bits`` keeps in its records (a one-minute clip's ``rd``
+#: keeps ~1000 curves of ~900).
+_KEPT_EVENTS = 4_000_000
+
+
+def _payload_bits_by_record(curves: list[ChannelCurve], records: dict) -> np.ndarray:
+    """:func:`payload_bits` (not ``alone``) from each curve's kept :class:`_Record`."""
+    if sum(len(r.residuals.context) for r in records.values()) > _KEPT_EVENTS:
+        records.clear()  # ~7 bytes an event
+    rows: list[_Record | None] = []
+    for curve in curves:
+        record = records.get(id(curve))
+        rows.append(record if record is not None and record.curve is curve else None)
+    missing = [c for c, r in enumerate(rows) if r is None]
+    if missing:
+        for c, record in zip(missing, _Record.of_curves([curves[c] for c in missing]),
+                             strict=True):
+            rows[c] = records[id(curves[c])] = record
+    n = len(curves)
+    every = np.arange(n)
+    codes = np.array([r.code for r in rows], dtype=np.int64)
+    start_owner = np.repeat(every, [len(r.start) for r in rows])
+    with_gaps = [c for c, r in enumerate(rows) if r.gaps is not None]
+    streams = {  # per kind: (events or values, owner of each symbol), in _MODEL_KINDS order
+        "count": (np.array([r.count for r in rows], dtype=np.int64), every),
+        "gap": (IntEvents.join([rows[c].gaps for c in with_gaps]) if with_gaps else None,
+                np.repeat(with_gaps, [len(rows[c].gaps.direct) for c in with_gaps])),
+        "step": (np.diff(codes, prepend=0), every),
+        "predictor": (np.array([r.predictor for r in rows], dtype=np.int64), every),
+        "start": (np.concatenate([r.start for r in rows]) if rows else np.zeros(0, np.int64),
+                  start_owner),
+        "residual": (IntEvents.join([r.residuals for r in rows]) if rows else None,
+                     np.repeat(every, [len(r.residuals.direct) for r in rows])),
+    }
+    bits = np.zeros(n)
+    for kind, signed, context_bits in _MODEL_KINDS:
+        symbols, owner = streams[kind]
+        if symbols is None or not n:
+            continue
+        cost = (symbols.costs() if isinstance(symbols, IntEvents)
+                else estimate_int_bits(symbols, signed, context_bits))
+        bits += np.bincount(owner, weights=cost, minlength=n)
+    return bits
+
+
 def payload_bytes_estimate(bits: float) -> int:
     """Estimated payload bytes for a total of ``bits`` (from :func:`payload_bits`)."""
     return int(math.ceil(bits / 8.0)) + _FLUSH_BYTES
@@ -333,7 +447,7 @@ def encode_clip(clip: Clip) -> bytes:
     predicted = any(isinstance(c, PredictedChannel) for c in clip.curves)
     if predicted and not all(isinstance(c, PredictedChannel) for c in clip.curves):
         raise ValueError("a clip holds either spline curves or predicted channels, not both")
-    plain, preset = skeleton_block(clip.skeleton), skeleton_block(clip.skeleton, True)
+    plain, preset = clip.blocks or skeleton_blocks(clip.skeleton)
     block = preset if len(preset) < len(plain) else plain
     flags = (FLAG_PREDICTED if predicted else 0) | (FLAG_NAME_DICTIONARY if block is preset
                                                      else 0)

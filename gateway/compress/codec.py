@@ -18,6 +18,7 @@ heuristic's ±α probes of every channel are fitted, priced and sized together.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import time
 from collections.abc import Callable
@@ -26,11 +27,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from gateway.compress.allocate import (
+    EqualSlope,
     SampledDistortion,
     channel_leverage,
     choose_at_slope,
     fit_weights,
-    lagrangian_allocation,
     optimise_allocation,
 )
 from gateway.compress.balance import (
@@ -56,6 +57,7 @@ from gateway.compress.clipfile import (
     encode_payload,
     payload_bits,
     payload_bytes_estimate,
+    skeleton_blocks,
     step_code,
     step_value,
     varint_size,
@@ -175,12 +177,15 @@ ABOVE_FITPACK = 4
 #: 0.031 cm from 6.696 to 6.707:1 (the ratio −8…8 levels had), the other ACL points ±0.02 %.
 RD_ERROR_SLACK = 0.003
 #: Worst relative error of the size estimate (``clipfile.payload_bits``) after scaling by the
-#: last coded file's coded ÷ estimated bytes: ``rd`` runs the coder (a whole-file pass, ~0.1 s
-#: on a one-minute clip) only on choices whose scaled estimate is this close to the byte
-#: target, where the estimate cannot tell fit from overshoot.  Measured on the one-minute
+#: last coded file's coded ÷ estimated bytes: ``rd`` runs the coder (a whole-file pass, ~0.02 s
+#: on a one-minute clip, 4× the estimate) only on choices whose scaled estimate is this close to
+#: the byte target, where the estimate cannot tell fit from overshoot.  Measured on the one-minute
 #: 17_10 + 85_12 clip at 62:1: the raw estimate was 0.06–0.08 % above the coded size on all
 #: 20 coded choices, and the scaled one within 0.02 %.
 SIZE_ESTIMATE_ERROR = 0.002
+#: Most bytes of decoded curve values a compressor keeps (``ClipCompressor.values``; a
+#: one-minute clip's ``rd`` decodes ~700 curves of 14 KB).
+KEPT_VALUES_BYTES = 32 << 20
 #: Allocation passes of balanced ``rd`` (the first on RMS leverage, each next one with joints
 #: weighted by the inverse of the previous pass's per-joint error).
 PASSES = 3
@@ -214,14 +219,51 @@ def continuous_euler(skeleton: Skeleton, channels: np.ndarray) -> np.ndarray:
     alt[..., 1] = 180.0 - angles[..., 1]
     result = np.empty_like(angles)
     prev = angles[0]
-    for f in range(angles.shape[0]):
-        a = angles[f] + 360.0 * np.round((prev - angles[f]) / 360.0)
-        b = alt[f] + 360.0 * np.round((prev - alt[f]) / 360.0)
-        take_b = np.sum((b - prev) ** 2, axis=1) < np.sum((a - prev) ** 2, axis=1)
-        prev = np.where(take_b[:, None], b, a)
-        result[f] = prev
+    f, window = 0, 16
+    while f < angles.shape[0]:
+        # frame by frame, each frame takes the triple nearest the one before; the frames up
+        # to the first that would take the other triple or another turn than its
+        # predecessor's are all known at once (exactly what the frame loop gives them),
+        # looked for in a window that grows while no frame misses
+        end = min(f + window, angles.shape[0])
+        done = _same_turn_run(angles[f:end], alt[f:end], prev, result[f:end])
+        f += done
+        if f == end:
+            prev = result[f - 1]
+            window = min(2 * window, 4096)
+            continue
+        prev = result[f - 1] if f else prev
+        window = 16
+        # the missed frame by the loop; where misses come thick (a joint near gimbal lock
+        # coded in its file order), the next frames too
+        for _ in range(min(1 if done >= 8 else 32, angles.shape[0] - f)):
+            a = angles[f] + 360.0 * np.round((prev - angles[f]) / 360.0)
+            b = alt[f] + 360.0 * np.round((prev - alt[f]) / 360.0)
+            take_b = np.sum((b - prev) ** 2, axis=1) < np.sum((a - prev) ** 2, axis=1)
+            prev = np.where(take_b[:, None], b, a)
+            result[f] = prev
+            f += 1
     out[:, idx] = result
     return out
+
+
+def _same_turn_run(angles: np.ndarray, alt: np.ndarray, prev: np.ndarray, result: np.ndarray
+                   ) -> int:
+    """:func:`continuous_euler`'s frame loop from ``prev`` over ``angles`` ``(F, J, 3)``
+    (``alt`` the other triples), vectorised: guesses every frame keeps the first triple,
+    shifted by the whole turns the wrapped differences add up to, and checks each frame
+    against its guessed predecessor as the loop would; writes ``result`` up to the first
+    frame the guess misses and returns how many frames that is."""
+    turns = np.round((np.concatenate([prev[None], angles[:-1]]) - angles) / 360.0)
+    guess = angles + 360.0 * np.cumsum(turns, axis=0)
+    before = np.concatenate([prev[None], guess[:-1]])
+    a = angles + 360.0 * np.round((before - angles) / 360.0)
+    b = alt + 360.0 * np.round((before - alt) / 360.0)
+    take_b = np.sum((b - before) ** 2, axis=2) < np.sum((a - before) ** 2, axis=2)
+    miss = np.any(take_b, axis=1) | np.any(a != guess, axis=(1, 2))
+    good = int(np.argmax(miss)) if miss.any() else len(angles)
+    result[:good] = a[:good]
+    return good
 
 
 @dataclass
@@ -258,6 +300,10 @@ class RDTable:
         self._blocks: list[OptionBlock] = []
         self._block = np.full((channels, width), -1, dtype=np.int32)  # -1: no such option
         self._row = np.zeros((channels, width), dtype=np.int32)
+        # each option's curve, made once: a choice repeats most channels' options of the last
+        # one, and the caches keyed by curve (the size estimate, the coded file) then hit
+        self._curves: dict[tuple[int, int], ChannelCurve] = {}
+        self._slopes: EqualSlope | None = None
 
     def add(self, channels: np.ndarray, block: OptionBlock, ok: np.ndarray,
             distortion: np.ndarray, rate: np.ndarray) -> None:
@@ -278,10 +324,21 @@ class RDTable:
         return block.option(int(self._row[channel, option]), option - block.at)
 
     def curve(self, channel: int, option: int) -> ChannelCurve:
-        return ChannelCurve(self.degree, *self.option(channel, option))
+        key = (channel, option)
+        hit = self._curves.get(key)
+        if hit is None:
+            hit = self._curves[key] = ChannelCurve(self.degree, *self.option(channel, option))
+        return hit
 
     def pick(self, choice: np.ndarray) -> list[ChannelCurve]:
         return [self.curve(i, int(k)) for i, k in enumerate(choice)]
+
+    def allocation(self, budget_bits: float) -> np.ndarray:
+        """``allocate.lagrangian_allocation`` of this table (its hull options kept between
+        calls)."""
+        if self._slopes is None:
+            self._slopes = EqualSlope(self.distortion, self.rate)
+        return self._slopes.allocate(budget_bits)
 
 
 @dataclass
@@ -381,8 +438,16 @@ class ClipCompressor:
                             else self.skeleton.real_joints if leverage_joints == "real"
                             else list(range(len(self.skeleton))))
         self._coded: list[tuple[list[ChannelCurve], bytes]] = []  # the last files coded
+        # by the ids of the curves (each entry holds its curves, so no id is reused while it
+        # lives): the estimated file bytes of a choice, and each curve's decoded values
+        self._estimates: dict[tuple[int, ...], tuple[list[ChannelCurve], int]] = {}
+        self._evaluated: dict[int, tuple[ChannelCurve, np.ndarray]] = {}
+        self._records: dict = {}  # clipfile.payload_bits's symbols of each curve
+        # by the decoded values' bytes: the (frames, joints) distances to the reference
+        self._distances: dict[bytes, np.ndarray] = {}
         self._size_factor = 1.0  # coded ÷ estimated bytes of the last choice coded
         self.size_error = SIZE_ESTIMATE_ERROR
+        self._blocks = skeleton_blocks(self.skeleton)  # every trial file embeds the same
         # every byte of the file but the payload and its length: fixed for this motion
         self._overhead = len(self.encode([])) - len(encode_payload([], self.frames)) - 1
 
@@ -698,7 +763,7 @@ class ClipCompressor:
         budget_bits = 8.0 * target_bytes
         best = None
         for _ in range(12):
-            curves = table.pick(lagrangian_allocation(table.distortion, table.rate, budget_bits))
+            curves = table.pick(table.allocation(budget_bits))
             # the coder (a whole-file pass) runs only on choices the estimate cannot place
             # on one side of the target (``coded_size``)
             actual = self.coded_size(curves, target_bytes)
@@ -738,14 +803,24 @@ class ClipCompressor:
         return table.pick(choose_at_slope(table.distortion, table.rate, lam))
 
     def values(self, curves: list[ChannelCurve]) -> np.ndarray:
-        """Decoded coded-channel values ``(frames, coded)`` of a list of curves."""
-        return np.stack([c.evaluate(self.frames) for c in curves], axis=1)
+        """Decoded coded-channel values ``(frames, coded)`` of a list of curves (each curve
+        evaluated once: ``rd`` decodes the same choice for its error, its refit, its joint
+        weights and the report)."""
+        if len(self._evaluated) * self.frames * 8 > KEPT_VALUES_BYTES:
+            self._evaluated.clear()
+        columns = []
+        for c in curves:
+            hit = self._evaluated.get(id(c))
+            if hit is None or hit[0] is not c:
+                hit = self._evaluated[id(c)] = (c, c.evaluate(self.frames))
+            columns.append(hit[1])
+        return np.stack(columns, axis=1)
 
     # -- whole clip ----------------------------------------------------------------------------
     def clip(self, curves: list[ChannelCurve]) -> Clip:
         groups = [ChannelGroup(p.members, p.mean, p.basis) for p in self.pca]
         return Clip(self.skeleton, self.motion.frame_time, self.frames, self.unit_cm,
-                    curves, groups, self.orders)
+                    curves, groups, self.orders, self._blocks)
 
     def encode(self, curves: list[ChannelCurve]) -> bytes:
         """The clip file of ``curves`` (the last few files coded are kept: ``rd`` codes its
@@ -778,28 +853,45 @@ class ClipCompressor:
                    fast: bool = False) -> float:
         """Mean joint distance (file unit) between the original and decoded motion
         (``fast``: numpy Euler products, see ``kinematics.local_rotations``)."""
+        joints = self.skeleton.real_joints if joints is None else joints
+        if frames is None and (fast or self.fast) == self.fast:
+            return float(np.mean(self.joint_distances(coded_values)[:, joints]))
         rows = slice(None) if frames is None else frames
         channels = self.decoded_channels(coded_values[rows])
         positions = forward_kinematics(self.coded_skeleton, channels, fast=fast or self.fast)
         reference = self.positions[rows]
-        joints = self.skeleton.real_joints if joints is None else joints
         return float(np.mean(np.linalg.norm(positions[:, joints] - reference[:, joints],
                                             axis=-1)))
 
+    def joint_distances(self, coded_values: np.ndarray) -> np.ndarray:
+        """``(frames, joints)`` distance (file unit) of every joint between the original and
+        the decoded motion (kept for the last few values: ``rd`` measures its best choice's
+        error, then its per-joint errors, then reports it)."""
+        values = np.ascontiguousarray(coded_values, dtype=np.float64)
+        key = hashlib.blake2b(values.tobytes(), digest_size=16,
+                              person=str(values.shape).encode()[:16]).digest()
+        hit = self._distances.get(key)
+        if hit is None:
+            channels = self.decoded_channels(values)
+            hit = np.linalg.norm(forward_kinematics(self.coded_skeleton, channels,
+                                                    fast=self.fast) - self.positions, axis=-1)
+            self._distances = {key: hit, **dict(list(self._distances.items())[:7])}
+        return hit
+
     def joint_errors(self, coded_values: np.ndarray) -> np.ndarray:
         """Mean distance (file unit) of each real joint between original and decoded motion."""
-        channels = self.decoded_channels(coded_values)
-        d = np.linalg.norm(forward_kinematics(self.coded_skeleton, channels, fast=self.fast)
-                           - self.positions, axis=-1)
-        return d[:, self.skeleton.real_joints].mean(axis=0)
+        return self.joint_distances(coded_values)[:, self.skeleton.real_joints].mean(axis=0)
 
     def report(self, coded_values: np.ndarray, fast: bool = False
                ) -> tuple[float, float, float]:
         """(RMSE, RMSE_End, maximum joint error), all frames, in cm (``fast``: see
         :meth:`distortion`)."""
-        channels = self.decoded_channels(coded_values)
-        d = np.linalg.norm(forward_kinematics(self.coded_skeleton, channels,
-                                              fast=fast or self.fast) - self.positions, axis=-1)
+        if (fast or self.fast) == self.fast:
+            d = self.joint_distances(coded_values)
+        else:
+            channels = self.decoded_channels(coded_values)
+            d = np.linalg.norm(forward_kinematics(self.coded_skeleton, channels, fast=True)
+                               - self.positions, axis=-1)
         u = self.unit_cm
         return (float(d[:, self.skeleton.real_joints].mean()) * u,
                 float(d[:, self.skeleton.end_effectors].mean()) * u,
@@ -807,9 +899,19 @@ class ClipCompressor:
 
     def estimated_size(self, curves: list[ChannelCurve]) -> int:
         """File bytes of ``curves`` without running the coder (``clipfile.payload_bits``;
-        within ~0.5 % of ``len(self.encode(curves))``)."""
-        payload = payload_bytes_estimate(float(payload_bits(curves).sum()))
-        return self._overhead + varint_size(payload) + payload
+        within ~0.5 % of ``len(self.encode(curves))``; kept for the last choices: ``rd``'s
+        size search meets the same choice again and again)."""
+        key = tuple(map(id, curves))
+        hit = self._estimates.get(key)
+        if hit is not None and all(a is b for a, b in zip(hit[0], curves, strict=True)):
+            return hit[1]
+        payload = payload_bytes_estimate(float(payload_bits(curves, records=self._records)
+                                                     .sum()))
+        size = self._overhead + varint_size(payload) + payload
+        if len(self._estimates) >= 64:
+            self._estimates.clear()
+        self._estimates[key] = (list(curves), size)
+        return size
 
     def size(self, tau: float, offsets: np.ndarray | None = None) -> int:
         """Estimated file bytes at one setting (the searches' measure; the coder runs once at

@@ -73,6 +73,66 @@ class RangeEncoder:
                 self.range = (self.range << 8) & _MASK32
                 self._shift_low()
 
+    def encode_ints(self, models: list[IntModel], which, values) -> None:
+        """``values[i]`` coded with ``models[which[i]]``, in order: the same bytes and model
+        states as calling ``models[which[i]].encode(self, values[i])`` for each ``i``, several
+        times faster (the binarisation is done with numpy, the coder runs one flat loop over
+        the binary decisions; the clip payload's ~13 000 integers took 0.06 s one by one).
+        Nothing is coded when a value does not fit its model (:meth:`IntModel.encode`'s
+        errors, raised before the first value)."""
+        which = np.asarray(which, dtype=np.int64).ravel()
+        values = np.asarray(values, dtype=np.int64).ravel()
+        if len(which) != len(values):
+            raise ValueError(f"{len(which)} model indices for {len(values)} values")
+        if not len(values):
+            return
+        contexts, bits = _binarise(models, which, values)
+        probs = [p for m in models for p in (*m.zero, *m.sign, *m.length, *m.mantissa)]
+        self._encode_decisions(probs, contexts.tolist(), bits.tolist())
+        at = 0
+        for m in models:
+            for table in (m.zero, m.sign, m.length, m.mantissa):
+                table[:] = probs[at : at + len(table)]
+                at += len(table)
+
+    def _encode_decisions(self, probs: list[int], contexts: list[int], bits: list[int]) -> None:
+        """:meth:`encode_bit` (``probs[c]``) for each ``c ≥ 0`` and one direct bit for each
+        ``c < 0``, inlined: the coder's state lives in locals for the whole run."""
+        low, rng, cache, cache_size, out = self.low, self.range, self.cache, self.cache_size, \
+            self.out
+        one, move, shift, top, mask = _PROB_ONE, _MOVE_BITS, _PROB_BITS, _TOP, _MASK32
+        for c, bit in zip(contexts, bits, strict=True):
+            if c >= 0:
+                p = probs[c]
+                bound = (rng >> shift) * p
+                if bit:
+                    low += bound
+                    rng -= bound
+                    probs[c] = p - (p >> move)
+                else:
+                    rng = bound
+                    probs[c] = p + ((one - p) >> move)
+            else:
+                rng >>= 1
+                if bit:
+                    low += rng
+            while rng < top:
+                rng = (rng << 8) & mask
+                # _shift_low
+                if low < 0xFF000000 or low > mask:
+                    carry = low >> 32
+                    temp = cache
+                    while True:
+                        out.append((temp + carry) & 0xFF)
+                        temp = 0xFF
+                        cache_size -= 1
+                        if cache_size == 0:
+                            break
+                    cache = (low >> 24) & 0xFF
+                cache_size += 1
+                low = (low & 0x00FFFFFF) << 8
+        self.low, self.range, self.cache, self.cache_size = low, rng, cache, cache_size
+
     def finish(self) -> bytes:
         for _ in range(5):
             self._shift_low()
@@ -207,6 +267,61 @@ class IntModel:
         return -mag if negative else mag
 
 
+def _binarise(models: list[IntModel], which: np.ndarray, values: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """The binary decisions :meth:`IntModel.encode` makes for ``values[i]`` with
+    ``models[which[i]]``, in coding order: each decision's index in the models' probability
+    tables laid end to end (``zero, sign, length, mantissa`` of each model in turn; −1 for a
+    direct bit) and its bit."""
+    sizes = [len(m.zero) + len(m.sign) + len(m.length) + len(m.mantissa) for m in models]
+    base = np.cumsum([0, *sizes[:-1]])[which]
+    signed = np.array([m.signed for m in models], dtype=bool)[which]
+    context_bits = np.array([m.context_bits for m in models], dtype=np.int64)[which]
+    bad = np.flatnonzero((values < 0) & ~signed)
+    mag = np.abs(values)
+    wide = np.flatnonzero((mag >= 1 << MAX_BITS) | (mag < 0))
+    if len(bad) and (not len(wide) or bad[0] < wide[0]):
+        raise ValueError(f"unsigned model cannot code {int(values[bad[0]])}")
+    if len(wide):
+        raise ValueError(f"integer {int(values[wide[0]])} too large for the clip coder")
+    nonzero = mag != 0
+    n = np.frexp(mag.astype(np.float64))[1].astype(np.int64)  # bit length (exact below 2^53)
+    sign = (nonzero & signed).astype(np.int64)
+    length = np.where(nonzero, n - 1 + (n < MAX_BITS), 0)
+    modelled = np.where(nonzero, np.minimum(n - 1, context_bits), 0)
+    direct = np.where(nonzero, n - 1 - modelled, 0)
+    events = 1 + sign + length + modelled + direct
+    start = np.cumsum(events) - events
+    contexts = np.empty(int(events.sum()), dtype=np.int64)
+    bits = np.empty(len(contexts), dtype=np.int64)
+    contexts[start] = base
+    bits[start] = nonzero
+    at = np.flatnonzero(sign)
+    contexts[start[at] + 1] = base[at] + 1
+    bits[start[at] + 1] = values[at] < 0
+    first = start + 1 + sign  # where each value's length bits begin
+    mantissa_base = 2 + MAX_BITS + 1  # the mantissa table's offset within a model
+
+    def runs(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        owner = np.repeat(np.arange(len(counts)), counts)
+        return owner, np.arange(len(owner)) - np.repeat(np.cumsum(counts) - counts, counts)
+
+    owner, k = runs(length)  # unary length: 1 for k = 1 … n−1, then 0 at n (below MAX_BITS)
+    contexts[first[owner] + k] = base[owner] + 2 + k + 1
+    bits[first[owner] + k] = k + 1 < n[owner]
+    first = first + length
+    owner, j = runs(modelled)
+    no = n[owner]
+    contexts[first[owner] + j] = (base[owner] + mantissa_base + (no << context_bits[owner])
+                                  + (mag[owner] >> (no - 1 - j)))
+    bits[first[owner] + j] = (mag[owner] >> (no - 2 - j)) & 1
+    first = first + modelled
+    owner, d = runs(direct)
+    contexts[first[owner] + d] = -1
+    bits[first[owner] + d] = (mag[owner] >> (direct[owner] - 1 - d)) & 1
+    return contexts, bits
+
+
 def encode_ints(values, signed: bool = True) -> bytes:
     """Range-code a sequence of integers with one adaptive model (used by the benchmark)."""
     enc = RangeEncoder()
@@ -224,7 +339,8 @@ def decode_ints(data: bytes, count: int, signed: bool = True, path=None) -> list
 
 # -- size estimation --------------------------------------------------------------------------
 # The searches over smoothing settings need the coded size of many candidate clips; running the
-# coder for each costs ~0.15 s per minute of motion.  The estimate below replays what the coder
+# coder for each costs ~0.02 s per minute of motion (``encode_ints``; 0.06–0.1 s one integer at
+# a time), the estimate a fifth of that.  The estimate below replays what the coder
 # does (the same binarisation, one adaptive probability per context) with numpy: each context's
 # probability follows an exponential moving average (the integer update without its rounding),
 # evaluated for all contexts at once by one blocked linear recurrence.  Measured against the
@@ -241,70 +357,122 @@ def estimate_int_bits(values, signed: bool = True, context_bits: int = 2,
     (estimated; the sum is the stream's size to within a few tenths of a percent).  With
     ``groups`` (a non-negative integer per value) each group is coded by its own fresh model,
     as if each were a stream of its own."""
-    v = np.asarray(values, dtype=np.int64).ravel()
-    count = len(v)
-    if count == 0:
-        return np.zeros(0)
-    if not signed and np.any(v < 0):
-        raise ValueError("unsigned model cannot code negative values")
-    mag = np.abs(v)
-    if np.any(mag >= 1 << MAX_BITS):
-        raise ValueError("integer too large for the clip coder")
-    nz = np.flatnonzero(mag)
-    n = np.zeros(count, dtype=np.int64)
-    n[nz] = np.floor(np.log2(mag[nz].astype(np.float64))).astype(np.int64) + 1
-    # events: (symbol, context, bit); contexts 0 = zero flag, 1 = sign, 2 + k = length bit k,
-    # 2 + MAX_BITS + 1 + (n << context_bits) + node = mantissa node
-    sym = [np.arange(count)]
-    ctx = [np.zeros(count, dtype=np.int64)]
-    bit = [(mag != 0).astype(np.int64)]
-    if signed:
-        sym.append(nz)
-        ctx.append(np.ones(len(nz), dtype=np.int64))
-        bit.append((v[nz] < 0).astype(np.int64))
-    nn = n[nz]
-    # unary length: bits 1 for k = 1..n−1, then 0 at k = n unless n = MAX_BITS
-    length_events = np.where(nn < MAX_BITS, nn, nn - 1)
-    owner = np.repeat(nz, length_events)
-    first = np.cumsum(length_events) - length_events
-    k = np.arange(len(owner)) - np.repeat(first, length_events) + 1
-    sym.append(owner)
-    ctx.append(2 + k)
-    bit.append((k < n[owner]).astype(np.int64))
-    modelled = np.minimum(nn - 1, context_bits)
-    owner = np.repeat(nz, modelled)
-    first = np.cumsum(modelled) - modelled
-    j = np.arange(len(owner)) - np.repeat(first, modelled)
-    no = n[owner]
-    node = mag[owner] >> (no - 1 - j)
-    sym.append(owner)
-    ctx.append(2 + MAX_BITS + 1 + (no << context_bits) + node)
-    bit.append((mag[owner] >> (no - 2 - j)) & 1)
-    sym_all = np.concatenate(sym)
-    ctx_all = np.concatenate(ctx)
-    bit_all = np.concatenate(bit)
-    if groups is not None:  # one model per group: its contexts apart from every other group's
-        span = int(ctx_all.max()) + 1
-        ctx_all = ctx_all + span * np.asarray(groups, dtype=np.int64).ravel()[sym_all]
-    # per context in symbol order (every context occurs at most once per symbol, and each
-    # context's events were appended in symbol order: a stable sort by context is enough, a
-    # radix sort when the contexts fit 16 bits)
-    key = ctx_all.astype(np.uint16) if ctx_all.max() < 1 << 16 else ctx_all
-    order = np.argsort(key, kind="stable")
-    c, b = ctx_all[order], bit_all[order]
-    zero = (1 - b).astype(np.float64)  # the model's probability is that of a 0
-    q = _moving_average(zero)
-    start = np.flatnonzero(np.concatenate([[True], c[1:] != c[:-1]]))
-    group_start = np.repeat(start, np.diff(np.concatenate([start, [len(c)]])))
-    age = np.arange(len(c)) - group_start
-    q_before = np.concatenate([[0.0], q[:-1]])
-    carried = np.where(group_start > 0, q_before[group_start], 0.0)
-    # one power per age, looked up (a power per event was a third of the estimate's time)
-    p = q_before + (_RATE ** np.arange(int(age.max()) + 1))[age] * (0.5 - carried)
-    p = np.clip(p, _P_LOW, _P_HIGH)
-    cost = -np.log2(np.where(b == 0, p, 1.0 - p))
-    bits = np.bincount(sym_all[order], weights=cost, minlength=count)
-    return bits + (n - 1 - np.minimum(n - 1, context_bits)).clip(min=0)  # direct bits: 1 each
+    events = IntEvents.of(values, signed, context_bits)
+    if groups is not None and len(events.context):
+        # one model per group: its contexts apart from every other group's
+        span = int(events.context.max()) + 1
+        events = IntEvents(events.symbol, events.context + span * np.asarray(
+            groups, dtype=np.int64).ravel()[events.symbol], events.bit, events.direct)
+    return events.costs()
+
+
+class IntEvents:
+    """The binary decisions an :class:`IntModel` makes coding a sequence of integers, as
+    :func:`estimate_int_bits` prices them: per decision its symbol, its context (0 = zero
+    flag, 1 = sign, 2 + k = length bit k, 2 + MAX_BITS + 1 + (n << context_bits) + node =
+    mantissa node) and its bit, grouped by kind of decision; and each symbol's direct bits.
+    The events of consecutive pieces of one stream are those of the pieces one after another
+    (:meth:`join`), so a piece's can be kept and the stream's priced without binarising
+    it again."""
+
+    def __init__(self, symbol: np.ndarray, context: np.ndarray, bit: np.ndarray,
+                 direct: np.ndarray) -> None:
+        self.symbol, self.context, self.bit, self.direct = symbol, context, bit, direct
+
+    @classmethod
+    def of(cls, values, signed: bool = True, context_bits: int = 2) -> IntEvents:
+        v = np.asarray(values, dtype=np.int64).ravel()
+        count = len(v)
+        if count == 0:
+            empty = np.zeros(0, dtype=np.int64)
+            return cls(empty, empty, empty, np.zeros(0, dtype=np.int64))
+        if not signed and np.any(v < 0):
+            raise ValueError("unsigned model cannot code negative values")
+        mag = np.abs(v)
+        if np.any(mag >= 1 << MAX_BITS):
+            raise ValueError("integer too large for the clip coder")
+        nz = np.flatnonzero(mag)
+        n = np.zeros(count, dtype=np.int64)
+        n[nz] = np.floor(np.log2(mag[nz].astype(np.float64))).astype(np.int64) + 1
+        sym = [np.arange(count)]
+        ctx = [np.zeros(count, dtype=np.int64)]
+        bit = [(mag != 0).astype(np.int64)]
+        if signed:
+            sym.append(nz)
+            ctx.append(np.ones(len(nz), dtype=np.int64))
+            bit.append((v[nz] < 0).astype(np.int64))
+        nn = n[nz]
+        # unary length: bits 1 for k = 1..n−1, then 0 at k = n unless n = MAX_BITS
+        length_events = np.where(nn < MAX_BITS, nn, nn - 1)
+        owner = np.repeat(nz, length_events)
+        first = np.cumsum(length_events) - length_events
+        k = np.arange(len(owner)) - np.repeat(first, length_events) + 1
+        sym.append(owner)
+        ctx.append(2 + k)
+        bit.append((k < n[owner]).astype(np.int64))
+        modelled = np.minimum(nn - 1, context_bits)
+        owner = np.repeat(nz, modelled)
+        first = np.cumsum(modelled) - modelled
+        j = np.arange(len(owner)) - np.repeat(first, modelled)
+        no = n[owner]
+        node = mag[owner] >> (no - 1 - j)
+        sym.append(owner)
+        ctx.append(2 + MAX_BITS + 1 + (no << context_bits) + node)
+        bit.append((mag[owner] >> (no - 2 - j)) & 1)
+        direct = (n - 1 - np.minimum(n - 1, context_bits)).clip(min=0)  # one bit each
+        return cls(np.concatenate(sym), np.concatenate(ctx), np.concatenate(bit), direct)
+
+    @classmethod
+    def join(cls, pieces: list[IntEvents]) -> IntEvents:
+        """The events of the pieces' streams coded one after another by one model."""
+        if len(pieces) == 1:
+            return pieces[0]
+        counts = np.array([len(p.direct) for p in pieces])
+        shift = np.repeat(np.cumsum(counts) - counts, [len(p.symbol) for p in pieces])
+        return cls(np.concatenate([p.symbol for p in pieces]) + shift,
+                   np.concatenate([p.context for p in pieces]),
+                   np.concatenate([p.bit for p in pieces]),
+                   np.concatenate([p.direct for p in pieces]))
+
+    def split(self, lengths) -> list[IntEvents]:
+        """The events of consecutive pieces of ``lengths`` symbols of this stream, each as
+        :meth:`of` gives a piece alone (the inverse of :meth:`join`)."""
+        lengths = np.asarray(lengths, dtype=np.int64)
+        piece = np.repeat(np.arange(len(lengths)), lengths)[self.symbol]
+        order = np.argsort(piece, kind="stable")  # kinds of decision stay in order per piece
+        cuts = np.cumsum(np.bincount(piece, minlength=len(lengths)))[:-1]
+        first = np.cumsum(lengths) - lengths
+        return [IntEvents(sym - first[k], ctx, bit, direct)
+                for k, (sym, ctx, bit, direct) in enumerate(zip(
+                    np.split(self.symbol[order], cuts), np.split(self.context[order], cuts),
+                    np.split(self.bit[order], cuts), np.split(self.direct, first[1:]),
+                    strict=True))]
+
+    def costs(self) -> np.ndarray:
+        """Estimated bits of each symbol (:func:`estimate_int_bits`)."""
+        count = len(self.direct)
+        if count == 0:
+            return np.zeros(0)
+        ctx_all, bit_all = self.context, self.bit
+        # per context in symbol order (every context occurs at most once per symbol, and
+        # each context's events were appended in symbol order: a stable sort by context is
+        # enough, a radix sort when the contexts fit 16 bits)
+        key = ctx_all.astype(np.uint16) if ctx_all.max() < 1 << 16 else ctx_all
+        order = np.argsort(key, kind="stable")
+        c, b = ctx_all[order], bit_all[order]
+        zero = (1 - b).astype(np.float64)  # the model's probability is that of a 0
+        q = _moving_average(zero)
+        start = np.flatnonzero(np.concatenate([[True], c[1:] != c[:-1]]))
+        group_start = np.repeat(start, np.diff(np.concatenate([start, [len(c)]])))
+        age = np.arange(len(c)) - group_start
+        q_before = np.concatenate([[0.0], q[:-1]])
+        carried = np.where(group_start > 0, q_before[group_start], 0.0)
+        # one power per age, looked up (a power per event was a third of the estimate's time)
+        p = q_before + (_RATE ** np.arange(int(age.max()) + 1))[age] * (0.5 - carried)
+        p = np.clip(p, _P_LOW, _P_HIGH)
+        cost = -np.log2(np.where(b == 0, p, 1.0 - p))
+        bits = np.bincount(self.symbol[order], weights=cost, minlength=count)
+        return bits + self.direct
 
 
 def _moving_average(u: np.ndarray, block: int = 256) -> np.ndarray:
