@@ -130,3 +130,31 @@ def test_joint_error_layout_matches_the_whole_jacobian(setting):
     rest = total - whole[:, :, 3] * own[:, None, None]
     assert np.allclose(blocks.correction(3, error, own, 5.0),
                        error_correction(whole[:, :, 3], rest, 5.0), rtol=1e-5, atol=1e-6 * scale)
+
+
+def test_refit_systems_from_the_tables_bands_are_the_ones_assembled_anew(setting):
+    comp, target, tau, jac = setting
+    table = comp.rd_options(tau)
+    curves = comp.rd_for_size(table, target)
+    uniform = [c for c, curve in enumerate(curves)
+               if curve.uniform and len(curve.coefficients) > curve.degree + 1]
+    assert uniform  # the fixture's choice has evenly spaced sets the table assembled
+    assert all(table.band(c, curves[c].knots) is not None for c in uniform)
+    fresh = refit_systems(comp, curves, {}, RefitMemory())
+    kept = refit_systems(comp, curves, {}, RefitMemory(), bands=table.band)
+    assert fresh.keys() == kept.keys()
+    for c in fresh:
+        assert (fresh[c] is None) == (kept[c] is None)
+        if fresh[c] is not None:
+            assert np.array_equal(fresh[c].factor, kept[c].factor)
+    # and the refit itself moves to the same integers
+    a, va = refitted_curves(comp, curves, jac, memory=RefitMemory())
+    b, vb = refitted_curves(comp, curves, jac, memory=RefitMemory(), bands=table.band)
+    assert all(np.array_equal(x.coefficients, y.coefficients) for x, y in zip(a, b, strict=True))
+    assert np.array_equal(va, vb)
+
+
+def test_a_band_not_tabulated_is_not_at_hand(setting):
+    comp, target, tau, jac = setting
+    table = comp.rd_options(tau)
+    assert table.band(0, np.array([1, 2, 3], dtype=np.int64)) is None

@@ -133,3 +133,23 @@ def test_alpha_schedule_refines_where_fixed_steps_stall():
     assert refined.cost < cost(optimum) * 1.01
     assert size(refined.offsets) <= 0
     assert np.all(np.diff(refined.history) <= 0)
+
+
+def test_shared_local_rotations_give_the_same_orders_recoding_and_positions():
+    from gateway.compress.represent import choose_orders, convert_channels, recoded_skeleton
+    from gateway.skeleton.kinematics import forward_kinematics, local_rotations
+
+    motion = read_bvh(FIXTURES / "cmu_60_01_short.bvh")
+    sk, ch = motion.skeleton, motion.channels
+    local = local_rotations(sk, ch, fast=True)
+    orders = choose_orders(sk, ch)
+    assert orders  # some joints of this fixture are recoded
+    assert choose_orders(sk, ch, local) == orders
+    coded = recoded_skeleton(sk, orders)
+    assert np.array_equal(convert_channels(sk, coded, ch, fast=True, local=local),
+                          convert_channels(sk, coded, ch, fast=True))
+    assert np.array_equal(forward_kinematics(sk, ch, fast=True, local=local),
+                          forward_kinematics(sk, ch, fast=True))
+    comp = ClipCompressor(motion, fast_kinematics=True)
+    assert comp.orders == orders
+    assert np.array_equal(comp.positions, forward_kinematics(sk, ch, fast=True))

@@ -86,7 +86,7 @@ from gateway.compress.spline import (
     uniform_knots,
 )
 from gateway.errors import GatewayError
-from gateway.skeleton.kinematics import forward_kinematics
+from gateway.skeleton.kinematics import forward_kinematics, local_rotations
 from gateway.skeleton.model import Motion, Skeleton, guess_unit_cm
 
 #: ``fixed``: one smoothing for every channel (the thesis's S_0); ``optimized``: the thesis's
@@ -304,6 +304,23 @@ class RDTable:
         # one, and the caches keyed by curve (the size estimate, the coded file) then hit
         self._curves: dict[tuple[int, int], ChannelCurve] = {}
         self._slopes: EqualSlope | None = None
+        # by evenly spaced knot set: each tabulated channel's row of the normal equations'
+        # band (the refit of a chosen curve factors the same system under the same weights)
+        self._bands: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+
+    def keep_band(self, knots: np.ndarray, channels: np.ndarray, band: np.ndarray) -> None:
+        """Keep ``channels``' ``candidates.normal_band`` ``(degree + 1, size, rows)`` on
+        ``knots`` (under the weights the table was made with)."""
+        rows = np.full(self.distortion.shape[0], -1, dtype=np.int64)
+        rows[channels] = np.arange(len(channels))
+        self._bands[np.asarray(knots, dtype=np.int64).tobytes()] = (rows, band)
+
+    def band(self, channel: int, knots: np.ndarray) -> np.ndarray | None:
+        """``channel``'s kept normal band on ``knots`` (:meth:`keep_band`), or None."""
+        hit = self._bands.get(np.asarray(knots, dtype=np.int64).tobytes())
+        if hit is None or hit[0][channel] < 0:
+            return None
+        return hit[1][..., hit[0][channel]]
 
     def add(self, channels: np.ndarray, block: OptionBlock, ok: np.ndarray,
             distortion: np.ndarray, rate: np.ndarray) -> None:
@@ -397,13 +414,18 @@ class ClipCompressor:
         self.unit_cm = unit_cm or motion.unit_cm or guess_unit_cm(self.skeleton)[0]
         self.frames = motion.frames
         self.beta = beta
-        self.orders = choose_orders(self.skeleton, motion.channels) if recode else {}
+        # the original's local rotations (numpy's Euler products) serve the order choice and,
+        # with fast kinematics, the recoding and the reference positions too: one product
+        local = (local_rotations(self.skeleton, motion.channels, fast=True)
+                 if recode or self.fast else None)
+        self.orders = choose_orders(self.skeleton, motion.channels, local) if recode else {}
+        local = local if self.fast else None
         # every trial works in the coded skeleton; only the decoder goes back to file orders
         self.coded_skeleton = recoded_skeleton(self.skeleton, self.orders)
         self.channels = continuous_euler(
             self.coded_skeleton,
             convert_channels(self.skeleton, self.coded_skeleton, motion.channels,
-                             fast=self.fast))
+                             fast=self.fast, local=local))
         self.pca: list[GroupPCA] = [fit_group(self.channels, g, pca_variance)
                                     for g in (groups or [])]
         grouped = {int(m) for p in self.pca for m in p.members}
@@ -426,7 +448,8 @@ class ClipCompressor:
         self._frame_bases: dict[tuple, FrameBasis] = {}
         self.use_leverage(leverage)
         self.span = np.ptp(self.coded, axis=0)
-        self.positions = forward_kinematics(self.skeleton, motion.channels, fast=self.fast)
+        self.positions = forward_kinematics(self.skeleton, motion.channels, fast=self.fast,
+                                            local=local)
         count = min(SAMPLE_FRAMES, self.frames)
         self.sample = np.unique(np.linspace(0, self.frames - 1, count).round().astype(int))
         if cost_joints not in HEURISTIC_COSTS:
@@ -643,6 +666,7 @@ class ClipCompressor:
         # nearly one knot per frame: singular (as spline.uniform_channel refuses)
         coefficients[blown] = np.nan
         self._tabulate(table, channels, at, knots, True, coefficients, steps, basis, band)
+        table.keep_band(knots, channels, band)
 
     def uniform_basis(self, count: int, degree: int) -> Basis:
         """The basis on ``count`` evenly spaced knots (the same for every weighting, so kept
@@ -1385,7 +1409,7 @@ def rd_curves(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: 
     systems: dict = {}  # the weights are fixed here: a knot set's factored system serves again
     for _ in range(REFIT_ROUNDS):
         shaped, values = refitted_curves(comp, curves, jacobian, joint_weights=joint_weights,
-                                         systems=systems, memory=memory)
+                                         systems=systems, memory=memory, bands=table.band)
         actual = comp.coded_size(shaped, size)
         # (the choice's size as rd_for_size measured it: from the coder's cache near budget)
         memory.growth = actual / comp.coded_size(curves, budget)
@@ -1428,14 +1452,16 @@ def compensated_curves(comp: ClipCompressor, curves: list[ChannelCurve],
 
 def refitted_curves(comp: ClipCompressor, curves: list[ChannelCurve], jacobian: ChannelJacobian,
                     sweeps: int = COMPENSATION_SWEEPS, joint_weights=None,
-                    systems: dict | None = None, memory: RefitMemory | None = None
+                    systems: dict | None = None, memory: RefitMemory | None = None,
+                    bands: Callable[[int, np.ndarray], np.ndarray | None] | None = None
                     ) -> tuple[list[ChannelCurve], np.ndarray]:
     """:func:`compensated_curves` and the refitted curves' decoded values ``(frames,
-    coded)`` (``memory`` keeps the bases between calls)."""
+    coded)`` (``memory`` keeps the bases between calls; ``bands``: see
+    :func:`refit_systems`)."""
     memory = RefitMemory() if memory is None else memory
     jacobian.use_weights(joint_weights)
     systems = {} if systems is None else systems
-    fits = refit_systems(comp, curves, systems, memory)
+    fits = refit_systems(comp, curves, systems, memory, bands)
     # channel rows (coded, frames): each channel's frames lie together
     coded = np.ascontiguousarray(comp.coded.T)
     values = np.empty((len(curves), comp.frames))
@@ -1477,12 +1503,16 @@ def refitted_curves(comp: ClipCompressor, curves: list[ChannelCurve], jacobian: 
 
 
 def refit_systems(comp: ClipCompressor, curves: list[ChannelCurve], systems: dict,
-                  memory: RefitMemory) -> dict[int, BandedFit | None]:
+                  memory: RefitMemory,
+                  bands: Callable[[int, np.ndarray], np.ndarray | None] | None = None
+                  ) -> dict[int, BandedFit | None]:
     """The factored least-squares system of every channel the refit moves (more coefficients
     than one polynomial piece): ``{channel: fit}``, None where normal equations are too
     ill-conditioned (FITPACK's own solver then refits).  ``systems`` keeps them for calls with
     the same weights, ``{(channel, degree, knots): fit}``; the channels new to it that share a
-    knot set have their normal equations assembled together."""
+    knot set have their normal equations assembled together, but for those ``bands(channel,
+    knots)`` has at hand already (``RDTable.band``: the same sums, assembled while
+    tabulating under the same weights)."""
     fits: dict[int, BandedFit | None] = {}
     new: dict[tuple, list[int]] = {}
     keys = {}
@@ -1493,9 +1523,14 @@ def refit_systems(comp: ClipCompressor, curves: list[ChannelCurve], systems: dic
                 new.setdefault(keys[c][1:], []).append(c)
     for channels in new.values():
         basis = memory.basis(comp.frames, curves[channels[0]])
-        band = normal_band(basis, comp.weights[:, channels])
-        for r, c in enumerate(channels):
-            systems[keys[c]] = refit_system(comp, c, basis, band[..., r])
+        kept = [None if bands is None else bands(c, curves[c].knots) for c in channels]
+        rest = [c for c, b in zip(channels, kept, strict=True) if b is None]
+        # (a channel's band is its own column's sums: the same whichever channels share it)
+        band = normal_band(basis, comp.weights[:, rest]) if rest else None
+        rows = iter(range(len(rest)))
+        for c, b in zip(channels, kept, strict=True):
+            systems[keys[c]] = refit_system(comp, c, basis,
+                                            band[..., next(rows)] if b is None else b)
     for c, key in keys.items():
         fits[c] = systems[key]
     return fits

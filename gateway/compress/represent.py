@@ -30,11 +30,14 @@ def _three_axis(joint: Joint) -> bool:
         and len(joint.rotation_order) == 3
 
 
-def choose_orders(skeleton: Skeleton, channels: np.ndarray) -> dict[int, str]:
-    """Joints to re-express, ``{joint index: order}``; joints not listed keep the file order."""
+def choose_orders(skeleton: Skeleton, channels: np.ndarray, local: np.ndarray | None = None
+                  ) -> dict[int, str]:
+    """Joints to re-express, ``{joint index: order}``; joints not listed keep the file order
+    (``local``: ``local_rotations(skeleton, channels, fast=True)`` when at hand)."""
     if channels.shape[0] == 0:
         return {}
-    local = local_rotations(skeleton, channels, fast=True)  # only compared with thresholds
+    if local is None:  # fast: only compared with thresholds
+        local = local_rotations(skeleton, channels, fast=True)
     joints = [j for j, joint in enumerate(skeleton.joints) if _three_axis(joint)]
     if not joints:
         return {}
@@ -68,12 +71,12 @@ def recoded_skeleton(skeleton: Skeleton, orders: dict[int, str]) -> Skeleton:
 
 
 def convert_channels(source: Skeleton, target: Skeleton, channels: np.ndarray,
-                     fast: bool = False) -> np.ndarray:
+                     fast: bool = False, local: np.ndarray | None = None) -> np.ndarray:
     """Channels of ``source`` re-expressed for ``target`` (same joints, maybe other orders;
-    ``fast``: see ``kinematics.local_rotations``)."""
+    ``fast``: see ``kinematics.local_rotations``; ``local``: its result for ``source`` and
+    ``channels`` at this ``fast``, when at hand)."""
     channels = np.asarray(channels, dtype=np.float64)
     out = np.empty((channels.shape[0], target.num_channels))
-    local = None
     for j, (sj, tj) in enumerate(zip(source.joints, target.joints, strict=True)):
         s0, t0 = int(source.channel_starts[j]), int(target.channel_starts[j])
         if sj.channels == tj.channels:

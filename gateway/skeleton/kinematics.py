@@ -82,11 +82,12 @@ def local_translations(skeleton: Skeleton, channels: np.ndarray) -> np.ndarray:
     return out
 
 
-def global_transforms(skeleton: Skeleton, channels: np.ndarray, fast: bool = False
-                      ) -> tuple[np.ndarray, np.ndarray]:
+def global_transforms(skeleton: Skeleton, channels: np.ndarray, fast: bool = False,
+                      local: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """World rotations ``(frames, joints, 3, 3)`` and positions ``(frames, joints, 3)``
-    (``fast``: see :func:`local_rotations`)."""
-    local_r = local_rotations(skeleton, channels, fast)
+    (``fast``: see :func:`local_rotations`; ``local``: its result for these channels, when at
+    hand)."""
+    local_r = local_rotations(skeleton, channels, fast) if local is None else local
     local_t = local_translations(skeleton, channels)
     world_r = np.empty_like(local_r)
     world_p = np.empty_like(local_t)
@@ -103,11 +104,11 @@ def global_transforms(skeleton: Skeleton, channels: np.ndarray, fast: bool = Fal
 
 
 def forward_kinematics(motion: Motion | Skeleton, channels: np.ndarray | None = None,
-                       fast: bool = False) -> np.ndarray:
+                       fast: bool = False, local: np.ndarray | None = None) -> np.ndarray:
     """``(frames, joints, 3)`` world positions of every joint, end sites included.
 
     Call with a :class:`Motion`, or with a skeleton and a ``(frames, channels)`` array
-    (``fast``: see :func:`local_rotations`).
+    (``fast``, ``local``: see :func:`global_transforms`).
     """
     if isinstance(motion, Motion):
         skeleton, channels = motion.skeleton, motion.channels
@@ -115,7 +116,7 @@ def forward_kinematics(motion: Motion | Skeleton, channels: np.ndarray | None = 
         skeleton = motion
         if channels is None:
             raise TypeError("forward_kinematics(skeleton, channels) needs the channel array")
-    return global_transforms(skeleton, channels, fast)[1]
+    return global_transforms(skeleton, channels, fast, local)[1]
 
 
 def own_bone_positions(skeleton: Skeleton, channels: np.ndarray,
