@@ -158,3 +158,19 @@ def test_a_band_not_tabulated_is_not_at_hand(setting):
     comp, target, tau, jac = setting
     table = comp.rd_options(tau)
     assert table.band(0, np.array([1, 2, 3], dtype=np.int64)) is None
+
+
+def test_the_refit_evaluates_evenly_spaced_curves_on_the_compressors_own_basis(setting):
+    comp, target, tau, jac = setting
+    table = comp.rd_options(tau)
+    curves = comp.rd_for_size(table, target)
+    memory = RefitMemory()
+    for curve in curves:
+        shared = memory.basis(comp.frames, curve, comp)
+        own = memory.basis(comp.frames, curve)
+        if curve.uniform:
+            assert shared is comp.uniform_basis(len(curve.knots), curve.degree)
+        else:
+            assert shared is own
+        assert np.array_equal(shared.start, own.start)
+        assert np.array_equal(shared.values, own.values)

@@ -1363,8 +1363,12 @@ class RefitMemory:
     bases: dict = field(default_factory=dict)
     errors: np.ndarray | None = None
 
-    def basis(self, frames: int, curve: ChannelCurve) -> Basis:
-        """The basis of ``curve``'s knots on ``frames`` frames (built once)."""
+    def basis(self, frames: int, curve: ChannelCurve, comp: ClipCompressor | None = None
+              ) -> Basis:
+        """The basis of ``curve``'s knots on ``frames`` frames (built once; evenly spaced
+        knots: ``comp``'s own, which its table tabulated on, when given)."""
+        if comp is not None and curve.uniform and frames == comp.frames:
+            return comp.uniform_basis(len(curve.knots), curve.degree)
         key = (frames, curve.degree, np.asarray(curve.knots, dtype=np.int64).tobytes())
         hit = self.bases.get(key)
         if hit is None:
@@ -1467,7 +1471,7 @@ def refitted_curves(comp: ClipCompressor, curves: list[ChannelCurve], jacobian: 
     values = np.empty((len(curves), comp.frames))
     for c, curve in enumerate(curves):
         if c not in fits:  # a refitted channel's first values come from its first refit
-            values[c] = memory.basis(comp.frames, curve).evaluate(
+            values[c] = memory.basis(comp.frames, curve, comp).evaluate(
                 curve.coefficients * curve.step)
     integers = [c.coefficients for c in curves]
     # the first sweep goes root first and sees only the channels already refitted (each one
@@ -1486,7 +1490,7 @@ def refitted_curves(comp: ClipCompressor, curves: list[ChannelCurve], jacobian: 
                 if fit is None:
                     q = quantise(least_squares(target, curve.knots, comp.weights[:, c]),
                                  curve.step)
-                    new = memory.basis(comp.frames, curve).evaluate(q * curve.step)
+                    new = memory.basis(comp.frames, curve, comp).evaluate(q * curve.step)
                 else:
                     q = quantise(fit.solve(target), curve.step)
                     new = fit.basis.evaluate(q * curve.step)
@@ -1522,7 +1526,7 @@ def refit_systems(comp: ClipCompressor, curves: list[ChannelCurve], systems: dic
             if keys[c] not in systems:
                 new.setdefault(keys[c][1:], []).append(c)
     for channels in new.values():
-        basis = memory.basis(comp.frames, curves[channels[0]])
+        basis = memory.basis(comp.frames, curves[channels[0]], comp)
         kept = [None if bands is None else bands(c, curves[c].knots) for c in channels]
         rest = [c for c, b in zip(channels, kept, strict=True) if b is None]
         # (a channel's band is its own column's sums: the same whichever channels share it)
