@@ -190,3 +190,23 @@ def test_frame_basis_rows_of_many_channels_are_scipys(frames):
         design = BSpline.design_matrix(np.arange(frames, dtype=np.float64),
                                        knot_vector(frames, knots, 3), 3)
         assert np.allclose(values[c], design.data.reshape(frames, 4), rtol=0, atol=1e-14)
+
+
+def test_quantised_rows_are_the_entrywise_rounding():
+    from gateway.compress.candidates import quantised_rows
+
+    rng = np.random.default_rng(5)
+    c = rng.standard_normal((7, 9)) * np.array([1e-3, 1, 10, 1e3, 1e6, 1, 1])[:, None]
+    c[5, 3] = np.nan
+    c[6, 0] = -np.inf
+    c[2, :4] = [-0.2, 0.2, -0.5, 2.5]  # rounding to −0, and halves to even
+    steps = np.array([1e-12, 1e-10, 0.5, 1.0, 3.0])[None, :] * rng.uniform(0.5, 2, (7, 1))
+    scaled = c[:, None, :] / steps[:, :, None]
+    with np.errstate(invalid="ignore"):
+        ok = np.all(np.abs(scaled) < 2.0**50, axis=2)
+    q = np.round(np.where(ok[:, :, None], scaled, 0.0)).astype(np.int64)
+    got_ok, rounded = quantised_rows(c, steps)
+    assert np.array_equal(got_ok, ok) and not ok.all() and ok.any()
+    assert np.array_equal(rounded.astype(np.int64), q)
+    # its products with the steps are the integers' own, bit for bit (signs of zero too)
+    assert (rounded * steps[:, :, None]).tobytes() == (q * steps[:, :, None]).tobytes()

@@ -148,6 +148,23 @@ def quantised_errors(basis: Basis, weights: np.ndarray, values: np.ndarray,
     return total / basis.frames
 
 
+def quantised_rows(coefficients: np.ndarray, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each channel's coefficients ``(C, size)`` quantised at each of its ``steps``
+    ``(C, S)``: which rows ``spline.quantise`` accepts (``|c/s| < 2^50`` everywhere; not NaN
+    or ∞) ``(C, S)``, and the integers as floats ``(C, S, size)``, 0 in rows it refuses.  The
+    same numbers as ``np.round(np.where(ok, c/s, 0))`` with ``ok`` tested per entry, in fewer
+    passes: division rounds monotonically, so a row's largest ``|c|`` decides it, and the
+    rounding (``np.round`` is ``rint``) runs in place; a product of these floats with a step
+    is that of their int64 (which converts exactly), so callers need no conversion."""
+    scaled = coefficients[:, None, :] / steps[:, :, None]
+    with np.errstate(invalid="ignore"):
+        ok = np.max(np.abs(coefficients), axis=1, initial=0.0)[:, None] / steps < 2.0**50
+    rounded = np.rint(scaled, out=scaled)
+    rounded[~ok] = 0.0
+    rounded += 0.0  # a rounded −0 becomes the integer 0's +0
+    return ok, rounded
+
+
 class BandedFit:
     """Weighted least squares ``min Σ (w·(y − B c))²`` on one basis and one weight vector; the
     banded normal matrix is factored once, so each further right-hand side costs one

@@ -47,6 +47,7 @@ from gateway.compress.candidates import (
     normal_band,
     predictor_costs,
     quantised_errors,
+    quantised_rows,
     stacked_predictor_costs,
 )
 from gateway.compress.clipfile import (
@@ -762,23 +763,21 @@ class ClipCompressor:
         each channel's ``steps`` ``(channels, S)``: distortion, bits and the option itself
         (left out where the set does not exist, a NaN row of ``coefficients``, or a step is
         too fine for the format); ``band``: the channels' :func:`normal_band`, if at hand."""
-        scaled = coefficients[:, None, :] / steps[:, :, None]  # (channels, S, size)
-        with np.errstate(invalid="ignore"):
-            ok = np.all(np.abs(scaled) < 2.0**50, axis=2)  # what spline.quantise accepts
-        q = np.round(np.where(ok[:, :, None], scaled, 0.0)).astype(np.int64)
+        ok, rounded = quantised_rows(coefficients, steps)
+        q = rounded.astype(np.int64)
         predictors, bits = predictor_costs(q.reshape(-1, q.shape[2]))
         predictors, bits = predictors.reshape(ok.shape), bits.reshape(ok.shape) + 8.0
         if not uniform:
             bits += residual_cost(np.diff(np.concatenate([[0], knots])) - 1)
         if band is None:
-            values = basis.evaluate(q * steps[:, :, None])  # (channels, S, F)
+            values = basis.evaluate(rounded * steps[:, :, None])  # (channels, S, F)
             w = self.weights[:, channels].T[:, None, :]
             x = self.coded[:, channels].T[:, None, :]
             d = np.mean((w * (values - x)) ** 2, axis=2)
         else:  # every channel's normal equations at hand: no curve evaluated per step
             c = np.where(np.isfinite(coefficients), coefficients, 0.0)
             d = quantised_errors(basis, self.weights[:, channels], self.coded[:, channels], c,
-                                 q * steps[:, :, None] - c[:, None, :], band)
+                                 rounded * steps[:, :, None] - c[:, None, :], band)
         table.add(channels, OptionBlock(at, steps, predictors, lambda r, s: q[r, s], uniform,
                                         knots=np.asarray(knots, dtype=np.int64)), ok, d, bits)
 
