@@ -9,6 +9,8 @@ import math
 import numpy as np
 import pytest
 
+from gateway.compress import codec
+from gateway.compress.allocate import hull_options
 from gateway.compress.candidates import (
     BandedFit,
     Basis,
@@ -138,7 +140,8 @@ def test_magnitude_bits_is_residual_cost_per_entry():
         assert got == residual_cost(np.array([x]))
 
 
-def test_rd_table_near_a_choice_keeps_its_neighbourhood(comp):
+def test_rd_table_near_a_choice_keeps_its_neighbourhood(comp, monkeypatch):
+    monkeypatch.setattr(codec, "PRUNE_LEVELS", False)  # every tolerance for every channel
     tau = comp.tau_for_size(int(raw_bytes(comp.motion) / 20))
     full = comp.rd_options(tau, every_count=True)
     first = comp.rd_options(tau)
@@ -170,6 +173,37 @@ def test_rd_table_near_a_choice_keeps_its_neighbourhood(comp):
         sizes = counts[comp.uniform_neighbourhood(counts, chosen)[i]] + 4
         assert np.min(np.abs(np.log(sizes) - np.log(len(curve.coefficients)))) <= \
             np.min(np.abs(np.log(counts + 4) - np.log(len(curve.coefficients))))
+
+
+def test_rd_first_table_places_other_tolerances_only_where_fitpack_competes(comp):
+    tau = comp.tau_for_size(int(raw_bytes(comp.motion) / 20))
+    full = comp.rd_options(tau, every_count=True)  # every tolerance and count
+    first = comp.rd_options(tau)
+    betas = 3
+    zero = list(codec.RD_LEVELS).index(0) * betas
+    fitpack = len(codec.RD_LEVELS) * betas
+    # τ's options are every channel's, as in the whole table
+    assert np.array_equal(first.distortion[:, zero:zero + betas],
+                          full.distortion[:, zero:zero + betas])
+    others = np.array([c for c in range(fitpack) if not zero <= c < zero + betas])
+    # the hull the decision sees: τ's options and the evenly knotted ones
+    d, r = first.distortion.copy(), first.rate.copy()
+    d[:, others] = r[:, others] = np.inf
+    hull = hull_options(d, r)
+    competes = np.array([np.any((h >= zero) & (h < zero + betas)) for h in hull])
+    assert competes.any() and not competes.all()
+    # the channels whose τ curves are on their hull have every tolerance, as the whole table
+    assert np.array_equal(first.distortion[np.ix_(competes, others)],
+                          full.distortion[np.ix_(competes, others)])
+    assert np.isfinite(first.distortion[np.ix_(competes, others)]).any()
+    # the others none: their τ curves are beaten by evenly knotted ones at every slope
+    assert np.isinf(first.distortion[np.ix_(~competes, others)]).all()
+    for i in np.flatnonzero(~competes):
+        assert all(first.option(i, int(o)) is None for o in others)
+    # the evenly knotted options tabulated are the whole table's
+    tabulated = np.isfinite(first.distortion[:, fitpack:])
+    assert np.array_equal(first.distortion[:, fitpack:][tabulated],
+                          full.distortion[:, fitpack:][tabulated])
 
 
 @pytest.mark.parametrize("frames", [240, 5000])  # 5000: knot distances too wide to pack

@@ -101,10 +101,10 @@ def test_rd_skips_a_fitted_option_fitpack_cannot_refit(pinch, monkeypatch):
     original = ClipCompressor.fitted_sets
     state = {"probe": False}
 
-    def fragile(self, tolerance):
+    def fragile(self, tolerance, channels=None):
         state["probe"] = tolerance < self._probe_tau
         try:
-            return original(self, tolerance)
+            return original(self, tolerance, channels)
         finally:
             state["probe"] = False
 
@@ -124,6 +124,7 @@ def test_rd_skips_a_fitted_option_fitpack_cannot_refit(pinch, monkeypatch):
     monkeypatch.setattr(codec.FrameBasis, "least_squares", lambda self, *a, **k:
                         (singular if state["probe"] else solve)(self, *a, **k))
     monkeypatch.setattr(ClipCompressor, "_probe_tau", 0.0, raising=False)
+    monkeypatch.setattr(codec, "PRUNE_LEVELS", False)  # every channel meets the tight levels
     comp = ClipCompressor(pinch.motion, unit_cm=0.1)
     tau = comp.tau_for_size(int(pinch.motion.frames * pinch.motion.skeleton.num_channels * 4 / 8))
     monkeypatch.setattr(ClipCompressor, "fitted_sets", fragile)

@@ -475,7 +475,7 @@ class EqualSlope:
     def __init__(self, distortion: np.ndarray, rate: np.ndarray) -> None:
         self.distortion = np.asarray(distortion, dtype=np.float64)
         self.rate = np.asarray(rate, dtype=np.float64)
-        kept = _hull_options(self.distortion, self.rate)
+        kept = hull_options(self.distortion, self.rate)
         width = max((len(k) for k in kept), default=0) or 1
         # per channel its kept options, padded with infinite costs; a channel without a
         # finite option keeps option 0 as it is (np.argmin over all-infinite costs takes it)
@@ -518,7 +518,7 @@ class EqualSlope:
         return self.choose(hi)
 
 
-def _hull_options(distortion: np.ndarray, rate: np.ndarray) -> list[np.ndarray]:
+def hull_options(distortion: np.ndarray, rate: np.ndarray) -> list[np.ndarray]:
     """Per channel (row), the indices (ascending) of the options a positive slope can choose:
     those within ``HULL_TOLERANCE`` of the lower convex hull of the row's finite ``(rate,
     distortion)`` points, between the cheapest and the most accurate, but for exact repeats

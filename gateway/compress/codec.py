@@ -32,6 +32,7 @@ from gateway.compress.allocate import (
     channel_leverage,
     choose_at_slope,
     fit_weights,
+    hull_options,
     optimise_allocation,
 )
 from gateway.compress.balance import (
@@ -173,6 +174,12 @@ FEW_COEFFICIENTS = 20
 #: 17_10, 85_12, 60_01, 85_14 minutes at 62:1 and of table_3_1 are those of the whole table;
 #: with 2, 17_10's change.
 ABOVE_FITPACK = 4
+#: The first pass places FITPACK's knots at the tolerances other than τ only for the channels
+#: whose τ curves are on their own rate–distortion hull (with the evenly knotted options);
+#: the others' evenly spaced counts then reach this many further (τ/2, the tightest level,
+#: has about 1.7 times τ's coefficients: 2–3 counts).
+PRUNE_LEVELS = True
+LEVEL_REACH = 3
 #: ``rd`` at an error bound accepts an RMSE within this fraction below it (each try is one
 #: choice at a slope and one forward kinematics, no fit: cheap).  0.01 → 0.003 took 85_12 at
 #: 0.031 cm from 6.696 to 6.707:1 (the ratio −8…8 levels had), the other ACL points ±0.02 %.
@@ -580,7 +587,11 @@ class ClipCompressor:
         ``spline.uniform_channel`` give.  With ``near`` (a previous pass's curves, one per
         coded channel), and in any case up to a few counts above FITPACK's, only the evenly
         spaced counts :meth:`uniform_neighbourhood` names are tabulated (the others stay
-        infinite: never chosen), unless ``every_count``.
+        infinite: never chosen), unless ``every_count``; and (``PRUNE_LEVELS``) FITPACK's
+        tolerances other than τ only for the channels whose τ options are on their own lower
+        rate–distortion hull among the evenly knotted ones (on 17_10 and 85_12 minutes 19–30
+        of 69 channels; the tables' files at 62:1 stay as good: 1.277 / 1.392 cm, see
+        ``PRUNE_LEVELS``).
         Distortion is the channel's own leverage-weighted mean squared error."""
         most = max(self.frames - 4, 1)  # one coefficient per frame at most (Schoenberg–Whitney)
         counts = np.unique(np.round(np.geomspace(1, most, 36)).astype(int))
@@ -588,40 +599,63 @@ class ClipCompressor:
         n = self.num_coded
         width = len(levels) * len(betas) + len(counts) * len(uniform_steps)
         table = RDTable(n, width, degree_for(self.frames))
-        at = 0
         widest = np.zeros(n)  # each channel's most coefficients on FITPACK's knots
-        for k in levels:
-            tol = tau * math.exp(0.5 * k * math.log(2.0))
-            steps = np.array([[self._step(i, tol, b) for b in betas] for i in range(n)])
-            fitted = self.fitted_sets(tol)
-            rows = [i for i, f in enumerate(fitted) if f is not None]
-            for i in rows:
-                widest[i] = max(widest[i], len(fitted[i][1]))
-            if table.degree == DEGREE:
-                self._tabulate_sets(table, np.array(rows, dtype=np.int64), at,
-                                    [fitted[i] for i in rows], steps[rows])
-            else:  # a clip of a few frames: one channel at a time
-                for i in rows:
-                    knots, coefficients = fitted[i]
-                    self._tabulate(table, np.array([i]), at, knots, False,
-                                   coefficients[None, :], steps[i : i + 1],
-                                   Basis(self.frames, knots, table.degree))
-            at += len(betas)
+        prune = PRUNE_LEVELS and not every_count and 0 in levels and table.degree == DEGREE
+        first = [0] if prune else list(levels)
+        for k in first:
+            self._tabulate_level(table, tau, k, list(levels).index(k) * len(betas), betas,
+                                 np.arange(n), widest)
+        at = len(levels) * len(betas)
         steps = np.array([[self._step(i, tau * math.exp(0.5 * k * math.log(2.0)), self.beta)
                            for k in uniform_steps] for i in range(n)])
         scale = np.max(np.abs(self.coded), axis=0) + 1.0
         wanted = (np.ones((n, len(counts)), dtype=bool) if every_count
-                  else self.uniform_neighbourhood(counts, near, widest))
+                  else self.uniform_neighbourhood(counts, near, widest,
+                                                  LEVEL_REACH if prune else 0))
         for j, count in enumerate(counts):
             channels = np.flatnonzero(wanted[:, j])
             if len(channels):
                 self._tabulate_uniform(table, channels, at, int(count), steps[channels],
                                        scale[channels])
             at += len(uniform_steps)
+        if prune:
+            # the other tolerances only where FITPACK's knots compete at τ: a channel whose
+            # level-0 curves all lie above its hull of evenly knotted ones keeps those
+            zero = list(levels).index(0) * len(betas)
+            hull = hull_options(table.distortion, table.rate)
+            rows = np.array([c for c in range(n)
+                             if np.any((hull[c] >= zero) & (hull[c] < zero + len(betas)))],
+                            dtype=np.int64)
+            for k in levels:
+                if k != 0 and len(rows):
+                    self._tabulate_level(table, tau, k, list(levels).index(k) * len(betas),
+                                         betas, rows, widest)
         return table
 
+    def _tabulate_level(self, table: RDTable, tau: float, k: int, at: int, betas,
+                        channels: np.ndarray, widest: np.ndarray) -> None:
+        """:meth:`rd_options`'s FITPACK options at tolerance ``τ·2^(k/2)`` for ``channels``,
+        at columns ``at …``; ``widest`` keeps each channel's most coefficients."""
+        tol = tau * math.exp(0.5 * k * math.log(2.0))
+        fitted = self.fitted_sets(tol, channels)
+        rows = [r for r, f in enumerate(fitted) if f is not None]
+        picked = channels[rows]
+        steps = np.array([[self._step(int(i), tol, b) for b in betas] for i in picked])
+        for r, i in zip(rows, picked.tolist(), strict=True):
+            widest[i] = max(widest[i], len(fitted[r][1]))
+        if table.degree == DEGREE:
+            if len(rows):
+                self._tabulate_sets(table, picked, at, [fitted[r] for r in rows],
+                                    steps.reshape(len(rows), len(betas)))
+        else:  # a clip of a few frames: one channel at a time
+            for j, r in enumerate(rows):
+                knots, coefficients = fitted[r]
+                self._tabulate(table, picked[j : j + 1], at, knots, False,
+                               coefficients[None, :], steps[j : j + 1],
+                               Basis(self.frames, knots, table.degree))
+
     def uniform_neighbourhood(self, counts: np.ndarray, near: list[ChannelCurve] | None,
-                              widest: np.ndarray | None = None) -> np.ndarray:
+                              widest: np.ndarray | None = None, reach: int = 0) -> np.ndarray:
         """Which evenly spaced knot counts ``(coded, counts)`` :meth:`rd_options` tabulates.
         With ``near`` (the previous pass's curves): the few ``NEAR_COUNTS`` on either side of
         each channel's coefficient count (whatever knots it had) and every count of at most
@@ -641,7 +675,7 @@ class ClipCompressor:
             return np.argmin(np.abs(had[:, None] - sizes[None, :]), axis=1)
 
         if near is None:
-            top = nearest(widest) + ABOVE_FITPACK
+            top = nearest(widest) + ABOVE_FITPACK + reach
             return (index[None, :] <= top[:, None]) | (np.asarray(widest) <= 0)[:, None]
         centre = nearest([len(c.coefficients) for c in near])
         return ((np.abs(index[None, :] - centre[:, None]) <= NEAR_COUNTS)
@@ -693,27 +727,31 @@ class ClipCompressor:
             self._frame_bases[key] = basis
         return basis
 
-    def fitted_sets(self, tolerance: float) -> list[tuple[np.ndarray, np.ndarray] | None]:
-        """Every coded channel's FITPACK knots at ``tolerance`` (placed together) and the
-        weighted least-squares coefficients on them (unquantised; as :meth:`curve` fits
-        them: the knot placement's last stage fit, else one banded solve for all); None for a
-        channel whose refit is singular even for FITPACK (a knot on nearly every frame)."""
-        n = self.num_coded
-        self._place([(i, float(tolerance)) for i in range(n)])
-        knots = [self._knots[(i, float(tolerance))] for i in range(n)]
-        given = [knot_set_coefficients(self._stages, i, kn) for i, kn in enumerate(knots)]
+    def fitted_sets(self, tolerance: float, channels=None
+                    ) -> list[tuple[np.ndarray, np.ndarray] | None]:
+        """Every coded channel's (or those of ``channels``, in that order) FITPACK knots at
+        ``tolerance`` (placed together) and the weighted least-squares coefficients on them
+        (unquantised; as :meth:`curve` fits them: the knot placement's last stage fit, else
+        one banded solve for all); None for a channel whose refit is singular even for
+        FITPACK (a knot on nearly every frame)."""
+        rows = list(range(self.num_coded)) if channels is None else [int(c) for c in channels]
+        self._place([(i, float(tolerance)) for i in rows])
+        knots = [self._knots[(i, float(tolerance))] for i in rows]
+        given = [knot_set_coefficients(self._stages, i, kn) for i, kn in zip(rows, knots,
+                                                                              strict=True)]
         need = [i for i, c in enumerate(given) if c is None]
         if need and degree_for(self.frames) > 0:
+            columns = [rows[i] for i in need]
             try:
                 basis = self.frame_basis([knots[i] for i in need], degree_for(self.frames))
-                solved = basis.split(basis.least_squares(self.coded[:, need].T,
-                                                         self.weights[:, need].T ** 2))
+                solved = basis.split(basis.least_squares(self.coded[:, columns].T,
+                                                         self.weights[:, columns].T ** 2))
             except SingularFit:
                 solved = [None] * len(need)
             for i, c in zip(need, solved, strict=True):
                 given[i] = c
         out: list[tuple[np.ndarray, np.ndarray] | None] = []
-        for i, (kn, c) in enumerate(zip(knots, given, strict=True)):
+        for i, kn, c in zip(rows, knots, given, strict=True):
             if c is None:
                 try:
                     c = least_squares(self.coded[:, i], kn, self.weights[:, i])
