@@ -108,14 +108,16 @@ class FrameBasis:
             np.zeros(0)
         t_offsets = np.concatenate([[0], np.cumsum(lengths + 2 * k + 2)])
         base = local + k + np.repeat(t_offsets[:-1], lengths + 1)  # t index of each interval
-        self.values = _interval_values(t_all, base, spans, k)  # k + 1 arrays of C·F
+        self.values = _interval_values(t_all, base, spans, k)  # (k + 1, C·F)
 
     def evaluate(self, coefficients: np.ndarray) -> np.ndarray:
         """The splines with these stacked coefficients at every frame, ``(C, F)``."""
         c = np.asarray(coefficients, dtype=np.float64)
         out = self.values[0] * c[self.first]
-        for a in range(1, self.degree + 1):
-            out += self.values[a] * c[self.first + a]
+        term = np.empty_like(out)
+        for a in range(1, self.degree + 1):  # c[a:][first] is c[first + a]
+            np.multiply(self.values[a], np.take(c[a:], self.first), out=term)
+            out += term
         return out.reshape(self.channels, self.frames)
 
     def split(self, coefficients: np.ndarray) -> list[np.ndarray]:
@@ -136,11 +138,12 @@ class FrameBasis:
         y = np.asarray(values, dtype=np.float64).ravel()
         w2 = None if weights2 is None else np.asarray(weights2, dtype=np.float64).ravel()
         h = self.values
-        wh = h if w2 is None else [w2 * v for v in h]
+        wh = h if w2 is None else h * w2
         pairs = [(a, b) for a in range(k + 1) for b in range(a, k + 1)]
-        # one product at a time, summed per interval (no (terms, C·F) array to fill)
-        sums = [self.per_interval(wh[a] * h[b]) for a, b in pairs]
-        sums += [self.per_interval(wh[a] * y) for a in range(k + 1)]
+        # one product at a time into one buffer (it stays in cache), summed per interval
+        product = np.empty(len(y))
+        sums = [self.per_interval(np.multiply(wh[a], h[b], out=product)) for a, b in pairs]
+        sums += [self.per_interval(np.multiply(wh[a], y, out=product)) for a in range(k + 1)]
         n = int(self.offsets[-1])
         band = np.zeros((k + 1, n))  # solveh_banded's upper form: band[k + i − j, j] = A[i, j]
         rhs = np.zeros(n)
@@ -160,9 +163,9 @@ class FrameBasis:
 
 
 def _interval_values(t_all: np.ndarray, base: np.ndarray, spans: np.ndarray, k: int
-                     ) -> list[np.ndarray]:
-    """The ``k + 1`` non-zero B-splines at every frame of intervals starting at knot
-    ``t_all[base]`` and ``spans`` frames long, flat over the intervals' frames.
+                     ) -> np.ndarray:
+    """The ``k + 1`` non-zero B-splines ``(k + 1, frames)`` at every frame of intervals starting
+    at knot ``t_all[base]`` and ``spans`` frames long, flat over the intervals' frames.
 
     An interval's values depend only on its length and its knots' distances from its start,
     and the knot sets of a clip's channels repeat those a lot (FITPACK halves intervals: a
@@ -186,12 +189,13 @@ def _interval_values(t_all: np.ndarray, base: np.ndarray, spans: np.ndarray, k: 
             f = previous[i - 1] / (right - left)
             h[i - 1] = h[i - 1] + f * (right - x)
             h[i] = f * (x - left)
+    h = np.stack(h)
     if which is None:
         return h
     # frame f of an interval reads row heads[its distinct interval] + (f − its first frame)
     firsts = np.concatenate([[0], np.cumsum(spans)])
     rows = np.repeat(heads[which] - firsts[:-1], spans) + np.arange(firsts[-1])
-    return [v[rows] for v in h]
+    return np.take(h, rows, axis=1)
 
 
 def _distinct_intervals(t_all: np.ndarray, base: np.ndarray, spans: np.ndarray, k: int

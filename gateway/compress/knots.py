@@ -123,10 +123,15 @@ def _stage_fits(y: np.ndarray, w: np.ndarray, k: int, stages, memo: dict) -> dic
     except SingularFit:
         fitted = np.stack([least_squares_fit(y[c], w[c], kn, k) for c, _, kn in todo])
         coefficients = [None] * len(todo)
-    r = ((w[rows] * (fitted - y[rows])) ** 2).ravel()
+    r = np.subtract(fitted, y[rows], out=fitted)
+    r *= w[rows]
+    r *= r
+    r = r.ravel()
     fpint = basis.per_interval(r)
     # a point on an interior knot starts its interval: give half of it to the one before
-    inner = np.delete(np.arange(len(fpint)), basis.interval_offsets[:-1])
+    inner = np.ones(len(fpint), dtype=bool)
+    inner[basis.interval_offsets[:-1]] = False
+    inner = np.flatnonzero(inner)
     half = 0.5 * r[basis.interval_starts[inner]]
     fpint[inner] -= half
     fpint[inner - 1] += half
@@ -163,8 +168,13 @@ def _add_knots(knots: np.ndarray, fpint: np.ndarray, count: int, m: int, limit: 
     ones) that still has a data point inside, at its middle data point, sharing its residual
     between the halves in proportion to their data points."""
     count = min(count, limit - len(knots))
-    starts = np.concatenate([[0], knots])
-    inner = np.concatenate([knots, [m - 1]]) - starts - 1
+    starts = np.empty(len(knots) + 1, dtype=np.int64)
+    starts[0] = 0
+    starts[1:] = knots
+    inner = np.empty_like(starts)
+    inner[:-1] = knots
+    inner[-1] = m - 1
+    inner -= starts + 1
     open_ = np.flatnonzero((inner > 0) & (fpint > 0.0))
     # only the ``count`` largest intervals (the heap's order: residual, then start) or halves
     # of them can be split in ``count`` steps: a half is smaller than its whole
@@ -190,16 +200,22 @@ def split_by_heap(neg, start, inside, count: int) -> list[int]:
     heap = list(zip(neg.tolist(), start.tolist(), inside.tolist(), strict=True))
     heapq.heapify(heap)
     added: list[int] = []
+    # no two entries compare equal (pieces have distinct starts), so the pops come in one order
+    # however the heap is laid out: a child replaces its parent at the top in one step
     for _ in range(count):
         if not heap:
             break
-        neg_f, first, n = heapq.heappop(heap)
+        neg_f, first, n = heap[0]
         half = n // 2 + 1
         left, right = half - 1, n - half
         if left > 0:
-            heapq.heappush(heap, (neg_f * left / n, first, left))
-        if right > 0:
-            heapq.heappush(heap, (neg_f * right / n, first + half, right))
+            heapq.heapreplace(heap, (neg_f * left / n, first, left))
+            if right > 0:
+                heapq.heappush(heap, (neg_f * right / n, first + half, right))
+        elif right > 0:
+            heapq.heapreplace(heap, (neg_f * right / n, first + half, right))
+        else:
+            heapq.heappop(heap)
         added.append(first + half)
     return added
 
