@@ -104,9 +104,15 @@ class FrameBasis:
         local = np.arange(len(starts)) - np.repeat(heads, lengths + 1)
         self.interval_first = local + np.repeat(self.offsets[:-1], lengths + 1)
         self.first = np.repeat(self.interval_first, spans)
-        t_all = np.concatenate([knot_vector(F, kn, k) for kn in knot_sets]) if C else \
-            np.zeros(0)
+        # every channel's knot_vector, one after another
         t_offsets = np.concatenate([[0], np.cumsum(lengths + 2 * k + 2)])
+        t_all = np.full(int(t_offsets[-1]), float(max(F - 1, 0)))
+        ends = np.arange(k + 1)
+        t_all[(t_offsets[:-1, None] + ends).ravel()] = 0.0
+        inside = np.ones(len(t_all), dtype=bool)
+        inside[(t_offsets[:-1, None] + ends).ravel()] = False
+        inside[(t_offsets[1:, None] - 1 - ends).ravel()] = False
+        t_all[inside] = flat_knots
         base = local + k + np.repeat(t_offsets[:-1], lengths + 1)  # t index of each interval
         self.values = _interval_values(t_all, base, spans, k)  # (k + 1, C·F)
 

@@ -54,6 +54,7 @@ def place_knots(values: np.ndarray, smoothings, weights: np.ndarray | None = Non
     channels, m = y.shape
     w = np.ones_like(y) if weights is None else np.atleast_2d(np.asarray(weights,
                                                                           dtype=np.float64))
+    w2 = w * w
     s = np.asarray(smoothings, dtype=np.float64).reshape(channels)
     k = degree
     result: list[np.ndarray | None] = [None] * channels
@@ -69,7 +70,7 @@ def place_knots(values: np.ndarray, smoothings, weights: np.ndarray | None = Non
     for _ in range(m):
         if not active:
             break
-        fits = _stage_fits(y, w, k, [(c, keys[c], knots[c]) for c in active], memo)
+        fits = _stage_fits(y, w, w2, k, [(c, keys[c], knots[c]) for c in active], memo)
         still = []
         for c in active:
             fp, fpint, _ = fits[c]
@@ -101,7 +102,8 @@ def place_knots(values: np.ndarray, smoothings, weights: np.ndarray | None = Non
     return result
 
 
-def _stage_fits(y: np.ndarray, w: np.ndarray, k: int, stages, memo: dict) -> dict:
+def _stage_fits(y: np.ndarray, w: np.ndarray, w2: np.ndarray, k: int, stages, memo: dict
+                ) -> dict:
     """``fp`` and ``fpint`` (the squared weighted residual of each knot interval, a point on a
     knot counting half to each side, as ``fpcurf`` splits it) of the least-squares spline of
     each ``(channel, key, knots)``, from ``memo`` or fitted together."""
@@ -117,7 +119,7 @@ def _stage_fits(y: np.ndarray, w: np.ndarray, k: int, stages, memo: dict) -> dic
     rows = [c for c, _, _ in todo]
     basis = FrameBasis(y.shape[1], [kn for _, _, kn in todo], k)
     try:
-        stacked = basis.least_squares(y[rows], w[rows] ** 2)
+        stacked = basis.least_squares(y[rows], w2[rows])
         fitted = basis.evaluate(stacked)
         coefficients = basis.split(stacked)
     except SingularFit:
