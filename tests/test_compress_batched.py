@@ -4,6 +4,7 @@ knot splits of a stage at once, one-pass prices and bit counts for the allocatio
 
 from __future__ import annotations
 
+import heapq
 import math
 
 import numpy as np
@@ -105,6 +106,36 @@ def test_splits_together_are_the_heaps():
         count = int(rng.integers(1, 300))
         assert list(split_together(neg, start, inside, count)) \
             == split_by_heap(neg, start, inside, count)
+
+
+def _fpknot_pops(neg, start, inside, count):
+    """fpknot's splits as plain pop-then-push on a heap (the reference ``split_by_heap``'s
+    in-place replacement must reproduce)."""
+    heap = list(zip(neg.tolist(), start.tolist(), inside.tolist(), strict=True))
+    heapq.heapify(heap)
+    added = []
+    for _ in range(count):
+        if not heap:
+            break
+        f, a, n = heapq.heappop(heap)
+        half = n // 2 + 1
+        if half - 1 > 0:
+            heapq.heappush(heap, (f * (half - 1) / n, a, half - 1))
+        if n - half > 0:
+            heapq.heappush(heap, (f * (n - half) / n, a + half, n - half))
+        added.append(a + half)
+    return added
+
+
+def test_heap_splits_are_fpknots_pops():
+    rng = np.random.default_rng(5)
+    for trial in range(200):
+        n = int(rng.integers(1, 30))
+        inside = rng.integers(1, 60, n)
+        start = np.cumsum(inside + 1) - inside - 1
+        neg = -(np.round(rng.exponential(3.0, n)) + 1.0 if trial % 2 else rng.exponential(1, n))
+        count = int(rng.integers(1, 200))
+        assert split_by_heap(neg, start, inside, count) == _fpknot_pops(neg, start, inside, count)
 
 
 def test_batched_curves_are_the_one_by_one_curves(comp):

@@ -55,7 +55,7 @@ def place_knots(values: np.ndarray, smoothings, weights: np.ndarray | None = Non
     w = np.ones_like(y) if weights is None else np.atleast_2d(np.asarray(weights,
                                                                           dtype=np.float64))
     w2 = w * w
-    s = np.asarray(smoothings, dtype=np.float64).reshape(channels)
+    s = np.asarray(smoothings, dtype=np.float64).reshape(channels).tolist()
     k = degree
     result: list[np.ndarray | None] = [None] * channels
     if m <= k + 1:
