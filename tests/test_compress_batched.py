@@ -109,8 +109,7 @@ def test_splits_together_are_the_heaps():
 
 
 def _fpknot_pops(neg, start, inside, count):
-    """fpknot's splits as plain pop-then-push on a heap (the reference ``split_by_heap``'s
-    in-place replacement must reproduce)."""
+    """fpknot's splits as the plain loop it is: pop the largest residual, push both halves."""
     heap = list(zip(neg.tolist(), start.tolist(), inside.tolist(), strict=True))
     heapq.heapify(heap)
     added = []

@@ -104,26 +104,18 @@ class FrameBasis:
         local = np.arange(len(starts)) - np.repeat(heads, lengths + 1)
         self.interval_first = local + np.repeat(self.offsets[:-1], lengths + 1)
         self.first = np.repeat(self.interval_first, spans)
-        # every channel's knot_vector, one after another
+        t_all = np.concatenate([knot_vector(F, kn, k) for kn in knot_sets]) if C else \
+            np.zeros(0)
         t_offsets = np.concatenate([[0], np.cumsum(lengths + 2 * k + 2)])
-        t_all = np.full(int(t_offsets[-1]), float(max(F - 1, 0)))
-        ends = np.arange(k + 1)
-        t_all[(t_offsets[:-1, None] + ends).ravel()] = 0.0
-        inside = np.ones(len(t_all), dtype=bool)
-        inside[(t_offsets[:-1, None] + ends).ravel()] = False
-        inside[(t_offsets[1:, None] - 1 - ends).ravel()] = False
-        t_all[inside] = flat_knots
         base = local + k + np.repeat(t_offsets[:-1], lengths + 1)  # t index of each interval
-        self.values = _interval_values(t_all, base, spans, k)  # (k + 1, C·F)
+        self.values = _interval_values(t_all, base, spans, k)  # k + 1 arrays of C·F
 
     def evaluate(self, coefficients: np.ndarray) -> np.ndarray:
         """The splines with these stacked coefficients at every frame, ``(C, F)``."""
         c = np.asarray(coefficients, dtype=np.float64)
         out = self.values[0] * c[self.first]
-        term = np.empty_like(out)
-        for a in range(1, self.degree + 1):  # c[a:][first] is c[first + a]
-            np.multiply(self.values[a], np.take(c[a:], self.first), out=term)
-            out += term
+        for a in range(1, self.degree + 1):
+            out += self.values[a] * c[self.first + a]
         return out.reshape(self.channels, self.frames)
 
     def split(self, coefficients: np.ndarray) -> list[np.ndarray]:
@@ -144,12 +136,11 @@ class FrameBasis:
         y = np.asarray(values, dtype=np.float64).ravel()
         w2 = None if weights2 is None else np.asarray(weights2, dtype=np.float64).ravel()
         h = self.values
-        wh = h if w2 is None else h * w2
+        wh = h if w2 is None else [w2 * v for v in h]
         pairs = [(a, b) for a in range(k + 1) for b in range(a, k + 1)]
-        # one product at a time into one buffer (it stays in cache), summed per interval
-        product = np.empty(len(y))
-        sums = [self.per_interval(np.multiply(wh[a], h[b], out=product)) for a, b in pairs]
-        sums += [self.per_interval(np.multiply(wh[a], y, out=product)) for a in range(k + 1)]
+        # one product at a time, summed per interval (no (terms, C·F) array to fill)
+        sums = [self.per_interval(wh[a] * h[b]) for a, b in pairs]
+        sums += [self.per_interval(wh[a] * y) for a in range(k + 1)]
         n = int(self.offsets[-1])
         band = np.zeros((k + 1, n))  # solveh_banded's upper form: band[k + i − j, j] = A[i, j]
         rhs = np.zeros(n)
@@ -169,9 +160,9 @@ class FrameBasis:
 
 
 def _interval_values(t_all: np.ndarray, base: np.ndarray, spans: np.ndarray, k: int
-                     ) -> np.ndarray:
-    """The ``k + 1`` non-zero B-splines ``(k + 1, frames)`` at every frame of intervals starting
-    at knot ``t_all[base]`` and ``spans`` frames long, flat over the intervals' frames.
+                     ) -> list[np.ndarray]:
+    """The ``k + 1`` non-zero B-splines at every frame of intervals starting at knot
+    ``t_all[base]`` and ``spans`` frames long, flat over the intervals' frames.
 
     An interval's values depend only on its length and its knots' distances from its start,
     and the knot sets of a clip's channels repeat those a lot (FITPACK halves intervals: a
@@ -195,13 +186,12 @@ def _interval_values(t_all: np.ndarray, base: np.ndarray, spans: np.ndarray, k: 
             f = previous[i - 1] / (right - left)
             h[i - 1] = h[i - 1] + f * (right - x)
             h[i] = f * (x - left)
-    h = np.stack(h)
     if which is None:
         return h
     # frame f of an interval reads row heads[its distinct interval] + (f − its first frame)
     firsts = np.concatenate([[0], np.cumsum(spans)])
     rows = np.repeat(heads[which] - firsts[:-1], spans) + np.arange(firsts[-1])
-    return np.take(h, rows, axis=1)
+    return [v[rows] for v in h]
 
 
 def _distinct_intervals(t_all: np.ndarray, base: np.ndarray, spans: np.ndarray, k: int

@@ -54,8 +54,7 @@ def place_knots(values: np.ndarray, smoothings, weights: np.ndarray | None = Non
     channels, m = y.shape
     w = np.ones_like(y) if weights is None else np.atleast_2d(np.asarray(weights,
                                                                           dtype=np.float64))
-    w2 = w * w
-    s = np.asarray(smoothings, dtype=np.float64).reshape(channels).tolist()
+    s = np.asarray(smoothings, dtype=np.float64).reshape(channels)
     k = degree
     result: list[np.ndarray | None] = [None] * channels
     if m <= k + 1:
@@ -70,7 +69,7 @@ def place_knots(values: np.ndarray, smoothings, weights: np.ndarray | None = Non
     for _ in range(m):
         if not active:
             break
-        fits = _stage_fits(y, w, w2, k, [(c, keys[c], knots[c]) for c in active], memo)
+        fits = _stage_fits(y, w, k, [(c, keys[c], knots[c]) for c in active], memo)
         still = []
         for c in active:
             fp, fpint, _ = fits[c]
@@ -102,8 +101,7 @@ def place_knots(values: np.ndarray, smoothings, weights: np.ndarray | None = Non
     return result
 
 
-def _stage_fits(y: np.ndarray, w: np.ndarray, w2: np.ndarray, k: int, stages, memo: dict
-                ) -> dict:
+def _stage_fits(y: np.ndarray, w: np.ndarray, k: int, stages, memo: dict) -> dict:
     """``fp`` and ``fpint`` (the squared weighted residual of each knot interval, a point on a
     knot counting half to each side, as ``fpcurf`` splits it) of the least-squares spline of
     each ``(channel, key, knots)``, from ``memo`` or fitted together."""
@@ -119,21 +117,16 @@ def _stage_fits(y: np.ndarray, w: np.ndarray, w2: np.ndarray, k: int, stages, me
     rows = [c for c, _, _ in todo]
     basis = FrameBasis(y.shape[1], [kn for _, _, kn in todo], k)
     try:
-        stacked = basis.least_squares(y[rows], w2[rows])
+        stacked = basis.least_squares(y[rows], w[rows] ** 2)
         fitted = basis.evaluate(stacked)
         coefficients = basis.split(stacked)
     except SingularFit:
         fitted = np.stack([least_squares_fit(y[c], w[c], kn, k) for c, _, kn in todo])
         coefficients = [None] * len(todo)
-    r = np.subtract(fitted, y[rows], out=fitted)
-    r *= w[rows]
-    r *= r
-    r = r.ravel()
+    r = ((w[rows] * (fitted - y[rows])) ** 2).ravel()
     fpint = basis.per_interval(r)
     # a point on an interior knot starts its interval: give half of it to the one before
-    inner = np.ones(len(fpint), dtype=bool)
-    inner[basis.interval_offsets[:-1]] = False
-    inner = np.flatnonzero(inner)
+    inner = np.delete(np.arange(len(fpint)), basis.interval_offsets[:-1])
     half = 0.5 * r[basis.interval_starts[inner]]
     fpint[inner] -= half
     fpint[inner - 1] += half
@@ -170,13 +163,8 @@ def _add_knots(knots: np.ndarray, fpint: np.ndarray, count: int, m: int, limit: 
     ones) that still has a data point inside, at its middle data point, sharing its residual
     between the halves in proportion to their data points."""
     count = min(count, limit - len(knots))
-    starts = np.empty(len(knots) + 1, dtype=np.int64)
-    starts[0] = 0
-    starts[1:] = knots
-    inner = np.empty_like(starts)
-    inner[:-1] = knots
-    inner[-1] = m - 1
-    inner -= starts + 1
+    starts = np.concatenate([[0], knots])
+    inner = np.concatenate([knots, [m - 1]]) - starts - 1
     open_ = np.flatnonzero((inner > 0) & (fpint > 0.0))
     # only the ``count`` largest intervals (the heap's order: residual, then start) or halves
     # of them can be split in ``count`` steps: a half is smaller than its whole
@@ -202,22 +190,16 @@ def split_by_heap(neg, start, inside, count: int) -> list[int]:
     heap = list(zip(neg.tolist(), start.tolist(), inside.tolist(), strict=True))
     heapq.heapify(heap)
     added: list[int] = []
-    # no two entries compare equal (pieces have distinct starts), so the pops come in one order
-    # however the heap is laid out: a child replaces its parent at the top in one step
     for _ in range(count):
         if not heap:
             break
-        neg_f, first, n = heap[0]
+        neg_f, first, n = heapq.heappop(heap)
         half = n // 2 + 1
         left, right = half - 1, n - half
         if left > 0:
-            heapq.heapreplace(heap, (neg_f * left / n, first, left))
-            if right > 0:
-                heapq.heappush(heap, (neg_f * right / n, first + half, right))
-        elif right > 0:
-            heapq.heapreplace(heap, (neg_f * right / n, first + half, right))
-        else:
-            heapq.heappop(heap)
+            heapq.heappush(heap, (neg_f * left / n, first, left))
+        if right > 0:
+            heapq.heappush(heap, (neg_f * right / n, first + half, right))
         added.append(first + half)
     return added
 
