@@ -95,15 +95,20 @@ def test_stage_memo_changes_no_knot(comp):
     assert np.allclose(c, basis.least_squares(y[:1], w[:1] ** 2), rtol=0, atol=1e-12)
 
 
-def test_splits_together_are_the_heaps():
-    rng = np.random.default_rng(11)
+def _interval_cases(seed: int, intervals: int, frames: int, splits: int):
+    """200 random heaps of intervals ``(neg residual, start, inside, count)``; every other one
+    with residuals of whole numbers (exact ties, which must break by start as the heap does)."""
+    rng = np.random.default_rng(seed)
     for trial in range(200):
-        n = int(rng.integers(1, 40))
-        inside = rng.integers(1, 150, n)
+        n = int(rng.integers(1, intervals))
+        inside = rng.integers(1, frames, n)
         start = np.cumsum(inside + 1) - inside - 1
-        # exact ties (residuals of whole numbers) must break by start as the heap does
         neg = -(np.round(rng.exponential(3.0, n)) + 1.0 if trial % 2 else rng.exponential(1, n))
-        count = int(rng.integers(1, 300))
+        yield neg, start, inside, int(rng.integers(1, splits))
+
+
+def test_splits_together_are_the_heaps():
+    for neg, start, inside, count in _interval_cases(11, 40, 150, 300):
         assert list(split_together(neg, start, inside, count)) \
             == split_by_heap(neg, start, inside, count)
 
@@ -127,13 +132,7 @@ def _fpknot_pops(neg, start, inside, count):
 
 
 def test_heap_splits_are_fpknots_pops():
-    rng = np.random.default_rng(5)
-    for trial in range(200):
-        n = int(rng.integers(1, 30))
-        inside = rng.integers(1, 60, n)
-        start = np.cumsum(inside + 1) - inside - 1
-        neg = -(np.round(rng.exponential(3.0, n)) + 1.0 if trial % 2 else rng.exponential(1, n))
-        count = int(rng.integers(1, 200))
+    for neg, start, inside, count in _interval_cases(5, 30, 60, 200):
         assert split_by_heap(neg, start, inside, count) == _fpknot_pops(neg, start, inside, count)
 
 

@@ -141,7 +141,7 @@ POST_HEURISTIC_STEEPER = 1.1
 #: steps of ~1 % as knots come and go, so a narrower window costs extra whole-clip fits).
 ERROR_SLACK = 0.02
 #: Gauss–Seidel sweeps of ``rd``'s error-compensating refit (17_10 at 62:1: 1, 2, 5 sweeps
-#: gave 1.47, 1.43, 1.38 cm; each costs about one second there).
+#: gave 1.47, 1.43, 1.38 cm, when a sweep took about a second there; now ~10 ms).
 COMPENSATION_SWEEPS = 8
 #: Rounds of ``rd``'s refit loop at most (refit, size check, a smaller budget).
 REFIT_ROUNDS = 6
