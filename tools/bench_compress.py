@@ -96,7 +96,8 @@ def measure(motion, repeat: int, **kw) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--clips", default="17_10,85_12,both")
-    ap.add_argument("--rd", action="store_true", help="also the rd method (the slowest: 33–37× real time at 62:1 here)")
+    ap.add_argument("--rd", action="store_true",
+                    help="also the rd method (the slowest: 33–37× real time at 62:1 here)")
     ap.add_argument("--methods", default="",
                     help="only the settings of these methods (comma-separated; default all)")
     ap.add_argument("--repeat", type=int, default=1, help="runs per point; the fastest counts")
