@@ -174,10 +174,12 @@ FEW_COEFFICIENTS = 20
 #: 17_10, 85_12, 60_01, 85_14 minutes at 62:1 and of table_3_1 are those of the whole table;
 #: with 2, 17_10's change.
 ABOVE_FITPACK = 4
-#: The first pass places FITPACK's knots at the tolerances other than τ only for the channels
-#: whose τ curves are on their own rate–distortion hull (with the evenly knotted options);
-#: the others' evenly spaced counts then reach this many further (τ/2, the tightest level,
-#: has about 1.7 times τ's coefficients: 2–3 counts).
+#: Each pass tabulates FITPACK's knots at the tolerances other than τ only for the channels
+#: whose τ curves are on their own rate–distortion hull among that pass's options (τ's and the
+#: evenly knotted ones; later passes reuse the knots placed before, placing only for channels
+#: new to the hull); in the first pass the evenly spaced counts then reach this many further
+#: above τ's coefficients (τ/2, the tightest level, has about 1.7 times as many: 2–3 counts).
+#: On the 17_10 and 85_12 minutes 19–30 of 69 channels; rd at 62:1 there 2.2 → 1.7 CPU s.
 PRUNE_LEVELS = True
 LEVEL_REACH = 3
 #: ``rd`` at an error bound accepts an RMSE within this fraction below it (each try is one
