@@ -72,24 +72,22 @@ def test_pair_llr_is_the_two_covariance_likelihood_ratio():
     within, between = a @ a.T + np.eye(4), b @ b.T + np.eye(4)
     mean = rng.normal(size=4)
     probes, gallery = rng.normal(size=(3, 4)), rng.normal(size=(2, 4))
-    got = pair_llr(probes, gallery, mean, within, between)
     post = np.linalg.inv(np.linalg.inv(between) + np.linalg.inv(within))
-    for i, x in enumerate(probes):
-        for j, y in enumerate(gallery):
-            centre = mean + post @ np.linalg.solve(within, y - mean)
-            want = (_log_normal(x, centre, within + post)
-                    - _log_normal(x, mean, between + within))
-            assert got[i, j] == pytest.approx(want, abs=1e-9)
-    # a noisier probe (a live window): p(x | y) = N(centre, W_win + C), p(x) = N(m, B + W_win)
+
+    def check(got, probe_within):
+        # p(x | y) = N(centre, W_probe + C), p(x) = N(m, B + W_probe)
+        for i, x in enumerate(probes):
+            for j, y in enumerate(gallery):
+                centre = mean + post @ np.linalg.solve(within, y - mean)
+                want = (_log_normal(x, centre, probe_within + post)
+                        - _log_normal(x, mean, between + probe_within))
+                assert got[i, j] == pytest.approx(want, abs=1e-9)
+
+    check(pair_llr(probes, gallery, mean, within, between), within)
+    # a noisier probe (a live window)
     c = rng.normal(size=(4, 4))
     window = within + c @ c.T
-    got = pair_llr(probes, gallery, mean, within, between, window)
-    for i, x in enumerate(probes):
-        for j, y in enumerate(gallery):
-            centre = mean + post @ np.linalg.solve(within, y - mean)
-            want = (_log_normal(x, centre, window + post)
-                    - _log_normal(x, mean, between + window))
-            assert got[i, j] == pytest.approx(want, abs=1e-9)
+    check(pair_llr(probes, gallery, mean, within, between, window), window)
 
 
 def test_same_walker_scores_high_and_strangers_low(walks):
