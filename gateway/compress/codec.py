@@ -30,7 +30,6 @@ from gateway.compress.allocate import (
     EqualSlope,
     SampledDistortion,
     channel_leverage,
-    choose_at_slope,
     fit_weights,
     hull_options,
     optimise_allocation,
@@ -363,9 +362,16 @@ class RDTable:
     def allocation(self, budget_bits: float) -> np.ndarray:
         """``allocate.lagrangian_allocation`` of this table (its hull options kept between
         calls)."""
+        return self._equal_slope().allocate(budget_bits)
+
+    def choice_at(self, lam: float) -> np.ndarray:
+        """``allocate.choose_at_slope`` of this table (the same hull options)."""
+        return self._equal_slope().choose(lam)
+
+    def _equal_slope(self) -> EqualSlope:
         if self._slopes is None:
             self._slopes = EqualSlope(self.distortion, self.rate)
-        return self._slopes.allocate(budget_bits)
+        return self._slopes
 
 
 @dataclass
@@ -845,25 +851,22 @@ class ClipCompressor:
                      ) -> list[ChannelCurve]:
         """The cheapest equal-slope choice whose RMSE stays within ``max_rmse_cm``."""
         def error(lam: float) -> float:
-            choice = choose_at_slope(table.distortion, table.rate, lam)
+            choice = table.choice_at(lam)
             key = choice.tobytes()
             if key in errors:  # the error is a staircase in λ: the search's last steps
                 return errors[key] * self.unit_cm  # often land on a tread measured already
-            for i, k in enumerate(choice.tolist()):
-                if (i, k) not in decoded:  # most channels keep their option from try to try
-                    decoded[(i, k)] = table.curve(i, k).evaluate(self.frames)
-            errors[key] = self.distortion(np.stack([decoded[(i, k)] for i, k in
-                                                    enumerate(choice.tolist())], axis=1))
+            # (most channels keep their option from try to try: :meth:`values` decodes each
+            # curve once)
+            errors[key] = self.distortion(self.values(table.pick(choice)))
             return errors[key] * self.unit_cm
 
-        decoded: dict[tuple[int, int], np.ndarray] = {}
         errors: dict[bytes, float] = {}
 
         # slope scale: squared file units per bit for this error spread over the channels
         start = (max_rmse_cm / self.unit_cm) ** 2 / (self.num_coded * 100.0)
         lam = search_log(error, max_rmse_cm, start, (start * 1e-12, start * 1e12),
                          increasing=True, slack=RD_ERROR_SLACK, progress=progress)
-        return table.pick(choose_at_slope(table.distortion, table.rate, lam))
+        return table.pick(table.choice_at(lam))
 
     def values(self, curves: list[ChannelCurve]) -> np.ndarray:
         """Decoded coded-channel values ``(frames, coded)`` of a list of curves (each curve
