@@ -25,7 +25,7 @@ from gateway.compress.bspline import (
     solve_factored,
     well_conditioned,
 )
-from gateway.compress.spline import PREDICTORS
+from gateway.compress.spline import PREDICTORS, magnitude_cost
 
 
 class Basis:
@@ -191,7 +191,7 @@ class BandedFit:
 
 #: ``spline.residual_cost``'s bits of each magnitude below this, looked up instead of a
 #: logarithm per residual (the same expression on the same integers: equal bit for bit).
-_MAGNITUDE_BITS = 1.0 + 2.0 * np.log2(1.0 + np.arange(4096, dtype=np.float64))
+_MAGNITUDE_BITS = magnitude_cost(np.arange(4096, dtype=np.float64))
 
 
 def magnitude_bits(r: np.ndarray) -> np.ndarray:
@@ -200,7 +200,7 @@ def magnitude_bits(r: np.ndarray) -> np.ndarray:
     out = np.take(_MAGNITUDE_BITS, a, mode="clip")
     big = a >= len(_MAGNITUDE_BITS)
     if big.any():
-        out[big] = 1.0 + 2.0 * np.log2(1.0 + a[big].astype(np.float64))
+        out[big] = magnitude_cost(a[big].astype(np.float64))
     return out
 
 

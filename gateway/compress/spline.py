@@ -189,10 +189,14 @@ def undo_prediction(r: np.ndarray, predictor: int) -> np.ndarray:
     return q
 
 
+def magnitude_cost(magnitude: np.ndarray) -> np.ndarray:
+    """Bits of each residual magnitude (float) under an Exp-Golomb-like code: 1 + 2·log₂(1 + m)."""
+    return 1.0 + 2.0 * np.log2(1.0 + magnitude)
+
+
 def residual_cost(r: np.ndarray) -> float:
     """A rough bit count of residuals under an Exp-Golomb-like code (chooses the predictor)."""
-    mag = np.abs(np.asarray(r, dtype=np.float64))
-    return float(np.sum(1.0 + 2.0 * np.log2(1.0 + mag)))
+    return float(np.sum(magnitude_cost(np.abs(np.asarray(r, dtype=np.float64)))))
 
 
 def best_predictor(q: np.ndarray) -> int:
