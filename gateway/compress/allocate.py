@@ -72,13 +72,20 @@ def channel_motions(skeleton: Skeleton, channels: np.ndarray, joints, fast: bool
 _last_transforms: list = []  # [(skeleton, key, fast, world_r, world_p)]: the last motion's
 
 
+def content_key(values: np.ndarray) -> bytes:
+    """A digest of an array's shape and contents: the key of caches that hold results for a
+    motion or for decoded values, without holding (or comparing) the array itself."""
+    values = np.ascontiguousarray(values)
+    return hashlib.blake2b(values.tobytes(), digest_size=16,
+                           person=str(values.shape).encode()[:16]).digest()
+
+
 def _transforms(skeleton: Skeleton, channels: np.ndarray, fast: bool
                 ) -> tuple[np.ndarray, np.ndarray]:
     """``kinematics.global_transforms``, kept for the last motion: a compressor asks for the
     same motion's channel motions twice (its leverage, then ``rd``'s position Jacobian)."""
     values = np.ascontiguousarray(channels)
-    key = hashlib.blake2b(values.tobytes(), digest_size=16,
-                          person=str(values.shape).encode()[:16]).digest()
+    key = content_key(values)
     for held, k, f, world_r, world_p in _last_transforms:
         if held is skeleton and k == key and f == fast:
             return world_r, world_p

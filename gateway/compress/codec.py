@@ -18,7 +18,6 @@ heuristic's ±α probes of every channel are fitted, priced and sized together.
 
 from __future__ import annotations
 
-import hashlib
 import math
 import time
 from collections.abc import Callable
@@ -30,6 +29,7 @@ from gateway.compress.allocate import (
     EqualSlope,
     SampledDistortion,
     channel_leverage,
+    content_key,
     fit_weights,
     hull_options,
     optimise_allocation,
@@ -934,8 +934,7 @@ class ClipCompressor:
         the decoded motion (kept for the last few values: ``rd`` measures its best choice's
         error, then its per-joint errors, then reports it)."""
         values = np.ascontiguousarray(coded_values, dtype=np.float64)
-        key = hashlib.blake2b(values.tobytes(), digest_size=16,
-                              person=str(values.shape).encode()[:16]).digest()
+        key = content_key(values)
         hit = self._distances.get(key)
         if hit is None:
             channels = self.decoded_channels(values)
