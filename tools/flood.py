@@ -47,6 +47,10 @@ from gateway.stream import StreamParams, authlink, packet  # noqa: E402
 from gateway.stream.encoder import StreamEncoder  # noqa: E402
 
 MAX_STREAMS = 64
+#: With ``late_start`` the flood goes on past ``seconds`` until the real stream has joined (its
+#: frames decode while flooded) or this much longer: how soon it joins depends on which of its
+#: headers reach the decoder, which on a loaded machine is not the first.
+JOIN_DEADLINE_S = 10.0
 
 
 def real_datagrams(authenticated: bool) -> tuple[list[bytes], float]:
@@ -100,9 +104,12 @@ def one_run(work: Path, factor: float, seconds: float, key_file: str | None, see
         flood = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         began = time.monotonic()
         next_sample = began
-        while (now := time.monotonic()) < began + seconds:
+        started = joined = None  # seconds into the flood: the late gateway's start, its join
+        while (now := time.monotonic()) < began + seconds or (
+                late_start and joined is None and now < began + seconds + JOIN_DEADLINE_S):
             if gateway is None and now > began + 1.0:  # not waiting for it: the flood goes on
                 gateway = Daemon("run", work / "gateway.toml", work / "gateway.log")
+                started = now - began
             due = int((now - began) * rate)
             while sent < due:
                 d = bytearray(rng.choice(pool))
@@ -114,14 +121,19 @@ def one_run(work: Path, factor: float, seconds: float, key_file: str | None, see
                 samples.append(rss)
                 peak_rss = max(peak_rss, hwm)
                 next_sample = now + 0.2
+                # the flood's sessions never join: a stream decoding frames is the real one
+                if (late_start and joined is None
+                        and max(decoder.status_numbers(r": frames (\d+)"), default=0) > 0):
+                    joined = now - began
             time.sleep(0.005)
         flood_seconds = time.monotonic() - began
         flood.close()
         overlap = gateway is not None and "READY=1" in gateway.notify.lines()
         if gateway is not None:
             gateway.ready()
-            wait_for(lambda: max(decoder.status_numbers(r": frames (\d+)"), default=0) > 30, 15,
-                     "the real stream after the flood")
+            # enough frames once in to measure it (the RMSE after its first second)
+            wait_for(lambda: max(decoder.status_numbers(r": frames (\d+)"), default=0) > 150,
+                     15, "the real stream after the flood")
         peak_streams = max(decoder.status_numbers(r"STATUS=(\d+) streams"), default=0)
         rss, hwm = decoder.memory_kb()
         peak_rss = max(peak_rss, hwm)
@@ -151,6 +163,9 @@ def one_run(work: Path, factor: float, seconds: float, key_file: str | None, see
     return {"factor": factor, "late_start": late_start, "evicted": evicted,
             "real_first_frame": real["first_frame"] if real else None,
             "streamed_during_flood": overlap,
+            "joined_during_flood": joined is not None,
+            # from the late gateway's launch (its start-up included) to its first decoded frame
+            "join_seconds": None if joined is None or started is None else joined - started,
             "nominal_rate": nominal, "flood_rate": sent / flood_seconds,
             "flood_datagrams": sent, "seconds": flood_seconds, "peak_streams": peak_streams,
             "max_streams": MAX_STREAMS, "peak_rss_mb": peak_rss / 1024,
