@@ -41,6 +41,6 @@ def test_fuzzer_finds_no_crash_and_accounts_for_every_datagram(fuzz_tool, tmp_pa
         assert set(row["made"]) == kinds
         assert row["frames_decoded"] > 0 and row["accepted"]["data_packets"] > 0
         drops = row["drops"]
-        assert {"checksum", "length", "version", "short"} <= set(drops)
+        assert {"checksum", "length", "version", "short", "end_contradicts"} <= set(drops)
         if with_key:
             assert {"forged", "replayed", "unknown_key", "short"} <= set(row["auth_drops"])

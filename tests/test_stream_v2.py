@@ -287,3 +287,32 @@ def test_a_fitted_hand_skeleton_streams_although_its_offsets_are_rounded_in_the_
     assert dec.counters["malformed"] == 0 and len(frames) == hand.frames
     assert_lossless(np.stack([frames[i] for i in range(hand.frames)]), hand.channels,
                     hand.skeleton)
+
+
+@pytest.mark.parametrize("method", ["simple", "ildpc", "v2", "erasure"])
+def test_an_end_claiming_fewer_frames_than_the_stream_showed_is_dropped_not_obeyed(motion,
+                                                                                  method):
+    """A CRC-valid END_OF_STREAM whose frame count is below a frame already received (forged,
+    or a corrupt count) cannot be the end: it is counted under ``malformed_end_contradicts``
+    and the stream decodes on to its real end exactly as without it."""
+    params = _params(method) if method in ("v2", "erasure") else StreamParams(
+        method=method, interleave_window=8, syndrome_offset=4, lookahead=4,
+        header_interval_s=0.5)
+    sent = _encode(motion, params)
+    clean, expected = _decode(sent)
+    half = len(sent) // 2
+    version = 2 if method in ("v2", "erasure") else 1
+    forged = [packet.serialize(packet.EndOfStream(5, 10**6, 0, frames), version=version)
+              for frames in (0, 10, 40)]
+    dec, decoded = _decode(sent[:half] + forged + sent[half:])
+    assert dec.counters["malformed_end_contradicts"] == 3
+    assert dec.counters["end_packets"] == clean.counters["end_packets"] == 1
+    assert sum(dec.datagram_outcomes().values()) == dec.counters["datagrams"]
+    assert sorted(decoded) == sorted(expected) == list(range(motion.frames))
+    for f in expected:
+        np.testing.assert_array_equal(decoded[f], expected[f])
+    # an end that claims at least what the stream showed still ends it there
+    dec, decoded = _decode(sent[:half] + [packet.serialize(
+        packet.EndOfStream(5, 10**6, 0, 100), version=version)])
+    assert dec.ended and dec.counters.get("malformed_end_contradicts", 0) == 0
+    assert sorted(decoded) == list(range(100))

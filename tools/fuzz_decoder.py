@@ -1,16 +1,17 @@
 """Fuzzer: millions of mutated and random datagrams into stream decoders joined to real streams.
 
 Each stream method (``gateway.stream.METHODS``: whatever the stream header may announce) gets a
-real stream of ``tests/fixtures/cmu_60_01_short.bvh``.  The stream's own datagrams flow in order
+real stream of ``tests/fixtures/cmu_60_01_short.bvh``. The stream's own datagrams flow in order
 while hostile ones are mixed in: random bytes, truncations, bit flips, wrong lengths, huge
 fragment counts, wrong versions and types, forged header fields and checksum-valid garbage
-bodies, replays.  With ``--key FILE`` every datagram goes through ``auth.Opener`` first, and
-the hostile mix adds envelope forgeries, replays of sealed datagrams and authentic garbage
-(mutated stream datagrams sealed with the real key, i.e. a compromised sender).
+bodies, replays, forged END_OF_STREAMs (the stream's id, any count up to its real one). With
+``--key FILE`` every datagram goes through ``auth.Opener`` first, and the hostile mix adds
+envelope forgeries, replays of sealed datagrams and authentic garbage (mutated stream datagrams
+sealed with the real key, i.e. a compromised sender).
 
-A crash is an exception escaping ``Opener.open``/``StreamDecoder.feed``, a datagram the
-decoder counted as ``malformed_internal`` (its own last-resort catch), or an ERROR it logged.
-Every datagram fed must show up in exactly one ``datagram_outcomes()`` bucket.
+A crash is an exception escaping ``Opener.open``/``StreamDecoder.feed``, a datagram the decoder
+counted as ``malformed_internal`` (its own last-resort catch), or an ERROR it logged. Every
+datagram fed must show up in exactly one ``datagram_outcomes()`` bucket.
 
     .venv/bin/python tools/fuzz_decoder.py --count 1000000 [--key FILE] [--json]
 """
@@ -49,7 +50,8 @@ REAL_EVERY = 25
 #: header fields a forger may set: (offset, struct format)
 FIELDS = [(2, ">B"), (3, ">B"), (4, ">I"), (8, ">I"), (12, ">I"), (16, ">H")]
 MUTATIONS = ("random", "truncate", "bit_flip", "wrong_length", "huge_count", "wrong_version",
-             "wrong_type", "forged_field", "garbage_body", "forged_fragment", "replay")
+             "wrong_type", "forged_field", "garbage_body", "forged_fragment", "replay",
+             "forged_end")
 ENVELOPE_MUTATIONS = ("env_random", "env_flip", "env_truncate", "env_key_id", "env_mode",
                       "env_replay", "authentic_garbage")
 
@@ -67,6 +69,10 @@ class Mutator:
     def __init__(self, pool: list[bytes], rng: random.Random) -> None:
         self.pool = pool
         self.rng = rng
+        # the stream's own END_OF_STREAM (its last datagram): forged ends copy its wire version
+        self.end_datagram = pool[-1]
+        self.end = packet.parse(self.end_datagram)
+        assert isinstance(self.end, packet.EndOfStream), "the pool must end with its END"
 
     def make(self, kind: str) -> bytes:
         rng = self.rng
@@ -121,6 +127,13 @@ class Mutator:
             return packet.reseal(base)
         if kind == "replay":
             return bytes(base)
+        if kind == "forged_end":
+            # the stream's own id, a count anywhere up to its real one: an END below what the
+            # decoder already holds must be dropped, one above it ends the stream early
+            end = self.end
+            forged = packet.EndOfStream(end.stream_id, rng.randrange(2**32),
+                                        rng.randrange(end.clock + 1), rng.randrange(end.frames))
+            return packet.serialize(forged, version=self.end_datagram[2])
         raise ValueError(kind)
 
 

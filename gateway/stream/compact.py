@@ -289,6 +289,10 @@ class CompactDecoder:
             if p.blob_crc != self.description_crc:
                 self._drop("header_changed")
         elif isinstance(p, packet.EndOfStream):
+            if p.frames < max(self._newest_received() + 1, self.next_out):
+                # fewer frames than the stream has shown: forged or corrupt, never the end
+                self._drop("end_contradicts")
+                return
             self.counters["end_packets"] += 1
             self.ended = True
             if p.frames - self.next_out > self.max_gap:

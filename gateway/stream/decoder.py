@@ -201,6 +201,10 @@ class StreamDecoder:
             self._core.feed(d)
 
     def _end(self, end: packet.EndOfStream) -> None:
+        if end.frames < max(self._newest_frame() + 1, self.next_out):
+            # fewer frames than the stream has shown: forged or corrupt, never the end
+            self._drop("end_contradicts", f"end at {end.frames} frames")
+            return
         self.counters["end_packets"] += 1
         self._end_frames = end.frames
         self.ended = True
@@ -360,5 +364,6 @@ class StreamDecoder:
         return self.pop_ready()
 
     def _newest_frame(self) -> int:
+        """The newest frame a keyframe was received for; ``next_out − 1`` when none is held."""
         rows = np.flatnonzero(self.known.any(axis=1))
         return int(self.base + rows[-1]) if rows.size else self.next_out - 1
