@@ -1,6 +1,6 @@
 """Compression speed on one-minute clips: CPU seconds, × real time, ratio and RMSE per method.
 
-    .venv/bin/python tools/bench_compress.py [--clips 17_10,85_12,both] [--rd] [--repeat 3]
+    .venv/bin/python tools/bench_compress.py [--clips 17_10,85_12,both] [--rd] [--repeat 5]
                                              [--methods fixed,optimized,predictive,rd]
                                              [--out out/] [--json]
 
@@ -8,7 +8,7 @@ Each clip (../shared/data/amass-cmu/named, skipped when absent) is looped to 60 
 frame rate; ``both`` is 17_10 and 85_12 back to back (table_3_1's one-minute clip).  Times are
 CPU seconds of this process (``time.process_time``; the machine is shared, so wall time says
 more about the neighbours than about the code; both are in the JSON) and the best of
-``--repeat`` runs (3 by default: on this shared 2-core box one run of rd's minute has measured
+``--repeat`` runs (5 by default: on this shared 2-core box one run of rd's minute has measured
 anywhere from 1.7 to 3.0 CPU s, its neighbours' load inflating CPU time too; the fastest run is
 the code's own cost).  Issue 6's goal: ≥ 30× real time compressing, < 1 s decompressing a minute.
 """
@@ -102,7 +102,7 @@ def main(argv=None) -> int:
                     help="also the rd method (the slowest: 33–37× real time at 62:1 here)")
     ap.add_argument("--methods", default="",
                     help="only the settings of these methods (comma-separated; default all)")
-    ap.add_argument("--repeat", type=int, default=3, help="runs per point; the fastest counts")
+    ap.add_argument("--repeat", type=int, default=5, help="runs per point; the fastest counts")
     ap.add_argument("--out", type=Path, default=ROOT / "out")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
