@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
 import time
@@ -99,7 +100,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--clips", default="17_10,85_12,both")
     ap.add_argument("--rd", action="store_true",
-                    help="also the rd method (the slowest: 33–37× real time at 62:1 here)")
+                    help="also the rd method (the slowest: 31–36× real time at 62:1 here)")
     ap.add_argument("--methods", default="",
                     help="only the settings of these methods (comma-separated; default all)")
     ap.add_argument("--repeat", type=int, default=5, help="runs per point; the fastest counts")
@@ -115,7 +116,8 @@ def main(argv=None) -> int:
     report = {"machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
               "python": platform.python_version(),
               "command": " ".join(["tools/bench_compress.py", *(argv or sys.argv[1:])]),
-              "goal_realtime": GOAL_REALTIME, "clips": {}}
+              "goal_realtime": GOAL_REALTIME, "cores": os.cpu_count(),
+              "load_before": round(os.getloadavg()[0], 2), "clips": {}}
     for name, motion in clips.items():
         entry = {"frames": motion.frames, "fps": round(motion.fps, 3),
                  "duration_s": round(motion.duration, 3), "runs": {}}
@@ -125,6 +127,7 @@ def main(argv=None) -> int:
             print(f"{name} {label}: {r['compress_cpu_s']} s CPU ({r['realtime_cpu']}×)",
                   file=sys.stderr)
         report["clips"][name] = entry
+    report["load_after"] = round(os.getloadavg()[0], 2)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "bench_compress.json").write_text(json.dumps(report, indent=1))
     if args.json:
@@ -132,6 +135,10 @@ def main(argv=None) -> int:
         return 0
     print(f"machine: {report['machine']}, Python {report['python']}; CPU seconds, best of "
           f"{max(args.repeat, 1)}; goal ≥ {GOAL_REALTIME:.0f}× real time, decompress < 1 s")
+    # this process keeps one core busy: more than that is the neighbours', which slows the
+    # CPU time measured here too (rd's minute: 1.67 s quiet, ~1.9 s with a busy neighbour)
+    print(f"load average (1 min) {report['load_before']} before, {report['load_after']} after, "
+          f"on {report['cores']} cores")
     print(f"{'clip':6} {'setting':31} {'CPU s':>7} {'×rt':>6} {'wall s':>7} {'dec s':>6} "
           f"{'ratio':>7} {'RMSE':>7} {'RMSE_End':>8} {'iter':>4}")
     for name, entry in report["clips"].items():
