@@ -73,10 +73,20 @@ def test_compensated_refit_lowers_the_joint_error(motion):
 
 
 def _reference_compensation(comp, curves, jacobian, sweeps, joint_weights=None):
-    """The refit as first written: whole-skeleton Jacobian slices and FITPACK's solver."""
+    """The refit as first written: whole-skeleton Jacobian slices and FITPACK's solver; in
+    the last ``DESCENT_SWEEPS`` sweeps (never the first) a refit is kept only if the
+    joint-weighted squared joint error it leaves (linearised) is smaller than with the
+    channel's values as they are."""
     from gateway.compress.balance import error_correction
+    from gateway.compress.codec import DESCENT_SWEEPS
     from gateway.compress.predictive import MAX_CORRECTION
     from gateway.compress.spline import ChannelCurve, best_predictor, least_squares, quantise
+
+    u = np.ones(jacobian.shape[1]) if joint_weights is None else joint_weights
+
+    def joint_error(rest, j, change):
+        moved = rest + j * change[:, None, None]
+        return float(np.einsum("d,fda,fda->", u, moved, moved))
 
     out = list(curves)
     values = comp.values(out)
@@ -90,9 +100,14 @@ def _reference_compensation(comp, curves, jacobian, sweeps, joint_weights=None):
                 target = x + error_correction(jacobian[:, :, c], rest,
                                               MAX_CORRECTION * curve.step, joint_weights)
                 q = quantise(least_squares(target, curve.knots, comp.weights[:, c]), curve.step)
-                out[c] = ChannelCurve(curve.degree, curve.knots, curve.step, q,
-                                      best_predictor(q), curve.uniform)
-                values[:, c] = out[c].evaluate(comp.frames)
+                refit = ChannelCurve(curve.degree, curve.knots, curve.step, q,
+                                     best_predictor(q), curve.uniform)
+                new = refit.evaluate(comp.frames)
+                if (not sweep or sweep < sweeps - DESCENT_SWEEPS
+                        or joint_error(rest, jacobian[:, :, c], new - x)
+                        < joint_error(rest, jacobian[:, :, c], values[:, c] - x)):
+                    out[c] = refit
+                    values[:, c] = new
             error = rest + jacobian[:, :, c] * (values[:, c] - x)[:, None, None]
     return out
 

@@ -184,18 +184,29 @@ class ChannelJacobian:
         (``(joints, 3, frames)``)."""
         return np.zeros((self.joints, 3, self.frames), dtype=REFIT_DTYPE)
 
-    def correction(self, c: int, error: np.ndarray, own: np.ndarray | None, limit: float
-                   ) -> np.ndarray:
+    def cross(self, c: int, error: np.ndarray) -> np.ndarray:
+        """``(frames,)``: channel ``c``'s joint-weighted displacement per unit change dotted
+        with the joint error ``error`` (a :meth:`zero_error` array)."""
+        return np.einsum("daf,daf->f", self.weighted[c], error[self.columns[c]]).astype(
+            np.float64)
+
+    def correction(self, c: int, error: np.ndarray, own: np.ndarray | None, limit: float,
+                   cross: np.ndarray | None = None) -> np.ndarray:
         """:func:`error_correction` for channel ``c`` against the joint error ``error`` (a
         :meth:`zero_error` array) of all channels, from which channel ``c``'s own change
-        ``own`` ``(frames,)`` (None: not in it yet) is taken out first."""
-        shift = np.einsum("daf,daf->f", self.weighted[c], error[self.columns[c]]).astype(
-            np.float64)
+        ``own`` ``(frames,)`` (None: not in it yet) is taken out first (``cross``: its
+        :meth:`cross` with ``error``, when computed already)."""
+        shift = self.cross(c, error) if cross is None else cross.copy()
         if own is not None:
             shift -= self.norms[c] * own
         shift /= self._divisors[c]
         np.clip(shift, -limit, limit, out=shift)
         return np.negative(shift, out=shift)
+
+    def gain(self, c: int, cross: np.ndarray, delta: np.ndarray) -> float:
+        """How much the joint-weighted squared error grows when channel ``c``'s values move by
+        ``delta`` ``(frames,)`` (linearised; ``cross``: :meth:`cross` of the error before)."""
+        return float(np.dot(delta, 2.0 * cross + self.norms[c] * delta))
 
     def add(self, c: int, error: np.ndarray, change: np.ndarray) -> None:
         """Add channel ``c``'s joint displacement for a change ``(frames,)`` to ``error`` (a

@@ -142,6 +142,23 @@ ERROR_SLACK = 0.02
 #: Gauss–Seidel sweeps of ``rd``'s error-compensating refit (17_10 at 62:1: 1, 2, 5 sweeps
 #: gave 1.47, 1.43, 1.38 cm, when a sweep took about a second there; now ~10 ms).
 COMPENSATION_SWEEPS = 8
+#: The last sweeps of that refit descend: a channel keeps its new integers only where they
+#: lower the (linearised, joint-weighted) squared joint error.  The first sweeps explore (all
+#: kept), as before.  With ``EARLY_PASS_FILL``: rd at 62:1 / 58:1 on the table clips 1.277 →
+#: 1.272 cm (17_10) and 1.392 → 1.384 cm (85_12); four looped minutes at 62:1 −0.1 … −0.8 %;
+#: over table centres τ·2^(j/8), j = −4…4, medians 1.312 → 1.294 (17_10), 1.398 → 1.384
+#: (85_12); the rate–distortion curve −0.4 … −2.2 % at 40–100:1, +0.8 / +0.9 % at 20:1,
+#: +0.4 / +2.4 % at 10:1 (0.082 / 0.067 cm, where ``predictive`` is the method); no measurable
+#: cost.  Descending in every sweep after the first was worse at the table points (1.289 /
+#: 1.394 cm) and at 10–20:1.
+DESCENT_SWEEPS = 2
+#: ``rd``'s refit loop stops at a refitted file this close below the size target (the last
+#: pass: its file is the answer) …
+REFIT_FILL = 0.99
+#: … and, in the passes before the last (they only set the next pass's joint weights), this
+#: close: a refit round more there bought nothing the last pass kept (17_10's minute took two
+#: more rounds with the descent, 0.14 s, otherwise).
+EARLY_PASS_FILL = 0.98
 #: Rounds of ``rd``'s refit loop at most (refit, size check, a smaller budget).
 REFIT_ROUNDS = 6
 #: The first guess at the rate the refit adds (file bytes after ÷ before it), before any
@@ -1420,7 +1437,7 @@ class RefitMemory:
 def rd_curves(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: float | None,
               progress=None, jacobian: np.ndarray | ChannelJacobian | None = None,
               joint_weights=None, near: list[ChannelCurve] | None = None,
-              memory: RefitMemory | None = None
+              memory: RefitMemory | None = None, fill: float = REFIT_FILL
               ) -> list[ChannelCurve] | None:
     """``rd``'s equal-slope choice for a file size or an error bound; None when no choice fits
     (a clip too short: the fixed curves do).  With a ``jacobian`` (size targets only) the
@@ -1462,7 +1479,7 @@ def rd_curves(comp: ClipCompressor, tau: float, size: int | None, max_error_cm: 
             errors = comp.joint_errors(values)
             if float(errors.mean()) < best_error:
                 best, best_error, memory.errors = shaped, float(errors.mean()), errors
-            if actual >= 0.99 * size:
+            if actual >= fill * size:
                 break
         # the refit costs a little rate: ask the allocation for that much less (a little
         # below when over: the choice's own size times the growth overshot, so this budget
@@ -1488,8 +1505,11 @@ def compensated_curves(comp: ClipCompressor, curves: list[ChannelCurve],
     :class:`ChannelJacobian` of it (whose joint weights ``joint_weights`` then replaces);
     each channel's least-squares system is factored once for all sweeps (and kept in
     ``systems``, ``{(channel, degree, knots): fit}``, for calls with the same weights), and
-    the sweeps stop at a fixed point (no quantised coefficient moved; rare on the table
-    clips, where a coefficient or two keeps flipping through all 8)."""
+    the sweeps stop at a fixed point (no quantised coefficient moved).  In the last
+    ``DESCENT_SWEEPS`` sweeps a channel's refit is kept only where it lowers the joint-weighted
+    squared joint error (linearised): the quantised least-squares fit to the target need not,
+    and ~48 channels used to flip back and forth in every sweep, so the sweeps ended wherever
+    the last one left them (see ``DESCENT_SWEEPS`` for what the descent bought)."""
     if not isinstance(jacobian, ChannelJacobian):
         jacobian = ChannelJacobian.of(jacobian)
     return refitted_curves(comp, curves, jacobian, sweeps, joint_weights, systems)[0]
@@ -1526,7 +1546,9 @@ def refitted_curves(comp: ClipCompressor, curves: list[ChannelCurve], jacobian: 
             x = coded[c]
             own = values[c] - x if sweep else None
             if c in fits:
-                target = x + jacobian.correction(c, error, own, MAX_CORRECTION * curve.step)
+                cross = jacobian.cross(c, error)
+                target = x + jacobian.correction(c, error, own, MAX_CORRECTION * curve.step,
+                                                 cross)
                 fit = fits[c]
                 if fit is None:
                     q = quantise(least_squares(target, curve.knots, comp.weights[:, c]),
@@ -1535,6 +1557,11 @@ def refitted_curves(comp: ClipCompressor, curves: list[ChannelCurve], jacobian: 
                 else:
                     q = quantise(fit.solve(target), curve.step)
                     new = fit.basis.evaluate(q * curve.step)
+                if (sweep and sweep >= sweeps - DESCENT_SWEEPS
+                        and jacobian.gain(c, cross, new - values[c]) >= 0.0):
+                    # rounding can make the refit worse than what the channel has: in the last
+                    # sweeps it is kept only where it lowers the joint error (linearised)
+                    continue
                 moved = moved or not np.array_equal(q, integers[c])
                 integers[c] = q
                 values[c] = new
@@ -1611,7 +1638,8 @@ def rd_balanced(comp: ClipCompressor, tau: float, size: int | None, max_error_cm
     for k in range(PASSES):
         comp.use_leverage(jacobian.balanced_leverage(weights), keep_knots=k > 0 and REUSE_KNOTS)
         curves = rd_curves(comp, tau, size, max_error_cm, progress, jacobian, weights,
-                           near=curves, memory=memory)
+                           near=curves, memory=memory,
+                           fill=REFIT_FILL if k == PASSES - 1 else EARLY_PASS_FILL)
         if curves is None:
             return best
         # one forward kinematics for both: the distortion is the mean of the joints' errors
