@@ -130,6 +130,16 @@ def test_joint_error_layout_matches_the_whole_jacobian(setting):
     rest = total - whole[:, :, 3] * own[:, None, None]
     assert np.allclose(blocks.correction(3, error, own, 5.0),
                        error_correction(whole[:, :, 3], rest, 5.0), rtol=1e-5, atol=1e-6 * scale)
+    # the descent's test: how much a move of channel c grows the joint-weighted squared error
+    u = np.linspace(0.5, 2.0, whole.shape[1])
+    blocks.use_weights(u)
+    for c in (0, 3, whole.shape[2] - 1):
+        delta = rng.normal(size=30)
+        moved = total + whole[:, :, c] * delta[:, None, None]
+        expected = (np.einsum("d,fda,fda->", u, moved, moved)
+                    - np.einsum("d,fda,fda->", u, total, total))
+        got = blocks.gain(c, blocks.cross(c, error), delta)
+        assert got == pytest.approx(expected, rel=1e-4, abs=1e-6 * scale**2)
 
 
 def test_refit_systems_from_the_tables_bands_are_the_ones_assembled_anew(setting):
