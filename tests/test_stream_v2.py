@@ -17,7 +17,7 @@ from gateway.stream.channel import loss_trace
 from gateway.stream.decoder import StreamDecoder
 from gateway.stream.encoder import StreamEncoder
 from gateway.stream.erasure import ReedSolomon
-from gateway.stream.params import StreamParamsError
+from gateway.stream.params import COMPACT_METHODS, StreamParamsError
 from gateway.stream.quantise import Quantiser
 from gateway.stream.rate import added_delay_frames
 from gateway.stream.simulate import run, trace_length
@@ -295,13 +295,14 @@ def test_an_end_claiming_fewer_frames_than_the_stream_showed_is_dropped_not_obey
     """A CRC-valid END_OF_STREAM whose frame count is below a frame already received (forged,
     or a corrupt count) cannot be the end: it is counted under ``malformed_end_contradicts``
     and the stream decodes on to its real end exactly as without it."""
-    params = _params(method) if method in ("v2", "erasure") else StreamParams(
+    compact = method in COMPACT_METHODS
+    params = _params(method) if compact else StreamParams(
         method=method, interleave_window=8, syndrome_offset=4, lookahead=4,
         header_interval_s=0.5)
     sent = _encode(motion, params)
     clean, expected = _decode(sent)
     half = len(sent) // 2
-    version = 2 if method in ("v2", "erasure") else 1
+    version = packet.COMPACT_VERSION if compact else packet.VERSION
     forged = [packet.serialize(packet.EndOfStream(5, 10**6, 0, frames), version=version)
               for frames in (0, 10, 40)]
     dec, decoded = _decode(sent[:half] + forged + sent[half:])

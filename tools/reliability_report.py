@@ -60,15 +60,15 @@ def table(report: dict) -> list[tuple[str, str, str]]:
                      "met" if f["table_bounded"] and f["rmse_unchanged"] else "MISSED"))
         late = f.get("late_start")
         if late:
+            flooded = late.get("joined_during_flood", True)  # reports from before it: assumed
             rows.append((f"  stream starting mid-flood{' [auth]' if f['authenticated'] else ''}",
                          f"joined at frame {late['real_first_frame']}"
-                         f"{'' if late.get('joined_during_flood', True) else ' after the flood'}"
+                         f"{'' if flooded else ' after the flood'}"
                          f", {late['real_frames']} "
                          f"frames, RMSE {late['real_rmse_cm']:.2g} cm, {late['evicted']} "
                          f"headerless sessions evicted, table {late['peak_streams']}/"
                          f"{late['max_streams']}",
-                         "met" if late["real_frames"] and late["real_rmse_cm"] < 0.1
-                         and late.get("joined_during_flood", True)
+                         "met" if late["real_frames"] and late["real_rmse_cm"] < 0.1 and flooded
                          else "MISSED"))
     for s in report["faults"]:
         if s["ok"] is None:
