@@ -11,6 +11,7 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 
 import pytest
 from wire_helpers import assert_lossless
@@ -18,7 +19,15 @@ from wire_helpers import assert_lossless
 from gateway import auth
 from gateway.formats import read_bvh
 from gateway.stream.transport import UdpReceiver
-from gateway.testing.harness import ROOT, NotifyListener, daemon_env, free_udp_port, start, wait_for
+from gateway.testing.harness import (
+    ROOT,
+    NotifyListener,
+    daemon_env,
+    free_udp_port,
+    start,
+    udp_receive_errors,
+    wait_for,
+)
 
 CLIP = ROOT / "tests" / "fixtures" / "cmu_60_01_short.bvh"
 
@@ -38,7 +47,7 @@ report_interval_s = 60.0
     (tmp_path / "gateway.toml").write_text(f"""
 [source]
 kind = "replay"
-speed = 4.0
+speed = 1.0
 [source.replay]
 path = "{CLIP}"
 [network]
@@ -103,6 +112,7 @@ def test_sealed_stream_decodes_exactly_and_attacks_are_refused_once_logged(tmp_p
     notify = NotifyListener(tmp_path / "n.sock")
     decoder = start(["decode", "--config", str(tmp_path / "decoder.toml")], daemon_env(notify),
                     tmp_path / "decoder.log")
+    errors_before = udp_receive_errors()
     rogue = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rogue.bind(("127.0.0.1", 0))
     rogue_address = f"127.0.0.1:{rogue.getsockname()[1]}"
@@ -112,8 +122,10 @@ def test_sealed_stream_decodes_exactly_and_attacks_are_refused_once_logged(tmp_p
                         tmp_path / "gateway.log")
         # a sender with our key id but another secret (a wrong key file), 300 datagrams
         stranger = auth.Sealer(auth.Key(key.key_id, os.urandom(32)))
-        for _ in range(300):
+        for i in range(300):  # paced: a burst would overflow the socket buffer on a busy box
             rogue.sendto(stranger.seal(os.urandom(200)), ("127.0.0.1", decoder_port))
+            if i % 25 == 24:
+                time.sleep(0.01)
         assert gateway.wait(timeout=30) == 0
         wait_for(lambda: list((tmp_path / "decoded").glob("stream-*.json")), 10,
                  "the decoded session")
@@ -134,8 +146,12 @@ def test_sealed_stream_decodes_exactly_and_attacks_are_refused_once_logged(tmp_p
     (from_rogue,) = [line for line in refused if rogue_address in line]
     assert "forged" in from_rogue and "wrong key" in from_rogue
     assert any("replayed" in line for line in refused if line != from_rogue)
-    refused_total = max(int(m) for s in notify.lines("STATUS=")
-                        for m in re.findall(r"refused (\d+)", s))
-    assert refused_total >= 300 + relay.replayed + relay.forged - 5  # the last few after STATUS
+    # the final counts are logged at exit: every forged and replayed datagram was refused,
+    # less what the kernel itself dropped from a full socket buffer on a loaded machine
+    (at_exit,) = re.findall(r"authentication at exit: (.*)", log)
+    refused_total = sum(int(v) for k, v in re.findall(r"auth_(\w+)=(\d+)", at_exit)
+                        if k != "accepted")
+    kernel_dropped = udp_receive_errors() - errors_before
+    assert refused_total >= 300 + relay.replayed + relay.forged - kernel_dropped, at_exit
     gateway_log = (tmp_path / "gateway.log").read_text()
     assert "encrypted, session" in gateway_log

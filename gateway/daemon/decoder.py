@@ -612,6 +612,8 @@ class DecoderService(Service):
                 self.forwarder.close()
             if self.opener is not None:
                 self.opener.close(now)
+                # the final counts, which the last STATUS= may predate
+                self.log.info("authentication at exit: %s", _counters_text(self.opener.counters()))
             self.outputs.close()
             self.receiver.close()
             if self.mqtt is not None:

@@ -66,6 +66,20 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
+def udp_receive_errors() -> int:
+    """The kernel's count of UDP datagrams it dropped on receive (``/proc/net/snmp``: a full
+    socket buffer or a bad checksum), 0 where the file is missing."""
+    try:
+        lines = [line.split() for line in Path("/proc/net/snmp").read_text().splitlines()
+                 if line.startswith("Udp:")]
+    except OSError:
+        return 0
+    if len(lines) < 2:
+        return 0
+    values = dict(zip(lines[0][1:], lines[1][1:], strict=False))
+    return int(values.get("RcvbufErrors", 0)) + int(values.get("InCsumErrors", 0))
+
+
 def daemon_env(notify: NotifyListener | None, watchdog_usec: int | None = 200_000,
                **extra: str) -> dict:
     """The environment of a daemon under test: ours less the service manager's variables,
