@@ -59,9 +59,11 @@ def test_units_pass_the_key_as_a_credential_and_bound_memory_and_peers(unit):
     assert "\nLoadCredential=link.key:/etc/mocap-gateway/link.key\n" in text
     assert "\nDynamicUser=yes\n" in text  # the reason the credential is needed
     assert re.search(r"\nMemoryMax=\d+[MG]\n", text)
-    # the decoder filters its peers; the gateway may need the model zoo once (guidance only)
-    deny = "\nIPAddressDeny=any\n" if unit == "mocap-decoder.service" else "\n#   IPAddressDeny=any"
-    assert deny in text and "IPAddressAllow=localhost " in text
+    # both filter their peers: loopback, link-local and the private ranges, nothing else
+    assert "\nIPAddressDeny=any\n" in text
+    allow = re.search(r"\nIPAddressAllow=(.*)\n", text).group(1).split()
+    assert allow == ["localhost", "link-local", "10.0.0.0/8", "172.16.0.0/12",
+                     "192.168.0.0/16", "fc00::/7"]
 
 
 def test_udev_rules_match_the_devices():
