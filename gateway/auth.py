@@ -270,6 +270,20 @@ class Opener:
     def _new_session(self, key_id: int, salt: bytes) -> _Session:
         return _Session(ReplayWindow(self.window), self.keys[key_id], salt, self.purpose)
 
+    def prefix_refusal(self, view, size: int) -> str | None:
+        """Why :meth:`open` would refuse a datagram from its first bytes alone (too short,
+        not our magic or version, a key id we lack), read in place from a receive buffer
+        without allocating; None when only the full check can tell."""
+        if size < OVERHEAD:
+            return "short"
+        if view[0] != MAGIC[0] or view[1] != MAGIC[1]:
+            return "bad_magic"
+        if view[2] != VERSION:
+            return "bad_version"
+        if (view[4] << 8 | view[5]) not in self.keys:
+            return "unknown_key"
+        return None
+
     def open(self, datagram: bytes) -> tuple[bytes | None, str | None]:
         if len(datagram) < OVERHEAD:
             return None, "short"

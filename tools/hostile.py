@@ -65,6 +65,80 @@ WATCHDOG_S = 2.0
 START_S = 60.0
 #: The real stream's id (the attack's are random, never this one).
 REAL_STREAM_ID = 0x600DF00D
+#: Line rate (``--line-rate``): sender processes, and each one's pool of attack datagrams,
+#: bounded in count and bytes (an oversized datagram is up to 64 KiB), sent round and round.
+LINE_SENDERS = 2
+POOL_DATAGRAMS = 20_000
+POOL_BYTES = 8 << 20
+
+
+def udp_counters() -> dict[str, int]:
+    """The kernel's UDP counters (``/proc/net/snmp``, this network namespace's, so other
+    programs' drops count too): ``InDatagrams``, ``InErrors``, ``RcvbufErrors``, ..."""
+    with open("/proc/net/snmp") as handle:
+        names, values = [line.split()[1:] for line in handle if line.startswith("Udp:")][:2]
+    return {n: int(v) for n, v in zip(names, values, strict=True)}
+
+
+def socket_drops(port: int) -> int | None:
+    """Datagrams the kernel dropped for the UDP socket bound to ``port`` (its receive buffer
+    full), from ``/proc/net/udp``'s ``drops`` column; None when no such socket."""
+    for table in ("/proc/net/udp", "/proc/net/udp6"):
+        try:
+            with open(table) as handle:
+                next(handle)
+                for line in handle:
+                    fields = line.split()
+                    if int(fields[1].rsplit(":", 1)[1], 16) == port:
+                        return int(fields[-1])
+        except OSError:
+            continue
+    return None
+
+
+def attack_pool(kinds: tuple[str, ...], seed: int) -> list[bytes]:
+    """One sender's datagrams for a line-rate run: episodes of ``kinds`` in turn, at most
+    :data:`POOL_DATAGRAMS` and :data:`POOL_BYTES`."""
+    episodes = fuzz_decoder.Episodes(seed)
+    rng = random.Random(seed)
+    out: list[bytes] = []
+    size = 0
+    while len(out) < POOL_DATAGRAMS and size < POOL_BYTES:
+        sid = rng.getrandbits(32) | 1
+        if sid == REAL_STREAM_ID:
+            continue
+        for d in episodes.make(kinds[len(out) % len(kinds)], sid):
+            out.append(d)
+            size += len(d)
+    return out
+
+
+def blast(port: int, kinds: tuple[str, ...], seed: int, seconds: float, ready, start,
+          results) -> None:
+    """A sender process: builds its pool, releases ``ready``, waits for ``start``, then
+    sends the pool round and round to ``127.0.0.1:port`` as fast as it can for ``seconds``;
+    puts ``(datagrams, bytes, errors, seconds)`` on ``results``."""
+    pool = attack_pool(kinds, seed)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    send, address, n = sock.sendto, ("127.0.0.1", port), len(pool)
+    sent = size = errors = i = 0
+    ready.release()
+    start.wait()
+    began = time.monotonic()
+    end = began + seconds
+    while time.monotonic() < end:
+        for _ in range(64):  # the clock read every 64 sends
+            d = pool[i]
+            i = i + 1 if i + 1 < n else 0
+            try:
+                send(d, address)
+            except OSError:
+                errors += 1  # EMSGSIZE, ENOBUFS: the attacker's loss
+                continue
+            sent += 1
+            size += len(d)
+    results.put((sent, size, errors, time.monotonic() - began))
+    sock.close()
 
 
 def slowest_step_s(decoder: Daemon) -> float:
@@ -110,7 +184,10 @@ def reference_rmse_cm() -> float:
 
 
 def one_run(work: Path, kinds: tuple[str, ...], rate: float, seconds: float, count: int,
-            seed: int, key_file: str | None = None, quota_mb: float = QUOTA_MB) -> dict:
+            seed: int, key_file: str | None = None, quota_mb: float = QUOTA_MB,
+            senders: int = 0) -> dict:
+    """``senders`` > 0: line rate, that many :func:`blast` processes for ``seconds``
+    (``rate`` and ``count`` unused)."""
     work = work.resolve()
     work.mkdir(parents=True, exist_ok=True)
     out = work / "decoded"
@@ -120,7 +197,7 @@ def one_run(work: Path, kinds: tuple[str, ...], rate: float, seconds: float, cou
         .replace("[sessions]\n", f"[sessions]\nquota_mb = {quota_mb}\n", 1))
     (work / "gateway.toml").write_text(gateway_toml(port, stream=f"stream_id = {REAL_STREAM_ID}",
                                                     key_file=key_file))
-    attack = attack_datagrams(kinds, min(count, int(rate * seconds)), seed)
+    attack = [] if senders else attack_datagrams(kinds, min(count, int(rate * seconds)), seed)
     watchdog = {"WATCHDOG_USEC": str(int(WATCHDOG_S * 1e6))}
     cpu0 = os.times()
     decoder = Daemon("decode", work / "decoder.toml", work / "decoder.log",
@@ -133,26 +210,33 @@ def one_run(work: Path, kinds: tuple[str, ...], rate: float, seconds: float, cou
         gateway = Daemon("run", work / "gateway.toml", work / "gateway.log").ready(START_S)
         wait_for(lambda: max(decoder.status_numbers(r": frames (\d+)"), default=0) > 30,
                  START_S, "the real stream")
-        sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        began = time.monotonic()
-        next_sample = began
-        while (now := time.monotonic()) < began + seconds:
-            due = min(len(attack), int((now - began) * rate))
-            while sent < due:
-                try:
-                    sender.sendto(attack[sent], ("127.0.0.1", port))
-                except OSError:
-                    pass  # EMSGSIZE and the like: the attacker's loss
-                sent += 1
-            if now >= next_sample:
-                if decoder.proc.poll() is not None:
-                    exited_early = decoder.proc.returncode
-                    break
-                peak_kb = max(peak_kb, decoder.memory_kb()[1])
-                next_sample = now + 0.1
-            time.sleep(0.002)
-        attack_s = time.monotonic() - began
-        sender.close()
+        kernel0, drops0 = udp_counters(), socket_drops(port)
+        if senders and kinds:
+            sent, sent_bytes, attack_s, exited_early, peak_kb = line_rate_attack(
+                decoder, port, kinds, seed, seconds, senders)
+        else:
+            sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            began = time.monotonic()
+            next_sample = began
+            while (now := time.monotonic()) < began + seconds:
+                due = min(len(attack), int((now - began) * rate))
+                while sent < due:
+                    try:
+                        sender.sendto(attack[sent], ("127.0.0.1", port))
+                    except OSError:
+                        pass  # EMSGSIZE and the like: the attacker's loss
+                    sent += 1
+                if now >= next_sample:
+                    if decoder.proc.poll() is not None:
+                        exited_early = decoder.proc.returncode
+                        break
+                    peak_kb = max(peak_kb, decoder.memory_kb()[1])
+                    next_sample = now + 0.1
+                time.sleep(0.002)
+            attack_s = time.monotonic() - began
+            sender.close()
+            sent_bytes = sum(len(d) for d in attack[:sent])
+        kernel1, drops1 = udp_counters(), socket_drops(port)
         time.sleep(0.5)  # a real second of stream after the attack before it ends
         if decoder.proc.poll() is None:
             peak_kb = max(peak_kb, decoder.memory_kb()[1])
@@ -168,6 +252,7 @@ def one_run(work: Path, kinds: tuple[str, ...], rate: float, seconds: float, cou
             peak_kb = max(peak_kb, decoder.memory_kb()[1])
         step = slowest_step_s(decoder)
         internal = max(decoder.status_numbers(r"internal errors (\d+)"), default=0)
+        refused = max(decoder.status_numbers(r"refused (\d+) unauthenticated"), default=0)
         pings = decoder.notify.times("WATCHDOG=1")
         status = decoder.stop(signal.SIGTERM, timeout=60) if exited_early is None \
             else exited_early
@@ -184,8 +269,13 @@ def one_run(work: Path, kinds: tuple[str, ...], rate: float, seconds: float, cou
                if real else float("nan"))
     written = sum(p.stat().st_size for p in out.rglob("*") if p.is_file()) if out.exists() else 0
     name = ("baseline" if not kinds else "+".join(kinds) if len(kinds) < 3 else "all classes")
+    kernel = {k: kernel1[k] - kernel0[k] for k in ("InDatagrams", "InErrors", "RcvbufErrors")}
     return {"class": name, "sent": sent, "rate": sent / attack_s if attack_s
-            else 0.0, "seconds": attack_s, "exit_status": status, "exited_early": exited_early,
+            else 0.0, "seconds": attack_s, "sent_bytes": sent_bytes,
+            "mb_per_s": sent_bytes / attack_s / 1e6 if attack_s else 0.0, "senders": senders,
+            "socket_drops": (drops1 - drops0 if drops0 is not None and drops1 is not None
+                             else None), "kernel": kernel, "refused": refused,
+            "exit_status": status, "exited_early": exited_early,
             "internal_errors": internal, "peak_rss_mb": peak_kb / 1024,
             "slowest_step_s": step, "watchdog_max_gap_s": max(gaps, default=float("nan")),
             "watchdog_missed": any(g > WATCHDOG_S for g in gaps) or len(pings) < 2,
@@ -199,11 +289,56 @@ def one_run(work: Path, kinds: tuple[str, ...], rate: float, seconds: float, cou
                                - cpu0.children_user - cpu0.children_system)}
 
 
+def line_rate_attack(decoder: Daemon, port: int, kinds: tuple[str, ...], seed: int,
+                     seconds: float, senders: int) -> tuple[int, int, float, int | None, int]:
+    """``senders`` :func:`blast` processes against the decoder at once, its peak RSS sampled
+    every 0.1 s meanwhile: ``(datagrams, bytes, seconds, exit status if it exited, peak kB)``."""
+    import multiprocessing
+
+    context = multiprocessing.get_context("fork")
+    ready, start, results = context.Semaphore(0), context.Event(), context.Queue()
+    procs = [context.Process(target=blast, args=(port, kinds, seed * 1000 + k, seconds, ready,
+                                                 start, results), daemon=True)
+             for k in range(senders)]
+    for p in procs:
+        p.start()
+    peak_kb, exited = 0, None
+    gathered: list[tuple] = []
+    try:
+        for _ in procs:  # each has built its pool
+            ready.acquire(timeout=START_S)
+        start.set()
+        end = time.monotonic() + seconds + START_S
+        while len(gathered) < senders and time.monotonic() < end:
+            if exited is None and decoder.proc.poll() is not None:
+                exited = decoder.proc.returncode
+            if exited is None:
+                peak_kb = max(peak_kb, decoder.memory_kb()[1])
+            try:
+                gathered.append(results.get(timeout=0.1))
+            except Exception:  # noqa: BLE001 - queue.Empty: the senders are still sending
+                pass
+    finally:
+        for p in procs:
+            p.join(timeout=5)
+            if p.is_alive():
+                p.kill()
+                p.join()
+    sent = sum(g[0] for g in gathered)
+    return (sent, sum(g[1] for g in gathered), max((g[3] for g in gathered), default=0.0),
+            exited, peak_kb)
+
+
 def hostile(work: Path, classes: tuple[str, ...], rate: float, seconds: float, count: int,
             seed: int = 0, baseline: bool = True, together: bool = False,
-            authenticated: bool = False, quota_mb: float = QUOTA_MB) -> dict:
+            authenticated: bool = False, quota_mb: float = QUOTA_MB, senders: int = 0,
+            mixed: bool = False) -> dict:
     """With ``authenticated`` both processes seal with one generated key, and the real
-    stream's RMSE must equal the baseline's exactly (a baseline run is then needed)."""
+    stream's RMSE must equal the baseline's exactly (a baseline run is then needed).
+
+    ``senders`` > 0: at line rate (see :func:`line_rate_attack`); the kernel then drops
+    datagrams of the real stream too, so its RMSE is reported but not a goal.  ``mixed``:
+    each class alone and then all of them together."""
     load0 = os.getloadavg()[0]
     reference = reference_rmse_cm()
     work = work.resolve()
@@ -213,11 +348,12 @@ def hostile(work: Path, classes: tuple[str, ...], rate: float, seconds: float, c
         key_file = str(work / "link.key")
         if not os.path.exists(key_file):
             auth.write_key_file(key_file, auth.generate_key())
-    base_row = (one_run(work / "baseline", (), rate, seconds, 0, seed, key_file, quota_mb)
-                if baseline else None)
-    groups = [classes] if together else [(kind,) for kind in classes]
-    rows = [one_run(work / "-".join(g), g, rate, seconds, count, seed + i, key_file, quota_mb)
-            for i, g in enumerate(groups)]
+    base_row = (one_run(work / "baseline", (), rate, seconds, 0, seed, key_file, quota_mb,
+                        senders) if baseline else None)
+    groups = ([classes] if together else [(kind,) for kind in classes]
+              + ([classes] if mixed and len(classes) > 1 else []))
+    rows = [one_run(work / "-".join(g), g, rate, seconds, count, seed + i, key_file, quota_mb,
+                    senders) for i, g in enumerate(groups)]
     every = ([base_row] if base_row else []) + rows
     decoded = [r for r in every if r["real_path"]]
     # the stream frames every run decoded: the same frames, so the same error if nothing
@@ -241,9 +377,10 @@ def hostile(work: Path, classes: tuple[str, ...], rate: float, seconds: float, c
                              and r["corrupt"] == 0)
         r["met"] = bool(r["survived"] and r["peak_rss_mb"] <= RSS_LIMIT_MB
                         and r["slowest_step_s"] <= STEP_LIMIT_S and not r["watchdog_missed"]
-                        and r["within_quota"] and r["rmse_within"])
+                        and r["within_quota"] and (senders or r["rmse_within"]))
     return {"baseline": base_row, "reference_rmse_cm": reference, "classes": rows,
             "authenticated": authenticated, "all_met": all(r["met"] for r in rows),
+            "line_rate": senders > 0, "senders": senders,
             "goals": {"rss_mb": RSS_LIMIT_MB, "step_s": STEP_LIMIT_S,
                       "rmse_tolerance": 0.0 if authenticated else RMSE_TOLERANCE,
                       "watchdog_s": WATCHDOG_S, "quota_mb": quota_mb},
@@ -281,6 +418,39 @@ def print_table(result: dict) -> None:
           f"{result['machine']}")
 
 
+def line_rate_table(result: dict) -> list[tuple]:
+    rows = []
+    for r in ([result["baseline"]] if result["baseline"] else []) + result["classes"]:
+        sent = r["sent"] or 0
+        drops = r["socket_drops"]
+        rows.append((r["class"], sent, r["rate"], r["mb_per_s"],
+                     float("nan") if drops is None or not sent else 100.0 * drops / sent,
+                     r["kernel"]["RcvbufErrors"], r["refused"],
+                     "yes" if r["survived"] else "NO", r["peak_rss_mb"], r["slowest_step_s"],
+                     r["watchdog_max_gap_s"], r["real_rmse_window_cm"],
+                     "met" if r["met"] else "MISSED"))
+    return rows
+
+
+def print_line_rate_table(result: dict) -> None:
+    print(f"{'class':<16}{'sent':>9}{'per s':>8}{'MB/s':>7}{'drop %':>7}{'RcvbufErr':>10}"
+          f"{'refused':>9}{'survived':>9}{'RSS MB':>7}{'step s':>7}{'wd gap':>7}"
+          f"{'RMSE cm':>10}  verdict")
+    for (name, sent, rate, mb, drop, rcvbuf, refused, alive, rss, step, gap, rmse_cm,
+         verdict) in line_rate_table(result):
+        print(f"{name:<16}{sent:>9}{rate:>8.0f}{mb:>7.1f}{drop:>7.1f}{rcvbuf:>10}{refused:>9}"
+              f"{alive:>9}{rss:>7.0f}{step:>7.3f}{gap:>7.2f}{rmse_cm:>10.4g}  {verdict}")
+    load = result["load_average"]
+    print(f"line rate: {result['senders']} sender processes each as fast as it can; drop % = "
+          f"the decoder socket's kernel drops (/proc/net/udp) of the datagrams sent (RcvbufErr: "
+          f"/proc/net/snmp, every socket); goals: RSS <= {RSS_LIMIT_MB:.0f} MB, step <= "
+          f"{STEP_LIMIT_S} s, watchdog ping gap <= {WATCHDOG_S} s, written <= "
+          f"{result['goals']['quota_mb']:g} MB (the RMSE, with the real stream's datagrams "
+          f"dropped too, is reported); {'with' if result['authenticated'] else 'without'} "
+          f"[auth]; load {load[0]:.2f} -> {load[1]:.2f}; children CPU "
+          f"{sum(r['children_cpu_s'] for r in result['classes']):.1f} s; {result['machine']}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--classes", nargs="+", choices=fuzz_decoder.CLASSES,
@@ -296,21 +466,33 @@ def main(argv: list[str] | None = None) -> int:
                     help="both processes with [auth] (a generated key); RMSE must be exact")
     ap.add_argument("--quota-mb", type=float, default=QUOTA_MB,
                     help="the decoder's [sessions] quota_mb")
+    ap.add_argument("--line-rate", action="store_true",
+                    help="as fast as --senders processes can send, each class and then all "
+                         "of them together, for --seconds each")
+    ap.add_argument("--senders", type=int, default=LINE_SENDERS,
+                    help="sender processes at line rate")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--out", default="out")
     args = ap.parse_args(argv)
+    if args.line_rate and not 1 <= args.senders <= 16:
+        ap.error("--senders must be 1..16")
     if args.auth and args.no_baseline:
         ap.error("--auth compares with a baseline run: drop --no-baseline")
     out = Path(args.out)
-    name = "hostile-auth" if args.auth else "hostile"
+    name = ("hostile-line-rate" if args.line_rate else "hostile") + ("-auth" if args.auth
+                                                                     else "")
     result = hostile(out / name, tuple(args.classes), args.rate, args.seconds, args.count,
                      args.seed, baseline=not args.no_baseline, together=args.together,
-                     authenticated=args.auth, quota_mb=args.quota_mb)
+                     authenticated=args.auth, quota_mb=args.quota_mb,
+                     senders=args.senders if args.line_rate else 0,
+                     mixed=args.line_rate and not args.together)
     result["command"] = " ".join(["python -m tools.hostile", *(argv or sys.argv[1:])])
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{name}.json").write_text(json.dumps(result, indent=1) + "\n")
     if args.json:
         print(json.dumps(result, indent=1))
+    elif args.line_rate:
+        print_line_rate_table(result)
     else:
         print_table(result)
     return 0 if result["all_met"] else 1

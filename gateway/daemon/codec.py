@@ -83,6 +83,14 @@ def stream_id_of(datagram: bytes) -> int | None:
     return peek_stream_id(datagram)
 
 
+def stream_prefix_check():
+    """``check(view, size) -> bool``: whether a receive buffer's first ``size`` bytes could
+    be a stream datagram (what :func:`stream_id_of` needs), read in place."""
+    from gateway.stream.packet import has_stream_prefix
+
+    return has_stream_prefix
+
+
 #: The words users read for the stream decoder's counters (status, journal, session JSON,
 #: ``simulate``, ``make run``): a keyframe is received, repaired (LDPC syndromes, v2's wide
 #: copies, coset syndromes or erasure decoding rebuilt it) or interpolated (spline fill).

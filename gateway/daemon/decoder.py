@@ -111,6 +111,9 @@ class DecoderService(Service):
     """Serves many concurrent streams from one datagram socket."""
 
     name = "decoder"
+    #: Whether the socket's datagrams are screened as they are read (see :meth:`_screen`);
+    #: off where the socket carries the dispatcher's framed datagrams.
+    screens_datagrams = True
 
     def __init__(self, config: DecoderConfig, notifier: Notifier | None = None,
                  sock: socket.socket | None = None,
@@ -126,6 +129,8 @@ class DecoderService(Service):
         except OSError as exc:
             raise GatewayError(f"cannot listen on {config.network.listen}: {exc}") from None
         self.activated = sock is not None
+        if self.screens_datagrams:
+            self.receiver.screen = self._screen()
         self.sessions: dict[int, Session] = {}
         self.ended: dict[int, float] = {}
         self.forwarder = self._forwarder(config)
@@ -151,6 +156,22 @@ class DecoderService(Service):
         self.events = self.mqtt  # .session(event), .pose(stream_id, message) or None
         self.pose_interval_s = (1.0 / config.mqtt.pose_rate_hz
                                 if config.mqtt.enabled and config.mqtt.pose_rate_hz else 0.0)
+
+    def _screen(self):
+        """The receiver's early drop, before any datagram is allocated or parsed: with
+        ``[auth]`` whatever is not our envelope under our key id (counted as the opener's
+        refusals), without it whatever has no stream prefix (counted ``unknown``)."""
+        if self.opener is not None:
+            return self.opener.screen
+        looks_like_stream = codec.stream_prefix_check()
+
+        def screen(view, size: int, peer) -> bool:
+            if looks_like_stream(view, size):
+                return True
+            self.unknown += 1
+            return False
+
+        return screen
 
     def _opener(self, config: DecoderConfig) -> LinkOpener | None:
         key = load_key(config.auth.key_file)
@@ -595,7 +616,8 @@ class DecoderService(Service):
         self.completed.extend(self.recover())
         where = "socket-activated fd" if self.activated else self.config.network.listen
         address = self.receiver.address
-        self.log.info("listening on %s (%s)", address, where)
+        self.log.info("listening on %s (%s), receive buffer %d bytes", address, where,
+                      self.receiver.receive_buffer_bytes)
         self.notifier.ready(f"listening on {address[0]}:{address[1]}")
         if self.mqtt is not None:
             self.mqtt.start()

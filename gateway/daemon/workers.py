@@ -134,6 +134,8 @@ class _Events:
 class WorkerDecoder(DecoderService):
     """A forked worker: datagrams framed with their sender from the dispatcher."""
 
+    screens_datagrams = False  # its socket carries framed datagrams (sender first)
+
     name = "decoder.worker"
 
     def __init__(self, config: DecoderConfig, index: int, workers: int,
@@ -252,6 +254,8 @@ class Worker:
 
 class DispatchingDecoder(DecoderService):
     """``[network] workers`` > 1: the service's process as dispatcher (see the module)."""
+
+    screens_datagrams = False  # its workers count every datagram; it only routes them
 
     def __init__(self, config: DecoderConfig, workers: int, **kwargs) -> None:
         super().__init__(config, **kwargs)

@@ -188,6 +188,18 @@ class LinkOpener:
         self.failures.note(address, reason, now)
         return None
 
+    def screen(self, view, size: int, address: object) -> bool:
+        """A receiver's early check (``UdpReceiver(screen=...)``): False, counted and noted
+        like :meth:`open`'s refusals, for a datagram its first bytes already refuse."""
+        reason = self._opener.prefix_refusal(view, size)
+        if reason is None:
+            return True
+        if reason == "bad_magic" and packet.has_stream_prefix(view, size):
+            reason = "unauthenticated"
+        self.refused[reason] += 1
+        self.failures.note(address, reason, time.monotonic())
+        return False
+
     def counters(self) -> dict[str, int]:
         return {"auth_accepted": self.accepted,
                 **{f"auth_{k}": v for k, v in sorted(self.refused.items())}}

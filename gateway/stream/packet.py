@@ -232,6 +232,12 @@ def peek_stream_id(datagram: bytes) -> int | None:
     return int.from_bytes(datagram[4:8], "big")
 
 
+def has_stream_prefix(view, size: int) -> bool:
+    """Whether the first ``size`` bytes of ``view`` (a receive buffer) could be our packet:
+    what :func:`peek_stream_id` checks, on the buffer in place, allocating nothing."""
+    return size >= HEADER_SIZE and view[0] == MAGIC >> 8 and view[1] == MAGIC & 0xFF
+
+
 def peek_send_position(datagram: bytes) -> tuple[int, int] | None:
     """Where a datagram stands in its stream's send order, without checking the CRC: wire v1's
     ``(sequence, 0)`` (every packet type), wire v2 keyframe data's ``(frame slot, packet

@@ -5,6 +5,7 @@ from __future__ import annotations
 import errno
 import select
 import socket
+from collections.abc import Callable
 
 #: The largest datagram a receiver accepts by default (a stream decoder's receiver is given
 #: the wire's ``params.MAX_DATAGRAM_BYTES``).
@@ -73,12 +74,21 @@ class UdpSender:
 
 
 class UdpReceiver:
-    """Receives datagrams on a bound socket (bound here, or passed by socket activation)."""
+    """Receives datagrams on a bound socket (bound here, or passed by socket activation).
+
+    Each read lands in one preallocated buffer; a ``screen`` (``screen(view, nbytes, peer)``
+    → keep?) sees it there, so a datagram it refuses (a prefix that is not ours, a key id we
+    lack) costs no allocation of its own and never reaches the codec: at line rate the cheap
+    drops keep the socket draining.  The screen counts what it refuses."""
 
     def __init__(self, listen: str | None = None, sock: socket.socket | None = None,
-                 receive_buffer_bytes: int = 1 << 20, max_datagram: int = MAX_DATAGRAM) -> None:
+                 receive_buffer_bytes: int = 1 << 20, max_datagram: int = MAX_DATAGRAM,
+                 screen: Callable[[memoryview, int, tuple], bool] | None = None) -> None:
         """``max_datagram``: larger datagrams are dropped and counted (``oversized``); each
-        read takes one byte more, so the kernel's truncation shows."""
+        read takes one byte more, so the kernel's truncation shows.  ``receive_buffer_bytes``
+        is asked for with SO_RCVBUF (the kernel caps it at ``net.core.rmem_max``) and only
+        ever grows the buffer: a socket systemd passed with a larger ``ReceiveBuffer=`` keeps
+        it."""
         if sock is None:
             if listen is None:
                 raise ValueError("UdpReceiver needs a listen address or a socket")
@@ -87,15 +97,23 @@ class UdpReceiver:
             sock = socket.socket(family, socket.SOCK_DGRAM)
             sock.bind(address)
         self.sock = sock
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, receive_buffer_bytes)
-        except OSError:
-            pass  # capped by net.core.rmem_max; the default still works
+        # the kernel reports twice what was asked (its bookkeeping share)
+        if sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) < 2 * receive_buffer_bytes:
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, receive_buffer_bytes)
+            except OSError:
+                pass  # the default still works
+        #: What the kernel granted (counting its share), for the log.
+        self.receive_buffer_bytes = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
         sock.setblocking(False)
         self.max_datagram = int(max_datagram)
+        self.screen = screen
+        self._buffer = bytearray(min(self.max_datagram + 1, 65535))
+        self._view = memoryview(self._buffer)
         self.datagrams = 0
         self.bytes = 0
         self.oversized = 0
+        self.screened = 0
 
     @property
     def address(self) -> tuple:
@@ -107,20 +125,24 @@ class UdpReceiver:
         out: list[tuple[bytes, tuple]] = []
         if not ready:
             return out
+        read, view, screen = self.sock.recvfrom_into, self._view, self.screen
         for _ in range(limit):  # reads, not datagrams kept: dropped ones count too
             try:
-                data, peer = self.sock.recvfrom(min(self.max_datagram + 1, 65535))
+                size, peer = read(self._buffer)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError as exc:
                 if exc.errno == errno.ECONNREFUSED:
                     continue
                 raise
-            if len(data) > self.max_datagram:
+            if size > self.max_datagram:
                 self.oversized += 1
                 continue
-            out.append((data, peer))
-            self.bytes += len(data)
+            if screen is not None and not screen(view, size, peer):
+                self.screened += 1
+                continue
+            out.append((bytes(view[:size]), peer))
+            self.bytes += size
         self.datagrams += len(out)
         return out
 
