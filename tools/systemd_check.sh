@@ -99,7 +99,9 @@ git clone -q --no-hardlinks "$REPO" "$MERGED/opt/mocap-gateway"
 
 # pip as on this machine: its config and the local wheel directories it names, read-only
 BINDS=(--bind="$CACHE/pip-amd64:/root/.cache/pip")
-for path in /etc/pip.conf /etc/xdg/pip /opt/wheels /opt/pypi /opt/pypi-more; do
+# (and its CA bundle: a TLS-inspecting proxy on the way to PyPI is trusted as it is here)
+for path in /etc/pip.conf /etc/xdg/pip /opt/wheels /opt/pypi /opt/pypi-more \
+    /etc/ssl/certs/ca-certificates.crt; do
   [ ! -e "$path" ] || BINDS+=(--bind-ro="$path")
 done
 NSPAWN=(systemd-nspawn --quiet --register=no --keep-unit -D "$MERGED")
