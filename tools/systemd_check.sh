@@ -240,6 +240,10 @@ cat "$RESULTS"
 if grep -q '^FAIL' "$RESULTS" || ! grep -q '^PASS restart_on_crash' "$RESULTS"; then
   echo "--- journal (last 30 lines)"; tail -30 "$MERGED/root/journal.txt" 2>/dev/null || true
 fi
+if [ -n "${SYSTEMD_CHECK_HOLD:-}" ]; then  # debugging: keep the container until the file goes
+  touch "$SYSTEMD_CHECK_HOLD"; echo "holding: leader $LEADER; rm $SYSTEMD_CHECK_HOLD to end" >&2
+  while [ -e "$SYSTEMD_CHECK_HOLD" ]; do sleep 1; done
+fi
 TOTAL_S=$(( $(date +%s) - START ))
 passed=$(grep -c '^PASS' "$RESULTS" || true)
 failed=$(grep -c '^FAIL' "$RESULTS" || true)
