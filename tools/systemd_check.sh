@@ -125,7 +125,8 @@ INSTALL_S=$(( $(date +%s) - t0 ))
 
 # ---------------------------------------------------------------- boot systemd as PID 1
 BOOT_LOG=$WORK/boot.log
-"${NSPAWN[@]}" --private-network -b >"$BOOT_LOG" 2>&1 </dev/null &
+# bpf() for IPAddressDeny= (nspawn's seccomp filter refuses it to the container by default)
+"${NSPAWN[@]}" --private-network --system-call-filter=bpf -b >"$BOOT_LOG" 2>&1 </dev/null &
 NSPAWN_PID=$!
 LEADER=""
 state=""
@@ -147,7 +148,7 @@ BOOT_S=$(( $(date +%s) - t0 - INSTALL_S ))
 # ---------------------------------------------------------------- the checks, inside
 cat >"$MERGED/root/checks.sh" <<'CHECKS'
 #!/bin/bash
-# Prints "PASS|FAIL name: detail" per check.
+# Prints "PASS|FAIL|SKIP name: detail" per check (SKIP: this machine cannot show it).
 LAN_PEER=$1 FOREIGN_PEER=$2
 report() { if [ "$2" = 0 ]; then echo "PASS $1: $3"; else echo "FAIL $1: $3"; fi; }
 show() { systemctl show -p "$2" --value "$1"; }
@@ -203,14 +204,21 @@ for unit in mocap-decoder mocap-gateway; do
   file=/sys/fs/cgroup/memory$cg/memory.limit_in_bytes
   [ -e /sys/fs/cgroup$cg/memory.max ] && file=/sys/fs/cgroup$cg/memory.max
   kernel=$(cat "$file" 2>/dev/null)
+  if [ -z "$kernel" ] && ! grep -qw memory /sys/fs/cgroup/unified/cgroup.controllers \
+      /sys/fs/cgroup/cgroup.controllers 2>/dev/null; then
+    echo "SKIP memory_max_$unit: MemoryMax=$limit set on the unit, but this container has no" \
+         "delegated memory controller (cgroup v1 memory is the host's, read-only; cgroup v2" \
+         "has no memory controller here), so the kernel limit cannot be shown"
+    continue
+  fi
   [ -n "$kernel" ] && [ "$kernel" = "$limit" ]
   report memory_max_$unit $? "MemoryMax=$limit, kernel $file = ${kernel:-absent}"
 done
 
 # peers: a LAN address gets through to the decoder (refused by [auth], counted), one outside
 # IPAddressAllow= never reaches it
-ip link add mg0 type dummy && ip addr add $LAN_PEER/32 dev mg0 \
-  && ip addr add $FOREIGN_PEER/32 dev mg0 && ip link set mg0 up
+# (on the container's own loopback: its network namespace is private)
+ip addr add $LAN_PEER/32 dev lo && ip addr add $FOREIGN_PEER/32 dev lo
 r0=$(status_refused); send_from $LAN_PEER 50; sleep 2.5; r1=$(status_refused)
 send_from $FOREIGN_PEER 50; sleep 2.5; r2=$(status_refused)
 [ "$r1" -ge $((r0 + 50)) ] && [ "$r2" = "$r1" ]
@@ -221,7 +229,7 @@ systemctl stop mocap-gateway.service
 wait_until 20 sh -c 'ls /var/lib/mocap-decoder/stream-*.bvh 2>/dev/null | grep -q .'
 ok=$?
 files=$(ls /var/lib/mocap-decoder/ 2>/dev/null | grep -c '^stream-.*\.bvh$')
-report sessions $ok "$files stream-*.bvh under /var/lib/mocap-decoder (StateDirectory, owner $(stat -c %U /var/lib/private/mocap-decoder 2>/dev/null))"
+report sessions $ok "$files stream-*.bvh under /var/lib/mocap-decoder (StateDirectory, owner uid $(stat -c %u /var/lib/private/mocap-decoder 2>/dev/null))"
 
 # restart on a crash: SIGKILL, then RestartSec=2s brings a new process
 pid0=$(show mocap-decoder.service MainPID); n0=$(show mocap-decoder.service NRestarts)
@@ -247,13 +255,16 @@ fi
 TOTAL_S=$(( $(date +%s) - START ))
 passed=$(grep -c '^PASS' "$RESULTS" || true)
 failed=$(grep -c '^FAIL' "$RESULTS" || true)
-echo "systemd_check: $passed passed, $failed failed; install ${INSTALL_S} s, boot ${BOOT_S} s," \
+skipped=$(grep -c '^SKIP' "$RESULTS" || true)
+echo "systemd_check: $passed passed, $failed failed, $skipped not possible here; install ${INSTALL_S} s, boot ${BOOT_S} s," \
   "checks ${CHECK_S} s, total ${TOTAL_S} s (systemd $(nsenter -t "$LEADER" -a systemctl --version | head -1 | cut -d' ' -f2), $SUITE, $(uname -m))"
 if [ -n "$JSON" ]; then
   python3 - "$RESULTS" "$JSON" "$INSTALL_S" "$BOOT_S" "$CHECK_S" "$TOTAL_S" <<'PY'
 import json, sys
-rows = [line.split(" ", 1) for line in open(sys.argv[1]) if line.startswith(("PASS ", "FAIL "))]
-checks = [{"check": rest.split(":", 1)[0], "passed": verdict == "PASS",
+rows = [line.split(" ", 1) for line in open(sys.argv[1])
+        if line.startswith(("PASS ", "FAIL ", "SKIP "))]
+checks = [{"check": rest.split(":", 1)[0],
+           "passed": {"PASS": True, "FAIL": False, "SKIP": None}[verdict],
            "detail": rest.split(":", 1)[1].strip()} for verdict, rest in rows]
 json.dump({"checks": checks, "install_s": int(sys.argv[3]), "boot_s": int(sys.argv[4]),
            "checks_s": int(sys.argv[5]), "total_s": int(sys.argv[6])},
