@@ -134,3 +134,32 @@ def test_key_file_settings(tmp_path):
     path.chmod(0o644)
     with pytest.raises(auth.KeyFileError, match=r"\[auth\] key_file: .*mode 0644.*0600"):
         authlink.load_key(str(path))
+
+
+def test_the_receive_screen_refuses_from_the_prefix_what_open_refuses_for_the_same_reason(
+        stream):
+    _, datagrams = stream
+    key = auth.Key(5, os.urandom(32))
+    sealed = authlink.LinkSealer(key).seal(datagrams[:2])
+    forged = bytearray(sealed[1])
+    forged[-1] ^= 1  # our prefix and key id, a bad tag: only the full check can tell
+    stranger = authlink.LinkSealer(auth.Key(6, os.urandom(32))).seal(datagrams[:1])[0]
+    newer = bytes([*sealed[0][:2], auth.VERSION + 1, *sealed[0][3:]])
+    cases = [sealed[0], bytes(forged), datagrams[0], stranger, newer, b"MA", b"\0" * 80]
+    screen = authlink.LinkOpener(key, logger=logging.getLogger("test.screen"))
+    reference = authlink.LinkOpener(key, logger=logging.getLogger("test.screen"))
+    buffer = bytearray(1500)
+    kept = []
+    for d in cases:
+        buffer[:len(d)] = d
+        if screen.screen(memoryview(buffer), len(d), PEER):
+            kept.append(d)
+        reference.open(d, PEER, 0.0)
+    # what passes is exactly what the prefix cannot refuse; open() decides the rest
+    assert kept == [sealed[0], bytes(forged)]
+    for d in kept:
+        screen.open(d, PEER, 0.0)
+    # the same datagrams in the same buckets as the full check alone
+    assert screen.counters() == reference.counters() == {
+        "auth_accepted": 1, "auth_bad_magic": 1, "auth_bad_version": 1, "auth_forged": 1,
+        "auth_short": 1, "auth_unauthenticated": 1, "auth_unknown_key": 1}

@@ -117,6 +117,66 @@ def test_the_receiver_drops_datagrams_over_the_wires_maximum_counted(tmp_path):
         viewer.close()
 
 
+def _send_and_read(decoder, datagrams):
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        for d in datagrams:
+            sender.sendto(d, decoder.receiver.address)
+        got = []
+        for _ in range(5):
+            got += decoder.receiver.receive(0.2)
+        return got
+    finally:
+        sender.close()
+
+
+def test_the_receiver_screens_what_is_not_a_stream_before_it_is_read_out(tmp_path, motion):
+    decoder = service(tmp_path)
+    real = datagrams_of(motion, 0x41)[:3]
+    try:
+        got = _send_and_read(decoder, [b"GET / HTTP/1.1\r\n\r\n", *real, b"MG", bytes(64)])
+    finally:
+        decoder.receiver.close()
+    # only the stream's datagrams come out, in order; the rest counted where peek_stream_id
+    # would have put them (unknown), none of them copied out of the receive buffer
+    assert [d for d, _ in got] == real
+    assert decoder.receiver.screened == decoder.unknown == 3
+    assert "dropped 3 unknown" in decoder.status_line(0.0)
+
+
+def test_with_auth_the_receiver_refuses_unsealed_datagrams_before_the_opener(tmp_path, motion):
+    from gateway import auth
+
+    key_file = tmp_path / "link.key"
+    auth.write_key_file(key_file, auth.generate_key())
+    config = parse_decoder_config({"network": {"listen": "127.0.0.1:0"},
+                                   "sessions": {"output_dir": str(tmp_path / "out")},
+                                   "auth": {"key_file": str(key_file)}})
+    decoder = DecoderService(config, Notifier(""))
+    forged = datagrams_of(motion, 0x42)[:20]  # CRC-valid stream datagrams, not sealed
+    try:
+        got = _send_and_read(decoder, forged + [bytes(100)])
+    finally:
+        decoder.receiver.close()
+    assert got == [] and decoder.receiver.screened == 21
+    assert decoder.opener.counters() == {"auth_accepted": 0, "auth_bad_magic": 1,
+                                         "auth_unauthenticated": 20}
+    assert "refused 21 unauthenticated or forged" in decoder.status_line(0.0)
+
+
+def test_the_receiver_never_shrinks_a_larger_buffer_systemd_passed(tmp_path):
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+    granted = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+    receiver = UdpReceiver(sock=sock, receive_buffer_bytes=65536)
+    try:
+        # (mocap-decoder.socket says ReceiveBuffer=4M; [network] receive_buffer_bytes is 1 MiB)
+        assert receiver.receive_buffer_bytes == granted >= 1 << 20
+    finally:
+        receiver.close()
+
+
 def test_decoding_grids_of_all_streams_share_one_budget(tmp_path, motion):
     # forged headers each asking for a grid just under the per-stream bound
     params = {**StreamParams().to_dict(), "interleave_window": 100, "lookahead": 0,

@@ -64,3 +64,60 @@ def test_with_auth_the_forged_classes_never_reach_the_real_stream(hostile, tmp_p
                                      "hostile_auth": result})
     assert [r[0] for r in rows] == ["hostile [auth]: all classes"]
     assert "within quota" in rows[0][1]
+
+
+def test_the_kernel_drop_counters_count_exactly_what_a_full_socket_lost(hostile):
+    import socket
+
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sink.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # the kernel's minimum or so
+    sink.bind(("127.0.0.1", 0))
+    port = sink.getsockname()[1]
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    before, drops0 = hostile.udp_counters(), hostile.socket_drops(port)
+    try:
+        for _ in range(300):
+            sender.sendto(bytes(1000), ("127.0.0.1", port))
+        sink.setblocking(False)
+        read = 0
+        while True:
+            try:
+                sink.recv(2000)
+            except BlockingIOError:
+                break
+            read += 1
+        drops = hostile.socket_drops(port) - drops0
+    finally:
+        sender.close()
+        sink.close()
+    after = hostile.udp_counters()
+    # every datagram sent was either read or dropped by this socket's full buffer
+    assert 0 < read < 300 and drops == 300 - read
+    # the namespace's RcvbufErrors saw at least those (other programs' drops count too)
+    assert after["RcvbufErrors"] - before["RcvbufErrors"] >= drops
+
+
+def test_at_line_rate_a_decoder_process_stays_within_its_bounds(hostile, tmp_path):
+    # one run, the classes mixed (the tool runs each alone too: --line-rate)
+    result = hostile.hostile(tmp_path, hostile.fuzz_decoder.CLASSES, rate=0.0, seconds=1.0,
+                             count=0, baseline=False, senders=2, together=True)
+    rows = result["classes"]
+    assert [r["class"] for r in rows] == ["all classes"]
+    for row in rows:
+        # two processes sending as fast as they can: measured, not paced
+        assert row["senders"] == 2 and row["sent"] > 1000 and row["seconds"] >= 0.9
+        assert row["mb_per_s"] == pytest.approx(row["sent_bytes"] / row["seconds"] / 1e6)
+        assert row["socket_drops"] is not None and 0 <= row["socket_drops"] <= row["sent"]
+        assert row["survived"], {k: row[k] for k in (
+            "exited_early", "exit_status", "internal_errors", "real_frames", "corrupt", "files")}
+        assert row["peak_rss_mb"] <= hostile.RSS_LIMIT_MB
+        assert row["slowest_step_s"] < hostile.WATCHDOG_S  # liveness, not a speed figure
+        assert row["real_frames"] > 0  # the real stream, lossy as it may be, decoded
+    assert result["line_rate"]
+    # the reliability report carries it as its line-rate table
+    from tools import reliability_report
+
+    table = reliability_report.table({"fuzz": [], "flood": [], "faults": [],
+                                      "hostile_line_rate": result})
+    assert [r[0] for r in table] == [f"hostile at line rate: {r['class']}" for r in rows]
+    assert all("datagrams/s" in r[1] and "MB/s" in r[1] for r in table)

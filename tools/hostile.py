@@ -243,11 +243,13 @@ def one_run(work: Path, kinds: tuple[str, ...], rate: float, seconds: float, cou
         gateway.stop()
         gateway = None
         try:
-            wait_for(lambda: any(f["stream_id"] == f"{REAL_STREAM_ID:08x}"
-                                 for f in check_outputs(out)["files"]), 20,
+            wait_for(lambda: real_file(check_outputs(out)) is not None, 20,
                      "the real stream's file")
         except TimeoutError:
             pass
+        # kept aside as the decoder wrote it: the forged sessions closed after it may push
+        # the session files over the quota, which prunes the oldest finished one, this one
+        kept = keep_real_file(check_outputs(out), work)
         if decoder.proc.poll() is None:
             peak_kb = max(peak_kb, decoder.memory_kb()[1])
         step = slowest_step_s(decoder)
@@ -263,8 +265,7 @@ def one_run(work: Path, kinds: tuple[str, ...], rate: float, seconds: float, cou
     cpu1 = os.times()
     gaps = [b - a for a, b in zip(pings, pings[1:], strict=False)]
     outputs = check_outputs(out)
-    real = next((f for f in outputs["files"] if f["stream_id"] == f"{REAL_STREAM_ID:08x}"
-                 and f["closed"] == "end of stream"), None)
+    real = real_file(outputs) or kept
     rmse_cm = (flood.decoded_rmse_cm(Path(real["path"]), 0, real["first_frame"])[0]
                if real else float("nan"))
     written = sum(p.stat().st_size for p in out.rglob("*") if p.is_file()) if out.exists() else 0
@@ -287,6 +288,25 @@ def one_run(work: Path, kinds: tuple[str, ...], rate: float, seconds: float, cou
             "real_first_frame": real["first_frame"] if real else 0,
             "children_cpu_s": (cpu1.children_user + cpu1.children_system
                                - cpu0.children_user - cpu0.children_system)}
+
+
+def real_file(outputs: dict) -> dict | None:
+    """The real stream's session file among ``check_outputs``' files, ended by its END."""
+    return next((f for f in outputs["files"] if f["stream_id"] == f"{REAL_STREAM_ID:08x}"
+                 and f["closed"] == "end of stream"), None)
+
+
+def keep_real_file(outputs: dict, work: Path) -> dict | None:
+    """A copy of the real stream's file in ``work`` (its entry, pointing at the copy)."""
+    real = real_file(outputs)
+    if real is None:
+        return None
+    copy = work / "real-stream.bvh"
+    try:
+        copy.write_bytes(Path(real["path"]).read_bytes())
+    except FileNotFoundError:
+        return None  # pruned already
+    return {**real, "path": str(copy)}
 
 
 def line_rate_attack(decoder: Daemon, port: int, kinds: tuple[str, ...], seed: int,

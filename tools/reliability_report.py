@@ -3,12 +3,14 @@
 Runs ``fuzz_decoder`` (plain, through the authenticated envelope, and its structure-aware
 classes into fresh decoders), ``flood`` (without and with ``[auth]``), ``hostile`` (every
 class against a real decoder process beside a real stream; then all of them together with
-``[auth]``) and every ``faults`` scenario,
+``[auth]``; then each class and all together at line rate, and all together at line rate
+with ``[auth]``) and every ``faults`` scenario,
 then prints one table against the goals: 0 crashes, bounded memory and step time, 0 corrupt
 files, frames lost only while a process is down.
 
     .venv/bin/python -m tools.reliability_report [--fuzz-count 1000000] [--flood-seconds 6]
-                      [--class-count 1000000] [--hostile-seconds 5] [--json] [--out out]
+                      [--class-count 1000000] [--hostile-seconds 5] [--line-rate-seconds 3]
+                      [--json] [--out out]
 """
 
 from __future__ import annotations
@@ -27,7 +29,8 @@ TOOLS = Path(__file__).resolve().parent
 
 
 def collect(fuzz_count: int, flood_seconds: float, out: Path, scenarios: list[str],
-            class_count: int = 1_000_000, hostile_seconds: float = 5.0) -> dict:
+            class_count: int = 1_000_000, hostile_seconds: float = 5.0,
+            line_rate_seconds: float = 3.0) -> dict:
     fuzzing = [fuzz_decoder.fuzz(fuzz_count),
                fuzz_decoder.fuzz(fuzz_count, key=auth.generate_key())]
     structure = fuzz_decoder.fuzz_classes(fuzz_decoder.CLASSES, class_count)
@@ -38,9 +41,17 @@ def collect(fuzz_count: int, flood_seconds: float, out: Path, scenarios: list[st
     sealed = hostile.hostile(out / "report-hostile-auth", fuzz_decoder.CLASSES, rate=2000.0,
                              seconds=hostile_seconds, count=100_000, together=True,
                              authenticated=True)
+    rushed = hostile.hostile(out / "report-hostile-line-rate", fuzz_decoder.CLASSES, rate=0.0,
+                             seconds=line_rate_seconds, count=0, senders=hostile.LINE_SENDERS,
+                             mixed=True)
+    rushed_sealed = hostile.hostile(out / "report-hostile-line-rate-auth", fuzz_decoder.CLASSES,
+                                    rate=0.0, seconds=line_rate_seconds, count=0,
+                                    together=True, authenticated=True,
+                                    senders=hostile.LINE_SENDERS)
     rows = faults.run(scenarios, out / "report-faults")
     return {"fuzz": fuzzing, "fuzz_structure": structure, "flood": floods,
-            "hostile": attacks, "hostile_auth": sealed, "faults": rows,
+            "hostile": attacks, "hostile_auth": sealed, "hostile_line_rate": rushed,
+            "hostile_line_rate_auth": rushed_sealed, "faults": rows,
             "machine": f"{platform.machine()} {os.cpu_count()} cpu, "
                        f"Python {platform.python_version()}"}
 
@@ -82,6 +93,26 @@ def table(report: dict) -> list[tuple[str, str, str]]:
                          f"{within[r.get('within_quota')]}, real RMSE "
                          f"{r.get('real_rmse_window_cm', r['real_rmse_cm']):.6g} cm (before "
                          f"{before:.6g})",
+                         "met" if r["met"] else "MISSED"))
+    for attacks in (report.get("hostile_line_rate"), report.get("hostile_line_rate_auth")):
+        if not attacks:
+            continue
+        sealed = " [auth]" if attacks.get("authenticated") else ""
+        base = attacks["baseline"]
+        before = (base or {}).get("real_rmse_window_cm", attacks["reference_rmse_cm"])
+        for r in attacks["classes"]:
+            drops = r["socket_drops"]
+            dropped = (f"{drops:,} ({100 * drops / r['sent']:.0f} %)"
+                       if drops is not None and r["sent"] else "unknown")
+            refused = f", {r['refused']:,} refused by the receive screen" if sealed else ""
+            rows.append((f"hostile at line rate{sealed}: {r['class']}",
+                         f"{r['sent']:,} at {r['rate']:,.0f} datagrams/s, {r['mb_per_s']:.1f} "
+                         f"MB/s from {r['senders']} processes; kernel dropped {dropped}"
+                         f"{refused}; survived {'yes' if r['survived'] else 'NO'}, peak RSS "
+                         f"{r['peak_rss_mb']:.0f} MB, slowest step {r['slowest_step_s']:.2f} s, "
+                         f"watchdog gap {r['watchdog_max_gap_s']:.2f} s, real RMSE "
+                         f"{r['real_rmse_window_cm']:.4g} cm (before {before:.4g}, the kernel "
+                         f"drops its datagrams too)",
                          "met" if r["met"] else "MISSED"))
     for f in report["flood"]:
         r = f["flood"]
@@ -139,6 +170,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="datagrams per structure-aware fuzz class")
     ap.add_argument("--hostile-seconds", type=float, default=5.0,
                     help="attack length per class against the decoder process")
+    ap.add_argument("--line-rate-seconds", type=float, default=3.0,
+                    help="attack length per class at line rate (hostile --line-rate)")
     ap.add_argument("--scenarios", nargs="+", choices=list(faults.SCENARIOS),
                     default=list(faults.SCENARIOS))
     ap.add_argument("--from-json", type=Path, help="print the table of an earlier run's JSON")
@@ -151,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
         report = json.loads(args.from_json.read_text())
     else:
         report = collect(args.fuzz_count, args.flood_seconds, out, args.scenarios,
-                         args.class_count, args.hostile_seconds)
+                         args.class_count, args.hostile_seconds, args.line_rate_seconds)
     report["table"] = table(report)
     if not args.from_json:
         (out / "reliability_report.json").write_text(json.dumps(report, indent=1) + "\n")
