@@ -84,3 +84,29 @@ def test_json_forwarder_sends_skeleton_then_frames(fixtures):
     assert messages[0]["labels"] == motion.skeleton.channel_labels
     assert [m["frame"] for m in messages[1:]] == [0, 1]
     np.testing.assert_allclose(messages[2]["channels"], motion.channels[1], atol=1e-5)
+
+
+def test_a_sender_the_host_refuses_counts_it_and_sends_on():
+    import errno
+
+    from gateway.stream.transport import UdpSender
+
+    sender = UdpSender("127.0.0.1:9")
+    sent = []
+
+    class Filtered:  # what IPAddressDeny= (cgroup BPF) or a firewall rule makes sendto do
+        def sendto(self, datagram, address):
+            if datagram.startswith(b"deny"):
+                raise PermissionError(errno.EPERM, "Operation not permitted")
+            sent.append(datagram)
+
+        def close(self):
+            pass
+
+    real = sender.sock
+    sender.sock = Filtered()
+    try:
+        assert sender.send([b"deny 1", b"ok", b"deny 2"]) == 1
+    finally:
+        real.close()
+    assert sent == [b"ok"] and sender.denied == 2 and sender.errors == 2

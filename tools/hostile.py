@@ -34,6 +34,7 @@ import os
 import platform
 import random
 import re
+import shutil
 import signal
 import socket
 import sys
@@ -68,6 +69,10 @@ REAL_STREAM_ID = 0x600DF00D
 #: Line rate (``--line-rate``): sender processes, and each one's pool of attack datagrams,
 #: bounded in count and bytes (an oversized datagram is up to 64 KiB), sent round and round.
 LINE_SENDERS = 2
+#: The senders' niceness: on a real network the attacker's CPU is not the decoder's; on one
+#: loopback box they share it, and at equal priority the scheduler, not the decoder, would be
+#: measured.  The senders still send as fast as the kernel lets them when the decoder waits.
+SENDER_NICE = 10
 POOL_DATAGRAMS = 20_000
 POOL_BYTES = 8 << 20
 
@@ -96,6 +101,32 @@ def socket_drops(port: int) -> int | None:
     return None
 
 
+def socket_queue_bytes(port: int) -> int | None:
+    """Bytes waiting in the receive queue of the UDP socket bound to ``port``
+    (``/proc/net/udp``'s ``rx_queue``); None when no such socket."""
+    for table in ("/proc/net/udp", "/proc/net/udp6"):
+        try:
+            with open(table) as handle:
+                next(handle)
+                for line in handle:
+                    fields = line.split()
+                    if int(fields[1].rsplit(":", 1)[1], 16) == port:
+                        return int(fields[4].split(":")[1], 16)
+        except OSError:
+            continue
+    return None
+
+
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process so far (``/proc/<pid>/stat``)."""
+    try:
+        with open(f"/proc/{pid}/stat") as handle:
+            fields = handle.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def attack_pool(kinds: tuple[str, ...], seed: int) -> list[bytes]:
     """One sender's datagrams for a line-rate run: episodes of ``kinds`` in turn, at most
     :data:`POOL_DATAGRAMS` and :data:`POOL_BYTES`."""
@@ -118,6 +149,7 @@ def blast(port: int, kinds: tuple[str, ...], seed: int, seconds: float, ready, s
     """A sender process: builds its pool, releases ``ready``, waits for ``start``, then
     sends the pool round and round to ``127.0.0.1:port`` as fast as it can for ``seconds``;
     puts ``(datagrams, bytes, errors, seconds)`` on ``results``."""
+    os.nice(SENDER_NICE)
     pool = attack_pool(kinds, seed)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     send, address, n = sock.sendto, ("127.0.0.1", port), len(pool)
@@ -185,16 +217,22 @@ def reference_rmse_cm() -> float:
 
 def one_run(work: Path, kinds: tuple[str, ...], rate: float, seconds: float, count: int,
             seed: int, key_file: str | None = None, quota_mb: float = QUOTA_MB,
-            senders: int = 0) -> dict:
+            senders: int = 0, receive_buffer_bytes: int | None = None) -> dict:
     """``senders`` > 0: line rate, that many :func:`blast` processes for ``seconds``
-    (``rate`` and ``count`` unused)."""
+    (``rate`` and ``count`` unused).  ``receive_buffer_bytes``: the decoder's
+    ``[network] receive_buffer_bytes`` (default: the config's default)."""
     work = work.resolve()
     work.mkdir(parents=True, exist_ok=True)
     out = work / "decoded"
+    # an earlier run's files would count against this one's quota (and be read as its own)
+    shutil.rmtree(out, ignore_errors=True)
     port = free_udp_port()
     (work / "decoder.toml").write_text(
         decoder_toml(port, out, idle=2.0, max_streams=64, key_file=key_file)
-        .replace("[sessions]\n", f"[sessions]\nquota_mb = {quota_mb}\n", 1))
+        .replace("[sessions]\n", f"[sessions]\nquota_mb = {quota_mb}\n", 1)
+        .replace("[network]\n", "[network]\n" + (
+            f"receive_buffer_bytes = {receive_buffer_bytes}\n" if receive_buffer_bytes else ""),
+            1))
     (work / "gateway.toml").write_text(gateway_toml(port, stream=f"stream_id = {REAL_STREAM_ID}",
                                                     key_file=key_file))
     attack = [] if senders else attack_datagrams(kinds, min(count, int(rate * seconds)), seed)
@@ -211,6 +249,7 @@ def one_run(work: Path, kinds: tuple[str, ...], rate: float, seconds: float, cou
         wait_for(lambda: max(decoder.status_numbers(r": frames (\d+)"), default=0) > 30,
                  START_S, "the real stream")
         kernel0, drops0 = udp_counters(), socket_drops(port)
+        decoder_cpu0 = cpu_s(decoder.pid)
         if senders and kinds:
             sent, sent_bytes, attack_s, exited_early, peak_kb = line_rate_attack(
                 decoder, port, kinds, seed, seconds, senders)
@@ -237,6 +276,14 @@ def one_run(work: Path, kinds: tuple[str, ...], rate: float, seconds: float, cou
             sender.close()
             sent_bytes = sum(len(d) for d in attack[:sent])
         kernel1, drops1 = udp_counters(), socket_drops(port)
+        decoder_cpu_s = cpu_s(decoder.pid) - decoder_cpu0
+        # what the attack left queued is read before the real stream's last second and END
+        # (else the END, too, finds the queue full)
+        drained_at = time.monotonic()
+        while (time.monotonic() < drained_at + 30 and decoder.proc.poll() is None
+               and (socket_queue_bytes(port) or 0) > 0):
+            time.sleep(0.05)
+        drain_s = time.monotonic() - drained_at
         time.sleep(0.5)  # a real second of stream after the attack before it ends
         if decoder.proc.poll() is None:
             peak_kb = max(peak_kb, decoder.memory_kb()[1])
@@ -274,6 +321,7 @@ def one_run(work: Path, kinds: tuple[str, ...], rate: float, seconds: float, cou
     return {"class": name, "sent": sent, "rate": sent / attack_s if attack_s
             else 0.0, "seconds": attack_s, "sent_bytes": sent_bytes,
             "mb_per_s": sent_bytes / attack_s / 1e6 if attack_s else 0.0, "senders": senders,
+            "decoder_cpu_s": decoder_cpu_s, "drain_s": drain_s,
             "socket_drops": (drops1 - drops0 if drops0 is not None and drops1 is not None
                              else None), "kernel": kernel, "refused": refused,
             "exit_status": status, "exited_early": exited_early,
@@ -352,7 +400,7 @@ def line_rate_attack(decoder: Daemon, port: int, kinds: tuple[str, ...], seed: i
 def hostile(work: Path, classes: tuple[str, ...], rate: float, seconds: float, count: int,
             seed: int = 0, baseline: bool = True, together: bool = False,
             authenticated: bool = False, quota_mb: float = QUOTA_MB, senders: int = 0,
-            mixed: bool = False) -> dict:
+            mixed: bool = False, receive_buffer_bytes: int | None = None) -> dict:
     """With ``authenticated`` both processes seal with one generated key, and the real
     stream's RMSE must equal the baseline's exactly (a baseline run is then needed).
 
@@ -369,11 +417,11 @@ def hostile(work: Path, classes: tuple[str, ...], rate: float, seconds: float, c
         if not os.path.exists(key_file):
             auth.write_key_file(key_file, auth.generate_key())
     base_row = (one_run(work / "baseline", (), rate, seconds, 0, seed, key_file, quota_mb,
-                        senders) if baseline else None)
+                        senders, receive_buffer_bytes) if baseline else None)
     groups = ([classes] if together else [(kind,) for kind in classes]
               + ([classes] if mixed and len(classes) > 1 else []))
     rows = [one_run(work / "-".join(g), g, rate, seconds, count, seed + i, key_file, quota_mb,
-                    senders) for i, g in enumerate(groups)]
+                    senders, receive_buffer_bytes) for i, g in enumerate(groups)]
     every = ([base_row] if base_row else []) + rows
     decoded = [r for r in every if r["real_path"]]
     # the stream frames every run decoded: the same frames, so the same error if nothing
@@ -401,6 +449,7 @@ def hostile(work: Path, classes: tuple[str, ...], rate: float, seconds: float, c
     return {"baseline": base_row, "reference_rmse_cm": reference, "classes": rows,
             "authenticated": authenticated, "all_met": all(r["met"] for r in rows),
             "line_rate": senders > 0, "senders": senders,
+            "receive_buffer_bytes": receive_buffer_bytes,
             "goals": {"rss_mb": RSS_LIMIT_MB, "step_s": STEP_LIMIT_S,
                       "rmse_tolerance": 0.0 if authenticated else RMSE_TOLERANCE,
                       "watchdog_s": WATCHDOG_S, "quota_mb": quota_mb},
@@ -443,31 +492,35 @@ def line_rate_table(result: dict) -> list[tuple]:
     for r in ([result["baseline"]] if result["baseline"] else []) + result["classes"]:
         sent = r["sent"] or 0
         drops = r["socket_drops"]
-        rows.append((r["class"], sent, r["rate"], r["mb_per_s"],
+        rows.append((r["class"], sent, r["rate"], r["mb_per_s"], r["decoder_cpu_s"],
                      float("nan") if drops is None or not sent else 100.0 * drops / sent,
                      r["kernel"]["RcvbufErrors"], r["refused"],
                      "yes" if r["survived"] else "NO", r["peak_rss_mb"], r["slowest_step_s"],
-                     r["watchdog_max_gap_s"], r["real_rmse_window_cm"],
+                     r["watchdog_max_gap_s"], r["real_rmse_cm"],
                      "met" if r["met"] else "MISSED"))
     return rows
 
 
 def print_line_rate_table(result: dict) -> None:
-    print(f"{'class':<16}{'sent':>9}{'per s':>8}{'MB/s':>7}{'drop %':>7}{'RcvbufErr':>10}"
-          f"{'refused':>9}{'survived':>9}{'RSS MB':>7}{'step s':>7}{'wd gap':>7}"
-          f"{'RMSE cm':>10}  verdict")
-    for (name, sent, rate, mb, drop, rcvbuf, refused, alive, rss, step, gap, rmse_cm,
+    print(f"{'class':<16}{'sent':>9}{'per s':>8}{'MB/s':>7}{'dec CPU':>8}{'drop %':>7}"
+          f"{'RcvbufErr':>10}{'refused':>9}{'survived':>9}{'RSS MB':>7}{'step s':>7}"
+          f"{'wd gap':>7}{'RMSE cm':>10}  verdict")
+    for (name, sent, rate, mb, cpu, drop, rcvbuf, refused, alive, rss, step, gap, rmse_cm,
          verdict) in line_rate_table(result):
-        print(f"{name:<16}{sent:>9}{rate:>8.0f}{mb:>7.1f}{drop:>7.1f}{rcvbuf:>10}{refused:>9}"
-              f"{alive:>9}{rss:>7.0f}{step:>7.3f}{gap:>7.2f}{rmse_cm:>10.4g}  {verdict}")
+        print(f"{name:<16}{sent:>9}{rate:>8.0f}{mb:>7.1f}{cpu:>8.2f}{drop:>7.1f}{rcvbuf:>10}"
+              f"{refused:>9}{alive:>9}{rss:>7.0f}{step:>7.3f}{gap:>7.2f}{rmse_cm:>10.4g}  "
+              f"{verdict}")
     load = result["load_average"]
-    print(f"line rate: {result['senders']} sender processes each as fast as it can; drop % = "
-          f"the decoder socket's kernel drops (/proc/net/udp) of the datagrams sent (RcvbufErr: "
+    print(f"line rate: {result['senders']} sender processes (nice {SENDER_NICE}) each as fast "
+          f"as it can; dec CPU = the decoder's CPU seconds during the attack; drop % = "
+          f"the decoder socket's kernel drops (/proc/net/udp, the real stream's included) per "
+          f"attack datagram sent (RcvbufErr: "
           f"/proc/net/snmp, every socket); goals: RSS <= {RSS_LIMIT_MB:.0f} MB, step <= "
           f"{STEP_LIMIT_S} s, watchdog ping gap <= {WATCHDOG_S} s, written <= "
-          f"{result['goals']['quota_mb']:g} MB (the RMSE, with the real stream's datagrams "
-          f"dropped too, is reported); {'with' if result['authenticated'] else 'without'} "
-          f"[auth]; load {load[0]:.2f} -> {load[1]:.2f}; children CPU "
+          f"{result['goals']['quota_mb']:g} MB (the RMSE of the real stream's file ended by "
+          f"its END, whose datagrams the kernel drops too, is reported); "
+          f"{'with' if result['authenticated'] else 'without'} [auth]; load {load[0]:.2f} -> "
+          f"{load[1]:.2f}; children CPU "
           f"{sum(r['children_cpu_s'] for r in result['classes']):.1f} s; {result['machine']}")
 
 
@@ -491,6 +544,8 @@ def main(argv: list[str] | None = None) -> int:
                          "of them together, for --seconds each")
     ap.add_argument("--senders", type=int, default=LINE_SENDERS,
                     help="sender processes at line rate")
+    ap.add_argument("--receive-buffer-bytes", type=int,
+                    help="the decoder's [network] receive_buffer_bytes (SO_RCVBUF)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--out", default="out")
     args = ap.parse_args(argv)
@@ -505,7 +560,8 @@ def main(argv: list[str] | None = None) -> int:
                      args.seed, baseline=not args.no_baseline, together=args.together,
                      authenticated=args.auth, quota_mb=args.quota_mb,
                      senders=args.senders if args.line_rate else 0,
-                     mixed=args.line_rate and not args.together)
+                     mixed=args.line_rate and not args.together,
+                     receive_buffer_bytes=args.receive_buffer_bytes)
     result["command"] = " ".join(["python -m tools.hostile", *(argv or sys.argv[1:])])
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{name}.json").write_text(json.dumps(result, indent=1) + "\n")

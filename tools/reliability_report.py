@@ -99,7 +99,7 @@ def table(report: dict) -> list[tuple[str, str, str]]:
             continue
         sealed = " [auth]" if attacks.get("authenticated") else ""
         base = attacks["baseline"]
-        before = (base or {}).get("real_rmse_window_cm", attacks["reference_rmse_cm"])
+        before = (base or {}).get("real_rmse_cm", attacks["reference_rmse_cm"])
         for r in attacks["classes"]:
             drops = r["socket_drops"]
             dropped = (f"{drops:,} ({100 * drops / r['sent']:.0f} %)"
@@ -107,11 +107,12 @@ def table(report: dict) -> list[tuple[str, str, str]]:
             refused = f", {r['refused']:,} refused by the receive screen" if sealed else ""
             rows.append((f"hostile at line rate{sealed}: {r['class']}",
                          f"{r['sent']:,} at {r['rate']:,.0f} datagrams/s, {r['mb_per_s']:.1f} "
-                         f"MB/s from {r['senders']} processes; kernel dropped {dropped}"
+                         f"MB/s from {r['senders']} processes (decoder CPU "
+                         f"{r['decoder_cpu_s']:.1f} s); kernel dropped {dropped}"
                          f"{refused}; survived {'yes' if r['survived'] else 'NO'}, peak RSS "
                          f"{r['peak_rss_mb']:.0f} MB, slowest step {r['slowest_step_s']:.2f} s, "
                          f"watchdog gap {r['watchdog_max_gap_s']:.2f} s, real RMSE "
-                         f"{r['real_rmse_window_cm']:.4g} cm (before {before:.4g}, the kernel "
+                         f"{r['real_rmse_cm']:.4g} cm (before {before:.4g}, the kernel "
                          f"drops its datagrams too)",
                          "met" if r["met"] else "MISSED"))
     for f in report["flood"]:

@@ -231,6 +231,18 @@ ok=$?
 files=$(ls /var/lib/mocap-decoder/ 2>/dev/null | grep -c '^stream-.*\.bvh$')
 report sessions $ok "$files stream-*.bvh under /var/lib/mocap-decoder (StateDirectory, owner uid $(stat -c %u /var/lib/private/mocap-decoder 2>/dev/null))"
 
+# the gateway's own filter: pointed at a decoder outside IPAddressAllow=, its datagrams are
+# refused by the host (EPERM), counted in its status, and the service runs on
+sed -i 's|^destination = .*|destination = "'$FOREIGN_PEER':9870"|' /etc/mocap-gateway/gateway.toml
+systemctl start mocap-gateway.service
+wait_until 60 active mocap-gateway.service; sleep 4
+text=$(show mocap-gateway.service StatusText)
+denied=$(echo "$text" | sed -n 's/.*; \([0-9]*\) refused by the host.*/\1/p')
+[ -n "$denied" ] && [ "$denied" -gt 0 ] && active mocap-gateway.service \
+  && [ "$(show mocap-gateway.service NRestarts)" = 0 ]
+report gateway_ip_address_deny $? "destination $FOREIGN_PEER:9870: ${denied:-no} datagrams refused by the host (EPERM), gateway $(show mocap-gateway.service ActiveState), NRestarts $(show mocap-gateway.service NRestarts)"
+systemctl stop mocap-gateway.service
+
 # restart on a crash: SIGKILL, then RestartSec=2s brings a new process
 pid0=$(show mocap-decoder.service MainPID); n0=$(show mocap-decoder.service NRestarts)
 systemctl kill -s KILL mocap-decoder.service

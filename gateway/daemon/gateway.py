@@ -258,7 +258,12 @@ class GatewayService(Service):
         if datagrams and self.sender is not None:
             if self.sealer is not None:
                 datagrams = self.sealer.seal(datagrams)
+            denied = self.sender.denied
             self.datagrams.add(self.sender.send(datagrams))
+            if denied == 0 and self.sender.denied:  # logged once; STATUS= counts them on
+                self.log.warning("the host refuses datagrams to %s (EPERM): a firewall, or a "
+                                 "unit's IPAddressAllow= without it (README: Secure by "
+                                 "default, the drop-in)", self.config.network.destination)
 
     def _end_stream(self) -> None:
         """Drain the interleave window and send end-of-stream."""
@@ -355,6 +360,9 @@ class GatewayService(Service):
                 f"{self.stream_id:08x}; source {self.config.source.kind} {self.source_state}; "
                 f"{self.frames.count} frames, {self.datagrams.count} datagrams, "
                 f"{kbps:.1f} kB sent"
+                + (f"; {sender.denied} refused by the host (EPERM: a firewall, or the unit's "
+                   f"IPAddressAllow= lacks {self.config.network.destination})"
+                   if sender and sender.denied else "")
                 + (f"; gait matches {self.gait.matches}" if self.gait else "")
                 + (f"; {self.clips.status()}" if self.clips else "")
                 + (f"; {self.board.status()}" if self.board else "")

@@ -51,6 +51,9 @@ class UdpSender:
         self.datagrams = 0
         self.bytes = 0
         self.errors = 0
+        #: Datagrams the host refused to send (EPERM: a firewall rule, or a unit's
+        #: IPAddressDeny= that the destination is not allowed by); also in ``errors``.
+        self.denied = 0
 
     def send(self, datagrams: list[bytes]) -> int:
         """Send each datagram; returns how many left the socket."""
@@ -60,9 +63,10 @@ class UdpSender:
                 self.sock.sendto(datagram, self.address)
             except OSError as exc:
                 if exc.errno not in (errno.ECONNREFUSED, errno.ENOBUFS, errno.EAGAIN,
-                                     errno.ENETUNREACH, errno.EHOSTUNREACH):
+                                     errno.ENETUNREACH, errno.EHOSTUNREACH, errno.EPERM):
                     raise
                 self.errors += 1
+                self.denied += exc.errno == errno.EPERM
                 continue
             sent += 1
             self.bytes += len(datagram)
