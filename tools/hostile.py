@@ -144,13 +144,11 @@ def attack_pool(kinds: tuple[str, ...], seed: int) -> list[bytes]:
     return out
 
 
-def blast(port: int, kinds: tuple[str, ...], seed: int, seconds: float, ready, start,
-          results) -> None:
-    """A sender process: builds its pool, releases ``ready``, waits for ``start``, then
-    sends the pool round and round to ``127.0.0.1:port`` as fast as it can for ``seconds``;
-    puts ``(datagrams, bytes, errors, seconds)`` on ``results``."""
+def blast(port: int, pool: list[bytes], seconds: float, ready, start, results) -> None:
+    """A sender process: releases ``ready``, waits for ``start``, then sends ``pool`` round
+    and round to ``127.0.0.1:port`` as fast as it can for ``seconds``; puts ``(datagrams,
+    bytes, errors, seconds)`` on ``results``."""
     os.nice(SENDER_NICE)
-    pool = attack_pool(kinds, seed)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     send, address, n = sock.sendto, ("127.0.0.1", port), len(pool)
     sent = size = errors = i = 0
@@ -236,6 +234,8 @@ def one_run(work: Path, kinds: tuple[str, ...], rate: float, seconds: float, cou
     (work / "gateway.toml").write_text(gateway_toml(port, stream=f"stream_id = {REAL_STREAM_ID}",
                                                     key_file=key_file))
     attack = [] if senders else attack_datagrams(kinds, min(count, int(rate * seconds)), seed)
+    # built before the processes start, so the real stream runs no longer than the attack needs
+    pools = [attack_pool(kinds, seed * 1000 + k) for k in range(senders)] if kinds else []
     watchdog = {"WATCHDOG_USEC": str(int(WATCHDOG_S * 1e6))}
     cpu0 = os.times()
     decoder = Daemon("decode", work / "decoder.toml", work / "decoder.log",
@@ -252,7 +252,7 @@ def one_run(work: Path, kinds: tuple[str, ...], rate: float, seconds: float, cou
         decoder_cpu0 = cpu_s(decoder.pid)
         if senders and kinds:
             sent, sent_bytes, attack_s, exited_early, peak_kb = line_rate_attack(
-                decoder, port, kinds, seed, seconds, senders)
+                decoder, port, pools, seconds)
         else:
             sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             began = time.monotonic()
@@ -357,17 +357,17 @@ def keep_real_file(outputs: dict, work: Path) -> dict | None:
     return {**real, "path": str(copy)}
 
 
-def line_rate_attack(decoder: Daemon, port: int, kinds: tuple[str, ...], seed: int,
-                     seconds: float, senders: int) -> tuple[int, int, float, int | None, int]:
-    """``senders`` :func:`blast` processes against the decoder at once, its peak RSS sampled
+def line_rate_attack(decoder: Daemon, port: int, pools: list[list[bytes]],
+                     seconds: float) -> tuple[int, int, float, int | None, int]:
+    """A :func:`blast` process per pool against the decoder at once, its peak RSS sampled
     every 0.1 s meanwhile: ``(datagrams, bytes, seconds, exit status if it exited, peak kB)``."""
     import multiprocessing
 
-    context = multiprocessing.get_context("fork")
+    context = multiprocessing.get_context("fork")  # the pools go to the children as they are
     ready, start, results = context.Semaphore(0), context.Event(), context.Queue()
-    procs = [context.Process(target=blast, args=(port, kinds, seed * 1000 + k, seconds, ready,
-                                                 start, results), daemon=True)
-             for k in range(senders)]
+    senders = len(pools)
+    procs = [context.Process(target=blast, args=(port, pool, seconds, ready, start, results),
+                             daemon=True) for pool in pools]
     for p in procs:
         p.start()
     peak_kb, exited = 0, None
