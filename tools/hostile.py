@@ -22,8 +22,18 @@ written are checked against it (``within_quota``).  Goals: all survived, RSS ≤
 configs); the forged datagrams are unsealed, so the envelope refuses them before the codec
 and the goal is the real stream's RMSE exactly (bit for bit) the baseline's.
 
+``--line-rate``: no pacing.  ``--senders`` processes (at ``nice`` :data:`SENDER_NICE`: on
+one box the attacker shares the decoder's CPU), each with a pool of the class's datagrams
+built beforehand, send as fast as the kernel takes them for ``--seconds``, each class alone
+and then all of them mixed (``--together``: mixed only).  Reported besides: datagrams/s and
+MB/s achieved, the decoder's CPU seconds during the attack, the decoder socket's kernel drops
+(``/proc/net/udp``) and the namespace's ``RcvbufErrors``/``InErrors`` (``/proc/net/snmp``),
+and with ``--auth`` the datagrams the decoder refused.  The kernel drops the real stream's
+datagrams too, so its RMSE (over its own file) is reported, not a goal.
+
     .venv/bin/python -m tools.hostile [--classes ...] [--rate 2000] [--seconds 5] [--auth]
-                                      [--quota-mb 2] [--json]
+                                      [--quota-mb 2] [--line-rate [--senders 2]]
+                                      [--receive-buffer-bytes N] [--json]
 """
 
 from __future__ import annotations
@@ -85,9 +95,8 @@ def udp_counters() -> dict[str, int]:
     return {n: int(v) for n, v in zip(names, values, strict=True)}
 
 
-def socket_drops(port: int) -> int | None:
-    """Datagrams the kernel dropped for the UDP socket bound to ``port`` (its receive buffer
-    full), from ``/proc/net/udp``'s ``drops`` column; None when no such socket."""
+def _udp_socket(port: int) -> list[str] | None:
+    """The ``/proc/net/udp`` (or ``udp6``) line of the UDP socket bound to ``port``, split."""
     for table in ("/proc/net/udp", "/proc/net/udp6"):
         try:
             with open(table) as handle:
@@ -95,26 +104,24 @@ def socket_drops(port: int) -> int | None:
                 for line in handle:
                     fields = line.split()
                     if int(fields[1].rsplit(":", 1)[1], 16) == port:
-                        return int(fields[-1])
+                        return fields
         except OSError:
             continue
     return None
+
+
+def socket_drops(port: int) -> int | None:
+    """Datagrams the kernel dropped for the UDP socket bound to ``port`` (its receive buffer
+    full), its ``drops`` column; None when no such socket."""
+    fields = _udp_socket(port)
+    return int(fields[-1]) if fields else None
 
 
 def socket_queue_bytes(port: int) -> int | None:
-    """Bytes waiting in the receive queue of the UDP socket bound to ``port``
-    (``/proc/net/udp``'s ``rx_queue``); None when no such socket."""
-    for table in ("/proc/net/udp", "/proc/net/udp6"):
-        try:
-            with open(table) as handle:
-                next(handle)
-                for line in handle:
-                    fields = line.split()
-                    if int(fields[1].rsplit(":", 1)[1], 16) == port:
-                        return int(fields[4].split(":")[1], 16)
-        except OSError:
-            continue
-    return None
+    """Bytes waiting in the receive queue of the UDP socket bound to ``port`` (its
+    ``rx_queue``); None when no such socket."""
+    fields = _udp_socket(port)
+    return int(fields[4].split(":")[1], 16) if fields else None
 
 
 def cpu_s(pid: int) -> float:

@@ -272,7 +272,8 @@ echo "systemd_check: $passed passed, $failed failed, $skipped not possible here;
   "checks ${CHECK_S} s, total ${TOTAL_S} s (systemd $(nsenter -t "$LEADER" -a systemctl --version | head -1 | cut -d' ' -f2), $SUITE, $(uname -m))"
 if [ -n "$JSON" ]; then
   python3 - "$RESULTS" "$JSON" "$INSTALL_S" "$BOOT_S" "$CHECK_S" "$TOTAL_S" <<'PY'
-import json, sys
+import json, os, sys
+os.makedirs(os.path.dirname(os.path.abspath(sys.argv[2])), exist_ok=True)
 rows = [line.split(" ", 1) for line in open(sys.argv[1])
         if line.startswith(("PASS ", "FAIL ", "SKIP "))]
 checks = [{"check": rest.split(":", 1)[0],
