@@ -22,8 +22,18 @@ written are checked against it (``within_quota``).  Goals: all survived, RSS ≤
 configs); the forged datagrams are unsealed, so the envelope refuses them before the codec
 and the goal is the real stream's RMSE exactly (bit for bit) the baseline's.
 
+``--line-rate``: no pacing.  ``--senders`` processes (at ``nice`` :data:`SENDER_NICE`: on
+one box the attacker shares the decoder's CPU), each with a pool of the class's datagrams
+built beforehand, send as fast as the kernel takes them for ``--seconds``, each class alone
+and then all of them mixed (``--together``: mixed only).  Reported besides: datagrams/s and
+MB/s achieved, the decoder's CPU seconds during the attack, the decoder socket's kernel drops
+(``/proc/net/udp``) and the namespace's ``RcvbufErrors``/``InErrors`` (``/proc/net/snmp``),
+and with ``--auth`` the datagrams the decoder refused.  The kernel drops the real stream's
+datagrams too, so its RMSE (over its own file) is reported, not a goal.
+
     .venv/bin/python -m tools.hostile [--classes ...] [--rate 2000] [--seconds 5] [--auth]
-                                      [--quota-mb 2] [--json]
+                                      [--quota-mb 2] [--line-rate [--senders 2]]
+                                      [--receive-buffer-bytes N] [--json]
 """
 
 from __future__ import annotations
@@ -34,6 +44,7 @@ import os
 import platform
 import random
 import re
+import shutil
 import signal
 import socket
 import sys
@@ -65,6 +76,106 @@ WATCHDOG_S = 2.0
 START_S = 60.0
 #: The real stream's id (the attack's are random, never this one).
 REAL_STREAM_ID = 0x600DF00D
+#: Line rate (``--line-rate``): sender processes, and each one's pool of attack datagrams,
+#: bounded in count and bytes (an oversized datagram is up to 64 KiB), sent round and round.
+LINE_SENDERS = 2
+#: The senders' niceness: on a real network the attacker's CPU is not the decoder's; on one
+#: loopback box they share it, and at equal priority the scheduler, not the decoder, would be
+#: measured.  The senders still send as fast as the kernel lets them when the decoder waits.
+SENDER_NICE = 10
+POOL_DATAGRAMS = 20_000
+POOL_BYTES = 8 << 20
+
+
+def udp_counters() -> dict[str, int]:
+    """The kernel's UDP counters (``/proc/net/snmp``, this network namespace's, so other
+    programs' drops count too): ``InDatagrams``, ``InErrors``, ``RcvbufErrors``, ..."""
+    with open("/proc/net/snmp") as handle:
+        names, values = [line.split()[1:] for line in handle if line.startswith("Udp:")][:2]
+    return {n: int(v) for n, v in zip(names, values, strict=True)}
+
+
+def _udp_socket(port: int) -> list[str] | None:
+    """The ``/proc/net/udp`` (or ``udp6``) line of the UDP socket bound to ``port``, split."""
+    for table in ("/proc/net/udp", "/proc/net/udp6"):
+        try:
+            with open(table) as handle:
+                next(handle)
+                for line in handle:
+                    fields = line.split()
+                    if int(fields[1].rsplit(":", 1)[1], 16) == port:
+                        return fields
+        except OSError:
+            continue
+    return None
+
+
+def socket_drops(port: int) -> int | None:
+    """Datagrams the kernel dropped for the UDP socket bound to ``port`` (its receive buffer
+    full), its ``drops`` column; None when no such socket."""
+    fields = _udp_socket(port)
+    return int(fields[-1]) if fields else None
+
+
+def socket_queue_bytes(port: int) -> int | None:
+    """Bytes waiting in the receive queue of the UDP socket bound to ``port`` (its
+    ``rx_queue``); None when no such socket."""
+    fields = _udp_socket(port)
+    return int(fields[4].split(":")[1], 16) if fields else None
+
+
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process so far (``/proc/<pid>/stat``)."""
+    try:
+        with open(f"/proc/{pid}/stat") as handle:
+            fields = handle.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def attack_pool(kinds: tuple[str, ...], seed: int) -> list[bytes]:
+    """One sender's datagrams for a line-rate run: episodes of ``kinds`` in turn, at most
+    :data:`POOL_DATAGRAMS` and :data:`POOL_BYTES`."""
+    episodes = fuzz_decoder.Episodes(seed)
+    rng = random.Random(seed)
+    out: list[bytes] = []
+    size = 0
+    while len(out) < POOL_DATAGRAMS and size < POOL_BYTES:
+        sid = rng.getrandbits(32) | 1
+        if sid == REAL_STREAM_ID:
+            continue
+        for d in episodes.make(kinds[len(out) % len(kinds)], sid):
+            out.append(d)
+            size += len(d)
+    return out
+
+
+def blast(port: int, pool: list[bytes], seconds: float, ready, start, results) -> None:
+    """A sender process: releases ``ready``, waits for ``start``, then sends ``pool`` round
+    and round to ``127.0.0.1:port`` as fast as it can for ``seconds``; puts ``(datagrams,
+    bytes, errors, seconds)`` on ``results``."""
+    os.nice(SENDER_NICE)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    send, address, n = sock.sendto, ("127.0.0.1", port), len(pool)
+    sent = size = errors = i = 0
+    ready.release()
+    start.wait()
+    began = time.monotonic()
+    end = began + seconds
+    while time.monotonic() < end:
+        for _ in range(64):  # the clock read every 64 sends
+            d = pool[i]
+            i = i + 1 if i + 1 < n else 0
+            try:
+                send(d, address)
+            except OSError:
+                errors += 1  # EMSGSIZE, ENOBUFS: the attacker's loss
+                continue
+            sent += 1
+            size += len(d)
+    results.put((sent, size, errors, time.monotonic() - began))
+    sock.close()
 
 
 def slowest_step_s(decoder: Daemon) -> float:
@@ -110,17 +221,28 @@ def reference_rmse_cm() -> float:
 
 
 def one_run(work: Path, kinds: tuple[str, ...], rate: float, seconds: float, count: int,
-            seed: int, key_file: str | None = None, quota_mb: float = QUOTA_MB) -> dict:
+            seed: int, key_file: str | None = None, quota_mb: float = QUOTA_MB,
+            senders: int = 0, receive_buffer_bytes: int | None = None) -> dict:
+    """``senders`` > 0: line rate, that many :func:`blast` processes for ``seconds``
+    (``rate`` and ``count`` unused).  ``receive_buffer_bytes``: the decoder's
+    ``[network] receive_buffer_bytes`` (default: the config's default)."""
     work = work.resolve()
     work.mkdir(parents=True, exist_ok=True)
     out = work / "decoded"
+    # an earlier run's files would count against this one's quota (and be read as its own)
+    shutil.rmtree(out, ignore_errors=True)
     port = free_udp_port()
     (work / "decoder.toml").write_text(
         decoder_toml(port, out, idle=2.0, max_streams=64, key_file=key_file)
-        .replace("[sessions]\n", f"[sessions]\nquota_mb = {quota_mb}\n", 1))
+        .replace("[sessions]\n", f"[sessions]\nquota_mb = {quota_mb}\n", 1)
+        .replace("[network]\n", "[network]\n" + (
+            f"receive_buffer_bytes = {receive_buffer_bytes}\n" if receive_buffer_bytes else ""),
+            1))
     (work / "gateway.toml").write_text(gateway_toml(port, stream=f"stream_id = {REAL_STREAM_ID}",
                                                     key_file=key_file))
-    attack = attack_datagrams(kinds, min(count, int(rate * seconds)), seed)
+    attack = [] if senders else attack_datagrams(kinds, min(count, int(rate * seconds)), seed)
+    # built before the processes start, so the real stream runs no longer than the attack needs
+    pools = [attack_pool(kinds, seed * 1000 + k) for k in range(senders)] if kinds else []
     watchdog = {"WATCHDOG_USEC": str(int(WATCHDOG_S * 1e6))}
     cpu0 = os.times()
     decoder = Daemon("decode", work / "decoder.toml", work / "decoder.log",
@@ -133,41 +255,60 @@ def one_run(work: Path, kinds: tuple[str, ...], rate: float, seconds: float, cou
         gateway = Daemon("run", work / "gateway.toml", work / "gateway.log").ready(START_S)
         wait_for(lambda: max(decoder.status_numbers(r": frames (\d+)"), default=0) > 30,
                  START_S, "the real stream")
-        sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        began = time.monotonic()
-        next_sample = began
-        while (now := time.monotonic()) < began + seconds:
-            due = min(len(attack), int((now - began) * rate))
-            while sent < due:
-                try:
-                    sender.sendto(attack[sent], ("127.0.0.1", port))
-                except OSError:
-                    pass  # EMSGSIZE and the like: the attacker's loss
-                sent += 1
-            if now >= next_sample:
-                if decoder.proc.poll() is not None:
-                    exited_early = decoder.proc.returncode
-                    break
-                peak_kb = max(peak_kb, decoder.memory_kb()[1])
-                next_sample = now + 0.1
-            time.sleep(0.002)
-        attack_s = time.monotonic() - began
-        sender.close()
+        kernel0, drops0 = udp_counters(), socket_drops(port)
+        decoder_cpu0 = cpu_s(decoder.pid)
+        if senders and kinds:
+            sent, sent_bytes, attack_s, exited_early, peak_kb = line_rate_attack(
+                decoder, port, pools, seconds)
+        else:
+            sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            began = time.monotonic()
+            next_sample = began
+            while (now := time.monotonic()) < began + seconds:
+                due = min(len(attack), int((now - began) * rate))
+                while sent < due:
+                    try:
+                        sender.sendto(attack[sent], ("127.0.0.1", port))
+                    except OSError:
+                        pass  # EMSGSIZE and the like: the attacker's loss
+                    sent += 1
+                if now >= next_sample:
+                    if decoder.proc.poll() is not None:
+                        exited_early = decoder.proc.returncode
+                        break
+                    peak_kb = max(peak_kb, decoder.memory_kb()[1])
+                    next_sample = now + 0.1
+                time.sleep(0.002)
+            attack_s = time.monotonic() - began
+            sender.close()
+            sent_bytes = sum(len(d) for d in attack[:sent])
+        kernel1, drops1 = udp_counters(), socket_drops(port)
+        decoder_cpu_s = cpu_s(decoder.pid) - decoder_cpu0
+        # what the attack left queued is read before the real stream's last second and END
+        # (else the END, too, finds the queue full)
+        drained_at = time.monotonic()
+        while (time.monotonic() < drained_at + 30 and decoder.proc.poll() is None
+               and (socket_queue_bytes(port) or 0) > 0):
+            time.sleep(0.05)
+        drain_s = time.monotonic() - drained_at
         time.sleep(0.5)  # a real second of stream after the attack before it ends
         if decoder.proc.poll() is None:
             peak_kb = max(peak_kb, decoder.memory_kb()[1])
         gateway.stop()
         gateway = None
         try:
-            wait_for(lambda: any(f["stream_id"] == f"{REAL_STREAM_ID:08x}"
-                                 for f in check_outputs(out)["files"]), 20,
+            wait_for(lambda: real_file(check_outputs(out)) is not None, 20,
                      "the real stream's file")
         except TimeoutError:
             pass
+        # kept aside as the decoder wrote it: the forged sessions closed after it may push
+        # the session files over the quota, which prunes the oldest finished one, this one
+        kept = keep_real_file(check_outputs(out), work)
         if decoder.proc.poll() is None:
             peak_kb = max(peak_kb, decoder.memory_kb()[1])
         step = slowest_step_s(decoder)
         internal = max(decoder.status_numbers(r"internal errors (\d+)"), default=0)
+        refused = max(decoder.status_numbers(r"refused (\d+) unauthenticated"), default=0)
         pings = decoder.notify.times("WATCHDOG=1")
         status = decoder.stop(signal.SIGTERM, timeout=60) if exited_early is None \
             else exited_early
@@ -178,14 +319,19 @@ def one_run(work: Path, kinds: tuple[str, ...], rate: float, seconds: float, cou
     cpu1 = os.times()
     gaps = [b - a for a, b in zip(pings, pings[1:], strict=False)]
     outputs = check_outputs(out)
-    real = next((f for f in outputs["files"] if f["stream_id"] == f"{REAL_STREAM_ID:08x}"
-                 and f["closed"] == "end of stream"), None)
+    real = real_file(outputs) or kept
     rmse_cm = (flood.decoded_rmse_cm(Path(real["path"]), 0, real["first_frame"])[0]
                if real else float("nan"))
     written = sum(p.stat().st_size for p in out.rglob("*") if p.is_file()) if out.exists() else 0
     name = ("baseline" if not kinds else "+".join(kinds) if len(kinds) < 3 else "all classes")
+    kernel = {k: kernel1[k] - kernel0[k] for k in ("InDatagrams", "InErrors", "RcvbufErrors")}
     return {"class": name, "sent": sent, "rate": sent / attack_s if attack_s
-            else 0.0, "seconds": attack_s, "exit_status": status, "exited_early": exited_early,
+            else 0.0, "seconds": attack_s, "sent_bytes": sent_bytes,
+            "mb_per_s": sent_bytes / attack_s / 1e6 if attack_s else 0.0, "senders": senders,
+            "decoder_cpu_s": decoder_cpu_s, "drain_s": drain_s,
+            "socket_drops": (drops1 - drops0 if drops0 is not None and drops1 is not None
+                             else None), "kernel": kernel, "refused": refused,
+            "exit_status": status, "exited_early": exited_early,
             "internal_errors": internal, "peak_rss_mb": peak_kb / 1024,
             "slowest_step_s": step, "watchdog_max_gap_s": max(gaps, default=float("nan")),
             "watchdog_missed": any(g > WATCHDOG_S for g in gaps) or len(pings) < 2,
@@ -199,11 +345,75 @@ def one_run(work: Path, kinds: tuple[str, ...], rate: float, seconds: float, cou
                                - cpu0.children_user - cpu0.children_system)}
 
 
+def real_file(outputs: dict) -> dict | None:
+    """The real stream's session file among ``check_outputs``' files, ended by its END."""
+    return next((f for f in outputs["files"] if f["stream_id"] == f"{REAL_STREAM_ID:08x}"
+                 and f["closed"] == "end of stream"), None)
+
+
+def keep_real_file(outputs: dict, work: Path) -> dict | None:
+    """A copy of the real stream's file in ``work`` (its entry, pointing at the copy)."""
+    real = real_file(outputs)
+    if real is None:
+        return None
+    copy = work / "real-stream.bvh"
+    try:
+        copy.write_bytes(Path(real["path"]).read_bytes())
+    except FileNotFoundError:
+        return None  # pruned already
+    return {**real, "path": str(copy)}
+
+
+def line_rate_attack(decoder: Daemon, port: int, pools: list[list[bytes]],
+                     seconds: float) -> tuple[int, int, float, int | None, int]:
+    """A :func:`blast` process per pool against the decoder at once, its peak RSS sampled
+    every 0.1 s meanwhile: ``(datagrams, bytes, seconds, exit status if it exited, peak kB)``."""
+    import multiprocessing
+
+    context = multiprocessing.get_context("fork")  # the pools go to the children as they are
+    ready, start, results = context.Semaphore(0), context.Event(), context.Queue()
+    senders = len(pools)
+    procs = [context.Process(target=blast, args=(port, pool, seconds, ready, start, results),
+                             daemon=True) for pool in pools]
+    for p in procs:
+        p.start()
+    peak_kb, exited = 0, None
+    gathered: list[tuple] = []
+    try:
+        for _ in procs:  # each has built its pool
+            ready.acquire(timeout=START_S)
+        start.set()
+        end = time.monotonic() + seconds + START_S
+        while len(gathered) < senders and time.monotonic() < end:
+            if exited is None and decoder.proc.poll() is not None:
+                exited = decoder.proc.returncode
+            if exited is None:
+                peak_kb = max(peak_kb, decoder.memory_kb()[1])
+            try:
+                gathered.append(results.get(timeout=0.1))
+            except Exception:  # noqa: BLE001 - queue.Empty: the senders are still sending
+                pass
+    finally:
+        for p in procs:
+            p.join(timeout=5)
+            if p.is_alive():
+                p.kill()
+                p.join()
+    sent = sum(g[0] for g in gathered)
+    return (sent, sum(g[1] for g in gathered), max((g[3] for g in gathered), default=0.0),
+            exited, peak_kb)
+
+
 def hostile(work: Path, classes: tuple[str, ...], rate: float, seconds: float, count: int,
             seed: int = 0, baseline: bool = True, together: bool = False,
-            authenticated: bool = False, quota_mb: float = QUOTA_MB) -> dict:
+            authenticated: bool = False, quota_mb: float = QUOTA_MB, senders: int = 0,
+            mixed: bool = False, receive_buffer_bytes: int | None = None) -> dict:
     """With ``authenticated`` both processes seal with one generated key, and the real
-    stream's RMSE must equal the baseline's exactly (a baseline run is then needed)."""
+    stream's RMSE must equal the baseline's exactly (a baseline run is then needed).
+
+    ``senders`` > 0: at line rate (see :func:`line_rate_attack`); the kernel then drops
+    datagrams of the real stream too, so its RMSE is reported but not a goal.  ``mixed``:
+    each class alone and then all of them together."""
     load0 = os.getloadavg()[0]
     reference = reference_rmse_cm()
     work = work.resolve()
@@ -213,11 +423,12 @@ def hostile(work: Path, classes: tuple[str, ...], rate: float, seconds: float, c
         key_file = str(work / "link.key")
         if not os.path.exists(key_file):
             auth.write_key_file(key_file, auth.generate_key())
-    base_row = (one_run(work / "baseline", (), rate, seconds, 0, seed, key_file, quota_mb)
-                if baseline else None)
-    groups = [classes] if together else [(kind,) for kind in classes]
-    rows = [one_run(work / "-".join(g), g, rate, seconds, count, seed + i, key_file, quota_mb)
-            for i, g in enumerate(groups)]
+    base_row = (one_run(work / "baseline", (), rate, seconds, 0, seed, key_file, quota_mb,
+                        senders, receive_buffer_bytes) if baseline else None)
+    groups = ([classes] if together else [(kind,) for kind in classes]
+              + ([classes] if mixed and len(classes) > 1 else []))
+    rows = [one_run(work / "-".join(g), g, rate, seconds, count, seed + i, key_file, quota_mb,
+                    senders, receive_buffer_bytes) for i, g in enumerate(groups)]
     every = ([base_row] if base_row else []) + rows
     decoded = [r for r in every if r["real_path"]]
     # the stream frames every run decoded: the same frames, so the same error if nothing
@@ -241,9 +452,11 @@ def hostile(work: Path, classes: tuple[str, ...], rate: float, seconds: float, c
                              and r["corrupt"] == 0)
         r["met"] = bool(r["survived"] and r["peak_rss_mb"] <= RSS_LIMIT_MB
                         and r["slowest_step_s"] <= STEP_LIMIT_S and not r["watchdog_missed"]
-                        and r["within_quota"] and r["rmse_within"])
+                        and r["within_quota"] and (senders or r["rmse_within"]))
     return {"baseline": base_row, "reference_rmse_cm": reference, "classes": rows,
             "authenticated": authenticated, "all_met": all(r["met"] for r in rows),
+            "line_rate": senders > 0, "senders": senders,
+            "receive_buffer_bytes": receive_buffer_bytes,
             "goals": {"rss_mb": RSS_LIMIT_MB, "step_s": STEP_LIMIT_S,
                       "rmse_tolerance": 0.0 if authenticated else RMSE_TOLERANCE,
                       "watchdog_s": WATCHDOG_S, "quota_mb": quota_mb},
@@ -281,6 +494,43 @@ def print_table(result: dict) -> None:
           f"{result['machine']}")
 
 
+def line_rate_table(result: dict) -> list[tuple]:
+    rows = []
+    for r in ([result["baseline"]] if result["baseline"] else []) + result["classes"]:
+        sent = r["sent"] or 0
+        drops = r["socket_drops"]
+        rows.append((r["class"], sent, r["rate"], r["mb_per_s"], r["decoder_cpu_s"],
+                     float("nan") if drops is None or not sent else 100.0 * drops / sent,
+                     r["kernel"]["RcvbufErrors"], r["refused"],
+                     "yes" if r["survived"] else "NO", r["peak_rss_mb"], r["slowest_step_s"],
+                     r["watchdog_max_gap_s"], r["real_rmse_cm"],
+                     "met" if r["met"] else "MISSED"))
+    return rows
+
+
+def print_line_rate_table(result: dict) -> None:
+    print(f"{'class':<16}{'sent':>9}{'per s':>8}{'MB/s':>7}{'dec CPU':>8}{'drop %':>7}"
+          f"{'RcvbufErr':>10}{'refused':>9}{'survived':>9}{'RSS MB':>7}{'step s':>7}"
+          f"{'wd gap':>7}{'RMSE cm':>10}  verdict")
+    for (name, sent, rate, mb, cpu, drop, rcvbuf, refused, alive, rss, step, gap, rmse_cm,
+         verdict) in line_rate_table(result):
+        print(f"{name:<16}{sent:>9}{rate:>8.0f}{mb:>7.1f}{cpu:>8.2f}{drop:>7.1f}{rcvbuf:>10}"
+              f"{refused:>9}{alive:>9}{rss:>7.0f}{step:>7.3f}{gap:>7.2f}{rmse_cm:>10.4g}  "
+              f"{verdict}")
+    load = result["load_average"]
+    print(f"line rate: {result['senders']} sender processes (nice {SENDER_NICE}) each as fast "
+          f"as it can; dec CPU = the decoder's CPU seconds during the attack; drop % = "
+          f"the decoder socket's kernel drops (/proc/net/udp, the real stream's included) per "
+          f"attack datagram sent (RcvbufErr: "
+          f"/proc/net/snmp, every socket); goals: RSS <= {RSS_LIMIT_MB:.0f} MB, step <= "
+          f"{STEP_LIMIT_S} s, watchdog ping gap <= {WATCHDOG_S} s, written <= "
+          f"{result['goals']['quota_mb']:g} MB (the RMSE of the real stream's file ended by "
+          f"its END, whose datagrams the kernel drops too, is reported); "
+          f"{'with' if result['authenticated'] else 'without'} [auth]; load {load[0]:.2f} -> "
+          f"{load[1]:.2f}; children CPU "
+          f"{sum(r['children_cpu_s'] for r in result['classes']):.1f} s; {result['machine']}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--classes", nargs="+", choices=fuzz_decoder.CLASSES,
@@ -296,21 +546,36 @@ def main(argv: list[str] | None = None) -> int:
                     help="both processes with [auth] (a generated key); RMSE must be exact")
     ap.add_argument("--quota-mb", type=float, default=QUOTA_MB,
                     help="the decoder's [sessions] quota_mb")
+    ap.add_argument("--line-rate", action="store_true",
+                    help="as fast as --senders processes can send, each class and then all "
+                         "of them together, for --seconds each")
+    ap.add_argument("--senders", type=int, default=LINE_SENDERS,
+                    help="sender processes at line rate")
+    ap.add_argument("--receive-buffer-bytes", type=int,
+                    help="the decoder's [network] receive_buffer_bytes (SO_RCVBUF)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--out", default="out")
     args = ap.parse_args(argv)
+    if args.line_rate and not 1 <= args.senders <= 16:
+        ap.error("--senders must be 1..16")
     if args.auth and args.no_baseline:
         ap.error("--auth compares with a baseline run: drop --no-baseline")
     out = Path(args.out)
-    name = "hostile-auth" if args.auth else "hostile"
+    name = ("hostile-line-rate" if args.line_rate else "hostile") + ("-auth" if args.auth
+                                                                     else "")
     result = hostile(out / name, tuple(args.classes), args.rate, args.seconds, args.count,
                      args.seed, baseline=not args.no_baseline, together=args.together,
-                     authenticated=args.auth, quota_mb=args.quota_mb)
+                     authenticated=args.auth, quota_mb=args.quota_mb,
+                     senders=args.senders if args.line_rate else 0,
+                     mixed=args.line_rate and not args.together,
+                     receive_buffer_bytes=args.receive_buffer_bytes)
     result["command"] = " ".join(["python -m tools.hostile", *(argv or sys.argv[1:])])
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{name}.json").write_text(json.dumps(result, indent=1) + "\n")
     if args.json:
         print(json.dumps(result, indent=1))
+    elif args.line_rate:
+        print_line_rate_table(result)
     else:
         print_table(result)
     return 0 if result["all_met"] else 1
