@@ -9,7 +9,6 @@ from gateway.compress.allocate import channel_leverage, lagrangian_allocation, o
 from gateway.compress.codec import (
     ClipCompressor,
     compress,
-    compress_once,
     continuous_euler,
     decompress,
 )
@@ -90,8 +89,8 @@ def test_max_error_target_met(motion):
         assert result.rmse_cm <= 0.5
         if method == "fixed":
             assert result.rmse_cm >= 0.4  # and not far better than asked (it would waste bytes)
-        else:  # rd keeps its size search's file when that is smaller, even if more accurate
-            assert result.ratio >= compress_once(motion, max_error_cm=0.5, method="rd").ratio
+        else:  # rd's size search 5 % beyond rd's ratio at the bound misses the bound
+            assert compress(motion, ratio=1.05 * result.ratio, method="rd").rmse_cm > 0.5
 
 
 def test_optimized_never_worse_and_history_descends(motion, at_25):

@@ -22,9 +22,9 @@ OUTPUTS = [
      "d8eb88d76ca1028081a2464d64df9ce893af1d37ab1b0b01468f1a5a95277890"),
     ("cmu_60_01_short.bvh", "rd", {"ratio": 20.0},
      "5b4972abe282d777c25a7562f04d79f9fa9309250b1e218b6b1327c0ca74b7d2"),
-    # rd at an error bound keeps its size search's smaller file (issue 23)
+    # rd at an error bound: its balanced passes search the refitted budget
     ("cmu_60_01_short.bvh", "rd", {"max_error_cm": 0.5},
-     "1638476e2bff49a38d7c86daa7bb79f97945cd1b18e92216386f854b5ecca557"),
+     "201c9a172aa9bbe5897c70566bfba24678771bdc9fd7e815c402f9737c50771f"),
     ("cmu_60_01_short.bvh", "predictive", {"max_error_cm": 0.2},
      "369e514d1881db6db0c2ca922ff29aad7ac7c2db9f4e9ff0b2f11160c1658ab1"),
     ("cmu_60_01_short.bvh", "predictive", {"ratio": 8.0},

@@ -19,7 +19,6 @@ heuristic's ±α probes of every channel are fitted, priced and sized together.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -51,76 +50,14 @@ __all__ = ["compress", "decompress", "ClipCompressor", "CompressResult", "Compre
 RUNS = {"fixed": fixed.run, "optimized": optimized.run, "rd": rd.run, "predictive": predicted.run}
 
 
-#: ``rd`` at an error bound also tries its size search (whose balance and refit the error
-#: search lacks) at up to this many ratios near the error search's, keeping the best file that
-#: still meets the bound.
-RD_SIZE_TRIES = 3
-
-
-def compress(motion: Motion, *, ratio: float | None = None, max_error_cm: float | None = None,
-             **options) -> CompressResult:
-    """Compress ``motion`` to a clip file at a target ``ratio`` or RMSE (``max_error_cm``), or
-    at a given per-channel smoothing ``tolerance_cm``; see :func:`compress_once` for the
-    options.  ``rd`` at an error bound returns the better of its error search and its own
-    size search near it (the size search balances and refits, so it often meets the same
-    bound at a higher ratio)."""
-    started = time.perf_counter()
-    first = compress_once(motion, ratio=ratio, max_error_cm=max_error_cm, **options)
-    if options.get("method", "fixed") != "rd" or max_error_cm is None:
-        return first
-    return _rd_size_search_near(motion, first, max_error_cm, options, started)
-
-
-def _rd_size_search_near(motion: Motion, first: CompressResult, bound: float, options: dict,
-                         started: float) -> CompressResult:
-    """The size search's file at the highest ratio whose RMSE is within ``bound`` (or
-    ``first``): from the error search's ratio, a step out on a log ratio–log error line
-    (slope 1 until two points measure it), then regula falsi inside the bracket."""
-    progress = options.get("progress")
-    best = first
-    good: tuple[float, float] | None = None  # (log ratio, log rmse) within the bound
-    bad: tuple[float, float] | None = None   # the lowest ratio found beyond it
-    ratio, aim = first.ratio, math.log(bound * 0.995)
-    for k in range(RD_SIZE_TRIES + 1):
-        if progress:
-            progress("size", k, RD_SIZE_TRIES + 1)
-        try:
-            trial = compress_once(motion, ratio=ratio, **options)
-        except CompressionError:
-            trial = None  # out of the size search's reach: beyond, as far as we know
-        point = (math.log(ratio), math.log(max(trial.rmse_cm, 1e-12)) if trial else math.inf)
-        if trial is not None and trial.rmse_cm <= bound:
-            good = point if good is None or point[0] > good[0] else good
-            if len(trial.data) < len(best.data):
-                best = trial
-        elif bad is None or point[0] < bad[0]:
-            bad = point
-        if good is None:
-            break  # the size search misses the bound where the error search met it
-        if bad is None or not math.isfinite(bad[1]):
-            x = good[0] + (aim - good[1])  # slope 1: error about in proportion to the ratio
-            if bad is not None:
-                x = min(x, 0.5 * (good[0] + bad[0]))
-        else:
-            slope = (bad[1] - good[1]) / (bad[0] - good[0])
-            x = good[0] + (aim - good[1]) / slope if slope > 0 else 0.5 * (good[0] + bad[0])
-            x = min(max(x, good[0] + 0.1 * (bad[0] - good[0])), bad[0] - 0.1 * (bad[0] - good[0]))
-        if x - good[0] < 0.005:  # within half a percent of the best ratio found
-            break
-        ratio = math.exp(x)
-    if progress:
-        progress("size", RD_SIZE_TRIES + 1, RD_SIZE_TRIES + 1)
-    return dataclasses.replace(best, seconds=time.perf_counter() - started)
-
-
-def compress_once(motion: Motion, *, ratio: float | None = None,
-                  max_error_cm: float | None = None, tolerance_cm: float | None = None,
-                  method: str = "fixed", unit_cm: float | None = None,
-                  groups: list[list[int]] | None = None, max_iter: int = 20,
-                  alpha: float = 0.5, cost: str = "all", beta: float = DEFAULT_BETA,
-                  leverage: str = "real", pca_variance: float = 0.95,
-                  progress: Callable[[str, int, int], None] | None = None,
-                  heuristic: dict | None = None) -> CompressResult:
+def compress(motion: Motion, *, ratio: float | None = None,
+             max_error_cm: float | None = None, tolerance_cm: float | None = None,
+             method: str = "fixed", unit_cm: float | None = None,
+             groups: list[list[int]] | None = None, max_iter: int = 20,
+             alpha: float = 0.5, cost: str = "all", beta: float = DEFAULT_BETA,
+             leverage: str = "real", pca_variance: float = 0.95,
+             progress: Callable[[str, int, int], None] | None = None,
+             heuristic: dict | None = None) -> CompressResult:
     """Compress ``motion`` to a clip file at a target ``ratio`` or RMSE (``max_error_cm``), or
     at a given per-channel smoothing ``tolerance_cm`` (no search, the fastest: for the live clip
     store).  Channel errors add up over the skeleton, so the RMSE is several times the

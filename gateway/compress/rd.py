@@ -54,6 +54,22 @@ REFIT_GROWTH = 1.02
 #: Allocation passes of balanced ``rd`` (the first on RMS leverage, each next one with joints
 #: weighted by the inverse of the previous pass's per-joint error).
 PASSES = 3
+#: ``rd`` at an error bound: refitted tries in its last pass at most (each one choice from
+#: the pass's table, one refit and one forward kinematics) …
+BOUND_TRIES = 4
+#: … stopping at an RMSE within this fraction below the bound (the ratio moves about as
+#: much) …
+BOUND_SLACK = 0.01
+#: … aimed on a line of this ``d log RMSE / d log budget`` until two tries measure it
+#: (17_10 at 0.5 cm: −2.0 to −2.3).
+BOUND_SLOPE = -2.0
+#: ``rd`` at an error bound tabulates at this many times the fixed curves' ``τ`` for the
+#: bound: about the ``τ`` of the refitted file's size (at 0.5 cm, 2.7–3.6× on 17_10, 85_12,
+#: 60_01 and 85_14; the table's levels and steps lie around its ``τ``) …
+BOUND_TAU = 4.0
+#: … and expects the refitted file at about this fraction of the plain choice's bytes
+#: (17_10 and 85_14 at 0.5 cm: 0.72, 0.71).
+BOUND_GAIN = 0.8
 
 
 @dataclass
@@ -300,17 +316,122 @@ def rd_balanced(comp: ClipCompressor, tau: float, size: int | None, max_error_cm
     return best
 
 
+def rd_for_bound(comp: ClipCompressor, tau: float, max_error_cm: float, progress=None
+                 ) -> list[ChannelCurve] | None:
+    """Balanced ``rd`` at an error bound: the smallest file whose RMSE stays within
+    ``max_error_cm``, the error-compensating refit included (it lowers the error by a third
+    or more at a size, so the bound is met by a much smaller refitted file).
+
+    The plain equal-slope choice at the bound (one table at ``τ``, the fixed curves' τ for
+    the bound: :meth:`~gateway.compress.rdtable.RDTabulation.rd_for_error`) is the start,
+    and the answer should no refitted choice meet the bound.  The balanced passes then
+    tabulate at the ``τ`` of the size the refit is expected to reach (``BOUND_GAIN``; the
+    table's levels and steps lie around its ``τ``), and each pass's one table serves all of
+    that pass's tries: a try is the choice at one budget, refitted, and its RMSE measured.
+    A pass tries one budget (the last pass up to ``BOUND_TRIES``), aimed at the bound on a
+    line through the tries so far in log budget against log RMSE, and sets the next pass's
+    joint weights from its try nearest the bound.  Of every try within the bound, the
+    smallest file is kept.  None when no choice fits (a clip too short: the fixed curves
+    do)."""
+    jacobian = ChannelJacobian.of_motion(comp.coded_skeleton, comp.channels,
+                                         comp.skeleton.real_joints, fast=comp.fast)
+    tau *= BOUND_TAU
+    memory = RefitMemory()
+    best = start = None
+    slope = BOUND_SLOPE
+    weights, curves = None, None
+    aim = math.log(max_error_cm * (1.0 - 0.5 * BOUND_SLACK))
+    for k in range(PASSES):
+        if progress:
+            progress(k, PASSES)
+        comp.use_leverage(jacobian.balanced_leverage(weights), keep_knots=k > 0)
+        table = comp.rd_options(tau, near=curves)
+        if best is None:
+            try:
+                plain = comp.rd_for_error(table, max_error_cm)
+            except CompressionError:
+                return None
+            # (the tries are compared by estimated bytes: the coder runs once, on the answer)
+            best = (comp.estimated_size(plain), plain)
+            if comp.distortion(comp.values(plain)) * comp.unit_cm > max_error_cm:
+                best = (math.inf, None)  # the table's finest choice misses: the fixed curves
+            # (log budget bytes, log RMSE cm): where the next pass starts from (the first:
+            # the plain choice at the gain the refit is expected to make), and the slope
+            start = (math.log(best[0] * BOUND_GAIN), math.log(max_error_cm))
+        systems: dict = {}  # one pass's weights: a knot set's factored system serves again
+        nearest = None  # (|log RMSE − aim|, curves, per-joint errors) of this pass's tries
+        tries: list[tuple[float, float]] = []  # this pass's (log budget, log RMSE)
+        for _ in range(BOUND_TRIES if k == PASSES - 1 else 1):
+            budget, slope = _next_budget(tries, aim, start, slope)
+            if budget is None:
+                break
+            try:
+                chosen = comp.rd_for_size(table, max(int(budget), 1))
+            except CompressionError:
+                tries.append((math.log(budget), math.inf))
+                continue
+            shaped, values = refitted_curves(comp, chosen, jacobian, joint_weights=weights,
+                                             systems=systems, memory=memory,
+                                             bands=table.band)
+            errors = comp.joint_errors(values)
+            error_cm = float(errors.mean()) * comp.unit_cm
+            tries.append((math.log(budget), math.log(max(error_cm, 1e-12))))
+            if error_cm <= max_error_cm:
+                size = comp.estimated_size(shaped)
+                if size < best[0]:
+                    best = (size, shaped)
+            gap = abs(tries[-1][1] - aim)
+            if nearest is None or gap < nearest[0]:
+                nearest, start = (gap, shaped, errors), tries[-1]
+            if max_error_cm * (1.0 - BOUND_SLACK) <= error_cm <= max_error_cm:
+                break
+        if nearest is None:
+            break
+        curves, weights = nearest[1], joint_weights(nearest[2])
+    if progress:
+        progress(PASSES, PASSES)
+    return best[1]
+
+
+def _next_budget(tries: list[tuple[float, float]], aim: float, start: tuple[float, float],
+                 slope: float) -> tuple[float | None, float]:
+    """The budget (bytes) of :func:`rd_for_bound`'s next try in a pass, and the slope used
+    (``d log RMSE / d log budget``, kept within 0.5–2× ``BOUND_SLOPE``): once this pass's
+    ``tries`` (log budget, log RMSE) lie on both sides of the ``aim``, regula falsi between
+    the nearest on either side (kept off their ends; the RMSE is a staircase in the budget);
+    before, a step on the line through the two nearest the aim, or through the one try (or,
+    before any, the previous pass's ``start``) at ``slope``.  None when the bracket is
+    closed (under half a percent)."""
+    finite = [t for t in tries if math.isfinite(t[1])]
+    if tries and not finite:
+        return math.exp(tries[-1][0]) * 2.0, slope  # out of reach: more bytes
+    within = [t for t in finite if t[1] <= aim]  # enough bytes: the RMSE meets the aim
+    beyond = [t for t in tries if t[1] > aim]
+    if within and beyond:
+        (xa, ya), (xb, yb) = max(beyond), min(within)
+        if xb - xa < 0.005:
+            return None, slope
+        x = xa + (aim - ya) * (xb - xa) / (yb - ya) if math.isfinite(ya) else 0.5 * (xa + xb)
+        return math.exp(min(max(x, xa + 0.1 * (xb - xa)), xb - 0.1 * (xb - xa))), slope
+    near = sorted(finite, key=lambda t: abs(t[1] - aim))[:2] or [start]
+    if len(near) == 2 and near[0][0] != near[1][0]:
+        slope = (near[1][1] - near[0][1]) / (near[1][0] - near[0][0])
+        slope = min(max(slope, 2.0 * BOUND_SLOPE), 0.5 * BOUND_SLOPE)
+    return math.exp(near[0][0] + (aim - near[0][1]) / slope), slope
+
+
 def run(comp: ClipCompressor, job: Job) -> CompressResult:
     tau = start_tau(comp, job)
     max_error_cm = job.max_error_cm
     size = None if max_error_cm is not None else (job.target if job.target is not None
                                                   else comp.size(tau))
-    # at an error bound the balance buys nothing measurable and costs three allocations:
-    # size targets only
-    balance = job.leverage == "real" and not job.groups and max_error_cm is None
+    balance = job.leverage == "real" and not job.groups
     try:
-        curves = rd_balanced(comp, tau, size, max_error_cm, balance=balance,
-                             progress=job.stage("allocate"))
+        if max_error_cm is not None and balance:
+            curves = rd_for_bound(comp, tau, max_error_cm, progress=job.stage("allocate"))
+        else:
+            curves = rd_balanced(comp, tau, size, max_error_cm, balance=balance,
+                                 progress=job.stage("allocate"))
         if curves is not None and size is not None and len(comp.encode(curves)) > size:
             # the size estimate erred beyond SIZE_ESTIMATE_ERROR: again, coding every
             # choice near the target
