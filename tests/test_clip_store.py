@@ -105,6 +105,22 @@ def test_quota_deletes_oldest_first(tmp_path, motion):
     assert len(_visible(tmp_path / "q")) == len(kept) + 1  # + index.json
 
 
+def test_a_restarted_store_prunes_the_clips_it_found_first(tmp_path, motion):
+    first = _store(tmp_path, motion)
+    _feed(first, motion, 80)
+    first.close()
+    found = [c.name for c in first.clips()]
+    size = max(c.bytes for c in first.clips())
+    # room for three clips: the two found and two new ones do not fit, so the oldest goes
+    again = _store(tmp_path, motion, quota_bytes=int(size * 3.5))
+    _feed(again, motion, 80)
+    again.close()
+    names = [c.name for c in again.clips()]
+    assert names[:1] == found[1:] and len(names) == 3
+    assert again.stats()["clips_deleted_quota"] == 1
+    assert _visible(tmp_path) == sorted(names + ["index.json"])
+
+
 def test_full_queue_drops_without_blocking_the_pusher(tmp_path, motion, monkeypatch):
     release = threading.Event()
     real = store_module._compress_job

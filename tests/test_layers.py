@@ -3,7 +3,7 @@ function) points down the data flow or sideways within its own package, never up
 
 Layers, lowest first (a module may import its own package and any lower layer):
 
-    0  errors, fileio, progress, auth        plain utilities
+    0  errors, fileio, diskquota, progress, auth   plain utilities
     1  skeleton                              the model every stage shares
     2  formats, metrics                      file syntax; RMSE over forward kinematics
     3  stream | compress | gait | board | sources
@@ -27,7 +27,7 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[1] / "gateway"
 
 LAYERS: dict[str, int] = {
-    "gateway": 0, "errors": 0, "fileio": 0, "progress": 0, "auth": 0,
+    "gateway": 0, "errors": 0, "fileio": 0, "progress": 0, "auth": 0, "diskquota": 0,
     "skeleton": 1,
     "formats": 2, "metrics": 2,
     "stream": 3, "compress": 3, "gait": 3, "board": 3, "sources": 3,

@@ -7,7 +7,8 @@ bounded queue; when the queue is full the segment is dropped and counted, so com
 fall behind without ever delaying streaming.  One worker thread compresses (in a child process
 when ``worker="process"``, so the pure-Python coder never competes for the GIL), writes each
 clip atomically (temporary file, fsync, rename, fsync directory), records it in ``index.json``
-(also atomic), and deletes the oldest clips while the store is over its quota.  A failed write
+(also atomic), and deletes the oldest clips while the store is over its quota (a
+``gateway.diskquota.DirectoryQuota`` over its clips, or a decoder's session quota).  A failed write
 (ENOSPC, EIO...) drops that clip, logs and counts it; the store carries on.
 
 Every clip carries a :class:`~gateway.compress.clipfile.ClipMeta`: the segments of one
@@ -39,6 +40,7 @@ from gateway.compress.clipfile import ClipMeta, decode_clip, with_metadata
 from gateway.compress.codec import METHODS, compress
 from gateway.compress.methods import DEFAULT_MAX_ERROR_CM, DEFAULT_METHOD, quality_target
 from gateway.compress.pca import finger_groups
+from gateway.diskquota import DirectoryQuota
 from gateway.errors import FormatError, GatewayError
 from gateway.fileio import write_atomic
 from gateway.skeleton.model import Motion, Skeleton
@@ -194,11 +196,13 @@ class ClipStore:
     index file (a decoder session's store: the listing reads the clips themselves).
     ``stream_id`` goes into each clip's metadata.
 
-    ``space``: bytes shared with other writers of the directory (``reserve(owner, nbytes)``
-    True when they fit, ``release(owner)``), for a decoder session.  Such a store is one
-    recording: a clip that space refuses, or a failed write, stops it (``stopped`` says why:
-    ``"quota"``, ``"ENOSPC"``...), and later segments are dropped and counted rather than
-    leaving a hole inside the session; the owner logs the stop."""
+    The quota: ``space``, bytes shared with other writers of the directory (a
+    ``gateway.diskquota.DirectoryQuota``, for a decoder session: ``reserve(owner, nbytes)``
+    True when they fit, ``release(owner)``), or else one of the store's own over its clips
+    (``settings.quota_bytes``; the oldest clip pruned first).  A store with a shared space
+    is one recording: a clip that space refuses, or a failed write, stops it (``stopped``
+    says why: ``"quota"``, ``"ENOSPC"``...), and later segments are dropped and counted
+    rather than leaving a hole inside the session; the owner logs the stop."""
 
     def __init__(self, settings: ClipStoreSettings, skeleton: Skeleton, frame_time: float,
                  unit_cm: float | None = None, clock=time.time,
@@ -225,8 +229,9 @@ class ClipStore:
         self.prefix = prefix
         self.index_name = index_name
         self.stream_id = stream_id
+        self.shared_space = space is not None
         self.space = space
-        self.stopped: str | None = None  # with a space: why recording stopped
+        self.stopped: str | None = None  # with a shared space: why recording stopped
         self.counters = dict.fromkeys(COUNTERS, 0)
         self._lock = threading.Lock()  # guards counters, index and the segment buffer
         self._buffer: list[np.ndarray] = []
@@ -243,6 +248,9 @@ class ClipStore:
             self._executor = concurrent.futures.ProcessPoolExecutor(
                 max_workers=1, mp_context=multiprocessing.get_context("spawn"))
         self._recover()
+        if self.space is None:
+            self.space = DirectoryQuota(settings.quota_bytes, self._evict)
+            self.space.set_finished((c.sequence, c.name, c.bytes) for c in self._index)
         self._worker = threading.Thread(target=self._run, name="clip-store", daemon=True)
         self._worker.start()
 
@@ -424,12 +432,13 @@ class ClipStore:
             sequence = 1 + max((c.sequence for c in self._index), default=0)
         stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime(started))
         name = f"{self.prefix}-{sequence:06d}-{stamp}{CLIP_SUFFIX}"
-        # make room first so that a full disk because of old clips is not a reason to drop
-        self._enforce_quota(extra=len(data))
-        if self.space is not None and not self.space.reserve(self, len(data)):
+        # room first (the oldest clips or sessions go), so that a disk full of old ones is
+        # not a reason to drop this one
+        if not self.space.reserve(self, len(data)):
             with self._lock:
                 self.counters["clips_dropped_no_space"] += 1
-            self.stopped = "quota"
+            if self.shared_space:
+                self.stopped = "quota"
             self._event({"event": "clip_dropped", "reason": "quota", "frames": len(channels)})
             return
         try:
@@ -439,9 +448,10 @@ class ClipStore:
                 else "clips_failed"
             with self._lock:
                 self.counters[key] += 1
-            if self.space is not None:
+            if self.shared_space:
                 self.stopped = errno.errorcode.get(exc.errno or 0, "") or "error"
             else:
+                self.space.release(self)
                 log.error("clip store: could not write %s (%s); clip dropped", name,
                           exc.strerror or exc)
             self._event({"event": "clip_dropped", "reason": key.removeprefix("clips_"),
@@ -453,26 +463,28 @@ class ClipStore:
         with self._lock:
             self._index.append(info)
             self.counters["clips_written"] += 1
+        if not self.shared_space:  # (a session's segments stay reserved until it finishes)
+            self.space.release(self)
+            self.space.finish_unit(name, len(data), sequence)
         self._save_index()
         self._event({"event": "clip_stored", "clip": name, "frames": int(channels.shape[0]),
                      "bytes": len(data), "ratio": round(float(ratio), 3)})
 
-    def _enforce_quota(self, extra: int = 0) -> None:
-        while True:
-            with self._lock:
-                used = sum(c.bytes for c in self._index)
-                if used + extra <= self.settings.quota_bytes or not self._index:
-                    return
-                oldest = self._index.pop(0)
-                self.counters["clips_deleted_quota"] += 1
-            self._event({"event": "clip_evicted", "clip": oldest.name, "bytes": oldest.bytes})
-            try:
-                (self.directory / oldest.name).unlink()
-            except FileNotFoundError:
-                pass
-            except OSError as exc:
-                log.error("clip store: cannot delete %s: %s", oldest.name, exc.strerror or exc)
-            self._save_index()
+    def _evict(self, name: str) -> None:
+        """The own quota's deletion of the oldest clip: out of the index, then off the disk."""
+        with self._lock:
+            gone = [c for c in self._index if c.name == name]
+            self._index = [c for c in self._index if c.name != name]
+            self.counters["clips_deleted_quota"] += 1
+        self._event({"event": "clip_evicted", "clip": name,
+                     "bytes": gone[0].bytes if gone else 0})
+        try:
+            (self.directory / name).unlink()
+        except FileNotFoundError:
+            pass
+        except OSError as exc:
+            log.error("clip store: cannot delete %s: %s", name, exc.strerror or exc)
+        self._save_index()
 
     def _event(self, record: dict) -> None:
         if self.on_event is not None:

@@ -10,13 +10,12 @@ import json
 import os
 import re
 import socket
-import threading
-from collections import deque
 from pathlib import Path
 
 import numpy as np
 
 from gateway.config import parse_address
+from gateway.diskquota import DirectoryQuota
 from gateway.fileio import fsync_dir, write_atomic
 from gateway.formats.bvh import format_bvh, format_bvh_frames
 from gateway.skeleton.model import Motion, Skeleton
@@ -269,8 +268,9 @@ def _session_key(name: str) -> str | None:
     return match.group(1) if match else None
 
 
-class SessionQuota:
-    """The bytes of one directory's session files under ``quota_bytes``, whatever the format.
+class SessionQuota(DirectoryQuota):
+    """The bytes of one directory's session files under ``quota_bytes``, whatever the format
+    (a :class:`~gateway.diskquota.DirectoryQuota` whose units are sessions).
 
     Finished sessions (``stream-*.bvh`` with its ``.json`` summary, or the ``.mgc`` segments
     of one session with theirs) are scanned once at start and then tracked; live sessions
@@ -282,14 +282,8 @@ class SessionQuota:
     """
 
     def __init__(self, directory: str | os.PathLike, quota_bytes: int) -> None:
+        super().__init__(quota_bytes, self._delete_session)
         self.directory = Path(directory)
-        self.quota_bytes = int(quota_bytes)
-        self.pruned = 0          # finished sessions deleted to make room
-        self.pruned_bytes = 0
-        self._lock = threading.RLock()
-        self._live: dict[int, int] = {}  # id(sink) -> bytes reserved
-        self._finished: deque[tuple[float, str, int]] = deque()  # (mtime, session key, bytes)
-        self._live_bytes = self._finished_bytes = 0  # kept as totals: checked on every write
         self.scan()
 
     def _files_of(self, key: str) -> list[Path]:
@@ -315,62 +309,22 @@ class SessionQuota:
         """Learn the finished sessions already in the directory (oldest first)."""
         keys = {key for path in self.directory.glob("stream-*")
                 if (key := _session_key(path.name)) is not None}
-        found = [entry for key in keys if (entry := self._entry(key)) is not None]
-        with self._lock:
-            self._finished = deque(sorted(found))
-            self._finished_bytes = sum(b for _, _, b in self._finished)
-
-    @property
-    def used_bytes(self) -> int:
-        return self._finished_bytes + self._live_bytes
-
-    def room(self, sink: object, nbytes: int) -> int:
-        """Bytes (at most ``nbytes``) ``sink`` may still write, after deleting the oldest
-        finished sessions as far as that makes room for all ``nbytes``."""
-        with self._lock:
-            while self._finished and self.used_bytes + nbytes > self.quota_bytes:
-                self._prune_oldest()
-            mine = self._live.get(id(sink), 0)
-            return max(0, min(nbytes, self.quota_bytes - self.used_bytes,
-                              self.quota_bytes - mine))
-
-    def reserve(self, sink: object, nbytes: int) -> bool:
-        """Reserve ``nbytes`` for ``sink`` if they all fit (see :meth:`room`)."""
-        with self._lock:
-            if self.room(sink, nbytes) < nbytes:
-                return False
-            self._live[id(sink)] = self._live.get(id(sink), 0) + nbytes
-            self._live_bytes += nbytes
-            return True
-
-    def release(self, sink: object) -> None:
-        with self._lock:
-            self._live_bytes -= self._live.pop(id(sink), 0)
+        self.set_finished(entry for key in keys if (entry := self._entry(key)) is not None)
 
     def add_finished(self, path: Path) -> None:
         """A session now complete in the directory: its BVH, or one of its mgc segments."""
         key = _session_key(path.name)
         entry = self._entry(key) if key is not None else None
-        if entry is None:
-            return
-        with self._lock:
-            if self._finished and self._finished[-1][1] == key:  # a summary rewritten
-                self._finished_bytes -= self._finished.pop()[2]
-            self._finished.append(entry)  # newest: the list stays oldest first
-            self._finished_bytes += entry[2]
+        if entry is not None:
+            mtime, key, size = entry
+            self.finish_unit(key, size, mtime)
 
-    def _prune_oldest(self) -> None:
-        _, key, size = self._finished.popleft()
-        self._finished_bytes -= size
+    def _delete_session(self, key: str) -> None:
         for path in self._files_of(key):
             try:
                 path.unlink()
-            except FileNotFoundError:
-                pass
             except OSError:
-                continue
-        self.pruned += 1
-        self.pruned_bytes += size
+                continue  # gone already, or not ours to delete: the bytes are no longer counted
 
 
 class JsonForwarder:
