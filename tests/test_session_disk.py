@@ -4,6 +4,7 @@ files removed at start, and crash recovery in constant memory."""
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import json
 import logging
@@ -38,6 +39,25 @@ def service(tmp_path, **sessions):
     return DecoderService(config, Notifier(""))
 
 
+@contextlib.contextmanager
+def decoding(directory, **sessions):
+    """A decoder service storing its sessions under ``directory`` (its socket closed after)."""
+    decoder = service(directory, **sessions)
+    try:
+        yield decoder
+    finally:
+        decoder.receiver.close()
+
+
+def one_session(directory, motion, **sessions):
+    """``directory`` once a decoder stored one whole session of ``motion`` there (stream 99,
+    BVH or, with ``format="mgc"``, segments): a probe of what one session takes."""
+    run = run_mgc_stream if sessions.get("format") == "mgc" else run_stream
+    with decoding(directory, **sessions) as probe:
+        run(probe, motion, 99)
+    return directory
+
+
 def run_stream(decoder, motion, stream_id, now=0.0):
     for d in datagrams_of(motion, stream_id):
         decoder.feed(d, now=now)
@@ -67,11 +87,10 @@ class FailingFile:
 @pytest.mark.parametrize("code", [errno.ENOSPC, errno.EIO])
 def test_a_full_or_failing_disk_stops_that_recording_only_counted_and_logged_once(
         tmp_path, motion, code, caplog):
-    decoder = service(tmp_path)
     streams = {1: datagrams_of(motion, 1), 2: datagrams_of(motion, 2)}
     half = len(streams[1]) // 2
     caplog.set_level(logging.INFO)
-    try:
+    with decoding(tmp_path) as decoder:
         for ds in streams.values():
             for d in ds[:half]:
                 decoder.feed(d, now=0.0)
@@ -85,8 +104,6 @@ def test_a_full_or_failing_disk_stops_that_recording_only_counted_and_logged_onc
                 decoder.feed(d, now=0.0)
             decoder.service_sessions(0.0)  # never raises
         decoder.service_sessions(0.0)
-    finally:
-        decoder.receiver.close()
     assert decoder.disk_errors == 1 and not decoder.sessions
     name = errno.errorcode[code]
     lines = [r.message for r in caplog.records if "stopped recording" in r.message]
@@ -102,21 +119,13 @@ def test_a_full_or_failing_disk_stops_that_recording_only_counted_and_logged_onc
 
 
 def test_a_real_small_quota_prunes_the_oldest_sessions_first(tmp_path, motion):
-    probe = service(tmp_path / "probe")
-    try:
-        run_stream(probe, motion, 99)
-    finally:
-        probe.receiver.close()
-    one = session_bytes(tmp_path / "probe")
+    one = session_bytes(one_session(tmp_path / "probe", motion))
     quota_mb = 2.5 * one / 1e6
     directory = tmp_path / "decoded"
-    decoder = service(directory, quota_mb=quota_mb)
-    try:
+    with decoding(directory, quota_mb=quota_mb) as decoder:
         for sid in (1, 2, 3, 4):
             run_stream(decoder, motion, sid, now=float(sid))
             assert session_bytes(directory) <= quota_mb * 1e6
-    finally:
-        decoder.receiver.close()
     ids = sorted(p.name.split("-")[1] for p in directory.glob("stream-*.bvh"))
     assert ids == ["00000003", "00000004"]  # 1 and 2, the oldest, made room
     assert decoder.quota.pruned == 2 and decoder.quota_stopped == 0
@@ -126,11 +135,8 @@ def test_a_real_small_quota_prunes_the_oldest_sessions_first(tmp_path, motion):
 
 def test_a_live_session_alone_over_the_quota_is_stopped_and_counted(tmp_path, motion):
     quota_mb = 20_000 / 1e6  # 20 kB: less than one session of this clip
-    decoder = service(tmp_path, quota_mb=quota_mb)
-    try:
+    with decoding(tmp_path, quota_mb=quota_mb) as decoder:
         run_stream(decoder, motion, 5)
-    finally:
-        decoder.receiver.close()
     assert decoder.quota_stopped == 1
     assert 0 < session_bytes(tmp_path) <= 20_000
     (summary,) = tmp_path.glob("stream-00000005-*.json")
@@ -150,11 +156,8 @@ def test_stale_temporary_files_are_removed_at_start_but_not_a_live_writers(tmp_p
     live.write(motion.channels[:3])
     finishing = tmp_path / ".stream-00000002-y.bvh.tmp"
     finishing.write_text("being assembled by its live writer")
-    decoder = service(tmp_path)
-    try:
+    with decoding(tmp_path) as decoder:
         decoder.recover()
-    finally:
-        decoder.receiver.close()
     assert not any(p.exists() for p in stale) and finishing.exists()
     finishing.unlink()
     assert live.close() is not None
@@ -241,22 +244,15 @@ def listed_sessions(directory, capsys):
 
 def test_mgc_sessions_past_a_real_small_quota_prune_the_oldest_and_still_list(
         tmp_path, motion, mgc_segments, capsys):
-    probe = service(tmp_path / "probe", format="mgc")
-    try:
-        run_mgc_stream(probe, motion, 99)
-    finally:
-        probe.receiver.close()
-    one = session_bytes(tmp_path / "probe")
-    assert len(list((tmp_path / "probe").glob("stream-*.mgc"))) == 6
+    probe = one_session(tmp_path / "probe", motion, format="mgc")
+    one = session_bytes(probe)
+    assert len(list(probe.glob("stream-*.mgc"))) == 6
     quota_mb = 2.5 * one / 1e6
     directory = tmp_path / "decoded"
-    decoder = service(directory, quota_mb=quota_mb, format="mgc")
-    try:
+    with decoding(directory, quota_mb=quota_mb, format="mgc") as decoder:
         for sid in (1, 2, 3, 4):
             run_mgc_stream(decoder, motion, sid, now=float(sid))
             assert session_bytes(directory) <= quota_mb * 1e6
-    finally:
-        decoder.receiver.close()
     assert decoder.quota.pruned == 2 and decoder.quota_stopped == 0
     ids = sorted({p.name.split("-")[1] for p in directory.glob("stream-*")})
     assert ids == ["00000003", "00000004"]  # 1 and 2, the oldest, made room: all their files
@@ -269,26 +265,15 @@ def test_mgc_sessions_past_a_real_small_quota_prune_the_oldest_and_still_list(
 def test_an_older_bvh_session_is_pruned_for_mgc_ones_under_one_quota(
         tmp_path, motion, mgc_segments, capsys):
     directory = tmp_path / "decoded"
-    old = service(directory)  # a BVH session from before the format changed
-    try:
+    with decoding(directory) as old:  # a BVH session from before the format changed
         run_stream(old, motion, 1)
-    finally:
-        old.receiver.close()
     bvh_bytes = session_bytes(directory)
-    probe = service(tmp_path / "probe", format="mgc")
-    try:
-        run_mgc_stream(probe, motion, 99)
-    finally:
-        probe.receiver.close()
-    mgc_bytes = session_bytes(tmp_path / "probe")
+    mgc_bytes = session_bytes(one_session(tmp_path / "probe", motion, format="mgc"))
     quota_mb = (bvh_bytes + 1.5 * mgc_bytes) / 1e6  # the BVH and one mgc session, not two
-    decoder = service(directory, quota_mb=quota_mb, format="mgc")
-    try:
+    with decoding(directory, quota_mb=quota_mb, format="mgc") as decoder:
         for sid in (2, 3):
             run_mgc_stream(decoder, motion, sid, now=float(sid))
             assert session_bytes(directory) <= quota_mb * 1e6
-    finally:
-        decoder.receiver.close()
     assert not list(directory.glob("stream-00000001-*"))  # its BVH and its summary
     assert decoder.quota.pruned == 1 and decoder.quota_stopped == 0
     code, sessions = listed_sessions(directory, capsys)
@@ -297,19 +282,12 @@ def test_an_older_bvh_session_is_pruned_for_mgc_ones_under_one_quota(
 
 def test_a_live_mgc_session_alone_over_the_quota_is_stopped_and_counted(
         tmp_path, motion, mgc_segments, capsys):
-    probe = service(tmp_path / "probe", format="mgc")
-    try:
-        run_mgc_stream(probe, motion, 99)
-    finally:
-        probe.receiver.close()
-    segments = sorted(p.stat().st_size for p in (tmp_path / "probe").glob("stream-*.mgc"))
+    probe = one_session(tmp_path / "probe", motion, format="mgc")
+    segments = sorted(p.stat().st_size for p in probe.glob("stream-*.mgc"))
     quota = sum(segments[:3]) + segments[3] // 2  # room for three segments, not four
     directory = tmp_path / "decoded"
-    decoder = service(directory, quota_mb=quota / 1e6, format="mgc")
-    try:
+    with decoding(directory, quota_mb=quota / 1e6, format="mgc") as decoder:
         run_mgc_stream(decoder, motion, 5)
-    finally:
-        decoder.receiver.close()
     assert decoder.quota_stopped == 1 and decoder.disk_errors == 0
     stored = list(directory.glob("stream-*.mgc"))
     assert 0 < len(stored) < 6 and sum(p.stat().st_size for p in stored) <= quota
@@ -339,12 +317,9 @@ def test_a_failing_mgc_write_stops_that_session_only_counted_and_logged_once(
 
     monkeypatch.setattr(store, "write_atomic", failing)
     caplog.set_level(logging.INFO)
-    decoder = service(tmp_path, quota_mb=100.0, format="mgc")
-    try:
+    with decoding(tmp_path, quota_mb=100.0, format="mgc") as decoder:
         run_mgc_stream(decoder, motion, 1)
         run_mgc_stream(decoder, motion, 2, now=1.0)
-    finally:
-        decoder.receiver.close()
     assert decoder.disk_errors == 1 and decoder.quota_stopped == 0 and not decoder.sessions
     name = errno.errorcode[code]
     lines = [r.message for r in caplog.records if "stopped recording" in r.message]
