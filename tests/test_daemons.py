@@ -25,44 +25,18 @@ from gateway.stream.params import StreamParams
 from gateway.stream.relay import LossyRelay, TraceLoss
 from gateway.stream.simulate import simulate
 from gateway.testing.harness import (
+    CLIP,
     ROOT,
     TIME_SCALE,
     NotifyListener,
     daemon_env,
+    decoder_toml,
     free_udp_port,
+    gateway_toml,
+    replay_source,
     start,
     wait_for,
 )
-
-CLIP = ROOT / "tests" / "fixtures" / "cmu_60_01_short.bvh"
-
-
-def gateway_toml(port: int, loop: bool, speed: float = 4.0, extra: str = "") -> str:
-    return f"""
-[source]
-kind = "replay"
-speed = {speed}
-[source.replay]
-path = "{CLIP}"
-loop = {str(loop).lower()}
-[network]
-destination = "127.0.0.1:{port}"
-[log]
-status_interval_s = 0.1
-{extra}
-"""
-
-
-def decoder_toml(port: int, out, idle: float = 3.0) -> str:
-    return f"""
-[network]
-listen = "127.0.0.1:{port}"
-[sessions]
-output_dir = "{out}"
-idle_timeout_s = {idle}
-[log]
-status_interval_s = 0.1
-"""
 
 
 def stop(proc: subprocess.Popen, limit_s: float = 2.0) -> float:
@@ -93,8 +67,8 @@ def assert_decoded_losslessly(decoded, original_channels):
 def test_clip_streams_through_both_services_and_sigterm_stops_them(tmp_path):
     port = free_udp_port()
     out = tmp_path / "decoded"
-    (tmp_path / "decoder.toml").write_text(decoder_toml(port, out))
-    (tmp_path / "gateway.toml").write_text(gateway_toml(port, loop=True))
+    (tmp_path / "decoder.toml").write_text(decoder_toml(port, out, idle=3.0))
+    (tmp_path / "gateway.toml").write_text(gateway_toml(port, speed=4.0))
     dec_notify = NotifyListener(tmp_path / "dec.sock")
     gw_notify = NotifyListener(abstract=f"mocap-test-{os.getpid()}-{port}")
     decoder = start(["decode", "--config", str(tmp_path / "decoder.toml")],
@@ -108,7 +82,7 @@ def test_clip_streams_through_both_services_and_sigterm_stops_them(tmp_path):
         # more than one lap of the 240-frame clip, so looping is exercised
         wait_for(lambda: decoded_so_far(dec_notify) >= 300, 15, "300 decoded frames")
         # a broken config on SIGHUP is refused and the stream goes on
-        (tmp_path / "gateway.toml").write_text(gateway_toml(port, True) + "\n[stream]\nbogus=1\n")
+        (tmp_path / "gateway.toml").write_text(gateway_toml(port, speed=4.0, stream="bogus=1"))
         gateway.send_signal(signal.SIGHUP)
         wait_for(lambda: b"reload failed" in (tmp_path / "gateway.log").read_bytes(), 5,
                  "the reload error in the gateway log")
@@ -215,10 +189,9 @@ def test_lossy_relay_gives_the_rmse_simulate_predicts(tmp_path):
                 < 0.35)
     decoder_port, relay_port = free_udp_port(), free_udp_port()
     out = tmp_path / "decoded"
-    (tmp_path / "decoder.toml").write_text(decoder_toml(decoder_port, out))
-    (tmp_path / "gateway.toml").write_text(
-        gateway_toml(relay_port, loop=False).replace("loop = false", "loop = false\nfps = 30.0")
-        + f"[stream]\nseed = {seed}\n")
+    (tmp_path / "decoder.toml").write_text(decoder_toml(decoder_port, out, idle=3.0))
+    (tmp_path / "gateway.toml").write_text(gateway_toml(
+        relay_port, source=replay_source(4.0, loop=False, fps=30.0), stream=f"seed = {seed}"))
     relay = LossyRelay(f"127.0.0.1:{relay_port}", f"127.0.0.1:{decoder_port}",
                        TraceLoss("thesis", loss, burst, seed), spare_control=True)
     worker = threading.Thread(target=relay.run, daemon=True)

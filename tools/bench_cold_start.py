@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 from gateway.daemon.notify_listener import NotifyListener
+from gateway.testing.harness import gateway_toml, replay_source
 
 ROOT = Path(__file__).resolve().parents[1]
 CLIP = ROOT / "firmware-config" / "clips" / "cmu_60_01_short.bvh"
@@ -75,19 +76,10 @@ def enrol_gallery(directory: Path) -> None:
                                                             path.stem)])
 
 
-def gateway_toml(kind: str, port: int, work: Path) -> str:
-    text = f"""
-[source]
-kind = "replay"
-[source.replay]
-path = "{CLIP}"
-fps = 30.0
-loop = true
-[network]
-destination = "127.0.0.1:{port}"
-"""
-    if kind == "full":
-        text += f"""
+def gateway_config(kind: str, port: int, work: Path) -> str:
+    """The measured gateway: the demo clip replayed to ``port`` with the services' defaults;
+    ``full`` adds the clip store and the gait matcher."""
+    extra = "" if kind != "full" else f"""
 [clips]
 enabled = true
 directory = "{work / 'clips'}"
@@ -95,7 +87,9 @@ directory = "{work / 'clips'}"
 enabled = true
 gallery = "{work / 'gallery'}"
 """
-    return text
+    return gateway_toml(port, source=replay_source(None, fps=30.0, reconnect_min_s=None,
+                                                   path=CLIP),
+                        header_interval_s=None, status_interval_s=None, extra=extra)
 
 
 def command() -> list[str]:
@@ -125,7 +119,7 @@ def one_run(kind: str, work: Path, settle: float, window: float,
             ready_timeout: float = 30.0) -> dict:
     sink = Sink()
     config = work / f"{kind}.toml"
-    config.write_text(gateway_toml(kind, sink.port, work))
+    config.write_text(gateway_config(kind, sink.port, work))
     notify_path = Path(tempfile.mkdtemp(prefix="bcs", dir="/tmp")) / "notify.sock"
     notify = NotifyListener(notify_path)
     env = {k: v for k, v in os.environ.items()

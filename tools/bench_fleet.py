@@ -36,7 +36,7 @@ from gateway.stream.channel import loss_trace
 from gateway.stream.encoder import StreamEncoder
 from gateway.stream.params import StreamParams
 from gateway.stream.relay import is_data
-from gateway.testing.harness import ROOT, Notify, wait_for
+from gateway.testing.harness import ROOT, Notify, gateway_toml, replay_source, wait_for
 
 CLIP = ROOT / "firmware-config" / "clips" / "cmu_60_01_short.bvh"
 TICK = os.sysconf("SC_CLK_TCK")
@@ -172,16 +172,9 @@ def run_mqtt(seconds: float) -> list[dict]:
                 port = free_port()
                 dconfig = decoder_config(tmp, port, 1, 1, section)
                 gconfig = tmp / "gateway.toml"
-                gconfig.write_text(f"""
-[source]
-kind = "replay"
-[source.replay]
-path = "{CLIP}"
-fps = 30.0
-loop = true
-[network]
-destination = "127.0.0.1:{port}"
-{section}""")
+                gconfig.write_text(gateway_toml(
+                    port, source=replay_source(None, fps=30.0, reconnect_min_s=None, path=CLIP),
+                    header_interval_s=None, status_interval_s=None, extra=section))
                 procs = {name: subprocess.Popen(
                     [sys.executable, "-m", "gateway", cmd, "--config", str(cfg)], cwd=ROOT,
                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

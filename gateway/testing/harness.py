@@ -101,6 +101,8 @@ def auth_section(key_file: str | None) -> str:
 
 def decoder_toml(port: int, out: Path, idle: float = 2.0, max_streams: int = 64,
                  key_file: str | None = None) -> str:
+    """A decoder listening on loopback ``port``, its sessions under ``out``, STATUS every
+    0.1 s."""
     return f"""
 [network]
 listen = "127.0.0.1:{port}"
@@ -114,22 +116,43 @@ report_interval_s = 30.0
 {auth_section(key_file)}"""
 
 
+def replay_source(speed: float | None = 1.0, loop: bool = True, fps: float | None = None,
+                  reconnect_min_s: float | None = 0.1, path: Path = CLIP) -> str:
+    """The ``[source]`` table's body for a replay of ``path`` (a None setting is left at the
+    service's default)."""
+    text = 'kind = "replay"\n'
+    if speed is not None:
+        text += f"speed = {speed}\n"
+    if reconnect_min_s is not None:
+        text += f"reconnect_min_s = {reconnect_min_s}\n"
+    text += f'[source.replay]\npath = "{path}"\n'
+    if fps is not None:
+        text += f"fps = {fps}\n"
+    return text + f"loop = {str(loop).lower()}\n"
+
+
 def gateway_toml(port: int, source: str | None = None, speed: float = 1.0, loop: bool = True,
-                 key_file: str | None = None, stream: str = "", extra: str = "") -> str:
+                 key_file: str | None = None, stream: str = "", extra: str = "",
+                 header_interval_s: float | None = 0.5,
+                 status_interval_s: float | None = 0.1) -> str:
+    """A gateway streaming to loopback ``port``: ``source`` (the ``[source]`` body; default a
+    :func:`replay_source` of the fixture clip at ``speed``), ``stream`` (more ``[stream]``
+    keys), ``extra`` (more tables).  The tests' quick settings, a header every 0.5 s and
+    STATUS every 0.1 s, are None for a benchmark (the services' defaults)."""
     if source is None:
-        source = (f'kind = "replay"\nspeed = {speed}\nreconnect_min_s = 0.1\n'
-                  f'[source.replay]\npath = "{CLIP}"\nloop = {str(loop).lower()}\n')
+        source = replay_source(speed, loop)
+    if header_interval_s is not None:
+        stream = f"header_interval_s = {header_interval_s}\n{stream}"
+    log = (f"[log]\nstatus_interval_s = {status_interval_s}\n" if status_interval_s is not None
+           else "")
     return f"""
 [source]
 {source}
 [network]
 destination = "127.0.0.1:{port}"
-[stream]
-header_interval_s = 0.5
+{"[stream]" if stream else ""}
 {stream}
-[log]
-status_interval_s = 0.1
-{auth_section(key_file)}
+{log}{auth_section(key_file)}
 {extra}"""
 
 
