@@ -68,6 +68,18 @@ def session_bytes(directory):
     return sum(p.stat().st_size for p in directory.iterdir() if p.name.startswith("stream-"))
 
 
+def stopped_once(caplog, directory, code):
+    """Stream 1's summary once its disk failed with ``code``: the stop logged once, naming the
+    stream and the error, and kept in its counters."""
+    name = errno.errorcode[code]
+    lines = [r.message for r in caplog.records if "stopped recording" in r.message]
+    assert len(lines) == 1 and "00000001" in lines[0] and name in lines[0]
+    (one,) = directory.glob("stream-00000001-*.json")
+    info = json.loads(one.read_text())
+    assert info["counters"]["recording_stopped"] == name
+    return info
+
+
 class FailingFile:
     """The part file of a session whose disk fills up (or fails) after ``good`` writes."""
 
@@ -105,12 +117,7 @@ def test_a_full_or_failing_disk_stops_that_recording_only_counted_and_logged_onc
             decoder.service_sessions(0.0)  # never raises
         decoder.service_sessions(0.0)
     assert decoder.disk_errors == 1 and not decoder.sessions
-    name = errno.errorcode[code]
-    lines = [r.message for r in caplog.records if "stopped recording" in r.message]
-    assert len(lines) == 1 and "00000001" in lines[0] and name in lines[0]
-    (one,) = tmp_path.glob("stream-00000001-*.json")
-    info = json.loads(one.read_text())
-    assert info["counters"]["recording_stopped"] == name
+    info = stopped_once(caplog, tmp_path, code)
     assert info["counters"]["frames"] == motion.frames  # decoding went on
     assert read_bvh(tmp_path / info["bvh"]).frames == written  # what was stored is kept
     (two,) = tmp_path.glob("stream-00000002-*.bvh")
@@ -321,12 +328,7 @@ def test_a_failing_mgc_write_stops_that_session_only_counted_and_logged_once(
         run_mgc_stream(decoder, motion, 1)
         run_mgc_stream(decoder, motion, 2, now=1.0)
     assert decoder.disk_errors == 1 and decoder.quota_stopped == 0 and not decoder.sessions
-    name = errno.errorcode[code]
-    lines = [r.message for r in caplog.records if "stopped recording" in r.message]
-    assert len(lines) == 1 and "00000001" in lines[0] and name in lines[0]
-    (one,) = tmp_path.glob("stream-00000001-*.json")
-    info = json.loads(one.read_text())
-    assert info["counters"]["recording_stopped"] == name
+    stopped_once(caplog, tmp_path, code)
     assert len(list(tmp_path.glob("stream-00000001-*.mgc"))) == 2  # what was stored is kept
     code_, sessions = listed_sessions(tmp_path, capsys)
     by_stream = {s["stream_id"]: s for s in sessions}
