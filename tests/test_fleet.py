@@ -22,7 +22,7 @@ def test_four_gateways_two_decoder_workers_one_broker(tmp_path, broker):
     port = free_udp_port()
     out = tmp_path / "decoded"
     (tmp_path / "decoder.toml").write_text(
-        decoder_toml(port, out, broker, "host1", extra="workers = 2"))
+        decoder_toml(port, out, broker, "host1", network="workers = 2"))
     recorder = Recorder(broker, "mocap/#")
     notify = NotifyListener(tmp_path / "notify.sock")
     decoder = start(["decode", "--config", str(tmp_path / "decoder.toml")], daemon_env(notify),
@@ -31,9 +31,8 @@ def test_four_gateways_two_decoder_workers_one_broker(tmp_path, broker):
     try:
         notify.wait("READY=1", 30)
         for k, clip in enumerate(CLIPS):
-            text = gateway_toml(port, broker, f"board{k}", loop=False).replace(
-                str(ROOT / "tests" / "fixtures" / "cmu_60_01_short.bvh"), str(FIXTURES / clip))
-            text = text.replace("[source]\n", "[source]\nspeed = 2.0\n")
+            text = gateway_toml(port, broker, f"board{k}", loop=False, clip=FIXTURES / clip,
+                                speed=2.0)
             (tmp_path / f"gateway{k}.toml").write_text(text)
             gateways.append(start(["run", "--config", str(tmp_path / f"gateway{k}.toml")],
                                   daemon_env(None), tmp_path / f"gateway{k}.log"))
@@ -108,7 +107,7 @@ def test_a_dead_worker_stops_the_decoder_for_systemd_to_restart(tmp_path, broker
 
     port = free_udp_port()
     (tmp_path / "decoder.toml").write_text(
-        decoder_toml(port, tmp_path / "decoded", broker, "host2", extra="workers = 2"))
+        decoder_toml(port, tmp_path / "decoded", broker, "host2", network="workers = 2"))
     notify = NotifyListener(tmp_path / "notify.sock")
     log = tmp_path / "decoder.log"
     decoder = start(["decode", "--config", str(tmp_path / "decoder.toml")], daemon_env(notify),

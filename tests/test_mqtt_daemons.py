@@ -11,57 +11,36 @@ from mqtt_helpers import Recorder
 from test_daemons import CLIP, decoded_so_far, stop
 
 from gateway.compress.clipfile import decode_clip
+from gateway.testing import harness
 from gateway.testing.harness import (
     NotifyListener,
     daemon_env,
     free_udp_port,
+    replay_source,
     start,
     wait_for,
 )
 
 
-def gateway_toml(port: int, broker, node: str, extra: str = "", loop: bool = True) -> str:
-    return f"""
-[source]
-kind = "replay"
-[source.replay]
-path = "{CLIP}"
-fps = 30.0
-loop = {str(loop).lower()}
-[network]
-destination = "127.0.0.1:{port}"
-[log]
-status_interval_s = 0.1
-[mqtt]
-enabled = true
-url = "{broker.url}"
-node_id = "{node}"
-status_interval_s = 0.5
-reconnect_min_s = 1.0
-reconnect_max_s = 1.0
-{extra}
-"""
+def mqtt_section(broker, node: str, extra: str = "") -> str:
+    """The ``[mqtt]`` table of both daemons here: the test broker, quick status and reconnects
+    (``extra``: more keys, then more tables)."""
+    return (f'[mqtt]\nenabled = true\nurl = "{broker.url}"\nnode_id = "{node}"\n'
+            "status_interval_s = 0.5\nreconnect_min_s = 1.0\nreconnect_max_s = 1.0\n" + extra)
 
 
-def decoder_toml(port: int, out, broker, node: str, extra: str = "") -> str:
-    return f"""
-[network]
-listen = "127.0.0.1:{port}"
-{extra}
-[sessions]
-output_dir = "{out}"
-idle_timeout_s = 2.0
-[log]
-status_interval_s = 0.1
-[mqtt]
-enabled = true
-url = "{broker.url}"
-node_id = "{node}"
-status_interval_s = 0.5
-reconnect_min_s = 1.0
-reconnect_max_s = 1.0
-pose_rate_hz = 2.0
-"""
+def gateway_toml(port: int, broker, node: str, extra: str = "", loop: bool = True,
+                 clip=CLIP, speed: float | None = None) -> str:
+    """A gateway replaying ``clip`` at 30 fps to ``port``, publishing as ``node``."""
+    return harness.gateway_toml(
+        port, source=replay_source(speed, loop, fps=30.0, reconnect_min_s=None, path=clip),
+        header_interval_s=None, extra=mqtt_section(broker, node, extra))
+
+
+def decoder_toml(port: int, out, broker, node: str, network: str = "") -> str:
+    """A decoder on ``port`` (``network``: more ``[network]`` keys), publishing as ``node``."""
+    return harness.decoder_toml(port, out, network=network,
+                                extra=mqtt_section(broker, node, "pose_rate_hz = 2.0\n"))
 
 
 def last_status(recorder: Recorder, topic: str) -> dict:

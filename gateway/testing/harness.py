@@ -100,12 +100,13 @@ def auth_section(key_file: str | None) -> str:
 
 
 def decoder_toml(port: int, out: Path, idle: float = 2.0, max_streams: int = 64,
-                 key_file: str | None = None) -> str:
+                 key_file: str | None = None, network: str = "", extra: str = "") -> str:
     """A decoder listening on loopback ``port``, its sessions under ``out``, STATUS every
-    0.1 s."""
+    0.1 s; ``network``: more ``[network]`` keys, ``extra``: more tables."""
     return f"""
 [network]
 listen = "127.0.0.1:{port}"
+{network}
 [sessions]
 output_dir = "{out}"
 idle_timeout_s = {idle}
@@ -113,7 +114,8 @@ max_streams = {max_streams}
 [log]
 status_interval_s = 0.1
 report_interval_s = 30.0
-{auth_section(key_file)}"""
+{auth_section(key_file)}
+{extra}"""
 
 
 def replay_source(speed: float | None = 1.0, loop: bool = True, fps: float | None = None,
