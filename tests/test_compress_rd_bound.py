@@ -26,3 +26,16 @@ def test_rd_at_a_bound_leaves_its_size_search_under_5_percent_of_ratio():
     # the bound holds on the file itself, decoded and measured by gateway.metrics
     unit_cm = guess_unit_cm(motion.skeleton)[0]
     assert rmse(motion, decompress(result.data), unit_cm=unit_cm) <= bound * 1.001
+
+
+def test_rd_at_a_bound_meets_it_when_the_plain_choice_misses(monkeypatch):
+    from gateway.compress.rdtable import RDTabulation
+
+    def coarsest(self, table, max_rmse_cm, progress=None):
+        return table.pick(table.choice_at(1e30))  # far beyond any bound
+
+    monkeypatch.setattr(RDTabulation, "rd_for_error", coarsest)
+    motion = read_motion(FIXTURES / "cmu_60_01_short.bvh").slice(0, 120)
+    result = compress(motion, max_error_cm=0.5, method="rd")
+    unit_cm = guess_unit_cm(motion.skeleton)[0]
+    assert rmse(motion, decompress(result.data), unit_cm=unit_cm) <= 0.5 * 1.001

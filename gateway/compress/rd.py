@@ -67,8 +67,9 @@ BOUND_SLOPE = -2.0
 #: bound: about the ``τ`` of the refitted file's size (at 0.5 cm, 2.7–3.6× on 17_10, 85_12,
 #: 60_01 and 85_14; the table's levels and steps lie around its ``τ``) …
 BOUND_TAU = 4.0
-#: … and expects the refitted file at about this fraction of the plain choice's bytes
-#: (17_10 and 85_14 at 0.5 cm: 0.72, 0.71).
+#: … and tries the refitted choice first at this fraction of the plain choice's bytes (the
+#: whole gain at 0.5 cm is about 0.7, less in the first pass, whose joints are not weighted
+#: yet: at 0.72 it gave 0.596 cm on 17_10).
 BOUND_GAIN = 0.8
 
 
@@ -322,17 +323,17 @@ def rd_for_bound(comp: ClipCompressor, tau: float, max_error_cm: float, progress
     ``max_error_cm``, the error-compensating refit included (it lowers the error by a third
     or more at a size, so the bound is met by a much smaller refitted file).
 
-    The plain equal-slope choice at the bound (one table at ``τ``, the fixed curves' τ for
-    the bound: :meth:`~gateway.compress.rdtable.RDTabulation.rd_for_error`) is the start,
-    and the answer should no refitted choice meet the bound.  The balanced passes then
-    tabulate at the ``τ`` of the size the refit is expected to reach (``BOUND_GAIN``; the
-    table's levels and steps lie around its ``τ``), and each pass's one table serves all of
-    that pass's tries: a try is the choice at one budget, refitted, and its RMSE measured.
-    A pass tries one budget (the last pass up to ``BOUND_TRIES``), aimed at the bound on a
-    line through the tries so far in log budget against log RMSE, and sets the next pass's
-    joint weights from its try nearest the bound.  Of every try within the bound, the
-    smallest file is kept.  None when no choice fits (a clip too short: the fixed curves
-    do)."""
+    ``tau`` is the fixed curves' for the bound; the passes tabulate at ``BOUND_TAU`` times
+    it, about the refitted file's own (the table's levels and steps lie around its ``τ``),
+    and each pass's one table serves all of that pass's tries: a try is the choice at one
+    budget, refitted, and its RMSE measured.  On the first table, the plain equal-slope
+    choice at the bound (:meth:`~gateway.compress.rdtable.RDTabulation.rd_for_error`) sets
+    the first budget (``BOUND_GAIN`` of its bytes) and is the answer should no refitted
+    choice meet the bound.  A pass tries one budget (the last pass up to ``BOUND_TRIES``),
+    aimed at the bound (:func:`_next_budget`), and sets the next pass's joint weights from
+    its try nearest the bound.  Of every try within the bound, the smallest file is kept.
+    None when no choice fits (a clip too short, or the table's finest choice misses the
+    bound: the fixed curves at ``tau`` do)."""
     jacobian = ChannelJacobian.of_motion(comp.coded_skeleton, comp.channels,
                                          comp.skeleton.real_joints, fast=comp.fast)
     tau *= BOUND_TAU
@@ -352,12 +353,12 @@ def rd_for_bound(comp: ClipCompressor, tau: float, max_error_cm: float, progress
             except CompressionError:
                 return None
             # (the tries are compared by estimated bytes: the coder runs once, on the answer)
-            best = (comp.estimated_size(plain), plain)
-            if comp.distortion(comp.values(plain)) * comp.unit_cm > max_error_cm:
-                best = (math.inf, None)  # the table's finest choice misses: the fixed curves
-            # (log budget bytes, log RMSE cm): where the next pass starts from (the first:
-            # the plain choice at the gain the refit is expected to make), and the slope
-            start = (math.log(best[0] * BOUND_GAIN), math.log(max_error_cm))
+            size = comp.estimated_size(plain)
+            met = comp.distortion(comp.values(plain)) * comp.unit_cm <= max_error_cm
+            best = (size, plain) if met else (math.inf, None)
+            # (log budget bytes, log RMSE cm): where the next try starts from (the first:
+            # the plain choice at the gain the refit is expected to make)
+            start = (math.log(max(size * BOUND_GAIN, 1.0)), math.log(max_error_cm))
         systems: dict = {}  # one pass's weights: a knot set's factored system serves again
         nearest = None  # (|log RMSE − aim|, curves, per-joint errors) of this pass's tries
         tries: list[tuple[float, float]] = []  # this pass's (log budget, log RMSE)
