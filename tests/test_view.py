@@ -248,6 +248,18 @@ def test_page_and_vendored_three_are_served_from_the_decoder(served):
     with pytest.raises(urllib.error.HTTPError, match="404"):
         urllib.request.urlopen(base + "/../decoder.toml")
     assert live.refused["not_found"] == 1
+    # a reload revalidates: the same entity tag gets 304 and no body, another one the file
+    response = urllib.request.urlopen(base + "/vendor/three/three.bundle.min.js")
+    etag = response.headers["ETag"]
+    assert etag.startswith('"') and response.read() == three
+    again = urllib.request.Request(base + "/vendor/three/three.bundle.min.js",
+                                   headers={"If-None-Match": etag})
+    with pytest.raises(urllib.error.HTTPError, match="304") as not_modified:
+        urllib.request.urlopen(again)
+    assert not_modified.value.read() == b""
+    other = urllib.request.Request(base + "/vendor/three/three.bundle.min.js",
+                                   headers={"If-None-Match": '"0123"'})
+    assert urllib.request.urlopen(other).read() == three
 
 
 def test_decoded_frames_reach_the_browser_with_what_its_kinematics_needs(served, motion):

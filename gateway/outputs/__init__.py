@@ -50,6 +50,9 @@ class Outputs(Output):
     def __init__(self, outputs: list[Output]) -> None:
         self.outputs = list(outputs)
         self.failures: dict[str, int] = {}
+        # called for every datagram: only the outputs that take them, without a lookup each
+        self._datagram = [(o, o.datagram) for o in self.outputs
+                          if type(o).datagram is not Output.datagram]
 
     def __bool__(self) -> bool:
         return bool(self.outputs)
@@ -59,14 +62,20 @@ class Outputs(Output):
             try:
                 getattr(output, method)(*args)
             except Exception:  # noqa: BLE001 - an output must never stop the decoder
-                key = f"{output.name}.{method}"
-                if key not in self.failures:
-                    log.exception("output %s failed in %s; it keeps being called", output.name,
-                                  method)
-                self.failures[key] = self.failures.get(key, 0) + 1
+                self._failed(output, method)
+
+    def _failed(self, output: Output, method: str) -> None:
+        key = f"{output.name}.{method}"
+        if key not in self.failures:
+            log.exception("output %s failed in %s; it keeps being called", output.name, method)
+        self.failures[key] = self.failures.get(key, 0) + 1
 
     def datagram(self, stream_id, datagram, peer, now) -> None:
-        self._each("datagram", stream_id, datagram, peer, now)
+        for output, take in self._datagram:
+            try:
+                take(stream_id, datagram, peer, now)
+            except Exception:  # noqa: BLE001 - an output must never stop the decoder
+                self._failed(output, "datagram")
 
     def frames(self, stream_id, decoder, frames, marks, now) -> None:
         self._each("frames", stream_id, decoder, frames, marks, now)

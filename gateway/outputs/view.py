@@ -24,6 +24,7 @@ Binary messages (little-endian), see the README for the JSON ones::
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import hmac
 import json
 import logging
@@ -169,23 +170,21 @@ class StreamState:
     delay: float | None = None
     counters: dict = field(default_factory=dict)
     closed: bool = False
-    poses: dict = field(default_factory=dict)  # frame index -> pose message (view thread)
+    played: int | None = None  # the frame of the last pose sent (view thread)
 
-    def next_pose(self, after: int | None) -> tuple[int, bytes] | None:
-        """The pose to send a browser that was last sent frame ``after``: the next one, or
-        ``PLAYOUT_LAG`` behind the newest when it fell further behind; None: nothing new."""
-        recent = list(self.recent)  # one C call: a consistent copy under the GIL
-        if not recent or (after is not None and recent[-1][0] <= after):
+    def next_pose(self) -> bytes | None:
+        """The next pose to play out: the frame after the last one sent, or ``PLAYOUT_LAG``
+        behind the newest when the playout fell further behind; None: nothing new."""
+        recent = self.recent
+        if not recent or (self.played is not None and recent[-1][0] <= self.played):
             return None
-        newer = [entry for entry in recent if after is None or entry[0] > after]
+        after = self.played
+        newer = [entry for entry in list(recent)  # one C call: a consistent copy under the GIL
+                 if after is None or entry[0] > after]
         entry = newer[max(0, len(newer) - 1 - PLAYOUT_LAG)] if after is None or \
             len(newer) > PLAYOUT_LAG else newer[0]
-        index = entry[0]
-        if index not in self.poses:
-            for old in [k for k in self.poses if k < recent[0][0]]:
-                del self.poses[old]
-            self.poses[index] = self._pose_message(*entry)
-        return index, self.poses[index]
+        self.played = entry[0]
+        return self._pose_message(*entry)
 
     def _pose_message(self, index: int, channels: np.ndarray, marks: np.ndarray | None,
                       delay: float | None) -> bytes:
@@ -211,13 +210,14 @@ class StreamState:
 
 
 class Client:
-    """One browser: its connection, control queue and what it was last sent."""
+    """One browser: its connection, control queue and the newest poses not yet sent to it."""
 
     def __init__(self, ws: ServerConnection) -> None:
         self.ws = ws
         self.control: asyncio.Queue = asyncio.Queue(CONTROL_QUEUE)
         self.queued_bytes = 0
-        self.sent_index: dict[int, int] = {}
+        self.poses: bytes | None = None  # a newer tick's replaces it: a slow browser skips
+        self.wake = asyncio.Event()
         self.tokens = float(MESSAGE_BURST)
         self.refilled = time.monotonic()
         self.malformed = 0
@@ -263,7 +263,6 @@ class LiveView(Output):
         self.recent_events: deque[dict] = deque(maxlen=RECENT_EVENTS)
         self.sessions: list[dict] = []
         self.static = _load_static()
-        self._stats_text = json.dumps({"type": "stats", "streams": [], "view": {}})
         self._loop = asyncio.new_event_loop()
         self._ready = threading.Event()
         self._error: BaseException | None = None
@@ -287,7 +286,7 @@ class LiveView(Output):
             state.source = f"{peer[0]}:{peer[1]}"
         position = peek_send_position(datagram)
         if position is not None:
-            state.meter.seen(*position)
+            state.meter.seen(position[0], position[1])
 
     def frames(self, stream_id: int, decoder: Any, frames: list, marks: list,
                now: float) -> None:
@@ -375,14 +374,36 @@ class LiveView(Output):
         self.sessions = await self._loop.run_in_executor(None, self._scan_sessions)
         self._ready.set()
         ticker = asyncio.create_task(self._tick())
+        player = asyncio.create_task(self._playout())
         try:
             await self._stop.wait()
         finally:
             ticker.cancel()
+            player.cancel()
             if transport is not None:
                 transport.close()
             server.close()
             await server.wait_closed()
+
+    async def _playout(self) -> None:
+        """At ``max_fps``: each stream's next pose, all in one message, encoded once and handed
+        to every browser (a send costs more than its bytes; nothing is done without one)."""
+        period = 1.0 / self.settings.max_fps
+        due = self._loop.time()
+        while True:
+            due = max(due + period, self._loop.time())
+            await asyncio.sleep(due - self._loop.time())
+            if not self.clients:
+                continue
+            poses = [pose for state in list(self.streams.values())
+                     if (pose := state.next_pose()) is not None]
+            if not poses:
+                continue
+            message = b"".join(poses)
+            for client in self.clients:
+                client.poses = message
+                client.wake.set()
+            self.served["poses"] += len(poses)
 
     async def _tick(self) -> None:
         second = time.monotonic()
@@ -394,11 +415,16 @@ class LiveView(Output):
                 second = now
                 for state in list(self.streams.values()):
                     state.meter.tick()
-            self._stats_text = json.dumps(
-                {"type": "stats", "streams": [s.stats() for s in list(self.streams.values())],
-                 "view": self.counters()}, separators=(",", ":"))
+            if not self.clients:
+                continue  # a browser that joins gets figures made for it
+            text = self._stats_text()
             for client in list(self.clients):
-                self._queue(client, self._stats_text)
+                self._queue(client, text)
+
+    def _stats_text(self) -> str:
+        return json.dumps({"type": "stats", "streams": [s.stats() for s in
+                                                        list(self.streams.values())],
+                           "view": self.counters()}, separators=(",", ":"))
 
     def _queue(self, client: Client, message: str | bytes) -> None:
         if client.queued_bytes + len(message) > CONTROL_QUEUE_BYTES or client.control.full():
@@ -409,6 +435,7 @@ class LiveView(Output):
             return
         client.queued_bytes += len(message)
         client.control.put_nowait(message)
+        client.wake.set()
 
     def _broadcast(self, message: dict) -> None:
         text = json.dumps(message, separators=(",", ":"))
@@ -481,9 +508,15 @@ class LiveView(Output):
         if entry is None:
             self.refused["not_found"] += 1
             return connection.respond(404, "not found\n")
-        body, kind = entry
+        body, kind, etag = entry
         self.served["pages"] += name == "index.html"
+        if etag in request.headers.get("If-None-Match", ""):
+            # unchanged (the files are read once): the browser keeps its copy and the script
+            # engine its compiled code, so a reload does not parse three.js again
+            return Response(304, "Not Modified", Headers([("ETag", etag),
+                                                          ("Cache-Control", "no-cache")]), b"")
         headers = Headers([("Content-Type", kind), ("Content-Length", str(len(body))),
+                           ("ETag", etag),
                            ("Cache-Control", "no-cache"), ("X-Content-Type-Options", "nosniff"),
                            ("Content-Security-Policy",
                             "default-src 'self'; style-src 'self' 'unsafe-inline'; "
@@ -512,7 +545,7 @@ class LiveView(Output):
         self._queue(client, json.dumps({"type": "sessions", "files": self.sessions}))
         for event in list(self.recent_events)[-CONTROL_QUEUE // 2:]:
             self._queue(client, json.dumps(event))
-        self._queue(client, self._stats_text)
+        self._queue(client, self._stats_text())
         sender = asyncio.create_task(self._send_loop(client))
         try:
             async for message in ws:
@@ -538,27 +571,16 @@ class LiveView(Output):
                 client.ws.transport.abort()
 
     async def _send_loop(self, client: Client) -> None:
-        period = 1.0 / self.settings.max_fps
+        """Control messages in order, then the newest poses; woken by either."""
         try:
             while True:
-                began = time.monotonic()
+                await client.wake.wait()
+                client.wake.clear()
                 while not client.control.empty():
                     await self._send(client, client.take(client.control.get_nowait()))
-                poses = []  # one message a tick: each send costs more than its bytes
-                for state in list(self.streams.values()):
-                    pose = state.next_pose(client.sent_index.get(state.stream_id))
-                    if pose is not None:
-                        client.sent_index[state.stream_id] = pose[0]
-                        poses.append(pose[1])
-                if poses:
-                    await self._send(client, b"".join(poses))
-                    self.served["poses"] += len(poses)
-                try:
-                    message = await asyncio.wait_for(
-                        client.control.get(), max(0.0, period - (time.monotonic() - began)))
-                    await self._send(client, client.take(message))
-                except TimeoutError:
-                    pass
+                poses, client.poses = client.poses, None
+                if poses is not None:
+                    await self._send(client, poses)
         except (ConnectionClosed, asyncio.CancelledError):
             return
 
@@ -685,10 +707,11 @@ def _load_clip(path: Path, request_id: int) -> tuple[dict, bytes]:
     return header, head + positions.astype("<f4").tobytes()
 
 
-def _load_static() -> dict[str, tuple[bytes, str]]:
-    """The page's files, read once (package data ``gateway/outputs/static``)."""
+def _load_static() -> dict[str, tuple[bytes, str, str]]:
+    """The page's files, read once (package data ``gateway/outputs/static``): body, type and
+    entity tag (a digest of the body)."""
     root = resources.files("gateway.outputs") / "static"
-    files: dict[str, tuple[bytes, str]] = {}
+    files: dict[str, tuple[bytes, str, str]] = {}
 
     def walk(node, prefix: str) -> None:
         for child in node.iterdir():
@@ -696,8 +719,9 @@ def _load_static() -> dict[str, tuple[bytes, str]]:
             if child.is_dir():
                 walk(child, f"{name}/")
             else:
-                files[name] = (child.read_bytes(), STATIC_TYPES.get(Path(name).suffix,
-                                                                    STATIC_TYPES[""]))
+                body = child.read_bytes()
+                files[name] = (body, STATIC_TYPES.get(Path(name).suffix, STATIC_TYPES[""]),
+                               f'"{hashlib.blake2b(body, digest_size=12).hexdigest()}"')
 
     walk(root, "")
     return files

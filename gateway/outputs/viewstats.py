@@ -46,7 +46,15 @@ class LossMeter:
     def seen(self, slot: int, index: int) -> None:
         if index >= MAX_PACKETS_PER_SLOT:
             return
-        if self.newest is None or abs(slot - self.newest) > MAX_JUMP_SLOTS:
+        newest = self.newest
+        if newest is not None and newest - REORDER_SLOTS < slot <= newest:
+            # the common case (a slot in the reorder window), with nothing to judge
+            if index >= self.per_slot:
+                self.per_slot = index + 1
+            pending = self.pending
+            pending[slot] = pending.get(slot, 0) | (1 << index)
+            return
+        if newest is None or abs(slot - newest) > MAX_JUMP_SLOTS:
             if self.newest is not None:
                 self.restarts += 1
             self.pending.clear()
@@ -61,20 +69,21 @@ class LossMeter:
             self._judge(slot - REORDER_SLOTS)
 
     def _judge(self, below: int) -> None:
+        """Count the slots below ``below``: each slot's mask at once (bit i: packet i came), a
+        burst starting at every lost packet whose predecessor in send order was received."""
+        per_slot = self.per_slot
+        full = (1 << per_slot) - 1
+        last = per_slot - 1
         for slot in range(self.judged_to, below):
-            mask = self.pending.pop(slot, 0)
-            for index in range(self.per_slot):
-                if mask >> index & 1:
-                    self.received += 1
-                    self._second[1] += 1
-                    self.in_burst = False
-                else:
-                    self.lost += 1
-                    self._second[0] += 1
-                    self._second[1] += 1
-                    if not self.in_burst:
-                        self.bursts += 1
-                        self.in_burst = True
+            lost = full & ~self.pending.pop(slot, 0)
+            missing = lost.bit_count()
+            self.received += per_slot - missing
+            self.lost += missing
+            self._second[0] += missing
+            self._second[1] += per_slot
+            if missing:
+                self.bursts += (lost & ~((lost << 1) | self.in_burst)).bit_count()
+            self.in_burst = bool(lost >> last)
         self.judged_to = max(self.judged_to, below)
 
     def flush(self) -> None:

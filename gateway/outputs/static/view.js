@@ -12,7 +12,10 @@ const SPACING_CM = 220;   // live streams side by side along x
 const $ = (id) => document.getElementById(id);
 
 // Figures the benchmark and the tests read (never written by them).
-const status = window.liveview = { opened: performance.now(), firstPoseAt: null,
+// Page-load marks (ms since navigation start): module started / done, socket open, first
+// skeleton message, first pose, first frame drawn with a pose.
+const status = window.liveview = { opened: performance.now(), moduleDoneAt: null,
+                                   socketOpenAt: null, firstSkeletonAt: null, firstPoseAt: null,
                                    firstRenderAt: null, poses: 0, renders: 0, clipFrame: null,
                                    errors: [] };
 
@@ -28,7 +31,11 @@ const controls = new OrbitControls(camera, canvas);
 controls.target.set(0, 90, 0);
 controls.update();
 // Drawn only when something changed (a pose, the camera, playback): software GL is costly.
+// The first frame waits (up to FIRST_DRAW_WAIT_MS) for the first pose: drawing the empty scene
+// first would make the first skeleton wait for a whole software-GL frame.
 let dirty = true;
+const FIRST_DRAW_WAIT_MS = 1000;
+const firstDrawBy = performance.now() + FIRST_DRAW_WAIT_MS;
 controls.addEventListener('change', () => { dirty = true; });
 const grid = new THREE.GridHelper(2000, 40, 0x56606c, 0x2f353d);  // 50 cm squares
 scene.add(grid);
@@ -140,6 +147,8 @@ function kinematics(info) {
   }
   const R = new Float64Array(J * 9), P = new Float64Array(J * 3);
   const L = new Float64Array(9), T = new Float64Array(9), t = new Float64Array(3);
+  const r = new Float64Array(9);
+  const IDENTITY = [1, 0, 0, 0, 1, 0, 0, 0, 1];
   const out = new Float32Array(J * 3);
   const unit = info.unit_cm;
   const DEG = Math.PI / 180;
@@ -148,7 +157,6 @@ function kinematics(info) {
     const b = (axis + 1) % 3, d = (axis + 2) % 3;
     T.fill(0);
     T[axis * 4] = 1; T[b * 3 + b] = c; T[d * 3 + d] = c; T[b * 3 + d] = -s; T[d * 3 + b] = s;
-    const r = new Float64Array(9);
     for (let i = 0; i < 3; i++) for (let k = 0; k < 3; k++) {
       r[i * 3 + k] = m[i * 3] * T[k] + m[i * 3 + 1] * T[3 + k] + m[i * 3 + 2] * T[6 + k];
     }
@@ -157,7 +165,7 @@ function kinematics(info) {
   return function (c) {
     for (let j = 0; j < J; j++) {
       const p = plan[j];
-      L.set([1, 0, 0, 0, 1, 0, 0, 0, 1]);
+      L.set(IDENTITY);
       for (const [axis, col] of p.rot) turn(L, axis, c[col]);
       t.set(p.offset);
       for (const [axis, col] of p.pos) t[axis] = c[col];
@@ -314,15 +322,28 @@ function onPoses(buf) {  // one record per stream, each padded to 4 bytes
     if (at + size > buf.byteLength) return;
     const s = streams.get(id);
     if (s && joints === s.info.parents.length) {
-      const positions = s.positions(new Float32Array(buf, at + 20, channels));
-      s.figure.place(s.lane, positions);
-      s.figure.set(positions, new Uint8Array(buf, at + 20 + channels * 4, joints));
-      status.lastPose = { stream: id, frame: v.getUint32(at + 8, true),
-                          positions: Array.from(positions) };
+      // kept until the next frame drawn: poses that arrive faster than the page draws (a
+      // busy machine, the socket's first messages) cost no kinematics
+      s.pending = { frame: v.getUint32(at + 8, true),
+                    channels: new Float32Array(buf, at + 20, channels),
+                    marks: new Uint8Array(buf, at + 20 + channels * 4, joints) };
+      dirty = true;
       status.poses++;
       if (status.firstPoseAt === null) status.firstPoseAt = performance.now();
     }
     at += size;
+  }
+}
+
+function showPending() {  // each stream's newest pose, before a frame is drawn
+  for (const [id, s] of streams) {
+    const p = s.pending;
+    if (!p) continue;
+    s.pending = null;
+    const positions = s.positions(p.channels);
+    s.figure.place(s.lane, positions);
+    s.figure.set(positions, p.marks);
+    status.lastPose = { stream: id, frame: p.frame, positions: Array.from(positions) };
   }
 }
 
@@ -392,36 +413,57 @@ $('live').onclick = () => {
 let ws = null;
 function send(message) { if (ws && ws.readyState === 1) ws.send(JSON.stringify(message)); }
 
+function onMessage(data) {
+  if (typeof data !== 'string') {
+    const kind = new Uint8Array(data, 0, 1)[0];
+    if (kind === POSE) onPoses(data); else if (kind === CLIP) onClipData(data);
+    return;
+  }
+  const m = JSON.parse(data);
+  if (m.type === 'skeleton' && status.firstSkeletonAt === null) {
+    status.firstSkeletonAt = performance.now();
+  }
+  switch (m.type) {
+    case 'skeleton': onSkeleton(m); break;
+    case 'stats': onStats(m); break;
+    case 'closed': onStats({ streams: [m] }); break;
+    case 'event': onEvent(m); break;
+    case 'sessions': onSessions(m); break;
+    case 'clip': onClipHeader(m); break;
+    case 'error': status.errors.push(m); break;
+    default: break;
+  }
+}
+
+// The first socket is index.html's (opened before the modules loaded); its messages so far
+// are handled at once, so the first frame drawn already holds the skeletons.  A reconnect
+// opens a new one.
 function connect() {
-  const token = new URLSearchParams(location.search).get('token') || '';
-  const scheme = location.protocol === 'https:' ? 'wss' : 'ws';
-  ws = new WebSocket(`${scheme}://${location.host}/ws?token=${encodeURIComponent(token)}`);
-  ws.binaryType = 'arraybuffer';
+  const early = window.liveviewEarly;
+  window.liveviewEarly = null;
+  const adopt = early && early.ws.readyState <= 1 && !early.overflowed;
+  if (early && !adopt) early.ws.close();
+  ws = adopt ? early.ws : window.liveviewSocket();
   const state = $('connection');
-  ws.onopen = () => { state.dataset.state = 'open'; state.textContent = 'connected'; };
+  const opened = () => {
+    state.dataset.state = 'open';
+    state.textContent = 'connected';
+    if (status.socketOpenAt === null) status.socketOpenAt = performance.now();
+  };
+  ws.onopen = opened;
   ws.onclose = (e) => {
     state.dataset.state = 'closed';
     state.textContent = `disconnected (${e.code}${e.reason ? ' ' + e.reason : ''}); retrying`;
     setTimeout(connect, 2000);
   };
-  ws.onmessage = (e) => {
-    if (typeof e.data !== 'string') {
-      const kind = new Uint8Array(e.data, 0, 1)[0];
-      if (kind === POSE) onPoses(e.data); else if (kind === CLIP) onClipData(e.data);
-      return;
+  ws.onmessage = (e) => onMessage(e.data);
+  if (adopt) {
+    if (ws.readyState === 1) {
+      opened();
+      status.socketOpenAt = early.openAt ?? status.socketOpenAt;
     }
-    const m = JSON.parse(e.data);
-    switch (m.type) {
-      case 'skeleton': onSkeleton(m); break;
-      case 'stats': onStats(m); break;
-      case 'closed': onStats({ streams: [m] }); break;
-      case 'event': onEvent(m); break;
-      case 'sessions': onSessions(m); break;
-      case 'clip': onClipHeader(m); break;
-      case 'error': status.errors.push(m); break;
-      default: break;
-    }
-  };
+    for (const data of early.messages) onMessage(data);
+  }
 }
 
 // ------------------------------------------------------------------ the render loop
@@ -439,7 +481,8 @@ function frame(t) {
     showClipFrame();
   }
   controls.update();
-  if (dirty) {
+  if (dirty && (status.renders > 0 || status.firstPoseAt !== null || clip || t >= firstDrawBy)) {
+    showPending();
     dirty = false;
     renderer.render(scene, camera);
     status.renders++;
@@ -450,5 +493,12 @@ function frame(t) {
   requestAnimationFrame(frame);
 }
 
+// The shader programs of the scene and of a figure are compiled now, while the socket's first
+// messages arrive (in parallel where KHR_parallel_shader_compile is offered), not in the frame
+// that draws the first skeleton.  The figure's materials stay alive, and so do the programs.
+const warmup = new Figure([-1, 0], 0xffffff);
+renderer.compileAsync(scene, camera).catch(() => {}).finally(() => warmup.dispose());
+warmup.group.visible = false;  // compileAsync took its programs synchronously: never drawn
+status.moduleDoneAt = performance.now();
 connect();
 requestAnimationFrame(frame);
