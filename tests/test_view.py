@@ -110,6 +110,23 @@ def test_loss_meter_restarts_on_a_forged_jump_instead_of_counting_it_lost():
 
 # ------------------------------------------------------------------ the decoder's marks
 
+def test_joint_marks_are_the_worst_of_each_joints_channels_or_its_parents(motion, fixtures):
+    for skeleton in (motion.skeleton, read_bvh(fixtures / "12_03.bvh").skeleton):
+        marks_of = view_module.joint_marks(skeleton)
+        rng = np.random.default_rng(5)
+        channels = sum(len(j.channels) for j in skeleton.joints)
+        for _ in range(20):
+            marks = rng.choice([0, 0, 0, 1, 2], channels).astype(np.uint8)
+            expected, at = [], 0  # a joint at a time, in file order
+            for j, joint in enumerate(skeleton.joints):
+                n = len(joint.channels)
+                expected.append(int(marks[at:at + n].max()) if n else
+                                expected[int(skeleton.parents[j])])
+                at += n
+            assert marks_of(marks).tolist() == expected
+        assert not marks_of(np.zeros(channels + 1, np.uint8)).any()  # a wrong length: none
+
+
 @pytest.mark.parametrize("method", ["v2", "ildpc"])
 def test_marks_say_which_keyframes_were_received_repaired_or_interpolated(motion, method):
     datagrams = datagrams_of(motion, 9, method)

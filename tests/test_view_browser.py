@@ -4,18 +4,24 @@ gateway stream a clip through a lossy relay to a decoder serving ``[view]``."""
 from __future__ import annotations
 
 import io
+import json
 import re
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 from view_rig import BrowserUnavailable, LiveRig, headless_browser, wait_for
 
 from gateway.formats import read_bvh
+from gateway.gait.gallery import Gallery
+from gateway.gait.match import motion_template
 from gateway.outputs.view import skeleton_unit_cm
 from gateway.skeleton.kinematics import forward_kinematics
 
 PIL = pytest.importorskip("PIL.Image", reason="Pillow (matplotlib's) compares screenshots")
+FIXTURES = Path(__file__).parent / "fixtures"
+WALK = FIXTURES / "12_03.bvh"  # CMU subject 12 walking; the gallery holds 12 and 02
 
 
 def canvas_pixels(driver) -> np.ndarray:
@@ -46,12 +52,32 @@ def browser(tmp_path):
     driver.quit()
 
 
+def gallery_of_two(path: Path) -> Path:
+    """Subject 12 (whose walk the gateway replays) and subject 02, enrolled from other clips'
+    strides as `gait enroll` does."""
+    gallery = Gallery(path)
+    gallery.enroll("12", [motion_template(read_bvh(WALK), 106, "12", "12_03")])
+    gallery.enroll("02", [motion_template(read_bvh(FIXTURES / "02_02_daz.bvh"), 106, "02",
+                                          "02_02")])
+    return path
+
+
+def gateway_matches(log: Path) -> list[dict]:
+    """The gait matches the gateway's journal says it sent."""
+    return [json.loads(line.split("gait match ", 1)[1]) for line in
+            log.read_text(errors="replace").splitlines() if "gateway.gait: gait match " in line]
+
+
 def test_the_page_shows_live_streams_their_figures_events_and_plays_a_session(browser,
                                                                               tmp_path):
-    with LiveRig(tmp_path / "rig", loss=0.25, burst=6.0) as rig:
+    # a gateway replays a walk and watches its gait against a small gallery: its match
+    # events go to the decoder's event socket ([gait] events_to), as on a real deployment
+    with LiveRig(tmp_path / "rig", loss=0.25, burst=6.0, clips=[WALK],
+                 gait_gallery=gallery_of_two(tmp_path / "gallery")) as rig:
         browser.get(rig.url)
+        # the gateway loads the gait analysis (scipy) first: seconds on a busy machine
         card = wait_for(lambda: browser.find_elements("css selector",
-                                                      '[data-stream="5eed0000"]'), 20,
+                                                      '[data-stream="5eed0000"]'), 60,
                         "the stream's card")[0]
         wait_for(lambda: browser.execute_script("return window.liveview.poses") > 5, 10,
                  "poses drawn")
@@ -72,13 +98,21 @@ def test_the_page_shows_live_streams_their_figures_events_and_plays_a_session(br
         second = canvas_pixels(browser)
         assert changed_pixels(first, second) > 150
 
-        # a gait match through the decoder's event socket ([gait] events_to of a gateway)
-        rig.send_event({"event": "gait_match", "subject": "subject-07", "score": 4.25,
-                        "score_kind": "llr", "time": 12.5, "stream": "5eed0000",
-                        "cycles": [2, 2]})
-        event = wait_for(lambda: browser.find_elements(
-            "css selector", '#events li[data-event="gait_match"]'), 5, "the gait match")[0]
-        assert "subject-07" in event.text and "4.250" in event.text
+        # the gateway's gait watcher recognises subject 12 (a stride of each foot: ~2.5 s of
+        # stream), and the page lists the match its journal line reports, with its stream
+        # (read at once: the watcher matches about twice a second and the page keeps 50)
+        shown_events = wait_for(lambda: browser.execute_script(
+            "return Array.from(document.querySelectorAll('#events li[data-event=gait_match]'),"
+            " (li) => li.innerText.trim())"), 30, "the gait match")
+        sent = wait_for(lambda: gateway_matches(rig.work / "gateway0.log"), 5,
+                        "the gateway's journal line")
+        assert {e["subject"] for e in sent} == {"12"}
+        assert {e["stream"] for e in sent} == {"5eed0000"}
+        texts = {f"gait match 12 score {e['score']:.3f} (distance) at {e['time']:.2f} s"
+                 for e in sent}
+        for text in shown_events:  # each one shown is one the gateway sent, for its stream
+            assert text.endswith("· 5eed0000"), text
+            assert " ".join(text.split(" ")[:9]) in texts, (text, texts)
 
         # the stream ends: the page's counters are the decoder's own (its JSON summary) and
         # its measured loss is the relay's

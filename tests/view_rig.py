@@ -86,7 +86,10 @@ class LiveRig:
     def __init__(self, work: Path | None = None, *, streams: int = 1, loss: float = 0.2,
                  burst: float = 6.0, seed: int = 1, fps: float = 30.0, view: bool = True,
                  max_clients: int = 4, max_fps: float = 30.0, token: str = "",
-                 idle_timeout_s: float = 2.0, clips: list[Path] | None = None) -> None:
+                 idle_timeout_s: float = 2.0, clips: list[Path] | None = None,
+                 gait_gallery: Path | None = None) -> None:
+        """``gait_gallery``: the first gateway watches its stream's gait against that gallery
+        and sends its matches to the decoder's ``events_listen`` ([gait] events_to)."""
         self._tmp = None
         if work is None:
             self._tmp = tempfile.mkdtemp(prefix="liveview-")
@@ -99,6 +102,7 @@ class LiveRig:
         self.view, self.max_clients, self.max_fps, self.token = view, max_clients, max_fps, token
         self.idle_timeout_s = idle_timeout_s
         self.clips = clips or [CLIP]
+        self.gait_gallery = gait_gallery
         self.decoder: subprocess.Popen | None = None
         self.gateways: list[subprocess.Popen] = []
         self.relays: list[LossyRelay] = []
@@ -160,7 +164,10 @@ class LiveRig:
             f'[source]\nkind = "replay"\n[source.replay]\n'
             f'path = "{self.clips[k % len(self.clips)]}"\nfps = {self.fps}\n'
             f'loop = true\n[network]\ndestination = "127.0.0.1:{relay_port}"\n'
-            f'[stream]\nstream_id = {0x5EED0000 + k}\n[log]\nstatus_interval_s = 0.5\n')
+            f'[stream]\nstream_id = {0x5EED0000 + k}\n[log]\nstatus_interval_s = 0.5\n'
+            + (f'[gait]\nenabled = true\ngallery = "{self.gait_gallery}"\nthreshold = 0.3\n'
+               f'events_to = "127.0.0.1:{self.events_port}"\n'
+               if self.gait_gallery is not None and k == 0 and self.view else ""))
         self.gateways.append(self._spawn("run", config, self.work / f"gateway{k}.log"))
 
     def stop_gateways(self, timeout: float = 10.0) -> None:

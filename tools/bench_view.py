@@ -11,11 +11,17 @@ decode``) receiving 8 streams at 30 fps through a Gilbert loss process:
    largest recorded session again and again): the decoder's resident memory while it lasts
    and whether it is dropped — the goal is ≤ 8 MB and dropped;
 3. page load to the first rendered skeleton (navigation start → the first frame drawn after
-   the first pose), in Chromium on loopback, with the streams live — the goal is ≤ 1 s.
+   the first pose), in Chromium on loopback, with the streams live — the goal is ≤ 1 s; the
+   page's own marks (performance.now(), from navigation start) say where the time went: the
+   module evaluated, the WebSocket open, the first skeleton message handled, the first pose
+   received, the first frame drawn with it.  The first load has an empty cache, the others
+   revalidate (304) and reuse the compiled script.
 
-The box is shared: CPU seconds and the load average before and after are in the table.
+The box is shared: CPU seconds and the load average before and after are in the table; the
+last lines say PASS or FAIL for each goal.
 
-    .venv/bin/python tools/bench_view.py [--seconds 20] [--streams 8] [--json]
+    .venv/bin/python tools/bench_view.py [--seconds 20] [--streams 8] [--repeats 2]
+                                         [--parts cpu,stalled,page] [--json]
 """
 
 from __future__ import annotations
@@ -262,13 +268,17 @@ def stalled_run(streams: list, loss: float, burst: float, work: Path, hold_s: fl
             "decoder_log_errors": log.count(" ERROR ")}
 
 
+PAGE_MARKS = ("moduleDoneAt", "socketOpenAt", "firstSkeletonAt", "firstPoseAt", "firstRenderAt")
+
+
 def page_load_runs(streams: list, loss: float, burst: float, work: Path, runs: int) -> dict:
     with LiveRig(work, streams=0, view=True, idle_timeout_s=1.0) as rig:
         thread = threading.Thread(target=Sender(rig.decoder_port, streams, loss, burst).run,
                                   daemon=True)
         thread.start()
         time.sleep(4.0)  # streams joined and decoding
-        times = []
+        times, marks = [], []
+        load_before = os.getloadavg()[0]
         driver = headless_browser(work / "profile")
         try:
             for _ in range(runs):
@@ -278,10 +288,20 @@ def page_load_runs(streams: list, loss: float, burst: float, work: Path, runs: i
                     "return window.liveview && window.liveview.firstRenderAt"), 30,
                     "the first skeleton drawn")
                 times.append(first / 1000.0)  # ms since navigation start
+                seen = driver.execute_script(
+                    "const l = window.liveview, n = performance.getEntriesByType('navigation')"
+                    "[0]; return Object.assign({responseEnd: n.responseEnd}, l);")
+                marks.append({k: round(seen[k] / 1000.0, 3) for k in ("responseEnd",)
+                              + PAGE_MARKS if seen.get(k) is not None})
         finally:
             driver.quit()
     return {"runs": runs, "first_skeleton_s": [round(t, 3) for t in times],
-            "median_s": round(statistics.median(times), 3), "max_s": round(max(times), 3)}
+            "median_s": round(statistics.median(times), 3), "max_s": round(max(times), 3),
+            "cold_s": round(times[0], 3), "marks_s": marks,
+            "median_marks_s": {k: round(statistics.median(m[k] for m in marks if k in m), 3)
+                               for k in ("responseEnd",) + PAGE_MARKS
+                               if any(k in m for m in marks)},
+            "load_before": round(load_before, 2), "load_after": round(os.getloadavg()[0], 2)}
 
 
 def main() -> int:
@@ -291,27 +311,33 @@ def main() -> int:
     parser.add_argument("--repeats", type=int, default=2, help="alternating CPU runs each")
     parser.add_argument("--loss", type=float, default=0.2)
     parser.add_argument("--burst", type=float, default=6.0)
+    parser.add_argument("--parts", default="cpu,stalled,page",
+                        help="which measurements: cpu, stalled, page (comma separated)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
+    parts = set(args.parts.split(","))
+    if not parts <= {"cpu", "stalled", "page"}:
+        parser.error(f"--parts {args.parts!r}: choose from cpu, stalled, page")
     streams = encoded_streams(args.streams, args.seconds)
     result: dict = {"streams": args.streams, "seconds": args.seconds, "loss": args.loss,
                     "burst": args.burst, "cpu_runs": []}
     with tempfile.TemporaryDirectory(prefix="bench-view-") as tmp:
         tmp = Path(tmp)
-        for r in range(args.repeats):  # alternate, so a busy neighbour hits all alike
-            for view, browsers, clients in ((False, 0, ""), (True, 2, "python"),
+        for r in range(args.repeats if "cpu" in parts else 0):  # alternate: a busy neighbour
+            for view, browsers, clients in ((False, 0, ""), (True, 2, "python"),  # hits all
                                             (True, 2, "chromium")):
                 result["cpu_runs"].append(decode_run(
                     streams, view, browsers, args.loss, args.burst,
                     tmp / f"cpu{r}{int(view)}{clients}", clients or "chromium"))
-        result["stalled"] = stalled_run(streams, args.loss, args.burst, tmp / "stalled",
-                                        hold_s=8.0)
-        # streams long enough to outlast 5 loads on a busy box
-        result["page_load"] = page_load_runs(encoded_streams(args.streams, 60.0), args.loss,
-                                             args.burst, tmp / "page", 5)
+        if "stalled" in parts:
+            result["stalled"] = stalled_run(streams, args.loss, args.burst, tmp / "stalled",
+                                            hold_s=8.0)
+        if "page" in parts:  # streams long enough to outlast 5 loads on a busy box
+            result["page_load"] = page_load_runs(encoded_streams(args.streams, 60.0),
+                                                 args.loss, args.burst, tmp / "page", 5)
     runs = result["cpu_runs"]
     off = [r["cpu_us_per_frame"] for r in runs if not r["view"]]
-    for kind in ("python", "chromium"):
+    for kind in ("python", "chromium") if runs else ():
         on = [r["cpu_us_per_frame"] for r in runs if r["clients"] == kind]
         result[f"cpu_rise_{kind}"] = round(min(on) / min(off) - 1, 4)
         # all datagrams in: the same work (a starved decoder's socket drops some, and fewer
@@ -319,9 +345,33 @@ def main() -> int:
         complete = [r for r in runs if r["clients"] == kind
                     and r["datagrams"] == r["datagrams_sent"]]
         result[f"complete_runs_{kind}"] = len(complete)
+    result["goals"] = goals(result)
     if args.json:
         print(json.dumps(result))
         return 0
+    print_table(args, result)
+    return 0
+
+
+def goals(result: dict) -> dict:
+    """Each goal measured: the figure, the bound and whether it holds (None: not measured)."""
+    out = {}
+    if result["cpu_runs"]:
+        rise = result["cpu_rise_python"]
+        out["cpu_per_frame_rise"] = {"value": rise, "bound": 0.10, "pass": rise <= 0.10}
+    if "stalled" in result:
+        s = result["stalled"]
+        out["stalled_client_mb"] = {"value": s["stalled_cost_mb"], "bound": 8.0,
+                                    "pass": s["stalled_cost_mb"] <= 8.0
+                                    and s["stalled"]["dropped_after_s"] is not None}
+    if "page_load" in result:
+        median = result["page_load"]["median_s"]
+        out["first_skeleton_s"] = {"value": median, "bound": 1.0, "pass": median <= 1.0}
+    return out
+
+
+def print_table(args, result: dict) -> None:
+    runs = result["cpu_runs"]
     print(f"{args.streams} streams × {args.seconds:g} s at 30 fps, Gilbert loss {args.loss:g} "
           f"burst {args.burst:g}; decoder process CPU (user+sys, all threads)")
     print(f"{'view':<6}{'viewers':<12}{'frames':>7}{'datagrams in/sent':>19}{'CPU s':>7}"
@@ -333,22 +383,37 @@ def main() -> int:
               f"{r['datagrams']:>10}/{r['datagrams_sent']:<8}{r['cpu_s']:>7.2f}"
               f"{r['cpu_us_per_frame']:>9.1f}{poses:>11}"
               f"{r['load_before']:>6.1f}→{r['load_after']:<5.1f}")
-    for kind in ("python", "chromium"):
+    for kind in ("python", "chromium") if runs else ():
         print(f"CPU per decoded frame, view + 2 {kind} viewers over no view (best runs): "
               f"{100 * result[f'cpu_rise_{kind}']:+.1f} %; goal ≤ +10 %; runs with every "
               f"datagram in: {result[f'complete_runs_{kind}']}/{args.repeats}")
-    s = result["stalled"]
-    for phase in ("reading", "stalled"):
-        p = s[phase]
-        print(f"{phase} client: asked {p['asked']} plays of a {s['session_bvh_bytes']} B "
-              f"session; decoder RSS {p['rss_base_mb']} → peak {p['rss_peak_mb']} MB "
-              f"(+{p['rss_rise_mb']}); dropped after {p['dropped_after_s']} s")
-    print(f"a stalled browser's cost over a reading one: {s['stalled_cost_mb']:+.2f} MB peak RSS "
-          f"(goal ≤ 8 MB, and dropped)")
-    p = result["page_load"]
-    print(f"page load → first skeleton: median {p['median_s']} s, max {p['max_s']} s over "
-          f"{p['runs']} loads (goal ≤ 1 s)")
-    return 0
+    if "stalled" in result:
+        s = result["stalled"]
+        for phase in ("reading", "stalled"):
+            p = s[phase]
+            print(f"{phase} client: asked {p['asked']} plays of a {s['session_bvh_bytes']} B "
+                  f"session; decoder RSS {p['rss_base_mb']} → peak {p['rss_peak_mb']} MB "
+                  f"(+{p['rss_rise_mb']}); dropped after {p['dropped_after_s']} s")
+        print(f"a stalled browser's cost over a reading one: {s['stalled_cost_mb']:+.2f} MB "
+              "peak RSS (goal ≤ 8 MB, and dropped)")
+    if "page_load" in result:
+        p = result["page_load"]
+        print(f"page load → first skeleton: median {p['median_s']} s, max {p['max_s']} s, "
+              f"first (cold cache) {p['cold_s']} s over {p['runs']} loads (goal ≤ 1 s); "
+              f"load {p['load_before']:.1f}→{p['load_after']:.1f}")
+        names = {"responseEnd": "page received", "moduleDoneAt": "script run",
+                 "socketOpenAt": "socket open", "firstSkeletonAt": "skeleton handled",
+                 "firstPoseAt": "first pose", "firstRenderAt": "first drawn"}
+        print("  median marks since navigation start: " + ", ".join(
+            f"{names[k]} {v:.3f} s" for k, v in p["median_marks_s"].items()))
+    labels = {"cpu_per_frame_rise": ("CPU per decoded frame, 2 viewers", "{:+.1%}", "+{:.0%}"),
+              "stalled_client_mb": ("a stalled browser's memory", "{:+.2f} MB", "{:g} MB"),
+              "first_skeleton_s": ("page load → first skeleton (median)", "{:.3f} s",
+                                   "{:g} s")}
+    for key, goal in result["goals"].items():
+        label, value, bound = labels[key]
+        print(f"GOAL {label}: {value.format(goal['value'])} (≤ {bound.format(goal['bound'])})"
+              f" {'PASS' if goal['pass'] else 'FAIL'}")
 
 
 if __name__ == "__main__":

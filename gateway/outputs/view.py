@@ -124,14 +124,18 @@ def skeleton_unit_cm(skeleton: Skeleton) -> float:
 def joint_marks(skeleton: Skeleton) -> Callable[[np.ndarray], np.ndarray]:
     """``(C,)`` channel marks → ``(J,)`` joint marks: the worst of the joint's channels; an end
     site or a joint without channels takes its parent's."""
-    owner = np.repeat(np.arange(len(skeleton)), [len(j.channels) for j in skeleton.joints])
+    counts = np.array([len(j.channels) for j in skeleton.joints])
+    owners = np.flatnonzero(counts)  # joints with channels; theirs are contiguous, in order
+    starts = (np.cumsum(counts) - counts)[owners]
+    total = int(counts.sum())
     inherit = [(j, int(p)) for j, p in enumerate(skeleton.parents)
                if p >= 0 and not skeleton.joints[j].channels]
 
     def marks(channel_marks: np.ndarray) -> np.ndarray:
         out = np.zeros(len(skeleton), dtype=np.uint8)
-        if len(channel_marks) == len(owner):
-            np.maximum.at(out, owner, np.asarray(channel_marks, dtype=np.uint8))
+        if len(channel_marks) == total and len(owners):
+            out[owners] = np.maximum.reduceat(np.asarray(channel_marks, dtype=np.uint8),
+                                              starts)
         for j, p in inherit:
             out[j] = out[p]
         return out
