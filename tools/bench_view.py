@@ -333,8 +333,11 @@ def main() -> int:
             result["stalled"] = stalled_run(streams, args.loss, args.burst, tmp / "stalled",
                                             hold_s=8.0)
         if "page" in parts:  # streams long enough to outlast 5 loads on a busy box
-            result["page_load"] = page_load_runs(encoded_streams(args.streams, 60.0),
-                                                 args.loss, args.burst, tmp / "page", 5)
+            try:
+                result["page_load"] = page_load_runs(encoded_streams(args.streams, 150.0),
+                                                     args.loss, args.burst, tmp / "page", 5)
+            except AssertionError as exc:  # the other parts' figures are still reported
+                result["page_load_error"] = str(exc)
     runs = result["cpu_runs"]
     off = [r["cpu_us_per_frame"] for r in runs if not r["view"]]
     for kind in ("python", "chromium") if runs else ():
@@ -406,6 +409,8 @@ def print_table(args, result: dict) -> None:
                  "firstPoseAt": "first pose", "firstRenderAt": "first drawn"}
         print("  median marks since navigation start: " + ", ".join(
             f"{names[k]} {v:.3f} s" for k, v in p["median_marks_s"].items()))
+    if "page_load_error" in result:
+        print(f"page load: not measured: {result['page_load_error']}")
     labels = {"cpu_per_frame_rise": ("CPU per decoded frame, 2 viewers", "{:+.1%}", "+{:.0%}"),
               "stalled_client_mb": ("a stalled browser's memory", "{:+.2f} MB", "{:g} MB"),
               "first_skeleton_s": ("page load → first skeleton (median)", "{:.3f} s",
