@@ -110,6 +110,23 @@ def test_loss_meter_restarts_on_a_forged_jump_instead_of_counting_it_lost():
 
 # ------------------------------------------------------------------ the decoder's marks
 
+def test_joint_marks_are_the_worst_of_each_joints_channels_or_its_parents(motion, fixtures):
+    for skeleton in (motion.skeleton, read_bvh(fixtures / "12_03.bvh").skeleton):
+        marks_of = view_module.joint_marks(skeleton)
+        rng = np.random.default_rng(5)
+        channels = sum(len(j.channels) for j in skeleton.joints)
+        for _ in range(20):
+            marks = rng.choice([0, 0, 0, 1, 2], channels).astype(np.uint8)
+            expected, at = [], 0  # a joint at a time, in file order
+            for j, joint in enumerate(skeleton.joints):
+                n = len(joint.channels)
+                expected.append(int(marks[at:at + n].max()) if n else
+                                expected[int(skeleton.parents[j])])
+                at += n
+            assert marks_of(marks).tolist() == expected
+        assert not marks_of(np.zeros(channels + 1, np.uint8)).any()  # a wrong length: none
+
+
 @pytest.mark.parametrize("method", ["v2", "ildpc"])
 def test_marks_say_which_keyframes_were_received_repaired_or_interpolated(motion, method):
     datagrams = datagrams_of(motion, 9, method)
@@ -248,6 +265,18 @@ def test_page_and_vendored_three_are_served_from_the_decoder(served):
     with pytest.raises(urllib.error.HTTPError, match="404"):
         urllib.request.urlopen(base + "/../decoder.toml")
     assert live.refused["not_found"] == 1
+    # a reload revalidates: the same entity tag gets 304 and no body, another one the file
+    response = urllib.request.urlopen(base + "/vendor/three/three.bundle.min.js")
+    etag = response.headers["ETag"]
+    assert etag.startswith('"') and response.read() == three
+    again = urllib.request.Request(base + "/vendor/three/three.bundle.min.js",
+                                   headers={"If-None-Match": etag})
+    with pytest.raises(urllib.error.HTTPError, match="304") as not_modified:
+        urllib.request.urlopen(again)
+    assert not_modified.value.read() == b""
+    other = urllib.request.Request(base + "/vendor/three/three.bundle.min.js",
+                                   headers={"If-None-Match": '"0123"'})
+    assert urllib.request.urlopen(other).read() == three
 
 
 def test_decoded_frames_reach_the_browser_with_what_its_kinematics_needs(served, motion):
