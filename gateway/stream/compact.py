@@ -22,7 +22,7 @@ import numpy as np
 
 from gateway.skeleton.model import Skeleton, guess_unit_cm
 from gateway.stream import packet
-from gateway.stream.curves import interpolate, neighbours
+from gateway.stream.curves import band, interpolate, interpolate_near, neighbours
 from gateway.stream.erasure import ReedSolomon
 from gateway.stream.groupcode import GROUP_CHANNELS, GroupSyndromeCode
 from gateway.stream.pacing import HeaderClock, pushed_frame
@@ -146,6 +146,23 @@ def _build_plan(params: StreamParams, fps: float, quantiser: Quantiser, skeleton
     if params.method == "erasure":
         return ErasurePlan(params, fps, quantiser.num_channels, overhead)
     return PiecePlan(params, fps, quantiser, guess_unit_cm(skeleton)[0], overhead)
+
+
+class _Scatter:
+    """Where one packet index's fields land in a decoder's flat ``(frames × channels)`` grids,
+    per field kind: cell = (slot − base) · channels + offset, the same for every slot."""
+
+    def __init__(self, fields: dict, channels: int) -> None:
+        delay, chan, kind = fields["delay"], fields["channel"], fields["kind"]
+        self.delay_min = int(delay.min(initial=0))
+        self.delay_max = int(delay.max(initial=0))
+        self.fields = len(delay)
+        offsets = chan - delay * channels
+        self.systematic, self.wide, self.narrow = (np.flatnonzero(kind == k)
+                                                   for k in (SYSTEMATIC, WIDE, NARROW))
+        self.systematic_cells = offsets[self.systematic]
+        self.wide_cells = offsets[self.wide]
+        self.narrow_cells = offsets[self.narrow]
 
 
 class CompactEncoder:
@@ -332,6 +349,9 @@ class CompactDecoder:
         # what a failed attempt had (copies, nearest known frames): retried only when it changes.
         self.repaired = np.zeros((self.capacity, C), dtype=bool)
         self.failed = np.zeros((self.capacity, G, 3), dtype=np.int64)
+        self._flat = {name: getattr(self, name).reshape(-1) for name in (
+            "codes", "exact", "residue", "has_repair", "coarse", "has_coarse")}
+        self._scatter = [] if self.erasure else [_Scatter(f, C) for f in self.plan.fields]
         self.model = ResidualModel(C)
         self.fallback = np.zeros((C, 1))
         self.anchor: np.ndarray | None = None
@@ -346,6 +366,9 @@ class CompactDecoder:
         # grants a share per step, frames due beyond it wait (``target``) for the next grant.
         self.allowance = math.inf
         self.target = start - 1
+        # v2: refine every pending wide repair at each decode, not only those the output reads
+        # (the same output, more work: the reference the tests compare the default against).
+        self.refine_all = False
 
     def _drop(self, reason: str) -> None:
         self.counters["malformed"] += 1
@@ -409,9 +432,9 @@ class CompactDecoder:
             self._erasure_packet(p, limit)
         else:
             f = plan.fields[p.index]
-            frames = p.frame - f["delay"]
             vals = plan.unpack(p.index, p.body)
-            self._store(frames, f["channel"], vals, f["kind"], limit)
+            if not self._store_whole(self._scatter[p.index], p.frame, vals, limit):
+                self._store(p.frame - f["delay"], f["channel"], vals, f["kind"], limit)
             if self.code is not None and len(f["syn_group"]):
                 self._store_syndromes(p.frame - f["syn_delay"], f["syn_group"], f["syn_copy"],
                                       plan.unpack_syndromes(p.index, p.body), limit)
@@ -448,6 +471,38 @@ class CompactDecoder:
             w = k == kind
             grid[r[w], c[w]] = v[w]
             has[r[w], c[w]] = True
+
+    def _store_whole(self, scatter: _Scatter, frame: int, vals: np.ndarray, limit: int
+                     ) -> bool:
+        """:meth:`_store` of a packet at slot ``frame`` whose every field is admitted (real,
+        not late, within the grid): one flat scatter per grid and kind.  False, nothing
+        stored, when some field is not: :meth:`_store` sorts them out."""
+        if not scatter.fields:
+            return True
+        if not (frame - scatter.delay_max >= max(self.start, self.next_out)
+                and frame - scatter.delay_min < limit):
+            return False
+        self._make_room(frame - scatter.delay_min)
+        row = frame - self.base
+        if row - scatter.delay_min >= self.capacity:
+            return False
+        at = row * self.channels
+        g = self._flat
+        if len(scatter.systematic):
+            cells = scatter.systematic_cells + at
+            dup = int(np.count_nonzero(g["exact"][cells]))
+            self.counters["duplicate"] += dup
+            self.counters["received"] += len(cells) - dup
+            g["codes"][cells] = vals[scatter.systematic]
+            g["exact"][cells] = True
+        for fields, offsets, grid, has in (
+                (scatter.wide, scatter.wide_cells, "coarse", "has_coarse"),
+                (scatter.narrow, scatter.narrow_cells, "residue", "has_repair")):
+            if len(fields):
+                cells = offsets + at
+                g[grid][cells] = vals[fields]
+                g[has][cells] = True
+        return True
 
     def _store_syndromes(self, frames, groups, copies, bits, limit: int) -> None:
         admitted = self._admit(frames, copies < self.code.copies, limit)
@@ -616,13 +671,17 @@ class CompactDecoder:
         hi = min(self.capacity, max(newest, last - self.base + 1))
         vals, known = self._unwrapped(lo, hi)
         exact = self.exact[lo:hi]
-        if not self.erasure:
-            self._refine_wide(vals, known, exact, lo, hi, first - self.base - lo)
         out_lo, out_hi = first - self.base - lo, last - self.base - lo + 1
+        final = None  # the final fill's neighbours, when found already
         if self.code is not None:
-            self._peel_ldpc(vals, known, lo, first - self.base - lo)
+            self._refine_wide(vals, known, exact, lo, hi, out_lo)
+            self._peel_ldpc(vals, known, lo, out_lo)
         elif not self.erasure:
-            self._peel(vals, known, lo, hi)
+            if self.refine_all or (self.has_repair[lo:hi] & ~known).any():
+                self._refine_wide(vals, known, exact, lo, hi, out_lo)
+                self._peel(vals, known, lo, hi)
+            else:
+                final = self._refine_needed(vals, known, exact, lo, hi, out_lo, out_hi)
         # Keyframes repaired (wide copies, coset syndromes, erasure decoding) count as recovered.
         self.counters["recovered_ldpc"] += int(np.count_nonzero(known[out_lo:out_hi]
                                                                 & ~exact[out_lo:out_hi]))
@@ -634,9 +693,13 @@ class CompactDecoder:
         if len(miss_r):
             # The final fill continues from what was already output (decided rows anchor it),
             # so a long outage is bridged by one curve, not restarted at each batch.
-            anchors = known.copy()
-            anchors[:out_lo] = True
-            est, _ = interpolate(vals[:, :, None], anchors, miss_r, miss_c, self.fallback)
+            if final is None:
+                anchors = known.copy()
+                anchors[:out_lo] = True
+                est, _ = interpolate(vals[:, :, None], anchors, miss_r, miss_c, self.fallback)
+            else:
+                est, _ = interpolate_near(vals[:, :, None], final, miss_r, miss_c,
+                                          self.fallback, band(miss_r, len(vals)))
             vals[miss_r, miss_c] = est[:, 0]
         known = reliable
         out = vals[out_lo:out_hi]
@@ -652,17 +715,25 @@ class CompactDecoder:
         self.counters["frames"] += len(out)
         self.next_out = last + 1
 
-    def _refine_wide(self, vals, known, exact, lo: int, hi: int, undecided: int) -> None:
+    def _refine_wide(self, vals, known, exact, lo: int, hi: int, undecided: int,
+                     only: np.ndarray | None = None) -> None:
         """Place each wide repair within its cell by the side information: the estimate from
-        the received keyframes around it (Wyner–Ziv reconstruction of the dropped low bits)."""
+        the received keyframes around it (Wyner–Ziv reconstruction of the dropped low bits).
+        ``only``: refine just the wide repairs it marks, to the values a refinement of all
+        would give them (each estimate is made from received keyframes alone)."""
         wide = self.has_coarse[lo:hi] & ~exact
         wide[:undecided] = False
-        r, c = np.nonzero(wide)
+        rows = np.flatnonzero(wide.any(axis=1))
+        if len(rows) == 0:
+            return
+        r, c = np.nonzero(wide if only is None else wide & only)
         if len(r) == 0:
             return
         anchors = known & ~wide
-        est, _ = interpolate(vals[:, :, None], anchors, r, c, self.fallback)
-        p2, p1, n1, n2 = (a[r, c] for a in neighbours(anchors))
+        near = tuple(a[r, c] for a in neighbours(anchors))
+        est, _ = interpolate_near(vals[:, :, None], near, r, c, self.fallback,
+                                  band(rows, len(anchors)))
+        p2, p1, n1, n2 = near
         before = np.where(p1 >= 0, r - p1, np.inf)
         after = np.where(n1 < len(anchors), n1 - r, np.inf)
         sigma = self.model.sigma(c, before, after, local_curvature(vals, p2, p1, n1, n2, c))
@@ -670,6 +741,28 @@ class CompactDecoder:
         cell_lo = vals[r, c] - half
         vals[r, c] = cell_mean(est[:, 0].astype(np.float64), sigma, cell_lo,
                                cell_lo + (1 << self.drop[c]) - 1)
+
+    def _refine_needed(self, vals, known, exact, lo: int, hi: int, out_lo: int, out_hi: int
+                       ) -> tuple[np.ndarray, ...] | None:
+        """:meth:`_refine_wide` of just the wide repairs this decode's output reads: those of
+        the frames output and the nearest two known keyframes after each keyframe still
+        missing there (the final fill's); later frames' repairs are placed when those frames
+        are output, with the residual model of then, as a refinement of all would place them.
+        Returns the final fill's neighbours of the missing keyframes (None: none missing)."""
+        need = np.zeros(known.shape, dtype=bool)
+        need[out_lo:out_hi] = True
+        miss_r, miss_c = np.nonzero(~known[out_lo:out_hi])
+        near = None
+        if len(miss_r):
+            miss_r = miss_r + out_lo
+            anchors = known.copy()
+            anchors[:out_lo] = True
+            near = tuple(a[miss_r, miss_c] for a in neighbours(anchors))
+            for n in near[2:]:
+                ahead = n < len(known)
+                need[n[ahead], miss_c[ahead]] = True
+        self._refine_wide(vals, known, exact, lo, hi, out_lo, only=need)
+        return near
 
     def _peel(self, vals: np.ndarray, known: np.ndarray, lo: int, hi: int) -> None:
         """Coset repairs from the edges of each gap inward (vals/known updated in place)."""

@@ -44,6 +44,12 @@ def _neighbours(known: np.ndarray) -> tuple[np.ndarray, ...]:
 neighbours = _neighbours
 
 
+def band(rows: np.ndarray, frames: int) -> tuple[int, int]:
+    """The grid rows ``[lo, hi)`` :func:`interpolate` searches for the neighbours of targets
+    at ``rows`` (non-empty) in a grid of ``frames`` rows."""
+    return max(int(rows.min()) - _BAND, 0), min(int(rows.max()) + _BAND + 1, frames)
+
+
 def interpolate(values: np.ndarray, known: np.ndarray, rows: np.ndarray, cols: np.ndarray,
                 fallback: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Estimates and expected errors for cells ``(rows[i], cols[i])`` of the grid.
@@ -51,15 +57,36 @@ def interpolate(values: np.ndarray, known: np.ndarray, rows: np.ndarray, cols: n
     ``values`` ``(T, K, 3)``, ``known`` ``(T, K)``; ``fallback`` ``(K, 3)`` is used for a slot
     with no known keyframe at all.  Returns ``(N, 3)`` float32 estimates, ``(N, 3)`` sigmas.
     """
-    n = len(rows)
-    if n == 0:
+    if len(rows) == 0:
         return np.zeros((0, 3), np.float32), np.zeros((0, 3))
     # Only the rows around the targets matter: search neighbours within that band.
-    lo = max(int(rows.min()) - _BAND, 0)
-    hi = min(int(rows.max()) + _BAND + 1, values.shape[0])
-    values, known, rows = values[lo:hi], known[lo:hi], rows - lo
-    T = hi - lo
-    p2, p1, n1, n2 = (a[rows, cols] for a in _neighbours(known))
+    lo, hi = band(rows, values.shape[0])
+    near = tuple(a[rows - lo, cols] for a in _neighbours(known[lo:hi]))
+    return _hermite(values[lo:hi], rows - lo, cols, near, fallback)
+
+
+def interpolate_near(values: np.ndarray, near: tuple[np.ndarray, ...], rows: np.ndarray,
+                     cols: np.ndarray, fallback: np.ndarray, within: tuple[int, int]
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`interpolate` from neighbours found already: ``near`` = ``neighbours(known)`` of
+    the whole grid at ``(rows, cols)``, limited here to the rows ``within`` (a :func:`band`),
+    so the result is the one ``interpolate`` gives for targets spanning that band."""
+    if len(rows) == 0:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3))
+    lo, hi = within
+    p2, p1, n1, n2 = near
+    before = [np.where(p >= lo, p - lo, -1) for p in (p2, p1)]
+    after = [np.where(n < hi, n - lo, hi - lo) for n in (n1, n2)]
+    return _hermite(values[lo:hi], rows - lo, cols, (*before, *after), fallback)
+
+
+def _hermite(values: np.ndarray, rows: np.ndarray, cols: np.ndarray,
+             near: tuple[np.ndarray, ...], fallback: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """The cubic Hermite estimate at ``(rows, cols)`` of ``values`` ``(T, K, 3)`` from the
+    two known keyframes on each side, ``near`` = ``(p2, p1, n1, n2)`` (−1 / T where none)."""
+    T = values.shape[0]
+    p2, p1, n1, n2 = near
     has_p, has_n = p1 >= 0, n1 < T
 
     def at(t: np.ndarray) -> np.ndarray:
