@@ -22,7 +22,13 @@ import numpy as np
 
 from gateway.skeleton.model import Skeleton, guess_unit_cm
 from gateway.stream import packet
-from gateway.stream.curves import band, interpolate, interpolate_near, neighbours
+from gateway.stream.curves import (
+    band,
+    interpolate,
+    interpolate_near,
+    neighbours,
+    neighbours_at,
+)
 from gateway.stream.erasure import ReedSolomon
 from gateway.stream.groupcode import GROUP_CHANNELS, GroupSyndromeCode
 from gateway.stream.pacing import HeaderClock, pushed_frame
@@ -630,21 +636,30 @@ class CompactDecoder:
         half = np.where(self.drop > 0, 1 << np.maximum(self.drop - 1, 0), 0)
         return (coarse << self.drop) + half
 
-    def _unwrapped(self, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
-        """Unwrapped values and known mask of grid rows [lo, hi): decided rows as decoded,
-        received codes chained to the channel's previous value."""
+    def _known(self, lo: int, hi: int) -> np.ndarray:
+        """Known mask of grid rows [lo, hi): decided rows where they were received or
+        repaired, the others where a code, a wide repair or a BP repair is held."""
         decided_rows = max(0, min(self.next_out - self.base, hi) - lo)
+        known = self.exact[lo:hi] | self.has_coarse[lo:hi] | self.repaired[lo:hi]
+        known[:decided_rows] = self.reliable[lo:lo + decided_rows]
+        return known
+
+    def _unwrapped(self, lo: int, hi: int, rows: int | None = None) -> np.ndarray:
+        """Unwrapped values of grid rows [lo, hi): decided rows as decoded, received codes
+        chained to the channel's previous value.  ``rows``: only the first ``rows`` of them
+        (the rest stay 0, for a decode that reads none): the chain runs forward, so those come
+        out as they do when all are unwrapped."""
+        decided_rows = max(0, min(self.next_out - self.base, hi) - lo)
+        end = hi if rows is None else min(max(lo + rows, lo + decided_rows), hi)
         vals = np.zeros((hi - lo, self.channels))
         vals[:decided_rows] = self.decided[lo:lo + decided_rows]
         # Wide repairs join the chain as the middle code of their cell: with them the chain is
         # dense, so a fast channel cannot turn by half a turn between two links.
-        exact = self.exact[lo + decided_rows:hi] | self.repaired[lo + decided_rows:hi]
-        ex = exact | self.has_coarse[lo + decided_rows:hi]
-        known = self.exact[lo:hi] | self.has_coarse[lo:hi] | self.repaired[lo:hi]
-        known[:decided_rows] = self.reliable[lo:lo + decided_rows]
+        exact = self.exact[lo + decided_rows:end] | self.repaired[lo + decided_rows:end]
+        ex = exact | self.has_coarse[lo + decided_rows:end]
         if ex.size:
-            codes = np.where(exact, self.codes[lo + decided_rows:hi],
-                             self._coarse_codes(self.coarse[lo + decided_rows:hi]))
+            codes = np.where(exact, self.codes[lo + decided_rows:end],
+                             self._coarse_codes(self.coarse[lo + decided_rows:end]))
             if decided_rows:
                 ref = vals[decided_rows - 1]
             elif self.anchor is not None:
@@ -662,26 +677,28 @@ class CompactDecoder:
             start = q.signed(codes) if ref is None else q.unwrap(codes, np.broadcast_to(
                 ref, codes.shape))
             d = np.where(first, start, np.where(ex, step, 0))
-            vals[decided_rows:] = np.where(ex, np.cumsum(d, axis=0), 0)
-        return vals, known
+            vals[decided_rows:end - lo] = np.where(ex, np.cumsum(d, axis=0), 0)
+        return vals
 
     def _decode(self, first: int, last: int) -> None:
         lo = max(first - self.base - CONTEXT, 0)
         newest = max(self.clock, last) - self.base + 1
         hi = min(self.capacity, max(newest, last - self.base + 1))
-        vals, known = self._unwrapped(lo, hi)
+        known = self._known(lo, hi)
         exact = self.exact[lo:hi]
         out_lo, out_hi = first - self.base - lo, last - self.base - lo + 1
         final = None  # the final fill's neighbours, when found already
-        if self.code is not None:
-            self._refine_wide(vals, known, exact, lo, hi, out_lo)
-            self._peel_ldpc(vals, known, lo, out_lo)
-        elif not self.erasure:
-            if self.refine_all or (self.has_repair[lo:hi] & ~known).any():
+        if (self.code is None and not self.erasure and not self.refine_all
+                and not (self.has_repair[lo:hi] & ~known).any()):
+            vals, final = self._decode_read(lo, hi, known, exact, out_lo, out_hi)
+        else:
+            vals = self._unwrapped(lo, hi)
+            if self.code is not None:
+                self._refine_wide(vals, known, exact, lo, hi, out_lo)
+                self._peel_ldpc(vals, known, lo, out_lo)
+            elif not self.erasure:
                 self._refine_wide(vals, known, exact, lo, hi, out_lo)
                 self._peel(vals, known, lo, hi)
-            else:
-                final = self._refine_needed(vals, known, exact, lo, hi, out_lo, out_hi)
         # Keyframes repaired (wide copies, coset syndromes, erasure decoding) count as recovered.
         self.counters["recovered_ldpc"] += int(np.count_nonzero(known[out_lo:out_hi]
                                                                 & ~exact[out_lo:out_hi]))
@@ -715,54 +732,66 @@ class CompactDecoder:
         self.counters["frames"] += len(out)
         self.next_out = last + 1
 
-    def _refine_wide(self, vals, known, exact, lo: int, hi: int, undecided: int,
-                     only: np.ndarray | None = None) -> None:
+    def _refine_wide(self, vals, known, exact, lo: int, hi: int, undecided: int) -> None:
         """Place each wide repair within its cell by the side information: the estimate from
-        the received keyframes around it (Wyner–Ziv reconstruction of the dropped low bits).
-        ``only``: refine just the wide repairs it marks, to the values a refinement of all
-        would give them (each estimate is made from received keyframes alone)."""
+        the received keyframes around it (Wyner–Ziv reconstruction of the dropped low bits)."""
         wide = self.has_coarse[lo:hi] & ~exact
         wide[:undecided] = False
-        rows = np.flatnonzero(wide.any(axis=1))
-        if len(rows) == 0:
-            return
-        r, c = np.nonzero(wide if only is None else wide & only)
+        r, c = np.nonzero(wide)
         if len(r) == 0:
             return
-        anchors = known & ~wide
-        near = tuple(a[r, c] for a in neighbours(anchors))
-        est, _ = interpolate_near(vals[:, :, None], near, r, c, self.fallback,
-                                  band(rows, len(anchors)))
+        self._place_wide(vals, r, c, neighbours_at(known & ~wide, r, c), band(r, len(vals)))
+
+    def _place_wide(self, vals: np.ndarray, r: np.ndarray, c: np.ndarray,
+                    near: tuple[np.ndarray, ...], within: tuple[int, int]) -> None:
+        """Wide repairs ``(r, c)`` placed in their cells from the estimate by their nearest
+        received keyframes ``near``, searched over the rows ``within`` (the band of every wide
+        repair pending, so that each is placed alike whichever others are)."""
+        est, _ = interpolate_near(vals[:, :, None], near, r, c, self.fallback, within)
         p2, p1, n1, n2 = near
         before = np.where(p1 >= 0, r - p1, np.inf)
-        after = np.where(n1 < len(anchors), n1 - r, np.inf)
+        after = np.where(n1 < len(vals), n1 - r, np.inf)
         sigma = self.model.sigma(c, before, after, local_curvature(vals, p2, p1, n1, n2, c))
         half = np.where(self.drop[c] > 0, 1 << np.maximum(self.drop[c] - 1, 0), 0)
         cell_lo = vals[r, c] - half
         vals[r, c] = cell_mean(est[:, 0].astype(np.float64), sigma, cell_lo,
                                cell_lo + (1 << self.drop[c]) - 1)
 
-    def _refine_needed(self, vals, known, exact, lo: int, hi: int, out_lo: int, out_hi: int
-                       ) -> tuple[np.ndarray, ...] | None:
-        """:meth:`_refine_wide` of just the wide repairs this decode's output reads: those of
-        the frames output and the nearest two known keyframes after each keyframe still
-        missing there (the final fill's); later frames' repairs are placed when those frames
-        are output, with the residual model of then, as a refinement of all would place them.
-        Returns the final fill's neighbours of the missing keyframes (None: none missing)."""
+    def _decode_read(self, lo: int, hi: int, known: np.ndarray, exact: np.ndarray,
+                     out_lo: int, out_hi: int) -> tuple[np.ndarray, tuple | None]:
+        """The values of grid rows [lo, hi) a v2 decode without pending coset repairs reads,
+        and the final fill's neighbours of the keyframes missing in the frames output (None:
+        none).  Only the wide repairs read are placed — those of the frames output and the
+        nearest two known keyframes after each missing one — and only the rows read are
+        unwrapped (the others stay 0).  A later frame's repairs are placed when that frame is
+        output, with the residual model of then, just as placing every pending one each
+        decode (``refine_all``) leaves them for its output."""
+        T = len(known)
+        wide = self.has_coarse[lo:hi] & ~exact
+        wide[:out_lo] = False
         need = np.zeros(known.shape, dtype=bool)
         need[out_lo:out_hi] = True
+        reach = out_hi - 1  # the last row anything reads
         miss_r, miss_c = np.nonzero(~known[out_lo:out_hi])
-        near = None
+        final = None
         if len(miss_r):
-            miss_r = miss_r + out_lo
             anchors = known.copy()
             anchors[:out_lo] = True
-            near = tuple(a[miss_r, miss_c] for a in neighbours(anchors))
-            for n in near[2:]:
-                ahead = n < len(known)
+            final = neighbours_at(anchors, miss_r + out_lo, miss_c)
+            for n in final[2:]:
+                ahead = n < T
                 need[n[ahead], miss_c[ahead]] = True
-        self._refine_wide(vals, known, exact, lo, hi, out_lo, only=need)
-        return near
+                reach = max(reach, int(n[ahead].max(initial=0)))
+        r, c = np.nonzero(wide & need)
+        if len(r):
+            near = neighbours_at(known & ~wide, r, c)
+            for n in near[2:]:
+                reach = max(reach, int(n[n < T].max(initial=0)))
+            reach = max(reach, int(r.max()))
+        vals = self._unwrapped(lo, hi, reach + 1)
+        if len(r):
+            self._place_wide(vals, r, c, near, band(np.flatnonzero(wide.any(axis=1)), T))
+        return vals, final
 
     def _peel(self, vals: np.ndarray, known: np.ndarray, lo: int, hi: int) -> None:
         """Coset repairs from the edges of each gap inward (vals/known updated in place)."""

@@ -44,6 +44,20 @@ def _neighbours(known: np.ndarray) -> tuple[np.ndarray, ...]:
 neighbours = _neighbours
 
 
+def neighbours_at(known: np.ndarray, rows: np.ndarray, cols: np.ndarray
+                  ) -> tuple[np.ndarray, ...]:
+    """``neighbours(known)`` at the cells ``(rows, cols)`` only: the nearest known keyframe
+    on each side is searched over the whole grid, the second one looked up from it."""
+    T = known.shape[0]
+    idx = np.arange(T)[:, None]
+    before = np.maximum.accumulate(np.where(known, idx, -1), axis=0)
+    after = np.minimum.accumulate(np.where(known, idx, T)[::-1], axis=0)[::-1]
+    p1, n1 = before[rows, cols], after[rows, cols]
+    p2 = np.where(p1 > 0, before[np.maximum(p1 - 1, 0), cols], -1)
+    n2 = np.where(n1 < T - 1, after[np.minimum(n1 + 1, T - 1), cols], T)
+    return p2, p1, n1, n2
+
+
 def band(rows: np.ndarray, frames: int) -> tuple[int, int]:
     """The grid rows ``[lo, hi)`` :func:`interpolate` searches for the neighbours of targets
     at ``rows`` (non-empty) in a grid of ``frames`` rows."""
@@ -61,7 +75,7 @@ def interpolate(values: np.ndarray, known: np.ndarray, rows: np.ndarray, cols: n
         return np.zeros((0, 3), np.float32), np.zeros((0, 3))
     # Only the rows around the targets matter: search neighbours within that band.
     lo, hi = band(rows, values.shape[0])
-    near = tuple(a[rows - lo, cols] for a in _neighbours(known[lo:hi]))
+    near = neighbours_at(known[lo:hi], rows - lo, cols)
     return _hermite(values[lo:hi], rows - lo, cols, near, fallback)
 
 
