@@ -1,25 +1,31 @@
 """Decoder service cost: many concurrent streams through one DecoderService, BVH sinks included.
 
-Pre-encodes the bundled clip (resampled to 30 fps) once per stream id, drops DATA datagrams by
-the simulator's Gilbert trace when ``--loss`` > 0, then times, on one core, the service's own
-path: routing by stream id, per-stream decode, the BVH sinks and session close.  Reports µs per
-decoded frame and how many 30-fps streams one core could serve at that cost.
+Pre-encodes the bundled clip (resampled to 30 fps, looped to ``--seconds``) once per stream
+id, drops DATA datagrams by the simulator's Gilbert trace when ``--loss`` > 0, then times, on one
+core, the service's own path: routing by stream id, per-stream decode, the BVH sinks and session
+close.  Reports CPU seconds, µs per decoded frame and how many 30-fps streams one core could
+serve at that cost (the goals: 100 at 30 % loss, 60 at 60 %), and the load average.
 
-    .venv/bin/python -m tools.bench_decoder_service [--streams 1 8 32] [--loss 0 0.3] [--json]
+    .venv/bin/python -m tools.bench_decoder_service [--streams 1 8 32] [--loss 0 0.3 0.6]
+        [--seconds 20] [--batch 4] [--json]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 from gateway.config import parse_decoder_config
 from gateway.daemon.decoder import DecoderService
 from gateway.daemon.systemd import Notifier
 from gateway.formats import read_bvh
+from gateway.skeleton.model import Motion
 from gateway.skeleton.resample import resample
 from gateway.stream.channel import loss_trace
 from gateway.stream.encoder import StreamEncoder
@@ -29,6 +35,8 @@ from gateway.stream.relay import is_data
 ROOT = Path(__file__).resolve().parents[1]
 
 CLIP = ROOT / "firmware-config" / "clips" / "cmu_60_01_short.bvh"
+#: 30-fps streams per core the v2 decoder service is to serve, by loss rate.
+GOALS = {0.3: 100, 0.6: 60}
 
 
 def encoded(motion, stream_id: int, loss: float, seed: int) -> list[bytes]:
@@ -80,25 +88,45 @@ def run(motion, streams: int, loss: float, batch: int = 4) -> dict:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--streams", type=int, nargs="+", default=[1, 8, 32])
-    parser.add_argument("--loss", type=float, nargs="+", default=[0.0, 0.3])
+    parser.add_argument("--loss", type=float, nargs="+", default=[0.0, 0.3, 0.6])
+    parser.add_argument("--seconds", type=float, default=20.0,
+                        help="session length: the 4-s clip looped (default 20)")
     parser.add_argument("--batch", type=int, default=4,
                         help="[sessions] decode_batch_frames (default 4)")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--out", type=Path, default=ROOT / "out")
     args = parser.parse_args()
-    motion = resample(read_bvh(CLIP), 30.0)
-    run(motion.slice(0, 60), 1, 0.3)  # warm-up: lazy imports (ldpc) are not part of the cost
+    clip = resample(read_bvh(CLIP), 30.0)
+    run(clip.slice(0, 60), 1, 0.3)  # warm-up: lazy imports (ldpc) are not part of the cost
+    frames = max(round(args.seconds * clip.fps), 1)
+    laps = -(-frames // clip.frames)
+    motion = Motion(clip.skeleton, np.concatenate([clip.channels] * laps)[:frames],
+                    clip.frame_time, clip.unit_cm)
+    load_before = os.getloadavg()[0]
     rows = [run(motion, n, loss, args.batch) for loss in args.loss for n in args.streams]
+    report = {"seconds": frames / clip.fps, "batch": args.batch,
+              "load_before": round(load_before, 2),
+              "load_after": round(os.getloadavg()[0], 2), "rows": rows}
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "bench_decoder_service.json").write_text(json.dumps(rows, indent=1))
+    (args.out / "bench_decoder_service.json").write_text(json.dumps(report, indent=1))
     if args.json:
-        print(json.dumps(rows))
+        print(json.dumps(report))
         return 0
-    print(f"{'streams':>8} {'loss':>5} {'frames':>7} {'datagrams':>9} {'µs/frame':>9} "
-          f"{'30-fps streams/core':>20}")
+    print(f"{report['seconds']:.0f}-s sessions, decode_batch_frames = {args.batch}, "
+          f"load average "
+          f"{report['load_before']} → {report['load_after']} (CPU s are per process)")
+    print(f"{'streams':>8} {'loss':>5} {'frames':>7} {'datagrams':>9} {'CPU s':>7} "
+          f"{'µs/frame':>9} {'30-fps streams/core':>20}")
     for r in rows:
         print(f"{r['streams']:>8} {r['loss']:>5.2f} {r['frames']:>7} {r['datagrams']:>9} "
-              f"{r['us_per_frame']:>9.0f} {r['streams_30fps_per_core']:>20.1f}")
+              f"{r['cpu_s']:>7.2f} {r['us_per_frame']:>9.0f} "
+              f"{r['streams_30fps_per_core']:>20.1f}")
+    for loss, goal in GOALS.items():
+        at = [r for r in rows if r["loss"] == loss]
+        if at:
+            worst = min(r["streams_30fps_per_core"] for r in at)
+            print(f"streams/core at {loss:.0%} loss: {worst:.1f} (fewest over the stream counts;"
+                  f" goal ≥ {goal})")
     return 0
 
 

@@ -74,6 +74,11 @@ CONTEXT = 48
 MAX_GAP_S = MAX_INVENTED_S
 
 
+#: Keyframe datagrams of a v2 stream are stored together, just before the decode that reads
+#: them (one scatter per batch, not per datagram); at most this many bytes of bodies wait.
+PENDING_BYTES = 8192
+
+
 #: How each decoded keyframe came to be, per frame and channel (``ready_marks``, for viewers).
 MARK_RECEIVED, MARK_REPAIRED, MARK_INTERPOLATED = 0, 1, 2
 
@@ -169,6 +174,42 @@ class _Scatter:
         self.systematic_cells = offsets[self.systematic]
         self.wide_cells = offsets[self.wide]
         self.narrow_cells = offsets[self.narrow]
+
+
+class _BulkLayout:
+    """Every packet index's fields padded to one table ``(packets, fields)`` (padding: kind
+    −1) with where each field's bits lie in the body, so that many datagrams unpack at once:
+    a field (at most 16 bits, most significant first) lies within the four bytes from its
+    first bit's byte."""
+
+    def __init__(self, plan: PiecePlan, channels: int) -> None:
+        P, F = len(plan.fields), max(len(f["delay"]) for f in plan.fields)
+        self.body_bytes = max(f["nbytes"] for f in plan.fields) + 3  # room for the last window
+        self.fields = F
+        self.delay = np.zeros((P, F), np.int64)
+        self.channel = np.zeros((P, F), np.int64)
+        self.kind = np.full((P, F), -1, np.int64)
+        self.byte = np.zeros((P, F), np.int64)
+        self.shift = np.zeros((P, F), np.uint32)
+        self.mask = np.zeros((P, F), np.uint32)
+        for i, f in enumerate(plan.fields):
+            n = len(f["delay"])
+            self.delay[i, :n], self.channel[i, :n], self.kind[i, :n] = (
+                f["delay"], f["channel"], f["kind"])
+            start, width = f["starts"], f["width"]
+            self.byte[i, :n] = start // 8
+            self.shift[i, :n] = 32 - start % 8 - width
+            self.mask[i, :n] = (1 << width) - 1
+
+    def unpack(self, index: np.ndarray, bodies: list[bytes]) -> np.ndarray:
+        """``(datagrams, fields)`` field values of bodies of packets ``index`` (each body of
+        its index's length): :meth:`PiecePlan.unpack` of each, padded with 0."""
+        raw = b"".join(b.ljust(self.body_bytes, b"\0") for b in bodies)
+        data = np.frombuffer(raw, np.uint8).reshape(len(index), self.body_bytes)
+        at = self.byte[index] + (np.arange(len(index)) * self.body_bytes)[:, None]
+        flat = data.reshape(-1).astype(np.uint32)
+        word = (flat[at] << 24) | (flat[at + 1] << 16) | (flat[at + 2] << 8) | flat[at + 3]
+        return ((word >> self.shift[index]) & self.mask[index]).astype(np.int64)
 
 
 class CompactEncoder:
@@ -331,7 +372,8 @@ class CompactDecoder:
         G, R = len(self.group_chans), self.code.copies if self.code else 0
         rows = self.code.rows if self.code else 0
         # the grids below: 4 int64/float64 and 5 bool per cell, syndromes, failed attempts
-        self.grid_bytes = self.capacity * (C * (4 * 8 + 5) + G * (R * rows + R + 3 * 8))
+        self.grid_bytes = (self.capacity * (C * (4 * 8 + 5) + G * (R * rows + R + 3 * 8))
+                           + PENDING_BYTES)
         if self.grid_bytes > MAX_STREAM_GRID_BYTES or (reserve is not None
                                                        and not reserve(self.grid_bytes)):
             raise packet.PacketError("header_budget", f"a decoding grid of {self.grid_bytes} "
@@ -358,6 +400,13 @@ class CompactDecoder:
         self._flat = {name: getattr(self, name).reshape(-1) for name in (
             "codes", "exact", "residue", "has_repair", "coarse", "has_coarse")}
         self._scatter = [] if self.erasure else [_Scatter(f, C) for f in self.plan.fields]
+        # v2 and repetition (not v2-ldpc, not erasure): datagrams wait here, parsed and
+        # checked, until a decode (or anything reading the grid) stores them all at once.
+        self._batched = not self.erasure and self.code is None
+        self._pending: list[tuple[int, int, int, bytes]] = []  # (index, slot, limit, body)
+        self._pending_bytes = 0
+        if self._batched:
+            self._bulk = _BulkLayout(self.plan, C)
         self.model = ResidualModel(C)
         self.fallback = np.zeros((C, 1))
         self.anchor: np.ndarray | None = None
@@ -436,6 +485,11 @@ class CompactDecoder:
         limit = p.frame - p.tail + 1 if p.tail else p.frame + 1  # frames below are real
         if self.erasure:
             self._erasure_packet(p, limit)
+        elif self._batched:
+            self._pending.append((p.index, p.frame, limit, p.body))
+            self._pending_bytes += len(p.body)
+            if self._pending_bytes > PENDING_BYTES:
+                self._store_pending()
         else:
             f = plan.fields[p.index]
             vals = plan.unpack(p.index, p.body)
@@ -510,6 +564,49 @@ class CompactDecoder:
                 g[has][cells] = True
         return True
 
+    def _store_pending(self) -> None:
+        """Store the datagrams waiting, as :meth:`_store` one by one in their order of arrival
+        would (the decode position, so what is late, cannot move in between): the same
+        counts, and where a cell came twice the later value."""
+        pending = self._pending
+        if not pending:
+            return
+        self._pending, self._pending_bytes = [], 0
+        bulk = self._bulk
+        index = np.fromiter((d[0] for d in pending), np.int64, len(pending))
+        slot = np.fromiter((d[1] for d in pending), np.int64, len(pending))
+        limit = np.fromiter((d[2] for d in pending), np.int64, len(pending))
+        vals = bulk.unpack(index, [d[3] for d in pending])  # (datagrams, fields)
+        frames = slot[:, None] - bulk.delay[index]
+        kinds = bulk.kind[index]
+        ok = (kinds >= 0) & (frames >= self.start) & (frames < limit[:, None])
+        late = ok & (frames < self.next_out)
+        self.counters["late"] += int(np.count_nonzero(late))
+        ok &= ~late
+        if not ok.any():
+            return
+        self._make_room(int(frames[ok].max()))
+        rows = frames - self.base
+        ok &= rows < self.capacity
+        # Row-major: datagrams in arrival order, each one's fields in order.
+        cells = (rows * self.channels + bulk.channel[index])[ok]
+        kinds, vals = kinds[ok], vals[ok]
+        g = self._flat
+        for kind, grid, has in ((SYSTEMATIC, "codes", "exact"), (WIDE, "coarse", "has_coarse"),
+                                (NARROW, "residue", "has_repair")):
+            sel = kinds == kind
+            if not sel.any():
+                continue
+            at, v = cells[sel], vals[sel]
+            # The last arrival of each cell: the first one of the reversed order.
+            at, last = np.unique(at[::-1], return_index=True)
+            if kind == SYSTEMATIC:
+                new = len(at) - int(np.count_nonzero(g["exact"][at]))
+                self.counters["duplicate"] += int(np.count_nonzero(sel)) - new
+                self.counters["received"] += new
+            g[grid][at] = v[::-1][last]
+            g[has][at] = True
+
     def _store_syndromes(self, frames, groups, copies, bits, limit: int) -> None:
         admitted = self._admit(frames, copies < self.code.copies, limit)
         if admitted is None:
@@ -580,6 +677,7 @@ class CompactDecoder:
     def _newest_received(self) -> int:
         """The newest frame anything (keyframe code, repair of either width, syndrome) was
         received for; ``next_out − 1`` when nothing is held."""
+        self._store_pending()
         rows = np.flatnonzero((self.exact | self.has_repair | self.has_coarse).any(axis=1)
                               | self.has_syn.any(axis=(1, 2)))
         return int(self.base + rows[-1]) if rows.size else self.next_out - 1
@@ -609,6 +707,8 @@ class CompactDecoder:
         """Decode frames next_out..last, a window's worth at a time, as far as the allowance
         reaches; the rest waits for :meth:`resume`."""
         self.target = max(self.target, last)
+        if self.next_out <= self.target and self.allowance > 0:
+            self._store_pending()
         while self.next_out <= self.target and self.allowance > 0:
             stop = self.target
             if self.allowance != math.inf:
