@@ -352,7 +352,7 @@ class CompactDecoder:
         if not per_frame <= room:
             raise packet.PacketError("header_unusable", f"{per_frame:.0f} bytes per frame do "
                                      f"not fit its packets of max_payload={params.max_payload}")
-        estimate = self.capacity * (C * (4 * 8 + 5)
+        estimate = self.capacity * (C * (4 * 8 + 5 + 4)
                                     + (8 * per_frame if params.method == "v2-ldpc" else 0))
         if estimate > MAX_STREAM_GRID_BYTES:
             raise packet.PacketError("header_budget", f"a decoding grid of about {estimate:.0f} "
@@ -372,7 +372,8 @@ class CompactDecoder:
         G, R = len(self.group_chans), self.code.copies if self.code else 0
         rows = self.code.rows if self.code else 0
         # the grids below: 4 int64/float64 and 5 bool per cell, syndromes, failed attempts
-        self.grid_bytes = (self.capacity * (C * (4 * 8 + 5) + G * (R * rows + R + 3 * 8))
+        # (and, batching v2, a 4-byte stamp per cell and the datagrams waiting)
+        self.grid_bytes = (self.capacity * (C * (4 * 8 + 5 + 4) + G * (R * rows + R + 3 * 8))
                            + PENDING_BYTES)
         if self.grid_bytes > MAX_STREAM_GRID_BYTES or (reserve is not None
                                                        and not reserve(self.grid_bytes)):
@@ -403,10 +404,11 @@ class CompactDecoder:
         # v2 and repetition (not v2-ldpc, not erasure): datagrams wait here, parsed and
         # checked, until a decode (or anything reading the grid) stores them all at once.
         self._batched = not self.erasure and self.code is None
-        self._pending: list[tuple[int, int, int, bytes]] = []  # (index, slot, limit, body)
+        self._pending: tuple[list[int], list[int], list[int], list[bytes]] = ([], [], [], [])
         self._pending_bytes = 0
         if self._batched:
             self._bulk = _BulkLayout(self.plan, C)
+            self._stamp = np.zeros(self.capacity * C, dtype=np.int32)
         self.model = ResidualModel(C)
         self.fallback = np.zeros((C, 1))
         self.anchor: np.ndarray | None = None
@@ -486,7 +488,9 @@ class CompactDecoder:
         if self.erasure:
             self._erasure_packet(p, limit)
         elif self._batched:
-            self._pending.append((p.index, p.frame, limit, p.body))
+            for held, value in zip(self._pending, (p.index, p.frame, limit, p.body),
+                                   strict=True):
+                held.append(value)
             self._pending_bytes += len(p.body)
             if self._pending_bytes > PENDING_BYTES:
                 self._store_pending()
@@ -568,15 +572,13 @@ class CompactDecoder:
         """Store the datagrams waiting, as :meth:`_store` one by one in their order of arrival
         would (the decode position, so what is late, cannot move in between): the same
         counts, and where a cell came twice the later value."""
-        pending = self._pending
-        if not pending:
+        index, slot, limit, bodies = self._pending
+        if not index:
             return
-        self._pending, self._pending_bytes = [], 0
+        self._pending, self._pending_bytes = ([], [], [], []), 0
         bulk = self._bulk
-        index = np.fromiter((d[0] for d in pending), np.int64, len(pending))
-        slot = np.fromiter((d[1] for d in pending), np.int64, len(pending))
-        limit = np.fromiter((d[2] for d in pending), np.int64, len(pending))
-        vals = bulk.unpack(index, [d[3] for d in pending])  # (datagrams, fields)
+        index, slot, limit = (np.array(a, dtype=np.int64) for a in (index, slot, limit))
+        vals = bulk.unpack(index, bodies)  # (datagrams, fields)
         frames = slot[:, None] - bulk.delay[index]
         kinds = bulk.kind[index]
         ok = (kinds >= 0) & (frames >= self.start) & (frames < limit[:, None])
@@ -598,14 +600,24 @@ class CompactDecoder:
             if not sel.any():
                 continue
             at, v = cells[sel], vals[sel]
-            # The last arrival of each cell: the first one of the reversed order.
-            at, last = np.unique(at[::-1], return_index=True)
+            came = len(at)
+            if not self._distinct(at):
+                # The last arrival of each cell: the first one of the reversed order.
+                at, last = np.unique(at[::-1], return_index=True)
+                v = v[::-1][last]
             if kind == SYSTEMATIC:
                 new = len(at) - int(np.count_nonzero(g["exact"][at]))
-                self.counters["duplicate"] += int(np.count_nonzero(sel)) - new
+                self.counters["duplicate"] += came - new
                 self.counters["received"] += new
-            g[grid][at] = v[::-1][last]
+            g[grid][at] = v
             g[has][at] = True
+
+    def _distinct(self, cells: np.ndarray) -> bool:
+        """No flat grid cell occurs twice in ``cells``: each one stamps its position, and a
+        repeated cell keeps only one of its stamps, whichever write wins."""
+        ids = np.arange(len(cells), dtype=np.int32)
+        self._stamp[cells] = ids
+        return bool((self._stamp[cells] == ids).all())
 
     def _store_syndromes(self, frames, groups, copies, bits, limit: int) -> None:
         admitted = self._admit(frames, copies < self.code.copies, limit)
@@ -815,8 +827,8 @@ class CompactDecoder:
                 anchors[:out_lo] = True
                 est, _ = interpolate(vals[:, :, None], anchors, miss_r, miss_c, self.fallback)
             else:
-                est, _ = interpolate_near(vals[:, :, None], final, miss_r, miss_c,
-                                          self.fallback, band(miss_r, len(vals)))
+                est = interpolate_near(vals[:, :, None], final, miss_r, miss_c,
+                                       self.fallback, band(miss_r, len(vals)))
             vals[miss_r, miss_c] = est[:, 0]
         known = reliable
         out = vals[out_lo:out_hi]
@@ -847,7 +859,7 @@ class CompactDecoder:
         """Wide repairs ``(r, c)`` placed in their cells from the estimate by their nearest
         received keyframes ``near``, searched over the rows ``within`` (the band of every wide
         repair pending, so that each is placed alike whichever others are)."""
-        est, _ = interpolate_near(vals[:, :, None], near, r, c, self.fallback, within)
+        est = interpolate_near(vals[:, :, None], near, r, c, self.fallback, within)
         p2, p1, n1, n2 = near
         before = np.where(p1 >= 0, r - p1, np.inf)
         after = np.where(n1 < len(vals), n1 - r, np.inf)

@@ -46,15 +46,18 @@ neighbours = _neighbours
 
 def neighbours_at(known: np.ndarray, rows: np.ndarray, cols: np.ndarray
                   ) -> tuple[np.ndarray, ...]:
-    """``neighbours(known)`` at the cells ``(rows, cols)`` only: the nearest known keyframe
-    on each side is searched over the whole grid, the second one looked up from it."""
+    """``neighbours(known)`` at the cells ``(rows, cols)`` (not empty) only: the nearest
+    known keyframe on each side is searched over the rows up to the last cell (before) and
+    from the first (after), the second one looked up from it."""
     T = known.shape[0]
+    top, bottom = int(rows.max()) + 1, int(rows.min())
     idx = np.arange(T)[:, None]
-    before = np.maximum.accumulate(np.where(known, idx, -1), axis=0)
-    after = np.minimum.accumulate(np.where(known, idx, T)[::-1], axis=0)[::-1]
-    p1, n1 = before[rows, cols], after[rows, cols]
+    before = np.maximum.accumulate(np.where(known[:top], idx[:top], -1), axis=0)
+    after = np.minimum.accumulate(np.where(known[bottom:], idx[bottom:], T)[::-1],
+                                  axis=0)[::-1]
+    p1, n1 = before[rows, cols], after[rows - bottom, cols]
     p2 = np.where(p1 > 0, before[np.maximum(p1 - 1, 0), cols], -1)
-    n2 = np.where(n1 < T - 1, after[np.minimum(n1 + 1, T - 1), cols], T)
+    n2 = np.where(n1 < T - 1, after[np.minimum(n1 + 1, T - 1) - bottom, cols], T)
     return p2, p1, n1, n2
 
 
@@ -81,30 +84,32 @@ def interpolate(values: np.ndarray, known: np.ndarray, rows: np.ndarray, cols: n
 
 def interpolate_near(values: np.ndarray, near: tuple[np.ndarray, ...], rows: np.ndarray,
                      cols: np.ndarray, fallback: np.ndarray, within: tuple[int, int]
-                     ) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`interpolate` from neighbours found already: ``near`` = ``neighbours(known)`` of
-    the whole grid at ``(rows, cols)``, limited here to the rows ``within`` (a :func:`band`),
-    so the result is the one ``interpolate`` gives for targets spanning that band."""
+                     ) -> np.ndarray:
+    """:func:`interpolate`'s estimates (not their errors) from neighbours found already:
+    ``near`` = ``neighbours(known)`` of the whole grid at ``(rows, cols)``, limited here to the
+    rows ``within`` (a :func:`band`), so the result is the one ``interpolate`` gives for
+    targets spanning that band."""
     if len(rows) == 0:
-        return np.zeros((0, 3), np.float32), np.zeros((0, 3))
+        return np.zeros((0, 3), np.float32)
     lo, hi = within
     p2, p1, n1, n2 = near
     before = [np.where(p >= lo, p - lo, -1) for p in (p2, p1)]
     after = [np.where(n < hi, n - lo, hi - lo) for n in (n1, n2)]
-    return _hermite(values[lo:hi], rows - lo, cols, (*before, *after), fallback)
+    return _hermite(values[lo:hi], rows - lo, cols, (*before, *after), fallback, False)[0]
 
 
 def _hermite(values: np.ndarray, rows: np.ndarray, cols: np.ndarray,
-             near: tuple[np.ndarray, ...], fallback: np.ndarray
-             ) -> tuple[np.ndarray, np.ndarray]:
+             near: tuple[np.ndarray, ...], fallback: np.ndarray, spread: bool = True
+             ) -> tuple[np.ndarray, np.ndarray | None]:
     """The cubic Hermite estimate at ``(rows, cols)`` of ``values`` ``(T, K, 3)`` from the
-    two known keyframes on each side, ``near`` = ``(p2, p1, n1, n2)`` (−1 / T where none)."""
+    two known keyframes on each side, ``near`` = ``(p2, p1, n1, n2)`` (−1 / T where none), and
+    its expected error (``spread`` False: None)."""
     T = values.shape[0]
     p2, p1, n1, n2 = near
     has_p, has_n = p1 >= 0, n1 < T
 
     def at(t: np.ndarray) -> np.ndarray:
-        return values[np.clip(t, 0, T - 1), cols].astype(np.float64)
+        return values[np.minimum(np.maximum(t, 0), T - 1), cols].astype(np.float64)
 
     v1, v2 = at(p1), at(n1)
     v0, v3 = at(p2), at(n2)
@@ -127,16 +132,20 @@ def _hermite(values: np.ndarray, rows: np.ndarray, cols: np.ndarray,
     m1 = tangent(t0, v0, t1, v1, t2, v2, p2 >= 0)
     m2 = tangent(t1, v1, t2, v2, t3, v3, n2 < T)
     s = ((t - t1) / span)[:, None]
-    h00 = 2 * s**3 - 3 * s**2 + 1
-    h10 = s**3 - 2 * s**2 + s
-    h01 = -2 * s**3 + 3 * s**2
-    h11 = s**3 - s**2
+    s2, s3 = s**2, s**3
+    h00 = 2 * s3 - 3 * s2 + 1
+    h10 = s3 - 2 * s2 + s
+    h01 = -2 * s3 + 3 * s2
+    h11 = s3 - s2
     sp = span[:, None]
     cubic = h00 * v1 + h10 * sp * m1 + h01 * v2 + h11 * sp * m2
-    linear = v1 + s * (v2 - v1)
     est = np.where(both[:, None], cubic, np.where(has_p[:, None], v1, v2))
     none = ~(has_p | has_n)
     est[none] = fallback[cols[none]]
+    if not spread:
+        return est.astype(np.float32), None
+
+    linear = v1 + s * (v2 - v1)
 
     # Expected error: distance to the nearest keyframe times the local rate of change, plus
     # the disagreement between the cubic and the chord (curvature), plus a relative floor.
