@@ -256,9 +256,10 @@ def format_bvh_frames(channels: np.ndarray) -> str:
     (for writers that append frames progressively)."""
     if not len(channels):
         return ""
-    out = io.StringIO()
-    np.savetxt(out, np.asarray(channels, dtype=np.float64), fmt=_FLOAT_FORMAT, delimiter=" ")
-    return out.getvalue()
+    # As np.savetxt(fmt=_FLOAT_FORMAT, delimiter=" ") writes them, without its per-row overhead.
+    rows = np.asarray(channels, dtype=np.float64).reshape(len(channels), -1)
+    line = " ".join([_FLOAT_FORMAT] * rows.shape[1]) + "\n"
+    return "".join(line % tuple(row) for row in rows.tolist())
 
 
 def _fmt(values) -> str:

@@ -367,6 +367,9 @@ class CompactDecoder:
         else:
             self.drop, self.width = repair_fields(self.quantiser, params.method,
                                                   guess_unit_cm(skeleton)[0])
+            # the middle of a wide repair's cell, and whether the plan sends narrow ones
+            self._half = np.where(self.drop > 0, 1 << np.maximum(self.drop - 1, 0), 0)
+            self._narrow = any(bool((f["kind"] == NARROW).any()) for f in self.plan.fields)
         self.max_gap = max(bound_frames(MAX_GAP_S, fps), 4 * (self.hold + W))
         self.code, self.group_chans, self.group_present = group
         G, R = len(self.group_chans), self.code.copies if self.code else 0
@@ -745,8 +748,7 @@ class CompactDecoder:
     def _coarse_codes(self, coarse: np.ndarray) -> np.ndarray:
         if self.erasure:
             return coarse
-        half = np.where(self.drop > 0, 1 << np.maximum(self.drop - 1, 0), 0)
-        return (coarse << self.drop) + half
+        return (coarse << self.drop) + self._half
 
     def _known(self, lo: int, hi: int) -> np.ndarray:
         """Known mask of grid rows [lo, hi): decided rows where they were received or
@@ -801,7 +803,7 @@ class CompactDecoder:
         out_lo, out_hi = first - self.base - lo, last - self.base - lo + 1
         final = None  # the final fill's neighbours, when found already
         if (self.code is None and not self.erasure and not self.refine_all
-                and not (self.has_repair[lo:hi] & ~known).any()):
+                and not (self._narrow and (self.has_repair[lo:hi] & ~known).any())):
             vals, final = self._decode_read(lo, hi, known, exact, out_lo, out_hi)
         else:
             vals = self._unwrapped(lo, hi)

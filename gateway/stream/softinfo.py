@@ -21,6 +21,7 @@ import numpy as np
 _MAX_PERIODS = 64
 #: Weight of the curvature measured around a gap against the channel's running RMS.
 LOCAL_WEIGHT = 2.0
+_FMAX = np.finfo(np.float64).max
 
 
 def bin_mass(lo: np.ndarray, hi: np.ndarray, mu: np.ndarray, sigma: np.ndarray) -> np.ndarray:
@@ -126,19 +127,18 @@ def local_curvature(values: np.ndarray, p2: np.ndarray, p1: np.ndarray, n1: np.n
     """|x''| from the known keyframes around each gap (indices as ``curves.neighbours`` gives
     them, −1 / T where absent): the larger slope change on either side, NaN if none."""
     T = len(values)
-
-    def at(t):
-        return values[np.clip(t, 0, T - 1), cols]
-
+    times = (p2, p1, n1, n2)
+    at = [values[np.minimum(np.maximum(t, 0), T - 1), cols] for t in times]
     out = np.full(len(cols), np.nan)
-    for a, b, c in ((p2, p1, n1), (p1, n1, n2)):
-        ok = (a >= 0) & (c < T) & (b >= 0) & (b < T) & (a < b) & (b < c)
-        ta, tb, tc = (np.where(ok, x, 0).astype(np.float64) for x in (a, b, c))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s1 = (at(b) - at(a)) / (tb - ta)
-            s2 = (at(c) - at(b)) / (tc - tb)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for i in (0, 1):  # (p2, p1, n1) and (p1, n1, n2)
+            a, b, c = times[i:i + 3]
+            ok = (a >= 0) & (c < T) & (b >= 0) & (b < T) & (a < b) & (b < c)
+            ta, tb, tc = (np.where(ok, x, 0).astype(np.float64) for x in (a, b, c))
+            s1 = (at[i + 1] - at[i]) / (tb - ta)
+            s2 = (at[i + 2] - at[i + 1]) / (tc - tb)
             k = np.abs(s2 - s1) / ((tc - ta) / 2)
-        out = np.where(ok, np.fmax(out, k), out)
+            out = np.where(ok, np.fmax(out, k), out)
     return out
 
 
@@ -184,7 +184,9 @@ class ResidualModel:
         g = np.where(np.isfinite(g1), g1, np.where(np.isfinite(g2), g2, 1e3))
         curv = self.curvature[cols]
         if local is not None:
-            curv = np.maximum(curv, LOCAL_WEIGHT * np.nan_to_num(local, nan=0.0))
+            # np.nan_to_num(local, nan=0.0), without its dtype-limit look-ups
+            local = np.minimum(np.maximum(np.where(np.isnan(local), 0.0, local), -_FMAX), _FMAX)
+            curv = np.maximum(curv, LOCAL_WEIGHT * local)
         inner = 0.5 * curv * np.where(both, g1 * g2, 1.0) + 0.3
         hold = self.velocity[cols] * g + 0.5 * curv * g * g + 0.3
         return self.safety * np.where(both, inner, hold)
