@@ -328,6 +328,12 @@ class CompactEncoder:
 class CompactDecoder:
     """Decodes one compact stream from its first STREAM_HEADER on (frames ≥ ``start``)."""
 
+    #: The v2 decode as it was first written, the reference the tests hold the default to (the
+    #: same output, more work): every pending wide repair placed at each decode over the whole
+    #: window (``refine_all``), and each datagram stored as it comes (not ``batch_stores``).
+    refine_all = False
+    batch_stores = True
+
     def __init__(self, skeleton: Skeleton, fps: float, params: StreamParams, stream_id: int,
                  start: int, description: bytes, counters: dict, batch_frames: int = 4,
                  reserve: Callable[[int], bool] | None = None) -> None:
@@ -406,7 +412,7 @@ class CompactDecoder:
         self._scatter = [] if self.erasure else [_Scatter(f, C) for f in self.plan.fields]
         # v2 and repetition (not v2-ldpc, not erasure): datagrams wait here, parsed and
         # checked, until a decode (or anything reading the grid) stores them all at once.
-        self._batched = not self.erasure and self.code is None
+        self._batched = not self.erasure and self.code is None and self.batch_stores
         self._pending: tuple[list[int], list[int], list[int], list[bytes]] = ([], [], [], [])
         self._pending_bytes = 0
         if self._batched:
@@ -426,9 +432,6 @@ class CompactDecoder:
         # grants a share per step, frames due beyond it wait (``target``) for the next grant.
         self.allowance = math.inf
         self.target = start - 1
-        # v2: refine every pending wide repair at each decode, not only those the output reads
-        # (the same output, more work: the reference the tests compare the default against).
-        self.refine_all = False
 
     def _drop(self, reason: str) -> None:
         self.counters["malformed"] += 1
@@ -985,6 +988,7 @@ class CompactDecoder:
         return ready
 
     def finish(self) -> list[tuple[int, np.ndarray]]:
+        self._store_pending()  # datagrams after the last decode are counted (late ones too)
         if self.end_frames is None:
             self.end_frames = max(self._newest_received() + 1, self.next_out)
         self.ended = True
