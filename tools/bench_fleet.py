@@ -11,7 +11,7 @@ would give) and by the busiest worker (``cpu₁ / max worker``).
 ``--mqtt``: a gateway process replaying the clip for ``--seconds`` with and without ``[mqtt]``
 at its default rates against a local mosquitto, and the decoder the same; CPU seconds of each.
 
-    .venv/bin/python -m tools.bench_fleet --workers 1 2 [--loss 0.3] [--mqtt] [--json]
+    .venv/bin/python -m tools.bench_fleet --workers 1 2 [--loss 0.3 0.6] [--mqtt] [--json]
 """
 
 from __future__ import annotations
@@ -141,9 +141,11 @@ def run_workers(motion: Motion, streams: int, loss: float, workers: int, speed: 
     frames = sum(s["frames"] for s in summaries)
     expected = motion.frames * streams
     total = sum(cpu.values())
+    us = total / max(frames, 1) * 1e6
     row = {"workers": workers, "streams": streams, "loss": loss, "speed": speed,
            "frames_expected": expected, "frames_decoded": frames, "cpu_s": round(total, 3),
-           "us_per_frame": round(total / max(frames, 1) * 1e6, 1)}
+           "us_per_frame": round(us, 1),
+           "streams_30fps_per_core": round(1e6 / (us * 30.0), 1) if us else None}
     if workers > 1:
         row["dispatcher_cpu_s"] = round(cpu[decoder.pid], 3)
         row["worker_cpu_s"] = [round(cpu[p], 3) for p in pids[1:]]
@@ -207,7 +209,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workers", type=int, nargs="*", default=[1, 2])
     parser.add_argument("--streams", type=int, default=8)
-    parser.add_argument("--loss", type=float, nargs="+", default=[0.3])
+    parser.add_argument("--loss", type=float, nargs="+", default=[0.3, 0.6])
     parser.add_argument("--seconds", type=float, default=20.0)
     parser.add_argument("--speed", type=float, default=2.0,
                         help="sending rate over real time (default 2)")
@@ -234,7 +236,8 @@ def main() -> int:
     print(f"load average {report['load_before']} → {report['load_after']} (2 cores, shared)")
     one = {r["loss"]: r for r in report["workers"] if r["workers"] == 1}
     print(f"{'workers':>7} {'loss':>5} {'frames':>13} {'CPU s':>7} {'µs/frame':>9} "
-          f"{'dispatcher':>10} {'workers CPU s':>16} {'×(total)':>8} {'×(busiest)':>10}")
+          f"{'streams/core':>12} {'dispatcher':>10} {'workers CPU s':>16} {'×(total)':>8} "
+          f"{'×(busiest)':>10}")
     for r in report["workers"]:
         base = one.get(r["loss"])
         total = busiest = ""
@@ -243,8 +246,17 @@ def main() -> int:
             busiest = f"{base['cpu_s'] / max(r['worker_cpu_s']):.2f}"
         print(f"{r['workers']:>7} {r['loss']:>5.2f} "
               f"{r['frames_decoded']:>6}/{r['frames_expected']:<6} {r['cpu_s']:>7.2f} "
-              f"{r['us_per_frame']:>9.0f} {r.get('dispatcher_cpu_s', ''):>10} "
+              f"{r['us_per_frame']:>9.0f} {r['streams_30fps_per_core'] or 0:>12.1f} "
+              f"{r.get('dispatcher_cpu_s', ''):>10} "
               f"{' '.join(map(str, r.get('worker_cpu_s', []))):>16} {total:>8} {busiest:>10}")
+    for loss, base in one.items():
+        for r in report["workers"]:
+            if r["loss"] == loss and r["workers"] == 2:
+                print(f"{loss:.0%} loss: {base['streams_30fps_per_core']} 30-fps streams per "
+                      f"core on one worker; 2 workers decode "
+                      f"{base['cpu_s'] / max(r['worker_cpu_s']):.2f}× the streams of one "
+                      f"(busiest worker; goal ≥ 1.8), {2 * base['cpu_s'] / r['cpu_s']:.2f}× "
+                      f"by total CPU")
     for r in report["mqtt"]:
         print(f"{r['daemon']:>8} mqtt={'on ' if r['mqtt'] else 'off'} {r['seconds']:.0f} s: "
               f"{r['cpu_s']:.2f} CPU s")

@@ -785,14 +785,19 @@ class CompactDecoder:
                 ref = None
             idx = np.arange(len(ex))[:, None]
             prev = np.maximum.accumulate(np.where(ex, idx, -1), axis=0)
-            prev_strict = np.vstack([np.full((1, self.channels), -1), prev[:-1]])
-            cols = np.broadcast_to(np.arange(self.channels), ex.shape)
-            prev_code = codes[np.maximum(prev_strict, 0), cols]
+            prev_strict = np.full_like(prev, -1)
+            prev_strict[1:] = prev[:-1]
+            prev_code = codes[np.maximum(prev_strict, 0), np.arange(self.channels)]
             q = self.quantiser
-            step = q.unwrap(codes, prev_code) - prev_code  # wrapped difference
+            half, modulus = q.modulus // 2, q.modulus
+            # q.unwrap(codes, prev_code) − prev_code and q.unwrap(codes, ref), in integers
+            step = (codes - prev_code + half) % modulus - half  # wrapped difference
             first = ex & (prev_strict < 0)
-            start = q.signed(codes) if ref is None else q.unwrap(codes, np.broadcast_to(
-                ref, codes.shape))
+            if ref is None:
+                start = q.signed(codes)
+            else:
+                at = np.rint(np.asarray(ref, dtype=np.float64)).astype(np.int64)
+                start = at + (codes - at + half) % modulus - half
             d = np.where(first, start, np.where(ex, step, 0))
             vals[decided_rows:end - lo] = np.where(ex, np.cumsum(d, axis=0), 0)
         return vals
