@@ -503,7 +503,8 @@ class CompactDecoder:
         else:
             f = plan.fields[p.index]
             vals = plan.unpack(p.index, p.body)
-            if not self._store_whole(self._scatter[p.index], p.frame, vals, limit):
+            if not (self.batch_stores
+                    and self._store_whole(self._scatter[p.index], p.frame, vals, limit)):
                 self._store(p.frame - f["delay"], f["channel"], vals, f["kind"], limit)
             if self.code is not None and len(f["syn_group"]):
                 self._store_syndromes(p.frame - f["syn_delay"], f["syn_group"], f["syn_copy"],
