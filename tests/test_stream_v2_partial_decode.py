@@ -97,3 +97,23 @@ def test_the_end_to_end_error_is_the_one_the_full_window_decoder_gave(fixtures, 
     stats = run(motion, StreamParams(), trace, seed=seed).stats
     assert stats["loss_rate"] > loss - 0.12  # the trace did bite
     assert stats["rmse_cm"] == pytest.approx(KNOWN_RMSE_CM[loss, seed], rel=1e-6)
+
+
+def test_a_flood_of_one_datagram_waits_in_a_bounded_batch_and_is_counted(fixtures):
+    motion = _clip(fixtures)
+    encoder = StreamEncoder(motion.skeleton, motion.fps, StreamParams(), 7, seed=0)
+    datagrams = [d for row in motion.channels[:40] for d in encoder.push(row)]
+    decoder = StreamDecoder()
+    for d in datagrams:
+        decoder.feed(d)
+    flood = [d for d in datagrams if packet.is_data(d)][-1]
+    p = packet.parse(flood)
+    core = decoder._core
+    copies = int(np.count_nonzero(core.plan.fields[p.index]["kind"] == compact.SYSTEMATIC))
+    before = decoder.counters["duplicate"]
+    for _ in range(1000):  # the clock never moves: no decode comes to store them
+        decoder.feed(flood)
+        assert len(core._pending[0]) < compact.PENDING_DATAGRAMS
+        assert core._pending_bytes <= compact.PENDING_BYTES + len(p.body)
+    decoder.finish()
+    assert decoder.counters["duplicate"] - before == 1000 * copies > 0

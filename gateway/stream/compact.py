@@ -75,8 +75,10 @@ MAX_GAP_S = MAX_INVENTED_S
 
 
 #: Keyframe datagrams of a v2 stream are stored together, just before the decode that reads
-#: them (one scatter per batch, not per datagram); at most this many bytes of bodies wait.
+#: them (one scatter per batch, not per datagram); at most this many bytes of bodies, and this
+#: many datagrams (a packet may carry no field), wait.
 PENDING_BYTES = 8192
+PENDING_DATAGRAMS = 256
 
 
 #: How each decoded keyframe came to be, per frame and channel (``ready_marks``, for viewers).
@@ -498,7 +500,8 @@ class CompactDecoder:
                                    strict=True):
                 held.append(value)
             self._pending_bytes += len(p.body)
-            if self._pending_bytes > PENDING_BYTES:
+            if (self._pending_bytes > PENDING_BYTES
+                    or len(self._pending[0]) >= PENDING_DATAGRAMS):
                 self._store_pending()
         else:
             f = plan.fields[p.index]
