@@ -178,6 +178,12 @@ class _Scatter:
         self.narrow_cells = offsets[self.narrow]
 
 
+def _distinct(cells: np.ndarray) -> bool:
+    """No value occurs twice in ``cells``."""
+    ordered = np.sort(cells)
+    return bool((ordered[1:] != ordered[:-1]).all())
+
+
 class _BulkLayout:
     """Every packet index's fields padded to one table ``(packets, fields)`` (padding: kind
     −1) with where each field's bits lie in the body, so that many datagrams unpack at once:
@@ -360,7 +366,7 @@ class CompactDecoder:
         if not per_frame <= room:
             raise packet.PacketError("header_unusable", f"{per_frame:.0f} bytes per frame do "
                                      f"not fit its packets of max_payload={params.max_payload}")
-        estimate = self.capacity * (C * (4 * 8 + 5 + 4)
+        estimate = self.capacity * (C * (4 * 8 + 5)
                                     + (8 * per_frame if params.method == "v2-ldpc" else 0))
         if estimate > MAX_STREAM_GRID_BYTES:
             raise packet.PacketError("header_budget", f"a decoding grid of about {estimate:.0f} "
@@ -383,8 +389,8 @@ class CompactDecoder:
         G, R = len(self.group_chans), self.code.copies if self.code else 0
         rows = self.code.rows if self.code else 0
         # the grids below: 4 int64/float64 and 5 bool per cell, syndromes, failed attempts
-        # (and, batching v2, a 4-byte stamp per cell and the datagrams waiting)
-        self.grid_bytes = (self.capacity * (C * (4 * 8 + 5 + 4) + G * (R * rows + R + 3 * 8))
+        # (and, batching v2, the datagrams waiting)
+        self.grid_bytes = (self.capacity * (C * (4 * 8 + 5) + G * (R * rows + R + 3 * 8))
                            + PENDING_BYTES)
         if self.grid_bytes > MAX_STREAM_GRID_BYTES or (reserve is not None
                                                        and not reserve(self.grid_bytes)):
@@ -419,7 +425,6 @@ class CompactDecoder:
         self._pending_bytes = 0
         if self._batched:
             self._bulk = _BulkLayout(self.plan, C)
-            self._stamp = np.zeros(self.capacity * C, dtype=np.int32)
         self.model = ResidualModel(C)
         self.fallback = np.zeros((C, 1))
         self.anchor: np.ndarray | None = None
@@ -611,7 +616,7 @@ class CompactDecoder:
                 continue
             at, v = cells[sel], vals[sel]
             came = len(at)
-            if not self._distinct(at):
+            if not _distinct(at):
                 # The last arrival of each cell: the first one of the reversed order.
                 at, last = np.unique(at[::-1], return_index=True)
                 v = v[::-1][last]
@@ -621,13 +626,6 @@ class CompactDecoder:
                 self.counters["received"] += new
             g[grid][at] = v
             g[has][at] = True
-
-    def _distinct(self, cells: np.ndarray) -> bool:
-        """No flat grid cell occurs twice in ``cells``: each one stamps its position, and a
-        repeated cell keeps only one of its stamps, whichever write wins."""
-        ids = np.arange(len(cells), dtype=np.int32)
-        self._stamp[cells] = ids
-        return bool((self._stamp[cells] == ids).all())
 
     def _store_syndromes(self, frames, groups, copies, bits, limit: int) -> None:
         admitted = self._admit(frames, copies < self.code.copies, limit)
