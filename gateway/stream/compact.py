@@ -22,7 +22,13 @@ import numpy as np
 
 from gateway.skeleton.model import Skeleton, guess_unit_cm
 from gateway.stream import packet
-from gateway.stream.curves import interpolate, neighbours
+from gateway.stream.curves import (
+    band,
+    interpolate,
+    interpolate_near,
+    neighbours,
+    neighbours_at,
+)
 from gateway.stream.erasure import ReedSolomon
 from gateway.stream.groupcode import GROUP_CHANNELS, GroupSyndromeCode
 from gateway.stream.pacing import HeaderClock, pushed_frame
@@ -66,6 +72,13 @@ CONTEXT = 48
 #: Counted at the stream's rate capped at ``params.BOUND_FPS``, so a forged fps cannot
 #: stretch it.
 MAX_GAP_S = MAX_INVENTED_S
+
+
+#: Keyframe datagrams of a v2 stream are stored together, just before the decode that reads
+#: them (one scatter per batch, not per datagram); at most this many bytes of bodies, and this
+#: many datagrams (a packet may carry no field), wait.
+PENDING_BYTES = 8192
+PENDING_DATAGRAMS = 256
 
 
 #: How each decoded keyframe came to be, per frame and channel (``ready_marks``, for viewers).
@@ -146,6 +159,65 @@ def _build_plan(params: StreamParams, fps: float, quantiser: Quantiser, skeleton
     if params.method == "erasure":
         return ErasurePlan(params, fps, quantiser.num_channels, overhead)
     return PiecePlan(params, fps, quantiser, guess_unit_cm(skeleton)[0], overhead)
+
+
+class _Scatter:
+    """Where one packet index's fields land in a decoder's flat ``(frames × channels)`` grids,
+    per field kind: cell = (slot − base) · channels + offset, the same for every slot."""
+
+    def __init__(self, fields: dict, channels: int) -> None:
+        delay, chan, kind = fields["delay"], fields["channel"], fields["kind"]
+        self.delay_min = int(delay.min(initial=0))
+        self.delay_max = int(delay.max(initial=0))
+        self.fields = len(delay)
+        offsets = chan - delay * channels
+        self.systematic, self.wide, self.narrow = (np.flatnonzero(kind == k)
+                                                   for k in (SYSTEMATIC, WIDE, NARROW))
+        self.systematic_cells = offsets[self.systematic]
+        self.wide_cells = offsets[self.wide]
+        self.narrow_cells = offsets[self.narrow]
+
+
+def _distinct(cells: np.ndarray) -> bool:
+    """No value occurs twice in ``cells``."""
+    ordered = np.sort(cells)
+    return bool((ordered[1:] != ordered[:-1]).all())
+
+
+class _BulkLayout:
+    """Every packet index's fields padded to one table ``(packets, fields)`` (padding: kind
+    −1) with where each field's bits lie in the body, so that many datagrams unpack at once:
+    a field (at most 16 bits, most significant first) lies within the four bytes from its
+    first bit's byte."""
+
+    def __init__(self, plan: PiecePlan, channels: int) -> None:
+        P, F = len(plan.fields), max(len(f["delay"]) for f in plan.fields)
+        self.body_bytes = max(f["nbytes"] for f in plan.fields) + 3  # room for the last window
+        self.fields = F
+        self.delay = np.zeros((P, F), np.int64)
+        self.channel = np.zeros((P, F), np.int64)
+        self.kind = np.full((P, F), -1, np.int64)
+        self.byte = np.zeros((P, F), np.int64)
+        self.shift = np.zeros((P, F), np.uint32)
+        self.mask = np.zeros((P, F), np.uint32)
+        for i, f in enumerate(plan.fields):
+            n = len(f["delay"])
+            self.delay[i, :n], self.channel[i, :n], self.kind[i, :n] = (
+                f["delay"], f["channel"], f["kind"])
+            start, width = f["starts"], f["width"]
+            self.byte[i, :n] = start // 8
+            self.shift[i, :n] = 32 - start % 8 - width
+            self.mask[i, :n] = (1 << width) - 1
+
+    def unpack(self, index: np.ndarray, bodies: list[bytes]) -> np.ndarray:
+        """``(datagrams, fields)`` field values of bodies of packets ``index`` (each body of
+        its index's length): :meth:`PiecePlan.unpack` of each, padded with 0."""
+        raw = b"".join(b.ljust(self.body_bytes, b"\0") for b in bodies)
+        data = np.frombuffer(raw, np.uint8).reshape(len(index), self.body_bytes)
+        at = self.byte[index] + (np.arange(len(index)) * self.body_bytes)[:, None]
+        flat = data.reshape(-1).astype(np.uint32)
+        word = (flat[at] << 24) | (flat[at + 1] << 16) | (flat[at + 2] << 8) | flat[at + 3]
+        return ((word >> self.shift[index]) & self.mask[index]).astype(np.int64)
 
 
 class CompactEncoder:
@@ -264,6 +336,12 @@ class CompactEncoder:
 class CompactDecoder:
     """Decodes one compact stream from its first STREAM_HEADER on (frames ≥ ``start``)."""
 
+    #: The v2 decode as it was first written, the reference the tests hold the default to (the
+    #: same output, more work): every pending wide repair placed at each decode over the whole
+    #: window (``refine_all``), and each datagram stored as it comes (not ``batch_stores``).
+    refine_all = False
+    batch_stores = True
+
     def __init__(self, skeleton: Skeleton, fps: float, params: StreamParams, stream_id: int,
                  start: int, description: bytes, counters: dict, batch_frames: int = 4,
                  reserve: Callable[[int], bool] | None = None) -> None:
@@ -303,12 +381,17 @@ class CompactDecoder:
         else:
             self.drop, self.width = repair_fields(self.quantiser, params.method,
                                                   guess_unit_cm(skeleton)[0])
+            # the middle of a wide repair's cell, and whether the plan sends narrow ones
+            self._half = np.where(self.drop > 0, 1 << np.maximum(self.drop - 1, 0), 0)
+            self._narrow = any(bool((f["kind"] == NARROW).any()) for f in self.plan.fields)
         self.max_gap = max(bound_frames(MAX_GAP_S, fps), 4 * (self.hold + W))
         self.code, self.group_chans, self.group_present = group
         G, R = len(self.group_chans), self.code.copies if self.code else 0
         rows = self.code.rows if self.code else 0
         # the grids below: 4 int64/float64 and 5 bool per cell, syndromes, failed attempts
-        self.grid_bytes = self.capacity * (C * (4 * 8 + 5) + G * (R * rows + R + 3 * 8))
+        # (and, batching v2, the datagrams waiting)
+        self.grid_bytes = (self.capacity * (C * (4 * 8 + 5) + G * (R * rows + R + 3 * 8))
+                           + PENDING_BYTES)
         if self.grid_bytes > MAX_STREAM_GRID_BYTES or (reserve is not None
                                                        and not reserve(self.grid_bytes)):
             raise packet.PacketError("header_budget", f"a decoding grid of {self.grid_bytes} "
@@ -332,6 +415,16 @@ class CompactDecoder:
         # what a failed attempt had (copies, nearest known frames): retried only when it changes.
         self.repaired = np.zeros((self.capacity, C), dtype=bool)
         self.failed = np.zeros((self.capacity, G, 3), dtype=np.int64)
+        self._flat = {name: getattr(self, name).reshape(-1) for name in (
+            "codes", "exact", "residue", "has_repair", "coarse", "has_coarse")}
+        self._scatter = [] if self.erasure else [_Scatter(f, C) for f in self.plan.fields]
+        # v2 and repetition (not v2-ldpc, not erasure): datagrams wait here, parsed and
+        # checked, until a decode (or anything reading the grid) stores them all at once.
+        self._batched = not self.erasure and self.code is None and self.batch_stores
+        self._pending: tuple[list[int], list[int], list[int], list[bytes]] = ([], [], [], [])
+        self._pending_bytes = 0
+        if self._batched:
+            self._bulk = _BulkLayout(self.plan, C)
         self.model = ResidualModel(C)
         self.fallback = np.zeros((C, 1))
         self.anchor: np.ndarray | None = None
@@ -407,11 +500,20 @@ class CompactDecoder:
         limit = p.frame - p.tail + 1 if p.tail else p.frame + 1  # frames below are real
         if self.erasure:
             self._erasure_packet(p, limit)
+        elif self._batched:
+            for held, value in zip(self._pending, (p.index, p.frame, limit, p.body),
+                                   strict=True):
+                held.append(value)
+            self._pending_bytes += len(p.body)
+            if (self._pending_bytes > PENDING_BYTES
+                    or len(self._pending[0]) >= PENDING_DATAGRAMS):
+                self._store_pending()
         else:
             f = plan.fields[p.index]
-            frames = p.frame - f["delay"]
             vals = plan.unpack(p.index, p.body)
-            self._store(frames, f["channel"], vals, f["kind"], limit)
+            if not (self.batch_stores
+                    and self._store_whole(self._scatter[p.index], p.frame, vals, limit)):
+                self._store(p.frame - f["delay"], f["channel"], vals, f["kind"], limit)
             if self.code is not None and len(f["syn_group"]):
                 self._store_syndromes(p.frame - f["syn_delay"], f["syn_group"], f["syn_copy"],
                                       plan.unpack_syndromes(p.index, p.body), limit)
@@ -448,6 +550,82 @@ class CompactDecoder:
             w = k == kind
             grid[r[w], c[w]] = v[w]
             has[r[w], c[w]] = True
+
+    def _store_whole(self, scatter: _Scatter, frame: int, vals: np.ndarray, limit: int
+                     ) -> bool:
+        """:meth:`_store` of a packet at slot ``frame`` whose every field is admitted (real,
+        not late, within the grid): one flat scatter per grid and kind.  False, nothing
+        stored, when some field is not: :meth:`_store` sorts them out."""
+        if not scatter.fields:
+            return True
+        if not (frame - scatter.delay_max >= max(self.start, self.next_out)
+                and frame - scatter.delay_min < limit):
+            return False
+        self._make_room(frame - scatter.delay_min)
+        row = frame - self.base
+        if row - scatter.delay_min >= self.capacity:
+            return False
+        at = row * self.channels
+        g = self._flat
+        if len(scatter.systematic):
+            cells = scatter.systematic_cells + at
+            dup = int(np.count_nonzero(g["exact"][cells]))
+            self.counters["duplicate"] += dup
+            self.counters["received"] += len(cells) - dup
+            g["codes"][cells] = vals[scatter.systematic]
+            g["exact"][cells] = True
+        for fields, offsets, grid, has in (
+                (scatter.wide, scatter.wide_cells, "coarse", "has_coarse"),
+                (scatter.narrow, scatter.narrow_cells, "residue", "has_repair")):
+            if len(fields):
+                cells = offsets + at
+                g[grid][cells] = vals[fields]
+                g[has][cells] = True
+        return True
+
+    def _store_pending(self) -> None:
+        """Store the datagrams waiting, as :meth:`_store` one by one in their order of arrival
+        would (the decode position, so what is late, cannot move in between): the same
+        counts, and where a cell came twice the later value."""
+        index, slot, limit, bodies = self._pending
+        if not index:
+            return
+        self._pending, self._pending_bytes = ([], [], [], []), 0
+        bulk = self._bulk
+        index, slot, limit = (np.array(a, dtype=np.int64) for a in (index, slot, limit))
+        vals = bulk.unpack(index, bodies)  # (datagrams, fields)
+        frames = slot[:, None] - bulk.delay[index]
+        kinds = bulk.kind[index]
+        ok = (kinds >= 0) & (frames >= self.start) & (frames < limit[:, None])
+        late = ok & (frames < self.next_out)
+        self.counters["late"] += int(np.count_nonzero(late))
+        ok &= ~late
+        if not ok.any():
+            return
+        self._make_room(int(frames[ok].max()))
+        rows = frames - self.base
+        ok &= rows < self.capacity
+        # Row-major: datagrams in arrival order, each one's fields in order.
+        cells = (rows * self.channels + bulk.channel[index])[ok]
+        kinds, vals = kinds[ok], vals[ok]
+        g = self._flat
+        for kind, grid, has in ((SYSTEMATIC, "codes", "exact"), (WIDE, "coarse", "has_coarse"),
+                                (NARROW, "residue", "has_repair")):
+            sel = kinds == kind
+            if not sel.any():
+                continue
+            at, v = cells[sel], vals[sel]
+            came = len(at)
+            if not _distinct(at):
+                # The last arrival of each cell: the first one of the reversed order.
+                at, last = np.unique(at[::-1], return_index=True)
+                v = v[::-1][last]
+            if kind == SYSTEMATIC:
+                new = len(at) - int(np.count_nonzero(g["exact"][at]))
+                self.counters["duplicate"] += came - new
+                self.counters["received"] += new
+            g[grid][at] = v
+            g[has][at] = True
 
     def _store_syndromes(self, frames, groups, copies, bits, limit: int) -> None:
         admitted = self._admit(frames, copies < self.code.copies, limit)
@@ -519,6 +697,7 @@ class CompactDecoder:
     def _newest_received(self) -> int:
         """The newest frame anything (keyframe code, repair of either width, syndrome) was
         received for; ``next_out − 1`` when nothing is held."""
+        self._store_pending()
         rows = np.flatnonzero((self.exact | self.has_repair | self.has_coarse).any(axis=1)
                               | self.has_syn.any(axis=(1, 2)))
         return int(self.base + rows[-1]) if rows.size else self.next_out - 1
@@ -548,6 +727,8 @@ class CompactDecoder:
         """Decode frames next_out..last, a window's worth at a time, as far as the allowance
         reaches; the rest waits for :meth:`resume`."""
         self.target = max(self.target, last)
+        if self.next_out <= self.target and self.allowance > 0:
+            self._store_pending()
         while self.next_out <= self.target and self.allowance > 0:
             stop = self.target
             if self.allowance != math.inf:
@@ -572,24 +753,32 @@ class CompactDecoder:
     def _coarse_codes(self, coarse: np.ndarray) -> np.ndarray:
         if self.erasure:
             return coarse
-        half = np.where(self.drop > 0, 1 << np.maximum(self.drop - 1, 0), 0)
-        return (coarse << self.drop) + half
+        return (coarse << self.drop) + self._half
 
-    def _unwrapped(self, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
-        """Unwrapped values and known mask of grid rows [lo, hi): decided rows as decoded,
-        received codes chained to the channel's previous value."""
+    def _known(self, lo: int, hi: int) -> np.ndarray:
+        """Known mask of grid rows [lo, hi): decided rows where they were received or
+        repaired, the others where a code, a wide repair or a BP repair is held."""
         decided_rows = max(0, min(self.next_out - self.base, hi) - lo)
+        known = self.exact[lo:hi] | self.has_coarse[lo:hi] | self.repaired[lo:hi]
+        known[:decided_rows] = self.reliable[lo:lo + decided_rows]
+        return known
+
+    def _unwrapped(self, lo: int, hi: int, rows: int | None = None) -> np.ndarray:
+        """Unwrapped values of grid rows [lo, hi): decided rows as decoded, received codes
+        chained to the channel's previous value.  ``rows``: only the first ``rows`` of them
+        (the rest stay 0, for a decode that reads none): the chain runs forward, so those come
+        out as they do when all are unwrapped."""
+        decided_rows = max(0, min(self.next_out - self.base, hi) - lo)
+        end = hi if rows is None else min(max(lo + rows, lo + decided_rows), hi)
         vals = np.zeros((hi - lo, self.channels))
         vals[:decided_rows] = self.decided[lo:lo + decided_rows]
         # Wide repairs join the chain as the middle code of their cell: with them the chain is
         # dense, so a fast channel cannot turn by half a turn between two links.
-        exact = self.exact[lo + decided_rows:hi] | self.repaired[lo + decided_rows:hi]
-        ex = exact | self.has_coarse[lo + decided_rows:hi]
-        known = self.exact[lo:hi] | self.has_coarse[lo:hi] | self.repaired[lo:hi]
-        known[:decided_rows] = self.reliable[lo:lo + decided_rows]
+        exact = self.exact[lo + decided_rows:end] | self.repaired[lo + decided_rows:end]
+        ex = exact | self.has_coarse[lo + decided_rows:end]
         if ex.size:
-            codes = np.where(exact, self.codes[lo + decided_rows:hi],
-                             self._coarse_codes(self.coarse[lo + decided_rows:hi]))
+            codes = np.where(exact, self.codes[lo + decided_rows:end],
+                             self._coarse_codes(self.coarse[lo + decided_rows:end]))
             if decided_rows:
                 ref = vals[decided_rows - 1]
             elif self.anchor is not None:
@@ -598,31 +787,42 @@ class CompactDecoder:
                 ref = None
             idx = np.arange(len(ex))[:, None]
             prev = np.maximum.accumulate(np.where(ex, idx, -1), axis=0)
-            prev_strict = np.vstack([np.full((1, self.channels), -1), prev[:-1]])
-            cols = np.broadcast_to(np.arange(self.channels), ex.shape)
-            prev_code = codes[np.maximum(prev_strict, 0), cols]
+            prev_strict = np.full_like(prev, -1)
+            prev_strict[1:] = prev[:-1]
+            prev_code = codes[np.maximum(prev_strict, 0), np.arange(self.channels)]
             q = self.quantiser
-            step = q.unwrap(codes, prev_code) - prev_code  # wrapped difference
+            half, modulus = q.modulus // 2, q.modulus
+            # q.unwrap(codes, prev_code) − prev_code and q.unwrap(codes, ref), in integers
+            step = (codes - prev_code + half) % modulus - half  # wrapped difference
             first = ex & (prev_strict < 0)
-            start = q.signed(codes) if ref is None else q.unwrap(codes, np.broadcast_to(
-                ref, codes.shape))
+            if ref is None:
+                start = q.signed(codes)
+            else:
+                at = np.rint(np.asarray(ref, dtype=np.float64)).astype(np.int64)
+                start = at + (codes - at + half) % modulus - half
             d = np.where(first, start, np.where(ex, step, 0))
-            vals[decided_rows:] = np.where(ex, np.cumsum(d, axis=0), 0)
-        return vals, known
+            vals[decided_rows:end - lo] = np.where(ex, np.cumsum(d, axis=0), 0)
+        return vals
 
     def _decode(self, first: int, last: int) -> None:
         lo = max(first - self.base - CONTEXT, 0)
         newest = max(self.clock, last) - self.base + 1
         hi = min(self.capacity, max(newest, last - self.base + 1))
-        vals, known = self._unwrapped(lo, hi)
+        known = self._known(lo, hi)
         exact = self.exact[lo:hi]
-        if not self.erasure:
-            self._refine_wide(vals, known, exact, lo, hi, first - self.base - lo)
         out_lo, out_hi = first - self.base - lo, last - self.base - lo + 1
-        if self.code is not None:
-            self._peel_ldpc(vals, known, lo, first - self.base - lo)
-        elif not self.erasure:
-            self._peel(vals, known, lo, hi)
+        final = None  # the final fill's neighbours, when found already
+        if (self.code is None and not self.erasure and not self.refine_all
+                and not (self._narrow and (self.has_repair[lo:hi] & ~known).any())):
+            vals, final = self._decode_read(lo, hi, known, exact, out_lo, out_hi)
+        else:
+            vals = self._unwrapped(lo, hi)
+            if self.code is not None:
+                self._refine_wide(vals, known, exact, lo, hi, out_lo)
+                self._peel_ldpc(vals, known, lo, out_lo)
+            elif not self.erasure:
+                self._refine_wide(vals, known, exact, lo, hi, out_lo)
+                self._peel(vals, known, lo, hi)
         # Keyframes repaired (wide copies, coset syndromes, erasure decoding) count as recovered.
         self.counters["recovered_ldpc"] += int(np.count_nonzero(known[out_lo:out_hi]
                                                                 & ~exact[out_lo:out_hi]))
@@ -634,9 +834,13 @@ class CompactDecoder:
         if len(miss_r):
             # The final fill continues from what was already output (decided rows anchor it),
             # so a long outage is bridged by one curve, not restarted at each batch.
-            anchors = known.copy()
-            anchors[:out_lo] = True
-            est, _ = interpolate(vals[:, :, None], anchors, miss_r, miss_c, self.fallback)
+            if final is None:
+                anchors = known.copy()
+                anchors[:out_lo] = True
+                est, _ = interpolate(vals[:, :, None], anchors, miss_r, miss_c, self.fallback)
+            else:
+                est = interpolate_near(vals[:, :, None], final, miss_r, miss_c,
+                                       self.fallback, band(miss_r, len(vals)))
             vals[miss_r, miss_c] = est[:, 0]
         known = reliable
         out = vals[out_lo:out_hi]
@@ -660,16 +864,58 @@ class CompactDecoder:
         r, c = np.nonzero(wide)
         if len(r) == 0:
             return
-        anchors = known & ~wide
-        est, _ = interpolate(vals[:, :, None], anchors, r, c, self.fallback)
-        p2, p1, n1, n2 = (a[r, c] for a in neighbours(anchors))
+        self._place_wide(vals, r, c, neighbours_at(known & ~wide, r, c), band(r, len(vals)))
+
+    def _place_wide(self, vals: np.ndarray, r: np.ndarray, c: np.ndarray,
+                    near: tuple[np.ndarray, ...], within: tuple[int, int]) -> None:
+        """Wide repairs ``(r, c)`` placed in their cells from the estimate by their nearest
+        received keyframes ``near``, searched over the rows ``within`` (the band of every wide
+        repair pending, so that each is placed alike whichever others are)."""
+        est = interpolate_near(vals[:, :, None], near, r, c, self.fallback, within)
+        p2, p1, n1, n2 = near
         before = np.where(p1 >= 0, r - p1, np.inf)
-        after = np.where(n1 < len(anchors), n1 - r, np.inf)
+        after = np.where(n1 < len(vals), n1 - r, np.inf)
         sigma = self.model.sigma(c, before, after, local_curvature(vals, p2, p1, n1, n2, c))
         half = np.where(self.drop[c] > 0, 1 << np.maximum(self.drop[c] - 1, 0), 0)
         cell_lo = vals[r, c] - half
         vals[r, c] = cell_mean(est[:, 0].astype(np.float64), sigma, cell_lo,
                                cell_lo + (1 << self.drop[c]) - 1)
+
+    def _decode_read(self, lo: int, hi: int, known: np.ndarray, exact: np.ndarray,
+                     out_lo: int, out_hi: int) -> tuple[np.ndarray, tuple | None]:
+        """The values of grid rows [lo, hi) a v2 decode without pending coset repairs reads,
+        and the final fill's neighbours of the keyframes missing in the frames output (None:
+        none).  Only the wide repairs read are placed — those of the frames output and the
+        nearest two known keyframes after each missing one — and only the rows read are
+        unwrapped (the others stay 0).  A later frame's repairs are placed when that frame is
+        output, with the residual model of then, just as placing every pending one each
+        decode (``refine_all``) leaves them for its output."""
+        T = len(known)
+        wide = self.has_coarse[lo:hi] & ~exact
+        wide[:out_lo] = False
+        need = np.zeros(known.shape, dtype=bool)
+        need[out_lo:out_hi] = True
+        reach = out_hi - 1  # the last row anything reads
+        miss_r, miss_c = np.nonzero(~known[out_lo:out_hi])
+        final = None
+        if len(miss_r):
+            anchors = known.copy()
+            anchors[:out_lo] = True
+            final = neighbours_at(anchors, miss_r + out_lo, miss_c)
+            for n in final[2:]:
+                ahead = n < T
+                need[n[ahead], miss_c[ahead]] = True
+                reach = max(reach, int(n[ahead].max(initial=0)))
+        r, c = np.nonzero(wide & need)
+        if len(r):
+            near = neighbours_at(known & ~wide, r, c)
+            for n in near[2:]:
+                reach = max(reach, int(n[n < T].max(initial=0)))
+            reach = max(reach, int(r.max()))
+        vals = self._unwrapped(lo, hi, reach + 1)
+        if len(r):
+            self._place_wide(vals, r, c, near, band(np.flatnonzero(wide.any(axis=1)), T))
+        return vals, final
 
     def _peel(self, vals: np.ndarray, known: np.ndarray, lo: int, hi: int) -> None:
         """Coset repairs from the edges of each gap inward (vals/known updated in place)."""
@@ -749,6 +995,7 @@ class CompactDecoder:
         return ready
 
     def finish(self) -> list[tuple[int, np.ndarray]]:
+        self._store_pending()  # datagrams after the last decode are counted (late ones too)
         if self.end_frames is None:
             self.end_frames = max(self._newest_received() + 1, self.next_out)
         self.ended = True
