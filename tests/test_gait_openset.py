@@ -37,7 +37,7 @@ from gateway.gait.match import (
     rank_list_distances,
     rank_subjects,
 )
-from gateway.gait.watch import GaitWatcher, window_templates
+from gateway.gait.watch import GaitWatcher, WalkWindows, window_templates
 
 FIXTURES = Path(__file__).parent / "fixtures"
 
@@ -324,19 +324,22 @@ def test_watcher_uses_the_calibrated_gallery(walks, tmp_path):
     events = watcher.push(m12.channels)
     assert events and {e.subject for e in events} == {"12"}
     assert all(e.as_dict()["score_kind"] == "llr" for e in events)
-    # each event's score is the window's live ratio against the enrolled template
+    # one flag per walk: the walker's first cycle of one foot, low-confidence, before the
+    # other foot's closes
+    assert len(events) == 1 and events[0].low_confidence and sum(events[0].cycles) == 1
+    assert events[0].as_dict()["low_confidence"] is True
+    # its score is that window's live ratio against the enrolled template
     stored = gallery.models()["fused"]
+    probes = WalkWindows(m12.skeleton, m12.fps, 36, min_feet=1, segment=True).push(m12.channels)
+    assert probes[0].meta["time"] == events[0].time
+    live = stored.scores(probes[:1], gallery.templates(), live=True)[0, 0]
+    assert events[0].score == pytest.approx(live, rel=1e-9)
+    assert not np.isclose(live, stored.scores(probes[:1], gallery.templates())[0, 0])
+    # the watcher's windows of a stride of each foot are the calibration's (the watcher
+    # only refuses some as not walking, and takes no strike twice)
     windows = window_templates(m12, 36)
-    # the calibration's windows hold a stride of each foot; the watcher also flags the
-    # walker's first cycle of one foot, low-confidence, before the other foot's closes
-    full = [e for e in events if not e.low_confidence]
-    short = [e for e in events if e.low_confidence]
-    assert [w.meta["time"] for w in windows] == [e.time for e in full]
-    assert len(short) == 1 and short[0].time < full[0].time and sum(short[0].cycles) == 1
-    assert short[0].as_dict()["low_confidence"] is True
-    live = stored.scores(windows, gallery.templates(), live=True)[:, 0]
-    np.testing.assert_allclose([e.score for e in full], live, rtol=1e-9)
-    assert not np.allclose(live, stored.scores(windows, gallery.templates())[:, 0])
+    full = [p.meta["time"] for p in probes if min(p.cycles) > 0]
+    assert full and set(full) <= {w.meta["time"] for w in windows}
     with pytest.raises(GaitError, match="no live-window part"):
         GaitWatcher(m12.skeleton, m12.fps, [t12], model=calibrate(templates, "fused")[0])
     # a model of another cycle resolution is refused up front, not window by window

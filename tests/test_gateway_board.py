@@ -22,9 +22,9 @@ CHIP = "pinctrl-test"
 
 
 def _service(tmp_path, clip, gait: bool, board: dict | None = None, calibrated: bool = False,
-             threshold: float = 0.0):
+             threshold: float = 0.0, loop: bool = False):
     config = {
-        "source": {"speed": 100.0, "replay": {"path": str(clip)}},
+        "source": {"speed": 100.0, "replay": {"path": str(clip), "loop": loop}},
         "network": {"destination": "127.0.0.1:9"},
         "board": {"enabled": True, "gpiochip": CHIP, "led_line": 17, "button_line": 27,
                   **(board or {})},
@@ -94,7 +94,8 @@ def _walk_until_matches(service, matches: int, limit: int = 5000) -> None:
 
 
 def test_gait_match_pulses_the_led(tmp_path, fixtures):
-    service, chip = _service(tmp_path, fixtures / "12_03.bvh", gait=True)
+    # looped: the walker comes back (the watcher flags a walk once)
+    service, chip = _service(tmp_path, fixtures / "12_03.bvh", gait=True, loop=True)
     led, line = service.board.led, chip.lines[17]
     _walk_until_matches(service, 1)
     assert led.pulses == 1 and led.pulsing
@@ -106,7 +107,7 @@ def test_gait_match_pulses_the_led(tmp_path, fixtures):
     # it lit again inside the pulse and streaming resumed steady afterwards
     assert any(v == Value.ACTIVE and t >= stamp for t, v in line.history)
     assert line.value == Value.ACTIVE and led.pattern == "streaming"
-    # every later match pulses too
+    # the next walk's match pulses too
     _walk_until_matches(service, 2)
     assert led.pulses == service.gait.matches
 
@@ -121,7 +122,7 @@ def test_no_pulse_when_disabled(tmp_path, fixtures):
 def test_gpio_error_on_a_match_is_counted_and_the_gateway_carries_on(tmp_path, fixtures,
                                                                       caplog):
     caplog.set_level(logging.INFO, "gateway.board")
-    service, chip = _service(tmp_path, fixtures / "12_03.bvh", gait=True)
+    service, chip = _service(tmp_path, fixtures / "12_03.bvh", gait=True, loop=True)
     line = chip.lines[17]
     working = line.set_value
 

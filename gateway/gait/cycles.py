@@ -151,18 +151,33 @@ def foot_contact_signal(kin: GaitKinematics, side: int) -> tuple[np.ndarray, flo
     return speed + 4.0 * np.clip(lift - 0.05, 0.0, None), 0.5
 
 
-def kinematic_cycles(kin: GaitKinematics) -> list[Cycle]:
-    """Cycles of both feet from kinematics alone (no force plate): heel strike where the foot
-    comes to rest on the ground after a swing. Partial cycles at either end are dropped."""
-    if kin.frames < 4:
-        return []
+def kinematic_strikes(kin: GaitKinematics) -> dict[str, np.ndarray]:
+    """Heel strike times (s from the first frame) of each foot from kinematics alone: where
+    the foot comes to rest on the ground after a swing."""
     times = np.arange(kin.frames) / kin.fps
-    cycles = []
+    strikes = {}
     for side, name in enumerate(SIDES):
+        if kin.frames < 4:
+            strikes[name] = np.zeros(0)
+            continue
         signal, level = foot_contact_signal(kin, side)
         onsets = _crossings(signal, times, level, rising=False)
-        strikes = debounced_strikes(signal < level, onsets, kin.fps)
-        cycles.extend(strikes_to_cycles(strikes, name))
+        strikes[name] = debounced_strikes(signal < level, onsets, kin.fps)
+    return strikes
+
+
+def kinematic_cycles(kin: GaitKinematics, strikes: dict[str, np.ndarray] | None = None
+                     ) -> list[Cycle]:
+    """Cycles of both feet from kinematics alone (no force plate), between consecutive heel
+    strikes (:func:`kinematic_strikes`, unless given). Partial cycles at either end are
+    dropped."""
+    if kin.frames < 4:
+        return []
+    if strikes is None:
+        strikes = kinematic_strikes(kin)
+    cycles = []
+    for name in SIDES:
+        cycles.extend(strikes_to_cycles(strikes[name], name))
     return sorted(cycles, key=lambda c: c.start)
 
 

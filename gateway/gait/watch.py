@@ -16,7 +16,13 @@ from gateway.gait.angles import (
     positions_kinematics,
     skeleton_positions,
 )
-from gateway.gait.cycles import MAX_CYCLE_S, kinematic_cycles, leg_length
+from gateway.gait.cycles import (
+    MAX_CYCLE_S,
+    Cycle,
+    kinematic_cycles,
+    kinematic_strikes,
+    leg_length,
+)
 from gateway.gait.gallery import Gallery
 from gateway.gait.likelihood import PopulationModel, rank_subjects_llr
 from gateway.gait.match import (
@@ -39,6 +45,24 @@ WINDOW_S = 6.0
 HOP_S = 0.5
 #: A walker's pelvis travels; stepping on the spot (or a frozen pose) is not a gait sample.
 MIN_TRAVEL_LEGS_PER_S = 0.2
+#: Faster than this (leg lengths per second over the probe) is running or a leap, not walking:
+#: the fastest shared walk keeps under 2.9 over any second.
+MAX_TRAVEL_LEGS_PER_S = 3.5
+#: A pause ends a walk: the pelvis travelled less than PAUSE_LEGS_PER_S over the last PAUSE_S
+#: seconds.  Standing sway and a turn on the spot stay under 0.06 leg lengths per second; the
+#: slowest shared walks dip to 0.04 over a second, but those are under the travel floor above.
+PAUSE_S, PAUSE_LEGS_PER_S = 1.0, 0.08
+#: A pelvis step longer than this in one frame (leg lengths) is another person picked up, or
+#: a stream that skipped: walking steps stay under 0.11 at 30 fps.
+JUMP_LEGS = 0.3
+#: A gap in the frame times longer than this (s) starts the window afresh.
+MAX_GAP_S = 0.5
+#: Walking strides keep their rhythm: within a probe no stride (of either foot) is this many
+#: times as long as another.
+MAX_STRIDE_RATIO = 1.5
+#: Walking feet alternate: between two heel strikes of one foot the other foot strikes once,
+#: within this span of the cycle (in symmetric walking at 50 %).
+OTHER_STRIKE_PHASE = (0.25, 0.75)
 
 
 @dataclass(frozen=True)
@@ -63,6 +87,15 @@ class MatchEvent:
                 "cycles": list(self.cycles), "low_confidence": self.low_confidence}
 
 
+def root_position_columns(skeleton: Skeleton) -> list[int] | None:
+    """The root's X, Y, Z position channel columns, or None when it has not all three."""
+    root = int(np.flatnonzero(skeleton.parents < 0)[0])
+    joint = skeleton.joints[root]
+    start = int(skeleton.channel_starts[root])
+    cols = {c[0]: start + k for k, c in enumerate(joint.channels) if c.endswith("position")}
+    return [cols[a] for a in "XYZ"] if len(cols) == 3 else None
+
+
 class WalkWindows:
     """The analysis windows of a live stream: push frames, get a probe template each time a
     window holds a new stride of each foot (the newest two strides of each foot in the last
@@ -72,7 +105,8 @@ class WalkWindows:
     cycle, ``meta["start"]`` that of the strike opening its oldest."""
 
     def __init__(self, skeleton: Skeleton, fps: float, samples: int,
-                 subject: str = "", trial: str = "", min_feet: int = 2) -> None:
+                 subject: str = "", trial: str = "", min_feet: int = 2,
+                 segment: bool = False) -> None:
         if fps <= 0:
             raise GaitError(f"frame rate must be positive, not {fps}")
         self.skeleton = skeleton
@@ -84,6 +118,15 @@ class WalkWindows:
         # 1: a window with a new cycle of one foot only (a walker crossing the view in about
         # two seconds) makes a low-confidence probe too.
         self.min_feet = int(min_feet)
+        # The watcher's walks: a pause, a jump of the pelvis or a gap in the frame times ends
+        # one; a probe then rests only on cycles opened after it (``meta["walk"]`` numbers the
+        # walks).  Calibration cuts whole trials as they come (off).
+        self.segment = bool(segment)
+        self._root_position = root_position_columns(skeleton)
+        self.walks = 0
+        self.walk_start = -np.inf
+        self._paused = False
+        self.gaps = 0
         self._window = int(round(WINDOW_S * self.fps))
         self._hop = max(1, int(round(HOP_S * self.fps)))
         self._frames: deque[np.ndarray] = deque(maxlen=self._window)
@@ -96,8 +139,10 @@ class WalkWindows:
         self._count = 0
         self._since = 0
         self._last_cycle_end = -np.inf
+        self._last_time = -np.inf
         self.analyses = 0
         self.rejected = 0
+        self.refused = 0
 
     def push(self, channels: np.ndarray, time: float | None = None) -> list[GaitTemplate]:
         """Add one frame ``(channels,)`` or several ``(frames, channels)``; return new probes."""
@@ -115,6 +160,12 @@ class WalkWindows:
                 t = self._count / self.fps
             else:
                 t = float(time) + k / self.fps
+            if self.segment and self._frames and not 0 < t - self._last_time <= MAX_GAP_S:
+                # the stream skipped (or its clock went back): what came before is no part of
+                # the walk that follows
+                self.gaps += 1
+                self._restart(t)
+            self._last_time = t
             self._frames.append(frame)
             self._times.append(t)
             if self._positions is not None:
@@ -132,6 +183,42 @@ class WalkWindows:
                 if probe is not None:
                     probes.append(probe)
         return probes
+
+    def _restart(self, t: float) -> None:
+        self._frames.clear()
+        self._times.clear()
+        if self._positions is not None:
+            self._positions.clear()
+        self._since = 0
+        self._new_walk(t)
+
+    def _new_walk(self, t: float) -> None:
+        """Cycles opened before ``t`` belong to an earlier walk (or to nobody)."""
+        if not self._paused:
+            self.walks += 1
+        self.walk_start = t
+
+    def _segment(self, kin) -> None:
+        """Watch for the end of a walk in the newest frames: a pause, or a jump of the root
+        (read from the raw frames: the gait filter would smear a jump over several)."""
+        scale = max(leg_length(kin), 1e-12)
+        if self._root_position is not None:
+            recent = min(self._hop + 1, len(self._frames))
+            root = np.stack([self._frames[-k] for k in range(recent, 0, -1)])
+            root = root[:, self._root_position]
+            step = np.diff(root, axis=0)
+            step = np.linalg.norm(step - np.outer(step @ kin.up, kin.up), axis=1) / scale
+            jumps = np.flatnonzero(step > JUMP_LEGS)
+            if jumps.size:
+                self._paused = False
+                self._new_walk(self._times[len(self._times) - recent + int(jumps[-1]) + 1])
+        step = np.diff(kin.pelvis, axis=0)
+        step = np.linalg.norm(step - np.outer(step @ kin.up, kin.up), axis=1) / scale
+        n = int(round(PAUSE_S * self.fps))
+        still = len(step) >= n and step[-n:].sum() / PAUSE_S < PAUSE_LEGS_PER_S
+        if still:
+            self._new_walk(self._times[-1])
+        self._paused = still
 
     def _kinematics(self):
         if self._positions is not None:
@@ -156,8 +243,11 @@ class WalkWindows:
             self.rejected += 1
             return None
         kin = self._kinematics()
-        cycles = kinematic_cycles(kin)
         t0 = self._times[0]
+        if self.segment:
+            self._segment(kin)
+        strikes = kinematic_strikes(kin)
+        cycles = [c for c in kinematic_cycles(kin, strikes) if t0 + c.start >= self.walk_start]
         # The newest stride of each foot: recent enough to be this walker now, and only once a
         # cycle has closed that no earlier probe used.
         recent = []
@@ -168,7 +258,9 @@ class WalkWindows:
         if len(sides) < self.min_feet or not sides:
             return None
         newest = t0 + max(c.end for c in recent)
-        if newest <= self._last_cycle_end + 1e-9:
+        # The same strike, seen from a window that moved on, lands a fraction of a frame off
+        # (the low-pass filter's edges): the watcher takes it as the same.
+        if newest <= self._last_cycle_end + (0.5 / self.fps if self.segment else 1e-9):
             return None
         span = (min(c.start for c in recent), max(c.end for c in recent))
         a, b = int(span[0] * self.fps), min(int(np.ceil(span[1] * self.fps)), kin.frames - 1)
@@ -181,8 +273,38 @@ class WalkWindows:
                                LIVE_SOURCE, self.min_feet)
         probe.meta["time"] = newest
         probe.meta["start"] = t0 + span[0]
+        probe.meta["walk"] = self.walks
+        if self.segment:
+            refusal = not_walking(strikes, recent, travel / leg_length(kin) /
+                                  (span[1] - span[0]))
+            if refusal:
+                self.refused += 1
+                log.debug("gait: window at %.2f s refused: %s", newest, refusal)
+                return None
         self._last_cycle_end = newest
         return probe
+
+
+def not_walking(strikes: dict[str, np.ndarray], probe: list[Cycle], speed: float) -> str:
+    """Why a probe's cycles do not look like walking (empty when they do): ``strikes`` every
+    heel strike found in the window per foot, ``probe`` the cycles it rests on, ``speed`` the
+    pelvis' travel over them in leg lengths per second.  Boxing, dancing or fidgeting can set
+    a foot down after a swing twice in a row; walking also keeps its rhythm, alternates the
+    feet and travels at a walking pace."""
+    if speed > MAX_TRAVEL_LEGS_PER_S:
+        return f"the pelvis travels {speed:.1f} leg lengths/s, faster than walking"
+    durations = [c.duration for c in probe]
+    if max(durations) > MAX_STRIDE_RATIO * min(durations):
+        return f"strides of {min(durations):.2f}-{max(durations):.2f} s: no steady rhythm"
+    for c in probe:
+        other = "right" if c.side == "left" else "left"
+        phase = (strikes[other] - c.start) / c.duration
+        between = np.count_nonzero((phase >= OTHER_STRIKE_PHASE[0]) &
+                                   (phase <= OTHER_STRIKE_PHASE[1]))
+        if between != 1:
+            return (f"the {other} foot struck {between} times mid-way through the {c.side} "
+                    f"foot's cycle at {c.start:.2f}-{c.end:.2f} s (walking: once)")
+    return ""
 
 
 def window_templates(motion: Motion, samples: int, subject: str = "",
@@ -217,7 +339,11 @@ class GaitWatcher:
         if not self.templates:
             raise GaitError("the gait gallery is empty: enrol someone first")
         self.samples = self.templates[0].samples
-        self.windows = WalkWindows(skeleton, fps, self.samples, min_feet=1)
+        self.windows = WalkWindows(skeleton, fps, self.samples, min_feet=1, segment=True)
+        # one flag per walk: the walk (WalkWindows' number) of the last flag, and the probes
+        # not scored because their walk was flagged already
+        self._flagged_walk = -1
+        self.suppressed = 0
         self.skeleton = skeleton
         self.fps = self.windows.fps
         self.features = features
@@ -247,12 +373,21 @@ class GaitWatcher:
     def rejected(self) -> int:
         return self.windows.rejected
 
+    @property
+    def refused(self) -> int:
+        """Probes refused as not walking (:func:`not_walking`)."""
+        return self.windows.refused
+
     def push(self, channels: np.ndarray, time: float | None = None) -> list[MatchEvent]:
         """Add one frame ``(channels,)`` or several ``(frames, channels)``; return new events."""
         events = []
         for probe in self.windows.push(channels, time):
+            if probe.meta["walk"] == self._flagged_walk:
+                self.suppressed += 1
+                continue
             event = self._score(probe)
             if event is not None:
+                self._flagged_walk = probe.meta["walk"]
                 events.append(event)
         return events
 

@@ -1,0 +1,272 @@
+"""Live gait watcher on continuous streams: several walkers in turn, and non-walking motion.
+
+Each sequence joins one walking trial of each of ``--walkers`` subjects (drawn, and ordered, by
+the sequence's seed) from the shared AMASS walking set, with a stand (the last pose held, a
+small sway) and a turn on the spot between them (``gateway/testing/walker_stream.py``), and
+streams it through the daemon's watcher (``GaitWatcher``, 0.1 s blocks).  The gallery holds the
+OTHER trials of those subjects; the population model and its live threshold are calibrated on
+every trial but the streamed ones (as ``gait calibrate`` would on a background index).  Per
+walker: flagged once, the right subject, the delay from the walk's first frame and from the
+heel strike closing its first full cycle (offline, on the trial alone) to the flag; flags
+whose cycle lies in a stand or a turn are false flags.  Then the non-walking clips (17_10
+boxing, 60_01 salsa, 85_12 and 85_14 breakdance), each at several playback rates and joined
+the same way, to ``--nonwalk-min`` minutes: every flag there is false.
+
+    .venv/bin/python -m tools.bench_gait_live [--sequences 4] [--walkers 6] [--seed 1]
+                                              [--nonwalk-min 10] [--json] [--out out/]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from gateway.formats import read_motion
+from gateway.gait.angles import motion_kinematics
+from gateway.gait.cycles import kinematic_cycles
+from gateway.gait.dataset import index_windows, read_index
+from gateway.gait.likelihood import calibrate, calibrate_live
+from gateway.gait.match import DEFAULT_FEATURES, motion_template
+from gateway.gait.watch import GaitWatcher
+from gateway.testing.walker_stream import (
+    STREAM_FPS,
+    attribute_flags,
+    join_performers,
+    stretched,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+# MOCAP_SHARED_DATA points a worktree outside the project's parent folder at the data.
+DATA = Path(os.environ.get("MOCAP_SHARED_DATA") or ROOT.parent / "shared" / "data") / "amass-cmu"
+DEFAULT_INDEX = DATA / "walk" / "walk_index.csv"
+DEFAULT_NAMED = DATA / "named"
+NON_WALKING = ("17_10", "60_01", "85_12", "85_14")
+#: Playback rates of the non-walking clips: more distinct material from the same recordings.
+RATES = (0.8, 0.9, 1.0, 1.1, 1.25, 0.85, 0.95, 1.05, 1.15, 1.2)
+#: A streamed walk longer than this is cut (its first seconds): a walker crossing a view.
+MAX_WALK_S = 12.0
+#: Goal: each walker flagged within this long after its first full cycle.
+GOAL_AFTER_CYCLE_S = 5.0
+BLOCK = 3  # frames per push: 0.1 s resolution of the emission time
+
+
+def watch(watcher: GaitWatcher, channels: np.ndarray) -> list[tuple[float, str, float, bool]]:
+    """Stream ``channels`` through ``watcher``; ``(emitted, subject, cycle time, low
+    confidence)`` per flag, ``emitted`` the stream time of the block's last frame."""
+    out = []
+    for a in range(0, len(channels), BLOCK):
+        block = channels[a:a + BLOCK]
+        for e in watcher.push(block, a / watcher.fps):
+            out.append(((a + len(block) - 1) / watcher.fps, e.subject, e.time, e.low_confidence))
+    return out
+
+
+def prepare(index: Path, samples: int, seed: int, progress: bool):
+    """The walking set split for the benchmark: per subject with two usable trials or more,
+    one streamed trial (drawn by ``seed``) and the others enrolled; the model calibrated on
+    everything but the streamed trials."""
+    rows = read_index(index)
+    templates, motions = [], {}
+    for k, row in enumerate(rows):
+        if not row.path.name.endswith("_poses.bvh"):  # one skeleton: the AMASS refits
+            continue
+        motion = read_motion(row.path)
+        if abs(motion.fps - STREAM_FPS) > 0.01:
+            continue
+        try:
+            templates.append(motion_template(motion, samples, row.subject, row.trial))
+        except Exception as exc:  # noqa: BLE001 - a trial without a cycle of each foot
+            print(f"  {row.trial}: skipped: {exc}", file=sys.stderr)
+            continue
+        motions[row.trial] = motion
+        if progress:
+            print(f"\r  reading trials {k + 1}/{len(rows)}", end="", file=sys.stderr)
+    if progress:
+        print(file=sys.stderr)
+    rng = np.random.default_rng(seed)
+    by_subject: dict[str, list] = {}
+    for t in templates:
+        by_subject.setdefault(t.subject, []).append(t)
+    streamed = {}
+    for subject, own in sorted(by_subject.items()):
+        if len(own) >= 2:
+            streamed[subject] = own[int(rng.integers(len(own)))].trial
+    held = set(streamed.values())
+    gallery = [t for t in templates if t.subject in streamed and t.trial not in held]
+    background = [t for t in templates if t.trial not in held]
+    model, _ = calibrate(background, DEFAULT_FEATURES)
+    calibrate_live(model, background, index_windows(background, samples))
+    return motions, streamed, gallery, model, background
+
+
+def walk_clip(motion, rng):
+    """The streamed stretch of a trial (its first :data:`MAX_WALK_S`) and the time of the
+    heel strike closing its first full cycle, measured offline on that stretch alone."""
+    if motion.duration > MAX_WALK_S:
+        motion = motion.slice(0, int(MAX_WALK_S * motion.fps))
+    cycles = kinematic_cycles(motion_kinematics(motion))
+    return motion, (min(c.end for c in cycles) if cycles else None)
+
+
+def run_sequence(k, args, motions, streamed, gallery, model, up):
+    rng = np.random.default_rng(args.seed * 1000 + k)
+    subjects = list(rng.permutation(sorted(streamed)))[:args.walkers]
+    clips, first_cycle = [], []
+    for s in subjects:
+        clip, end = walk_clip(motions[streamed[s]], rng)
+        clips.append((clip, "walk", s, streamed[s]))
+        first_cycle.append(end)
+    stream = join_performers(clips, up, rng)
+    watcher = GaitWatcher(stream.motion.skeleton, STREAM_FPS, gallery, model=model)
+    start = time.process_time()
+    flags = watch(watcher, stream.motion.channels)
+    cpu = time.process_time() - start
+    performers, stray = attribute_flags(stream, [(e, s, t) for e, s, t, _ in flags])
+    walkers = []
+    for p, end in zip(performers, first_cycle, strict=True):
+        p.first_cycle_end = None if end is None else p.part.start + end
+        walkers.append({
+            "subject": p.part.subject, "trial": p.part.trial,
+            "start_s": round(p.part.start, 2), "walk_s": round(p.part.end - p.part.start, 2),
+            "flags": len(p.subjects), "flagged": p.subjects,
+            "once": p.flagged_once, "right": p.right,
+            "delay_s": None if p.delay_s is None else round(p.delay_s, 2),
+            "after_cycle_s": None if p.delay_after_cycle_s is None
+            else round(p.delay_after_cycle_s, 2)})
+    return {"sequence": k, "seconds": round(stream.motion.duration, 1), "cpu_s": round(cpu, 2),
+            "walkers": walkers, "false_flags": [{"at_s": round(e, 2), "subject": s, "in": kind}
+                                                for e, s, kind in stray]}
+
+
+def run_non_walking(args, gallery, model, up):
+    named = {n: read_motion(args.named / f"{n}_poses.bvh") for n in NON_WALKING}
+    rng = np.random.default_rng(args.seed)
+    clips, total = [], 0.0
+    for rate in RATES:
+        for n in NON_WALKING:
+            if total >= 60 * args.nonwalk_min:
+                break
+            clip = stretched(named[n], rate)
+            clips.append((clip, "clip", n, f"{n}x{rate:g}"))
+            total += clip.duration
+    stream = join_performers(clips, up, rng)
+    watcher = GaitWatcher(stream.motion.skeleton, STREAM_FPS, gallery, model=model)
+    start = time.process_time()
+    flags = watch(watcher, stream.motion.channels)
+    cpu = time.process_time() - start
+    performers, stray = attribute_flags(stream, [(e, s, t) for e, s, t, _ in flags])
+    per_clip: dict[str, int] = dict.fromkeys(NON_WALKING, 0)
+    for p in performers:
+        per_clip[p.part.subject] += len(p.subjects)
+    return {"seconds": round(stream.motion.duration, 1),
+            "clip_seconds": round(total, 1), "clips": len(clips),
+            "cpu_s": round(cpu, 2), "analyses": watcher.analyses,
+            "flags": len(flags), "flags_per_clip": per_clip,
+            "flags_in_stand_or_turn": len(stray),
+            "flagged": [{"at_s": round(e, 2), "subject": s} for e, s, _, _ in flags]}
+
+
+def print_table(result: dict) -> None:
+    print(f"live gait watcher: {result['sequences']} sequences of {result['walkers']} walkers, "
+          f"gallery of {result['gallery_templates']} templates ({result['gallery_subjects']} "
+          f"subjects), live threshold {result['live_threshold']:.2f} nats")
+    print(f"  {'seq':>3} {'walker':>7} {'trial':>7} {'start':>6} {'walk':>5} {'flags':>5} "
+          f"{'right':>5} {'delay':>6} {'after cycle':>11}  flagged")
+    for seq in result["runs"]:
+        for w in seq["walkers"]:
+            d = "-" if w["delay_s"] is None else f"{w['delay_s']:.1f}"
+            c = "-" if w["after_cycle_s"] is None else f"{w['after_cycle_s']:.1f}"
+            print(f"  {seq['sequence']:>3} {w['subject']:>7} {w['trial']:>7} "
+                  f"{w['start_s']:6.1f} {w['walk_s']:5.1f} {w['flags']:>5} "
+                  f"{'yes' if w['right'] else 'no':>5} {d:>6} {c:>11}  "
+                  f"{','.join(w['flagged'])}")
+        for f in seq["false_flags"]:
+            print(f"  {seq['sequence']:>3} false flag {f['subject']} at {f['at_s']:.1f} s "
+                  f"(in a {f['in']})")
+    s = result["summary"]
+    print(f"  walkers {s['walkers']}: flagged once {s['once']}, right subject {s['right']}, "
+          f"within {GOAL_AFTER_CYCLE_S:g} s of a full cycle {s['within_goal']}; never flagged "
+          f"{s['missed']}; flagged more than once {s['repeated']}; false flags on stands/turns "
+          f"{s['false_flags']}")
+    if s["delays_s"]:
+        print(f"  delay from walk start: median {np.median(s['delays_s']):.1f} s, max "
+              f"{max(s['delays_s']):.1f} s; after the first full cycle: median "
+              f"{np.median(s['after_cycle_s']):.1f} s, max {max(s['after_cycle_s']):.1f} s")
+    n = result.get("non_walking")
+    if n:
+        print(f"  non-walking: {n['seconds'] / 60:.1f} min ({n['clips']} clips of "
+              f"{', '.join(NON_WALKING)} at {len(RATES)} playback rates, stands and turns), "
+              f"{n['analyses']} windows analysed: {n['flags']} flags "
+              f"({', '.join(f'{k} {v}' for k, v in n['flags_per_clip'].items())}; "
+              f"{n['flags_in_stand_or_turn']} in stands/turns)")
+    print(f"  CPU {result['cpu_s']:.1f} s (watcher {result['watcher_cpu_s']:.1f} s for "
+          f"{result['stream_s'] / 60:.1f} min of stream), load average "
+          f"{result['load_before'][0]:.2f} -> {result['load_after'][0]:.2f}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--index", type=Path, default=DEFAULT_INDEX)
+    parser.add_argument("--named", type=Path, default=DEFAULT_NAMED)
+    parser.add_argument("--sequences", type=int, default=4)
+    parser.add_argument("--walkers", type=int, default=6)
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--samples", type=int, default=106)
+    parser.add_argument("--nonwalk-min", type=float, default=10.0)
+    parser.add_argument("--json", action="store_true")
+    parser.add_argument("--out", type=Path, default=ROOT / "out")
+    args = parser.parse_args(argv)
+    if not args.index.is_file():
+        print(f"{args.index}: no walking index (the shared data set)", file=sys.stderr)
+        return 2
+    load_before = os.getloadavg()
+    start = time.process_time()
+    motions, streamed, gallery, model, background = prepare(args.index, args.samples,
+                                                            args.seed, not args.json)
+    up = motion_kinematics(next(iter(motions.values()))).up
+    runs = [run_sequence(k, args, motions, streamed, gallery, model, up)
+            for k in range(args.sequences)]
+    non_walking = run_non_walking(args, gallery, model, up) if args.nonwalk_min > 0 else None
+    walkers = [w for r in runs for w in r["walkers"]]
+    summary = {
+        "walkers": len(walkers), "once": sum(w["once"] for w in walkers),
+        "right": sum(w["right"] for w in walkers),
+        "within_goal": sum(w["once"] and w["after_cycle_s"] is not None
+                           and w["after_cycle_s"] <= GOAL_AFTER_CYCLE_S for w in walkers),
+        "missed": sum(w["flags"] == 0 for w in walkers),
+        "repeated": sum(w["flags"] > 1 for w in walkers),
+        "false_flags": sum(len(r["false_flags"]) for r in runs),
+        "delays_s": [w["delay_s"] for w in walkers if w["delay_s"] is not None],
+        "after_cycle_s": [w["after_cycle_s"] for w in walkers if w["after_cycle_s"] is not None],
+    }
+    result = {
+        "tool": "bench_gait_live", "index": str(args.index), "seed": args.seed,
+        "sequences": args.sequences, "walkers": args.walkers, "features": DEFAULT_FEATURES,
+        "streamed_trials": streamed, "gallery_templates": len(gallery),
+        "gallery_subjects": len({t.subject for t in gallery}),
+        "background_templates": len(background), "live_threshold": model.live_threshold,
+        "runs": runs, "non_walking": non_walking, "summary": summary,
+        "cpu_s": time.process_time() - start,
+        "watcher_cpu_s": sum(r["cpu_s"] for r in runs) + (non_walking or {}).get("cpu_s", 0),
+        "stream_s": sum(r["seconds"] for r in runs) + (non_walking or {}).get("seconds", 0),
+        "load_before": load_before, "load_after": os.getloadavg(),
+        "machine": platform.machine(), "python": platform.python_version(),
+    }
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "bench_gait_live.json").write_text(json.dumps(result, indent=2))
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        print_table(result)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
