@@ -1,19 +1,21 @@
 """Live gait watcher on continuous streams: several walkers in turn, and non-walking motion.
 
-Each sequence joins one walking trial of each of ``--walkers`` subjects (drawn, and ordered, by
+A split draws (by its seed) one trial of each subject with two usable ones or more to stream;
+each sequence joins one walking trial of each of ``--walkers`` subjects (drawn, and ordered, by
 the sequence's seed) from the shared AMASS walking set, with a stand (the last pose held, a
 small sway) and a turn on the spot between them (``gateway/testing/walker_stream.py``), and
 streams it through the daemon's watcher (``GaitWatcher``, 0.1 s blocks).  The gallery holds the
 OTHER trials of those subjects; the population model and its live threshold are calibrated on
 every trial but the streamed ones (as ``gait calibrate`` would on a background index).  Per
 walker: flagged once, the right subject, the delay from the walk's first frame and from the
-heel strike closing its first full cycle (offline, on the trial alone) to the flag; flags
+heel strike closing its first full cycle (found offline on the whole stream) to the flag; flags
 whose cycle lies in a stand or a turn are false flags.  Then the non-walking clips (17_10
 boxing, 60_01 salsa, 85_12 and 85_14 breakdance), each at several playback rates and joined
 the same way, to ``--nonwalk-min`` minutes: every flag there is false.
 
-    .venv/bin/python -m tools.bench_gait_live [--sequences 4] [--walkers 6] [--seed 1]
-                                              [--nonwalk-min 10] [--json] [--out out/]
+    .venv/bin/python -m tools.bench_gait_live [--splits 2] [--sequences 3] [--walkers 6]
+                                              [--seed 1] [--nonwalk-min 10] [--json]
+                                              [--out out/]
 """
 
 from __future__ import annotations
@@ -30,7 +32,6 @@ import numpy as np
 
 from gateway.formats import read_motion
 from gateway.gait.angles import motion_kinematics
-from gateway.gait.cycles import kinematic_cycles
 from gateway.gait.dataset import index_windows, read_index
 from gateway.gait.likelihood import calibrate, calibrate_live
 from gateway.gait.match import DEFAULT_FEATURES, motion_template
@@ -38,6 +39,7 @@ from gateway.gait.watch import GaitWatcher
 from gateway.testing.walker_stream import (
     STREAM_FPS,
     attribute_flags,
+    first_cycle_ends,
     join_performers,
     stretched,
 )
@@ -106,24 +108,19 @@ def prepare(index: Path, samples: int, seed: int, progress: bool):
     return motions, streamed, gallery, model, background
 
 
-def walk_clip(motion, rng):
-    """The streamed stretch of a trial (its first :data:`MAX_WALK_S`) and the time of the
-    heel strike closing its first full cycle, measured offline on that stretch alone."""
+def walk_clip(motion):
+    """The streamed stretch of a trial: its first :data:`MAX_WALK_S`."""
     if motion.duration > MAX_WALK_S:
         motion = motion.slice(0, int(MAX_WALK_S * motion.fps))
-    cycles = kinematic_cycles(motion_kinematics(motion))
-    return motion, (min(c.end for c in cycles) if cycles else None)
+    return motion
 
 
-def run_sequence(k, args, motions, streamed, gallery, model, up):
-    rng = np.random.default_rng(args.seed * 1000 + k)
+def run_sequence(k, seed, args, motions, streamed, gallery, model, up):
+    rng = np.random.default_rng(seed * 1000 + k)
     subjects = list(rng.permutation(sorted(streamed)))[:args.walkers]
-    clips, first_cycle = [], []
-    for s in subjects:
-        clip, end = walk_clip(motions[streamed[s]], rng)
-        clips.append((clip, "walk", s, streamed[s]))
-        first_cycle.append(end)
+    clips = [(walk_clip(motions[streamed[s]]), "walk", s, streamed[s]) for s in subjects]
     stream = join_performers(clips, up, rng)
+    first_cycle = first_cycle_ends(stream)
     watcher = GaitWatcher(stream.motion.skeleton, STREAM_FPS, gallery, model=model)
     start = time.process_time()
     flags = watch(watcher, stream.motion.channels)
@@ -131,7 +128,7 @@ def run_sequence(k, args, motions, streamed, gallery, model, up):
     performers, stray = attribute_flags(stream, [(e, s, t) for e, s, t, _ in flags])
     walkers = []
     for p, end in zip(performers, first_cycle, strict=True):
-        p.first_cycle_end = None if end is None else p.part.start + end
+        p.first_cycle_end = end
         walkers.append({
             "subject": p.part.subject, "trial": p.part.trial,
             "start_s": round(p.part.start, 2), "walk_s": round(p.part.end - p.part.start, 2),
@@ -140,7 +137,8 @@ def run_sequence(k, args, motions, streamed, gallery, model, up):
             "delay_s": None if p.delay_s is None else round(p.delay_s, 2),
             "after_cycle_s": None if p.delay_after_cycle_s is None
             else round(p.delay_after_cycle_s, 2)})
-    return {"sequence": k, "seconds": round(stream.motion.duration, 1), "cpu_s": round(cpu, 2),
+    return {"split": seed, "sequence": k, "seconds": round(stream.motion.duration, 1),
+            "cpu_s": round(cpu, 2),
             "walkers": walkers, "false_flags": [{"at_s": round(e, 2), "subject": s, "in": kind}
                                                 for e, s, kind in stray]}
 
@@ -168,28 +166,32 @@ def run_non_walking(args, gallery, model, up):
     return {"seconds": round(stream.motion.duration, 1),
             "clip_seconds": round(total, 1), "clips": len(clips),
             "cpu_s": round(cpu, 2), "analyses": watcher.analyses,
+            "refused_not_walking": watcher.refused, "scored": watcher.scored,
             "flags": len(flags), "flags_per_clip": per_clip,
             "flags_in_stand_or_turn": len(stray),
             "flagged": [{"at_s": round(e, 2), "subject": s} for e, s, _, _ in flags]}
 
 
 def print_table(result: dict) -> None:
-    print(f"live gait watcher: {result['sequences']} sequences of {result['walkers']} walkers, "
-          f"gallery of {result['gallery_templates']} templates ({result['gallery_subjects']} "
-          f"subjects), live threshold {result['live_threshold']:.2f} nats")
-    print(f"  {'seq':>3} {'walker':>7} {'trial':>7} {'start':>6} {'walk':>5} {'flags':>5} "
-          f"{'right':>5} {'delay':>6} {'after cycle':>11}  flagged")
+    print(f"live gait watcher: {len(result['splits'])} splits x {result['sequences']} "
+          f"sequences of {result['walkers']} walkers")
+    for sp in result["splits"]:
+        print(f"  split {sp['seed']}: gallery of {sp['gallery_templates']} templates "
+              f"({sp['gallery_subjects']} subjects), model on {sp['background_templates']} "
+              f"background trials, live threshold {sp['live_threshold']:.2f} nats")
+    print(f"  {'split':>5} {'seq':>3} {'walker':>7} {'trial':>7} {'start':>6} {'walk':>5} "
+          f"{'flags':>5} {'right':>5} {'delay':>6} {'after cycle':>11}  flagged")
     for seq in result["runs"]:
         for w in seq["walkers"]:
             d = "-" if w["delay_s"] is None else f"{w['delay_s']:.1f}"
             c = "-" if w["after_cycle_s"] is None else f"{w['after_cycle_s']:.1f}"
-            print(f"  {seq['sequence']:>3} {w['subject']:>7} {w['trial']:>7} "
+            print(f"  {seq['split']:>5} {seq['sequence']:>3} {w['subject']:>7} {w['trial']:>7} "
                   f"{w['start_s']:6.1f} {w['walk_s']:5.1f} {w['flags']:>5} "
                   f"{'yes' if w['right'] else 'no':>5} {d:>6} {c:>11}  "
                   f"{','.join(w['flagged'])}")
         for f in seq["false_flags"]:
-            print(f"  {seq['sequence']:>3} false flag {f['subject']} at {f['at_s']:.1f} s "
-                  f"(in a {f['in']})")
+            print(f"  {seq['split']:>5} {seq['sequence']:>3} false flag {f['subject']} at "
+                  f"{f['at_s']:.1f} s (in a {f['in']})")
     s = result["summary"]
     print(f"  walkers {s['walkers']}: flagged once {s['once']}, right subject {s['right']}, "
           f"within {GOAL_AFTER_CYCLE_S:g} s of a full cycle {s['within_goal']}; never flagged "
@@ -203,7 +205,8 @@ def print_table(result: dict) -> None:
     if n:
         print(f"  non-walking: {n['seconds'] / 60:.1f} min ({n['clips']} clips of "
               f"{', '.join(NON_WALKING)} at {len(RATES)} playback rates, stands and turns), "
-              f"{n['analyses']} windows analysed: {n['flags']} flags "
+              f"{n['analyses']} windows analysed, {n['refused_not_walking']} probes refused as not "
+              f"walking, {n['scored']} scored: {n['flags']} flags "
               f"({', '.join(f'{k} {v}' for k, v in n['flags_per_clip'].items())}; "
               f"{n['flags_in_stand_or_turn']} in stands/turns)")
     print(f"  CPU {result['cpu_s']:.1f} s (watcher {result['watcher_cpu_s']:.1f} s for "
@@ -215,7 +218,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--index", type=Path, default=DEFAULT_INDEX)
     parser.add_argument("--named", type=Path, default=DEFAULT_NAMED)
-    parser.add_argument("--sequences", type=int, default=4)
+    parser.add_argument("--splits", type=int, default=2,
+                        help="streamed/enrolled splits of the walking set (each calibrated)")
+    parser.add_argument("--sequences", type=int, default=3, help="sequences per split")
     parser.add_argument("--walkers", type=int, default=6)
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--samples", type=int, default=106)
@@ -228,11 +233,19 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     load_before = os.getloadavg()
     start = time.process_time()
-    motions, streamed, gallery, model, background = prepare(args.index, args.samples,
-                                                            args.seed, not args.json)
-    up = motion_kinematics(next(iter(motions.values()))).up
-    runs = [run_sequence(k, args, motions, streamed, gallery, model, up)
-            for k in range(args.sequences)]
+    runs, splits = [], []
+    for split in range(args.splits):
+        seed = args.seed + split
+        motions, streamed, gallery, model, background = prepare(args.index, args.samples,
+                                                                seed, not args.json)
+        up = motion_kinematics(next(iter(motions.values()))).up
+        runs.extend(run_sequence(k, seed, args, motions, streamed, gallery, model, up)
+                    for k in range(args.sequences))
+        splits.append({"seed": seed, "streamed_trials": streamed,
+                       "gallery_templates": len(gallery),
+                       "gallery_subjects": len({t.subject for t in gallery}),
+                       "background_templates": len(background),
+                       "live_threshold": model.live_threshold})
     non_walking = run_non_walking(args, gallery, model, up) if args.nonwalk_min > 0 else None
     walkers = [w for r in runs for w in r["walkers"]]
     summary = {
@@ -249,9 +262,7 @@ def main(argv: list[str] | None = None) -> int:
     result = {
         "tool": "bench_gait_live", "index": str(args.index), "seed": args.seed,
         "sequences": args.sequences, "walkers": args.walkers, "features": DEFAULT_FEATURES,
-        "streamed_trials": streamed, "gallery_templates": len(gallery),
-        "gallery_subjects": len({t.subject for t in gallery}),
-        "background_templates": len(background), "live_threshold": model.live_threshold,
+        "splits": splits,
         "runs": runs, "non_walking": non_walking, "summary": summary,
         "cpu_s": time.process_time() - start,
         "watcher_cpu_s": sum(r["cpu_s"] for r in runs) + (non_walking or {}).get("cpu_s", 0),

@@ -226,7 +226,8 @@ def live_windows(templates: list, windows: list, features: str, threshold: float
             for kind, mask in galleries:
                 watcher = GaitWatcher(motion.skeleton, motion.fps,
                                       [t for t, k in zip(templates, mask, strict=True) if k],
-                                      threshold=-np.inf, features=features, model=model)
+                                      threshold=-np.inf, features=features, model=model,
+                                      per_walk=False)
                 # the two-foot windows the live part is calibrated on (a walker's first
                 # one-foot window is flagged low-confidence, outside these rates)
                 events = [e for e in watcher.push(motion.channels) if not e.low_confidence]

@@ -1,4 +1,4 @@
-"""Online gait watching: find walking cycles in a live skeleton stream and flag gallery matches."""
+"""Online gait watching: find walks in a live skeleton stream, flag each walk's match once."""
 
 from __future__ import annotations
 
@@ -102,7 +102,11 @@ class WalkWindows:
     :data:`WINDOW_S` seconds, the walker travelling).  One cutter for the daemon's watcher and
     for calibration (:func:`window_templates`), so the model is fitted on the windows it judges.
     Each probe's ``meta["time"]`` is the stream time of the heel strike that closed its newest
-    cycle, ``meta["start"]`` that of the strike opening its oldest."""
+    cycle, ``meta["start"]`` that of the strike opening its oldest, ``meta["walk"]`` the walk
+    it belongs to.  With ``segment`` (the watcher) walks end at pauses, root jumps and gaps,
+    a probe rests on one walk's cycles only, takes no strike twice, and is refused when it
+    does not look like walking (counted in ``refused``); calibration cuts whole trials
+    without it."""
 
     def __init__(self, skeleton: Skeleton, fps: float, samples: int,
                  subject: str = "", trial: str = "", min_feet: int = 2,
@@ -126,6 +130,7 @@ class WalkWindows:
         self.walks = 0
         self.walk_start = -np.inf
         self._paused = False
+        self._onset_pending = False
         self.gaps = 0
         self._window = int(round(WINDOW_S * self.fps))
         self._hop = max(1, int(round(HOP_S * self.fps)))
@@ -218,6 +223,16 @@ class WalkWindows:
         still = len(step) >= n and step[-n:].sum() / PAUSE_S < PAUSE_LEGS_PER_S
         if still:
             self._new_walk(self._times[-1])
+            self._onset_pending = True
+        elif self._onset_pending:
+            # the walk starts where the pelvis sets off, not at the last still analysis: a
+            # foot set down while turning on the spot opens no cycle of the walk
+            times = np.asarray(self._times)[1:]
+            moving = np.flatnonzero((times >= self.walk_start) &
+                                    (step * self.fps > MIN_TRAVEL_LEGS_PER_S))
+            if moving.size:
+                self.walk_start = float(times[moving[0]])
+                self._onset_pending = False
         self._paused = still
 
     def _kinematics(self):
@@ -320,7 +335,16 @@ def window_templates(motion: Motion, samples: int, subject: str = "",
 
 
 class GaitWatcher:
-    """Feed frames with :meth:`push`; get :class:`MatchEvent` s when walking matches a subject.
+    """Feed frames with :meth:`push`; get a :class:`MatchEvent` when a walk matches a subject.
+
+    A walk is flagged once: its first window probe whose best match passes the threshold; the
+    later strides of that walk are not scored.  A pause (standing, turning on the spot), a
+    jump of the root (another person picked up, a stream that skipped) or a gap in the frame
+    times ends the walk, and the next walk starts from the cycles opened after the pelvis set
+    off again.  Probes that do not look like walking (:func:`not_walking`: no steady rhythm,
+    feet that do not alternate, faster than walking) are refused before scoring.
+    ``per_walk=False`` scores every window of the calibration's cutter instead, one event per
+    window (the open-set tool's reading).
 
     ``gallery`` is a :class:`Gallery` or a list of templates.  With a population ``model``
     (by default the calibrated gallery's, see ``gait calibrate``) the open-set score is its
@@ -334,16 +358,19 @@ class GaitWatcher:
     def __init__(self, skeleton: Skeleton, fps: float, gallery: Gallery | list[GaitTemplate],
                  threshold: float | None = None, features: str = DEFAULT_FEATURES,
                  distance: str = DEFAULT_DISTANCE,
-                 model: PopulationModel | None = None) -> None:
+                 model: PopulationModel | None = None, per_walk: bool = True) -> None:
         self.templates = gallery.templates() if isinstance(gallery, Gallery) else list(gallery)
         if not self.templates:
             raise GaitError("the gait gallery is empty: enrol someone first")
         self.samples = self.templates[0].samples
-        self.windows = WalkWindows(skeleton, fps, self.samples, min_feet=1, segment=True)
+        self.per_walk = bool(per_walk)
+        self.windows = WalkWindows(skeleton, fps, self.samples, min_feet=1,
+                                   segment=self.per_walk)
         # one flag per walk: the walk (WalkWindows' number) of the last flag, and the probes
         # not scored because their walk was flagged already
         self._flagged_walk = -1
         self.suppressed = 0
+        self.scored = 0
         self.skeleton = skeleton
         self.fps = self.windows.fps
         self.features = features
@@ -382,7 +409,7 @@ class GaitWatcher:
         """Add one frame ``(channels,)`` or several ``(frames, channels)``; return new events."""
         events = []
         for probe in self.windows.push(channels, time):
-            if probe.meta["walk"] == self._flagged_walk:
+            if self.per_walk and probe.meta["walk"] == self._flagged_walk:
                 self.suppressed += 1
                 continue
             event = self._score(probe)
@@ -402,6 +429,7 @@ class GaitWatcher:
         self.templates.append(template)
 
     def _score(self, probe: GaitTemplate) -> MatchEvent | None:
+        self.scored += 1
         if self.model is not None:
             best = rank_subjects_llr(probe, self.templates, self.model, self.threshold,
                                      self.distance, live=True)[0]

@@ -286,3 +286,19 @@ def attribute_flags(stream: PerformerStream, flags: list[tuple[float, str, float
             owner.subjects.append(subject)
             owner.emitted.append(emitted)
     return performers, stray
+
+
+def first_cycle_ends(stream: PerformerStream) -> list[float | None]:
+    """Per performer, the stream time of the first heel strike inside its part that closes a
+    full gait cycle (either foot; the cycle may open on the turn's last step), found offline
+    on the whole stream (:func:`kinematic_cycles`), or None: the reference a live flag's
+    delay is measured from."""
+    from gateway.gait.angles import motion_kinematics
+    from gateway.gait.cycles import kinematic_cycles
+
+    cycles = kinematic_cycles(motion_kinematics(stream.motion))
+    out = []
+    for part in stream.performers():
+        inside = [c.end for c in cycles if part.start <= c.end <= part.end]
+        out.append(min(inside) if inside else None)
+    return out
