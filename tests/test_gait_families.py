@@ -124,3 +124,80 @@ def test_the_camera_body_is_a_family_measured_on_hip_and_knee():
     probe = dataclasses.replace(motion_template(read_bvh(FIXTURES / "12_03.bvh"), 36),
                                 family="body")
     assert comparison(probe, [probe]).joints == SHARED_JOINTS
+
+
+def _mixed_families(base):
+    """Two walkers, A and B, in three skeleton families, built so that ranking on every joint
+    and posture lean as if all were one skeleton gives the wrong answers: A's cgspeed trial
+    (c1) has A's hip and knee curves but B's ankle and posture; B's AMASS trial b1 has an exact
+    copy of itself enrolled as A in Daz (e1)."""
+    hipknee = [0, 1, 3, 4]
+    ankle = [2, 5]
+
+    def walk(subject, trial, family, shift_hk, shift_ankle, lean):
+        dyn = base.dynamics.copy()
+        dyn[hipknee] += shift_hk
+        dyn[ankle] += shift_ankle
+        return dataclasses.replace(base, subject=subject, trial=trial, family=family,
+                                   dynamics=dyn, posture=base.posture + lean, meta={})
+
+    return [walk("A", "a1", "amass", 0.0, 0.0, 0.0), walk("A", "a2", "amass", 0.5, 0.5, 0.1),
+            walk("B", "b1", "amass", 8.0, 20.0, 3.0), walk("B", "b2", "amass", 9.0, 21.0, 3.2),
+            walk("A", "c1", "cgspeed", 0.2, 20.0, 3.0), walk("A", "e1", "daz", 8.0, 20.0, 3.0)]
+
+
+def test_leave_one_trial_out_ranks_each_probe_as_the_matcher_does(walks):
+    from gateway.gait.match import leave_one_trial_out
+
+    templates = _mixed_families(walks[0])
+    for features in ("fused", "dynamics"):
+        result = leave_one_trial_out(templates, features=features)
+        got = {trial: guess for trial, _, guess in result.predictions}
+        # known answers: c1 (no cgspeed template besides itself) is compared on hip and knee
+        # with everyone and is A's; b1 never sees the Daz copy of itself and is B's; e1, the
+        # only Daz template, is compared on hip and knee, where it is B's curves
+        assert got["c1"] == "A" and got["b1"] == "B" and got["e1"] == "B", (features, got)
+        # and every probe exactly as gait match ranks it against the rest of the gallery
+        for t in templates:
+            others = [g for g in templates if g.trial != t.trial]
+            assert got[t.trial] == rank_subjects(t, others, features=features)[0].subject
+    # posture across families is refused by the matcher: a miss, never a guess
+    posture = leave_one_trial_out(templates, features="posture")
+    assert {t: g for t, _, g in posture.predictions}["c1"] == ""
+    assert posture.confusion.sum() == posture.probes - 2  # c1 and e1 refused
+
+
+def test_open_set_curve_applies_the_family_rule_as_the_matcher(walks):
+    from gait_helpers import synthetic_walkers
+
+    from gateway.gait.likelihood import evidence_curve, fit_population, rank_subjects_llr
+
+    population = synthetic_walkers([walks[0], walks[1]], subjects=8, trials=3, seed=3)
+    for t in population:
+        t.family = "amass"
+    s1 = next(t for t in population if t.subject == "s1")
+    s2 = next(t for t in population if t.subject == "s2")
+    # s1 walks once more in another skeleton (an exact copy of a trial: it would score as
+    # high as a genuine match can); "z" is enrolled in Daz as an exact copy of s2's trial
+    templates = population + [dataclasses.replace(s1, trial="s1_cg", family="cgspeed"),
+                              dataclasses.replace(s2, subject="z", trial="z_0", family="daz")]
+    curve = evidence_curve(templates, "fused")
+    subjects = np.array([t.subject for t in templates])
+    # impostor scores in the protocol's order (subject by subject), recomputed through the
+    # matcher's verification path with the model refitted without the probe's subject
+    expected = []
+    for s in sorted(set(subjects)):
+        model = fit_population([t for t in templates if t.subject != s], "fused")
+        gallery = [t for t in templates if t.subject != s]
+        for i in np.flatnonzero(subjects == s):
+            best = rank_subjects_llr(templates[i], gallery, model)[0]
+            expected.append(-np.inf if best.evidence is None else best.evidence)
+    np.testing.assert_allclose(curve.impostor, expected, rtol=1e-9)
+    imp = dict(zip([templates[i].trial for s in sorted(set(subjects))
+                    for i in np.flatnonzero(subjects == s)], curve.impostor, strict=True))
+    # across families nothing is accepted, however alike: the cross-family trial's genuine
+    # score and z's impostor score are -inf, and s2's impostor score is not its Daz copy's
+    trials = [templates[i].trial for i in curve.genuine_probes]
+    assert curve.genuine[trials.index("s1_cg")] == -np.inf
+    assert imp["z_0"] == -np.inf and imp["s1_cg"] == -np.inf
+    assert imp[s2.trial] < curve.genuine[trials.index(s2.trial)]

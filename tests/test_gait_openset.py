@@ -433,9 +433,10 @@ def test_gallery_keeps_the_tempo_and_reads_files_without_it(walks, tmp_path):
 
 def test_open_set_identifies_as_the_closed_set_table(shared_data):
     # one identification path: the genuine probes the open-set curve identifies correctly are
-    # exactly the rank-1 hits of the Borda table (dynamics: the thesis method)
+    # exactly the rank-1 hits of the Borda table (dynamics: the thesis method), but for the
+    # probes with no other trial of their skeleton family, never accepted across families
     from gateway.gait.dataset import index_templates, read_index
-    from gateway.gait.match import leave_one_trial_out
+    from gateway.gait.match import leave_one_trial_out, same_family
 
     index = shared_data / "amass-cmu" / "walk" / "walk_index.csv"
     templates, _ = index_templates(read_index(index), 36)
@@ -448,7 +449,10 @@ def test_open_set_identifies_as_the_closed_set_table(shared_data):
                   for i, (_, true, guess) in zip(probes, closed.predictions, strict=True)}
     open_hit = dict(zip(curve.genuine_probes.tolist(), np.isfinite(curve.genuine).tolist(),
                         strict=True))
-    assert open_hit == closed_hit
+    own, names = same_family(templates), np.array([t.trial for t in templates])
+    cross = {i for i in probes if not (own[i] & (names != names[i])).any()}
+    assert cross  # the set's cgspeed and Daz trials
+    assert open_hit == {i: hit and i not in cross for i, hit in closed_hit.items()}
 
 
 def _open_set_tool():

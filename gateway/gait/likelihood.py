@@ -40,11 +40,12 @@ from gateway.gait.match import (
     FEATURE_SETS,
     LIVE_SOURCE,
     GaitTemplate,
-    RankLists,
     SubjectMatch,
     comparison,
+    family_identifier,
     rank_list_distances,
     rank_subjects,
+    same_family,
     subject_scores,
 )
 
@@ -437,7 +438,8 @@ def leave_one_subject_out(templates: list[GaitTemplate],
             top = identify(i, mask)
         else:
             top = subjects[int(np.argmax(np.where(mask, row, -np.inf)))]
-        return top, float(row[mask & (subjects == top)].max())
+        chosen = mask & (subjects == top)  # none: the comparison was refused
+        return top, float(row[chosen].max()) if chosen.any() else -np.inf
 
     genuine, impostor, impostor_of, genuine_of = [], [], [], []
     for s in sorted(set(subjects)):
@@ -481,16 +483,16 @@ def identification(templates: list[GaitTemplate], features: str,
                    borda_lists: str = DEFAULT_LISTS) -> Callable[[int, np.ndarray], str]:
     """``identify(probe, mask)``: the subject :func:`rank_subjects` puts first for template
     ``probe`` over the masked gallery (Borda count over the subjects for one feature block,
-    the fused distance for the fusion): one identification path for the closed-set table,
+    the fused distance for the fusion; the skeleton-family rule as the matcher applies it,
+    ``""`` where it refuses): one identification path for the closed-set table,
     ``gait match`` and the open-set curves."""
-    lists = rank_list_distances(templates, templates, distance, "both", features, borda_lists)
-    subjects = [t.subject for t in templates]
+    ranked = family_identifier(templates, distance, "both", features, candidates, borda_lists)
 
     def identify(i: int, mask: np.ndarray) -> str:
-        one = RankLists(lists.dists[:, [i]], lists.weights, lists.is_curve, lists.samples,
-                        lists.distance)
-        scored = subject_scores(one, subjects, mask[None], candidates)
-        return scored.subjects[int(scored.order(0)[0])]
+        try:
+            return ranked(i, mask)[0]
+        except GaitError:
+            return ""
     return identify
 
 
@@ -500,11 +502,16 @@ def evidence_curve(templates: list[GaitTemplate], features: str,
     """The population model's open set as :func:`rank_subjects_llr` decides: for each subject
     the model is refitted on everyone else; its trials are identified among all other
     subjects' templates (impostors) and, one trial held out at a time, among the rest of the
-    gallery (genuine), and scored by the top subject's log-likelihood ratio."""
+    gallery (genuine), and scored by the top subject's log-likelihood ratio.  The model is
+    fitted within one skeleton family: a template of another family brings no evidence, and
+    a probe with none of its own family in the gallery is never accepted (``-inf``)."""
+    same = same_family(templates)
+
     def score_rows(train: np.ndarray, probes: np.ndarray) -> np.ndarray:
         model = fit_population([t for t, keep in zip(templates, train, strict=True) if keep],
                                features, components)
-        return model.scores([templates[i] for i in probes], templates)
+        return np.where(same[probes], model.scores([templates[i] for i in probes], templates),
+                        -np.inf)
 
     return leave_one_subject_out(templates, score_rows,
                                  identify=identification(templates, features, distance))

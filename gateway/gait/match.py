@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -443,30 +444,73 @@ class Evaluation:
     predictions: list[tuple[str, str, str]]  # (trial, true subject, predicted subject)
 
 
+def same_family(templates: list[GaitTemplate]) -> np.ndarray:
+    """``(n, n)``: whether template j may be compared with probe i as one skeleton (the same
+    family, or either unknown), the rule :func:`comparison` applies."""
+    families = np.array([t.family for t in templates])
+    known = families != ""
+    return (families[:, None] == families[None]) | ~known[:, None] | ~known[None]
+
+
+def family_identifier(templates: list[GaitTemplate], distance: str = DEFAULT_DISTANCE,
+                      side: str = "both", features: str = DEFAULT_FEATURES,
+                      candidates: str = DEFAULT_CANDIDATES,
+                      borda_lists: str = DEFAULT_LISTS
+                      ) -> Callable[[int, np.ndarray], tuple[str, Comparison]]:
+    """``identify(probe, mask)``: the subject :func:`rank_subjects` puts first for template
+    ``probe`` over the ``mask`` ed templates, under the skeleton-family rule (own family as
+    asked; none of it in the mask: every template on :data:`SHARED_JOINTS` of the curves), and
+    the :class:`Comparison` it ranked on; :class:`GaitError` when the matcher refuses the
+    comparison (posture across families).  The evaluations (leave-one-trial-out, the open-set
+    curves) identify through it, so they rank as ``gait match`` does."""
+    subjects = [t.subject for t in templates]
+    cache: dict[tuple, RankLists] = {}
+
+    def identify(i: int, mask: np.ndarray) -> tuple[str, Comparison]:
+        probe, where = templates[i], np.flatnonzero(mask)
+        basis = comparison(probe, [templates[j] for j in where], features)
+        allowed = np.zeros(len(templates), dtype=bool)
+        allowed[where[np.asarray(basis.keep, dtype=bool)]] = True
+        key = (basis.features, basis.joints, measured_side(probe, side))
+        if key not in cache:
+            cache[key] = rank_list_distances(templates, templates, distance, key[2],
+                                             basis.features, borda_lists, basis.joints)
+        lists = cache[key]
+        one = RankLists(lists.dists[:, [i]], lists.weights, lists.is_curve, lists.samples,
+                        lists.distance)
+        scored = subject_scores(one, subjects, allowed[None], candidates)
+        return scored.subjects[int(scored.order(0)[0])], basis
+    return identify
+
+
 def leave_one_trial_out(templates: list[GaitTemplate], distance: str = DEFAULT_DISTANCE,
                         side: str = "both", features: str = DEFAULT_FEATURES,
                         candidates: str = DEFAULT_CANDIDATES,
                         borda_lists: str = DEFAULT_LISTS) -> Evaluation:
     """Rank-1 identification with each trial as the probe and every other trial as gallery
-    (all recordings of the probe's trial id are left out, whatever their skeleton)."""
+    (all recordings of the probe's trial id are left out, whatever their skeleton), each
+    probe ranked as :func:`rank_subjects` ranks it: within its skeleton family, or across
+    families on hip and knee flexion when the rest of the gallery holds none of its own.  A
+    probe the matcher refuses (posture across families) counts as missed, predicted ``""``
+    and left out of the confusion matrix."""
     subjects_of = np.array([t.subject for t in templates])
     trials = np.array([t.trial for t in templates])
     trial_count = {s: len(set(trials[subjects_of == s])) for s in set(subjects_of)}
     probe_idx = [i for i, t in enumerate(templates) if trial_count[t.subject] >= 2]
     if not probe_idx:
         raise GaitError("no subject has two trials: nothing to evaluate leave-one-trial-out")
-    lists = rank_list_distances(templates, templates, distance, side, features, borda_lists)
-    valid = trials[None, :] != trials[:, None]
-    probe_lists = RankLists(lists.dists[:, probe_idx], lists.weights, lists.is_curve,
-                            lists.samples, lists.distance)
-    scored = subject_scores(probe_lists, subjects_of, valid[probe_idx], candidates)
+    identify = family_identifier(templates, distance, side, features, candidates, borda_lists)
     order = sorted(set(subjects_of))
     pos = {s: k for k, s in enumerate(order)}
     confusion = np.zeros((len(order), len(order)), dtype=int)
     predictions = []
-    for row, i in enumerate(probe_idx):
-        guess = scored.subjects[int(scored.order(row)[0])]
-        confusion[pos[subjects_of[i]], pos[guess]] += 1
+    for i in probe_idx:
+        try:
+            guess, _ = identify(i, trials != trials[i])
+        except GaitError:
+            guess = ""
+        else:
+            confusion[pos[subjects_of[i]], pos[guess]] += 1
         predictions.append((templates[i].trial, str(subjects_of[i]), str(guess)))
     hits = [p[1] == p[2] for p in predictions]
     per_subject = {}
