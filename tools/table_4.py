@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
 import time
@@ -52,8 +53,20 @@ from gateway.gait.match import (
     open_set,
 )
 from gateway.progress import track
+from gateway.stream.params import StreamParams
 from tools.gait_camera import camera_templates
 from tools.gait_camera import rank1 as camera_rank1
+from tools.gait_link import (
+    LOSS_BURST,
+    decoded_motion,
+    decoded_templates,
+    enrollable,
+    one_cycle_probes,
+    rank1_with_refusals,
+    sealed_sizes,
+    watcher_cpu,
+    window_rank1,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -256,6 +269,184 @@ def format_camera(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def measured(block):
+    """Run ``block()``; its rows with the CPU seconds it took and the load average around it."""
+    load, started = os.getloadavg()[0], time.process_time()
+    rows = block()
+    return {"rows": rows, "cpu_s": time.process_time() - started,
+            "load": [round(load, 2), round(os.getloadavg()[0], 2)]}
+
+
+LOSS_RATES = (0.3, 0.6)
+#: v2 at 30 % loss: within a point of the lossless rank-1 (fused).
+LOSS_GOAL_POINTS = 1.0
+
+
+def loss_table(index: Path, mocap: list, losses: tuple[float, ...] = LOSS_RATES) -> list[dict]:
+    """Rank-1 (leave-one-trial-out) of the decoder's output of v2 streams through burst loss
+    (and through the codec without loss): probes decoded, the gallery enrolled from the clean
+    mocap or decoded through the same link, per feature set; with the decoded trials' error."""
+    rows = read_index(index)
+    lossless = {f: rank1_with_refusals(mocap, [], mocap, f) for f in FEATURE_SETS}
+    out = [{"loss": None, "gallery": "mocap", "features": f, **lossless[f]}
+           for f in FEATURE_SETS]
+    probes_of = {t.trial for t in mocap}
+    for loss in (0.0, *losses):
+        started = time.process_time()
+        dec, skipped, runs = decoded_templates(rows, 106, loss)
+        cpu = time.process_time() - started
+        # a trial the lossless rows probe with that the link left without a full cycle of
+        # either foot: a miss
+        refused = [(t, why) for t, why in skipped if t in probes_of]
+        err = np.array([r["rmse_cm"] for r in runs])
+        measured_loss = np.array([r["loss_rate"] for r in runs])
+        worst = runs[int(np.argmax(err))]
+        for gallery, templates in (("mocap", mocap), ("decoded", enrollable(dec))):
+            for f in FEATURE_SETS:
+                r = rank1_with_refusals(dec, refused, templates, f)
+                goal = None
+                if loss == LOSS_RATES[0] and f == "fused":
+                    goal = r["rank1"] >= lossless[f]["rank1"] - LOSS_GOAL_POINTS / 100 - 1e-12
+                out.append({"loss": loss, "burst": LOSS_BURST, "gallery": gallery,
+                            "features": f, **r, "goal_met": goal,
+                            "rmse_cm_mean": float(err.mean()),
+                            "rmse_cm_median": float(np.median(err)),
+                            "rmse_cm_max": float(err.max()), "worst": worst,
+                            "loss_measured": float(measured_loss.mean()),
+                            "templates": len(dec), "skipped": [t for t, _ in skipped],
+                            "link_cpu_s": cpu})
+    return out
+
+
+def format_loss(rows: list[dict]) -> str:
+    lines = [f"v2 through burst loss (thesis model, burst {LOSS_BURST:g}; the decoder's output "
+             "measured), rank-1 leave-one-trial-out",
+             f"  {'loss':>5} {'gallery':<8} {'features':<9} {'rank-1':>7} {'probes':>6} "
+             f"{'1-foot':>6} {'refused':>7} {'measured':>9} {'RMSE cm median/mean/max':>24}"
+             f"  goal"]
+    for r in rows:
+        if r["loss"] is None:
+            lines.append(f"  {'none':>5} {'mocap':<8} {r['features']:<9} "
+                         f"{100 * r['rank1']:6.1f}% {r['probes']:>6} {'-':>6} {'-':>7} "
+                         f"{'-':>9} {'-':>24}  (clean mocap probes)")
+            continue
+        goal = {None: "", True: "met (within 1 point)", False: "missed"}[r["goal_met"]]
+        lines.append(f"  {100 * r['loss']:4.0f}% {r['gallery']:<8} {r['features']:<9} "
+                     f"{100 * r['rank1']:6.1f}% {r['probes']:>6} {r['low_confidence']:>6} "
+                     f"{r['refused']:>7} {100 * r['loss_measured']:8.1f}% "
+                     f"{r['rmse_cm_median']:9.3f}/{r['rmse_cm_mean']:.3f}/"
+                     f"{r['rmse_cm_max']:.3f}  {goal}")
+    for loss in sorted({r["loss"] for r in rows if r["loss"]}):
+        w = next(r["worst"] for r in rows if r["loss"] == loss)
+        lines.append(f"  worst trial at {100 * loss:.0f} %: {w['trial']} {w['rmse_cm']:.2f} cm "
+                     f"(it met {100 * w['loss_rate']:.0f} % loss, mean burst "
+                     f"{w['mean_burst']:.0f} datagrams)")
+    return "\n".join(lines)
+
+
+ONE_CYCLE_GOAL = 0.85
+
+
+def one_cycle_table(index: Path, mocap: list) -> list[dict]:
+    """Rank-1 (leave-one-trial-out, the gallery the whole mocap trials) of probes cut to one
+    full cycle of one foot: the first cycle to close in each trial, and every cycle (each
+    trial weighing the same); a cut the short-walk path refuses counts as a miss."""
+    rows = read_index(index)
+    out = []
+    for every in (False, True):
+        probes, refused = one_cycle_probes(rows, 106, every)
+        for f in FEATURE_SETS:
+            r = rank1_with_refusals(probes, refused, mocap, f, per_trial=every)
+            out.append({"cut": "every cycle" if every else "first cycle", "features": f, **r,
+                        "goal": ONE_CYCLE_GOAL if f == "fused" and not every else None,
+                        "refusals": sorted({t for t, _ in refused})})
+    return out
+
+
+def format_one_cycle(rows: list[dict]) -> str:
+    lines = ["Probes cut to one full cycle of one foot (0.2 s either side), gallery the whole "
+             "mocap trials, rank-1 leave-one-trial-out",
+             f"  {'cut':<12} {'features':<9} {'rank-1':>7} {'probes':>6} {'trials':>6} "
+             f"{'refused':>7} {'goal':>5}"]
+    for r in rows:
+        goal = f"{100 * r['goal']:.0f}%" if r["goal"] else "-"
+        lines.append(f"  {r['cut']:<12} {r['features']:<9} {100 * r['rank1']:6.1f}% "
+                     f"{r['probes']:>6} {r['trials']:>6} {r['refused']:>7} {goal:>5}")
+    return "\n".join(lines)
+
+
+def placement_table(index: Path, mocap: list, loss: float = LOSS_RATES[0]) -> dict:
+    """Where the gait watcher runs: on the gateway (the clean skeleton, before the link) or on
+    the decoder host (the decoded stream after ``loss``).  Live-window rank-1 on both, the
+    watcher's CPU per stream second (the daemon's GaitWatcher) beside the v2 encoder's and
+    decoder's, and what goes over the wire under [auth] for each placement."""
+    from gateway.daemon.events import event_record
+    from gateway.gait.watch import MatchEvent
+    from gateway.stream.authlink import stream_max_payload
+    from gateway.stream.encoder import StreamEncoder
+
+    rows = [r for r in read_index(index)]
+    clean, decoded, link_cpu, encode_cpu, stream_s = [], [], 0.0, 0.0, 0.0
+    watcher_s = 0.0
+    sealed = None
+    for k, row in enumerate(rows):
+        try:
+            motion = read_motion(row.path)
+        except GatewayError:
+            continue
+        started = time.process_time()
+        encoder = StreamEncoder(motion.skeleton, motion.fps,
+                                StreamParams.preset("default",
+                                                    max_payload=stream_max_payload(True)), 1)
+        datagrams = [d for frame in motion.channels for d in encoder.push(frame)]
+        datagrams += encoder.flush()
+        encode_cpu += time.process_time() - started
+        started = time.process_time()
+        out, _ = decoded_motion(motion, loss, k)
+        link_cpu += time.process_time() - started
+        stream_s += motion.frames / motion.fps
+        clean.append((motion, row.subject, row.trial))
+        decoded.append((out, row.subject, row.trial))
+        others = [t for t in mocap if t.trial != row.trial]
+        if others:
+            watcher_s += watcher_cpu(motion, others)
+        if sealed is None:
+            subjects = ("08", "walker-20261224T142000Z")
+            records = [event_record(MatchEvent(s, 31.5, 2.4, (2, 2), "llr").as_dict(), 1)
+                       for s in subjects]
+            sealed = {"trial": row.trial, "seconds": motion.frames / motion.fps,
+                      "subjects": list(subjects), **sealed_sizes(records, datagrams)}
+    gateway_side = window_rank1(clean, mocap, 106)
+    decoder_side = window_rank1(decoded, mocap, 106)
+    return {"loss": loss, "burst": LOSS_BURST, "streams": len(clean),
+            "stream_s": stream_s,
+            "window_rank1": {"gateway": gateway_side, "decoder": decoder_side},
+            "watcher_cpu_s_per_stream_s": watcher_s / stream_s,
+            "encoder_cpu_s_per_stream_s": encode_cpu / stream_s,
+            "link_cpu_s_per_stream_s": link_cpu / stream_s,
+            "wire": sealed}
+
+
+def format_placement(p: dict) -> str:
+    w, wire = p["window_rank1"], p["wire"]
+    per_s = wire["stream_bytes"] / wire["seconds"]
+    return "\n".join([
+        f"Watcher placement ({p['streams']} streams, {p['stream_s']:.0f} s; decoder side after "
+        f"{100 * p['loss']:.0f} % loss, burst {p['burst']:g})",
+        f"  live-window rank-1 (two strides of each foot, mocap gallery, trial left out): "
+        f"gateway {100 * w['gateway']['rank1']:.1f} %, decoder {100 * w['decoder']['rank1']:.1f}"
+        f" % ({w['gateway']['streams']} streams)",
+        f"  CPU per stream second on this host: watcher (GaitWatcher, frame by frame) "
+        f"{1000 * p['watcher_cpu_s_per_stream_s']:.1f} ms, v2 encoder "
+        f"{1000 * p['encoder_cpu_s_per_stream_s']:.1f} ms, encoder+link+decoder "
+        f"{1000 * p['link_cpu_s_per_stream_s']:.1f} ms",
+        f"  on the wire under [auth] (encrypted): the stream {per_s:.0f} B/s in "
+        f"{wire['stream_datagrams']} datagrams of {wire['trial']} (either placement); a "
+        f"gateway-side match event {wire['event_bytes'][0]} / {wire['event_bytes'][1]} B for "
+        f"subject ids of {len(wire['subjects'][0])} / {len(wire['subjects'][1])} characters "
+        f"(ciphertext as long as the record); decoder side: no event on the link"])
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--index", type=Path, default=DEFAULT_INDEX)
@@ -269,6 +460,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--camera-only", action="store_true",
                         help="only the camera path rows (and the mocap rank-1 beside them)")
     parser.add_argument("--camera-noise", type=float, nargs="+", default=[1.0, 2.0, 3.0])
+    for block, what in (("loss", "v2 streams decoded after 30 and 60 %% burst loss"),
+                        ("one-cycle", "probes cut to one full cycle of one foot"),
+                        ("placement", "the gait watcher before vs after the link")):
+        parser.add_argument(f"--{block}", action="store_true", help=f"add the rows of {what}")
+        parser.add_argument(f"--{block}-only", action="store_true",
+                            help=f"only the rows of {what} (combinable with the other --*-only)")
     args = parser.parse_args(argv)
     if not args.index.exists():
         print(f"table_4: {args.index} not found (the shared walking set); nothing to do",
@@ -278,12 +475,28 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     trials, unreadable = load(args.index)
     templates, skipped = templates_at(trials, 106)
-    if args.camera_only:
-        rows = camera_table(args.index, templates, args.camera_noise)
-        report = {"index": str(args.index), "camera_path": rows,
-                  "seconds": time.perf_counter() - started}
-        (args.out / "table_4_camera.json").write_text(json.dumps(report, indent=1))
-        print(json.dumps(report) if args.json else format_camera(rows))
+    blocks = {  # name: (report key, rows, text)
+        "camera": ("camera_path", lambda: camera_table(args.index, templates, args.camera_noise),
+                   format_camera),
+        "loss": ("lossy_link", lambda: loss_table(args.index, templates), format_loss),
+        "one_cycle": ("one_cycle", lambda: one_cycle_table(args.index, templates),
+                      format_one_cycle),
+        "placement": ("watcher_placement", lambda: placement_table(args.index, templates),
+                      format_placement)}
+    only = [b for b in blocks if getattr(args, f"{b}_only")]
+    if only:
+        report = {"index": str(args.index)}
+        texts = []
+        for name in only:
+            key, rows, text = blocks[name]
+            result = measured(rows)
+            # the camera block keeps its bare rows (as before the other blocks came)
+            report[key] = result["rows"] if name == "camera" else result
+            texts.append(text(result["rows"]) + f"\n  ({result['cpu_s']:.1f} CPU s, load "
+                         f"{result['load'][0]:.2f} -> {result['load'][1]:.2f})")
+        report["seconds"] = time.perf_counter() - started
+        (args.out / f"table_4_{'_'.join(only)}.json").write_text(json.dumps(report, indent=1))
+        print(json.dumps(report) if args.json else "\n\n".join(texts))
         return 0
     rank1 = []
     for features in FEATURE_SETS:
@@ -342,12 +555,14 @@ def main(argv: list[str] | None = None) -> int:
                for n, a, b in zip(POSTURE_NAMES, spread, POSTURE_SPREAD_DEG, strict=True)}
     svm = [] if args.no_svm else svm_table(trials, args.folds)
     camera = camera_table(args.index, templates, args.camera_noise) if args.camera else []
+    extra = {blocks[b][0]: measured(blocks[b][1]) for b in ("loss", "one_cycle", "placement")
+             if getattr(args, b)}
     elapsed = time.perf_counter() - started
     report = {"index": str(args.index), "trials": len(trials) + len(unreadable),
               "templates": len(templates), "skipped": skipped + unreadable,
               "rank1": rank1, "borda_variants": borda, "thesis_method_misses": misses,
               "svm": svm, "open_set": open_rows, "open_set_llr": llr_rows,
-              "camera_path": camera,
+              "camera_path": camera, **extra,
               "seconds": elapsed,
               "posture_spread_deg": spreads,
               "machine": f"{platform.machine()} {platform.python_version()}",
@@ -406,6 +621,10 @@ def main(argv: list[str] | None = None) -> int:
               f"{100 * r['held_out_fmr']:11.1f}% {100 * r['rank1_llr']:6.1f}%")
     if camera:
         print("\n" + format_camera(camera))
+    for b in ("loss", "one_cycle", "placement"):
+        key, _, text = blocks[b]
+        if key in extra:
+            print("\n" + text(extra[key]["rows"]))
     worst = max(spreads.items(), key=lambda kv: abs(kv[1][0] - kv[1][1]))
     print(f"\nPosture spreads measured here vs the built-in scales: largest difference "
           f"{worst[0]} {worst[1][0]:.2f}° vs {worst[1][1]:.1f}°")
