@@ -84,7 +84,8 @@ def test_refused_cuts_and_refused_comparisons_count_as_misses(walk):
     hit = rank1_with_refusals([own], [], gallery)
     assert (hit["rank1"], hit["probes"]) == (1.0, 1)
     # a refused cut of a trial whose subject is enrolled: a miss; of an unknown one: no probe
-    r = rank1_with_refusals([own], [("12_04", "too short"), ("zz_1", "too short")], gallery)
+    r = rank1_with_refusals([own], [("12_04", "12", "too short"), ("zz_1", "zz", "too short")],
+                            gallery)
     assert (r["rank1"], r["probes"], r["refused"]) == (0.5, 2, 1)
     # posture across skeleton families is refused by the matcher: a miss, not an error
     daz = dataclasses.replace(own, family="daz")

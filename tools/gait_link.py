@@ -45,11 +45,11 @@ def decoded_motion(motion: Motion, loss: float, seed: int, burst: float = LOSS_B
 
 
 def decoded_templates(rows, samples: int, loss: float, seed: int = 0
-                      ) -> tuple[list[GaitTemplate], list[tuple[str, str]], list[dict]]:
+                      ) -> tuple[list[GaitTemplate], list[tuple[str, str, str]], list[dict]]:
     """Probe templates of the index ``rows`` decoded through the link at ``loss`` (seed + row
     number), built as ``gait match`` builds a clip's (one full cycle of one foot is enough:
     a low-confidence probe; those with a cycle of each foot could be enrolled); the trials
-    refused, with the reason; per trial the decoded error and the loss it met."""
+    refused (trial, subject, reason); per trial the decoded error and the loss it met."""
     out, skipped, runs = [], [], []
     for k, row in enumerate(rows):
         try:
@@ -59,8 +59,21 @@ def decoded_templates(rows, samples: int, loss: float, seed: int = 0
                          "loss_rate": stats["loss_rate"], "mean_burst": stats["mean_burst"]})
             out.append(motion_template(decoded, samples, row.subject, row.trial, min_feet=1))
         except GatewayError as exc:
-            skipped.append((row.trial, str(exc)))
+            skipped.append((row.trial, row.subject, str(exc)))
     return out, skipped, runs
+
+
+def clip_probes(rows, samples: int) -> tuple[list[GaitTemplate], list[tuple[str, str, str]]]:
+    """Probe templates of the index ``rows`` as recorded, built as ``gait match`` builds a
+    clip's (the lossless reference of :func:`decoded_templates`), and the trials refused."""
+    out, refused = [], []
+    for row in rows:
+        try:
+            out.append(motion_template(read_motion(row.path), samples, row.subject, row.trial,
+                                       min_feet=1))
+        except GatewayError as exc:
+            refused.append((row.trial, row.subject, str(exc)))
+    return out, refused
 
 
 def enrollable(templates: list[GaitTemplate]) -> list[GaitTemplate]:
@@ -84,10 +97,10 @@ def cycle_clip(motion: Motion, cycle) -> tuple[Motion, str]:
 
 
 def one_cycle_probes(rows, samples: int, every: bool = False
-                     ) -> tuple[list[GaitTemplate], list[tuple[str, str]]]:
+                     ) -> tuple[list[GaitTemplate], list[tuple[str, str, str]]]:
     """One-cycle probes of the index ``rows`` (the first cycle to close, or with ``every``
     each full cycle of either foot), built as ``gait match`` builds a short clip's
-    (``min_feet=1``); the cuts the short-walk path refuses, with its reason."""
+    (``min_feet=1``); the cuts the short-walk path refuses (trial, subject, reason)."""
     out, refused = [], []
     for row in rows:
         try:
@@ -98,17 +111,17 @@ def one_cycle_probes(rows, samples: int, every: bool = False
             else:
                 cuts = [first_cycle_clip(motion)]
         except GatewayError as exc:
-            refused.append((row.trial, str(exc)))
+            refused.append((row.trial, row.subject, str(exc)))
             continue
         for clip, _ in cuts:
             try:
                 out.append(motion_template(clip, samples, row.subject, row.trial, min_feet=1))
             except GatewayError as exc:
-                refused.append((row.trial, str(exc)))
+                refused.append((row.trial, row.subject, str(exc)))
     return out, refused
 
 
-def rank1_with_refusals(probes: list[GaitTemplate], refused: list[tuple[str, str]],
+def rank1_with_refusals(probes: list[GaitTemplate], refused: list[tuple[str, str, str]],
                         gallery: list[GaitTemplate], features: str = "fused",
                         per_trial: bool = False) -> dict:
     """Leave-one-trial-out rank-1 of ``probes`` against ``gallery`` (each probe's own trial
@@ -127,9 +140,8 @@ def rank1_with_refusals(probes: list[GaitTemplate], refused: list[tuple[str, str
         hits.append(best == probe.subject)
         trials.append(probe.trial)
         one_foot += bool(probe.meta.get("low_confidence"))
-    subject_of = {t.trial: t.subject for t in gallery}
-    missed = [t for t, _ in refused if any(g.subject == subject_of.get(t) and g.trial != t
-                                           for g in gallery)]
+    missed = [t for t, subject, _ in refused
+              if any(g.subject == subject and g.trial != t for g in gallery)]
     hits.extend([False] * len(missed))
     trials.extend(missed)
     h = np.asarray(hits, dtype=float)

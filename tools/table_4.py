@@ -58,6 +58,7 @@ from tools.gait_camera import camera_templates
 from tools.gait_camera import rank1 as camera_rank1
 from tools.gait_link import (
     LOSS_BURST,
+    clip_probes,
     decoded_motion,
     decoded_templates,
     enrollable,
@@ -283,21 +284,21 @@ LOSS_GOAL_POINTS = 1.0
 
 
 def loss_table(index: Path, mocap: list, losses: tuple[float, ...] = LOSS_RATES) -> list[dict]:
-    """Rank-1 (leave-one-trial-out) of the decoder's output of v2 streams through burst loss
-    (and through the codec without loss): probes decoded, the gallery enrolled from the clean
-    mocap or decoded through the same link, per feature set; with the decoded trials' error."""
+    """Rank-1 (leave-one-trial-out) of the decoder's output of v2 streams through burst loss:
+    probes decoded (built as ``gait match`` builds a clip's; a trial left without a full cycle
+    of either foot is a miss), the gallery enrolled from the clean mocap or decoded through
+    the same link, per feature set, beside the same probes as recorded; with the decoded
+    trials' error."""
     rows = read_index(index)
-    lossless = {f: rank1_with_refusals(mocap, [], mocap, f) for f in FEATURE_SETS}
+    # the lossless reference: the same trials as recorded, probes built the same way
+    clean, clean_refused = clip_probes(rows, 106)
+    lossless = {f: rank1_with_refusals(clean, clean_refused, mocap, f) for f in FEATURE_SETS}
     out = [{"loss": None, "gallery": "mocap", "features": f, **lossless[f]}
            for f in FEATURE_SETS]
-    probes_of = {t.trial for t in mocap}
-    for loss in (0.0, *losses):
+    for loss in losses:
         started = time.process_time()
-        dec, skipped, runs = decoded_templates(rows, 106, loss)
+        dec, refused, runs = decoded_templates(rows, 106, loss)
         cpu = time.process_time() - started
-        # a trial the lossless rows probe with that the link left without a full cycle of
-        # either foot: a miss
-        refused = [(t, why) for t, why in skipped if t in probes_of]
         err = np.array([r["rmse_cm"] for r in runs])
         measured_loss = np.array([r["loss_rate"] for r in runs])
         worst = runs[int(np.argmax(err))]
@@ -313,7 +314,7 @@ def loss_table(index: Path, mocap: list, losses: tuple[float, ...] = LOSS_RATES)
                             "rmse_cm_median": float(np.median(err)),
                             "rmse_cm_max": float(err.max()), "worst": worst,
                             "loss_measured": float(measured_loss.mean()),
-                            "templates": len(dec), "skipped": [t for t, _ in skipped],
+                            "templates": len(dec), "skipped": [t for t, _, _ in refused],
                             "link_cpu_s": cpu})
     return out
 
@@ -328,7 +329,7 @@ def format_loss(rows: list[dict]) -> str:
         if r["loss"] is None:
             lines.append(f"  {'none':>5} {'mocap':<8} {r['features']:<9} "
                          f"{100 * r['rank1']:6.1f}% {r['probes']:>6} {'-':>6} {'-':>7} "
-                         f"{'-':>9} {'-':>24}  (clean mocap probes)")
+                         f"{'-':>9} {'-':>24}  (the trials as recorded)")
             continue
         goal = {None: "", True: "met (within 1 point)", False: "missed"}[r["goal_met"]]
         lines.append(f"  {100 * r['loss']:4.0f}% {r['gallery']:<8} {r['features']:<9} "
@@ -359,7 +360,7 @@ def one_cycle_table(index: Path, mocap: list) -> list[dict]:
             r = rank1_with_refusals(probes, refused, mocap, f, per_trial=every)
             out.append({"cut": "every cycle" if every else "first cycle", "features": f, **r,
                         "goal": ONE_CYCLE_GOAL if f == "fused" and not every else None,
-                        "refusals": sorted({t for t, _ in refused})})
+                        "refusals": sorted({t for t, _, _ in refused})})
     return out
 
 
