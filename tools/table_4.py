@@ -283,7 +283,12 @@ LOSS_RATES = (0.3, 0.6)
 LOSS_GOAL_POINTS = 1.0
 
 
-def loss_table(index: Path, mocap: list, losses: tuple[float, ...] = LOSS_RATES) -> list[dict]:
+#: Seeds of a trial's loss trace in repeated runs (``--loss-seeds``): run r uses r * this + row.
+SEED_STRIDE = 1000
+
+
+def loss_table(index: Path, mocap: list, losses: tuple[float, ...] = LOSS_RATES,
+               seeds: int = 1) -> list[dict]:
     """Rank-1 (leave-one-trial-out) of the decoder's output of v2 streams through burst loss:
     probes decoded (built as ``gait match`` builds a clip's; a trial left without a full cycle
     of either foot is a miss), the gallery enrolled from the clean mocap or decoded through
@@ -295,9 +300,9 @@ def loss_table(index: Path, mocap: list, losses: tuple[float, ...] = LOSS_RATES)
     lossless = {f: rank1_with_refusals(clean, clean_refused, mocap, f) for f in FEATURE_SETS}
     out = [{"loss": None, "gallery": "mocap", "features": f, **lossless[f]}
            for f in FEATURE_SETS]
-    for loss in losses:
+    for base, loss in [(r * SEED_STRIDE, x) for r in range(seeds) for x in losses]:
         started = time.process_time()
-        dec, refused, runs = decoded_templates(rows, 106, loss)
+        dec, refused, runs = decoded_templates(rows, 106, loss, base)
         cpu = time.process_time() - started
         err = np.array([r["rmse_cm"] for r in runs])
         measured_loss = np.array([r["loss_rate"] for r in runs])
@@ -308,7 +313,8 @@ def loss_table(index: Path, mocap: list, losses: tuple[float, ...] = LOSS_RATES)
                 goal = None
                 if loss == LOSS_RATES[0] and f == "fused":
                     goal = r["rank1"] >= lossless[f]["rank1"] - LOSS_GOAL_POINTS / 100 - 1e-12
-                out.append({"loss": loss, "burst": LOSS_BURST, "gallery": gallery,
+                out.append({"loss": loss, "burst": LOSS_BURST, "seed": base,
+                            "gallery": gallery,
                             "features": f, **r, "goal_met": goal,
                             "rmse_cm_mean": float(err.mean()),
                             "rmse_cm_median": float(np.median(err)),
@@ -331,17 +337,27 @@ def format_loss(rows: list[dict]) -> str:
                          f"{100 * r['rank1']:6.1f}% {r['probes']:>6} {'-':>6} {'-':>7} "
                          f"{'-':>9} {'-':>24}  (the trials as recorded)")
             continue
+        if r["seed"]:  # repeated runs: summed up below
+            continue
         goal = {None: "", True: "met (within 1 point)", False: "missed"}[r["goal_met"]]
         lines.append(f"  {100 * r['loss']:4.0f}% {r['gallery']:<8} {r['features']:<9} "
                      f"{100 * r['rank1']:6.1f}% {r['probes']:>6} {r['low_confidence']:>6} "
                      f"{r['refused']:>7} {100 * r['loss_measured']:8.1f}% "
                      f"{r['rmse_cm_median']:9.3f}/{r['rmse_cm_mean']:.3f}/"
                      f"{r['rmse_cm_max']:.3f}  {goal}")
+    seeds = sorted({r["seed"] for r in rows if r["loss"]})
     for loss in sorted({r["loss"] for r in rows if r["loss"]}):
-        w = next(r["worst"] for r in rows if r["loss"] == loss)
-        lines.append(f"  worst trial at {100 * loss:.0f} %: {w['trial']} {w['rmse_cm']:.2f} cm "
-                     f"(it met {100 * w['loss_rate']:.0f} % loss, mean burst "
-                     f"{w['mean_burst']:.0f} datagrams)")
+        for seed in seeds:
+            w = next(r["worst"] for r in rows if r["loss"] == loss and r["seed"] == seed)
+            lines.append(f"  worst trial at {100 * loss:.0f} % (seeds {seed}+row): {w['trial']} "
+                         f"{w['rmse_cm']:.2f} cm (it met {100 * w['loss_rate']:.0f} % loss, "
+                         f"mean burst {w['mean_burst']:.0f} datagrams)")
+        if len(seeds) > 1:
+            fused = [r["rank1"] for r in rows if r["loss"] == loss and r["gallery"] == "mocap"
+                     and r["features"] == "fused"]
+            lines.append(f"  fused, mocap gallery at {100 * loss:.0f} % over {len(seeds)} "
+                         f"seeds: {100 * np.mean(fused):.1f} % (runs "
+                         f"{', '.join(f'{100 * x:.1f}' for x in fused)})")
     return "\n".join(lines)
 
 
@@ -467,6 +483,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.add_argument(f"--{block}", action="store_true", help=f"add the rows of {what}")
         parser.add_argument(f"--{block}-only", action="store_true",
                             help=f"only the rows of {what} (combinable with the other --*-only)")
+    parser.add_argument("--loss-seeds", type=int, default=1,
+                        help="repeat the lossy-link rows with this many trace seeds per trial")
     args = parser.parse_args(argv)
     if not args.index.exists():
         print(f"table_4: {args.index} not found (the shared walking set); nothing to do",
@@ -479,7 +497,8 @@ def main(argv: list[str] | None = None) -> int:
     blocks = {  # name: (report key, rows, text)
         "camera": ("camera_path", lambda: camera_table(args.index, templates, args.camera_noise),
                    format_camera),
-        "loss": ("lossy_link", lambda: loss_table(args.index, templates), format_loss),
+        "loss": ("lossy_link", lambda: loss_table(args.index, templates,
+                                                  seeds=args.loss_seeds), format_loss),
         "one_cycle": ("one_cycle", lambda: one_cycle_table(args.index, templates),
                       format_one_cycle),
         "placement": ("watcher_placement", lambda: placement_table(args.index, templates),

@@ -502,9 +502,10 @@ def evidence_curve(templates: list[GaitTemplate], features: str,
     """The population model's open set as :func:`rank_subjects_llr` decides: for each subject
     the model is refitted on everyone else; its trials are identified among all other
     subjects' templates (impostors) and, one trial held out at a time, among the rest of the
-    gallery (genuine), and scored by the top subject's log-likelihood ratio.  The model is
-    fitted within one skeleton family: a template of another family brings no evidence, and
-    a probe with none of its own family in the gallery is never accepted (``-inf``)."""
+    gallery (genuine), and scored by the top subject's log-likelihood ratio.  As in
+    :func:`rank_subjects_llr`, evidence holds within one skeleton family: a template of
+    another family brings none, and a probe with none of its own family in the gallery is
+    never accepted (``-inf``)."""
     same = same_family(templates)
 
     def score_rows(train: np.ndarray, probes: np.ndarray) -> np.ndarray:
