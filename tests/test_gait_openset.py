@@ -118,15 +118,27 @@ def test_impostor_scores_never_see_the_probes_subject(walks, monkeypatch):
     trained_on = []
     real_fit = likelihood.fit_population
 
-    def spy(ts, features, components=likelihood.DYNAMICS_COMPONENTS):
+    def spy(ts, features, components=likelihood.DYNAMICS_COMPONENTS, **kw):
         trained_on.append({t.subject for t in ts})
-        return real_fit(ts, features, components)
+        return real_fit(ts, features, components, **kw)
 
     monkeypatch.setattr(likelihood, "fit_population", spy)
-    curve = evidence_curve(templates, "posture")
+    curve = evidence_curve(templates, "posture", shrink=0.3)
     subjects = sorted({t.subject for t in templates})
     # one model per held-out subject, fitted on everyone else
     assert [sorted(set(subjects) - s) for s in trained_on] == [[s] for s in subjects]
+    # with the shrinkage chosen per fold (the default), every fit of a fold, the choice's
+    # inner fits too, still leaves the fold's subject out
+    trained_on.clear()
+    nested = evidence_curve(templates, "posture")
+    assert set(nested.fold_shrink) == set(subjects)
+    assert set(nested.fold_shrink.values()) <= set(likelihood.SHRINK_CHOICES)
+    scoring = [k for k, s in enumerate(trained_on) if len(s) == len(subjects) - 1]
+    assert len(scoring) == len(subjects)  # the fold's model comes last in each fold
+    start = 0
+    for k, held in zip(scoring, [set(subjects) - trained_on[k] for k in scoring], strict=True):
+        assert all(not (held & fit) for fit in trained_on[start:k + 1])
+        start = k + 1
     assert len(curve.impostor) == len(templates) and len(curve.genuine) == len(templates)
     assert curve.eer == 0.0  # the synthetic walkers are well apart
     tau = curve.threshold_at(0.0)
@@ -205,9 +217,9 @@ def test_calibrate_live_keeps_the_protocol(walks, monkeypatch):
     fitted_on = []
     real_fit = likelihood.fit_population
 
-    def spy(ts, features, components=likelihood.DYNAMICS_COMPONENTS, windows=None):
+    def spy(ts, features, components=likelihood.DYNAMICS_COMPONENTS, windows=None, **kw):
         fitted_on.append(({t.subject for t in ts}, {w.subject for w in windows or ()}))
-        return real_fit(ts, features, components, windows)
+        return real_fit(ts, features, components, windows, **kw)
 
     monkeypatch.setattr(likelihood, "fit_population", spy)
     model = fit_population(templates, "fused")
@@ -440,7 +452,8 @@ def test_open_set_identifies_as_the_closed_set_table(shared_data):
     index = shared_data / "amass-cmu" / "walk" / "walk_index.csv"
     templates, _ = index_templates(read_index(index), 36)
     closed = leave_one_trial_out(templates, features="dynamics")
-    curve = evidence_curve(templates, "dynamics")
+    # (identification does not depend on the model: one fixed shrinkage keeps this cheap)
+    curve = evidence_curve(templates, "dynamics", shrink=likelihood.SHRINK_WITHIN)
     subjects = [t.subject for t in templates]
     trials = {s: {t.trial for t in templates if t.subject == s} for s in subjects}
     probes = [i for i, s in enumerate(subjects) if len(trials[s]) >= 2]

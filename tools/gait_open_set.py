@@ -4,13 +4,17 @@ enrolment-spread normalisation, best-vs-second ratio and the population log-like
 
     .venv/bin/python -m tools.gait_open_set [--index walk_index.csv] [--samples 106]
                                             [--out out/] [--json] [--live]
-                                            [--same-person A=B ...]
+                                            [--same-person A=B ...] [--gallery DIR]
+                                            [--camera-noise 1 2]
 
 One protocol for every score (gateway/gait/likelihood.py ``leave_one_subject_out``): impostor
 scores with the probe's subject out of the gallery AND out of everything fitted (metric,
 principal components, spread prior), genuine scores leave-one-trial-out.  ``llr`` identifies
 with the feature set's own ranking and verifies with the ratio (as ``gait match`` does with a
-calibrated gallery), and so do its variants: ``llr-no-tempo`` (posture and cycle curves only),
+calibrated gallery), its model's within-subject shrinkage chosen inside each fold on the
+training subjects alone (nested, as ``gait calibrate`` chooses it on a background set;
+``llr-fixed`` keeps the former fixed 0.3), and so do its variants: ``llr-no-tempo``
+(posture and cycle curves only),
 ``llr-snorm`` (symmetric score normalisation against a cohort of the training subjects'
 templates), ``llr-set`` (the enrolled subject's templates as one set: the two-covariance
 posterior of the walker given all of them); the other scores identify and verify by themselves.
@@ -19,12 +23,21 @@ together) with replacement.  Prints EER and the
 false-non-match rate at 1 % false matches (threshold read off this very curve: an optimistic
 operating point, see the held-out column for how a threshold carries to unseen walkers), and
 writes the FMR/FNMR curves as a PNG.
+
+For the ``llr`` rows it also judges the stored default threshold (``--gallery DIR``: the one
+``gait calibrate`` stored there; else the one it would store calibrating on this index) on
+the curve, and lists what the curve is made of: the look-alike subject pairs (impostor
+probes at or above the EER threshold, by probe subject and the subject they were taken for)
+and the genuine-side outliers (genuine probes below it, or identified as someone else).
+``--camera-noise`` adds the same ``llr`` rows on the camera path's fitted walks (keypoints
+synthesised at that noise, enrolled from the camera as well).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
 import time
@@ -34,12 +47,15 @@ import numpy as np
 
 from gateway.formats import read_motion
 from gateway.gait.dataset import index_templates, index_windows, read_index
+from gateway.gait.gallery import Gallery
 from gateway.gait.likelihood import (
     BLOCKS,
+    SHRINK_WITHIN,
     TARGET_FMR,
     EvidenceCurve,
     WindowScores,
     best_per_subject,
+    calibrate,
     calibrate_live,
     evidence_curve,
     evidence_from,
@@ -64,7 +80,7 @@ GALLERY_DEPENDENT = {"distance": "no", "mahalanobis": "no", "within-z": "no",
                      "own-spread": "no (the subject's own templates)",
                      "ratio": "yes (second-best enrolled subject)", "llr": "no",
                      "llr-no-tempo": "no", "llr-snorm": "no (a fixed background cohort)",
-                     "llr-set": "no (the subject's own templates)"}
+                     "llr-set": "no (the subject's own templates)", "llr-fixed": "no"}
 #: Subject resamplings behind the EER interval.
 BOOTSTRAP = 500
 
@@ -203,6 +219,124 @@ def eer_interval(curve: EvidenceCurve, subjects: np.ndarray, rounds: int = BOOTS
         imp = np.concatenate([curve.impostor[curve.impostor_subjects == s] for s in pick])
         eers.append(evidence_from(gen, imp, np.zeros(len(imp))).eer)
     return float(np.percentile(eers, 5)), float(np.percentile(eers, 95))
+
+
+def look_alike_pairs(curve: EvidenceCurve, subjects: np.ndarray, threshold: float) -> list:
+    """Impostor probes at or above ``threshold`` grouped by (probe subject, subject taken
+    for): how many of the probe subject's impostor probes, the highest ratio and the trials;
+    most probes first."""
+    pairs: dict[tuple[str, str], dict] = {}
+    total: dict[str, int] = {}
+    for k, score in enumerate(curve.impostor):
+        probe = str(curve.impostor_subjects[k])
+        total[probe] = total.get(probe, 0) + 1
+        if score < threshold:
+            continue
+        top = curve.impostor_top[k] if curve.impostor_top else ""
+        row = pairs.setdefault((probe, top), {"probe_subject": probe, "taken_for": top,
+                                              "probes": 0, "max_score": -np.inf,
+                                              "trials": []})
+        row["probes"] += 1
+        row["max_score"] = max(row["max_score"], float(score))
+        if len(curve.impostor_probes):
+            row["trials"].append(int(curve.impostor_probes[k]))
+    for row in pairs.values():
+        row["of"] = total[row["probe_subject"]]
+    return sorted(pairs.values(), key=lambda r: (-r["probes"], -r["max_score"],
+                                                 r["probe_subject"]))
+
+
+def genuine_outliers(curve: EvidenceCurve, subjects: np.ndarray, threshold: float) -> list:
+    """Genuine probes below ``threshold`` (misidentified ones score −∞ and come first), each
+    with its template index, subject, score and the subject it was identified as."""
+    out = []
+    for k in np.argsort(curve.genuine, kind="stable"):
+        score = float(curve.genuine[k])
+        if score >= threshold:
+            break
+        i = int(curve.genuine_probes[k])
+        out.append({"probe": i, "subject": str(subjects[i]), "score": score,
+                    "identified_as": curve.genuine_top[k] if curve.genuine_top else ""})
+    return out
+
+
+def stored_threshold(templates: list, features: str, gallery: Path | None) -> tuple:
+    """The default threshold as stored: ``gallery``'s calibration (``gait calibrate``), or
+    the one calibrating on ``templates`` would store; with where it came from."""
+    if gallery is not None:
+        model = Gallery(gallery).models().get(features)
+        if model is None:
+            raise SystemExit(f"gait_open_set: {gallery}: no {features} population model "
+                             f"(run gait calibrate)")
+        return model.threshold, f"stored in {gallery}"
+    model, _ = calibrate(templates, features)
+    return model.threshold, (f"gait calibrate on this index (shrinkage "
+                             f"{model.blocks[0].shrink_within:g})")
+
+
+def llr_report(templates: list, curve: EvidenceCurve, features: str,
+               gallery: Path | None) -> dict:
+    """The ``llr`` curve judged at the stored default threshold, with its listing."""
+    subjects = np.array([t.subject for t in templates])
+    names = [f"{t.trial}" for t in templates]
+    tau, origin = stored_threshold(templates, features, gallery)
+    fmr, fnmr = curve.rates_at(tau)
+    pairs = look_alike_pairs(curve, subjects, curve.eer_threshold)
+    for row in pairs:
+        row["trials"] = [names[i] for i in row["trials"]]
+    outliers = genuine_outliers(curve, subjects, curve.eer_threshold)
+    for row in outliers:
+        row["trial"] = templates[row["probe"]].trial
+    shrinks: dict[str, int] = {}
+    for value in curve.fold_shrink.values():
+        shrinks[f"{value:g}"] = shrinks.get(f"{value:g}", 0) + 1
+    return {"features": features, "stored_threshold": tau, "threshold_from": origin,
+            "fmr_at_stored": fmr, "fnmr_at_stored": fnmr, "eer": curve.eer,
+            "eer_threshold": curve.eer_threshold, "fold_shrink": shrinks,
+            "look_alike_pairs": pairs, "genuine_outliers": outliers}
+
+
+def print_llr_report(r: dict, interval: tuple, label: str = "") -> None:
+    low, high = interval
+    print(f"\n{label}{r['features']} llr: EER {100 * r['eer']:.1f}% (90 % over subjects "
+          f"{100 * low:.1f}-{100 * high:.1f}%); shrinkage chosen per fold "
+          + ", ".join(f"{k} x{v}" for k, v in sorted(r["fold_shrink"].items())))
+    print(f"  stored default threshold {r['stored_threshold']:.2f} nats ({r['threshold_from']}):"
+          f" FMR {100 * r['fmr_at_stored']:.1f}%, FNMR {100 * r['fnmr_at_stored']:.1f}%")
+    print(f"  look-alike pairs (impostor probes at or above the EER threshold "
+          f"{r['eer_threshold']:.2f}):")
+    for p in r["look_alike_pairs"]:
+        print(f"    {p['probe_subject']:>4} taken for {p['taken_for']:<4} {p['probes']:>2} of "
+              f"{p['of']:>2} probes, max {p['max_score']:6.2f}: {' '.join(p['trials'])}")
+    print("  genuine-side outliers (below the EER threshold; -inf: identified as someone "
+          "else):")
+    for g in r["genuine_outliers"]:
+        print(f"    {g['trial']:<9} {g['subject']:>4} {g['score']:8.2f}"
+              + (f"  identified as {g['identified_as']}" if g["identified_as"] != g["subject"]
+                 else ""))
+
+
+def camera_report(index: Path, samples: int, noise_cm: float) -> dict:
+    """The ``llr`` open set on the camera path's fitted walks (enrolled from the camera too,
+    the model calibrated on camera walks), per feature set, beside its closed-set rank-1."""
+    from tools.gait_camera import camera_templates
+    from tools.gait_camera import rank1 as camera_rank1
+
+    cpu = time.process_time()
+    cam, skipped = camera_templates(read_index(index), samples, noise_cm)
+    cpu = time.process_time() - cpu
+    subjects = np.array([t.subject for t in cam])
+    out = {"noise_cm": noise_cm, "templates": len(cam), "skipped": [t for t, _ in skipped],
+           "camera_cpu_s": cpu, "rows": []}
+    for features in ("posture", "fused"):
+        curve = evidence_curve(cam, features)
+        report = llr_report(cam, curve, features, None)
+        report["eer_90pct"] = list(eer_interval(curve, subjects))
+        report["rank1"] = camera_rank1(cam, cam, features)["rank1"]
+        report["held_out_fmr"] = curve.held_out_fmr()[0]
+        report["fnmr_at_fmr_1pct"] = curve.rates_at(curve.threshold_at(TARGET_FMR))[1]
+        out["rows"].append(report)
+    return out
 
 
 def live_windows(templates: list, windows: list, features: str, threshold: float) -> dict:
@@ -364,6 +498,7 @@ def curves_for(templates: list, features: str) -> dict:
         "own-spread": leave_one_subject_out(templates, spread_rows, spread_agg),
         "ratio": leave_one_subject_out(templates, ratio_rows, ratio_agg),
         "llr": evidence_curve(templates, features),
+        "llr-fixed": evidence_curve(templates, features, shrink=SHRINK_WITHIN),
     }
     identify = identification(templates, features)
     for variant in (("no-tempo",) if "tempo" in BLOCKS[features] else ()) + ("snorm", "set"):
@@ -411,6 +546,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--live", action="store_true",
                         help="also stream every trial through the live watcher (the daemon's "
                         "path) and score each analysed window")
+    parser.add_argument("--gallery", type=Path,
+                        help="judge this calibrated gallery's stored threshold (default: the "
+                        "threshold gait calibrate would store calibrating on --index)")
+    parser.add_argument("--camera-noise", type=float, nargs="*", default=[], metavar="CM",
+                        help="also the llr rows on the camera path at these keypoint noises "
+                        "(cm), enrolled and calibrated from the camera")
     parser.add_argument("--chain", type=int, default=2, metavar="K",
                         help="with --live: also sum the evidence of K non-overlapping windows "
                         "of a walker (an analysis, not the daemon's path; default 2)")
@@ -438,6 +579,10 @@ def main(argv: list[str] | None = None) -> int:
                          "fmr_at_threshold": curve.rates_at(tau)[0], "held_out_fmr": held,
                          "rank1": float(np.isfinite(curve.genuine).mean()),
                          "gallery_dependent": GALLERY_DEPENDENT[name]})
+    reports = {f: llr_report(templates, curves["llr"], f, args.gallery)
+               for f, curves in results.items()}
+    intervals = {r["features"]: r["eer_90pct"] for r in rows if r["score"] == "llr"}
+    camera = [camera_report(args.index, args.samples, n) for n in args.camera_noise]
     features_live = "fused"
     live = None
     if args.live:
@@ -448,7 +593,9 @@ def main(argv: list[str] | None = None) -> int:
     elapsed = time.perf_counter() - started
     report = {"index": str(args.index), "samples": args.samples, "templates": len(templates),
               "same_person": merged,
-              "skipped": len(skipped), "rows": rows, "live": live, "seconds": elapsed,
+              "skipped": len(skipped), "rows": rows, "llr": reports, "camera": camera,
+              "live": live, "seconds": elapsed, "cpu_s": time.process_time(),
+              "load_average": list(os.getloadavg()),
               "plot": str(png),
               "machine": f"{platform.machine()} {platform.python_version()}"}
     (args.out / "gait_open_set.json").write_text(json.dumps(report, indent=1))
@@ -468,9 +615,24 @@ def main(argv: list[str] | None = None) -> int:
               f"{100 * low:6.1f}-{100 * high:4.1f}% "
               f"{100 * r['fnmr_at_fmr_1pct']:7.1f}% {100 * r['held_out_fmr']:11.1f}% "
               f"{100 * r['rank1']:6.1f}%  {r['gallery_dependent']}")
+    for features, r in reports.items():
+        print_llr_report(r, intervals[features])
+    for c in camera:
+        print(f"\nCamera path at {c['noise_cm']:g} cm ({c['templates']} fitted walks, "
+              f"enrolled and calibrated from the camera; skipped {', '.join(c['skipped'])})")
+        for r in c["rows"]:
+            print(f"  {r['features']:<8} rank-1 {100 * r['rank1']:5.1f}%  EER "
+                  f"{100 * r['eer']:5.1f}% ({100 * r['eer_90pct'][0]:.1f}-"
+                  f"{100 * r['eer_90pct'][1]:.1f}%)  FNMR@1% {100 * r['fnmr_at_fmr_1pct']:5.1f}%"
+                  f"  stored {r['stored_threshold']:.2f}: FMR {100 * r['fmr_at_stored']:.1f}% "
+                  f"FNMR {100 * r['fnmr_at_stored']:.1f}%  held-out FMR "
+                  f"{100 * r['held_out_fmr']:.1f}%")
+        for r in c["rows"]:
+            print_llr_report(r, r["eer_90pct"], f"camera {c['noise_cm']:g} cm, ")
     if live is not None:
         print_live(live, features_live)
-    print(f"\n{elapsed:.1f} s on {report['machine']}; curves in {png}")
+    print(f"\n{elapsed:.1f} s ({report['cpu_s']:.0f} CPU s, load average "
+          f"{report['load_average'][0]:.1f}) on {report['machine']}; curves in {png}")
     return 0
 
 

@@ -54,6 +54,7 @@ from gateway.gait.match import (
 from gateway.progress import track
 from tools.gait_camera import camera_templates
 from tools.gait_camera import rank1 as camera_rank1
+from tools.gait_open_set import eer_interval
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -324,7 +325,9 @@ def main(argv: list[str] | None = None) -> int:
             "fmr_at_threshold": curve.rates_at(tau)[0],
             "fnmr_at_threshold": curve.rates_at(tau)[1], "held_out_fmr": held,
             "fold_thresholds": taus, "rank1_llr": float(np.isfinite(curve.genuine).mean()),
-            "genuine": len(curve.genuine), "impostor": len(curve.impostor)})
+            "genuine": len(curve.genuine), "impostor": len(curve.impostor),
+            # the EER's 90 % interval over subject resamplings (tools/gait_open_set.py)
+            "eer_90pct": list(eer_interval(curve, np.array([t.subject for t in templates])))})
     plot_misses(templates, misses, args.out / "table_4_misses.png")
     open_rows = []
     for name, curve in curves.items():
@@ -398,10 +401,12 @@ def main(argv: list[str] | None = None) -> int:
               f"{100 * r['fmr_at_default']:5.1f}% {100 * r['fnmr_at_default']:5.1f}%")
     print("\nOpen set, population model (log-likelihood ratio; model refitted without each "
           "probe's subject)")
-    print(f"  {'features':<9} {'EER':>6} {'tau@1%':>7} {'FMR':>6} {'FNMR':>6} "
-          f"{'held-out FMR':>12} {'rank-1':>7}")
+    print(f"  {'features':<9} {'EER':>6} {'90% (subj.)':>11} {'tau@1%':>7} {'FMR':>6} "
+          f"{'FNMR':>6} {'held-out FMR':>12} {'rank-1':>7}")
     for r in llr_rows:
-        print(f"  {r['features']:<9} {100 * r['eer']:5.1f}% {r['threshold_fmr_1pct']:7.2f} "
+        low, high = r["eer_90pct"]
+        print(f"  {r['features']:<9} {100 * r['eer']:5.1f}% {100 * low:5.1f}-{100 * high:4.1f}% "
+              f"{r['threshold_fmr_1pct']:7.2f} "
               f"{100 * r['fmr_at_threshold']:5.1f}% {100 * r['fnmr_at_threshold']:5.1f}% "
               f"{100 * r['held_out_fmr']:11.1f}% {100 * r['rank1_llr']:6.1f}%")
     if camera:

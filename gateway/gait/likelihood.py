@@ -13,7 +13,10 @@ sparse part earns much, so one threshold (in nats) holds for every enrolled walk
 not depend on who else is enrolled.  Posture, cycle curves and tempo (speed, stride duration)
 are modelled as separate blocks and a feature set's score is the sum of its blocks' ratios.
 The model is fitted on a background set of walks and stored in the gallery
-(:mod:`gateway.gait.gallery`), never refitted as people enrol.
+(:mod:`gateway.gait.gallery`), never refitted as people enrol.  How far ``W``'s correlations
+are trusted (its shrinkage towards the diagonal) is chosen on the background walks themselves
+by an inner subject-fold protocol (:func:`select_shrink`); the open-set curve repeats that
+choice inside every leave-one-subject-out fold, so the held-out walker is in no choice.
 
 A live window (the daemon's probe: two strides of each foot) is a noisier sample of its
 walker than a whole trial, so its ratio under the whole-trial ``W`` claims more than the
@@ -53,9 +56,17 @@ from gateway.gait.match import (
 #: dimensions would be noise.
 DYNAMICS_COMPONENTS = 20
 #: Shrinkage of each covariance towards its own diagonal (scale-free, so the posture and
-#: dynamics blocks need no relative weight).
+#: dynamics blocks need no relative weight).  ``SHRINK_WITHIN`` is the fixed value a caller
+#: gets when it names none; calibration chooses the within shrinkage among
+#: ``SHRINK_CHOICES`` on the background walks themselves (:func:`select_shrink`).
 SHRINK_WITHIN = 0.3
 SHRINK_BETWEEN = 0.3
+#: Within-subject shrinkages the calibration chooses among: the pooled within covariance is
+#: estimated from ~70 degrees of freedom, and how far its correlations can be trusted is a
+#: property of the background set, not a constant.
+SHRINK_CHOICES = (0.3, 0.5, 0.7, 0.9)
+#: Subject folds of the selection's inner protocol (each fold's subjects out of the fit).
+SELECTION_FOLDS = 5
 #: Target false-match rate of the stored default threshold (the issue's ≤ 1 %).
 TARGET_FMR = 0.01
 
@@ -84,6 +95,8 @@ class BlockModel:
     basis: np.ndarray | None = None
     #: within-subject covariance of a live window about its walker (None: not fitted)
     window_within: np.ndarray | None = None
+    #: shrinkage of ``within`` towards its diagonal (the live part is shrunk alike)
+    shrink_within: float = SHRINK_WITHIN
 
     def vectors(self, templates: list[GaitTemplate]) -> np.ndarray:
         """Feature rows of the block; a template without a tempo gives a row of NaN."""
@@ -182,10 +195,12 @@ def within_between(x: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.nd
 
 
 def fit_block(templates: list[GaitTemplate], block: str,
-              components: int = DYNAMICS_COMPONENTS) -> BlockModel:
+              components: int = DYNAMICS_COMPONENTS,
+              shrink_within: float = SHRINK_WITHIN) -> BlockModel:
     labels = np.array([t.subject for t in templates])
     samples = int(templates[0].samples)
-    model = BlockModel(block, samples, np.zeros(0), np.zeros((0, 0)), np.zeros((0, 0)))
+    model = BlockModel(block, samples, np.zeros(0), np.zeros((0, 0)), np.zeros((0, 0)),
+                       shrink_within=shrink_within)
     if block == "dynamics":
         counts = {t.samples for t in templates}
         if len(counts) > 1:
@@ -203,8 +218,20 @@ def fit_block(templates: list[GaitTemplate], block: str,
     x = model.vectors(templates)
     within, between, _ = within_between(x, labels)
     model.mean = x.mean(0)
-    model.within = _shrunk(within, SHRINK_WITHIN)
+    model.within = _shrunk(within, shrink_within)
     model.between = _shrunk(between, SHRINK_BETWEEN)
+    spread = x.std(0)
+    dead = spread <= 1e-9 * max(float(spread.max()), 1e-300)
+    if dead.any():
+        # A feature no background template varies (the camera path's body has no foot and
+        # one trunk segment: those leans read 0 for everyone) must carry no evidence: alone,
+        # with a between variance far below its within variance, it adds nothing to either
+        # likelihood (and keeps both covariances invertible).
+        scale = float(np.mean(np.diag(model.within)[~dead])) if (~dead).any() else 1.0
+        for cov, value in ((model.within, scale), (model.between, 1e-9 * scale)):
+            cov[dead, :] = 0.0
+            cov[:, dead] = 0.0
+            cov[dead, dead] = value
     return model
 
 
@@ -235,12 +262,13 @@ def window_within(block: BlockModel, windows: list[GaitTemplate]) -> np.ndarray:
         dof += len(own) - 1
     if dof < 1:
         raise GaitError("fitting the live-window model needs windows of a subject's two trials")
-    return _shrunk(scatter / dof, SHRINK_WITHIN)
+    return _shrunk(scatter / dof, block.shrink_within)
 
 
 def fit_population(templates: list[GaitTemplate], features: str,
                    components: int = DYNAMICS_COMPONENTS,
-                   windows: list[GaitTemplate] | None = None) -> PopulationModel:
+                   windows: list[GaitTemplate] | None = None,
+                   shrink_within: float = SHRINK_WITHIN) -> PopulationModel:
     """The model of ``features`` over a background set of templates (≥ 3 subjects); with
     ``windows`` (live window templates of the same background walks) also its live part."""
     if features not in BLOCKS:
@@ -249,7 +277,7 @@ def fit_population(templates: list[GaitTemplate], features: str,
     if len(subjects) < 3:
         raise GaitError(f"a population model needs walks of at least 3 subjects, "
                         f"found {len(subjects)}")
-    blocks = [fit_block(templates, b, components) for b in BLOCKS[features]]
+    blocks = [fit_block(templates, b, components, shrink_within) for b in BLOCKS[features]]
     if windows is not None:
         for block in blocks:
             block.window_within = window_within(block, windows)
@@ -338,6 +366,13 @@ class EvidenceCurve:
     #: many windows it gave); empty: every score alike
     genuine_weights: np.ndarray = field(default_factory=lambda: np.zeros(0))
     impostor_weights: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    #: the within shrinkage each held-out subject's model was fitted with (when chosen per fold)
+    fold_shrink: dict = field(default_factory=dict)
+    #: template index of each impostor probe, and the subject each probe was identified as
+    #: (impostor and genuine side; "" unknown): what the curve is made of
+    impostor_probes: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    impostor_top: list = field(default_factory=list)
+    genuine_top: list = field(default_factory=list)
 
     def _weights(self) -> tuple[np.ndarray, np.ndarray]:
         return (normalised(self.genuine_weights, len(self.genuine)),
@@ -440,21 +475,29 @@ def leave_one_subject_out(templates: list[GaitTemplate],
         return top, float(row[mask & (subjects == top)].max())
 
     genuine, impostor, impostor_of, genuine_of = [], [], [], []
+    impostor_at, impostor_top, genuine_top = [], [], []
     for s in sorted(set(subjects)):
         train = subjects != s
         mine = np.flatnonzero(~train)
         rows = score_rows(train, mine)
         for row, i in enumerate(mine):
-            impostor.append(judge(i, rows[row], train)[1])
+            top, score = judge(i, rows[row], train)
+            impostor.append(score)
             impostor_of.append(s)
+            impostor_at.append(i)
+            impostor_top.append(str(top))
             if trial_count[s] >= 2:
                 top, score = judge(i, rows[row], trials != trials[i])
                 genuine.append(score if top == s else -np.inf)
                 genuine_of.append(i)
+                genuine_top.append(str(top))
     gen, imp = np.asarray(genuine, dtype=float), np.asarray(impostor, dtype=float)
     if not gen.size:
         raise GaitError("no subject has two trials: no genuine scores to evaluate")
-    return evidence_from(gen, imp, np.asarray(impostor_of), np.asarray(genuine_of, dtype=int))
+    curve = evidence_from(gen, imp, np.asarray(impostor_of), np.asarray(genuine_of, dtype=int))
+    curve.impostor_probes = np.asarray(impostor_at, dtype=int)
+    curve.impostor_top, curve.genuine_top = impostor_top, genuine_top
+    return curve
 
 
 def evidence_from(genuine: np.ndarray, impostor: np.ndarray, impostor_subjects: np.ndarray,
@@ -494,28 +537,125 @@ def identification(templates: list[GaitTemplate], features: str,
     return identify
 
 
+def restricted(identify: Callable[[int, np.ndarray], str], keep: np.ndarray
+               ) -> Callable[[int, np.ndarray], str]:
+    """``identify`` over the ``keep`` ed templates only, indexed as they are among themselves
+    (an inner protocol on a training subset, identified exactly as the outer one)."""
+    index = np.flatnonzero(keep)
+
+    def inner(i: int, mask: np.ndarray) -> str:
+        full = np.zeros(len(keep), dtype=bool)
+        full[index] = mask
+        return identify(int(index[i]), full)
+    return inner
+
+
+@dataclass
+class ShrinkChoice:
+    """The within shrinkage :func:`select_shrink` chose and the inner EER of every choice."""
+
+    shrink: float
+    eer: dict = field(default_factory=dict)
+    #: why no choice was made (too few subjects to hold some out), "" when one was
+    reason: str = ""
+
+
+def select_shrink(templates: list[GaitTemplate], features: str,
+                  components: int = DYNAMICS_COMPONENTS,
+                  choices: tuple[float, ...] = SHRINK_CHOICES, folds: int = SELECTION_FOLDS,
+                  identify: Callable[[int, np.ndarray], str] | None = None,
+                  distance: str = DEFAULT_DISTANCE) -> ShrinkChoice:
+    """The within-subject shrinkage with the lowest open-set EER on ``templates`` alone (ties:
+    the lower false-non-match rate at 1 % false matches, then the smaller shrinkage).
+
+    Inner protocol: the subjects in ``folds`` groups; each group's trials are scored by the
+    model fitted without the group, identified as the outer protocol identifies them
+    (``identify``, default :func:`identification` over ``templates``) and judged by the top
+    subject's ratio (impostor: the probe's subject out of the gallery; genuine: its own trial
+    out).  Whoever calls this on a training subset keeps its test subjects out of every
+    choice.  Too few subjects to fit without a group: :data:`SHRINK_WITHIN`, with the reason."""
+    subjects = np.array([t.subject for t in templates])
+    trials = np.array([t.trial for t in templates])
+    names = sorted(set(subjects))
+    folds = min(folds, len(names))
+    fold_of = {s: k % folds for k, s in enumerate(names)}
+    fold = np.array([fold_of[s] for s in subjects])
+    smallest_train = min(len(names) - sum(1 for s in names if fold_of[s] == k)
+                         for k in range(folds)) if folds else 0
+    if smallest_train < 3:
+        return ShrinkChoice(SHRINK_WITHIN, reason=f"{len(names)} subjects: too few to fit "
+                            f"a model without {folds and len(names) // folds} of them")
+    identify = identify or identification(templates, features, distance)
+    several = {s for s in names if len(set(trials[subjects == s])) >= 2}
+    imp_top = [identify(i, subjects != subjects[i]) for i in range(len(templates))]
+    gen_top = [identify(i, trials != trials[i]) if subjects[i] in several else None
+               for i in range(len(templates))]
+    judged: dict[float, tuple[float, float]] = {}
+    for choice in choices:
+        scores = np.zeros((len(templates), len(templates)))
+        try:
+            for k in range(folds):
+                test = fold == k
+                model = fit_population([t for t, f in zip(templates, test, strict=True)
+                                        if not f], features, components,
+                                       shrink_within=choice)
+                scores[test] = model.scores([templates[i] for i in np.flatnonzero(test)],
+                                            templates)
+        except GaitError as exc:
+            return ShrinkChoice(SHRINK_WITHIN, reason=f"a fold cannot be fitted: {exc}")
+        gen, imp = [], []
+        for i in range(len(templates)):
+            imp.append(scores[i, subjects == imp_top[i]].max())
+            if gen_top[i] is not None:
+                own = (subjects == gen_top[i]) & (trials != trials[i])
+                gen.append(scores[i, own].max() if gen_top[i] == subjects[i] else -np.inf)
+        if not gen:
+            return ShrinkChoice(SHRINK_WITHIN, reason="no subject has two trials")
+        curve = evidence_from(np.asarray(gen), np.asarray(imp), subjects)
+        judged[choice] = (curve.eer, curve.rates_at(curve.threshold_at(TARGET_FMR))[1])
+    best = min(choices, key=lambda c: (*judged[c], c))
+    return ShrinkChoice(best, {c: e for c, (e, _) in judged.items()})
+
+
 def evidence_curve(templates: list[GaitTemplate], features: str,
                    components: int = DYNAMICS_COMPONENTS,
-                   distance: str = DEFAULT_DISTANCE) -> EvidenceCurve:
+                   distance: str = DEFAULT_DISTANCE,
+                   shrink: float | None = None) -> EvidenceCurve:
     """The population model's open set as :func:`rank_subjects_llr` decides: for each subject
     the model is refitted on everyone else; its trials are identified among all other
     subjects' templates (impostors) and, one trial held out at a time, among the rest of the
-    gallery (genuine), and scored by the top subject's log-likelihood ratio."""
+    gallery (genuine), and scored by the top subject's log-likelihood ratio.
+
+    ``shrink``: the within shrinkage of every fold's model; ``None`` (the default) chooses it
+    as :func:`calibrate` does, by :func:`select_shrink` on that fold's training subjects
+    alone (nested: the held-out subject is in no choice).  The choices are in
+    ``fold_shrink``."""
+    identify = identification(templates, features, distance)
+    chosen: list[float] = []
+
     def score_rows(train: np.ndarray, probes: np.ndarray) -> np.ndarray:
-        model = fit_population([t for t, keep in zip(templates, train, strict=True) if keep],
-                               features, components)
+        kept = [t for t, keep in zip(templates, train, strict=True) if keep]
+        value = shrink if shrink is not None else select_shrink(
+            kept, features, components, identify=restricted(identify, train)).shrink
+        chosen.append(value)
+        model = fit_population(kept, features, components, shrink_within=value)
         return model.scores([templates[i] for i in probes], templates)
 
-    return leave_one_subject_out(templates, score_rows,
-                                 identify=identification(templates, features, distance))
+    curve = leave_one_subject_out(templates, score_rows, identify=identify)
+    curve.fold_shrink = dict(zip(sorted({t.subject for t in templates}), chosen, strict=True))
+    return curve
 
 
 def calibrate(templates: list[GaitTemplate], features: str, fmr: float = TARGET_FMR,
-              components: int = DYNAMICS_COMPONENTS) -> tuple[PopulationModel, EvidenceCurve]:
-    """The model fitted on all background templates, with the threshold that kept false
-    matches at or below ``fmr`` leave-one-subject-out on them."""
-    curve = evidence_curve(templates, features, components)
-    model = fit_population(templates, features, components)
+              components: int = DYNAMICS_COMPONENTS, shrink: float | None = None
+              ) -> tuple[PopulationModel, EvidenceCurve]:
+    """The model fitted on all background templates, its within shrinkage chosen on them
+    (:func:`select_shrink`; or ``shrink``), with the threshold that kept false matches at or
+    below ``fmr`` leave-one-subject-out on them (every fold at that shrinkage)."""
+    value = shrink if shrink is not None else \
+        select_shrink(templates, features, components).shrink
+    curve = evidence_curve(templates, features, components, shrink=value)
+    model = fit_population(templates, features, components, shrink_within=value)
     model.threshold = curve.threshold_at(fmr)
     return model, curve
 
@@ -557,7 +697,7 @@ def recording_weights(windows: list[GaitTemplate]) -> np.ndarray:
 
 def score_windows(templates: list[GaitTemplate], windows: list[GaitTemplate], features: str,
                   components: int = DYNAMICS_COMPONENTS, distance: str = DEFAULT_DISTANCE,
-                  live: bool = True) -> WindowScores:
+                  live: bool = True, shrink_within: float = SHRINK_WITHIN) -> WindowScores:
     """Judge every background window as the daemon's watcher does
     (:func:`rank_subjects_llr`: the feature set's ranking identifies, the top subject's best
     ratio verifies), with the model refitted without the window's subject (its live part on
@@ -577,7 +717,8 @@ def score_windows(templates: list[GaitTemplate], windows: list[GaitTemplate], fe
         train = subjects != s
         model = fit_population([t for t, k in zip(templates, train, strict=True) if k],
                                features, components,
-                               windows=[w for w in windows if w.subject != s] if live else None)
+                               windows=[w for w in windows if w.subject != s] if live else None,
+                               shrink_within=shrink_within)
         probes = [windows[k] for k in mine]
         llr = model.scores(probes, templates, live)
         lists = rank_list_distances(probes, templates, distance, "both", features)
@@ -604,7 +745,8 @@ def calibrate_live(model: PopulationModel, templates: list[GaitTemplate],
     """Fit ``model``'s live part on all background ``windows`` and set its live threshold
     where false matches stayed at or below ``fmr`` of the windows (each trial weighing the
     same) leave-one-subject-out; returns the windows' scores (``.curve()``: the trade-off)."""
-    scores = score_windows(templates, windows, model.features, components)
+    scores = score_windows(templates, windows, model.features, components,
+                           shrink_within=model.blocks[0].shrink_within)
     for block in model.blocks:
         block.window_within = window_within(block, windows)
     model.windows = len(windows)
