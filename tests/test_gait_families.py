@@ -187,7 +187,8 @@ def test_open_set_curve_applies_the_family_rule_as_the_matcher(walks):
     # matcher's verification path with the model refitted without the probe's subject
     expected = []
     for s in sorted(set(subjects)):
-        model = fit_population([t for t in templates if t.subject != s], "fused")
+        model = fit_population([t for t in templates if t.subject != s], "fused",
+                               shrink_within=curve.fold_shrink[s])  # as that fold chose
         gallery = [t for t in templates if t.subject != s]
         for i in np.flatnonzero(subjects == s):
             best = rank_subjects_llr(templates[i], gallery, model)[0]

@@ -592,6 +592,7 @@ def select_shrink(templates: list[GaitTemplate], features: str,
     imp_top = [identify(i, subjects != subjects[i]) for i in range(len(templates))]
     gen_top = [identify(i, trials != trials[i]) if subjects[i] in several else None
                for i in range(len(templates))]
+    same = same_family(templates)  # evidence holds within one skeleton family
     judged: dict[float, tuple[float, float]] = {}
     for choice in choices:
         scores = np.zeros((len(templates), len(templates)))
@@ -601,16 +602,18 @@ def select_shrink(templates: list[GaitTemplate], features: str,
                 model = fit_population([t for t, f in zip(templates, test, strict=True)
                                         if not f], features, components,
                                        shrink_within=choice)
-                scores[test] = model.scores([templates[i] for i in np.flatnonzero(test)],
-                                            templates)
+                scores[test] = np.where(same[test], model.scores(
+                    [templates[i] for i in np.flatnonzero(test)], templates), -np.inf)
         except GaitError as exc:
             return ShrinkChoice(SHRINK_WITHIN, reason=f"a fold cannot be fitted: {exc}")
         gen, imp = [], []
         for i in range(len(templates)):
-            imp.append(scores[i, subjects == imp_top[i]].max())
+            top = subjects == imp_top[i]  # none: identification refused (another family)
+            imp.append(scores[i, top].max() if top.any() else -np.inf)
             if gen_top[i] is not None:
                 own = (subjects == gen_top[i]) & (trials != trials[i])
-                gen.append(scores[i, own].max() if gen_top[i] == subjects[i] else -np.inf)
+                gen.append(scores[i, own].max() if gen_top[i] == subjects[i] and own.any()
+                           else -np.inf)
         if not gen:
             return ShrinkChoice(SHRINK_WITHIN, reason="no subject has two trials")
         curve = evidence_from(np.asarray(gen), np.asarray(imp), subjects)
