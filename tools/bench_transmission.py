@@ -34,7 +34,8 @@ from tools.report import clip_at_30fps, publish  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
-NAMED = ROOT.parent / "shared" / "data" / "amass-cmu" / "named"
+NAMED = Path(os.environ.get("MOCAP_SHARED_DATA") or ROOT.parent / "shared" / "data"
+             ) / "amass-cmu" / "named"
 CLIPS = {"85_14": NAMED / "85_14_poses.bvh", "60_01": NAMED / "60_01_poses.bvh",
          "03_03*": NAMED / "uneven-terrain-36" / "36_04_poses.bvh"}
 SETTINGS = [(0.2, 12.0), (0.4, 12.0), (0.6, 12.0), (0.78, 28.0), (0.74, 35.0)]
@@ -58,7 +59,18 @@ def methods() -> dict[str, StreamParams]:
     for name in ("full", "half"):
         out[f"v2-ldpc@{name}"] = StreamParams(method="v2-ldpc", budget=BUDGETS[name],
                                               syndrome_bits=LDPC_ROWS)
-    return out
+    for name, budget in BUDGETS.items():
+        out[f"v3@{name}"] = StreamParams(method="v3", budget=budget)
+    return {n: p for n, p in out.items() if _selected(n)}
+
+
+#: ``--methods``: comma-separated name prefixes to run (all when empty); ildpc always runs
+#: (the rows' reference).  Set in the parent before the pool starts (workers inherit it).
+SELECTED: list[str] = []
+
+
+def _selected(name: str) -> bool:
+    return not SELECTED or name == "ildpc" or any(name.startswith(p) for p in SELECTED)
 
 
 def _bp() -> str:
@@ -70,12 +82,13 @@ def _bp() -> str:
 
 
 def one_seed(task: tuple) -> dict:
-    clip, loss, burst, seed, max_frames = task
+    clip, loss, burst, seed, max_frames, selected = task
+    SELECTED[:] = selected
     motion = clip_at_30fps(CLIPS[clip], max_frames)
     trace = loss_trace("thesis", trace_length(motion.frames), loss, burst, seed)
     out = {"clip": clip, "loss": loss, "burst": burst, "seed": seed}
     for name, params in methods().items():
-        if loss == 0 and not name.startswith("v2"):
+        if loss == 0 and not name.startswith(("v2", "v3")):
             continue
         bp = _bp() if params.uses_ldpc else "numpy"
         t0 = time.process_time()
@@ -110,7 +123,7 @@ def latency_ms(params: StreamParams, fps: float = 30.0) -> float:
 
 
 def markdown(table: list[dict], meta: dict) -> str:
-    names = list(methods())
+    names = [n for n in methods() if n in next(s for s in table if s["loss"] > 0)["methods"]]
     lines = ["## Transmission benchmark: RMSE (cm), mean ± standard error over seeds", "",
              f"Seeds per row: {meta['seeds']}; frames per clip: {meta['max_frames'] or 'all'}; "
              f"thesis loss model (burnt in); the same loss trace for every method of a seed. "
@@ -134,7 +147,7 @@ def markdown(table: list[dict], meta: dict) -> str:
         cells = [f"{ms[n]['rmse_cm']['mean']:.3f} ± {ms[n]['rmse_cm']['se']:.3f}" for n in names]
         lines.append(f"| {s['clip']} | {s['loss']:.0%}/{s['burst']:g} ({lr:.1%}/{mb:.1f}) | "
                      + " | ".join(cells) + " |")
-    zero = [s for s in table if s["loss"] == 0]
+    zero = [s for s in table if s["loss"] == 0 and "v2@half" in s["methods"]]
     if zero:
         lines += ["", "At 0 % loss (quantisation alone): " + ", ".join(
             f"{s['clip']} v2@half {s['methods']['v2@half']['rmse_cm']['mean']:.4f} cm"
@@ -144,8 +157,14 @@ def markdown(table: list[dict], meta: dict) -> str:
 
 def goals(table: list[dict]) -> dict:
     out: dict = {}
-    key = [s for s in table if s["clip"] == "85_14" and s["loss"] == 0.6 and s["burst"] == 12]
-    if key:
+    rows = [s for s in table if s["loss"] > 0]
+    have = set(rows[0]["methods"]) if rows else set()
+
+    def rmse(s: dict, n: str) -> float:
+        return s["methods"][n]["rmse_cm"]["mean"]
+
+    key = [s for s in rows if s["clip"] == "85_14" and s["loss"] == 0.6 and s["burst"] == 12]
+    if key and {"v2@full", "v2@half"} <= have:
         ms = key[0]["methods"]
         il, ilb = ms["ildpc"]["rmse_cm"]["mean"], ms["ildpc"]["bytes_per_frame"]["mean"]
         for n in ("v2@full", "v2@half"):
@@ -155,20 +174,26 @@ def goals(table: list[dict]) -> dict:
             out["v2@full_over_ildpc_rmse"] <= 0.25 and out["v2@full_over_ildpc_bytes"] <= 1.0)
         out["v2@half_goal_1.0x_at_half_bytes"] = bool(
             out["v2@half_over_ildpc_rmse"] <= 1.0 and out["v2@half_over_ildpc_bytes"] <= 0.5)
-    beats_rep, below_ildpc, full_below = [], [], []
-    for s in table:
-        if s["loss"] == 0:
-            continue
-        ms = s["methods"]
+    if key and all(f"{m}@{b}" in have for m in ("v2", "v3") for b in BUDGETS):
+        # v3 against v2 at the same budget: 0.75x at half and quarter, no worse at full.
         for b in BUDGETS:
-            beats_rep.append(ms[f"v2@{b}"]["rmse_cm"]["mean"]
-                             < ms[f"repetition@{b}"]["rmse_cm"]["mean"])
-        below_ildpc.append(ms["v2@half"]["rmse_cm"]["mean"] < ms["ildpc"]["rmse_cm"]["mean"])
-        full_below.append(ms["v2@full"]["rmse_cm"]["mean"] < ms["ildpc"]["rmse_cm"]["mean"])
-    out["v2_beats_repetition_rows"] = f"{sum(beats_rep)}/{len(beats_rep)}"
-    out["v2@half_below_ildpc_rows"] = f"{sum(below_ildpc)}/{len(below_ildpc)}"
-    out["v2@full_below_ildpc_rows"] = f"{sum(full_below)}/{len(full_below)}"
-    zero = [s["methods"]["v2@half"]["rmse_cm"]["mean"] for s in table if s["loss"] == 0]
+            out[f"v3@{b}_over_v2"] = rmse(key[0], f"v3@{b}") / rmse(key[0], f"v2@{b}")
+        out["v3_goal_85_14_60"] = bool(out["v3@half_over_v2"] <= 0.75
+                                       and out["v3@quarter_over_v2"] <= 0.75
+                                       and out["v3@full_over_v2"] <= 1.0)
+    if all(f"{m}@{b}" in have for m in ("v2", "v3") for b in BUDGETS):
+        below = [rmse(s, f"v3@{b}") < rmse(s, f"v2@{b}") for s in rows for b in BUDGETS]
+        out["v3_below_v2_cells"] = f"{sum(below)}/{len(below)}"
+    if all(f"{m}@{b}" in have for m in ("v2", "repetition") for b in BUDGETS):
+        beats = [rmse(s, f"v2@{b}") < rmse(s, f"repetition@{b}") for s in rows for b in BUDGETS]
+        out["v2_beats_repetition_rows"] = f"{sum(beats)}/{len(beats)}"
+    if {"v2@half", "v2@full"} <= have:
+        below = [rmse(s, "v2@half") < rmse(s, "ildpc") for s in rows]
+        full = [rmse(s, "v2@full") < rmse(s, "ildpc") for s in rows]
+        out["v2@half_below_ildpc_rows"] = f"{sum(below)}/{len(below)}"
+        out["v2@full_below_ildpc_rows"] = f"{sum(full)}/{len(full)}"
+    zero = [s["methods"][n]["rmse_cm"]["mean"] for s in table if s["loss"] == 0
+            for n in ("v2@half", "v3@half") if n in s["methods"]]
     if zero:
         out["quantisation_rmse_cm_max"] = max(zero)
     return out
@@ -196,7 +221,7 @@ def plot(table: list[dict], path: Path) -> None:
         row = [s for s in table if s["clip"] == clip and s["loss"] == 0.6 and s["burst"] == 12]
         if row:
             ms = row[0]["methods"]
-            for family in ("v2", "repetition", "erasure"):
+            for family in ("v2", "v3", "repetition", "erasure"):
                 pts = sorted((m["bytes_per_frame"]["mean"], m["rmse_cm"]["mean"],
                               m["rmse_cm"]["se"]) for n, m in ms.items()
                              if n.startswith(family + "@"))
@@ -205,13 +230,18 @@ def plot(table: list[dict], path: Path) -> None:
                     ax.errorbar(x, y, yerr=[2 * v for v in e], marker="o", capsize=3,
                                 label=family)
             for n in ("simple", "ildpc"):
+                if n not in ms:
+                    continue
                 ax.errorbar([ms[n]["bytes_per_frame"]["mean"]], [ms[n]["rmse_cm"]["mean"]],
                             yerr=[2 * ms[n]["rmse_cm"]["se"]], marker="s", capsize=3, label=n)
         _style(ax, f"{clip}: 60 % loss, burst 12 (±2 SE)", "bytes per frame")
         ax = axes[1][col]
         rows = sorted((s for s in table if s["clip"] == clip and s["burst"] == 12
                        and s["loss"] > 0), key=lambda s: s["loss"])
-        for n in ("simple", "ildpc", "erasure@half", "repetition@half", "v2@half", "v2@full"):
+        for n in ("simple", "ildpc", "erasure@half", "repetition@half", "v2@half", "v2@full",
+                  "v3@half", "v3@full"):
+            if not rows or n not in rows[0]["methods"]:
+                continue
             ax.errorbar([100 * s["loss"] for s in rows],
                         [s["methods"][n]["rmse_cm"]["mean"] for s in rows],
                         yerr=[2 * s["methods"][n]["rmse_cm"]["se"] for s in rows],
@@ -229,9 +259,13 @@ def main() -> int:
     parser.add_argument("--max-frames", type=int, default=None, help="cut clips (quick runs)")
     parser.add_argument("--only", help="clip:loss:burst, e.g. 85_14:0.6:12 (one row)")
     parser.add_argument("--tag", default="", help="suffix of the output file names")
+    parser.add_argument("--methods", default="",
+                        help="comma-separated method-name prefixes to run, e.g. v2@,v3@ "
+                             "(ildpc always runs)")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--out", type=Path, default=ROOT / "out")
     args = parser.parse_args()
+    SELECTED[:] = [p for p in args.methods.split(",") if p]
     clips = [c for c, p in CLIPS.items() if p.is_file()]
     if not clips:
         print("skipped: the benchmark clips are not present (needs ../shared/data)",
@@ -241,7 +275,7 @@ def main() -> int:
     if args.only:
         c, lo, bu = args.only.split(":")
         clips, settings = [c], [(float(lo), float(bu))]
-    tasks = [(c, lo, bu, seed if lo else 0, args.max_frames) for c in clips
+    tasks = [(c, lo, bu, seed if lo else 0, args.max_frames, SELECTED) for c in clips
              for lo, bu in settings for seed in range(args.seeds if lo else 1)]
     t0 = time.time()
     if args.jobs > 1:

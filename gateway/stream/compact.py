@@ -25,6 +25,7 @@ from gateway.stream import packet
 from gateway.stream.curves import interpolate, neighbours
 from gateway.stream.erasure import ReedSolomon
 from gateway.stream.groupcode import GROUP_CHANNELS, GroupSyndromeCode
+from gateway.stream.layered import LayeredPlan
 from gateway.stream.pacing import HeaderClock, pushed_frame
 from gateway.stream.params import (
     AUTO_BYTES_PER_CHANNEL,
@@ -145,6 +146,8 @@ def _build_plan(params: StreamParams, fps: float, quantiser: Quantiser, skeleton
     overhead = header_bytes_per_frame(description, params, fps)
     if params.method == "erasure":
         return ErasurePlan(params, fps, quantiser.num_channels, overhead)
+    if params.method == "v3":  # layered coset copies (gateway.stream.layered)
+        return LayeredPlan(params, fps, quantiser, guess_unit_cm(skeleton)[0], overhead)
     return PiecePlan(params, fps, quantiser, guess_unit_cm(skeleton)[0], overhead)
 
 
@@ -643,7 +646,8 @@ class CompactDecoder:
         self._marks.extend(frame_marks(exact[out_lo:out_hi], known[out_lo:out_hi]))
         self.decided[lo + out_lo:lo + out_hi] = out
         self.reliable[lo + out_lo:lo + out_hi] = known[out_lo:out_hi]
-        self.model.update(vals[max(out_lo - 2, 0):out_hi], exact[max(out_lo - 2, 0):out_hi])
+        learn = self._learned_from(lo, exact, reliable)
+        self.model.update(vals[max(out_lo - 2, 0):out_hi], learn[max(out_lo - 2, 0):out_hi])
         channels = self.quantiser.values(out)
         for i in range(len(out)):
             self._ready.append((first + i, channels[i]))
@@ -651,6 +655,11 @@ class CompactDecoder:
         self.anchor = out[-1].copy()
         self.counters["frames"] += len(out)
         self.next_out = last + 1
+
+    def _learned_from(self, lo: int, exact: np.ndarray, reliable: np.ndarray) -> np.ndarray:
+        """Which decoded keyframes (grid rows from ``lo``) the residual model learns from:
+        those received as sent."""
+        return exact
 
     def _refine_wide(self, vals, known, exact, lo: int, hi: int, undecided: int) -> None:
         """Place each wide repair within its cell by the side information: the estimate from
@@ -684,7 +693,7 @@ class CompactDecoder:
             w = wide[r, c]  # a wide repair is unambiguous: prefer it
             residue = np.where(w, self.coarse[lo:hi][r, c], self.residue[lo:hi][r, c])
             width = np.where(w, full - self.drop[c], self.width[c])
-            value, conf = coset_decode(est[:, 0].astype(np.float64), sigma, residue,
+            value, conf = coset_decode(est, sigma, residue,
                                        self.drop[c], width)
             ok = conf >= ACCEPT
             if not ok.any():

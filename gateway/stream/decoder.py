@@ -31,6 +31,7 @@ from gateway.stream.compact import (
     CompactDecoder,
 )
 from gateway.stream.curves import interpolate
+from gateway.stream.layerdecode import LayeredDecoder
 from gateway.stream.layout import FragmentLayout
 from gateway.stream.ldpc import DEFAULT_BACKEND, SyndromeDecoder, gallager_matrix, unpack_syndromes
 from gateway.stream.params import (
@@ -329,8 +330,9 @@ class StreamDecoder:
                 if isinstance(p, packet.CompactPacket) and p.stream_id == part.stream_id:
                     start = min(start, p.frame)
             reserve = self.grids.reserve if self.grids is not None else None
-            core = CompactDecoder(skeleton, fps, params, part.stream_id, start, blob,
-                                  self.counters, self.batch_frames, reserve)
+            kind = LayeredDecoder if params.method == "v3" else CompactDecoder
+            core = kind(skeleton, fps, params, part.stream_id, start, blob,
+                        self.counters, self.batch_frames, reserve)
             self._grid_bytes = core.grid_bytes
             core.allowance = self.allowance
             self.skeleton, self.fps, self.params = skeleton, fps, params

@@ -11,8 +11,9 @@ from gateway.errors import GatewayError
 #: implicit layout): ``v2`` protects them with side-information syndromes, ``repetition``
 #: with plain copies and ``erasure`` with a Reed–Solomon code over packets (baselines);
 #: ``v2-ldpc`` with LDPC syndromes of channel groups decoded by belief propagation.
+#: ``v3`` sends only layered coset copies (``layered``): coarse cells and syndromes.
 THESIS_METHODS = ("simple", "interleaved", "ildpc")
-COMPACT_METHODS = ("v2", "repetition", "erasure", "v2-ldpc")
+COMPACT_METHODS = ("v2", "repetition", "erasure", "v2-ldpc", "v3")
 METHODS = THESIS_METHODS + COMPACT_METHODS
 #: The automatic budget of the compact methods: bytes per channel per frame, headers included.
 #: 10 is what ``ildpc`` spends per channel (a float32 value, its float32 syndrome and the

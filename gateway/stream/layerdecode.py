@@ -1,0 +1,164 @@
+"""Decoder core of the dithered coarse copies (method ``v3``, plan in ``layered``).
+
+The grid is v2's (``compact.CompactDecoder``); what a received copy means differs.  Copy r of
+keyframe (t, c) says the code u lies in the cell [k·2^a − o_r, (k + 1)·2^a − o_r) (mod 2^16);
+the decoder keeps, per keyframe, the intersection of the cells of the copies it holds (an
+interval ``cell_lo`` of ``cell_len`` codes: any copy that arrives narrows it).  Decoding then
+places u inside its interval by the posterior mean of the spline estimate from the
+keyframes around it (``softinfo.cell_mean``, the spread from the online residual model), and
+interpolates the keyframes no copy reached.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gateway.skeleton.model import guess_unit_cm
+from gateway.stream import packet
+from gateway.stream.compact import ACCEPT, MAX_PEEL, CompactDecoder
+from gateway.stream.curves import interpolate, neighbours
+from gateway.stream.layered import FINE, cell_bits, dither, fine_bits, fine_top
+from gateway.stream.params import MAX_STREAM_GRID_BYTES
+from gateway.stream.softinfo import cell_mean, coset_decode, local_curvature
+
+
+class LayeredDecoder(CompactDecoder):
+    """:class:`CompactDecoder` for ``v3`` streams."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        unit = guess_unit_cm(self.skeleton)[0]
+        self.cell = cell_bits(self.quantiser, unit)
+        self.fine = fine_bits(self.quantiser, unit)
+        self.fine_top = fine_top(self.quantiser, unit)
+        # ``coarse`` holds each keyframe's interval middle, read by the shared grid code as
+        # a wide repair of no dropped bits; the interval itself is kept here.
+        self.drop = np.zeros_like(self.cell)
+        extra = self.capacity * self.channels * 2 * 8
+        reserve = kwargs.get("reserve") if len(args) < 9 else args[8]
+        if self.grid_bytes + extra > MAX_STREAM_GRID_BYTES or (
+                reserve is not None and not reserve(extra)):
+            raise packet.PacketError("header_budget", f"a decoding grid of "
+                                     f"{self.grid_bytes + extra} bytes (at most "
+                                     f"{MAX_STREAM_GRID_BYTES} per stream, and what the "
+                                     "shared budget has left)")
+        self.grid_bytes += extra
+        self.cell_lo = np.zeros((self.capacity, self.channels), dtype=np.int64)
+        self.cell_len = np.zeros((self.capacity, self.channels), dtype=np.int64)
+
+    def _grids(self) -> tuple[np.ndarray, ...]:
+        return super()._grids() + (self.cell_lo, self.cell_len)
+
+    def _store(self, frames, chans, vals, kinds, limit: int) -> None:
+        admitted = self._admit(frames, np.ones(len(frames), dtype=bool), limit)
+        if admitted is None:
+            return
+        rows, ok = admitted
+        r, c, v, k = rows[ok], chans[ok], vals[ok], kinds[ok]
+        fine = k == FINE
+        self.residue[r[fine], c[fine]] = v[fine]
+        self.has_repair[r[fine], c[fine]] = True
+        keep = ~fine
+        r, c, v, k = r[keep], c[keep], v[keep], k[keep]
+        # One copy at a time per keyframe: a packet may carry two copies of the same one.
+        turn = 1 << self.quantiser.bits
+        a = self.cell[c]
+        size = np.left_shift(1, a)
+        lo = ((v << a) - dither(k - 1, a)) % turn
+        held = self.has_coarse[r, c]
+        new = ~held
+        self.cell_lo[r[new], c[new]] = lo[new]
+        self.cell_len[r[new], c[new]] = size[new]
+        self.has_coarse[r[new], c[new]] = True
+        for i in np.flatnonzero(held):
+            self._intersect(r[i], c[i], lo[i], size[i], turn)
+        self.coarse[r, c] = (self.cell_lo[r, c] + self.cell_len[r, c] // 2) % turn
+
+    def _intersect(self, r: int, c: int, lo: int, size: int, turn: int) -> None:
+        """Narrow keyframe (r, c)'s interval by a further copy's cell [lo, lo + size)."""
+        old, length = int(self.cell_lo[r, c]), int(self.cell_len[r, c])
+        d = (lo - old + turn // 2) % turn - turn // 2  # the new cell's start, relative
+        start, end = max(0, d), min(length, d + size)
+        if end <= start:  # disjoint: a copy that cannot be of this keyframe (hostile)
+            self.counters["duplicate"] += 1
+            return
+        self.cell_lo[r, c] = (old + start) % turn
+        self.cell_len[r, c] = end - start
+
+    def _refine_wide(self, vals, known, exact, lo: int, hi: int, undecided: int) -> None:
+        """Place each keyframe inside its interval by the spline estimate from the keyframes
+        around it: frames of one parity from those of the other, then the other way round
+        (a leave-out estimate, the second pass anchored on the first's placements)."""
+        wide = self.has_coarse[lo:hi] & ~exact
+        wide[:undecided] = False
+        rr, cc = np.nonzero(wide)
+        if len(rr) == 0:
+            return
+        lengths = self.cell_len[lo:hi][rr, cc]
+        starts = vals[rr, cc] - lengths // 2  # vals holds each interval's middle
+        both = self.has_repair[lo:hi][rr, cc]
+        if both.any():
+            self._with_fine(lo + rr[both], cc[both], starts, lengths, both)
+        for parity in (0, 1):
+            sel = (rr + lo) % 2 == parity
+            r, c, length, start = rr[sel], cc[sel], lengths[sel], starts[sel]
+            if len(r) == 0:
+                continue
+            anchors = known.copy()
+            anchors[r, c] = False
+            est, _ = interpolate(vals[:, :, None], anchors, r, c, self.fallback)
+            p2, p1, n1, n2 = (x[r, c] for x in neighbours(anchors))
+            before = np.where(p1 >= 0, r - p1, np.inf)
+            after = np.where(n1 < len(anchors), n1 - r, np.inf)
+            sigma = self.model.sigma(c, before, after,
+                                     local_curvature(vals, p2, p1, n1, n2, c))
+            vals[r, c] = cell_mean(est[:, 0].astype(np.float64), sigma, start,
+                                   start + length - 1)
+
+    def _with_fine(self, rows: np.ndarray, cols: np.ndarray, starts: np.ndarray,
+                   lengths: np.ndarray, sel: np.ndarray) -> None:
+        """Narrow the intervals of keyframes whose fine layer arrived to the fine cell it
+        names (bits [b, a) pick one cell of 2^b codes in any interval of at most 2^a);
+        ``starts``/``lengths`` (unwrapped) updated in place where ``sel``."""
+        a, b = self.fine_top[cols], self.fine[cols]
+        turn = 1 << self.quantiser.bits
+        lo, length = self.cell_lo[rows, cols], self.cell_len[rows, cols]
+        period, size = np.left_shift(1, a), np.left_shift(1, b)
+        target = self.residue[rows, cols] << b  # the fine cell's start within each period
+        first = lo + (target - lo) % period  # the first such start at or after lo
+        first = np.where(first - period + size > lo, first - period, first)  # overlapping lo
+        start = np.maximum(first, lo)
+        end = np.minimum(first + size, lo + length)
+        ok = end > start  # else the two disagree (hostile): keep the interval
+        shift = np.where(ok, start - lo, 0)
+        new_len = np.where(ok, end - start, length)
+        self.cell_lo[rows, cols] = (lo + shift) % turn
+        self.cell_len[rows, cols] = new_len
+        self.coarse[rows, cols] = (lo + shift + new_len // 2) % turn
+        idx = np.flatnonzero(sel)
+        starts[idx] += shift
+        lengths[idx] = new_len
+
+    def _learned_from(self, lo: int, exact: np.ndarray, reliable: np.ndarray) -> np.ndarray:
+        """Every keyframe a copy reached: few arrive whole, and learning from those alone
+        (a coarse copy and the fine layer) measured worse: too few to follow the motion."""
+        return reliable
+
+    def _peel(self, vals: np.ndarray, known: np.ndarray, lo: int, hi: int) -> None:
+        """Fine layers without a coarse copy: cosets of the code modulo a coarse cell,
+        decoded from the spline estimate from the edges of each gap inward, kept only when
+        near certain (vals/known updated in place)."""
+        cand = self.has_repair[lo:hi] & ~known
+        residue = self.residue[lo:hi]
+        for _ in range(MAX_PEEL):
+            r, c = np.nonzero(cand & ~known)
+            if len(r) == 0:
+                return
+            est, sigma = self._estimate(vals, known, r, c)
+            value, conf = coset_decode(est, sigma, residue[r, c], self.fine[c],
+                                       self.fine_top[c] - self.fine[c])
+            ok = conf >= ACCEPT
+            if not ok.any():
+                return
+            vals[r[ok], c[ok]] = value[ok]
+            known[r[ok], c[ok]] = True

@@ -1,0 +1,202 @@
+"""Dithered coarse copies (method ``v3``): the packet plan of a stream whose keyframes travel
+only as rate-compatible coarse copies that the decoder's side information refines.
+
+Every copy r of a 6-channel group carries, for each channel, the index of the cell of 2^a
+codes (0.75° for rotations, 1.5 cm for translations) that its 16-bit code u lies in, on a
+grid shifted by the copy's dither o_r: ``((u + o_r) mod 2^16) >> a``.  The dithers follow
+the base-2 van der Corput sequence (0, ½, ¼, ¾, ⅛, … of a cell), so any copies that arrive
+are spread over the cell: each one alone gives u to a cell with no estimate needed, every
+further one narrows the intersection (two: half a cell, four: a quarter, …), and the budget
+decides how many go out — one mother quantiser, copies sent in order of value.  The decoder
+places u inside the intersection by the posterior mean of its spline estimate from the
+keyframes around it (Wyner–Ziv reconstruction with side information).
+
+There is no 16-bit systematic copy: at 9 bits a copy costs 0.56× a full code, so the same
+bytes send 1.8× the copies of every keyframe, and at loss rates where many keyframes lose
+every copy, arriving at all matters more than the last bits of resolution.  Each copy sits
+at its own delay spread over the interleave window.  Packets carry fields like v2's
+(``rate.PiecePlan``): bits [drop, drop + width) of a channel's dithered code at a delay,
+most significant bit first; a field's ``kind`` is 1 + its copy number.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from gateway.stream.packet import COMPACT_HEADER_SIZE
+from gateway.stream.params import StreamParams, StreamParamsError
+from gateway.stream.quantise import Quantiser
+from gateway.stream.rate import CHANNELS_PER_PIECE, PiecePlan, bytes_per_frame, packets_per_frame
+
+#: A copy's cell (its resolution without side information or further copies).
+COARSE_CELL_DEG = 0.75
+COARSE_CELL_CM = 1.5
+#: The fine layer's resolution, and its period in coarse cells (a power of two): a coset of
+#: the code modulo the period, which a coarse copy resolves (its cell is no longer) or the
+#: spline estimate (within ± half of it).  Measured: 1 cell (4 bits) beat 4 cells (6 bits).
+FINE_CELL_DEG = 0.05
+FINE_CELL_CM = 0.05
+FINE_PERIOD_CELLS = 1
+#: Copy types after copy 0 (a coarse copy), in turn: "A" a coarse copy (the next dither),
+#: "F" the fine layer.
+CYCLE = "AF"
+#: Field kind of the fine layer; coarse copy i is kind 1 + i.
+FINE = -1
+
+
+def cell_bits(quantiser: Quantiser, unit_cm: float) -> np.ndarray:
+    """Per channel ``a``: a copy sends bits [a, 16) of the dithered code."""
+    size = np.where(quantiser.translation, COARSE_CELL_CM / unit_cm, COARSE_CELL_DEG)
+    a = np.floor(np.log2(size / quantiser.step))
+    return np.clip(a, 0, quantiser.bits - 1).astype(np.int64)
+
+
+def fine_bits(quantiser: Quantiser, unit_cm: float) -> np.ndarray:
+    """Per channel ``b``: the fine layer is bits [b, t) of the code (not dithered)."""
+    size = np.where(quantiser.translation, FINE_CELL_CM / unit_cm, FINE_CELL_DEG)
+    b = np.clip(np.floor(np.log2(size / quantiser.step)), 0, quantiser.bits - 1)
+    return np.minimum(b.astype(np.int64), cell_bits(quantiser, unit_cm) - 1).clip(0)
+
+
+def fine_top(quantiser: Quantiser, unit_cm: float) -> np.ndarray:
+    """Per channel ``t``: the fine layer's period is 2^t codes, at least a coarse cell."""
+    t = cell_bits(quantiser, unit_cm) + int(math.log2(FINE_PERIOD_CELLS))
+    return np.minimum(t, quantiser.bits)
+
+
+def copy_kinds(copies: int) -> list[int]:
+    """Field kind of copies 0 … copies − 1 of a group."""
+    out, coarse = [], 0
+    for r in range(copies):
+        if r > 0 and CYCLE[(r - 1) % len(CYCLE)] == "F":
+            out.append(FINE)
+        else:
+            out.append(1 + coarse)
+            coarse += 1
+    return out
+
+
+def van_der_corput(r: int) -> float:
+    """The r-th point of the base-2 van der Corput sequence in [0, 1): 0, ½, ¼, ¾, ⅛, …"""
+    x, scale = 0.0, 0.5
+    while r:
+        x += scale * (r & 1)
+        r >>= 1
+        scale /= 2
+    return x
+
+
+def dither(copy: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """Dither in codes of copy number ``copy`` for channels of cell bits ``a`` (vectorised)."""
+    copy = np.asarray(copy, dtype=np.int64)
+    frac = np.array([van_der_corput(int(r)) for r in copy.reshape(-1)]).reshape(copy.shape)
+    return np.floor(frac * np.ldexp(1.0, a)).astype(np.int64)
+
+
+class LayeredPlan(PiecePlan):
+    """The fields of every packet of a ``v3`` frame slot (unpacking as :class:`PiecePlan`)."""
+
+    def __init__(self, params: StreamParams, fps: float, quantiser: Quantiser,
+                 unit_cm: float, overhead: float = 0.0) -> None:
+        C = quantiser.num_channels
+        D = self.window = params.interleave_window
+        self.packets = packets_per_frame(params, fps)
+        budget_bits = 8 * (math.floor(bytes_per_frame(params, fps, overhead))
+                           - self.packets * (COMPACT_HEADER_SIZE + 1))
+        rng = np.random.default_rng(params.ldpc_seed)
+        order = rng.permutation(C)
+        groups = np.array_split(order, max(1, math.ceil(C / CHANNELS_PER_PIECE)))
+        G = len(groups)
+        a = self.cell = cell_bits(quantiser, unit_cm)
+        b = self.fine = fine_bits(quantiser, unit_cm)
+        t = self.fine_top = fine_top(quantiser, unit_cm)
+        full = quantiser.bits
+        self.groups = groups
+        self.syndrome_bits = 0
+        self.gray = False
+        self.column_weight, self.seed = params.column_weight, params.ldpc_seed
+        kinds = copy_kinds(4 * D)
+
+        def width(k: int, c) -> np.ndarray:
+            return np.where(k == FINE, t[c] - b[c], full - a[c])
+
+        def price(g: int, r: int) -> int:
+            return int(width(kinds[r], groups[g]).sum())
+
+        first = sum(price(g, 0) for g in range(G))
+        if budget_bits < first:
+            need = math.ceil((first / 8 + self.packets * (COMPACT_HEADER_SIZE + 1)
+                              + overhead) * fps)
+            raise StreamParamsError(f"stream parameter budget={params.budget:g}: this skeleton "
+                                    f"needs at least {need} bytes per second at {fps:g} fps")
+        # Copies round-robin over the groups while the budget lasts (copy 0 of every group
+        # first), at most 4 per frame of the window.
+        copies = np.zeros(G, dtype=np.int64)  # copies beyond the first
+        left = budget_bits - first
+        turn = rng.permutation(G)
+        progress = True
+        while progress:
+            progress = False
+            for g in turn:
+                r = int(copies[g]) + 1
+                if r < 4 * D and price(g, r) <= left:
+                    copies[g] = r
+                    left -= price(g, r)
+                    progress = True
+        pieces = []  # (group, copy, delay, bits)
+        for g in range(G):
+            n = 1 + int(copies[g])
+            phase = (g / G) / n
+            for r in range(n):
+                delay = int((phase + r / n) * D) % D
+                pieces.append((g, r, delay, price(g, r)))
+        self.repairs = int(copies.sum())
+        self.copies = copies
+        fill = np.zeros(self.packets, dtype=np.int64)
+        assign: list[list[tuple[int, int, int, int]]] = [[] for _ in range(self.packets)]
+        for idx in np.argsort([-p[3] for p in pieces], kind="stable"):
+            i = int(np.argmin(fill))
+            assign[i].append(pieces[idx])
+            fill[i] += pieces[idx][3]
+        self.fields = []
+        for plist in assign:
+            delay, chan, kd = [], [], []
+            for g, r, d, _ in plist:
+                for c in groups[g]:
+                    delay.append(d)
+                    chan.append(c)
+                    kd.append(kinds[r])
+            f = {"delay": np.array(delay, np.int64), "channel": np.array(chan, np.int64),
+                 "kind": np.array(kd, np.int64)}
+            k, c = f["kind"], f["channel"]
+            f["drop"] = np.where(k == FINE, b[c], a[c])
+            f["width"] = width(k, c)
+            f["offset"] = np.where(k > 0, dither(np.maximum(k - 1, 0), a[c]), 0)
+            w = f["width"]
+            f["bit_field"] = np.repeat(np.arange(len(w)), w)
+            starts = np.concatenate([[0], np.cumsum(w)[:-1]])[:len(w)].astype(np.int64)
+            f["starts"] = starts
+            f["bit_shift"] = (np.repeat(starts + w, w) - 1 - np.arange(int(w.sum())))
+            empty = np.zeros(0, np.int64)
+            f["syn_group"], f["syn_copy"], f["syn_delay"] = empty, empty, empty
+            f["code_bits"] = f["nbits"] = int(w.sum())
+            f["nbytes"] = (f["nbits"] + 7) // 8
+            self.fields.append(f)
+        largest = COMPACT_HEADER_SIZE + max(f["nbytes"] for f in self.fields)
+        if largest > params.max_payload:
+            raise StreamParamsError(f"stream parameter budget={params.budget:g}: "
+                                    f"{self.packets} packets per frame would be {largest} bytes, "
+                                    f"more than max_payload={params.max_payload}; send more "
+                                    f"packets per frame or a smaller budget")
+        self.bytes_per_slot = sum(f["nbytes"] + COMPACT_HEADER_SIZE for f in self.fields)
+
+    def pack(self, i: int, codes: np.ndarray, syndromes: np.ndarray | None = None) -> bytes:
+        """Body of packet ``i`` from the ``(len(fields),)`` codes of its fields: each field
+        the cell index of its dithered code."""
+        f = self.fields[i]
+        dithered = (codes.astype(np.int64) + f["offset"]) & 0xFFFF
+        vals = (dithered >> f["drop"]) & ((1 << f["width"]) - 1)
+        bits = ((vals[f["bit_field"]] >> f["bit_shift"]) & 1).astype(np.uint8)
+        return np.packbits(bits).tobytes()

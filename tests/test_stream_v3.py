@@ -1,0 +1,224 @@
+"""v3: dithered coarse copies and fine cosets, decoded with the spline's side information."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from wire_helpers import wrapped_error_steps
+
+from gateway.formats import read_bvh
+from gateway.skeleton.model import guess_unit_cm
+from gateway.stream import StreamParams, packet
+from gateway.stream.compact import MARK_INTERPOLATED, MARK_REPAIRED, CompactEncoder
+from gateway.stream.decoder import StreamDecoder
+from gateway.stream.encoder import StreamEncoder
+from gateway.stream.layered import (
+    FINE,
+    LayeredPlan,
+    cell_bits,
+    dither,
+    fine_bits,
+    fine_top,
+    van_der_corput,
+)
+from gateway.stream.params import StreamParamsError
+
+
+@pytest.fixture(scope="module")
+def motion():
+    return read_bvh(Path(__file__).parent / "fixtures" / "cmu_60_01_short.bvh").slice(0, 120)
+
+
+def _params(**kw):
+    base = dict(method="v3", interleave_window=8, lookahead=4, budget=60_000.0,
+                header_interval_s=0.5)
+    return StreamParams(**{**base, **kw})
+
+
+def _encode(motion, params, stream_id=7):
+    enc = StreamEncoder(motion.skeleton, motion.fps, params, stream_id)
+    return enc, [d for f in motion.channels for d in enc.push(f)] + enc.flush()
+
+
+def _decode(datagrams):
+    dec = StreamDecoder()
+    out, marks = [], []
+    for d in datagrams:
+        dec.feed(d)
+        out += dec.pop_ready()
+        marks += dec.ready_marks
+    out += dec.finish()
+    marks += dec.ready_marks
+    return dec, dict(out), np.array(marks)
+
+
+def test_dithers_are_the_van_der_corput_points_of_a_cell():
+    assert [van_der_corput(r) for r in range(6)] == [0.0, 0.5, 0.25, 0.75, 0.125, 0.625]
+    assert dither(np.arange(5), np.full(5, 7)).tolist() == [0, 64, 32, 96, 16]
+
+
+def test_cells_follow_the_resolutions(motion):
+    """Rotations: 0.75° cells are 7 bits of 360°/65536 (128 steps = 0.703°), fine cells 3
+    bits (8 steps = 0.044°); translations from the skeleton's unit the same way."""
+    enc = CompactEncoder(motion.skeleton, motion.fps, _params(), 1)
+    q = enc.quantiser
+    unit = guess_unit_cm(motion.skeleton)[0]
+    a, b = cell_bits(q, unit), fine_bits(q, unit)
+    assert set(a[~q.translation]) == {7} and set(b[~q.translation]) == {3}
+    step_cm = q.step[q.translation] * unit
+    assert np.all(np.ldexp(step_cm, a[q.translation]) <= 1.5)
+    assert np.all(np.ldexp(step_cm, a[q.translation] + 1) > 1.5)
+    assert np.all(np.ldexp(step_cm, b[q.translation]) <= 0.05)
+
+
+def test_field_values_known_answers(motion):
+    """Every field of every packet, for a rotation code of 5461 (0x1555): coarse copy i is
+    ((5461 + dither_i) mod 65536) >> 7 — 42, 43, 42, 43 for dithers 0, 64, 32, 96 — the fine
+    layer is bits 3..6, (5461 >> 3) & 15 = 10, and the packing is most significant bit first."""
+    enc = CompactEncoder(motion.skeleton, motion.fps, _params(), 1)
+    plan = enc.plan
+    assert isinstance(plan, LayeredPlan)
+    rot = ~enc.quantiser.translation
+    expected = {1: 42, 2: 43, 3: 42, 4: 43, FINE: 10}
+    seen = set()
+    for i, f in enumerate(plan.fields):
+        codes = np.full(len(f["channel"]), 5461)
+        vals = plan.unpack(i, plan.pack(i, codes))
+        for k, v, c in zip(f["kind"], vals, f["channel"], strict=True):
+            if rot[c] and int(k) in expected:
+                assert v == expected[int(k)], (i, k)
+                seen.add(int(k))
+    assert {1, 2, 3, 4, FINE} <= seen
+    # The first field of packet 0, by hand: its width in bits, most significant first.
+    f = plan.fields[0]
+    body = plan.pack(0, np.full(len(f["channel"]), 5461))
+    w0, k0 = int(f["width"][0]), int(f["kind"][0])
+    bits = np.unpackbits(np.frombuffer(body, np.uint8))[:w0]
+    assert int("".join(map(str, bits)), 2) == (expected[k0] if rot[f["channel"][0]]
+                                               else int(bits @ (1 << np.arange(w0)[::-1])))
+
+
+def test_budget_buys_copies_and_too_small_is_refused(motion):
+    plans = [CompactEncoder(motion.skeleton, motion.fps, _params(budget=b), 1).plan
+             for b in (16_000.0, 30_000.0, 60_000.0)]
+    copies = [p.copies.mean() for p in plans]
+    assert copies[0] < copies[1] < copies[2]
+    for p, b in zip(plans, (16_000.0, 30_000.0, 60_000.0), strict=True):
+        # no 16-bit copy: every field is a coarse copy (9 bits) or a fine layer (4 bits)
+        widths = np.concatenate([f["width"] for f in p.fields])
+        assert widths.max() < 16
+        assert p.bytes_per_slot <= b / motion.fps
+    with pytest.raises(StreamParamsError, match="budget"):
+        CompactEncoder(motion.skeleton, motion.fps, _params(budget=6_000.0), 1)
+
+
+def test_lossless_channel_decodes_to_the_fine_cell(motion):
+    """Every copy delivered: a coarse copy and the fine layer pin each code to its fine cell
+    of 8 steps (rotations), so every channel is within 4.5 steps of the original."""
+    enc, sent = _encode(motion, _params())
+    dec, out, marks = _decode(sent)
+    assert sorted(out) == list(range(motion.frames))
+    decoded = np.array([out[f] for f in range(motion.frames)])
+    err = wrapped_error_steps(motion.channels, decoded, enc._core.quantiser)
+    fine = np.ldexp(1.0, fine_bits(enc._core.quantiser, guess_unit_cm(motion.skeleton)[0]))
+    assert np.all(err <= fine / 2 + 0.5 + 1e-6), float((err - fine / 2).max())
+    assert not (marks == MARK_INTERPOLATED).any()
+
+
+def _carried(plan, datagram):
+    """(frames, channels, kinds) of the fields a v3 datagram carries."""
+    p = packet.parse(datagram)
+    f = plan.fields[p.index]
+    return p.frame - f["delay"], f["channel"], f["kind"]
+
+
+def _smooth(motion):
+    """The fixture's skeleton in a slow motion: every channel a sinusoid of 10° (rotations)
+    or 4 units (translations) around the first pose, periods of 2.5–6 s at 60 fps."""
+    from gateway.skeleton.model import Motion
+
+    rng = np.random.default_rng(4)
+    C = motion.skeleton.num_channels
+    t = np.arange(motion.frames)[:, None] / 60.0
+    period = rng.uniform(2.5, 6.0, C)
+    phase = rng.uniform(0, 2 * np.pi, C)
+    q = CompactEncoder(motion.skeleton, 60.0, _params(), 1).quantiser
+    amplitude = np.where(q.translation, 4.0, 10.0)
+    channels = motion.channels[0] + amplitude * np.sin(2 * np.pi * t / period + phase)
+    return Motion(motion.skeleton, channels, 1 / 60.0)
+
+
+def test_fine_layer_alone_is_decoded_from_side_information(motion):
+    """Frame 60 loses every coarse copy of every channel; what is left of it are the fine
+    layers: each says only the code modulo one coarse cell (128 steps = 0.7° for rotations),
+    512 candidates per turn, which no decoder without an estimate can choose between.  The
+    spline through the neighbouring frames picks the right one where its learned spread makes
+    one member near certain: most channels whose fine layer arrived are repaired, each to its
+    fine cell (never to a wrong member); the rest are interpolated."""
+    motion = _smooth(motion)
+    enc, sent = _encode(motion, _params(budget=30_000.0))
+    plan = enc._core.plan
+    target = 60
+    kept, fine_seen = [], set()
+    for d in sent:
+        if not packet.is_data(d):
+            kept.append(d)
+            continue
+        frames, chans, kinds = _carried(plan, d)
+        mine = frames == target
+        if (mine & (kinds != FINE)).any():
+            continue  # carries a coarse copy of the target: lost
+        fine_seen |= set(chans[mine].tolist())
+        kept.append(d)
+    assert fine_seen, "the plan sends no fine layer of the target in a packet of its own"
+    dec, out, marks = _decode(kept)
+    err = wrapped_error_steps(motion.channels[target], out[target], enc._core.quantiser)
+    q = enc._core.quantiser
+    unit = guess_unit_cm(motion.skeleton)[0]
+    fine, top = np.ldexp(1.0, fine_bits(q, unit)), fine_top(q, unit)
+    got = np.array(sorted(fine_seen))
+    repaired = got[marks[target][got] == MARK_REPAIRED]
+    assert len(repaired) >= 0.5 * len(got)
+    assert np.all(marks[target][np.setdiff1d(got, repaired)] == MARK_INTERPOLATED)
+    assert np.all(err[repaired] <= fine[repaired] / 2 + 0.5 + 1e-6)
+    assert np.all(q.bits - top[repaired] >= 9)  # the fine bits alone leave >= 512 candidates
+    others = np.setdiff1d(np.arange(q.num_channels), got)
+    assert np.all(marks[target][others] == MARK_INTERPOLATED)
+
+
+def test_lossy_channel_error_bound_on_a_real_clip(motion):
+    """60 % loss in bursts of 12 packets on the fixture clip (CMU 60_01, 120 frames): every
+    frame is decoded, and the joint-position RMSE stays below 2 cm (v3 at 20 kB/s)."""
+    from gateway.stream.channel import loss_trace
+    from gateway.stream.simulate import run, trace_length
+
+    trace = loss_trace("thesis", trace_length(motion.frames), 0.6, 12.0, 0)
+    res = run(motion, _params(budget=20_000.0), trace, seed=0)
+    assert res.stats["frames_never_decoded"] == 0
+    assert 0.4 <= res.stats["loss_rate"] <= 0.9
+    assert res.stats["rmse_cm"] < 2.0, res.stats
+
+
+def test_disjoint_copies_are_counted_not_believed(motion):
+    """A forged coarse copy whose cell cannot overlap the one already held is counted as a
+    duplicate and ignored: the keyframe keeps its interval (never empties, never crashes)."""
+    enc, sent = _encode(motion, _params())
+    plan = enc._core.plan
+    forged = []
+    for d in sent:
+        if packet.is_data(d):
+            p = packet.parse(d)
+            f = plan.fields[p.index]
+            codes = np.full(len(f["channel"]), 30000)  # far from every real code
+            body = plan.pack(p.index, codes)
+            forged.append(packet.serialize_compact(packet.CompactPacket(
+                p.stream_id, p.frame, p.index, p.tail, p.skeleton_hash, body)))
+    mixed = [x for pair in zip(sent, forged + [b""] * (len(sent) - len(forged)),
+                               strict=True) for x in pair if x]
+    dec, out, _ = _decode([d for d in sent if not packet.is_data(d)][:1] + mixed)
+    assert dec.counters["duplicate"] > 0
+    assert dec.counters.get("malformed_internal", 0) == 0
+    assert sorted(out) == list(range(motion.frames))
+    assert all(np.isfinite(v).all() for v in out.values())
