@@ -116,14 +116,15 @@ def test_budget_buys_copies_and_too_small_is_refused(motion):
 
 def test_lossless_channel_decodes_to_the_fine_cell(motion):
     """Every copy delivered: a coarse copy and the fine layer pin each code to its fine cell
-    of 8 steps (rotations), so every channel is within 4.5 steps of the original."""
+    of 8 steps (rotations, 0.044°), and the estimate places it inside: every channel is
+    within that cell of the original (half a step of quantisation included)."""
     enc, sent = _encode(motion, _params())
     dec, out, marks = _decode(sent)
     assert sorted(out) == list(range(motion.frames))
     decoded = np.array([out[f] for f in range(motion.frames)])
     err = wrapped_error_steps(motion.channels, decoded, enc._core.quantiser)
     fine = np.ldexp(1.0, fine_bits(enc._core.quantiser, guess_unit_cm(motion.skeleton)[0]))
-    assert np.all(err <= fine / 2 + 0.5 + 1e-6), float((err - fine / 2).max())
+    assert np.all(err <= fine + 1e-6), float((err - fine).max())
     assert not (marks == MARK_INTERPOLATED).any()
 
 
@@ -182,7 +183,7 @@ def test_fine_layer_alone_is_decoded_from_side_information(motion):
     repaired = got[marks[target][got] == MARK_REPAIRED]
     assert len(repaired) >= 0.5 * len(got)
     assert np.all(marks[target][np.setdiff1d(got, repaired)] == MARK_INTERPOLATED)
-    assert np.all(err[repaired] <= fine[repaired] / 2 + 0.5 + 1e-6)
+    assert np.all(err[repaired] <= fine[repaired] + 1e-6)
     assert np.all(q.bits - top[repaired] >= 9)  # the fine bits alone leave >= 512 candidates
     others = np.setdiff1d(np.arange(q.num_channels), got)
     assert np.all(marks[target][others] == MARK_INTERPOLATED)
@@ -222,3 +223,39 @@ def test_disjoint_copies_are_counted_not_believed(motion):
     assert dec.counters.get("malformed_internal", 0) == 0
     assert sorted(out) == list(range(motion.frames))
     assert all(np.isfinite(v).all() for v in out.values())
+
+
+def test_the_worked_v3_frame_carries_what_the_spec_derives():
+    """docs/wire.md's v3 slot 1 of the worked example, derived from the page alone: the
+    plan it states (three copies per group: coarse 0, coarse 1, fine; group [5 8 6 3]'s
+    second and third copies and group [7 0 1 4 2]'s third at delay 1) and the field
+    formulas, codes from the frame values."""
+    wire = Path(__file__).parent / "fixtures" / "wire"
+    frames = [[1.5, 90.0, -2.25, 10.0, -20.0, 30.0, 45.0, 0.5, -179.5],
+              [1.6, 90.1, -2.20, 11.0, -19.0, 31.0, 44.0, 0.6, 179.9]]
+    steps = [0.02 / 2.54] * 3 + [360 / 65536] * 6
+    a = [6] * 3 + [7] * 6  # ⌊log2(0.75° / step)⌋, ⌊log2((1.5 cm / 2.54) / step)⌋
+    b = [1] * 3 + [3] * 6  # ⌊log2(0.05 / step)⌋
+
+    def code(frame, channel):
+        return round(frames[frame][channel] / steps[channel]) % 65536
+
+    def coarse(frame, channel, i):
+        dither = int([0.0, 0.5][i] * 2 ** a[channel])
+        return format(((code(frame, channel) + dither) % 65536) >> a[channel],
+                      f"0{16 - a[channel]}b")
+
+    def fine(frame, channel):
+        width = a[channel] - b[channel]
+        return format((code(frame, channel) >> b[channel]) % 2 ** width, f"0{width}b")
+
+    g0, g1 = (7, 0, 1, 4, 2), (5, 8, 6, 3)
+    pieces = ([coarse(1, c, 0) for c in g0] + [coarse(1, c, 1) for c in g0]
+              + [coarse(1, c, 0) for c in g1] + [coarse(0, c, 1) for c in g1]
+              + [fine(0, c) for c in g0] + [fine(0, c) for c in g1])
+    bits = "".join(pieces)
+    bits += "0" * (-len(bits) % 8)
+    body = bytes(int(bits[i:i + 8], 2) for i in range(0, len(bits), 8))
+    data = (wire / "v3_compact_frame1.bin").read_bytes()
+    assert data[20:] == body and len(body) == 26
+    assert data[:4] == bytes.fromhex("4d470204")

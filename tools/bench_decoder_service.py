@@ -31,8 +31,10 @@ ROOT = Path(__file__).resolve().parents[1]
 CLIP = ROOT / "firmware-config" / "clips" / "cmu_60_01_short.bvh"
 
 
-def encoded(motion, stream_id: int, loss: float, seed: int) -> list[bytes]:
-    encoder = StreamEncoder(motion.skeleton, motion.fps, StreamParams(), stream_id, seed=seed)
+def encoded(motion, stream_id: int, loss: float, seed: int, method: str = "v2"
+            ) -> list[bytes]:
+    encoder = StreamEncoder(motion.skeleton, motion.fps, StreamParams(method=method), stream_id,
+                            seed=seed)
     out = [d for row in motion.channels for d in encoder.push(row)] + encoder.flush()
     if loss <= 0:
         return out
@@ -47,8 +49,8 @@ def encoded(motion, stream_id: int, loss: float, seed: int) -> list[bytes]:
     return kept
 
 
-def run(motion, streams: int, loss: float, batch: int = 4) -> dict:
-    feeds = [encoded(motion, 1000 + s, loss, s) for s in range(streams)]
+def run(motion, streams: int, loss: float, batch: int = 4, method: str = "v2") -> dict:
+    feeds = [encoded(motion, 1000 + s, loss, s, method) for s in range(streams)]
     with tempfile.TemporaryDirectory() as out:
         config = parse_decoder_config({"network": {"listen": "127.0.0.1:0"},
                                        "sessions": {"output_dir": out,
@@ -71,7 +73,7 @@ def run(motion, streams: int, loss: float, batch: int = 4) -> dict:
         frames = motion.frames * streams
         written = sum(read_bvh(p).frames for p in Path(out).glob("stream-*.bvh"))
     us = cpu / frames * 1e6
-    return {"streams": streams, "loss": loss, "batch": batch, "frames": frames,
+    return {"method": method, "streams": streams, "loss": loss, "batch": batch, "frames": frames,
             "frames_written": written,
             "datagrams": sum(map(len, feeds)), "cpu_s": cpu, "us_per_frame": us,
             "streams_30fps_per_core": 1e6 / (us * 30.0)}
@@ -83,21 +85,25 @@ def main() -> int:
     parser.add_argument("--loss", type=float, nargs="+", default=[0.0, 0.3])
     parser.add_argument("--batch", type=int, default=4,
                         help="[sessions] decode_batch_frames (default 4)")
+    parser.add_argument("--methods", nargs="+", default=["v2"],
+                        help="stream methods to compare (default v2, the default method)")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--out", type=Path, default=ROOT / "out")
     args = parser.parse_args()
     motion = resample(read_bvh(CLIP), 30.0)
     run(motion.slice(0, 60), 1, 0.3)  # warm-up: lazy imports (ldpc) are not part of the cost
-    rows = [run(motion, n, loss, args.batch) for loss in args.loss for n in args.streams]
+    rows = [run(motion, n, loss, args.batch, m) for m in args.methods for loss in args.loss
+            for n in args.streams]
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "bench_decoder_service.json").write_text(json.dumps(rows, indent=1))
     if args.json:
         print(json.dumps(rows))
         return 0
-    print(f"{'streams':>8} {'loss':>5} {'frames':>7} {'datagrams':>9} {'µs/frame':>9} "
-          f"{'30-fps streams/core':>20}")
+    print(f"{'method':>7} {'streams':>8} {'loss':>5} {'frames':>7} {'datagrams':>9} "
+          f"{'µs/frame':>9} {'30-fps streams/core':>20}")
     for r in rows:
-        print(f"{r['streams']:>8} {r['loss']:>5.2f} {r['frames']:>7} {r['datagrams']:>9} "
+        print(f"{r['method']:>7} {r['streams']:>8} {r['loss']:>5.2f} {r['frames']:>7} "
+              f"{r['datagrams']:>9} "
               f"{r['us_per_frame']:>9.0f} {r['streams_30fps_per_core']:>20.1f}")
     return 0
 

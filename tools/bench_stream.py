@@ -32,7 +32,8 @@ from gateway.stream.encoder import StreamEncoder  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
-CLIP = ROOT.parent / "shared" / "data" / "cmu-original" / "cmu_60_01.bvh"
+CLIP = Path(os.environ.get("MOCAP_SHARED_DATA") or ROOT.parent / "shared" / "data"
+            ) / "cmu-original" / "cmu_60_01.bvh"
 
 
 def bench_encode(motion, params, repeat: int) -> tuple[float, list[list[bytes]]]:

@@ -15,11 +15,17 @@ import numpy as np
 
 from gateway.skeleton.model import guess_unit_cm
 from gateway.stream import packet
-from gateway.stream.compact import ACCEPT, MAX_PEEL, CompactDecoder
+from gateway.stream.compact import ACCEPT, CompactDecoder
 from gateway.stream.curves import interpolate, neighbours
 from gateway.stream.layered import FINE, cell_bits, dither, fine_bits, fine_top
 from gateway.stream.params import MAX_STREAM_GRID_BYTES
 from gateway.stream.softinfo import cell_mean, coset_decode, local_curvature
+
+#: Peeling rounds per batch: a lone fine layer is decodable only next to well-known
+#: keyframes, so the rounds that reach into a gap rarely decide anything.
+PEEL_ROUNDS = 4
+#: Frames after a batch whose keyframes are placed with it (the estimates at its end).
+PLACE_AHEAD = 4
 
 
 class LayeredDecoder(CompactDecoder):
@@ -46,6 +52,10 @@ class LayeredDecoder(CompactDecoder):
         self.cell_lo = np.zeros((self.capacity, self.channels), dtype=np.int64)
         self.cell_len = np.zeros((self.capacity, self.channels), dtype=np.int64)
 
+    def _decode(self, first: int, last: int) -> None:
+        self._last = last  # the batch's last frame: repairs stop there (later ones wait)
+        super()._decode(first, last)
+
     def _grids(self) -> tuple[np.ndarray, ...]:
         return super()._grids() + (self.cell_lo, self.cell_len)
 
@@ -58,32 +68,37 @@ class LayeredDecoder(CompactDecoder):
         fine = k == FINE
         self.residue[r[fine], c[fine]] = v[fine]
         self.has_repair[r[fine], c[fine]] = True
-        keep = ~fine
-        r, c, v, k = r[keep], c[keep], v[keep], k[keep]
-        # One copy at a time per keyframe: a packet may carry two copies of the same one.
+        r, c, v, k = r[~fine], c[~fine], v[~fine], k[~fine]
         turn = 1 << self.quantiser.bits
         a = self.cell[c]
-        size = np.left_shift(1, a)
         lo = ((v << a) - dither(k - 1, a)) % turn
-        held = self.has_coarse[r, c]
-        new = ~held
-        self.cell_lo[r[new], c[new]] = lo[new]
-        self.cell_len[r[new], c[new]] = size[new]
-        self.has_coarse[r[new], c[new]] = True
-        for i in np.flatnonzero(held):
-            self._intersect(r[i], c[i], lo[i], size[i], turn)
-        self.coarse[r, c] = (self.cell_lo[r, c] + self.cell_len[r, c] // 2) % turn
+        size = np.left_shift(1, a)
+        # A packet may carry two copies of one keyframe (equal delays): one at a time.
+        while len(r):
+            key = r * self.channels + c
+            _, first = np.unique(key, return_index=True)
+            once = np.zeros(len(r), dtype=bool)
+            once[first] = True
+            self._narrow(r[once], c[once], lo[once], size[once], turn)
+            r, c, lo, size = r[~once], c[~once], lo[~once], size[~once]
 
-    def _intersect(self, r: int, c: int, lo: int, size: int, turn: int) -> None:
-        """Narrow keyframe (r, c)'s interval by a further copy's cell [lo, lo + size)."""
-        old, length = int(self.cell_lo[r, c]), int(self.cell_len[r, c])
+    def _narrow(self, r, c, lo, size, turn: int) -> None:
+        """Intersect keyframes (r, c)'s intervals with a further copy's cell [lo, lo + size)
+        each (distinct keyframes); a first copy starts the interval."""
+        held = self.has_coarse[r, c]
+        old, length = self.cell_lo[r, c], self.cell_len[r, c]
         d = (lo - old + turn // 2) % turn - turn // 2  # the new cell's start, relative
-        start, end = max(0, d), min(length, d + size)
-        if end <= start:  # disjoint: a copy that cannot be of this keyframe (hostile)
-            self.counters["duplicate"] += 1
-            return
-        self.cell_lo[r, c] = (old + start) % turn
-        self.cell_len[r, c] = end - start
+        start, end = np.maximum(0, d), np.minimum(length, d + size)
+        disjoint = held & (end <= start)  # a copy that cannot be of this keyframe (forged)
+        self.counters["duplicate"] += int(np.count_nonzero(disjoint))
+        new_lo = np.where(held, (old + start) % turn, lo)
+        new_len = np.where(held, end - start, size)
+        keep = ~disjoint
+        r, c = r[keep], c[keep]
+        self.cell_lo[r, c] = new_lo[keep]
+        self.cell_len[r, c] = new_len[keep]
+        self.has_coarse[r, c] = True
+        self.coarse[r, c] = (new_lo[keep] + new_len[keep] // 2) % turn
 
     def _refine_wide(self, vals, known, exact, lo: int, hi: int, undecided: int) -> None:
         """Place each keyframe inside its interval by the spline estimate from the keyframes
@@ -91,6 +106,8 @@ class LayeredDecoder(CompactDecoder):
         (a leave-out estimate, the second pass anchored on the first's placements)."""
         wide = self.has_coarse[lo:hi] & ~exact
         wide[:undecided] = False
+        # Later frames wait until they are due, but for a few that anchor this batch's edge.
+        wide[self._last - self.base - lo + 1 + PLACE_AHEAD:] = False
         rr, cc = np.nonzero(wide)
         if len(rr) == 0:
             return
@@ -149,8 +166,10 @@ class LayeredDecoder(CompactDecoder):
         decoded from the spline estimate from the edges of each gap inward, kept only when
         near certain (vals/known updated in place)."""
         cand = self.has_repair[lo:hi] & ~known
+        cand[:max(0, self.next_out - self.base - lo)] = False  # decided: not redone
+        cand[self._last - self.base - lo + 1:] = False  # later frames: when they are due
         residue = self.residue[lo:hi]
-        for _ in range(MAX_PEEL):
+        for _ in range(PEEL_ROUNDS):
             r, c = np.nonzero(cand & ~known)
             if len(r) == 0:
                 return

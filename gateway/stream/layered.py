@@ -91,7 +91,9 @@ def van_der_corput(r: int) -> float:
 def dither(copy: np.ndarray, a: np.ndarray) -> np.ndarray:
     """Dither in codes of copy number ``copy`` for channels of cell bits ``a`` (vectorised)."""
     copy = np.asarray(copy, dtype=np.int64)
-    frac = np.array([van_der_corput(int(r)) for r in copy.reshape(-1)]).reshape(copy.shape)
+    frac = np.zeros(np.broadcast(copy, a).shape)
+    for bit in range(16):  # copy numbers stay below 4 × 250 (the longest window)
+        frac += ((copy >> bit) & 1) * 0.5 ** (bit + 1)
     return np.floor(frac * np.ldexp(1.0, a)).astype(np.int64)
 
 

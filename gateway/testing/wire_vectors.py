@@ -1,7 +1,7 @@
 """The wire-format test vectors of docs/wire.md (tests/fixtures/wire/), as the encoders make them.
 
 The two-joint skeleton and three frames of the worked example go through the real encoders
-(v1 ``ildpc`` and v2), and the first datagram of each kind is kept; the invalid vectors are
+(v1 ``ildpc``, v2 and v3), and the first datagram of each kind is kept; the invalid vectors are
 those datagrams with one field broken (then resealed where the check behind the CRC is meant).
 ``vectors.json`` lists every file with its expected fields or the reason word it is refused
 with.  ``python -m tools.make_wire_vectors`` writes them; run it only when the wire format
@@ -44,6 +44,7 @@ Frame Time: 0.0333333
 STREAM_ID = 0x0A0B0C0D
 V2_PARAMS = dict(method="v2", interleave_window=2, lookahead=0, packets_per_frame=1,
                  budget=1500.0, header_interval_s=60.0)
+V3_PARAMS = dict(V2_PARAMS, method="v3")
 V1_PARAMS = dict(method="ildpc", interleave_window=4, syndrome_offset=2, lookahead=0,
                  header_interval_s=60.0)
 #: The envelope vectors' key (never a real one), session salt and sender clock.
@@ -88,7 +89,7 @@ def fields(p: packet.Packet) -> dict:
 
 
 def vectors() -> dict[str, tuple[bytes, dict]]:
-    v1, v2 = encode(V1_PARAMS), encode(V2_PARAMS)
+    v1, v2, v3 = encode(V1_PARAMS), encode(V2_PARAMS), encode(V3_PARAMS)
     valid = {
         "v1_data.bin": first(v1, 1, packet.DATA),
         "v1_stream_header.bin": first(v1, 1, packet.STREAM_HEADER),
@@ -96,6 +97,7 @@ def vectors() -> dict[str, tuple[bytes, dict]]:
         "v2_compact_frame1.bin": first(v2, 2, packet.COMPACT, after=1),
         "v2_stream_header.bin": first(v2, 2, packet.STREAM_HEADER),
         "v2_end.bin": first(v2, 2, packet.END_OF_STREAM),
+        "v3_compact_frame1.bin": first(v3, 2, packet.COMPACT, after=1),
     }
     out: dict[str, tuple[bytes, dict]] = {}
     for name, data in valid.items():
