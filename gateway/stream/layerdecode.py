@@ -23,7 +23,7 @@ from gateway.stream.softinfo import cell_mean, coset_decode, local_curvature
 
 #: Peeling rounds per batch: a lone fine layer is decodable only next to well-known
 #: keyframes, so the rounds that reach into a gap rarely decide anything.
-PEEL_ROUNDS = 4
+PEEL_ROUNDS = 2
 #: Frames after a batch whose keyframes are placed with it (the estimates at its end).
 PLACE_AHEAD = 4
 
@@ -40,7 +40,8 @@ class LayeredDecoder(CompactDecoder):
         # ``coarse`` holds each keyframe's interval middle, read by the shared grid code as
         # a wide repair of no dropped bits; the interval itself is kept here.
         self.drop = np.zeros_like(self.cell)
-        extra = self.capacity * self.channels * 2 * 8
+        copies = 4 * self.params.interleave_window
+        extra = self.capacity * self.channels * (2 * 8 + 4) + copies * 16 * 8
         reserve = kwargs.get("reserve") if len(args) < 9 else args[8]
         if self.grid_bytes + extra > MAX_STREAM_GRID_BYTES or (
                 reserve is not None and not reserve(extra)):
@@ -49,6 +50,9 @@ class LayeredDecoder(CompactDecoder):
                                      f"{MAX_STREAM_GRID_BYTES} per stream, and what the "
                                      "shared budget has left)")
         self.grid_bytes += extra
+        # Dither of coarse copy i for cell bits a: [i, a] (copy numbers are plan-bounded).
+        self._dither = dither(np.arange(copies)[:, None], np.arange(16)[None, :])
+        self._stamp = np.zeros((self.capacity, self.channels), dtype=np.int32)
         self.cell_lo = np.zeros((self.capacity, self.channels), dtype=np.int64)
         self.cell_len = np.zeros((self.capacity, self.channels), dtype=np.int64)
 
@@ -57,53 +61,61 @@ class LayeredDecoder(CompactDecoder):
         super()._decode(first, last)
 
     def _grids(self) -> tuple[np.ndarray, ...]:
-        return super()._grids() + (self.cell_lo, self.cell_len)
+        return super()._grids() + (self.cell_lo, self.cell_len, self._stamp)
 
     def _store(self, frames, chans, vals, kinds, limit: int) -> None:
         admitted = self._admit(frames, np.ones(len(frames), dtype=bool), limit)
         if admitted is None:
             return
         rows, ok = admitted
-        r, c, v, k = rows[ok], chans[ok], vals[ok], kinds[ok]
+        at, v, k = rows[ok] * self.channels + chans[ok], vals[ok], kinds[ok]  # flat cells
         fine = k == FINE
-        self.residue[r[fine], c[fine]] = v[fine]
-        self.has_repair[r[fine], c[fine]] = True
-        r, c, v, k = r[~fine], c[~fine], v[~fine], k[~fine]
-        turn = 1 << self.quantiser.bits
-        a = self.cell[c]
-        lo = ((v << a) - dither(k - 1, a)) % turn
+        if fine.any():
+            self.residue.ravel()[at[fine]] = v[fine]
+            self.has_repair.ravel()[at[fine]] = True
+            at, v, k = at[~fine], v[~fine], k[~fine]
+        a = self.cell[at % self.channels]
+        # Plan-made kinds: 1 ≤ k ≤ 4 × window; a ≤ 15 (cell_bits).
+        lo = ((v << a) - self._dither[k - 1, a]) % (1 << self.quantiser.bits)
         size = np.left_shift(1, a)
         # A packet may carry two copies of one keyframe (equal delays): one at a time.
-        while len(r):
-            key = r * self.channels + c
-            _, first = np.unique(key, return_index=True)
-            once = np.zeros(len(r), dtype=bool)
-            once[first] = True
-            self._narrow(r[once], c[once], lo[once], size[once], turn)
-            r, c, lo, size = r[~once], c[~once], lo[~once], size[~once]
+        stamp = self._stamp.ravel()
+        while len(at):
+            idx = np.arange(len(at), dtype=np.int32)
+            stamp[at] = idx
+            once = stamp[at] == idx  # one of each keyframe's copies
+            if once.all():
+                self._narrow(at, lo, size)
+                return
+            self._narrow(at[once], lo[once], size[once])
+            at, lo, size = at[~once], lo[~once], size[~once]
 
-    def _narrow(self, r, c, lo, size, turn: int) -> None:
-        """Intersect keyframes (r, c)'s intervals with a further copy's cell [lo, lo + size)
-        each (distinct keyframes); a first copy starts the interval."""
-        held = self.has_coarse[r, c]
-        old, length = self.cell_lo[r, c], self.cell_len[r, c]
+    def _narrow(self, at: np.ndarray, lo: np.ndarray, size: np.ndarray) -> None:
+        """Intersect the intervals of keyframes ``at`` (flat grid cells, distinct) with a
+        further copy's cell [lo, lo + size) each; a first copy starts the interval."""
+        turn = 1 << self.quantiser.bits
+        cell_lo, cell_len = self.cell_lo.ravel(), self.cell_len.ravel()
+        held = self.has_coarse.ravel()[at]
+        old, length = cell_lo[at], cell_len[at]
         d = (lo - old + turn // 2) % turn - turn // 2  # the new cell's start, relative
         start, end = np.maximum(0, d), np.minimum(length, d + size)
         disjoint = held & (end <= start)  # a copy that cannot be of this keyframe (forged)
-        self.counters["duplicate"] += int(np.count_nonzero(disjoint))
+        if disjoint.any():
+            self.counters["duplicate"] += int(np.count_nonzero(disjoint))
+            keep = ~disjoint
+            at, lo, size, held, start, end, old = (x[keep] for x in
+                                                    (at, lo, size, held, start, end, old))
         new_lo = np.where(held, (old + start) % turn, lo)
         new_len = np.where(held, end - start, size)
-        keep = ~disjoint
-        r, c = r[keep], c[keep]
-        self.cell_lo[r, c] = new_lo[keep]
-        self.cell_len[r, c] = new_len[keep]
-        self.has_coarse[r, c] = True
-        self.coarse[r, c] = (new_lo[keep] + new_len[keep] // 2) % turn
+        cell_lo[at] = new_lo
+        cell_len[at] = new_len
+        self.has_coarse.ravel()[at] = True
+        self.coarse.ravel()[at] = (new_lo + new_len // 2) % turn
 
     def _refine_wide(self, vals, known, exact, lo: int, hi: int, undecided: int) -> None:
         """Place each keyframe inside its interval by the spline estimate from the keyframes
-        around it: frames of one parity from those of the other, then the other way round
-        (a leave-out estimate, the second pass anchored on the first's placements)."""
+        around it (those pinned to a fine cell, received or decided; the keyframes placed
+        leave each other out)."""
         wide = self.has_coarse[lo:hi] & ~exact
         wide[:undecided] = False
         # Later frames wait until they are due, but for a few that anchor this batch's edge.
@@ -116,21 +128,23 @@ class LayeredDecoder(CompactDecoder):
         both = self.has_repair[lo:hi][rr, cc]
         if both.any():
             self._with_fine(lo + rr[both], cc[both], starts, lengths, both)
-        for parity in (0, 1):
-            sel = (rr + lo) % 2 == parity
-            r, c, length, start = rr[sel], cc[sel], lengths[sel], starts[sel]
-            if len(r) == 0:
-                continue
-            anchors = known.copy()
-            anchors[r, c] = False
-            est, _ = interpolate(vals[:, :, None], anchors, r, c, self.fallback)
-            p2, p1, n1, n2 = (x[r, c] for x in neighbours(anchors))
-            before = np.where(p1 >= 0, r - p1, np.inf)
-            after = np.where(n1 < len(anchors), n1 - r, np.inf)
-            sigma = self.model.sigma(c, before, after,
-                                     local_curvature(vals, p2, p1, n1, n2, c))
-            vals[r, c] = cell_mean(est[:, 0].astype(np.float64), sigma, start,
-                                   start + length - 1)
+        # Pinned to a fine cell already: its middle (the estimate would move it < 0.03°).
+        pinned = lengths <= np.left_shift(1, self.fine[cc])
+        vals[rr[pinned], cc[pinned]] = starts[pinned] + (lengths[pinned] - 1) / 2
+        rr, cc, lengths, starts = rr[~pinned], cc[~pinned], lengths[~pinned], starts[~pinned]
+        if len(rr) == 0:
+            return
+        # Estimated from the others (received, pinned, decided), all at once.
+        r, c = rr, cc
+        anchors = known.copy()
+        anchors[r, c] = False
+        est, _ = interpolate(vals[:, :, None], anchors, r, c, self.fallback)
+        p2, p1, n1, n2 = (x[r, c] for x in neighbours(anchors))
+        before = np.where(p1 >= 0, r - p1, np.inf)
+        after = np.where(n1 < len(anchors), n1 - r, np.inf)
+        sigma = self.model.sigma(c, before, after, local_curvature(vals, p2, p1, n1, n2, c))
+        vals[r, c] = cell_mean(est[:, 0].astype(np.float64), sigma, starts,
+                               starts + lengths - 1)
 
     def _with_fine(self, rows: np.ndarray, cols: np.ndarray, starts: np.ndarray,
                    lengths: np.ndarray, sel: np.ndarray) -> None:
