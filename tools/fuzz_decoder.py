@@ -460,7 +460,7 @@ class Episodes:
     def __init__(self, seed: int) -> None:
         self.rng = random.Random(seed)
         self.forged = ForgedStreams(self.rng)
-        self.real = {m: real_stream(m, 1) for m in ("v2", "ildpc", "v2-ldpc")}
+        self.real = {m: real_stream(m, 1) for m in ("v2", "ildpc", "v2-ldpc", "v3")}
         self.big = self.rng.randbytes(65_507)
 
     def make(self, kind: str, stream_id: int) -> list[bytes]:
