@@ -39,8 +39,10 @@ CLIP = ROOT / "firmware-config" / "clips" / "cmu_60_01_short.bvh"
 GOALS = {0.3: 100, 0.6: 60}
 
 
-def encoded(motion, stream_id: int, loss: float, seed: int) -> list[bytes]:
-    encoder = StreamEncoder(motion.skeleton, motion.fps, StreamParams(), stream_id, seed=seed)
+def encoded(motion, stream_id: int, loss: float, seed: int, method: str = "v2"
+            ) -> list[bytes]:
+    encoder = StreamEncoder(motion.skeleton, motion.fps, StreamParams(method=method), stream_id,
+                            seed=seed)
     out = [d for row in motion.channels for d in encoder.push(row)] + encoder.flush()
     if loss <= 0:
         return out
@@ -55,8 +57,8 @@ def encoded(motion, stream_id: int, loss: float, seed: int) -> list[bytes]:
     return kept
 
 
-def run(motion, streams: int, loss: float, batch: int = 4) -> dict:
-    feeds = [encoded(motion, 1000 + s, loss, s) for s in range(streams)]
+def run(motion, streams: int, loss: float, batch: int = 4, method: str = "v2") -> dict:
+    feeds = [encoded(motion, 1000 + s, loss, s, method) for s in range(streams)]
     with tempfile.TemporaryDirectory() as out:
         config = parse_decoder_config({"network": {"listen": "127.0.0.1:0"},
                                        "sessions": {"output_dir": out,
@@ -79,7 +81,7 @@ def run(motion, streams: int, loss: float, batch: int = 4) -> dict:
         frames = motion.frames * streams
         written = sum(read_bvh(p).frames for p in Path(out).glob("stream-*.bvh"))
     us = cpu / frames * 1e6
-    return {"streams": streams, "loss": loss, "batch": batch, "frames": frames,
+    return {"method": method, "streams": streams, "loss": loss, "batch": batch, "frames": frames,
             "frames_written": written,
             "datagrams": sum(map(len, feeds)), "cpu_s": cpu, "us_per_frame": us,
             "streams_30fps_per_core": 1e6 / (us * 30.0)}
@@ -93,6 +95,8 @@ def main() -> int:
                         help="session length: the 4-s clip looped (default 20)")
     parser.add_argument("--batch", type=int, default=4,
                         help="[sessions] decode_batch_frames (default 4)")
+    parser.add_argument("--methods", nargs="+", default=["v2"],
+                        help="stream methods to compare (default v2, the default method)")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--out", type=Path, default=ROOT / "out")
     args = parser.parse_args()
@@ -103,7 +107,8 @@ def main() -> int:
     motion = Motion(clip.skeleton, np.concatenate([clip.channels] * laps)[:frames],
                     clip.frame_time, clip.unit_cm)
     load_before = os.getloadavg()[0]
-    rows = [run(motion, n, loss, args.batch) for loss in args.loss for n in args.streams]
+    rows = [run(motion, n, loss, args.batch, m) for m in args.methods for loss in args.loss
+            for n in args.streams]
     report = {"seconds": frames / clip.fps, "batch": args.batch,
               "load_before": round(load_before, 2),
               "load_after": round(os.getloadavg()[0], 2), "rows": rows}
@@ -115,18 +120,18 @@ def main() -> int:
     print(f"{report['seconds']:.0f}-s sessions, decode_batch_frames = {args.batch}, "
           f"load average "
           f"{report['load_before']} → {report['load_after']} (CPU s are per process)")
-    print(f"{'streams':>8} {'loss':>5} {'frames':>7} {'datagrams':>9} {'CPU s':>7} "
-          f"{'µs/frame':>9} {'30-fps streams/core':>20}")
+    print(f"{'method':>7} {'streams':>8} {'loss':>5} {'frames':>7} {'datagrams':>9} "
+          f"{'CPU s':>7} {'µs/frame':>9} {'30-fps streams/core':>20}")
     for r in rows:
-        print(f"{r['streams']:>8} {r['loss']:>5.2f} {r['frames']:>7} {r['datagrams']:>9} "
-              f"{r['cpu_s']:>7.2f} {r['us_per_frame']:>9.0f} "
+        print(f"{r['method']:>7} {r['streams']:>8} {r['loss']:>5.2f} {r['frames']:>7} "
+              f"{r['datagrams']:>9} {r['cpu_s']:>7.2f} {r['us_per_frame']:>9.0f} "
               f"{r['streams_30fps_per_core']:>20.1f}")
     for loss, goal in GOALS.items():
-        at = [r for r in rows if r["loss"] == loss]
+        at = [r for r in rows if r["loss"] == loss and r["method"] == "v2"]
         if at:
             worst = min(r["streams_30fps_per_core"] for r in at)
-            print(f"streams/core at {loss:.0%} loss: {worst:.1f} (fewest over the stream counts;"
-                  f" goal ≥ {goal})")
+            print(f"v2 streams/core at {loss:.0%} loss: {worst:.1f} (fewest over the stream "
+                  f"counts; goal ≥ {goal})")
     return 0
 
 
