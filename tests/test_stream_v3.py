@@ -14,6 +14,7 @@ from gateway.stream import StreamParams, packet
 from gateway.stream.compact import MARK_INTERPOLATED, MARK_REPAIRED, CompactEncoder
 from gateway.stream.decoder import StreamDecoder
 from gateway.stream.encoder import StreamEncoder
+from gateway.stream.layerdecode import LayeredDecoder
 from gateway.stream.layered import (
     FINE,
     LayeredPlan,
@@ -126,6 +127,22 @@ def test_lossless_channel_decodes_to_the_fine_cell(motion):
     fine = np.ldexp(1.0, fine_bits(enc._core.quantiser, guess_unit_cm(motion.skeleton)[0]))
     assert np.all(err <= fine + 1e-6), float((err - fine).max())
     assert not (marks == MARK_INTERPOLATED).any()
+    assert dec.counters.get("malformed_internal", 0) == 0
+
+
+def test_no_v3_hook_is_shadowed_by_the_v2_state(motion):
+    """Every method v3 overrides or adds is what an instance calls: none is hidden by an
+    attribute the v2 decoder sets (a v3 hook turned into a flag fails on every datagram);
+    and v3 takes the full decode path, datagram by datagram."""
+    enc, sent = _encode(motion, _params())
+    dec, out, _ = _decode(sent)
+    core = dec._core
+    assert isinstance(core, LayeredDecoder)
+    hooks = [n for n, v in vars(LayeredDecoder).items() if callable(v)]
+    assert {"_store", "_intersect", "_refine_wide", "_peel"} <= set(hooks)
+    assert not set(hooks) & set(vars(core)), set(hooks) & set(vars(core))
+    assert core.refine_all and not core.batch_stores and not core._batched
+    assert sorted(out) == list(range(motion.frames))
 
 
 def _carried(plan, datagram):

@@ -31,6 +31,12 @@ PLACE_AHEAD = 4
 class LayeredDecoder(CompactDecoder):
     """:class:`CompactDecoder` for ``v3`` streams."""
 
+    #: v3 reads its copies in :meth:`_store` (each narrows an interval, in arrival order) and
+    #: places keyframes in :meth:`_refine_wide`: every datagram stored as it comes, and every
+    #: decode through the full path (v2's batched stores and read-only decode skip both).
+    refine_all = True
+    batch_stores = False
+
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         unit = guess_unit_cm(self.skeleton)[0]
@@ -40,6 +46,7 @@ class LayeredDecoder(CompactDecoder):
         # ``coarse`` holds each keyframe's interval middle, read by the shared grid code as
         # a wide repair of no dropped bits; the interval itself is kept here.
         self.drop = np.zeros_like(self.cell)
+        self._half = np.zeros_like(self.cell)  # the middle is the code itself: no offset
         copies = 4 * self.params.interleave_window
         extra = self.capacity * self.channels * (2 * 8 + 4) + copies * 16 * 8
         reserve = kwargs.get("reserve") if len(args) < 9 else args[8]
@@ -85,12 +92,12 @@ class LayeredDecoder(CompactDecoder):
             stamp[at] = idx
             once = stamp[at] == idx  # one of each keyframe's copies
             if once.all():
-                self._narrow(at, lo, size)
+                self._intersect(at, lo, size)
                 return
-            self._narrow(at[once], lo[once], size[once])
+            self._intersect(at[once], lo[once], size[once])
             at, lo, size = at[~once], lo[~once], size[~once]
 
-    def _narrow(self, at: np.ndarray, lo: np.ndarray, size: np.ndarray) -> None:
+    def _intersect(self, at: np.ndarray, lo: np.ndarray, size: np.ndarray) -> None:
         """Intersect the intervals of keyframes ``at`` (flat grid cells, distinct) with a
         further copy's cell [lo, lo + size) each; a first copy starts the interval."""
         turn = 1 << self.quantiser.bits
