@@ -93,10 +93,19 @@ def test_senders_are_spread_over_the_workers_and_keep_theirs():
     placed = [routes.worker(p, 7.0) for p in flood]
     assert len(routes.table) == 6 and routes.hashed == 95
     assert placed[10:] == [pick(p, 2) for p in flood[10:]]
-    # the framing between dispatcher and worker round-trips the sender
-    assert unframe(frame(b"\x01\x02payload", ("::1", 9870))) == (b"\x01\x02payload",
-                                                                 ("::1", 9870))
-    assert unframe(b"\x09ab") is None and unframe(b"") is None
+    # the framing between dispatcher and worker: several records in one message, each with
+    # its sender, byte for byte (a record is 2 bytes of length, then 1 + host + 2, then data)
+    message = frame(b"\x01\x02payload", ("::1", 9870)) + frame(b"", ("10.0.0.7", 65535))
+    assert message[:6] == b"\x00\x0f\x03::1" and message[6:8] == (9870).to_bytes(2, "big")
+    out: list = []
+    assert unframe(message, len(message), out) == 0
+    assert out == [(b"\x01\x02payload", ("::1", 9870)), (b"", ("10.0.0.7", 65535))]
+    # malformed: a length past the end, a sender longer than its record, a torn length
+    for bad in (b"\x00\x09ab", b"\x00\x03\x09ab", message + b"\x00"):
+        out = []
+        assert unframe(bad, len(bad), out) == 1
+        assert len(out) == (2 if bad.startswith(message) else 0)
+    assert unframe(b"", 0, []) == 0
 
 
 def test_a_dead_worker_stops_the_decoder_for_systemd_to_restart(tmp_path, broker):

@@ -2,20 +2,27 @@
 
 The service's process keeps the listening socket (bound, or passed by socket activation), the
 output directory's crash recovery, ``STATUS=``, the watchdog and the MQTT connection.  It reads
-datagrams and hands each, with its sender's address, to a worker chosen by that address (a
+datagrams and hands them, each with its sender's address, to a worker chosen by that address (a
 gateway sends from one socket, so all of a stream's datagrams reach the same worker, as the
 kernel's ``SO_REUSEPORT`` hash would keep them, but balanced: a new sender goes to the worker
 serving the fewest; with ``[auth]`` the worker opens the envelope, whose replay window is per
 sender too).  Workers are forked ``DecoderService``\\ s reading from a
-Unix datagram socket; they write their BVH files into the shared output directory (names carry
-the stream id) and report their status line, counters and session events back on a second one.
+Unix datagram socket, which carries each read's datagrams for that worker batched into one
+message (length-prefixed records, at most ``BATCH_BYTES``: one system call on each side for
+many datagrams).  They write their BVH files into the shared output directory (names carry
+the stream id) and report their status line, counters and session events back on a second
+socket, on which the dispatcher sends them a reload (SIGHUP: the dispatcher checks the new
+configuration, the workers apply it as a single process would; the worker count and the
+listening address stay until a restart).
 A worker that dies or falls silent stops the watchdog pings, so systemd restarts the service.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
+import pickle
 import select
 import signal
 import socket
@@ -34,6 +41,13 @@ WORKER_SILENT_S = 5.0
 PIPE_BUFFER_BYTES = 4 << 20
 #: the largest report or event message a worker sends
 MAX_REPORT = 1 << 16
+#: the largest message of datagrams the dispatcher sends a worker (a read's datagrams for
+#: that worker, each as a record: 2 bytes of length, the sender, the datagram)
+BATCH_BYTES = 1 << 15
+#: the largest control message (a reload's configuration) the dispatcher sends a worker
+MAX_CONTROL = 1 << 20
+#: senders a worker remembers the decoded address of (past it the memo starts afresh)
+PEER_MEMO = 4096
 
 
 def worker_count(configured: int) -> int:
@@ -46,21 +60,41 @@ def worker_count(configured: int) -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def frame(datagram: bytes, peer: tuple) -> bytes:
-    """``datagram`` with its sender: 1 byte of length, ``host``, 2 bytes of port."""
+def sender(peer: tuple) -> bytes:
+    """A sender's address as a record carries it: 1 byte of length, ``host``, 2 of port."""
     host = str(peer[0]).encode()[:255]
-    return bytes([len(host)]) + host + struct.pack("!H", peer[1] & 0xFFFF) + datagram
+    return bytes([len(host)]) + host + struct.pack("!H", peer[1] & 0xFFFF)
 
 
-def unframe(message: bytes) -> tuple[bytes, tuple] | None:
-    if not message:
-        return None
-    n = message[0]
-    if len(message) < 3 + n:
-        return None
-    host = message[1:1 + n].decode(errors="replace")
-    (port,) = struct.unpack_from("!H", message, 1 + n)
-    return message[3 + n:], (host, port)
+def frame(datagram: bytes, peer: tuple) -> bytes:
+    """One record: 2 bytes of length, then the sender (:func:`sender`), then ``datagram``."""
+    body = sender(peer) + datagram
+    return struct.pack("!H", len(body)) + body
+
+
+def unframe(message, size: int, out: list, memo: dict | None = None) -> int:
+    """Append the ``(datagram, peer)`` of each record in ``message[:size]`` to ``out``;
+    returns how many malformed records it held (a bad length ends the message).  ``memo``
+    keeps the decoded address of each sender seen (bounded by the caller)."""
+    memo = {} if memo is None else memo
+    pos = 0
+    while pos < size:
+        if pos + 2 > size:
+            return 1
+        n = (message[pos] << 8) | message[pos + 1]
+        pos += 2
+        end = pos + n
+        if n < 3 or end > size or 3 + message[pos] > n:
+            return 1
+        data = pos + 3 + message[pos]
+        key = bytes(message[pos:data])
+        peer = memo.get(key)
+        if peer is None:
+            host = key[1:-2].decode(errors="replace")
+            peer = memo[key] = (host, (key[-2] << 8) | key[-1])
+        out.append((bytes(message[data:end]), peer))
+        pos = end
+    return 0
 
 
 def pick(peer: tuple, workers: int) -> int:
@@ -79,29 +113,34 @@ class Routes:
         self.workers = workers
         self.idle_s = idle_s
         self.limit = limit
-        self.table: dict[tuple, list] = {}  # peer -> [worker, last heard]
+        self.table: dict[tuple, list] = {}  # peer -> [worker, last heard, sender(peer)]
         self.load = [0] * workers
         self.hashed = 0  # datagrams placed by address hash: the table was full
         self._next_sweep = 0.0
 
     def worker(self, peer: tuple, now: float) -> int:
+        return self.route(peer, now)[0]
+
+    def route(self, peer: tuple, now: float) -> list:
+        """``[worker, last heard, sender(peer)]`` of a sender (stored unless the table is
+        full); the dispatcher looks known senders up in ``table`` itself."""
         route = self.table.get(peer)
         if route is not None:
             route[1] = now
-            return route[0]
+            return route
         if len(self.table) >= self.limit:
             self.hashed += 1
-            return pick(peer, self.workers)
+            return [pick(peer, self.workers), now, sender(peer)]
         chosen = min(range(self.workers), key=self.load.__getitem__)
-        self.table[peer] = [chosen, now]
+        route = self.table[peer] = [chosen, now, sender(peer)]
         self.load[chosen] += 1
-        return chosen
+        return route
 
     def sweep(self, now: float) -> None:
         if now < self._next_sweep:
             return
         self._next_sweep = now + 1.0
-        for peer, (worker, heard) in list(self.table.items()):
+        for peer, (worker, heard, _) in list(self.table.items()):
             if now - heard > self.idle_s:
                 del self.table[peer]
                 self.load[worker] -= 1
@@ -140,48 +179,94 @@ class WorkerDecoder(DecoderService):
 
     def __init__(self, config: DecoderConfig, index: int, workers: int,
                  datagrams: socket.socket, reports: socket.socket) -> None:
-        import dataclasses
-
-        publishing = config.mqtt.enabled  # the dispatcher publishes what the workers send
-        # one [sessions] quota_mb for the service: each worker keeps its own sessions (and the
-        # finished ones it found at start) under its share, so together they stay under it
-        sessions = dataclasses.replace(config.sessions,
-                                       quota_mb=config.sessions.quota_mb / workers)
-        config = dataclasses.replace(config, sessions=sessions,
-                                     mqtt=dataclasses.replace(config.mqtt, enabled=False))
-        super().__init__(config, Notifier(""), sock=datagrams)
-        # the dispatcher dropped datagrams over the wire's maximum; a framed one carries its
-        # sender too (1 + at most 255 + 2 bytes)
-        self.receiver.max_datagram += 3 + 255
+        self.workers = workers
+        super().__init__(self._own(config), Notifier(""), sock=datagrams)
         self.index = index
-        self.events = _Events(reports) if publishing else None
         self.reports = _Events(reports)
-        self.pose_interval_s = (1.0 / config.mqtt.pose_rate_hz
-                                if publishing and config.mqtt.pose_rate_hz else 0.0)
+        self._publishing(config)
         self.malformed_frames = 0
         self._next_report = 0.0
+        self._batch = bytearray(BATCH_BYTES + 1)  # one more: a longer message shows
+        self._batch_view = memoryview(self._batch)
+        self._peers: dict[bytes, tuple] = {}
+        self._reloaded = config
 
-    def receive(self, timeout: float) -> list[tuple[bytes, tuple]]:
-        out = []
-        for message, _ in self.receiver.receive(timeout):
-            item = unframe(message)
-            if item is None:
+    def _own(self, config: DecoderConfig) -> DecoderConfig:
+        """The service's configuration as this worker runs it: one [sessions] quota_mb for the
+        service (each worker keeps its own sessions, and the finished ones it found at start,
+        under its share, so together they stay under it); no MQTT client of its own."""
+        sessions = dataclasses.replace(config.sessions,
+                                       quota_mb=config.sessions.quota_mb / self.workers)
+        return dataclasses.replace(config, sessions=sessions,
+                                   mqtt=dataclasses.replace(config.mqtt, enabled=False))
+
+    def _publishing(self, config: DecoderConfig) -> None:
+        """Session and pose events go to the dispatcher, which publishes them."""
+        publishing = config.mqtt.enabled
+        self.events = _Events(self.reports.sock) if publishing else None
+        self.pose_interval_s = (1.0 / config.mqtt.pose_rate_hz
+                                if publishing and config.mqtt.pose_rate_hz else 0.0)
+
+    def receive(self, timeout: float, limit: int = 1024) -> list[tuple[bytes, tuple]]:
+        """The datagrams the dispatcher sent, about ``limit`` (whole messages) at most."""
+        sock = self.receiver.sock
+        out: list[tuple[bytes, tuple]] = []
+        ready, _, _ = select.select([sock], [], [], max(0.0, timeout))
+        if not ready:
+            return out
+        batch, view, peers = self._batch, self._batch_view, self._peers
+        while len(out) < limit:
+            try:
+                size = sock.recv_into(batch)
+            except (BlockingIOError, InterruptedError):
+                break
+            if size > BATCH_BYTES:
                 self.malformed_frames += 1
-            else:
-                out.append(item)
+                continue
+            if len(peers) > PEER_MEMO:
+                peers.clear()
+            self.malformed_frames += unframe(view, size, out, peers)
         return out
 
     def tick(self, now: float | None = None) -> None:
         now = time.monotonic() if now is None else now
         if now >= self._next_report:
             self._next_report = now + REPORT_INTERVAL_S
+            self._control()
             self.reports.send({"worker": self.index, "status": self.status_line(now),
                               "fields": self.status_fields(now)})
+
+    def _control(self) -> None:
+        """A reload from the dispatcher: the configuration it checked, applied at this step's
+        end as :meth:`DecoderService._apply_reload` applies a single process's."""
+        while True:
+            try:
+                data = self.reports.sock.recv(MAX_CONTROL)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            try:  # our dispatcher's own pickle, over a socketpair only the two of us hold
+                message = pickle.loads(data)
+                config = message["reload"]
+            except Exception:  # noqa: BLE001 - a damaged message is refused, not raised
+                self.log.error("worker %d: unreadable control message refused", self.index)
+                continue
+            if isinstance(config, DecoderConfig):
+                self._reloaded = config
+                self.reload_requested = True
+
+    def _apply_reload(self) -> None:
+        config, old = self._reloaded, self.config
+        self._reload = lambda: self._own(config)
+        super()._apply_reload()
+        if self.config is not old:  # applied (a failed check keeps the running one)
+            self._publishing(config)
 
     def serve(self) -> int:
         signal.signal(signal.SIGTERM, self._on_stop)
         signal.signal(signal.SIGINT, self._on_stop)
-        signal.signal(signal.SIGHUP, signal.SIG_IGN)  # the dispatcher restarts us on reload
+        signal.signal(signal.SIGHUP, signal.SIG_IGN)  # the dispatcher sends us its reload
         try:
             while not self.stop_requested:
                 self.step()
@@ -229,6 +314,27 @@ class Worker:
         self.heard = time.monotonic()
         self.busy = 0  # datagrams dropped: this worker's buffer was full
         self.exit_status: int | None = None
+        self.pending = bytearray()  # records not yet sent (at most BATCH_BYTES)
+        self.pending_count = 0
+
+    def flush(self) -> None:
+        """Send the pending records as one message."""
+        if not self.pending:
+            return
+        try:
+            self.datagrams.send(self.pending)
+        except OSError:  # its buffer is full: that worker is behind
+            self.busy += self.pending_count
+        self.pending.clear()
+        self.pending_count = 0
+
+    def reload(self, config: DecoderConfig) -> bool:
+        """Hand the worker a reload's checked configuration; False if it could not be sent."""
+        try:
+            self.reports.send(pickle.dumps({"reload": config}))
+        except OSError:
+            return False
+        return True
 
     def alive(self) -> bool:
         if self.exit_status is not None:
@@ -273,23 +379,66 @@ class DispatchingDecoder(DecoderService):
                       ", ".join(str(w.pid) for w in self.workers))
 
     def step(self, timeout: float = 0.1) -> None:
-        batch = self.receiver.receive(timeout)
         now = time.monotonic()
         routes, workers = self.routes, self.workers
-        for datagram, peer in batch:
-            worker = workers[routes.worker(peer, now)]
-            try:
-                worker.datagrams.send(frame(datagram, peer))
-            except OSError:  # its buffer is full: that worker is behind
-                worker.busy += 1
+        table, route_of = routes.table, routes.route
+
+        def dispatch(view: memoryview, size: int, peer: tuple) -> None:
+            route = table.get(peer)
+            if route is None:
+                route = route_of(peer, now)
+            else:
+                route[1] = now
+            worker = workers[route[0]]
+            header = route[2]
+            length = len(header) + size
+            pending = worker.pending
+            if len(pending) + 2 + length > BATCH_BYTES:
+                worker.flush()
+            pending += length.to_bytes(2, "big")
+            pending += header
+            pending += view[:size]
+            worker.pending_count += 1
+
+        self.receiver.drain(timeout, dispatch)
+        for worker in workers:
+            worker.flush()
+        now = time.monotonic()
         routes.sweep(now)
         self._collect(now)
         self.tick(now)
         if self.mqtt is not None and self.mqtt.status_due.due(now):
             self.mqtt.status(self.status_fields(now))
         if self.reload_requested:
-            self.reload_requested = False
-            self.log.warning("reload with workers: restart the service to apply it")
+            self._apply_reload()
+
+    def _apply_reload(self) -> None:
+        """Check the new configuration here (a bad one is refused in one line and the service
+        runs on), apply [mqtt] and [log] here, and send the rest to every worker, which
+        applies it as a single process does.  The worker count and the listening address
+        stay as they are until a restart."""
+        old = self.config
+        super()._apply_reload()
+        new = self.config
+        if new is old:
+            return
+        kept = {}
+        if worker_count(new.network.workers) != self.worker_total:
+            self.log.warning("[network] workers changed to %d: refused, %d workers run on "
+                             "(restart the service to change it)", new.network.workers,
+                             self.worker_total)
+            kept["workers"] = old.network.workers
+        if new.network.listen != old.network.listen:
+            kept["listen"] = old.network.listen  # logged by the single-process reload
+        if kept:
+            new = self.config = dataclasses.replace(
+                new, network=dataclasses.replace(new.network, **kept))
+        self.routes.idle_s = new.sessions.idle_timeout_s + 2.0
+        sent = sum(w.reload(new) for w in self.workers)
+        if sent < len(self.workers):
+            self.log.error("reload reached %d of %d workers", sent, len(self.workers))
+        else:
+            self.log.info("reload sent to %d workers", sent)
 
     def _collect(self, now: float) -> None:
         ready, _, _ = select.select([w.reports for w in self.workers], [], [], 0)

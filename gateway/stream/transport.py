@@ -150,5 +150,35 @@ class UdpReceiver:
         self.datagrams += len(out)
         return out
 
+    def drain(self, timeout: float, handle: Callable[[memoryview, int, tuple], None],
+              limit: int = 1024) -> int:
+        """Hand each queued datagram to ``handle(view, nbytes, peer)`` in the receive buffer
+        (valid only during the call: nothing is allocated per datagram), waiting up to
+        ``timeout`` s for the first; at most ``limit`` reads.  Returns how many were handled."""
+        ready, _, _ = select.select([self.sock], [], [], max(0.0, timeout))
+        if not ready:
+            return 0
+        read, buffer, view, largest = self.sock.recvfrom_into, self._buffer, self._view, \
+            self.max_datagram
+        handled = taken = 0
+        for _ in range(limit):
+            try:
+                size, peer = read(buffer)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:
+                if exc.errno == errno.ECONNREFUSED:
+                    continue
+                raise
+            if size > largest:
+                self.oversized += 1
+                continue
+            handle(view, size, peer)
+            handled += 1
+            taken += size
+        self.datagrams += handled
+        self.bytes += taken
+        return handled
+
     def close(self) -> None:
         self.sock.close()
