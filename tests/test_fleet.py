@@ -137,3 +137,102 @@ def test_a_dead_worker_stops_the_decoder_for_systemd_to_restart(tmp_path, broker
             decoder.kill()
             decoder.wait()
         notify.close()
+
+
+def test_a_reload_reaches_the_workers(tmp_path):
+    """SIGHUP with 2 workers: a broken file and a changed worker count are refused (the
+    service runs on); a good one is checked by the dispatcher and applied by each worker: the
+    sessions they hold close after the new idle timeout, new sessions go to the new output
+    directory, decoded whole against the clip they were cut from."""
+    import signal
+    import socket
+    import time
+
+    from gateway.stream.encoder import StreamEncoder
+    from gateway.stream.params import StreamParams
+
+    port = free_udp_port()
+    first, second = tmp_path / "first", tmp_path / "second"
+    config = tmp_path / "decoder.toml"
+    config.write_text(decoder_toml_local(port, first, idle=60.0))
+    notify = NotifyListener(tmp_path / "notify.sock")
+    log = tmp_path / "decoder.log"
+    decoder = start(["decode", "--config", str(config)], daemon_env(notify), log)
+    clip = resample(read_bvh(FIXTURES / CLIPS[0]), 30.0)
+    senders = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(4)]
+    encoders = [StreamEncoder(clip.skeleton, clip.fps, StreamParams(), 0x5100 + k, seed=k)
+                for k in range(4)]
+
+    def send(k: int, frames: range, end: bool = False) -> None:
+        for row in clip.channels[frames.start:frames.stop]:
+            for datagram in encoders[k].push(row):
+                senders[k].sendto(datagram, ("127.0.0.1", port))
+            time.sleep(0.002)
+        if end:
+            for datagram in encoders[k].flush():
+                senders[k].sendto(datagram, ("127.0.0.1", port))
+
+    def reload(text: str, expect: str, count: int = 1) -> None:
+        config.write_text(text)
+        decoder.send_signal(signal.SIGHUP)
+        wait_for(lambda: log.read_text().count(expect) >= count, 10, repr(expect))
+        assert decoder.poll() is None
+
+    try:
+        notify.wait("READY=1", 30)
+        # two senders: one on each worker, their sessions open under the 60-s idle timeout
+        send(0, range(0, 150))
+        send(1, range(0, 150))
+        wait_for(lambda: (notify.lines("STATUS=") or [""])[-1].count("1 streams") == 2, 10,
+                 "a session on each worker")
+        wait_for(lambda: len(list(first.glob(".stream-*.part"))) == 2, 10, "their files begun")
+        reload(decoder_toml_local(port, second, idle="soon"), "reload failed")
+        reload(decoder_toml_local(port, first, idle=60.0, workers=3),
+               "[network] workers changed to 3: refused, 2 workers run on")
+        # the rest of that file (what already ran) is applied: by the dispatcher and each worker
+        wait_for(lambda: log.read_text().count(f"reloaded {config}") == 3, 10, "3 reloads")
+        began = time.monotonic()
+        reload(decoder_toml_local(port, second, idle=0.5), f"reloaded {config}", count=6)
+        assert "reload sent to 2 workers" in log.read_text()
+        # the workers' open sessions follow the new idle timeout, not the 60 s they began with
+        wait_for(lambda: len(list(first.glob("stream-*.json"))) == 2, 10, "idle sessions closed")
+        assert time.monotonic() - began < 10.0
+        for path in first.glob("stream-*.bvh"):
+            summary = json.loads(path.with_suffix(".json").read_text())
+            assert summary["closed"] == "idle 0.5 s" and summary["first_frame"] == 0
+            # what the encoder sent of the 150 (it holds its last block until a flush)
+            decoded = read_bvh(path)
+            assert 90 <= decoded.frames == summary["frames"] <= 150
+            assert_lossless(decoded.channels[:90], clip.channels[:90], clip.skeleton)
+        # new sessions are written where the reloaded file says, by both workers
+        send(2, range(0, clip.frames), end=True)
+        send(3, range(0, clip.frames), end=True)
+        wait_for(lambda: len(list(second.glob("stream-*.json"))) == 2, 10, "two new sessions")
+        assert not list(first.glob("stream-*5102*")) and not list(first.glob("stream-*5103*"))
+        for path in sorted(second.glob("stream-*.bvh")):
+            summary = json.loads(path.with_suffix(".json").read_text())
+            assert summary["closed"] == "end of stream" and summary["first_frame"] == 0
+            decoded = read_bvh(path)
+            assert decoded.frames == clip.frames
+            assert_lossless(decoded.channels, clip.channels, clip.skeleton)
+        status = notify.lines("STATUS=")[-1]
+        assert status.startswith("STATUS=2 workers")
+    finally:
+        for s in senders:
+            s.close()
+        if decoder.poll() is None:
+            decoder.terminate()
+            decoder.wait(10)
+        notify.close()
+    assert decoder.returncode == 0
+    text = log.read_text()
+    # the dispatcher and each worker logged the two reloads they applied (the broken file
+    # none; the one changing the worker count applied the rest, which was what ran)
+    assert text.count(f"reloaded {config}") == 6, text
+
+
+def decoder_toml_local(port, out, idle, workers=2) -> str:
+    idle_text = f'"{idle}"' if isinstance(idle, str) else idle
+    return (f'[network]\nlisten = "127.0.0.1:{port}"\nworkers = {workers}\n'
+            f'[sessions]\noutput_dir = "{out}"\nidle_timeout_s = {idle_text}\n'
+            f'[log]\nstatus_interval_s = 0.1\nreport_interval_s = 30.0\n')
