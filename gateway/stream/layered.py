@@ -28,7 +28,15 @@ import numpy as np
 from gateway.stream.packet import COMPACT_HEADER_SIZE
 from gateway.stream.params import StreamParams, StreamParamsError
 from gateway.stream.quantise import Quantiser
-from gateway.stream.rate import CHANNELS_PER_PIECE, PiecePlan, bytes_per_frame, packets_per_frame
+from gateway.stream.rate import (
+    CHANNELS_PER_PIECE,
+    PiecePlan,
+    bytes_per_frame,
+    lay_bits,
+    packets_per_frame,
+    slot_bytes,
+    spread_pieces,
+)
 
 #: A copy's cell (its resolution without side information or further copies).
 COARSE_CELL_DEG = 0.75
@@ -147,21 +155,9 @@ class LayeredPlan(PiecePlan):
                     copies[g] = r
                     left -= price(g, r)
                     progress = True
-        pieces = []  # (group, copy, delay, bits)
-        for g in range(G):
-            n = 1 + int(copies[g])
-            phase = (g / G) / n
-            for r in range(n):
-                delay = int((phase + r / n) * D) % D
-                pieces.append((g, r, delay, price(g, r)))
         self.repairs = int(copies.sum())
         self.copies = copies
-        fill = np.zeros(self.packets, dtype=np.int64)
-        assign: list[list[tuple[int, int, int, int]]] = [[] for _ in range(self.packets)]
-        for idx in np.argsort([-p[3] for p in pieces], kind="stable"):
-            i = int(np.argmin(fill))
-            assign[i].append(pieces[idx])
-            fill[i] += pieces[idx][3]
+        assign = spread_pieces(copies, D, self.packets, price)
         self.fields = []
         for plist in assign:
             delay, chan, kd = [], [], []
@@ -176,23 +172,14 @@ class LayeredPlan(PiecePlan):
             f["drop"] = np.where(k == FINE, b[c], a[c])
             f["width"] = width(k, c)
             f["offset"] = np.where(k > 0, dither(np.maximum(k - 1, 0), a[c]), 0)
+            lay_bits(f)
             w = f["width"]
-            f["bit_field"] = np.repeat(np.arange(len(w)), w)
-            starts = np.concatenate([[0], np.cumsum(w)[:-1]])[:len(w)].astype(np.int64)
-            f["starts"] = starts
-            f["bit_shift"] = (np.repeat(starts + w, w) - 1 - np.arange(int(w.sum())))
             empty = np.zeros(0, np.int64)
             f["syn_group"], f["syn_copy"], f["syn_delay"] = empty, empty, empty
             f["code_bits"] = f["nbits"] = int(w.sum())
             f["nbytes"] = (f["nbits"] + 7) // 8
             self.fields.append(f)
-        largest = COMPACT_HEADER_SIZE + max(f["nbytes"] for f in self.fields)
-        if largest > params.max_payload:
-            raise StreamParamsError(f"stream parameter budget={params.budget:g}: "
-                                    f"{self.packets} packets per frame would be {largest} bytes, "
-                                    f"more than max_payload={params.max_payload}; send more "
-                                    f"packets per frame or a smaller budget")
-        self.bytes_per_slot = sum(f["nbytes"] + COMPACT_HEADER_SIZE for f in self.fields)
+        self.bytes_per_slot = slot_bytes(self.fields, self.packets, params)
 
     def pack(self, i: int, codes: np.ndarray, syndromes: np.ndarray | None = None) -> bytes:
         """Body of packet ``i`` from the ``(len(fields),)`` codes of its fields: each field

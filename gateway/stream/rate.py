@@ -70,6 +70,50 @@ def repair_fields(quantiser: Quantiser, method: str, unit_cm: float
     return drop, np.maximum(top - drop, 1)
 
 
+def spread_pieces(copies: np.ndarray, window: int, packets: int, price
+                  ) -> list[list[tuple[int, int, int, int]]]:
+    """Each group's copies (``1 + copies[g]``) as pieces ``(group, copy, delay, bits)`` at
+    evenly spread delays within the window (phase-shifted per group), balanced over the
+    packets: largest first, each to the emptiest packet."""
+    G, D = len(copies), window
+    pieces = []  # (group, copy, delay, bits)
+    for g in range(G):
+        n = 1 + int(copies[g])
+        phase = (g / G) / n
+        for r in range(n):
+            delay = int((phase + r / n) * D) % D
+            pieces.append((g, r, delay, price(g, r)))
+    fill = np.zeros(packets, dtype=np.int64)
+    assign: list[list[tuple[int, int, int, int]]] = [[] for _ in range(packets)]
+    for idx in np.argsort([-p[3] for p in pieces], kind="stable"):
+        i = int(np.argmin(fill))
+        assign[i].append(pieces[idx])
+        fill[i] += pieces[idx][3]
+    return assign
+
+
+def lay_bits(field: dict) -> None:
+    """A field set's bit layout from its ``width``: which field each bit belongs to, where each
+    field starts, and each bit's shift (bit j, most significant first, has weight
+    2^(width − 1 − j))."""
+    w = field["width"]
+    field["bit_field"] = np.repeat(np.arange(len(w)), w)
+    starts = np.concatenate([[0], np.cumsum(w)[:-1]])[:len(w)].astype(np.int64)
+    field["starts"] = starts
+    field["bit_shift"] = (np.repeat(starts + w, w) - 1 - np.arange(int(w.sum())))
+
+
+def slot_bytes(fields: list[dict], packets: int, params: StreamParams) -> int:
+    """Bytes of one slot's packets, headers included; a packet over ``max_payload`` is refused."""
+    largest = COMPACT_HEADER_SIZE + max(f["nbytes"] for f in fields)
+    if largest > params.max_payload:
+        raise StreamParamsError(f"stream parameter budget={params.budget:g}: "
+                                f"{packets} packets per frame would be {largest} bytes, "
+                                f"more than max_payload={params.max_payload}; send more "
+                                f"packets per frame or a smaller budget")
+    return sum(f["nbytes"] + COMPACT_HEADER_SIZE for f in fields)
+
+
 class PiecePlan:
     """The fields of every packet of a frame slot (``v2`` and ``repetition``).
 
@@ -132,22 +176,9 @@ class PiecePlan:
                     copies[g] += 1
                     left -= c
                     progress = True
-        pieces = []  # (group, copy, delay, bits)
-        for g in range(G):
-            n = 1 + copies[g]
-            phase = (g / G) / n
-            for r in range(n):
-                delay = int((phase + r / n) * D) % D
-                pieces.append((g, r, delay, price(g, r)))
         self.repairs = int(copies.sum())
         self.copies = copies
-        # Balance the pieces over the packets: largest first, each to the emptiest packet.
-        fill = np.zeros(self.packets, dtype=np.int64)
-        assign: list[list[tuple[int, int, int, int]]] = [[] for _ in range(self.packets)]
-        for idx in np.argsort([-p[3] for p in pieces], kind="stable"):
-            i = int(np.argmin(fill))
-            assign[i].append(pieces[idx])
-            fill[i] += pieces[idx][3]
+        assign = spread_pieces(copies, D, self.packets, price)
         self.fields = []
         for plist in assign:
             delay, chan, dr, wd, kd = [], [], [], [], []
@@ -166,25 +197,15 @@ class PiecePlan:
             f = {"delay": np.array(delay, np.int64), "channel": np.array(chan, np.int64),
                  "drop": np.array(dr, np.int64), "width": np.array(wd, np.int64),
                  "kind": np.array(kd, np.int64)}
+            lay_bits(f)
             w = f["width"]
-            f["bit_field"] = np.repeat(np.arange(len(w)), w)
-            starts = np.concatenate([[0], np.cumsum(w)[:-1]])[:len(w)].astype(np.int64)
-            f["starts"] = starts
-            # Bit j of a field (most significant first) has weight 2^(width − 1 − j).
-            f["bit_shift"] = (np.repeat(starts + w, w) - 1 - np.arange(int(w.sum())))
             syn_arr = np.array(syn, np.int64).reshape(-1, 3)
             f["syn_group"], f["syn_copy"], f["syn_delay"] = syn_arr.T
             f["code_bits"] = int(w.sum())
             f["nbits"] = f["code_bits"] + len(syn) * self.syndrome_bits
             f["nbytes"] = (f["nbits"] + 7) // 8
             self.fields.append(f)
-        largest = COMPACT_HEADER_SIZE + max(f["nbytes"] for f in self.fields)
-        if largest > params.max_payload:
-            raise StreamParamsError(f"stream parameter budget={params.budget:g}: "
-                                    f"{self.packets} packets per frame would be {largest} bytes, "
-                                    f"more than max_payload={params.max_payload}; send more "
-                                    f"packets per frame or a smaller budget")
-        self.bytes_per_slot = sum(f["nbytes"] + COMPACT_HEADER_SIZE for f in self.fields)
+        self.bytes_per_slot = slot_bytes(self.fields, self.packets, params)
 
     def pack(self, i: int, codes: np.ndarray, syndromes: np.ndarray | None = None) -> bytes:
         """Body of packet ``i`` from the ``(len(fields),)`` codes of its fields and, for
