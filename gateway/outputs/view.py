@@ -45,8 +45,9 @@ from urllib.parse import parse_qs, urlsplit
 import numpy as np
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.datastructures import Headers
-from websockets.exceptions import ConnectionClosed
+from websockets.exceptions import ConnectionClosed, InvalidState
 from websockets.http11 import Request, Response
+from websockets.protocol import State
 
 from gateway.config import ViewSettings, parse_address
 from gateway.errors import GatewayError
@@ -128,16 +129,23 @@ def joint_marks(skeleton: Skeleton) -> Callable[[np.ndarray], np.ndarray]:
     owners = np.flatnonzero(counts)  # joints with channels; theirs are contiguous, in order
     starts = (np.cumsum(counts) - counts)[owners]
     total = int(counts.sum())
-    inherit = [(j, int(p)) for j, p in enumerate(skeleton.parents)
-               if p >= 0 and not skeleton.joints[j].channels]
+    # each joint's mark is that of the joint whose channels it takes (itself, or the nearest
+    # ancestor with channels): an index into the per-owner maxima, -1: none (received)
+    owner_slot = np.full(len(skeleton), -1, dtype=np.intp)
+    owner_slot[owners] = np.arange(len(owners))
+    for j, p in enumerate(skeleton.parents):  # parents come before their children
+        if p >= 0 and not skeleton.joints[j].channels:
+            owner_slot[j] = owner_slot[p]
+    pick = np.maximum(owner_slot, 0)
+    unowned = owner_slot < 0
+    received = np.zeros(len(skeleton), dtype=np.uint8)
 
     def marks(channel_marks: np.ndarray) -> np.ndarray:
-        out = np.zeros(len(skeleton), dtype=np.uint8)
-        if len(channel_marks) == total and len(owners):
-            out[owners] = np.maximum.reduceat(np.asarray(channel_marks, dtype=np.uint8),
-                                              starts)
-        for j, p in inherit:
-            out[j] = out[p]
+        channel_marks = np.asarray(channel_marks, dtype=np.uint8)
+        if len(channel_marks) != total or not len(owners) or not channel_marks.any():
+            return received  # the common case: every channel received (read only)
+        out = np.maximum.reduceat(channel_marks, starts)[pick]
+        out[unowned] = 0
         return out
 
     return marks
@@ -362,6 +370,7 @@ class LiveView(Output):
 
     async def _main(self) -> None:
         self._stop = asyncio.Event()
+        self._watched = asyncio.Event()  # set while a browser is connected
         server = await serve(self._client, self.host or None, self.port,
                              process_request=self._http, max_size=MAX_MESSAGE_BYTES,
                              max_queue=MAX_QUEUE, write_limit=WRITE_LIMIT_BYTES,
@@ -395,19 +404,37 @@ class LiveView(Output):
         period = 1.0 / self.settings.max_fps
         due = self._loop.time()
         while True:
+            if not self.clients:  # asleep, not ticking, while nobody watches
+                await self._watched.wait()
+                due = self._loop.time()
             due = max(due + period, self._loop.time())
             await asyncio.sleep(due - self._loop.time())
-            if not self.clients:
-                continue
             poses = [pose for state in list(self.streams.values())
                      if (pose := state.next_pose()) is not None]
             if not poses:
                 continue
             message = b"".join(poses)
-            for client in self.clients:
-                client.poses = message
-                client.wake.set()
+            for client in list(self.clients):
+                self._offer_poses(client, message)
             self.served["poses"] += len(poses)
+
+    def _offer_poses(self, client: Client, message: bytes) -> None:
+        """Write the tick's poses to a browser at once when its connection is idle (nothing
+        queued or in flight, its write buffer below ``WRITE_LIMIT_BYTES``): no task switch and
+        no drain for a message the next tick replaces anyway.  Otherwise its sender takes them
+        after the control messages (a new stream's skeleton before its first pose)."""
+        ws = client.ws
+        if (client.sending_since is None and client.control.empty() and client.poses is None
+                and ws.protocol.state is State.OPEN
+                and ws.transport.get_write_buffer_size() < WRITE_LIMIT_BYTES):
+            try:
+                ws.protocol.send_binary(message)
+                ws.send_data()
+                return
+            except (InvalidState, OSError):
+                pass  # closing: its sender finds out and ends
+        client.poses = message
+        client.wake.set()
 
     async def _tick(self) -> None:
         second = time.monotonic()
@@ -536,6 +563,7 @@ class LiveView(Output):
             return
         client = Client(ws)
         self.clients.add(client)
+        self._watched.set()
         self.served["clients"] += 1
         self._queue(client, json.dumps({"type": "hello", "protocol": PROTOCOL,
                                         "max_fps": self.settings.max_fps, "units": "cm",
@@ -559,6 +587,8 @@ class LiveView(Output):
         finally:
             sender.cancel()
             self.clients.discard(client)
+            if not self.clients:
+                self._watched.clear()
 
     async def _send(self, client: Client, message: str | bytes) -> None:
         # no wait_for per message (a task each): the ticker drops a send stuck too long
