@@ -370,7 +370,9 @@ class LiveView(Output):
 
     async def _main(self) -> None:
         self._stop = asyncio.Event()
-        self._watched = asyncio.Event()  # set while a browser is connected
+        self._period = 1.0 / self.settings.max_fps
+        self._due = 0.0
+        self._player: asyncio.TimerHandle | None = None  # the next playout tick
         server = await serve(self._client, self.host or None, self.port,
                              process_request=self._http, max_size=MAX_MESSAGE_BYTES,
                              max_queue=MAX_QUEUE, write_limit=WRITE_LIMIT_BYTES,
@@ -387,36 +389,40 @@ class LiveView(Output):
         self.sessions = await self._loop.run_in_executor(None, self._scan_sessions)
         self._ready.set()
         ticker = asyncio.create_task(self._tick())
-        player = asyncio.create_task(self._playout())
         try:
             await self._stop.wait()
         finally:
             ticker.cancel()
-            player.cancel()
+            if self._player is not None:
+                self._player.cancel()
             if transport is not None:
                 transport.close()
             server.close()
             await server.wait_closed()
 
-    async def _playout(self) -> None:
-        """At ``max_fps``: each stream's next pose, all in one message, encoded once and handed
-        to every browser (a send costs more than its bytes; nothing is done without one)."""
-        period = 1.0 / self.settings.max_fps
-        due = self._loop.time()
-        while True:
-            if not self.clients:  # asleep, not ticking, while nobody watches
-                await self._watched.wait()
-                due = self._loop.time()
-            due = max(due + period, self._loop.time())
-            await asyncio.sleep(due - self._loop.time())
-            poses = [pose for state in list(self.streams.values())
-                     if (pose := state.next_pose()) is not None]
-            if not poses:
-                continue
-            message = b"".join(poses)
-            for client in list(self.clients):
-                self._offer_poses(client, message)
-            self.served["poses"] += len(poses)
+    def _start_playout(self) -> None:
+        if self._player is None:
+            self._due = self._loop.time()
+            self._player = self._loop.call_at(self._due + self._period, self._playout)
+
+    def _playout(self) -> None:
+        """At ``max_fps`` while a browser is connected: each stream's next pose, all in one
+        message, encoded once and handed to every browser (a send costs more than its bytes).
+        A timer callback rescheduled first, rather than a task sleeping in a loop: a tick is
+        one callback (no future, no task step), and none is scheduled while nobody watches."""
+        self._player = None
+        if not self.clients:
+            return  # asleep; the next browser to join starts it again
+        self._due = max(self._due + self._period, self._loop.time())
+        self._player = self._loop.call_at(self._due, self._playout)
+        poses = [pose for state in list(self.streams.values())
+                 if (pose := state.next_pose()) is not None]
+        if not poses:
+            return
+        message = b"".join(poses)
+        for client in list(self.clients):
+            self._offer_poses(client, message)
+        self.served["poses"] += len(poses)
 
     def _offer_poses(self, client: Client, message: bytes) -> None:
         """Write the tick's poses to a browser at once when its connection is idle (nothing
@@ -563,7 +569,7 @@ class LiveView(Output):
             return
         client = Client(ws)
         self.clients.add(client)
-        self._watched.set()
+        self._start_playout()
         self.served["clients"] += 1
         self._queue(client, json.dumps({"type": "hello", "protocol": PROTOCOL,
                                         "max_fps": self.settings.max_fps, "units": "cm",
@@ -587,8 +593,6 @@ class LiveView(Output):
         finally:
             sender.cancel()
             self.clients.discard(client)
-            if not self.clients:
-                self._watched.clear()
 
     async def _send(self, client: Client, message: str | bytes) -> None:
         # no wait_for per message (a task each): the ticker drops a send stuck too long
