@@ -383,7 +383,7 @@ class DispatchingDecoder(DecoderService):
         routes, workers = self.routes, self.workers
         table, route_of = routes.table, routes.route
 
-        def dispatch(view: memoryview, size: int, peer: tuple) -> None:
+        def dispatch(view: memoryview, size: int, peer: tuple) -> bool:
             route = table.get(peer)
             if route is None:
                 route = route_of(peer, now)
@@ -399,6 +399,7 @@ class DispatchingDecoder(DecoderService):
             pending += header
             pending += view[:size]
             worker.pending_count += 1
+            return True
 
         self.receiver.drain(timeout, dispatch)
         for worker in workers:

@@ -124,37 +124,28 @@ class UdpReceiver:
         return self.sock.getsockname()
 
     def receive(self, timeout: float, limit: int = 1024) -> list[tuple[bytes, tuple]]:
-        """Datagrams already queued, waiting up to ``timeout`` s for the first one."""
-        ready, _, _ = select.select([self.sock], [], [], max(0.0, timeout))
+        """Datagrams already queued, waiting up to ``timeout`` s for the first one; those the
+        ``screen`` refuses are counted (``screened``) and not returned."""
         out: list[tuple[bytes, tuple]] = []
-        if not ready:
-            return out
-        read, view, screen = self.sock.recvfrom_into, self._view, self.screen
-        for _ in range(limit):  # reads, not datagrams kept: dropped ones count too
-            try:
-                size, peer = read(self._buffer)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError as exc:
-                if exc.errno == errno.ECONNREFUSED:
-                    continue
-                raise
-            if size > self.max_datagram:
-                self.oversized += 1
-                continue
+        screen = self.screen
+
+        def keep(view: memoryview, size: int, peer: tuple) -> bool:
             if screen is not None and not screen(view, size, peer):
                 self.screened += 1
-                continue
+                return False
             out.append((bytes(view[:size]), peer))
-            self.bytes += size
-        self.datagrams += len(out)
+            return True
+
+        self.drain(timeout, keep, limit)
         return out
 
-    def drain(self, timeout: float, handle: Callable[[memoryview, int, tuple], None],
+    def drain(self, timeout: float, handle: Callable[[memoryview, int, tuple], bool],
               limit: int = 1024) -> int:
         """Hand each queued datagram to ``handle(view, nbytes, peer)`` in the receive buffer
         (valid only during the call: nothing is allocated per datagram), waiting up to
-        ``timeout`` s for the first; at most ``limit`` reads.  Returns how many were handled."""
+        ``timeout`` s for the first; at most ``limit`` reads (dropped ones count too).
+        ``handle`` says whether it took the datagram; those are counted in ``datagrams`` and
+        ``bytes`` and their number returned."""
         ready, _, _ = select.select([self.sock], [], [], max(0.0, timeout))
         if not ready:
             return 0
@@ -173,9 +164,9 @@ class UdpReceiver:
             if size > largest:
                 self.oversized += 1
                 continue
-            handle(view, size, peer)
-            handled += 1
-            taken += size
+            if handle(view, size, peer):
+                handled += 1
+                taken += size
         self.datagrams += handled
         self.bytes += taken
         return handled
