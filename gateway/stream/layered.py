@@ -25,16 +25,15 @@ import math
 
 import numpy as np
 
-from gateway.stream.packet import COMPACT_HEADER_SIZE
-from gateway.stream.params import StreamParams, StreamParamsError
+from gateway.stream.params import StreamParams
 from gateway.stream.quantise import Quantiser
 from gateway.stream.rate import (
-    CHANNELS_PER_PIECE,
     PiecePlan,
-    bytes_per_frame,
+    first_copies_fit,
     lay_bits,
-    packets_per_frame,
+    round_robin_copies,
     slot_bytes,
+    slot_groups,
     spread_pieces,
 )
 
@@ -110,14 +109,8 @@ class LayeredPlan(PiecePlan):
 
     def __init__(self, params: StreamParams, fps: float, quantiser: Quantiser,
                  unit_cm: float, overhead: float = 0.0) -> None:
-        C = quantiser.num_channels
         D = self.window = params.interleave_window
-        self.packets = packets_per_frame(params, fps)
-        budget_bits = 8 * (math.floor(bytes_per_frame(params, fps, overhead))
-                           - self.packets * (COMPACT_HEADER_SIZE + 1))
-        rng = np.random.default_rng(params.ldpc_seed)
-        order = rng.permutation(C)
-        groups = np.array_split(order, max(1, math.ceil(C / CHANNELS_PER_PIECE)))
+        self.packets, budget_bits, rng, groups = slot_groups(params, fps, quantiser, overhead)
         G = len(groups)
         a = self.cell = cell_bits(quantiser, unit_cm)
         b = self.fine = fine_bits(quantiser, unit_cm)
@@ -136,25 +129,10 @@ class LayeredPlan(PiecePlan):
             return int(width(kinds[r], groups[g]).sum())
 
         first = sum(price(g, 0) for g in range(G))
-        if budget_bits < first:
-            need = math.ceil((first / 8 + self.packets * (COMPACT_HEADER_SIZE + 1)
-                              + overhead) * fps)
-            raise StreamParamsError(f"stream parameter budget={params.budget:g}: this skeleton "
-                                    f"needs at least {need} bytes per second at {fps:g} fps")
+        first_copies_fit(first, budget_bits, self.packets, params, fps, overhead)
         # Copies round-robin over the groups while the budget lasts (copy 0 of every group
-        # first), at most 4 per frame of the window.
-        copies = np.zeros(G, dtype=np.int64)  # copies beyond the first
-        left = budget_bits - first
-        turn = rng.permutation(G)
-        progress = True
-        while progress:
-            progress = False
-            for g in turn:
-                r = int(copies[g]) + 1
-                if r < 4 * D and price(g, r) <= left:
-                    copies[g] = r
-                    left -= price(g, r)
-                    progress = True
+        # first), fewer than 4 per frame of the window (the kinds listed).
+        copies = round_robin_copies(G, price, budget_bits - first, rng, 4 * D - 1)
         self.repairs = int(copies.sum())
         self.copies = copies
         assign = spread_pieces(copies, D, self.packets, price)

@@ -70,6 +70,48 @@ def repair_fields(quantiser: Quantiser, method: str, unit_cm: float
     return drop, np.maximum(top - drop, 1)
 
 
+def slot_groups(params: StreamParams, fps: float, quantiser: Quantiser, overhead: float
+                ) -> tuple[int, int, np.random.Generator, list[np.ndarray]]:
+    """A frame slot's packets, its bits after the packet headers, the plan's random generator
+    and the channel groups (channels shuffled, at most :data:`CHANNELS_PER_PIECE` a group)."""
+    packets = packets_per_frame(params, fps)
+    budget_bits = 8 * (math.floor(bytes_per_frame(params, fps, overhead))
+                       - packets * (COMPACT_HEADER_SIZE + 1))
+    rng = np.random.default_rng(params.ldpc_seed)
+    order = rng.permutation(quantiser.num_channels)
+    groups = np.array_split(order, max(1, math.ceil(quantiser.num_channels
+                                                    / CHANNELS_PER_PIECE)))
+    return packets, budget_bits, rng, groups
+
+
+def first_copies_fit(first: int, budget_bits: int, packets: int, params: StreamParams,
+                     fps: float, overhead: float) -> None:
+    """Refuse a budget that cannot carry every group's first copy (``first`` bits), saying how
+    many bytes per second the skeleton needs."""
+    if budget_bits < first:
+        need = math.ceil((first / 8 + packets * (COMPACT_HEADER_SIZE + 1) + overhead) * fps)
+        raise StreamParamsError(f"stream parameter budget={params.budget:g}: this skeleton "
+                                f"needs at least {need} bytes per second at {fps:g} fps")
+
+
+def round_robin_copies(groups: int, price, left: int, rng: np.random.Generator,
+                       most: int) -> np.ndarray:
+    """Copies beyond the first, one per group per round in a random order, while the budget
+    (``left`` bits) lasts; copy number at most ``most``."""
+    copies = np.zeros(groups, dtype=np.int64)
+    turn = rng.permutation(groups)
+    progress = True
+    while progress:
+        progress = False
+        for g in turn:
+            r = int(copies[g]) + 1
+            if r <= most and (c := price(g, r)) <= left:
+                copies[g] = r
+                left -= c
+                progress = True
+    return copies
+
+
 def spread_pieces(copies: np.ndarray, window: int, packets: int, price
                   ) -> list[list[tuple[int, int, int, int]]]:
     """Each group's copies (``1 + copies[g]``) as pieces ``(group, copy, delay, bits)`` at
@@ -123,15 +165,9 @@ class PiecePlan:
 
     def __init__(self, params: StreamParams, fps: float, quantiser: Quantiser,
                  unit_cm: float, overhead: float = 0.0) -> None:
-        C = quantiser.num_channels
         D = params.interleave_window
         self.window = D
-        self.packets = packets_per_frame(params, fps)
-        budget_bits = 8 * (math.floor(bytes_per_frame(params, fps, overhead))
-                           - self.packets * (COMPACT_HEADER_SIZE + 1))
-        rng = np.random.default_rng(params.ldpc_seed)
-        order = rng.permutation(C)
-        groups = np.array_split(order, max(1, math.ceil(C / CHANNELS_PER_PIECE)))
+        self.packets, budget_bits, rng, groups = slot_groups(params, fps, quantiser, overhead)
         G = len(groups)
         drop, width = repair_fields(quantiser, params.method, unit_cm)
         full = quantiser.bits
@@ -140,14 +176,7 @@ class PiecePlan:
         self.gray = SYNDROME_GRAY
         self.column_weight, self.seed = params.column_weight, params.ldpc_seed
         systematic = G and sum(full * len(g) for g in groups)
-        if budget_bits < systematic:
-            need = math.ceil((systematic / 8 + self.packets * (COMPACT_HEADER_SIZE + 1)
-                              + overhead) * fps)
-            raise StreamParamsError(f"stream parameter budget={params.budget:g}: this skeleton "
-                                    f"needs at least {need} bytes per second at {fps:g} fps")
-        # Repair pieces round-robin over the groups while the budget lasts.
-        copies = np.zeros(G, dtype=np.int64)
-        left = budget_bits - systematic
+        first_copies_fit(systematic, budget_bits, self.packets, params, fps, overhead)
         wide = quantiser.bits - drop
         cost_wide = [int(wide[g].sum()) for g in groups]
         cost = [int(width[g].sum()) for g in groups]
@@ -166,16 +195,8 @@ class PiecePlan:
             return full * len(groups[g]) if k == SYSTEMATIC else (
                 cost_wide[g] if k == WIDE else cost[g])
 
-        turn = rng.permutation(G)
-        progress = True
-        while progress:
-            progress = False
-            for g in turn:
-                c = price(g, copies[g] + 1)
-                if c <= left and copies[g] < 4 * D:
-                    copies[g] += 1
-                    left -= c
-                    progress = True
+        # Repair pieces round-robin over the groups while the budget lasts.
+        copies = round_robin_copies(G, price, budget_bits - systematic, rng, 4 * D)
         self.repairs = int(copies.sum())
         self.copies = copies
         assign = spread_pieces(copies, D, self.packets, price)
