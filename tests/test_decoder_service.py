@@ -22,8 +22,8 @@ def motion(fixtures):
     return read_bvh(fixtures / "10_01_makehuman19.bvh").slice(0, 60)
 
 
-def datagrams_of(motion, stream_id, flush=True):
-    encoder = StreamEncoder(motion.skeleton, motion.fps, StreamParams(), stream_id)
+def datagrams_of(motion, stream_id, flush=True, **params):
+    encoder = StreamEncoder(motion.skeleton, motion.fps, StreamParams(**params), stream_id)
     out = [d for row in motion.channels for d in encoder.push(row)]
     return out + (encoder.flush() if flush else [])
 

@@ -9,6 +9,7 @@ import socket
 
 import numpy as np
 import pytest
+from test_decoder_service import datagrams_of, service
 from test_stream_bounds import big_skeleton
 from wire_helpers import assert_lossless, forged_header
 
@@ -19,7 +20,6 @@ from gateway.daemon.systemd import Notifier
 from gateway.formats import read_bvh
 from gateway.stream import packet
 from gateway.stream import params as bounds
-from gateway.stream.encoder import StreamEncoder
 from gateway.stream.params import StreamParams
 from gateway.stream.transport import UdpReceiver
 
@@ -27,18 +27,6 @@ from gateway.stream.transport import UdpReceiver
 @pytest.fixture
 def motion(fixtures):
     return read_bvh(fixtures / "10_01_makehuman19.bvh").slice(0, 60)
-
-
-def datagrams_of(motion, stream_id, flush=True, **params):
-    encoder = StreamEncoder(motion.skeleton, motion.fps, StreamParams(**params), stream_id)
-    out = [d for row in motion.channels for d in encoder.push(row)]
-    return out + (encoder.flush() if flush else [])
-
-
-def service(tmp_path, **sessions):
-    config = parse_decoder_config({"network": {"listen": "127.0.0.1:0"},
-                                   "sessions": {"output_dir": str(tmp_path), **sessions}})
-    return DecoderService(config, Notifier(""))
 
 
 def test_three_forged_datagrams_neither_half_join_a_session_nor_stop_the_service(tmp_path,
