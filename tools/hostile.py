@@ -60,6 +60,7 @@ from gateway.testing.harness import (
     decoder_toml,
     free_udp_port,
     gateway_toml,
+    udp_counters,
     wait_for,
 )
 from tools import flood, fuzz_decoder
@@ -85,14 +86,6 @@ LINE_SENDERS = 2
 SENDER_NICE = 10
 POOL_DATAGRAMS = 20_000
 POOL_BYTES = 8 << 20
-
-
-def udp_counters() -> dict[str, int]:
-    """The kernel's UDP counters (``/proc/net/snmp``, this network namespace's, so other
-    programs' drops count too): ``InDatagrams``, ``InErrors``, ``RcvbufErrors``, ..."""
-    with open("/proc/net/snmp") as handle:
-        names, values = [line.split()[1:] for line in handle if line.startswith("Udp:")][:2]
-    return {n: int(v) for n, v in zip(names, values, strict=True)}
 
 
 def _udp_socket(port: int) -> list[str] | None:

@@ -66,18 +66,22 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
+def udp_counters() -> dict[str, int]:
+    """The kernel's UDP counters (``/proc/net/snmp``, this network namespace's, so other
+    programs' drops count too): ``InDatagrams``, ``InErrors``, ``RcvbufErrors``, ..."""
+    with open("/proc/net/snmp") as handle:
+        names, values = [line.split()[1:] for line in handle if line.startswith("Udp:")][:2]
+    return {n: int(v) for n, v in zip(names, values, strict=True)}
+
+
 def udp_receive_errors() -> int:
-    """The kernel's count of UDP datagrams it dropped on receive (``/proc/net/snmp``: a full
-    socket buffer or a bad checksum), 0 where the file is missing."""
+    """The kernel's count of UDP datagrams it dropped on receive (a full socket buffer or a
+    bad checksum), 0 where ``/proc/net/snmp`` is missing."""
     try:
-        lines = [line.split() for line in Path("/proc/net/snmp").read_text().splitlines()
-                 if line.startswith("Udp:")]
-    except OSError:
+        counters = udp_counters()
+    except (OSError, ValueError):
         return 0
-    if len(lines) < 2:
-        return 0
-    values = dict(zip(lines[0][1:], lines[1][1:], strict=False))
-    return int(values.get("RcvbufErrors", 0)) + int(values.get("InCsumErrors", 0))
+    return counters.get("RcvbufErrors", 0) + counters.get("InCsumErrors", 0)
 
 
 def daemon_env(notify: NotifyListener | None, watchdog_usec: int | None = 200_000,
