@@ -17,8 +17,8 @@
 # debootstrap or qemu-user-static not installable, the mirror unreachable); the reason is printed.
 set -euo pipefail
 
-SKIPPED=3
-REPO=$(cd "$(dirname "$0")/.." && pwd)
+# shellcheck source=tools/lib.sh
+. "$(dirname "$0")/lib.sh"
 CACHE=${BOARD_CACHE:-/var/cache/mocap-gateway}
 SUITE=${BOARD_SUITE:-bookworm}
 MIRROR=${BOARD_MIRROR:-http://deb.debian.org/debian}
@@ -46,14 +46,7 @@ AARCH64_MASK='\xff\xff\xff\xff\xff\xff\xff\x00\xff\xff\xff\xff\xff\xff\xff\xff\x
 BINFMT=/proc/sys/fs/binfmt_misc
 BINFMT_NAME=mocap-gateway-aarch64
 
-JSON=""
-while [ $# -gt 0 ]; do
-  case "$1" in
-    --json) JSON=$2; shift 2 ;;
-    -h|--help) sed -n '2,18p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
-    *) echo "board_emulated.sh: unknown argument: $1" >&2; exit 2 ;;
-  esac
-done
+parse_args "$@"
 
 START=$(date +%s)
 CLONE=/root/mocap-gateway
@@ -157,15 +150,7 @@ EMULATED=yes
 need=()
 command -v debootstrap >/dev/null || need+=(debootstrap)
 [ -z "$EMULATED" ] || [ -x /usr/bin/qemu-aarch64-static ] || need+=(qemu-user-static)
-if [ ${#need[@]} -gt 0 ]; then
-  command -v apt-get >/dev/null || skip "no apt-get to install ${need[*]}"
-  log "installing ${need[*]} (apt-get)"
-  export DEBIAN_FRONTEND=noninteractive
-  timeout 300 apt-get install -y -q --no-install-recommends "${need[@]}" </dev/null >/dev/null ||
-    { timeout 300 apt-get update -q </dev/null >/dev/null &&
-      timeout 300 apt-get install -y -q --no-install-recommends "${need[@]}" </dev/null >/dev/null; } ||
-    skip "apt-get could not install ${need[*]}"
-fi
+install_host_tools "${need[@]}"
 
 # --- binfmt_misc: aarch64 ELF files run through qemu-aarch64-static ---------------------------
 if [ -n "$EMULATED" ]; then
@@ -202,36 +187,23 @@ fi
 
 # --- the pristine arm64 root, built once -------------------------------------------------------
 ROOTFS=$CACHE/arm64-root
-STAMP_TEXT="debootstrap --arch=arm64 --variant=minbase --include=$INCLUDE $SUITE"
-mkdir -p "$CACHE/debs-arm64" "$CACHE/pip-arm64" "$CACHE/apt-arm64/partial"
-if [ "$(cat "$ROOTFS/.mocap-gateway-root" 2>/dev/null)" = "$STAMP_TEXT" ]; then
+mkdir -p "$CACHE/pip-arm64" "$CACHE/apt-arm64/partial"
+if root_is_cached "$ROOTFS" arm64 "$INCLUDE"; then
   log "reusing the arm64 root $ROOTFS"
   PHASES+=("debootstrap (cached)|0|0|0")
 else
-  log "building the arm64 root $ROOTFS ($STAMP_TEXT)"
-  rm -rf "$ROOTFS" "$ROOTFS.new"
-  bootstrap() {
-    timeout "$SETUP_LIMIT_S" debootstrap --arch=arm64 --variant=minbase --include="$INCLUDE" \
-      --cache-dir="$CACHE/debs-arm64" "$SUITE" "$ROOTFS.new" "$MIRROR" >"$CACHE/debootstrap.log" 2>&1
-  }
-  phase debootstrap bootstrap ||
-    { tail -5 "$CACHE/debootstrap.log"; rm -rf "$ROOTFS.new";
-      skip "debootstrap of the arm64 root failed (log: $CACHE/debootstrap.log)"; }
-  echo "$STAMP_TEXT" > "$ROOTFS.new/.mocap-gateway-root"
-  mv "$ROOTFS.new" "$ROOTFS"
+  log "building the arm64 root $ROOTFS ($(root_stamp arm64 "$INCLUDE"))"
+  phase debootstrap build_root "$ROOTFS" arm64 "$INCLUDE"
 fi
 
 # --- this run's board: an overlay on the pristine root, the clone, the mounts -------------------
-WORK=$(mktemp -d /var/tmp/mocap-board.XXXXXX)
-mkdir -p "$WORK/upper" "$WORK/work" "$WORK/merged"
-M=$WORK/merged
-if mount -t overlay overlay -o "lowerdir=$ROOTFS,upperdir=$WORK/upper,workdir=$WORK/work" "$M" \
-    2>/dev/null; then
-  MOUNTS+=("$M")
+if overlay_root "$ROOTFS" mocap-board; then
+  MOUNTS+=("$WORK/merged")
 else
   log "no overlayfs: copying the root"
-  rmdir "$M" && cp -a "$ROOTFS" "$M"
+  rmdir "$WORK/merged" && cp -a "$ROOTFS" "$WORK/merged"
 fi
+M=$WORK/merged
 mkdir -p "$M/root/.cache/pip" "$M/var/cache/apt/archives"
 for spec in "proc proc" "sysfs sys" "bind /dev:dev" "bind /dev/pts:dev/pts" "tmpfs dev/shm" \
             "bind $CACHE/pip-arm64:root/.cache/pip" "bind $CACHE/apt-arm64:var/cache/apt/archives"; do
@@ -255,6 +227,7 @@ git clone -q --no-hardlinks --no-checkout "$(git -C "$REPO" rev-parse --path-for
   --git-common-dir)" "$M$CLONE"
 git -C "$M$CLONE" -c advice.detachedHead=false checkout -q --detach "$HEAD"
 log "clean clone of $HEAD in the board at $CLONE"
+# shellcheck disable=SC2016  # (expanded by the board's shell, not this one)
 log "board: $(chroot "$M" /bin/sh -c '. /etc/os-release; echo "$PRETTY_NAME, $(uname -m),
   $(python3 --version)"' | tr -d '\n')"
 
@@ -280,9 +253,9 @@ t0=$(date +%s.%N)
 # The test set's set-up through make (`make test` would also apt-get mosquitto and chromium for
 # tests outside the subset: minutes under emulation for nothing), then the subset.
 phase "make test (subset)" board "make install-test && .venv/bin/python -m pytest -q \
-    --durations=10 --deselect $DESELECT $(echo $TESTS)" ||
+    --durations=10 --deselect $DESELECT ${TESTS//$'\n'/ }" ||
   fail "the board test subset inside the board (see above)"
 setup=$(minus "$(stat -c %.9Y "$M$CLONE/.venv/.installed-test")" "$t0")
 PHASES+=("  of which set-up|$setup|-|-")
 summary
-log "passed: make run and $(echo $TESTS | wc -w) test files on Debian $SUITE arm64"
+log "passed: make run and $(wc -w <<<"$TESTS") test files on Debian $SUITE arm64"

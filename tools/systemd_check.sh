@@ -18,8 +18,8 @@
 # the mirror unreachable, or systemd cannot boot in a container here); the reason is printed.
 set -euo pipefail
 
-SKIPPED=3
-REPO=$(cd "$(dirname "$0")/.." && pwd)
+# shellcheck source=tools/lib.sh
+. "$(dirname "$0")/lib.sh"
 CACHE=${SYSTEMD_CACHE:-/var/cache/mocap-gateway}
 SUITE=${SYSTEMD_SUITE:-bookworm}
 MIRROR=${SYSTEMD_MIRROR:-http://deb.debian.org/debian}
@@ -31,14 +31,7 @@ BOOT_LIMIT_S=60
 LAN_PEER=192.168.77.2
 FOREIGN_PEER=198.51.100.2
 
-JSON=""
-while [ $# -gt 0 ]; do
-  case "$1" in
-    --json) JSON=$2; shift 2 ;;
-    -h|--help) sed -n '2,18p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
-    *) echo "systemd_check.sh: unknown argument: $1" >&2; exit 2 ;;
-  esac
-done
+parse_args "$@"
 
 START=$(date +%s)
 WORK=""
@@ -47,6 +40,7 @@ MERGED=""
 RESULTS=$(mktemp /tmp/mocap-systemd-check.XXXXXX)
 
 skip() { echo "systemd_check: SKIPPED: $*" >&2; exit $SKIPPED; }
+log() { echo "systemd_check: $*" >&2; }
 
 cleanup() {
   if [ -n "$NSPAWN_PID" ] && kill -0 "$NSPAWN_PID" 2>/dev/null; then
@@ -67,33 +61,19 @@ trap cleanup EXIT
 need=()
 command -v systemd-nspawn >/dev/null || need+=(systemd-container)
 command -v debootstrap >/dev/null || need+=(debootstrap)
-if [ ${#need[@]} -gt 0 ]; then
-  { apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q "${need[@]}"; } \
-    >/dev/null 2>&1 || skip "cannot install ${need[*]} with apt-get"
-fi
+install_host_tools "${need[@]}"
 grep -qw overlay /proc/filesystems || modprobe overlay 2>/dev/null || true
 grep -qw overlay /proc/filesystems || skip "no overlayfs in this kernel"
 
 ROOTFS=$CACHE/amd64-systemd-root
-STAMP_TEXT="debootstrap --arch=amd64 --variant=minbase --include=$INCLUDE $SUITE"
-mkdir -p "$CACHE/debs-amd64" "$CACHE/pip-amd64"
-if [ "$(cat "$ROOTFS/.mocap-stamp" 2>/dev/null)" != "$STAMP_TEXT" ]; then
-  rm -rf "$ROOTFS" "$ROOTFS.new"
-  echo "systemd_check: building the $SUITE root (once; cached in $ROOTFS)" >&2
-  timeout "$SETUP_LIMIT_S" debootstrap --arch=amd64 --variant=minbase --include="$INCLUDE" \
-    --cache-dir="$CACHE/debs-amd64" "$SUITE" "$ROOTFS.new" "$MIRROR" \
-    >"$CACHE/debootstrap-amd64.log" 2>&1 ||
-    { tail -5 "$CACHE/debootstrap-amd64.log" >&2; rm -rf "$ROOTFS.new";
-      skip "debootstrap of the $SUITE root failed (log: $CACHE/debootstrap-amd64.log)"; }
-  echo "$STAMP_TEXT" > "$ROOTFS.new/.mocap-stamp"
-  mv "$ROOTFS.new" "$ROOTFS"
+mkdir -p "$CACHE/pip-amd64"
+if ! root_is_cached "$ROOTFS" amd64 "$INCLUDE"; then
+  log "building the $SUITE root (once; cached in $ROOTFS)"
+  build_root "$ROOTFS" amd64 "$INCLUDE"
 fi
 
 # ---------------------------------------------------------------- the run's root: an overlay
-WORK=$(mktemp -d /var/tmp/mocap-systemd.XXXXXX)
-mkdir -p "$WORK/upper" "$WORK/work" "$WORK/merged"
-mount -t overlay overlay -o "lowerdir=$ROOTFS,upperdir=$WORK/upper,workdir=$WORK/work" \
-  "$WORK/merged" || skip "cannot mount an overlay over $ROOTFS"
+overlay_root "$ROOTFS" mocap-systemd || skip "cannot mount an overlay over $ROOTFS"
 MERGED=$WORK/merged
 git clone -q --no-hardlinks "$REPO" "$MERGED/opt/mocap-gateway"
 
