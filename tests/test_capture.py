@@ -68,7 +68,7 @@ def test_malformed_captures_name_file_and_line(tmp_path, fixtures):
     with pytest.raises(FormatError, match=r"walk\.capture\.jsonl:4: 'channels': expected 96"):
         read_capture(out)
     out.write_text('{"format": "mocap-capture", "version": 9}\n')
-    with pytest.raises(FormatError, match=r":1: capture version 9"):
+    with pytest.raises(FormatError, match=r":1: 'version' is 9: this reader knows capture "):
         read_capture(out)
 
 

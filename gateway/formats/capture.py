@@ -14,6 +14,7 @@ import numpy as np
 from gateway.errors import FormatError
 from gateway.fileio import read_bounded
 from gateway.formats.bvh import parse_bvh
+from gateway.formats.header import read_json_header
 from gateway.skeleton.model import Motion, Skeleton
 
 FORMAT = "mocap-capture"
@@ -57,15 +58,8 @@ def parse_capture(path: str | os.PathLike) -> tuple[dict, Skeleton, list[Capture
     except UnicodeDecodeError as exc:
         raise FormatError(path, f"cannot read capture: {exc}") from None
     lines = text.split("\n")
-    try:
-        header = json.loads(lines[0])
-    except json.JSONDecodeError as exc:
-        raise FormatError(path, f"capture header is not JSON: {exc.msg}", line=1) from None
-    if not isinstance(header, dict) or header.get("format") != FORMAT:
-        raise FormatError(path, f"not a capture file: expected a {FORMAT!r} header", line=1)
-    if header.get("version") != VERSION:
-        raise FormatError(path, f"capture version {header.get('version')!r}: this reader "
-                                f"knows version {VERSION}", line=1)
+    header = read_json_header(lines[0], path, kind="capture", format_name=FORMAT,
+                              version=VERSION)
     fps = _number(path, 1, header, "fps")
     if fps <= 0:
         raise FormatError(path, f"'fps' must be positive, got {fps}", line=1)

@@ -29,6 +29,7 @@ from typing import IO, Any
 import numpy as np
 
 from gateway.errors import FormatError
+from gateway.formats.header import read_json_header
 
 FORMAT_NAME = "mocap-keypoints"
 FORMAT_VERSION = 1
@@ -98,15 +99,9 @@ class StreamHeader:
 
 
 def parse_header(text: str, path: str | os.PathLike) -> StreamHeader:
-    try:
-        obj = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise FormatError(path, f"header is not JSON ({exc.msg})", line=1) from None
-    if not isinstance(obj, dict) or obj.get("format") != FORMAT_NAME:
-        raise FormatError(path, f"first line must be a {FORMAT_NAME!r} header", line=1)
-    if obj.get("version") != FORMAT_VERSION:
-        raise FormatError(path, f"version {obj.get('version')!r} unsupported "
-                          f"(expected {FORMAT_VERSION})", line=1)
+    """The first line of a stream file; raises :class:`FormatError` naming the field."""
+    obj = read_json_header(text, path, kind="keypoint stream", format_name=FORMAT_NAME,
+                           version=FORMAT_VERSION)
     layout = obj.get("layout")
     if layout not in LAYOUTS:
         raise FormatError(path, f"layout {layout!r} unknown; expected one of "
@@ -164,12 +159,8 @@ def iter_stream(path: str | os.PathLike,
     With ``errors`` given, malformed frame lines are appended there and skipped (a replaying
     daemon carries on); without it the first one raises."""
     handle = open(path, encoding="utf-8")
-    first = handle.readline()
-    if not first:
-        handle.close()
-        raise FormatError(path, "empty file: expected a keypoint stream header", line=1)
     try:
-        header = parse_header(first, path)
+        header = parse_header(handle.readline(), path)
     except FormatError:
         handle.close()
         raise
