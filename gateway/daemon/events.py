@@ -1,7 +1,7 @@
 """Gateway events (gait matches, clip-store events) as JSON datagrams to an ``events_to``
 address: each names its stream in the one notation (8 hex digits), is sealed under ``[auth]``
-(biometric data never goes out in clear beyond loopback), and a send that fails costs one
-journal line, never the stream."""
+(biometric data never goes out in clear beyond loopback) after padding to a fixed bucket,
+and a send that fails costs one journal line, never the stream."""
 
 from __future__ import annotations
 
@@ -15,6 +15,23 @@ from gateway.stream.authlink import LinkSealer
 from gateway.stream.transport import UdpSender
 
 log = logging.getLogger("gateway.events")
+
+#: A sealed event's record is padded with JSON white space (which every reader's JSON parser
+#: skips) to a multiple of this, so that the datagram's length does not tell the subject id's:
+#: a gait match with the longest id (64 characters) and the longest score, time and cycles is
+#: 255 B, so every match seals to the same length.
+EVENT_BUCKET_BYTES = 256
+#: Never padded beyond the largest event record the readers accept (the live view's).
+MAX_PADDED_EVENT_BYTES = 2048
+
+
+def pad_event(payload: bytes) -> bytes:
+    """``payload`` (a JSON record) with trailing spaces up to the next bucket; one already
+    past the largest padded size is left as it is (adds at most ``EVENT_BUCKET_BYTES - 1``)."""
+    size = -(-len(payload) // EVENT_BUCKET_BYTES) * EVENT_BUCKET_BYTES
+    if size > MAX_PADDED_EVENT_BYTES:
+        return payload
+    return payload.ljust(size, b" ")
 
 
 def event_record(fields: dict, stream_id: int) -> dict:
@@ -51,7 +68,7 @@ class EventSender:
         try:
             with self._lock:
                 if self._sealer is not None:
-                    datagrams = self._sealer.seal(datagrams)
+                    datagrams = self._sealer.seal([pad_event(d) for d in datagrams])
                 self._sender.send(datagrams)
         except (GatewayError, OSError) as exc:
             log.error("%s not sent: %s", self._what, exc)
