@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import struct
-import zlib
 
 import numpy as np
 import pytest
@@ -20,6 +19,7 @@ from gateway.formats import read_bvh, read_leap
 from gateway.metrics import joint_distances, rmse, rmse_end
 from gateway.skeleton.hand import fit_recording, tracked_joint_mask
 from gateway.skeleton.model import guess_unit_cm
+from tests.clip_helpers import short_walk, with_crc
 from tests.conftest import FIXTURES
 
 SEGMENT = 80  # frames: the 240-frame fixture is a 3-segment recording
@@ -27,7 +27,7 @@ SEGMENT = 80  # frames: the 240-frame fixture is a 3-segment recording
 
 @pytest.fixture(scope="module")
 def motion():
-    return read_bvh(FIXTURES / "cmu_60_01_short.bvh")  # 240 frames, 60 fps, CMU units
+    return short_walk(None)  # 240 frames, 60 fps, CMU units
 
 
 @pytest.fixture(scope="module")
@@ -199,7 +199,7 @@ def _damaged_store(tmp_path, recorded):
     for _ in range(200):  # a payload flip that still passes the checksum but not the decoder
         body = bytearray(good[:-4])
         body[int(rng.integers(len(body) - 200, len(body)))] ^= 1 << int(rng.integers(8))
-        data = bytes(body) + struct.pack("<I", zlib.crc32(body))
+        data = with_crc(body)
         try:
             decode_clip(data, curves=False)
             decompress(data)
@@ -308,7 +308,7 @@ def test_hostile_metadata_and_frame_times_do_not_stop_the_listing(recorded, tmp_
     (target / "far.mgc").write_bytes(with_metadata(good, far))
     body = bytearray(good[:-4])
     body[6:14] = struct.pack("<d", 1e-300)  # a frame time of 1e-300 s
-    (target / "fast.mgc").write_bytes(bytes(body) + struct.pack("<I", zlib.crc32(body)))
+    (target / "fast.mgc").write_bytes(with_crc(body))
     (target / "dir.mgc").mkdir()
     code, text, _ = _run(capsys, "clips", "list", "--dir", str(target))
     assert code == 0 and "far.mgc" in text and "1e+300 s" in text
@@ -342,7 +342,7 @@ def test_clip_metadata_round_trips_and_hostile_blocks_are_format_errors(motion):
     def forged(edit) -> bytes:
         body = bytearray(data[:-4])
         edit(body)
-        return bytes(body) + struct.pack("<I", zlib.crc32(body))
+        return with_crc(body)
 
     cases = {
         "metadata version 9": lambda b: b.__setitem__(at + 1, 9),

@@ -11,25 +11,19 @@ import pytest
 from gateway.compress.clipfile import MAGIC, decode_clip
 from gateway.compress.codec import compress, decompress, raw_bytes
 from gateway.errors import FormatError
-from gateway.formats import read_bvh
 from gateway.metrics import rmse
 from gateway.skeleton.model import guess_unit_cm
+from tests.clip_helpers import short_walk, with_crc
 
 
 @pytest.fixture(scope="module")
 def motion():
-    from tests.conftest import FIXTURES
-
-    return read_bvh(FIXTURES / "cmu_60_01_short.bvh").slice(0, 120)
+    return short_walk()
 
 
 @pytest.fixture(scope="module")
 def clip(motion):
     return compress(motion, ratio=15, method="fixed")
-
-
-def _with_crc(body: bytes) -> bytes:
-    return body + struct.pack("<I", zlib.crc32(body))
 
 
 def test_round_trip_keeps_skeleton_rate_and_meets_ratio(motion, clip):
@@ -78,7 +72,7 @@ def test_corruption_behind_a_valid_checksum_never_crashes(clip):
         for pos in rng.integers(6, len(bad), size=rng.integers(1, 4)):
             bad[pos] = int(rng.integers(0, 256))
         try:
-            decoded = decode_clip(_with_crc(bytes(bad)))
+            decoded = decode_clip(with_crc(bad))
         except FormatError as exc:
             assert exc.offset is not None and 0 <= exc.offset <= len(bad) + 4
             outcomes["error"] += 1
@@ -94,7 +88,7 @@ def test_wrong_magic_and_version(clip):
     body = bytearray(clip.data[:-4])
     body[4] = 9
     with pytest.raises(FormatError, match="version 9") as info:
-        decode_clip(_with_crc(bytes(body)), "v.mgc")
+        decode_clip(with_crc(body), "v.mgc")
     assert info.value.offset == 4
 
 
@@ -152,7 +146,7 @@ def test_names_use_the_preset_dictionary_and_clips_without_it_still_decode(motio
             break
     old = bytearray(data[:at]) + _varint_bytes(len(plain)) + plain + data[pos + length : -4]
     old[5] &= ~FLAG_NAME_DICTIONARY
-    decoded = decode_clip(_with_crc(bytes(old)))
+    decoded = decode_clip(with_crc(old))
     assert decoded.skeleton.fingerprint() == motion.skeleton.fingerprint()
     assert decoded.skeleton.names == motion.skeleton.names
     new = decode_clip(data)

@@ -15,13 +15,12 @@ from gateway.compress.balance import (
 )
 from gateway.compress.codec import ClipCompressor, raw_bytes
 from gateway.compress.rd import rd_balanced, rd_curves
-from gateway.formats import read_bvh
-from tests.conftest import FIXTURES
+from tests.clip_helpers import short_walk
 
 
 @pytest.fixture(scope="module")
 def motion():
-    return read_bvh(FIXTURES / "cmu_60_01_short.bvh").slice(0, 90)
+    return short_walk(90)
 
 
 def test_joint_leverage_averages_to_channel_leverage(motion):

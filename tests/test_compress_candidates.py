@@ -29,8 +29,7 @@ from gateway.compress.spline import (
     uniform_channel,
     uniform_knots,
 )
-from gateway.formats import read_bvh
-from tests.conftest import FIXTURES
+from tests.clip_helpers import short_walk
 
 
 def reference_bits(curve) -> float:
@@ -44,7 +43,7 @@ def reference_bits(curve) -> float:
 
 @pytest.fixture(scope="module")
 def comp():
-    return ClipCompressor(read_bvh(FIXTURES / "cmu_60_01_short.bvh").slice(0, 120))
+    return ClipCompressor(short_walk())
 
 
 @pytest.mark.parametrize("knots", [[], [7, 30, 31, 55, 90], list(uniform_knots(120, 40))])

@@ -19,12 +19,13 @@ from gateway.formats import read_bvh
 from gateway.metrics import rmse
 from gateway.skeleton.kinematics import forward_kinematics
 from gateway.skeleton.model import guess_unit_cm
+from tests.clip_helpers import short_walk
 from tests.conftest import FIXTURES
 
 
 @pytest.fixture(scope="module")
 def motion():
-    return read_bvh(FIXTURES / "cmu_60_01_short.bvh").slice(0, 120)
+    return short_walk()
 
 
 @pytest.fixture(scope="module")

@@ -4,9 +4,6 @@ vectorised encoder gives what the frame-by-frame one gave, bit for bit."""
 
 from __future__ import annotations
 
-import struct
-import zlib
-
 import numpy as np
 import pytest
 
@@ -30,25 +27,20 @@ from gateway.compress.predictive import (
     undo_prediction,
 )
 from gateway.errors import FormatError
-from gateway.formats import read_bvh
 from gateway.metrics import rmse
 from gateway.skeleton.kinematics import forward_kinematics
 from gateway.skeleton.model import guess_unit_cm
-from tests.conftest import FIXTURES
+from tests.clip_helpers import short_walk, with_crc
 
 
 @pytest.fixture(scope="module")
 def motion():
-    return read_bvh(FIXTURES / "cmu_60_01_short.bvh").slice(0, 120)
+    return short_walk()
 
 
 @pytest.fixture(scope="module")
 def clip(motion):
     return compress(motion, max_error_cm=0.05, method="predictive")
-
-
-def _with_crc(body: bytes) -> bytes:
-    return body + struct.pack("<I", zlib.crc32(body))
 
 
 @pytest.mark.parametrize("predictor", PREDICTORS)
@@ -121,7 +113,7 @@ def test_corrupt_predicted_clips_are_format_errors(clip):
     body = bytearray(data[:-4])
     body[5] = 0x9  # bit 3 is reserved (bit 2 marks a metadata block)
     with pytest.raises(FormatError, match="flags") as info:
-        decode_clip(_with_crc(bytes(body)))
+        decode_clip(with_crc(body))
     assert info.value.offset == 5
     rng = np.random.default_rng(3)
     errors = 0
@@ -130,7 +122,7 @@ def test_corrupt_predicted_clips_are_format_errors(clip):
         for pos in rng.integers(len(bad) // 2, len(bad), size=rng.integers(1, 4)):
             bad[pos] = int(rng.integers(0, 256))
         try:
-            decoded = decode_clip(_with_crc(bytes(bad)))
+            decoded = decode_clip(with_crc(bad))
         except FormatError as exc:
             assert exc.offset is not None and 0 <= exc.offset <= len(bad) + 4
             errors += 1

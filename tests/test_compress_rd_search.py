@@ -16,12 +16,13 @@ from gateway.compress.entropy import MAX_BITS, IntModel, RangeEncoder
 from gateway.compress.spline import ChannelCurve
 from gateway.formats import read_bvh
 from gateway.skeleton.kinematics import forward_kinematics
+from tests.clip_helpers import short_walk
 from tests.conftest import FIXTURES
 
 
 @pytest.fixture(scope="module")
 def motion():
-    return read_bvh(FIXTURES / "cmu_60_01_short.bvh").slice(0, 120)
+    return short_walk()
 
 
 @pytest.fixture(scope="module")

@@ -4,18 +4,16 @@ and the value, exit status 2."""
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 from pathlib import Path
 
 import pytest
 
-from gateway.cli import main
 from gateway.errors import FormatError
 from gateway.formats.capture import parse_capture
 from gateway.formats.header import read_json_header
 from gateway.formats.keypoints import read_stream
+from tests.test_cli_robustness import assert_one_line, run_cli
 
 FIXTURES = Path(__file__).parent / "fixtures"
 
@@ -63,16 +61,6 @@ def test_a_good_header_comes_back_whole():
     assert header["layout"] == "coco17"
 
 
-def run_cli(argv: list[str]) -> tuple[int, str]:
-    err = io.StringIO()
-    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
-        try:
-            code = main([str(a) for a in argv])
-        except SystemExit as exc:
-            code = exc.code
-    return code, err.getvalue()
-
-
 def test_a_bad_header_is_one_line_and_exit_2_from_the_command_line(tmp_path):
     capture = tmp_path / "walk.capture.jsonl"
     capture.write_text('{"format": "mocap-capture", "version": 9}\n')
@@ -82,7 +70,6 @@ def test_a_bad_header_is_one_line_and_exit_2_from_the_command_line(tmp_path):
                              (["keypoints", "fit", keypoints, "-o", tmp_path / "k.bvh"],
                               keypoints, "keypoint stream")):
         code, err = run_cli(argv)
-        lines = [line for line in err.splitlines() if line.strip()]
-        assert code == 2 and len(lines) == 1, (argv, code, err)
-        assert f"{path}:1: 'version' is " in lines[0] and f"knows {kind} version 1" in lines[0]
+        assert_one_line(argv, code, err)
+        assert f"{path}:1: 'version' is " in err and f"knows {kind} version 1" in err
         assert not (tmp_path / "k.bvh").exists()

@@ -5,10 +5,8 @@ a button clip left recording are refused or bounded, each with one line and exit
 from __future__ import annotations
 
 import resource
-import struct
 import subprocess
 import sys
-import zlib
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +17,7 @@ from gateway.config import ConfigError, parse_decoder_config, parse_gateway_conf
 from gateway.formats import lzstring, read_bvh
 from gateway.gait import GaitError
 from gateway.gait.gallery import check_subject
+from tests.clip_helpers import with_crc
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -33,7 +32,7 @@ def test_a_small_clip_declaring_the_maximum_frame_count_is_refused_before_alloca
     assert data[18] == 120  # the frame count, one varint byte
     body = data[:18] + clipfile._varint(clipfile.MAX_FRAMES) + data[19:-4]
     evil = tmp_path / "evil.mgc"
-    evil.write_bytes(body + struct.pack("<I", zlib.crc32(body)))
+    evil.write_bytes(with_crc(body))
     assert evil.stat().st_size < 2400
     result = subprocess.run([sys.executable, "-m", "gateway", "decompress", str(evil), "-o",
                              str(tmp_path / "out.bvh")], capture_output=True, text=True,
