@@ -14,7 +14,6 @@ import ipaddress
 import math
 import os
 import re
-import tomllib
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,6 +22,7 @@ from typing import Any
 from gateway.compress.methods import DEFAULT_MAX_ERROR_CM, DEFAULT_METHOD, quality_target
 from gateway.compress.methods import METHODS as CLIP_METHODS
 from gateway.errors import GatewayError
+from gateway.fileio import read_toml
 from gateway.gait.choices import DEFAULT_DISTANCE, DEFAULT_FEATURES, DISTANCES, FEATURE_SETS
 from gateway.stream.params import LIMITS as STREAM_LIMITS
 from gateway.stream.params import METHODS as STREAM_METHODS
@@ -542,28 +542,14 @@ def backend_parameters(kind: str) -> dict[str, inspect.Parameter]:
             if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
 
 
-#: A config file is a few kB; a larger one is refused unread.
-MAX_CONFIG_BYTES = 1 << 20
-
-
 def _read_toml(path: str | os.PathLike) -> tuple[str, dict]:
     path = os.fspath(path)
     try:
-        with open(path, "rb") as handle:
-            raw = handle.read(MAX_CONFIG_BYTES + 1)
+        data = read_toml(path)
     except OSError as exc:
         raise ConfigError(path, f"cannot read config: {exc.strerror or exc}") from None
-    if len(raw) > MAX_CONFIG_BYTES:
-        raise ConfigError(path, f"larger than {MAX_CONFIG_BYTES} bytes: not a config file")
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise ConfigError(path, f"not UTF-8 text at byte {exc.start} "
-                                f"({raw[exc.start]:#04x}): TOML files are UTF-8") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(path, f"not valid TOML: {exc}") from None
+    except ValueError as exc:
+        raise ConfigError(path, str(exc)) from None
     if not data:
         raise ConfigError(path, "the file holds no settings (empty, or only comments): give "
                                 "at least one section; the shipped file lists them all")

@@ -1,11 +1,14 @@
 """Crash-safe file writes (a file is either absent, the old version, or complete) and
-bounded reads (a file larger than its limit is refused before it is read)."""
+bounded reads (a file larger than its limit is refused before it is read), TOML settings
+files among them."""
 
 from __future__ import annotations
 
 import os
 import tempfile
+import tomllib
 from pathlib import Path
+from typing import Any
 
 from gateway.errors import FormatError
 
@@ -88,3 +91,27 @@ def read_bounded(path: str | os.PathLike, limit: int = MAX_MOTION_FILE_BYTES,
     if len(data) > limit:
         raise FormatError(path, f"{kind} exceeds the limit of {limit} bytes")
     return data
+
+
+#: A settings file (the daemons' configs, the DepthAI settings) is a few kB; a larger one is
+#: refused unread.
+MAX_SETTINGS_BYTES = 1 << 20
+
+
+def read_toml(source: str | os.PathLike | Any, limit: int = MAX_SETTINGS_BYTES) -> dict:
+    """The tables of a TOML file (a path, or an ``importlib.resources`` traversable), read no
+    further than ``limit`` bytes.  ``OSError`` when it cannot be read; ``ValueError`` saying
+    what is wrong when it is larger than ``limit``, not UTF-8 or not TOML."""
+    with (source if hasattr(source, "read_text") else Path(source)).open("rb") as handle:
+        raw = handle.read(limit + 1)
+    if len(raw) > limit:
+        raise ValueError(f"larger than {limit} bytes: not a settings file")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"not UTF-8 text at byte {exc.start} ({raw[exc.start]:#04x}): TOML "
+                         "files are UTF-8") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"not valid TOML: {exc}") from None

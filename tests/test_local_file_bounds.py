@@ -14,6 +14,7 @@ import pytest
 
 from gateway.compress import clipfile
 from gateway.config import ConfigError, parse_decoder_config, parse_gateway_config
+from gateway.errors import FormatError
 from gateway.formats import lzstring, read_bvh
 from gateway.gait import GaitError
 from gateway.gait.gallery import check_subject
@@ -148,16 +149,23 @@ def test_a_button_clip_buffers_within_its_bound(tmp_path, fixtures, monkeypatch)
 
 
 def test_a_config_file_over_its_bound_or_not_utf8_is_one_line(tmp_path):
-    from gateway.config import MAX_CONFIG_BYTES, load_decoder_config
+    from gateway.config import load_decoder_config
+    from gateway.fileio import MAX_SETTINGS_BYTES
+    from gateway.sources.depthai import DepthAISettings
 
     big = tmp_path / "big.toml"
-    big.write_text("#" * (MAX_CONFIG_BYTES + 1))
-    with pytest.raises(ConfigError, match="larger than 1048576 bytes"):
+    big.write_text("#" * (MAX_SETTINGS_BYTES + 1))
+    with pytest.raises(ConfigError, match="big.toml: larger than 1048576 bytes"):
         load_decoder_config(big)
     binary = tmp_path / "binary.toml"
     binary.write_bytes(b'[log]\nlevel = "\xff"\n')
     with pytest.raises(ConfigError, match="not UTF-8 text at byte 15"):
         load_decoder_config(binary)
+    # the DepthAI settings (`[source.depthai] settings`) are read through the same bound
+    with pytest.raises(FormatError, match="big.toml: larger than 1048576 bytes"):
+        DepthAISettings.load(big)
+    with pytest.raises(FormatError, match="binary.toml: not UTF-8 text at byte 15"):
+        DepthAISettings.load(binary)
 
 
 @pytest.mark.parametrize("suffix, head", [

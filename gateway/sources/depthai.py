@@ -25,7 +25,6 @@ import logging
 import os
 import re
 import time
-import tomllib
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field, fields
@@ -36,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from gateway.errors import FormatError
+from gateway.fileio import read_toml
 from gateway.formats.keypoints import LAYOUTS, KeypointFrame, StreamHeader, iter_stream
 from gateway.skeleton.body_fit import (
     BodyDimensions,
@@ -110,15 +110,12 @@ class DepthAISettings:
         file is a :class:`SourceError`, unknown or ill-typed entries a :class:`FormatError`."""
         name = os.fspath(path) if isinstance(path, str | os.PathLike) else str(path)
         try:
-            text = (path if hasattr(path, "read_text") else Path(path)).read_text(
-                encoding="utf-8")
+            data = read_toml(path)
         except OSError as exc:
             raise SourceError(f"{name}: cannot read DepthAI settings "
                               f"({exc.strerror or exc})") from None
-        try:
-            data = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as exc:
-            raise FormatError(name, f"not valid TOML ({exc})") from None
+        except ValueError as exc:
+            raise FormatError(name, str(exc)) from None
         return cls.from_tables(data, name)
 
     @classmethod
