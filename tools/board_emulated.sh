@@ -228,7 +228,7 @@ git clone -q --no-hardlinks --no-checkout "$(git -C "$REPO" rev-parse --path-for
 git -C "$M$CLONE" -c advice.detachedHead=false checkout -q --detach "$HEAD"
 log "clean clone of $HEAD in the board at $CLONE"
 # shellcheck disable=SC2016  # (expanded by the board's shell, not this one)
-log "board: $(chroot "$M" /bin/sh -c '. /etc/os-release; echo "$PRETTY_NAME, $(uname -m),
+log "$(chroot "$M" /bin/sh -c '. /etc/os-release; echo "$PRETTY_NAME, $(uname -m),
   $(python3 --version)"' | tr -d '\n')"
 
 # board COMMAND: a login-like shell in the clone, nothing of the host's environment.
