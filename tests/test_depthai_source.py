@@ -110,6 +110,28 @@ def test_malformed_lines_are_named_and_skipped_on_replay(tmp_path, fixtures):
     assert count == 37
 
 
+def test_an_endless_line_or_bad_bytes_are_one_error_each_not_held_whole(tmp_path, fixtures):
+    from gateway.formats.keypoints import MAX_LINE_CHARS
+    lines = (fixtures / FIXTURE).read_text().splitlines()[:20]
+    path = tmp_path / "long.jsonl"
+    with open(path, "wb") as out:
+        out.write(("\n".join(lines[:5]) + "\n").encode())
+        out.write(b"[" * (3 * MAX_LINE_CHARS) + b"\n")      # one line 3x the bound
+        out.write(b'{"t": \xff\xfe}\n')                     # not UTF-8
+        out.write(("\n".join(lines[5:]) + "\n").encode())
+    errors: list[FormatError] = []
+    _, frames = iter_stream(path, errors)
+    assert len(list(frames)) == 19
+    assert [e.line for e in errors] == [6, 7]
+    assert f"longer than {MAX_LINE_CHARS} characters" in str(errors[0])
+    with pytest.raises(FormatError, match=r"long.jsonl:6: line longer than"):
+        read_stream(path)
+    head = tmp_path / "head.jsonl"
+    head.write_bytes(b"{" + b" " * (2 * MAX_LINE_CHARS))          # a header with no end
+    with pytest.raises(FormatError, match=r"head.jsonl:1: line longer than"):
+        read_stream(head)
+
+
 def test_bad_header_and_settings(tmp_path):
     path = tmp_path / "h.jsonl"
     path.write_text('{"format": "mocap-keypoints", "version": 1, "layout": "coco99"}\n')

@@ -34,6 +34,10 @@ from gateway.formats.header import read_json_header
 FORMAT_NAME = "mocap-keypoints"
 FORMAT_VERSION = 1
 
+#: longest line read, in characters: a frame of the largest layout written at full float
+#: precision is a few kilobytes; anything longer is refused without being held whole
+MAX_LINE_CHARS = 64 << 10
+
 #: keypoint layouts by name: the keypoint names in the order the network reports them
 LAYOUTS: dict[str, tuple[str, ...]] = {
     # COCO's 17 person keypoints (YOLOv8-pose, RTMPose, ...); left/right are the person's own.
@@ -151,16 +155,45 @@ def parse_frame(text: str, path: str | os.PathLike, line: int, count: int) -> Ke
     return KeypointFrame(float(t), table[:, 0:2], table[:, 2:5], conf, seq)
 
 
+def _lines(handle: IO[str]) -> Iterator[tuple[int, str | None]]:
+    """``(line number, text)`` for each line of ``handle``, each read in at most
+    :data:`MAX_LINE_CHARS` characters; a longer line comes as ``(number, None)`` after its rest is
+    skipped in bounded reads."""
+    number = 0
+    while True:
+        text = handle.readline(MAX_LINE_CHARS + 1)
+        if not text:
+            return
+        number += 1
+        if len(text) <= MAX_LINE_CHARS or text.endswith("\n"):
+            yield number, text
+            continue
+        while text and not text.endswith("\n"):
+            text = handle.readline(MAX_LINE_CHARS)
+        yield number, None
+
+
+def _too_long(path: str | os.PathLike, number: int) -> FormatError:
+    return FormatError(path, f"line longer than {MAX_LINE_CHARS} characters: not a keypoint "
+                       "stream line", line=number)
+
+
 def iter_stream(path: str | os.PathLike,
                 errors: list[FormatError] | None = None) -> tuple[StreamHeader,
                                                                   Iterator[KeypointFrame]]:
     """The header and a lazy iterator over the frames of a stream file.
 
     With ``errors`` given, malformed frame lines are appended there and skipped (a replaying
-    daemon carries on); without it the first one raises."""
-    handle = open(path, encoding="utf-8")
+    daemon carries on); without it the first one raises.  No line is held longer than
+    :data:`MAX_LINE_CHARS`."""
+    # undecodable bytes become U+FFFD, so such a line fails as JSON on its own line
+    handle = open(path, encoding="utf-8", errors="replace")
+    lines = _lines(handle)
     try:
-        header = parse_header(handle.readline(), path)
+        number, text = next(lines, (1, ""))
+        if text is None:
+            raise _too_long(path, number)
+        header = parse_header(text, path)
     except FormatError:
         handle.close()
         raise
@@ -168,10 +201,12 @@ def iter_stream(path: str | os.PathLike,
 
     def frames() -> Iterator[KeypointFrame]:
         with handle:
-            for number, text in enumerate(handle, start=2):
-                if not text.strip():
-                    continue
+            for number, text in lines:
                 try:
+                    if text is None:
+                        raise _too_long(path, number)
+                    if not text.strip():
+                        continue
                     yield parse_frame(text, path, number, count)
                 except FormatError as exc:
                     if errors is None:
