@@ -133,15 +133,16 @@ def test_lossless_channel_decodes_to_the_fine_cell(motion):
 def test_no_v3_hook_is_shadowed_by_the_v2_state(motion):
     """Every method v3 overrides or adds is what an instance calls: none is hidden by an
     attribute the v2 decoder sets (a v3 hook turned into a flag fails on every datagram);
-    and v3 takes the full decode path, datagram by datagram."""
+    and v3 takes its own cheap path: datagrams stored in batches, the output's reads placed."""
     enc, sent = _encode(motion, _params())
     dec, out, _ = _decode(sent)
     core = dec._core
     assert isinstance(core, LayeredDecoder)
     hooks = [n for n, v in vars(LayeredDecoder).items() if callable(v)]
-    assert {"_store", "_intersect", "_refine_wide", "_peel"} <= set(hooks)
+    assert {"_store", "_store_pieces", "_intersect", "_refine_wide", "_peel",
+            "_decode_values"} <= set(hooks)
     assert not set(hooks) & set(vars(core)), set(hooks) & set(vars(core))
-    assert core.refine_all and not core.batch_stores and not core._batched
+    assert not core.refine_all and core.batch_stores and core._batched
     assert sorted(out) == list(range(motion.frames))
 
 

@@ -187,9 +187,19 @@ def _distinct(cells: np.ndarray) -> bool:
     return bool((ordered[1:] != ordered[:-1]).all())
 
 
+def last_arrivals(cells: np.ndarray, vals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(cells, vals)`` in order of arrival reduced to the last value of each cell (the one a
+    store of each in turn leaves)."""
+    if _distinct(cells):
+        return cells, vals
+    # The last arrival of each cell: the first one of the reversed order.
+    cells, last = np.unique(cells[::-1], return_index=True)
+    return cells, vals[::-1][last]
+
+
 class _BulkLayout:
-    """Every packet index's fields padded to one table ``(packets, fields)`` (padding: kind
-    −1) with where each field's bits lie in the body, so that many datagrams unpack at once:
+    """Every packet index's fields padded to one table ``(packets, fields)`` (padding: not
+    ``real``) with where each field's bits lie in the body, so that many datagrams unpack at once:
     a field (at most 16 bits, most significant first) lies within the four bytes from its
     first bit's byte."""
 
@@ -200,6 +210,7 @@ class _BulkLayout:
         self.delay = np.zeros((P, F), np.int64)
         self.channel = np.zeros((P, F), np.int64)
         self.kind = np.full((P, F), -1, np.int64)
+        self.real = np.zeros((P, F), bool)  # a field, not padding
         self.byte = np.zeros((P, F), np.int64)
         self.shift = np.zeros((P, F), np.uint32)
         self.mask = np.zeros((P, F), np.uint32)
@@ -207,6 +218,7 @@ class _BulkLayout:
             n = len(f["delay"])
             self.delay[i, :n], self.channel[i, :n], self.kind[i, :n] = (
                 f["delay"], f["channel"], f["kind"])
+            self.real[i, :n] = True
             start, width = f["starts"], f["width"]
             self.byte[i, :n] = start // 8
             self.shift[i, :n] = 32 - start % 8 - width
@@ -594,35 +606,43 @@ class CompactDecoder:
         if not index:
             return
         self._pending, self._pending_bytes = ([], [], [], []), 0
+        pieces = self._pending_pieces(index, slot, limit, bodies)
+        if pieces is not None:
+            self._store_pieces(*pieces)
+
+    def _pending_pieces(self, index: list[int], slot: list[int], limit: list[int],
+                        bodies: list[bytes]) -> tuple[np.ndarray, ...] | None:
+        """The admitted fields of the datagrams waiting, in order of arrival (datagrams as
+        they came, each one's fields in order): flat grid cells, kinds, values and the
+        datagram each came in; late ones counted (None: nothing admitted)."""
         bulk = self._bulk
         index, slot, limit = (np.array(a, dtype=np.int64) for a in (index, slot, limit))
         vals = bulk.unpack(index, bodies)  # (datagrams, fields)
         frames = slot[:, None] - bulk.delay[index]
-        kinds = bulk.kind[index]
-        ok = (kinds >= 0) & (frames >= self.start) & (frames < limit[:, None])
+        ok = bulk.real[index] & (frames >= self.start) & (frames < limit[:, None])
         late = ok & (frames < self.next_out)
         self.counters["late"] += int(np.count_nonzero(late))
         ok &= ~late
         if not ok.any():
-            return
+            return None
         self._make_room(int(frames[ok].max()))
         rows = frames - self.base
         ok &= rows < self.capacity
         # Row-major: datagrams in arrival order, each one's fields in order.
         cells = (rows * self.channels + bulk.channel[index])[ok]
-        kinds, vals = kinds[ok], vals[ok]
+        return cells, bulk.kind[index][ok], vals[ok], np.nonzero(ok)[0]
+
+    def _store_pieces(self, cells: np.ndarray, kinds: np.ndarray, vals: np.ndarray,
+                      datagram: np.ndarray) -> None:
+        """Store fields in order of arrival (:meth:`_pending_pieces`) into the grids."""
         g = self._flat
         for kind, grid, has in ((SYSTEMATIC, "codes", "exact"), (WIDE, "coarse", "has_coarse"),
                                 (NARROW, "residue", "has_repair")):
             sel = kinds == kind
             if not sel.any():
                 continue
-            at, v = cells[sel], vals[sel]
-            came = len(at)
-            if not _distinct(at):
-                # The last arrival of each cell: the first one of the reversed order.
-                at, last = np.unique(at[::-1], return_index=True)
-                v = v[::-1][last]
+            came = int(np.count_nonzero(sel))
+            at, v = last_arrivals(cells[sel], vals[sel])
             if kind == SYSTEMATIC:
                 new = len(at) - int(np.count_nonzero(g["exact"][at]))
                 self.counters["duplicate"] += came - new
@@ -814,18 +834,8 @@ class CompactDecoder:
         known = self._known(lo, hi)
         exact = self.exact[lo:hi]
         out_lo, out_hi = first - self.base - lo, last - self.base - lo + 1
-        final = None  # the final fill's neighbours, when found already
-        if (self.code is None and not self.erasure and not self.refine_all
-                and not (self._narrow and (self.has_repair[lo:hi] & ~known).any())):
-            vals, final = self._decode_read(lo, hi, known, exact, out_lo, out_hi)
-        else:
-            vals = self._unwrapped(lo, hi)
-            if self.code is not None:
-                self._refine_wide(vals, known, exact, lo, hi, out_lo)
-                self._peel_ldpc(vals, known, lo, out_lo)
-            elif not self.erasure:
-                self._refine_wide(vals, known, exact, lo, hi, out_lo)
-                self._peel(vals, known, lo, hi)
+        # final: the final fill's neighbours, when found already
+        vals, final = self._decode_values(lo, hi, known, exact, out_lo, out_hi)
         # Keyframes repaired (wide copies, coset syndromes, erasure decoding) count as recovered.
         self.counters["recovered_ldpc"] += int(np.count_nonzero(known[out_lo:out_hi]
                                                                 & ~exact[out_lo:out_hi]))
@@ -859,6 +869,22 @@ class CompactDecoder:
         self.anchor = out[-1].copy()
         self.counters["frames"] += len(out)
         self.next_out = last + 1
+
+    def _decode_values(self, lo: int, hi: int, known: np.ndarray, exact: np.ndarray,
+                       out_lo: int, out_hi: int) -> tuple[np.ndarray, tuple | None]:
+        """The values of grid rows [lo, hi) with every repair the output reads made (known
+        updated in place), and the final fill's neighbours (None: not found yet)."""
+        if (self.code is None and not self.erasure and not self.refine_all
+                and not (self._narrow and (self.has_repair[lo:hi] & ~known).any())):
+            return self._decode_read(lo, hi, known, exact, out_lo, out_hi)
+        vals = self._unwrapped(lo, hi)
+        if self.code is not None:
+            self._refine_wide(vals, known, exact, lo, hi, out_lo)
+            self._peel_ldpc(vals, known, lo, out_lo)
+        elif not self.erasure:
+            self._refine_wide(vals, known, exact, lo, hi, out_lo)
+            self._peel(vals, known, lo, hi)
+        return vals, None
 
     def _learned_from(self, lo: int, exact: np.ndarray, reliable: np.ndarray) -> np.ndarray:
         """Which decoded keyframes (grid rows from ``lo``) the residual model learns from:

@@ -15,8 +15,14 @@ import numpy as np
 
 from gateway.skeleton.model import guess_unit_cm
 from gateway.stream import packet
-from gateway.stream.compact import ACCEPT, CompactDecoder
-from gateway.stream.curves import interpolate, neighbours
+from gateway.stream.compact import ACCEPT, CompactDecoder, last_arrivals
+from gateway.stream.curves import (
+    band,
+    interpolate,
+    interpolate_near,
+    neighbours,
+    neighbours_at,
+)
 from gateway.stream.layered import FINE, cell_bits, dither, fine_bits, fine_top
 from gateway.stream.params import MAX_STREAM_GRID_BYTES
 from gateway.stream.softinfo import cell_mean, coset_decode, local_curvature
@@ -30,12 +36,6 @@ PLACE_AHEAD = 4
 
 class LayeredDecoder(CompactDecoder):
     """:class:`CompactDecoder` for ``v3`` streams."""
-
-    #: v3 reads its copies in :meth:`_store` (each narrows an interval, in arrival order) and
-    #: places keyframes in :meth:`_refine_wide`: every datagram stored as it comes, and every
-    #: decode through the full path (v2's batched stores and read-only decode skip both).
-    refine_all = True
-    batch_stores = False
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
@@ -70,6 +70,41 @@ class LayeredDecoder(CompactDecoder):
     def _grids(self) -> tuple[np.ndarray, ...]:
         return super()._grids() + (self.cell_lo, self.cell_len, self._stamp)
 
+    def _coarse_cells(self, at: np.ndarray, v: np.ndarray, k: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
+        """Start and length of the cell each coarse copy (kind ``k``, cell index ``v``) of
+        flat grid cells ``at`` names."""
+        a = self.cell[at % self.channels]
+        # Plan-made kinds: 1 ≤ k ≤ 4 × window; a ≤ 15 (cell_bits).
+        lo = ((v << a) - self._dither[k - 1, a]) % (1 << self.quantiser.bits)
+        return lo, np.left_shift(1, a)
+
+    def _store_pieces(self, cells: np.ndarray, kinds: np.ndarray, vals: np.ndarray,
+                      datagram: np.ndarray) -> None:
+        """A batch's fields in order of arrival (:meth:`_pending_pieces`), stored as
+        :meth:`_store` of each datagram in turn would: a fine layer the last value of its
+        cell, the coarse copies of each keyframe intersected in the order that gives — its
+        datagrams as they came, each one's copies last field first — one copy of every
+        keyframe at a time."""
+        fine = kinds == FINE
+        if fine.any():
+            at, v = last_arrivals(cells[fine], vals[fine])
+            self.residue.ravel()[at] = v
+            self.has_repair.ravel()[at] = True
+            cells, kinds, vals, datagram = (x[~fine] for x in (cells, kinds, vals, datagram))
+        if not len(cells):
+            return
+        lo, size = self._coarse_cells(cells, vals, kinds)
+        # Within a datagram, later fields first: positions descending.
+        order = np.lexsort((-np.arange(len(cells)), datagram, cells))
+        at, lo, size = cells[order], lo[order], size[order]
+        head = np.r_[True, at[1:] != at[:-1]]
+        turn = np.flatnonzero(head)
+        rank = np.arange(len(at)) - np.repeat(turn, np.diff(np.r_[turn, len(at)]))
+        for r in range(int(rank.max()) + 1):
+            now = rank == r
+            self._intersect(at[now], lo[now], size[now])
+
     def _store(self, frames, chans, vals, kinds, limit: int) -> None:
         admitted = self._admit(frames, np.ones(len(frames), dtype=bool), limit)
         if admitted is None:
@@ -81,10 +116,7 @@ class LayeredDecoder(CompactDecoder):
             self.residue.ravel()[at[fine]] = v[fine]
             self.has_repair.ravel()[at[fine]] = True
             at, v, k = at[~fine], v[~fine], k[~fine]
-        a = self.cell[at % self.channels]
-        # Plan-made kinds: 1 ≤ k ≤ 4 × window; a ≤ 15 (cell_bits).
-        lo = ((v << a) - self._dither[k - 1, a]) % (1 << self.quantiser.bits)
-        size = np.left_shift(1, a)
+        lo, size = self._coarse_cells(at, v, k)
         # A packet may carry two copies of one keyframe (equal delays): one at a time.
         stamp = self._stamp.ravel()
         while len(at):
@@ -119,10 +151,33 @@ class LayeredDecoder(CompactDecoder):
         self.has_coarse.ravel()[at] = True
         self.coarse.ravel()[at] = (new_lo + new_len // 2) % turn
 
-    def _refine_wide(self, vals, known, exact, lo: int, hi: int, undecided: int) -> None:
+    def _decode_values(self, lo: int, hi: int, known: np.ndarray, exact: np.ndarray,
+                       out_lo: int, out_hi: int) -> tuple[np.ndarray, None]:
+        """Grid rows [lo, hi) with the keyframes the output reads placed and the fine layers
+        of the frames output decoded.  Placed: every keyframe a copy reached in the frames
+        output, and the nearest two after them in each channel where one is missing (what the
+        fine-layer decoding and the final fill read).  The other keyframes the full decode
+        (``refine_all``) places it leaves: their estimates are read by nothing this decode,
+        and every keyframe is placed from the others as that one would place it."""
+        vals = self._unwrapped(lo, hi)
+        read = None
+        if not self.refine_all:
+            read = np.zeros(known.shape, dtype=bool)
+            read[out_lo:out_hi] = True
+            missing = np.flatnonzero((~known[out_lo:out_hi]).any(axis=0))
+            if len(missing):
+                after = known[out_hi:, missing]
+                read[out_hi:, missing] = after & (np.cumsum(after, axis=0) <= 2)
+        self._refine_wide(vals, known, exact, lo, hi, out_lo, read)
+        self._peel(vals, known, lo, hi)
+        return vals, None
+
+    def _refine_wide(self, vals, known, exact, lo: int, hi: int, undecided: int,
+                     read: np.ndarray | None = None) -> None:
         """Place each keyframe inside its interval by the spline estimate from the keyframes
         around it (those pinned to a fine cell, received or decided; the keyframes placed
-        leave each other out)."""
+        leave each other out).  ``read``: estimate only those cells (the others keep their
+        interval's middle), each as it is when all are."""
         wide = self.has_coarse[lo:hi] & ~exact
         wide[:undecided] = False
         # Later frames wait until they are due, but for a few that anchor this batch's edge.
@@ -145,8 +200,18 @@ class LayeredDecoder(CompactDecoder):
         r, c = rr, cc
         anchors = known.copy()
         anchors[r, c] = False
-        est, _ = interpolate(vals[:, :, None], anchors, r, c, self.fallback)
-        p2, p1, n1, n2 = (x[r, c] for x in neighbours(anchors))
+        if read is None:
+            est, _ = interpolate(vals[:, :, None], anchors, r, c, self.fallback)
+            p2, p1, n1, n2 = (x[r, c] for x in neighbours(anchors))
+        else:
+            # The band interpolate searches for all of them, so each comes out alike.
+            within = band(r, len(vals))
+            sel = read[r, c]
+            r, c, starts, lengths = r[sel], c[sel], starts[sel], lengths[sel]
+            if len(r) == 0:
+                return
+            p2, p1, n1, n2 = near = neighbours_at(anchors, r, c)
+            est = interpolate_near(vals[:, :, None], near, r, c, self.fallback, within)
         before = np.where(p1 >= 0, r - p1, np.inf)
         after = np.where(n1 < len(anchors), n1 - r, np.inf)
         sigma = self.model.sigma(c, before, after, local_curvature(vals, p2, p1, n1, n2, c))
