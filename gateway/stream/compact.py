@@ -613,8 +613,9 @@ class CompactDecoder:
     def _pending_pieces(self, index: list[int], slot: list[int], limit: list[int],
                         bodies: list[bytes]) -> tuple[np.ndarray, ...] | None:
         """The admitted fields of the datagrams waiting, in order of arrival (datagrams as
-        they came, each one's fields in order): flat grid cells, kinds, values and the
-        datagram each came in; late ones counted (None: nothing admitted)."""
+        they came, each one's fields in order): flat grid cells, kinds, values and where each
+        lies in the table of the datagrams' fields (datagram × ``_bulk.fields`` + field);
+        late ones counted (None: nothing admitted)."""
         bulk = self._bulk
         index, slot, limit = (np.array(a, dtype=np.int64) for a in (index, slot, limit))
         vals = bulk.unpack(index, bodies)  # (datagrams, fields)
@@ -630,10 +631,10 @@ class CompactDecoder:
         ok &= rows < self.capacity
         # Row-major: datagrams in arrival order, each one's fields in order.
         cells = (rows * self.channels + bulk.channel[index])[ok]
-        return cells, bulk.kind[index][ok], vals[ok], np.nonzero(ok)[0]
+        return cells, bulk.kind[index][ok], vals[ok], np.flatnonzero(ok)
 
     def _store_pieces(self, cells: np.ndarray, kinds: np.ndarray, vals: np.ndarray,
-                      datagram: np.ndarray) -> None:
+                      arrival: np.ndarray) -> None:
         """Store fields in order of arrival (:meth:`_pending_pieces`) into the grids."""
         g = self._flat
         for kind, grid, has in ((SYSTEMATIC, "codes", "exact"), (WIDE, "coarse", "has_coarse"),

@@ -80,7 +80,7 @@ class LayeredDecoder(CompactDecoder):
         return lo, np.left_shift(1, a)
 
     def _store_pieces(self, cells: np.ndarray, kinds: np.ndarray, vals: np.ndarray,
-                      datagram: np.ndarray) -> None:
+                      arrival: np.ndarray) -> None:
         """A batch's fields in order of arrival (:meth:`_pending_pieces`), stored as
         :meth:`_store` of each datagram in turn would: a fine layer the last value of its
         cell, the coarse copies of each keyframe intersected in the order that gives — its
@@ -91,16 +91,20 @@ class LayeredDecoder(CompactDecoder):
             at, v = last_arrivals(cells[fine], vals[fine])
             self.residue.ravel()[at] = v
             self.has_repair.ravel()[at] = True
-            cells, kinds, vals, datagram = (x[~fine] for x in (cells, kinds, vals, datagram))
+            coarse = ~fine
+            cells, kinds, vals, arrival = (x[coarse] for x in (cells, kinds, vals, arrival))
         if not len(cells):
             return
         lo, size = self._coarse_cells(cells, vals, kinds)
-        # Within a datagram, later fields first: positions descending.
-        order = np.lexsort((-np.arange(len(cells)), datagram, cells))
+        F = self._bulk.fields
+        seq = arrival // F * F + (F - 1 - arrival % F)  # later fields of a datagram first
+        order = np.argsort(cells * (int(arrival.max()) + F) + seq)
         at, lo, size = cells[order], lo[order], size[order]
-        head = np.r_[True, at[1:] != at[:-1]]
-        turn = np.flatnonzero(head)
-        rank = np.arange(len(at)) - np.repeat(turn, np.diff(np.r_[turn, len(at)]))
+        # Each one's rank among the copies of its keyframe (the runs of equal cells).
+        head = np.ones(len(at), dtype=bool)
+        head[1:] = at[1:] != at[:-1]
+        starts = np.flatnonzero(head)
+        rank = np.arange(len(at)) - starts[np.cumsum(head) - 1]
         for r in range(int(rank.max()) + 1):
             now = rank == r
             self._intersect(at[now], lo[now], size[now])
@@ -159,18 +163,40 @@ class LayeredDecoder(CompactDecoder):
         fine-layer decoding and the final fill read).  The other keyframes the full decode
         (``refine_all``) places it leaves: their estimates are read by nothing this decode,
         and every keyframe is placed from the others as that one would place it."""
-        vals = self._unwrapped(lo, hi)
-        read = None
-        if not self.refine_all:
+        if self.refine_all:
+            vals, read = self._unwrapped(lo, hi), None
+        else:
             read = np.zeros(known.shape, dtype=bool)
             read[out_lo:out_hi] = True
             missing = np.flatnonzero((~known[out_lo:out_hi]).any(axis=0))
             if len(missing):
                 after = known[out_hi:, missing]
                 read[out_hi:, missing] = after & (np.cumsum(after, axis=0) <= 2)
+            vals = self._unwrapped(lo, hi, self._reach(known, exact, lo, out_lo, read) + 1)
         self._refine_wide(vals, known, exact, lo, hi, out_lo, read)
         self._peel(vals, known, lo, hi)
         return vals, None
+
+    def _placed(self, exact: np.ndarray, lo: int, hi: int, undecided: int) -> np.ndarray:
+        """The keyframes a decode places (grid rows [lo, hi)): a copy reached them, and they
+        are due, or a few after that anchor this batch's edge."""
+        wide = self.has_coarse[lo:hi] & ~exact
+        wide[:undecided] = False
+        wide[self._last - self.base - lo + 1 + PLACE_AHEAD:] = False
+        return wide
+
+    def _reach(self, known: np.ndarray, exact: np.ndarray, lo: int, undecided: int,
+               read: np.ndarray) -> int:
+        """The last grid row (from ``lo``) a decode reading ``read`` reads: the cells read and
+        the neighbours the placed ones among them are estimated from, bounded by their
+        neighbours without any keyframe placed (those it leaves out are fewer)."""
+        reach = int(np.flatnonzero(read.any(axis=1))[-1])
+        wide = self._placed(exact, lo, lo + len(known), undecided)
+        r, c = np.nonzero(wide & read)
+        if len(r):
+            for n in neighbours_at(known & ~wide, r, c)[2:]:
+                reach = max(reach, int(n[n < len(known)].max(initial=0)))
+        return reach
 
     def _refine_wide(self, vals, known, exact, lo: int, hi: int, undecided: int,
                      read: np.ndarray | None = None) -> None:
@@ -178,11 +204,8 @@ class LayeredDecoder(CompactDecoder):
         around it (those pinned to a fine cell, received or decided; the keyframes placed
         leave each other out).  ``read``: estimate only those cells (the others keep their
         interval's middle), each as it is when all are."""
-        wide = self.has_coarse[lo:hi] & ~exact
-        wide[:undecided] = False
         # Later frames wait until they are due, but for a few that anchor this batch's edge.
-        wide[self._last - self.base - lo + 1 + PLACE_AHEAD:] = False
-        rr, cc = np.nonzero(wide)
+        rr, cc = np.nonzero(self._placed(exact, lo, hi, undecided))
         if len(rr) == 0:
             return
         lengths = self.cell_len[lo:hi][rr, cc]
