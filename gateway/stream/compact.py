@@ -977,8 +977,9 @@ class CompactDecoder:
     def _estimate(self, vals: np.ndarray, known: np.ndarray, r: np.ndarray, c: np.ndarray
                   ) -> tuple[np.ndarray, np.ndarray]:
         """Spline estimate of unknown cells ``(r, c)`` from the known ones and its spread."""
-        est, _ = interpolate(vals[:, :, None], known, r, c, self.fallback)
-        p2, p1, n1, n2 = (a[r, c] for a in neighbours(known))
+        # One neighbour search, at the cells only: interpolate()'s estimate within its band.
+        p2, p1, n1, n2 = near = neighbours_at(known, r, c)
+        est = interpolate_near(vals[:, :, None], near, r, c, self.fallback, band(r, len(known)))
         before = np.where(p1 >= 0, r - p1, np.inf)
         after = np.where(n1 < len(known), n1 - r, np.inf)
         local = local_curvature(vals, p2, p1, n1, n2, c)
