@@ -188,15 +188,25 @@ class LayeredDecoder(CompactDecoder):
     def _reach(self, known: np.ndarray, exact: np.ndarray, lo: int, undecided: int,
                read: np.ndarray) -> int:
         """The last grid row (from ``lo``) a decode reading ``read`` reads: the cells read and
-        the neighbours the placed ones among them are estimated from, bounded by their
-        neighbours without any keyframe placed (those it leaves out are fewer)."""
+        the neighbours the placed ones among them are estimated from — at most the second
+        keyframe after a channel's last one placed that is known and not placed (the decode
+        places fewer, so their neighbours are nearer)."""
         reach = int(np.flatnonzero(read.any(axis=1))[-1])
         wide = self._placed(exact, lo, lo + len(known), undecided)
-        r, c = np.nonzero(wide & read)
-        if len(r):
-            for n in neighbours_at(known & ~wide, r, c)[2:]:
-                reach = max(reach, int(n[n < len(known)].max(initial=0)))
-        return reach
+        placed = wide & read
+        cols = placed.any(axis=0)
+        if not cols.any():
+            return reach
+        T = len(known)
+        last = T - 1 - np.argmax(placed[::-1], axis=0)  # each channel's last one placed
+        start = int(last[cols].min()) + 1
+        after = (known & ~wide)[start:] & (np.arange(start, T)[:, None] > last)
+        count = np.cumsum(after, axis=0)
+        if not len(count):
+            return reach
+        need = np.minimum(count[-1], 2)
+        rows = np.argmax(count >= need, axis=0)  # the second after it (or the first, or none)
+        return max(reach, start + int(rows[cols & (need > 0)].max(initial=-1)))
 
     def _refine_wide(self, vals, known, exact, lo: int, hi: int, undecided: int,
                      read: np.ndarray | None = None) -> None:
