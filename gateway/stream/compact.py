@@ -351,9 +351,10 @@ class CompactEncoder:
 class CompactDecoder:
     """Decodes one compact stream from its first STREAM_HEADER on (frames ≥ ``start``)."""
 
-    #: The v2 decode as it was first written, the reference the tests hold the default to (the
-    #: same output, more work): every pending wide repair placed at each decode over the whole
-    #: window (``refine_all``), and each datagram stored as it comes (not ``batch_stores``).
+    #: The decode as it was first written, the reference the tests hold the default to (the
+    #: same output, more work; v3's too): every pending wide repair placed at each decode over
+    #: the whole window (``refine_all``), and each datagram stored as it comes (not
+    #: ``batch_stores``).
     refine_all = False
     batch_stores = True
 
