@@ -22,6 +22,7 @@ from gateway.stream.layered import (
     dither,
     fine_bits,
     fine_top,
+    refinement_depth,
     van_der_corput,
 )
 from gateway.stream.params import StreamParamsError
@@ -60,10 +61,15 @@ def test_dithers_are_the_van_der_corput_points_of_a_cell():
     assert dither(np.arange(5), np.full(5, 7)).tolist() == [0, 64, 32, 96, 16]
 
 
+#: A budget that buys about 41 bits per channel and frame: refinement depth 0.
+SHALLOW = 40_000.0
+
+
 def test_cells_follow_the_resolutions(motion):
     """Rotations: 0.75° cells are 7 bits of 360°/65536 (128 steps = 0.703°), fine cells 3
     bits (8 steps = 0.044°); translations from the skeleton's unit the same way."""
-    enc = CompactEncoder(motion.skeleton, motion.fps, _params(), 1)
+    enc = CompactEncoder(motion.skeleton, motion.fps, _params(budget=SHALLOW), 1)
+    assert enc.plan.depth == 0
     q = enc.quantiser
     unit = guess_unit_cm(motion.skeleton)[0]
     a, b = cell_bits(q, unit), fine_bits(q, unit)
@@ -78,7 +84,7 @@ def test_field_values_known_answers(motion):
     """Every field of every packet, for a rotation code of 5461 (0x1555): coarse copy i is
     ((5461 + dither_i) mod 65536) >> 7 — 42, 43, 42, 43 for dithers 0, 64, 32, 96 — the fine
     layer is bits 3..6, (5461 >> 3) & 15 = 10, and the packing is most significant bit first."""
-    enc = CompactEncoder(motion.skeleton, motion.fps, _params(), 1)
+    enc = CompactEncoder(motion.skeleton, motion.fps, _params(budget=SHALLOW), 1)
     plan = enc.plan
     assert isinstance(plan, LayeredPlan)
     rot = ~enc.quantiser.translation
@@ -91,7 +97,7 @@ def test_field_values_known_answers(motion):
             if rot[c] and int(k) in expected:
                 assert v == expected[int(k)], (i, k)
                 seen.add(int(k))
-    assert {1, 2, 3, 4, FINE} <= seen
+    assert {1, 2, 3, FINE} <= seen
     # The first field of packet 0, by hand: its width in bits, most significant first.
     f = plan.fields[0]
     body = plan.pack(0, np.full(len(f["channel"]), 5461))
@@ -101,13 +107,45 @@ def test_field_values_known_answers(motion):
                                                else int(bits @ (1 << np.arange(w0)[::-1])))
 
 
+def test_refinement_depth_follows_the_bits_per_channel():
+    """The coarse cell stays 0.75° below 45 bits per channel and frame slot, halves at 45,
+    again at 60, never more (deeper was not measured to pay)."""
+    depths = [refinement_depth(bits * 69, 69) for bits in (18, 31, 44.9, 45, 59.9, 60, 66,
+                                                           75, 400)]
+    assert depths == [0, 0, 0, 1, 1, 2, 2, 2, 2]
+
+
+def test_a_deep_plan_sends_finer_copies_known_answers(motion):
+    """At 60 kB/s (64 bits per channel) the depth is 2: rotation copies are 11 bits, cells of
+    32 steps (0.176°), the fine layer bits 3..4.  For a code of 5461 (0x1555): coarse copy i
+    is ((5461 + dither_i) mod 65536) >> 5 — dithers 0, 16, 8, 24: 170, 171, 170, 171 — and
+    the fine layer (5461 >> 3) & 3 = 2; every coarse copy with its fine layer is 13 bits,
+    as at depth 0."""
+    enc = CompactEncoder(motion.skeleton, motion.fps, _params(), 1)
+    plan = enc.plan
+    rot = ~enc.quantiser.translation
+    assert plan.depth == 2
+    assert set(plan.cell[rot]) == {5} and set(plan.fine[rot]) == {3}
+    assert set(plan.fine_top[rot]) == {5}
+    expected = {1: 170, 2: 171, 3: 170, 4: 171, FINE: 2}
+    seen = set()
+    for i, f in enumerate(plan.fields):
+        vals = plan.unpack(i, plan.pack(i, np.full(len(f["channel"]), 5461)))
+        for k, v, c, w in zip(f["kind"], vals, f["channel"], f["width"], strict=True):
+            if rot[c] and int(k) in expected:
+                assert v == expected[int(k)], (i, k)
+                assert w == (2 if k == FINE else 11)
+                seen.add(int(k))
+    assert {1, 2, 3, 4, FINE} <= seen
+
+
 def test_budget_buys_copies_and_too_small_is_refused(motion):
     plans = [CompactEncoder(motion.skeleton, motion.fps, _params(budget=b), 1).plan
              for b in (16_000.0, 30_000.0, 60_000.0)]
     copies = [p.copies.mean() for p in plans]
     assert copies[0] < copies[1] < copies[2]
     for p, b in zip(plans, (16_000.0, 30_000.0, 60_000.0), strict=True):
-        # no 16-bit copy: every field is a coarse copy (9 bits) or a fine layer (4 bits)
+        # no 16-bit copy: every field is a coarse copy (9–11 bits) or a fine layer (2–4)
         widths = np.concatenate([f["width"] for f in p.fields])
         assert widths.max() < 16
         assert p.bytes_per_slot <= b / motion.fps

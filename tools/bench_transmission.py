@@ -184,6 +184,9 @@ def goals(table: list[dict]) -> dict:
     if all(f"{m}@{b}" in have for m in ("v2", "v3") for b in BUDGETS):
         below = [rmse(s, f"v3@{b}") < rmse(s, f"v2@{b}") for s in rows for b in BUDGETS]
         out["v3_below_v2_cells"] = f"{sum(below)}/{len(below)}"
+        for b in BUDGETS:
+            at = [rmse(s, f"v3@{b}") < rmse(s, f"v2@{b}") for s in rows]
+            out[f"v3_below_v2_cells@{b}"] = f"{sum(at)}/{len(at)}"
     if all(f"{m}@{b}" in have for m in ("v2", "repetition") for b in BUDGETS):
         beats = [rmse(s, f"v2@{b}") < rmse(s, f"repetition@{b}") for s in rows for b in BUDGETS]
         out["v2_beats_repetition_rows"] = f"{sum(beats)}/{len(beats)}"

@@ -13,11 +13,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from gateway.skeleton.model import guess_unit_cm
 from gateway.stream import packet
 from gateway.stream.compact import ACCEPT, CompactDecoder
 from gateway.stream.curves import interpolate, neighbours
-from gateway.stream.layered import FINE, cell_bits, dither, fine_bits, fine_top
+from gateway.stream.layered import FINE, dither
 from gateway.stream.params import MAX_STREAM_GRID_BYTES
 from gateway.stream.softinfo import cell_mean, coset_decode, local_curvature
 
@@ -39,10 +38,8 @@ class LayeredDecoder(CompactDecoder):
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
-        unit = guess_unit_cm(self.skeleton)[0]
-        self.cell = cell_bits(self.quantiser, unit)
-        self.fine = fine_bits(self.quantiser, unit)
-        self.fine_top = fine_top(self.quantiser, unit)
+        # The cells as the plan chose them for the budget (its refinement depth).
+        self.cell, self.fine, self.fine_top = self.plan.cell, self.plan.fine, self.plan.fine_top
         # ``coarse`` holds each keyframe's interval middle, read by the shared grid code as
         # a wide repair of no dropped bits; the interval itself is kept here.
         self.drop = np.zeros_like(self.cell)

@@ -51,25 +51,44 @@ FINE_PERIOD_CELLS = 1
 CYCLE = "AF"
 #: Field kind of the fine layer; coarse copy i is kind 1 + i.
 FINE = -1
+#: Refinement depth: the coarse cell halves (a copy gains a bit, its fine layer loses one:
+#: a coarse copy and its fine layer stay 13 bits) once the budget leaves DEPTH_FROM_BITS bits
+#: per channel and frame slot, and again every DEPTH_STEP_BITS more, at most MAX_DEPTH
+#: times.  Where the budget buys five or more copies of a keyframe, one that arrives at all
+#: mostly gets several coarse copies, and their bits beyond a 0.75° cell are worth more than
+#: the fine layer's; where it buys two or three, arriving at all is (the cell stays 0.75°).
+#: Chosen on 17_10 and 85_12 (docs/tuning.md).
+DEPTH_FROM_BITS = 45.0
+DEPTH_STEP_BITS = 15.0
+MAX_DEPTH = 2
 
 
-def cell_bits(quantiser: Quantiser, unit_cm: float) -> np.ndarray:
-    """Per channel ``a``: a copy sends bits [a, 16) of the dithered code."""
+def refinement_depth(budget_bits: float, channels: int) -> int:
+    """Halvings of the coarse cell a frame slot of ``budget_bits`` for ``channels`` buys."""
+    per_channel = budget_bits / max(channels, 1)
+    if per_channel < DEPTH_FROM_BITS:
+        return 0
+    return min(MAX_DEPTH, 1 + int((per_channel - DEPTH_FROM_BITS) // DEPTH_STEP_BITS))
+
+
+def cell_bits(quantiser: Quantiser, unit_cm: float, depth: int = 0) -> np.ndarray:
+    """Per channel ``a``: a copy sends bits [a, 16) of the dithered code; ``depth`` halvings
+    finer than the 0.75° (1.5 cm) cell, never below 2 steps."""
     size = np.where(quantiser.translation, COARSE_CELL_CM / unit_cm, COARSE_CELL_DEG)
-    a = np.floor(np.log2(size / quantiser.step))
-    return np.clip(a, 0, quantiser.bits - 1).astype(np.int64)
+    a = np.floor(np.log2(size / quantiser.step)) - depth
+    return np.clip(a, 1, quantiser.bits - 1).astype(np.int64)
 
 
-def fine_bits(quantiser: Quantiser, unit_cm: float) -> np.ndarray:
+def fine_bits(quantiser: Quantiser, unit_cm: float, depth: int = 0) -> np.ndarray:
     """Per channel ``b``: the fine layer is bits [b, t) of the code (not dithered)."""
     size = np.where(quantiser.translation, FINE_CELL_CM / unit_cm, FINE_CELL_DEG)
     b = np.clip(np.floor(np.log2(size / quantiser.step)), 0, quantiser.bits - 1)
-    return np.minimum(b.astype(np.int64), cell_bits(quantiser, unit_cm) - 1).clip(0)
+    return np.minimum(b.astype(np.int64), cell_bits(quantiser, unit_cm, depth) - 1).clip(0)
 
 
-def fine_top(quantiser: Quantiser, unit_cm: float) -> np.ndarray:
+def fine_top(quantiser: Quantiser, unit_cm: float, depth: int = 0) -> np.ndarray:
     """Per channel ``t``: the fine layer's period is 2^t codes, at least a coarse cell."""
-    t = cell_bits(quantiser, unit_cm) + int(math.log2(FINE_PERIOD_CELLS))
+    t = cell_bits(quantiser, unit_cm, depth) + int(math.log2(FINE_PERIOD_CELLS))
     return np.minimum(t, quantiser.bits)
 
 
@@ -112,9 +131,10 @@ class LayeredPlan(PiecePlan):
         D = self.window = params.interleave_window
         self.packets, budget_bits, rng, groups = slot_groups(params, fps, quantiser, overhead)
         G = len(groups)
-        a = self.cell = cell_bits(quantiser, unit_cm)
-        b = self.fine = fine_bits(quantiser, unit_cm)
-        t = self.fine_top = fine_top(quantiser, unit_cm)
+        self.depth = depth = refinement_depth(budget_bits, quantiser.num_channels)
+        a = self.cell = cell_bits(quantiser, unit_cm, depth)
+        b = self.fine = fine_bits(quantiser, unit_cm, depth)
+        t = self.fine_top = fine_top(quantiser, unit_cm, depth)
         full = quantiser.bits
         self.groups = groups
         self.syndrome_bits = 0
