@@ -25,9 +25,9 @@ V3 = StreamParams(method="v3")
 
 #: RMSE (cm) of the bundled clip (30 fps, two laps, 240 frames) through the thesis loss model
 #: (burst 12) with default v3, ``simulate.run`` at the seed given, as the full-window decoder
-#: of commit 3f906f3 (before the cheap path) gave it.
-KNOWN_RMSE_CM = {(0.3, 1): 0.04653789099620033, (0.3, 2): 0.06845137633741367,
-                 (0.6, 2): 0.28615984581990944, (0.6, 3): 0.7297425558927717}
+#: of commit cdc5162 (v3's plan with its refinement depth, before the cheap path) gave it.
+KNOWN_RMSE_CM = {(0.3, 1): 0.05296614646256409, (0.3, 2): 0.10085428800242217,
+                 (0.6, 2): 0.35541051386738287, (0.6, 3): 0.45162299867411004}
 
 
 def _clip(fixtures) -> Motion:
