@@ -4,10 +4,12 @@ Pre-encodes the bundled clip (resampled to 30 fps, looped to ``--seconds``) once
 id, drops DATA datagrams by the simulator's Gilbert trace when ``--loss`` > 0, then times, on one
 core, the service's own path: routing by stream id, per-stream decode, the BVH sinks and session
 close.  Reports CPU seconds, µs per decoded frame and how many 30-fps streams one core could
-serve at that cost (the goals: 100 at 30 % loss, 60 at 60 %), and the load average.
+serve at that cost (the goals: 100 at 30 % loss, 60 at 60 %), and the load average.  On a
+shared box ``--repeat N`` runs each row N times and keeps the least CPU (others' load only
+adds to it).
 
     .venv/bin/python -m tools.bench_decoder_service [--streams 1 8 32] [--loss 0 0.3 0.6]
-        [--seconds 20] [--batch 4] [--json]
+        [--methods v2 v3] [--seconds 20] [--batch 4] [--repeat 1] [--json]
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from gateway.stream.relay import is_data
 ROOT = Path(__file__).resolve().parents[1]
 
 CLIP = ROOT / "firmware-config" / "clips" / "cmu_60_01_short.bvh"
-#: 30-fps streams per core the v2 decoder service is to serve, by loss rate.
+#: 30-fps streams per core the decoder service is to serve, by loss rate.
 GOALS = {0.3: 100, 0.6: 60}
 
 
@@ -97,6 +99,8 @@ def main() -> int:
                         help="[sessions] decode_batch_frames (default 4)")
     parser.add_argument("--methods", nargs="+", default=["v2"],
                         help="stream methods to compare (default v2, the default method)")
+    parser.add_argument("--repeat", type=int, default=1,
+                        help="runs per row, the least CPU kept (default 1)")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--out", type=Path, default=ROOT / "out")
     args = parser.parse_args()
@@ -107,9 +111,10 @@ def main() -> int:
     motion = Motion(clip.skeleton, np.concatenate([clip.channels] * laps)[:frames],
                     clip.frame_time, clip.unit_cm)
     load_before = os.getloadavg()[0]
-    rows = [run(motion, n, loss, args.batch, m) for m in args.methods for loss in args.loss
-            for n in args.streams]
-    report = {"seconds": frames / clip.fps, "batch": args.batch,
+    rows = [min((run(motion, n, loss, args.batch, m) for _ in range(max(args.repeat, 1))),
+                key=lambda r: r["cpu_s"])
+            for m in args.methods for loss in args.loss for n in args.streams]
+    report = {"seconds": frames / clip.fps, "batch": args.batch, "repeat": args.repeat,
               "load_before": round(load_before, 2),
               "load_after": round(os.getloadavg()[0], 2), "rows": rows}
     args.out.mkdir(parents=True, exist_ok=True)
@@ -118,7 +123,7 @@ def main() -> int:
         print(json.dumps(report))
         return 0
     print(f"{report['seconds']:.0f}-s sessions, decode_batch_frames = {args.batch}, "
-          f"load average "
+          f"least CPU of {max(args.repeat, 1)}, load average "
           f"{report['load_before']} → {report['load_after']} (CPU s are per process)")
     print(f"{'method':>7} {'streams':>8} {'loss':>5} {'frames':>7} {'datagrams':>9} "
           f"{'CPU s':>7} {'µs/frame':>9} {'30-fps streams/core':>20}")
@@ -126,12 +131,13 @@ def main() -> int:
         print(f"{r['method']:>7} {r['streams']:>8} {r['loss']:>5.2f} {r['frames']:>7} "
               f"{r['datagrams']:>9} {r['cpu_s']:>7.2f} {r['us_per_frame']:>9.0f} "
               f"{r['streams_30fps_per_core']:>20.1f}")
-    for loss, goal in GOALS.items():
-        at = [r for r in rows if r["loss"] == loss and r["method"] == "v2"]
-        if at:
-            worst = min(r["streams_30fps_per_core"] for r in at)
-            print(f"v2 streams/core at {loss:.0%} loss: {worst:.1f} (fewest over the stream "
-                  f"counts; goal ≥ {goal})")
+    for m in args.methods:
+        for loss, goal in GOALS.items():
+            at = [r for r in rows if r["loss"] == loss and r["method"] == m]
+            if at:
+                worst = min(r["streams_30fps_per_core"] for r in at)
+                print(f"{m} streams/core at {loss:.0%} loss: {worst:.1f} (fewest over the "
+                      f"stream counts; goal ≥ {goal})")
     return 0
 
 
