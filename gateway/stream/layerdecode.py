@@ -157,9 +157,9 @@ class LayeredDecoder(CompactDecoder):
         """Grid rows [lo, hi) with the keyframes the output reads placed and the fine layers
         of the frames output decoded.  Placed: every keyframe a copy reached in the frames
         output, and the nearest two after them in each channel where one is missing (what the
-        fine-layer decoding and the final fill read).  The other keyframes the full decode
-        (``refine_all``) places it leaves: their estimates are read by nothing this decode,
-        and every keyframe is placed from the others as that one would place it."""
+        fine-layer decoding and the final fill read).  The others due that the full decode
+        (``refine_all``) places too are read by nothing here and wait for their own decode;
+        each one placed comes out as it does there (same anchors, band, residual model)."""
         if self.refine_all:
             vals, read = self._unwrapped(lo, hi), None
         else:
@@ -179,6 +179,7 @@ class LayeredDecoder(CompactDecoder):
         are due, or a few after that anchor this batch's edge."""
         wide = self.has_coarse[lo:hi] & ~exact
         wide[:undecided] = False
+        # Later frames wait until they are due, but for a few that anchor this batch's edge.
         wide[self._last - self.base - lo + 1 + PLACE_AHEAD:] = False
         return wide
 
@@ -211,7 +212,6 @@ class LayeredDecoder(CompactDecoder):
         around it (those pinned to a fine cell, received or decided; the keyframes placed
         leave each other out).  ``read``: estimate only those cells (the others keep their
         interval's middle), each as it is when all are."""
-        # Later frames wait until they are due, but for a few that anchor this batch's edge.
         rr, cc = np.nonzero(self._placed(exact, lo, hi, undecided))
         if len(rr) == 0:
             return
