@@ -34,6 +34,7 @@ from gateway.gait.match import (
     build_template,
     rank_subjects,
 )
+from gateway.gait.watch_decision import WalkEvidence, WalkRule
 from gateway.skeleton.kinematics import forward_kinematics
 from gateway.skeleton.model import Motion, Skeleton
 
@@ -353,12 +354,18 @@ class GaitWatcher:
     is the match distance (default: the built-in threshold of the feature set).  Frames are
     channel vectors of ``skeleton`` at ``fps``; time counts from the first frame unless
     ``push`` is given times.
+
+    ``walk_rule`` (with a model; :mod:`gateway.gait.watch_decision`) carries the evidence over
+    the walk's windows: each subject's ratio averaged over the walk's newest ``span`` windows,
+    the highest mean flagged when it reaches the rule's threshold (``threshold`` is then
+    unused).
     """
 
     def __init__(self, skeleton: Skeleton, fps: float, gallery: Gallery | list[GaitTemplate],
                  threshold: float | None = None, features: str = DEFAULT_FEATURES,
                  distance: str = DEFAULT_DISTANCE,
-                 model: PopulationModel | None = None, per_walk: bool = True) -> None:
+                 model: PopulationModel | None = None, per_walk: bool = True,
+                 walk_rule: WalkRule | None = None) -> None:
         self.templates = gallery.templates() if isinstance(gallery, Gallery) else list(gallery)
         if not self.templates:
             raise GaitError("the gait gallery is empty: enrol someone first")
@@ -385,6 +392,13 @@ class GaitWatcher:
             raise GaitError("the population model has no live-window part: run gait "
                             "calibrate")
         self.model = model
+        if walk_rule is not None and model is None:
+            raise GaitError("a walk rule carries log-likelihood ratios: it needs a calibrated "
+                            "population model")
+        self.walk_rule = walk_rule
+        # the running evidence of the walk being scored (reset when a new walk starts)
+        self._evidence: WalkEvidence | None = None
+        self._evidence_walk = -1
         if threshold is not None:
             self.threshold = float(threshold)
         elif model is not None:
@@ -430,6 +444,8 @@ class GaitWatcher:
 
     def _score(self, probe: GaitTemplate) -> MatchEvent | None:
         self.scored += 1
+        if self.walk_rule is not None:
+            return self._score_walk(probe)
         if self.model is not None:
             best = rank_subjects_llr(probe, self.templates, self.model, self.threshold,
                                      self.distance, live=True)[0]
@@ -444,4 +460,21 @@ class GaitWatcher:
             return None
         return MatchEvent(best.subject, score, probe.meta["time"], probe.cycles,
                           "llr" if self.model is not None else "distance",
+                          bool(probe.meta.get("low_confidence")))
+
+    def _score_walk(self, probe: GaitTemplate) -> MatchEvent | None:
+        """The walk rule: this window's evidence joins the walk's running mean."""
+        walk = probe.meta["walk"] if self.per_walk else -1
+        if self._evidence is None or walk != self._evidence_walk:
+            self._evidence = WalkEvidence(self.walk_rule.span)
+            self._evidence_walk = walk
+        ranking = rank_subjects_llr(probe, self.templates, self.model, -np.inf,
+                                    self.distance, live=True)
+        evidence = {m.subject: m.evidence for m in ranking if m.evidence is not None}
+        subject, mean = self._evidence.add(evidence)
+        if not subject or mean < self.walk_rule.threshold:
+            log.debug("gait: walk mean for %s at %.3f short of %.3f", subject, mean,
+                      self.walk_rule.threshold)
+            return None
+        return MatchEvent(subject, mean, probe.meta["time"], probe.cycles, "llr",
                           bool(probe.meta.get("low_confidence")))
