@@ -105,13 +105,15 @@ def test_table_4_runs_the_loss_and_one_cycle_blocks_alone(tmp_path, capsys):
     index.write_text("\n".join(rows) + "\n")
     out = tmp_path / "out"
     assert table_4.main(["--index", str(index), "--out", str(out), "--loss-only",
-                         "--one-cycle-only", "--json"]) == 0
+                         "--one-cycle-only", "--loss-seeds", "1", "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert json.loads((out / "table_4_loss_one_cycle.json").read_text()) == report
     link = report["lossy_link"]
     assert link["cpu_s"] > 0 and len(link["load"]) == 2
-    rates = {(r["loss"], r["gallery"], r["features"]) for r in link["rows"]}
-    assert {(0.3, "mocap", "fused"), (0.6, "decoded", "fused"), (None, "mocap", "fused")} <= rates
+    rates = {(r["loss"], r["probe"], r["gallery"], r["features"]) for r in link["rows"]}
+    assert {(0.3, "decoded", "mocap", "fused"), (0.6, "decoded", "decoded", "fused"),
+            (0.3, "masked", "mocap", "fused"), (None, "recorded", "mocap", "fused")} <= rates
+    assert {r["seed"] for r in link["rows"] if r["loss"]} == {0}
     for r in link["rows"]:
         assert r["probes"] == 4
         if r["loss"]:
@@ -120,6 +122,9 @@ def test_table_4_runs_the_loss_and_one_cycle_blocks_alone(tmp_path, capsys):
                    == (0.3, "mocap", "fused"))
     # a decoded copy of the very walk enrolled: identified, and the goal row says so
     assert fused30["rank1"] == 1.0 and fused30["goal_met"] is True
+    goals = {g["probe"]: g for g in table_4.loss_goal(link["rows"])}
+    assert goals["decoded"]["seeds"] == goals["masked"]["seeds"] == 1
+    assert goals["masked"]["goal_met"] is (goals["masked"]["mean"] >= 1.0 - 0.01)
     cut = {(r["cut"], r["features"]): r for r in report["one_cycle"]["rows"]}
     assert cut[("first cycle", "fused")]["probes"] == 4
     assert cut[("first cycle", "fused")]["low_confidence"] == 4

@@ -24,6 +24,7 @@ from gateway.gait import GaitError
 from gateway.gait.angles import motion_kinematics
 from gateway.gait.cycles import kinematic_cycles
 from gateway.gait.match import GaitTemplate, motion_template, rank_subjects
+from gateway.gait.trust import guessed_frames, guessed_runs, trusted_frames
 from gateway.gait.watch import GaitWatcher, window_templates
 from gateway.skeleton.model import Motion
 from gateway.stream.params import StreamParams
@@ -39,28 +40,51 @@ CUT_MARGIN_S = 0.2
 def decoded_motion(motion: Motion, loss: float, seed: int, burst: float = LOSS_BURST
                    ) -> tuple[Motion, dict]:
     """``motion`` as the decoder outputs it after a v2 stream (the default preset) through
-    ``loss`` burst loss; with the run's statistics (``rmse_cm``, measured ``loss_rate``)."""
+    ``loss`` burst loss; with the run's statistics (``rmse_cm``, measured ``loss_rate``) and
+    ``guessed_frames``, the runs the session summary lists (:mod:`gateway.gait.trust`)."""
     result = simulate(motion, StreamParams.preset("default"), loss=loss, burst=burst, seed=seed)
-    return result.decoded, result.stats
+    runs = guessed_runs(guessed_frames(result.marks))
+    return result.decoded, {**result.stats, "guessed_frames": runs}
 
 
-def decoded_templates(rows, samples: int, loss: float, seed: int = 0
+def decoded_templates(rows, samples: int, loss: float, seed: int = 0, masked: bool = False
                       ) -> tuple[list[GaitTemplate], list[tuple[str, str, str]], list[dict]]:
     """Probe templates of the index ``rows`` decoded through the link at ``loss`` (seed + row
     number), built as ``gait match`` builds a clip's (one full cycle of one foot is enough:
-    a low-confidence probe; those with a cycle of each foot could be enrolled); the trials
-    refused (trial, subject, reason); per trial the decoded error and the loss it met."""
-    out, skipped, runs = [], [], []
+    a low-confidence probe; those with a cycle of each foot could be enrolled); with
+    ``masked``, as ``gait match`` builds them with the session summary beside the clip (no
+    cycle across the frames the decoder guessed); the trials refused (trial, subject,
+    reason); per trial the decoded error, the loss it met and the frames guessed."""
+    probes, runs = decoded_probes(rows, samples, loss, seed)
+    out, skipped = probes["masked" if masked else "decoded"]
+    return out, skipped, runs
+
+
+def decoded_probes(rows, samples: int, loss: float, seed: int = 0) -> tuple[dict, list[dict]]:
+    """:func:`decoded_templates` both ways from one decoding of each trial: ``{"decoded":
+    (probes, refused), "masked": (probes, refused)}`` and the per-trial runs."""
+    probes: dict[str, tuple[list, list]] = {"decoded": ([], []), "masked": ([], [])}
+    runs = []
     for k, row in enumerate(rows):
         try:
             motion = read_motion(row.path)
             decoded, stats = decoded_motion(motion, loss, seed + k)
-            runs.append({"trial": row.trial, "rmse_cm": stats["rmse_cm"],
-                         "loss_rate": stats["loss_rate"], "mean_burst": stats["mean_burst"]})
-            out.append(motion_template(decoded, samples, row.subject, row.trial, min_feet=1))
         except GatewayError as exc:
-            skipped.append((row.trial, row.subject, str(exc)))
-    return out, skipped, runs
+            for _, skipped in probes.values():
+                skipped.append((row.trial, row.subject, str(exc)))
+            continue
+        trusted = trusted_frames(stats["guessed_frames"], decoded.frames)
+        runs.append({"trial": row.trial, "rmse_cm": stats["rmse_cm"],
+                     "loss_rate": stats["loss_rate"], "mean_burst": stats["mean_burst"],
+                     "guessed": int((~trusted).sum()), "frames": decoded.frames})
+        for kind, mask in (("decoded", None), ("masked", trusted)):
+            out, skipped = probes[kind]
+            try:
+                out.append(motion_template(decoded, samples, row.subject, row.trial,
+                                           min_feet=1, trusted=mask))
+            except GatewayError as exc:
+                skipped.append((row.trial, row.subject, str(exc)))
+    return probes, runs
 
 
 def clip_probes(rows, samples: int) -> tuple[list[GaitTemplate], list[tuple[str, str, str]]]:

@@ -52,6 +52,7 @@ from gateway.gait.match import (
     leave_one_trial_out,
     open_set,
 )
+from gateway.gait.trust import GUESSED_SHARE
 from gateway.progress import track
 from gateway.stream.params import StreamParams
 from tools.gait_camera import camera_templates
@@ -60,7 +61,7 @@ from tools.gait_link import (
     LOSS_BURST,
     clip_probes,
     decoded_motion,
-    decoded_templates,
+    decoded_probes,
     enrollable,
     one_cycle_probes,
     rank1_with_refusals,
@@ -292,58 +293,92 @@ def loss_table(index: Path, mocap: list, losses: tuple[float, ...] = LOSS_RATES,
                seeds: int = 1) -> list[dict]:
     """Rank-1 (leave-one-trial-out) of the decoder's output of v2 streams through burst loss:
     probes decoded (built as ``gait match`` builds a clip's; a trial left without a full cycle
-    of either foot is a miss), the gallery enrolled from the clean mocap or decoded through
-    the same link, per feature set, beside the same probes as recorded; with the decoded
-    trials' error."""
+    of either foot is a miss) as they come out (``probe`` "decoded") and with the cycles
+    across frames the decoder guessed left out ("masked", as ``gait match`` does with the
+    session summary beside the clip), the gallery enrolled from the clean mocap or decoded
+    through the same link, per feature set, beside the same probes as recorded; with the
+    decoded trials' error.  The goal is judged per seed and on the mean over the seeds."""
     rows = read_index(index)
     # the lossless reference: the same trials as recorded, probes built the same way
     clean, clean_refused = clip_probes(rows, 106)
     lossless = {f: rank1_with_refusals(clean, clean_refused, mocap, f) for f in FEATURE_SETS}
-    out = [{"loss": None, "gallery": "mocap", "features": f, **lossless[f]}
-           for f in FEATURE_SETS]
+    out = [{"loss": None, "gallery": "mocap", "features": f, "probe": "recorded",
+            **lossless[f]} for f in FEATURE_SETS]
     for base, loss in [(r * SEED_STRIDE, x) for r in range(seeds) for x in losses]:
         started = time.process_time()
-        dec, refused, runs = decoded_templates(rows, 106, loss, base)
+        probes, runs = decoded_probes(rows, 106, loss, base)
         cpu = time.process_time() - started
         err = np.array([r["rmse_cm"] for r in runs])
         measured_loss = np.array([r["loss_rate"] for r in runs])
+        guessed = np.array([r["guessed"] / max(r["frames"], 1) for r in runs])
         worst = runs[int(np.argmax(err))]
-        for gallery, templates in (("mocap", mocap), ("decoded", enrollable(dec))):
+        dec = probes["decoded"][0]
+        for probe, gallery, templates in (("decoded", "mocap", mocap),
+                                          ("decoded", "decoded", enrollable(dec)),
+                                          ("masked", "mocap", mocap)):
+            probe_templates, refused = probes[probe]
             for f in FEATURE_SETS:
-                r = rank1_with_refusals(dec, refused, templates, f)
+                r = rank1_with_refusals(probe_templates, refused, templates, f)
                 goal = None
-                if loss == LOSS_RATES[0] and f == "fused":
+                if loss == LOSS_RATES[0] and f == "fused" and gallery == "mocap":
                     goal = r["rank1"] >= lossless[f]["rank1"] - LOSS_GOAL_POINTS / 100 - 1e-12
                 out.append({"loss": loss, "burst": LOSS_BURST, "seed": base,
-                            "gallery": gallery,
+                            "gallery": gallery, "probe": probe,
                             "features": f, **r, "goal_met": goal,
                             "rmse_cm_mean": float(err.mean()),
                             "rmse_cm_median": float(np.median(err)),
                             "rmse_cm_max": float(err.max()), "worst": worst,
                             "loss_measured": float(measured_loss.mean()),
-                            "templates": len(dec), "skipped": [t for t, _, _ in refused],
+                            "guessed_share": float(guessed.mean()),
+                            "cycles_on_guessed": sum(1 for t in probe_templates
+                                                     if t.meta.get("guessed_frames")),
+                            "templates": len(probe_templates),
+                            "skipped": [t for t, _, _ in refused],
                             "link_cpu_s": cpu})
+    return out
+
+
+def loss_goal(rows: list[dict]) -> list[dict]:
+    """Per probe kind, the fused rank-1 on the mocap gallery at the goal's loss over the
+    seeds (mean, spread) against the lossless one, and whether the mean is within the goal."""
+    lossless = next(r["rank1"] for r in rows if r["loss"] is None and r["features"] == "fused")
+    out = []
+    for probe in ("decoded", "masked"):
+        runs = [r["rank1"] for r in rows if r["loss"] == LOSS_RATES[0] and r["probe"] == probe
+                and r["gallery"] == "mocap" and r["features"] == "fused"]
+        if not runs:
+            continue
+        mean = float(np.mean(runs))
+        out.append({"probe": probe, "loss": LOSS_RATES[0], "seeds": len(runs), "mean": mean,
+                    "min": float(np.min(runs)), "max": float(np.max(runs)),
+                    "std": float(np.std(runs, ddof=1)) if len(runs) > 1 else 0.0,
+                    "runs": runs, "lossless": lossless,
+                    "goal_met": mean >= lossless - LOSS_GOAL_POINTS / 100 - 1e-12})
     return out
 
 
 def format_loss(rows: list[dict]) -> str:
     lines = [f"v2 through burst loss (thesis model, burst {LOSS_BURST:g}; the decoder's output "
-             "measured), rank-1 leave-one-trial-out",
-             f"  {'loss':>5} {'gallery':<8} {'features':<9} {'rank-1':>7} {'probes':>6} "
-             f"{'1-foot':>6} {'refused':>7} {'measured':>9} {'RMSE cm median/mean/max':>24}"
-             f"  goal"]
+             "measured), rank-1 leave-one-trial-out; probe 'masked': no cycle across the "
+             f"frames the decoder guessed (over {100 * GUESSED_SHARE:g} % of a frame's "
+             "channels interpolated)",
+             f"  {'loss':>5} {'probe':<8} {'gallery':<8} {'features':<9} {'rank-1':>7} "
+             f"{'probes':>6} {'1-foot':>6} {'refused':>7} {'measured':>9} {'guessed':>8} "
+             f"{'RMSE cm median/mean/max':>24}  goal"]
     for r in rows:
         if r["loss"] is None:
-            lines.append(f"  {'none':>5} {'mocap':<8} {r['features']:<9} "
+            lines.append(f"  {'none':>5} {'recorded':<8} {'mocap':<8} {r['features']:<9} "
                          f"{100 * r['rank1']:6.1f}% {r['probes']:>6} {'-':>6} {'-':>7} "
-                         f"{'-':>9} {'-':>24}  (the trials as recorded)")
+                         f"{'-':>9} {'-':>8} {'-':>24}  (the trials as recorded)")
             continue
         if r["seed"]:  # repeated runs: summed up below
             continue
         goal = {None: "", True: "met (within 1 point)", False: "missed"}[r["goal_met"]]
-        lines.append(f"  {100 * r['loss']:4.0f}% {r['gallery']:<8} {r['features']:<9} "
+        lines.append(f"  {100 * r['loss']:4.0f}% {r['probe']:<8} {r['gallery']:<8} "
+                     f"{r['features']:<9} "
                      f"{100 * r['rank1']:6.1f}% {r['probes']:>6} {r['low_confidence']:>6} "
                      f"{r['refused']:>7} {100 * r['loss_measured']:8.1f}% "
+                     f"{100 * r['guessed_share']:7.1f}% "
                      f"{r['rmse_cm_median']:9.3f}/{r['rmse_cm_mean']:.3f}/"
                      f"{r['rmse_cm_max']:.3f}  {goal}")
     seeds = sorted({r["seed"] for r in rows if r["loss"]})
@@ -354,11 +389,19 @@ def format_loss(rows: list[dict]) -> str:
                          f"{w['rmse_cm']:.2f} cm (it met {100 * w['loss_rate']:.0f} % loss, "
                          f"mean burst {w['mean_burst']:.0f} datagrams)")
         if len(seeds) > 1:
-            fused = [r["rank1"] for r in rows if r["loss"] == loss and r["gallery"] == "mocap"
-                     and r["features"] == "fused"]
-            lines.append(f"  fused, mocap gallery at {100 * loss:.0f} % over {len(seeds)} "
-                         f"seeds: {100 * np.mean(fused):.1f} % (runs "
-                         f"{', '.join(f'{100 * x:.1f}' for x in fused)})")
+            for probe in ("decoded", "masked"):
+                fused = [r["rank1"] for r in rows if r["loss"] == loss and r["gallery"] == "mocap"
+                         and r["features"] == "fused" and r["probe"] == probe]
+                lines.append(f"  fused, {probe} probes, mocap gallery at {100 * loss:.0f} % "
+                             f"over {len(seeds)} seeds: {100 * np.mean(fused):.1f} % (spread "
+                             f"{100 * np.min(fused):.1f}-{100 * np.max(fused):.1f}; runs "
+                             f"{', '.join(f'{100 * x:.1f}' for x in fused)})")
+    for g in loss_goal(rows):
+        verdict = "met" if g["goal_met"] else "missed"
+        lines.append(f"  goal (fused, {g['probe']} probes, mean of {g['seeds']} seeds at "
+                     f"{100 * g['loss']:.0f} %): {100 * g['mean']:.1f} % vs lossless "
+                     f"{100 * g['lossless']:.1f} %, within {LOSS_GOAL_POINTS:g} point: "
+                     f"{verdict}")
     return "\n".join(lines)
 
 
@@ -484,7 +527,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.add_argument(f"--{block}", action="store_true", help=f"add the rows of {what}")
         parser.add_argument(f"--{block}-only", action="store_true",
                             help=f"only the rows of {what} (combinable with the other --*-only)")
-    parser.add_argument("--loss-seeds", type=int, default=1,
+    parser.add_argument("--loss-seeds", type=int, default=4,
                         help="repeat the lossy-link rows with this many trace seeds per trial")
     args = parser.parse_args(argv)
     if not args.index.exists():

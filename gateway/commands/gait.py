@@ -39,6 +39,7 @@ from gateway.gait.match import (
     open_set,
     rank_subjects,
 )
+from gateway.gait.trust import read_trusted
 from gateway.progress import ProgressBar
 
 
@@ -210,7 +211,10 @@ def run_match(args: argparse.Namespace) -> int:
         raise GatewayError(f"{args.gallery}: no enrolled subjects")
     samples = {t.samples for t in gallery}
     # A short walk (one full cycle of one foot) is matched, flagged low-confidence.
-    probe = motion_template(read_motion_arg(args, args.clip), samples.pop(), min_feet=1)
+    motion = read_motion_arg(args, args.clip)
+    # A decoded session's summary lists the frames the decoder guessed: no cycle across them.
+    trusted = read_trusted(args.clip, motion.frames)
+    probe = motion_template(motion, samples.pop(), min_feet=1, trusted=trusted)
     low_confidence = bool(probe.meta.get("low_confidence"))
     basis = comparison(probe, gallery, args.features)
     model = store.models().get(args.features) if args.side == "both" else None
@@ -233,6 +237,8 @@ def run_match(args: argparse.Namespace) -> int:
             "clip": str(args.clip), "features": args.features, "distance": args.distance,
             "side": args.side, "threshold": threshold, "cycles": list(probe.cycles),
             "low_confidence": low_confidence, "compared_on": basis.as_dict(),
+            "guessed_frames": None if trusted is None else int((~trusted).sum()),
+            "cycles_on_guessed_frames": int(probe.meta.get("guessed_frames", 0)),
             **({"compared_side": probe.meta["feet"][0]} if low_confidence else {}),
             "open_set_score": "llr" if model is not None else "distance",
             "match": top[0].subject if top[0].accepted else None,

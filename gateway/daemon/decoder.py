@@ -29,6 +29,7 @@ from gateway.daemon.sinks import (
 from gateway.daemon.systemd import Notifier, datagram_socket_from_fd, listen_fds
 from gateway.errors import GatewayError
 from gateway.fileio import write_atomic
+from gateway.gait.trust import GuessedRuns, guessed_frames
 from gateway.outputs import open_outputs
 from gateway.outputs.fleet import DecoderTopics
 from gateway.outputs.mgc_session import MgcSessionSink
@@ -93,6 +94,8 @@ class Session:
         self.gaps = 0
         self.unheld = 0
         self.not_recorded: str | None = None  # why its BVH stopped (quota, ENOSPC, EIO...)
+        #: runs of the file's frames that are the decoder's guess (held or interpolated)
+        self.guessed = GuessedRuns()
         self.next_pose = 0.0  # monotonic time of the next [mqtt] pose message
 
     def counters(self) -> dict:
@@ -268,7 +271,9 @@ class DecoderService(Service):
         self.outputs.frames(session.stream_id, decoder, frames, decoder.ready_marks,
                             time.monotonic())
         rows = []
-        for index, channels in frames:
+        marks = decoder.ready_marks
+        guessed = guessed_frames(np.stack(marks)) if len(marks) == len(frames) else None
+        for k, (index, channels) in enumerate(frames):
             if session.next_index is not None and index < session.next_index:
                 continue  # already delivered
             if session.next_index is not None and index > session.next_index:
@@ -280,11 +285,14 @@ class DecoderService(Service):
                                      "holds the last pose for %d and continues", session.stream_id,
                                      gap, session.next_index - 1, held)
                     session.unheld += gap - held
+                session.guessed.add(session.frames + len(rows), held)
                 rows.extend([session.last_row] * held)
                 session.gaps += held
             if session.first_index is None:
                 session.first_index = index
             session.last_row = np.asarray(channels, dtype=np.float64)
+            if guessed is not None and guessed[k]:
+                session.guessed.add(session.frames + len(rows), 1)
             rows.append(session.last_row)
             session.next_index = index + 1
         if not rows:
@@ -451,7 +459,9 @@ class DecoderService(Service):
                 "fps": session.decoder.fps, "closed": reason,
                 "opened_utc": session.opened_utc.strftime("%Y-%m-%dT%H:%M:%SZ"),
                 "closed_utc": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
-                "counters": session.counters()}
+                "counters": session.counters(),
+                # what gait matching must not cut cycles across (gateway.gait.trust)
+                "guessed_frames": session.guessed.runs}
 
     def service_sessions(self, now: float) -> None:
         """Give each session its share of decode work (round robin, until ``STEP_DECODE_S``

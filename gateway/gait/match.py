@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -83,14 +84,22 @@ class GaitTemplate:
 
 def build_template(kin: GaitKinematics, cycles: list[Cycle], samples: int = DEFAULT_SAMPLES,
                    subject: str = "", trial: str = "", source: str = "",
-                   min_feet: int = 2) -> GaitTemplate:
+                   min_feet: int = 2, trusted: np.ndarray | None = None) -> GaitTemplate:
     """The template of a recording from its cycles; needs a full cycle of each foot, or with
     ``min_feet=1`` of one foot at least (a short walk: a probe, never an enrolment).
 
     A one-foot template is flagged ``meta["low_confidence"]`` with ``meta["feet"]`` naming
     the foot; its other side's curves are stand-ins copied from the measured foot (a walker's
     two sides are nearly alike), so that every scorer can take it, and :func:`rank_subjects`
-    ranks it on the measured side alone."""
+    ranks it on the measured side alone.
+
+    ``trusted`` ``(frames,)`` bool (a decoded stream's frames that are not the decoder's
+    guess, :mod:`gateway.gait.trust`): only the cycles wholly in trusted frames are measured,
+    and the posture over trusted frames; when that leaves too few cycles, all are measured
+    and the template is flagged ``low_confidence`` with ``meta["guessed_frames"]``."""
+    guessed = 0
+    if trusted is not None:
+        cycles, guessed = trusted_cycles(cycles, trusted, kin.fps, min_feet)
     curves = cycle_curves(kin, cycles, samples)
     counts = (len(curves["left"]), len(curves["right"]))
     if min(counts) == 0 and (min_feet >= 2 or max(counts) == 0):
@@ -105,12 +114,34 @@ def build_template(kin: GaitKinematics, cycles: list[Cycle], samples: int = DEFA
     dynamics = np.concatenate([left, right])
     start = int(np.floor(min(c.start for c in cycles) * kin.fps))
     stop = int(np.ceil(max(c.end for c in cycles) * kin.fps)) + 1
-    posture = kin.posture[start:stop].mean(axis=0)
+    span = kin.posture[start:stop]
+    if trusted is not None and trusted[start:stop].any():
+        span = span[trusted[start:stop]]
+    posture = span.mean(axis=0)
     template = GaitTemplate(subject, trial, dynamics, posture, counts, source,
                             tempo=gait_tempo(kin, cycles), family=skeleton_family(kin.dialect))
     if len(feet) == 1:
         template.meta.update(low_confidence=True, feet=feet)
+    if guessed:
+        template.meta.update(low_confidence=True, guessed_frames=guessed)
     return template
+
+
+def trusted_cycles(cycles: list[Cycle], trusted: np.ndarray, fps: float, min_feet: int
+                   ) -> tuple[list[Cycle], int]:
+    """The cycles whose frames are all ``trusted``, and 0; or, when they are fewer than
+    ``min_feet`` feet need, every cycle and the guessed frames those cycles span."""
+    def frames(c: Cycle) -> slice:
+        return slice(int(np.floor(c.start * fps)), int(np.ceil(c.end * fps)) + 1)
+
+    kept = [c for c in cycles if trusted[frames(c)].all()]
+    feet = {c.side for c in kept}
+    if len(feet) >= min(max(min_feet, 1), 2):
+        return kept, 0
+    guessed = np.zeros(len(trusted), dtype=bool)
+    for c in cycles:
+        guessed[frames(c)] = ~trusted[frames(c)]
+    return cycles, int(guessed.sum())
 
 
 #: Joint namings that are one skeleton: CMU's BVH with ASF names and the ASF/AMC reader differ
@@ -187,11 +218,40 @@ def measured_side(template: GaitTemplate, side: str = "both") -> str:
 
 
 def motion_template(motion: Motion, samples: int = DEFAULT_SAMPLES, subject: str = "",
-                    trial: str = "", min_feet: int = 2) -> GaitTemplate:
-    """Flexion angles → kinematic cycles → template, for a skeleton motion."""
+                    trial: str = "", min_feet: int = 2,
+                    trusted: np.ndarray | None = None) -> GaitTemplate:
+    """Flexion angles → kinematic cycles → template, for a skeleton motion (``trusted``: its
+    frames that are not a decoder's guess, see :func:`build_template`)."""
     kin = motion_kinematics(motion)
-    return build_template(kin, kinematic_cycles(kin), samples, subject, trial, motion.source,
-                          min_feet)
+    if trusted is None:
+        return build_template(kin, kinematic_cycles(kin), samples, subject, trial,
+                              motion.source, min_feet)
+    if len(trusted) != kin.frames:
+        raise GaitError(f"{motion.source or 'recording'}: {len(trusted)} trusted-frame flags "
+                        f"for {kin.frames} frames")
+    cycles = run_cycles(kin, np.asarray(trusted, dtype=bool))
+    if len({c.side for c in cycles}) < min(max(min_feet, 1), 2):
+        cycles = kinematic_cycles(kin)  # build_template measures them, flagged as guessed
+    return build_template(kin, cycles, samples, subject, trial, motion.source, min_feet,
+                          trusted)
+
+
+def run_cycles(kin: GaitKinematics, trusted: np.ndarray) -> list[Cycle]:
+    """The cycles of each run of ``trusted`` frames, found in that run alone (the strike
+    detector's levels come from the frames it is given: guessed frames must not set them),
+    in seconds from the recording's first frame."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], trusted.astype(np.int8), [0]])))
+    out = []
+    for a, b in zip(edges[::2], edges[1::2], strict=True):
+        if (b - a) / kin.fps < MIN_CYCLE_S:
+            continue
+        part = dataclasses.replace(kin, angles=kin.angles[a:b], posture=kin.posture[a:b],
+                                   feet=kin.feet[a:b], pelvis=kin.pelvis[a:b],
+                                   forward=kin.forward[a:b])
+        shift = a / kin.fps
+        out.extend(Cycle(c.side, c.start + shift, c.end + shift)
+                   for c in kinematic_cycles(part))
+    return sorted(out, key=lambda c: c.start)
 
 
 def curve_distance(a: np.ndarray, b: np.ndarray, distance: str) -> np.ndarray:

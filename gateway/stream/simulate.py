@@ -18,6 +18,7 @@ from gateway.metrics import rmse
 from gateway.skeleton.model import Motion, guess_unit_cm
 from gateway.stream import packet
 from gateway.stream.channel import loss_trace, measure
+from gateway.stream.compact import MARK_INTERPOLATED
 from gateway.stream.decoder import StreamDecoder
 from gateway.stream.encoder import StreamEncoder
 from gateway.stream.ldpc import DEFAULT_BACKEND
@@ -31,6 +32,9 @@ RESULT_FIELDS = ("rmse_cm", "loss_rate", "mean_burst", "datagrams", "payload_byt
 class SimulationResult:
     decoded: Motion
     stats: dict
+    #: ``(frames, channels)`` uint8 ``MARK_*`` of each decoded value (received, repaired,
+    #: interpolated); frames the decoder never produced are marked interpolated
+    marks: np.ndarray | None = None
 
 
 def trace_length(frames: int) -> int:
@@ -48,6 +52,7 @@ def run(motion: Motion, params: StreamParams, trace: np.ndarray, *, seed: int = 
     encoder = StreamEncoder(motion.skeleton, motion.fps, params, stream_id, seed=seed)
     decoder = StreamDecoder(bp_backend=bp_backend)
     decoded: dict[int, np.ndarray] = {}
+    marks: dict[int, np.ndarray] = {}
     sent = 0
     data_lost: list[bool] = []
 
@@ -64,11 +69,16 @@ def run(motion: Motion, params: StreamParams, trace: np.ndarray, *, seed: int = 
                     continue
             decoder.feed(d)
 
+    def collect(ready: list[tuple[int, np.ndarray]]) -> None:
+        decoded.update(ready)
+        if len(decoder.ready_marks) == len(ready):
+            marks.update((k, m) for (k, _), m in zip(ready, decoder.ready_marks, strict=True))
+
     for frame in motion.channels:
         deliver(encoder.push(frame))
-        decoded.update(decoder.pop_ready())
+        collect(decoder.pop_ready())
     deliver(encoder.flush())
-    decoded.update(decoder.finish())
+    collect(decoder.finish())
 
     out = np.empty_like(motion.channels)
     have = np.array(sorted(k for k in decoded if 0 <= k < motion.frames), dtype=np.int64)
@@ -82,6 +92,10 @@ def run(motion: Motion, params: StreamParams, trace: np.ndarray, *, seed: int = 
     else:
         out[:] = motion.channels[0] * 0.0
     result = motion.with_channels(out)
+    frame_marks = np.full(motion.channels.shape, MARK_INTERPOLATED, dtype=np.uint8)
+    for k, m in marks.items():
+        if 0 <= k < motion.frames:
+            frame_marks[k] = m
     loss_rate, mean_burst = measure(np.array(data_lost, dtype=bool))
     c = decoder.counters
     stats = {
@@ -96,7 +110,7 @@ def run(motion: Motion, params: StreamParams, trace: np.ndarray, *, seed: int = 
         "keyframes_lost": c["lost"],
         "frames_never_decoded": never,
     }
-    return SimulationResult(result, stats)
+    return SimulationResult(result, stats, frame_marks)
 
 
 def simulate(motion: Motion, params: StreamParams, *, loss: float, burst: float,
