@@ -493,12 +493,20 @@ def test_open_set_tool_variants(walks):
     pair = posture.scores([templates[0]], templates[1:3]).max()
     assert tool.set_llr(posture, [templates[0]], templates[1:3]) > pair - 1.0
     # every variant keeps the protocol: one impostor per trial, genuine for subjects with two
-    for variant in ("no-tempo", "snorm", "set"):
+    for variant in ("no-tempo", "snorm", "znorm", "tnorm", "set"):
         curve = leave_one_subject_out(templates, tool.llr_variant(templates, "fused", variant))
         assert len(curve.impostor) == len(curve.genuine) == len(templates)
         assert np.isfinite(curve.impostor).all(), variant
-        # (S-norm is left unjudged: with two base walkers every cohort is bimodal)
-        assert variant == "snorm" or curve.eer <= 0.1, variant
+        # (cohort normalisations are left unjudged: with two base walkers every cohort is
+        # bimodal)
+        assert variant.endswith("norm") or curve.eer <= 0.1, variant
+    # the symmetric normalisation (its own loop, element by element) is the mean of the
+    # vectorised Z- and T-norm halves (the pair ratio is symmetric in probe and template)
+    subjects = np.array([t.subject for t in templates])
+    train, probes = subjects != subjects[0], np.flatnonzero(subjects == subjects[0])
+    halves = [tool.llr_variant(templates, "fused", v)(train, probes) for v in ("znorm", "tnorm")]
+    snorm = tool.llr_variant(templates, "fused", "snorm")(train, probes)
+    assert np.allclose(0.5 * (halves[0] + halves[1]), snorm, atol=1e-6)
     low, high = tool.eer_interval(evidence_curve(templates, "fused"),
                                   np.array([t.subject for t in templates]), rounds=50)
     assert 0.0 <= low <= high <= 1.0

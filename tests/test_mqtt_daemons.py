@@ -102,8 +102,9 @@ def test_daemons_publish_their_topics_and_ride_out_a_broker_restart(tmp_path, br
                       "the session closed")
         closed = next(e for e in recorder.json_on(dec + "sessions") if e["event"] == "closed")
         summary = json.loads((out / closed["bvh"]).with_suffix(".json").read_text())
+        # the file alone lists the guessed frame runs (for gait matching)
         assert {k: v for k, v in closed.items() if k not in ("event", "closed_utc")} == \
-            {k: v for k, v in summary.items() if k != "closed_utc"}
+            {k: v for k, v in summary.items() if k not in ("closed_utc", "guessed_frames")}
         # a clean stop leaves the retained status offline
         recorder.wait(lambda: last_status(recorder, gw + "status").get("state") == "offline", 5,
                       "the gateway offline")

@@ -16,7 +16,8 @@ training subjects alone (nested, as ``gait calibrate`` chooses it on a backgroun
 ``llr-fixed`` keeps the former fixed 0.3), and so do its variants: ``llr-no-tempo``
 (posture and cycle curves only),
 ``llr-snorm`` (symmetric score normalisation against a cohort of the training subjects'
-templates), ``llr-set`` (the enrolled subject's templates as one set: the two-covariance
+templates; ``llr-znorm`` and ``llr-tnorm`` its enrolment-side and probe-side halves
+alone), ``llr-set`` (the enrolled subject's templates as one set: the two-covariance
 posterior of the walker given all of them); the other scores identify and verify by themselves.
 The EER's 90 % interval comes from resampling subjects (their genuine and impostor scores
 together) with replacement.  Prints EER and the
@@ -80,6 +81,8 @@ GALLERY_DEPENDENT = {"distance": "no", "mahalanobis": "no", "within-z": "no",
                      "own-spread": "no (the subject's own templates)",
                      "ratio": "yes (second-best enrolled subject)", "llr": "no",
                      "llr-no-tempo": "no", "llr-snorm": "no (a fixed background cohort)",
+                     "llr-znorm": "no (a fixed background cohort)",
+                     "llr-tnorm": "no (a fixed background cohort)",
                      "llr-set": "no (the subject's own templates)", "llr-fixed": "no"}
 #: Subject resamplings behind the EER interval.
 BOOTSTRAP = 500
@@ -163,6 +166,8 @@ def llr_variant(templates: list, features: str, variant: str):
         blocks = [fit_block(kept, name) for name in names]
         if variant != "set":
             full = sum(b.scores(templates, templates) for b in blocks)
+            if variant in ("znorm", "tnorm"):
+                return cohort_normalised(full, train, probes, subjects, variant)
             if variant != "snorm":
                 return full[probes]
             out = np.empty((len(probes), len(templates)))
@@ -183,6 +188,26 @@ def llr_variant(templates: list, features: str, variant: str):
                         for b in blocks)
         return out
     return rows
+
+
+def cohort_normalised(full: np.ndarray, train: np.ndarray, probes: np.ndarray,
+                      subjects: np.ndarray, variant: str) -> np.ndarray:
+    """Z-norm (each enrolled template's ratio standardised by the ratios the cohort's
+    templates earn against it) or T-norm (each probe's ratio standardised by the ratios it
+    earns against the cohort's templates); the cohort is the training subjects other than the
+    template's, so the held-out walker and the claimed one are never in it."""
+    out = np.empty((len(probes), full.shape[1]))
+    for u in set(subjects):
+        cols = subjects == u
+        cohort = train & ~cols
+        if variant == "znorm":
+            against = full[np.ix_(cohort, cols)]
+            mu, sd = against.mean(0), against.std(0)
+        else:
+            against = full[np.ix_(probes, cohort)]
+            mu, sd = against.mean(1, keepdims=True), against.std(1, keepdims=True)
+        out[:, cols] = (full[np.ix_(probes, cols)] - mu) / np.maximum(sd, 1e-12)
+    return out
 
 
 def set_llr(block, probe: list, enrolled: list) -> float:
@@ -502,7 +527,8 @@ def curves_for(templates: list, features: str) -> dict:
         "llr-fixed": evidence_curve(templates, features, shrink=SHRINK_WITHIN),
     }
     identify = identification(templates, features)
-    for variant in (("no-tempo",) if "tempo" in BLOCKS[features] else ()) + ("snorm", "set"):
+    for variant in (("no-tempo",) if "tempo" in BLOCKS[features] else ()) + \
+            ("snorm", "znorm", "tnorm", "set"):
         out[f"llr-{variant}"] = leave_one_subject_out(
             templates, llr_variant(templates, features, variant), identify=identify)
     return out

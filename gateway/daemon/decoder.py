@@ -445,7 +445,9 @@ class DecoderService(Service):
 
     def _write_summary(self, session: Session, bvh: Path, reason: str) -> None:
         """``NAME.json`` beside the BVH: which stream frames it holds and how they fared."""
-        summary = self._summary(session, bvh, reason)
+        # the file also lists what gait matching must not cut cycles across
+        # (gateway.gait.trust); the closed event stays small without it
+        summary = {**self._summary(session, bvh, reason), "guessed_frames": session.guessed.runs}
         try:
             write_atomic(bvh.with_suffix(".json"), (json.dumps(summary, indent=1) + "\n").encode())
         except OSError as exc:
@@ -459,9 +461,7 @@ class DecoderService(Service):
                 "fps": session.decoder.fps, "closed": reason,
                 "opened_utc": session.opened_utc.strftime("%Y-%m-%dT%H:%M:%SZ"),
                 "closed_utc": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
-                "counters": session.counters(),
-                # what gait matching must not cut cycles across (gateway.gait.trust)
-                "guessed_frames": session.guessed.runs}
+                "counters": session.counters()}
 
     def service_sessions(self, now: float) -> None:
         """Give each session its share of decode work (round robin, until ``STEP_DECODE_S``
