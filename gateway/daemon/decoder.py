@@ -29,6 +29,7 @@ from gateway.daemon.sinks import (
 from gateway.daemon.systemd import Notifier, datagram_socket_from_fd, listen_fds
 from gateway.errors import GatewayError
 from gateway.fileio import write_atomic
+from gateway.gait.trust import GuessedRuns, guessed_frames
 from gateway.outputs import open_outputs
 from gateway.outputs.fleet import DecoderTopics
 from gateway.outputs.mgc_session import MgcSessionSink
@@ -93,6 +94,8 @@ class Session:
         self.gaps = 0
         self.unheld = 0
         self.not_recorded: str | None = None  # why its BVH stopped (quota, ENOSPC, EIO...)
+        #: runs of the file's frames that are the decoder's guess (held or interpolated)
+        self.guessed = GuessedRuns()
         self.next_pose = 0.0  # monotonic time of the next [mqtt] pose message
 
     def counters(self) -> dict:
@@ -268,7 +271,9 @@ class DecoderService(Service):
         self.outputs.frames(session.stream_id, decoder, frames, decoder.ready_marks,
                             time.monotonic())
         rows = []
-        for index, channels in frames:
+        marks = decoder.ready_marks
+        guessed = guessed_frames(np.stack(marks)) if len(marks) == len(frames) else None
+        for k, (index, channels) in enumerate(frames):
             if session.next_index is not None and index < session.next_index:
                 continue  # already delivered
             if session.next_index is not None and index > session.next_index:
@@ -280,11 +285,14 @@ class DecoderService(Service):
                                      "holds the last pose for %d and continues", session.stream_id,
                                      gap, session.next_index - 1, held)
                     session.unheld += gap - held
+                session.guessed.add(session.frames + len(rows), held)
                 rows.extend([session.last_row] * held)
                 session.gaps += held
             if session.first_index is None:
                 session.first_index = index
             session.last_row = np.asarray(channels, dtype=np.float64)
+            if guessed is not None and guessed[k]:
+                session.guessed.add(session.frames + len(rows), 1)
             rows.append(session.last_row)
             session.next_index = index + 1
         if not rows:
@@ -437,7 +445,9 @@ class DecoderService(Service):
 
     def _write_summary(self, session: Session, bvh: Path, reason: str) -> None:
         """``NAME.json`` beside the BVH: which stream frames it holds and how they fared."""
-        summary = self._summary(session, bvh, reason)
+        # the file also lists what gait matching must not cut cycles across
+        # (gateway.gait.trust); the closed event stays small without it
+        summary = {**self._summary(session, bvh, reason), "guessed_frames": session.guessed.runs}
         try:
             write_atomic(bvh.with_suffix(".json"), (json.dumps(summary, indent=1) + "\n").encode())
         except OSError as exc:
