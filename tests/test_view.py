@@ -283,7 +283,9 @@ def test_decoded_frames_reach_the_browser_with_what_its_kinematics_needs(served,
     service, live, url = served()
     with connect(url) as ws:
         hello = receive_json(ws, "hello")
-        assert hello["protocol"] == 1 and hello["units"] == "cm"
+        assert hello["protocol"] == 2 and hello["units"] == "cm"
+        # max_fps 30 in messages 10 a second: 3 frames a stream and message at most
+        assert hello["message_interval_s"] == 0.1 and hello["frames_per_message"] == 3
         for d in datagrams_of(motion, 0x51):
             service.feed(d, now=time.monotonic(), peer=("127.0.0.9", 4000))
             service.service_sessions(time.monotonic())
@@ -293,18 +295,25 @@ def test_decoded_frames_reach_the_browser_with_what_its_kinematics_needs(served,
     assert skeleton["channels"] == [list(j.channels) for j in motion.skeleton.joints]
     assert np.allclose(skeleton["offsets"], motion.skeleton.offsets, atol=1e-6)
     assert skeleton["unit_cm"] == skeleton_unit_cm(motion.skeleton)
-    kind, version, joints, stream, frame, delay, channels, _ = struct.unpack_from("<BBHIIfHH",
-                                                                                 pose)
-    assert (kind, version, joints, stream) == (1, 1, len(motion.skeleton), 0x51)
-    assert channels == motion.skeleton.num_channels  # one stream: one record, 4-byte padded
-    assert len(pose) == 20 + 4 * channels + joints + (-joints % 4)
-    decoded = np.frombuffer(pose, "<f4", channels, 20).astype(np.float64)
-    # the reference: the clip's frame through the scipy (non-fast) kinematics; v2 quantises
-    # angles to 360/65536°, so the joints are within 0.1 cm of it
-    expected = forward_kinematics(motion.skeleton, motion.channels[frame:frame + 1])[0]
-    got = forward_kinematics(motion.skeleton, decoded[None])[0]
-    assert np.abs(got - expected).max() * skeleton_unit_cm(motion.skeleton) < 0.1
-    assert np.frombuffer(pose, np.uint8, joints, 20 + 4 * channels).max() == 0  # no loss
+    records, at = [], 0
+    while at < len(pose):  # one stream: its records in frame order, each 4-byte padded
+        kind, version, joints, stream, frame, delay, channels, _ = struct.unpack_from(
+            "<BBHIIfHH", pose, at)
+        assert (kind, version, joints, stream) == (1, 2, len(motion.skeleton), 0x51)
+        assert channels == motion.skeleton.num_channels
+        records.append((frame, delay, at))
+        at += 20 + 4 * channels + joints + (-joints % 4)
+    assert at == len(pose) and 1 <= len(records) <= 3
+    frames = [r[0] for r in records]
+    assert frames == list(range(frames[0], frames[0] + len(frames)))
+    for frame, _delay, at in records:
+        decoded = np.frombuffer(pose, "<f4", channels, at + 20).astype(np.float64)
+        # the reference: the clip's frame through the scipy (non-fast) kinematics; v2
+        # quantises angles to 360/65536°, so the joints are within 0.1 cm of it
+        expected = forward_kinematics(motion.skeleton, motion.channels[frame:frame + 1])[0]
+        got = forward_kinematics(motion.skeleton, decoded[None])[0]
+        assert np.abs(got - expected).max() * skeleton_unit_cm(motion.skeleton) < 0.1
+        assert np.frombuffer(pose, np.uint8, joints, at + 20 + 4 * channels).max() == 0
     state = live.streams[0x51]
     assert state.source == "127.0.0.9:4000" and state.method == "v2"
 
@@ -364,6 +373,42 @@ def test_bad_messages_wrong_tokens_and_extra_clients_are_refused_and_counted(ser
         assert receive_json(second, "skeleton")["stream"] == 0x53
         receive_binary(second, view_module.POSE)
     assert service.completed
+
+
+def closed_code(ws, timeout=5.0) -> int:
+    """Read until the server closes ``ws``; the close code it sent."""
+    end = time.monotonic() + timeout
+    try:
+        while time.monotonic() < end:
+            ws.recv(timeout=max(0.01, end - time.monotonic()))
+    except ConnectionClosed as closed:
+        return closed.rcvd.code if closed.rcvd else -1
+    raise AssertionError("not closed")
+
+
+def test_a_bad_tab_id_is_refused_and_a_tabs_new_page_replaces_its_old_one(served):
+    _, live, url = served(max_clients=2)
+    for bad in ("xyz", "0123456789ABCDEF", "0" * 17, "0123456789abcdef&tab=0123456789abcdef",
+                "0123456789abcde%00"):
+        with pytest.raises(InvalidStatus, match="400"):
+            connect(f"{url}?tab={bad}").close()
+    assert live.refused["tab"] == 5 and not live.clients
+    tab_a, tab_b = "0123456789abcdef", "fedcba9876543210"
+    with connect(f"{url}?tab={tab_a}") as a, connect(f"{url}?tab={tab_b}") as b:
+        receive_json(b, "hello")
+        with pytest.raises(InvalidStatus, match="503"):  # another tab counts
+            connect(f"{url}?tab=00000000000000aa").close()
+        with pytest.raises(InvalidStatus, match="503"):  # so does a page naming none
+            connect(url).close()
+        assert live.refused["clients"] == 2
+        # tab a reloaded: its new page is let in, its old connection closed and counted
+        with connect(f"{url}?tab={tab_a}") as again:
+            receive_json(again, "hello")
+            assert closed_code(a) == view_module.CLOSE_REPLACED
+            assert live.served["replaced"] == 1 and len(live.clients) == 2
+            assert live.counters()["served_replaced"] == 1
+        receive_json(b, "stats", timeout=3)  # the other tab's page is untouched
+    assert live.refused["clients"] == 2 and live.refused["tab"] == 5
 
 
 def test_a_flood_of_messages_is_rate_limited(served):

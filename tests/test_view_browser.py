@@ -156,3 +156,33 @@ def test_the_page_shows_live_streams_their_figures_events_and_plays_a_session(br
         assert browser.execute_script("return window.liveview.clipFrame") == \
             summary["frames"] - 1
         assert changed_pixels(still_a, canvas_pixels(browser)) > 50  # another pose
+
+
+#: A reload's first skeleton comes within this (page load measures 0.2–0.5 s on a quiet box,
+#: ~4 s at load 18); a load refused for the old pages' sockets waited 12–14 s.
+RELOAD_FIRST_SKELETON_S = 6.0
+
+
+def test_quick_reloads_in_one_tab_replace_its_old_connection_instead_of_waiting(browser,
+                                                                               tmp_path):
+    with LiveRig(tmp_path / "rig", max_clients=2) as rig:
+        browser.get(rig.url)
+        wait_for(lambda: browser.execute_script("return window.liveview.firstRenderAt"), 60,
+                 "the first skeleton")
+        tab = browser.execute_script("return sessionStorage.getItem('liveviewTab')")
+        firsts = []
+        for _ in range(5):  # more reloads than max_clients, each at once after the last
+            browser.get("about:blank")  # as the page-load benchmark does: left, come back
+            browser.get(rig.url)
+            first = wait_for(lambda: browser.execute_script(
+                "return window.liveview && window.liveview.firstRenderAt"), 30,
+                "a reload's first skeleton")
+            firsts.append(first / 1000.0)  # ms since this page's navigation start
+        assert browser.execute_script("return sessionStorage.getItem('liveviewTab')") == tab
+        # the decoder's figures as the page last got them: one viewer, none refused
+        view = wait_for(lambda: (v := browser.execute_script("return window.liveview.view"))
+                        and v["clients"] == 1 and v, 5, "one viewer counted")
+    assert max(firsts) < RELOAD_FIRST_SKELETON_S, firsts
+    assert view["refused_clients"] == 0 and view["refused_tab"] == 0, view
+    # each reload's page replaced the one before it, whose socket Chromium kept open
+    assert view["served_replaced"] >= 1, view

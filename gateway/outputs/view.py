@@ -5,19 +5,24 @@ The decoder's loop only leaves its newest frames in a short per-stream ring (bou
 waits); the server runs in its own thread with its own asyncio loop (``websockets``: the
 WebSocket and, through ``process_request``, the page's static files from memory).  Each browser
 gets at most ``max_fps`` poses a second per stream, played out in order from that ring and
-never more than ``PLAYOUT_LAG`` frames behind, so a slow browser skips frames instead of
+never more than ``PLAYOUT_LAG`` frames behind, several frames a message (one message every
+``MESSAGE_INTERVAL_S``: a wakeup costs more than the poses it sends; the page plays them out on
+its own clock at the frames' times), so a slow browser skips frames instead of
 queueing them; one whose socket stops draining for ``SEND_TIMEOUT_S`` (its
 buffer held at ``WRITE_LIMIT_BYTES``) or whose control queue fills is dropped.  Everything a
 browser sends is bounded (``MAX_MESSAGE_BYTES``, ``MAX_QUEUE``, a token bucket) and a bad
-message is refused and counted.
+message is refused and counted.  A page names its browser tab (``?tab=``, kept in the tab's
+``sessionStorage``): its new connection replaces the tab's older one, which a browser may keep
+open for many seconds after a reload, so reloads never count against ``max_clients``.
 
 Binary messages (little-endian), see the README for the JSON ones::
 
-    poses: records of u8 kind=1, u8 version=1, u16 joints J, u32 stream, u32 frame,
-          f32 delay_s, u16 channels C, u16 0, f32[C] decoded channels (the skeleton
-          message's channel order, the file's units), u8[J] marks (0 received, 1 repaired,
-          2 interpolated), zeros to a multiple of 4 bytes; one record per stream
-    clip: u8 kind=2, u8 version=1, u16 joints J, u32 request, u32 frames F, f32 fps,
+    poses: records of u8 kind=1, u8 version=2, u16 joints J, u32 stream, u32 frame,
+          f32 delay_s (capture to this send), u16 channels C, u16 0, f32[C] decoded channels
+          (the skeleton message's channel order, the file's units), u8[J] marks (0 received,
+          1 repaired, 2 interpolated), zeros to a multiple of 4 bytes; up to
+          ``frames_per_message`` records per stream, in frame order
+    clip: u8 kind=2, u8 version=2, u16 joints J, u32 request, u32 frames F, f32 fps,
           f32[F][J][3] positions (cm)
 """
 
@@ -45,9 +50,8 @@ from urllib.parse import parse_qs, urlsplit
 import numpy as np
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.datastructures import Headers
-from websockets.exceptions import ConnectionClosed, InvalidState
+from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
-from websockets.protocol import State
 
 from gateway.config import ViewSettings, parse_address
 from gateway.errors import GatewayError
@@ -59,7 +63,7 @@ from gateway.stream.packet import peek_send_position
 
 log = logging.getLogger("gateway.view")
 
-PROTOCOL = 1
+PROTOCOL = 2
 POSE, CLIP = 1, 2
 _POSE_HEAD = struct.Struct("<BBHIIfHH")
 _CLIP_HEAD = struct.Struct("<BBHIIf")
@@ -92,6 +96,13 @@ MAX_SUMMARY_BYTES = 64 << 10
 #: batches), and how far behind the newest a browser may fall before it skips ahead.
 PLAYOUT_FRAMES = 16
 PLAYOUT_LAG = 6
+#: Pose messages go out this often (or at ``max_fps`` when that is slower), each carrying
+#: ``max_fps`` × this many frames per stream at most.
+MESSAGE_INTERVAL_S = 0.1
+#: What a page names its browser tab with (``/ws?tab=``): 16 lowercase hex digits.
+TAB_ID = re.compile(r"[0-9a-f]{16}")
+#: The close code a connection replaced by a newer one of the same tab gets.
+CLOSE_REPLACED = 4001
 #: Stats messages a second, and events kept for a browser that joins later.
 STATS_INTERVAL_S = 0.5
 RECENT_EVENTS = 50
@@ -111,7 +122,8 @@ SESSION_NAME = re.compile(r"stream-[0-9a-f]{8}-\d{8}T\d{6}\.bvh")
 STATIC_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
                 ".css": "text/css; charset=utf-8", ".png": "image/png",
                 "": "text/plain; charset=utf-8"}
-REFUSALS = ("token", "clients", "malformed", "rate", "slow", "not_found", "play", "events")
+REFUSALS = ("token", "clients", "malformed", "rate", "slow", "not_found", "play", "events",
+            "tab")
 
 
 def skeleton_unit_cm(skeleton: Skeleton) -> float:
@@ -176,36 +188,41 @@ class StreamState:
     marks_of: Callable[[np.ndarray], np.ndarray]
     source: str = ""
     meter: LossMeter = field(default_factory=LossMeter)
-    #: the newest decoded frames, (frame index, channels (C,), marks (C,) or None, delay s):
-    #: the decoder hands them over in batches, each browser plays them out one per tick
+    #: the newest decoded frames, (frame index, channels (C,), marks (C,) or None, delay s
+    #: at decode, monotonic time of decode): the decoder hands them over in batches, the
+    #: playout sends them on in order, a few per message
     recent: deque = field(default_factory=lambda: deque(maxlen=PLAYOUT_FRAMES))
     delay: float | None = None
     counters: dict = field(default_factory=dict)
     closed: bool = False
     played: int | None = None  # the frame of the last pose sent (view thread)
 
-    def next_pose(self) -> bytes | None:
-        """The next pose to play out: the frame after the last one sent, or ``PLAYOUT_LAG``
-        behind the newest when the playout fell further behind; None: nothing new."""
+    def next_poses(self, limit: int, now: float) -> list[bytes]:
+        """The next poses to play out, at most ``limit``: the frames after the last one sent,
+        in order, skipping ahead so that no more than ``PLAYOUT_LAG`` newer ones are left
+        behind (a new browser starts that far behind the newest); []: nothing new."""
         recent = self.recent
         if not recent or (self.played is not None and recent[-1][0] <= self.played):
-            return None
+            return []
         after = self.played
         newer = [entry for entry in list(recent)  # one C call: a consistent copy under the GIL
                  if after is None or entry[0] > after]
-        entry = newer[max(0, len(newer) - 1 - PLAYOUT_LAG)] if after is None or \
-            len(newer) > PLAYOUT_LAG else newer[0]
-        self.played = entry[0]
-        return self._pose_message(*entry)
+        start = max(0, len(newer) - limit - PLAYOUT_LAG) if after is not None else \
+            max(0, len(newer) - 1 - PLAYOUT_LAG)
+        chosen = newer[start:start + limit]
+        self.played = chosen[-1][0]
+        return [self._pose_message(*entry, now) for entry in chosen]
 
     def _pose_message(self, index: int, channels: np.ndarray, marks: np.ndarray | None,
-                      delay: float | None) -> bytes:
+                      delay: float | None, decoded_at: float, now: float) -> bytes:
         """The decoded channels as they are (the browser does the kinematics: the decoder's
-        thread must not pay ~1 ms of numpy per frame and stream for it) and the joint marks."""
+        thread must not pay ~1 ms of numpy per frame and stream for it) and the joint marks;
+        the delay is the frame's age now, its wait in the ring and the batching included."""
         joint = self.marks_of(marks) if marks is not None else np.zeros(len(self.skeleton),
                                                                         np.uint8)
         head = _POSE_HEAD.pack(POSE, PROTOCOL, len(self.skeleton), self.stream_id,
-                               index & 0xFFFFFFFF, math.nan if delay is None else delay,
+                               index & 0xFFFFFFFF,
+                               math.nan if delay is None else delay + (now - decoded_at),
                                len(channels), 0)
         pad = b"\0" * (-len(joint) % 4)  # the next record's floats stay 4-byte aligned
         return head + np.asarray(channels, "<f4").tobytes() + joint.tobytes() + pad
@@ -224,8 +241,10 @@ class StreamState:
 class Client:
     """One browser: its connection, control queue and the newest poses not yet sent to it."""
 
-    def __init__(self, ws: ServerConnection) -> None:
+    def __init__(self, ws: ServerConnection, tab: str = "") -> None:
         self.ws = ws
+        self.tab = tab  # the page's browser tab ("": not named)
+        self.peer = _peer_host(ws)
         self.control: asyncio.Queue = asyncio.Queue(CONTROL_QUEUE)
         self.queued_bytes = 0
         self.poses: bytes | None = None  # a newer tick's replaces it: a slow browser skips
@@ -270,8 +289,10 @@ class LiveView(Output):
         self.host, self.port = parse_address(settings.listen)
         self.streams: dict[int, StreamState] = {}
         self.clients: set[Client] = set()
+        self._closing: set[asyncio.Future] = set()
         self.refused: dict[str, int] = dict.fromkeys(REFUSALS, 0)
-        self.served = {"pages": 0, "clients": 0, "poses": 0, "events": 0, "clips": 0}
+        self.served = {"pages": 0, "clients": 0, "poses": 0, "events": 0, "clips": 0,
+                       "replaced": 0}
         self.recent_events: deque[dict] = deque(maxlen=RECENT_EVENTS)
         self.sessions: list[dict] = []
         self.static = _load_static()
@@ -317,7 +338,7 @@ class LiveView(Output):
         for k, (index, channels) in enumerate(frames[-PLAYOUT_FRAMES:], len(frames) - min(
                 len(frames), PLAYOUT_FRAMES)):
             delay = None if origin is None else now - (origin + index / state.fps)
-            state.recent.append((index, channels, marks[k] if aligned else None, delay))
+            state.recent.append((index, channels, marks[k] if aligned else None, delay, now))
         if frames and not decoder.ended:  # the last frames wait for the end, not for the wire
             state.delay = state.recent[-1][3]
         state.counters = dict(decoder.counters)
@@ -370,7 +391,8 @@ class LiveView(Output):
 
     async def _main(self) -> None:
         self._stop = asyncio.Event()
-        self._period = 1.0 / self.settings.max_fps
+        self._period = max(MESSAGE_INTERVAL_S, 1.0 / self.settings.max_fps)
+        self._per_message = max(1, round(self.settings.max_fps * self._period))
         self._due = 0.0
         self._player: asyncio.TimerHandle | None = None  # the next playout tick
         server = await serve(self._client, self.host or None, self.port,
@@ -406,8 +428,9 @@ class LiveView(Output):
             self._player = self._loop.call_at(self._due + self._period, self._playout)
 
     def _playout(self) -> None:
-        """At ``max_fps`` while a browser is connected: each stream's next pose, all in one
-        message, encoded once and handed to every browser (a send costs more than its bytes).
+        """Every message interval while a browser is connected: each stream's next poses (at
+        most ``max_fps`` × the interval), all in one message, encoded once and handed to every
+        browser's sender (a newer message replaces one not yet sent: a slow browser skips).
         A timer callback rescheduled first, rather than a task sleeping in a loop: a tick is
         one callback (no future, no task step), and none is scheduled while nobody watches."""
         self._player = None
@@ -415,32 +438,16 @@ class LiveView(Output):
             return  # asleep; the next browser to join starts it again
         self._due = max(self._due + self._period, self._loop.time())
         self._player = self._loop.call_at(self._due, self._playout)
+        now = time.monotonic()
         poses = [pose for state in list(self.streams.values())
-                 if (pose := state.next_pose()) is not None]
+                 for pose in state.next_poses(self._per_message, now)]
         if not poses:
             return
         message = b"".join(poses)
         for client in list(self.clients):
-            self._offer_poses(client, message)
+            client.poses = message
+            client.wake.set()
         self.served["poses"] += len(poses)
-
-    def _offer_poses(self, client: Client, message: bytes) -> None:
-        """Write the tick's poses to a browser at once when its connection is idle (nothing
-        queued or in flight, its write buffer below ``WRITE_LIMIT_BYTES``): no task switch and
-        no drain for a message the next tick replaces anyway.  Otherwise its sender takes them
-        after the control messages (a new stream's skeleton before its first pose)."""
-        ws = client.ws
-        if (client.sending_since is None and client.control.empty() and client.poses is None
-                and ws.protocol.state is State.OPEN
-                and ws.transport.get_write_buffer_size() < WRITE_LIMIT_BYTES):
-            try:
-                ws.protocol.send_binary(message)
-                ws.send_data()
-                return
-            except (InvalidState, OSError):
-                pass  # closing: its sender finds out and ends
-        client.poses = message
-        client.wake.set()
 
     async def _tick(self) -> None:
         second = time.monotonic()
@@ -531,12 +538,17 @@ class LiveView(Output):
     def _http(self, connection: ServerConnection, request: Request) -> Response | None:
         url = urlsplit(request.path)
         if url.path == "/ws":
-            token = parse_qs(url.query).get("token", [""])[0]
+            query = parse_qs(url.query)
+            token = query.get("token", [""])[0]
             if self.settings.token and not hmac.compare_digest(
                     token.encode(), self.settings.token.encode()):
                 self.refused["token"] += 1
                 return connection.respond(403, "wrong or missing token\n")
-            if len(self.clients) >= self.settings.max_clients:
+            tab = _tab_of(query)
+            if tab is None:
+                self.refused["tab"] += 1
+                return connection.respond(400, "tab: 16 lowercase hex digits, once\n")
+            if len(self._others(tab, _peer_host(connection))) >= self.settings.max_clients:
                 self.refused["clients"] += 1
                 return connection.respond(503, "too many viewers\n")
             return None
@@ -562,17 +574,33 @@ class LiveView(Output):
 
     # ------------------------------------------------------------ one browser
 
+    def _others(self, tab: str, peer: str) -> list[Client]:
+        """The browsers a new connection of ``tab`` from ``peer`` counts against: all but that
+        tab's own (an unnamed tab has none)."""
+        return [c for c in self.clients if not (tab and c.tab == tab and c.peer == peer)]
+
     async def _client(self, ws: ServerConnection) -> None:
-        if len(self.clients) >= self.settings.max_clients:  # two handshakes at once
+        tab = _tab_of(parse_qs(urlsplit(ws.request.path).query)) or ""  # checked in _http
+        client = Client(ws, tab)
+        others = self._others(tab, client.peer)
+        if len(others) >= self.settings.max_clients:  # two handshakes at once
             self.refused["clients"] += 1
             await ws.close(1013, "too many viewers")
             return
-        client = Client(ws)
+        for old in self.clients.difference(others):  # the tab's page before a reload
+            self.clients.discard(old)
+            self.served["replaced"] += 1
+            closing = asyncio.ensure_future(old.ws.close(CLOSE_REPLACED,
+                                                         "replaced by the tab's newer page"))
+            self._closing.add(closing)  # held until done (the loop keeps only weak ones)
+            closing.add_done_callback(self._closing.discard)
         self.clients.add(client)
         self._start_playout()
         self.served["clients"] += 1
         self._queue(client, json.dumps({"type": "hello", "protocol": PROTOCOL,
                                         "max_fps": self.settings.max_fps, "units": "cm",
+                                        "message_interval_s": self._period,
+                                        "frames_per_message": self._per_message,
                                         "limits": {"message_bytes": MAX_MESSAGE_BYTES,
                                                    "messages_per_s": MESSAGE_RATE,
                                                    "burst": MESSAGE_BURST}}))
@@ -669,6 +697,21 @@ class LiveView(Output):
         self.served["clips"] += 1
         self._queue(client, json.dumps(header))
         self._queue(client, body)
+
+
+def _tab_of(query: dict[str, list[str]]) -> str | None:
+    """The page's tab id from the WebSocket request's query ("": none given; None: refused)."""
+    tabs = query.get("tab", [])
+    if not tabs:
+        return ""
+    if len(tabs) == 1 and TAB_ID.fullmatch(tabs[0]):
+        return tabs[0]
+    return None
+
+
+def _peer_host(connection: ServerConnection) -> str:
+    address = connection.remote_address
+    return str(address[0]) if address else ""
 
 
 class _EventProtocol(asyncio.DatagramProtocol):

@@ -13,11 +13,11 @@ const $ = (id) => document.getElementById(id);
 
 // Figures the benchmark and the tests read (never written by them).
 // Page-load marks (ms since navigation start): module started / done, socket open, first
-// skeleton message, first pose, first frame drawn with a pose.
+// skeleton message, first pose, first frame drawn with a pose; view: the decoder's counters.
 const status = window.liveview = { opened: performance.now(), moduleDoneAt: null,
                                    socketOpenAt: null, firstSkeletonAt: null, firstPoseAt: null,
                                    firstRenderAt: null, poses: 0, renders: 0, clipFrame: null,
-                                   errors: [] };
+                                   errors: [], view: null, closes: [] };
 
 // ------------------------------------------------------------------ the scene
 const canvas = $('canvas');
@@ -196,6 +196,10 @@ let clip = null;              // { header, positions, frames, joints, figure, fr
 let pendingClip = null;
 let requestId = 1;
 let lastFrameTime = performance.now();
+// Poses come a few frames a message, one message every messageInterval ms (hello); each
+// stream's are played out on this page's clock at their frame times (see schedule()).
+let messageInterval = 100;
+const PLAYOUT_QUEUE = 64;     // poses waiting per stream (a hidden tab draws none)
 
 function hex(id) { return (id >>> 0).toString(16).padStart(8, '0'); }
 function fmt(v, digits = 0) { return v === null || v === undefined ? '–' : v.toFixed(digits); }
@@ -231,7 +235,7 @@ function onSkeleton(m) {
   if (streams.has(m.stream)) return;
   const lane = streams.size;
   const s = { info: m, lane, figure: new Figure(m.parents, STREAM_COLOURS[lane % 8]),
-              positions: kinematics(m) };
+              positions: kinematics(m), queue: [], base: null, shownDelay: null };
   s.card = streamCard(s);
   streams.set(m.stream, s);
   if (clip) s.figure.group.visible = false;
@@ -246,7 +250,10 @@ function onStats(m) {
     set('[data-field="source"]', st.source || '–');
     set('[data-field="method"]', st.method);
     set('[data-field="fps"]', fmt(st.fps, 1));
-    set('[data-field="delay"]', st.delay_s === null ? '–' : `${(1000 * st.delay_s).toFixed(0)} ms`);
+    // capture → drawn here (the decoder's delay, its batching and this page's playout), or
+    // capture → decoded until a pose is drawn
+    const delay = s.shownDelay ?? st.delay_s;
+    set('[data-field="delay"]', delay === null ? '–' : `${(1000 * delay).toFixed(0)} ms`);
     set('[data-field="loss"]', pct(st.loss_rate));
     set('[data-field="burst"]', st.mean_burst === null ? '–' : fmt(st.mean_burst, 1));
     set('[data-field="state"]', st.closed ? 'ended' : 'live');
@@ -255,6 +262,7 @@ function onStats(m) {
     drawSpark(card.querySelector('.spark'), st.loss_history);
   }
   const v = m.view || {};
+  if (m.view) status.view = m.view;
   $('viewinfo').textContent = v.clients === undefined ? '' :
     `· ${v.clients} viewer${v.clients === 1 ? '' : 's'}`;
 }
@@ -312,8 +320,9 @@ function onSessions(m) {
   if (!sessions.length) ul.innerHTML = '<li class="empty">none yet</li>';
 }
 
-function onPoses(buf) {  // one record per stream, each padded to 4 bytes
+function onPoses(buf) {  // records, each padded to 4 bytes; a stream's in frame order
   const v = new DataView(buf);
+  const arrived = performance.now();
   let at = 0;
   while (at + 20 <= buf.byteLength && v.getUint8(at) === POSE) {
     const joints = v.getUint16(at + 2, true), id = v.getUint32(at + 4, true);
@@ -322,12 +331,9 @@ function onPoses(buf) {  // one record per stream, each padded to 4 bytes
     if (at + size > buf.byteLength) return;
     const s = streams.get(id);
     if (s && joints === s.info.parents.length) {
-      // kept until the next frame drawn: poses that arrive faster than the page draws (a
-      // busy machine, the socket's first messages) cost no kinematics
-      s.pending = { frame: v.getUint32(at + 8, true),
+      schedule(s, { frame: v.getUint32(at + 8, true), delay: v.getFloat32(at + 12, true),
                     channels: new Float32Array(buf, at + 20, channels),
-                    marks: new Uint8Array(buf, at + 20 + channels * 4, joints) };
-      dirty = true;
+                    marks: new Uint8Array(buf, at + 20 + channels * 4, joints), arrived });
       status.poses++;
       if (status.firstPoseAt === null) status.firstPoseAt = performance.now();
     }
@@ -335,7 +341,40 @@ function onPoses(buf) {  // one record per stream, each padded to 4 bytes
   }
 }
 
-function showPending() {  // each stream's newest pose, before a frame is drawn
+// Frame f of a stream is due at s.base + f · 1000 / fps (ms, this page's clock).  The first
+// pose is due at once; a pose that arrives after its time moves the clock so that it is due
+// one message interval after its arrival (the frames of a message then spread over the time
+// to the next one), and so does one that would wait more than two intervals.
+function schedule(s, pose) {
+  const step = 1000 / (s.info.fps || 30);
+  const last = s.queue.length ? s.queue[s.queue.length - 1].frame : s.shownFrame;
+  if (last !== undefined && pose.frame <= last) {  // a restarted stream: start again
+    s.queue.length = 0;
+    s.base = null;
+  }
+  const due = s.base === null ? null : s.base + pose.frame * step;
+  if (due === null) s.base = pose.arrived - pose.frame * step;
+  else if (due < pose.arrived || due > pose.arrived + 2 * messageInterval) {
+    s.base = pose.arrived + messageInterval - pose.frame * step;
+  }
+  s.queue.push(pose);
+  if (s.queue.length > PLAYOUT_QUEUE) s.queue.shift();
+}
+
+function playDue(now) {  // each stream's newest pose now due becomes the one to draw
+  let any = false;
+  for (const s of streams.values()) {
+    const step = 1000 / (s.info.fps || 30);
+    while (s.queue.length && s.base + s.queue[0].frame * step <= now) {
+      s.pending = s.queue.shift();
+      any = true;
+    }
+  }
+  return any;
+}
+
+function showPending(now) {  // each stream's pose due, turned into positions only now
+  let shown = 0;
   for (const [id, s] of streams) {
     const p = s.pending;
     if (!p) continue;
@@ -343,8 +382,12 @@ function showPending() {  // each stream's newest pose, before a frame is drawn
     const positions = s.positions(p.channels);
     s.figure.place(s.lane, positions);
     s.figure.set(positions, p.marks);
+    s.shownFrame = p.frame;
+    s.shownDelay = Number.isNaN(p.delay) ? null : p.delay + (now - p.arrived) / 1000;
     status.lastPose = { stream: id, frame: p.frame, positions: Array.from(positions) };
+    shown++;
   }
+  return shown;
 }
 
 // ------------------------------------------------------------------ playback
@@ -424,6 +467,7 @@ function onMessage(data) {
     status.firstSkeletonAt = performance.now();
   }
   switch (m.type) {
+    case 'hello': messageInterval = 1000 * (m.message_interval_s || 0.1); break;
     case 'skeleton': onSkeleton(m); break;
     case 'stats': onStats(m); break;
     case 'closed': onStats({ streams: [m] }); break;
@@ -438,12 +482,12 @@ function onMessage(data) {
 // The first socket is index.html's (opened before the modules loaded); its messages so far
 // are handled at once, so the first frame drawn already holds the skeletons.  A reconnect
 // opens a new one.
-function connect() {
+function connect(freshTab = false) {
   const early = window.liveviewEarly;
   window.liveviewEarly = null;
   const adopt = early && early.ws.readyState <= 1 && !early.overflowed;
   if (early && !adopt) early.ws.close();
-  ws = adopt ? early.ws : window.liveviewSocket();
+  ws = adopt ? early.ws : window.liveviewSocket(freshTab);
   const state = $('connection');
   const opened = () => {
     state.dataset.state = 'open';
@@ -454,7 +498,9 @@ function connect() {
   ws.onclose = (e) => {
     state.dataset.state = 'closed';
     state.textContent = `disconnected (${e.code}${e.reason ? ' ' + e.reason : ''}); retrying`;
-    setTimeout(connect, 2000);
+    status.closes.push(e.code);
+    // 4001: another tab took this tab's id (a copied tab's sessionStorage): a new one
+    setTimeout(() => connect(e.code === 4001), 2000);
   };
   ws.onmessage = (e) => onMessage(e.data);
   if (adopt) {
@@ -481,14 +527,13 @@ function frame(t) {
     showClipFrame();
   }
   controls.update();
+  if (playDue(t)) dirty = true;
   if (dirty && (status.renders > 0 || status.firstPoseAt !== null || clip || t >= firstDrawBy)) {
-    showPending();
+    const shown = showPending(t);
     dirty = false;
     renderer.render(scene, camera);
     status.renders++;
-  }
-  if (status.firstPoseAt !== null && status.firstRenderAt === null) {
-    status.firstRenderAt = performance.now();
+    if (shown && status.firstRenderAt === null) status.firstRenderAt = performance.now();
   }
   requestAnimationFrame(frame);
 }
