@@ -1,10 +1,14 @@
 """The live view's cost to the decoder, measured on a real decoder process (``mocap-gateway
 decode``) receiving 8 streams at 30 fps through a Gilbert loss process:
 
-1. CPU per decoded frame (the process's user + system time, all threads) with ``[view]`` off,
-   with it on and 2 WebSocket clients reading everything (the server's cost alone), and with 2
-   headless Chromium pages watching — the goal is ≤ 10 % more.  Chromium's software WebGL
-   competes for the 2 cores: when the decoder is starved its socket drops datagrams (the
+1. CPU per decoded frame (the decoder process's user + system time, all threads, from
+   ``/proc/<pid>/stat``; the view's own thread, ``live-view``, from ``/proc/<pid>/task``)
+   with ``[view]`` off, with it on and 2 WebSocket clients reading everything (the server's
+   cost alone), and with 2 headless Chromium pages watching — the goal is ≤ 10 % more.  The
+   runs alternate, off / on / off / on … ending with off, and each on run is compared with the
+   mean of the off runs either side of it (the baseline drifts with the box's load): the
+   table gives every pair's rise, the summary their median and range.  Chromium's software
+   WebGL competes for the 2 cores: when the decoder is starved its socket drops datagrams (the
    table shows datagrams in/sent) and fewer datagrams cost less, so only runs with every
    datagram in compare like with like;
 2. a browser that stops reading (a WebSocket client that never reads while asking for the
@@ -20,7 +24,8 @@ decode``) receiving 8 streams at 30 fps through a Gilbert loss process:
 The box is shared: CPU seconds and the load average before and after are in the table; the
 last lines say PASS or FAIL for each goal.
 
-    .venv/bin/python tools/bench_view.py [--seconds 20] [--streams 8] [--repeats 2]
+    .venv/bin/python tools/bench_view.py [--seconds 20] [--streams 8] [--repeats 3]
+                                         [--viewers python,chromium]
                                          [--parts cpu,stalled,page] [--json]
 """
 
@@ -31,6 +36,7 @@ import json
 import os
 import socket
 import statistics
+import struct
 import sys
 import tempfile
 import threading
@@ -55,6 +61,20 @@ PAGE = os.sysconf("SC_PAGE_SIZE")
 def cpu_seconds(pid: int) -> float:
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / TICK
+
+
+def thread_cpu_seconds(pid: int) -> dict[str, float]:
+    """CPU seconds (user + system) of each of the process's threads, summed by thread name."""
+    out: dict[str, float] = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            head, rest = (task / "stat").read_text().rsplit(")", 1)
+        except OSError:
+            continue  # ended meanwhile
+        fields = rest.split()
+        name = head.split("(", 1)[1]
+        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / TICK
+    return out
 
 
 def rss_bytes(pid: int) -> int:
@@ -136,10 +156,22 @@ def protocol_client(port: int, stop: threading.Event, counts: list, k: int) -> N
     with connect(f"ws://127.0.0.1:{port}/ws", max_size=None) as ws:
         while not stop.is_set():
             try:
-                ws.recv(timeout=0.5)
-                counts[k] += 1
+                message = ws.recv(timeout=0.5)
             except TimeoutError:
                 continue
+            if isinstance(message, bytes):
+                counts[k] += pose_records(message)
+
+
+def pose_records(message: bytes) -> int:
+    """How many poses a ``poses`` message holds (README "Protocol": 4-byte padded records)."""
+    at = count = 0
+    while at + 20 <= len(message) and message[at] == 1:
+        joints, channels = struct.unpack_from("<H", message, at + 2)[0], \
+            struct.unpack_from("<H", message, at + 16)[0]
+        at += 20 + 4 * channels + joints + (-joints % 4)
+        count += 1
+    return count
 
 
 def decode_run(streams: list, view: bool, browsers: int, loss: float, burst: float,
@@ -163,6 +195,7 @@ def decode_run(streams: list, view: bool, browsers: int, loss: float, burst: flo
                 browsers_niced(drivers)
             load_before = os.getloadavg()[0]
             sender = Sender(rig.decoder_port, streams, loss, burst)
+            threads0 = thread_cpu_seconds(rig.decoder.pid)
             cpu0 = cpu_seconds(rig.decoder.pid)
             began = time.monotonic()
             thread = threading.Thread(target=sender.run, daemon=True)
@@ -170,6 +203,7 @@ def decode_run(streams: list, view: bool, browsers: int, loss: float, burst: flo
             thread.join()
             wait_for(lambda: len(rig.summaries()) >= len(streams), 30, "every session closed")
             cpu = cpu_seconds(rig.decoder.pid) - cpu0
+            threads1 = thread_cpu_seconds(rig.decoder.pid)
             wall = time.monotonic() - began
             poses = [d.execute_script("return window.liveview.poses") for d in drivers] or counts
         finally:
@@ -181,8 +215,11 @@ def decode_run(streams: list, view: bool, browsers: int, loss: float, burst: flo
         lost = sum(s["counters"].get("lost", 0) for s in summaries)
         datagrams = sum(s["counters"].get("datagrams", 0) for s in summaries)
         sent = sum(loss.total - loss.dropped for loss in sender.losses)
+        view_s = threads1.get("live-view", 0.0) - threads0.get("live-view", 0.0)
         return {"view": view, "browsers": browsers, "clients": clients if browsers else "",
-                "cpu_s": round(cpu, 3), "datagrams": datagrams, "datagrams_sent": sent,
+                "cpu_s": round(cpu, 3), "view_thread_cpu_s": round(view_s, 3),
+                "view_thread_us_per_frame": round(1e6 * view_s / max(frames, 1), 1),
+                "datagrams": datagrams, "datagrams_sent": sent,
                 "cpu_us_per_datagram": round(1e6 * cpu / max(datagrams, 1), 1),
                 "wall_s": round(wall, 2), "frames": frames,
                 "cpu_us_per_frame": round(1e6 * cpu / max(frames, 1), 1),
@@ -308,7 +345,10 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--streams", type=int, default=8)
     parser.add_argument("--seconds", type=float, default=20.0, help="streamed per CPU run")
-    parser.add_argument("--repeats", type=int, default=2, help="alternating CPU runs each")
+    parser.add_argument("--repeats", type=int, default=3,
+                        help="CPU runs with each kind of viewer, each between two view-off runs")
+    parser.add_argument("--viewers", default="python,chromium",
+                        help="the viewers of the view-on CPU runs: python, chromium")
     parser.add_argument("--loss", type=float, default=0.2)
     parser.add_argument("--burst", type=float, default=6.0)
     parser.add_argument("--parts", default="cpu,stalled,page",
@@ -318,17 +358,24 @@ def main() -> int:
     parts = set(args.parts.split(","))
     if not parts <= {"cpu", "stalled", "page"}:
         parser.error(f"--parts {args.parts!r}: choose from cpu, stalled, page")
+    viewers = args.viewers.split(",")
+    if not viewers or not set(viewers) <= {"python", "chromium"}:
+        parser.error(f"--viewers {args.viewers!r}: choose from python, chromium")
     streams = encoded_streams(args.streams, args.seconds)
     result: dict = {"streams": args.streams, "seconds": args.seconds, "loss": args.loss,
                     "burst": args.burst, "cpu_runs": []}
     with tempfile.TemporaryDirectory(prefix="bench-view-") as tmp:
         tmp = Path(tmp)
-        for r in range(args.repeats if "cpu" in parts else 0):  # alternate: a busy neighbour
-            for view, browsers, clients in ((False, 0, ""), (True, 2, "python"),  # hits all
-                                            (True, 2, "chromium")):
-                result["cpu_runs"].append(decode_run(
-                    streams, view, browsers, args.loss, args.burst,
-                    tmp / f"cpu{r}{int(view)}{clients}", clients or "chromium"))
+        # off, on, off, on, …, off: every on run has an off run just before and after it
+        plan = [kind for _ in range(args.repeats if "cpu" in parts else 0) for kind in viewers]
+        for n, kind in enumerate(plan):
+            result["cpu_runs"].append(decode_run(streams, False, 0, args.loss, args.burst,
+                                                 tmp / f"cpu{n}off"))
+            result["cpu_runs"].append(decode_run(streams, True, 2, args.loss, args.burst,
+                                                 tmp / f"cpu{n}{kind}", kind))
+        if plan:
+            result["cpu_runs"].append(decode_run(streams, False, 0, args.loss, args.burst,
+                                                 tmp / "cpulast"))
         if "stalled" in parts:
             result["stalled"] = stalled_run(streams, args.loss, args.burst, tmp / "stalled",
                                             hold_s=8.0)
@@ -338,16 +385,7 @@ def main() -> int:
                                                      args.loss, args.burst, tmp / "page", 5)
             except AssertionError as exc:  # the other parts' figures are still reported
                 result["page_load_error"] = str(exc)
-    runs = result["cpu_runs"]
-    off = [r["cpu_us_per_frame"] for r in runs if not r["view"]]
-    for kind in ("python", "chromium") if runs else ():
-        on = [r["cpu_us_per_frame"] for r in runs if r["clients"] == kind]
-        result[f"cpu_rise_{kind}"] = round(min(on) / min(off) - 1, 4)
-        # all datagrams in: the same work (a starved decoder's socket drops some, and fewer
-        # datagrams cost less, which would flatter the view)
-        complete = [r for r in runs if r["clients"] == kind
-                    and r["datagrams"] == r["datagrams_sent"]]
-        result[f"complete_runs_{kind}"] = len(complete)
+    rises(result)
     result["goals"] = goals(result)
     if args.json:
         print(json.dumps(result))
@@ -356,12 +394,39 @@ def main() -> int:
     return 0
 
 
+def rises(result: dict) -> None:
+    """Each on run's CPU per frame over the mean of the off runs either side of it; per kind
+    of viewer the median and range of those, of the runs with every datagram in (a starved
+    decoder's socket drops some, and fewer datagrams cost less, which would flatter the
+    view), and the view thread's share."""
+    runs = result["cpu_runs"]
+    for k, run in enumerate(runs):
+        if run["view"]:
+            base = statistics.mean((runs[k - 1]["cpu_us_per_frame"],
+                                    runs[k + 1]["cpu_us_per_frame"]))
+            run["rise"] = round(run["cpu_us_per_frame"] / base - 1, 4)
+            run["view_thread_share"] = round(run["view_thread_us_per_frame"] / base, 4)
+    for kind in ("python", "chromium"):
+        on = [r for r in runs if r["clients"] == kind]
+        if not on:
+            continue
+        complete = [r for r in on if r["datagrams"] == r["datagrams_sent"]]
+        judged = [r["rise"] for r in complete] or [r["rise"] for r in on]
+        result[f"cpu_rise_{kind}"] = {
+            "median": round(statistics.median(judged), 4), "min": min(judged),
+            "max": max(judged), "runs": len(on), "complete_runs": len(complete),
+            "view_thread_share_median": round(statistics.median(
+                r["view_thread_share"] for r in on), 4)}
+
+
 def goals(result: dict) -> dict:
     """Each goal measured: the figure, the bound and whether it holds (None: not measured)."""
     out = {}
-    if result["cpu_runs"]:
-        rise = result["cpu_rise_python"]
-        out["cpu_per_frame_rise"] = {"value": rise, "bound": 0.10, "pass": rise <= 0.10}
+    for kind in ("python", "chromium"):
+        if f"cpu_rise_{kind}" in result:
+            rise = result[f"cpu_rise_{kind}"]["median"]
+            out[f"cpu_per_frame_rise_{kind}"] = {"value": rise, "bound": 0.10,
+                                                 "pass": rise <= 0.10}
     if "stalled" in result:
         s = result["stalled"]
         out["stalled_client_mb"] = {"value": s["stalled_cost_mb"], "bound": 8.0,
@@ -378,18 +443,25 @@ def print_table(args, result: dict) -> None:
     print(f"{args.streams} streams × {args.seconds:g} s at 30 fps, Gilbert loss {args.loss:g} "
           f"burst {args.burst:g}; decoder process CPU (user+sys, all threads)")
     print(f"{'view':<6}{'viewers':<12}{'frames':>7}{'datagrams in/sent':>19}{'CPU s':>7}"
-          f"{'µs/frame':>9}{'messages':>11}{'load':>12}")
+          f"{'µs/frame':>9}{'rise':>8}{'view thr':>9}{'poses':>11}{'load':>12}")
     for r in runs:
         viewers = f"2 {r['clients']}" if r["browsers"] else "–"
         poses = "/".join(str(p) for p in r["poses_drawn_per_browser"]) or "–"
+        rise = f"{100 * r['rise']:+.1f}%" if "rise" in r else "–"
+        thread = f"{r['view_thread_us_per_frame']:.1f}" if r["view"] else "–"
         print(f"{'on' if r['view'] else 'off':<6}{viewers:<12}{r['frames']:>7}"
               f"{r['datagrams']:>10}/{r['datagrams_sent']:<8}{r['cpu_s']:>7.2f}"
-              f"{r['cpu_us_per_frame']:>9.1f}{poses:>11}"
+              f"{r['cpu_us_per_frame']:>9.1f}{rise:>8}{thread:>9}{poses:>11}"
               f"{r['load_before']:>6.1f}→{r['load_after']:<5.1f}")
-    for kind in ("python", "chromium") if runs else ():
-        print(f"CPU per decoded frame, view + 2 {kind} viewers over no view (best runs): "
-              f"{100 * result[f'cpu_rise_{kind}']:+.1f} %; goal ≤ +10 %; runs with every "
-              f"datagram in: {result[f'complete_runs_{kind}']}/{args.repeats}")
+    for kind in ("python", "chromium"):
+        if f"cpu_rise_{kind}" not in result:
+            continue
+        c = result[f"cpu_rise_{kind}"]
+        print(f"CPU per decoded frame, view + 2 {kind} viewers over the off runs beside: "
+              f"median {100 * c['median']:+.1f} % (range {100 * c['min']:+.1f} … "
+              f"{100 * c['max']:+.1f} %) of {c['complete_runs'] or c['runs']} runs "
+              f"({c['complete_runs']}/{c['runs']} with every datagram in); the view thread "
+              f"{100 * c['view_thread_share_median']:.1f} % (median); goal ≤ +10 %")
     if "stalled" in result:
         s = result["stalled"]
         for phase in ("reading", "stalled"):
@@ -411,7 +483,10 @@ def print_table(args, result: dict) -> None:
             f"{names[k]} {v:.3f} s" for k, v in p["median_marks_s"].items()))
     if "page_load_error" in result:
         print(f"page load: not measured: {result['page_load_error']}")
-    labels = {"cpu_per_frame_rise": ("CPU per decoded frame, 2 viewers", "{:+.1%}", "+{:.0%}"),
+    labels = {"cpu_per_frame_rise_python": ("CPU per decoded frame, 2 python viewers (median)",
+                                            "{:+.1%}", "+{:.0%}"),
+              "cpu_per_frame_rise_chromium": ("CPU per decoded frame, 2 Chromium pages (median)",
+                                              "{:+.1%}", "+{:.0%}"),
               "stalled_client_mb": ("a stalled browser's memory", "{:+.2f} MB", "{:g} MB"),
               "first_skeleton_s": ("page load → first skeleton (median)", "{:.3f} s",
                                    "{:g} s")}

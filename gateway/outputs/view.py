@@ -8,8 +8,10 @@ gets at most ``max_fps`` poses a second per stream, played out in order from tha
 never more than ``PLAYOUT_LAG`` frames behind, several frames a message (one message every
 ``MESSAGE_INTERVAL_S``: a wakeup costs more than the poses it sends; the page plays them out on
 its own clock at the frames' times), so a slow browser skips frames instead of
-queueing them; one whose socket stops draining for ``SEND_TIMEOUT_S`` (its
-buffer held at ``WRITE_LIMIT_BYTES``) or whose control queue fills is dropped.  Everything a
+queueing them.  Every message is written to the browser's socket at once (no task, no wakeup
+of its own); one whose socket stops draining for ``SEND_TIMEOUT_S`` (its buffer held at
+``WRITE_LIMIT_BYTES``) or whose unsent messages would pass ``CLIENT_BUFFER_BYTES`` is
+dropped.  Everything a
 browser sends is bounded (``MAX_MESSAGE_BYTES``, ``MAX_QUEUE``, a token bucket) and a bad
 message is refused and counted.  A page names its browser tab (``?tab=``, kept in the tab's
 ``sessionStorage``): its new connection replaces the tab's older one, which a browser may keep
@@ -50,8 +52,9 @@ from urllib.parse import parse_qs, urlsplit
 import numpy as np
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.datastructures import Headers
-from websockets.exceptions import ConnectionClosed
+from websockets.exceptions import ConnectionClosed, InvalidState
 from websockets.http11 import Request, Response
+from websockets.protocol import State
 
 from gateway.config import ViewSettings, parse_address
 from gateway.errors import GatewayError
@@ -65,21 +68,23 @@ log = logging.getLogger("gateway.view")
 
 PROTOCOL = 2
 POSE, CLIP = 1, 2
-_POSE_HEAD = struct.Struct("<BBHIIfHH")
+_POSE_TAIL = struct.Struct("<IfHH")  # after u8 kind, u8 version, u16 J, u32 stream
 _CLIP_HEAD = struct.Struct("<BBHIIf")
 #: The largest message a browser may send, and how many may wait unread.
 MAX_MESSAGE_BYTES = 4096
 MAX_QUEUE = 4
-#: websockets' write buffer high-water mark; a send waits (never grows the buffer) above it.
+#: A browser's unsent bytes above which it gets no poses (it skips them), and websockets' own
+#: high-water mark (its pings and closes wait above it).
 WRITE_LIMIT_BYTES = 1 << 20
-#: A send that cannot finish this long drops the browser (checked every ``STATS_INTERVAL_S``).
+#: A browser whose unsent bytes stay above ``WRITE_LIMIT_BYTES`` this long is dropped
+#: (checked every ``STATS_INTERVAL_S``).
 SEND_TIMEOUT_S = 3.0
-#: Control messages (skeletons, events, stats, clips) waiting for one browser, in number and
-#: in bytes; more drops it.  With a clip in flight and the write buffer, a browser holds at most
-#: CONTROL_QUEUE_BYTES + 2 × CLIP_MAX_BYTES + WRITE_LIMIT_BYTES (4.5 MB) of the decoder's
-#: memory.
-CONTROL_QUEUE = 64
-CONTROL_QUEUE_BYTES = 3 << 19
+#: A message (skeleton, event, stats, clip) that would leave more than this unsent to one
+#: browser drops it.  With a clip being loaded for it, a browser holds at most this +
+#: ``CLIP_MAX_BYTES`` (4.5 MB) of the decoder's memory.
+CLIENT_BUFFER_BYTES = 7 << 19
+#: Recent events a browser gets when it joins.
+JOIN_EVENTS = 32
 #: Messages a browser may send: a bucket of this many, refilled at ``MESSAGE_RATE`` a second.
 MESSAGE_BURST = 20
 MESSAGE_RATE = 10.0
@@ -155,7 +160,7 @@ def joint_marks(skeleton: Skeleton) -> Callable[[np.ndarray], np.ndarray]:
     def marks(channel_marks: np.ndarray) -> np.ndarray:
         channel_marks = np.asarray(channel_marks, dtype=np.uint8)
         if len(channel_marks) != total or not len(owners) or not channel_marks.any():
-            return received  # the common case: every channel received (read only)
+            return received  # every channel received (read only)
         out = np.maximum.reduceat(channel_marks, starts)[pick]
         out[unowned] = 0
         return out
@@ -197,10 +202,18 @@ class StreamState:
     closed: bool = False
     played: int | None = None  # the frame of the last pose sent (view thread)
 
-    def next_poses(self, limit: int, now: float) -> list[bytes]:
-        """The next poses to play out, at most ``limit``: the frames after the last one sent,
-        in order, skipping ahead so that no more than ``PLAYOUT_LAG`` newer ones are left
-        behind (a new browser starts that far behind the newest); []: nothing new."""
+    def __post_init__(self) -> None:
+        joints = len(self.skeleton)
+        self._head = struct.pack("<BBHI", POSE, PROTOCOL, joints, self.stream_id)
+        self._pad = bytes(-joints % 4)  # the next record's floats stay 4-byte aligned
+        self._received = bytes(joints) + self._pad
+        self._unmarked = bytes(self.skeleton.num_channels)
+
+    def next_poses(self, limit: int, now: float) -> list[bytes | memoryview]:
+        """The next poses to play out, at most ``limit``, as the pieces of their records: the
+        frames after the last one sent, in order, skipping ahead so that no more than
+        ``PLAYOUT_LAG`` newer ones are left behind (a new browser starts that far behind the
+        newest); []: nothing new.  Four pieces a pose."""
         recent = self.recent
         if not recent or (self.played is not None and recent[-1][0] <= self.played):
             return []
@@ -211,21 +224,26 @@ class StreamState:
             max(0, len(newer) - 1 - PLAYOUT_LAG)
         chosen = newer[start:start + limit]
         self.played = chosen[-1][0]
-        return [self._pose_message(*entry, now) for entry in chosen]
+        # The decoded channels as they are (the browser does the kinematics: the decoder's
+        # thread must not pay ~1 ms of numpy per frame and stream for it), converted at once
+        channels = memoryview(np.array([entry[1] for entry in chosen], "<f4")).cast("B")
+        size = len(channels) // len(chosen)
+        pieces: list[bytes | memoryview] = []
+        for k, (index, _, marks, delay, decoded_at) in enumerate(chosen):
+            # the delay is the frame's age now: its wait in the ring and the batching included
+            pieces += (self._head, _POSE_TAIL.pack(
+                index & 0xFFFFFFFF, math.nan if delay is None else delay + (now - decoded_at),
+                size // 4, 0), channels[k * size:(k + 1) * size], self._joint_marks(marks))
 
-    def _pose_message(self, index: int, channels: np.ndarray, marks: np.ndarray | None,
-                      delay: float | None, decoded_at: float, now: float) -> bytes:
-        """The decoded channels as they are (the browser does the kinematics: the decoder's
-        thread must not pay ~1 ms of numpy per frame and stream for it) and the joint marks;
-        the delay is the frame's age now, its wait in the ring and the batching included."""
-        joint = self.marks_of(marks) if marks is not None else np.zeros(len(self.skeleton),
-                                                                        np.uint8)
-        head = _POSE_HEAD.pack(POSE, PROTOCOL, len(self.skeleton), self.stream_id,
-                               index & 0xFFFFFFFF,
-                               math.nan if delay is None else delay + (now - decoded_at),
-                               len(channels), 0)
-        pad = b"\0" * (-len(joint) % 4)  # the next record's floats stay 4-byte aligned
-        return head + np.asarray(channels, "<f4").tobytes() + joint.tobytes() + pad
+        return pieces
+
+    def _joint_marks(self, marks: np.ndarray | None) -> bytes:
+        """The record's ``u8[J]`` marks and padding (the common case, every channel received,
+        is told by a bytes compare: numpy's ``any()`` costs 10×)."""
+        if marks is None or (isinstance(marks, np.ndarray) and marks.dtype == np.uint8
+                             and marks.tobytes() == self._unmarked):
+            return self._received
+        return self.marks_of(marks).tobytes() + self._pad
 
     def stats(self) -> dict:
         meter, delay = self.meter, self.delay
@@ -239,26 +257,21 @@ class StreamState:
 
 
 class Client:
-    """One browser: its connection, control queue and the newest poses not yet sent to it."""
+    """One browser: its connection, what it may still send, and since when it is backed up."""
 
     def __init__(self, ws: ServerConnection, tab: str = "") -> None:
         self.ws = ws
         self.tab = tab  # the page's browser tab ("": not named)
         self.peer = _peer_host(ws)
-        self.control: asyncio.Queue = asyncio.Queue(CONTROL_QUEUE)
-        self.queued_bytes = 0
-        self.poses: bytes | None = None  # a newer tick's replaces it: a slow browser skips
-        self.wake = asyncio.Event()
         self.tokens = float(MESSAGE_BURST)
         self.refilled = time.monotonic()
         self.malformed = 0
         self.playing = False
         self.dropped = False
-        self.sending_since: float | None = None
+        self.backed_up_since: float | None = None  # unsent bytes above WRITE_LIMIT_BYTES
 
-    def take(self, message: str | bytes) -> str | bytes:
-        self.queued_bytes -= len(message)
-        return message
+    def unsent(self) -> int:
+        return self.ws.transport.get_write_buffer_size()
 
     def allow_message(self) -> bool:
         now = time.monotonic()
@@ -380,6 +393,10 @@ class LiveView(Output):
     # ------------------------------------------------------------ the view's thread
 
     def _run(self) -> None:
+        try:  # the kernel's thread name too: per-thread CPU (/proc, top -H, py-spy) names it
+            Path(f"/proc/self/task/{threading.get_native_id()}/comm").write_text("live-view")
+        except OSError:
+            pass
         asyncio.set_event_loop(self._loop)
         try:
             self._loop.run_until_complete(self._main())
@@ -393,8 +410,9 @@ class LiveView(Output):
         self._stop = asyncio.Event()
         self._period = max(MESSAGE_INTERVAL_S, 1.0 / self.settings.max_fps)
         self._per_message = max(1, round(self.settings.max_fps * self._period))
-        self._due = 0.0
-        self._player: asyncio.TimerHandle | None = None  # the next playout tick
+        self._due = self._next_second = self._next_stats = time.monotonic()
+        self._watched = False  # ticking every message interval (else once a second)
+        self._ticker: asyncio.TimerHandle | None = None
         server = await serve(self._client, self.host or None, self.port,
                              process_request=self._http, max_size=MAX_MESSAGE_BYTES,
                              max_queue=MAX_QUEUE, write_limit=WRITE_LIMIT_BYTES,
@@ -410,81 +428,97 @@ class LiveView(Output):
             self.events_address = transport.get_extra_info("sockname")[:2]
         self.sessions = await self._loop.run_in_executor(None, self._scan_sessions)
         self._ready.set()
-        ticker = asyncio.create_task(self._tick())
+        self._ticker = self._loop.call_at(self._due + 1.0, self._tick)
         try:
             await self._stop.wait()
         finally:
-            ticker.cancel()
-            if self._player is not None:
-                self._player.cancel()
+            self._ticker.cancel()
             if transport is not None:
                 transport.close()
             server.close()
             await server.wait_closed()
 
-    def _start_playout(self) -> None:
-        if self._player is None:
-            self._due = self._loop.time()
-            self._player = self._loop.call_at(self._due + self._period, self._playout)
+    def _watch(self) -> None:
+        """A browser joined: tick every message interval from now on."""
+        if not self._watched:
+            self._watched = True
+            self._ticker.cancel()
+            self._due = time.monotonic()
+            self._ticker = self._loop.call_at(self._due + self._period, self._tick)
 
-    def _playout(self) -> None:
-        """Every message interval while a browser is connected: each stream's next poses (at
-        most ``max_fps`` × the interval), all in one message, encoded once and handed to every
-        browser's sender (a newer message replaces one not yet sent: a slow browser skips).
-        A timer callback rescheduled first, rather than a task sleeping in a loop: a tick is
-        one callback (no future, no task step), and none is scheduled while nobody watches."""
-        self._player = None
-        if not self.clients:
-            return  # asleep; the next browser to join starts it again
-        self._due = max(self._due + self._period, self._loop.time())
-        self._player = self._loop.call_at(self._due, self._playout)
+    def _tick(self) -> None:
+        """The view's one timer (the loop's clock is ``time.monotonic``): every message
+        interval while a browser is connected, once a second otherwise.  Each stream's next
+        poses (at most ``max_fps`` × the interval), all in one message, encoded once; every
+        ``STATS_INTERVAL_S`` the figures too, the two written to a browser at once (a socket
+        write and a wakeup cost more than their bytes: one of each a tick).  A browser whose
+        unsent bytes are above ``WRITE_LIMIT_BYTES`` skips the poses."""
         now = time.monotonic()
-        poses = [pose for state in list(self.streams.values())
-                 for pose in state.next_poses(self._per_message, now)]
-        if not poses:
-            return
-        message = b"".join(poses)
-        for client in list(self.clients):
-            client.poses = message
-            client.wake.set()
-        self.served["poses"] += len(poses)
-
-    async def _tick(self) -> None:
-        second = time.monotonic()
-        while True:
-            await asyncio.sleep(STATS_INTERVAL_S)
-            now = time.monotonic()
+        self._watched = bool(self.clients)
+        self._due = max(self._due + (self._period if self._watched else 1.0), now)
+        self._ticker = self._loop.call_at(self._due, self._tick)
+        if now >= self._next_second:
+            self._next_second = max(self._next_second + 1.0, now - 1.0)
+            for state in list(self.streams.values()):
+                state.meter.tick()
+        if not self._watched:
+            return  # a browser that joins gets figures made for it
+        stats = None
+        if now >= self._next_stats:
+            self._next_stats = max(self._next_stats + STATS_INTERVAL_S, now)
             self._drop_stuck(now)
-            if now - second >= 1.0:
-                second = now
-                for state in list(self.streams.values()):
-                    state.meter.tick()
-            if not self.clients:
-                continue  # a browser that joins gets figures made for it
-            text = self._stats_text()
-            for client in list(self.clients):
-                self._queue(client, text)
+            stats = self._stats_text()
+        pieces = [piece for state in list(self.streams.values())
+                  for piece in state.next_poses(self._per_message, now)]
+        message = b"".join(pieces) if pieces else None
+        for client in list(self.clients):
+            self._write(client, stats, message if client.unsent() < WRITE_LIMIT_BYTES else None)
+        self.served["poses"] += len(pieces) // 4
 
     def _stats_text(self) -> str:
         return json.dumps({"type": "stats", "streams": [s.stats() for s in
                                                         list(self.streams.values())],
                            "view": self.counters()}, separators=(",", ":"))
 
-    def _queue(self, client: Client, message: str | bytes) -> None:
-        if client.queued_bytes + len(message) > CONTROL_QUEUE_BYTES or client.control.full():
-            if not client.dropped:
-                client.dropped = True
-                self.refused["slow"] += 1
-                client.ws.transport.abort()
+    def _write(self, client: Client, *messages: str | bytes | None) -> None:
+        """The messages (None: none) framed and handed to the browser's socket now, in one
+        write; what the socket does not take at once waits in its transport's buffer, bounded
+        by dropping the browser."""
+        ws = client.ws
+        messages = [m for m in messages if m is not None]
+        if not messages or client.dropped or ws.protocol.state is not State.OPEN:
+            return  # closing: its reader finds out and ends
+        if client.unsent() + sum(len(m) for m in messages) > CLIENT_BUFFER_BYTES:
+            self._drop(client)
             return
-        client.queued_bytes += len(message)
-        client.control.put_nowait(message)
-        client.wake.set()
+        try:
+            for message in messages:
+                if isinstance(message, str):
+                    ws.protocol.send_text(message.encode())
+                else:
+                    ws.protocol.send_binary(message)
+            data = ws.protocol.data_to_send()
+            if all(data):  # b"": the end of the stream (only after a close: never here)
+                ws.transport.write(b"".join(data))
+            else:
+                for chunk in data:
+                    if chunk:
+                        ws.transport.write(chunk)
+                    else:
+                        ws.transport.close()
+        except (InvalidState, OSError):
+            pass  # closing, as above
+
+    def _drop(self, client: Client) -> None:
+        if not client.dropped:
+            client.dropped = True
+            self.refused["slow"] += 1
+            client.ws.transport.abort()
 
     def _broadcast(self, message: dict) -> None:
         text = json.dumps(message, separators=(",", ":"))
         for client in list(self.clients):
-            self._queue(client, text)
+            self._write(client, text)
 
     def _announce(self, message: dict) -> None:
         self._broadcast(message)
@@ -595,9 +629,9 @@ class LiveView(Output):
             self._closing.add(closing)  # held until done (the loop keeps only weak ones)
             closing.add_done_callback(self._closing.discard)
         self.clients.add(client)
-        self._start_playout()
+        self._watch()
         self.served["clients"] += 1
-        self._queue(client, json.dumps({"type": "hello", "protocol": PROTOCOL,
+        self._write(client, json.dumps({"type": "hello", "protocol": PROTOCOL,
                                         "max_fps": self.settings.max_fps, "units": "cm",
                                         "message_interval_s": self._period,
                                         "frames_per_message": self._per_message,
@@ -605,55 +639,34 @@ class LiveView(Output):
                                                    "messages_per_s": MESSAGE_RATE,
                                                    "burst": MESSAGE_BURST}}))
         for state in list(self.streams.values()):
-            self._queue(client, json.dumps(skeleton_message(
+            self._write(client, json.dumps(skeleton_message(
                 state.stream_id, state.skeleton, fps=state.fps, method=state.method,
                 closed=state.closed)))
-        self._queue(client, json.dumps({"type": "sessions", "files": self.sessions}))
-        for event in list(self.recent_events)[-CONTROL_QUEUE // 2:]:
-            self._queue(client, json.dumps(event))
-        self._queue(client, self._stats_text())
-        sender = asyncio.create_task(self._send_loop(client))
+        self._write(client, json.dumps({"type": "sessions", "files": self.sessions}))
+        for event in list(self.recent_events)[-JOIN_EVENTS:]:
+            self._write(client, json.dumps(event))
+        self._write(client, self._stats_text())
         try:
             async for message in ws:
                 await self._message(client, message)
         except ConnectionClosed:
             pass
         finally:
-            sender.cancel()
             self.clients.discard(client)
-
-    async def _send(self, client: Client, message: str | bytes) -> None:
-        # no wait_for per message (a task each): the ticker drops a send stuck too long
-        client.sending_since = time.monotonic()
-        await client.ws.send(message)
-        client.sending_since = None
 
     def _drop_stuck(self, now: float) -> None:
         for client in list(self.clients):
-            since = client.sending_since
-            if since is not None and now - since > SEND_TIMEOUT_S and not client.dropped:
-                client.dropped = True
-                self.refused["slow"] += 1
-                client.ws.transport.abort()
-
-    async def _send_loop(self, client: Client) -> None:
-        """Control messages in order, then the newest poses; woken by either."""
-        try:
-            while True:
-                await client.wake.wait()
-                client.wake.clear()
-                while not client.control.empty():
-                    await self._send(client, client.take(client.control.get_nowait()))
-                poses, client.poses = client.poses, None
-                if poses is not None:
-                    await self._send(client, poses)
-        except (ConnectionClosed, asyncio.CancelledError):
-            return
+            if client.unsent() < WRITE_LIMIT_BYTES:
+                client.backed_up_since = None
+            elif client.backed_up_since is None:
+                client.backed_up_since = now
+            elif now - client.backed_up_since > SEND_TIMEOUT_S:
+                self._drop(client)
 
     async def _message(self, client: Client, message: str | bytes) -> None:
         if not client.allow_message():
             self.refused["rate"] += 1
-            self._queue(client, json.dumps({"type": "error", "reason": "rate",
+            self._write(client, json.dumps({"type": "error", "reason": "rate",
                                             "detail": f"at most {MESSAGE_RATE:g} messages/s"}))
             return
         try:
@@ -663,7 +676,7 @@ class LiveView(Output):
             if not isinstance(request, dict) or request.get("type") not in ("play", "ping"):
                 raise ValueError("expected {\"type\": \"play\" | \"ping\", ...}")
             if request["type"] == "ping":
-                self._queue(client, json.dumps({"type": "pong", "t": time.time()}))
+                self._write(client, json.dumps({"type": "pong", "t": time.time()}))
                 return
             name = request.get("file")
             request_id = request.get("id", 0)
@@ -673,14 +686,14 @@ class LiveView(Output):
         except ValueError as exc:  # JSONDecodeError is one
             self.refused["malformed"] += 1
             client.malformed += 1
-            self._queue(client, json.dumps({"type": "error", "reason": "malformed",
+            self._write(client, json.dumps({"type": "error", "reason": "malformed",
                                             "detail": str(exc)[:200]}))
             if client.malformed >= MAX_MALFORMED:
                 await client.ws.close(1008, "too many malformed messages")
             return
         if name not in {s["bvh"] for s in self.sessions} or client.playing:
             self.refused["play"] += 1
-            self._queue(client, json.dumps({"type": "error", "reason": "play",
+            self._write(client, json.dumps({"type": "error", "reason": "play",
                                             "detail": "no such session, or one is loading"}))
             return
         client.playing = True
@@ -689,14 +702,14 @@ class LiveView(Output):
                                                             self.output_dir / name, request_id)
         except Exception as exc:  # noqa: BLE001 - a damaged file is refused, never fatal
             self.refused["play"] += 1
-            self._queue(client, json.dumps({"type": "error", "reason": "play",
+            self._write(client, json.dumps({"type": "error", "reason": "play",
                                             "detail": f"{name}: {exc}"[:200]}))
             return
         finally:
             client.playing = False
         self.served["clips"] += 1
-        self._queue(client, json.dumps(header))
-        self._queue(client, body)
+        self._write(client, json.dumps(header))
+        self._write(client, body)
 
 
 def _tab_of(query: dict[str, list[str]]) -> str | None:
