@@ -284,8 +284,8 @@ def test_decoded_frames_reach_the_browser_with_what_its_kinematics_needs(served,
     with connect(url) as ws:
         hello = receive_json(ws, "hello")
         assert hello["protocol"] == 2 and hello["units"] == "cm"
-        # max_fps 30 in messages 10 a second: 3 frames a stream and message at most
-        assert hello["message_interval_s"] == 0.1 and hello["frames_per_message"] == 3
+        # max_fps 30 in messages 5 a second: 6 frames a stream and message at most
+        assert hello["message_interval_s"] == 0.2 and hello["frames_per_message"] == 6
         for d in datagrams_of(motion, 0x51):
             service.feed(d, now=time.monotonic(), peer=("127.0.0.9", 4000))
             service.service_sessions(time.monotonic())
@@ -303,7 +303,7 @@ def test_decoded_frames_reach_the_browser_with_what_its_kinematics_needs(served,
         assert channels == motion.skeleton.num_channels
         records.append((frame, delay, at))
         at += 20 + 4 * channels + joints + (-joints % 4)
-    assert at == len(pose) and 1 <= len(records) <= 3
+    assert at == len(pose) and 1 <= len(records) <= 6
     frames = [r[0] for r in records]
     assert frames == list(range(frames[0], frames[0] + len(frames)))
     for frame, _delay, at in records:

@@ -99,11 +99,11 @@ MAX_SESSIONS = 100
 MAX_SUMMARY_BYTES = 64 << 10
 #: Decoded frames kept per stream for the browsers to play out (the decoder delivers them in
 #: batches), and how far behind the newest a browser may fall before it skips ahead.
-PLAYOUT_FRAMES = 16
+PLAYOUT_FRAMES = 32
 PLAYOUT_LAG = 6
 #: Pose messages go out this often (or at ``max_fps`` when that is slower), each carrying
 #: ``max_fps`` × this many frames per stream at most.
-MESSAGE_INTERVAL_S = 0.1
+MESSAGE_INTERVAL_S = 0.2
 #: What a page names its browser tab with (``/ws?tab=``): 16 lowercase hex digits.
 TAB_ID = re.compile(r"[0-9a-f]{16}")
 #: The close code a connection replaced by a newer one of the same tab gets.
