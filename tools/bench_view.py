@@ -11,10 +11,15 @@ decode``) receiving 8 streams at 30 fps through a Gilbert loss process:
    WebGL competes for the 2 cores: when the decoder is starved its socket drops datagrams (the
    table shows datagrams in/sent) and fewer datagrams cost less, so only runs with every
    datagram in compare like with like;
-2. a browser that stops reading (a WebSocket client that never reads while asking for the
+2. the view's cost in the decoder's own thread, timed call by call (``--parts hooks``): the
+   same datagrams fed to an in-process decoder with ``[view]`` on, its ``datagram`` and
+   ``frames`` hooks timed with the thread's CPU clock (less at the mercy of the box's load than
+   the whole process's CPU; with the view thread's share from 1. it estimates the rise from
+   its parts);
+3. a browser that stops reading (a WebSocket client that never reads while asking for the
    largest recorded session again and again): the decoder's resident memory while it lasts
    and whether it is dropped — the goal is ≤ 8 MB and dropped;
-3. page load to the first rendered skeleton (navigation start → the first frame drawn after
+4. page load to the first rendered skeleton (navigation start → the first frame drawn after
    the first pose), in Chromium on loopback, with the streams live — the goal is ≤ 1 s; the
    page's own marks (performance.now(), from navigation start) say where the time went: the
    module evaluated, the WebSocket open, the first skeleton message handled, the first pose
@@ -26,7 +31,7 @@ last lines say PASS or FAIL for each goal.
 
     .venv/bin/python tools/bench_view.py [--seconds 20] [--streams 8] [--repeats 3]
                                          [--viewers python,chromium]
-                                         [--parts cpu,stalled,page] [--json]
+                                         [--parts cpu,hooks,stalled,page] [--json]
 """
 
 from __future__ import annotations
@@ -305,6 +310,61 @@ def stalled_run(streams: list, loss: float, burst: float, work: Path, hold_s: fl
             "decoder_log_errors": log.count(" ERROR ")}
 
 
+def hooks_run(streams: list, loss: float, burst: float, work: Path) -> dict:
+    """CPU (the thread's clock) of the view's hooks in the decoder's thread, per decoded frame,
+    and of that thread's whole feed, the streams fed as fast as it takes them."""
+    from gateway.config import parse_decoder_config
+    from gateway.daemon.decoder import DecoderService
+    from gateway.daemon.systemd import Notifier
+
+    clock = time.thread_time_ns
+    config = parse_decoder_config({"network": {"listen": "127.0.0.1:0"},
+                                   "sessions": {"output_dir": str(work)},
+                                   "view": {"enabled": True, "listen": "127.0.0.1:0"}})
+    service = DecoderService(config, Notifier(""))
+    spent = {"datagram": [0, 0], "frames": [0, 0], "timer": [0, 0]}
+
+    def timed(name: str, hook):
+        box = spent[name]
+
+        def call(*args):
+            began = clock()
+            hook(*args)
+            box[0] += clock() - began
+            box[1] += 1
+        return call
+
+    outputs = service.outputs
+    outputs.datagram = timed("datagram", outputs.datagram)
+    outputs.frames = timed("frames", outputs.frames)
+    timer = timed("timer", lambda *args: None)  # the timing's own cost, taken off below
+    losses = [TraceLoss("gilbert", loss, burst, 11 + k) for k in range(len(streams))]
+    try:
+        start, began = time.monotonic(), clock()
+        for n in range(len(streams[0])):
+            now = start + n / 30.0
+            for stream, drop in zip(streams, losses, strict=True):
+                for datagram in stream[n]:
+                    if not drop.drop():
+                        service.feed(datagram, now=now, peer=("127.0.0.1", 5000))
+                        timer(datagram)
+            service.service_sessions(now)
+        total = clock() - began - spent["timer"][0]
+    finally:
+        outputs.close()
+        service.receiver.close()
+    frames = sum(len(s) for s in streams)
+    overhead = spent["timer"][0] / max(spent["timer"][1], 1)
+    out = {"frames": frames, "thread_us_per_frame": round(total / frames / 1e3, 1)}
+    for name in ("datagram", "frames"):
+        ns, calls = spent[name]
+        out[f"{name}_calls"] = calls
+        out[f"{name}_us_per_frame"] = round((ns - calls * overhead) / frames / 1e3, 2)
+    view = out["datagram_us_per_frame"] + out["frames_us_per_frame"]
+    out["hooks_share"] = round(view / (out["thread_us_per_frame"] - view), 4)
+    return out
+
+
 PAGE_MARKS = ("moduleDoneAt", "socketOpenAt", "firstSkeletonAt", "firstPoseAt", "firstRenderAt")
 
 
@@ -351,13 +411,13 @@ def main() -> int:
                         help="the viewers of the view-on CPU runs: python, chromium")
     parser.add_argument("--loss", type=float, default=0.2)
     parser.add_argument("--burst", type=float, default=6.0)
-    parser.add_argument("--parts", default="cpu,stalled,page",
-                        help="which measurements: cpu, stalled, page (comma separated)")
+    parser.add_argument("--parts", default="cpu,hooks,stalled,page",
+                        help="which measurements: cpu, hooks, stalled, page (comma separated)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     parts = set(args.parts.split(","))
-    if not parts <= {"cpu", "stalled", "page"}:
-        parser.error(f"--parts {args.parts!r}: choose from cpu, stalled, page")
+    if not parts <= {"cpu", "hooks", "stalled", "page"}:
+        parser.error(f"--parts {args.parts!r}: choose from cpu, hooks, stalled, page")
     viewers = args.viewers.split(",")
     if not viewers or not set(viewers) <= {"python", "chromium"}:
         parser.error(f"--viewers {args.viewers!r}: choose from python, chromium")
@@ -376,6 +436,13 @@ def main() -> int:
         if plan:
             result["cpu_runs"].append(decode_run(streams, False, 0, args.loss, args.burst,
                                                  tmp / "cpulast"))
+        if "hooks" in parts:
+            load_before = os.getloadavg()[0]
+            runs = [hooks_run(streams, args.loss, args.burst, tmp / f"hooks{k}")
+                    for k in range(3)]
+            result["hooks"] = {"runs": runs, "hooks_share_median": statistics.median(
+                r["hooks_share"] for r in runs), "load_before": round(load_before, 2),
+                "load_after": round(os.getloadavg()[0], 2)}
         if "stalled" in parts:
             result["stalled"] = stalled_run(streams, args.loss, args.burst, tmp / "stalled",
                                             hold_s=8.0)
@@ -462,6 +529,21 @@ def print_table(args, result: dict) -> None:
               f"{100 * c['max']:+.1f} %) of {c['complete_runs'] or c['runs']} runs "
               f"({c['complete_runs']}/{c['runs']} with every datagram in); the view thread "
               f"{100 * c['view_thread_share_median']:.1f} % (median); goal ≤ +10 %")
+    if "hooks" in result:
+        h = result["hooks"]
+        for r in h["runs"]:
+            print(f"decoder thread, in process: {r['thread_us_per_frame']} µs a frame, of it the "
+                  f"view's hooks datagram {r['datagram_us_per_frame']} + frames "
+                  f"{r['frames_us_per_frame']} µs ({100 * r['hooks_share']:.1f} % over the "
+                  "rest)")
+        print(f"view's hooks in the decoder thread: median {100 * h['hooks_share_median']:.1f} %"
+              f" (load {h['load_before']:.1f}→{h['load_after']:.1f})")
+        for kind in ("python", "chromium"):
+            if f"cpu_rise_{kind}" in result:
+                share = result[f"cpu_rise_{kind}"]["view_thread_share_median"]
+                print(f"rise from its parts, 2 {kind} viewers: view thread "
+                      f"{100 * share:.1f} % + hooks {100 * h['hooks_share_median']:.1f} % = "
+                      f"{100 * (share + h['hooks_share_median']):+.1f} %")
     if "stalled" in result:
         s = result["stalled"]
         for phase in ("reading", "stalled"):

@@ -45,6 +45,7 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import resources
+from itertools import repeat
 from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qs, urlsplit
@@ -193,11 +194,14 @@ class StreamState:
     marks_of: Callable[[np.ndarray], np.ndarray]
     source: str = ""
     meter: LossMeter = field(default_factory=LossMeter)
-    #: the newest decoded frames, (frame index, channels (C,), marks (C,) or None, delay s
-    #: at decode, monotonic time of decode): the decoder hands them over in batches, the
-    #: playout sends them on in order, a few per message
+    #: the newest decoded frames, ((frame index, channels (C,)), marks (C,) or None): the
+    #: decoder hands them over in batches, the playout sends them on in order, a few per
+    #: message
     recent: deque = field(default_factory=lambda: deque(maxlen=PLAYOUT_FRAMES))
-    delay: float | None = None
+    delay: float | None = None  # capture → decode of the newest frame
+    origin: float | None = None  # the decoder's send clock: frame 0's capture, monotonic s
+    #: the decoder's own counters while the stream lives (copied when figures are made), a
+    #: copy once it closed
     counters: dict = field(default_factory=dict)
     closed: bool = False
     played: int | None = None  # the frame of the last pose sent (view thread)
@@ -219,20 +223,21 @@ class StreamState:
             return []
         after = self.played
         newer = [entry for entry in list(recent)  # one C call: a consistent copy under the GIL
-                 if after is None or entry[0] > after]
+                 if after is None or entry[0][0] > after]
         start = max(0, len(newer) - limit - PLAYOUT_LAG) if after is not None else \
             max(0, len(newer) - 1 - PLAYOUT_LAG)
         chosen = newer[start:start + limit]
-        self.played = chosen[-1][0]
+        self.played = chosen[-1][0][0]
         # The decoded channels as they are (the browser does the kinematics: the decoder's
         # thread must not pay ~1 ms of numpy per frame and stream for it), converted at once
-        channels = memoryview(np.array([entry[1] for entry in chosen], "<f4")).cast("B")
+        channels = memoryview(np.array([frame[1] for frame, _ in chosen], "<f4")).cast("B")
         size = len(channels) // len(chosen)
+        origin, fps = self.origin, self.fps
         pieces: list[bytes | memoryview] = []
-        for k, (index, _, marks, delay, decoded_at) in enumerate(chosen):
+        for k, ((index, _), marks) in enumerate(chosen):
             # the delay is the frame's age now: its wait in the ring and the batching included
             pieces += (self._head, _POSE_TAIL.pack(
-                index & 0xFFFFFFFF, math.nan if delay is None else delay + (now - decoded_at),
+                index & 0xFFFFFFFF, math.nan if origin is None else now - (origin + index / fps),
                 size // 4, 0), channels[k * size:(k + 1) * size], self._joint_marks(marks))
 
         return pieces
@@ -249,7 +254,7 @@ class StreamState:
         meter, delay = self.meter, self.delay
         return {"stream": self.stream_id, "source": self.source, "method": self.method,
                 "fps": self.fps, "joints": len(self.skeleton), "closed": self.closed,
-                "counters": shown_counters(self.counters),
+                "counters": shown_counters(dict(self.counters)),
                 "loss_rate": meter.loss_rate, "mean_burst": meter.mean_burst,
                 "datagrams_judged": meter.received + meter.lost,
                 "delay_s": None if delay is None else round(delay, 4),
@@ -346,15 +351,15 @@ class LiveView(Output):
             self.streams[stream_id] = state
             self._call(self._announce, skeleton_message(stream_id, skeleton, fps=state.fps,
                                                         method=state.method))
-        origin = decoder.send_origin
-        aligned = len(marks) == len(frames)
-        for k, (index, channels) in enumerate(frames[-PLAYOUT_FRAMES:], len(frames) - min(
-                len(frames), PLAYOUT_FRAMES)):
-            delay = None if origin is None else now - (origin + index / state.fps)
-            state.recent.append((index, channels, marks[k] if aligned else None, delay, now))
-        if frames and not decoder.ended:  # the last frames wait for the end, not for the wire
-            state.delay = state.recent[-1][3]
-        state.counters = dict(decoder.counters)
+        state.counters = decoder.counters
+        if not frames:
+            return
+        origin = state.origin = decoder.send_origin
+        newest = frames[-PLAYOUT_FRAMES:]  # (index, channels); one C call per batch below
+        state.recent.extend(zip(newest, marks[-len(newest):] if len(marks) == len(frames)
+                                else repeat(None), strict=False))
+        if origin is not None and not decoder.ended:  # the last frames wait for the end
+            state.delay = now - (origin + frames[-1][0] / state.fps)
 
     def stream_closed(self, stream_id: int, decoder: Any, bvh: Path | None, now: float) -> None:
         state = self.streams.get(stream_id)
