@@ -291,6 +291,7 @@ def test_decoded_frames_reach_the_browser_with_what_its_kinematics_needs(served,
             service.service_sessions(time.monotonic())
         skeleton = receive_json(ws, "skeleton")
         pose = receive_binary(ws, view_module.POSE)
+        later = receive_binary(ws, view_module.POSE)  # the playout carries on where it was
     assert skeleton["stream"] == 0x51 and skeleton["joints"] == motion.skeleton.names
     assert skeleton["channels"] == [list(j.channels) for j in motion.skeleton.joints]
     assert np.allclose(skeleton["offsets"], motion.skeleton.offsets, atol=1e-6)
@@ -306,6 +307,7 @@ def test_decoded_frames_reach_the_browser_with_what_its_kinematics_needs(served,
     assert at == len(pose) and 1 <= len(records) <= 6
     frames = [r[0] for r in records]
     assert frames == list(range(frames[0], frames[0] + len(frames)))
+    assert struct.unpack_from("<I", later, 8)[0] == frames[-1] + 1  # the next frame, next
     for frame, _delay, at in records:
         decoded = np.frombuffer(pose, "<f4", channels, at + 20).astype(np.float64)
         # the reference: the clip's frame through the scipy (non-fast) kinematics; v2

@@ -219,7 +219,7 @@ class StreamState:
         ``PLAYOUT_LAG`` newer ones are left behind (a new browser starts that far behind the
         newest); []: nothing new.  Four pieces a pose."""
         recent = self.recent
-        if not recent or (self.played is not None and recent[-1][0] <= self.played):
+        if not recent or (self.played is not None and recent[-1][0][0] <= self.played):
             return []
         after = self.played
         newer = [entry for entry in list(recent)  # one C call: a consistent copy under the GIL
