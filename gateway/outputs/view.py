@@ -417,6 +417,7 @@ class LiveView(Output):
         self._per_message = max(1, round(self.settings.max_fps * self._period))
         self._due = self._next_second = self._next_stats = time.monotonic()
         self._watched = False  # ticking every message interval (else once a second)
+        self._last_poses: bytes | None = None
         self._ticker: asyncio.TimerHandle | None = None
         server = await serve(self._client, self.host or None, self.port,
                              process_request=self._http, max_size=MAX_MESSAGE_BYTES,
@@ -476,6 +477,8 @@ class LiveView(Output):
         pieces = [piece for state in list(self.streams.values())
                   for piece in state.next_poses(self._per_message, now)]
         message = b"".join(pieces) if pieces else None
+        if message is not None:
+            self._last_poses = message  # a browser that joins starts with these
         for client in list(self.clients):
             self._write(client, stats, message if client.unsent() < WRITE_LIMIT_BYTES else None)
         self.served["poses"] += len(pieces) // 4
@@ -650,7 +653,7 @@ class LiveView(Output):
         self._write(client, json.dumps({"type": "sessions", "files": self.sessions}))
         for event in list(self.recent_events)[-JOIN_EVENTS:]:
             self._write(client, json.dumps(event))
-        self._write(client, self._stats_text())
+        self._write(client, self._stats_text(), self._last_poses)
         try:
             async for message in ws:
                 await self._message(client, message)
