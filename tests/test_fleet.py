@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 from mqtt_helpers import Recorder
 from test_mqtt_daemons import decoder_toml, gateway_toml, last_status
 from wire_helpers import assert_lossless
@@ -108,35 +109,244 @@ def test_senders_are_spread_over_the_workers_and_keep_theirs():
     assert unframe(b"", 0, []) == 0
 
 
-def test_a_dead_worker_stops_the_decoder_for_systemd_to_restart(tmp_path, broker):
+def test_the_kernel_steers_each_stream_to_socket_id_mod_n():
+    """A SO_REUSEPORT group of 3 on loopback with the steering program: real datagrams of wire
+    v1, v2 and v3 reach socket (stream id % 3), the id read back by the packet parser (the
+    independent reference for the offset); [auth] envelopes, encrypted or not, reach socket
+    (salt's first word % 3); short and foreign datagrams are each received exactly once."""
+    import os
+    import socket
+    import time
+
+    from gateway.auth import Sealer, generate_key
+    from gateway.daemon.workers import steer
+    from gateway.stream.encoder import StreamEncoder
+    from gateway.stream.packet import peek_stream_id
+    from gateway.stream.params import StreamParams
+    from gateway.stream.transport import reuseport_group
+
+    clip = resample(read_bvh(FIXTURES / CLIPS[0]), 30.0)
+    group = reuseport_group("127.0.0.1:0", 3)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        steer(group)
+        for sock in group:
+            sock.setblocking(False)
+        address = group[0].getsockname()
+        expected: dict[bytes, int] = {}
+        for k, method in enumerate(("interleaved", "v2", "v3", "v2", "v3", "interleaved")):
+            encoder = StreamEncoder(clip.skeleton, clip.fps, StreamParams(method=method),
+                                    0x7000 + 37 * k, seed=k)
+            datagrams = [d for row in clip.channels[:12] for d in encoder.push(row)]
+            datagrams += encoder.header_datagrams()[:1]
+            for d in datagrams[:20]:
+                assert peek_stream_id(d) == 0x7000 + 37 * k
+                expected[d] = (0x7000 + 37 * k) % 3
+        plain = list(expected)[:40]
+        for k in range(6):
+            sealer = Sealer(generate_key(9), encrypt=k % 2 == 0)
+            for d in plain[k::6][:3]:
+                sealed = sealer.seal(d)
+                expected[sealed] = int.from_bytes(sealer.salt[:4], "big") % 3
+        assert len(set(expected.values())) == 3
+        foreign = [b"", b"MG", b"MA\x02\x00\x00\x01abc", os.urandom(60), b"GET / HTTP/1.1\r\n"]
+        for d in list(expected) + foreign:
+            tx.sendto(d, address)
+        got: list[list[bytes]] = [[], [], []]
+        end = time.monotonic() + 5.0
+        while sum(map(len, got)) < len(expected) + len(foreign) and time.monotonic() < end:
+            for k, sock in enumerate(group):
+                try:
+                    got[k].append(sock.recv(2048))
+                except BlockingIOError:
+                    time.sleep(0.001)
+        for k, received in enumerate(got):
+            ours = [d for d in received if d in expected]
+            assert ours and all(expected[d] == k for d in ours), f"socket {k}"
+        others = sorted(d for received in got for d in received if d not in expected)
+        assert others == sorted(foreign)  # each once, on whichever socket the hash chose
+    finally:
+        tx.close()
+        for sock in group:
+            sock.close()
+
+
+def test_a_killed_worker_comes_back_on_its_socket_with_its_streams(tmp_path):
+    """Steered, 2 workers, 4 streams (ids 0x5100..0x5103: even ones on worker 0): worker 1 is
+    SIGKILLed mid-stream and forked again on its socket; its streams' later datagrams reach the
+    new worker 1 (the session it opens at their next header is its, never worker 0's), worker
+    0's streams end whole in one file each.  Dying a third time within the window stops the
+    service (exit 1), worker 0 with it."""
     import os
     import re
     import signal
+    import socket
     import time
 
+    import numpy as np
+
+    from gateway.stream.encoder import StreamEncoder
+    from gateway.stream.params import StreamParams
+
     port = free_udp_port()
-    (tmp_path / "decoder.toml").write_text(
-        decoder_toml(port, tmp_path / "decoded", broker, "host2", network="workers = 2"))
+    out = tmp_path / "decoded"
+    (tmp_path / "decoder.toml").write_text(decoder_toml_local(port, out, idle=60.0))
     notify = NotifyListener(tmp_path / "notify.sock")
     log = tmp_path / "decoder.log"
     decoder = start(["decode", "--config", str(tmp_path / "decoder.toml")], daemon_env(notify),
                     log)
+    clip = resample(read_bvh(FIXTURES / CLIPS[0]), 30.0)
+    laps = np.concatenate([clip.channels] * 2)  # 240 frames: headers at every 30
+    senders = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(4)]
+    encoders = [StreamEncoder(clip.skeleton, clip.fps, StreamParams(), 0x5100 + k, seed=k)
+                for k in range(4)]
+
+    def send(frames: range, end: bool = False) -> None:
+        for row in laps[frames.start:frames.stop]:
+            for sock, encoder in zip(senders, encoders, strict=True):
+                for datagram in encoder.push(row):
+                    sock.sendto(datagram, ("127.0.0.1", port))
+            time.sleep(0.002)
+        for sock, encoder in zip(senders, encoders, strict=True):
+            for datagram in encoder.flush() if end else ():
+                sock.sendto(datagram, ("127.0.0.1", port))
+
+    def worker_pids() -> list[int]:
+        found = re.findall(r"2 decoder workers \(steered\): (\d+), (\d+)", log.read_text())
+        return [int(p) for p in found[-1]]
+
+    def restarted(count: int) -> bool:
+        return log.read_text().count("decoder worker 1: exited (status -9); forked again") \
+            >= count
+
     try:
         notify.wait("READY=1", 30)
-        pids = [int(p) for p in re.search(r"2 decoder workers: (\d+), (\d+)",
-                                          log.read_text()).groups()]
-        os.kill(pids[1], signal.SIGKILL)
+        first = worker_pids()
+        send(range(0, 90))
+        wait_for(lambda: "worker 1: 2 streams" in (notify.lines("STATUS=") or [""])[-1], 10,
+                 "two sessions on worker 1")
+        os.kill(first[1], signal.SIGKILL)
+        wait_for(lambda: restarted(1), 10, "worker 1 forked again")
+        new = int(re.search(r"forked again as (\d+)", log.read_text()).group(1))
+        assert new != first[1] and os.path.exists(f"/proc/{first[0]}")
+        send(range(90, 240), end=True)
+        wait_for(lambda: len(list(out.glob("stream-*.json"))) >= 4, 20, "four sessions closed")
+        text = log.read_text()
+        for k in range(4):
+            opened = re.findall(rf"gateway\.decoder\.worker(\d): stream {0x5100 + k:08x}: "
+                                "new session", text)
+            assert set(opened) == {str(k % 2)}, (k, opened)  # only ever its own worker
+            assert len(opened) == 1 + k % 2  # worker 1's streams: before and after the kill
+        for path in sorted(out.glob("stream-*.bvh")):
+            summary = json.loads(path.with_suffix(".json").read_text())
+            assert summary["closed"] == "end of stream"
+            stream = int(summary["stream_id"], 16) - 0x5100
+            decoded = read_bvh(path)
+            start_at = summary["first_frame"]
+            if stream % 2 == 0:  # worker 0's: whole, in one file
+                assert start_at == 0 and decoded.frames == 240
+            else:  # worker 1's: from a header after its restart, to the end
+                assert 90 <= start_at <= 150 and start_at + decoded.frames == 240
+            assert_lossless(decoded.channels, laps[start_at:], clip.skeleton)
+        # the killed sessions' frames stay in hidden parts, finished at the next start
+        assert len(list(out.glob(".stream-*.part"))) == 2
+        os.kill(new, signal.SIGKILL)
+        wait_for(lambda: restarted(2), 10, "worker 1 forked again, twice")
+        os.kill(int(re.findall(r"forked again as (\d+)", log.read_text())[-1]), signal.SIGKILL)
         assert decoder.wait(10) == 1
-        assert "decoder worker 1: exited; stopping" in log.read_text()
+        assert "decoder worker 1: exited (status -9), 3 times in 30 s; stopping" in \
+            log.read_text()
         time.sleep(0.2)
-        # the other worker was stopped with it, not left behind
-        assert not os.path.exists(f"/proc/{pids[0]}") or \
-            "zombie" in open(f"/proc/{pids[0]}/status").read()
+        assert not os.path.exists(f"/proc/{first[0]}") or \
+            "zombie" in open(f"/proc/{first[0]}/status").read()
     finally:
+        for sock in senders:
+            sock.close()
         if decoder.poll() is None:
             decoder.kill()
             decoder.wait()
         notify.close()
+
+
+@pytest.mark.parametrize("passed", [1, 2])
+def test_socket_activated_workers_steer_on_the_units_sockets_or_dispatch_from_one(tmp_path,
+                                                                                   passed):
+    """What systemd passes: one socket (workers = 2 dispatched from it) or a ReusePort=yes
+    unit's two (workers = the sockets, steered); 4 streams decoded exactly once, whole, each
+    on one worker."""
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    from gateway.stream.encoder import StreamEncoder
+    from gateway.stream.params import StreamParams
+    from gateway.stream.transport import reuseport_group
+
+    out = tmp_path / "decoded"
+    (tmp_path / "decoder.toml").write_text(decoder_toml_local(1, out, idle=60.0, workers=2))
+    if passed == 1:
+        group = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM)]
+        group[0].bind(("127.0.0.1", 0))
+    else:
+        group = reuseport_group("127.0.0.1:0", passed)
+    port = group[0].getsockname()[1]
+    notify = NotifyListener(tmp_path / "n.sock")
+    # what systemd does: the sockets become fds 3, 4... and LISTEN_PID names the exec'd process
+    # (moved above 100 first, so that no dup2 overwrites a socket still to be placed)
+    shim = ("import fcntl, os, sys; "
+            "fds = [fcntl.fcntl(int(f), fcntl.F_DUPFD, 100) for f in sys.argv[1].split(',')]; "
+            "[os.dup2(fd, 3 + k) for k, fd in enumerate(fds)]; [os.close(fd) for fd in fds]; "
+            "os.environ['LISTEN_PID'] = str(os.getpid()); "
+            "os.execv(sys.executable, [sys.executable] + sys.argv[2:])")
+    fds = [s.fileno() for s in group]
+    decoder = subprocess.Popen(
+        [sys.executable, "-c", shim, ",".join(map(str, fds)), "-m", "gateway", "decode",
+         "--config", str(tmp_path / "decoder.toml")],
+        env=daemon_env(notify, LISTEN_FDS=str(passed)), pass_fds=fds, cwd=ROOT,
+        stdout=open(tmp_path / "decoder.log", "wb"), stderr=subprocess.STDOUT)
+    for sock in group:
+        sock.close()
+    clip = resample(read_bvh(FIXTURES / CLIPS[0]), 30.0)
+    senders = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(4)]
+    encoders = [StreamEncoder(clip.skeleton, clip.fps, StreamParams(), 0x6100 + k, seed=k)
+                for k in range(4)]
+    try:
+        notify.wait("READY=1", 30)
+        for row in clip.channels:
+            for sock, encoder in zip(senders, encoders, strict=True):
+                for datagram in encoder.push(row):
+                    sock.sendto(datagram, ("127.0.0.1", port))
+            time.sleep(0.002)
+        for sock, encoder in zip(senders, encoders, strict=True):
+            for datagram in encoder.flush():
+                sock.sendto(datagram, ("127.0.0.1", port))
+        wait_for(lambda: len(list(out.glob("stream-*.json"))) >= 4, 20, "four sessions closed")
+        time.sleep(0.3)  # a fifth (a stream split over two workers) would show by now
+        decoder.terminate()
+        assert decoder.wait(10) == 0
+    finally:
+        for sock in senders:
+            sock.close()
+        if decoder.poll() is None:
+            decoder.kill()
+            decoder.wait()
+        notify.close()
+    text = (tmp_path / "decoder.log").read_text()
+    mode = "dispatched" if passed == 1 else "steered"
+    assert f"2 decoder workers ({mode})" in text and "socket-activated fd" in text
+    files = sorted(out.glob("stream-*.bvh"))
+    assert sorted(json.loads(p.with_suffix(".json").read_text())["stream_id"] for p in files) \
+        == [f"{0x6100 + k:08x}" for k in range(4)]
+    for path in files:
+        summary = json.loads(path.with_suffix(".json").read_text())
+        assert summary["first_frame"] == 0 and summary["closed"] == "end of stream"
+        decoded = read_bvh(path)
+        assert decoded.frames == clip.frames
+        assert_lossless(decoded.channels, clip.channels, clip.skeleton)
+    if passed == 2:  # steered: stream id % 2 chose the worker
+        for k in range(4):
+            assert f"worker{k % 2}: stream {0x6100 + k:08x}: new session" in text
 
 
 def test_a_reload_reaches_the_workers(tmp_path):

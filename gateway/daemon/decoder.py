@@ -114,6 +114,9 @@ class DecoderService(Service):
     #: Whether the socket's datagrams are screened as they are read (see :meth:`_screen`);
     #: off where the socket carries the dispatcher's framed datagrams.
     screens_datagrams = True
+    #: Whether a reload's configuration is checked here (key file, addresses, [mqtt] files);
+    #: off in a worker, whose service process checked it before handing it on.
+    checks_reloads = True
 
     def __init__(self, config: DecoderConfig, notifier: Notifier | None = None,
                  sock: socket.socket | None = None,
@@ -499,8 +502,10 @@ class DecoderService(Service):
         load, old = self._reload, self.config
 
         def prepare() -> tuple[DecoderConfig, JsonForwarder | None]:
-            new = check_decoder(load())
-            check_mqtt(new.mqtt, new.path)
+            new = load()
+            if self.checks_reloads:
+                new = check_decoder(new)
+                check_mqtt(new.mqtt, new.path)
             changed = new.forward != old.forward
             return new, (self._forwarder(new) if changed else self.forwarder)
 
@@ -659,26 +664,27 @@ def load_checked(path: str) -> DecoderConfig:
 
 
 def run_decoder(config_path: str) -> int:
-    """``mocap-gateway decode``: socket-activated when systemd passes one, else bind."""
-    from gateway.daemon.workers import DispatchingDecoder, worker_count
+    """``mocap-gateway decode``: socket-activated when systemd passes sockets (one, or one per
+    worker in a ``ReusePort=yes`` unit), else bind."""
+    import logging
+
+    from gateway.daemon.workers import decoder_for
 
     config = load_checked(config_path)
-    fds = listen_fds()
-    sock = None
-    if fds:
+    passed = []
+    for fd in listen_fds():
         try:
-            sock = datagram_socket_from_fd(fds[0])
+            sock = datagram_socket_from_fd(fd)
         except OSError as exc:
             raise GatewayError(f"socket activation: {exc}") from None
         # systemd chose the address (mocap-decoder.socket): the same rule as for [network]
         host = sock.getsockname()[0]
         check_listen_policy(config.path, config.auth, host,
                             f"the socket systemd passed ({host or '*'}, mocap-decoder.socket)")
-    workers = worker_count(config.network.workers)
-    if workers > 1:
-        service = DispatchingDecoder(config, workers, sock=sock,
-                                     reload=lambda: load_decoder_config(config_path))
-    else:
-        service = DecoderService(config, sock=sock,
-                                 reload=lambda: load_decoder_config(config_path))
+        passed.append(sock)
+    try:
+        service = decoder_for(config, passed, lambda: load_decoder_config(config_path),
+                              logging.getLogger("gateway.decoder"))
+    except OSError as exc:
+        raise GatewayError(f"cannot listen on {config.network.listen}: {exc}") from None
     return service.run()

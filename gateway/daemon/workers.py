@@ -1,20 +1,30 @@
-"""The decoder on every core: one dispatcher, N worker processes, each its own session table.
+"""The decoder on every core: N worker processes, each its own session table, under one
+service process.
 
-The service's process keeps the listening socket (bound, or passed by socket activation), the
-output directory's crash recovery, ``STATUS=``, the watchdog and the MQTT connection.  It reads
-datagrams and hands them, each with its sender's address, to a worker chosen by that address (a
-gateway sends from one socket, so all of a stream's datagrams reach the same worker, as the
-kernel's ``SO_REUSEPORT`` hash would keep them, but balanced: a new sender goes to the worker
-serving the fewest; with ``[auth]`` the worker opens the envelope, whose replay window is per
-sender too).  Workers are forked ``DecoderService``\\ s reading from a
-Unix datagram socket, which carries each read's datagrams for that worker batched into one
-message (length-prefixed records, at most ``BATCH_BYTES``: one system call on each side for
-many datagrams).  They write their BVH files into the shared output directory (names carry
-the stream id) and report their status line, counters and session events back on a second
-socket, on which the dispatcher sends them a reload (SIGHUP: the dispatcher checks the new
-configuration, the workers apply it as a single process would; the worker count and the
-listening address stay until a restart).
-A worker that dies or falls silent stops the watchdog pings, so systemd restarts the service.
+The service's process (the supervisor) holds the listening sockets, the output directory's
+crash recovery, ``STATUS=``, the watchdog and the MQTT connection, and forks the workers
+(``DecoderService``\\ s).  A stream's datagrams always reach the same worker, one of two ways:
+
+- **Steered** (the default): one UDP socket per worker, all bound to the listen address in one
+  ``SO_REUSEPORT`` group by the supervisor before it forks (or passed by socket activation, one
+  ``ListenDatagram=`` per worker), with a classic BPF program on the group that sends each
+  datagram to socket ``id % N``: the stream id of the clear header (wire v1, v2 and v3 alike),
+  or under ``[auth]`` the envelope's salt (random per sender start; the payload may be
+  encrypted), so one replay window stays in one worker too.  Anything else goes by the kernel's
+  4-tuple hash.  No process copies datagrams: each worker reads its own socket.
+- **Dispatched** (socket activation with one socket, or a kernel refusing the steering): the
+  supervisor reads the one socket and hands each datagram with its sender's address to the
+  worker chosen by that address (a new sender goes to the worker serving the fewest), batched
+  per worker into one Unix datagram message of length-prefixed records (``BATCH_BYTES``).
+
+Workers write their BVH files into the shared output directory (names carry the stream id)
+and report their status line, counters and session events back on a Unix socket, on which the
+supervisor sends them a reload (SIGHUP: the supervisor checks the new configuration, the
+workers apply it as a single process would; the worker count and the listening address stay
+until a restart).  A worker that dies is forked again on the same socket (steered: the same
+slot of the group, so its streams come back to it; their datagrams queue meanwhile); one that
+falls silent is killed and forked again; past ``RESTART_LIMIT`` deaths in ``RESTART_WINDOW_S``
+the service stops and systemd restarts it.
 """
 
 from __future__ import annotations
@@ -33,6 +43,7 @@ import zlib
 from gateway.config import DecoderConfig
 from gateway.daemon.decoder import DecoderService
 from gateway.daemon.systemd import Notifier
+from gateway.stream import transport
 
 #: a worker reports this often; silent for WORKER_SILENT_S, it is taken as hung
 REPORT_INTERVAL_S = 0.25
@@ -48,6 +59,13 @@ BATCH_BYTES = 1 << 15
 MAX_CONTROL = 1 << 20
 #: senders a worker remembers the decoded address of (past it the memo starts afresh)
 PEER_MEMO = 4096
+#: a worker dying this often within the window stops the service (systemd restarts it)
+RESTART_LIMIT = 3
+RESTART_WINDOW_S = 30.0
+#: Where each wire format's steering word sits (``packet``: magic "MG", the stream id at 4 in
+#: v1, v2 and v3; ``gateway.auth``: magic "MA", the 16-byte salt at 6, clear even when the
+#: payload is encrypted); tests check them against real datagrams.
+STEERING_RULES = [(0x4D47, 4), (0x4D41, 6)]
 
 
 def worker_count(configured: int) -> int:
@@ -171,15 +189,17 @@ class _Events:
 
 
 class WorkerDecoder(DecoderService):
-    """A forked worker: datagrams framed with their sender from the dispatcher."""
+    """A forked worker: datagrams from its own socket of the group (steered), or framed with
+    their sender from the supervisor (dispatched)."""
 
-    screens_datagrams = False  # its socket carries framed datagrams (sender first)
-
-    name = "decoder.worker"
+    checks_reloads = False  # the supervisor checked the configuration it sends
 
     def __init__(self, config: DecoderConfig, index: int, workers: int,
-                 datagrams: socket.socket, reports: socket.socket) -> None:
+                 datagrams: socket.socket, reports: socket.socket, framed: bool = True) -> None:
         self.workers = workers
+        self.framed = framed
+        self.screens_datagrams = not framed  # framed datagrams carry their sender first
+        self.name = f"decoder.worker{index}"
         super().__init__(self._own(config), Notifier(""), sock=datagrams)
         self.index = index
         self.reports = _Events(reports)
@@ -208,7 +228,10 @@ class WorkerDecoder(DecoderService):
                                 if publishing and config.mqtt.pose_rate_hz else 0.0)
 
     def receive(self, timeout: float, limit: int = 1024) -> list[tuple[bytes, tuple]]:
-        """The datagrams the dispatcher sent, about ``limit`` (whole messages) at most."""
+        """The datagrams of its socket, or those the supervisor sent (about ``limit``, whole
+        messages, at most)."""
+        if not self.framed:
+            return self.receiver.receive(timeout, limit)
         sock = self.receiver.sock
         out: list[tuple[bytes, tuple]] = []
         ready, _, _ = select.select([sock], [], [], max(0.0, timeout))
@@ -235,6 +258,15 @@ class WorkerDecoder(DecoderService):
             self._control()
             self.reports.send({"worker": self.index, "status": self.status_line(now),
                               "fields": self.status_fields(now)})
+
+    def status_line(self, now: float) -> str:
+        return f"worker {self.index}: {super().status_line(now)}"
+
+    def status_fields(self, now: float) -> dict:
+        fields = super().status_fields(now)
+        if not self.framed:  # its own socket: what it screened out counts here
+            fields["dropped"]["oversized"] = self.receiver.oversized
+        return fields
 
     def _control(self) -> None:
         """A reload from the dispatcher: the configuration it checked, applied at this step's
@@ -280,42 +312,80 @@ class WorkerDecoder(DecoderService):
 
 
 class Worker:
-    """The dispatcher's handle on one worker process."""
+    """The supervisor's handle on one worker process (forked again on the same socket if it
+    dies: :meth:`spawn`)."""
 
-    def __init__(self, index: int, workers: int, config: DecoderConfig,
-                 inherited: list[int]) -> None:
+    def __init__(self, index: int, workers: int, udp: socket.socket | None = None) -> None:
         self.index = index
-        self.datagrams, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.workers = workers
+        self.udp = udp  # its socket of the group (steered), or None (dispatched)
+        self.datagrams: socket.socket | None = None
+        self.reports: socket.socket | None = None
+        self.pid = 0
+        self.status = f"worker {index} starting"
+        self.fields: dict = {}
+        self.heard = time.monotonic()
+        self.busy = 0  # datagrams dropped: this worker's buffer was full (dispatched)
+        self.exit_status: int | None = None
+        self.pending = bytearray()  # records not yet sent (at most BATCH_BYTES)
+        self.pending_count = 0
+        self.deaths: list[float] = []  # when it died, within RESTART_WINDOW_S
+        self.restarts = 0
+        #: counts of its earlier processes (a restart's counters begin at zero)
+        self.carried = {"frames": 0, "sessions_completed": 0}
+
+    def fds(self) -> list[int]:
+        """The descriptors the supervisor holds for it (a forked sibling closes them)."""
+        held = [s.fileno() for s in (self.datagrams, self.reports, self.udp) if s is not None]
+        return [fd for fd in held if fd >= 0]
+
+    def spawn(self, config: DecoderConfig, foreign: list[int]) -> None:
+        """Fork the worker; in the child, close ``foreign`` (what the supervisor holds for
+        the others and itself) and serve until told to stop."""
+        for sock in (self.datagrams, self.reports):
+            if sock is not None:
+                sock.close()
+        theirs = None
+        if self.udp is None:
+            self.datagrams, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
         self.reports, their_reports = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
         for sock in (self.datagrams, theirs, self.reports, their_reports):
+            if sock is None:
+                continue
             try:
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, PIPE_BUFFER_BYTES)
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, PIPE_BUFFER_BYTES)
             except OSError:
                 pass
-        self.datagrams.setblocking(False)
-        self.reports.setblocking(False)
+            sock.setblocking(False)
         self.pid = os.fork()
         if self.pid == 0:  # the worker
             code = 1
             try:
-                for fd in inherited:
+                for fd in foreign:
                     os.close(fd)
-                self.datagrams.close()
+                if self.datagrams is not None:
+                    self.datagrams.close()
                 self.reports.close()
-                their_reports.setblocking(False)
-                code = WorkerDecoder(config, index, workers, theirs, their_reports).serve()
+                source = theirs if theirs is not None else self.udp
+                code = WorkerDecoder(config, self.index, self.workers, source, their_reports,
+                                     framed=theirs is not None).serve()
             finally:
                 os._exit(code)
-        theirs.close()
+        if theirs is not None:
+            theirs.close()
         their_reports.close()
-        self.status = f"worker {index} starting"
-        self.fields: dict = {}
         self.heard = time.monotonic()
-        self.busy = 0  # datagrams dropped: this worker's buffer was full
-        self.exit_status: int | None = None
-        self.pending = bytearray()  # records not yet sent (at most BATCH_BYTES)
+        self.exit_status = None
+        self.pending.clear()
         self.pending_count = 0
+
+    def died(self, now: float) -> None:
+        """Its process is gone: keep what it counted, note when."""
+        for key in self.carried:
+            self.carried[key] += int(self.fields.get(key, 0) or 0)
+        self.fields = {}
+        self.deaths = [t for t in self.deaths if now - t < RESTART_WINDOW_S] + [now]
 
     def flush(self) -> None:
         """Send the pending records as one message."""
@@ -323,7 +393,7 @@ class Worker:
             return
         try:
             self.datagrams.send(self.pending)
-        except OSError:  # its buffer is full: that worker is behind
+        except OSError:  # its buffer is full (or it is being forked again): it is behind
             self.busy += self.pending_count
         self.pending.clear()
         self.pending_count = 0
@@ -345,6 +415,13 @@ class Worker:
         self.exit_status = os.waitstatus_to_exitcode(status)
         return False
 
+    def kill(self) -> None:
+        """A hung worker: SIGKILL, reaped at once."""
+        if self.alive():
+            os.kill(self.pid, signal.SIGKILL)
+            os.waitpid(self.pid, 0)
+            self.exit_status = -signal.SIGKILL
+
     def stop(self, timeout_s: float = 10.0) -> None:
         if not self.alive():
             return
@@ -352,30 +429,46 @@ class Worker:
         end = time.monotonic() + timeout_s
         while time.monotonic() < end and self.alive():
             time.sleep(0.01)
-        if self.alive():
-            os.kill(self.pid, signal.SIGKILL)
-            os.waitpid(self.pid, 0)
-            self.exit_status = -signal.SIGKILL
+        self.kill()
+
+    def close(self) -> None:
+        for sock in (self.datagrams, self.reports, self.udp):
+            if sock is not None:
+                sock.close()
 
 
 class DispatchingDecoder(DecoderService):
-    """``[network] workers`` > 1: the service's process as dispatcher (see the module)."""
+    """``[network] workers`` > 1 on one socket: the service's process as dispatcher and
+    supervisor (see the module)."""
 
     screens_datagrams = False  # its workers count every datagram; it only routes them
+    steering = "dispatched"
 
     def __init__(self, config: DecoderConfig, workers: int, **kwargs) -> None:
         super().__init__(config, **kwargs)
         self.worker_total = workers
         self.workers: list[Worker] = []
+        self.failed = False  # a worker died too often: exit 1 for systemd to restart us
         # a route outlives its sender's session (idle_timeout_s), so stragglers follow it
         self.routes = Routes(workers, config.sessions.idle_timeout_s + 2.0,
                              limit=4 * config.sessions.max_streams * workers)
 
+    def _new_workers(self) -> list[Worker]:
+        return [Worker(k, self.worker_total) for k in range(self.worker_total)]
+
+    def _own_fds(self) -> list[int]:
+        """What this process holds besides its workers' descriptors (a worker closes it)."""
+        return [self.receiver.sock.fileno()]
+
+    def _spawn(self, worker: Worker) -> None:
+        others = [fd for w in self.workers if w is not worker for fd in w.fds()]
+        worker.spawn(self.config, [*self._own_fds(), *others])
+
     def _start_workers(self) -> None:
-        inherited = [self.receiver.sock.fileno()]
-        self.workers = [Worker(k, self.worker_total, self.config, inherited)
-                        for k in range(self.worker_total)]
-        self.log.info("%d decoder workers: %s", len(self.workers),
+        self.workers = self._new_workers()
+        for worker in self.workers:
+            self._spawn(worker)
+        self.log.info("%d decoder workers (%s): %s", len(self.workers), self.steering,
                       ", ".join(str(w.pid) for w in self.workers))
 
     def step(self, timeout: float = 0.1) -> None:
@@ -406,6 +499,10 @@ class DispatchingDecoder(DecoderService):
             worker.flush()
         now = time.monotonic()
         routes.sweep(now)
+        self._serve_workers(now)
+
+    def _serve_workers(self, now: float) -> None:
+        """What a step does besides the datagrams: reports, restarts, status, reload."""
         self._collect(now)
         self.tick(now)
         if self.mqtt is not None and self.mqtt.status_due.due(now):
@@ -442,9 +539,10 @@ class DispatchingDecoder(DecoderService):
             self.log.info("reload sent to %d workers", sent)
 
     def _collect(self, now: float) -> None:
-        ready, _, _ = select.select([w.reports for w in self.workers], [], [], 0)
+        by_socket = {w.reports: w for w in self.workers if w.reports is not None}
+        ready, _, _ = select.select(list(by_socket), [], [], 0)
         for sock in ready:
-            worker = next(w for w in self.workers if w.reports is sock)
+            worker = by_socket[sock]
             while True:
                 try:
                     data = sock.recv(MAX_REPORT)
@@ -464,43 +562,75 @@ class DispatchingDecoder(DecoderService):
                     stream_id, pose = message["pose"]
                     self.mqtt.pose(int(stream_id), pose)
 
-    def healthy(self, now: float) -> bool:
-        return all(w.alive() and now - w.heard < WORKER_SILENT_S for w in self.workers)
+    def _revive(self, now: float) -> bool:
+        """Fork again each worker that died, and kill and fork again each that fell silent;
+        False once one has died ``RESTART_LIMIT`` times within ``RESTART_WINDOW_S``."""
+        for worker in self.workers:
+            silent = now - worker.heard >= WORKER_SILENT_S
+            if worker.alive():
+                if not silent:
+                    continue
+                self.log.error("decoder worker %d: silent for %g s; killed", worker.index,
+                               WORKER_SILENT_S)
+                worker.kill()
+            status = worker.exit_status
+            self._collect(now)  # what it said last
+            worker.died(now)
+            if len(worker.deaths) >= RESTART_LIMIT:
+                self.log.error("decoder worker %d: exited (status %s), %d times in %g s; "
+                               "stopping (systemd restarts the service)", worker.index,
+                               status, len(worker.deaths), RESTART_WINDOW_S)
+                return False
+            self._spawn(worker)
+            worker.restarts += 1
+            self.log.warning("decoder worker %d: exited (status %s); forked again as %d on "
+                             "its socket", worker.index, status, worker.pid)
+        return True
 
     def tick(self, now: float | None = None) -> None:
         now = time.monotonic() if now is None else now
-        if self.healthy(now):
+        if self.stop_requested:
             super().tick(now)
-        elif not self.stop_requested:
-            dead = [w for w in self.workers if not w.alive()]
-            self.log.error("decoder worker %s: %s; stopping (systemd restarts the service)",
-                           ",".join(str(w.index) for w in dead) or "silent",
-                           "exited" if dead else f"silent for {WORKER_SILENT_S:g} s")
+        elif self._revive(now):
+            super().tick(now)
+        else:
             self.stop_requested = True
+            self.failed = True
 
     def status_fields(self, now: float) -> dict:
         fields = [w.fields for w in self.workers]
-        total = {"workers": len(self.workers),
+        carried = {key: sum(w.carried[key] for w in self.workers)
+                   for key in ("frames", "sessions_completed")}
+        total = {"workers": len(self.workers), "steering": self.steering,
                  "streams": sum(f.get("streams", 0) for f in fields),
                  "frames_per_s": round(sum(f.get("frames_per_s", 0.0) for f in fields), 2),
-                 "frames": sum(f.get("frames", 0) for f in fields),
-                 "sessions_completed": sum(f.get("sessions_completed", 0) for f in fields),
-                 "senders": len(self.routes.table),
-                 "dropped": {"worker_busy": sum(w.busy for w in self.workers),
-                             "routed_by_hash": self.routes.hashed}}
+                 "frames": carried["frames"] + sum(f.get("frames", 0) for f in fields),
+                 "sessions_completed": carried["sessions_completed"]
+                 + sum(f.get("sessions_completed", 0) for f in fields),
+                 "worker_restarts": sum(w.restarts for w in self.workers),
+                 "dropped": self._dropped()}
         for f in fields:
             for key, value in (f.get("dropped") or {}).items():
                 total["dropped"][key] = total["dropped"].get(key, 0) + value
         return total
 
+    def _dropped(self) -> dict:
+        return {"worker_busy": sum(w.busy for w in self.workers),
+                "routed_by_hash": self.routes.hashed}
+
     def status_line(self, now: float) -> str:
         busy = sum(w.busy for w in self.workers)
-        return (f"{len(self.workers)} workers; "
+        restarts = sum(w.restarts for w in self.workers)
+        return (f"{len(self.workers)} workers ({self.steering}); "
                 + "; ".join(w.status for w in self.workers)
-                + (f"; dropped {busy} (workers busy)" if busy else ""))
+                + (f"; dropped {busy} (workers busy)" if busy else "")
+                + (f"; {restarts} worker restarts" if restarts else ""))
 
     def report(self, now: float) -> None:
         self.log.info("%s", self.status_line(now))
+
+    def _close_sockets(self) -> None:
+        self.receiver.close()
 
     def run(self, handle_signals: bool = True) -> int:
         if handle_signals:
@@ -508,25 +638,99 @@ class DispatchingDecoder(DecoderService):
         self.completed.extend(self.recover())
         self._start_workers()
         address = self.receiver.address
-        self.log.info("listening on %s (%s), %d workers", address,
+        self.log.info("listening on %s (%s), %d workers, %s", address,
                       "socket-activated fd" if self.activated else self.config.network.listen,
-                      len(self.workers))
+                      len(self.workers), self.steering)
         self.notifier.ready(f"listening on {address[0]}:{address[1]}, "
                             f"{len(self.workers)} workers")
         if self.mqtt is not None:
             self.mqtt.start()
-        failed = False
         try:
             while not self.stop_requested:
                 self.step()
-            failed = not self.healthy(time.monotonic())
         finally:
             self.notifier.stopping()
             for worker in self.workers:
                 worker.stop()
             self._collect(time.monotonic())
-            self.receiver.close()
+            for worker in self.workers:
+                worker.close()
+            self._close_sockets()
             if self.mqtt is not None:
                 self.mqtt.status(self.status_fields(time.monotonic()))
                 self.mqtt.stop()
-        return 1 if failed else 0
+        return 1 if self.failed else 0
+
+
+class SteeredDecoder(DispatchingDecoder):
+    """``[network] workers`` > 1 on a ``SO_REUSEPORT`` group, one socket per worker, steered
+    by stream id (see the module): the service's process only supervises."""
+
+    steering = "steered"
+
+    def __init__(self, config: DecoderConfig, group: list[socket.socket],
+                 activated: bool = False, **kwargs) -> None:
+        self.group = group
+        super().__init__(config, len(group), sock=group[0], **kwargs)
+        self.activated = activated
+
+    def _new_workers(self) -> list[Worker]:
+        return [Worker(k, self.worker_total, udp) for k, udp in enumerate(self.group)]
+
+    def _own_fds(self) -> list[int]:
+        return []  # its sockets are its workers' (the first is the receiver it never reads)
+
+    def step(self, timeout: float = 0.1) -> None:
+        reports = [w.reports for w in self.workers if w.reports is not None]
+        select.select(reports, [], [], max(0.0, timeout))
+        self._serve_workers(time.monotonic())
+
+    def _dropped(self) -> dict:
+        return {}
+
+    def _close_sockets(self) -> None:
+        for sock in self.group:
+            sock.close()
+
+
+def steer(group: list[socket.socket]) -> None:
+    """Attach the stream-id steering program to a ``SO_REUSEPORT`` group; raises
+    ``OSError`` where the kernel refuses it."""
+    transport.attach_steering(group[0], transport.steering_program(len(group), STEERING_RULES))
+
+
+def decoder_for(config: DecoderConfig, passed: list[socket.socket], reload, log):
+    """The service for ``[network] workers`` and what socket activation passed: one process;
+    several steered on a ``SO_REUSEPORT`` group (bound here, or one socket per
+    ``ListenDatagram=``); or, on one passed socket or where the kernel refuses the steering
+    program, dispatched."""
+    if len(passed) > 1:  # the socket unit's ReusePort=yes group: its size is the worker count
+        if config.network.workers not in (0, len(passed)):
+            log.warning("[network] workers = %d: systemd passed %d sockets (one "
+                        "ListenDatagram= per worker), so %d workers run", config.network.workers,
+                        len(passed), len(passed))
+        try:
+            steer(passed)
+            return SteeredDecoder(config, passed, activated=True, reload=reload)
+        except OSError as exc:
+            log.warning("cannot steer the %d passed sockets (%s): dispatching from the first",
+                        len(passed), exc)
+            for sock in passed[1:]:
+                sock.close()
+            passed = passed[:1]
+    workers = worker_count(config.network.workers)
+    sock = passed[0] if passed else None
+    if workers <= 1:
+        return DecoderService(config, sock=sock, reload=reload)
+    if sock is None:
+        group = transport.reuseport_group(config.network.listen, workers,
+                                          config.network.receive_buffer_bytes)  # or OSError
+        try:
+            steer(group)
+            return SteeredDecoder(config, group, reload=reload)
+        except OSError as exc:
+            for member in group:
+                member.close()
+            log.warning("cannot steer datagrams over a SO_REUSEPORT group (%s): one socket, "
+                        "dispatched", exc)
+    return DispatchingDecoder(config, workers, sock=sock, reload=reload)

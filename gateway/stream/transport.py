@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import ctypes
 import errno
 import select
 import socket
+import struct
 from collections.abc import Callable
 
 #: The largest datagram a receiver accepts by default (a stream decoder's receiver is given
@@ -29,6 +31,78 @@ def resolve(host: str, port: int, kind: int = socket.SOCK_DGRAM) -> tuple[int, t
     info = socket.getaddrinfo(host or None, port, type=kind, flags=socket.AI_PASSIVE)
     family, _, _, _, sockaddr = info[0]
     return family, sockaddr
+
+
+#: ``<asm-generic/socket.h>`` (x86-64 and arm64 alike); Python's socket module lacks it
+SO_ATTACH_REUSEPORT_CBPF = 51
+#: a steering program's verdict for "no index": the kernel falls back to its 4-tuple hash
+NO_INDEX = 0xFFFFFFFF
+
+
+def reuseport_group(listen: str, count: int, receive_buffer_bytes: int = 1 << 20
+                    ) -> list[socket.socket]:
+    """``count`` UDP sockets bound to ``listen`` in one ``SO_REUSEPORT`` group, in bind order
+    (the kernel's index of each in the group).  Port 0 binds the first to a free port and the
+    rest to the same.  Raises ``OSError`` (none is left open)."""
+    host, port = parse_address(listen)
+    family, address = resolve(host, port)
+    group: list[socket.socket] = []
+    try:
+        for _ in range(count):
+            sock = socket.socket(family, socket.SOCK_DGRAM)
+            group.append(sock)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+            try:  # asked before bind, so datagrams queue for a worker that is restarting
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, receive_buffer_bytes)
+            except OSError:
+                pass
+            sock.bind(address)
+            address = sock.getsockname()  # port 0: the rest join the port the first got
+    except OSError:
+        for sock in group:
+            sock.close()
+        raise
+    return group
+
+
+def steering_program(count: int, rules: list[tuple[int, int]]) -> list[tuple[int, int, int, int]]:
+    """A classic BPF program for ``SO_ATTACH_REUSEPORT_CBPF`` choosing the socket of a UDP
+    datagram by its index in the group (the program sees the payload from offset 0).
+    ``rules`` are ``(magic, offset)``: a datagram whose first 2 bytes (big-endian) are
+    ``magic`` goes to ``u32 at offset % count``; anything else, or too short to hold that
+    word, to :data:`NO_INDEX` (the kernel's hash).  Instructions as ``(code, jt, jf, k)``,
+    jumps relative to the next instruction, as ``<linux/filter.h>`` has them."""
+    if not 0 < count < 1 << 16 or not rules:
+        raise ValueError("a steering program needs 1..65535 sockets and a rule")
+    ld_len, ldh_abs, ld_abs = 0x80, 0x28, 0x20  # BPF_LD|BPF_W|BPF_LEN; |BPF_H|BPF_ABS; BPF_W
+    jge, jeq, ja, mod_k, ret_a, ret_k = 0x35, 0x15, 0x05, 0x94, 0x16, 0x06
+    per_rule = 6
+    modulo = per_rule * len(rules)  # "A %= count", then "return A", then "return NO_INDEX"
+    no_index = modulo + 2
+    program = []
+    for k, (magic, offset) in enumerate(rules):
+        at = per_rule * k
+        refused = at + per_rule if k + 1 < len(rules) else no_index
+        program += [
+            (ld_len, 0, 0, 0),                                     # A = length
+            (jge, 0, refused - (at + 2), max(offset + 4, 2)),      # too short for this rule
+            (ldh_abs, 0, 0, 0),                                    # A = u16 at 0
+            (jeq, 0, refused - (at + 4), magic & 0xFFFF),          # not this magic
+            (ld_abs, 0, 0, offset),                                # A = u32 at offset
+            (ja, 0, 0, modulo - (at + 6)),
+        ]
+    return program + [(mod_k, 0, 0, count), (ret_a, 0, 0, 0), (ret_k, 0, 0, NO_INDEX)]
+
+
+def attach_steering(sock: socket.socket, program: list[tuple[int, int, int, int]]) -> None:
+    """Attach a :func:`steering_program` to the ``SO_REUSEPORT`` group ``sock`` is bound in
+    (any member will do; a setsockopt, no ``bpf()`` call, unprivileged).  Raises ``OSError``
+    (a kernel before 4.5, or a socket bound without ``SO_REUSEPORT``)."""
+    instructions = (ctypes.c_uint8 * (8 * len(program)))()
+    for k, (code, jt, jf, value) in enumerate(program):
+        struct.pack_into("=HBBI", instructions, 8 * k, code, jt, jf, value)
+    fprog = struct.pack("@HP", len(program), ctypes.addressof(instructions))  # sock_fprog
+    sock.setsockopt(socket.SOL_SOCKET, SO_ATTACH_REUSEPORT_CBPF, fprog)
 
 
 class UdpSender:
