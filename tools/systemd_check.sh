@@ -4,7 +4,8 @@
 # container (systemd-nspawn -b, private network), and the services are checked as systemd runs
 # them: the stream key read through $CREDENTIALS_DIRECTORY by a DynamicUser service, session
 # files written, watchdog pings arriving, MemoryMax= in the cgroup, IPAddressDeny= dropping a
-# peer outside IPAddressAllow= while a LAN peer gets through, and Restart= after a SIGKILL.
+# peer outside IPAddressAllow= while a LAN peer gets through, two steered decoder workers on
+# a ReusePort=yes socket unit's two sockets, and Restart= after a SIGKILL.
 #
 #   tools/systemd_check.sh [--json PATH]      (root)
 #
@@ -230,6 +231,24 @@ wait_until 20 sh -c 'ls /var/lib/mocap-decoder/stream-*.bvh 2>/dev/null | grep -
 ok=$?
 files=$(ls /var/lib/mocap-decoder/ 2>/dev/null | grep -c '^stream-.*\.bvh$')
 report sessions $ok "$files stream-*.bvh under /var/lib/mocap-decoder (StateDirectory, owner uid $(stat -c %u /var/lib/private/mocap-decoder 2>/dev/null))"
+
+# steered workers: a drop-in gives the socket unit one ListenDatagram= per worker in one
+# ReusePort=yes group; the decoder (a DynamicUser, sandboxed) runs a worker on each, steering
+# streams by id with a classic BPF program it attaches to root's sockets, and decodes a stream
+mkdir -p /etc/systemd/system/mocap-decoder.socket.d
+printf '[Socket]\nReusePort=yes\nListenDatagram=\nListenDatagram=9870\nListenDatagram=9870\n' \
+  > /etc/systemd/system/mocap-decoder.socket.d/workers.conf
+systemctl daemon-reload
+systemctl stop mocap-decoder.service mocap-decoder.socket
+systemctl start mocap-decoder.socket mocap-decoder.service
+before=$(ls /var/lib/mocap-decoder/ 2>/dev/null | grep -c '^stream-.*\.json$')
+wait_until 60 sh -c 'systemctl show -p StatusText --value mocap-decoder.service | grep -q "^2 workers (steered)"'
+ok=$?
+systemctl start mocap-gateway.service; sleep 6; systemctl stop mocap-gateway.service
+wait_until 20 sh -c "[ \$(ls /var/lib/mocap-decoder/ | grep -c '^stream-.*\.json$') -gt $before ]" || ok=1
+sockets=$(ss -Hulpn 'sport = :9870' | grep -c systemd)
+status=$(show mocap-decoder.service StatusText | cut -c1-60)
+report steered_workers $ok "socket unit with ReusePort=yes and 2 ListenDatagram=9870: $sockets sockets held by systemd; decoder status \"$status...\"; a session written ($before -> $(ls /var/lib/mocap-decoder/ | grep -c '^stream-.*\.json$') summaries)"
 
 # the gateway's own filter: pointed at a decoder outside IPAddressAllow=, its datagrams are
 # refused by the host (EPERM), counted in its status, and the service runs on

@@ -43,6 +43,7 @@ import zlib
 from gateway.config import DecoderConfig
 from gateway.daemon.decoder import DecoderService
 from gateway.daemon.systemd import Notifier
+from gateway.errors import GatewayError
 from gateway.stream import transport
 
 #: a worker reports this often; silent for WORKER_SILENT_S, it is taken as hung
@@ -705,6 +706,10 @@ def decoder_for(config: DecoderConfig, passed: list[socket.socket], reload, log)
     ``ListenDatagram=``); or, on one passed socket or where the kernel refuses the steering
     program, dispatched."""
     if len(passed) > 1:  # the socket unit's ReusePort=yes group: its size is the worker count
+        if config.view.enabled:
+            raise GatewayError(f"{config.path}: [view] enabled = true needs one decoding "
+                               f"process, but systemd passed {len(passed)} sockets (one per "
+                               "worker): give mocap-decoder.socket one ListenDatagram=")
         if config.network.workers not in (0, len(passed)):
             log.warning("[network] workers = %d: systemd passed %d sockets (one "
                         "ListenDatagram= per worker), so %d workers run", config.network.workers,
