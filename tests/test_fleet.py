@@ -268,6 +268,73 @@ def test_a_killed_worker_comes_back_on_its_socket_with_its_streams(tmp_path):
         notify.close()
 
 
+def test_sealed_streams_are_steered_by_salt_and_each_worker_keeps_its_replay_windows(tmp_path):
+    """[auth] with 2 steered workers: the stream ids hide in the (encrypted) payload, so the
+    salt steers; 4 sealed streams decode whole, each opened by worker (salt % 2) only, and at a
+    clean stop each worker's replay state file holds exactly the sessions it opened."""
+    import socket
+    import time
+
+    from gateway import auth
+    from gateway.stream.authlink import LinkSealer, stream_max_payload
+    from gateway.stream.encoder import StreamEncoder
+    from gateway.stream.params import StreamParams
+
+    key = auth.generate_key(0x77)
+    auth.write_key_file(tmp_path / "link.key", key)
+    port = free_udp_port()
+    out = tmp_path / "decoded"
+    (tmp_path / "decoder.toml").write_text(
+        decoder_toml_local(port, out, idle=60.0)
+        + f'[auth]\nkey_file = "{tmp_path / "link.key"}"\n')
+    notify = NotifyListener(tmp_path / "notify.sock")
+    log = tmp_path / "decoder.log"
+    decoder = start(["decode", "--config", str(tmp_path / "decoder.toml")], daemon_env(notify),
+                    log)
+    clip = resample(read_bvh(FIXTURES / CLIPS[2]), 30.0)
+    params = StreamParams(max_payload=stream_max_payload(True))
+    sealers = [LinkSealer(key) for _ in range(8)]
+    by_worker = [[s for s in sealers if s.session % 2 == w][:2] for w in (0, 1)]
+    sealers = by_worker[0] + by_worker[1]  # two sessions on each worker
+    assert len(sealers) == 4
+    encoders = [StreamEncoder(clip.skeleton, clip.fps, params, 0x8100 + k, seed=k)
+                for k in range(4)]
+    senders = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(4)]
+    try:
+        notify.wait("READY=1", 30)
+        for row in [*clip.channels, None]:
+            for sock, encoder, sealer in zip(senders, encoders, sealers, strict=True):
+                plain = encoder.push(row) if row is not None else encoder.flush()
+                for datagram in sealer.seal(plain):
+                    sock.sendto(datagram, ("127.0.0.1", port))
+            time.sleep(0.002)
+        wait_for(lambda: len(list(out.glob("stream-*.json"))) >= 4, 20, "four sessions closed")
+        decoder.terminate()
+        assert decoder.wait(10) == 0
+    finally:
+        for sock in senders:
+            sock.close()
+        if decoder.poll() is None:
+            decoder.kill()
+            decoder.wait()
+        notify.close()
+    text = log.read_text()
+    assert "2 decoder workers (steered)" in text
+    for k, sealer in enumerate(sealers):
+        worker = sealer.session % 2
+        assert f"worker{worker}: stream {0x8100 + k:08x}: new session" in text
+        assert f"worker{1 - worker}: stream {0x8100 + k:08x}" not in text
+    for path in sorted(out.glob("stream-*.bvh")):
+        summary = json.loads(path.with_suffix(".json").read_text())
+        assert summary["first_frame"] == 0 and summary["closed"] == "end of stream"
+        assert_lossless(read_bvh(path).channels, clip.channels, clip.skeleton)
+    for worker in (0, 1):
+        state = json.loads((out / f".auth-replay-worker{worker}.json").read_text())
+        assert state["clean"] is True
+        assert sorted(r["salt"] for r in state["sessions"]) == \
+            sorted(s._sealer.salt.hex() for s in by_worker[worker])
+
+
 @pytest.mark.parametrize("passed", [1, 2])
 def test_socket_activated_workers_steer_on_the_units_sockets_or_dispatch_from_one(tmp_path,
                                                                                    passed):

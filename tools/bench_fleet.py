@@ -4,14 +4,18 @@
 ``--seconds``, DATA datagrams dropped by a Gilbert trace at ``--loss``), sends them from one UDP
 socket per stream to a ``mocap-gateway decode`` process at ``--speed`` times real time, waits
 for every session to close, and reads each process's CPU seconds (``/proc/PID/stat``) just
-before stopping it.  With W workers the table gives the dispatcher's CPU and each worker's, and
-the speed-up over one process two ways: by total CPU (``2·cpu₁ / cpu_W``, what 2 free cores
-would give) and by the busiest worker (``cpu₁ / max worker``).
+before stopping it.  W > 1 workers run each way of ``--steering``: ``steered`` (the decoder
+binds a SO_REUSEPORT group, one socket per worker) and ``dispatched`` (one socket passed as
+socket activation passes it, read by the service process).  The table gives the service
+process's CPU and each worker's, and the speed-up over one process two ways: by total CPU
+(``W·cpu₁ / cpu_W``, what W free cores would give) and by the busiest worker
+(``cpu₁ / max worker``).
 
 ``--mqtt``: a gateway process replaying the clip for ``--seconds`` with and without ``[mqtt]``
 at its default rates against a local mosquitto, and the decoder the same; CPU seconds of each.
 
-    .venv/bin/python -m tools.bench_fleet --workers 1 2 [--loss 0.3 0.6] [--mqtt] [--json]
+    .venv/bin/python -m tools.bench_fleet --workers 1 2 [--loss 0.3 0.6]
+        [--steering steered dispatched] [--mqtt] [--json]
 """
 
 from __future__ import annotations
@@ -99,18 +103,37 @@ def free_port(kind=socket.SOCK_DGRAM) -> int:
         return s.getsockname()[1]
 
 
-def run_workers(motion: Motion, streams: int, loss: float, workers: int, speed: float) -> dict:
+#: socket activation as systemd does it: the passed socket becomes fd 3, LISTEN_PID the
+#: exec'd process
+ACTIVATE = ("import os, sys; fd = int(sys.argv[1]); os.dup2(fd, 3); os.close(fd); "
+            "os.environ['LISTEN_PID'] = str(os.getpid()); "
+            "os.execv(sys.executable, [sys.executable] + sys.argv[2:])")
+
+
+def run_workers(motion: Motion, streams: int, loss: float, workers: int, speed: float,
+                steering: str = "steered") -> dict:
     feeds = [per_frame_datagrams(motion, 5000 + s, loss, s) for s in range(streams)]
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        port = free_port()
-        config = decoder_config(tmp, port, workers, streams)
         notify = Notify(tmp, "decoder")
         env = {**os.environ, "NOTIFY_SOCKET": str(notify.path), "PYTHONUNBUFFERED": "1"}
         log = open(tmp / "decoder.log", "wb")
-        decoder = subprocess.Popen([sys.executable, "-m", "gateway", "decode", "--config",
-                                    str(config)], env=env, cwd=ROOT, stdout=log,
-                                   stderr=subprocess.STDOUT)
+        command = [sys.executable, "-m", "gateway", "decode", "--config"]
+        if steering == "dispatched" and workers > 1:
+            passed = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            passed.bind(("127.0.0.1", 0))
+            port = passed.getsockname()[1]
+            config = decoder_config(tmp, port, workers, streams)
+            decoder = subprocess.Popen([sys.executable, "-c", ACTIVATE, str(passed.fileno()),
+                                        *command[1:], str(config)],
+                                       env={**env, "LISTEN_FDS": "1"}, cwd=ROOT, stdout=log,
+                                       stderr=subprocess.STDOUT, pass_fds=(passed.fileno(),))
+            passed.close()
+        else:
+            port = free_port()
+            config = decoder_config(tmp, port, workers, streams)
+            decoder = subprocess.Popen([*command, str(config)], env=env, cwd=ROOT, stdout=log,
+                                       stderr=subprocess.STDOUT)
         senders = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in feeds]
         try:
             wait_for(lambda: any(s.startswith("READY=1") for s in notify.lines()), 30,
@@ -142,7 +165,8 @@ def run_workers(motion: Motion, streams: int, loss: float, workers: int, speed: 
     expected = motion.frames * streams
     total = sum(cpu.values())
     us = total / max(frames, 1) * 1e6
-    row = {"workers": workers, "streams": streams, "loss": loss, "speed": speed,
+    row = {"workers": workers, "steering": steering if workers > 1 else "",
+           "streams": streams, "loss": loss, "speed": speed,
            "frames_expected": expected, "frames_decoded": frames, "cpu_s": round(total, 3),
            "us_per_frame": round(us, 1),
            "streams_30fps_per_core": round(1e6 / (us * 30.0), 1) if us else None}
@@ -203,6 +227,9 @@ def main() -> int:
     parser.add_argument("--workers", type=int, nargs="*", default=[1, 2])
     parser.add_argument("--streams", type=int, default=8)
     parser.add_argument("--loss", type=float, nargs="+", default=[0.3, 0.6])
+    parser.add_argument("--steering", nargs="+", choices=("steered", "dispatched"),
+                        default=["steered", "dispatched"],
+                        help="how W > 1 workers get their datagrams (default: both)")
     parser.add_argument("--seconds", type=float, default=20.0)
     parser.add_argument("--speed", type=float, default=2.0,
                         help="sending rate over real time (default 2)")
@@ -217,7 +244,9 @@ def main() -> int:
     report = {"load_before": round(os.getloadavg()[0], 2), "workers": [], "mqtt": []}
     for loss in args.loss:
         for w in args.workers:
-            report["workers"].append(run_workers(motion, args.streams, loss, w, args.speed))
+            for steering in args.steering if w > 1 else ["steered"]:
+                report["workers"].append(run_workers(motion, args.streams, loss, w, args.speed,
+                                                     steering))
     if args.mqtt:
         report["mqtt"] = run_mqtt(args.seconds)
     report["load_after"] = round(os.getloadavg()[0], 2)
@@ -228,16 +257,16 @@ def main() -> int:
         return 0
     print(f"load average {report['load_before']} → {report['load_after']} (2 cores, shared)")
     one = {r["loss"]: r for r in report["workers"] if r["workers"] == 1}
-    print(f"{'workers':>7} {'loss':>5} {'frames':>13} {'CPU s':>7} {'µs/frame':>9} "
-          f"{'streams/core':>12} {'dispatcher':>10} {'workers CPU s':>16} {'×(total)':>8} "
-          f"{'×(busiest)':>10}")
+    print(f"{'workers':>7} {'steering':>10} {'loss':>5} {'frames':>13} {'CPU s':>7} "
+          f"{'µs/frame':>9} {'streams/core':>12} {'service':>10} {'workers CPU s':>16} "
+          f"{'×(total)':>8} {'×(busiest)':>10}")
     for r in report["workers"]:
         base = one.get(r["loss"])
         total = busiest = ""
         if base and r["workers"] > 1:
             total = f"{r['workers'] * base['cpu_s'] / r['cpu_s']:.2f}"
             busiest = f"{base['cpu_s'] / max(r['worker_cpu_s']):.2f}"
-        print(f"{r['workers']:>7} {r['loss']:>5.2f} "
+        print(f"{r['workers']:>7} {r['steering']:>10} {r['loss']:>5.2f} "
               f"{r['frames_decoded']:>6}/{r['frames_expected']:<6} {r['cpu_s']:>7.2f} "
               f"{r['us_per_frame']:>9.0f} {r['streams_30fps_per_core'] or 0:>12.1f} "
               f"{r.get('dispatcher_cpu_s', ''):>10} "
@@ -246,7 +275,7 @@ def main() -> int:
         for r in report["workers"]:
             if r["loss"] == loss and r["workers"] == 2:
                 print(f"{loss:.0%} loss: {base['streams_30fps_per_core']} 30-fps streams per "
-                      f"core on one worker; 2 workers decode "
+                      f"core on one worker; 2 workers {r['steering']} decode "
                       f"{base['cpu_s'] / max(r['worker_cpu_s']):.2f}× the streams of one "
                       f"(busiest worker; goal ≥ 1.8), {2 * base['cpu_s'] / r['cpu_s']:.2f}× "
                       f"by total CPU")

@@ -182,8 +182,12 @@ class DecoderService(Service):
             return None
         return LinkOpener(key, config.auth.encrypt, logger=self.log,
                           log_interval_s=config.log.report_interval_s,
-                          state_path=replay_state_path(config),
+                          state_path=self.replay_state(config),
                           max_skew_s=config.auth.max_skew_s)
+
+    def replay_state(self, config: DecoderConfig) -> Path:
+        """Where this process keeps its replay windows (:func:`replay_state_path`)."""
+        return replay_state_path(config)
 
     def _forwarder(self, config: DecoderConfig) -> JsonForwarder | None:
         if not config.forward.enabled:

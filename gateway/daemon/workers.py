@@ -39,6 +39,7 @@ import socket
 import struct
 import time
 import zlib
+from pathlib import Path
 
 from gateway.config import DecoderConfig
 from gateway.daemon.decoder import DecoderService
@@ -201,8 +202,8 @@ class WorkerDecoder(DecoderService):
         self.framed = framed
         self.screens_datagrams = not framed  # framed datagrams carry their sender first
         self.name = f"decoder.worker{index}"
-        super().__init__(self._own(config), Notifier(""), sock=datagrams)
         self.index = index
+        super().__init__(self._own(config), Notifier(""), sock=datagrams)
         self.reports = _Events(reports)
         self._publishing(config)
         self.malformed_frames = 0
@@ -211,6 +212,12 @@ class WorkerDecoder(DecoderService):
         self._batch_view = memoryview(self._batch)
         self._peers: dict[bytes, tuple] = {}
         self._reloaded = config
+
+    def replay_state(self, config: DecoderConfig) -> Path:
+        """Its own replay windows: those of the senders whose datagrams it opens (steered, a
+        salt's windows are always the same worker's; a restarted worker finds its own)."""
+        path = super().replay_state(config)
+        return path.with_name(f"{path.stem}-worker{self.index}{path.suffix}")
 
     def _own(self, config: DecoderConfig) -> DecoderConfig:
         """The service's configuration as this worker runs it: one [sessions] quota_mb for the
@@ -307,6 +314,8 @@ class WorkerDecoder(DecoderService):
             now = time.monotonic()
             for session in list(self.sessions.values()):
                 self.close_session(session, "shutdown", now)
+            if self.opener is not None:
+                self.opener.close(now)  # a clean stop: the saved windows are exact
             self._next_report = 0.0
             self.tick(now)
         return 0
