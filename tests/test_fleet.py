@@ -171,6 +171,42 @@ def test_the_kernel_steers_each_stream_to_socket_id_mod_n():
             sock.close()
 
 
+def test_what_a_full_socket_dropped_is_counted_per_socket_of_the_group():
+    """The status's socket_full: the kernel's drop count of each socket (/proc/net/udp),
+    against what was sent and not received on loopback, where nothing else loses a datagram."""
+    import socket
+    import struct
+    import time
+
+    from gateway.daemon.workers import steer
+    from gateway.stream.transport import reuseport_group, socket_drops
+
+    group = reuseport_group("127.0.0.1:0", 2, receive_buffer_bytes=4096)  # the kernel's least
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        steer(group)
+        assert socket_drops(group) == [0, 0]
+        datagram = b"MG\x02\x04" + struct.pack(">I", 0x5101) + bytes(400)  # to socket 1
+        for _ in range(300):
+            tx.sendto(datagram, group[0].getsockname())
+        time.sleep(0.05)
+        group[1].setblocking(False)
+        received = 0
+        while True:
+            try:
+                group[1].recv(1024)
+            except BlockingIOError:
+                break
+            received += 1
+        assert 0 < received < 300
+        assert socket_drops(group) == [0, 300 - received]
+    finally:
+        tx.close()
+        for sock in group:
+            sock.close()
+    assert socket_drops(group) == [None, None]  # closed: not listed
+
+
 def test_a_killed_worker_comes_back_on_its_socket_with_its_streams(tmp_path):
     """Steered, 2 workers, 4 streams (ids 0x5100..0x5103: even ones on worker 0): worker 1 is
     SIGKILLed mid-stream and forked again on its socket; its streams' later datagrams reach the

@@ -626,14 +626,24 @@ class DispatchingDecoder(DecoderService):
 
     def _dropped(self) -> dict:
         return {"worker_busy": sum(w.busy for w in self.workers),
-                "routed_by_hash": self.routes.hashed}
+                "routed_by_hash": self.routes.hashed, "socket_full": self._socket_full()}
+
+    def _listening(self) -> list[socket.socket]:
+        return [self.receiver.sock]
+
+    def _socket_full(self) -> int:
+        """Datagrams the kernel dropped on the listening sockets (their reader was behind,
+        or a worker restarting)."""
+        return sum(d for d in transport.socket_drops(self._listening()) if d is not None)
 
     def status_line(self, now: float) -> str:
         busy = sum(w.busy for w in self.workers)
+        full = self._socket_full()
         restarts = sum(w.restarts for w in self.workers)
         return (f"{len(self.workers)} workers ({self.steering}); "
                 + "; ".join(w.status for w in self.workers)
                 + (f"; dropped {busy} (workers busy)" if busy else "")
+                + (f"; dropped {full} (sockets full)" if full else "")
                 + (f"; {restarts} worker restarts" if restarts else ""))
 
     def report(self, now: float) -> None:
@@ -696,7 +706,10 @@ class SteeredDecoder(DispatchingDecoder):
         self._serve_workers(time.monotonic())
 
     def _dropped(self) -> dict:
-        return {}
+        return {"socket_full": self._socket_full()}
+
+    def _listening(self) -> list[socket.socket]:
+        return self.group
 
     def _close_sockets(self) -> None:
         for sock in self.group:

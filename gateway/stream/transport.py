@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ctypes
 import errno
+import os
 import select
 import socket
 import struct
@@ -103,6 +104,34 @@ def attach_steering(sock: socket.socket, program: list[tuple[int, int, int, int]
         struct.pack_into("=HBBI", instructions, 8 * k, code, jt, jf, value)
     fprog = struct.pack("@HP", len(program), ctypes.addressof(instructions))  # sock_fprog
     sock.setsockopt(socket.SOL_SOCKET, SO_ATTACH_REUSEPORT_CBPF, fprog)
+
+
+#: the most of /proc/net/udp{,6} read for :func:`socket_drops` (about 150 bytes a socket)
+MAX_PROC_NET_BYTES = 4 << 20
+
+
+def socket_drops(socks: list[socket.socket]) -> list[int | None]:
+    """Datagrams the kernel dropped on each socket (its receive buffer was full), from
+    ``/proc/net/udp`` and ``udp6`` by the socket's inode; None where it is not listed (or
+    the files cannot be read: a sandbox without /proc/net)."""
+    inodes = {}
+    for k, sock in enumerate(socks):
+        try:
+            inodes[str(os.fstat(sock.fileno()).st_ino)] = k
+        except OSError:
+            pass
+    found: list[int | None] = [None] * len(socks)
+    for table in ("/proc/net/udp", "/proc/net/udp6"):
+        try:
+            with open(table, "rb") as handle:
+                lines = handle.read(MAX_PROC_NET_BYTES).decode("ascii", "replace").splitlines()
+        except OSError:
+            continue
+        for line in lines[1:]:
+            fields = line.split()
+            if len(fields) >= 13 and fields[9] in inodes and fields[-1].isdigit():
+                found[inodes[fields[9]]] = int(fields[-1])
+    return found
 
 
 class UdpSender:
