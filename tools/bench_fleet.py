@@ -6,16 +6,17 @@ socket per stream to a ``mocap-gateway decode`` process at ``--speed`` times rea
 for every session to close, and reads each process's CPU seconds (``/proc/PID/stat``) just
 before stopping it.  W > 1 workers run each way of ``--steering``: ``steered`` (the decoder
 binds a SO_REUSEPORT group, one socket per worker) and ``dispatched`` (one socket passed as
-socket activation passes it, read by the service process).  The table gives the service
-process's CPU and each worker's, and the speed-up over one process two ways: by total CPU
-(``W·cpu₁ / cpu_W``, what W free cores would give) and by the busiest worker
-(``cpu₁ / max worker``).
+socket activation passes it, read by the service process), and as a reference ``separate``:
+W independent one-process decoders on W ports, stream k sent to k % W's (no sharing at all,
+only the two cores' contention).  The table gives the service process's CPU and each
+worker's, and the speed-up over one process two ways: by total CPU (``W·cpu₁ / cpu_W``, what
+W free cores would give) and by the busiest worker (``cpu₁ / max worker``).
 
 ``--mqtt``: a gateway process replaying the clip for ``--seconds`` with and without ``[mqtt]``
 at its default rates against a local mosquitto, and the decoder the same; CPU seconds of each.
 
     .venv/bin/python -m tools.bench_fleet --workers 1 2 [--loss 0.3 0.6]
-        [--steering steered dispatched] [--mqtt] [--json]
+        [--steering steered dispatched separate] [--mqtt] [--json]
 """
 
 from __future__ import annotations
@@ -115,52 +116,65 @@ def run_workers(motion: Motion, streams: int, loss: float, workers: int, speed: 
     feeds = [per_frame_datagrams(motion, 5000 + s, loss, s) for s in range(streams)]
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        notify = Notify(tmp, "decoder")
-        env = {**os.environ, "NOTIFY_SOCKET": str(notify.path), "PYTHONUNBUFFERED": "1"}
-        log = open(tmp / "decoder.log", "wb")
-        command = [sys.executable, "-m", "gateway", "decode", "--config"]
-        if steering == "dispatched" and workers > 1:
-            passed = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            passed.bind(("127.0.0.1", 0))
-            port = passed.getsockname()[1]
-            config = decoder_config(tmp, port, workers, streams)
-            decoder = subprocess.Popen([sys.executable, "-c", ACTIVATE, str(passed.fileno()),
-                                        *command[1:], str(config)],
-                                       env={**env, "LISTEN_FDS": "1"}, cwd=ROOT, stdout=log,
-                                       stderr=subprocess.STDOUT, pass_fds=(passed.fileno(),))
-            passed.close()
-        else:
-            port = free_port()
-            config = decoder_config(tmp, port, workers, streams)
-            decoder = subprocess.Popen([*command, str(config)], env=env, cwd=ROOT, stdout=log,
-                                       stderr=subprocess.STDOUT)
+        # "separate": W single-process decoders, each its own port, stream k sent to k % W's
+        # (what steering gives each worker, with nothing at all shared)
+        count = workers if steering == "separate" and workers > 1 else 1
+        decoders, ports, notifies, outs = [], [], [], []
+        for n in range(count):
+            home = tmp / f"decoder{n}"
+            home.mkdir()
+            notify = Notify(home, "decoder")
+            env = {**os.environ, "NOTIFY_SOCKET": str(notify.path), "PYTHONUNBUFFERED": "1"}
+            log = open(home / "decoder.log", "wb")
+            command = [sys.executable, "-m", "gateway", "decode", "--config"]
+            processes = 1 if count > 1 else workers
+            if steering == "dispatched" and workers > 1:
+                passed = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                passed.bind(("127.0.0.1", 0))
+                port = passed.getsockname()[1]
+                config = decoder_config(home, port, processes, streams)
+                decoder = subprocess.Popen([sys.executable, "-c", ACTIVATE,
+                                            str(passed.fileno()), *command[1:], str(config)],
+                                           env={**env, "LISTEN_FDS": "1"}, cwd=ROOT, stdout=log,
+                                           stderr=subprocess.STDOUT, pass_fds=(passed.fileno(),))
+                passed.close()
+            else:
+                port = free_port()
+                config = decoder_config(home, port, processes, streams)
+                decoder = subprocess.Popen([*command, str(config)], env=env, cwd=ROOT,
+                                           stdout=log, stderr=subprocess.STDOUT)
+            decoders.append(decoder)
+            ports.append(port)
+            notifies.append(notify)
+            outs.append(home / "decoded")
         senders = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in feeds]
         try:
-            wait_for(lambda: any(s.startswith("READY=1") for s in notify.lines()), 30,
-                     "the decoder's READY=1")
+            wait_for(lambda: all(any(s.startswith("READY=1") for s in n.lines())
+                                 for n in notifies), 30, "the decoders' READY=1")
             time.sleep(0.5)
-            pids = [decoder.pid, *children(decoder.pid)]
+            pids = [d.pid for d in decoders] + [c for d in decoders for c in children(d.pid)]
             before = {p: cpu_s(p) for p in pids}
             period = 1.0 / (motion.fps * speed)
             began = time.monotonic()
             for k in range(max(map(len, feeds))):
-                for sock, feed in zip(senders, feeds, strict=True):
+                for s, (sock, feed) in enumerate(zip(senders, feeds, strict=True)):
                     for d in feed[k] if k < len(feed) else ():
-                        sock.sendto(d, ("127.0.0.1", port))
+                        sock.sendto(d, ("127.0.0.1", ports[s % count]))
                 due = began + (k + 1) * period
                 if due > time.monotonic():
                     time.sleep(due - time.monotonic())
-            out = tmp / "decoded"
-            wait_for(lambda: len(list(out.glob("stream-*.json"))) >= streams, 120,
-                     "every session closed")
+            wait_for(lambda: sum(len(list(out.glob("stream-*.json"))) for out in outs)
+                     >= streams, 120, "every session closed")
             cpu = {p: cpu_s(p) - before[p] for p in pids}
         finally:
-            decoder.terminate()
-            decoder.wait(30)
+            for decoder in decoders:
+                decoder.terminate()
+                decoder.wait(30)
             for s in senders:
                 s.close()
-            notify.close()
-        summaries = [json.loads(p.read_text()) for p in out.glob("stream-*.json")]
+            for notify in notifies:
+                notify.close()
+        summaries = [json.loads(p.read_text()) for out in outs for p in out.glob("stream-*.json")]
     frames = sum(s["frames"] for s in summaries)
     expected = motion.frames * streams
     total = sum(cpu.values())
@@ -170,8 +184,11 @@ def run_workers(motion: Motion, streams: int, loss: float, workers: int, speed: 
            "frames_expected": expected, "frames_decoded": frames, "cpu_s": round(total, 3),
            "us_per_frame": round(us, 1),
            "streams_30fps_per_core": round(1e6 / (us * 30.0), 1) if us else None}
-    if workers > 1:
-        row["dispatcher_cpu_s"] = round(cpu[decoder.pid], 3)
+    if count > 1:
+        row["dispatcher_cpu_s"] = 0.0
+        row["worker_cpu_s"] = [round(cpu[d.pid], 3) for d in decoders]
+    elif workers > 1:
+        row["dispatcher_cpu_s"] = round(cpu[decoders[0].pid], 3)
         row["worker_cpu_s"] = [round(cpu[p], 3) for p in pids[1:]]
     return row
 
@@ -227,9 +244,10 @@ def main() -> int:
     parser.add_argument("--workers", type=int, nargs="*", default=[1, 2])
     parser.add_argument("--streams", type=int, default=8)
     parser.add_argument("--loss", type=float, nargs="+", default=[0.3, 0.6])
-    parser.add_argument("--steering", nargs="+", choices=("steered", "dispatched"),
-                        default=["steered", "dispatched"],
-                        help="how W > 1 workers get their datagrams (default: both)")
+    parser.add_argument("--steering", nargs="+", choices=("steered", "dispatched", "separate"),
+                        default=["steered", "dispatched", "separate"],
+                        help="how W > 1 workers get their datagrams; separate: W independent "
+                             "one-process decoders on W ports, the reference (default: all)")
     parser.add_argument("--seconds", type=float, default=20.0)
     parser.add_argument("--speed", type=float, default=2.0,
                         help="sending rate over real time (default 2)")

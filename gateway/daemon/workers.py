@@ -593,8 +593,9 @@ class DispatchingDecoder(DecoderService):
                 return False
             self._spawn(worker)
             worker.restarts += 1
-            self.log.warning("decoder worker %d: exited (status %s); forked again as %d on "
-                             "its socket", worker.index, status, worker.pid)
+            self.log.warning("decoder worker %d: exited (status %s); forked again as %d %s",
+                             worker.index, status, worker.pid,
+                             "on its socket" if worker.udp is not None else "(its routes kept)")
         return True
 
     def tick(self, now: float | None = None) -> None:
