@@ -367,8 +367,9 @@ def test_sealed_streams_are_steered_by_salt_and_each_worker_keeps_its_replay_win
     for worker in (0, 1):
         state = json.loads((out / f".auth-replay-worker{worker}.json").read_text())
         assert state["clean"] is True
-        assert sorted(r["salt"] for r in state["sessions"]) == \
-            sorted(s._sealer.salt.hex() for s in by_worker[worker])
+        # (a sealer's session number is its salt's first 4 bytes)
+        assert sorted(int(r["salt"][:8], 16) for r in state["sessions"]) == \
+            sorted(s.session for s in by_worker[worker])
 
 
 @pytest.mark.parametrize("passed", [1, 2])
