@@ -207,6 +207,29 @@ def test_what_a_full_socket_dropped_is_counted_per_socket_of_the_group():
     assert socket_drops(group) == [None, None]  # closed: not listed
 
 
+def test_a_second_group_on_a_port_in_use_is_refused_not_joined():
+    import errno
+    import socket
+
+    from gateway.stream.transport import reuseport_group
+
+    first = reuseport_group("127.0.0.1:0", 2)
+    plain = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    plain.bind(("127.0.0.1", 0))
+    try:
+        for port in (first[0].getsockname()[1], plain.getsockname()[1]):
+            try:
+                reuseport_group(f"127.0.0.1:{port}", 2)
+            except OSError as exc:
+                assert exc.errno == errno.EADDRINUSE
+            else:
+                raise AssertionError(f"a group joined port {port}, in use")
+    finally:
+        plain.close()
+        for sock in first:
+            sock.close()
+
+
 def test_a_killed_worker_comes_back_on_its_socket_with_its_streams(tmp_path):
     """Steered, 2 workers, 4 streams (ids 0x5100..0x5103: even ones on worker 0): worker 1 is
     SIGKILLed mid-stream and forked again on its socket; its streams' later datagrams reach the
@@ -259,8 +282,8 @@ def test_a_killed_worker_comes_back_on_its_socket_with_its_streams(tmp_path):
         notify.wait("READY=1", 30)
         first = worker_pids()
         send(range(0, 90))
-        wait_for(lambda: "worker 1: 2 streams" in (notify.lines("STATUS=") or [""])[-1], 10,
-                 "two sessions on worker 1")
+        wait_for(lambda: all(list(out.glob(f".stream-{0x5100 + k:08x}-*.part")) for k in (1, 3)),
+                 20, "worker 1's two session files begun")
         os.kill(first[1], signal.SIGKILL)
         wait_for(lambda: restarted(1), 10, "worker 1 forked again")
         new = int(re.search(r"forked again as (\d+)", log.read_text()).group(1))
@@ -281,8 +304,8 @@ def test_a_killed_worker_comes_back_on_its_socket_with_its_streams(tmp_path):
             start_at = summary["first_frame"]
             if stream % 2 == 0:  # worker 0's: whole, in one file
                 assert start_at == 0 and decoded.frames == 240
-            else:  # worker 1's: from a header after its restart, to the end
-                assert 90 <= start_at <= 150 and start_at + decoded.frames == 240
+            else:  # worker 1's: from a header its new process read (queued ones too), on
+                assert 0 < start_at <= 150 and start_at + decoded.frames == 240
             assert_lossless(decoded.channels, laps[start_at:], clip.skeleton)
         # the killed sessions' frames stay in hidden parts, finished at the next start
         assert len(list(out.glob(".stream-*.part"))) == 2

@@ -44,9 +44,14 @@ def reuseport_group(listen: str, count: int, receive_buffer_bytes: int = 1 << 20
                     ) -> list[socket.socket]:
     """``count`` UDP sockets bound to ``listen`` in one ``SO_REUSEPORT`` group, in bind order
     (the kernel's index of each in the group).  Port 0 binds the first to a free port and the
-    rest to the same.  Raises ``OSError`` (none is left open)."""
+    rest to the same.  Raises ``OSError`` (none is left open), ``EADDRINUSE`` also when the
+    port is another group's."""
     host, port = parse_address(listen)
     family, address = resolve(host, port)
+    if port:  # a plain bind first: another group on the port (a second decoder of the same
+        # user, say) would let ours join it and share its datagrams; this way it is EADDRINUSE
+        with socket.socket(family, socket.SOCK_DGRAM) as probe:
+            probe.bind(address)
     group: list[socket.socket] = []
     try:
         for _ in range(count):
