@@ -321,7 +321,7 @@ class DecoderService(Service):
             return None  # stopped once: not reopened
         directory = output_directory(self.config)
         stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S")
-        path = directory / f"stream-{session.stream_id:08x}-{stamp}.bvh"
+        path = _unused(directory, f"stream-{session.stream_id:08x}-{stamp}", ".bvh")
         try:
             meta = {"stream_id": codec.stream_id_text(session.stream_id),
                     "first_frame": session.first_index,
@@ -651,6 +651,22 @@ class DecoderService(Service):
                 self.mqtt.status(self.status_fields(time.monotonic()))
                 self.mqtt.stop()
         return 0
+
+
+#: names tried for a session's file when its stream had another in the same second
+MAX_NAME_TRIES = 100
+
+
+def _unused(directory: Path, stem: str, suffix: str) -> Path:
+    """``STEM.SUFFIX`` in ``directory``, or ``STEM-N.SUFFIX`` when a file of that name (or its
+    hidden parts, ``.STEM.*``) is there: a stream whose worker was forked again opens its next
+    session within the second its last, unfinished one began, whose parts the next start
+    finishes."""
+    for n in range(MAX_NAME_TRIES):
+        name = stem if n == 0 else f"{stem}-{n}"
+        if not any(directory.glob(f"{name}.*")) and not any(directory.glob(f".{name}.*")):
+            return directory / f"{name}{suffix}"
+    return directory / f"{stem}-{MAX_NAME_TRIES}{suffix}"
 
 
 def _counters_text(counters: dict) -> str:
