@@ -311,7 +311,8 @@ def test_a_killed_worker_comes_back_on_its_socket_with_its_streams(tmp_path):
         assert len(list(out.glob(".stream-*.part"))) == 2
         os.kill(new, signal.SIGKILL)
         wait_for(lambda: restarted(2), 10, "worker 1 forked again, twice")
-        os.kill(int(re.findall(r"forked again as (\d+)", log.read_text())[-1]), signal.SIGKILL)
+        third = int(re.findall(r"forked again as (\d+)", log.read_text())[-1])
+        os.kill(third, signal.SIGKILL)
         assert decoder.wait(10) == 1
         assert "decoder worker 1: exited (status -9), 3 times in 30 s; stopping" in \
             log.read_text()
@@ -393,6 +394,48 @@ def test_sealed_streams_are_steered_by_salt_and_each_worker_keeps_its_replay_win
         # (a sealer's session number is its salt's first 4 bytes)
         assert sorted(int(r["salt"][:8], 16) for r in state["sessions"]) == \
             sorted(s.session for s in by_worker[worker])
+
+
+def test_workers_stop_when_their_service_process_is_killed(tmp_path):
+    """SIGKILL to the service process (outside systemd, which kills the whole unit): its
+    workers get SIGTERM from the kernel and exit, leaving neither processes nor the port."""
+    import os
+    import re
+    import signal
+
+    from gateway.stream.transport import reuseport_group
+
+    port = free_udp_port()
+    (tmp_path / "decoder.toml").write_text(decoder_toml_local(port, tmp_path / "out", idle=5.0))
+    notify = NotifyListener(tmp_path / "notify.sock")
+    log = tmp_path / "decoder.log"
+    decoder = start(["decode", "--config", str(tmp_path / "decoder.toml")], daemon_env(notify),
+                    log)
+    pids: list[int] = []
+
+    def gone(pid: int) -> bool:
+        try:
+            return "zombie" in open(f"/proc/{pid}/status").read().lower()
+        except OSError:
+            return True
+
+    try:
+        notify.wait("READY=1", 30)
+        pids = [int(p) for p in re.search(r"2 decoder workers \(steered\): (\d+), (\d+)",
+                                          log.read_text()).groups()]
+        decoder.kill()
+        decoder.wait(10)
+        wait_for(lambda: all(gone(p) for p in pids), 10, "the workers gone")
+        for sock in reuseport_group(f"127.0.0.1:{port}", 2):  # the port is free again
+            sock.close()
+    finally:
+        if decoder.poll() is None:
+            decoder.kill()
+            decoder.wait()
+        for pid in pids:
+            if not gone(pid):
+                os.kill(pid, signal.SIGKILL)
+        notify.close()
 
 
 @pytest.mark.parametrize("passed", [1, 2])

@@ -321,6 +321,23 @@ class WorkerDecoder(DecoderService):
         return 0
 
 
+#: ``<linux/prctl.h>``
+PR_SET_PDEATHSIG = 1
+
+
+def _stop_with(supervisor: int) -> None:
+    """Have the kernel send this worker SIGTERM when its supervisor dies (SIGKILLed outside
+    systemd, which would otherwise leave workers holding the sockets and sessions)."""
+    import ctypes
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != supervisor:  # it died before the call took effect
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 class Worker:
     """The supervisor's handle on one worker process (forked again on the same socket if it
     dies: :meth:`spawn`)."""
@@ -368,10 +385,12 @@ class Worker:
             except OSError:
                 pass
             sock.setblocking(False)
+        supervisor = os.getpid()
         self.pid = os.fork()
         if self.pid == 0:  # the worker
             code = 1
             try:
+                _stop_with(supervisor)
                 for fd in foreign:
                     os.close(fd)
                 if self.datagrams is not None:
