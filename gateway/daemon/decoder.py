@@ -117,6 +117,9 @@ class DecoderService(Service):
     #: Whether the socket's datagrams are screened as they are read (see :meth:`_screen`);
     #: off where the socket carries the dispatcher's framed datagrams.
     screens_datagrams = True
+    #: Whether a reload's configuration is checked here (key file, addresses, [mqtt] files);
+    #: off in a worker, whose service process checked it before handing it on.
+    checks_reloads = True
 
     def __init__(self, config: DecoderConfig, notifier: Notifier | None = None,
                  sock: socket.socket | None = None,
@@ -182,8 +185,12 @@ class DecoderService(Service):
             return None
         return LinkOpener(key, config.auth.encrypt, logger=self.log,
                           log_interval_s=config.log.report_interval_s,
-                          state_path=replay_state_path(config),
+                          state_path=self.replay_state(config),
                           max_skew_s=config.auth.max_skew_s)
+
+    def replay_state(self, config: DecoderConfig) -> Path:
+        """Where this process keeps its replay windows (:func:`replay_state_path`)."""
+        return replay_state_path(config)
 
     def _forwarder(self, config: DecoderConfig) -> JsonForwarder | None:
         if not config.forward.enabled:
@@ -322,7 +329,7 @@ class DecoderService(Service):
             return None  # stopped once: not reopened
         directory = output_directory(self.config)
         stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S")
-        path = directory / f"stream-{session.stream_id:08x}-{stamp}.bvh"
+        path = _unused(directory, f"stream-{session.stream_id:08x}-{stamp}", ".bvh")
         try:
             meta = {"stream_id": codec.stream_id_text(session.stream_id),
                     "first_frame": session.first_index,
@@ -509,8 +516,10 @@ class DecoderService(Service):
         load, old = self._reload, self.config
 
         def prepare() -> tuple[DecoderConfig, JsonForwarder | None]:
-            new = check_decoder(load())
-            check_mqtt(new.mqtt, new.path)
+            new = load()
+            if self.checks_reloads:
+                new = check_decoder(new)
+                check_mqtt(new.mqtt, new.path)
             changed = new.forward != old.forward
             return new, (self._forwarder(new) if changed else self.forwarder)
 
@@ -654,6 +663,22 @@ class DecoderService(Service):
         return 0
 
 
+#: names tried for a session's file when its stream had another in the same second
+MAX_NAME_TRIES = 100
+
+
+def _unused(directory: Path, stem: str, suffix: str) -> Path:
+    """``STEM.SUFFIX`` in ``directory``, or ``STEM-N.SUFFIX`` when a file of that name (or its
+    hidden parts, ``.STEM.*``) is there: a stream whose worker was forked again opens its next
+    session within the second its last, unfinished one began, whose parts the next start
+    finishes."""
+    for n in range(MAX_NAME_TRIES):
+        name = stem if n == 0 else f"{stem}-{n}"
+        if not any(directory.glob(f"{name}.*")) and not any(directory.glob(f".{name}.*")):
+            return directory / f"{name}{suffix}"
+    return directory / f"{stem}-{MAX_NAME_TRIES}{suffix}"
+
+
 def _counters_text(counters: dict) -> str:
     return " ".join(f"{k}={v}" for k, v in counters.items())
 
@@ -669,26 +694,27 @@ def load_checked(path: str) -> DecoderConfig:
 
 
 def run_decoder(config_path: str) -> int:
-    """``mocap-gateway decode``: socket-activated when systemd passes one, else bind."""
-    from gateway.daemon.workers import DispatchingDecoder, worker_count
+    """``mocap-gateway decode``: socket-activated when systemd passes sockets (one, or one per
+    worker in a ``ReusePort=yes`` unit), else bind."""
+    import logging
+
+    from gateway.daemon.workers import decoder_for
 
     config = load_checked(config_path)
-    fds = listen_fds()
-    sock = None
-    if fds:
+    passed = []
+    for fd in listen_fds():
         try:
-            sock = datagram_socket_from_fd(fds[0])
+            sock = datagram_socket_from_fd(fd)
         except OSError as exc:
             raise GatewayError(f"socket activation: {exc}") from None
         # systemd chose the address (mocap-decoder.socket): the same rule as for [network]
         host = sock.getsockname()[0]
         check_listen_policy(config.path, config.auth, host,
                             f"the socket systemd passed ({host or '*'}, mocap-decoder.socket)")
-    workers = worker_count(config.network.workers)
-    if workers > 1:
-        service = DispatchingDecoder(config, workers, sock=sock,
-                                     reload=lambda: load_decoder_config(config_path))
-    else:
-        service = DecoderService(config, sock=sock,
-                                 reload=lambda: load_decoder_config(config_path))
+        passed.append(sock)
+    try:
+        service = decoder_for(config, passed, lambda: load_decoder_config(config_path),
+                              logging.getLogger("gateway.decoder"))
+    except OSError as exc:
+        raise GatewayError(f"cannot listen on {config.network.listen}: {exc}") from None
     return service.run()
