@@ -156,6 +156,7 @@ class Sender:
 def protocol_client(port: int, stop: threading.Event, counts: list, k: int) -> None:
     """A viewer without a browser: reads every message of the WebSocket (the server's cost
     alone, without Chromium's software WebGL competing for the 2 cores)."""
+    from websockets.exceptions import ConnectionClosed
     from websockets.sync.client import connect
 
     with connect(f"ws://127.0.0.1:{port}/ws", max_size=None) as ws:
@@ -164,6 +165,8 @@ def protocol_client(port: int, stop: threading.Event, counts: list, k: int) -> N
                 message = ws.recv(timeout=0.5)
             except TimeoutError:
                 continue
+            except ConnectionClosed:
+                return  # the decoder stopped at the end of the run
             if isinstance(message, bytes):
                 counts[k] += pose_records(message)
 
