@@ -11,6 +11,7 @@ import contextlib
 import dataclasses
 import io
 import json
+import socket
 import tomllib
 import typing
 from pathlib import Path
@@ -258,3 +259,35 @@ def test_the_units_failures_exit_2_from_the_service_too(tmp_path, sink):
 def test_every_shipped_file_loads(tmp_path):
     load_gateway_config(SHIPPED / "gateway.toml")
     load_decoder_config(SHIPPED / "decoder.toml")
+
+
+def test_a_socket_activated_decoder_reloads_without_checking_the_listen_it_does_not_use(
+        tmp_path, monkeypatch):
+    """systemd chose the address; ``LISTEN_FDS`` is gone once the sockets are taken, so a reload
+    must not fall back to checking ``[network] listen`` (a bound decoder still does)."""
+    from gateway.config import load_decoder_config as load
+    from gateway.testing.harness import decoder_toml
+
+    path = tmp_path / "decoder.toml"
+    path.write_text(decoder_toml(0, tmp_path / "out", idle=7.0))
+    config = check_decoder(load(path))
+    # an address of no interface here: refused where the decoder binds it
+    path.write_text(decoder_toml(0, tmp_path / "out", idle=3.0,
+                                 extra="[auth]\nallow_unauthenticated = true\n")
+                    .replace("127.0.0.1:0", "192.0.2.1:0"))
+    monkeypatch.delenv("LISTEN_FDS", raising=False)
+    with pytest.raises(GatewayError, match=r"192\.0\.2\.1.*not an address of this host"):
+        check_decoder(load(path))
+    assert check_decoder(load(path), activated=True).network.listen == "192.0.2.1:0"
+    for activated in (True, False):
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind(("127.0.0.1", 0))
+        service = DecoderService(config, sock=sock if activated else None,
+                                 reload=lambda: load(path))
+        try:
+            service._apply_reload()
+            assert service.config.sessions.idle_timeout_s == (3.0 if activated else 7.0)
+        finally:
+            service.outputs.close()
+            service.receiver.close()
+            sock.close()

@@ -518,7 +518,7 @@ class DecoderService(Service):
         def prepare() -> tuple[DecoderConfig, JsonForwarder | None]:
             new = load()
             if self.checks_reloads:
-                new = check_decoder(new)
+                new = check_decoder(new, activated=self.activated)
                 check_mqtt(new.mqtt, new.path)
             changed = new.forward != old.forward
             return new, (self._forwarder(new) if changed else self.forwarder)

@@ -107,12 +107,17 @@ def probe_source(config: GatewayConfig, source, fit_stream) -> None:
         fit_stream(skeleton, fps)
 
 
-def check_decoder(config: DecoderConfig) -> DecoderConfig:
-    """The decoder's start and ``decode --check``: the key file, the addresses."""
+def check_decoder(config: DecoderConfig, *, activated: bool | None = None) -> DecoderConfig:
+    """The decoder's start, reload and ``decode --check``: the key file, the addresses.
+
+    ``activated``: whether systemd passed the sockets (then ``[network] listen`` is not used);
+    by default read from ``LISTEN_FDS``, which is only set before the sockets are taken."""
     from gateway.stream.authlink import load_key
 
     load_key(config.auth.key_file)  # a key file others can read is refused
-    if not os.environ.get("LISTEN_FDS"):  # socket-activated: [network] listen is not used
+    if activated is None:
+        activated = bool(os.environ.get("LISTEN_FDS"))
+    if not activated:
         check_address(config.path, "[network] listen", config.network.listen, local=True,
                       zero_port=True)
     if config.forward.enabled:
