@@ -110,24 +110,30 @@ def test_malformed_lines_are_named_and_skipped_on_replay(tmp_path, fixtures):
     assert count == 37
 
 
-def test_an_endless_line_or_bad_bytes_are_one_error_each_not_held_whole(tmp_path, fixtures):
-    from gateway.formats.keypoints import MAX_LINE_CHARS
+def test_an_endless_line_is_one_error_not_held_whole_and_bad_bytes_end_the_file(tmp_path,
+                                                                                fixtures):
+    from gateway.formats.keypoints import MAX_LINE_BYTES
     lines = (fixtures / FIXTURE).read_text().splitlines()[:20]
     path = tmp_path / "long.jsonl"
     with open(path, "wb") as out:
         out.write(("\n".join(lines[:5]) + "\n").encode())
-        out.write(b"[" * (3 * MAX_LINE_CHARS) + b"\n")      # one line 3x the bound
-        out.write(b'{"t": \xff\xfe}\n')                     # not UTF-8
+        out.write(b"[" * (3 * MAX_LINE_BYTES) + b"\n")      # one line 3x the bound
         out.write(("\n".join(lines[5:]) + "\n").encode())
     errors: list[FormatError] = []
     _, frames = iter_stream(path, errors)
     assert len(list(frames)) == 19
-    assert [e.line for e in errors] == [6, 7]
-    assert f"longer than {MAX_LINE_CHARS} characters" in str(errors[0])
+    assert [e.line for e in errors] == [6]
+    assert f"longer than {MAX_LINE_BYTES} bytes" in str(errors[0])
     with pytest.raises(FormatError, match=r"long.jsonl:6: line longer than"):
         read_stream(path)
+    with open(path, "ab") as out:
+        out.write(b'{"t": \xff\xfe}\n')                     # not UTF-8: line 22
+    _, frames = iter_stream(path, errors)
+    with pytest.raises(FormatError,
+                       match=r"long.jsonl:22: not UTF-8 text \(byte b'\\xff' at column 7\)"):
+        list(frames)
     head = tmp_path / "head.jsonl"
-    head.write_bytes(b"{" + b" " * (2 * MAX_LINE_CHARS))          # a header with no end
+    head.write_bytes(b"{" + b" " * (2 * MAX_LINE_BYTES))          # a header with no end
     with pytest.raises(FormatError, match=r"head.jsonl:1: line longer than"):
         read_stream(head)
 

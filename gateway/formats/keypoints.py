@@ -34,9 +34,9 @@ from gateway.formats.header import read_json_header
 FORMAT_NAME = "mocap-keypoints"
 FORMAT_VERSION = 1
 
-#: longest line read, in characters: a frame of the largest layout written at full float
-#: precision is a few kilobytes; anything longer is refused without being held whole
-MAX_LINE_CHARS = 64 << 10
+#: longest line read, in bytes: a frame of the largest layout written at full float precision
+#: is a few kilobytes; anything longer is refused without being held whole
+MAX_LINE_BYTES = 64 << 10
 
 #: keypoint layouts by name: the keypoint names in the order the network reports them
 LAYOUTS: dict[str, tuple[str, ...]] = {
@@ -155,26 +155,31 @@ def parse_frame(text: str, path: str | os.PathLike, line: int, count: int) -> Ke
     return KeypointFrame(float(t), table[:, 0:2], table[:, 2:5], conf, seq)
 
 
-def _lines(handle: IO[str]) -> Iterator[tuple[int, str | None]]:
+def _lines(handle: IO[bytes], path: str | os.PathLike) -> Iterator[tuple[int, str | None]]:
     """``(line number, text)`` for each line of ``handle``, each read in at most
-    :data:`MAX_LINE_CHARS` characters; a longer line comes as ``(number, None)`` after its rest is
-    skipped in bounded reads."""
+    :data:`MAX_LINE_BYTES`; a longer line comes as ``(number, None)`` after its rest is skipped
+    in bounded reads.  A line that is not UTF-8 ends the file with a :class:`FormatError` naming
+    it (a file with such bytes is not a keypoint stream)."""
     number = 0
     while True:
-        text = handle.readline(MAX_LINE_CHARS + 1)
-        if not text:
+        data = handle.readline(MAX_LINE_BYTES + 1)
+        if not data:
             return
         number += 1
-        if len(text) <= MAX_LINE_CHARS or text.endswith("\n"):
-            yield number, text
+        if len(data) > MAX_LINE_BYTES and not data.endswith(b"\n"):
+            while data and not data.endswith(b"\n"):
+                data = handle.readline(MAX_LINE_BYTES)
+            yield number, None
             continue
-        while text and not text.endswith("\n"):
-            text = handle.readline(MAX_LINE_CHARS)
-        yield number, None
+        try:
+            yield number, data.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise FormatError(path, f"not UTF-8 text (byte {data[exc.start:exc.start + 1]!r} "
+                              f"at column {exc.start + 1})", line=number) from None
 
 
 def _too_long(path: str | os.PathLike, number: int) -> FormatError:
-    return FormatError(path, f"line longer than {MAX_LINE_CHARS} characters: not a keypoint "
+    return FormatError(path, f"line longer than {MAX_LINE_BYTES} bytes: not a keypoint "
                        "stream line", line=number)
 
 
@@ -185,10 +190,9 @@ def iter_stream(path: str | os.PathLike,
 
     With ``errors`` given, malformed frame lines are appended there and skipped (a replaying
     daemon carries on); without it the first one raises.  No line is held longer than
-    :data:`MAX_LINE_CHARS`."""
-    # undecodable bytes become U+FFFD, so such a line fails as JSON on its own line
-    handle = open(path, encoding="utf-8", errors="replace")
-    lines = _lines(handle)
+    :data:`MAX_LINE_BYTES`; bytes that are not UTF-8 always raise."""
+    handle = open(path, "rb")
+    lines = _lines(handle, path)
     try:
         number, text = next(lines, (1, ""))
         if text is None:
