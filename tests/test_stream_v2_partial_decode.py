@@ -8,10 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from stream_traffic import decode, received, two_laps
 
-from gateway.formats import read_bvh
 from gateway.skeleton.model import Motion
-from gateway.skeleton.resample import resample
 from gateway.stream import compact, packet
 from gateway.stream.channel import loss_trace
 from gateway.stream.decoder import StreamDecoder
@@ -27,47 +26,16 @@ KNOWN_RMSE_CM = {(0.3, 1): 0.037485559660127836, (0.3, 2): 0.08530267975992939,
 
 
 def _clip(fixtures) -> Motion:
-    clip = resample(read_bvh(fixtures / "cmu_60_01_short.bvh"), 30.0)
-    return Motion(clip.skeleton, np.concatenate([clip.channels] * 2), clip.frame_time,
-                  clip.unit_cm)
+    return two_laps(fixtures)
 
 
 def _received(motion: Motion, loss: float, seed: int) -> list[list[bytes]]:
-    """Each frame slot's datagrams after the loss trace, with duplicates of earlier ones (in
-    time and too late) and neighbours swapped now and then."""
-    encoder = StreamEncoder(motion.skeleton, motion.fps, StreamParams(), 7, seed=seed)
-    slots = [encoder.push(row) for row in motion.channels] + [encoder.flush()]
-    trace = loss_trace("thesis", trace_length(motion.frames), loss, 12.0, seed)
-    rng = np.random.default_rng(seed)
-    sent, out, seen = 0, [], []
-    for datagrams in slots:
-        kept = []
-        for d in datagrams:
-            if packet.is_data(d):
-                sent += 1
-                if trace[sent - 1]:
-                    continue
-            kept.append(d)
-        if len(seen) > 40 and rng.random() < 0.3:
-            kept.append(seen[-int(rng.integers(1, 40))])  # a duplicate, in time
-        if len(seen) > 600 and rng.random() < 0.1:
-            kept.append(seen[-int(rng.integers(400, 600))])  # one after its frames were output
-        if len(kept) > 1 and rng.random() < 0.3:
-            kept[0], kept[1] = kept[1], kept[0]
-        seen += kept
-        out.append(kept)
-    return out
+    return received(motion, StreamParams(), loss, seed)
 
 
 def _decode(slots: list[list[bytes]]) -> tuple[dict[int, np.ndarray], dict]:
-    decoder = StreamDecoder()
-    frames: dict[int, np.ndarray] = {}
-    for datagrams in slots:
-        for d in datagrams:
-            decoder.feed(d)
-        frames.update(decoder.pop_ready())
-    frames.update(decoder.finish())
-    return frames, dict(decoder.counters)
+    frames, counters, _ = decode(slots)
+    return frames, counters
 
 
 @pytest.mark.parametrize("loss", [0.3, 0.6])
