@@ -54,6 +54,7 @@ from pathlib import Path
 import numpy as np
 
 from gateway import auth
+from gateway.stream.transport import udp_sockets
 from gateway.testing.harness import (
     Daemon,
     check_outputs,
@@ -90,16 +91,9 @@ POOL_BYTES = 8 << 20
 
 def _udp_socket(port: int) -> list[str] | None:
     """The ``/proc/net/udp`` (or ``udp6``) line of the UDP socket bound to ``port``, split."""
-    for table in ("/proc/net/udp", "/proc/net/udp6"):
-        try:
-            with open(table) as handle:
-                next(handle)
-                for line in handle:
-                    fields = line.split()
-                    if int(fields[1].rsplit(":", 1)[1], 16) == port:
-                        return fields
-        except OSError:
-            continue
+    for fields in udp_sockets():
+        if int(fields[1].rsplit(":", 1)[1], 16) == port:
+            return fields
     return None
 
 

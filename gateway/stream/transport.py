@@ -111,14 +111,29 @@ def attach_steering(sock: socket.socket, program: list[tuple[int, int, int, int]
     sock.setsockopt(socket.SOL_SOCKET, SO_ATTACH_REUSEPORT_CBPF, fprog)
 
 
-#: the most of /proc/net/udp{,6} read for :func:`socket_drops` (about 150 bytes a socket)
+#: the most of /proc/net/udp{,6} read for :func:`udp_sockets` (about 150 bytes a socket)
 MAX_PROC_NET_BYTES = 4 << 20
+
+
+def udp_sockets() -> list[list[str]]:
+    """This network namespace's UDP sockets, one split line of ``/proc/net/udp`` or ``udp6``
+    each (``fields[1]`` the local address, ``fields[9]`` the inode, ``fields[-1]`` the kernel's
+    drops); each table read within :data:`MAX_PROC_NET_BYTES`, one that cannot be read (a
+    sandbox without /proc/net) left out."""
+    rows: list[list[str]] = []
+    for table in ("/proc/net/udp", "/proc/net/udp6"):
+        try:
+            with open(table, "rb") as handle:
+                lines = handle.read(MAX_PROC_NET_BYTES).decode("ascii", "replace").splitlines()
+        except OSError:
+            continue
+        rows += [fields for fields in (line.split() for line in lines[1:]) if len(fields) >= 13]
+    return rows
 
 
 def socket_drops(socks: list[socket.socket]) -> list[int | None]:
     """Datagrams the kernel dropped on each socket (its receive buffer was full), from
-    ``/proc/net/udp`` and ``udp6`` by the socket's inode; None where it is not listed (or
-    the files cannot be read: a sandbox without /proc/net)."""
+    :func:`udp_sockets` by the socket's inode; None where it is not listed."""
     inodes = {}
     for k, sock in enumerate(socks):
         try:
@@ -126,16 +141,9 @@ def socket_drops(socks: list[socket.socket]) -> list[int | None]:
         except OSError:
             pass
     found: list[int | None] = [None] * len(socks)
-    for table in ("/proc/net/udp", "/proc/net/udp6"):
-        try:
-            with open(table, "rb") as handle:
-                lines = handle.read(MAX_PROC_NET_BYTES).decode("ascii", "replace").splitlines()
-        except OSError:
-            continue
-        for line in lines[1:]:
-            fields = line.split()
-            if len(fields) >= 13 and fields[9] in inodes and fields[-1].isdigit():
-                found[inodes[fields[9]]] = int(fields[-1])
+    for fields in udp_sockets():
+        if fields[9] in inodes and fields[-1].isdigit():
+            found[inodes[fields[9]]] = int(fields[-1])
     return found
 
 
