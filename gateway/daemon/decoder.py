@@ -687,8 +687,7 @@ def load_checked(path: str) -> DecoderConfig:
     """A decoder config and what a start (or ``decode --check``) must prove before it binds:
     the key file (if any) is private and well formed, the ``[mqtt]`` files are usable, the
     addresses resolve (``preflight.check_decoder``)."""
-    config = check_decoder(load_decoder_config(path))
-    load_key(config.auth.key_file)
+    config = check_decoder(load_decoder_config(path))  # the key file among its checks
     check_mqtt(config.mqtt, config.path)
     return config
 
