@@ -20,7 +20,6 @@ from gateway.gait.cycles import kinematic_cycles
 from gateway.gait.match import motion_template
 from gateway.gait.trust import (
     GUESSED_SHARE,
-    MARK_INTERPOLATED,
     MAX_RUNS,
     GuessedRuns,
     guessed_frames,
@@ -40,18 +39,14 @@ def walk():
     return read_bvh(FIXTURES / "12_03.bvh")
 
 
-def test_the_mark_gait_reads_is_the_decoders():
-    assert MARK_INTERPOLATED == compact.MARK_INTERPOLATED
-
-
 def test_guessed_frames_are_mostly_interpolated_and_runs_round_trip():
     assert GUESSED_SHARE < 0.8
     marks = np.zeros((10, 5), dtype=np.uint8)
-    marks[2:5] = MARK_INTERPOLATED  # every channel: guessed
-    marks[7, :4] = MARK_INTERPOLATED  # 4 of 5: guessed
-    marks[8, :2] = MARK_INTERPOLATED  # 2 of 5: the pose rests on what came
+    marks[2:5] = compact.MARK_INTERPOLATED  # every channel: guessed
+    marks[7, :4] = compact.MARK_INTERPOLATED  # 4 of 5: guessed
+    marks[8, :2] = compact.MARK_INTERPOLATED  # 2 of 5: the pose rests on what came
     marks[9, :] = compact.MARK_REPAIRED  # repaired by LDPC: as received
-    guessed = guessed_frames(marks)
+    guessed = guessed_frames(marks == compact.MARK_INTERPOLATED)
     assert np.flatnonzero(guessed).tolist() == [2, 3, 4, 7]
     runs = guessed_runs(guessed)
     assert runs == [[2, 4], [7, 7]]

@@ -27,6 +27,7 @@ from gateway.gait.match import GaitTemplate, motion_template, rank_subjects
 from gateway.gait.trust import guessed_frames, guessed_runs, trusted_frames
 from gateway.gait.watch import GaitWatcher, window_templates
 from gateway.skeleton.model import Motion
+from gateway.stream.compact import MARK_INTERPOLATED
 from gateway.stream.params import StreamParams
 from gateway.stream.simulate import simulate
 
@@ -43,7 +44,7 @@ def decoded_motion(motion: Motion, loss: float, seed: int, burst: float = LOSS_B
     ``loss`` burst loss; with the run's statistics (``rmse_cm``, measured ``loss_rate``) and
     ``guessed_frames``, the runs the session summary lists (:mod:`gateway.gait.trust`)."""
     result = simulate(motion, StreamParams.preset("default"), loss=loss, burst=burst, seed=seed)
-    runs = guessed_runs(guessed_frames(result.marks))
+    runs = guessed_runs(guessed_frames(result.marks == MARK_INTERPOLATED))
     return result.decoded, {**result.stats, "guessed_frames": runs}
 
 

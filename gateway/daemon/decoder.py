@@ -35,6 +35,7 @@ from gateway.outputs.fleet import DecoderTopics
 from gateway.outputs.mgc_session import MgcSessionSink
 from gateway.outputs.mqtt import check_settings as check_mqtt
 from gateway.stream.authlink import LinkOpener, load_key
+from gateway.stream.compact import MARK_INTERPOLATED
 from gateway.stream.transport import UdpReceiver
 
 #: Counters shown in STATUS= per stream (the decoder may count more; the log shows them all).
@@ -279,7 +280,8 @@ class DecoderService(Service):
                             time.monotonic())
         rows = []
         marks = decoder.ready_marks
-        guessed = guessed_frames(np.stack(marks)) if len(marks) == len(frames) else None
+        guessed = (guessed_frames(np.stack(marks) == MARK_INTERPOLATED)
+                   if len(marks) == len(frames) else None)
         for k, (index, channels) in enumerate(frames):
             if session.next_index is not None and index < session.next_index:
                 continue  # already delivered

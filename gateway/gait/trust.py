@@ -26,9 +26,6 @@ from gateway.gait import GaitError
 #: fused rank-1 at 30 % loss on trace seed 0 alone (a tie broken by fewer probes cut to one
 #: foot); the other seeds of ``tools/table_4.py --loss-seeds`` are the held-out check.
 GUESSED_SHARE = 0.75
-#: Interpolated marks (``gateway.stream.compact.MARK_INTERPOLATED``; gait does not import the
-#: stream layer, the value is part of the session summary's meaning).
-MARK_INTERPOLATED = 2
 #: Guessed runs a summary may list (a 10-minute session at 120 fps alternating one guessed,
 #: one trusted frame would need 36 000); more is refused as malformed.
 MAX_RUNS = 65536
@@ -38,15 +35,17 @@ MAX_SUMMARY_BYTES = 4 << 20
 FIELD = "guessed_frames"
 
 
-def guessed_frames(marks: np.ndarray, share: float = GUESSED_SHARE) -> np.ndarray:
-    """``(frames,)`` bool from ``(frames, channels)`` marks: more than ``share`` of the
-    frame's channels interpolated."""
-    marks = np.asarray(marks)
-    if marks.ndim != 2:
-        raise GaitError(f"decoder marks must be (frames, channels), not shape {marks.shape}")
-    if not marks.shape[1]:
-        return np.zeros(len(marks), dtype=bool)
-    return (marks == MARK_INTERPOLATED).mean(1) > share
+def guessed_frames(interpolated: np.ndarray, share: float = GUESSED_SHARE) -> np.ndarray:
+    """``(frames,)`` bool from ``(frames, channels)`` bool, which values the decoder
+    interpolated (its marks equal to ``MARK_INTERPOLATED``: the caller, who reads the stream
+    layer, says which): more than ``share`` of the frame's channels interpolated."""
+    interpolated = np.asarray(interpolated, dtype=bool)
+    if interpolated.ndim != 2:
+        raise GaitError(f"decoder marks must be (frames, channels), not shape "
+                        f"{interpolated.shape}")
+    if not interpolated.shape[1]:
+        return np.zeros(len(interpolated), dtype=bool)
+    return interpolated.mean(1) > share
 
 
 def guessed_runs(guessed: np.ndarray) -> list[list[int]]:
