@@ -5,7 +5,10 @@ Clips 85_14, 60_01 and the subject-36 uneven-terrain stand-in (AMASS, 30 fps); l
 at mean burst 12 and the thesis's perceptual settings (78 %/28, 74 %/35); each seed draws one
 loss trace that every method goes through.  Mean ± standard error over seeds, bytes per frame
 (all datagrams, headers included), added delay.  v2 also at 0 % loss (quantisation alone).
-Writes bench_transmission.md / .json / .png under --out.
+Writes bench_transmission.md / .json / .png under --out.  ``--merge`` builds the same tables
+from the per-seed rows of earlier runs (e.g. the baselines once, a new method later): a method
+found in two runs must agree seed by seed, and ildpc, which every run has, checks that the
+runs went through the same traces.
 """
 
 from __future__ import annotations
@@ -25,6 +28,8 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from gateway.errors import FormatError  # noqa: E402
+from gateway.fileio import read_bounded  # noqa: E402
 from gateway.progress import track  # noqa: E402
 from gateway.stream.channel import loss_trace  # noqa: E402
 from gateway.stream.params import StreamParams  # noqa: E402
@@ -45,6 +50,8 @@ DECODER_BATCH = 4
 #: Rows per v2-ldpc syndrome copy (of a 6-channel group's 96 code bits): 96 measured best of
 #: 48/72/96 (85_14, 60 %/12, 300 frames, 2 seeds: 4.6 / 3.0 / 1.3 cm).
 LDPC_ROWS = 96
+#: A run's JSON (100 seeds × 16 rows × every method is ~40 MB).
+MAX_RUN_BYTES = 256 << 20
 
 
 def methods() -> dict[str, StreamParams]:
@@ -108,14 +115,57 @@ def _mean_se(v) -> dict:
 def summarise(rows: list[dict]) -> dict:
     s: dict = {"seeds": len(rows), "methods": {}}
     for name in methods():
-        if name not in rows[0]:
+        if not all(name in r for r in rows):
             continue
         stats = [r[name] for r in rows]
         s["methods"][name] = {k: _mean_se([x[k] for x in stats]) for k in stats[0]}
         if "ildpc" in rows[0]:
             d = [r[name]["rmse_cm"] - r["ildpc"]["rmse_cm"] for r in rows]
             s["methods"][name]["minus_ildpc"] = _mean_se(d)
+    s["below"] = {b: sum(r[f"v3@{b}"]["rmse_cm"] < r[f"v2@{b}"]["rmse_cm"] for r in rows)
+                  for b in BUDGETS if f"v3@{b}" in s["methods"] and f"v2@{b}" in s["methods"]}
     return s
+
+
+class RunError(Exception):
+    """A run given to ``--merge`` that cannot be merged (one line: file, field, value)."""
+
+
+_KEY = ("clip", "loss", "burst", "seed")
+
+
+def merge_runs(paths: list[Path]) -> list[dict]:
+    """The per-seed rows of the runs at ``paths``, one row per clip, loss, burst and seed with
+    every method any run has; a method in two runs must give the same RMSE on each seed."""
+    rows: dict = {}
+    for path in paths:
+        try:
+            doc = json.loads(read_bounded(path, MAX_RUN_BYTES, "benchmark run"))
+            per_seed = doc["per_seed"]
+            if not isinstance(per_seed, list):
+                raise TypeError
+        except FormatError as exc:
+            raise RunError(str(exc)) from None
+        except (ValueError, KeyError, TypeError):
+            raise RunError(f"{path}: per_seed: not a benchmark run's JSON") from None
+        for i, r in enumerate(per_seed):
+            try:
+                key = tuple(r[k] for k in _KEY)
+                named = {n: v for n, v in r.items() if n not in _KEY}
+                rmses = {n: float(v["rmse_cm"]) for n, v in named.items()}
+            except (KeyError, TypeError, ValueError):
+                raise RunError(f"{path}: per_seed[{i}]: not a row of clip, loss, burst, seed "
+                               "and methods with rmse_cm") from None
+            have = rows.setdefault(key, dict(zip(_KEY, key, strict=True)))
+            for n, v in named.items():
+                if n in have and float(have[n]["rmse_cm"]) != rmses[n]:
+                    raise RunError(f"{path}: per_seed[{i}] {n}.rmse_cm = {rmses[n]!r}, another "
+                                   f"run gave {have[n]['rmse_cm']!r} on {key}: not the same "
+                                   "traces or code")
+                have.setdefault(n, v)
+    if not rows:
+        raise RunError(f"{paths[0]}: per_seed: no rows")
+    return list(rows.values())
 
 
 def latency_ms(params: StreamParams, fps: float = 30.0) -> float:
@@ -147,6 +197,19 @@ def markdown(table: list[dict], meta: dict) -> str:
         cells = [f"{ms[n]['rmse_cm']['mean']:.3f} ± {ms[n]['rmse_cm']['se']:.3f}" for n in names]
         lines.append(f"| {s['clip']} | {s['loss']:.0%}/{s['burst']:g} ({lr:.1%}/{mb:.1f}) | "
                      + " | ".join(cells) + " |")
+    pairs = [b for b in BUDGETS if f"v3@{b}" in first["methods"] and f"v2@{b}" in first["methods"]]
+    if pairs:
+        lines += ["", "v3 ÷ v2 at the same budget (seeds where v3 is below v2):", "",
+                  "| clip | loss / burst | " + " | ".join(pairs) + " |",
+                  "|---|---|" + "---|" * len(pairs)]
+        for s in table:
+            if s["loss"] == 0:
+                continue
+            ms = s["methods"]
+            cells = [f"{ms[f'v3@{b}']['rmse_cm']['mean'] / ms[f'v2@{b}']['rmse_cm']['mean']:.3f} "
+                     f"({s['below'][b]}/{s['seeds']})" for b in pairs]
+            lines.append(f"| {s['clip']} | {s['loss']:.0%}/{s['burst']:g} | "
+                         + " | ".join(cells) + " |")
     zero = [s for s in table if s["loss"] == 0 and "v2@half" in s["methods"]]
     if zero:
         lines += ["", "At 0 % loss (quantisation alone): " + ", ".join(
@@ -224,7 +287,7 @@ def plot(table: list[dict], path: Path) -> None:
         row = [s for s in table if s["clip"] == clip and s["loss"] == 0.6 and s["burst"] == 12]
         if row:
             ms = row[0]["methods"]
-            for family in ("v2", "v3", "repetition", "erasure"):
+            for family in ("v2", "v3", "v2-ldpc", "repetition", "erasure"):
                 pts = sorted((m["bytes_per_frame"]["mean"], m["rmse_cm"]["mean"],
                               m["rmse_cm"]["se"]) for n, m in ms.items()
                              if n.startswith(family + "@"))
@@ -265,12 +328,14 @@ def main() -> int:
     parser.add_argument("--methods", default="",
                         help="comma-separated method-name prefixes to run, e.g. v2@,v3@ "
                              "(ildpc always runs)")
+    parser.add_argument("--merge", type=Path, nargs="+", metavar="RUN.json",
+                        help="tabulate the per-seed rows of earlier runs instead of running")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--out", type=Path, default=ROOT / "out")
     args = parser.parse_args()
     SELECTED[:] = [p for p in args.methods.split(",") if p]
     clips = [c for c, p in CLIPS.items() if p.is_file()]
-    if not clips:
+    if not clips and not args.merge:
         print("skipped: the benchmark clips are not present (needs ../shared/data)",
               file=sys.stderr)
         return 0
@@ -281,7 +346,15 @@ def main() -> int:
     tasks = [(c, lo, bu, seed if lo else 0, args.max_frames, SELECTED) for c in clips
              for lo, bu in settings for seed in range(args.seeds if lo else 1)]
     t0 = time.time()
-    if args.jobs > 1:
+    if args.merge:
+        try:
+            results = merge_runs(args.merge)
+        except RunError as exc:
+            print(f"bench_transmission: {exc}", file=sys.stderr)
+            return 2
+        args.seeds = max(r["seed"] for r in results) + 1
+        clips = sorted({r["clip"] for r in results})
+    elif args.jobs > 1:
         with Pool(args.jobs) as pool:
             results = list(track(pool.imap(one_seed, tasks, chunksize=1), "seeds",
                                  total=len(tasks)))
@@ -297,6 +370,8 @@ def main() -> int:
             "machine": f"{platform.machine()} {os.cpu_count()} cpus",
             "latency_ms": {n: latency_ms(p) for n, p in methods().items()},
             "params": {n: p.to_dict() for n, p in methods().items()}}
+    if args.merge:
+        meta["merged"] = [str(p) for p in args.merge]
     doc = {"meta": meta, "table": table, "goals": goals(table), "per_seed": results}
     args.out.mkdir(parents=True, exist_ok=True)
     stem = "bench_transmission" + (f"_{args.tag}" if args.tag else "")
