@@ -26,13 +26,34 @@ def test_two_runs_merge_seed_by_seed(tmp_path):
     assert {"ildpc", "v2@full", "v3@full"} <= set(rows[0])
     s = bt.summarise(rows)
     assert s["methods"]["v3@full"]["rmse_cm"]["mean"] == pytest.approx(2.0)
-    assert s["below"] == {"full": 1}  # seed 0 below, seed 1 above
+    assert s["below"] == {"full": "1/2"}  # seed 0 below, seed 1 above
+
+
+def test_a_method_on_fewer_seeds_is_summarised_over_its_own(tmp_path):
+    _run(tmp_path / "a.json", {"ildpc": [5.0, 6.0, 7.0], "v2@full": [1.0, 3.0, 2.0]},
+         seeds=(0, 1, 2))
+    _run(tmp_path / "b.json", {"ildpc": [5.0], "repetition@full": [4.0]}, seeds=(0,))
+    s = bt.summarise(bt.merge_runs([tmp_path / "a.json", tmp_path / "b.json"]))
+    assert s["seeds"] == 3
+    assert s["methods"]["repetition@full"]["seeds"] == 1
+    assert s["methods"]["repetition@full"]["minus_ildpc"]["mean"] == pytest.approx(-1.0)
+    assert s["methods"]["v2@full"]["rmse_cm"]["mean"] == pytest.approx(2.0)
+    md = bt.markdown([{"clip": "85_14", "loss": 0.4, "burst": 12.0, **s}],
+                     {"seeds": 3, "max_frames": None})
+    assert "4.000 ± 0.000 (1)" in md  # the cell says it has one seed
 
 
 def test_a_method_in_two_runs_must_agree(tmp_path):
     _run(tmp_path / "a.json", {"ildpc": [5.0, 6.0]})
     _run(tmp_path / "b.json", {"ildpc": [5.0, 6.25]})  # another trace on seed 1
     with pytest.raises(bt.RunError, match=r"b\.json: per_seed\[1\] ildpc\.rmse_cm = 6\.25"):
+        bt.merge_runs([tmp_path / "a.json", tmp_path / "b.json"])
+
+
+def test_runs_with_no_method_in_common_are_refused(tmp_path):
+    _run(tmp_path / "a.json", {"v3@full": [1.0, 2.0]})
+    _run(tmp_path / "b.json", {"repetition@full": [4.0, 5.0]})
+    with pytest.raises(bt.RunError, match="no method in common"):
         bt.merge_runs([tmp_path / "a.json", tmp_path / "b.json"])
 
 

@@ -1,5 +1,5 @@
-"""Benchmark: RMSE vs bytes and loss of simple, ildpc, the erasure baseline, repetition, v2 and
-v2-ldpc (BP syndromes).
+"""Benchmark: RMSE vs bytes and loss of simple, ildpc, the erasure baseline, repetition, v2,
+v2-ldpc (BP syndromes) and v3 (dithered coarse copies).
 
 Clips 85_14, 60_01 and the subject-36 uneven-terrain stand-in (AMASS, 30 fps); loss 20/40/60 %
 at mean burst 12 and the thesis's perceptual settings (78 %/28, 74 %/35); each seed draws one
@@ -7,8 +7,9 @@ loss trace that every method goes through.  Mean ± standard error over seeds, b
 (all datagrams, headers included), added delay.  v2 also at 0 % loss (quantisation alone).
 Writes bench_transmission.md / .json / .png under --out.  ``--merge`` builds the same tables
 from the per-seed rows of earlier runs (e.g. the baselines once, a new method later): a method
-found in two runs must agree seed by seed, and ildpc, which every run has, checks that the
-runs went through the same traces.
+found in two runs must agree seed by seed (ildpc, which every run has unless
+``--no-reference``, or any method the runs share checks that they went through the same
+traces; runs that share none on a seed are refused).
 """
 
 from __future__ import annotations
@@ -72,12 +73,15 @@ def methods() -> dict[str, StreamParams]:
 
 
 #: ``--methods``: comma-separated name prefixes to run (all when empty); ildpc always runs
-#: (the rows' reference).  Set in the parent before the pool starts (workers inherit it).
+#: (the rows' reference) unless ``--no-reference`` (a run to be merged with one that has it).
+#: Set in the parent before the pool starts (workers inherit it).
 SELECTED: list[str] = []
+REFERENCE = [True]
 
 
 def _selected(name: str) -> bool:
-    return not SELECTED or name == "ildpc" or any(name.startswith(p) for p in SELECTED)
+    return not SELECTED or (name == "ildpc" and REFERENCE[0]) or any(
+        name.startswith(p) for p in SELECTED)
 
 
 def _bp() -> str:
@@ -89,8 +93,9 @@ def _bp() -> str:
 
 
 def one_seed(task: tuple) -> dict:
-    clip, loss, burst, seed, max_frames, selected = task
+    clip, loss, burst, seed, max_frames, selected, reference = task
     SELECTED[:] = selected
+    REFERENCE[0] = reference
     motion = clip_at_30fps(CLIPS[clip], max_frames)
     trace = loss_trace("thesis", trace_length(motion.frames), loss, burst, seed)
     out = {"clip": clip, "loss": loss, "burst": burst, "seed": seed}
@@ -113,17 +118,26 @@ def _mean_se(v) -> dict:
 
 
 def summarise(rows: list[dict]) -> dict:
+    """Mean ± SE of every method over the seeds that have it (merged runs may hold a method
+    on fewer seeds: its ``seeds`` says so), its paired difference to ildpc, and per budget
+    the seeds where v3 is below v2."""
     s: dict = {"seeds": len(rows), "methods": {}}
     for name in methods():
-        if not all(name in r for r in rows):
+        stats = [r[name] for r in rows if name in r]
+        if not stats:
             continue
-        stats = [r[name] for r in rows]
         s["methods"][name] = {k: _mean_se([x[k] for x in stats]) for k in stats[0]}
-        if "ildpc" in rows[0]:
-            d = [r[name]["rmse_cm"] - r["ildpc"]["rmse_cm"] for r in rows]
+        s["methods"][name]["seeds"] = len(stats)
+        d = [r[name]["rmse_cm"] - r["ildpc"]["rmse_cm"] for r in rows
+             if name in r and "ildpc" in r]
+        if d:
             s["methods"][name]["minus_ildpc"] = _mean_se(d)
-    s["below"] = {b: sum(r[f"v3@{b}"]["rmse_cm"] < r[f"v2@{b}"]["rmse_cm"] for r in rows)
-                  for b in BUDGETS if f"v3@{b}" in s["methods"] and f"v2@{b}" in s["methods"]}
+    s["below"] = {}
+    for b in BUDGETS:
+        both = [r for r in rows if f"v3@{b}" in r and f"v2@{b}" in r]
+        if both:
+            n = sum(r[f"v3@{b}"]["rmse_cm"] < r[f"v2@{b}"]["rmse_cm"] for r in both)
+            s["below"][b] = f"{n}/{len(both)}"
     return s
 
 
@@ -157,6 +171,9 @@ def merge_runs(paths: list[Path]) -> list[dict]:
                 raise RunError(f"{path}: per_seed[{i}]: not a row of clip, loss, burst, seed "
                                "and methods with rmse_cm") from None
             have = rows.setdefault(key, dict(zip(_KEY, key, strict=True)))
+            if len(have) > len(_KEY) and not set(named) & set(have):
+                raise RunError(f"{path}: per_seed[{i}]: no method in common with another run "
+                               f"on {key}, so nothing checks that the traces are the same")
             for n, v in named.items():
                 if n in have and float(have[n]["rmse_cm"]) != rmses[n]:
                     raise RunError(f"{path}: per_seed[{i}] {n}.rmse_cm = {rmses[n]!r}, another "
@@ -173,17 +190,19 @@ def latency_ms(params: StreamParams, fps: float = 30.0) -> float:
 
 
 def markdown(table: list[dict], meta: dict) -> str:
-    names = [n for n in methods() if n in next(s for s in table if s["loss"] > 0)["methods"]]
+    lossy = [s for s in table if s["loss"] > 0]
+    names = [n for n in methods() if any(n in s["methods"] for s in lossy)]
     lines = ["## Transmission benchmark: RMSE (cm), mean ± standard error over seeds", "",
              f"Seeds per row: {meta['seeds']}; frames per clip: {meta['max_frames'] or 'all'}; "
              f"thesis loss model (burnt in); the same loss trace for every method of a seed. "
              f"03_03* = subject 36 uneven-terrain walk (stand-in). Budgets in bytes/s at 30 fps: "
              + ", ".join(f"{k} {v:g}" for k, v in BUDGETS.items())
-             + ". Bytes/frame count every datagram (stream headers too).", "",
+             + ". Bytes/frame count every datagram (stream headers too). A cell on fewer "
+             "seeds than its row (merged runs) gives its count in brackets: the first seeds "
+             "of the row's traces.", "",
              "| method | bytes/frame | added delay (ms) |", "|---|---|---|"]
-    first = next(s for s in table if s["loss"] > 0)
     for n in names:
-        m = first["methods"][n]
+        m = next(s["methods"][n] for s in lossy if n in s["methods"])
         lines.append(f"| {n} | {m['bytes_per_frame']['mean']:.0f} | "
                      f"{latency_ms(methods()[n]):.0f} |")
     lines += ["", "| clip | loss / burst (measured) | " + " | ".join(names) + " |",
@@ -192,12 +211,14 @@ def markdown(table: list[dict], meta: dict) -> str:
         if s["loss"] == 0:
             continue
         ms = s["methods"]
-        lr = ms["ildpc"]["loss_rate"]["mean"]
-        mb = ms["ildpc"]["mean_burst"]["mean"]
-        cells = [f"{ms[n]['rmse_cm']['mean']:.3f} ± {ms[n]['rmse_cm']['se']:.3f}" for n in names]
+        ref = ms.get("ildpc") or next(iter(ms.values()))
+        lr, mb = ref["loss_rate"]["mean"], ref["mean_burst"]["mean"]
+        cells = [(f"{ms[n]['rmse_cm']['mean']:.3f} ± {ms[n]['rmse_cm']['se']:.3f}"
+                  + (f" ({ms[n]['seeds']})" if ms[n]["seeds"] < s["seeds"] else ""))
+                 if n in ms else "–" for n in names]
         lines.append(f"| {s['clip']} | {s['loss']:.0%}/{s['burst']:g} ({lr:.1%}/{mb:.1f}) | "
                      + " | ".join(cells) + " |")
-    pairs = [b for b in BUDGETS if f"v3@{b}" in first["methods"] and f"v2@{b}" in first["methods"]]
+    pairs = [b for b in BUDGETS if any(b in s["below"] for s in lossy)]
     if pairs:
         lines += ["", "v3 ÷ v2 at the same budget (seeds where v3 is below v2):", "",
                   "| clip | loss / burst | " + " | ".join(pairs) + " |",
@@ -207,7 +228,7 @@ def markdown(table: list[dict], meta: dict) -> str:
                 continue
             ms = s["methods"]
             cells = [f"{ms[f'v3@{b}']['rmse_cm']['mean'] / ms[f'v2@{b}']['rmse_cm']['mean']:.3f} "
-                     f"({s['below'][b]}/{s['seeds']})" for b in pairs]
+                     f"({s['below'][b]})" if b in s["below"] else "–" for b in pairs]
             lines.append(f"| {s['clip']} | {s['loss']:.0%}/{s['burst']:g} | "
                          + " | ".join(cells) + " |")
     zero = [s for s in table if s["loss"] == 0 and "v2@half" in s["methods"]]
@@ -227,7 +248,7 @@ def goals(table: list[dict]) -> dict:
         return s["methods"][n]["rmse_cm"]["mean"]
 
     key = [s for s in rows if s["clip"] == "85_14" and s["loss"] == 0.6 and s["burst"] == 12]
-    if key and {"v2@full", "v2@half"} <= have:
+    if key and {"v2@full", "v2@half", "ildpc"} <= have:
         ms = key[0]["methods"]
         il, ilb = ms["ildpc"]["rmse_cm"]["mean"], ms["ildpc"]["bytes_per_frame"]["mean"]
         for n in ("v2@full", "v2@half"):
@@ -253,7 +274,7 @@ def goals(table: list[dict]) -> dict:
     if all(f"{m}@{b}" in have for m in ("v2", "repetition") for b in BUDGETS):
         beats = [rmse(s, f"v2@{b}") < rmse(s, f"repetition@{b}") for s in rows for b in BUDGETS]
         out["v2_beats_repetition_rows"] = f"{sum(beats)}/{len(beats)}"
-    if {"v2@half", "v2@full"} <= have:
+    if {"v2@half", "v2@full", "ildpc"} <= have:
         below = [rmse(s, "v2@half") < rmse(s, "ildpc") for s in rows]
         full = [rmse(s, "v2@full") < rmse(s, "ildpc") for s in rows]
         out["v2@half_below_ildpc_rows"] = f"{sum(below)}/{len(below)}"
@@ -328,12 +349,15 @@ def main() -> int:
     parser.add_argument("--methods", default="",
                         help="comma-separated method-name prefixes to run, e.g. v2@,v3@ "
                              "(ildpc always runs)")
+    parser.add_argument("--no-reference", action="store_true",
+                        help="do not run ildpc (for a run merged with one that has it)")
     parser.add_argument("--merge", type=Path, nargs="+", metavar="RUN.json",
                         help="tabulate the per-seed rows of earlier runs instead of running")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--out", type=Path, default=ROOT / "out")
     args = parser.parse_args()
     SELECTED[:] = [p for p in args.methods.split(",") if p]
+    REFERENCE[0] = not args.no_reference
     clips = [c for c, p in CLIPS.items() if p.is_file()]
     if not clips and not args.merge:
         print("skipped: the benchmark clips are not present (needs ../shared/data)",
@@ -343,7 +367,7 @@ def main() -> int:
     if args.only:
         c, lo, bu = args.only.split(":")
         clips, settings = [c], [(float(lo), float(bu))]
-    tasks = [(c, lo, bu, seed if lo else 0, args.max_frames, SELECTED) for c in clips
+    tasks = [(c, lo, bu, seed if lo else 0, args.max_frames, SELECTED, REFERENCE[0]) for c in clips
              for lo, bu in settings for seed in range(args.seeds if lo else 1)]
     t0 = time.time()
     if args.merge:
