@@ -5,11 +5,13 @@ length does not give away the subject id's, and read as before by the decoder's 
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import time
 
 from gateway import auth
 from gateway.daemon.events import EVENT_BUCKET_BYTES, EventSender, event_record, pad_event
-from gateway.outputs.view import parse_event
+from gateway.formats.events import MAX_EVENT_BYTES, parse_event
 from gateway.stream.authlink import LinkSealer
 from gateway.stream.transport import UdpReceiver, UdpSender
 
@@ -77,6 +79,31 @@ def test_padding_is_white_space_to_the_bucket_and_bounded():
     assert len(pad_event(b"x" * 257)) == 512
     assert len(pad_event(b"x" * 2000)) == 2048
     assert pad_event(b"x" * 2049) == b"x" * 2049  # past what readers take: as it is
+
+
+def test_padding_stops_at_the_largest_record_the_live_view_reads():
+    """One limit for the writer and the reader: the README's 2048 bytes."""
+    assert MAX_EVENT_BYTES == 2048
+    rest = len(json.dumps(match("")).encode())  # the record less its subject id
+
+    def record(size: int) -> bytes:
+        return json.dumps(match("s" * (size - rest))).encode()
+
+    fits = record(MAX_EVENT_BYTES - 3)
+    assert len(pad_event(fits)) == MAX_EVENT_BYTES
+    assert parse_event(pad_event(fits))["subject"].startswith("s")
+    over = record(MAX_EVENT_BYTES + 1)
+    assert pad_event(over) == over and len(over) == MAX_EVENT_BYTES + 1
+    assert parse_event(over) is None
+
+
+def test_the_gateway_sends_events_without_loading_the_live_view():
+    code = ("import sys, gateway.daemon.gateway, gateway.daemon.events; "
+            "print(sorted(m for m in sys.modules if m == 'gateway.outputs.view' "
+            "or m.startswith('websockets')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, timeout=60)
+    assert out.stdout.strip() == "[]"
 
 
 def test_clear_events_on_loopback_are_not_padded():

@@ -18,8 +18,9 @@ from gateway.config import ConfigError, parse_decoder_config
 from gateway.daemon.decoder import DecoderService
 from gateway.daemon.systemd import Notifier
 from gateway.formats import read_bvh, write_bvh
+from gateway.formats.events import parse_event
 from gateway.outputs import view as view_module
-from gateway.outputs.view import parse_event, skeleton_unit_cm
+from gateway.outputs.view import skeleton_unit_cm
 from gateway.outputs.viewstats import LossMeter
 from gateway.skeleton.kinematics import forward_kinematics
 from gateway.stream.compact import MARK_INTERPOLATED, MARK_RECEIVED

@@ -11,6 +11,7 @@ import threading
 
 from gateway.daemon.codec import stream_id_text
 from gateway.errors import GatewayError
+from gateway.formats.events import MAX_EVENT_BYTES
 from gateway.stream.authlink import LinkSealer
 from gateway.stream.transport import UdpSender
 
@@ -21,15 +22,14 @@ log = logging.getLogger("gateway.events")
 #: a gait match with the longest id (64 characters) and the longest score, time and cycles is
 #: 255 B, so every match seals to the same length.
 EVENT_BUCKET_BYTES = 256
-#: Never padded beyond the largest event record the readers accept (the live view's).
-MAX_PADDED_EVENT_BYTES = 2048
 
 
 def pad_event(payload: bytes) -> bytes:
-    """``payload`` (a JSON record) with trailing spaces up to the next bucket; one already
-    past the largest padded size is left as it is (adds at most ``EVENT_BUCKET_BYTES - 1``)."""
+    """``payload`` (a JSON record) with trailing spaces up to the next bucket, never past the
+    largest record a reader accepts (:data:`~gateway.formats.events.MAX_EVENT_BYTES`): one
+    whose bucket would be is left as it is (adds at most ``EVENT_BUCKET_BYTES - 1``)."""
     size = -(-len(payload) // EVENT_BUCKET_BYTES) * EVENT_BUCKET_BYTES
-    if size > MAX_PADDED_EVENT_BYTES:
+    if size > MAX_EVENT_BYTES:
         return payload
     return payload.ljust(size, b" ")
 

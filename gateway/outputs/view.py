@@ -59,6 +59,7 @@ from websockets.protocol import State
 
 from gateway.config import ViewSettings, parse_address
 from gateway.errors import GatewayError
+from gateway.formats.events import MAX_EVENT_BYTES, parse_event
 from gateway.outputs import Output
 from gateway.outputs.viewstats import LossMeter, shown_counters
 from gateway.skeleton.kinematics import forward_kinematics
@@ -112,18 +113,6 @@ CLOSE_REPLACED = 4001
 #: Stats messages a second, and events kept for a browser that joins later.
 STATS_INTERVAL_S = 0.5
 RECENT_EVENTS = 50
-#: Events the ``events_listen`` socket accepts: the largest datagram, the kinds and fields.
-MAX_EVENT_BYTES = 2048
-EVENT_FIELDS = {
-    "gait_match": {"subject": str, "score": float, "score_kind": str, "time": float,
-                   "stream": str, "cycles": list},
-    "clip_stored": {"clip": str, "frames": int, "bytes": int, "ratio": float, "stream": str},
-    "clip_dropped": {"reason": str, "frames": int, "stream": str},
-    "clip_evicted": {"clip": str, "bytes": int, "stream": str},
-}
-#: How gateways name a stream in their events (8 hex digits); the page gets it as a number.
-STREAM_TEXT = re.compile(r"[0-9a-f]{8}")
-MAX_EVENT_TEXT = 128
 SESSION_NAME = re.compile(r"stream-[0-9a-f]{8}-\d{8}T\d{6}\.bvh")
 STATIC_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
                 ".css": "text/css; charset=utf-8", ".png": "image/png",
@@ -752,42 +741,6 @@ class _EventProtocol(asyncio.DatagramProtocol):
         self.view._publish_event(record)
 
 
-def parse_event(data: bytes) -> dict | None:
-    """A gateway event datagram checked against :data:`EVENT_FIELDS` (None: refused): only the
-    listed fields are kept, texts are cut to ``MAX_EVENT_TEXT``."""
-    if len(data) > MAX_EVENT_BYTES:
-        return None
-    try:
-        record = json.loads(data)
-    except ValueError:
-        return None
-    if not isinstance(record, dict) or record.get("event") not in EVENT_FIELDS:
-        return None
-    fields = EVENT_FIELDS[record["event"]]
-    out: dict[str, Any] = {"event": record["event"]}
-    for key, kind in fields.items():
-        value = record.get(key)
-        if value is None:
-            continue
-        if kind is float and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-        if isinstance(value, bool) or not isinstance(value, kind):
-            return None
-        if kind is float and not math.isfinite(value):
-            return None
-        if kind is str:
-            value = value[:MAX_EVENT_TEXT]
-        if kind is list:
-            value = [v for v in value[:8] if isinstance(v, int | float)
-                     and not isinstance(v, bool)]
-        out[key] = value
-    if record["event"] == "gait_match" and "subject" not in out:
-        return None
-    if "stream" in out:
-        if not STREAM_TEXT.fullmatch(out["stream"]):
-            return None
-        out["stream"] = int(out["stream"], 16)
-    return out
 
 
 def _load_clip(path: Path, request_id: int) -> tuple[dict, bytes]:
