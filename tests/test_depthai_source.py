@@ -136,6 +136,28 @@ def test_an_endless_line_is_one_error_not_held_whole_and_bad_bytes_end_the_file(
     head.write_bytes(b"{" + b" " * (2 * MAX_LINE_BYTES))          # a header with no end
     with pytest.raises(FormatError, match=r"head.jsonl:1: line longer than"):
         read_stream(head)
+    errors.clear()
+    with pytest.raises(FormatError, match=r"head.jsonl:1: line longer than"):
+        iter_stream(head, errors)  # a replaying daemon cannot go on without the header
+    assert errors == []
+
+
+def test_each_endless_frame_line_is_reported_once_where_it_stands(tmp_path, fixtures):
+    from gateway.formats.keypoints import MAX_LINE_BYTES
+    lines = (fixtures / FIXTURE).read_text().splitlines()[:8]
+    path = tmp_path / "long.jsonl"
+    long = b"[" * (MAX_LINE_BYTES + 1)  # one byte past the bound, then its newline
+    with open(path, "wb") as out:
+        out.write(("\n".join(lines[:3]) + "\n").encode())
+        out.write(long + b"\n" + long + b"\n")               # lines 4 and 5
+        out.write(("\n".join(lines[3:]) + "\n").encode())
+        out.write(long)                                     # the last line, with no newline
+    errors: list[FormatError] = []
+    _, frames = iter_stream(path, errors)
+    assert len(list(frames)) == 7
+    assert [e.line for e in errors] == [4, 5, 11]
+    assert all("line longer than 65536 bytes: not a keypoint stream line" in str(e)
+               for e in errors)
 
 
 def test_bad_header_and_settings(tmp_path):

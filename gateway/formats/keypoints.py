@@ -155,11 +155,14 @@ def parse_frame(text: str, path: str | os.PathLike, line: int, count: int) -> Ke
     return KeypointFrame(float(t), table[:, 0:2], table[:, 2:5], conf, seq)
 
 
-def _lines(handle: IO[bytes], path: str | os.PathLike) -> Iterator[tuple[int, str | None]]:
+def _lines(handle: IO[bytes], path: str | os.PathLike,
+           errors: list[FormatError] | None) -> Iterator[tuple[int, str]]:
     """``(line number, text)`` for each line of ``handle``, each read in at most
-    :data:`MAX_LINE_BYTES`; a longer line comes as ``(number, None)`` after its rest is skipped
-    in bounded reads.  A line that is not UTF-8 ends the file with a :class:`FormatError` naming
-    it (a file with such bytes is not a keypoint stream)."""
+    :data:`MAX_LINE_BYTES`.  A longer line has its rest skipped in bounded reads and is refused
+    with a :class:`FormatError` naming it: appended to ``errors`` when they are given and the
+    line is a frame's, else raised (no stream goes on without its header).  A line that is not
+    UTF-8 ends the file with a :class:`FormatError` naming it (a file with such bytes is not a
+    keypoint stream)."""
     number = 0
     while True:
         data = handle.readline(MAX_LINE_BYTES + 1)
@@ -169,18 +172,17 @@ def _lines(handle: IO[bytes], path: str | os.PathLike) -> Iterator[tuple[int, st
         if len(data) > MAX_LINE_BYTES and not data.endswith(b"\n"):
             while data and not data.endswith(b"\n"):
                 data = handle.readline(MAX_LINE_BYTES)
-            yield number, None
+            error = FormatError(path, f"line longer than {MAX_LINE_BYTES} bytes: not a "
+                                "keypoint stream line", line=number)
+            if errors is None or number == 1:
+                raise error
+            errors.append(error)
             continue
         try:
             yield number, data.decode("utf-8")
         except UnicodeDecodeError as exc:
             raise FormatError(path, f"not UTF-8 text (byte {data[exc.start:exc.start + 1]!r} "
                               f"at column {exc.start + 1})", line=number) from None
-
-
-def _too_long(path: str | os.PathLike, number: int) -> FormatError:
-    return FormatError(path, f"line longer than {MAX_LINE_BYTES} bytes: not a keypoint "
-                       "stream line", line=number)
 
 
 def iter_stream(path: str | os.PathLike,
@@ -192,11 +194,9 @@ def iter_stream(path: str | os.PathLike,
     daemon carries on); without it the first one raises.  No line is held longer than
     :data:`MAX_LINE_BYTES`; bytes that are not UTF-8 always raise."""
     handle = open(path, "rb")
-    lines = _lines(handle, path)
+    lines = _lines(handle, path, errors)
     try:
-        number, text = next(lines, (1, ""))
-        if text is None:
-            raise _too_long(path, number)
+        _, text = next(lines, (1, ""))
         header = parse_header(text, path)
     except FormatError:
         handle.close()
@@ -207,8 +207,6 @@ def iter_stream(path: str | os.PathLike,
         with handle:
             for number, text in lines:
                 try:
-                    if text is None:
-                        raise _too_long(path, number)
                     if not text.strip():
                         continue
                     yield parse_frame(text, path, number, count)
