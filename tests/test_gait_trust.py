@@ -14,10 +14,10 @@ from gateway.config import parse_decoder_config
 from gateway.daemon.decoder import DecoderService
 from gateway.daemon.systemd import Notifier
 from gateway.formats import read_bvh
-from gateway.gait import GaitError
+from gateway.gait import GaitError, match
 from gateway.gait.angles import motion_kinematics
-from gateway.gait.cycles import kinematic_cycles
-from gateway.gait.match import motion_template
+from gateway.gait.cycles import Cycle, kinematic_cycles
+from gateway.gait.match import guessed_frames_read, motion_template, run_cycles, trusted_cycles
 from gateway.gait.trust import (
     GUESSED_SHARE,
     MAX_RUNS,
@@ -110,6 +110,49 @@ def test_a_masked_template_has_no_cycle_across_guessed_frames(walk):
     assert same.cycles == plain.cycles and np.allclose(same.dynamics, plain.dynamics)
     with pytest.raises(GaitError, match="trusted-frame flags"):
         motion_template(walk, 36, trusted=trusted[:-1])
+
+
+def test_the_masked_cycles_are_the_runs_cycles_clear_of_the_hole(walk):
+    kin = motion_kinematics(walk)
+    hole = kinematic_cycles(kin)[1]
+    a, b = int(hole.start * walk.fps) + 5, int(hole.end * walk.fps) - 5
+    trusted = np.ones(walk.frames, dtype=bool)
+    trusted[a:b] = False
+
+    def clear(cycles: list[Cycle]) -> list[Cycle]:
+        """Those not reading the hole: a cycle reads floor(start) to ceil(end), included."""
+        return [c for c in cycles if np.ceil(c.end * walk.fps) < a
+                or np.floor(c.start * walk.fps) >= b]
+
+    # the run after the hole holds a stride of the left foot only: enough for a probe
+    runs = run_cycles(kin, trusted)
+    assert {c.side for c in runs} == {"left"}
+    assert trusted_cycles(kin, trusted, min_feet=1) == clear(runs) == runs
+    # not for both feet: then the whole walk's cycles clear of the hole
+    chosen = trusted_cycles(kin, trusted, min_feet=2)
+    assert chosen == clear(kinematic_cycles(kin)) and len(chosen) == 2
+    assert {c.side for c in chosen} == {"left", "right"}
+    assert guessed_frames_read(chosen, trusted, walk.fps) == 0
+    # the whole walk's cycles read every frame of the hole, each once
+    assert guessed_frames_read(kinematic_cycles(kin), trusted, walk.fps) == b - a
+    assert trusted_cycles(kin, np.ones(walk.frames, dtype=bool)) == kinematic_cycles(kin)
+
+
+def test_a_run_cycle_whose_end_rounds_past_the_run_is_left_out(walk, monkeypatch):
+    """A cycle of a run's own strikes that ends a rounding past the run's last frame reads
+    the guessed frame after it: it is not measured (merging the two choices of cycles into
+    'the runs' cycles, all trusted' would measure it)."""
+    kin = motion_kinematics(walk)
+    last = walk.frames - 15  # frames [0, last) trusted
+    trusted = np.arange(walk.frames) < last
+    runs = run_cycles(kin, trusted)
+    assert trusted_cycles(kin, trusted, min_feet=1) == runs  # all of them clear of the end
+    late = Cycle("left", (last - 1) / walk.fps - 1.0, (last - 1) / walk.fps + 1e-12)
+    monkeypatch.setattr(match, "run_cycles", lambda *_: sorted(runs + [late],
+                                                                key=lambda c: c.start))
+    assert trusted_cycles(kin, trusted, min_feet=1) == runs
+    template = motion_template(walk, 36, min_feet=1, trusted=trusted)
+    assert sum(template.cycles) == len(runs) and "guessed_frames" not in template.meta
 
 
 def test_all_guessed_falls_back_to_every_cycle_flagged_low_confidence(walk):

@@ -94,12 +94,10 @@ def build_template(kin: GaitKinematics, cycles: list[Cycle], samples: int = DEFA
     ranks it on the measured side alone.
 
     ``trusted`` ``(frames,)`` bool (a decoded stream's frames that are not the decoder's
-    guess, :mod:`gateway.gait.trust`): only the cycles wholly in trusted frames are measured,
-    and the posture over trusted frames; when that leaves too few cycles, all are measured
-    and the template is flagged ``low_confidence`` with ``meta["guessed_frames"]``."""
-    guessed = 0
-    if trusted is not None:
-        cycles, guessed = trusted_cycles(cycles, trusted, kin.fps, min_feet)
+    guess, :mod:`gateway.gait.trust`; choose ``cycles`` with :func:`trusted_cycles`): the
+    posture is measured over trusted frames, and a template whose cycles read guessed frames
+    is flagged ``low_confidence`` with ``meta["guessed_frames"]`` (how many)."""
+    guessed = 0 if trusted is None else guessed_frames_read(cycles, trusted, kin.fps)
     curves = cycle_curves(kin, cycles, samples)
     counts = (len(curves["left"]), len(curves["right"]))
     if min(counts) == 0 and (min_feet >= 2 or max(counts) == 0):
@@ -112,8 +110,8 @@ def build_template(kin: GaitKinematics, cycles: list[Cycle], samples: int = DEFA
     left = curves["left"].mean(0).T if counts[0] else curves["right"].mean(0).T
     right = curves["right"].mean(0).T if counts[1] else curves["left"].mean(0).T
     dynamics = np.concatenate([left, right])
-    start = int(np.floor(min(c.start for c in cycles) * kin.fps))
-    stop = int(np.ceil(max(c.end for c in cycles) * kin.fps)) + 1
+    start = cycle_frames(min(cycles, key=lambda c: c.start), kin.fps).start
+    stop = cycle_frames(max(cycles, key=lambda c: c.end), kin.fps).stop
     span = kin.posture[start:stop]
     if trusted is not None and trusted[start:stop].any():
         span = span[trusted[start:stop]]
@@ -127,21 +125,38 @@ def build_template(kin: GaitKinematics, cycles: list[Cycle], samples: int = DEFA
     return template
 
 
-def trusted_cycles(cycles: list[Cycle], trusted: np.ndarray, fps: float, min_feet: int
-                   ) -> tuple[list[Cycle], int]:
-    """The cycles whose frames are all ``trusted``, and 0; or, when they are fewer than
-    ``min_feet`` feet need, every cycle and the guessed frames those cycles span."""
-    def frames(c: Cycle) -> slice:
-        return slice(int(np.floor(c.start * fps)), int(np.ceil(c.end * fps)) + 1)
+def cycle_frames(cycle: Cycle, fps: float) -> slice:
+    """The frames a template reads for ``cycle``: from the one at or before its start to the
+    one at or after its end, both included (an end a rounding past a frame's time reads the
+    next frame too)."""
+    return slice(int(np.floor(cycle.start * fps)), int(np.ceil(cycle.end * fps)) + 1)
 
-    kept = [c for c in cycles if trusted[frames(c)].all()]
-    feet = {c.side for c in kept}
-    if len(feet) >= min(max(min_feet, 1), 2):
-        return kept, 0
-    guessed = np.zeros(len(trusted), dtype=bool)
+
+def guessed_frames_read(cycles: list[Cycle], trusted: np.ndarray, fps: float) -> int:
+    """How many frames that are not ``trusted`` the ``cycles`` read (each counted once)."""
+    read = np.zeros(len(trusted), dtype=bool)
     for c in cycles:
-        guessed[frames(c)] = ~trusted[frames(c)]
-    return cycles, int(guessed.sum())
+        read[cycle_frames(c, fps)] = True
+    return int((read & ~trusted).sum())
+
+
+def trusted_cycles(kin: GaitKinematics, trusted: np.ndarray, min_feet: int = 2
+                   ) -> list[Cycle]:
+    """The cycles a template of ``kin`` measures when only its ``trusted`` frames are not a
+    decoder's guess, chosen here alone.
+
+    The candidates are the cycles found in the runs of trusted frames (:func:`run_cycles`),
+    or, when those are of fewer feet than ``min_feet`` needs, the whole recording's.  Of
+    these, the ones whose every frame (:func:`cycle_frames`) is trusted are measured, which
+    leaves out a run's cycle whose end rounds past the run's last frame; when those are of
+    too few feet, every candidate is, and :func:`build_template` flags the guessed frames
+    they read."""
+    need = min(max(min_feet, 1), 2)
+    candidates = run_cycles(kin, trusted)
+    if len({c.side for c in candidates}) < need:
+        candidates = kinematic_cycles(kin)
+    kept = [c for c in candidates if trusted[cycle_frames(c, kin.fps)].all()]
+    return kept if len({c.side for c in kept}) >= need else candidates
 
 
 #: Joint namings that are one skeleton: CMU's BVH with ASF names and the ASF/AMC reader differ
@@ -229,11 +244,9 @@ def motion_template(motion: Motion, samples: int = DEFAULT_SAMPLES, subject: str
     if len(trusted) != kin.frames:
         raise GaitError(f"{motion.source or 'recording'}: {len(trusted)} trusted-frame flags "
                         f"for {kin.frames} frames")
-    cycles = run_cycles(kin, np.asarray(trusted, dtype=bool))
-    if len({c.side for c in cycles}) < min(max(min_feet, 1), 2):
-        cycles = kinematic_cycles(kin)  # build_template measures them, flagged as guessed
-    return build_template(kin, cycles, samples, subject, trial, motion.source, min_feet,
-                          trusted)
+    trusted = np.asarray(trusted, dtype=bool)
+    return build_template(kin, trusted_cycles(kin, trusted, min_feet), samples, subject,
+                          trial, motion.source, min_feet, trusted)
 
 
 def run_cycles(kin: GaitKinematics, trusted: np.ndarray) -> list[Cycle]:
