@@ -23,19 +23,17 @@ import json  # noqa: E402
 import platform  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
-from multiprocessing import Pool  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
 from gateway.errors import FormatError  # noqa: E402
 from gateway.fileio import read_bounded  # noqa: E402
-from gateway.progress import track  # noqa: E402
 from gateway.stream.channel import loss_trace  # noqa: E402
 from gateway.stream.params import StreamParams  # noqa: E402
 from gateway.stream.rate import added_delay_frames  # noqa: E402
 from gateway.stream.simulate import run, trace_length  # noqa: E402
-from tools.report import clip_at_30fps, publish  # noqa: E402
+from tools.report import clip_at_30fps, publish, run_seeds  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -354,12 +352,8 @@ def main() -> int:
             return 2
         args.seeds = max(r["seed"] for r in results) + 1
         clips = sorted({r["clip"] for r in results})
-    elif args.jobs > 1:
-        with Pool(args.jobs) as pool:
-            results = list(track(pool.imap(one_seed, tasks, chunksize=1), "seeds",
-                                 total=len(tasks)))
     else:
-        results = [one_seed(t) for t in track(tasks, "seeds")]
+        results = run_seeds(one_seed, tasks, args.jobs)
     groups: dict = {}
     for r in results:
         groups.setdefault((r["clip"], r["loss"], r["burst"]), []).append(r)

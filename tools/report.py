@@ -1,14 +1,17 @@
-"""What the transmission benchmarks share: their clips at 30 fps, and how a run is published
-(Markdown, JSON and a PNG under --out)."""
+"""What the transmission benchmarks share: their clips at 30 fps, how their seeds run (in
+worker processes with --jobs), and how a run is published (Markdown, JSON and a PNG under
+--out)."""
 
 from __future__ import annotations
 
 import json
 import sys
 from collections.abc import Callable
+from multiprocessing import Pool
 from pathlib import Path
 
 from gateway.formats import read_bvh
+from gateway.progress import track
 from gateway.skeleton.resample import resample
 
 _clips: dict = {}
@@ -24,6 +27,17 @@ def clip_at_30fps(path: Path, max_frames: int | None):
             m = resample(m, 30.0)
         _clips[key] = m.slice(0, max_frames) if max_frames else m
     return _clips[key]
+
+
+def run_seeds(one_seed: Callable[[tuple], dict], tasks: list[tuple], jobs: int,
+              chunksize: int = 1) -> list[dict]:
+    """``one_seed`` of every task, in order, with a "seeds" bar; in ``jobs`` worker processes
+    when that is more than one (``one_seed`` must then be a module-level function)."""
+    if jobs > 1:
+        with Pool(jobs) as pool:
+            return list(track(pool.imap(one_seed, tasks, chunksize=chunksize), "seeds",
+                              total=len(tasks)))
+    return [one_seed(t) for t in track(tasks, "seeds")]
 
 
 def publish(out: Path, stem: str, md: str, doc: dict, plot: Callable[[Path], None],

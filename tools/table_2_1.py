@@ -18,16 +18,14 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import argparse  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
-from multiprocessing import Pool  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from gateway.progress import track  # noqa: E402
 from gateway.stream.channel import loss_trace  # noqa: E402
 from gateway.stream.params import StreamParams  # noqa: E402
 from gateway.stream.simulate import run, trace_length  # noqa: E402
-from tools.report import clip_at_30fps, publish  # noqa: E402
+from tools.report import clip_at_30fps, publish, run_seeds  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -195,12 +193,7 @@ def main() -> int:
     tasks += [(c, PERCEPTUAL[c][0], PERCEPTUAL[c][1], 90, 15, seed, args.max_frames)
               for c in clips for seed in range(pseeds)]
     t0 = time.time()
-    if args.jobs > 1:
-        with Pool(args.jobs) as pool:
-            results = list(track(pool.imap(one_seed, tasks, chunksize=4), "seeds",
-                                 total=len(tasks)))
-    else:
-        results = [one_seed(t) for t in track(tasks, "seeds")]
+    results = run_seeds(one_seed, tasks, args.jobs, chunksize=4)
     groups: dict = {}
     for r in results:
         groups.setdefault((r["clip"], r["loss"], r["burst"], r["window"]), []).append(r)
