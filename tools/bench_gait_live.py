@@ -83,6 +83,19 @@ def watch(watcher: GaitWatcher, channels: np.ndarray) -> list[tuple[float, str, 
     return out
 
 
+def watch_stream(stream, gallery, model, rule):
+    """A new watcher (the daemon's, at :data:`STREAM_FPS`) over ``stream``: the watcher, its
+    flags (:func:`watch`), the CPU seconds they took, and the flags attributed to the
+    stream's performers, with those that fell in no walk (``attribute_flags``)."""
+    watcher = GaitWatcher(stream.motion.skeleton, STREAM_FPS, gallery, model=model,
+                          walk_rule=rule)
+    start = time.process_time()
+    flags = watch(watcher, stream.motion.channels)
+    cpu = time.process_time() - start
+    performers, stray = attribute_flags(stream, [(e, s, t) for e, s, t, _ in flags])
+    return watcher, flags, cpu, performers, stray
+
+
 def prepare(index: Path, samples: int, seed: int, progress: bool):
     """The walking set split for the benchmark: per subject with two usable trials or more,
     one streamed trial (drawn by ``seed``) and the others enrolled; the model calibrated on
@@ -143,12 +156,7 @@ def sequence_stream(k, seed, args, motions, streamed, up):
 
 def run_sequence(k, seed, stream, gallery, model, rule, decision):
     first_cycle = first_cycle_ends(stream)
-    watcher = GaitWatcher(stream.motion.skeleton, STREAM_FPS, gallery, model=model,
-                          walk_rule=rule)
-    start = time.process_time()
-    flags = watch(watcher, stream.motion.channels)
-    cpu = time.process_time() - start
-    performers, stray = attribute_flags(stream, [(e, s, t) for e, s, t, _ in flags])
+    _, _, cpu, performers, stray = watch_stream(stream, gallery, model, rule)
     walkers = []
     for p, end in zip(performers, first_cycle, strict=True):
         p.first_cycle_end = end
@@ -179,12 +187,7 @@ def run_non_walking(args, gallery, model, up, rule=None):
             clips.append((clip, "clip", n, f"{n}x{rate:g}"))
             total += clip.duration
     stream = join_performers(clips, up, rng)
-    watcher = GaitWatcher(stream.motion.skeleton, STREAM_FPS, gallery, model=model,
-                          walk_rule=rule)
-    start = time.process_time()
-    flags = watch(watcher, stream.motion.channels)
-    cpu = time.process_time() - start
-    performers, stray = attribute_flags(stream, [(e, s, t) for e, s, t, _ in flags])
+    watcher, flags, cpu, performers, stray = watch_stream(stream, gallery, model, rule)
     per_clip: dict[str, int] = dict.fromkeys(NON_WALKING, 0)
     for p in performers:
         per_clip[p.part.subject] += len(p.subjects)
