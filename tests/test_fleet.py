@@ -320,12 +320,7 @@ def test_a_killed_worker_comes_back_on_its_socket_with_its_streams(tmp_path):
         assert not os.path.exists(f"/proc/{first[0]}") or \
             "zombie" in open(f"/proc/{first[0]}/status").read()
     finally:
-        for sock in senders:
-            sock.close()
-        if decoder.poll() is None:
-            decoder.kill()
-            decoder.wait()
-        notify.close()
+        shut_down(decoder, senders, notify)
 
 
 def test_sealed_streams_are_steered_by_salt_and_each_worker_keeps_its_replay_windows(tmp_path):
@@ -372,12 +367,7 @@ def test_sealed_streams_are_steered_by_salt_and_each_worker_keeps_its_replay_win
         decoder.terminate()
         assert decoder.wait(10) == 0
     finally:
-        for sock in senders:
-            sock.close()
-        if decoder.poll() is None:
-            decoder.kill()
-            decoder.wait()
-        notify.close()
+        shut_down(decoder, senders, notify)
     text = log.read_text()
     assert "2 decoder workers (steered)" in text
     for k, sealer in enumerate(sealers):
@@ -496,12 +486,7 @@ def test_socket_activated_workers_steer_on_the_units_sockets_or_dispatch_from_on
         decoder.terminate()
         assert decoder.wait(10) == 0
     finally:
-        for sock in senders:
-            sock.close()
-        if decoder.poll() is None:
-            decoder.kill()
-            decoder.wait()
-        notify.close()
+        shut_down(decoder, senders, notify)
     text = (tmp_path / "decoder.log").read_text()
     mode = "dispatched" if passed == 1 else "steered"
     assert f"2 decoder workers ({mode})" in text and "socket-activated fd" in text
@@ -609,6 +594,18 @@ def test_a_reload_reaches_the_workers(tmp_path):
     # the dispatcher and each worker logged the two reloads they applied (the broken file
     # none; the one changing the worker count applied the rest, which was what ran)
     assert text.count(f"reloaded {config}") == 6, text
+
+
+def shut_down(decoder, senders, notify) -> None:
+    """A test's teardown after streaming to the decoder it started: the senders' sockets
+    closed, the decoder killed if it still runs (a failed test must not leave it), the
+    notify socket closed."""
+    for sock in senders:
+        sock.close()
+    if decoder.poll() is None:
+        decoder.kill()
+        decoder.wait()
+    notify.close()
 
 
 def decoder_toml_local(port, out, idle, workers=2) -> str:
