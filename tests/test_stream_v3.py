@@ -21,6 +21,7 @@ from gateway.stream.layered import (
     cell_bits,
     dither,
     fine_bits,
+    fine_dithers,
     fine_top,
     refinement_depth,
     van_der_corput,
@@ -137,6 +138,38 @@ def test_a_deep_plan_sends_finer_copies_known_answers(motion):
                 assert w == (2 if k == FINE else 11)
                 seen.add(int(k))
     assert {1, 2, 3, 4, FINE} <= seen
+    # Fine layer j is bits 3..4 of the code plus its dither g_j: (5461 + g) >> 3 mod 4, with
+    # g = 0, 4, 2, 6 codes where a group has 9 copies (5 coarse), 0, 3, 6, 1, 5 where 11.
+    dithers = {9: [0, 4, 2, 6], 11: [0, 3, 6, 1, 5]}
+    group_of = {c: g for g, chans in enumerate(plan.groups) for c in chans}
+    checked = 0
+    for i, f in enumerate(plan.fields):
+        vals = plan.unpack(i, plan.pack(i, np.full(len(f["channel"]), 5461)))
+        for k, v, c in zip(f["kind"], vals, f["channel"], strict=True):
+            if rot[c] and k < 0:
+                g = dithers[1 + int(plan.copies[group_of[int(c)]])][int(FINE - k)]
+                assert v == ((5461 + g) >> 3) % 4, (i, k, g)
+                checked += 1
+    assert checked > 0
+
+
+def test_fine_dithers_fall_between_the_coarse_boundaries():
+    """Worked by hand for 32-code cells (a = 5) and 8-code fine cells (b = 3): four coarse
+    copies (dithers 0, 16, 8, 24) draw boundaries every 8 codes, as fine layer 0 (undithered,
+    the most valuable alone) does; the next fine layer's best dither is 4 (boundaries every 4,
+    Σ length³ = 8·4³), then 2 (Σ = 4·(4³ + 2·2³) = 320, 6 ties and the smaller wins), then 6:
+    every other code.  With six coarse copies (dithers 0, 16, 8, 24, 4, 20: boundaries at 0,
+    8, 12, 16, 24, 28 mod 32) dither 4 would add one boundary only, so 3 comes first."""
+    assert fine_dithers(5, 3, 5, 4, 4) == (0, 4, 2, 6)
+    assert fine_dithers(5, 3, 5, 6, 2) == (0, 3)
+    assert fine_dithers(7, 3, 7, 3, 1) == (0,)
+    # Whatever the counts: eight fine layers and the coarse copies put a boundary on every code.
+    for coarse in range(1, 9):
+        g = fine_dithers(5, 3, 5, coarse, 8)
+        assert g[0] == 0 and all(0 <= x < 8 for x in g)
+        edges = {(m * 8 - x) % 32 for x in g for m in range(4)}
+        edges |= {-int(van_der_corput(i) * 32) % 32 for i in range(coarse)}
+        assert edges == set(range(32))
 
 
 def test_budget_buys_copies_and_too_small_is_refused(motion):
@@ -166,6 +199,37 @@ def test_lossless_channel_decodes_to_the_fine_cell(motion):
     assert np.all(err <= fine + 1e-6), float((err - fine).max())
     assert not (marks == MARK_INTERPOLATED).any()
     assert dec.counters.get("malformed_internal", 0) == 0
+
+
+def test_lossless_deep_plan_meets_the_union_of_every_copys_boundaries(motion):
+    """At 60 kB/s (depth 2) most groups get 5 coarse copies (dithers 0, 16, 8, 24, 4 of a
+    32-step cell) and 4 fine layers (runs of 8 steps dithered 0, 4, 2, 6): their boundaries
+    together fall on every other code, so with every copy delivered each rotation is pinned
+    to 2 codes and decoded at their middle — within 1 step of the source clip (half a step
+    of quantisation included).  The identical fine layers of the construction before (all
+    undithered) left cells of 4–8 codes: up to 4 steps."""
+    enc, sent = _encode(motion, _params())
+    plan = enc._core.plan
+    q = enc._core.quantiser
+    rot = ~q.translation
+    dec, out, _ = _decode(sent)
+    decoded = np.array([out[f] for f in range(motion.frames)])
+    err = wrapped_error_steps(motion.channels, decoded, q)
+    # The union of the boundaries, from the field formulas, per channel: cell lengths / 2.
+    bound = np.zeros(q.num_channels)
+    for g, chans in enumerate(plan.groups):
+        n = 1 + int(plan.copies[g])
+        n_fine = n // 2  # copies alternate coarse 0, coarse 1, fine 0, coarse 2, fine 1, …
+        for c in chans:
+            a, b = int(plan.cell[c]), int(plan.fine[c])
+            edges = {(-int(van_der_corput(i) * 2 ** a)) % 2 ** a for i in range(n - n_fine)}
+            for j in range(n_fine):
+                g_j = int(plan.fine_offset[c, j])
+                edges |= {(m * 2 ** b - g_j) % 2 ** a for m in range(2 ** (a - b))}
+            at = sorted(edges)
+            bound[c] = max(np.diff(at + [at[0] + 2 ** a])) / 2
+    assert np.all(bound[rot] <= 1.0)
+    assert np.all(err <= bound + 1e-6), float((err - bound).max())
 
 
 def test_no_v3_hook_is_shadowed_by_the_v2_state(motion):
@@ -226,7 +290,7 @@ def test_fine_layer_alone_is_decoded_from_side_information(motion):
             continue
         frames, chans, kinds = _carried(plan, d)
         mine = frames == target
-        if (mine & (kinds != FINE)).any():
+        if (mine & (kinds > 0)).any():
             continue  # carries a coarse copy of the target: lost
         fine_seen |= set(chans[mine].tolist())
         kept.append(d)

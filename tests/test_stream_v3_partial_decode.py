@@ -21,9 +21,12 @@ V3 = StreamParams(method="v3")
 
 #: RMSE (cm) of the bundled clip (30 fps, two laps, 240 frames) through the thesis loss model
 #: (burst 12) with default v3, ``simulate.run`` at the seed given, as the full-window decoder
-#: of commit cdc5162 (v3's plan with its refinement depth, before the cheap path) gave it.
-KNOWN_RMSE_CM = {(0.3, 1): 0.05296614646256409, (0.3, 2): 0.10085428800242217,
-                 (0.6, 2): 0.35541051386738287, (0.6, 3): 0.45162299867411004}
+#: (``refine_all``, one datagram stored at a time) gives it with dithered fine layers (before
+#: them, at commit cdc5162: 0.0530, 0.1009, 0.3554, 0.4516 — the fine layers that arrive
+#: now narrow the cell further; at 60 % seed 3 a fine layer other than the first, alone with
+#: one coarse copy, can name the two ends of its cell and leave it whole).
+KNOWN_RMSE_CM = {(0.3, 1): 0.04358444447309221, (0.3, 2): 0.08734585880258132,
+                 (0.6, 2): 0.3526760300222314, (0.6, 3): 0.45553452628114266}
 
 
 def _clip(fixtures) -> Motion:

@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from gateway.stream import packet
-from gateway.stream.compact import ACCEPT, CompactDecoder, last_arrivals
+from gateway.stream.compact import ACCEPT, CompactDecoder
 from gateway.stream.curves import (
     band,
     interpolate,
@@ -24,7 +24,7 @@ from gateway.stream.curves import (
 )
 from gateway.stream.layered import FINE, dither
 from gateway.stream.params import MAX_STREAM_GRID_BYTES
-from gateway.stream.softinfo import cell_mean, coset_decode, local_curvature
+from gateway.stream.softinfo import cell_mean, local_curvature, run_decode
 
 #: Peeling rounds per batch: a lone fine layer is decodable only next to well-known
 #: keyframes, so the rounds that reach into a gap rarely decide anything.
@@ -45,7 +45,8 @@ class LayeredDecoder(CompactDecoder):
         self.drop = np.zeros_like(self.cell)
         self._half = np.zeros_like(self.cell)  # the middle is the code itself: no offset
         copies = 4 * self.params.interleave_window
-        extra = self.capacity * self.channels * (2 * 8 + 4) + copies * 16 * 8
+        extra = (self.capacity * self.channels * (3 * 8 + 4) + copies * 16 * 8
+                 + self.plan.fine_offset.nbytes)
         reserve = kwargs.get("reserve") if len(args) < 9 else args[8]
         if self.grid_bytes + extra > MAX_STREAM_GRID_BYTES or (
                 reserve is not None and not reserve(extra)):
@@ -59,13 +60,17 @@ class LayeredDecoder(CompactDecoder):
         self._stamp = np.zeros((self.capacity, self.channels), dtype=np.int32)
         self.cell_lo = np.zeros((self.capacity, self.channels), dtype=np.int64)
         self.cell_len = np.zeros((self.capacity, self.channels), dtype=np.int64)
+        # The run of codes modulo the fine period the fine layers held leave (its start in
+        # ``residue``), and each fine layer's dither.
+        self.fine_len = np.zeros((self.capacity, self.channels), dtype=np.int64)
+        self._fine_offset = self.plan.fine_offset
 
     def _decode(self, first: int, last: int) -> None:
         self._last = last  # the batch's last frame: repairs stop there (later ones wait)
         super()._decode(first, last)
 
     def _grids(self) -> tuple[np.ndarray, ...]:
-        return super()._grids() + (self.cell_lo, self.cell_len, self._stamp)
+        return super()._grids() + (self.cell_lo, self.cell_len, self.fine_len, self._stamp)
 
     def _coarse_cells(self, at: np.ndarray, v: np.ndarray, k: np.ndarray
                       ) -> tuple[np.ndarray, np.ndarray]:
@@ -76,35 +81,44 @@ class LayeredDecoder(CompactDecoder):
         lo = ((v << a) - self._dither[k - 1, a]) % (1 << self.quantiser.bits)
         return lo, np.left_shift(1, a)
 
+    def _fine_cells(self, at: np.ndarray, v: np.ndarray, k: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """Start modulo the fine period 2^t and length of the run of 2^b codes each fine layer
+        (kind ``k``, value ``v`` = bits [b, t) of the code plus its dither) of flat grid cells
+        ``at`` names."""
+        c = at % self.channels
+        b = self.fine[c]
+        # Plan-made kinds: fine layer FINE − k < the plan's fine layers per group.
+        g = self._fine_offset[c, FINE - k]
+        return ((v << b) - g) % np.left_shift(1, self.fine_top[c]), np.left_shift(1, b)
+
     def _store_pieces(self, cells: np.ndarray, kinds: np.ndarray, vals: np.ndarray,
                       arrival: np.ndarray) -> None:
         """A batch's fields in order of arrival (:meth:`_pending_pieces`), stored as
-        :meth:`_store` of each datagram in turn would: a fine layer the last value of its
-        cell, the coarse copies of each keyframe intersected in the order that gives — its
-        datagrams as they came, each one's copies last field first — one copy of every
-        keyframe at a time."""
-        fine = kinds == FINE
-        if fine.any():
-            at, v = last_arrivals(cells[fine], vals[fine])
-            self.residue.ravel()[at] = v
-            self.has_repair.ravel()[at] = True
-            coarse = ~fine
-            cells, kinds, vals, arrival = (x[coarse] for x in (cells, kinds, vals, arrival))
+        :meth:`_store` of each datagram in turn would: the coarse copies and the fine layers
+        of each keyframe intersected in the order that gives — its datagrams as they came,
+        each one's fields last first — one copy of every keyframe at a time."""
         if not len(cells):
             return
-        lo, size = self._coarse_cells(cells, vals, kinds)
         F = self._bulk.fields
         seq = arrival // F * F + (F - 1 - arrival % F)  # later fields of a datagram first
-        order = np.argsort(cells * (int(arrival.max()) + F) + seq)
-        at, lo, size = cells[order], lo[order], size[order]
-        # Each one's rank among the copies of its keyframe (the runs of equal cells).
-        head = np.ones(len(at), dtype=bool)
-        head[1:] = at[1:] != at[:-1]
-        starts = np.flatnonzero(head)
-        rank = np.arange(len(at)) - starts[np.cumsum(head) - 1]
-        for r in range(int(rank.max()) + 1):
-            now = rank == r
-            self._intersect(at[now], lo[now], size[now])
+        for fine in (True, False):
+            sel = (kinds < 0) == fine
+            if not sel.any():
+                continue
+            at, k, v, sq = cells[sel], kinds[sel], vals[sel], seq[sel]
+            lo, size = (self._fine_cells if fine else self._coarse_cells)(at, v, k)
+            order = np.argsort(at * (int(sq.max()) + 1) + sq)
+            at, lo, size = at[order], lo[order], size[order]
+            # Each one's rank among the copies of its keyframe (the runs of equal cells).
+            head = np.ones(len(at), dtype=bool)
+            head[1:] = at[1:] != at[:-1]
+            starts = np.flatnonzero(head)
+            rank = np.arange(len(at)) - starts[np.cumsum(head) - 1]
+            meet = self._intersect_fine if fine else self._intersect
+            for r in range(int(rank.max()) + 1):
+                now = rank == r
+                meet(at[now], lo[now], size[now])
 
     def _store(self, frames, chans, vals, kinds, limit: int) -> None:
         admitted = self._admit(frames, np.ones(len(frames), dtype=bool), limit)
@@ -112,45 +126,71 @@ class LayeredDecoder(CompactDecoder):
             return
         rows, ok = admitted
         at, v, k = rows[ok] * self.channels + chans[ok], vals[ok], kinds[ok]  # flat cells
-        fine = k == FINE
-        if fine.any():
-            self.residue.ravel()[at[fine]] = v[fine]
-            self.has_repair.ravel()[at[fine]] = True
-            at, v, k = at[~fine], v[~fine], k[~fine]
-        lo, size = self._coarse_cells(at, v, k)
-        # A packet may carry two copies of one keyframe (equal delays): one at a time.
+        for fine in (True, False):
+            sel = (k < 0) == fine
+            if sel.any():
+                lo, size = (self._fine_cells if fine else self._coarse_cells)(
+                    at[sel], v[sel], k[sel])
+                self._one_at_a_time(at[sel], lo, size,
+                                    self._intersect_fine if fine else self._intersect)
+
+    def _one_at_a_time(self, at: np.ndarray, lo: np.ndarray, size: np.ndarray, meet) -> None:
+        """``meet`` the cells of flat grid cells ``at``: a packet may carry two copies of one
+        keyframe (equal delays), intersected one at a time."""
         stamp = self._stamp.ravel()
         while len(at):
             idx = np.arange(len(at), dtype=np.int32)
             stamp[at] = idx
             once = stamp[at] == idx  # one of each keyframe's copies
             if once.all():
-                self._intersect(at, lo, size)
+                meet(at, lo, size)
                 return
-            self._intersect(at[once], lo[once], size[once])
+            meet(at[once], lo[once], size[once])
             at, lo, size = at[~once], lo[~once], size[~once]
+
+    @staticmethod
+    def _meet(held: np.ndarray, old: np.ndarray, length: np.ndarray, lo: np.ndarray,
+              size: np.ndarray, turn) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The intersection of the intervals [old, old + length) held with the cells [lo, lo +
+        size), modulo ``turn`` (each at most half a turn, so one interval or none): its start,
+        length, and whether it is empty (a first cell starts the interval)."""
+        d = (lo - old + turn // 2) % turn - turn // 2  # the new cell's start, relative
+        start, end = np.maximum(0, d), np.minimum(length, d + size)
+        disjoint = held & (end <= start)  # a copy that cannot be of this keyframe (forged)
+        new_lo = np.where(held, (old + start) % turn, lo)
+        new_len = np.where(held, end - start, size)
+        return new_lo, new_len, disjoint
 
     def _intersect(self, at: np.ndarray, lo: np.ndarray, size: np.ndarray) -> None:
         """Intersect the intervals of keyframes ``at`` (flat grid cells, distinct) with a
         further copy's cell [lo, lo + size) each; a first copy starts the interval."""
         turn = 1 << self.quantiser.bits
         cell_lo, cell_len = self.cell_lo.ravel(), self.cell_len.ravel()
-        held = self.has_coarse.ravel()[at]
-        old, length = cell_lo[at], cell_len[at]
-        d = (lo - old + turn // 2) % turn - turn // 2  # the new cell's start, relative
-        start, end = np.maximum(0, d), np.minimum(length, d + size)
-        disjoint = held & (end <= start)  # a copy that cannot be of this keyframe (forged)
+        new_lo, new_len, disjoint = self._meet(self.has_coarse.ravel()[at], cell_lo[at],
+                                               cell_len[at], lo, size, turn)
         if disjoint.any():
             self.counters["duplicate"] += int(np.count_nonzero(disjoint))
             keep = ~disjoint
-            at, lo, size, held, start, end, old = (x[keep] for x in
-                                                    (at, lo, size, held, start, end, old))
-        new_lo = np.where(held, (old + start) % turn, lo)
-        new_len = np.where(held, end - start, size)
+            at, new_lo, new_len = at[keep], new_lo[keep], new_len[keep]
         cell_lo[at] = new_lo
         cell_len[at] = new_len
         self.has_coarse.ravel()[at] = True
         self.coarse.ravel()[at] = (new_lo + new_len // 2) % turn
+
+    def _intersect_fine(self, at: np.ndarray, lo: np.ndarray, size: np.ndarray) -> None:
+        """As :meth:`_intersect` for fine layers: runs of 2^b codes modulo the fine period 2^t
+        (at most half of it: t > b), kept in ``residue`` (start) and ``fine_len``."""
+        turn = np.left_shift(1, self.fine_top[at % self.channels])
+        fine_lo, fine_len = self.residue.ravel(), self.fine_len.ravel()
+        new_lo, new_len, disjoint = self._meet(self.has_repair.ravel()[at], fine_lo[at],
+                                               fine_len[at], lo, size, turn)
+        if disjoint.any():
+            self.counters["duplicate"] += int(np.count_nonzero(disjoint))
+            keep = ~disjoint
+            at, new_lo, new_len = at[keep], new_lo[keep], new_len[keep]
+        fine_lo[at] = new_lo
+        fine_len[at] = new_len
+        self.has_repair.ravel()[at] = True
 
     def _decode_values(self, lo: int, hi: int, known: np.ndarray, exact: np.ndarray,
                        out_lo: int, out_hi: int) -> tuple[np.ndarray, None]:
@@ -250,19 +290,20 @@ class LayeredDecoder(CompactDecoder):
 
     def _with_fine(self, rows: np.ndarray, cols: np.ndarray, starts: np.ndarray,
                    lengths: np.ndarray, sel: np.ndarray) -> None:
-        """Narrow the intervals of keyframes whose fine layer arrived to the fine cell it
-        names (bits [b, a) pick one cell of 2^b codes in any interval of at most 2^a);
+        """Narrow the intervals of keyframes whose fine layers arrived to the run they name
+        (one run of codes per fine period 2^t, and an interval holds at most 2^t codes: one
+        run in it, or the ends of two — then the interval is kept as it is);
         ``starts``/``lengths`` (unwrapped) updated in place where ``sel``."""
-        a, b = self.fine_top[cols], self.fine[cols]
         turn = 1 << self.quantiser.bits
         lo, length = self.cell_lo[rows, cols], self.cell_len[rows, cols]
-        period, size = np.left_shift(1, a), np.left_shift(1, b)
-        target = self.residue[rows, cols] << b  # the fine cell's start within each period
-        first = lo + (target - lo) % period  # the first such start at or after lo
+        period = np.left_shift(1, self.fine_top[cols])
+        target, size = self.residue[rows, cols], self.fine_len[rows, cols]
+        first = lo + (target - lo) % period  # the first run's start at or after lo
         first = np.where(first - period + size > lo, first - period, first)  # overlapping lo
         start = np.maximum(first, lo)
         end = np.minimum(first + size, lo + length)
-        ok = end > start  # else the two disagree (hostile): keep the interval
+        # Else the two disagree (hostile), or the interval holds the ends of two runs.
+        ok = (end > start) & (first + period >= lo + length)
         shift = np.where(ok, start - lo, 0)
         new_len = np.where(ok, end - start, length)
         self.cell_lo[rows, cols] = (lo + shift) % turn
@@ -278,20 +319,20 @@ class LayeredDecoder(CompactDecoder):
         return reliable
 
     def _peel(self, vals: np.ndarray, known: np.ndarray, lo: int, hi: int) -> None:
-        """Fine layers without a coarse copy: cosets of the code modulo a coarse cell,
+        """Fine layers without a coarse copy: runs of the code modulo the fine period,
         decoded from the spline estimate from the edges of each gap inward, kept only when
         near certain (vals/known updated in place)."""
         cand = self.has_repair[lo:hi] & ~known
         cand[:max(0, self.next_out - self.base - lo)] = False  # decided: not redone
         cand[self._last - self.base - lo + 1:] = False  # later frames: when they are due
-        residue = self.residue[lo:hi]
+        start, length = self.residue[lo:hi], self.fine_len[lo:hi]
         for _ in range(PEEL_ROUNDS):
             r, c = np.nonzero(cand & ~known)
             if len(r) == 0:
                 return
             est, sigma = self._estimate(vals, known, r, c)
-            value, conf = coset_decode(est, sigma, residue[r, c], self.fine[c],
-                                       self.fine_top[c] - self.fine[c])
+            value, conf = run_decode(est, sigma, start[r, c], length[r, c],
+                                     np.left_shift(1, self.fine_top[c]))
             ok = conf >= ACCEPT
             if not ok.any():
                 return

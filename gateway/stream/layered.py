@@ -21,6 +21,7 @@ most significant bit first; a field's ``kind`` is 1 + its copy number.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -47,10 +48,13 @@ FINE_CELL_DEG = 0.05
 FINE_CELL_CM = 0.05
 FINE_PERIOD_CELLS = 1
 #: Copy types after copy 0 (a coarse copy), in turn: "A" a coarse copy (the next dither),
-#: "F" the fine layer.
+#: "F" a fine layer (the next fine dither).
 CYCLE = "AF"
-#: Field kind of the fine layer; coarse copy i is kind 1 + i.
+#: Field kind of fine layer 0; fine layer j is kind FINE − j, coarse copy i kind 1 + i.
 FINE = -1
+#: Fine dithers are chosen among every position of the fine cell up to this size in codes;
+#: beyond, they follow the van der Corput points of the cell.
+FINE_SEARCH_CODES = 64
 #: Refinement depth: the coarse cell halves (a copy gains a bit, its fine layer loses one:
 #: a coarse copy and its fine layer stay 13 bits) once the budget leaves DEPTH_FROM_BITS bits
 #: per channel and frame slot, and again every DEPTH_STEP_BITS more, at most MAX_DEPTH
@@ -94,14 +98,53 @@ def fine_top(quantiser: Quantiser, unit_cm: float, depth: int = 0) -> np.ndarray
 
 def copy_kinds(copies: int) -> list[int]:
     """Field kind of copies 0 … copies − 1 of a group."""
-    out, coarse = [], 0
+    out, coarse, fine = [], 0, 0
     for r in range(copies):
         if r > 0 and CYCLE[(r - 1) % len(CYCLE)] == "F":
-            out.append(FINE)
+            out.append(FINE - fine)
+            fine += 1
         else:
             out.append(1 + coarse)
             coarse += 1
     return out
+
+
+@functools.lru_cache(maxsize=256)
+def fine_dithers(a: int, b: int, t: int, coarse: int, fine: int) -> tuple[int, ...]:
+    """Dithers (codes, below 2^b) of fine layers 0 … fine − 1 of a channel whose group sends
+    ``coarse`` coarse copies of cell bits ``a``, the fine layer being bits [b, t).
+
+    Fine layer 0 is undithered: its cells of 2^b codes lie inside every cell of the first
+    2^(a − b) coarse copies, so with any one of them it pins the code to a fine cell.  Each
+    further one takes the dither that leaves the cells of the union of every boundary, all
+    coarse copies' and the fine layers' before it (modulo the period 2^t), with the least
+    Σ length³ (the squared error of a code placed at its cell's middle, summed): the
+    boundaries they add fall between those the coarse copies already draw."""
+    period, size = 1 << t, 1 << b
+    out = [0][:fine]
+    if fine <= 1:
+        return tuple(out)
+    if size > FINE_SEARCH_CODES:
+        return tuple(int(van_der_corput(j) * size) for j in range(fine))
+    edges = np.zeros(period, dtype=bool)
+    cell = 1 << a
+    for i in range(coarse):
+        edges[(np.arange(0, period, cell) - int(van_der_corput(i) * cell)) % period] = True
+    edges[np.arange(0, period, size)] = True
+    lines = np.arange(0, period, size)
+    for _ in range(1, fine):
+        best, best_cost = 0, None
+        for g in range(size):
+            trial = edges.copy()
+            trial[(lines - g) % period] = True
+            at = np.flatnonzero(trial)
+            gaps = np.diff(np.append(at, at[0] + period))
+            cost = int((gaps.astype(np.int64) ** 3).sum())
+            if best_cost is None or cost < best_cost:
+                best, best_cost = g, cost
+        edges[(lines - best) % period] = True
+        out.append(best)
+    return tuple(out)
 
 
 def van_der_corput(r: int) -> float:
@@ -143,7 +186,7 @@ class LayeredPlan(PiecePlan):
         kinds = copy_kinds(4 * D)
 
         def width(k: int, c) -> np.ndarray:
-            return np.where(k == FINE, t[c] - b[c], full - a[c])
+            return np.where(k < 0, t[c] - b[c], full - a[c])
 
         def price(g: int, r: int) -> int:
             return int(width(kinds[r], groups[g]).sum())
@@ -155,6 +198,16 @@ class LayeredPlan(PiecePlan):
         copies = round_robin_copies(G, price, budget_bits - first, rng, 4 * D - 1)
         self.repairs = int(copies.sum())
         self.copies = copies
+        # Fine layer j of channel c is dithered by fine_offset[c, j] codes (its group's
+        # coarse copies decide which).
+        counts = [copy_kinds(1 + int(n)) for n in copies]
+        most = max([sum(k < 0 for k in ks) for ks in counts] + [1])
+        self.fine_offset = np.zeros((quantiser.num_channels, most), np.int64)
+        for g, ks in enumerate(counts):
+            n_coarse, n_fine = sum(k > 0 for k in ks), sum(k < 0 for k in ks)
+            for c in groups[g]:
+                self.fine_offset[c, :n_fine] = fine_dithers(int(a[c]), int(b[c]), int(t[c]),
+                                                            n_coarse, n_fine)
         assign = spread_pieces(copies, D, self.packets, price)
         self.fields = []
         for plist in assign:
@@ -167,9 +220,10 @@ class LayeredPlan(PiecePlan):
             f = {"delay": np.array(delay, np.int64), "channel": np.array(chan, np.int64),
                  "kind": np.array(kd, np.int64)}
             k, c = f["kind"], f["channel"]
-            f["drop"] = np.where(k == FINE, b[c], a[c])
+            f["drop"] = np.where(k < 0, b[c], a[c])
             f["width"] = width(k, c)
-            f["offset"] = np.where(k > 0, dither(np.maximum(k - 1, 0), a[c]), 0)
+            f["offset"] = np.where(k > 0, dither(np.maximum(k - 1, 0), a[c]),
+                                   self.fine_offset[c, np.maximum(FINE - k, 0)])
             lay_bits(f)
             w = f["width"]
             empty = np.zeros(0, np.int64)

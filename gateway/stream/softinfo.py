@@ -107,6 +107,28 @@ def coset_decode(mu: np.ndarray, sigma: np.ndarray, residue: np.ndarray, drop: n
     return cell_mean(mu, sigma, lo[rows, best], hi[rows, best]), confidence
 
 
+def run_decode(mu: np.ndarray, sigma: np.ndarray, start: np.ndarray, length: np.ndarray,
+               period: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """MAP decoding of a code known modulo ``period`` to lie in the run [start, start +
+    length) (integers, ``length`` ≤ ``period``): as :func:`coset_decode`, the posterior mean
+    within the most probable of the runs repeated every period near μ, and its posterior
+    probability."""
+    mu = np.asarray(mu, dtype=np.float64)
+    sigma = np.maximum(np.asarray(sigma, dtype=np.float64), 1e-6)
+    start, length = np.asarray(start, np.float64), np.asarray(length, np.float64)
+    period = np.asarray(period, np.float64)
+    k0 = np.floor((mu - start - length / 2) / period + 0.5)
+    ks = k0[:, None] + np.array([-1.0, 0.0, 1.0])[None, :]
+    lo = start[:, None] + ks * period[:, None]
+    hi = lo + length[:, None] - 1
+    mass = bin_mass(lo, hi, mu[:, None], sigma[:, None])
+    best = np.argmax(mass, axis=1)
+    rows = np.arange(len(mu))
+    total = mass.sum(axis=1)
+    confidence = np.where(total > 0, mass[rows, best] / np.maximum(total, 1e-300), 0.0)
+    return cell_mean(mu, sigma, lo[rows, best], hi[rows, best]), confidence
+
+
 def cell_mean(mu: np.ndarray, sigma: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Posterior mean of the code given it lies in [lo, hi] (integers, inclusive) and the
     estimate N(μ, σ²): the side information places a coarse repair within its cell.  The
