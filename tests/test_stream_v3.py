@@ -380,3 +380,25 @@ def test_the_worked_v3_frame_carries_what_the_spec_derives():
     data = (wire / "v3_compact_frame1.bin").read_bytes()
     assert data[20:] == body and len(body) == 26
     assert data[:4] == bytes.fromhex("4d470204")
+
+
+def test_a_lone_run_is_decoded_as_the_coset_it_generalises():
+    """``run_decode`` of a run of 2^drop codes starting at residue·2^drop, period
+    2^(drop + width), is ``coset_decode`` of that residue (v2's coset decoder, a second
+    implementation); a run of 3 codes at 5 mod 32 with the estimate at 101 ± 1 is the repeat
+    [101, 103] (3·32 + 5), decoded near certain inside it."""
+    from gateway.stream.softinfo import coset_decode, run_decode
+
+    rng = np.random.default_rng(1)
+    mu = rng.uniform(0, 65536, 200)
+    sigma = rng.uniform(0.5, 200.0, 200)
+    drop = rng.integers(0, 6, 200)
+    width = rng.integers(1, 5, 200)
+    residue = rng.integers(0, 1 << width)
+    want = coset_decode(mu, sigma, residue, drop, width)
+    got = run_decode(mu, sigma, residue << drop, np.left_shift(1, drop),
+                     np.left_shift(1, drop + width))
+    assert np.allclose(got[0], want[0]) and np.allclose(got[1], want[1])
+    value, conf = run_decode(np.array([101.0]), np.array([1.0]), np.array([5]),
+                             np.array([3]), np.array([32]))
+    assert 101 - 0.5 <= value[0] <= 103 + 0.5 and conf[0] > 0.999

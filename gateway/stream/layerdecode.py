@@ -3,7 +3,9 @@
 The grid is v2's (``compact.CompactDecoder``); what a received copy means differs.  Copy r of
 keyframe (t, c) says the code u lies in the cell [k·2^a − o_r, (k + 1)·2^a − o_r) (mod 2^16);
 the decoder keeps, per keyframe, the intersection of the cells of the copies it holds (an
-interval ``cell_lo`` of ``cell_len`` codes: any copy that arrives narrows it).  Decoding then
+interval ``cell_lo`` of ``cell_len`` codes: any copy that arrives narrows it), and the
+intersection of the runs modulo the fine period its fine layers name (``residue``,
+``fine_len``), which a decode intersects with the interval.  Decoding then
 places u inside its interval by the posterior mean of the spline estimate from the
 keyframes around it (``softinfo.cell_mean``, the spread from the online residual model), and
 interpolates the keyframes no copy reached.

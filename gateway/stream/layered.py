@@ -16,7 +16,12 @@ bytes send 1.8× the copies of every keyframe, and at loss rates where many keyf
 every copy, arriving at all matters more than the last bits of resolution.  Each copy sits
 at its own delay spread over the interleave window.  Packets carry fields like v2's
 (``rate.PiecePlan``): bits [drop, drop + width) of a channel's dithered code at a delay,
-most significant bit first; a field's ``kind`` is 1 + its copy number.
+most significant bit first; coarse copy i's ``kind`` is 1 + i.
+
+Between the coarse copies go fine layers: bits [b, t) of the code plus a dither of its own
+(a run of 2^b codes modulo 2^t), one more interval for the decoder to intersect.  Fine layer
+0 is undithered; the others' dithers put their boundaries between those of the coarse copies
+the group gets, so that every fine layer that arrives narrows the cell (kinds FINE − j).
 """
 
 from __future__ import annotations
