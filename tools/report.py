@@ -7,7 +7,7 @@ from __future__ import annotations
 import json
 import sys
 from collections.abc import Callable
-from multiprocessing import Pool
+from multiprocessing import get_context
 from pathlib import Path
 
 from gateway.formats import read_bvh
@@ -32,9 +32,11 @@ def clip_at_30fps(path: Path, max_frames: int | None):
 def run_seeds(one_seed: Callable[[tuple], dict], tasks: list[tuple], jobs: int,
               chunksize: int = 1) -> list[dict]:
     """``one_seed`` of every task, in order, with a "seeds" bar; in ``jobs`` worker processes
-    when that is more than one (``one_seed`` must then be a module-level function)."""
+    when that is more than one (``one_seed`` must then be a module-level function taking all
+    it needs from its task).  The workers are spawned, not forked: a fork taken while another
+    thread of the caller holds a lock (a test run's daemons, a progress bar) can hang."""
     if jobs > 1:
-        with Pool(jobs) as pool:
+        with get_context("spawn").Pool(jobs) as pool:
             return list(track(pool.imap(one_seed, tasks, chunksize=chunksize), "seeds",
                               total=len(tasks)))
     return [one_seed(t) for t in track(tasks, "seeds")]
