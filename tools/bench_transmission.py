@@ -240,7 +240,8 @@ def markdown(table: list[dict], meta: dict) -> str:
 def goals(table: list[dict]) -> dict:
     out: dict = {}
     rows = [s for s in table if s["loss"] > 0]
-    have = set(rows[0]["methods"]) if rows else set()
+    # The methods every row has (a partial merge may hold some rows only).
+    have = set.intersection(*(set(s["methods"]) for s in rows)) if rows else set()
 
     def rmse(s: dict, n: str) -> float:
         return s["methods"][n]["rmse_cm"]["mean"]
@@ -266,6 +267,8 @@ def goals(table: list[dict]) -> dict:
     if all(f"{m}@{b}" in have for m in ("v2", "v3") for b in BUDGETS):
         below = [rmse(s, f"v3@{b}") < rmse(s, f"v2@{b}") for s in rows for b in BUDGETS]
         out["v3_below_v2_cells"] = f"{sum(below)}/{len(below)}"
+        if len(below) == len(CLIPS) * len(SETTINGS) * len(BUDGETS):
+            out["v3_goal_40_of_45_cells"] = bool(sum(below) >= 40)
         for b in BUDGETS:
             at = [rmse(s, f"v3@{b}") < rmse(s, f"v2@{b}") for s in rows]
             out[f"v3_below_v2_cells@{b}"] = f"{sum(at)}/{len(at)}"
@@ -290,7 +293,8 @@ def _style(ax, title: str, xlabel: str) -> None:
     ax.set_xlabel(xlabel)
     ax.set_ylabel("RMSE (cm)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7)
 
 
 def plot(table: list[dict], path: Path) -> None:
@@ -325,11 +329,12 @@ def plot(table: list[dict], path: Path) -> None:
                        and s["loss"] > 0), key=lambda s: s["loss"])
         for n in ("simple", "ildpc", "erasure@half", "repetition@half", "v2@half", "v2@full",
                   "v3@half", "v3@full"):
-            if not rows or n not in rows[0]["methods"]:
+            have = [s for s in rows if n in s["methods"]]
+            if not have:
                 continue
-            ax.errorbar([100 * s["loss"] for s in rows],
-                        [s["methods"][n]["rmse_cm"]["mean"] for s in rows],
-                        yerr=[2 * s["methods"][n]["rmse_cm"]["se"] for s in rows],
+            ax.errorbar([100 * s["loss"] for s in have],
+                        [s["methods"][n]["rmse_cm"]["mean"] for s in have],
+                        yerr=[2 * s["methods"][n]["rmse_cm"]["se"] for s in have],
                         marker="o", capsize=3, label=n)
         _style(ax, f"{clip}: RMSE vs loss (burst 12)", "requested loss (%)")
     fig.tight_layout()
