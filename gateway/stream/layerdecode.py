@@ -167,32 +167,33 @@ class LayeredDecoder(CompactDecoder):
         """Intersect the intervals of keyframes ``at`` (flat grid cells, distinct) with a
         further copy's cell [lo, lo + size) each; a first copy starts the interval."""
         turn = 1 << self.quantiser.bits
-        cell_lo, cell_len = self.cell_lo.ravel(), self.cell_len.ravel()
-        new_lo, new_len, disjoint = self._meet(self.has_coarse.ravel()[at], cell_lo[at],
-                                               cell_len[at], lo, size, turn)
-        if disjoint.any():
-            self.counters["duplicate"] += int(np.count_nonzero(disjoint))
-            keep = ~disjoint
-            at, new_lo, new_len = at[keep], new_lo[keep], new_len[keep]
-        cell_lo[at] = new_lo
-        cell_len[at] = new_len
-        self.has_coarse.ravel()[at] = True
+        at, new_lo, new_len = self._meet_into(self.has_coarse, self.cell_lo, self.cell_len,
+                                              at, lo, size, turn)
         self.coarse.ravel()[at] = (new_lo + new_len // 2) % turn
 
     def _intersect_fine(self, at: np.ndarray, lo: np.ndarray, size: np.ndarray) -> None:
         """As :meth:`_intersect` for fine layers: runs of 2^b codes modulo the fine period 2^t
         (at most half of it: t > b), kept in ``residue`` (start) and ``fine_len``."""
         turn = np.left_shift(1, self.fine_top[at % self.channels])
-        fine_lo, fine_len = self.residue.ravel(), self.fine_len.ravel()
-        new_lo, new_len, disjoint = self._meet(self.has_repair.ravel()[at], fine_lo[at],
-                                               fine_len[at], lo, size, turn)
+        self._meet_into(self.has_repair, self.residue, self.fine_len, at, lo, size, turn)
+
+    def _meet_into(self, held: np.ndarray, starts: np.ndarray, lengths: np.ndarray,
+                   at: np.ndarray, lo: np.ndarray, size: np.ndarray, turn
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Meet the intervals (``starts``/``lengths`` grids, ``held`` where one is) of flat
+        cells ``at`` with [lo, lo + size) modulo ``turn``, in place; a disjoint one is counted
+        as a duplicate and left.  Returns the cells changed and their new intervals."""
+        held, starts, lengths = held.ravel(), starts.ravel(), lengths.ravel()
+        new_lo, new_len, disjoint = self._meet(held[at], starts[at], lengths[at], lo, size,
+                                               turn)
         if disjoint.any():
             self.counters["duplicate"] += int(np.count_nonzero(disjoint))
             keep = ~disjoint
             at, new_lo, new_len = at[keep], new_lo[keep], new_len[keep]
-        fine_lo[at] = new_lo
-        fine_len[at] = new_len
-        self.has_repair.ravel()[at] = True
+        starts[at] = new_lo
+        lengths[at] = new_len
+        held[at] = True
+        return at, new_lo, new_len
 
     def _decode_values(self, lo: int, hi: int, known: np.ndarray, exact: np.ndarray,
                        out_lo: int, out_hi: int) -> tuple[np.ndarray, None]:

@@ -89,22 +89,8 @@ def coset_decode(mu: np.ndarray, sigma: np.ndarray, residue: np.ndarray, drop: n
     2^(drop + width); returns the posterior mean of u within the most probable interval and
     that interval's posterior probability (how sure the side information makes us).
     """
-    mu = np.asarray(mu, dtype=np.float64)
-    sigma = np.maximum(np.asarray(sigma, dtype=np.float64), 1e-6)
     cell = np.ldexp(1.0, drop)
-    period = np.ldexp(1.0, drop + width)
-    offset = residue * cell
-    # Interval k: [offset + k·period, offset + k·period + cell − 1]; nearest three to μ.
-    k0 = np.floor((mu - offset - cell / 2) / period + 0.5)
-    ks = k0[:, None] + np.array([-1.0, 0.0, 1.0])[None, :]
-    lo = offset[:, None] + ks * period[:, None]
-    hi = lo + cell[:, None] - 1
-    mass = bin_mass(lo, hi, mu[:, None], sigma[:, None])
-    best = np.argmax(mass, axis=1)
-    rows = np.arange(len(mu))
-    total = mass.sum(axis=1)
-    confidence = np.where(total > 0, mass[rows, best] / np.maximum(total, 1e-300), 0.0)
-    return cell_mean(mu, sigma, lo[rows, best], hi[rows, best]), confidence
+    return run_decode(mu, sigma, residue * cell, cell, np.ldexp(1.0, drop + width))
 
 
 def run_decode(mu: np.ndarray, sigma: np.ndarray, start: np.ndarray, length: np.ndarray,
@@ -117,6 +103,7 @@ def run_decode(mu: np.ndarray, sigma: np.ndarray, start: np.ndarray, length: np.
     sigma = np.maximum(np.asarray(sigma, dtype=np.float64), 1e-6)
     start, length = np.asarray(start, np.float64), np.asarray(length, np.float64)
     period = np.asarray(period, np.float64)
+    # Run k: [start + k·period, start + k·period + length − 1]; the nearest three to μ.
     k0 = np.floor((mu - start - length / 2) / period + 0.5)
     ks = k0[:, None] + np.array([-1.0, 0.0, 1.0])[None, :]
     lo = start[:, None] + ks * period[:, None]
