@@ -342,16 +342,21 @@ def test_sealed_streams_are_steered_by_salt_and_each_worker_keeps_its_replay_win
     (tmp_path / "decoder.toml").write_text(
         decoder_toml_local(port, out, idle=60.0)
         + f'[auth]\nkey_file = "{tmp_path / "link.key"}"\n')
+    # two sessions on each worker: random salts, drawn until each parity has two (the odds
+    # that 64 draws leave a parity short are 2⁻⁵⁸)
+    by_worker: list[list] = [[], []]
+    for _ in range(64):
+        sealer = LinkSealer(key)
+        if len(by_worker[sealer.session % 2]) < 2:
+            by_worker[sealer.session % 2].append(sealer)
+    sealers = by_worker[0] + by_worker[1]
+    assert len(sealers) == 4
     notify = NotifyListener(tmp_path / "notify.sock")
     log = tmp_path / "decoder.log"
     decoder = start(["decode", "--config", str(tmp_path / "decoder.toml")], daemon_env(notify),
                     log)
     clip = resample(read_bvh(FIXTURES / CLIPS[2]), 30.0)
     params = StreamParams(max_payload=stream_max_payload(True))
-    sealers = [LinkSealer(key) for _ in range(8)]
-    by_worker = [[s for s in sealers if s.session % 2 == w][:2] for w in (0, 1)]
-    sealers = by_worker[0] + by_worker[1]  # two sessions on each worker
-    assert len(sealers) == 4
     encoders = [StreamEncoder(clip.skeleton, clip.fps, params, 0x8100 + k, seed=k)
                 for k in range(4)]
     senders = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(4)]

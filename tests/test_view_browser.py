@@ -92,11 +92,11 @@ def test_the_page_shows_live_streams_their_figures_events_and_plays_a_session(br
         # the page's own kinematics of a frame, checked below against the decoder's BVH
         drawn = browser.execute_script("return window.liveview.lastPose")
 
-        # it moves: two screenshots a second apart differ where the skeleton is
+        # it moves: a later screenshot differs where the skeleton is (within seconds: on a
+        # busy machine the frames of a tick can come late, and a pose can be held a while)
         first = canvas_pixels(browser)
-        time.sleep(1.0)
-        second = canvas_pixels(browser)
-        assert changed_pixels(first, second) > 150
+        wait_for(lambda: changed_pixels(first, canvas_pixels(browser)) > 150, 10,
+                 "the skeleton moving")
 
         # the gateway's gait watcher recognises subject 12 (a stride of each foot: ~2.5 s of
         # stream), and the page lists the match its journal line reports, with its stream
