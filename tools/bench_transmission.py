@@ -361,17 +361,6 @@ def main() -> int:
     args = parser.parse_args()
     SELECTED[:] = [p for p in args.methods.split(",") if p]
     REFERENCE[0] = not args.no_reference
-    clips = [c for c, p in CLIPS.items() if p.is_file()]
-    if not clips and not args.merge:
-        print("skipped: the benchmark clips are not present (needs ../shared/data)",
-              file=sys.stderr)
-        return 0
-    settings = [(0.0, 12.0)] + SETTINGS
-    if args.only:
-        c, lo, bu = args.only.split(":")
-        clips, settings = [c], [(float(lo), float(bu))]
-    tasks = [(c, lo, bu, seed if lo else 0, args.max_frames, SELECTED, REFERENCE[0]) for c in clips
-             for lo, bu in settings for seed in range(args.seeds if lo else 1)]
     t0 = time.time()
     if args.merge:
         try:
@@ -382,6 +371,18 @@ def main() -> int:
         args.seeds = max(r["seed"] for r in results) + 1
         clips = sorted({r["clip"] for r in results})
     else:
+        clips = [c for c, p in CLIPS.items() if p.is_file()]
+        if not clips:
+            print("skipped: the benchmark clips are not present (needs ../shared/data)",
+                  file=sys.stderr)
+            return 0
+        settings = [(0.0, 12.0)] + SETTINGS
+        if args.only:
+            c, lo, bu = args.only.split(":")
+            clips, settings = [c], [(float(lo), float(bu))]
+        tasks = [(c, lo, bu, seed if lo else 0, args.max_frames, SELECTED, REFERENCE[0])
+                 for c in clips for lo, bu in settings
+                 for seed in range(args.seeds if lo else 1)]
         results = run_seeds(one_seed, tasks, args.jobs)
     groups: dict = {}
     for r in results:

@@ -104,12 +104,12 @@ class LayeredDecoder(CompactDecoder):
             return
         F = self._bulk.fields
         seq = arrival // F * F + (F - 1 - arrival % F)  # later fields of a datagram first
-        for fine in (True, False):
+        for fine, cells_of, meet in self._layers():
             sel = (kinds < 0) == fine
             if not sel.any():
                 continue
             at, k, v, sq = cells[sel], kinds[sel], vals[sel], seq[sel]
-            lo, size = (self._fine_cells if fine else self._coarse_cells)(at, v, k)
+            lo, size = cells_of(at, v, k)
             order = np.argsort(at * (int(sq.max()) + 1) + sq)
             at, lo, size = at[order], lo[order], size[order]
             # Each one's rank among the copies of its keyframe (the runs of equal cells).
@@ -117,7 +117,6 @@ class LayeredDecoder(CompactDecoder):
             head[1:] = at[1:] != at[:-1]
             starts = np.flatnonzero(head)
             rank = np.arange(len(at)) - starts[np.cumsum(head) - 1]
-            meet = self._intersect_fine if fine else self._intersect
             for r in range(int(rank.max()) + 1):
                 now = rank == r
                 meet(at[now], lo[now], size[now])
@@ -128,13 +127,18 @@ class LayeredDecoder(CompactDecoder):
             return
         rows, ok = admitted
         at, v, k = rows[ok] * self.channels + chans[ok], vals[ok], kinds[ok]  # flat cells
-        for fine in (True, False):
+        for fine, cells_of, meet in self._layers():
             sel = (k < 0) == fine
             if sel.any():
-                lo, size = (self._fine_cells if fine else self._coarse_cells)(
-                    at[sel], v[sel], k[sel])
-                self._one_at_a_time(at[sel], lo, size,
-                                    self._intersect_fine if fine else self._intersect)
+                lo, size = cells_of(at[sel], v[sel], k[sel])
+                self._one_at_a_time(at[sel], lo, size, meet)
+
+    def _layers(self) -> tuple[tuple, ...]:
+        """Per kind of field, fine layers (kinds < 0) first: whether they are fine, the cells
+        they name (:meth:`_fine_cells`, :meth:`_coarse_cells`) and how a keyframe's interval
+        meets them (:meth:`_intersect_fine`, :meth:`_intersect`)."""
+        return ((True, self._fine_cells, self._intersect_fine),
+                (False, self._coarse_cells, self._intersect))
 
     def _one_at_a_time(self, at: np.ndarray, lo: np.ndarray, size: np.ndarray, meet) -> None:
         """``meet`` the cells of flat grid cells ``at``: a packet may carry two copies of one

@@ -135,8 +135,8 @@ def fine_dithers(a: int, b: int, t: int, coarse: int, fine: int) -> tuple[int, .
     cell = 1 << a
     for i in range(coarse):
         edges[(np.arange(0, period, cell) - int(van_der_corput(i) * cell)) % period] = True
-    edges[np.arange(0, period, size)] = True
-    lines = np.arange(0, period, size)
+    lines = np.arange(0, period, size)  # fine layer 0's boundaries
+    edges[lines] = True
     for _ in range(1, fine):
         best, best_cost = 0, None
         for g in range(size):
