@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -120,6 +121,66 @@ def test_a_forged_far_frame_index_cannot_make_the_session_write_minutes(tmp_path
     assert counters["gap_frames_not_held"] > 99_000
     (path,) = tmp_path.glob("stream-0000000b-*.bvh")
     assert read_bvh(path).frames < motion.frames + MAX_HOLD_S * motion.fps + 200
+
+
+def _status_counters(line: str, stream_id: int) -> dict[str, int]:
+    """The counters STATUS= shows for one stream (``<id>: frames N received R lost L …``)."""
+    shown = re.search(f"{stream_id:08x}: ([^,;]*)", line).group(1).split()
+    return {k: int(v) for k, v in zip(shown[::2], shown[1::2], strict=True)}
+
+
+@pytest.mark.parametrize("method", ["v2", "v3"])
+def test_status_and_the_session_summary_count_the_keyframes_the_wire_carried(tmp_path, fixtures,
+                                                                            method):
+    """60 % loss in bursts of 12: mid-stream, STATUS= shows the session's counters, and at the
+    end its JSON summary says received = the keyframes a delivered datagram carried a whole
+    code (v2) or a coarse copy (v3) of, read off the wire, lost = the others (v3 used to say
+    received 0, lost every keyframe), repaired and interpolated as simulate counts them."""
+    from keyframe_reference import coarse_and_fine, delivered
+
+    from gateway.daemon.decoder import STATUS_COUNTERS
+    from gateway.stream.channel import loss_trace
+    from gateway.stream.rate import SYSTEMATIC
+    from gateway.stream.simulate import run, trace_length
+
+    clip = read_bvh(fixtures / "cmu_60_01_short.bvh").slice(0, 120)
+    params = StreamParams(method=method, interleave_window=8, lookahead=4, budget=60_000.0,
+                          header_interval_s=0.5)
+    trace = loss_trace("thesis", trace_length(clip.frames), 0.6, 12.0, 3)
+    kept, grids = delivered(clip, params, trace, seed=3, stream_id=0x21)
+    arrived = (grids[SYSTEMATIC] if method == "v2"
+               else coarse_and_fine(grids, clip.channels.shape)[0])
+    simulated = run(clip, params, trace, seed=3).counters
+    decoder = service(tmp_path)
+    try:
+        *stream, end = kept
+        for d in stream:
+            decoder.feed(d, now=0.0)
+        decoder.service_sessions(0.0)
+        (session,) = decoder.sessions.values()
+        shown = _status_counters(decoder.status_line(0.0), 0x21)
+        counters = session.counters()
+        assert shown == {"frames": session.frames, **{k: counters[k] for k in STATUS_COUNTERS}}
+        decided = session.decoder.counters["frames"]
+        assert 0 < decided < clip.frames
+        assert shown["lost"] == shown["repaired"] + shown["interpolated"] > 0
+        if method == "v3":  # counted as decoded (v2: a whole code as it is stored)
+            assert shown["received"] == np.count_nonzero(arrived[:decided])
+            assert shown["lost"] == np.count_nonzero(~arrived[:decided])
+        decoder.feed(end, now=0.0)
+        decoder.service_sessions(0.0)
+        assert not decoder.sessions
+    finally:
+        decoder.receiver.close()
+    (summary,) = tmp_path.glob("stream-00000021-*.json")
+    info = json.loads(summary.read_text())
+    assert info["closed"] == "end of stream" and info["frames"] == clip.frames
+    counters = info["counters"]
+    assert counters["received"] == np.count_nonzero(arrived) == simulated["received"]
+    assert counters["lost"] == np.count_nonzero(~arrived) == simulated["lost"]
+    assert counters["repaired"] == simulated["recovered_ldpc"]
+    assert counters["interpolated"] == simulated["interpolated"]
+    assert counters["lost"] == counters["repaired"] + counters["interpolated"]
 
 
 def test_reload_switches_forwarding_on_and_refuses_a_broken_file(tmp_path, motion):

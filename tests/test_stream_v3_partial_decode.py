@@ -61,9 +61,9 @@ def _both(slots, monkeypatch):
 def test_the_cheap_v3_decode_is_the_full_window_decode_under_loss_duplicates_and_reordering(
         fixtures, monkeypatch, loss):
     counts = _both(_received(_clip(fixtures), loss, seed=2), monkeypatch)
-    # the paths that differ were taken: keyframes placed, keyframes filled, duplicates and
-    # late datagrams counted
-    assert counts["recovered_ldpc"] > 500 and counts["interpolated"] > 100
+    # the paths that differ were taken: keyframes placed (received: a coarse copy came),
+    # keyframes filled, duplicates and late datagrams counted
+    assert counts["received"] > 500 and counts["interpolated"] > 100
     assert counts["late"] > 0
 
 

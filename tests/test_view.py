@@ -128,7 +128,7 @@ def test_joint_marks_are_the_worst_of_each_joints_channels_or_its_parents(motion
         assert not marks_of(np.zeros(channels + 1, np.uint8)).any()  # a wrong length: none
 
 
-@pytest.mark.parametrize("method", ["v2", "ildpc"])
+@pytest.mark.parametrize("method", ["v2", "ildpc", "v3"])
 def test_marks_say_which_keyframes_were_received_repaired_or_interpolated(motion, method):
     datagrams = datagrams_of(motion, 9, method)
     clean = StreamDecoder()
@@ -152,7 +152,7 @@ def test_marks_say_which_keyframes_were_received_repaired_or_interpolated(motion
     marks = np.array(marks)
     assert marks.shape == (motion.frames, motion.skeleton.num_channels)
     assert marks.max() <= MARK_INTERPOLATED and (marks != MARK_RECEIVED).any()
-    if method == "v2":  # one mark per channel: the counters count the same cells
+    if method != "ildpc":  # one mark per channel: the counters count the same cells
         assert np.count_nonzero(marks) == decoder.counters["lost"]
         assert np.count_nonzero(marks == MARK_INTERPOLATED) == decoder.counters["interpolated"]
 

@@ -86,10 +86,10 @@ PENDING_DATAGRAMS = 256
 MARK_RECEIVED, MARK_REPAIRED, MARK_INTERPOLATED = 0, 1, 2
 
 
-def frame_marks(exact: np.ndarray, known: np.ndarray) -> np.ndarray:
-    """``(F, C)`` uint8 marks: received as sent, repaired (known, not received) or
-    interpolated (neither)."""
-    return np.where(exact, MARK_RECEIVED,
+def frame_marks(arrived: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """``(F, C)`` uint8 marks: received (``arrived``: its code, or in v3 a coarse copy, came),
+    repaired (known, not received) or interpolated (neither)."""
+    return np.where(arrived, MARK_RECEIVED,
                     np.where(known, MARK_REPAIRED, MARK_INTERPOLATED)).astype(np.uint8)
 
 
@@ -838,12 +838,13 @@ class CompactDecoder:
         out_lo, out_hi = first - self.base - lo, last - self.base - lo + 1
         # final: the final fill's neighbours, when found already
         vals, final = self._decode_values(lo, hi, known, exact, out_lo, out_hi)
+        arrived = self._arrived(lo + out_lo, lo + out_hi)
         # Keyframes repaired (wide copies, coset syndromes, erasure decoding) count as recovered.
         self.counters["recovered_ldpc"] += int(np.count_nonzero(known[out_lo:out_hi]
-                                                                & ~exact[out_lo:out_hi]))
+                                                                & ~arrived))
         miss_r, miss_c = np.nonzero(~known[out_lo:out_hi])
         miss_r = miss_r + out_lo
-        self.counters["lost"] += int(np.count_nonzero(~exact[out_lo:out_hi]))
+        self.counters["lost"] += int(np.count_nonzero(~arrived))
         self.counters["interpolated"] += len(miss_r)
         reliable = known.copy()
         if len(miss_r):
@@ -859,7 +860,7 @@ class CompactDecoder:
             vals[miss_r, miss_c] = est[:, 0]
         known = reliable
         out = vals[out_lo:out_hi]
-        self._marks.extend(frame_marks(exact[out_lo:out_hi], known[out_lo:out_hi]))
+        self._marks.extend(frame_marks(arrived, known[out_lo:out_hi]))
         self.decided[lo + out_lo:lo + out_hi] = out
         self.reliable[lo + out_lo:lo + out_hi] = known[out_lo:out_hi]
         learn = self._learned_from(lo, exact, reliable)
@@ -871,6 +872,12 @@ class CompactDecoder:
         self.anchor = out[-1].copy()
         self.counters["frames"] += len(out)
         self.next_out = last + 1
+
+    def _arrived(self, lo: int, hi: int) -> np.ndarray:
+        """Which keyframes of grid rows [lo, hi), being output, arrived (counted received,
+        marked so; the others count as lost): their whole code came.  Counted received as
+        they were stored."""
+        return self.exact[lo:hi]
 
     def _decode_values(self, lo: int, hi: int, known: np.ndarray, exact: np.ndarray,
                        out_lo: int, out_hi: int) -> tuple[np.ndarray, tuple | None]:

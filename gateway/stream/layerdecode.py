@@ -71,6 +71,17 @@ class LayeredDecoder(CompactDecoder):
         self._last = last  # the batch's last frame: repairs stop there (later ones wait)
         super()._decode(first, last)
 
+    def _arrived(self, lo: int, hi: int) -> np.ndarray:
+        """Keyframes of grid rows [lo, hi), being output, that a coarse copy reached: each
+        copy alone names the code's cell, no estimate needed, so the keyframe counts as
+        received however many copies came (how precise it is the copies say, not the
+        counter).  Only fine layers (a coset: the spline estimate decides it) or nothing: lost,
+        then repaired (the peeling decided it) or interpolated.  No copy is a whole code, so
+        they are counted received here, as they are output, not as they are stored."""
+        arrived = self.has_coarse[lo:hi].copy()
+        self.counters["received"] += int(np.count_nonzero(arrived))
+        return arrived
+
     def _grids(self) -> tuple[np.ndarray, ...]:
         return super()._grids() + (self.cell_lo, self.cell_len, self.fine_len, self._stamp)
 

@@ -35,6 +35,8 @@ class SimulationResult:
     #: ``(frames, channels)`` uint8 ``MARK_*`` of each decoded value (received, repaired,
     #: interpolated); frames the decoder never produced are marked interpolated
     marks: np.ndarray | None = None
+    #: the decoder's counters at the end (``StreamDecoder.counters``, the codec's names)
+    counters: dict | None = None
 
 
 def trace_length(frames: int) -> int:
@@ -110,7 +112,7 @@ def run(motion: Motion, params: StreamParams, trace: np.ndarray, *, seed: int = 
         "keyframes_lost": c["lost"],
         "frames_never_decoded": never,
     }
-    return SimulationResult(result, stats, frame_marks)
+    return SimulationResult(result, stats, frame_marks, dict(c))
 
 
 def simulate(motion: Motion, params: StreamParams, *, loss: float, burst: float,
