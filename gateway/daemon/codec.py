@@ -92,8 +92,9 @@ def stream_prefix_check():
 
 
 #: The words users read for the stream decoder's counters (status, journal, session JSON,
-#: ``simulate``, ``make run``): a keyframe is received, repaired (LDPC syndromes, v2's wide
-#: copies, coset syndromes or erasure decoding rebuilt it) or interpolated (spline fill).
+#: ``simulate``, ``make run``): a keyframe is received, or lost and then repaired (LDPC
+#: syndromes, v2's wide copies, coset syndromes or v3's fine layers rebuilt it) or
+#: interpolated (spline fill); per method in the README's "The keyframe counters".
 #: The codec's own names, on the left, predate v2 and say "LDPC" for every repair.
 COUNTER_WORDS = {"recovered_ldpc": "repaired", "recovered_by_ldpc": "repaired",
                  "recovered_erasure": "repaired_by_erasure"}

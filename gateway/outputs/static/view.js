@@ -217,11 +217,11 @@ function streamCard(s) {
       <dt>method</dt><dd data-field="method">–</dd>
       <dt>fps</dt><dd data-field="fps">–</dd><dt>delay</dt><dd data-field="delay">–</dd>
       <dt>joints</dt><dd data-field="joints">${s.info.joints.length}</dd>
-      <dt>received</dt><dd data-counter="received">0</dd>
-      <dt>lost</dt><dd data-counter="lost">0</dd>
+      <dt title="keyframes whose value came: its whole code (v3: a coarse copy)">received</dt><dd data-counter="received">0</dd>
+      <dt title="keyframes decoded that were not received: repaired + interpolated">lost</dt><dd data-counter="lost">0</dd>
       <dt>frames</dt><dd data-counter="frames">0</dd>
-      <dt>repaired</dt><dd data-counter="repaired">0</dd>
-      <dt>interpolated</dt><dd data-counter="interpolated">0</dd>
+      <dt title="lost keyframes rebuilt from repair copies or syndromes with the spline estimate">repaired</dt><dd data-counter="repaired">0</dd>
+      <dt title="lost keyframes filled by the spline: nothing usable came">interpolated</dt><dd data-counter="interpolated">0</dd>
       <dt title="datagrams lost, measured">loss</dt><dd data-field="loss">–</dd>
       <dt title="mean burst of lost datagrams">burst</dt><dd data-field="burst">–</dd>
     </dl><canvas class="spark" width="320" height="26" title="datagram loss per second, last 60 s"></canvas>`;
