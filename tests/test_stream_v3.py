@@ -402,3 +402,64 @@ def test_a_lone_run_is_decoded_as_the_coset_it_generalises():
     value, conf = run_decode(np.array([101.0]), np.array([1.0]), np.array([5]),
                              np.array([3]), np.array([32]))
     assert 101 - 0.5 <= value[0] <= 103 + 0.5 and conf[0] > 0.999
+
+
+def test_a_run_meeting_an_interval_leaves_the_codes_a_brute_force_count_finds():
+    """``run_pieces`` against the codes themselves: for random intervals (at most one period
+    long) and runs, the pieces hold exactly the codes of the interval congruent to a code of
+    the run; a run whose repeats meet both ends gives two (interval [10, 42), run [6, 14)
+    mod 32: [10, 14) and [38, 42) — the middle 24 codes ruled out)."""
+    from gateway.stream.layerdecode import run_pieces
+
+    rng = np.random.default_rng(5)
+    n = 400
+    period = np.left_shift(1, rng.integers(3, 8, n))
+    length = rng.integers(1, period + 1)
+    size = np.maximum(1, period // np.left_shift(1, rng.integers(1, 4, n)))
+    lo, start = rng.integers(0, 70_000, n), rng.integers(0, 1 << 16, n)
+    first, first_len, second, second_len = run_pieces(lo, length, start, size, period)
+    two = 0
+    for i in range(n):
+        codes = np.arange(lo[i], lo[i] + length[i])
+        want = codes[(codes - start[i]) % period[i] < size[i]]
+        a = lo[i] + first[i]
+        got = np.arange(a, a + first_len[i])
+        got = np.concatenate([got, np.arange(a + second[i], a + second[i] + second_len[i])])
+        assert np.array_equal(np.sort(got), want), i
+        two += second_len[i] > 0
+    assert two > 20  # the case the brute force checks is common, not a corner
+    assert [int(x[0]) for x in run_pieces(np.array([10]), np.array([32]), np.array([6]),
+                                          np.array([8]), np.array([32]))] == [0, 4, 28, 4]
+
+
+def test_two_pieces_are_placed_by_the_posterior_mean_over_their_codes():
+    """``union_mean``: the mean of N(μ, σ²) restricted to the bins of both pieces ([lo − ½,
+    hi + ½] each), against a quadrature of the density (the reference), and the first
+    piece's share of the mass; one piece is ``cell_mean``."""
+    from gateway.stream.softinfo import cell_mean, union_mean
+
+    rng = np.random.default_rng(2)
+    n = 300
+    lo = rng.integers(0, 1000, n)
+    hi = lo + rng.integers(0, 12, n)
+    lo2 = hi + 1 + rng.integers(0, 30, n)
+    hi2 = lo2 + rng.integers(0, 12, n)
+    mu = rng.uniform(lo - 20, hi2 + 20)
+    sigma = rng.uniform(0.3, 30.0, n)
+    mean, w1 = union_mean(mu, sigma, lo, hi, lo2, hi2)
+    checked = 0
+    for i in range(n):
+        parts = []
+        for a, b in ((lo[i] - 0.5, hi[i] + 0.5), (lo2[i] - 0.5, hi2[i] + 0.5)):
+            x = np.linspace(a, b, 4001)
+            pdf = np.exp(-0.5 * ((x - mu[i]) / sigma[i]) ** 2)
+            parts.append((np.trapezoid(pdf, x), np.trapezoid(x * pdf, x)))
+        mass = parts[0][0] + parts[1][0]
+        if mass < 1e-6 * sigma[i]:
+            continue  # far from both: the formula's own fallback
+        checked += 1
+        assert mean[i] == pytest.approx((parts[0][1] + parts[1][1]) / mass, abs=1e-4)
+        assert w1[i] == pytest.approx(parts[0][0] / mass, abs=1e-6)
+    assert checked > 250
+    one, w = union_mean(mu, sigma, lo, hi, lo, lo - 1)
+    assert np.array_equal(one, cell_mean(mu, sigma, lo, hi)) and np.all(w == 1.0)

@@ -5,10 +5,11 @@ keyframe (t, c) says the code u lies in the cell [k·2^a − o_r, (k + 1)·2^a �
 the decoder keeps, per keyframe, the intersection of the cells of the copies it holds (an
 interval ``cell_lo`` of ``cell_len`` codes: any copy that arrives narrows it), and the
 intersection of the runs modulo the fine period its fine layers name (``residue``,
-``fine_len``), which a decode intersects with the interval.  Decoding then
-places u inside its interval by the posterior mean of the spline estimate from the
-keyframes around it (``softinfo.cell_mean``, the spread from the online residual model), and
-interpolates the keyframes no copy reached.
+``fine_len``), which a decode intersects with the interval: one piece, or two (the ends of
+a lone coarse cell both of which the run's repeats meet).  Decoding then places u inside
+its piece(s) by the posterior mean of the spline estimate from the keyframes around it
+(``softinfo.union_mean``, the spread from the online residual model), and interpolates the
+keyframes no copy reached.
 """
 
 from __future__ import annotations
@@ -26,13 +27,31 @@ from gateway.stream.curves import (
 )
 from gateway.stream.layered import FINE, dither
 from gateway.stream.params import MAX_STREAM_GRID_BYTES
-from gateway.stream.softinfo import cell_mean, local_curvature, run_decode
+from gateway.stream.softinfo import local_curvature, run_decode, union_mean
 
 #: Peeling rounds per batch: a lone fine layer is decodable only next to well-known
 #: keyframes, so the rounds that reach into a gap rarely decide anything.
 PEEL_ROUNDS = 2
 #: Frames after a batch whose keyframes are placed with it (the estimates at its end).
 PLACE_AHEAD = 4
+
+
+def run_pieces(lo: np.ndarray, length: np.ndarray, start: np.ndarray, size: np.ndarray,
+               period: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The codes of the interval [lo, lo + length) (``length`` ≤ ``period``) congruent modulo
+    ``period`` to the run [start, start + size): at most two pieces, the first (offset from
+    lo, length) and the second (offset from the first's start, length; 0: none).  The two
+    are the ends of the interval when the run wraps inside it; an empty first piece: none."""
+    first = lo + (start - lo) % period  # the first run's start at or after lo
+    first = np.where(first - period + size > lo, first - period, first)  # overlapping lo
+    begin = np.maximum(first, lo)
+    end = np.minimum(first + size, lo + length)
+    meets = end > begin
+    # The interval holds the ends of two runs: the next run's start is inside it.
+    two = meets & (first + period < lo + length)
+    return (np.where(meets, begin - lo, 0), np.where(meets, end - begin, 0),
+            np.where(two, first + period - begin, 0),
+            np.where(two, np.minimum(size, lo + length - first - period), 0))
 
 
 class LayeredDecoder(CompactDecoder):
@@ -276,12 +295,17 @@ class LayeredDecoder(CompactDecoder):
         lengths = self.cell_len[lo:hi][rr, cc]
         starts = vals[rr, cc] - lengths // 2  # vals holds each interval's middle
         both = self.has_repair[lo:hi][rr, cc]
+        # A second piece (start relative to the first, length; 0: none).
+        second, second_len = np.zeros_like(lengths), np.zeros_like(lengths)
         if both.any():
-            self._with_fine(lo + rr[both], cc[both], starts, lengths, both)
+            second[both], second_len[both] = self._with_fine(lo + rr[both], cc[both], starts,
+                                                             lengths, both)
         # Pinned to a fine cell already: its middle (the estimate would move it < 0.03°).
-        pinned = lengths <= np.left_shift(1, self.fine[cc])
+        pinned = (lengths <= np.left_shift(1, self.fine[cc])) & (second_len == 0)
         vals[rr[pinned], cc[pinned]] = starts[pinned] + (lengths[pinned] - 1) / 2
-        rr, cc, lengths, starts = rr[~pinned], cc[~pinned], lengths[~pinned], starts[~pinned]
+        keep = ~pinned
+        rr, cc, lengths, starts = rr[keep], cc[keep], lengths[keep], starts[keep]
+        second, second_len = second[keep], second_len[keep]
         if len(rr) == 0:
             return
         # Estimated from the others (received, pinned, decided), all at once.
@@ -296,6 +320,7 @@ class LayeredDecoder(CompactDecoder):
             within = band(r, len(vals))
             sel = read[r, c]
             r, c, starts, lengths = r[sel], c[sel], starts[sel], lengths[sel]
+            second, second_len = second[sel], second_len[sel]
             if len(r) == 0:
                 return
             p2, p1, n1, n2 = near = neighbours_at(anchors, r, c)
@@ -303,33 +328,35 @@ class LayeredDecoder(CompactDecoder):
         before = np.where(p1 >= 0, r - p1, np.inf)
         after = np.where(n1 < len(anchors), n1 - r, np.inf)
         sigma = self.model.sigma(c, before, after, local_curvature(vals, p2, p1, n1, n2, c))
-        vals[r, c] = cell_mean(est[:, 0].astype(np.float64), sigma, starts,
-                               starts + lengths - 1)
+        # Over the union of its pieces: a fine layer whose runs meet the interval at both
+        # ends still rules out the codes between them.
+        other = starts + second
+        vals[r, c], _ = union_mean(est[:, 0].astype(np.float64), sigma, starts,
+                                   starts + lengths - 1, other, other + second_len - 1)
 
     def _with_fine(self, rows: np.ndarray, cols: np.ndarray, starts: np.ndarray,
-                   lengths: np.ndarray, sel: np.ndarray) -> None:
-        """Narrow the intervals of keyframes whose fine layers arrived to the run they name
+                   lengths: np.ndarray, sel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Narrow the intervals of keyframes whose fine layers arrived to the runs they name
         (one run of codes per fine period 2^t, and an interval holds at most 2^t codes: one
-        run in it, or the ends of two — then the interval is kept as it is);
-        ``starts``/``lengths`` (unwrapped) updated in place where ``sel``."""
+        run in it, or the ends of two — two pieces, the interval kept as it is for copies
+        still to come); ``starts``/``lengths`` (unwrapped) updated in place where ``sel`` to
+        the (first) piece.  Returns each one's second piece: its start relative to the first
+        piece's and its length (0: one piece)."""
         turn = 1 << self.quantiser.bits
         lo, length = self.cell_lo[rows, cols], self.cell_len[rows, cols]
         period = np.left_shift(1, self.fine_top[cols])
         target, size = self.residue[rows, cols], self.fine_len[rows, cols]
-        first = lo + (target - lo) % period  # the first run's start at or after lo
-        first = np.where(first - period + size > lo, first - period, first)  # overlapping lo
-        start = np.maximum(first, lo)
-        end = np.minimum(first + size, lo + length)
-        # Else the two disagree (hostile), or the interval holds the ends of two runs.
-        ok = (end > start) & (first + period >= lo + length)
-        shift = np.where(ok, start - lo, 0)
-        new_len = np.where(ok, end - start, length)
+        # Two pieces start at lo (shift 0); none: the two disagree (hostile), kept as well.
+        shift, new_len, second, second_len = run_pieces(lo, length, target, size, period)
+        new_len = np.where(new_len > 0, new_len, length)
+        kept = np.where(second_len > 0, length, new_len)
         self.cell_lo[rows, cols] = (lo + shift) % turn
-        self.cell_len[rows, cols] = new_len
-        self.coarse[rows, cols] = (lo + shift + new_len // 2) % turn
+        self.cell_len[rows, cols] = kept
+        self.coarse[rows, cols] = (lo + shift + kept // 2) % turn
         idx = np.flatnonzero(sel)
         starts[idx] += shift
         lengths[idx] = new_len
+        return second, second_len
 
     def _learned_from(self, lo: int, exact: np.ndarray, reliable: np.ndarray) -> np.ndarray:
         """Every keyframe a copy reached: few arrive whole, and learning from those alone

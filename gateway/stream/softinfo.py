@@ -131,6 +131,33 @@ def cell_mean(mu: np.ndarray, sigma: np.ndarray, lo: np.ndarray, hi: np.ndarray)
     return np.where(ok, mean, (a + b) / 2)
 
 
+def union_mean(mu: np.ndarray, sigma: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+               lo2: np.ndarray, hi2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`cell_mean` over the union of two disjoint code intervals [lo, hi] and [lo2,
+    hi2] (integers, inclusive; an empty second one, hi2 < lo2, gives ``cell_mean`` of the
+    first), and the posterior mass of the first.  Each interval's mean weighed by its mass;
+    where both masses underflow (the estimate far from either), the nearer interval's."""
+    mu = np.asarray(mu, np.float64)
+    sigma = np.maximum(np.asarray(sigma, np.float64), 1e-6)
+    lo, hi, lo2, hi2 = (np.broadcast_to(np.asarray(x), mu.shape) for x in (lo, hi, lo2, hi2))
+    mean = cell_mean(mu, sigma, lo, hi)
+    w1 = np.ones(mu.shape)
+    i = np.flatnonzero(hi2 >= lo2)  # the ones with a second piece
+    if not len(i):
+        return mean, w1
+    m, s, a, b, a2, b2 = mu[i], sigma[i], lo[i], hi[i], lo2[i], hi2[i]
+    z1, z2 = bin_mass(a, b, m, s), bin_mass(a2, b2, m, s)
+    total = z1 + z2
+    far = total < 1e-300
+    # Far from both: the interval whose nearer end is nearer the estimate.
+    nearer = (np.minimum(np.abs(a - m), np.abs(b - m))
+              <= np.minimum(np.abs(a2 - m), np.abs(b2 - m)))
+    w = np.where(far, nearer, z1 / np.where(far, 1.0, total))
+    mean[i] = w * mean[i] + (1 - w) * cell_mean(m, s, a2, b2)
+    w1[i] = w
+    return mean, w1
+
+
 def local_curvature(values: np.ndarray, p2: np.ndarray, p1: np.ndarray, n1: np.ndarray,
                     n2: np.ndarray, cols: np.ndarray) -> np.ndarray:
     """|x''| from the known keyframes around each gap (indices as ``curves.neighbours`` gives
