@@ -2,18 +2,16 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
 
 from gateway.sources.base import SourceUnavailable
 from gateway.sources.depthai import KeypointFeed, StreamFeed
+from tools.report import shared_data_dir
 
 FIXTURES = Path(__file__).parent / "fixtures"
-# MOCAP_SHARED_DATA points a worktree outside the project's parent folder at the data.
-SHARED_DATA = Path(os.environ.get("MOCAP_SHARED_DATA")
-                   or Path(__file__).resolve().parents[1].parent / "shared" / "data")
+SHARED_DATA = shared_data_dir()
 
 
 @pytest.fixture
@@ -23,7 +21,8 @@ def fixtures() -> Path:
 
 @pytest.fixture
 def shared_data() -> Path:
-    """``../shared/data``; tests that need it skip with a reason when it is absent."""
+    """``$MOCAP_SHARED_DATA`` or ``../shared/data``; tests that need it skip with a reason when
+    it is absent."""
     if not SHARED_DATA.is_dir():
         pytest.skip(f"shared data not present at {SHARED_DATA}")
     return SHARED_DATA

@@ -36,10 +36,11 @@ from gateway.testing.keypoint_synth import (
     synthesise,
     world_keypoints_cm,
 )
+from tools.report import data_absent, shared_data_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 
-DATA = ROOT.parent / "shared" / "data" / "amass-cmu" / "named"
+DATA = shared_data_dir() / "amass-cmu" / "named"
 GOAL_CM = 2.0
 SPEED_GOAL_MS = 1.5  # CPU ms per frame for the whole source path
 
@@ -100,8 +101,7 @@ def main() -> int:
     args = parser.parse_args()
     data = args.data
     if not data.is_dir():
-        print(f"skipped: shared data not present at {data}")
-        return 0
+        return data_absent(data)
     paths = sorted(data.glob("*_poses.bvh")) + sorted((data / "uneven-terrain-36").glob("*.bvh"))
     if args.clips:
         paths = [p for p in paths if p.stem.replace("_poses", "") in args.clips]

@@ -22,7 +22,7 @@ time here (``--calibrate`` measures it again: 20.8 and 19.9 s in two runs, ×7.6
 Plain Python is the coder's bottleneck (the range coder runs symbol by symbol); numpy on the
 A72 (NEON) is closer, so the factor is an upper bound.
 
-Skips a clip set (with a message) when ../shared/data is absent.  Writes
+Skips a clip set (with a message) whose folder is absent; exits 2 when the shared data is.  Writes
 ``bench_clip_store.json`` and ``bench_clip_store.png`` (ratio against CPU share) under --out.
 """
 
@@ -50,8 +50,9 @@ from gateway.errors import GatewayError  # noqa: E402
 from gateway.formats import read_bvh, read_leap  # noqa: E402
 from gateway.metrics import joint_distances  # noqa: E402
 from gateway.skeleton.hand import fit_recording, tracked_joint_mask  # noqa: E402
+from tools.report import data_absent, shared_data_dir  # noqa: E402
 
-DATA = ROOT.parent / "shared" / "data"
+DATA = shared_data_dir()
 BODY_UNIT_CM = 100.0  # AMASS files are metres
 HAND_UNIT_CM = 0.1  # Leap positions are millimetres
 #: Pi 4 / this machine for plain-Python n-body (see the module docstring).
@@ -190,6 +191,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, default=ROOT / "out")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
+    if not args.data.is_dir():
+        return data_absent(args.data)
     body_dir, hand_dir = args.data / "amass-cmu" / "named", args.data / "leap" / "decoded"
     load_before = os.getloadavg()
     factor, nbody = PI_FACTOR, None

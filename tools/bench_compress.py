@@ -28,10 +28,11 @@ import numpy as np
 from gateway.compress.codec import compress, decompress
 from gateway.formats import read_bvh
 from gateway.progress import track
+from tools.report import data_absent, shared_data_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 
-DATA = ROOT.parent / "shared" / "data" / "amass-cmu" / "named"
+DATA = shared_data_dir() / "amass-cmu" / "named"
 UNIT_CM = 100.0  # AMASS files are metres
 GOAL_REALTIME = 30.0
 
@@ -107,6 +108,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "out")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
+    if not DATA.is_dir():
+        return data_absent(DATA)
     clips = load_clips([c.strip() for c in args.clips.split(",") if c.strip()])
     configs = {**CONFIGS, **(RD_CONFIGS if args.rd else {})}
     methods = {m.strip() for m in args.methods.split(",") if m.strip()}

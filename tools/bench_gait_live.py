@@ -54,10 +54,10 @@ from gateway.testing.walker_stream import (
     join_performers,
     stretched,
 )
+from tools.report import data_absent, shared_data_dir
 
 ROOT = Path(__file__).resolve().parents[1]
-# MOCAP_SHARED_DATA points a worktree outside the project's parent folder at the data.
-DATA = Path(os.environ.get("MOCAP_SHARED_DATA") or ROOT.parent / "shared" / "data") / "amass-cmu"
+DATA = shared_data_dir() / "amass-cmu"
 DEFAULT_INDEX = DATA / "walk" / "walk_index.csv"
 DEFAULT_NAMED = DATA / "named"
 NON_WALKING = ("17_10", "60_01", "85_12", "85_14")
@@ -331,8 +331,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=ROOT / "out")
     args = parser.parse_args(argv)
     if not args.index.is_file():
-        print(f"{args.index}: no walking index (the shared data set)", file=sys.stderr)
-        return 2
+        return data_absent(args.index)
     load_before = os.getloadavg()
     start = time.process_time()
     runs, splits, diagnosis = [], [], []

@@ -40,10 +40,11 @@ from gateway.skeleton.hand import (
     palm_frames,
 )
 from gateway.skeleton.kinematics import forward_kinematics
+from tools.report import data_absent, shared_data_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 
-LEAP = ROOT.parent / "shared" / "data" / "leap"
+LEAP = shared_data_dir() / "leap"
 DECODED = LEAP / "decoded"
 JOINTS = ("mcp", "pip", "dip", "tip")
 
@@ -106,6 +107,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
     parser.add_argument("--out", type=Path, default=ROOT / "out", help="where results.json goes")
     args = parser.parse_args(argv)
+    if not args.files and not DECODED.is_dir():
+        return data_absent(DECODED)
     files = args.files or sorted(DECODED.glob("*.json"))
     if args.lz:
         decoded = {p.name for p in DECODED.glob("*.json")}

@@ -16,7 +16,6 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import argparse  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
-import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -29,11 +28,11 @@ from gateway.stream import StreamParams, packet  # noqa: E402
 from gateway.stream.channel import loss_trace  # noqa: E402
 from gateway.stream.decoder import StreamDecoder  # noqa: E402
 from gateway.stream.encoder import StreamEncoder  # noqa: E402
+from tools.report import data_absent, shared_data_dir  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
-CLIP = Path(os.environ.get("MOCAP_SHARED_DATA") or ROOT.parent / "shared" / "data"
-            ) / "cmu-original" / "cmu_60_01.bvh"
+CLIP = shared_data_dir() / "cmu-original" / "cmu_60_01.bvh"
 
 
 def bench_encode(motion, params, repeat: int) -> tuple[float, list[list[bytes]]]:
@@ -85,8 +84,7 @@ def main() -> int:
     parser.add_argument("--out", type=Path, default=ROOT / "out")
     args = parser.parse_args()
     if not args.clip.is_file():
-        print(f"skipped: {args.clip} is not present (needs ../shared/data)", file=sys.stderr)
-        return 0
+        return data_absent(args.clip)
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     source = read_bvh(args.clip)

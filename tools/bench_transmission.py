@@ -34,12 +34,17 @@ from gateway.stream.channel import loss_trace  # noqa: E402
 from gateway.stream.params import StreamParams  # noqa: E402
 from gateway.stream.rate import added_delay_frames  # noqa: E402
 from gateway.stream.simulate import run, trace_length  # noqa: E402
-from tools.report import clip_at_30fps, publish, run_seeds  # noqa: E402
+from tools.report import (  # noqa: E402
+    clip_at_30fps,
+    data_absent,
+    publish,
+    run_seeds,
+    shared_data_dir,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
-NAMED = Path(os.environ.get("MOCAP_SHARED_DATA") or ROOT.parent / "shared" / "data"
-             ) / "amass-cmu" / "named"
+NAMED = shared_data_dir() / "amass-cmu" / "named"
 CLIPS = {"85_14": NAMED / "85_14_poses.bvh", "60_01": NAMED / "60_01_poses.bvh",
          "03_03*": NAMED / "uneven-terrain-36" / "36_04_poses.bvh"}
 SETTINGS = [(0.2, 12.0), (0.4, 12.0), (0.6, 12.0), (0.78, 28.0), (0.74, 35.0)]
@@ -373,9 +378,7 @@ def main() -> int:
     else:
         clips = [c for c, p in CLIPS.items() if p.is_file()]
         if not clips:
-            print("skipped: the benchmark clips are not present (needs ../shared/data)",
-                  file=sys.stderr)
-            return 0
+            return data_absent(*CLIPS.values())
         settings = [(0.0, 12.0)] + SETTINGS
         if args.only:
             c, lo, bu = args.only.split(":")

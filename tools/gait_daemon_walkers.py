@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import os
 import socket
 import subprocess
 import sys
@@ -27,9 +26,10 @@ import numpy as np
 from gateway.formats import read_motion, write_bvh
 from gateway.gait.angles import motion_kinematics
 from gateway.testing.walker_stream import attribute_flags, join_performers
+from tools.report import data_absent, shared_data_dir
 
 ROOT = Path(__file__).resolve().parents[1]
-DATA = Path(os.environ.get("MOCAP_SHARED_DATA") or ROOT.parent / "shared" / "data") / "amass-cmu"
+DATA = shared_data_dir() / "amass-cmu"
 STREAMED = {"35": "35_01", "39": "39_01", "07": "07_05", "91": "91_31", "136": "136_21"}
 #: enrolled with all their trials: subjects who do not walk by
 DISTRACTORS = ("02", "12", "15", "114", "120")
@@ -51,8 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     index = DATA / "walk" / "walk_index.csv"
     if not index.is_file():
-        print(f"{index}: no walking index (the shared data set)", file=sys.stderr)
-        return 2
+        return data_absent(index)
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
     with open(index, newline="", encoding="utf-8") as handle:

@@ -70,10 +70,11 @@ from gateway.gait.likelihood import (
 from gateway.gait.match import match_distance, rank_list_distances
 from gateway.gait.watch import WINDOW_S, GaitWatcher
 from gateway.progress import track
+from tools.report import data_absent, shared_data_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 
-DEFAULT_INDEX = ROOT.parent / "shared" / "data" / "amass-cmu" / "walk" / "walk_index.csv"
+DEFAULT_INDEX = shared_data_dir() / "amass-cmu" / "walk" / "walk_index.csv"
 #: Pseudo-pairs of the pooled spread prior in the enrolment-spread normalisation.
 SPREAD_PRIOR_PAIRS = 3.0
 #: What each score needs at match time besides the enrolled templates.
@@ -584,8 +585,7 @@ def main(argv: list[str] | None = None) -> int:
                         "of a walker (an analysis, not the daemon's path; default 2)")
     args = parser.parse_args(argv)
     if not args.index.exists():
-        print(f"gait_open_set: {args.index} not found (the shared walking set)", file=sys.stderr)
-        return 2
+        return data_absent(args.index)
     args.out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     templates, skipped = index_templates(read_index(args.index), args.samples)

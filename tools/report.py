@@ -1,10 +1,11 @@
-"""What the transmission benchmarks share: their clips at 30 fps, how their seeds run (in
-worker processes with --jobs), and how a run is published (Markdown, JSON and a PNG under
---out)."""
+"""What the benchmarks share: where the shared data is (for the tests too), the transmission
+benchmarks' clips at 30 fps, how their seeds run (in worker processes with --jobs), and how a
+run is published (Markdown, JSON and a PNG under --out)."""
 
 from __future__ import annotations
 
 import json
+import os
 import sys
 from collections.abc import Callable
 from multiprocessing import get_context
@@ -14,7 +15,25 @@ from gateway.formats import read_bvh
 from gateway.progress import track
 from gateway.skeleton.resample import resample
 
+#: Points a checkout outside the project's parent folder (a git worktree) at the shared data.
+SHARED_DATA_ENV = "MOCAP_SHARED_DATA"
+
 _clips: dict = {}
+
+
+def shared_data_dir() -> Path:
+    """The shared data (recordings too large or not ours to commit): ``$MOCAP_SHARED_DATA``
+    when set, else ``../shared/data`` beside the checkout.  It may be absent."""
+    return Path(os.environ.get(SHARED_DATA_ENV)
+                or Path(__file__).resolve().parents[2] / "shared" / "data")
+
+
+def data_absent(*paths: Path) -> int:
+    """Say in one line on stderr that ``paths`` of the shared data are not present; the exit
+    status a tool then returns (2)."""
+    print(f"not present: {', '.join(map(str, paths))} (the shared data: ${SHARED_DATA_ENV}, "
+          "else ../shared/data beside the checkout)", file=sys.stderr)
+    return 2
 
 
 def clip_at_30fps(path: Path, max_frames: int | None):

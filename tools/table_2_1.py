@@ -25,11 +25,17 @@ import numpy as np  # noqa: E402
 from gateway.stream.channel import loss_trace  # noqa: E402
 from gateway.stream.params import StreamParams  # noqa: E402
 from gateway.stream.simulate import run, trace_length  # noqa: E402
-from tools.report import clip_at_30fps, publish, run_seeds  # noqa: E402
+from tools.report import (  # noqa: E402
+    clip_at_30fps,
+    data_absent,
+    publish,
+    run_seeds,
+    shared_data_dir,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
-NAMED = ROOT.parent / "shared" / "data" / "amass-cmu" / "named"
+NAMED = shared_data_dir() / "amass-cmu" / "named"
 CLIPS = {  # thesis name → our file
     "03_03": NAMED / "uneven-terrain-36" / "36_04_poses.bvh",
     "60_01": NAMED / "60_01_poses.bvh",
@@ -182,11 +188,10 @@ def main() -> int:
     args = parser.parse_args()
     missing = [f"{k} ({p})" for k, p in CLIPS.items() if not p.is_file()]
     clips = [k for k, p in CLIPS.items() if p.is_file()]
+    if not clips:
+        return data_absent(*CLIPS.values())
     if missing:
         print(f"skipping clips not present: {', '.join(missing)}", file=sys.stderr)
-    if not clips:
-        print("skipped: no clip of the table is present (needs ../shared/data)", file=sys.stderr)
-        return 0
     pseeds = args.perceptual_seeds if args.perceptual_seeds is not None else args.seeds
     tasks = [(c, loss, 12.0, 30, 15, seed, args.max_frames)
              for c in clips for loss in (0.2, 0.4, 0.6) for seed in range(args.seeds)]

@@ -28,10 +28,11 @@ from gateway.formats import read_bvh
 from gateway.metrics import rmse
 from gateway.progress import track
 from tools.bench_compress import minute_of
+from tools.report import data_absent, shared_data_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 
-DATA = ROOT.parent / "shared" / "data" / "amass-cmu" / "named"
+DATA = shared_data_dir() / "amass-cmu" / "named"
 UNIT_CM = 100.0  # AMASS files are metres
 
 #: name → (ratio of the thesis table, thesis fixed cm, thesis heuristic cm, our goal cm)
@@ -145,6 +146,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rd-iterations", type=int, default=4,
                     help="heuristic MaxIter for the rate–distortion curve's points")
     args = ap.parse_args(argv)
+    if not DATA.is_dir():
+        return data_absent(DATA)
     args.out.mkdir(parents=True, exist_ok=True)
     report = {"machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
               "command": " ".join(["tools/table_3_1.py", *(argv or sys.argv[1:])]),

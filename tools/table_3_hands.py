@@ -4,7 +4,7 @@
     .venv/bin/python -m tools.table_3_hands [RECORDING.json ...] [--ratio 20]
         [--methods fixed,rd,optimized] [--leverage real,all] [--out out/] [--json]
 
-Without arguments it measures every recording in ../shared/data/leap/decoded (skips with a
+Without arguments it measures every recording in ../shared/data/leap/decoded (exits 2 with a
 message when that is absent).  Errors are means over (frame, joint) pairs of the hand that was
 tracked in that frame (``gateway.skeleton.hand.tracked_joint_mask``): the fit holds an absent
 hand's last pose, which costs the coder almost nothing and would dilute the mean, so untracked
@@ -33,10 +33,11 @@ from gateway.formats import read_leap
 from gateway.metrics import rmse, rmse_end
 from gateway.progress import track
 from gateway.skeleton.hand import fit_recording, tracked_joint_mask
+from tools.report import data_absent, shared_data_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 
-DATA = ROOT.parent / "shared" / "data" / "leap" / "decoded"
+DATA = shared_data_dir() / "leap" / "decoded"
 UNIT_CM = 0.1  # Leap positions are millimetres
 PCA_PATHS = ("off", "fingers")
 #: Smoothing tolerance of the near-lossless clip that shows the PCA's own error floor.
@@ -182,8 +183,7 @@ def main(argv=None) -> int:
     paths = args.recordings
     if not paths:
         if not DATA.is_dir():
-            print(f"skip: {DATA} not present; no hand recordings to measure", file=sys.stderr)
-            return 0
+            return data_absent(DATA)
         paths = sorted(DATA.glob("*.json"))
     report = {"machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
               "command": " ".join(["tools/table_3_hands.py",

@@ -70,10 +70,11 @@ from tools.gait_link import (
     window_rank1,
 )
 from tools.gait_open_set import eer_interval
+from tools.report import data_absent, shared_data_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 
-DEFAULT_INDEX = ROOT.parent / "shared" / "data" / "amass-cmu" / "walk" / "walk_index.csv"
+DEFAULT_INDEX = shared_data_dir() / "amass-cmu" / "walk" / "walk_index.csv"
 #: Thesis figures (CSU perturbed-walking set, dynamics only), for the tables' side column.
 THESIS_RANK1 = {("manhattan", "both"): 1.0, ("euclidean", "both"): 0.978,
                 ("correlation", "both"): 0.78, ("manhattan", "right"): 0.89}
@@ -531,9 +532,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="repeat the lossy-link rows with this many trace seeds per trial")
     args = parser.parse_args(argv)
     if not args.index.exists():
-        print(f"table_4: {args.index} not found (the shared walking set); nothing to do",
-              file=sys.stderr)
-        return 2
+        return data_absent(args.index)
     args.out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     trials, unreadable = load(args.index)
