@@ -584,27 +584,41 @@ def plot(table: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(13, 4.8))
-    labels, x = [], 0
+    fig, axes = plt.subplots(2, 1, figsize=(14, 9))
+    labels: list[str] = []
+    x = 0
     for s in table:
         for name, c in s["methods"].items():
             if not name.startswith("v3"):
                 continue
-            axes[0].bar(x - 0.2, c["s90_bits"], 0.4, color="tab:blue")
-            axes[0].bar(x + 0.2, c["copy_bits"], 0.4, color="tab:orange")
-            axes[1].bar(x - 0.2, c["rmse_cm"], 0.4, color="tab:gray")
-            axes[1].bar(x + 0.2, c["oracle_rmse_cm"], 0.4, color="tab:green")
+            for dx, v, color in ((-0.3, c["s50_bits"], "tab:blue"),
+                                 (-0.1, c["s90_bits"], "lightsteelblue"),
+                                 (0.1, c["s90_ideal_bits"], "tab:cyan"),
+                                 (0.3, c["copy_bits"], "tab:orange")):
+                if v is None:  # no delivery corrects them: drawn as a marker at the top
+                    axes[0].plot([x + dx], [2000], marker="^", color=color)
+                else:
+                    axes[0].bar(x + dx, v, 0.2, color=color)
+            axes[1].bar(x - 0.3, c["rmse_cm"], 0.2, color="tab:gray")
+            axes[1].bar(x - 0.1, c["oracle_rmse_cm"], 0.2, color="tab:green")
+            if "same_bytes" in c:
+                axes[1].bar(x + 0.1, c["same_bytes"]["rmse_cm"], 0.2, color="tab:purple")
+                if "plus_rmse_cm" in c["same_bytes"]:
+                    axes[1].bar(x + 0.3, c["same_bytes"]["plus_rmse_cm"], 0.2,
+                                color="tab:pink")
             labels.append(f"{s['clip']} {100 * s['loss']:.0f}/{s['burst']:g} {name[3:]}")
             x += 1
-    for ax, title, ylab in ((axes[0], "v3: syndrome bits/channel-keyframe (s90, blue) vs one "
-                             "coarse copy (orange)", "bits"),
-                            (axes[1], "v3 RMSE today (grey) and with the keyframes needing "
-                             "help exact (green)", "RMSE (cm)")):
+    titles = (("v3: syndrome bits per channel-keyframe correcting 50 % (blue) / 90 % (light) "
+               "of the keyframes needing help, 90 % for a perfect code (cyan), one coarse "
+               "copy (orange); ▲ = no rate does", "bits"),
+              ("v3 RMSE: today (grey), keyframes needing help exact (green), one copy's "
+               "bytes as syndromes (purple), syndromes on top (pink)", "RMSE (cm)"))
+    for ax, (title, ylab) in zip(axes, titles, strict=True):
         ax.set_xticks(range(len(labels)), labels, rotation=90, fontsize=6)
         ax.set_title(title, fontsize=9)
         ax.set_ylabel(ylab)
+        ax.set_yscale("log")
         ax.grid(alpha=0.3, axis="y")
-    axes[1].set_yscale("log")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
