@@ -126,3 +126,24 @@ def test_v3_intervals_hold_the_source_codes(motion):
     assert out["floor_rmse_cm"] <= out["oracle_rmse_cm"] + 1e-9
     windows = -(-motion.frames // params.interleave_window)
     assert sum(out["window_counts"]) == motion.channels.shape[1] * windows
+
+
+def test_v3_intervals_read_after_two_pieces_hold_the_source_codes(motion):
+    """At a budget deep enough for fine layers to leave a keyframe the two ends of its
+    interval: every keyframe a copy reached has the source clip's code inside the interval
+    the probe read, and those left two pieces count as needing help (their span)."""
+    params = StreamParams(method="v3", budget=40_000.0)
+    trace = loss_trace("thesis", trace_length(motion.frames), 0.6, 12.0, 0)
+    out, (helped, _, _) = ts._measure("v3@full", motion, params, trace, 0)
+    probe = ts._ProbedLayeredDecoder
+    q = ts._quantiser(motion, params)
+    codes = q.codes(motion.channels)
+    starts = np.array([probe.starts[f] for f in range(motion.frames)])
+    widths = np.array([probe.widths[f] for f in range(motion.frames)])
+    two = np.array([probe.two[f] for f in range(motion.frames)])
+    reached = starts >= 0
+    assert reached.mean() > 0.3
+    offset = (codes - starts) % (1 << q.bits)
+    assert (offset[reached] < widths[reached]).all()
+    assert two.any() and out["two_pieces"] == int(two.sum())
+    assert helped[two].all() and out["two_pieces_helped"] == out["two_pieces"]

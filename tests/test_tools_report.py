@@ -20,11 +20,13 @@ DATA_TOOLS = sorted(p.stem for p in (ROOT / "tools").glob("*.py")
 
 # Runs each tool named on the command line as ``python -m tools.<name> --out OUT`` would, in
 # one interpreter (one import of numpy and the package for all of them), and prints
-# {tool: [exit status, stdout, stderr]}.
+# {tool: [exit status, stdout, stderr]}.  A tool another imported (bench_time_syndromes reads
+# bench_transmission's clips) is dropped from sys.modules first: runpy warns otherwise.
 RUN_TOOLS = """
 import contextlib, io, json, runpy, sys
 out, results = sys.argv[1], {}
 for tool in sys.argv[2:]:
+    sys.modules.pop("tools." + tool, None)
     stdout, stderr = io.StringIO(), io.StringIO()
     sys.argv = [tool, "--out", out]
     with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):

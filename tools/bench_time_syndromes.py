@@ -71,15 +71,22 @@ from gateway.metrics import rmse  # noqa: E402
 from gateway.stream import decoder as stream_decoder  # noqa: E402
 from gateway.stream.channel import loss_trace  # noqa: E402
 from gateway.stream.compact import MARK_INTERPOLATED, MARK_RECEIVED  # noqa: E402
-from gateway.stream.layerdecode import LayeredDecoder  # noqa: E402
+from gateway.stream.layerdecode import LayeredDecoder, run_pieces  # noqa: E402
 from gateway.stream.ldpc import SyndromeDecoder, gallager_matrix  # noqa: E402
 from gateway.stream.quantise import Quantiser, default_translation_step  # noqa: E402
 from gateway.stream.rate import packets_per_frame, repair_fields  # noqa: E402
 from gateway.stream.simulate import run, trace_length, unit_cm  # noqa: E402
-from tools.bench_transmission import CLIPS, NAMED, SETTINGS, methods  # noqa: E402
-from tools.report import clip_at_30fps, publish, run_seeds  # noqa: E402
+from tools.bench_transmission import CLIPS, SETTINGS, methods  # noqa: E402
+from tools.report import (  # noqa: E402
+    clip_at_30fps,
+    data_absent,
+    publish,
+    run_seeds,
+    shared_data_dir,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
+NAMED = shared_data_dir() / "amass-cmu" / "named"
 BITS = 16
 #: The tuning set first (their first TUNING_FRAMES frames), then the bench's clips (whole).
 TUNING = {"17_10": NAMED / "17_10_poses.bvh", "85_12": NAMED / "85_12_poses.bvh",
@@ -265,17 +272,29 @@ def finite_length_gap(rates: np.ndarray, helped: int, window: int, trials: int, 
 class _ProbedLayeredDecoder(LayeredDecoder):
     """v3's decoder, recording after each decode the width (codes) of the interval each output
     keyframe was placed in (0: no copy reached it) — what the decoder knows, which its marks
-    do not say."""
+    do not say.  A keyframe whose fine layers leave it two pieces (the two ends of its
+    interval, ``layerdecode.run_pieces``) counts as the span of their union: the interval
+    itself, which the decoder keeps as it is (the codes between the pieces are ruled out, so
+    the span overstates what it does not know); ``two`` marks them."""
 
     widths: dict[int, np.ndarray] = {}
+    two: dict[int, np.ndarray] = {}
+    #: Each output keyframe's interval start (codes, wrapped; read where a copy reached it).
+    starts: dict[int, np.ndarray] = {}
 
     def _decode(self, first: int, last: int) -> None:
         super()._decode(first, last)
         rows = np.arange(first, last + 1) - self.base
-        w = np.where(self.has_coarse[rows], self.cell_len[rows],
-                     np.where(self.has_repair[rows], self.fine_len[rows], 0))
+        coarse, fine = self.has_coarse[rows], self.has_repair[rows]
+        w = np.where(coarse, self.cell_len[rows], np.where(fine, self.fine_len[rows], 0))
+        period = np.left_shift(1, self.fine_top)[None, :]
+        _, _, _, second_len = run_pieces(self.cell_lo[rows], self.cell_len[rows],
+                                         self.residue[rows], self.fine_len[rows], period)
+        two = coarse & fine & (second_len > 0)
         for i, f in enumerate(range(first, last + 1)):
             _ProbedLayeredDecoder.widths[f] = w[i].copy()
+            _ProbedLayeredDecoder.two[f] = two[i].copy()
+            _ProbedLayeredDecoder.starts[f] = np.where(coarse[i], self.cell_lo[rows[i]], -1)
         _ProbedLayeredDecoder.fine = self.fine.copy()
         _ProbedLayeredDecoder.cell = self.cell.copy()
 
@@ -284,7 +303,8 @@ class _ProbedLayeredDecoder(LayeredDecoder):
 def _probed():
     """StreamDecoder builds the probe for v3 streams meanwhile (the stream decoder picks its
     core by name; nothing else changes)."""
-    _ProbedLayeredDecoder.widths = {}
+    _ProbedLayeredDecoder.widths, _ProbedLayeredDecoder.two = {}, {}
+    _ProbedLayeredDecoder.starts = {}
     saved = stream_decoder.LayeredDecoder
     stream_decoder.LayeredDecoder = _ProbedLayeredDecoder
     try:
@@ -448,16 +468,19 @@ def _measure(name: str, motion, params, trace, seed: int) -> tuple[dict, tuple]:
     with _probed() as probe:
         result = run(motion, params, trace, seed=seed)
     widths = None
+    two = np.zeros(motion.channels.shape, bool)
     if name.startswith("v3"):
         widths = np.zeros(motion.channels.shape, np.int64)
         for f, w in probe.widths.items():
             if 0 <= f < motion.frames:
-                widths[f] = w
+                widths[f], two[f] = w, probe.two[f]
         helped, floor = classify(result.marks, widths, probe.fine)
     else:
         helped, floor = classify(result.marks, None, None)
     window = params.interleave_window
     out = analyse(motion, result, quantiser, helped, floor, widths, window)
+    out["two_pieces"] = int(two.sum())
+    out["two_pieces_helped"] = int((two & helped).sum())
     out["copy_bits"] = copy_bits(name, quantiser, motion, probe)
     out["window"] = window
     out["delivered"] = window_delivery(trace, motion.frames, window,
@@ -492,6 +515,7 @@ def summarise_cell(rows: list[dict], name: str) -> dict:
     out["windows_with_help"] = float(busy / max(hist.sum(), 1))
     mean_busy = float((np.arange(1, len(hist)) * hist[1:]).sum() / busy) if busy else 0.0
     out["helped_per_busy_window"] = mean_busy
+    out["two_pieces_helped"] = sum(m.get("two_pieces_helped", 0) for m in ms) / max(helped, 1)
     out["copy_bits"] = float(np.mean([m["copy_bits"] for m in ms]))
     out["bits_per_keyframe"] = float(np.mean([m["bits_per_keyframe"] for m in ms]))
     for k in ("rmse_cm", "oracle_rmse_cm", "floor_rmse_cm"):
@@ -665,10 +689,13 @@ def main(argv: list[str] | None = None) -> int:
     if bad:
         print(f"bench_time_syndromes: --clips: unknown clip {bad[0]!r}", file=sys.stderr)
         return 2
-    clips = [c for c in clips if ALL_CLIPS[c].is_file()]
-    if not clips:
-        print("skipped: the clips are not present (needs ../shared/data)", file=sys.stderr)
-        return 0
+    present = [c for c in clips if ALL_CLIPS[c].is_file()]
+    if not present:
+        return data_absent(*(ALL_CLIPS[c] for c in clips))
+    if len(present) < len(clips):
+        print("skipping clips not present: " + ", ".join(
+            f"{c} ({ALL_CLIPS[c]})" for c in clips if c not in present), file=sys.stderr)
+    clips = present
     t0, c0 = time.time(), time.process_time()
     tasks = [(c, lo, bu, seed, args.max_frames)
              for c in clips for lo, bu in args.settings for seed in range(args.seeds)]
@@ -706,7 +733,8 @@ def main(argv: list[str] | None = None) -> int:
         worker_cpu += sum(r[n]["cpu_s"] for r in thin_rows for n in SAME_BYTES)
     meta = {"seeds": args.seeds, "clips": clips, "same_bytes": args.same_bytes,
             "seconds": round(time.time() - t0, 1),
-            "cpu_s": round(worker_cpu + (time.process_time() - c0 if args.jobs > 1 else 0), 1),
+            # One process: all of it is ours; with workers, theirs (per method) and ours.
+            "cpu_s": round(time.process_time() - c0 + (worker_cpu if args.jobs > 1 else 0), 1),
             "load_avg": os.getloadavg(), "command": " ".join(sys.argv),
             "machine": f"{platform.machine()} {os.cpu_count()} cpus"}
     doc = {"meta": meta, "table": table, "per_seed": results,
