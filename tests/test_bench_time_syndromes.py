@@ -67,6 +67,8 @@ def test_windows_gaps_and_cover():
     trace = np.zeros(100, dtype=bool)
     trace[10:15] = True  # slot 2 of slots 2..3 (window 0's successor), 5 datagrams each
     assert ts.window_delivery(trace, 4, 2, 5).tolist() == [0.5, 1.0]
+    # Spread over the next two windows (slots 2..5, then 4..7): 5 of 20 lost, then none.
+    assert ts.window_delivery(trace, 4, 2, 5, span=2).tolist() == [0.75, 1.0]
 
 
 def test_classify_reads_v2_marks_and_v3_intervals():

@@ -11,8 +11,9 @@ channel's codes; the decoder would hold its estimate of every keyframe (what the
 outputs today: received codes, placed cells, spline fills) and decode the window's bits from
 the syndromes.  It is only needed where the decoder is unsure: a keyframe *needs help* when
 the decoder interpolated it or left it in a cell wider than a fine cell (v3: the interval of
-its copies and fine layers, read from the decoder through a probe subclass; v2: marked
-interpolated — its wide repair is an 8-code cell, v3's fine cell).  Keyframes in a fine cell
+its copies and fine layers, read from the decoder through a probe subclass — a keyframe
+whose fine layers leave it two pieces counts as their union's span, the interval the decoder
+keeps; v2: marked interpolated — its wide repair is an 8-code cell, v3's fine cell).  Keyframes in a fine cell
 but not exact (v2's wide repairs, every v3 keyframe pinned) are the *floor*, counted apart.
 
 For those keyframes the decoder's estimate ê (its output, in codes) is compared with the true
@@ -37,7 +38,9 @@ the mean number of rows BP needs to return the true block over the blocks' Σ h.
 Syndromes travel in datagrams too.  Sent over the slots of the next window (a window's later
 delay), window w of a channel is corrected when s·D·r_w ≥ (1 + gap)·Σ SW, r_w the share of the
 trace's DATA datagrams of those slots delivered; ``s90`` is the syndrome bits per channel and
-keyframe that correct 90 % of the keyframes needing help.  Today each method spends per
+keyframe that correct 90 % of the keyframes needing help (the median over seeds); also with a
+window's syndromes spread over the next 2 and 4 windows (1 and 3 s more delay), since an outage
+that needs help often lasts into the next window.  Today each method spends per
 keyframe its copies (bits per channel-keyframe from the run's bytes) and one copy costs
 16 − a bits (v3's coarse copy: 11 at depth 2, 9 at depth 0; v2's wide repair 13).
 
@@ -46,7 +49,7 @@ true code (bounds the gain of a time-axis code from above); *floor* — every ke
 replaced too.  ``--same-bytes``: v3 re-run at its budget less one coarse copy per channel and
 keyframe, whose bits then go to syndromes (s = one copy), the windows they would correct made
 exact — an estimate of v3 + time-axis code at v3's bytes (side information of the thinner
-plan, so the copy it gives up is paid for).
+plan, so the copy it gives up is paid for), beside today's RMSE on the same seeds.
 """
 
 from __future__ import annotations
@@ -100,6 +103,9 @@ SAME_BYTES = ("v2@full", "v3@full")
 PLUS_BYTES = ("v3@full",)
 #: Share of the keyframes needing help that ``s90`` corrects.
 COVER = 0.9
+#: Windows a window's syndromes are spread over (the next one; the next two, four: one more
+#: second of delay each at D = 30 frames and 30 fps).
+DELAYS = (1, 2, 4)
 #: Bounds of the command line (every loop and allocation follows from them).
 MAX_SEEDS = 100
 MAX_TRIALS = 512
@@ -169,14 +175,16 @@ def window_counts(mask: np.ndarray, window: int) -> np.ndarray:
     return pad.reshape(n, window, -1).sum(axis=1)
 
 
-def window_delivery(trace: np.ndarray, frames: int, window: int, per_slot: int) -> np.ndarray:
-    """Share of DATA datagrams delivered in the slots of the window after each window (where
-    a window's syndromes would go), from the loss trace (``trace[i]`` True: datagram i lost);
-    ``per_slot`` datagrams per frame slot."""
+def window_delivery(trace: np.ndarray, frames: int, window: int, per_slot: int,
+                    span: int = 1) -> np.ndarray:
+    """Share of DATA datagrams delivered in the slots of the ``span`` windows after each window
+    (where a window's syndromes would go, spread evenly over them), from the loss trace
+    (``trace[i]`` True: datagram i lost); ``per_slot`` datagrams per frame slot (constant for
+    v2 and v3: datagram i goes out at frame i // per_slot)."""
     n = max(1, math.ceil(frames / window))
     out = np.ones(n)
     for w in range(n):
-        lo, hi = (w + 1) * window * per_slot, (w + 2) * window * per_slot
+        lo, hi = (w + 1) * window * per_slot, (w + 1 + span) * window * per_slot
         seg = np.asarray(trace[lo:hi], dtype=bool)
         out[w] = 1.0 - float(seg.mean()) if len(seg) else 1.0
     return out
@@ -483,8 +491,10 @@ def _measure(name: str, motion, params, trace, seed: int) -> tuple[dict, tuple]:
     out["two_pieces_helped"] = int((two & helped).sum())
     out["copy_bits"] = copy_bits(name, quantiser, motion, probe)
     out["window"] = window
-    out["delivered"] = window_delivery(trace, motion.frames, window,
-                                       packets_per_frame(params, motion.fps)).tolist()
+    per_slot = packets_per_frame(params, motion.fps)
+    out["delivered"] = window_delivery(trace, motion.frames, window, per_slot).tolist()
+    out["delivered_by_delay"] = {k: window_delivery(trace, motion.frames, window, per_slot,
+                                                    k).tolist() for k in DELAYS}
     out["helped_counts"] = window_counts(helped, window).tolist()
     est = np.rint(result.decoded.channels / quantiser.step).astype(np.int64)
     true = quantiser.values(quantiser.unwrap(quantiser.codes(motion.channels), est))
@@ -553,6 +563,17 @@ def apply_gap(cell: dict, rows: list[dict], name: str, gap: dict) -> None:
         vals = [x for x in vals if not np.isnan(x)]  # inf: no delivery corrects them
         v = float(np.median(vals)) if vals else 0.0
         cell[key] = v if np.isfinite(v) else None
+    # The same, syndromes spread over the next k windows (JSON keys are strings).
+    for key, gg in (("s90_by_delay", g), ("s90_ideal_by_delay", 0.0)):
+        cell[key] = {}
+        for k in DELAYS:
+            by = [r[name]["delivered_by_delay"] for r in rows]
+            vals = [cover_rate(np.asarray(r[name]["helped_counts"]) * sw,
+                               r[name]["helped_counts"], d.get(k, d.get(str(k))), W, gg, COVER)
+                    for r, d in zip(rows, by, strict=True)]
+            vals = [x for x in vals if not np.isnan(x)]
+            v = float(np.median(vals)) if vals else 0.0
+            cell[key][k] = v if np.isfinite(v) else None
 
 
 def _bits(v: float | None) -> str:
@@ -574,12 +595,14 @@ def markdown(table: list[dict], meta: dict) -> str:
              "*bits/kf* = bits per channel-keyframe today (all datagrams). RMSE (cm): today, "
              "*oracle* (keyframes needing help exact), *floor* (every keyframe exact)"
              + ("; *same bytes* = one copy per channel-keyframe fewer, its bits as syndromes "
-                "(RMSE, % of help corrected); *+bytes* = the syndromes on top of today's plan"
-                if sb else "") + ".", "",
+                "(RMSE, % of help corrected); *+bytes* = the syndromes on top of today's plan; "
+                "*today (sb)* = today's RMSE on the seeds those ran on"
+                if sb else "") + ". *s90-ideal 2 / 4* = s90-ideal with a window's syndromes "
+             "spread over the next 2 / 4 windows (1 / 3 s more delay).", "",
              "| clip | loss | method | help % | help/window | SW | joint | gap | s50 | s90 "
-             "| s90-ideal | copy | bits/kf | RMSE | oracle | gain % | floor |"
-             + (" same bytes | +bytes |" if sb else ""),
-             "|---|---|---|" + "---|" * (14 + 2 * sb)]
+             "| s90-ideal | s90-ideal 2 / 4 | copy | bits/kf | RMSE | oracle | gain % | floor |"
+             + (" today (sb) | same bytes | +bytes |" if sb else ""),
+             "|---|---|---|" + "---|" * (15 + 3 * sb)]
     for s in table:
         for name, c in s["methods"].items():
             h = c["helped"]
@@ -588,12 +611,14 @@ def markdown(table: list[dict], meta: dict) -> str:
                    f"{min(h['sw_bits'], h['sw_bits_gray']):.1f} | {h['joint_gap_bits']:.1f} | "
                    f"{100 * c['ldpc']['gap']:.0f} % | {_bits(c['s50_bits'])} | "
                    f"{_bits(c['s90_bits'])} | {_bits(c['s90_ideal_bits'])} | "
-                   f"{c['copy_bits']:.1f} | "
+                   f"{_bits(c['s90_ideal_by_delay'][2])} / "
+                   f"{_bits(c['s90_ideal_by_delay'][4])} | {c['copy_bits']:.1f} | "
                    f"{c['bits_per_keyframe']:.0f} | {c['rmse_cm']:.3f} | "
                    f"{c['oracle_rmse_cm']:.3f} | {100 * c['oracle_gain']:.0f} | "
                    f"{c['floor_rmse_cm']:.3f} |")
             if sb:
                 x = c.get("same_bytes")
+                row += f" {x['today_rmse_cm']:.3f} |" if x else " |"
                 row += (f" {x['rmse_cm']:.3f} ({100 * x['corrected_share']:.0f}) |"
                         if x else " |")
                 row += (f" {x['plus_rmse_cm']:.3f} ({100 * x['plus_corrected_share']:.0f}) |"
@@ -730,6 +755,11 @@ def main(argv: list[str] | None = None) -> int:
                         k: float(np.mean([r[n][k] for r in rows]))
                         for k in rows[0][n] if k != "cpu_s"}
                     s["methods"][n]["same_bytes"]["seeds"] = len(rows)
+                    # Today's RMSE on the same seeds (the first pass's runs of them).
+                    first = [r for r in cells[(s["clip"], s["loss"], s["burst"])]
+                             if r["seed"] in {t["seed"] for t in rows}]
+                    s["methods"][n]["same_bytes"]["today_rmse_cm"] = float(
+                        np.mean([r[n]["rmse_cm"] for r in first]))
         worker_cpu += sum(r[n]["cpu_s"] for r in thin_rows for n in SAME_BYTES)
     meta = {"seeds": args.seeds, "clips": clips, "same_bytes": args.same_bytes,
             "seconds": round(time.time() - t0, 1),
