@@ -13,8 +13,9 @@ the syndromes.  It is only needed where the decoder is unsure: a keyframe *needs
 the decoder interpolated it or left it in a cell wider than a fine cell (v3: the interval of
 its copies and fine layers, read from the decoder through a probe subclass — a keyframe
 whose fine layers leave it two pieces counts as their union's span, the interval the decoder
-keeps; v2: marked interpolated — its wide repair is an 8-code cell, v3's fine cell).  Keyframes in a fine cell
-but not exact (v2's wide repairs, every v3 keyframe pinned) are the *floor*, counted apart.
+keeps; v2: marked interpolated — its wide repair is an 8-code cell, v3's fine cell).
+Keyframes in a fine cell but not exact (v2's wide repairs, every v3 keyframe pinned) are the
+*floor*, counted apart.
 
 For those keyframes the decoder's estimate ê (its output, in codes) is compared with the true
 code u (the source clip quantised as the encoder does), bit-plane by bit-plane: the error rate
@@ -49,7 +50,8 @@ true code (bounds the gain of a time-axis code from above); *floor* — every ke
 replaced too.  ``--same-bytes``: v3 re-run at its budget less one coarse copy per channel and
 keyframe, whose bits then go to syndromes (s = one copy), the windows they would correct made
 exact — an estimate of v3 + time-axis code at v3's bytes (side information of the thinner
-plan, so the copy it gives up is paid for), beside today's RMSE on the same seeds.
+plan, so the copy it gives up is paid for), beside today's RMSE on the same seeds; each also
+for a perfect code (SW bits, no gap) and syndromes spread over 2 and 4 windows.
 """
 
 from __future__ import annotations
@@ -429,44 +431,57 @@ def one_seed(task: tuple) -> dict:
 def thin_seed(task: tuple) -> dict:
     """v3 one coarse copy per channel and keyframe thinner (its budget less those bytes), the
     windows syndromes of that many bits would correct made exact; ``need`` per method: bits
-    a real code needs per keyframe needing help ((1 + gap) × SW, from the first pass)."""
-    clip, loss, burst, seed, max_frames, need = task  # need: name → (bits, copy bits)
+    a real code needs per keyframe needing help ((1 + gap) × SW, from the first pass) and
+    what a perfect code needs (SW).  Each with the syndromes spread over 1, 2 and 4 windows:
+    keys ``rmse_cm_d{k}`` / ``corrected_share_d{k}`` (the BP gap) and ``…_ideal``; the plain
+    ``rmse_cm`` / ``corrected_share`` are the next window's with the gap."""
+    clip, loss, burst, seed, max_frames, need = task  # need: name → (bits, copy bits, SW)
     motion = _motion(clip, max_frames)
     trace = loss_trace("thesis", trace_length(motion.frames), loss, burst, seed)
     out: dict = {"clip": clip, "loss": loss, "burst": burst, "seed": seed}
     table = methods()
-    for name, (per_keyframe, probe_bits) in need.items():
+    u = unit_cm(motion)
+
+    def corrected(m, helped, decoded, true, per_keyframe, sw, sent, prefix) -> dict:
+        got = {}
+        for k in DELAYS:
+            for suffix, bits in (("", per_keyframe), ("_ideal", sw)):
+                fixed = _fixed(m, helped, bits, sent, k)
+                vals = decoded.copy()
+                vals[fixed] = true[fixed]
+                got[f"{prefix}rmse_cm_d{k}{suffix}"] = rmse(motion, motion.with_channels(vals),
+                                                            unit_cm=u)
+                got[f"{prefix}corrected_share_d{k}{suffix}"] = float(
+                    fixed.sum() / max(helped.sum(), 1))
+        got[f"{prefix}rmse_cm"] = got[f"{prefix}rmse_cm_d1"]
+        got[f"{prefix}corrected_share"] = got[f"{prefix}corrected_share_d1"]
+        return got
+
+    for name, (per_keyframe, probe_bits, sw) in need.items():
         t0 = time.process_time()
         params = table[name]
         less = params.budget - motion.channels.shape[1] * probe_bits * motion.fps / 8
         thin = dataclasses.replace(params, budget=float(round(less)))
         m, (helped, decoded, true) = _measure(name, motion, thin, trace, seed)
-        fixed = _fixed(m, helped, per_keyframe, probe_bits)
-        vals = decoded.copy()
-        vals[fixed] = true[fixed]
         out[name] = {"syndrome_bits": probe_bits, "budget": thin.budget,
                      "plain_rmse_cm": m["rmse_cm"], "plain_oracle_rmse_cm": m["oracle_rmse_cm"],
-                     "rmse_cm": rmse(motion, motion.with_channels(vals),
-                                     unit_cm=unit_cm(motion)),
-                     "corrected_share": float(fixed.sum() / max(helped.sum(), 1))}
+                     **corrected(m, helped, decoded, true, per_keyframe, sw, probe_bits, "")}
         if name in PLUS_BYTES:  # the same syndromes on top of today's plan (one copy more)
             m, (helped, decoded, true) = _measure(name, motion, params, trace, seed)
-            fixed = _fixed(m, helped, per_keyframe, probe_bits)
-            vals = decoded.copy()
-            vals[fixed] = true[fixed]
-            out[name]["plus_rmse_cm"] = rmse(motion, motion.with_channels(vals),
-                                             unit_cm=unit_cm(motion))
-            out[name]["plus_corrected_share"] = float(fixed.sum() / max(helped.sum(), 1))
+            out[name].update(corrected(m, helped, decoded, true, per_keyframe, sw, probe_bits,
+                                       "plus_"))
         out[name]["cpu_s"] = time.process_time() - t0
     return out
 
 
-def _fixed(m: dict, helped: np.ndarray, per_keyframe: float, sent: float) -> np.ndarray:
+def _fixed(m: dict, helped: np.ndarray, per_keyframe: float, sent: float, delay: int = 1
+           ) -> np.ndarray:
     """The keyframes needing help in the windows ``sent`` syndrome bits per channel-keyframe
-    correct (``per_keyframe``: bits a real code needs for each)."""
+    correct (``per_keyframe``: bits a real code needs for each; syndromes spread over the
+    next ``delay`` windows)."""
     W = m["window"]
-    ok = corrected_windows(window_counts(helped, W) * per_keyframe, m["delivered"], sent, W,
-                           0.0)
+    ok = corrected_windows(window_counts(helped, W) * per_keyframe,
+                           m["delivered_by_delay"][delay], sent, W, 0.0)
     return np.repeat(ok, W, axis=0)[:len(helped)] & helped
 
 
@@ -556,6 +571,7 @@ def apply_gap(cell: dict, rows: list[dict], name: str, gap: dict) -> None:
     sw = min(h["sw_bits"], h["sw_bits_gray"])
     cell["ldpc"] = gap
     cell["need_bits"] = (1.0 + g) * sw
+    cell["sw_bits"] = sw
     for key, cover, gg in (("s50_bits", 0.5, g), ("s90_bits", COVER, g),
                            ("s90_ideal_bits", COVER, 0.0)):
         vals = [cover_rate(np.asarray(r[name]["helped_counts"]) * sw, r[name]["helped_counts"],
@@ -596,13 +612,14 @@ def markdown(table: list[dict], meta: dict) -> str:
              "*oracle* (keyframes needing help exact), *floor* (every keyframe exact)"
              + ("; *same bytes* = one copy per channel-keyframe fewer, its bits as syndromes "
                 "(RMSE, % of help corrected); *+bytes* = the syndromes on top of today's plan; "
-                "*today (sb)* = today's RMSE on the seeds those ran on"
+                "*today (sb)* = today's RMSE on the seeds those ran on; *sb / +b 4w ideal* = "
+                "the same two for a perfect code, syndromes spread over 4 windows"
                 if sb else "") + ". *s90-ideal 2 / 4* = s90-ideal with a window's syndromes "
              "spread over the next 2 / 4 windows (1 / 3 s more delay).", "",
              "| clip | loss | method | help % | help/window | SW | joint | gap | s50 | s90 "
              "| s90-ideal | s90-ideal 2 / 4 | copy | bits/kf | RMSE | oracle | gain % | floor |"
-             + (" today (sb) | same bytes | +bytes |" if sb else ""),
-             "|---|---|---|" + "---|" * (15 + 3 * sb)]
+             + (" today (sb) | same bytes | +bytes | sb / +b 4w ideal |" if sb else ""),
+             "|---|---|---|" + "---|" * (15 + 4 * sb)]
     for s in table:
         for name, c in s["methods"].items():
             h = c["helped"]
@@ -623,6 +640,13 @@ def markdown(table: list[dict], meta: dict) -> str:
                         if x else " |")
                 row += (f" {x['plus_rmse_cm']:.3f} ({100 * x['plus_corrected_share']:.0f}) |"
                         if x and "plus_rmse_cm" in x else " |")
+                if x:
+                    row += (f" {x['rmse_cm_d4_ideal']:.3f} "
+                            f"({100 * x['corrected_share_d4_ideal']:.0f})")
+                    if "plus_rmse_cm_d4_ideal" in x:
+                        row += (f" / {x['plus_rmse_cm_d4_ideal']:.3f} "
+                                f"({100 * x['plus_corrected_share_d4_ideal']:.0f})")
+                row += " |"
             lines.append(row)
     return "\n".join(lines) + "\n"
 
@@ -742,8 +766,8 @@ def main(argv: list[str] | None = None) -> int:
     thin_rows = []
     if args.same_bytes:
         tasks = [(s["clip"], s["loss"], s["burst"], seed, args.max_frames,
-                  {n: (s["methods"][n]["need_bits"], s["methods"][n]["copy_bits"])
-                   for n in SAME_BYTES})
+                  {n: (s["methods"][n]["need_bits"], s["methods"][n]["copy_bits"],
+                       s["methods"][n]["sw_bits"]) for n in SAME_BYTES})
                  for s in table for seed in range(min(args.same_bytes, args.seeds))]
         thin_rows = run_seeds(thin_seed, tasks, args.jobs)
         for s in table:
