@@ -628,8 +628,8 @@ def markdown(table: list[dict], meta: dict) -> str:
                    f"{min(h['sw_bits'], h['sw_bits_gray']):.1f} | {h['joint_gap_bits']:.1f} | "
                    f"{100 * c['ldpc']['gap']:.0f} % | {_bits(c['s50_bits'])} | "
                    f"{_bits(c['s90_bits'])} | {_bits(c['s90_ideal_bits'])} | "
-                   f"{_bits(c['s90_ideal_by_delay'][2])} / "
-                   f"{_bits(c['s90_ideal_by_delay'][4])} | {c['copy_bits']:.1f} | "
+                   f"{_bits(_by_delay(c, 's90_ideal_by_delay', 2))} / "
+                   f"{_bits(_by_delay(c, 's90_ideal_by_delay', 4))} | {c['copy_bits']:.1f} | "
                    f"{c['bits_per_keyframe']:.0f} | {c['rmse_cm']:.3f} | "
                    f"{c['oracle_rmse_cm']:.3f} | {100 * c['oracle_gain']:.0f} | "
                    f"{c['floor_rmse_cm']:.3f} |")
@@ -651,44 +651,58 @@ def markdown(table: list[dict], meta: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _by_delay(c: dict, key: str, k: int):
+    """``c[key][k]``, read in-process (int keys) or from the JSON (string keys)."""
+    d = c[key]
+    return d[k] if k in d else d[str(k)]
+
+
 def plot(table: list[dict], path: Path) -> None:
+    """v3's cells: the syndrome rates against one coarse copy (top), the RMSEs (bottom; the
+    same-bytes bars beside today's on the same seeds)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, 1, figsize=(14, 9))
+    fig, axes = plt.subplots(2, 1, figsize=(15, 9))
     labels: list[str] = []
     x = 0
     for s in table:
         for name, c in s["methods"].items():
             if not name.startswith("v3"):
                 continue
-            for dx, v, color in ((-0.3, c["s50_bits"], "tab:blue"),
-                                 (-0.1, c["s90_bits"], "lightsteelblue"),
-                                 (0.1, c["s90_ideal_bits"], "tab:cyan"),
-                                 (0.3, c["copy_bits"], "tab:orange")):
+            for dx, v, color in ((-0.32, c["s50_bits"], "tab:blue"),
+                                 (-0.16, c["s90_bits"], "lightsteelblue"),
+                                 (0.0, c["s90_ideal_bits"], "tab:cyan"),
+                                 (0.16, _by_delay(c, "s90_ideal_by_delay", 4), "tab:olive"),
+                                 (0.32, c["copy_bits"], "tab:orange")):
                 if v is None:  # no delivery corrects them: drawn as a marker at the top
                     axes[0].plot([x + dx], [2000], marker="^", color=color)
                 else:
-                    axes[0].bar(x + dx, v, 0.2, color=color)
-            axes[1].bar(x - 0.3, c["rmse_cm"], 0.2, color="tab:gray")
-            axes[1].bar(x - 0.1, c["oracle_rmse_cm"], 0.2, color="tab:green")
-            if "same_bytes" in c:
-                axes[1].bar(x + 0.1, c["same_bytes"]["rmse_cm"], 0.2, color="tab:purple")
-                if "plus_rmse_cm" in c["same_bytes"]:
-                    axes[1].bar(x + 0.3, c["same_bytes"]["plus_rmse_cm"], 0.2,
-                                color="tab:pink")
+                    axes[0].bar(x + dx, v, 0.16, color=color)
+            bars = [(c["rmse_cm"], "tab:gray"), (c["oracle_rmse_cm"], "tab:green")]
+            sb = c.get("same_bytes")
+            if sb:
+                bars += [(sb["today_rmse_cm"], "dimgray"), (sb["rmse_cm"], "tab:purple")]
+                if "plus_rmse_cm" in sb:
+                    bars.append((sb["plus_rmse_cm"], "tab:pink"))
+                if "rmse_cm_d4_ideal" in sb:
+                    bars.append((sb["rmse_cm_d4_ideal"], "indigo"))
+            width = 0.8 / len(bars)
+            for i, (v, color) in enumerate(bars):
+                axes[1].bar(x - 0.4 + (i + 0.5) * width, v, width, color=color)
             labels.append(f"{s['clip']} {100 * s['loss']:.0f}/{s['burst']:g} {name[3:]}")
             x += 1
     titles = (("v3: syndrome bits per channel-keyframe correcting 50 % (blue) / 90 % (light) "
-               "of the keyframes needing help, 90 % for a perfect code (cyan), one coarse "
-               "copy (orange); ▲ = no rate does", "bits"),
-              ("v3 RMSE: today (grey), keyframes needing help exact (green), one copy's "
-               "bytes as syndromes (purple), syndromes on top (pink)", "RMSE (cm)"))
+               "of the keyframes needing help; 90 % for a perfect code, next window (cyan) / "
+               "spread over 4 (olive); one coarse copy (orange); ▲ = no rate does", "bits"),
+              ("v3 RMSE: today (grey), keyframes needing help exact (green); on the same-bytes "
+               "seeds: today (dark grey), one copy's bytes as syndromes (purple), syndromes on "
+               "top (pink), same bytes, perfect code over 4 windows (indigo)", "RMSE (cm)"))
     for ax, (title, ylab) in zip(axes, titles, strict=True):
         ax.set_xticks(range(len(labels)), labels, rotation=90, fontsize=6)
-        ax.set_title(title, fontsize=9)
+        ax.set_title(title, fontsize=8)
         ax.set_ylabel(ylab)
         ax.set_yscale("log")
         ax.grid(alpha=0.3, axis="y")
