@@ -70,6 +70,14 @@ FINE_SEARCH_CODES = 64
 DEPTH_FROM_BITS = 45.0
 DEPTH_STEP_BITS = 15.0
 MAX_DEPTH = 2
+#: From this refinement depth a translation's coarse copy is TRANSLATION_CELL_STEPS codes
+#: wide (0.04 cm at the default step) instead of the halved 1.5 cm cell: a root translation
+#: error moves every joint by as much, so where the budget buys five or more copies a
+#: keyframe that gets any copy gets its translation almost whole, for 3 bits more per copy
+#: on 3 of the skeleton's channels.  Its fine layer keeps the halved cell's period, a coset
+#: that side information decodes where the fine layer arrives alone (docs/tuning.md).
+TRANSLATION_FINE_FROM_DEPTH = 1
+TRANSLATION_CELL_STEPS = 2
 
 
 def refinement_depth(budget_bits: float, channels: int) -> int:
@@ -80,25 +88,35 @@ def refinement_depth(budget_bits: float, channels: int) -> int:
     return min(MAX_DEPTH, 1 + int((per_channel - DEPTH_FROM_BITS) // DEPTH_STEP_BITS))
 
 
-def cell_bits(quantiser: Quantiser, unit_cm: float, depth: int = 0) -> np.ndarray:
-    """Per channel ``a``: a copy sends bits [a, 16) of the dithered code; ``depth`` halvings
-    finer than the 0.75° (1.5 cm) cell, never below 2 steps."""
+def _halved_cell_bits(quantiser: Quantiser, unit_cm: float, depth: int) -> np.ndarray:
+    """Per channel: bits of the 0.75° (1.5 cm) cell halved ``depth`` times, at least 1."""
     size = np.where(quantiser.translation, COARSE_CELL_CM / unit_cm, COARSE_CELL_DEG)
     a = np.floor(np.log2(size / quantiser.step)) - depth
     return np.clip(a, 1, quantiser.bits - 1).astype(np.int64)
+
+
+def cell_bits(quantiser: Quantiser, unit_cm: float, depth: int = 0) -> np.ndarray:
+    """Per channel ``a``: a copy sends bits [a, 16) of the dithered code; ``depth`` halvings
+    finer than the 0.75° (1.5 cm) cell, never below 2 steps; from depth
+    TRANSLATION_FINE_FROM_DEPTH a translation's cell is TRANSLATION_CELL_STEPS steps."""
+    a = _halved_cell_bits(quantiser, unit_cm, depth)
+    if depth >= TRANSLATION_FINE_FROM_DEPTH:
+        a = np.where(quantiser.translation, int(math.log2(TRANSLATION_CELL_STEPS)), a)
+    return a
 
 
 def fine_bits(quantiser: Quantiser, unit_cm: float, depth: int = 0) -> np.ndarray:
     """Per channel ``b``: the fine layer is bits [b, t) of the code (not dithered)."""
     size = np.where(quantiser.translation, FINE_CELL_CM / unit_cm, FINE_CELL_DEG)
     b = np.clip(np.floor(np.log2(size / quantiser.step)), 0, quantiser.bits - 1)
-    return np.minimum(b.astype(np.int64), cell_bits(quantiser, unit_cm, depth) - 1).clip(0)
+    return np.minimum(b.astype(np.int64), fine_top(quantiser, unit_cm, depth) - 1).clip(0)
 
 
 def fine_top(quantiser: Quantiser, unit_cm: float, depth: int = 0) -> np.ndarray:
-    """Per channel ``t``: the fine layer's period is 2^t codes, at least a coarse cell."""
-    t = cell_bits(quantiser, unit_cm, depth) + int(math.log2(FINE_PERIOD_CELLS))
-    return np.minimum(t, quantiser.bits)
+    """Per channel ``t``: the fine layer's period is 2^t codes, at least a coarse cell (of
+    the halved 1.5 cm cell for a translation, whose own cell may be finer)."""
+    t = _halved_cell_bits(quantiser, unit_cm, depth) + int(math.log2(FINE_PERIOD_CELLS))
+    return np.minimum(np.maximum(t, cell_bits(quantiser, unit_cm, depth)), quantiser.bits)
 
 
 def copy_kinds(copies: int) -> list[int]:
