@@ -108,6 +108,66 @@ def test_field_values_known_answers(motion):
                                                else int(bits @ (1 << np.arange(w0)[::-1])))
 
 
+def test_a_deep_plan_sends_translations_to_two_steps_known_answers(motion):
+    """From depth 1 a translation's coarse copy is bits 1..15 of its dithered code (cells of
+    2 steps; dithers 0, 1, 0, 1 …) and its fine layer bits b..t of the code as the halved
+    1.5 cm cell gives them (t = the cell bits of the rotations' rule, not 1).  For a code of
+    5461: coarse copies 2730, 2731, 2730, 2731; fine layer j ((5461 + offset_j) >> b) mod 2^(t−b).
+    At depth 0 a translation's cell stays the halved 1.5 cm one."""
+    q = CompactEncoder(motion.skeleton, motion.fps, _params(budget=SHALLOW), 1).quantiser
+    unit = guess_unit_cm(motion.skeleton)[0]
+    tr = q.translation
+    assert set(cell_bits(q, unit, 0)[tr]) == set(fine_top(q, unit, 0)[tr])
+    assert np.all(cell_bits(q, unit, 0)[tr] > 1)
+    for depth in (1, 2):
+        assert set(cell_bits(q, unit, depth)[tr]) == {1}
+        assert np.all(fine_top(q, unit, depth)[tr] == cell_bits(q, unit, 0)[tr] - depth)
+        assert np.all(fine_bits(q, unit, depth)[tr] < fine_top(q, unit, depth)[tr])
+    enc = CompactEncoder(motion.skeleton, motion.fps, _params(), 1)
+    plan = enc.plan
+    assert plan.depth == 2
+    expected = {1: 2730, 2: 2731, 3: 2730, 4: 2731}
+    seen = set()
+    for i, f in enumerate(plan.fields):
+        vals = plan.unpack(i, plan.pack(i, np.full(len(f["channel"]), 5461)))
+        for j, (k, v, c, w) in enumerate(zip(f["kind"], vals, f["channel"], f["width"],
+                                             strict=True)):
+            if not tr[c]:
+                continue
+            k, b, t = int(k), int(plan.fine[c]), int(plan.fine_top[c])
+            if k in expected:
+                assert (v, w) == (expected[k], 15), (i, k)
+                seen.add(k)
+            elif k <= FINE:
+                off = int(f["offset"][j])
+                assert (v, w) == (((5461 + off) >> b) % (1 << (t - b)), t - b), (i, k)
+                seen.add(FINE)
+    assert {1, 2, 3, 4, FINE} <= seen
+
+
+def test_a_translation_any_coarse_copy_reached_is_within_a_step(motion):
+    """End to end through a lossy trace at depth 2: every translation a coarse copy reached
+    (not interpolated, not decided from fine layers alone) lies within one step of the
+    source; with nothing lost, within half a step (the code itself)."""
+    from gateway.stream.channel import loss_trace
+    from gateway.stream.compact import MARK_RECEIVED
+    from gateway.stream.simulate import run, trace_length
+
+    params = _params()
+    tr = CompactEncoder(motion.skeleton, motion.fps, params, 1).quantiser.translation
+    q = CompactEncoder(motion.skeleton, motion.fps, params, 1).quantiser
+    trace = loss_trace("thesis", trace_length(motion.frames), 0.4, 12.0, 3)
+    res = run(motion, params, trace, seed=3)
+    err = wrapped_error_steps(motion.channels, res.decoded.channels, q)[:, tr]
+    reached = res.marks[:, tr] == MARK_RECEIVED
+    assert res.stats["loss_rate"] > 0.25 and reached.mean() > 0.5
+    assert (~reached).any()  # the trace left some translations to the other paths
+    assert err[reached].max() <= 1.0 + 1e-6
+    clean = run(motion, params, np.zeros(len(trace), bool), seed=3)
+    assert wrapped_error_steps(motion.channels, clean.decoded.channels, q)[:, tr].max() \
+        <= 0.5 + 1e-6
+
+
 def test_refinement_depth_follows_the_bits_per_channel():
     """The coarse cell stays 0.75° below 45 bits per channel and frame slot, halves at 45,
     again at 60, never more (deeper was not measured to pay)."""

@@ -21,13 +21,13 @@ V3 = StreamParams(method="v3")
 
 #: RMSE (cm) of the bundled clip (30 fps, two laps, 240 frames) through the thesis loss model
 #: (burst 12) with default v3, ``simulate.run`` at the seed given, as the full-window decoder
-#: (``refine_all``, one datagram stored at a time) gives it with dithered fine layers and a
+#: (``refine_all``, one datagram stored at a time) gives it with dithered fine layers, a
 #: keyframe whose lone coarse cell a fine layer's runs meet at both ends placed over those two
-#: pieces (before them, at commit cdc5162: 0.0530, 0.1009, 0.3554, 0.4516; with the dithered
-#: fine layers but such a cell kept whole, at 9a66047: 0.04358, 0.08735, 0.35268, 0.45553 —
-#: the two pieces rule out the codes between them; 60 % seed 2 is 0.00002 cm worse, noise).
-KNOWN_RMSE_CM = {(0.3, 1): 0.043404002301091905, (0.3, 2): 0.08696616893790825,
-                 (0.6, 2): 0.35269715990063594, (0.6, 3): 0.45506377120081887}
+#: pieces, and translations sent to 2 steps (the default budget is depth 2).  Before them, at
+#: cdc5162: 0.0530, 0.1009, 0.3554, 0.4516; at 9a66047 (dithered fine layers): 0.04358,
+#: 0.08735, 0.35268, 0.45553; at 5e27270 (two pieces): 0.04340, 0.08697, 0.35270, 0.45506.
+KNOWN_RMSE_CM = {(0.3, 1): 0.03551265631740865, (0.3, 2): 0.0472458088678207,
+                 (0.6, 2): 0.21393085087689212, (0.6, 3): 0.4240379746726324}
 
 
 def _clip(fixtures) -> Motion:
