@@ -116,9 +116,10 @@ class StreamSettings:
     """``[stream]``: the wire format's parameters (thesis chapter 2 names); defaults and
     bounds are :class:`~gateway.stream.params.StreamParams`' own."""
 
-    #: ``v2`` (compact keyframes, wire version 2) or the thesis's ``ildpc``, ``interleaved``,
-    #: ``simple``; the baselines ``repetition`` and ``erasure``
-    method: str = opt("v2", choices=STREAM_METHODS)
+    #: ``v3`` (dithered coarse copies, wire version 2), the previous default ``v2``, the
+    #: thesis's ``ildpc``, ``interleaved``, ``simple``; ``v2-ldpc``, the baselines ``repetition``
+    #: and ``erasure``
+    method: str = opt(STREAM_DEFAULTS["method"], choices=STREAM_METHODS)
     #: ``low-latency`` replaces method, interleave_window and lookahead (200 ms at 30 fps)
     preset: str = opt("", choices=("", *STREAM_PRESETS))
     #: bytes per second of the compact methods, headers included; 0 = automatic (about

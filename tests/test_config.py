@@ -139,14 +139,30 @@ def test_backend_settings_are_type_checked_from_the_constructor(key, value, expe
     assert expected in str(info.value)
 
 
-def test_stream_defaults_to_v2_and_the_low_latency_preset_applies():
+def test_stream_defaults_to_v3_and_the_low_latency_preset_applies():
+    """v3 is the default wire format everywhere one is named: the parameters, ``[stream]``,
+    the shipped gateway.toml, the ``default`` preset and ``simulate``; v2 stays selectable."""
+    import argparse
+    import tomllib
+
+    from gateway.commands import simulate
     from gateway.daemon import codec
+    from gateway.stream.params import DEFAULT_METHOD, StreamParams
 
     default = codec.stream_params(parse_gateway_config({}).stream)
-    assert default.method == "v2" and default.budget == 0  # automatic
+    assert DEFAULT_METHOD == "v3" and StreamParams().method == "v3"
+    assert default.method == "v3" and default.budget == 0  # automatic
+    assert StreamParams.preset("default").method == "v3"
+    shipped = tomllib.loads((FIRMWARE / "gateway.toml").read_text())
+    assert shipped["stream"]["method"] == "v3"
+    parser = argparse.ArgumentParser()
+    simulate.register(parser.add_subparsers())
+    assert parser.parse_args(["simulate", "clip.bvh"]).method == "v3"
+    assert codec.stream_params(parse_gateway_config(
+        {"stream": {"method": "v2"}}).stream).method == "v2"
     low = codec.stream_params(parse_gateway_config(
         {"stream": {"preset": "low-latency", "budget": 20000}}).stream)
-    assert (low.method, low.interleave_window, low.lookahead, low.budget) == ("v2", 5, 2, 20000)
+    assert (low.method, low.interleave_window, low.lookahead, low.budget) == ("v3", 5, 2, 20000)
     with pytest.raises(ConfigError, match="preset = 'fast': expected one of"):
         parse_gateway_config({"stream": {"preset": "fast"}}, "g.toml")
 

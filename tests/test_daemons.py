@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 import pytest
-from wire_helpers import assert_lossless
+from wire_helpers import assert_lossless, lossless_rmse_cm
 
 from gateway.formats import read_bvh
 from gateway.metrics import rmse
@@ -60,7 +60,8 @@ def decoded_files(out):
 
 
 def assert_decoded_losslessly(decoded, original_channels):
-    """The daemons' default wire format (v2) decodes every channel to half a 16-bit step."""
+    """The daemons' default wire format decodes every channel as closely as it can when
+    nothing is lost (v3: within its fine cell, 0.044°; v2: half a 16-bit step)."""
     assert_lossless(decoded, original_channels, read_bvh(CLIP).skeleton)
 
 
@@ -68,7 +69,9 @@ def test_clip_streams_through_both_services_and_sigterm_stops_them(tmp_path):
     port = free_udp_port()
     out = tmp_path / "decoded"
     (tmp_path / "decoder.toml").write_text(decoder_toml(port, out, idle=3.0))
-    (tmp_path / "gateway.toml").write_text(gateway_toml(port, speed=4.0))
+    # twice real time (120 fps): v3's decoder costs ~2x v2's per frame, and at 4x a loaded
+    # 2-core box let the kernel drop a burst of the stream at the decoder's socket
+    (tmp_path / "gateway.toml").write_text(gateway_toml(port, speed=2.0))
     dec_notify = NotifyListener(tmp_path / "dec.sock")
     gw_notify = NotifyListener(abstract=f"mocap-test-{os.getpid()}-{port}")
     decoder = start(["decode", "--config", str(tmp_path / "decoder.toml")],
@@ -82,7 +85,7 @@ def test_clip_streams_through_both_services_and_sigterm_stops_them(tmp_path):
         # more than one lap of the 240-frame clip, so looping is exercised
         wait_for(lambda: decoded_so_far(dec_notify) >= 300, 15, "300 decoded frames")
         # a broken config on SIGHUP is refused and the stream goes on
-        (tmp_path / "gateway.toml").write_text(gateway_toml(port, speed=4.0, stream="bogus=1"))
+        (tmp_path / "gateway.toml").write_text(gateway_toml(port, speed=2.0, stream="bogus=1"))
         gateway.send_signal(signal.SIGHUP)
         wait_for(lambda: b"reload failed" in (tmp_path / "gateway.log").read_bytes(), 5,
                  "the reload error in the gateway log")
@@ -116,6 +119,10 @@ def test_clip_streams_through_both_services_and_sigterm_stops_them(tmp_path):
     assert decoded.skeleton.names == original.skeleton.names
     assert decoded.frames >= 300
     assert decoded.frame_time == pytest.approx(original.frame_time, rel=1e-6)
+    # loopback loses nothing unless the decoder fell behind and its socket overflowed
+    sent = int(re.findall(r"(\d+) datagrams, [\d.]+ kB sent", log)[-1])
+    got = json.loads(path.with_suffix(".json").read_text())["counters"]["datagrams"]
+    assert got == sent, f"the decoder's socket dropped {sent - got} of {sent} datagrams"
     laps = np.concatenate([original.channels] * (decoded.frames // original.frames + 1))
     assert_decoded_losslessly(decoded.channels, laps[: decoded.frames])
     assert not list(out.glob(".*")), "no partial files are left behind"
@@ -219,11 +226,16 @@ def test_lossy_relay_gives_the_rmse_simulate_predicts(tmp_path):
     assert decoded.frames == sent.frames
     unit_cm = guess_unit_cm(sent.skeleton)[0]
     measured = rmse(sent, decoded, unit_cm=unit_cm)
-    predicted = simulate(sent, StreamParams(), loss=loss, burst=burst, loss_model="thesis",
-                         seed=seed)
+    # the gateway's own parameters: the default method, a header every 0.5 s (gateway_toml),
+    # whose share of the automatic budget shapes the packet plan the trace falls on
+    params = StreamParams(header_interval_s=0.5)
+    predicted = simulate(sent, params, loss=loss, burst=burst, loss_model="thesis", seed=seed)
     summary = relay.loss.summary()
     assert summary["loss_rate"] == pytest.approx(predicted.stats["loss_rate"], abs=0.02)
     assert summary["loss_rate"] > 0.2
-    # the loss did bite: v2 quantisation alone is ~0.01 cm on this clip
-    assert predicted.stats["rmse_cm"] > 0.02
+    # the loss did bite: above what the wire format gives with nothing lost (v3 0.037 cm on
+    # this clip at 30 fps), and an absolute bound, twice the 0.051 cm measured through this
+    # trace (a decoder 8× worse, in the service and the simulator alike, fails it)
+    assert predicted.stats["rmse_cm"] > 1.2 * lossless_rmse_cm(sent, params)
+    assert predicted.stats["rmse_cm"] < 0.1
     assert measured == pytest.approx(predicted.stats["rmse_cm"], rel=0.05)

@@ -54,6 +54,31 @@ def test_streams_are_kept_apart_and_the_table_is_bounded(tmp_path, motion):
     assert "over the limit" in decoder.status_line(0.0)
 
 
+def test_a_v2_stream_of_an_older_gateway_decodes_beside_a_default_one(tmp_path, motion):
+    """Wire compatibility: v3 became the default, and a decoder at its defaults still decodes
+    the v2 streams of gateways not yet updated (the stream header names the method), each
+    datagram interleaved with a default stream's: v2 to half a 16-bit step, v3 to its fine
+    cell."""
+    assert StreamParams().method == "v3"
+    decoder = service(tmp_path)
+    streams = {0x0B2: datagrams_of(motion, 0x0B2, method="v2"),
+               0x0B3: datagrams_of(motion, 0x0B3)}
+    try:
+        for k in range(max(map(len, streams.values()))):
+            for sent in streams.values():
+                if k < len(sent):
+                    decoder.feed(sent[k], now=0.0)
+            decoder.service_sessions(0.0)
+    finally:
+        decoder.receiver.close()
+    for sid, method in ((0x0B2, "v2"), (0x0B3, "v3")):
+        (path,) = tmp_path.glob(f"stream-{sid:08x}-*.bvh")
+        info = json.loads(path.with_suffix(".json").read_text())
+        assert info["closed"] == "end of stream" and info["frames"] == motion.frames
+        assert info["counters"]["malformed"] == 0
+        assert_lossless(read_bvh(path).channels, motion.channels, motion.skeleton, method)
+
+
 def test_a_silent_stream_is_closed_after_the_idle_timeout(tmp_path, motion):
     decoder = service(tmp_path, idle_timeout_s=5.0)
     try:
@@ -70,8 +95,8 @@ def test_a_silent_stream_is_closed_after_the_idle_timeout(tmp_path, motion):
     (summary,) = tmp_path.glob("stream-00000007-*.json")
     info = json.loads(summary.read_text())
     assert info["closed"] == "idle 5 s"
-    # frames still in the dead encoder's interleave window left it only in part (v2 sends a
-    # share of every frame at once): at most the clip, at least all but one window
+    # frames still in the dead encoder's interleave window left it only in part (v2 and v3
+    # send a share of every frame at once): at most the clip, at least all but one window
     assert motion.frames - StreamParams().span <= info["frames"] <= motion.frames
 
 

@@ -166,8 +166,9 @@ def test_the_receiver_never_shrinks_a_larger_buffer_systemd_passed(tmp_path):
 
 
 def test_decoding_grids_of_all_streams_share_one_budget(tmp_path, motion):
-    # forged headers each asking for a grid just under the per-stream bound
-    params = {**StreamParams().to_dict(), "interleave_window": 100, "lookahead": 0,
+    # forged headers each asking for a grid just under the per-stream bound (sized for v2's
+    # grid; any method's headers share the budget alike)
+    params = {**StreamParams(method="v2").to_dict(), "interleave_window": 100, "lookahead": 0,
               "translation_step": 0.02, "budget": 4e5, "packets_per_frame": 64}
     skeleton = big_skeleton(85)
     decoder = service(tmp_path, max_streams=64)

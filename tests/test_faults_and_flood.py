@@ -6,6 +6,11 @@ from __future__ import annotations
 import signal
 
 import pytest
+from wire_helpers import lossless_rmse_cm
+
+from gateway.formats import read_bvh
+from gateway.stream.params import StreamParams
+from gateway.testing.harness import CLIP
 
 
 @pytest.fixture(scope="module")
@@ -95,5 +100,8 @@ def test_a_stream_starting_inside_a_flood_of_random_ids_gets_in_and_decodes_exac
     # so when is not asserted (frame 0–37 on a quiet machine, 67 once in CI)
     assert run["joined_during_flood"] and run["real_first_frame"] is not None
     # once in, only datagrams sent before it won a place are lost (its first frames may be
-    # estimated from little), then it is exact to the wire's 16-bit quantisation (0.010 cm)
-    assert run["real_frames"] > 90 and run["real_rmse_after_1s_cm"] < 0.02
+    # estimated from little), then it is exact to what the default wire format gives with
+    # nothing lost (v3 0.034 cm on this clip, v2 0.010; measured here: the floor to 0.2 %)
+    floor_cm = lossless_rmse_cm(read_bvh(CLIP), StreamParams(header_interval_s=0.5))
+    assert floor_cm < 0.05
+    assert run["real_frames"] > 90 and run["real_rmse_after_1s_cm"] < 1.5 * floor_cm

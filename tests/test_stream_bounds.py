@@ -56,7 +56,8 @@ def test_a_header_the_codec_cannot_use_is_refused_whole_and_the_stream_never_hal
         motion, method):
     # StreamParams passes translation_step = 0 (the encoder resolves it) but a decoder cannot
     # quantise with it; v1's refusal is its grid (a 600-frame window and lookahead)
-    params = ({**StreamParams().to_dict(), "translation_step": 0.0} if method == "v2" else
+    params = ({**StreamParams(method="v2").to_dict(), "translation_step": 0.0}
+              if method == "v2" else
               {**StreamParams(method="ildpc").to_dict(), "interleave_window": 600,
                "syndrome_offset": 600, "lookahead": 600})
     skeleton = motion.skeleton if method == "v2" else big_skeleton(80)
@@ -180,7 +181,7 @@ def test_a_v1_end_far_ahead_invents_no_more_than_the_bound(motion):
 
 def test_the_gap_a_v2_stream_bridges_does_not_grow_with_a_forged_fps(motion):
     # a real encoder at a forged 1000 fps: 10 s of it would be 10 000 invented frames
-    encoder = StreamEncoder(motion.skeleton, 1000.0, StreamParams(budget=1e6), 10)
+    encoder = StreamEncoder(motion.skeleton, 1000.0, StreamParams(method="v2", budget=1e6), 10)
     datagrams = [d for row in motion.channels for d in encoder.push(row)]
     p = packet.parse(data_only(datagrams)[-1])
     far = packet.serialize_compact(packet.CompactPacket(

@@ -163,13 +163,14 @@ def test_reed_solomon_recovers_any_k_of_n():
     assert rs.recover({i: packets[i] for i in range(5)}) is None
 
 
-def test_v2_is_the_default_and_beats_the_thesis_at_its_bytes(motion, fixtures):
+def test_v2_and_the_default_v3_beat_the_thesis_at_its_bytes(motion, fixtures):
     """The benchmark's key setting (60 % loss, burst 12, 30 fps) on the whole 240-frame fixture,
-    four fixed loss traces: v2 at no more bytes than ildpc has a fraction of its error."""
-    assert StreamParams().method == "v2"
+    four fixed loss traces: v2 (the previous default) and v3 (the default) at no more bytes than
+    ildpc each have a fraction of its error (measured: ildpc 1.27, v2 0.43, v3 0.26 cm)."""
     clip = resample(read_bvh(fixtures / "cmu_60_01_short.bvh"), 30.0)
     methods = {"simple": StreamParams(method="simple"), "ildpc": StreamParams(method="ildpc"),
-               "v2": StreamParams(budget=26_000.0)}
+               "v2": StreamParams(method="v2", budget=26_000.0),
+               "v3": StreamParams(method="v3", budget=26_000.0)}
     rmse: dict = {k: [] for k in methods}
     bytes_per_frame: dict = {}
     for seed in range(4):
@@ -179,8 +180,10 @@ def test_v2_is_the_default_and_beats_the_thesis_at_its_bytes(motion, fixtures):
             rmse[name].append(stats["rmse_cm"])
             bytes_per_frame[name] = stats["bytes_per_frame"]
     mean = {k: float(np.mean(v)) for k, v in rmse.items()}
-    assert bytes_per_frame["v2"] <= bytes_per_frame["ildpc"]
-    assert mean["v2"] < 0.5 * mean["ildpc"] and mean["ildpc"] < mean["simple"]
+    for method in ("v2", "v3"):
+        assert bytes_per_frame[method] <= bytes_per_frame["ildpc"], method
+        assert mean[method] < 0.5 * mean["ildpc"], (method, mean)
+    assert mean["ildpc"] < mean["simple"]
 
 
 def test_budget_and_latency_are_checked_and_reported(motion):
@@ -283,10 +286,10 @@ def test_a_fitted_hand_skeleton_streams_although_its_offsets_are_rounded_in_the_
     from gateway.formats import read_motion
 
     hand = read_motion(fixtures / "leap_three_claps_short.json")
-    dec, frames = _decode(_encode(hand, StreamParams()))
+    dec, frames = _decode(_encode(hand, StreamParams(method="v2")))
     assert dec.counters["malformed"] == 0 and len(frames) == hand.frames
     assert_lossless(np.stack([frames[i] for i in range(hand.frames)]), hand.channels,
-                    hand.skeleton)
+                    hand.skeleton, "v2")
 
 
 @pytest.mark.parametrize("method", ["simple", "ildpc", "v2", "erasure"])

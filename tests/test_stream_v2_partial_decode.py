@@ -19,10 +19,14 @@ from gateway.stream.params import StreamParams
 from gateway.stream.simulate import run, trace_length
 
 #: RMSE (cm) of the bundled clip (30 fps, two laps, 240 frames) through the thesis loss model
-#: (burst 12) with default v2, ``simulate.run`` at the seed given, as the full-window decoder of
-#: commit 1adc494 (before the cheap path) gave it.
+#: (burst 12) with v2 at its defaults, ``simulate.run`` at the seed given, as the full-window
+#: decoder of commit 1adc494 (before the cheap path) gave it.
 KNOWN_RMSE_CM = {(0.3, 1): 0.037485559660127836, (0.3, 2): 0.08530267975992939,
                  (0.6, 2): 0.24587981381037455, (0.6, 3): 1.3232674288761637}
+
+
+#: v2 at its defaults (since v3 became the default wire format, v2 is asked for by name).
+V2 = StreamParams(method="v2")
 
 
 def _clip(fixtures) -> Motion:
@@ -30,7 +34,7 @@ def _clip(fixtures) -> Motion:
 
 
 def _received(motion: Motion, loss: float, seed: int) -> list[list[bytes]]:
-    return received(motion, StreamParams(), loss, seed)
+    return received(motion, V2, loss, seed)
 
 
 def _decode(slots: list[list[bytes]]) -> tuple[dict[int, np.ndarray], dict]:
@@ -62,14 +66,14 @@ def test_the_end_to_end_error_is_the_one_the_full_window_decoder_gave(fixtures, 
     """An absolute figure per trace, not a ratio: a decoder 8× (or 1 %) worse fails it."""
     motion = _clip(fixtures)
     trace = loss_trace("thesis", trace_length(motion.frames), loss, 12.0, seed)
-    stats = run(motion, StreamParams(), trace, seed=seed).stats
+    stats = run(motion, V2, trace, seed=seed).stats
     assert stats["loss_rate"] > loss - 0.12  # the trace did bite
     assert stats["rmse_cm"] == pytest.approx(KNOWN_RMSE_CM[loss, seed], rel=1e-6)
 
 
 def test_a_flood_of_one_datagram_waits_in_a_bounded_batch_and_is_counted(fixtures):
     motion = _clip(fixtures)
-    encoder = StreamEncoder(motion.skeleton, motion.fps, StreamParams(), 7, seed=0)
+    encoder = StreamEncoder(motion.skeleton, motion.fps, V2, 7, seed=0)
     datagrams = [d for row in motion.channels[:40] for d in encoder.push(row)]
     decoder = StreamDecoder()
     for d in datagrams:

@@ -18,6 +18,7 @@ from gateway.gait.gallery import Gallery
 from gateway.gait.match import motion_template
 from gateway.outputs.view import skeleton_unit_cm
 from gateway.skeleton.kinematics import forward_kinematics
+from gateway.stream.params import DEFAULT_METHOD
 
 PIL = pytest.importorskip("PIL.Image", reason="Pillow (matplotlib's) compares screenshots")
 FIXTURES = Path(__file__).parent / "fixtures"
@@ -82,7 +83,8 @@ def test_the_page_shows_live_streams_their_figures_events_and_plays_a_session(br
         wait_for(lambda: browser.execute_script("return window.liveview.poses") > 5, 10,
                  "poses drawn")
         # figures come with the stats message, twice a second
-        wait_for(lambda: shown(card, "method", "data-field") == "v2", 5, "the stream's method")
+        wait_for(lambda: shown(card, "method", "data-field") == DEFAULT_METHOD, 5,
+                 "the stream's method")
         assert shown(card, "fps", "data-field") == "30.0"
         # the source is taken from the first datagram after the stream joined
         wait_for(lambda: re.fullmatch(r"127\.0\.0\.1:\d+",
@@ -124,7 +126,9 @@ def test_the_page_shows_live_streams_their_figures_events_and_plays_a_session(br
                                         ("repaired", "repaired"),
                                         ("interpolated", "interpolated")):
             assert int(shown(card, page_name)) == counters[decoder_name], page_name
-        assert counters["lost"] > 0
+        # (v3 sends no whole code, so it counts every keyframe lost and then repaired: the
+        # relay's own loss says the loss did bite)
+        assert counters["lost"] > 0 and rig.relays[0].loss.summary()["loss_rate"] > 0.1
         # the browser's forward kinematics (JavaScript) of the frame it drew = Python's of the
         # same frame as the decoder wrote it (BVH rows start at first_frame; 5 decimals)
         motion = read_bvh(rig.decoded / summary["bvh"])

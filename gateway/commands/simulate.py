@@ -15,7 +15,7 @@ from gateway.skeleton.kinematics import bake_axes
 from gateway.skeleton.resample import resample
 from gateway.stream.channel import LOSS_MODELS
 from gateway.stream.ldpc import BACKENDS, DEFAULT_BACKEND
-from gateway.stream.params import METHODS, StreamParams
+from gateway.stream.params import DEFAULT_METHOD, METHODS, StreamParams
 from gateway.stream.simulate import RESULT_FIELDS, simulate, summarise
 
 
@@ -23,10 +23,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("simulate", help="stream a clip through a lossy channel and measure RMSE")
     p.add_argument("clip", type=Path)
     add_motion_options(p, "an AMC clip")
-    p.add_argument("--method", choices=METHODS, default="v2")
+    p.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD)
     p.add_argument("--budget", type=float, default=0.0,
-                   help="bytes per second for v2, repetition and erasure (0: automatic, about "
-                        "what ildpc sends)")
+                   help="bytes per second for v3, v2, v2-ldpc, repetition and erasure (0: "
+                        "automatic, about what ildpc sends)")
     p.add_argument("--packets-per-frame", type=int, default=0, help="0: from the budget")
     p.add_argument("--lookahead", type=int, default=30, help="decoder lookahead (frames)")
     p.add_argument("--loss", type=float, default=0.6, help="requested loss rate (0..1)")

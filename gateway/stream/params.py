@@ -15,6 +15,10 @@ from gateway.errors import GatewayError
 THESIS_METHODS = ("simple", "interleaved", "ildpc")
 COMPACT_METHODS = ("v2", "repetition", "erasure", "v2-ldpc", "v3")
 METHODS = THESIS_METHODS + COMPACT_METHODS
+#: The wire format an encoder uses when nothing names one (``[stream] method``,
+#: ``simulate --method``, the ``default`` preset).  Decoders decode every method whatever it is:
+#: the stream header names the method, so streams of gateways still on ``v2`` decode as before.
+DEFAULT_METHOD = "v3"
 #: The automatic budget of the compact methods: bytes per channel per frame, headers included.
 #: 10 is what ``ildpc`` spends per channel (a float32 value, its float32 syndrome and the
 #: fragment's share of ids, key time and datagram header): v2 at the thesis's bytes.
@@ -97,7 +101,7 @@ class StreamParams:
     skeleton units; 0 = 0.02 cm from the skeleton's unit, resolved by the encoder).
     """
 
-    method: str = "v2"
+    method: str = DEFAULT_METHOD
     interleave_window: int = 30
     syndrome_offset: int = 15
     syndrome_bits: int = 96
@@ -144,9 +148,9 @@ class StreamParams:
 
     @classmethod
     def preset(cls, name: str, **overrides) -> StreamParams:
-        """Named settings: ``default`` (v2, 2 s added delay at 30 fps, like ildpc) and
-        ``low-latency`` (v2, 6 frames = 200 ms added delay at 30 fps: 4 frames of spreading, 2 of
-        lookahead; the decoder then decodes frame by frame)."""
+        """Named settings: ``default`` (``DEFAULT_METHOD``, 2 s added delay at 30 fps, like
+        ildpc) and ``low-latency`` (v3, 6 frames = 200 ms added delay at 30 fps: 4 frames of
+        spreading, 2 of lookahead; the decoder then decodes frame by frame)."""
         if name not in PRESETS:
             raise StreamParamsError(f"unknown preset {name!r}; expected one of "
                                     f"{', '.join(PRESETS)}")
@@ -191,6 +195,7 @@ class StreamParams:
 
 #: Keyword sets of :meth:`StreamParams.preset`.
 PRESETS = {
-    "default": {"method": "v2"},
-    "low-latency": {"method": "v2", "interleave_window": 5, "lookahead": 2},
+    "default": {"method": DEFAULT_METHOD},
+    # v3 at this window measured below v2 at half budget (README, "Latency")
+    "low-latency": {"method": "v3", "interleave_window": 5, "lookahead": 2},
 }
