@@ -9,7 +9,7 @@ shared box ``--repeat N`` runs each row N times and keeps the least CPU (others'
 adds to it).
 
     .venv/bin/python -m tools.bench_decoder_service [--streams 1 8 32] [--loss 0 0.3 0.6]
-        [--methods v2 v3] [--seconds 20] [--batch 4] [--repeat 1] [--json]
+        [--methods v3 v2] [--seconds 20] [--batch 4] [--repeat 1] [--json]
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from gateway.skeleton.model import Motion
 from gateway.skeleton.resample import resample
 from gateway.stream.channel import loss_trace
 from gateway.stream.encoder import StreamEncoder
-from gateway.stream.params import StreamParams
+from gateway.stream.params import DEFAULT_METHOD, StreamParams
 from gateway.stream.relay import is_data
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -41,7 +41,7 @@ CLIP = ROOT / "firmware-config" / "clips" / "cmu_60_01_short.bvh"
 GOALS = {0.3: 100, 0.6: 60}
 
 
-def encoded(motion, stream_id: int, loss: float, seed: int, method: str = "v2"
+def encoded(motion, stream_id: int, loss: float, seed: int, method: str = DEFAULT_METHOD
             ) -> list[bytes]:
     encoder = StreamEncoder(motion.skeleton, motion.fps, StreamParams(method=method), stream_id,
                             seed=seed)
@@ -59,7 +59,8 @@ def encoded(motion, stream_id: int, loss: float, seed: int, method: str = "v2"
     return kept
 
 
-def run(motion, streams: int, loss: float, batch: int = 4, method: str = "v2") -> dict:
+def run(motion, streams: int, loss: float, batch: int = 4, method: str = DEFAULT_METHOD
+        ) -> dict:
     feeds = [encoded(motion, 1000 + s, loss, s, method) for s in range(streams)]
     with tempfile.TemporaryDirectory() as out:
         config = parse_decoder_config({"network": {"listen": "127.0.0.1:0"},
@@ -97,15 +98,17 @@ def main() -> int:
                         help="session length: the 4-s clip looped (default 20)")
     parser.add_argument("--batch", type=int, default=4,
                         help="[sessions] decode_batch_frames (default 4)")
-    parser.add_argument("--methods", nargs="+", default=["v2"],
-                        help="stream methods to compare (default v2, the default method)")
+    parser.add_argument("--methods", nargs="+", default=[DEFAULT_METHOD],
+                        help=f"stream methods to compare (default {DEFAULT_METHOD}, the default "
+                             f"method)")
     parser.add_argument("--repeat", type=int, default=1,
                         help="runs per row, the least CPU kept (default 1)")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--out", type=Path, default=ROOT / "out")
     args = parser.parse_args()
     clip = resample(read_bvh(CLIP), 30.0)
-    run(clip.slice(0, 60), 1, 0.3)  # warm-up: lazy imports (ldpc) are not part of the cost
+    for method in args.methods:  # warm-up: lazy imports (ldpc) are not part of the cost
+        run(clip.slice(0, 60), 1, 0.3, method=method)
     frames = max(round(args.seconds * clip.fps), 1)
     laps = -(-frames // clip.frames)
     motion = Motion(clip.skeleton, np.concatenate([clip.channels] * laps)[:frames],

@@ -16,7 +16,9 @@ W free cores would give) and by the busiest worker (``cpu₁ / max worker``).
 at its default rates against a local mosquitto, and the decoder the same; CPU seconds of each.
 
     .venv/bin/python -m tools.bench_fleet --workers 1 2 [--loss 0.3 0.6]
-        [--steering steered dispatched separate] [--mqtt] [--json]
+        [--steering steered dispatched separate] [--method v3] [--mqtt] [--json]
+
+``--method``: the streams' wire format (default: the default method, ``DEFAULT_METHOD``).
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ from gateway.skeleton.model import Motion
 from gateway.skeleton.resample import resample
 from gateway.stream.channel import loss_trace
 from gateway.stream.encoder import StreamEncoder
-from gateway.stream.params import StreamParams
+from gateway.stream.params import COMPACT_METHODS, DEFAULT_METHOD, StreamParams
 from gateway.stream.relay import is_data
 from gateway.testing.harness import ROOT, Notify, gateway_toml, replay_source, wait_for
 
@@ -60,10 +62,11 @@ def children(pid: int) -> list[int]:
         return []
 
 
-def per_frame_datagrams(motion: Motion, stream_id: int, loss: float, seed: int
-                        ) -> list[list[bytes]]:
+def per_frame_datagrams(motion: Motion, stream_id: int, loss: float, seed: int,
+                        method: str = DEFAULT_METHOD) -> list[list[bytes]]:
     """The stream's datagrams grouped by the frame that produced them, after loss."""
-    encoder = StreamEncoder(motion.skeleton, motion.fps, StreamParams(), stream_id, seed=seed)
+    encoder = StreamEncoder(motion.skeleton, motion.fps, StreamParams(method=method), stream_id,
+                            seed=seed)
     groups = [encoder.push(row) for row in motion.channels] + [encoder.flush()]
     total = sum(map(len, groups))
     trace = loss_trace("gilbert", total, loss, 12.0, seed) if loss > 0 else None
@@ -112,8 +115,8 @@ ACTIVATE = ("import os, sys; fd = int(sys.argv[1]); os.dup2(fd, 3); os.close(fd)
 
 
 def run_workers(motion: Motion, streams: int, loss: float, workers: int, speed: float,
-                steering: str = "steered") -> dict:
-    feeds = [per_frame_datagrams(motion, 5000 + s, loss, s) for s in range(streams)]
+                steering: str = "steered", method: str = DEFAULT_METHOD) -> dict:
+    feeds = [per_frame_datagrams(motion, 5000 + s, loss, s, method) for s in range(streams)]
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         # "separate": W single-process decoders, each its own port, stream k sent to k % W's
@@ -179,7 +182,7 @@ def run_workers(motion: Motion, streams: int, loss: float, workers: int, speed: 
     expected = motion.frames * streams
     total = sum(cpu.values())
     us = total / max(frames, 1) * 1e6
-    row = {"workers": workers, "steering": steering if workers > 1 else "",
+    row = {"method": method, "workers": workers, "steering": steering if workers > 1 else "",
            "streams": streams, "loss": loss, "speed": speed,
            "frames_expected": expected, "frames_decoded": frames, "cpu_s": round(total, 3),
            "us_per_frame": round(us, 1),
@@ -251,6 +254,8 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=20.0)
     parser.add_argument("--speed", type=float, default=2.0,
                         help="sending rate over real time (default 2)")
+    parser.add_argument("--method", choices=COMPACT_METHODS, default=DEFAULT_METHOD,
+                        help=f"the streams' wire format (default {DEFAULT_METHOD})")
     parser.add_argument("--mqtt", action="store_true")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--out", type=Path, default=ROOT / "out")
@@ -259,12 +264,13 @@ def main() -> int:
     laps = int(args.seconds * 30 / clip.frames) + 1
     motion = Motion(clip.skeleton, np.concatenate([clip.channels] * laps), clip.frame_time,
                     clip.unit_cm)
-    report = {"load_before": round(os.getloadavg()[0], 2), "workers": [], "mqtt": []}
+    report = {"method": args.method, "load_before": round(os.getloadavg()[0], 2),
+              "workers": [], "mqtt": []}
     for loss in args.loss:
         for w in args.workers:
             for steering in args.steering if w > 1 else ["steered"]:
                 report["workers"].append(run_workers(motion, args.streams, loss, w, args.speed,
-                                                     steering))
+                                                     steering, args.method))
     if args.mqtt:
         report["mqtt"] = run_mqtt(args.seconds)
     report["load_after"] = round(os.getloadavg()[0], 2)
@@ -273,7 +279,8 @@ def main() -> int:
     if args.json:
         print(json.dumps(report))
         return 0
-    print(f"load average {report['load_before']} → {report['load_after']} (2 cores, shared)")
+    print(f"{args.method} streams; load average {report['load_before']} → "
+          f"{report['load_after']} (2 cores, shared)")
     one = {r["loss"]: r for r in report["workers"] if r["workers"] == 1}
     print(f"{'workers':>7} {'steering':>10} {'loss':>5} {'frames':>13} {'CPU s':>7} "
           f"{'µs/frame':>9} {'streams/core':>12} {'service':>10} {'workers CPU s':>16} "

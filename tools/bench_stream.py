@@ -78,7 +78,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--clip", type=Path, default=CLIP)
     parser.add_argument("--frames", type=int, default=1200, help="frames per run")
-    parser.add_argument("--methods", default="simple,interleaved,ildpc,v2")
+    parser.add_argument("--methods", default="simple,interleaved,ildpc,v2,v3")
     parser.add_argument("--repeat", type=int, default=3, help="best of this many runs")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--out", type=Path, default=ROOT / "out")
@@ -92,7 +92,8 @@ def main() -> int:
     for fps in (30.0, 120.0):
         motion = resample(source, fps).slice(0, args.frames)
         for method in track(args.methods.split(","), f"{fps:.0f} fps"):
-            # v2's budget is bytes per second: about 400 bytes per frame at either rate.
+            # v2's and v3's budget is bytes per second: about 400 bytes per frame at either
+            # rate.
             params = StreamParams(method=method, budget=400.0 * fps)
             enc_us, per_frame = bench_encode(motion, params, args.repeat)
             for loss in (0.0, 0.4, 0.6):

@@ -66,12 +66,18 @@ def methods() -> dict[str, StreamParams]:
     for name, budget in BUDGETS.items():
         out[f"repetition@{name}"] = StreamParams(method="repetition", budget=budget)
         out[f"v2@{name}"] = StreamParams(method="v2", budget=budget)
-    out["v2-lowlat@half"] = StreamParams.preset("low-latency", budget=BUDGETS["half"])
+    # the low-latency preset's window and lookahead, with v2 whatever the preset's method
+    for name in ("half", "full"):
+        out[f"v2-lowlat@{name}"] = StreamParams.preset("low-latency", method="v2",
+                                                       budget=BUDGETS[name])
     for name in ("full", "half"):
         out[f"v2-ldpc@{name}"] = StreamParams(method="v2-ldpc", budget=BUDGETS[name],
                                               syndrome_bits=LDPC_ROWS)
     for name, budget in BUDGETS.items():
         out[f"v3@{name}"] = StreamParams(method="v3", budget=budget)
+    for name in ("half", "full"):
+        out[f"v3-lowlat@{name}"] = StreamParams.preset("low-latency", method="v3",
+                                                       budget=BUDGETS[name])
     return {n: p for n, p in out.items() if _selected(n)}
 
 
