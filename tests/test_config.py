@@ -162,7 +162,7 @@ def test_stream_defaults_to_v3_and_the_low_latency_preset_applies():
         {"stream": {"method": "v2"}}).stream).method == "v2"
     low = codec.stream_params(parse_gateway_config(
         {"stream": {"preset": "low-latency", "budget": 20000}}).stream)
-    assert (low.method, low.interleave_window, low.lookahead, low.budget) == ("v3", 5, 2, 20000)
+    assert (low.method, low.interleave_window, low.lookahead, low.budget) == ("v2", 5, 2, 20000)
     with pytest.raises(ConfigError, match="preset = 'fast': expected one of"):
         parse_gateway_config({"stream": {"preset": "fast"}}, "g.toml")
 

@@ -149,7 +149,7 @@ class StreamParams:
     @classmethod
     def preset(cls, name: str, **overrides) -> StreamParams:
         """Named settings: ``default`` (``DEFAULT_METHOD``, 2 s added delay at 30 fps, like
-        ildpc) and ``low-latency`` (v3, 6 frames = 200 ms added delay at 30 fps: 4 frames of
+        ildpc) and ``low-latency`` (v2, 6 frames = 200 ms added delay at 30 fps: 4 frames of
         spreading, 2 of lookahead; the decoder then decodes frame by frame)."""
         if name not in PRESETS:
             raise StreamParamsError(f"unknown preset {name!r}; expected one of "
@@ -196,6 +196,6 @@ class StreamParams:
 #: Keyword sets of :meth:`StreamParams.preset`.
 PRESETS = {
     "default": {"method": DEFAULT_METHOD},
-    # v3 at this window measured below v2 at half budget (README, "Latency")
-    "low-latency": {"method": "v3", "interleave_window": 5, "lookahead": 2},
+    # v2: at this window and its automatic budget v3 was not measured to win (README, "Latency")
+    "low-latency": {"method": "v2", "interleave_window": 5, "lookahead": 2},
 }
