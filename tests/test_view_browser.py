@@ -126,9 +126,10 @@ def test_the_page_shows_live_streams_their_figures_events_and_plays_a_session(br
                                         ("repaired", "repaired"),
                                         ("interpolated", "interpolated")):
             assert int(shown(card, page_name)) == counters[decoder_name], page_name
-        # (v3 sends no whole code, so it counts every keyframe lost and then repaired: the
-        # relay's own loss says the loss did bite)
-        assert counters["lost"] > 0 and rig.relays[0].loss.summary()["loss_rate"] > 0.1
+        # (v3 counts a keyframe received when a coarse copy reached it, and at this loss one
+        # of its many copies mostly does, so it may count none lost: the relay's own loss says
+        # the loss did bite)
+        assert counters["received"] > 0 and rig.relays[0].loss.summary()["loss_rate"] > 0.1
         # the browser's forward kinematics (JavaScript) of the frame it drew = Python's of the
         # same frame as the decoder wrote it (BVH rows start at first_frame; 5 decimals)
         motion = read_bvh(rig.decoded / summary["bvh"])
