@@ -114,9 +114,9 @@ def fine_bits(quantiser: Quantiser, unit_cm: float, depth: int = 0) -> np.ndarra
 
 def fine_top(quantiser: Quantiser, unit_cm: float, depth: int = 0) -> np.ndarray:
     """Per channel ``t``: the fine layer's period is 2^t codes, at least a coarse cell (of
-    the halved 1.5 cm cell for a translation, whose own cell may be finer)."""
+    the halved 1.5 cm cell for a translation, whose own cell is no wider)."""
     t = _halved_cell_bits(quantiser, unit_cm, depth) + int(math.log2(FINE_PERIOD_CELLS))
-    return np.minimum(np.maximum(t, cell_bits(quantiser, unit_cm, depth)), quantiser.bits)
+    return np.minimum(t, quantiser.bits)
 
 
 def copy_kinds(copies: int) -> list[int]:
