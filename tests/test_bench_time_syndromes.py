@@ -11,6 +11,7 @@ from scipy.stats import norm
 from gateway.formats import read_bvh
 from gateway.stream.channel import loss_trace
 from gateway.stream.compact import MARK_INTERPOLATED, MARK_RECEIVED, MARK_REPAIRED
+from gateway.stream.groupcode import to_gray
 from gateway.stream.params import StreamParams
 from gateway.stream.simulate import trace_length
 from tools import bench_time_syndromes as ts
@@ -42,11 +43,11 @@ def test_max_entropy_bound_is_tight_for_wide_gaussians_and_a_bound_otherwise():
 
 
 def test_bit_planes_and_gray_codes():
-    assert ts.gray(np.arange(8)).tolist() == [0, 1, 3, 2, 6, 7, 5, 4]
+    assert to_gray(np.arange(8)).tolist() == [0, 1, 3, 2, 6, 7, 5, 4]
     errs = ts.plane_errors(np.array([0b1010, 0xFFFF]), np.array([0b1000, 0x0000]))
     assert errs.tolist() == [1, 2] + [1] * 14
     # 0 and 0xFFFF are neighbours across the wrap: Gray codes differ in the top bit only.
-    assert ts.plane_errors(ts.gray([0xFFFF]), ts.gray([0])).tolist() == [0] * 15 + [1]
+    assert ts.plane_errors(to_gray([0xFFFF]), to_gray([0])).tolist() == [0] * 15 + [1]
 
 
 def test_windows_gaps_and_cover():

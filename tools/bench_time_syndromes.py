@@ -75,10 +75,11 @@ import numpy as np  # noqa: E402
 from gateway.metrics import rmse  # noqa: E402
 from gateway.stream import decoder as stream_decoder  # noqa: E402
 from gateway.stream.channel import loss_trace  # noqa: E402
-from gateway.stream.compact import MARK_INTERPOLATED, MARK_RECEIVED  # noqa: E402
+from gateway.stream.compact import MARK_INTERPOLATED, MARK_RECEIVED, resolve  # noqa: E402
+from gateway.stream.groupcode import to_gray  # noqa: E402
 from gateway.stream.layerdecode import LayeredDecoder, run_pieces  # noqa: E402
 from gateway.stream.ldpc import SyndromeDecoder, gallager_matrix  # noqa: E402
-from gateway.stream.quantise import Quantiser, default_translation_step  # noqa: E402
+from gateway.stream.quantise import Quantiser  # noqa: E402
 from gateway.stream.rate import packets_per_frame, repair_fields  # noqa: E402
 from gateway.stream.simulate import run, trace_length, unit_cm  # noqa: E402
 from tools.bench_transmission import CLIPS, SETTINGS, methods  # noqa: E402
@@ -128,12 +129,6 @@ def binary_entropy(p) -> np.ndarray:
         out = -(np.where(p > 0, p * np.log2(p), 0.0) + np.where(p < 1, (1 - p) * np.log2(1 - p),
                                                                   0.0))
     return out
-
-
-def gray(codes: np.ndarray) -> np.ndarray:
-    """Binary-reflected Gray code of non-negative integers."""
-    c = np.asarray(codes, dtype=np.int64)
-    return c ^ (c >> 1)
 
 
 def plane_errors(true_codes: np.ndarray, est_codes: np.ndarray, bits: int = BITS
@@ -325,8 +320,9 @@ def _probed():
 
 # -- one run -------------------------------------------------------------------------------------
 def _quantiser(motion, params) -> Quantiser:
-    step = params.translation_step or default_translation_step(motion.skeleton)
-    return Quantiser(motion.skeleton, step, params.quant_bits)
+    """The encoder's quantiser: its translation step as the stream header states it."""
+    stated = resolve(params, motion.skeleton, motion.fps)
+    return Quantiser(motion.skeleton, stated.translation_step, stated.quant_bits)
 
 
 def classify(marks: np.ndarray, widths: np.ndarray | None, fine: np.ndarray | None
@@ -355,7 +351,7 @@ def analyse(motion, result, quantiser: Quantiser, helped: np.ndarray, floor: np.
     for name, mask in (("helped", helped), ("floor", floor)):
         t, e = true[mask] & mod, est[mask] & mod
         out[f"{name}_planes"] = plane_errors(t, e).tolist()
-        out[f"{name}_planes_gray"] = plane_errors(gray(t), gray(e)).tolist()
+        out[f"{name}_planes_gray"] = plane_errors(to_gray(t), to_gray(e)).tolist()
         out[f"{name}_exact"] = int(np.count_nonzero(err[mask] == 0))
     out["joint_ind_bits"], out["joint_gap_bits"] = joint_bounds(err, helped, result.marks,
                                                                 widths)
